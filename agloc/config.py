@@ -1,0 +1,428 @@
+"""City configuration: pydantic models with every default in one place, loaded from YAML.
+
+A city file names the CRS of its ALS, the local ENU origin, where the ALS tile index lives, the
+ground sequences (ROS bags) with the sensor profile that recorded them, and the processing and
+release settings. Relative paths in a city file are relative to the file's own folder, so a city
+folder (as ``agloc synth`` writes it) can be moved as a whole.
+
+Frames: a transform ``T_a_b`` is a 4x4 rigid matrix mapping points from frame b into frame a.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from agloc.errors import ConfigError
+
+# --------------------------------------------------------------------------------------------
+# Shared field types
+
+
+def _check_rigid(value: list[list[float]]) -> list[list[float]]:
+    m = np.asarray(value, dtype=float)
+    if m.shape != (4, 4):
+        raise ValueError(f"must be a 4x4 matrix (4 rows of 4 numbers), got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError("must hold finite numbers only")
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError("last row must be [0, 0, 0, 1]")
+    R = m[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0.0:
+        raise ValueError("rotation block must be orthonormal with determinant +1 (a rigid transform)")
+    return [list(map(float, row)) for row in m]
+
+
+Transform = Annotated[list[list[float]], AfterValidator(_check_rigid)]
+"""A rigid 4x4 transform, row-major nested lists in YAML."""
+
+IDENTITY: list[list[float]] = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
+
+
+def as_matrix(t: list[list[float]]) -> np.ndarray:
+    """(4, 4) float64 array of a ``Transform`` field."""
+    return np.asarray(t, dtype=np.float64)
+
+
+class _Model(BaseModel):
+    """Base of every config section: unknown keys are errors, so typos do not pass silently."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Sensor profile
+
+
+class LidarSensor(_Model):
+    topic: str = Field(description="ROS topic of the LiDAR scans")
+    msgtype: Literal["sensor_msgs/msg/PointCloud2", "livox_ros_driver2/msg/CustomMsg",
+                     "livox_ros_driver/msg/CustomMsg"] = "sensor_msgs/msg/PointCloud2"
+    model: str = Field("HDL-32E", description="sensor model, informative (HDL-32E, RS-32, Mid360)")
+    rate_hz: float = Field(10.0, gt=0, description="scan rate, Hz")
+    rings: int = Field(32, ge=1, description="number of laser rings (1 for non-repetitive Livox)")
+    min_range_m: float = Field(1.0, ge=0, description="returns closer than this are dropped, m")
+    max_range_m: float = Field(100.0, gt=0, description="returns farther than this are dropped, m")
+    time_field: str = Field("time", description="PointCloud2 field holding per-point time")
+    time_scale: float = Field(1.0, gt=0, description="seconds per unit of the per-point time field")
+    time_relative: bool = Field(True, description="per-point time is relative to the header stamp")
+
+
+class ImuSensor(_Model):
+    topic: str = Field(description="ROS topic of sensor_msgs/Imu")
+    msgtype: Literal["sensor_msgs/msg/Imu"] = "sensor_msgs/msg/Imu"
+    rate_hz: float = Field(400.0, gt=0, description="nominal sample rate, Hz")
+    accel_noise_density: float = Field(2.0e-3, gt=0, description="accelerometer white noise, m/s^2/sqrt(Hz)")
+    gyro_noise_density: float = Field(1.7e-4, gt=0, description="gyroscope white noise, rad/s/sqrt(Hz)")
+    accel_bias_random_walk: float = Field(3.0e-4, gt=0, description="accelerometer bias random walk, m/s^3/sqrt(Hz)")
+    gyro_bias_random_walk: float = Field(2.0e-5, gt=0, description="gyroscope bias random walk, rad/s^2/sqrt(Hz)")
+    gravity_m_s2: float = Field(9.80665, gt=9.7, lt=9.9, description="local gravity magnitude, m/s^2")
+    max_gap_s: float = Field(0.05, gt=0, description="a larger gap between samples is reported as an outage, s")
+
+
+class GnssSensor(_Model):
+    source: Literal["fix", "inspvax", "span", "none"] = Field(
+        "fix", description="where GNSS positions come from: a NavSatFix topic, the INSPVAX topic, "
+        "the SPAN-CPT text file, or none")
+    topic: str | None = Field(None, description="NavSatFix topic (source=fix)")
+    msgtype: Literal["sensor_msgs/msg/NavSatFix"] = "sensor_msgs/msg/NavSatFix"
+    rate_hz: float = Field(1.0, gt=0, description="nominal fix rate, Hz")
+    default_sigma_m: float = Field(3.0, gt=0, description="1-sigma used when a fix carries no covariance, m")
+
+    @model_validator(mode="after")
+    def _topic_for_fix(self) -> GnssSensor:
+        if self.source == "fix" and not self.topic:
+            raise ValueError("source 'fix' needs 'topic' (the NavSatFix topic)")
+        return self
+
+
+class CameraSensor(_Model):
+    topic: str = Field(description="ROS topic of the camera used for the release")
+    msgtype: Literal["sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"] = "sensor_msgs/msg/Image"
+    rate_hz: float = Field(15.0, gt=0, description="frame rate, Hz")
+    width: int = Field(672, gt=0, description="image width, px")
+    height: int = Field(376, gt=0, description="image height, px")
+    fx: float = Field(336.0, gt=0, description="focal length x, px")
+    fy: float = Field(336.0, gt=0, description="focal length y, px")
+    cx: float = Field(336.0, description="principal point x, px")
+    cy: float = Field(188.0, description="principal point y, px")
+    distortion_model: Literal["plumb_bob", "none"] = "plumb_bob"
+    distortion: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0],
+                                    description="plumb_bob k1 k2 p1 p2 k3")
+    downscale: float = Field(1.0, gt=0, le=1.0, description="release image scale (Wuhan 0.5, California 0.25)")
+
+    @field_validator("distortion")
+    @classmethod
+    def _five(cls, v: list[float]) -> list[float]:
+        if len(v) != 5:
+            raise ValueError("plumb_bob distortion needs 5 values: k1 k2 p1 p2 k3")
+        return v
+
+    def K(self) -> np.ndarray:
+        """(3, 3) pinhole intrinsic matrix at full resolution."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+class ReferenceTrajectory(_Model):
+    inspvax_topic: str | None = Field(None, description="NovAtel INSPVAX topic in the bag, if any")
+    span_file: str | None = Field(None, description="SPAN-CPT text file (per sequence override possible)")
+
+
+class SensorProfile(_Model):
+    name: str = Field(description="profile name (urbannav, urbanloco, helmet, or a custom one)")
+    platform: Literal["vehicle", "helmet"] = "vehicle"
+    lidar: LidarSensor
+    imu: ImuSensor
+    gnss: GnssSensor
+    camera: CameraSensor
+    reference: ReferenceTrajectory = Field(default_factory=ReferenceTrajectory)
+    T_cam_lidar: Transform = Field(default_factory=lambda: copy.deepcopy(IDENTITY),
+                                   description="LiDAR to camera extrinsic (maps LiDAR points into the camera frame)")
+    T_imu_lidar: Transform = Field(default_factory=lambda: copy.deepcopy(IDENTITY),
+                                   description="LiDAR to IMU extrinsic (maps LiDAR points into the IMU/body frame)")
+    gnss_lever_arm_m: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0],
+                                          description="GNSS antenna phase centre in the IMU/body frame, m")
+
+    @field_validator("gnss_lever_arm_m")
+    @classmethod
+    def _three(cls, v: list[float]) -> list[float]:
+        if len(v) != 3 or not all(np.isfinite(v)):
+            raise ValueError("lever arm needs 3 finite values x y z in metres")
+        return v
+
+
+# --------------------------------------------------------------------------------------------
+# City data sources
+
+
+class EnuOrigin(_Model):
+    lat: float = Field(ge=-90, le=90, description="geodetic latitude, degrees")
+    lon: float = Field(ge=-180, le=180, description="geodetic longitude, degrees")
+    h: float = Field(0.0, description="ellipsoidal height, m")
+
+
+class AlsSource(_Model):
+    tile_index: str = Field(description="tile index (GeoJSON or CSV): a path, http(s):// or s3:// URL")
+    index_crs: str | None = Field(None, description="CRS of the index footprints; default: the city CRS")
+    tile_crs: str | None = Field(None, description="CRS for tiles whose files carry none; default: the city CRS")
+    buffer_m: float = Field(100.0, ge=0, description="trajectory buffer for tile selection, m")
+    allowed_schemes: list[Literal["https", "s3", "http", "file"]] = Field(
+        default_factory=lambda: ["https", "s3", "file"],
+        description="URL schemes tiles may be fetched with (http only where the city says so)")
+    concurrency: int = Field(4, ge=1, le=64, description="concurrent tile downloads")
+    max_tile_bytes: int = Field(4 * 1024**3, gt=0, description="largest tile accepted, bytes")
+    retries: int = Field(4, ge=0, description="download retries per tile")
+    s3_endpoint_url: str | None = Field(None, description="S3-compatible endpoint (MinIO), if not AWS")
+    s3_region: str | None = Field(None, description="S3 region")
+    point_spacing_m: float = Field(0.25, gt=0, description="nominal ALS point spacing, m")
+    ground_classes: list[int] = Field(default_factory=lambda: [2], description="LAS classes taken as ground")
+    building_classes: list[int] = Field(default_factory=lambda: [6], description="LAS classes taken as building")
+
+
+class SequenceConfig(_Model):
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="sequence name, used as a folder name")
+    bag: str = Field(description="ROS1/ROS2 bag: a path (relative to the city file) or a folder for ROS2")
+    span_file: str | None = Field(None, description="SPAN-CPT reference trajectory text file, if shipped")
+    split: Literal["train", "eval"] = Field("train", description="global-localization benchmark split")
+
+
+# --------------------------------------------------------------------------------------------
+# Processing
+
+
+class OdometryParams(_Model):
+    voxel_size_m: float = Field(0.5, gt=0, description="scan downsampling for scan-to-map GICP, m")
+    max_correspondence_m: float = Field(1.5, gt=0, description="GICP correspondence distance, m")
+    keyframe_distance_m: float = Field(1.0, gt=0, description="distance between graph keyframes, m")
+    deskew: bool = Field(True, description="undistort scans with per-point time and the IMU")
+
+
+class SubmapParams(_Model):
+    length_m: float = Field(50.0, gt=0, description="submap length along the trajectory, m")
+    overlap_m: float = Field(10.0, ge=0, description="overlap between consecutive submaps, m")
+    voxel_size_m: float = Field(0.2, gt=0, description="submap voxel size, m")
+
+
+class RegistrationParams(_Model):
+    voxel_schedule_m: list[float] = Field(default_factory=lambda: [2.0, 1.0, 0.5],
+                                          description="coarse-to-fine voxel sizes, m")
+    max_correspondence_schedule_m: list[float] = Field(default_factory=lambda: [5.0, 2.0, 1.0],
+                                                       description="correspondence distances per level, m")
+    use_facades: bool = Field(True, description="add completed façade points to the ALS target")
+    min_inlier_ratio: float = Field(0.5, ge=0, le=1, description="reject below this inlier ratio")
+    max_rmse_m: float = Field(0.25, gt=0, description="reject above this inlier RMSE, m")
+    degeneracy_ratio: float = Field(1e-3, gt=0, description="eigenvalue ratio flagging a weak direction")
+
+    @model_validator(mode="after")
+    def _same_length(self) -> RegistrationParams:
+        if len(self.voxel_schedule_m) != len(self.max_correspondence_schedule_m):
+            raise ValueError("voxel_schedule_m and max_correspondence_schedule_m need the same length")
+        return self
+
+
+class LoopParams(_Model):
+    enabled: bool = True
+    iou_threshold: float = Field(0.3, gt=0, le=1, description="footprint IoU for a candidate pair")
+    min_time_gap_s: float = Field(30.0, ge=0, description="a revisit must be at least this much later, s")
+
+
+class GraphParams(_Model):
+    use_imu: bool = True
+    use_gnss: bool = True
+    use_odometry: bool = True
+    use_aerial: bool = True
+    use_loops: bool = True
+    gnss_robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"
+    gnss_robust_k: float = Field(1.0, gt=0, description="robust kernel width, in sigmas")
+    max_iterations: int = Field(100, ge=1)
+
+
+class PackagingParams(_Model):
+    image_spacing_m: float = Field(0.5, gt=0, description="one released image per this much travel, m")
+    als_patch_size_m: float = Field(100.0, gt=0, description="side of a square ALS patch, m")
+    als_resolution_m: float = Field(0.5, gt=0, description="ALS downsampling voxel for patches, m")
+    patch_format: Literal["las", "laz"] = "las"
+    jpeg_quality: int = Field(92, ge=50, le=100)
+
+
+class SplitParams(_Model):
+    query_spacing_m: float = Field(3.0, gt=0, description="one query image per this much travel, m")
+    positive_radius_m: float = Field(20.0, gt=0, description="database items within are positives, m")
+    negative_radius_m: float = Field(40.0, gt=0, description="database items beyond are negatives, m")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SplitParams:
+        if self.negative_radius_m <= self.positive_radius_m:
+            raise ValueError("negative_radius_m must be larger than positive_radius_m")
+        return self
+
+
+class ProcessingParams(_Model):
+    odometry: OdometryParams = Field(default_factory=OdometryParams)
+    submaps: SubmapParams = Field(default_factory=SubmapParams)
+    registration: RegistrationParams = Field(default_factory=RegistrationParams)
+    loops: LoopParams = Field(default_factory=LoopParams)
+    graph: GraphParams = Field(default_factory=GraphParams)
+    packaging: PackagingParams = Field(default_factory=PackagingParams)
+    splits: SplitParams = Field(default_factory=SplitParams)
+
+
+class S3Target(_Model):
+    url: str = Field(pattern=r"^s3://[a-z0-9][a-z0-9.-]{1,61}[a-z0-9](/.*)?$",
+                     description="s3://bucket/prefix the release is published under")
+    endpoint_url: str | None = Field(None, description="S3-compatible endpoint, if not AWS")
+    region: str | None = None
+
+
+class ReleaseSettings(_Model):
+    version: str = Field("0.1.0", pattern=r"^\d+\.\d+\.\d+$", description="semantic version of the data")
+    output_root: str = Field("releases", description="folder the release tree is written under")
+    s3: S3Target | None = Field(None, description="optional S3 publishing target (credentials never here)")
+
+
+# --------------------------------------------------------------------------------------------
+# Root
+
+
+class CityConfig(_Model):
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$", description="city id, lower case")
+    crs: str = Field(description="projected CRS of the ALS and the tile index, e.g. EPSG:2326")
+    enu_origin: EnuOrigin
+    als: AlsSource
+    sensors: SensorProfile
+    sequences: list[SequenceConfig] = Field(min_length=1)
+    processing: ProcessingParams = Field(default_factory=ProcessingParams)
+    release: ReleaseSettings = Field(default_factory=ReleaseSettings)
+
+    _source: Path | None = PrivateAttr(default=None)
+
+    @field_validator("crs")
+    @classmethod
+    def _crs_resolves(cls, v: str) -> str:
+        from pyproj import CRS
+        from pyproj.exceptions import CRSError
+
+        try:
+            crs = CRS.from_user_input(v)
+        except CRSError as exc:
+            raise ValueError(f"unknown CRS {v!r}: {exc}") from None
+        if not crs.is_projected and not (crs.sub_crs_list and crs.sub_crs_list[0].is_projected):
+            raise ValueError(f"CRS {v!r} is not projected; ALS tiles need a projected CRS in metres or feet")
+        return v
+
+    @model_validator(mode="after")
+    def _unique_sequences(self) -> CityConfig:
+        names = [s.name for s in self.sequences]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"sequence names must be unique, repeated: {', '.join(dupes)}")
+        return self
+
+    @property
+    def source(self) -> Path | None:
+        """The YAML file this config was loaded from, if any."""
+        return self._source
+
+    def resolve(self, path_or_url: str) -> str:
+        """A path relative to the city file becomes absolute; URLs and absolute paths pass through."""
+        if "://" in path_or_url:
+            return path_or_url
+        p = Path(path_or_url).expanduser()
+        if not p.is_absolute() and self._source is not None:
+            p = self._source.parent / p
+        return str(p)
+
+    def sequence(self, name: str) -> SequenceConfig:
+        for s in self.sequences:
+            if s.name == name:
+                return s
+        raise ConfigError(f"city {self.name!r} has no sequence {name!r}; it has {[s.name for s in self.sequences]}")
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _expand_profile(sensors: Any, where: str) -> Any:
+    """``sensors: {profile: urbannav, ...overrides}`` starts from a built-in profile."""
+    if not isinstance(sensors, dict) or "profile" not in sensors:
+        return sensors
+    from agloc.profiles import PROFILES
+
+    name = sensors["profile"]
+    if name not in PROFILES:
+        raise ConfigError(f"{where}: field 'sensors.profile': unknown profile {name!r}; "
+                          f"known: {', '.join(sorted(PROFILES))}")
+    over = {k: v for k, v in sensors.items() if k != "profile"}
+    return _deep_merge(PROFILES[name].model_dump(), over)
+
+
+def _format_validation(exc: ValidationError, where: str) -> str:
+    lines = [f"{where}: invalid city file ({exc.error_count()} problem(s))"]
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        lines.append(f"  field '{loc}': {err['msg']}")
+    return "\n".join(lines)
+
+
+def city_from_dict(data: Any, where: str = "<dict>") -> CityConfig:
+    """Validate a parsed city document; ``where`` names it in error messages."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: a city file must be a YAML mapping at the top level")
+    data = dict(data)
+    if "sensors" in data:
+        data["sensors"] = _expand_profile(data["sensors"], where)
+    try:
+        return CityConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation(exc, where)) from None
+
+
+def load_city(path: str | Path) -> CityConfig:
+    """Load and validate a city YAML file; errors name the file, the field and the rule."""
+    import yaml
+
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: city file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read city file: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+    cfg = city_from_dict(data, where=str(p))
+    cfg._source = p.resolve()
+    return cfg
+
+
+def dump_city(cfg: CityConfig) -> str:
+    """The city as YAML, defaults included (what ``agloc config show`` prints)."""
+    import yaml
+
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False, default_flow_style=None, width=100)

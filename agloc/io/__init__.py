@@ -1,0 +1,1 @@
+"""File formats: LAS/LAZ, ROS bags, message definitions, release text files."""

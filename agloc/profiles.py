@@ -1,0 +1,85 @@
+"""Built-in sensor profiles: the topics, message types and calibrations of the real datasets.
+
+A city file can start from one of these with ``sensors: {profile: urbannav, ...overrides}``.
+Values come from the datasets' published descriptions; the extrinsics of a real sequence must
+come from that dataset's calibration files and are set in the city file.
+"""
+
+from __future__ import annotations
+
+from agloc.config import (
+    CameraSensor,
+    GnssSensor,
+    ImuSensor,
+    LidarSensor,
+    ReferenceTrajectory,
+    SensorProfile,
+)
+
+# Rotation of a forward-looking camera (z forward, x right, y down) from a LiDAR with x forward,
+# y left, z up, and the camera mounted 0.1 m above and 0.3 m ahead of the LiDAR origin.
+_T_CAM_LIDAR_FORWARD = [
+    [0.0, -1.0, 0.0, 0.0],
+    [0.0, 0.0, -1.0, 0.1],
+    [1.0, 0.0, 0.0, -0.3],
+    [0.0, 0.0, 0.0, 1.0],
+]
+
+URBANNAV = SensorProfile(
+    name="urbannav",
+    platform="vehicle",
+    lidar=LidarSensor(topic="/velodyne_points", model="HDL-32E", rate_hz=10.0, rings=32,
+                      time_field="time", time_relative=True),
+    imu=ImuSensor(topic="/imu/data", rate_hz=400.0),
+    gnss=GnssSensor(source="inspvax", rate_hz=1.0),
+    camera=CameraSensor(topic="/zed2/camera/left/image_raw", msgtype="sensor_msgs/msg/Image",
+                        rate_hz=15.0, width=672, height=376, fx=264.0, fy=264.0, cx=336.0, cy=188.0,
+                        downscale=1.0),
+    reference=ReferenceTrajectory(inspvax_topic="/novatel_data/inspvax"),
+    T_cam_lidar=_T_CAM_LIDAR_FORWARD,
+    gnss_lever_arm_m=[0.0, 0.0, 1.0],
+)
+
+URBANLOCO = SensorProfile(
+    name="urbanloco",
+    platform="vehicle",
+    lidar=LidarSensor(topic="/rslidar_points", model="RS-LiDAR-32", rate_hz=10.0, rings=32,
+                      time_field="timestamp", time_relative=False),
+    imu=ImuSensor(topic="/imu_raw", rate_hz=100.0),
+    gnss=GnssSensor(source="fix", topic="/ublox_node/fix", rate_hz=1.0),
+    camera=CameraSensor(topic="/camera1/image_raw/compressed", msgtype="sensor_msgs/msg/CompressedImage",
+                        rate_hz=10.0, width=1280, height=1024, fx=850.0, fy=850.0, cx=640.0, cy=512.0,
+                        downscale=0.25),
+    reference=ReferenceTrajectory(),
+    T_cam_lidar=_T_CAM_LIDAR_FORWARD,
+    gnss_lever_arm_m=[0.0, 0.0, 1.2],
+)
+
+HELMET = SensorProfile(
+    name="helmet",
+    platform="helmet",
+    lidar=LidarSensor(topic="/livox/lidar", msgtype="livox_ros_driver2/msg/CustomMsg", model="Mid360",
+                      rate_hz=10.0, rings=4, max_range_m=70.0, min_range_m=0.5,
+                      time_field="offset_time", time_scale=1e-9, time_relative=True),
+    imu=ImuSensor(topic="/livox/imu", rate_hz=200.0, accel_noise_density=4.0e-3,
+                  gyro_noise_density=3.0e-4),
+    gnss=GnssSensor(source="fix", topic="/gnss/fix", rate_hz=1.0),
+    camera=CameraSensor(topic="/camera/image/compressed", msgtype="sensor_msgs/msg/CompressedImage",
+                        rate_hz=10.0, width=1440, height=1080, fx=1000.0, fy=1000.0, cx=720.0, cy=540.0,
+                        downscale=0.5),
+    reference=ReferenceTrajectory(),
+    T_cam_lidar=_T_CAM_LIDAR_FORWARD,
+    gnss_lever_arm_m=[0.0, 0.0, 0.25],
+)
+
+PROFILES: dict[str, SensorProfile] = {p.name: p for p in (URBANNAV, URBANLOCO, HELMET)}
+"""Registry of built-in profiles by name."""
+
+
+def get_profile(name: str) -> SensorProfile:
+    """A copy of a built-in profile, so callers may modify it freely."""
+    from agloc.errors import ConfigError
+
+    if name not in PROFILES:
+        raise ConfigError(f"unknown sensor profile {name!r}; known: {', '.join(sorted(PROFILES))}")
+    return PROFILES[name].model_copy(deep=True)
