@@ -1,0 +1,137 @@
+"""Eigenvalue features of local point neighbourhoods (Demantké et al. 2011, Weinmann et al. 2015).
+
+For each point the covariance of its neighbourhood has eigenvalues ``l1 >= l2 >= l3 >= 0`` and the
+eigenvector of ``l3`` is the surface normal. The dimensionality features are
+
+* linearity  ``(l1 - l2) / l1``
+* planarity  ``(l2 - l3) / l1``
+* scattering ``l3 / l1``
+
+(they sum to one), and verticality ``1 - |n_z|`` (0 for a horizontal surface such as a road or a
+flat roof, 1 for a wall). Neighbourhoods are the ``k`` nearest points, or every point within
+``radius`` (capped at ``max_neighbours``), found with scipy's cKDTree.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from agloc.errors import AglocError
+
+log = logging.getLogger(__name__)
+
+_CHUNK = 200_000
+"""Points per block of covariance work: bounds memory at about ``_CHUNK * k * 24`` bytes."""
+
+
+@dataclass
+class EigenFeatures:
+    """Per-point neighbourhood features.
+
+    linearity, planarity, scattering, verticality: (N,) float32 in [0, 1].
+    normals: (N, 3) float32, unit, same frame as the input points, oriented with n_z >= 0.
+    eigenvalues: (N, 3) float32, l1 >= l2 >= l3, m^2 (covariance eigenvalues).
+    neighbours: (N,) int32, neighbourhood size used (points with fewer than 3 get NaN features).
+    """
+
+    linearity: np.ndarray
+    planarity: np.ndarray
+    scattering: np.ndarray
+    verticality: np.ndarray
+    normals: np.ndarray
+    eigenvalues: np.ndarray
+    neighbours: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.normals.shape[0])
+
+
+def _block_features(points: np.ndarray, idx: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Eigen decomposition of neighbourhood covariances for one block.
+
+    points: (N, 3) float64 all points; idx: (B, k) int neighbour indices; valid: (B, k) bool mask.
+    """
+    nb = points[np.where(valid, idx, 0)]  # (B, k, 3)
+    w = valid.astype(np.float64)[..., None]
+    cnt = w.sum(axis=1)  # (B, 1)
+    safe = np.maximum(cnt, 1.0)
+    mean = (nb * w).sum(axis=1) / safe
+    d = (nb - mean[:, None, :]) * w
+    cov = np.einsum("bki,bkj->bij", d, d) / safe[:, :, None]
+    evals, evecs = np.linalg.eigh(cov)  # ascending
+    evals = np.clip(evals[:, ::-1], 0.0, None)  # l1 >= l2 >= l3
+    normal = evecs[:, :, 0]
+    normal = normal * np.where(normal[:, 2:3] < 0, -1.0, 1.0)
+    return evals, normal, cnt[:, 0].astype(np.int32)
+
+
+def eigen_features(
+    points: np.ndarray,
+    *,
+    k: int = 20,
+    radius: float | None = None,
+    max_neighbours: int = 64,
+    query_points: np.ndarray | None = None,
+    tree: cKDTree | None = None,
+) -> EigenFeatures:
+    """Eigenvalue features of every point's neighbourhood.
+
+    points: (N, 3) float64, metres, any frame. k: neighbourhood size when ``radius`` is None.
+    radius: metres; when given, neighbours within it, at most ``max_neighbours`` (the nearest).
+    query_points: (Q, 3) optional points to describe (default: ``points`` themselves).
+    tree: a cKDTree of ``points`` to reuse.
+    Returns features for each query point (Q = N by default).
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise AglocError(f"eigen_features: points must have shape (N, 3), got {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise AglocError("eigen_features: points must be finite (found NaN or inf)")
+    q = pts if query_points is None else np.ascontiguousarray(query_points, dtype=np.float64)
+    n_q = q.shape[0]
+    if pts.shape[0] == 0 or n_q == 0:
+        z1 = np.zeros(n_q, np.float32)
+        return EigenFeatures(z1, z1.copy(), z1.copy(), z1.copy(), np.zeros((n_q, 3), np.float32),
+                             np.zeros((n_q, 3), np.float32), np.zeros(n_q, np.int32))
+    if radius is None and k < 3:
+        raise AglocError(f"eigen_features: k must be at least 3 (a plane needs 3 points), got {k}")
+    if radius is not None and radius <= 0:
+        raise AglocError(f"eigen_features: radius must be positive, got {radius}")
+    tree = tree if tree is not None else cKDTree(pts)
+    kk = min(k if radius is None else max_neighbours, pts.shape[0])
+
+    evals = np.empty((n_q, 3), np.float64)
+    normals = np.empty((n_q, 3), np.float64)
+    counts = np.empty(n_q, np.int32)
+    for s in range(0, n_q, _CHUNK):
+        e = min(s + _CHUNK, n_q)
+        if radius is None:
+            _, idx = tree.query(q[s:e], k=kk)
+            idx = np.asarray(idx).reshape(e - s, kk)
+            valid = np.ones(idx.shape, bool)
+        else:
+            dist, idx = tree.query(q[s:e], k=kk, distance_upper_bound=radius)
+            idx = np.asarray(idx).reshape(e - s, kk)
+            valid = np.isfinite(np.asarray(dist).reshape(e - s, kk))
+        evals[s:e], normals[s:e], counts[s:e] = _block_features(pts, idx, valid)
+
+    l1 = evals[:, 0]
+    ok = (counts >= 3) & (l1 > 0)
+    inv = np.where(ok, 1.0 / np.where(ok, l1, 1.0), np.nan)
+    lin = (evals[:, 0] - evals[:, 1]) * inv
+    pla = (evals[:, 1] - evals[:, 2]) * inv
+    sca = evals[:, 2] * inv
+    ver = np.where(ok, 1.0 - np.abs(normals[:, 2]), np.nan)
+    return EigenFeatures(
+        linearity=lin.astype(np.float32),
+        planarity=pla.astype(np.float32),
+        scattering=sca.astype(np.float32),
+        verticality=ver.astype(np.float32),
+        normals=normals.astype(np.float32),
+        eigenvalues=evals.astype(np.float32),
+        neighbours=counts,
+    )
