@@ -174,13 +174,16 @@ class EnuOrigin(_Model):
     h: float = Field(0.0, description="ellipsoidal height, m")
 
 
+Scheme = Literal["https", "s3", "http", "file"]
+
+
 class AlsSource(_Model):
     tile_index: str = Field(description="tile index (GeoJSON or CSV): a path, http(s):// or s3:// URL")
     index_crs: str | None = Field(None, description="CRS of the index footprints; default: the city CRS")
     tile_crs: str | None = Field(None, description="CRS for tiles whose files carry none; default: the city CRS")
     buffer_m: float = Field(100.0, ge=0, description="trajectory buffer for tile selection, m")
-    allowed_schemes: list[Literal["https", "s3", "http", "file"]] = Field(
-        default_factory=lambda: ["https", "s3", "file"],
+    allowed_schemes: list[Scheme] = Field(
+        default_factory=lambda: list[Scheme](["https", "s3", "file"]),
         description="URL schemes tiles may be fetched with (http only where the city says so)")
     concurrency: int = Field(4, ge=1, le=64, description="concurrent tile downloads")
     max_tile_bytes: int = Field(4 * 1024**3, gt=0, description="largest tile accepted, bytes")

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+import numpy.typing as npt
 
 from agloc.errors import GeoError
 
@@ -89,7 +90,7 @@ class EnuFrame:
         return p @ self.R_enu_ecef + self.origin_ecef
 
     # geodetic <-> ENU ---------------------------------------------------------------------
-    def geodetic_to_enu(self, lat_deg: np.ndarray, lon_deg: np.ndarray, h_m: np.ndarray) -> np.ndarray:
+    def geodetic_to_enu(self, lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike, h_m: npt.ArrayLike) -> np.ndarray:
         """Latitudes, longitudes (degrees) and ellipsoidal heights (m), each (N,) -> (N, 3) ENU."""
         lat, lon, h = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (lat_deg, lon_deg, h_m))
         if not (lat.shape == lon.shape == h.shape):
