@@ -22,25 +22,35 @@ from __future__ import annotations
 
 import logging
 import os
+import struct
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agloc.errors import GeoError, TileError
 
 if TYPE_CHECKING:
+    from shapely.geometry.base import BaseGeometry
+
+    from agloc.geo import EnuFrame
 
     pass
 
 log = logging.getLogger(__name__)
 
 _INT32_MAX = 2**31 - 1
-# A LAZ chunk of 50,000 format-6 points compresses to no less than about 2 bytes a point in practice;
-# 0.5 bytes a point is a floor no honest file goes under (constant-coordinate points still cost bits).
-_MIN_LAZ_BYTES_PER_POINT = 0.5
+# LAZ of a million identical points (the best case for the arithmetic coder) measures 0.0105 bytes a
+# point with lazrs; half of that is a floor no honest LAZ file goes under.
+_MIN_LAZ_BYTES_PER_POINT = 0.005
+_LAS_HEADER_MIN = 227
+_VLR_HEADER = 54
+_EVLR_HEADER = 60
+# the point record length each LAS point format needs at least (extra bytes come on top)
+_POINT_SIZE = {0: 20, 1: 28, 2: 26, 3: 34, 4: 57, 5: 63, 6: 30, 7: 36, 8: 38, 9: 59, 10: 67}
 
 
 @dataclass
@@ -130,3 +140,328 @@ def write_las(
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+# ----------------------------------------------------------------------------------------------
+# Header checks (before any allocation)
+
+
+@dataclass(frozen=True)
+class LasHeaderInfo:
+    """What ``check_las_header`` read from the fixed LAS header, checked against the file size."""
+
+    path: str
+    version: tuple[int, int]
+    point_format: int
+    compressed: bool
+    point_count: int
+    offset_to_points: int
+    file_size: int
+
+
+def check_las_header(path: str | Path, *, allow_empty: bool = False) -> LasHeaderInfo:
+    """Check a LAS/LAZ file's fixed header against the file's size before anything is allocated.
+
+    Refused with a ``TileError`` naming the file: an empty or truncated file, a missing ``LASF``
+    signature, VLRs or EVLRs that run past the end, and a point count the bytes cannot hold
+    (uncompressed: ``offset + count * record_length``; LAZ: a floor of bytes per point), so a header
+    claiming 10^9 points in a 2 MB file is refused, not allocated. ``allow_empty=False`` also refuses
+    a file with zero points (an empty tile).
+    """
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        with p.open("rb") as fh:
+            head = fh.read(375)
+            info = _check_fixed_header(p, head, size)
+            _check_evlrs(p, fh, head, size)
+    except FileNotFoundError:
+        raise TileError(f"{p}: LAS file not found") from None
+    except OSError as exc:
+        raise TileError(f"{p}: cannot read LAS file: {exc}") from None
+    if info.point_count == 0 and not allow_empty:
+        raise TileError(f"{p}: the tile holds no points (empty LAS file); remove it from the index or replace it")
+    return info
+
+
+def _check_fixed_header(p: Path, head: bytes, size: int) -> LasHeaderInfo:
+    if size == 0:
+        raise TileError(f"{p}: empty file (0 bytes), not a LAS/LAZ tile; the download or the source is broken")
+    if len(head) < _LAS_HEADER_MIN:
+        raise TileError(f"{p}: truncated LAS file ({size} bytes, the header alone needs {_LAS_HEADER_MIN})")
+    if head[:4] != b"LASF":
+        raise TileError(f"{p}: not a LAS/LAZ file (no 'LASF' signature)")
+    major, minor = head[24], head[25]
+    if major != 1 or minor > 4:
+        raise TileError(f"{p}: unsupported LAS version {major}.{minor} (1.0 to 1.4 are read)")
+    header_size, offset, n_vlrs = struct.unpack_from("<HII", head, 94)
+    fmt_byte, record_len, legacy_count = struct.unpack_from("<BHI", head, 104)
+    compressed = bool(fmt_byte & 0xC0)
+    fmt = fmt_byte & 0x3F
+    if fmt not in _POINT_SIZE:
+        raise TileError(f"{p}: unknown LAS point format {fmt}")
+    if record_len < _POINT_SIZE[fmt]:
+        raise TileError(f"{p}: point record length {record_len} is shorter than format {fmt} needs "
+                        f"({_POINT_SIZE[fmt]} bytes)")
+    count = legacy_count
+    if minor >= 4:
+        if len(head) < 375:
+            raise TileError(f"{p}: truncated LAS 1.4 header ({len(head)} of 375 bytes)")
+        (count14,) = struct.unpack_from("<Q", head, 247)
+        count = count14 if count14 else legacy_count
+    if header_size < _LAS_HEADER_MIN or header_size > offset:
+        raise TileError(f"{p}: header size {header_size} and point data offset {offset} are inconsistent")
+    if offset > size:
+        raise TileError(f"{p}: truncated: point data should start at byte {offset} but the file has {size} bytes")
+    if n_vlrs * _VLR_HEADER > offset - header_size:
+        raise TileError(f"{p}: header claims {n_vlrs} VLRs, more than fit before the point data")
+    available = size - offset
+    if compressed:
+        if count * _MIN_LAZ_BYTES_PER_POINT > available:
+            raise TileError(f"{p}: header claims {count} points but the file holds only {available} bytes of "
+                            "compressed point data (truncated download or corrupt header)")
+    elif count * record_len > available:
+        raise TileError(f"{p}: header claims {count} points of {record_len} bytes "
+                        f"({count * record_len} bytes) but the file holds {available} (truncated or corrupt)")
+    return LasHeaderInfo(str(p), (major, minor), fmt, compressed, int(count), int(offset), int(size))
+
+
+def _check_evlrs(p: Path, fh: Any, head: bytes, size: int) -> None:
+    if head[25] < 4 or len(head) < 247:
+        return
+    start, n_evlrs = struct.unpack_from("<QI", head, 235)
+    if n_evlrs == 0:
+        return
+    if start > size or n_evlrs * _EVLR_HEADER > size - start:
+        raise TileError(f"{p}: header claims {n_evlrs} EVLRs from byte {start}, past the end ({size} bytes)")
+    pos = start
+    for _ in range(n_evlrs):
+        fh.seek(pos)
+        rec = fh.read(_EVLR_HEADER)
+        if len(rec) < _EVLR_HEADER:
+            raise TileError(f"{p}: truncated EVLR header at byte {pos}")
+        (length,) = struct.unpack_from("<Q", rec, 20)
+        pos += _EVLR_HEADER + length
+        if pos > size:
+            raise TileError(f"{p}: an EVLR claims {length} bytes, past the end of the file ({size} bytes)")
+
+
+# ----------------------------------------------------------------------------------------------
+# CRS
+
+
+def _header_crs(p: Path, header: Any) -> Any:
+    """The pyproj CRS of a laspy header, or None; an unparsable CRS VLR is a TileError."""
+    try:
+        return header.parse_crs()
+    except Exception as exc:  # pyproj and laspy raise many types for a broken VLR
+        raise TileError(f"{p}: the file's CRS VLR cannot be parsed ({exc}); fix the file or set "
+                        "als.tile_crs and strip the VLR") from None
+
+
+def _plausible_crs(crs: Any, header: Any) -> bool:
+    """False for a CRS the coordinates cannot be in (geocentric tags on projected coordinates)."""
+    if not crs.is_geocentric:
+        return True
+    corners = np.array([header.mins, header.maxs], dtype=np.float64)
+    radius = np.linalg.norm(corners, axis=1)
+    return bool(np.all((radius > 6.30e6) & (radius < 6.42e6)))
+
+
+def _resolve_crs(p: Path, header: Any, crs_fallback: str | None) -> tuple[str, float]:
+    """(CRS as WKT or user string, metres per unit of z) for the file's points."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    crs = _header_crs(p, header)
+    why = "no WKT or GeoTIFF VLR"
+    if crs is not None and not _plausible_crs(crs, header):
+        why = f"its CRS VLR says {crs.type_name}, which the coordinates cannot be in"
+        log.warning("%s: %s; using the fallback %s", p, why, crs_fallback)
+        crs = None
+    if crs is None:
+        if crs_fallback is None:
+            raise TileError(f"{p}: the file has no usable CRS ({why}) and no fallback was "
+                            "given; set als.tile_crs in the city file")
+        try:
+            crs = CRS.from_user_input(crs_fallback)
+        except CRSError as exc:
+            raise TileError(f"{p}: fallback CRS {crs_fallback!r} is not valid: {exc}") from None
+    return crs.to_wkt(), _z_unit_m(crs)
+
+
+def _z_unit_m(crs: Any) -> float:
+    """Metres per unit of the file's z: the vertical axis's unit, else the horizontal unit of a 2D CRS."""
+    axes = crs.axis_info
+    if len(axes) >= 3:  # compound or 3D: pyproj converts the vertical unit itself
+        return 1.0
+    if crs.is_projected and axes:
+        return float(axes[0].unit_conversion_factor)
+    return 1.0
+
+
+def las_crs(path: str | Path) -> str | None:
+    """The CRS of a LAS/LAZ file as WKT (from its WKT or GeoTIFF VLR), or None when it has none."""
+    p = Path(path)
+    check_las_header(p, allow_empty=True)
+    with _open(p) as reader:
+        crs = _header_crs(p, reader.header)
+    return None if crs is None else crs.to_wkt()
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+
+
+def _open(p: Path) -> Any:
+    import laspy
+
+    try:
+        return laspy.open(p)
+    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, struct.error) as exc:
+        raise TileError(f"{p}: cannot open LAS/LAZ file: {exc}") from None
+
+
+def _is_copc(header: Any) -> bool:
+    return any(type(v).__name__ == "CopcInfoVlr" for v in header.vlrs)
+
+
+def _read_error(p: Path, exc: BaseException) -> TileError:
+    return TileError(f"{p}: corrupt or truncated LAS/LAZ point data ({type(exc).__name__}: {exc}); "
+                     "delete the cached file so it is downloaded again")
+
+
+def _chunks(p: Path, reader: Any, chunk_size: int) -> Iterator[Any]:
+    import laspy
+
+    try:
+        yield from reader.chunk_iterator(chunk_size)
+    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, EOFError, struct.error) as exc:
+        raise _read_error(p, exc) from None
+
+
+def _chunk_arrays(chunk: Any, classes: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points (M, 3) file CRS units, classification (M,), intensity (M,)) of a chunk, class-filtered."""
+    cls = np.asarray(chunk.classification, dtype=np.uint8)
+    inten = np.asarray(chunk.intensity, dtype=np.uint16)
+    pts = np.empty((len(cls), 3), dtype=np.float64)
+    pts[:, 0] = chunk.x
+    pts[:, 1] = chunk.y
+    pts[:, 2] = chunk.z
+    if classes is not None:
+        keep = np.isin(cls, classes)
+        return pts[keep], cls[keep], inten[keep]
+    return pts, cls, inten
+
+
+def read_las_raw(
+    path: str | Path, *, classes: set[int] | None = None, chunk_size: int = 2_000_000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points of a LAS/LAZ file in its own CRS and units, streamed in chunks.
+
+    Returns points: (N, 3) float64, file CRS units; classification: (N,) uint8.
+    """
+    p = Path(path)
+    check_las_header(p, allow_empty=True)
+    cls_filter = None if classes is None else np.fromiter(classes, dtype=np.int64)
+    pts_parts, cls_parts = [], []
+    with _open(p) as reader:
+        for chunk in _chunks(p, reader, chunk_size):
+            pts, cls, _ = _chunk_arrays(chunk, cls_filter)
+            pts_parts.append(pts)
+            cls_parts.append(cls)
+    if not pts_parts:
+        return np.empty((0, 3)), np.empty(0, np.uint8)
+    return np.concatenate(pts_parts), np.concatenate(cls_parts)
+
+
+def read_las_enu(
+    path: str | Path,
+    frame: EnuFrame,
+    *,
+    crs_fallback: str | None = None,
+    footprint: BaseGeometry | None = None,
+    classes: set[int] | None = None,
+    chunk_size: int = 2_000_000,
+) -> AlsCloud:
+    """Stream a LAS/LAZ (or COPC) tile into the city ENU frame, chunk by chunk.
+
+    frame: the city ENU frame; points go file CRS -> ECEF -> ENU (``frame.crs_to_enu``).
+    crs_fallback: CRS for a file without a usable CRS VLR (the city's ``als.tile_crs``).
+    footprint: optional shapely geometry in the city ENU frame (x east, y north, metres); only points
+        whose ENU x, y fall inside it are kept. For a COPC file it also bounds the octree query, so
+        only the nodes that overlap are decoded.
+    classes: ASPRS classes to keep (None keeps all).
+    Returns an ``AlsCloud``: points_enu (N, 3) float64 metres city ENU, classification, intensity.
+    Errors (``TileError`` naming the file): truncated/corrupt data, an empty tile, no usable CRS.
+    """
+    p = Path(path)
+    check_las_header(p)
+    if chunk_size < 1:
+        raise TileError(f"{p}: chunk_size must be positive, got {chunk_size}")
+    cls_filter = None if classes is None else np.fromiter(classes, dtype=np.int64)
+    with _open(p) as reader:
+        crs, z_unit = _resolve_crs(p, reader.header, crs_fallback)
+        if footprint is not None and _is_copc(reader.header):
+            chunks: Iterator[Any] = _copc_chunks(p, reader.header, frame, crs, footprint)
+        else:
+            chunks = _chunks(p, reader, chunk_size)
+        pts_parts, cls_parts, int_parts = [], [], []
+        for chunk in chunks:
+            pts, cls, inten = _chunk_arrays(chunk, cls_filter)
+            if not len(pts):
+                continue
+            if z_unit != 1.0:
+                pts[:, 2] *= z_unit
+            try:
+                enu = frame.crs_to_enu(pts, crs)
+            except GeoError as exc:
+                raise TileError(f"{p}: {exc}") from None
+            if footprint is not None:
+                keep = _inside(enu, footprint)
+                enu, cls, inten = enu[keep], cls[keep], inten[keep]
+            pts_parts.append(enu)
+            cls_parts.append(cls)
+            int_parts.append(inten)
+    if not pts_parts:
+        return AlsCloud(np.empty((0, 3)), np.empty(0, np.uint8), np.empty(0, np.uint16), str(p))
+    return AlsCloud(np.concatenate(pts_parts), np.concatenate(cls_parts), np.concatenate(int_parts), str(p))
+
+
+def _inside(points_enu: np.ndarray, footprint: BaseGeometry) -> np.ndarray:
+    """(N,) bool: the ENU x, y lie inside (or on) the footprint; a bounding-box test first."""
+    import shapely
+
+    minx, miny, maxx, maxy = footprint.bounds
+    x, y = points_enu[:, 0], points_enu[:, 1]
+    keep = (x >= minx) & (x <= maxx) & (y >= miny) & (y <= maxy)
+    idx = np.flatnonzero(keep)
+    if len(idx):
+        shapely.prepare(footprint)
+        keep[idx] = shapely.intersects_xy(footprint, x[idx], y[idx])
+    return keep
+
+
+def _copc_chunks(p: Path, header: Any, frame: EnuFrame, crs: str, footprint: BaseGeometry) -> Iterator[Any]:
+    """The COPC points whose nodes overlap the footprint's bounding box (taken into the file CRS).
+
+    The ENU box's corners go into the file CRS; a 1 % margin covers the slight curvature of the box's
+    edges there. The exact footprint test is done afterwards, in ENU.
+    """
+    import laspy
+
+    minx, miny, maxx, maxy = footprint.bounds
+    corners_enu = np.array([[x, y, 0.0] for x in (minx, maxx) for y in (miny, maxy)])
+    try:
+        corners = frame.enu_to_crs(corners_enu, crs)
+    except GeoError as exc:
+        raise TileError(f"{p}: {exc}") from None
+    lo, hi = corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)
+    margin = 0.01 * (hi - lo) + 1e-6
+    lo = np.array([*(lo - margin), header.mins[2] - 1.0])
+    hi = np.array([*(hi + margin), header.maxs[2] + 1.0])
+    try:
+        with laspy.CopcReader.open(p) as copc:
+            yield copc.query(bounds=laspy.copc.Bounds(lo, hi))
+    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, EOFError, struct.error) as exc:
+        raise _read_error(p, exc) from None
