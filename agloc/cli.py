@@ -69,6 +69,127 @@ def config_show(file: Annotated[Path, typer.Argument(help="city YAML file")]) ->
 # -- stage commands are registered below this line, one block each --------------------------
 
 
+# ---- build (Prefect flow) -----------------------------------------------------------------
+@app.command("build")
+def build(
+    city_files: Annotated[list[Path], typer.Argument(help="city YAML file(s)")],
+    out: Annotated[Path, typer.Option("--out", help="release root; the release lands in OUT/agloc-VERSION/")],
+    version: Annotated[str | None, typer.Option("--version", help="release version X.Y.Z (default: the city file's)")] = None,
+    work: Annotated[Path | None, typer.Option("--work", help="work folder for intermediate files (default OUT/../work)")] = None,
+    truth: Annotated[list[str] | None, typer.Option("--truth", help="CITY=DIR reference to evaluate against (repeatable)")] = None,
+    publish: Annotated[str | None, typer.Option("--publish", help="publish to a directory or s3://bucket/prefix")] = None,
+    endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint for --publish")] = None,
+    runner: Annotated[str, typer.Option("--runner", help="task runner: thread, process or dask")] = "thread",
+    workers: Annotated[int | None, typer.Option("--workers", help="parallel workers for the per-submap work")] = None,
+    dask_address: Annotated[str | None, typer.Option("--dask-address", help="existing Dask scheduler (runner dask)")] = None,
+) -> None:
+    """Build a release through the Prefect flow (ephemeral, or against PREFECT_API_URL when set)."""
+    import os
+
+    from agloc.config import load_city
+
+    try:
+        cities = [load_city(f) for f in city_files]
+        ver = version or cities[0].release.version
+        work_root = (work or out.parent / "work").resolve()
+        truth_dirs: dict[str, str] = {}
+        for item in truth or []:
+            name, sep, path = item.partition("=")
+            if not sep:
+                raise AglocError(f"--truth {item!r}: expected CITY=DIR")
+            truth_dirs[name] = str(Path(path).resolve())
+        # Results persist beside the work files, so a killed build resumes from its cached tasks.
+        os.environ.setdefault("PREFECT_LOCAL_STORAGE_PATH", str(work_root / "prefect-results"))
+        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+        from agloc.redact import install_log_redaction
+        from flows.build import build_release
+
+        install_log_redaction()
+        result = build_release(city_files=[str(f.resolve()) for f in city_files], version=ver,
+                               out_root=str(out.resolve()), work_root=str(work_root), truth_dirs=truth_dirs or None,
+                               publish_to=publish, endpoint_url=endpoint_url, runner=runner, workers=workers,
+                               dask_address=dask_address)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    _print_build_result(result)
+
+
+def _print_build_result(result: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    for seq in result["sequences"]:
+        t = Table(title=f"{seq['city']}/{seq['sequence']}: stage timings")
+        t.add_column("stage")
+        t.add_column("seconds", justify="right")
+        for k, v in seq["timings"].items():
+            t.add_row(k, f"{v:.2f}")
+        t.add_row("total", f"{sum(seq['timings'].values()):.2f}")
+        con.print(t)
+        acc = seq.get("accuracy")
+        if acc:
+            a = Table(title=f"{seq['city']}/{seq['sequence']}: accuracy against the reference")
+            for col in ("metric", "mean", "median", "max", "rmse"):
+                a.add_column(col, justify="right" if col != "metric" else "left")
+            for name in ("position_error_m", "rotation_error_deg"):
+                m = acc[name]
+                a.add_row(name, *(f"{m[k]:.4f}" for k in ("mean", "median", "max", "rmse")))
+            cp = acc.get("checkpoint_error_m")
+            if cp:
+                a.add_row("checkpoint_error_m (avg/min/max)", f"{cp['avg']:.4f}", f"{cp['min']:.4f}",
+                          f"{cp['max']:.4f}", "")
+            con.print(a)
+    con.print(f"release: [bold]{result['release']}[/bold]")
+    if result.get("published"):
+        con.print(f"published: {result['published']}")
+
+
+# ---- serve (local Prefect server and worker) ------------------------------------------------
+@app.command("serve")
+def serve(
+    port: Annotated[int, typer.Option("--port", help="Prefect server port")] = 4200,
+    pool: Annotated[str, typer.Option("--pool", help="process work pool the worker polls")] = "agloc-process",
+    host: Annotated[str, typer.Option("--host", help="address the server binds")] = "127.0.0.1",
+) -> None:
+    """Start a local Prefect server (SQLite) and a process worker; deploy with deployments/prefect.yaml."""
+    from agloc.serve import run_local_stack
+
+    try:
+        run_local_stack(host=host, port=port, pool=pool)
+    except AglocError as exc:
+        _fail(exc)
+
+
+# ---- city new -------------------------------------------------------------------------------
+city_app = typer.Typer(help="Add a city: write a validated city file.", no_args_is_help=True)
+app.add_typer(city_app, name="city")
+
+
+@city_app.command("new")
+def city_new(
+    name: Annotated[str, typer.Argument(help="city id, lower case")],
+    crs: Annotated[str, typer.Option("--crs", help="projected CRS of the ALS, e.g. EPSG:2326")],
+    origin: Annotated[str, typer.Option("--origin", help="ENU origin LAT,LON[,H] in degrees (and metres)")],
+    tile_index: Annotated[str, typer.Option("--tile-index", help="tile index path or URL (GeoJSON or CSV)")],
+    profile: Annotated[str, typer.Option("--profile", help="sensor profile: urbannav, urbanloco or helmet")] = "urbannav",
+    bag: Annotated[list[str] | None, typer.Option("--bag", help="NAME=PATH of a sequence's bag (repeatable)")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="file to write (default cities/NAME.yaml)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing file")] = False,
+) -> None:
+    """Write ``cities/NAME.yaml`` from a CRS, an origin and a tile index, validated before it is written."""
+    from agloc.citynew import new_city_file
+
+    try:
+        path = new_city_file(name, crs=crs, origin=origin, tile_index=tile_index, profile=profile,
+                             bags=bag or [], out=out or Path("cities") / f"{name}.yaml", force=force)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    typer.echo(f"wrote {path} (validated); add sequences and calibration, then: agloc build {path} --out releases")
+
+
 def main() -> None:
     """Entry point: known errors become one line and exit code 1."""
     try:

@@ -1,0 +1,56 @@
+"""Adding a city: a validated city file from a CRS, an ENU origin and a tile index."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import yaml
+
+from agloc.config import city_from_dict
+from agloc.errors import ConfigError
+
+
+def _origin(text: str) -> dict[str, float]:
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in (2, 3):
+        raise ConfigError(f"--origin {text!r}: expected LAT,LON or LAT,LON,H")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise ConfigError(f"--origin {text!r}: LAT, LON and H must be numbers") from None
+    return {"lat": vals[0], "lon": vals[1], "h": vals[2] if len(vals) == 3 else 0.0}
+
+
+def new_city_file(name: str, *, crs: str, origin: str, tile_index: str, profile: str, bags: list[str],
+                  out: Path, force: bool = False) -> Path:
+    """Write a city file; it is validated with the same rules as ``agloc config validate`` first."""
+    sequences = []
+    for item in bags:
+        seq, sep, path = item.partition("=")
+        if not sep or not seq or not path:
+            raise ConfigError(f"--bag {item!r}: expected NAME=PATH")
+        sequences.append({"name": seq, "bag": path, "split": "train"})
+    if not sequences:
+        sequences = [{"name": "seq01", "bag": f"bags/{name}_seq01.bag", "split": "train"}]
+    doc = {
+        "name": name,
+        "crs": crs,
+        "enu_origin": _origin(origin),
+        "als": {"tile_index": tile_index, "buffer_m": 100.0},
+        "sensors": {"profile": profile},
+        "sequences": sequences,
+        "release": {"version": "0.1.0", "output_root": "releases"},
+    }
+    city_from_dict(doc, where=str(out))
+    if out.exists() and not force:
+        raise ConfigError(f"{out}: exists already; pass --force to overwrite it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    header = (f"# City {name}: written by `agloc city new`. Set the sequences' bags, the calibration\n"
+              f"# (sensors.T_cam_lidar, T_imu_lidar, gnss_lever_arm_m, camera intrinsics) and check the CRS.\n")
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(header + yaml.safe_dump(doc, sort_keys=False))
+    os.replace(tmp, out)
+    return out

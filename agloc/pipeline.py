@@ -1,0 +1,487 @@
+"""The build of one sequence as stages over files: each stage reads files, writes files, returns a summary.
+
+Stages pass paths, never arrays, so an orchestrator (the Prefect flows in ``flows/``, or
+:func:`build_sequence` here without Prefect) can cache, retry and resume each one and run the
+per-submap work in parallel or on other machines. Every output is written under the sequence's
+work folder with a temporary name and renamed, so a killed build leaves complete files or none.
+
+Work folder of a sequence (``<work>/<city>/<sequence>/``)::
+
+    ingest/     imu.npz gnss.npz camera_stamps.npy initial_lidar.tum summary.json
+    als/        als.npz features.npz tiles.json
+    odometry/   keyframes.tum edges.npz clouds/*.npz summary.json
+    submaps/    <sha256>.npz index.json
+    registration/<submap id>.json
+    loops/      loops.json
+    graph/      lidar.tum sigmas.npy summary.json
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agloc.config import CityConfig, SequenceConfig, as_matrix
+from agloc.errors import AglocError
+from agloc.geo import EnuFrame, frame_from_config
+from agloc.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+ProgressFn = Callable[[float, str], None]
+"""Called with a fraction in [0, 1] and a message while a long stage runs."""
+
+
+def _noop_progress(_fraction: float, _message: str) -> None:
+    return None
+
+
+# ------------------------------------------------------------------------------------------
+# Files
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder, then rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n").encode())
+
+
+def atomic_save_npz(path: Path, **arrays: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_save_tum(path: Path, traj: Trajectory) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        traj.save_tum(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------------
+# Context
+
+
+@dataclass(frozen=True)
+class SequenceContext:
+    """Where one sequence's inputs come from and its intermediate files go."""
+
+    city_file: Path
+    sequence: str
+    work_root: Path
+
+    @property
+    def city(self) -> CityConfig:
+        from agloc.config import load_city
+
+        return load_city(self.city_file)
+
+    @property
+    def seq(self) -> SequenceConfig:
+        return self.city.sequence(self.sequence)
+
+    @property
+    def work(self) -> Path:
+        return self.work_root / self.city.name / self.sequence
+
+    @property
+    def frame(self) -> EnuFrame:
+        return frame_from_config(self.city.enu_origin)
+
+    @property
+    def bag(self) -> Path:
+        return Path(self.city.resolve(self.seq.bag))
+
+    @property
+    def tile_cache(self) -> Path:
+        return self.work_root / "cache" / "tiles"
+
+
+# ------------------------------------------------------------------------------------------
+# Stage 1: ingestion of the bag's small streams and the initial trajectory
+
+
+def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
+    """IMU, GNSS, camera stamps and the initial LiDAR trajectory, from the bag (and SPAN file)."""
+    from agloc.ins import gnss_trajectory, ins_trajectory
+    from agloc.io import rosbag
+
+    cfg, seq, out = ctx.city, ctx.seq, ctx.work / "ingest"
+    bag = ctx.bag
+    if not bag.exists():
+        raise AglocError(f"{bag}: bag of sequence {seq.name!r} not found (city file {ctx.city_file})")
+    t0 = time.perf_counter()
+    imu = rosbag.read_imu(bag, cfg.sensors.imu)
+    span = cfg.resolve(seq.span_file) if seq.span_file else None
+    gnss = rosbag.read_gnss(bag, cfg.sensors, span_file=span)
+    cam_stamps = rosbag.image_stamps(bag, cfg.sensors.camera)
+    frame = ctx.frame
+    T_imu_lidar = as_matrix(cfg.sensors.T_imu_lidar)
+    source = "gnss"
+    ins = None
+    if cfg.sensors.reference.inspvax_topic:
+        try:
+            ins = rosbag.read_inspvax(bag, cfg.sensors.reference.inspvax_topic)
+            source = "inspvax"
+        except AglocError as exc:
+            log.warning("reference INS not usable, falling back to GNSS: %s", exc)
+    if ins is None and span:
+        from agloc.io.span import parse_span_file
+
+        ins = parse_span_file(span)
+        source = "span"
+    traj_imu = ins_trajectory(ins, frame) if ins is not None else gnss_trajectory(gnss, frame)
+    initial = traj_imu.transformed(T_imu_lidar, "lidar")
+    atomic_save_npz(out / "imu.npz", stamps=imu.stamps, acc=imu.acc, gyro=imu.gyro)
+    atomic_save_npz(out / "gnss.npz", stamps=gnss.stamps, lat=gnss.lat, lon=gnss.lon, h=gnss.h,
+                    cov_enu=gnss.cov_enu, status=gnss.status, n_no_fix=np.array(gnss.n_no_fix))
+    atomic_save_npz(out / "camera_stamps.npz", stamps=np.asarray(cam_stamps, dtype=np.float64))
+    atomic_save_tum(out / "initial_lidar.tum", initial)
+    summary = {
+        "bag": str(bag), "imu_samples": len(imu), "gnss_fixes": len(gnss), "gnss_no_fix": gnss.n_no_fix,
+        "camera_frames": len(cam_stamps), "initial_source": source,
+        "duration_s": float(imu.stamps[-1] - imu.stamps[0]) if len(imu) else 0.0,
+        "length_m": float(initial.distances()[-1]) if len(initial) else 0.0,
+        "time_s": time.perf_counter() - t0,
+    }
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def load_imu(ctx: SequenceContext) -> Any:
+    from agloc.sensors import ImuData
+
+    d = np.load(ctx.work / "ingest" / "imu.npz")
+    return ImuData(d["stamps"], d["acc"], d["gyro"])
+
+
+def load_gnss(ctx: SequenceContext) -> Any:
+    from agloc.sensors import GnssData
+
+    d = np.load(ctx.work / "ingest" / "gnss.npz")
+    return GnssData(d["stamps"], d["lat"], d["lon"], d["h"], d["cov_enu"], d["status"], int(d["n_no_fix"]))
+
+
+def load_initial(ctx: SequenceContext) -> Trajectory:
+    return Trajectory.load_tum(ctx.work / "ingest" / "initial_lidar.tum", frame="lidar")
+
+
+# ------------------------------------------------------------------------------------------
+# Stage 2: ALS tiles
+
+
+def stage_select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
+    """The tiles of the city's index that cover the initial trajectory plus the buffer."""
+    from agloc import tiles
+
+    cfg = ctx.city
+    index = tiles.load_tile_index(cfg.resolve(cfg.als.tile_index), default_crs=cfg.als.index_crs or cfg.crs,
+                                  allowed_schemes=cfg.als.allowed_schemes,
+                                  s3_endpoint_url=cfg.als.s3_endpoint_url)
+    pts = tiles.trajectory_to_index_crs(ctx.frame, load_initial(ctx).positions, index.crs)
+    chosen = tiles.select_tiles(index, pts, cfg.als.buffer_m)
+    return [{"id": t.id, "url": t.url, "sha256": t.sha256, "point_count": t.point_count} for t in chosen]
+
+
+def fetch_one_tile(ctx: SequenceContext, tile: dict[str, Any]) -> str:
+    """Download (or find in the cache) one tile; returns the verified local path."""
+    from agloc import download
+
+    cfg = ctx.city
+    path = download.fetch(tile["url"], ctx.tile_cache, sha256=tile.get("sha256"),
+                          allowed_schemes=cfg.als.allowed_schemes, max_bytes=cfg.als.max_tile_bytes,
+                          retries=cfg.als.retries, s3_endpoint_url=cfg.als.s3_endpoint_url)
+    return str(path)
+
+
+def stage_als(ctx: SequenceContext, tile_paths: list[str]) -> dict[str, Any]:
+    """Read the tiles into the ENU frame, keep the corridor around the trajectory, extract features."""
+    from agloc.als_features import extract_als_features, save_features
+    from agloc.io.las import read_las_enu
+
+    cfg, out = ctx.city, ctx.work / "als"
+    t0 = time.perf_counter()
+    traj = load_initial(ctx)
+    corridor = _corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
+    pts, cls = [], []
+    for p in sorted(tile_paths):
+        cloud = read_las_enu(p, ctx.frame, crs_fallback=cfg.als.tile_crs or cfg.crs)
+        keep = corridor(cloud.points_enu[:, :2])
+        pts.append(cloud.points_enu[keep])
+        cls.append(cloud.classification[keep])
+    if not pts or sum(len(p) for p in pts) == 0:
+        raise AglocError(f"no ALS point of tiles {tile_paths} lies within {cfg.als.buffer_m} m of the trajectory")
+    points = np.concatenate(pts)
+    classification = np.concatenate(cls)
+    atomic_save_npz(out / "als.npz", points_enu=points, classification=classification)
+    feats = extract_als_features(points, classification, spacing_m=cfg.als.point_spacing_m,
+                                 ground_classes=tuple(cfg.als.ground_classes), params=cfg.processing.registration)
+    save_features(feats, out / "features.npz")
+    summary = {"tiles": len(tile_paths), "points": int(len(points)), "feature_points": int(len(feats.points)),
+               "facade_points": int(np.sum(feats.kind == 2)), "roof_points": int(np.sum(feats.kind == 1)),
+               "time_s": time.perf_counter() - t0}
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def _corridor_filter(track_xy: np.ndarray, radius: float) -> Callable[[np.ndarray], np.ndarray]:
+    from scipy.spatial import cKDTree
+
+    # Densify the track so the corridor has no gaps between sparse poses.
+    seg = np.linalg.norm(np.diff(track_xy, axis=0), axis=1)
+    dense = [track_xy[:1]]
+    for a, b, d in zip(track_xy[:-1], track_xy[1:], seg, strict=False):
+        n = max(1, int(np.ceil(d / 2.0)))
+        dense.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    tree = cKDTree(np.concatenate(dense))
+
+    def keep(xy: np.ndarray) -> np.ndarray:
+        d, _ = tree.query(xy, distance_upper_bound=radius)
+        return np.isfinite(d)
+
+    return keep
+
+
+# ------------------------------------------------------------------------------------------
+# Stage 3: odometry and submaps
+
+
+def stage_odometry(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+    from agloc.io import rosbag
+    from agloc.odometry import run_odometry
+
+    cfg, out = ctx.city, ctx.work / "odometry"
+    t0 = time.perf_counter()
+    imu = load_imu(ctx)
+    initial = load_initial(ctx)
+    scans = rosbag.iter_scans(ctx.bag, cfg.sensors.lidar)
+    span = max(float(initial.stamps[-1] - initial.stamps[0]), 1e-6)
+
+    def tracked() -> Iterator[Any]:
+        for k, scan in enumerate(scans):
+            if k % 50 == 0:
+                progress(min(1.0, (scan.stamp - initial.stamps[0]) / span), f"odometry: scan {k}")
+            yield scan
+
+    res = run_odometry(tracked(), imu=imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), initial=initial,
+                       params=cfg.processing.odometry, keyframe_dir=out / "clouds")
+    atomic_save_tum(out / "keyframes.tum", res.keyframes)
+    atomic_save_npz(out / "edges.npz",
+                    ij=np.array([[e.i, e.j] for e in res.edges], dtype=np.int64).reshape(-1, 2),
+                    T=np.array([e.T_i_j for e in res.edges]).reshape(-1, 4, 4),
+                    information=np.array([e.information for e in res.edges]).reshape(-1, 6, 6))
+    atomic_write_json(out / "clouds.json", [str(p) for p in res.keyframe_clouds])
+    summary = {"keyframes": len(res.keyframes), "edges": len(res.edges), "time_s": time.perf_counter() - t0,
+               **{k: v for k, v in res.stats.items() if isinstance(v, int | float | str)}}
+    atomic_write_json(out / "summary.json", summary)
+    progress(1.0, "odometry done")
+    return summary
+
+
+def load_odometry(ctx: SequenceContext) -> Any:
+    from agloc.odometry import OdometryResult, RelativePose
+
+    out = ctx.work / "odometry"
+    kf = Trajectory.load_tum(out / "keyframes.tum", frame="lidar")
+    e = np.load(out / "edges.npz")
+    edges = [RelativePose(int(i), int(j), T, info) for (i, j), T, info in zip(e["ij"], e["T"], e["information"],
+                                                                              strict=True)]
+    clouds = [Path(p) for p in json.loads((out / "clouds.json").read_text())]
+    return OdometryResult(keyframes=kf, edges=edges, keyframe_clouds=clouds, stats={})
+
+
+def stage_submaps(ctx: SequenceContext) -> list[dict[str, Any]]:
+    """Cut the odometry into submaps; returns one small record per submap (paths, not points)."""
+    from agloc.submaps import build_submaps
+
+    out = ctx.work / "submaps"
+    subs = build_submaps(load_odometry(ctx), ctx.city.processing.submaps, out)
+    records = [{"id": s.id, "anchor": s.anchor, "keyframes": list(map(int, s.keyframes)),
+                "T_map_anchor": np.asarray(s.T_map_anchor).tolist(), "path": str(s.path),
+                "length_m": float(s.length_m), "footprint_wkt": s.footprint.wkt} for s in subs]
+    atomic_write_json(out / "index.json", records)
+    return records
+
+
+# ------------------------------------------------------------------------------------------
+# Stage 4: per-submap registration, loops
+
+
+_TARGET_CACHE: dict[str, Any] = {}
+
+
+def _target(ctx: SequenceContext) -> Any:
+    """The ALS target, prepared once per process (workers of a pool each build their own)."""
+    from agloc.als_features import load_features
+    from agloc.registration import prepare_target
+
+    key = str(ctx.work / "als" / "features.npz")
+    stamp = f"{key}:{os.path.getmtime(key)}"
+    if stamp not in _TARGET_CACHE:
+        _TARGET_CACHE.clear()
+        _TARGET_CACHE[stamp] = prepare_target(load_features(key), ctx.city.processing.registration)
+    return _TARGET_CACHE[stamp]
+
+
+def register_one_submap(ctx: SequenceContext, submap: dict[str, Any]) -> dict[str, Any]:
+    """Register one submap to the ALS; the result (accepted or not, with reason) is written as JSON."""
+    from agloc.registration import register_submap
+
+    d = np.load(submap["path"])
+    ground = d["ground"] if "ground" in d.files else None
+    res = register_submap(d["points_anchor"].astype(np.float64), np.asarray(submap["T_map_anchor"]),
+                          _target(ctx), ctx.city.processing.registration, ground_mask=ground)
+    rec = {"submap": submap["id"], "anchor": submap["anchor"], **res.to_dict()}
+    atomic_write_json(ctx.work / "registration" / f"{submap['id']:05d}.json", rec)
+    return rec
+
+
+def stage_loop_candidates(ctx: SequenceContext, submaps: list[dict[str, Any]]) -> list[tuple[int, int]]:
+    from shapely import wkt
+
+    from agloc.loops import find_candidates
+
+    odom = Trajectory.load_tum(ctx.work / "odometry" / "keyframes.tum", frame="lidar")
+    footprints = [wkt.loads(s["footprint_wkt"]) for s in submaps]
+    stamps = [float(odom.stamps[s["anchor"]]) for s in submaps]
+    pairs = find_candidates(footprints, stamps, ctx.city.processing.loops)
+    return [(int(i), int(j)) for i, j in pairs]
+
+
+def register_one_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[str, Any]) -> dict[str, Any]:
+    from agloc.loops import register_loop
+    from agloc.trajectory import invert_T
+
+    pi = np.load(sub_i["path"])["points_anchor"].astype(np.float64)
+    pj = np.load(sub_j["path"])["points_anchor"].astype(np.float64)
+    T_i_j0 = invert_T(np.asarray(sub_i["T_map_anchor"])) @ np.asarray(sub_j["T_map_anchor"])
+    res = register_loop(pi, pj, T_i_j0, ctx.city.processing.loops)
+    return {"i": sub_i["id"], "j": sub_j["id"], "anchor_i": sub_i["anchor"], "anchor_j": sub_j["anchor"],
+            "T_i_j": np.asarray(res.T_i_j).tolist(), "information": np.asarray(res.information).tolist(),
+            "fitness": float(res.fitness), "rmse": float(res.rmse), "accepted": bool(res.accepted),
+            "reason": res.reason}
+
+
+# ------------------------------------------------------------------------------------------
+# Stage 5: graph
+
+
+def stage_graph(ctx: SequenceContext, registrations: list[dict[str, Any]],
+                loops: list[dict[str, Any]]) -> dict[str, Any]:
+    from agloc.graph import AerialPrior, GraphInputs, gnss_to_enu, optimize
+    from agloc.odometry import RelativePose
+
+    cfg, out = ctx.city, ctx.work / "graph"
+    odom = load_odometry(ctx)
+    kf = odom.keyframes
+    aerial = [AerialPrior(int(r["anchor"]), np.asarray(r["T_map_anchor"]), np.asarray(r["information"]))
+              for r in registrations if r.get("accepted")]
+    loop_edges = [RelativePose(int(lp["anchor_i"]), int(lp["anchor_j"]), np.asarray(lp["T_i_j"]),
+                               np.asarray(lp["information"])) for lp in loops if lp.get("accepted")]
+    inputs = GraphInputs(
+        stamps=kf.stamps, T_map_lidar_init=kf.poses, odometry=odom.edges, loops=loop_edges, aerial=aerial,
+        gnss=gnss_to_enu(load_gnss(ctx), ctx.frame), imu=load_imu(ctx), imu_params=cfg.sensors.imu,
+        T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), lever_arm_imu=np.asarray(cfg.sensors.gnss_lever_arm_m),
+    )
+    res = optimize(inputs, cfg.processing.graph)
+    atomic_save_tum(out / "lidar.tum", res.trajectory)
+    atomic_save_npz(out / "sigmas.npz", position_m=res.sigma_position_m, rotation_deg=res.sigma_rotation_deg)
+    summary = {"keyframes": len(res.trajectory), "aerial_factors": len(aerial), "loop_factors": len(loop_edges),
+               "rejected_submaps": sum(1 for r in registrations if not r.get("accepted")),
+               "iterations": int(res.iterations), "initial_error": float(res.initial_error),
+               "final_error": float(res.final_error), "time_s": float(res.time_s),
+               "factor_counts": dict(res.factor_counts)}
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------
+# Stage 6: packaging
+
+
+def stage_package(ctx: SequenceContext, release_dir: Path) -> dict[str, Any]:
+    """Images every 0.5 m with their LiDAR poses, ALS patches, projections: the released sequence tree."""
+    from agloc.io import rosbag
+    from agloc.package import package_sequence, select_image_stamps
+
+    cfg = ctx.city
+    lidar = Trajectory.load_tum(ctx.work / "graph" / "lidar.tum", frame="lidar")
+    sig = np.load(ctx.work / "graph" / "sigmas.npz")
+    cam = np.load(ctx.work / "ingest" / "camera_stamps.npz")["stamps"]
+    inside = (cam >= lidar.stamps[0]) & (cam <= lidar.stamps[-1])
+    cam = cam[inside]
+    at_cam = lidar.interpolate(cam)
+    idx = select_image_stamps(at_cam, cfg.processing.packaging.image_spacing_m)
+    stamps = cam[idx]
+    poses = at_cam.interpolate(stamps) if len(stamps) else at_cam
+    sigmas = np.column_stack([np.interp(stamps, lidar.stamps, sig["position_m"]),
+                              np.interp(stamps, lidar.stamps, sig["rotation_deg"])])
+    gnss_prior = _gnss_prior(ctx, stamps)
+    als = np.load(ctx.work / "als" / "als.npz")
+    images = rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps))
+    summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
+                               images=images, als_points_enu=als["points_enu"],
+                               als_classification=als["classification"], gnss_prior_enu=gnss_prior)
+    return summary if isinstance(summary, dict) else summary.to_dict()
+
+
+def _gnss_prior(ctx: SequenceContext, stamps: np.ndarray) -> np.ndarray | None:
+    gnss = load_gnss(ctx)
+    if len(gnss) < 2:
+        return None
+    p = ctx.frame.geodetic_to_enu(gnss.lat, gnss.lon, gnss.h)
+    j = np.clip(np.searchsorted(gnss.stamps, stamps), 0, len(gnss) - 1)
+    return p[j]

@@ -1,0 +1,59 @@
+"""Redaction of anything that looks like a credential before it is logged or shown.
+
+Credentials reach agloc only through the AWS credential chain or a Prefect Secret block, never a
+city file; this is the second line of defence for messages that quote URLs or environments.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+
+_PATTERNS = [
+    re.compile(r"(?<![A-Z0-9])(AKIA|ASIA)[A-Z0-9]{16}(?![A-Z0-9])"),  # AWS access key ids
+    re.compile(r"(?i)(aws_secret_access_key|secret[_-]?key|password|passwd|token|api[_-]?key|auth[_-]?string)"
+               r"(\s*[=:]\s*|\"\s*:\s*\")([^\s\"',;&]+)"),
+    re.compile(r"(?i)(X-Amz-Signature|X-Amz-Credential|X-Amz-Security-Token|Signature)=([^&\s]+)"),
+    re.compile(r"(?<=://)([^/\s:@]+):([^/\s@]+)@"),  # user:password@ in URLs
+]
+_SECRET_ENV = re.compile(r"(?i)(SECRET|TOKEN|PASSWORD|PASSWD|API_KEY|AUTH_STRING|ACCESS_KEY)")
+MASK = "***"
+
+
+def _secret_env_values() -> list[str]:
+    return [v for k, v in os.environ.items() if _SECRET_ENV.search(k) and len(v) >= 8]
+
+
+def redact(text: str) -> str:
+    """``text`` with credential-looking substrings and the values of secret environment variables masked."""
+    out = text
+    for value in _secret_env_values():
+        out = out.replace(value, MASK)
+    out = _PATTERNS[0].sub(MASK, out)
+    out = _PATTERNS[1].sub(lambda m: f"{m.group(1)}{m.group(2)}{MASK}", out)
+    out = _PATTERNS[2].sub(lambda m: f"{m.group(1)}={MASK}", out)
+    out = _PATTERNS[3].sub(f"{MASK}:{MASK}@", out)
+    return out
+
+
+class RedactingFilter(logging.Filter):
+    """A logging filter that redacts every record's rendered message."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            msg = record.getMessage()
+        except Exception:  # noqa: BLE001 - a broken record is logged as is
+            return True
+        red = redact(msg)
+        if red != msg:
+            record.msg, record.args = red, None
+        return True
+
+
+def install_log_redaction(logger_names: tuple[str, ...] = ("agloc", "prefect", "flows", "tasks")) -> None:
+    """Attach the redacting filter to the handlers of agloc's and Prefect's loggers (idempotent)."""
+    for name in logger_names:
+        lg = logging.getLogger(name)
+        if not any(isinstance(f, RedactingFilter) for f in lg.filters):
+            lg.addFilter(RedactingFilter())

@@ -1,0 +1,1 @@
+"""Prefect flows composing the tasks: per sequence, per city, per release."""

@@ -1,0 +1,1 @@
+"""Thin Prefect tasks over agloc: retries, caching, timeouts, logging and artifacts, no algorithms."""

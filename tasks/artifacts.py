@@ -1,0 +1,45 @@
+"""Artifacts operators look at in the Prefect UI: progress, tables, reports. Keys are stable per
+city and sequence so the UI shows each artifact's version history across builds."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from typing import Any
+
+from prefect.artifacts import (
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
+
+from agloc.redact import redact
+
+
+def artifact_key(*parts: str) -> str:
+    """Prefect artifact keys allow lower-case letters, digits and dashes only."""
+    return re.sub(r"[^a-z0-9-]+", "-", "-".join(parts).lower()).strip("-")
+
+
+def progress_reporter(key: str, description: str) -> Callable[[float, str], None]:
+    """A progress callback for the library that updates one progress artifact, at most every 2 %."""
+    artifact_id = create_progress_artifact(progress=0.0, key=key, description=description)
+    last = [0.0]
+
+    def report(fraction: float, message: str) -> None:
+        pct = round(100.0 * max(0.0, min(1.0, fraction)), 1)
+        if pct - last[0] >= 2.0 or pct >= 100.0:
+            last[0] = pct
+            update_progress_artifact(artifact_id=artifact_id, progress=pct, description=redact(message))
+
+    return report
+
+
+def table(key: str, rows: list[dict[str, Any]], description: str) -> None:
+    clean = [{k: redact(v) if isinstance(v, str) else v for k, v in r.items()} for r in rows]
+    create_table_artifact(table=clean, key=key, description=redact(description))
+
+
+def markdown(key: str, text: str, description: str) -> None:
+    create_markdown_artifact(markdown=redact(text), key=key, description=redact(description))

@@ -1,0 +1,73 @@
+"""Cache keys for resume: content hashes of a task's file inputs plus the task's source.
+
+Prefect's default policy includes the flow run id, so nothing would be reused by a new run. Here a
+key is built from the task source, the parameters, and the content of every file a parameter names
+(large files by size, mtime and their first and last MiB, so a 5 GB bag is not read to hash it).
+A task whose declared outputs are missing is never a cache hit, so deleting a work folder forces
+the work to be redone rather than returning stale paths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from prefect.cache_policies import TASK_SOURCE, CacheKeyFnPolicy, CachePolicy
+from prefect.context import TaskRunContext
+
+_FULL_HASH_LIMIT = 64 * 1024 * 1024
+
+
+def _file_digest(path: Path) -> str:
+    st = path.stat()
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        if st.st_size <= _FULL_HASH_LIMIT:
+            while block := fh.read(1 << 20):
+                h.update(block)
+        else:
+            h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
+            h.update(fh.read(1 << 20))
+            fh.seek(-(1 << 20), os.SEEK_END)
+            h.update(fh.read(1 << 20))
+    return h.hexdigest()
+
+
+def _normalise(value: Any) -> Any:
+    """JSON-able view of a parameter, with files replaced by their digests."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _normalise(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _normalise(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(value, list | tuple):
+        return [_normalise(v) for v in value]
+    if isinstance(value, Path | str):
+        s = str(value)
+        if len(s) < 4096 and "\n" not in s:
+            p = Path(s)
+            try:
+                if p.is_file():
+                    return {"file": s, "sha256": _file_digest(p)}
+            except OSError:
+                pass
+        return s
+    if hasattr(value, "model_dump"):
+        return value.model_dump(mode="json")
+    return repr(value)
+
+
+def content_key(outputs: Callable[[dict[str, Any]], Iterable[Path]] | None = None) -> CachePolicy:
+    """A cache policy: task source + content hash of the inputs, void while outputs are missing."""
+
+    def key(_context: TaskRunContext, parameters: dict[str, Any]) -> str | None:
+        if outputs is not None and not all(Path(p).exists() for p in outputs(parameters)):
+            return None
+        blob = json.dumps(_normalise(parameters), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+    return TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key)

@@ -1,0 +1,67 @@
+"""Odometry, submaps, per-submap registration and loop tasks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prefect import get_run_logger, task
+
+from agloc import pipeline
+from agloc.pipeline import SequenceContext
+from tasks.artifacts import artifact_key, progress_reporter
+from tasks.caching import content_key
+
+
+def _odom_outputs(p: dict[str, Any]) -> list[Path]:
+    w = p["ctx"].work / "odometry"
+    return [w / "keyframes.tum", w / "edges.npz", w / "clouds.json"]
+
+
+@task(name="odometry", task_run_name="odometry {ctx.sequence}", timeout_seconds=4 * 3600,
+      cache_policy=content_key(_odom_outputs), persist_result=True)
+def odometry(ctx: SequenceContext, bag: str, initial: str) -> dict[str, Any]:
+    key = artifact_key(ctx.city.name, ctx.sequence, "odometry-progress")
+    summary = pipeline.stage_odometry(ctx, progress=progress_reporter(key, f"LiDAR odometry of {ctx.sequence}"))
+    get_run_logger().info("odometry: %d keyframes in %.1f s", summary["keyframes"], summary["time_s"])
+    return summary
+
+
+@task(name="submaps", task_run_name="submaps {ctx.sequence}", timeout_seconds=3600,
+      cache_policy=content_key(lambda p: [p["ctx"].work / "submaps" / "index.json"]), persist_result=True)
+def submaps(ctx: SequenceContext, keyframes: str) -> list[dict[str, Any]]:
+    recs = pipeline.stage_submaps(ctx)
+    get_run_logger().info("%d submaps", len(recs))
+    return recs
+
+
+def _reg_output(p: dict[str, Any]) -> list[Path]:
+    return [p["ctx"].work / "registration" / f"{p['submap']['id']:05d}.json"]
+
+
+@task(name="register-submap", task_run_name="register {ctx.sequence} submap {submap[id]}", retries=1,
+      retry_delay_seconds=2, timeout_seconds=600, cache_policy=content_key(_reg_output), persist_result=True)
+def register_submap(ctx: SequenceContext, submap: dict[str, Any], features: str) -> dict[str, Any]:
+    """One submap against the ALS (``features`` keys the cache on the ALS side's content)."""
+    rec = pipeline.register_one_submap(ctx, submap)
+    log = get_run_logger()
+    if rec["accepted"]:
+        log.info("submap %d accepted: rmse %.3f m, inliers %.2f%s", rec["submap"], rec["rmse_m"],
+                 rec["inlier_ratio"], f", weak {rec['weak_directions']}" if rec.get("degenerate") else "")
+    else:
+        log.warning("submap %d rejected: %s", rec["submap"], rec["reason"])
+    return rec
+
+
+@task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}", timeout_seconds=600)
+def loop_candidates(ctx: SequenceContext, submaps: list[dict[str, Any]]) -> list[tuple[int, int]]:
+    return pipeline.stage_loop_candidates(ctx, submaps)
+
+
+@task(name="register-loop", task_run_name="loop {ctx.sequence} {sub_i[id]}-{sub_j[id]}", retries=1,
+      timeout_seconds=600, cache_policy=content_key(), persist_result=True)
+def register_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[str, Any]) -> dict[str, Any]:
+    rec = pipeline.register_one_loop(ctx, sub_i, sub_j)
+    get_run_logger().info("loop %d-%d %s (%s)", rec["i"], rec["j"], "accepted" if rec["accepted"] else "rejected",
+                          rec["reason"])
+    return rec

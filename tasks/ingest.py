@@ -1,0 +1,52 @@
+"""Bag ingestion and tile selection tasks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prefect import get_run_logger, task
+
+from agloc import pipeline
+from agloc.pipeline import SequenceContext
+from tasks.caching import content_key
+
+
+def _ingest_outputs(p: dict[str, Any]) -> list[Path]:
+    w = p["ctx"].work / "ingest"
+    return [w / "imu.npz", w / "gnss.npz", w / "camera_stamps.npz", w / "initial_lidar.tum"]
+
+
+@task(name="ingest-bag", task_run_name="ingest {ctx.sequence}", retries=1, retry_delay_seconds=5,
+      timeout_seconds=3600, cache_policy=content_key(_ingest_outputs), persist_result=True)
+def ingest(ctx: SequenceContext, bag: str) -> dict[str, Any]:
+    """IMU, GNSS, camera stamps and the initial trajectory from the bag (``bag`` keys the cache)."""
+    summary = pipeline.stage_ingest(ctx)
+    get_run_logger().info("ingested %s: %d IMU samples, %d GNSS fixes (%d NO_FIX dropped), %d images, "
+                          "initial trajectory from %s, %.0f m", bag, summary["imu_samples"], summary["gnss_fixes"],
+                          summary["gnss_no_fix"], summary["camera_frames"], summary["initial_source"],
+                          summary["length_m"])
+    return summary
+
+
+@task(name="select-tiles", task_run_name="select tiles {ctx.sequence}", retries=2, retry_delay_seconds=[2, 10],
+      timeout_seconds=600, cache_policy=content_key(), persist_result=True)
+def select_tiles(ctx: SequenceContext, initial: str) -> list[dict[str, Any]]:
+    """Tiles intersecting the buffered initial trajectory (``initial`` keys the cache)."""
+    chosen = pipeline.stage_select_tiles(ctx)
+    get_run_logger().info("%d tile(s) cover the trajectory of %s", len(chosen), ctx.sequence)
+    return chosen
+
+
+def _als_outputs(p: dict[str, Any]) -> list[Path]:
+    w = p["ctx"].work / "als"
+    return [w / "als.npz", w / "features.npz"]
+
+
+@task(name="als-features", task_run_name="ALS features {ctx.sequence}", timeout_seconds=3600,
+      cache_policy=content_key(_als_outputs), persist_result=True)
+def als_features(ctx: SequenceContext, tile_paths: list[str]) -> dict[str, Any]:
+    summary = pipeline.stage_als(ctx, tile_paths)
+    get_run_logger().info("ALS: %d points, %d roof and %d completed façade feature points",
+                          summary["points"], summary["roof_points"], summary["facade_points"])
+    return summary

@@ -1,0 +1,54 @@
+"""Packaging, release and publishing tasks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prefect import get_run_logger, task
+
+from agloc import pipeline
+from agloc.pipeline import SequenceContext
+
+
+@task(name="package-sequence", task_run_name="package {ctx.sequence}", timeout_seconds=4 * 3600)
+def package_sequence(ctx: SequenceContext, release_dir: str, trajectory: str) -> dict[str, Any]:
+    """Write the released tree of one sequence (``trajectory`` is the graph output it packages)."""
+    summary = pipeline.stage_package(ctx, Path(release_dir))
+    get_run_logger().info("packaged %s/%s: %s images", ctx.city.name, ctx.sequence, summary.get("images"))
+    return summary
+
+
+@task(name="evaluate-sequence", task_run_name="evaluate {city}/{sequence}", timeout_seconds=600)
+def evaluate_against_truth(sequence_dir: str, truth_dir: str, city: str, sequence: str) -> dict[str, Any]:
+    """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's)."""
+    from agloc.evaluation import evaluate_release_sequence
+
+    return evaluate_release_sequence(Path(sequence_dir), Path(truth_dir))
+
+
+@task(name="write-release", timeout_seconds=3600)
+def write_release(release_dir: str, version: str, city_files: list[str], summaries: list[dict[str, Any]],
+                  inputs: list[dict[str, Any]], accuracy: dict[str, Any] | None) -> str:
+    from agloc.config import load_city
+    from agloc.release import write_release as _write
+
+    path = _write(Path(release_dir), version=version, cities=[load_city(f) for f in city_files],
+                  summaries=summaries, inputs=inputs, accuracy=accuracy)
+    return str(path)
+
+
+@task(name="verify-release", timeout_seconds=3600)
+def verify_release(release_dir: str) -> dict[str, Any]:
+    from agloc.release import verify_release as _verify
+
+    report = _verify(release_dir)
+    return report.to_dict() if hasattr(report, "to_dict") else dict(report.__dict__)
+
+
+@task(name="publish-release", retries=3, retry_delay_seconds=[5, 30, 120], timeout_seconds=6 * 3600)
+def publish_release(release_dir: str, target: str, endpoint_url: str | None = None) -> dict[str, Any]:
+    from agloc.storage import publish
+
+    report = publish(Path(release_dir), target, endpoint_url=endpoint_url)
+    return report.to_dict() if hasattr(report, "to_dict") else dict(report.__dict__)
