@@ -1,0 +1,477 @@
+"""Fetching ALS tiles into a local cache: http(s), file:// and s3://, verified and resumable.
+
+The cache path of a tile is derived by agloc from a hash of its URL and expected sha256, never from
+the URL or a file name: ``<cache>/<h[:2]>/<h>.<las|laz|bin>``. A download goes to ``<h>.part`` first
+(resumed with an HTTP Range or S3 Range request after a cut connection), is checked against the size
+limit and the sha256, and only then renamed to its final name, so a cached file is always complete.
+A second build finds it and downloads nothing.
+
+Failure policy: HTTP 5xx, 429, cut connections and timeouts are retried with exponential backoff
+(``backoff_s * 2**attempt``); 4xx other than 429 are not (a 404 stays a 404). A checksum mismatch
+deletes the file and downloads it once more from scratch; a second mismatch is a ``DownloadError``.
+Size limit, scheme and cache symlinks are ``SecurityError``s.
+
+S3 uses boto3 with the standard AWS credential chain (environment, profile, instance role); no
+credentials are ever taken from a city file. ``request_checksum_calculation="when_required"`` keeps
+boto3 compatible with S3-like stores (MinIO, Ceph) that reject its default CRC headers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import http.client
+import logging
+import os
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import TYPE_CHECKING, Any, BinaryIO
+from urllib.parse import unquote, urlsplit
+
+from agloc.errors import DownloadError, SecurityError, TileError
+from agloc.redact import redact
+from agloc.tiles import TileEntry, check_url, url_scheme
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from agloc.config import CityConfig
+
+log = logging.getLogger(__name__)
+
+_BLOCK = 1 << 20
+_MAX_BACKOFF_S = 30.0
+_SUFFIXES = (".laz", ".las")
+_USER_AGENT = "agloc-tile-fetch/0.1"
+
+
+class _RetryableError(Exception):
+    """A transient failure (5xx, cut connection, timeout): try again after a pause."""
+
+
+@dataclass(frozen=True)
+class FetchStats:
+    """What one ``fetch`` did: bytes transferred and whether the cache already had the file."""
+
+    url: str
+    path: Path
+    cached: bool
+    bytes_downloaded: int
+    attempts: int
+
+
+# ----------------------------------------------------------------------------------------------
+# Cache paths
+
+
+def cache_key(url: str, sha256: str | None) -> str:
+    """The hex digest naming a cached tile: sha256 of the URL and the expected checksum."""
+    return hashlib.sha256(f"{url}\n{(sha256 or '').lower()}".encode()).hexdigest()
+
+
+def cache_path(url: str, sha256: str | None, cache_dir: str | Path) -> Path:
+    """Where ``fetch`` keeps the tile: ``<cache>/<h[:2]>/<h><suffix>``; no part comes from the URL
+    except a ``.las``/``.laz`` suffix chosen from a fixed list."""
+    key = cache_key(url, sha256)
+    suffix = PurePosixPath(unquote(urlsplit(url).path)).suffix.lower()
+    return Path(cache_dir) / key[:2] / f"{key}{suffix if suffix in _SUFFIXES else '.bin'}"
+
+
+def _checked_dir(cache_dir: Path, shard: Path) -> None:
+    """Create the shard folder, refusing symlinks planted in the cache."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    if shard.is_symlink():
+        raise SecurityError(f"{shard}: the cache folder is a symlink; refused (delete it)")
+    shard.mkdir(exist_ok=True)
+    if shard.resolve().parent != cache_dir.resolve():
+        raise SecurityError(f"{shard}: the cache folder resolves outside {cache_dir}; refused")
+
+
+def _refuse_symlink(p: Path) -> None:
+    if p.is_symlink():
+        raise SecurityError(f"{p}: a symlink in the tile cache; refused (delete it)")
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        while block := fh.read(_BLOCK):
+            h.update(block)
+    return h.hexdigest()
+
+
+_locks: dict[str, threading.Lock] = {}
+_locks_guard = threading.Lock()
+
+
+@contextlib.contextmanager
+def _exclusive(final: Path) -> Iterator[None]:
+    """One fetch of a cache entry at a time: a thread lock plus ``flock`` across processes."""
+    with _locks_guard:
+        lock = _locks.setdefault(str(final), threading.Lock())
+    with lock:
+        lock_path = final.with_name(final.name + ".lock")
+        _refuse_symlink(lock_path)
+        with lock_path.open("a+b") as fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+# ----------------------------------------------------------------------------------------------
+# Transports: each writes the bytes from ``offset`` on into ``out`` and returns the bytes written.
+
+
+class _SchemeRedirects(urllib.request.HTTPRedirectHandler):
+    """Follow redirects only to allowed schemes (no https -> http downgrade unless http is allowed)."""
+
+    def __init__(self, allowed: Sequence[str]) -> None:
+        self.allowed = [s.lower() for s in allowed]
+
+    def redirect_request(self, req: Any, fp: Any, code: int, msg: str, headers: Any, newurl: str) -> Any:
+        scheme = url_scheme(newurl)
+        if scheme not in self.allowed or scheme not in ("http", "https"):
+            raise SecurityError(f"{redact(req.full_url)}: redirected to {redact(newurl)!r}, whose scheme is not "
+                                f"allowed (allowed: {', '.join(self.allowed)}); refused")
+        return super().redirect_request(req, fp, code, msg, headers, newurl)
+
+
+def _copy_limited(src: BinaryIO, out: BinaryIO, limit: int, url: str, already: int) -> int:
+    written = 0
+    while block := src.read(_BLOCK):
+        written += len(block)
+        if already + written > limit:
+            raise SecurityError(f"{redact(url)}: more than the {limit} bytes allowed per tile "
+                                "(als.max_tile_bytes); refused")
+        out.write(block)
+    return written
+
+
+def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: float,
+                allowed: Sequence[str]) -> tuple[int, bool]:
+    """(bytes written, whether the server resumed at ``offset``)."""
+    req = urllib.request.Request(url, headers={"User-Agent": _USER_AGENT})
+    if offset:
+        req.add_header("Range", f"bytes={offset}-")
+    opener = urllib.request.build_opener(_SchemeRedirects(allowed))
+    try:
+        resp = opener.open(req, timeout=timeout_s)
+    except urllib.error.HTTPError as exc:
+        exc.close()
+        if exc.code == 416 and offset:
+            raise _RetryableError("416 range not satisfiable for the partial file; restarting") from None
+        if exc.code >= 500 or exc.code == 429:
+            raise _RetryableError(f"HTTP {exc.code} {exc.reason}") from None
+        raise DownloadError(f"{redact(url)}: HTTP {exc.code} {exc.reason}; check the tile index url") from None
+    except (urllib.error.URLError, http.client.HTTPException, OSError) as exc:
+        raise _RetryableError(f"{type(exc).__name__}: {exc}") from None
+    with resp:
+        resumed = offset > 0 and resp.status == 206
+        if offset and not resumed:
+            out.seek(0)
+            out.truncate()
+        length = resp.headers.get("Content-Length")
+        start = offset if resumed else 0
+        if length is not None and length.isdigit() and start + int(length) > limit:
+            raise SecurityError(f"{redact(url)}: the server announces {start + int(length)} bytes, more than "
+                                f"the {limit} allowed per tile (als.max_tile_bytes); refused")
+        try:
+            return _copy_limited(resp, out, limit, url, start), resumed
+        except (http.client.HTTPException, OSError) as exc:
+            out.flush()
+            raise _RetryableError(f"connection cut after {out.tell()} bytes: {type(exc).__name__}") from None
+
+
+def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int) -> tuple[int, bool]:
+    src = Path(urllib.request.url2pathname(urlsplit(url).path))
+    try:
+        size = src.stat().st_size
+        if size > limit:
+            raise SecurityError(f"{src}: {size} bytes, more than the {limit} allowed per tile; refused")
+        out.seek(0)
+        out.truncate()
+        with src.open("rb") as fh:
+            return _copy_limited(fh, out, limit, url, 0), False
+    except FileNotFoundError:
+        raise DownloadError(f"{src}: tile file not found (from {url})") from None
+    except (IsADirectoryError, PermissionError) as exc:
+        raise DownloadError(f"{src}: cannot read tile file: {exc}") from None
+    except OSError as exc:
+        raise _RetryableError(f"{type(exc).__name__}: {exc}") from None
+
+
+def s3_client(endpoint_url: str | None = None, region: str | None = None, timeout_s: float = 60.0) -> Any:
+    """A boto3 S3 client from the standard credential chain, checksums only where required."""
+    import boto3
+    from botocore.config import Config
+
+    cfg = Config(request_checksum_calculation="when_required", response_checksum_validation="when_required",
+                 connect_timeout=timeout_s, read_timeout=timeout_s, retries={"max_attempts": 1})
+    return boto3.client("s3", endpoint_url=endpoint_url, region_name=region, config=cfg)
+
+
+def _s3_split(url: str) -> tuple[str, str]:
+    parts = urlsplit(url)
+    key = parts.path.lstrip("/")
+    if not parts.netloc or not key:
+        raise TileError(f"{url}: an s3 url needs a bucket and a key (s3://bucket/key)")
+    return parts.netloc, unquote(key)
+
+
+def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url: str | None,
+              timeout_s: float) -> tuple[int, bool]:
+    from botocore.exceptions import BotoCoreError, ClientError, NoCredentialsError
+
+    bucket, key = _s3_split(url)
+    client = s3_client(endpoint_url, timeout_s=timeout_s)
+    try:
+        kwargs: dict[str, Any] = {"Bucket": bucket, "Key": key}
+        if offset:
+            kwargs["Range"] = f"bytes={offset}-"
+        resp = client.get_object(**kwargs)
+    except NoCredentialsError:
+        raise DownloadError(f"{url}: no AWS credentials found; provide them through the standard AWS "
+                            "chain (environment, profile or role), never in the city file") from None
+    except ClientError as exc:
+        err = exc.response.get("Error", {})
+        status = int(exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode", 0) or 0)
+        if err.get("Code") == "InvalidRange" and offset:
+            raise _RetryableError("range not satisfiable for the partial file; restarting") from None
+        if status >= 500 or status == 429 or err.get("Code") in ("SlowDown", "RequestTimeout"):
+            raise _RetryableError(f"S3 {status} {err.get('Code')}") from None
+        raise DownloadError(f"{url}: S3 {err.get('Code', status)}: {redact(str(err.get('Message', '')))}") from None
+    except BotoCoreError as exc:
+        raise _RetryableError(f"{type(exc).__name__}: {redact(str(exc))}") from None
+    body = resp["Body"]
+    resumed = offset > 0 and "ContentRange" in resp
+    if offset and not resumed:
+        out.seek(0)
+        out.truncate()
+    start = offset if resumed else 0
+    if start + int(resp.get("ContentLength", 0)) > limit:
+        body.close()
+        raise SecurityError(f"{url}: {start + int(resp['ContentLength'])} bytes, more than the {limit} allowed "
+                            "per tile (als.max_tile_bytes); refused")
+    try:
+        return _copy_limited(body, out, limit, url, start), resumed
+    except (BotoCoreError, OSError) as exc:
+        raise _RetryableError(f"connection cut after {out.tell()} bytes: {type(exc).__name__}") from None
+    finally:
+        body.close()
+
+
+def _transfer(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: float,
+              allowed: Sequence[str], s3_endpoint_url: str | None) -> int:
+    scheme = url_scheme(url)
+    if scheme in ("http", "https"):
+        n, _ = _http_fetch(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=allowed)
+    elif scheme == "file":
+        n, _ = _file_fetch(url, out, offset, limit=limit)
+    elif scheme == "s3":
+        n, _ = _s3_fetch(url, out, offset, limit=limit, endpoint_url=s3_endpoint_url, timeout_s=timeout_s)
+    else:  # check_url ran first; this is a scheme in the allow-list agloc cannot fetch
+        raise SecurityError(f"{url}: agloc cannot fetch scheme {scheme!r}")
+    return n
+
+
+def _download(url: str, part: Path, *, limit: int, retries: int, backoff_s: float, timeout_s: float,
+              allowed: Sequence[str], s3_endpoint_url: str | None) -> tuple[int, int]:
+    """Download into ``part`` (resuming what is there); (bytes downloaded, attempts)."""
+    downloaded = 0
+    last = ""
+    for attempt in range(retries + 1):
+        _refuse_symlink(part)
+        with part.open("ab") as out:
+            offset = out.tell()
+            try:
+                downloaded += _transfer(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=allowed,
+                                        s3_endpoint_url=s3_endpoint_url)
+                return downloaded, attempt + 1
+            except _RetryableError as exc:
+                last = str(exc)
+                if "restarting" in last:
+                    out.truncate(0)
+        if attempt < retries:
+            pause = min(backoff_s * 2**attempt, _MAX_BACKOFF_S)
+            log.info("%s: %s; retry %d of %d in %.1f s", redact(url), last, attempt + 1, retries, pause)
+            time.sleep(pause)
+    raise DownloadError(f"{redact(url)}: download failed after {retries + 1} attempt(s): {last}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API
+
+
+def fetch(
+    url: str,
+    cache_dir: str | Path,
+    *,
+    sha256: str | None,
+    allowed_schemes: Sequence[str],
+    max_bytes: int,
+    retries: int = 4,
+    backoff_s: float = 0.5,
+    s3_endpoint_url: str | None = None,
+    timeout_s: float = 60,
+) -> Path:
+    """Fetch ``url`` into the cache and return the verified file; a cached file is not downloaded again."""
+    return fetch_with_stats(url, cache_dir, sha256=sha256, allowed_schemes=allowed_schemes, max_bytes=max_bytes,
+                            retries=retries, backoff_s=backoff_s, s3_endpoint_url=s3_endpoint_url,
+                            timeout_s=timeout_s).path
+
+
+def fetch_with_stats(
+    url: str,
+    cache_dir: str | Path,
+    *,
+    sha256: str | None,
+    allowed_schemes: Sequence[str],
+    max_bytes: int,
+    retries: int = 4,
+    backoff_s: float = 0.5,
+    s3_endpoint_url: str | None = None,
+    timeout_s: float = 60,
+) -> FetchStats:
+    """``fetch``, also saying whether the cache had the file and how many bytes were transferred."""
+    check_url(url, allowed_schemes, where="tile")
+    if sha256 is not None and (len(sha256) != 64 or any(c not in "0123456789abcdefABCDEF" for c in sha256)):
+        raise TileError(f"{redact(url)}: expected sha256 must be 64 hexadecimal digits")
+    if max_bytes <= 0:
+        raise TileError(f"max_bytes must be positive, got {max_bytes}")
+    expected = None if sha256 is None else sha256.lower()
+    cache = Path(cache_dir)
+    final = cache_path(url, expected, cache)
+    _checked_dir(cache, final.parent)
+    part = final.with_name(final.name + ".part")
+    with _exclusive(final):
+        _refuse_symlink(final)
+        if final.exists():
+            if expected is None or sha256_file(final) == expected:
+                return FetchStats(url, final, True, 0, 0)
+            log.warning("%s: cached copy %s fails its sha256; downloading again", redact(url), final)
+            final.unlink()
+        total, attempts = 0, 0
+        for round_ in range(2):
+            n, a = _download(url, part, limit=max_bytes, retries=retries, backoff_s=backoff_s,
+                             timeout_s=timeout_s, allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url)
+            total, attempts = total + n, attempts + a
+            got = sha256_file(part) if expected is not None else None
+            if got == expected:
+                os.replace(part, final)
+                return FetchStats(url, final, False, total, attempts)
+            part.unlink()
+            if round_ == 0:
+                log.warning("%s: sha256 %s does not match the index's %s; downloading once more",
+                            redact(url), got, expected)
+        raise DownloadError(f"{redact(url)}: sha256 mismatch after one re-download (got {got}, the index says "
+                            f"{expected}); the server's file or the index's checksum is wrong")
+
+
+def fetch_all(
+    entries: list[TileEntry],
+    cache_dir: str | Path,
+    *,
+    concurrency: int,
+    allowed_schemes: Sequence[str],
+    max_bytes: int,
+    retries: int = 4,
+    backoff_s: float = 0.5,
+    s3_endpoint_url: str | None = None,
+    timeout_s: float = 60,
+    on_done: Callable[[TileEntry, FetchStats], None] | None = None,
+) -> list[Path]:
+    """Fetch tiles with at most ``concurrency`` downloads at once; paths in the order of ``entries``.
+
+    Every tile is attempted; the ones that fail are reported together in one ``DownloadError`` after
+    the others finished, so the verified files already in the cache are kept for the next run.
+    ``on_done`` is called (from a worker thread) after each tile succeeds.
+    """
+    if concurrency < 1:
+        raise TileError(f"concurrency must be >= 1, got {concurrency}")
+
+    def one(entry: TileEntry) -> FetchStats:
+        stats = fetch_with_stats(entry.url, cache_dir, sha256=entry.sha256, allowed_schemes=allowed_schemes,
+                                 max_bytes=max_bytes, retries=retries, backoff_s=backoff_s,
+                                 s3_endpoint_url=s3_endpoint_url, timeout_s=timeout_s)
+        if on_done is not None:
+            on_done(entry, stats)
+        return stats
+
+    with ThreadPoolExecutor(max_workers=concurrency, thread_name_prefix="agloc-fetch") as pool:
+        futures = [pool.submit(one, e) for e in entries]
+    paths: list[Path] = []
+    failures: list[str] = []
+    for entry, fut in zip(entries, futures, strict=True):
+        exc = fut.exception()
+        if exc is None:
+            paths.append(fut.result().path)
+        elif isinstance(exc, TileError | SecurityError):
+            failures.append(f"tile {entry.id}: {exc}")
+        else:
+            raise exc
+    if failures:
+        raise DownloadError(f"{len(failures)} of {len(entries)} tile(s) failed:\n  " + "\n  ".join(failures))
+    return paths
+
+
+def read_url_bytes(
+    url: str,
+    *,
+    allowed_schemes: Sequence[str],
+    max_bytes: int,
+    retries: int = 4,
+    backoff_s: float = 0.5,
+    s3_endpoint_url: str | None = None,
+    timeout_s: float = 60,
+) -> bytes:
+    """The whole content of a small remote file (a tile index), size-limited, with retries, no cache."""
+    import tempfile
+
+    check_url(url, allowed_schemes, where="download")
+    with tempfile.TemporaryDirectory(prefix="agloc-get-") as tmp:
+        part = Path(tmp) / "data.part"
+        _download(url, part, limit=max_bytes, retries=retries, backoff_s=backoff_s, timeout_s=timeout_s,
+                  allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url)
+        return part.read_bytes()
+
+
+def fetch_city_tiles(
+    cfg: CityConfig,
+    positions_enu: np.ndarray,
+    cache_dir: str | Path,
+    *,
+    on_done: Callable[[TileEntry, FetchStats], None] | None = None,
+) -> list[tuple[TileEntry, Path]]:
+    """Load the city's tile index, select the tiles along the trajectory and fetch them.
+
+    positions_enu: (N, 3) float64, metres, city ENU frame (the initial GNSS/INS trajectory).
+    Returns (entry, cached file) pairs for the selected tiles, in index order.
+    """
+    entries = select_city_tiles(cfg, positions_enu)
+    als = cfg.als
+    paths = fetch_all(entries, cache_dir, concurrency=als.concurrency, allowed_schemes=als.allowed_schemes,
+                      max_bytes=als.max_tile_bytes, retries=als.retries, s3_endpoint_url=als.s3_endpoint_url,
+                      on_done=on_done)
+    return list(zip(entries, paths, strict=True))
+
+
+def select_city_tiles(cfg: CityConfig, positions_enu: np.ndarray) -> list[TileEntry]:
+    """The city's index tiles near the trajectory ``positions_enu`` ((N, 3) metres, city ENU)."""
+    from agloc.geo import frame_from_config
+    from agloc.tiles import load_tile_index, select_tiles, trajectory_to_index_crs
+
+    als = cfg.als
+    index = load_tile_index(cfg.resolve(als.tile_index), default_crs=als.index_crs or cfg.crs,
+                            allowed_schemes=als.allowed_schemes, s3_endpoint_url=als.s3_endpoint_url)
+    pts = trajectory_to_index_crs(frame_from_config(cfg.enu_origin), positions_enu, index.crs)
+    return select_tiles(index, pts, als.buffer_m)
