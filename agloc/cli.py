@@ -76,7 +76,7 @@ def build(
     out: Annotated[Path, typer.Option("--out", help="release root; the release lands in OUT/agloc-VERSION/")],
     version: Annotated[str | None, typer.Option("--version", help="release version X.Y.Z (default: the city file's)")] = None,
     work: Annotated[Path | None, typer.Option("--work", help="work folder for intermediate files (default OUT/../work)")] = None,
-    truth: Annotated[list[str] | None, typer.Option("--truth", help="CITY=DIR reference to evaluate against (repeatable)")] = None,
+    truth: Annotated[list[str] | None, typer.Option("--truth", help="[CITY=]DIR reference (e.g. the synthetic truth/) to evaluate against")] = None,
     publish: Annotated[str | None, typer.Option("--publish", help="publish to a directory or s3://bucket/prefix")] = None,
     endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint for --publish")] = None,
     runner: Annotated[str, typer.Option("--runner", help="task runner: thread, process or dask")] = "thread",
@@ -96,7 +96,9 @@ def build(
         for item in truth or []:
             name, sep, path = item.partition("=")
             if not sep:
-                raise AglocError(f"--truth {item!r}: expected CITY=DIR")
+                if len(cities) != 1:
+                    raise AglocError(f"--truth {item!r}: with several cities use CITY=DIR")
+                name, path = cities[0].name, item
             truth_dirs[name] = str(Path(path).resolve())
         # Results persist beside the work files, so a killed build resumes from its cached tasks.
         os.environ.setdefault("PREFECT_LOCAL_STORAGE_PATH", str(work_root / "prefect-results"))
