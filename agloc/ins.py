@@ -78,6 +78,6 @@ def gnss_trajectory(gnss: GnssData, frame: EnuFrame, *, min_speed_m_s: float = 0
                 yaw[i] = yaw[i - 1]
     yaw = np.unwrap(yaw)
     poses = np.tile(np.eye(4), (len(t), 1, 1))
-    poses[:, :3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    poses[:, :3, :3] = Rotation.from_euler("z", yaw[:, None]).as_matrix()
     poses[:, :3, 3] = ps
     return Trajectory(t, poses, frame="imu")
