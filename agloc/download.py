@@ -186,10 +186,15 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
             raise SecurityError(f"{redact(url)}: the server announces {start + int(length)} bytes, more than "
                                 f"the {limit} allowed per tile (als.max_tile_bytes); refused")
         try:
-            return _copy_limited(resp, out, limit, url, start), resumed
+            n = _copy_limited(resp, out, limit, url, start)
         except (http.client.HTTPException, OSError) as exc:
             out.flush()
             raise _RetryableError(f"connection cut after {out.tell()} bytes: {type(exc).__name__}") from None
+        # http.client returns b"" on a premature close instead of raising, so count the bytes
+        if length is not None and length.isdigit() and n != int(length):
+            out.flush()
+            raise _RetryableError(f"connection cut after {start + n} of {start + int(length)} bytes")
+        return n, resumed
 
 
 def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int) -> tuple[int, bool]:

@@ -277,7 +277,8 @@ def _resolve_crs(p: Path, header: Any, crs_fallback: str | None) -> tuple[str, f
     why = "no WKT or GeoTIFF VLR"
     if crs is not None and not _plausible_crs(crs, header):
         why = f"its CRS VLR says {crs.type_name}, which the coordinates cannot be in"
-        log.warning("%s: %s; using the fallback %s", p, why, crs_fallback)
+        if crs_fallback is not None:
+            log.warning("%s: %s; using the fallback %s", p, why, crs_fallback)
         crs = None
     if crs is None:
         if crs_fallback is None:
