@@ -1,0 +1,574 @@
+"""Sensor streams from ROS1 and ROS2 bags, by the topics and message types of a sensor profile.
+
+Every reader opens the bag with ``rosbags.highlevel.AnyReader`` and agloc's typestore
+(``agloc.io.msgdefs.typestore``: the standard ROS types plus Livox CustomMsg and NovAtel INSPVAX,
+registered from their text definitions), streams one message at a time, and treats the bag as
+untrusted input: a missing topic, an empty topic, a message type the profile does not name, a
+message that does not deserialize, NaN/Inf values, a cloud without x/y/z, or sizes that disagree
+with the bytes present each raise ``BagError`` naming the bag and the topic.
+
+Policies (see docs/sensor-profiles.md):
+
+* LiDAR: points with a NaN/Inf coordinate or time (organised clouds mark missing returns so) and
+  points outside ``[min_range_m, max_range_m]`` are dropped and counted in a ``StreamReport``.
+* IMU: samples are sorted by header stamp. Samples whose stamp repeats an earlier one exactly are
+  dropped and counted; small reorderings are sorted and counted; a step backwards larger than
+  ``max_gap_s`` (a clock reset) is a ``BagError``. Gaps longer than ``max_gap_s`` are listed in
+  the report and logged.
+* GNSS: NavSatFix with status NO_FIX is kept out and counted in ``GnssData.n_no_fix``; covariance
+  type UNKNOWN, or a non-positive diagonal, takes the profile's ``default_sigma_m``.
+
+Times are header stamps in seconds (float64) on the sensor clock.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agloc.config import CameraSensor, ImuSensor, LidarSensor, SensorProfile
+from agloc.errors import AglocError, BagError
+from agloc.io.pointcloud2 import decode_livox_custom, decode_pointcloud2
+from agloc.sensors import (
+    STATUS_FIX,
+    STATUS_NO_FIX,
+    BagSummary,
+    GnssData,
+    ImageFrame,
+    ImuData,
+    InsSolution,
+    LidarScan,
+)
+
+log = logging.getLogger(__name__)
+
+NAVSATFIX = "sensor_msgs/msg/NavSatFix"
+IMU = "sensor_msgs/msg/Imu"
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+
+_COV_UNKNOWN = 0
+_COV_DIAGONAL_KNOWN = 2
+_STAMP_MATCH_S = 1e-6
+_MAX_IMAGE_PIXELS = 100_000_000
+_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
+
+
+@dataclass
+class StreamReport:
+    """What a reader dropped, reordered or found missing while reading one topic.
+
+    gaps: (t_before, t_after) header stamps, s, around each gap longer than the allowed one.
+    """
+
+    bag: str = ""
+    topic: str = ""
+    n_messages: int = 0
+    n_points: int = 0
+    n_nonfinite: int = 0
+    n_out_of_range: int = 0
+    n_duplicates: int = 0
+    n_reordered: int = 0
+    n_no_fix: int = 0
+    gaps: list[tuple[float, float]] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------
+# opening and topic lookup
+
+
+def _is_ros2(path: Path) -> bool:
+    return path.suffix != ".bag"
+
+
+class _Bag:
+    """An open AnyReader with bag-path-aware errors."""
+
+    def __init__(self, path: str | Path) -> None:
+        from rosbags.highlevel import AnyReader
+
+        from agloc.io.msgdefs import typestore
+
+        self.path = Path(path)
+        self.where = str(self.path)
+        if not self.path.exists():
+            raise BagError(f"{self.where}: bag not found")
+        self.ros2 = _is_ros2(self.path)
+        try:
+            self.reader = AnyReader([self.path], default_typestore=typestore(ros2=self.ros2))
+            self.reader.open()
+        except Exception as exc:  # rosbags raises several types on corrupt or foreign files
+            raise BagError(f"{self.where}: cannot open as a ROS{'2' if self.ros2 else '1'} bag: {exc}") from None
+
+    def __enter__(self) -> _Bag:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.reader.close()
+        except Exception:  # noqa: S110 - closing a broken bag must not mask the first error
+            log.debug("closing %s failed", self.where, exc_info=True)
+
+    def topics(self) -> dict[str, tuple[str, int]]:
+        return {t: (i.msgtype or "?", int(i.msgcount)) for t, i in self.reader.topics.items()}
+
+    def connections(self, topic: str, msgtypes: Sequence[str], role: str) -> list[Any]:
+        conns = [c for c in self.reader.connections if c.topic == topic]
+        if not conns:
+            have = ", ".join(f"{t} ({m})" for t, (m, _) in sorted(self.topics().items())) or "no topics"
+            raise BagError(f"{self.where}: {role} topic {topic!r} not in the bag; the bag has: {have}")
+        wrong = sorted({c.msgtype for c in conns if c.msgtype not in msgtypes})
+        if wrong:
+            raise BagError(f"{self.where}: topic {topic!r} carries {', '.join(wrong)}, but the profile's "
+                           f"{role} expects {' or '.join(msgtypes)}")
+        if sum(c.msgcount for c in conns) == 0:
+            raise BagError(f"{self.where}: {role} topic {topic!r} has no messages")
+        return conns
+
+    def messages(self, conns: list[Any], topic: str) -> Iterator[tuple[Any, int, bytes]]:
+        try:
+            yield from self.reader.messages(connections=conns)
+        except AglocError:
+            raise
+        except Exception as exc:
+            raise BagError(f"{self.where}: topic {topic!r}: reading the bag failed: {exc}") from None
+
+    def deserialize(self, raw: bytes, msgtype: str, topic: str) -> Any:
+        try:
+            return self.reader.deserialize(raw, msgtype)
+        except Exception as exc:
+            raise BagError(f"{self.where}: topic {topic!r}: a {msgtype} message does not deserialize "
+                           f"(truncated or malformed): {exc}") from None
+
+
+def _stamp(msg: Any) -> float:
+    st = msg.header.stamp
+    return float(st.sec) + float(st.nanosec) * 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# summary
+
+
+def bag_summary(path: str | Path) -> BagSummary:
+    """Per topic: message type, count, first/last bag record time (s) and mean rate (Hz)."""
+    with _Bag(path) as bag:
+        topics: dict[str, dict[str, object]] = {}
+        first: dict[str, int] = {}
+        last: dict[str, int] = {}
+        for conn, t_ns, _raw in bag.messages(list(bag.reader.connections), "*"):
+            first.setdefault(conn.topic, t_ns)
+            first[conn.topic] = min(first[conn.topic], t_ns)
+            last[conn.topic] = max(last.get(conn.topic, t_ns), t_ns)
+        for topic, (msgtype, count) in sorted(bag.topics().items()):
+            t0 = first[topic] * 1e-9 if topic in first else float("nan")
+            t1 = last[topic] * 1e-9 if topic in last else float("nan")
+            rate = (count - 1) / (t1 - t0) if count > 1 and t1 > t0 else float("nan")
+            topics[topic] = {"msgtype": msgtype, "count": count, "first_stamp": t0, "last_stamp": t1,
+                             "rate_hz": rate}
+        if not topics or all(v["count"] == 0 for v in topics.values()):
+            raise BagError(f"{bag.where}: the bag is empty (no messages)")
+        starts = [v for v in first.values()]
+        ends = [v for v in last.values()]
+        duration = (max(ends) - min(starts)) * 1e-9 if starts else 0.0
+        return BagSummary(path=bag.where, duration_s=duration, topics=topics)
+
+
+# --------------------------------------------------------------------------------------------
+# LiDAR
+
+
+def _lidar_scan_from_fields(f: dict[str, np.ndarray], stamp: float, lidar: LidarSensor, where: str,
+                            report: StreamReport) -> LidarScan:
+    missing = [k for k in ("x", "y", "z") if k not in f]
+    if missing:
+        raise BagError(f"{where}: cloud at {stamp:.6f} has no {'/'.join(missing)} field(s); "
+                       f"fields present: {', '.join(sorted(f)) or 'none'}")
+    for k in ("x", "y", "z"):
+        if f[k].ndim != 1:
+            raise BagError(f"{where}: cloud field {k!r} must have count 1")
+    xyz = np.column_stack([f["x"].astype(np.float64), f["y"].astype(np.float64), f["z"].astype(np.float64)])
+    n = xyz.shape[0]
+    if lidar.time_field in f and f[lidar.time_field].ndim == 1:
+        t = f[lidar.time_field].astype(np.float64) * lidar.time_scale
+        offset = t if lidar.time_relative else t - stamp
+    else:
+        offset = np.zeros(n)
+    ok = np.all(np.isfinite(xyz), axis=1) & np.isfinite(offset)
+    n_bad = int(n - np.count_nonzero(ok))
+    r = np.linalg.norm(np.where(ok[:, None], xyz, 0.0), axis=1)
+    in_range = ok & (r >= lidar.min_range_m) & (r <= lidar.max_range_m)
+    n_far = int(np.count_nonzero(ok) - np.count_nonzero(in_range))
+    report.n_nonfinite += n_bad
+    report.n_out_of_range += n_far
+    offset = offset[in_range]
+    if offset.size:
+        limit = max(1.0, 5.0 / lidar.rate_hz)
+        worst = float(np.max(np.abs(offset)))
+        if worst > limit:
+            raise BagError(f"{where}: per-point time field {lidar.time_field!r} puts points {worst:.3f} s from "
+                           f"the header stamp (limit {limit:.1f} s); check time_relative/time_scale")
+    inten = f.get("intensity", f.get("reflectivity"))
+    ring = f.get("ring")
+    if ring is not None and ring.ndim == 1:
+        ring_kept = ring[in_range]
+        if ring_kept.size and (np.min(ring_kept) < 0 or np.max(ring_kept) > np.iinfo(np.uint16).max):
+            raise BagError(f"{where}: ring values outside 0-65535 in cloud at {stamp:.6f}")
+        ring_out: np.ndarray | None = ring_kept.astype(np.uint16)
+    else:
+        ring_out = None
+    inten_out = None
+    if inten is not None and inten.ndim == 1:
+        inten_out = inten[in_range].astype(np.float32)
+        if not np.all(np.isfinite(inten_out)):
+            raise BagError(f"{where}: intensity holds NaN/Inf in cloud at {stamp:.6f}")
+    return LidarScan(stamp=stamp, points_lidar=xyz[in_range].astype(np.float32), time_offset=offset,
+                     intensity=inten_out, ring=ring_out)
+
+
+def iter_scans(path: str | Path, lidar: LidarSensor, *, start: float | None = None, end: float | None = None,
+               report: StreamReport | None = None) -> Iterator[LidarScan]:
+    """Stream the LiDAR scans of ``lidar.topic`` with start <= header stamp <= end.
+
+    PointCloud2 or Livox CustomMsg by ``lidar.msgtype``. Per-point time becomes seconds relative
+    to the header stamp (``time_field`` x ``time_scale``, minus the stamp when not
+    ``time_relative``; Livox: ``timebase`` + ``offset_time`` when the timebase is within 1 s of the
+    header stamp, else ``offset_time`` relative to the header). Dropped points are counted in
+    ``report``.
+    """
+    rep = report if report is not None else StreamReport()
+    with _Bag(path) as bag:
+        rep.bag, rep.topic = bag.where, lidar.topic
+        where = f"{bag.where}: topic {lidar.topic!r}"
+        conns = bag.connections(lidar.topic, [lidar.msgtype], "lidar")
+        livox = lidar.msgtype != POINTCLOUD2
+        wanted = {"x", "y", "z", lidar.time_field, "intensity", "reflectivity", "ring"}
+        for conn, _t, raw in bag.messages(conns, lidar.topic):
+            if livox:
+                cloud = decode_livox_custom(raw, cdr=bag.ros2, where=where)
+                stamp = cloud.stamp
+                if (start is not None and stamp < start) or (end is not None and stamp > end):
+                    continue
+                base = cloud.timebase_ns * 1e-9
+                shift = base - stamp if cloud.timebase_ns and abs(base - stamp) < 1.0 else 0.0
+                fields = {"x": cloud.xyz[:, 0], "y": cloud.xyz[:, 1], "z": cloud.xyz[:, 2],
+                          "intensity": cloud.reflectivity, "ring": cloud.line,
+                          lidar.time_field: cloud.offset_time_ns.astype(np.float64) + shift / lidar.time_scale}
+                sensor = lidar if lidar.time_relative else lidar.model_copy(update={"time_relative": True})
+            else:
+                msg = bag.deserialize(raw, conn.msgtype, lidar.topic)
+                stamp = _stamp(msg)
+                if (start is not None and stamp < start) or (end is not None and stamp > end):
+                    continue
+                fields = decode_pointcloud2(msg, where=f"{where} at {stamp:.6f}", wanted=wanted)
+                sensor = lidar
+            if not np.isfinite(stamp):
+                raise BagError(f"{where}: header stamp is not finite")
+            rep.n_messages += 1
+            scan = _lidar_scan_from_fields(fields, stamp, sensor, where, rep)
+            rep.n_points += len(scan)
+            yield scan
+    if rep.n_nonfinite or rep.n_out_of_range:
+        log.info("%s %s: dropped %d non-finite and %d out-of-range points over %d scans", rep.bag,
+                 rep.topic, rep.n_nonfinite, rep.n_out_of_range, rep.n_messages)
+
+
+# --------------------------------------------------------------------------------------------
+# IMU
+
+
+def imu_gaps(stamps: np.ndarray, max_gap_s: float) -> list[tuple[float, float]]:
+    """(t_before, t_after) around every step of sorted ``stamps`` longer than ``max_gap_s``."""
+    s = np.asarray(stamps, dtype=np.float64)
+    idx = np.flatnonzero(np.diff(s) > max_gap_s)
+    return [(float(s[i]), float(s[i + 1])) for i in idx]
+
+
+def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = None) -> ImuData:
+    """All samples of ``imu.topic``, sorted by header stamp, duplicates dropped (counted).
+
+    Returns ImuData with acc (m/s^2), gyro (rad/s) and orientation (x y z w) when every message
+    carries one (orientation_covariance[0] != -1 and a unit quaternion). Gaps longer than
+    ``imu.max_gap_s`` are logged and listed in ``report.gaps``.
+    """
+    rep = report if report is not None else StreamReport()
+    with _Bag(path) as bag:
+        rep.bag, rep.topic = bag.where, imu.topic
+        where = f"{bag.where}: topic {imu.topic!r}"
+        conns = bag.connections(imu.topic, [imu.msgtype], "imu")
+        rows: list[tuple[float, ...]] = []
+        has_orientation = True
+        for conn, _t, raw in bag.messages(conns, imu.topic):
+            m = bag.deserialize(raw, conn.msgtype, imu.topic)
+            q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
+            rows.append((_stamp(m), a.x, a.y, a.z, w.x, w.y, w.z, q.x, q.y, q.z, q.w))
+            if has_orientation and float(m.orientation_covariance[0]) == -1.0:
+                has_orientation = False
+    data = np.asarray(rows, dtype=np.float64)
+    rep.n_messages = data.shape[0]
+    if not np.all(np.isfinite(data[:, :7])):
+        k = int(np.flatnonzero(~np.all(np.isfinite(data[:, :7]), axis=1))[0])
+        raise BagError(f"{where}: IMU sample {k} (stamp {data[k, 0]!r}) holds NaN or Inf")
+    back = np.diff(data[:, 0])
+    if back.size and float(np.min(back)) < -imu.max_gap_s:
+        k = int(np.argmin(back))
+        raise BagError(f"{where}: IMU stamps jump back {-back[k]:.3f} s at sample {k + 1} "
+                       f"(more than max_gap_s {imu.max_gap_s}); the clock was reset or bags were merged")
+    rep.n_reordered = int(np.count_nonzero(back < 0))
+    order = np.argsort(data[:, 0], kind="stable")
+    data = data[order]
+    keep = np.concatenate([[True], np.diff(data[:, 0]) > 0])
+    rep.n_duplicates = int(np.count_nonzero(~keep))
+    data = data[keep]
+    if rep.n_duplicates or rep.n_reordered:
+        log.warning("%s: %d duplicated IMU stamps dropped, %d out-of-order samples sorted",
+                    where, rep.n_duplicates, rep.n_reordered)
+    rep.gaps = imu_gaps(data[:, 0], imu.max_gap_s)
+    for t0, t1 in rep.gaps[:20]:
+        log.warning("%s: IMU gap of %.3f s from %.6f to %.6f", where, t1 - t0, t0, t1)
+    orientation = None
+    if has_orientation:
+        qn = np.linalg.norm(data[:, 7:11], axis=1)
+        if np.all(np.isfinite(data[:, 7:11])) and np.all(np.abs(qn - 1.0) < 1e-3):
+            orientation = data[:, 7:11].copy()
+    return ImuData(stamps=data[:, 0].copy(), acc=data[:, 1:4].copy(), gyro=data[:, 4:7].copy(),
+                   orientation=orientation)
+
+
+# --------------------------------------------------------------------------------------------
+# GNSS and INS
+
+
+def _navsatfix(bag: _Bag, topic: str, default_sigma_m: float, rep: StreamReport) -> GnssData:
+    where = f"{bag.where}: topic {topic!r}"
+    conns = bag.connections(topic, [NAVSATFIX], "gnss")
+    stamps, lat, lon, h, cov, status = [], [], [], [], [], []
+    n_no_fix = 0
+    default = np.eye(3) * default_sigma_m**2
+    for conn, _t, raw in bag.messages(conns, topic):
+        m = bag.deserialize(raw, conn.msgtype, topic)
+        rep.n_messages += 1
+        st = int(m.status.status)
+        if st == STATUS_NO_FIX:
+            n_no_fix += 1
+            continue
+        t = _stamp(m)
+        vals = (t, float(m.latitude), float(m.longitude), float(m.altitude))
+        if not all(np.isfinite(vals)):
+            raise BagError(f"{where}: fix at {t!r} (status {st}) holds NaN or Inf")
+        if not (-90.0 <= vals[1] <= 90.0 and -180.0 <= vals[2] <= 180.0):
+            raise BagError(f"{where}: fix at {t:.6f} has latitude {vals[1]} / longitude {vals[2]} out of range")
+        c = np.asarray(m.position_covariance, dtype=np.float64).reshape(3, 3)
+        ctype = int(m.position_covariance_type)
+        if ctype == _COV_DIAGONAL_KNOWN:
+            c = np.diag(np.diag(c))
+        if ctype == _COV_UNKNOWN or not np.all(np.isfinite(c)) or np.any(np.diag(c) <= 0):
+            c = default
+        stamps.append(t)
+        lat.append(vals[1])
+        lon.append(vals[2])
+        h.append(vals[3])
+        cov.append(c)
+        status.append(st)
+    rep.n_no_fix = n_no_fix
+    if n_no_fix:
+        log.info("%s: %d NO_FIX messages kept out", where, n_no_fix)
+    s = np.asarray(stamps, dtype=np.float64)
+    order = np.argsort(s, kind="stable")
+    keep = np.concatenate([[True], np.diff(s[order]) > 0]) if s.size else np.zeros(0, bool)
+    rep.n_duplicates = int(np.count_nonzero(~keep))
+    idx = order[keep]
+    return GnssData(stamps=s[idx], lat=np.asarray(lat)[idx] if lat else np.zeros(0),
+                    lon=np.asarray(lon)[idx] if lon else np.zeros(0), h=np.asarray(h)[idx] if h else np.zeros(0),
+                    cov_enu=np.asarray(cov).reshape(-1, 3, 3)[idx], status=np.asarray(status, np.int8)[idx],
+                    n_no_fix=n_no_fix)
+
+
+def read_inspvax(path: str | Path, topic: str) -> InsSolution:
+    """NovAtel INSPVAX messages of ``topic`` as an InsSolution (sorted by header stamp).
+
+    h = altitude (above mean sea level) + undulation, so ellipsoidal; rpy_deg = roll, pitch,
+    azimuth; vel_enu = east, north, up velocity; std_enu = longitude, latitude, altitude std.
+    Messages with position_type NONE (0) carry no solution and are skipped.
+    """
+    from agloc.io.msgdefs import INSPVAX_TYPE
+
+    with _Bag(path) as bag:
+        where = f"{bag.where}: topic {topic!r}"
+        conns = bag.connections(topic, [INSPVAX_TYPE], "reference INSPVAX")
+        rows = []
+        for conn, _t, raw in bag.messages(conns, topic):
+            m = bag.deserialize(raw, conn.msgtype, topic)
+            if int(m.position_type) == 0:
+                continue
+            rows.append((_stamp(m), m.latitude, m.longitude, float(m.altitude) + float(m.undulation),
+                         m.roll, m.pitch, m.azimuth, m.east_velocity, m.north_velocity, m.up_velocity,
+                         m.longitude_std, m.latitude_std, m.altitude_std))
+    if not rows:
+        raise BagError(f"{where}: no INSPVAX message carries a solution (all position_type NONE)")
+    a = np.asarray(rows, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise BagError(f"{where}: an INSPVAX message holds NaN or Inf")
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    keep = np.concatenate([[True], np.diff(a[:, 0]) > 0])
+    if not np.all(keep):
+        log.warning("%s: %d duplicated INSPVAX stamps dropped", where, int(np.count_nonzero(~keep)))
+    a = a[keep]
+    return InsSolution(stamps=a[:, 0].copy(), lat=a[:, 1].copy(), lon=a[:, 2].copy(), h=a[:, 3].copy(),
+                       rpy_deg=a[:, 4:7].copy(), vel_enu=a[:, 7:10].copy(), std_enu=np.abs(a[:, 10:13]))
+
+
+def _gnss_from_ins(ins: InsSolution, default_sigma_m: float) -> GnssData:
+    n = len(ins)
+    if ins.std_enu is not None:
+        var = np.maximum(ins.std_enu, 1e-3) ** 2
+        cov = np.zeros((n, 3, 3))
+        cov[:, [0, 1, 2], [0, 1, 2]] = var
+    else:
+        cov = np.repeat((np.eye(3) * default_sigma_m**2)[None], n, axis=0)
+    return GnssData(stamps=ins.stamps.copy(), lat=ins.lat.copy(), lon=ins.lon.copy(), h=ins.h.copy(),
+                    cov_enu=cov, status=np.full(n, STATUS_FIX, dtype=np.int8), n_no_fix=0)
+
+
+def read_gnss(path: str | Path, profile: SensorProfile, *, span_file: str | None = None,
+              report: StreamReport | None = None) -> GnssData:
+    """GNSS positions as the profile sources them (``profile.gnss.source``).
+
+    fix: the NavSatFix topic (NO_FIX kept out and counted); inspvax: the reference INSPVAX topic
+    (std -> covariance); span: ``span_file`` or ``profile.reference.span_file`` (SPAN-CPT text);
+    none: an empty GnssData.
+    """
+    rep = report if report is not None else StreamReport()
+    g = profile.gnss
+    if g.source == "fix":
+        if not g.topic:
+            raise BagError(f"{path}: profile {profile.name!r} sources GNSS from a fix topic but names none")
+        with _Bag(path) as bag:
+            rep.bag, rep.topic = bag.where, g.topic
+            return _navsatfix(bag, g.topic, g.default_sigma_m, rep)
+    if g.source == "inspvax":
+        topic = profile.reference.inspvax_topic
+        if not topic:
+            raise BagError(f"{path}: profile {profile.name!r} sources GNSS from INSPVAX but names no "
+                           "reference.inspvax_topic")
+        ins = read_inspvax(path, topic)
+        rep.bag, rep.topic, rep.n_messages = str(path), topic, len(ins)
+        return _gnss_from_ins(ins, g.default_sigma_m)
+    if g.source == "span":
+        from agloc.io.span import parse_span_file
+
+        f = span_file or profile.reference.span_file
+        if not f:
+            raise BagError(f"{path}: profile {profile.name!r} sources GNSS from a SPAN file but none is given "
+                           "(reference.span_file or the sequence's span_file)")
+        ins = parse_span_file(f)
+        rep.bag, rep.topic, rep.n_messages = str(f), "", len(ins)
+        return _gnss_from_ins(ins, g.default_sigma_m)
+    z = np.zeros(0)
+    return GnssData(stamps=z, lat=z.copy(), lon=z.copy(), h=z.copy(), cov_enu=np.zeros((0, 3, 3)),
+                    status=np.zeros(0, np.int8), n_no_fix=0)
+
+
+# --------------------------------------------------------------------------------------------
+# camera
+
+
+def image_stamps(path: str | Path, camera: CameraSensor) -> np.ndarray:
+    """(N,) header stamps (s) of ``camera.topic`` in bag order; no image is decoded."""
+    with _Bag(path) as bag:
+        conns = bag.connections(camera.topic, [camera.msgtype], "camera")
+        out = []
+        for conn, _t, raw in bag.messages(conns, camera.topic):
+            out.append(_stamp(bag.deserialize(raw, conn.msgtype, camera.topic)))
+    s = np.asarray(out, dtype=np.float64)
+    if not np.all(np.isfinite(s)):
+        raise BagError(f"{path}: topic {camera.topic!r}: an image header stamp is not finite")
+    return s
+
+
+def _decode_raw_image(m: Any, camera: CameraSensor, where: str) -> np.ndarray:
+    enc = str(m.encoding)
+    ch = _CHANNELS.get(enc)
+    if ch is None:
+        raise BagError(f"{where}: image encoding {enc!r} is not supported (rgb8, bgr8, rgba8, bgra8, mono8)")
+    w, h, step = int(m.width), int(m.height), int(m.step)
+    if w <= 0 or h <= 0 or w * h > _MAX_IMAGE_PIXELS:
+        raise BagError(f"{where}: image size {w} x {h} is empty or over {_MAX_IMAGE_PIXELS} pixels")
+    data = np.asarray(m.data, dtype=np.uint8).reshape(-1)
+    if step < w * ch or data.size != step * h:
+        raise BagError(f"{where}: image {w} x {h} {enc} with step {step} needs {step * h} bytes "
+                       f"(step >= {w * ch}), the buffer holds {data.size}")
+    img = data.reshape(h, step)[:, : w * ch].reshape(h, w, ch)
+    if enc in ("bgr8", "bgra8"):
+        img = img[:, :, [2, 1, 0]]
+    elif ch == 1:
+        img = np.repeat(img, 3, axis=2)
+    elif ch == 4:
+        img = img[:, :, :3]
+    elif enc == "8UC3":
+        img = img[:, :, [2, 1, 0]]  # OpenCV's default channel order is BGR
+    return np.ascontiguousarray(img)
+
+
+def _decode_compressed_image(m: Any, camera: CameraSensor, where: str) -> np.ndarray:
+    from PIL import Image
+
+    fmt = str(m.format).lower()
+    if "jpeg" not in fmt and "jpg" not in fmt and "png" not in fmt:
+        raise BagError(f"{where}: compressed image format {m.format!r} is not jpeg or png")
+    buf = np.asarray(m.data, dtype=np.uint8).tobytes()
+    try:
+        with Image.open(io.BytesIO(buf)) as im:
+            if im.format not in ("JPEG", "PNG"):
+                raise BagError(f"{where}: compressed image holds {im.format}, not JPEG/PNG")
+            w, h = im.size
+            if w * h > min(_MAX_IMAGE_PIXELS, 4 * camera.width * camera.height):
+                raise BagError(f"{where}: compressed image claims {w} x {h} pixels; the camera is "
+                               f"{camera.width} x {camera.height}")
+            rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
+    except AglocError:
+        raise
+    except Exception as exc:  # Pillow raises OSError, SyntaxError, ValueError, DecompressionBombError...
+        raise BagError(f"{where}: compressed image does not decode: {exc}") from None
+    return rgb
+
+
+def iter_images(path: str | Path, camera: CameraSensor, stamps: Sequence[float] | None = None,
+                ) -> Iterator[ImageFrame]:
+    """Decode the images of ``camera.topic`` (only those whose header stamp is in ``stamps``).
+
+    Yields ImageFrame with an (H, W, 3) uint8 RGB image at the camera's full resolution, in bag
+    order. Raw Image (rgb8, bgr8, rgba8, bgra8, mono8) and CompressedImage (jpeg, png). An image
+    whose size disagrees with its buffer or with the camera's width/height, or a requested stamp
+    the topic lacks, is a BagError.
+    """
+    want = None if stamps is None else np.unique(np.asarray(stamps, dtype=np.float64))
+    found = np.zeros(0 if want is None else want.size, dtype=bool)
+    with _Bag(path) as bag:
+        conns = bag.connections(camera.topic, [camera.msgtype], "camera")
+        for conn, _t, raw in bag.messages(conns, camera.topic):
+            m = bag.deserialize(raw, conn.msgtype, camera.topic)
+            t = _stamp(m)
+            if want is not None:
+                i = int(np.searchsorted(want, t - _STAMP_MATCH_S))
+                if i >= want.size or abs(want[i] - t) > _STAMP_MATCH_S:
+                    continue
+                found[i] = True
+            where = f"{bag.where}: topic {camera.topic!r} at {t:.6f}"
+            img = (_decode_compressed_image(m, camera, where) if conn.msgtype == COMPRESSED_IMAGE
+                   else _decode_raw_image(m, camera, where))
+            if img.shape[:2] != (camera.height, camera.width):
+                raise BagError(f"{where}: image is {img.shape[1]} x {img.shape[0]}, the profile's camera is "
+                               f"{camera.width} x {camera.height}; fix the profile (intrinsics depend on it)")
+            yield ImageFrame(stamp=t, image=img, encoding="rgb8")
+    if want is not None and not np.all(found):
+        missing = want[~found]
+        raise BagError(f"{path}: topic {camera.topic!r} has no image at {missing.size} requested stamp(s), "
+                       f"first {missing[0]:.6f}")
