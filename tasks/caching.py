@@ -61,13 +61,21 @@ def _normalise(value: Any) -> Any:
     return repr(value)
 
 
-def content_key(outputs: Callable[[dict[str, Any]], Iterable[Path]] | None = None) -> CachePolicy:
+OutputsFn = Callable[[dict[str, Any]], Iterable[Path]]
+
+
+def input_digest(parameters: dict[str, Any], outputs: OutputsFn | None = None) -> str | None:
+    """sha256 of the parameters with files replaced by their content digests; None while outputs are missing."""
+    if outputs is not None and not all(Path(p).exists() for p in outputs(parameters)):
+        return None
+    blob = json.dumps(_normalise(parameters), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+def content_key(outputs: OutputsFn | None = None) -> CachePolicy:
     """A cache policy: task source + content hash of the inputs, void while outputs are missing."""
 
     def key(_context: TaskRunContext, parameters: dict[str, Any]) -> str | None:
-        if outputs is not None and not all(Path(p).exists() for p in outputs(parameters)):
-            return None
-        blob = json.dumps(_normalise(parameters), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()
+        return input_digest(parameters, outputs)
 
     return TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key)

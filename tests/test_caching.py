@@ -1,0 +1,39 @@
+"""Resume cache keys: content of file inputs, not their names or the run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from agloc.pipeline import SequenceContext
+from tasks.caching import input_digest
+
+
+def test_digest_follows_file_content(tmp_path: Path) -> None:
+    f = tmp_path / "city.yaml"
+    f.write_text("a: 1\n")
+    ctx = SequenceContext(f, "seq01", tmp_path / "work")
+    k1 = input_digest({"ctx": ctx, "n": 3})
+    assert k1 == input_digest({"ctx": SequenceContext(f, "seq01", tmp_path / "work"), "n": 3})
+    f.write_text("a: 2\n")
+    k2 = input_digest({"ctx": ctx, "n": 3})
+    assert k2 != k1
+    assert input_digest({"ctx": ctx, "n": 4}) != k2
+    assert input_digest({"ctx": SequenceContext(f, "seq02", tmp_path / "work"), "n": 3}) != k2
+
+
+def test_missing_outputs_void_the_key(tmp_path: Path) -> None:
+    out = tmp_path / "result.json"
+    assert input_digest({"x": 1}, lambda _p: [out]) is None
+    out.write_text("{}")
+    assert input_digest({"x": 1}, lambda _p: [out]) is not None
+
+
+def test_large_file_digest_without_reading_it_all(tmp_path: Path) -> None:
+    big = tmp_path / "big.bag"
+    with open(big, "wb") as fh:
+        fh.truncate(70 * 1024 * 1024)
+    k1 = input_digest({"bag": str(big)})
+    with open(big, "r+b") as fh:
+        fh.seek(-10, 2)
+        fh.write(b"x" * 10)
+    assert input_digest({"bag": str(big)}) != k1
