@@ -1,0 +1,532 @@
+"""Text and point files of a released sequence: writers and strict readers.
+
+Every file here is read by people and programs that did not write it, so the readers are strict:
+a line that breaks the format raises a ``ReleaseError`` naming the file and the line number, never
+a numpy or Python exception. Writers produce the same bytes for the same arrays (fixed decimal
+formats, ``\\n`` line ends, no timestamps), so a release's manifest is reproducible.
+
+Files (one line per released image, in the order of ``images/``):
+
+- ``poses.txt``: 16 numbers, the row-major 4x4 ``T_map_lidar`` (ground LiDAR pose in the city ENU
+  mapping frame, metres).
+- ``poses_sigma.txt``: ``sigma_position_m sigma_rotation_deg`` (1-sigma from the graph marginals).
+- ``times.txt``: the image stamp, seconds on the sensor clock, 9 decimals.
+- ``patch_index.txt``: ``image patch cx cy cz`` (file names, then the patch centre in ENU metres).
+- ``gnss_prior.txt``: ``x y z`` the noisy GNSS position of the image, ENU metres.
+- ``calib/intrinsics.txt`` and ``calib/T_cam_lidar.txt``: ``key value...`` lines and a 4x4 matrix,
+  with the convention in ``#`` header lines.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import re
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agloc.errors import ReleaseError
+
+MAX_TEXT_BYTES = 256 * 1024 * 1024
+"""Largest text file a reader accepts; a release's text files are a few MB."""
+
+_NUMBER = re.compile(r"^[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?$")
+SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+"""A file name a release may reference: no separators, no leading dot, no ``..`` tricks."""
+
+_LAS_DATE = datetime.date(2000, 1, 1)  # fixed so patch bytes do not depend on the day they were cut
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing helpers
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write UTF-8 text with ``\\n`` line ends to a temporary name, then rename it into place."""
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    """Write bytes to a temporary name beside ``path``, then rename (no half-written file remains)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _fmt(values: Iterable[float], fmt: str) -> str:
+    # "-0.000000000" and "0.000000000" differ in bytes only; normalise so equal arrays give equal files
+    out = []
+    for v in values:
+        s = fmt % v
+        if s.startswith("-") and float(s) == 0.0:
+            s = s[1:]
+        out.append(s)
+    return " ".join(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# Parsing helpers
+
+
+def _decode(data: bytes, where: str) -> list[str]:
+    if len(data) > MAX_TEXT_BYTES:
+        raise ReleaseError(f"{where}: {len(data)} bytes is larger than the {MAX_TEXT_BYTES} a release text "
+                           "file may have")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ReleaseError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    if "\x00" in text:
+        raise ReleaseError(f"{where}: holds a NUL byte; release text files are plain text")
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    return lines
+
+
+def _read(path: str | Path) -> bytes:
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        if size > MAX_TEXT_BYTES:
+            raise ReleaseError(f"{p}: {size} bytes is larger than the {MAX_TEXT_BYTES} a release text file may have")
+        return p.read_bytes()
+    except FileNotFoundError:
+        raise ReleaseError(f"{p}: file missing from the release") from None
+    except OSError as exc:
+        raise ReleaseError(f"{p}: cannot read: {exc.strerror or exc}") from None
+
+
+def _numbers(tokens: Sequence[str], where: str, lineno: int) -> list[float]:
+    out = []
+    for tok in tokens:
+        if not _NUMBER.match(tok):
+            raise ReleaseError(f"{where}:{lineno}: {tok[:40]!r} is not a decimal number")
+        v = float(tok)
+        if not np.isfinite(v):
+            raise ReleaseError(f"{where}:{lineno}: {tok[:40]!r} is not finite")
+        out.append(v)
+    return out
+
+
+def _data_lines(lines: list[str], where: str) -> list[tuple[int, list[str]]]:
+    """(line number, tokens) of the non-comment lines; ``\\r`` and tabs are refused to keep one format."""
+    out = []
+    for i, line in enumerate(lines, start=1):
+        if "\r" in line or "\t" in line:
+            raise ReleaseError(f"{where}:{i}: carriage return or tab; fields are separated by single spaces")
+        if line.startswith("#"):
+            continue
+        if not line.strip():
+            raise ReleaseError(f"{where}:{i}: empty line")
+        out.append((i, line.split(" ")))
+    return out
+
+
+def _table(data: bytes, where: str, ncols: int, what: str) -> np.ndarray:
+    rows = []
+    for lineno, toks in _data_lines(_decode(data, where), where):
+        if len(toks) != ncols:
+            raise ReleaseError(f"{where}:{lineno}: needs {ncols} values ({what}), got {len(toks)}")
+        rows.append(_numbers(toks, where, lineno))
+    return np.asarray(rows, dtype=np.float64).reshape(len(rows), ncols)
+
+
+# ----------------------------------------------------------------------------------------------
+# poses.txt
+
+
+def format_poses(poses: np.ndarray) -> str:
+    """poses: (K, 4, 4) float64 ``T_map_lidar`` -> text, 16 row-major values a line."""
+    P = np.asarray(poses, dtype=np.float64)
+    if P.ndim != 3 or P.shape[1:] != (4, 4):
+        raise ReleaseError(f"poses must be a (K, 4, 4) array, got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ReleaseError("poses hold NaN or Inf; a released pose must be finite")
+    return "".join(_fmt(T.reshape(16), "%.9f") + "\n" for T in P)
+
+
+def write_poses(path: str | Path, poses: np.ndarray) -> None:
+    """Write ``poses.txt``: one line of 16 values (row-major ``T_map_lidar``) per image."""
+    write_text_atomic(path, format_poses(poses))
+
+
+def parse_poses(data: bytes, where: str = "poses.txt") -> np.ndarray:
+    """(K, 4, 4) float64 from ``poses.txt`` bytes; each line 16 finite numbers ending in 0 0 0 1."""
+    flat = _table(data, where, 16, "a row-major 4x4 pose")
+    poses = flat.reshape(-1, 4, 4)
+    for k, T in enumerate(poses):
+        if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+            raise ReleaseError(f"{where}: pose {k + 1}: last row must be 0 0 0 1, got {T[3].tolist()}")
+    return poses
+
+
+def read_poses(path: str | Path) -> np.ndarray:
+    return parse_poses(_read(path), str(path))
+
+
+def rotation_problem(T: np.ndarray, atol: float = 1e-6) -> str | None:
+    """Why the rotation block of a (4, 4) pose is not a rotation, or None when it is one."""
+    R = T[:3, :3]
+    if not np.all(np.isfinite(T)):
+        return "holds NaN or Inf"
+    err = float(np.abs(R @ R.T - np.eye(3)).max())
+    if err > atol:
+        return f"rotation block is not orthonormal (|R R^T - I| = {err:.3g})"
+    if np.linalg.det(R) < 0:
+        return "rotation block has determinant -1 (a reflection)"
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# poses_sigma.txt, times.txt, gnss_prior.txt
+
+
+def write_poses_sigma(path: str | Path, sigmas: np.ndarray) -> None:
+    """sigmas: (K, 2) float64, 1-sigma position (m) and rotation (deg) per pose."""
+    S = np.asarray(sigmas, dtype=np.float64)
+    if S.ndim != 2 or S.shape[1] != 2 or not np.all(np.isfinite(S)) or np.any(S < 0):
+        raise ReleaseError(f"pose sigmas must be a (K, 2) array of finite non-negative values, got {S.shape}")
+    write_text_atomic(path, "".join(_fmt(row, "%.6f") + "\n" for row in S))
+
+
+def parse_poses_sigma(data: bytes, where: str = "poses_sigma.txt") -> np.ndarray:
+    S = _table(data, where, 2, "sigma_position_m sigma_rotation_deg")
+    bad = np.nonzero(np.any(S < 0, axis=1))[0]
+    if bad.size:
+        raise ReleaseError(f"{where}: line {int(bad[0]) + 1}: a standard deviation cannot be negative")
+    return S
+
+
+def read_poses_sigma(path: str | Path) -> np.ndarray:
+    return parse_poses_sigma(_read(path), str(path))
+
+
+def write_times(path: str | Path, stamps: np.ndarray) -> None:
+    """stamps: (K,) float64 seconds on the sensor clock, written with 9 decimals."""
+    t = np.asarray(stamps, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(t)):
+        raise ReleaseError("image stamps must be finite")
+    write_text_atomic(path, "".join(f"{v:.9f}\n" for v in t))
+
+
+def parse_times(data: bytes, where: str = "times.txt") -> np.ndarray:
+    t = _table(data, where, 1, "a stamp in seconds")[:, 0]
+    bad = np.nonzero(np.diff(t) <= 0)[0]
+    if bad.size:
+        raise ReleaseError(f"{where}: line {int(bad[0]) + 2}: stamps must increase strictly")
+    return t
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    return parse_times(_read(path), str(path))
+
+
+def write_positions(path: str | Path, positions: np.ndarray) -> None:
+    """positions: (K, 3) float64 ENU metres, ``x y z`` per line (``gnss_prior.txt``)."""
+    P = np.asarray(positions, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or not np.all(np.isfinite(P)):
+        raise ReleaseError(f"positions must be a finite (K, 3) array, got {P.shape}")
+    write_text_atomic(path, "".join(_fmt(row, "%.4f") + "\n" for row in P))
+
+
+def parse_positions(data: bytes, where: str = "gnss_prior.txt") -> np.ndarray:
+    return _table(data, where, 3, "x y z in metres")
+
+
+def read_positions(path: str | Path) -> np.ndarray:
+    return parse_positions(_read(path), str(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# patch_index.txt
+
+
+@dataclass(frozen=True)
+class PatchIndexRow:
+    """One pairing: image file name, patch file name, patch centre (3,) ENU metres."""
+
+    image: str
+    patch: str
+    center: tuple[float, float, float]
+
+
+def write_patch_index(path: str | Path, rows: Sequence[PatchIndexRow]) -> None:
+    lines = []
+    for r in rows:
+        for name in (r.image, r.patch):
+            if not SAFE_NAME.match(name):
+                raise ReleaseError(f"patch index name {name!r} is not a plain file name")
+        lines.append(f"{r.image} {r.patch} {_fmt(r.center, '%.3f')}\n")
+    write_text_atomic(path, "".join(lines))
+
+
+def parse_patch_index(data: bytes, where: str = "patch_index.txt") -> list[PatchIndexRow]:
+    """Rows of ``image patch cx cy cz``; names must be plain file names (no folders, no ``..``)."""
+    rows = []
+    for lineno, toks in _data_lines(_decode(data, where), where):
+        if len(toks) != 5:
+            raise ReleaseError(f"{where}:{lineno}: needs 5 fields (image patch cx cy cz), got {len(toks)}")
+        image, patch = toks[0], toks[1]
+        for name in (image, patch):
+            if not SAFE_NAME.match(name):
+                raise ReleaseError(f"{where}:{lineno}: {name[:60]!r} is not a plain file name "
+                                   "(letters, digits, _ . -; no folders)")
+        c = _numbers(toks[2:], where, lineno)
+        rows.append(PatchIndexRow(image, patch, (c[0], c[1], c[2])))
+    return rows
+
+
+def read_patch_index(path: str | Path) -> list[PatchIndexRow]:
+    return parse_patch_index(_read(path), str(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# calib/
+
+
+@dataclass
+class Calibration:
+    """Camera calibration at the release resolution.
+
+    width, height: px. K: (3, 3) pinhole intrinsics (pixel centres at integer coordinates, origin
+    at the centre of the top-left pixel). distortion_model: ``plumb_bob`` or ``none``; distortion:
+    (5,) k1 k2 p1 p2 k3 (OpenCV / ROS ``plumb_bob``), applied to normalised coordinates.
+    T_cam_lidar: (4, 4) maps points in the ground LiDAR frame into the camera frame
+    (x right, y down, z forward).
+    """
+
+    width: int
+    height: int
+    K: np.ndarray
+    distortion_model: str
+    distortion: np.ndarray
+    T_cam_lidar: np.ndarray
+
+
+_INTRINSICS_HEADER = """\
+# Camera intrinsics at the release image resolution (images/*.jpg are NOT undistorted).
+# Pixel coordinates: u right, v down, (0, 0) the centre of the top-left pixel.
+# Projection of a point X_cam = (x, y, z) in the camera frame (z forward, metres):
+#   a = x / z, b = y / z
+#   plumb_bob (OpenCV, ROS): r2 = a^2 + b^2
+#     a' = a (1 + k1 r2 + k2 r2^2 + k3 r2^3) + 2 p1 a b + p2 (r2 + 2 a^2)
+#     b' = b (1 + k1 r2 + k2 r2^2 + k3 r2^3) + p1 (r2 + 2 b^2) + 2 p2 a b
+#   u = fx a' + cx, v = fy b' + cy   (distortion_model none: a' = a, b' = b)
+# The full pipeline for an ALS point p_als (ENU) and the image's pose T = T_map_lidar (poses.txt):
+#   p_img = P * T_cam_lidar * T^-1 * p_als,  P = K (row K below), then divide by depth.
+# Downscaling: fx, fy scaled by the size ratio; cx' = (cx + 0.5) * s - 0.5 (pixel-centre convention).
+"""
+
+_EXTRINSIC_HEADER = """\
+# T_cam_lidar: 4x4 rigid transform, row-major, one matrix row per line.
+# It maps a point in the ground LiDAR frame into the camera frame: X_cam = T_cam_lidar * X_lidar.
+# Camera frame: x right, y down, z forward (optical axis). LiDAR frame: the frame of poses.txt.
+# With T = T_map_lidar from poses.txt: X_cam = T_cam_lidar * T^-1 * X_map (homogeneous, metres).
+"""
+
+
+def write_calibration(calib_dir: str | Path, calib: Calibration) -> None:
+    """Write ``intrinsics.txt`` and ``T_cam_lidar.txt`` into ``calib_dir``."""
+    d = Path(calib_dir)
+    K = np.asarray(calib.K, dtype=np.float64)
+    lines = [
+        _INTRINSICS_HEADER,
+        f"width {int(calib.width)}\n",
+        f"height {int(calib.height)}\n",
+        f"fx {_fmt([K[0, 0]], '%.6f')}\n",
+        f"fy {_fmt([K[1, 1]], '%.6f')}\n",
+        f"cx {_fmt([K[0, 2]], '%.6f')}\n",
+        f"cy {_fmt([K[1, 2]], '%.6f')}\n",
+        f"K {_fmt(K.reshape(9), '%.6f')}\n",
+        f"distortion_model {calib.distortion_model}\n",
+        f"distortion {_fmt(np.asarray(calib.distortion, dtype=float), '%.9f')}\n",
+    ]
+    write_text_atomic(d / "intrinsics.txt", "".join(lines))
+    T = np.asarray(calib.T_cam_lidar, dtype=np.float64)
+    write_text_atomic(d / "T_cam_lidar.txt", _EXTRINSIC_HEADER + "".join(_fmt(r, "%.9f") + "\n" for r in T))
+
+
+def parse_intrinsics(data: bytes, where: str = "calib/intrinsics.txt") -> dict[str, object]:
+    keys: dict[str, object] = {}
+    for lineno, toks in _data_lines(_decode(data, where), where):
+        key, vals = toks[0], toks[1:]
+        if key in keys:
+            raise ReleaseError(f"{where}:{lineno}: key {key!r} given twice")
+        if key == "distortion_model":
+            if vals not in (["plumb_bob"], ["none"]):
+                raise ReleaseError(f"{where}:{lineno}: distortion_model must be plumb_bob or none")
+            keys[key] = vals[0]
+            continue
+        want = {"width": 1, "height": 1, "fx": 1, "fy": 1, "cx": 1, "cy": 1, "K": 9, "distortion": 5}.get(key)
+        if want is None:
+            raise ReleaseError(f"{where}:{lineno}: unknown key {key[:40]!r}")
+        if len(vals) != want:
+            raise ReleaseError(f"{where}:{lineno}: {key} needs {want} value(s), got {len(vals)}")
+        nums = _numbers(vals, where, lineno)
+        keys[key] = nums[0] if want == 1 else np.asarray(nums)
+    missing = [k for k in ("width", "height", "K", "distortion_model", "distortion") if k not in keys]
+    if missing:
+        raise ReleaseError(f"{where}: missing key(s) {', '.join(missing)}")
+    for k in ("width", "height"):
+        v = float(keys[k])  # type: ignore[arg-type]
+        if v != int(v) or v < 1:
+            raise ReleaseError(f"{where}: {k} must be a positive whole number of pixels, got {v}")
+    return keys
+
+
+def read_calibration(calib_dir: str | Path) -> Calibration:
+    d = Path(calib_dir)
+    where = str(d / "intrinsics.txt")
+    k = parse_intrinsics(_read(d / "intrinsics.txt"), where)
+    K = np.asarray(k["K"]).reshape(3, 3)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] or K[2, 0]:
+        raise ReleaseError(f"{where}: K must be [fx s cx; 0 fy cy; 0 0 1] with positive focal lengths")
+    twhere = str(d / "T_cam_lidar.txt")
+    T = _table(_read(d / "T_cam_lidar.txt"), twhere, 4, "one row of the 4x4 matrix")
+    if T.shape != (4, 4):
+        raise ReleaseError(f"{twhere}: needs 4 rows of 4 values, got {T.shape[0]} rows")
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or rotation_problem(T):
+        raise ReleaseError(f"{twhere}: not a rigid transform ({rotation_problem(T) or 'last row not 0 0 0 1'})")
+    return Calibration(int(float(k["width"])), int(float(k["height"])), K,  # type: ignore[arg-type]
+                       str(k["distortion_model"]), np.asarray(k["distortion"], dtype=float), T)
+
+
+# ----------------------------------------------------------------------------------------------
+# ALS patches
+
+
+def write_patch(path: str | Path, points_enu: np.ndarray, classification: np.ndarray) -> None:
+    """Write an ALS patch as LAS 1.4 point format 6 (``.laz``: compressed), millimetre scale, atomically.
+
+    points_enu: (N, 3) float64, metres, city ENU frame. classification: (N,) uint8 ASPRS classes.
+    The header's creation date is fixed, so the same points give the same bytes.
+    """
+    import io
+
+    import laspy
+
+    pts = np.asarray(points_enu, dtype=np.float64)
+    cls = np.asarray(classification).astype(np.uint8)
+    if pts.ndim != 2 or pts.shape[1] != 3 or cls.shape != (pts.shape[0],):
+        raise ReleaseError(f"{path}: patch needs (N, 3) points and (N,) classes, got {pts.shape}, {cls.shape}")
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.floor(pts.min(axis=0)) if len(pts) else np.zeros(3)
+    header.creation_date = _LAS_DATE
+    header.generating_software = "agloc"
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+    las.classification = cls
+    buf = io.BytesIO()
+    las.write(buf, do_compress=Path(path).suffix.lower() == ".laz")
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def read_patch(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(points_enu (N, 3) float64, classification (N,) uint8) of a patch; ReleaseError if it does not open."""
+    import laspy
+
+    p = Path(path)
+    try:
+        las = laspy.read(p)
+        pts = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
+        cls = np.asarray(las.classification, dtype=np.uint8)
+    except FileNotFoundError:
+        raise ReleaseError(f"{p}: patch file missing") from None
+    except Exception as exc:  # laspy raises many types on corrupt data; all mean "not a LAS file"
+        raise ReleaseError(f"{p}: does not open as LAS/LAZ: {type(exc).__name__}: {exc}") from None
+    return pts, cls
+
+
+# ----------------------------------------------------------------------------------------------
+# splits/ and benchmark submissions: lines keyed by ``city/sequence/image`` (image without .jpg)
+
+KEY = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}/[A-Za-z0-9][A-Za-z0-9_.-]{0,127}/[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+
+def item_key(city: str, sequence: str, image: str) -> str:
+    """``city/sequence/stem``: the key of an image (or its paired patch) in splits and submissions."""
+    stem = image[:-4] if image.endswith(".jpg") else image
+    return f"{city}/{sequence}/{stem}"
+
+
+def _check_key(tok: str, where: str, lineno: int) -> str:
+    if not KEY.match(tok):
+        raise ReleaseError(f"{where}:{lineno}: {tok[:80]!r} is not a key of the form city/sequence/image")
+    return tok
+
+
+def write_keyed_positions(path: str | Path, keys: Sequence[str], positions: np.ndarray) -> None:
+    """``key x y z`` per line; positions (K, 3) float64 ENU metres."""
+    P = np.asarray(positions, dtype=np.float64).reshape(len(keys), 3)
+    write_text_atomic(path, "".join(f"{k} {_fmt(p, '%.4f')}\n" for k, p in zip(keys, P, strict=True)))
+
+
+def parse_keyed_positions(data: bytes, where: str) -> tuple[list[str], np.ndarray]:
+    keys, rows = [], []
+    for lineno, toks in _data_lines(_decode(data, where), where):
+        if len(toks) != 4:
+            raise ReleaseError(f"{where}:{lineno}: needs 4 fields (key x y z), got {len(toks)}")
+        keys.append(_check_key(toks[0], where, lineno))
+        rows.append(_numbers(toks[1:], where, lineno))
+    if len(set(keys)) != len(keys):
+        raise ReleaseError(f"{where}: a key is listed twice")
+    return keys, np.asarray(rows, dtype=np.float64).reshape(len(rows), 3)
+
+
+def read_keyed_positions(path: str | Path) -> tuple[list[str], np.ndarray]:
+    return parse_keyed_positions(_read(path), str(path))
+
+
+def write_key_lists(path: str | Path, rows: Sequence[tuple[str, Sequence[str]]]) -> None:
+    """``key other1 other2 ...`` per line (positives per query; a ranking per query)."""
+    write_text_atomic(path, "".join(" ".join([k, *others]) + "\n" for k, others in rows))
+
+
+def parse_key_lists(data: bytes, where: str) -> list[tuple[str, list[str]]]:
+    rows = []
+    seen: set[str] = set()
+    for lineno, toks in _data_lines(_decode(data, where), where):
+        key = _check_key(toks[0], where, lineno)
+        if key in seen:
+            raise ReleaseError(f"{where}:{lineno}: query {key!r} listed twice")
+        seen.add(key)
+        rows.append((key, [_check_key(t, where, lineno) for t in toks[1:]]))
+    return rows
+
+
+def read_key_lists(path: str | Path) -> list[tuple[str, list[str]]]:
+    return parse_key_lists(_read(path), str(path))
+
+
+def parse_keyed_poses(data: bytes, where: str) -> dict[str, np.ndarray]:
+    """``key`` + 16 row-major values of ``T_map_lidar`` per line -> {key: (4, 4)}."""
+    out: dict[str, np.ndarray] = {}
+    for lineno, toks in _data_lines(_decode(data, where), where):
+        if len(toks) != 17:
+            raise ReleaseError(f"{where}:{lineno}: needs 17 fields (key and 16 pose values), got {len(toks)}")
+        key = _check_key(toks[0], where, lineno)
+        if key in out:
+            raise ReleaseError(f"{where}:{lineno}: image {key!r} listed twice")
+        T = np.asarray(_numbers(toks[1:], where, lineno)).reshape(4, 4)
+        why = rotation_problem(T, atol=1e-4)
+        if why or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+            raise ReleaseError(f"{where}:{lineno}: not a rigid pose ({why or 'last row not 0 0 0 1'})")
+        out[key] = T
+    return out
+
+
+def read_keyed_poses(path: str | Path) -> dict[str, np.ndarray]:
+    return parse_keyed_poses(_read(path), str(path))

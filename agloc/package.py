@@ -1,0 +1,452 @@
+"""The released tree of one sequence: images, ALS patches, poses, times, calibration, projections.
+
+``package_sequence`` writes ``<out>/<city>/<sequence>/`` (layout in docs/release-format.md):
+ALS voxel-downsampled to ``packaging.als_resolution_m`` and cut into square patches of side
+``packaging.als_patch_size_m`` on a grid aligned to multiples of that side in the city ENU frame
+(the paper's "patches of 100 m²" read as 100 m patches, i.e. a side of 100 m); each image is paired
+with the patch whose cell holds its camera centre. Images are downscaled by the camera's
+``downscale`` and keep their lens distortion; the intrinsics are scaled to match.
+
+The same inputs give the same bytes (fixed number formats, fixed LAS header date, deterministic
+JPEG encoding), so a release's manifest is reproducible. The sequence is written under a temporary
+name and renamed into place, so an interrupted run leaves the previous tree intact.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agloc.config import CityConfig, SplitParams, as_matrix
+from agloc.errors import ReleaseError
+from agloc.io import release_files as rf
+from agloc.sensors import ImageFrame
+from agloc.trajectory import Trajectory, invert_T
+
+log = logging.getLogger(__name__)
+
+_STAMP_TOL_S = 1e-6
+
+
+@dataclass
+class SequenceSummary:
+    """What ``package_sequence`` wrote for one sequence (its row of the paper's Table of pairs).
+
+    bbox_enu: [xmin, ymin, zmin, xmax, ymax, zmax] of the patches written, metres, city ENU frame.
+    t_start, t_end: first and last image stamp, s, sensor clock.
+    """
+
+    city: str
+    sequence: str
+    split: str
+    path: str
+    n_images: int
+    n_patches: int
+    n_pairs: int
+    n_als_points: int
+    n_skipped_no_als: int
+    length_m: float
+    bbox_enu: list[float]
+    t_start: float
+    t_end: float
+    patch_format: str
+    has_sigmas: bool
+    has_gnss_prior: bool
+    patch_size_m: float
+    als_resolution_m: float
+    image_size: list[int] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SequenceSummary:
+        try:
+            return cls(**d)
+        except TypeError as exc:
+            raise ReleaseError(f"release.json: a sequence entry does not match the summary format: {exc}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Sampling
+
+
+def select_image_stamps(lidar_at_camera: Trajectory, spacing_m: float) -> np.ndarray:
+    """Indices of frames one per ``spacing_m`` of travel along the trajectory.
+
+    lidar_at_camera: the LiDAR poses at the camera stamps. The first frame is kept, then each
+    frame whose travelled distance is at least ``spacing_m`` past the last kept one, so a stop
+    (no travel) yields no new frames. Returns (M,) int64 indices, increasing.
+    """
+    if spacing_m <= 0:
+        raise ReleaseError(f"image spacing must be positive, got {spacing_m} m")
+    if len(lidar_at_camera) == 0:
+        return np.zeros(0, np.int64)
+    dist = lidar_at_camera.distances()
+    out = [0]
+    last = dist[0]
+    while True:
+        # the first frame past the next threshold; searchsorted keeps this O(M log N)
+        j = int(np.searchsorted(dist, last + spacing_m - 1e-9, side="left"))
+        if j >= len(dist):
+            break
+        out.append(j)
+        last = dist[j]
+    return np.asarray(out, dtype=np.int64)
+
+
+def _spaced(positions: np.ndarray, spacing_m: float) -> np.ndarray:
+    traj = Trajectory(np.arange(len(positions), dtype=float),
+                      np.tile(np.eye(4), (len(positions), 1, 1)))
+    traj.poses[:, :3, 3] = positions
+    return select_image_stamps(traj, spacing_m)
+
+
+# ----------------------------------------------------------------------------------------------
+# ALS preparation
+
+
+def voxel_downsample(points: np.ndarray, classification: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point per occupied voxel: the centroid, with the voxel's most frequent class.
+
+    points: (N, 3) float64 metres; classification: (N,) uint8. Voxels are aligned to multiples of
+    ``voxel_m`` so patches cut from different runs agree. Output is sorted by voxel (deterministic).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    cls = np.asarray(classification).astype(np.int64)
+    if len(pts) == 0:
+        return pts.reshape(0, 3), cls.astype(np.uint8)
+    ijk = np.floor(pts / voxel_m).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    dims = ijk.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) > 2.0**62:
+        raise ReleaseError(f"ALS extent too large for voxel {voxel_m} m")
+    lin = np.ravel_multi_index(ijk.T, dims)
+    _, inv, counts = np.unique(lin, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    centroid = np.column_stack([np.bincount(inv, weights=pts[:, k]) for k in range(3)]) / counts[:, None]
+    pair, pair_counts = np.unique(inv * 256 + cls, return_counts=True)
+    vox, pcls = pair // 256, pair % 256
+    order = np.lexsort((pcls, -pair_counts, vox))  # per voxel: most points, then lowest class
+    first = np.ones(len(order), bool)
+    first[1:] = vox[order][1:] != vox[order][:-1]
+    vox_cls = np.zeros(len(counts), np.uint8)
+    vox_cls[vox[order][first]] = pcls[order][first]
+    return centroid, vox_cls
+
+
+def _cell(xy: np.ndarray, size_m: float) -> np.ndarray:
+    return np.floor(np.asarray(xy) / size_m).astype(np.int64)
+
+
+def patch_name(cell: tuple[int, int], fmt: str) -> str:
+    """File name of the patch of grid cell (i, j): covers [i*s, (i+1)*s) x [j*s, (j+1)*s) in ENU."""
+    return f"patch_{cell[0]}_{cell[1]}.{fmt}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Images
+
+
+def _scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+def release_calibration(city: CityConfig) -> rf.Calibration:
+    """Camera calibration at the release resolution (intrinsics scaled by the downscale factor)."""
+    cam = city.sensors.camera
+    w, h = _scaled_size(cam.width, cam.height, cam.downscale)
+    sx, sy = w / cam.width, h / cam.height
+    K = np.array([[cam.fx * sx, 0.0, (cam.cx + 0.5) * sx - 0.5],
+                  [0.0, cam.fy * sy, (cam.cy + 0.5) * sy - 0.5],
+                  [0.0, 0.0, 1.0]])
+    dist = np.asarray(cam.distortion, dtype=float) if cam.distortion_model == "plumb_bob" else np.zeros(5)
+    return rf.Calibration(w, h, K, cam.distortion_model, dist, as_matrix(city.sensors.T_cam_lidar))
+
+
+def _encode_jpeg(image: np.ndarray, size: tuple[int, int], quality: int) -> tuple[bytes, np.ndarray]:
+    from PIL import Image
+
+    im = Image.fromarray(image)
+    if im.size != size:
+        im = im.resize(size, Image.Resampling.LANCZOS)
+    buf = io.BytesIO()
+    im.save(buf, format="JPEG", quality=quality, optimize=False, progressive=False)
+    return buf.getvalue(), np.asarray(im)
+
+
+# ----------------------------------------------------------------------------------------------
+# Packaging
+
+
+def package_sequence(
+    out_dir: Path,
+    *,
+    city: CityConfig,
+    sequence: str,
+    lidar_poses: Trajectory,
+    sigmas: np.ndarray | None,
+    images: Iterable[ImageFrame],
+    als_points_enu: np.ndarray,
+    als_classification: np.ndarray,
+    gnss_prior_enu: np.ndarray | None,
+    sample_projections: int = 12,
+) -> SequenceSummary:
+    """Write ``<out_dir>/<city>/<sequence>/`` and return its summary.
+
+    lidar_poses: ``T_map_lidar`` at the selected image stamps (K poses), city ENU frame.
+    sigmas: (K, 2) 1-sigma position (m) and rotation (deg) per pose, or None.
+    images: K frames, same order and stamps as ``lidar_poses``, full sensor resolution RGB.
+    als_points_enu: (N, 3) float64 metres, city ENU; als_classification: (N,) ASPRS classes.
+    gnss_prior_enu: (K, 3) noisy GNSS position per image, ENU metres, or None.
+    Images whose patch cell holds no ALS point are left out (counted in ``n_skipped_no_als``).
+    """
+    seq_cfg = city.sequence(sequence)
+    pk = city.processing.packaging
+    cam = city.sensors.camera
+    K = len(lidar_poses)
+    if K == 0:
+        raise ReleaseError(f"{city.name}/{sequence}: no image poses to package")
+    for name, arr, cols in (("sigmas", sigmas, 2), ("gnss_prior_enu", gnss_prior_enu, 3)):
+        if arr is not None and np.asarray(arr).shape != (K, cols):
+            raise ReleaseError(f"{city.name}/{sequence}: {name} must have shape ({K}, {cols}), "
+                               f"got {np.asarray(arr).shape}")
+    for k, T in enumerate(lidar_poses.poses):
+        why = rf.rotation_problem(T)
+        if why:
+            raise ReleaseError(f"{city.name}/{sequence}: pose {k} {why}")
+    als = np.asarray(als_points_enu, dtype=np.float64)
+    als_cls = np.asarray(als_classification)
+    if als.ndim != 2 or als.shape[1] != 3 or als_cls.shape != (als.shape[0],):
+        raise ReleaseError(f"{city.name}/{sequence}: ALS needs (N, 3) points and (N,) classes, "
+                           f"got {als.shape} and {als_cls.shape}")
+
+    calib = release_calibration(city)
+    T_cam_lidar = calib.T_cam_lidar
+    cam_pos = (lidar_poses.poses @ invert_T(T_cam_lidar))[:, :3, 3]
+    cells = _cell(cam_pos[:, :2], pk.als_patch_size_m)
+
+    pts, pcls = voxel_downsample(als, als_cls, pk.als_resolution_m)
+    pt_cells = _cell(pts[:, :2], pk.als_patch_size_m)
+    wanted = {tuple(c) for c in cells.tolist()}
+    patches: dict[tuple[int, int], np.ndarray] = {}
+    if len(pts):
+        in_wanted = np.array([tuple(c) in wanted for c in pt_cells.tolist()], dtype=bool)
+        sel = np.nonzero(in_wanted)[0]
+        keys = [tuple(c) for c in pt_cells[sel].tolist()]
+        groups: dict[tuple[int, int], list[int]] = {}
+        for idx, key in zip(sel.tolist(), keys, strict=True):
+            groups.setdefault(key, []).append(idx)
+        patches = {k: np.asarray(v, dtype=np.int64) for k, v in groups.items()}
+    keep = np.array([tuple(c) in patches for c in cells.tolist()], dtype=bool)
+    n_skipped = int((~keep).sum())
+    if not keep.any():
+        raise ReleaseError(f"{city.name}/{sequence}: no image lies over ALS points; check the ALS tiles "
+                           "cover the trajectory and share its ENU frame")
+    if n_skipped:
+        log.warning("%s/%s: %d image(s) over cells without ALS points left out", city.name, sequence, n_skipped)
+
+    seq_root = Path(out_dir) / city.name
+    seq_root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{sequence}.", suffix=".part", dir=seq_root))
+    try:
+        summary = _write_tree(tmp, city=city, sequence=sequence, split=seq_cfg.split, lidar_poses=lidar_poses,
+                              sigmas=sigmas, images=images, keep=keep, cells=cells, pts=pts, pcls=pcls,
+                              patches=patches, gnss_prior_enu=gnss_prior_enu, calib=calib,
+                              sample_projections=sample_projections, jpeg_quality=pk.jpeg_quality,
+                              patch_format=pk.patch_format, size=(calib.width, calib.height),
+                              sensor_size=(cam.width, cam.height))
+        summary.n_skipped_no_als = n_skipped
+        final = seq_root / sequence
+        old = None
+        if final.exists():
+            old = seq_root / f".{sequence}.old"
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(final, old)
+        os.replace(tmp, final)
+        if old is not None:
+            shutil.rmtree(old)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("%s/%s: packaged %d images, %d patches", city.name, sequence, summary.n_images, summary.n_patches)
+    return summary
+
+
+def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lidar_poses: Trajectory,
+                sigmas: np.ndarray | None, images: Iterable[ImageFrame], keep: np.ndarray, cells: np.ndarray,
+                pts: np.ndarray, pcls: np.ndarray, patches: dict[tuple[int, int], np.ndarray],
+                gnss_prior_enu: np.ndarray | None, calib: rf.Calibration, sample_projections: int,
+                jpeg_quality: int, patch_format: str, size: tuple[int, int],
+                sensor_size: tuple[int, int]) -> SequenceSummary:
+    from agloc.projection import contact_sheet, overlay, project_points
+
+    kept = np.nonzero(keep)[0]
+    n = len(kept)
+    sample = set(np.unique(np.linspace(0, n - 1, min(sample_projections, n)).round().astype(int)).tolist()) \
+        if sample_projections > 0 else set()
+    (root / "images").mkdir()
+    (root / "als_patches").mkdir()
+    (root / "calib").mkdir()
+
+    # patches: only those an image is paired with
+    used = sorted({tuple(c) for c in cells[kept].tolist()})
+    centers: dict[tuple[int, int], tuple[float, float, float]] = {}
+    size_m = city.processing.packaging.als_patch_size_m
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for c in used:
+        idx = patches[c]
+        p = pts[idx]
+        rf.write_patch(root / "als_patches" / patch_name(c, patch_format), p, pcls[idx])
+        zc = 0.5 * (float(p[:, 2].min()) + float(p[:, 2].max()))
+        centers[c] = ((c[0] + 0.5) * size_m, (c[1] + 0.5) * size_m, zc)
+        lo = np.minimum(lo, [c[0] * size_m, c[1] * size_m, p[:, 2].min()])
+        hi = np.maximum(hi, [(c[0] + 1) * size_m, (c[1] + 1) * size_m, p[:, 2].max()])
+
+    rows: list[rf.PatchIndexRow] = []
+    samples: list[tuple[int, str, np.ndarray]] = []
+    n_seen = 0
+    out_i = 0
+    for k, frame in enumerate(images):
+        if k >= len(lidar_poses):
+            raise ReleaseError(f"{city.name}/{sequence}: more images than poses ({len(lidar_poses)})")
+        n_seen += 1
+        if abs(frame.stamp - lidar_poses.stamps[k]) > _STAMP_TOL_S:
+            raise ReleaseError(f"{city.name}/{sequence}: image {k} has stamp {frame.stamp:.9f} but its pose "
+                               f"{lidar_poses.stamps[k]:.9f}; images and poses must be in the same order")
+        if not keep[k]:
+            continue
+        img = np.asarray(frame.image)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise ReleaseError(f"{city.name}/{sequence}: image {k} must be (H, W, 3) uint8 RGB, "
+                               f"got {img.shape} {img.dtype}")
+        if (img.shape[1], img.shape[0]) != sensor_size:
+            raise ReleaseError(f"{city.name}/{sequence}: image {k} is {img.shape[1]}x{img.shape[0]} px but the "
+                               f"camera calibration is for {sensor_size[0]}x{sensor_size[1]}")
+        name = f"{out_i:06d}.jpg"
+        data, small = _encode_jpeg(img, size, jpeg_quality)
+        rf.write_bytes_atomic(root / "images" / name, data)
+        c = tuple(cells[k].tolist())
+        rows.append(rf.PatchIndexRow(name, patch_name(c, patch_format), centers[c]))  # type: ignore[arg-type]
+        if out_i in sample:
+            samples.append((k, name, small))
+        out_i += 1
+    if n_seen != len(lidar_poses):
+        raise ReleaseError(f"{city.name}/{sequence}: {n_seen} images for {len(lidar_poses)} poses")
+
+    poses = lidar_poses.poses[kept]
+    rf.write_poses(root / "poses.txt", poses)
+    rf.write_times(root / "times.txt", lidar_poses.stamps[kept])
+    rf.write_patch_index(root / "patch_index.txt", rows)
+    if sigmas is not None:
+        rf.write_poses_sigma(root / "poses_sigma.txt", np.asarray(sigmas)[kept])
+    if gnss_prior_enu is not None:
+        rf.write_positions(root / "gnss_prior.txt", np.asarray(gnss_prior_enu)[kept])
+    rf.write_calibration(root / "calib", calib)
+
+    if samples:
+        (root / "projections").mkdir()
+        from PIL import Image
+
+        sheet = []
+        for k, name, small in samples:
+            c = tuple(cells[k].tolist())
+            p = pts[patches[c]]  # type: ignore[index]
+            uv, depth, _ = project_points(p, lidar_poses.poses[k], calib.T_cam_lidar, calib.K,
+                                          calib.distortion, calib.width, calib.height)
+            ov = overlay(small, uv, depth)
+            buf = io.BytesIO()
+            Image.fromarray(ov).save(buf, format="JPEG", quality=jpeg_quality)
+            rf.write_bytes_atomic(root / "projections" / name, buf.getvalue())
+            sheet.append(ov)
+        buf = io.BytesIO()
+        Image.fromarray(contact_sheet(sheet)).save(buf, format="JPEG", quality=jpeg_quality)
+        rf.write_bytes_atomic(root / "projections" / "contact_sheet.jpg", buf.getvalue())
+
+    length = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if n > 1 else 0.0
+    return SequenceSummary(
+        city=city.name, sequence=sequence, split=split, path=f"{city.name}/{sequence}", n_images=n,
+        n_patches=len(used), n_pairs=n, n_als_points=int(sum(len(patches[c]) for c in used)),  # type: ignore[index]
+        n_skipped_no_als=0, length_m=round(length, 3), bbox_enu=[round(float(v), 3) for v in (*lo, *hi)],
+        t_start=float(lidar_poses.stamps[kept[0]]), t_end=float(lidar_poses.stamps[kept[-1]]),
+        patch_format=patch_format, has_sigmas=sigmas is not None, has_gnss_prior=gnss_prior_enu is not None,
+        patch_size_m=size_m, als_resolution_m=city.processing.packaging.als_resolution_m,
+        image_size=[size[0], size[1]])
+
+
+# ----------------------------------------------------------------------------------------------
+# Benchmark splits
+
+
+def write_splits(release_dir: Path, sequences: Sequence[SequenceSummary], params: SplitParams) -> dict[str, Any]:
+    """Write ``splits/`` for global localization from the packaged sequences' poses.
+
+    Per split (``train``, ``eval``, from each sequence's ``split``): queries are images one per
+    ``query_spacing_m`` of travel, the database is the other images of the split's sequences of the
+    same city, positives are database items within ``positive_radius_m`` of a query (negatives are
+    those beyond ``negative_radius_m``; items in between are neither). Returns the counts written
+    to ``splits/splits.json``.
+    """
+    import json
+
+    from scipy.spatial import cKDTree
+
+    root = Path(release_dir)
+    out: dict[str, Any] = {"query_spacing_m": params.query_spacing_m,
+                           "positive_radius_m": params.positive_radius_m,
+                           "negative_radius_m": params.negative_radius_m, "splits": {}}
+    for split in ("train", "eval"):
+        members = sorted((s for s in sequences if s.split == split), key=lambda s: (s.city, s.sequence))
+        if not members:
+            continue
+        q_keys: list[str] = []
+        q_pos: list[np.ndarray] = []
+        q_city: list[str] = []
+        d_keys: list[str] = []
+        d_pos: list[np.ndarray] = []
+        d_city: list[str] = []
+        per_seq = {}
+        for s in members:
+            seq_dir = root / s.city / s.sequence
+            positions = rf.read_poses(seq_dir / "poses.txt")[:, :3, 3]
+            names = [r.image for r in rf.read_patch_index(seq_dir / "patch_index.txt")]
+            if len(names) != len(positions):
+                raise ReleaseError(f"{seq_dir}: patch_index.txt and poses.txt disagree on the image count")
+            qi = set(_spaced(positions, params.query_spacing_m).tolist())
+            for i, (nm, p) in enumerate(zip(names, positions, strict=True)):
+                key = rf.item_key(s.city, s.sequence, nm)
+                (q_keys if i in qi else d_keys).append(key)
+                (q_pos if i in qi else d_pos).append(p)
+                (q_city if i in qi else d_city).append(s.city)
+            per_seq[f"{s.city}/{s.sequence}"] = {"queries": len(qi), "database": len(names) - len(qi)}
+        Q = np.asarray(q_pos).reshape(-1, 3)
+        D = np.asarray(d_pos).reshape(-1, 3)
+        positives: list[tuple[str, list[str]]] = []
+        for c in sorted(set(q_city)):
+            qi_c = [i for i, x in enumerate(q_city) if x == c]
+            di_c = np.asarray([i for i, x in enumerate(d_city) if x == c], dtype=np.int64)
+            tree = cKDTree(D[di_c]) if len(di_c) else None
+            for i in qi_c:
+                hits = sorted(tree.query_ball_point(Q[i], params.positive_radius_m)) if tree is not None else []
+                positives.append((q_keys[i], [d_keys[di_c[h]] for h in hits]))
+        order = {k: i for i, k in enumerate(q_keys)}
+        positives.sort(key=lambda r: order[r[0]])
+        sdir = root / "splits" / split
+        rf.write_keyed_positions(sdir / "queries.txt", q_keys, Q)
+        rf.write_keyed_positions(sdir / "database.txt", d_keys, D)
+        rf.write_key_lists(sdir / "positives.txt", positives)
+        out["splits"][split] = {"sequences": sorted(per_seq), "queries": len(q_keys), "database": len(d_keys),
+                                "total": len(q_keys) + len(d_keys), "per_sequence": per_seq}
+    rf.write_text_atomic(root / "splits" / "splits.json", json.dumps(out, indent=2, sort_keys=True) + "\n")
+    return out

@@ -1,0 +1,624 @@
+"""Dataset-level release files and their verification.
+
+``write_release`` adds to a packaged tree: ``README.md`` (the datasheet), ``CHANGELOG.md``, a STAC
+catalog under ``stac/`` (a collection per city, an item per sequence with the projection and
+point-cloud extensions), ``MANIFEST.sha256`` (``sha256sum`` format, every file but itself and
+``release.json``) and, last, ``release.json`` (version, creation time, the city configs and their
+hashes, the inputs and their hashes, counts, accuracy, and the manifest's own hash). Only
+``release.json`` carries a timestamp, so the same inputs and version give the same manifest.
+
+``verify_release`` treats the tree as untrusted: manifest paths with ``..``, absolute paths, drive
+letters or odd characters, a file listed twice, or a symlink anywhere in the tree are refused with
+a ``SecurityError`` before any file is opened, so nothing outside the release is read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import stat
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from agloc.config import CityConfig
+from agloc.errors import AglocError, ReleaseError, SecurityError
+from agloc.io import release_files as rf
+from agloc.package import SequenceSummary
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "MANIFEST.sha256"
+RELEASE_JSON = "release.json"
+FORMAT_VERSION = 1
+MAX_MANIFEST_BYTES = 64 * 1024 * 1024
+MAX_RELEASE_JSON_BYTES = 16 * 1024 * 1024
+_SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
+_MANIFEST_LINE = re.compile(r"^([0-9a-f]{64}) [ *](.+)$")
+_COMPONENT = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
+_HASH_CHUNK = 1 << 20
+
+
+# ----------------------------------------------------------------------------------------------
+# Credentials never reach release.json
+
+_SECRET_KEY = re.compile(r"(secret|passw|token|credential|access[_-]?key|api[_-]?key|private[_-]?key|"
+                         r"session|signature|auth)", re.IGNORECASE)
+_AWS_KEY_ID = re.compile(r"\b(?:AKIA|ASIA)[0-9A-Z]{16}\b")
+_URL_USERINFO = re.compile(r"(?P<scheme>[a-zA-Z][a-zA-Z0-9+.-]*://)[^/@\s]+@")
+_SECRET_QUERY = re.compile(r"(?P<k>[?&](?:X-Amz-[A-Za-z-]+|Signature|AWSAccessKeyId|sig|token|key|"
+                           r"access_token|password)=)[^&#\s]*", re.IGNORECASE)
+REDACTED = "[redacted]"
+
+
+def _env_secrets() -> list[str]:
+    """Values of environment variables whose names look like credentials (AWS_SECRET_ACCESS_KEY, ...)."""
+    out = []
+    for k, v in os.environ.items():
+        if _SECRET_KEY.search(k) and len(v) >= 8:
+            out.append(v)
+    return sorted(out, key=len, reverse=True)
+
+
+def redact_text(text: str, extra: Sequence[str] = ()) -> str:
+    """``text`` with URL user-info, signed-URL parameters, AWS key ids and secret env values redacted."""
+    s = _URL_USERINFO.sub(lambda m: f"{m.group('scheme')}{REDACTED}@", text)
+    s = _SECRET_QUERY.sub(lambda m: f"{m.group('k')}{REDACTED}", s)
+    s = _AWS_KEY_ID.sub(REDACTED, s)
+    for secret in (*extra, *_env_secrets()):
+        if secret:
+            s = s.replace(secret, REDACTED)
+    return s
+
+
+def scrub(obj: Any) -> Any:
+    """A JSON-able copy of ``obj`` with credential-named keys and credential-looking strings redacted."""
+    if isinstance(obj, dict):
+        return {str(k): (REDACTED if _SECRET_KEY.search(str(k)) and v not in (None, "", [], {})
+                         else scrub(v)) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [scrub(v) for v in obj]
+    if isinstance(obj, str):
+        return redact_text(obj)
+    return obj
+
+
+# ----------------------------------------------------------------------------------------------
+# Manifest
+
+
+def sha256_file(path: Path) -> tuple[str, int]:
+    """(hex digest, size) of a regular file, opened without following a symlink."""
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+    fd = os.open(path, flags)
+    h = hashlib.sha256()
+    n = 0
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            raise SecurityError(f"{path}: not a regular file; a release holds regular files only")
+        while chunk := fh.read(_HASH_CHUNK):
+            h.update(chunk)
+            n += len(chunk)
+    return h.hexdigest(), n
+
+
+def check_relpath(rel: str, where: str) -> str:
+    """A manifest path must stay inside the release: relative, ``/``-separated, plain components."""
+    if "\x00" in rel or any(ord(c) < 32 for c in rel):
+        raise SecurityError(f"{where}: path {rel[:80]!r} holds a control or NUL character; refused")
+    if rel.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", rel):
+        raise SecurityError(f"{where}: path {rel[:80]!r} is absolute; manifest paths are relative to the "
+                            "release; refused")
+    if "\\" in rel:
+        raise SecurityError(f"{where}: path {rel[:80]!r} uses a backslash; manifest paths use '/'; refused")
+    parts = rel.split("/")
+    if any(p == ".." for p in parts):
+        raise SecurityError(f"{where}: path {rel[:80]!r} climbs out with '..'; refused")
+    for p in parts:
+        if not _COMPONENT.match(p):
+            raise SecurityError(f"{where}: path {rel[:80]!r} has component {p[:40]!r} that is not a plain name "
+                                "(letters, digits, _ . -, not starting with '.'); refused")
+    if rel in (MANIFEST, RELEASE_JSON):
+        raise SecurityError(f"{where}: the manifest may not list {rel}")
+    return rel
+
+
+def parse_manifest(data: bytes, where: str = MANIFEST) -> list[tuple[str, str]]:
+    """(sha256 hex, relative path) per line of a ``sha256sum`` file; hostile paths raise SecurityError."""
+    if len(data) > MAX_MANIFEST_BYTES:
+        raise SecurityError(f"{where}: {len(data)} bytes exceeds the {MAX_MANIFEST_BYTES}-byte manifest limit")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ReleaseError(f"{where}: not UTF-8 text") from None
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    out = []
+    seen: dict[str, int] = {}
+    for i, line in enumerate(lines, start=1):
+        m = _MANIFEST_LINE.match(line)
+        if not m:
+            raise ReleaseError(f"{where}:{i}: not a sha256sum line ('<64 hex digits>  <path>')")
+        rel = check_relpath(m.group(2), f"{where}:{i}")
+        folded = rel.lower()  # two names differing in case only collide on macOS and Windows
+        if folded in seen:
+            raise SecurityError(f"{where}:{i}: {rel!r} is listed twice (first on line {seen[folded]}); refused")
+        seen[folded] = i
+        out.append((m.group(1), rel))
+    return out
+
+
+def _walk(root: Path) -> Iterator[tuple[str, os.stat_result]]:
+    """(relative posix path, lstat) of every entry below ``root``; symlinks and special files refused."""
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        for name in sorted(dirnames + filenames):
+            p = Path(dirpath) / name
+            st = os.lstat(p)
+            rel = p.relative_to(root).as_posix()
+            if stat.S_ISLNK(st.st_mode):
+                raise SecurityError(f"{root}: {rel} is a symlink (to {os.readlink(p)!r}); a release holds no "
+                                    "links, since one could point outside it; refused")
+            if stat.S_ISDIR(st.st_mode):
+                continue
+            if not stat.S_ISREG(st.st_mode):
+                raise SecurityError(f"{root}: {rel} is not a regular file; refused")
+            yield rel, st
+        dirnames.sort()
+
+
+def build_manifest(release_dir: Path) -> bytes:
+    """``MANIFEST.sha256`` bytes of every file but the manifest and ``release.json``, sorted by path."""
+    lines = []
+    for rel, _ in sorted(_walk(release_dir)):
+        if rel in (MANIFEST, RELEASE_JSON):
+            continue
+        check_relpath(rel, str(release_dir))
+        digest, _ = sha256_file(release_dir / rel)
+        lines.append(f"{digest}  {rel}\n")
+    return "".join(lines).encode("utf-8")
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing
+
+
+def _canonical_sha256(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
+            accuracy: dict[str, Any] | None, splits: dict[str, Any] | None) -> str:
+    lines = [
+        f"# agloc aerial-ground cross-modal localization dataset, version {version}",
+        "",
+        "Ground images with accurate 6-DoF poses, paired with patches of public airborne LiDAR (ALS).",
+        "The file layout and every convention are described in the agloc documentation",
+        "(`docs/release-format.md`); the essentials are repeated here so this file stands alone.",
+        "",
+        "## Contents: image–ALS pairs per sequence",
+        "",
+        "| City | Sequence | Split | Images (pairs) | Patches | Length (m) |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for s in sorted(summaries, key=lambda s: (s.city, s.sequence)):
+        lines.append(f"| {s.city} | {s.sequence} | {s.split} | {s.n_pairs} | {s.n_patches} | {s.length_m:.1f} |")
+    lines += ["", f"Total pairs: {sum(s.n_pairs for s in summaries)}", ""]
+    lines += ["## Per sequence (`<city>/<sequence>/`)", "",
+              "- `images/NNNNNN.jpg`: ground images, downscaled by the city's factor, lens distortion kept.",
+              "- `als_patches/patch_I_J.las|laz`: ALS at the release resolution, square cells of the release",
+              "  side (the paper's \"100 m²\" read as a 100 m side) on a grid aligned to multiples of the side.",
+              "- `poses.txt`: 16 values a line, row-major 4x4 `T_map_lidar` (ground LiDAR in the city ENU frame).",
+              "- `poses_sigma.txt`: 1-sigma position (m) and rotation (deg) of each pose (graph marginals).",
+              "- `times.txt`: image stamps, seconds, sensor clock, 9 decimals.",
+              "- `patch_index.txt`: `image patch cx cy cz` (patch centre, ENU metres).",
+              "- `calib/`: `intrinsics.txt` and `T_cam_lidar.txt`, conventions in their headers.",
+              "- `projections/`: ALS projected onto sample images (blue near, red far), `contact_sheet.jpg`.",
+              "- `gnss_prior.txt`: the noisy GNSS position of each image (for the GNSS-prior baseline).",
+              "",
+              "Projection of an ALS point: `p_img = P · T_cam_lidar · T⁻¹ · p_als` with `T` the line of",
+              "`poses.txt`, `P` the intrinsics and plumb_bob distortion of `calib/intrinsics.txt`.", ""]
+    lines += ["## Frames", ""]
+    for c in cities:
+        o = c.enu_origin
+        lines.append(f"- {c.name}: ENU origin lat {o.lat:.7f}, lon {o.lon:.7f}, h {o.h:.3f} m (ellipsoidal); "
+                     f"ALS source CRS {c.crs}; patch side {c.processing.packaging.als_patch_size_m:g} m, "
+                     f"ALS resolution {c.processing.packaging.als_resolution_m:g} m, image scale "
+                     f"{c.sensors.camera.downscale:g}.")
+    lines.append("")
+    if splits:
+        lines += ["## Benchmark splits (`splits/`)", "",
+                  f"Queries every {splits['query_spacing_m']:g} m, positives within "
+                  f"{splits['positive_radius_m']:g} m, negatives beyond {splits['negative_radius_m']:g} m.", "",
+                  "| Split | Query | Database | Total |", "|---|---:|---:|---:|"]
+        for name, s in sorted(splits.get("splits", {}).items()):
+            lines.append(f"| {name} | {s['queries']} | {s['database']} | {s['total']} |")
+        lines.append("")
+    if accuracy:
+        lines += ["## Ground-truth accuracy", "", "```json", json.dumps(accuracy, indent=2, sort_keys=True),
+                  "```", ""]
+    lines += ["## Integrity", "",
+              "`sha256sum -c MANIFEST.sha256` checks every file; `agloc verify <this folder>` also checks",
+              "counts, pairing and pose validity. `release.json` records the manifest's hash, the inputs",
+              "(ALS tiles, bags) with their hashes and the city configurations.", "",
+              "## Licence and provenance", "",
+              "The ALS patches derive from public government surveys and the images from public ground",
+              "datasets; each keeps the licence of its source, listed in `release.json` under `inputs`.", ""]
+    return "\n".join(lines)
+
+
+def _changelog(release_dir: Path, version: str, summaries: list[SequenceSummary], notes: str | None) -> str:
+    path = release_dir / "CHANGELOG.md"
+    old = path.read_text(encoding="utf-8") if path.is_file() else "# Changelog\n"
+    head = f"## {version}\n"
+    if head in old:
+        return old
+    body = notes.strip() + "\n" if notes else (
+        f"- {len(summaries)} sequence(s) in {len({s.city for s in summaries})} city(ies), "
+        f"{sum(s.n_pairs for s in summaries)} image–ALS pairs.\n")
+    rest = old.split("\n", 1)[1] if old.startswith("# Changelog") else old
+    return f"# Changelog\n\n{head}\n{body}{rest}"
+
+
+def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summaries: list[SequenceSummary]) -> None:
+    import datetime
+
+    import pystac
+    from pystac.extensions.pointcloud import PointcloudExtension, Schema, SchemaType
+    from pystac.extensions.projection import ProjectionExtension
+
+    from agloc.geo import frame_from_config
+
+    def when(t: float) -> datetime.datetime:
+        return datetime.datetime.fromtimestamp(t, tz=datetime.UTC)
+
+    cat = pystac.Catalog(id=f"agloc-{version}", description=f"agloc release {version}: ground images with "
+                         "6-DoF poses paired with airborne LiDAR patches")
+    for city in sorted(cities, key=lambda c: c.name):
+        frame = frame_from_config(city.enu_origin)
+        o = city.enu_origin
+        wkt = (f'ENGCRS["agloc {city.name} ENU",EDATUM["local tangent plane at lat {o.lat}, lon {o.lon}, '
+               f'h {o.h} (WGS 84 ellipsoidal)"],CS[Cartesian,3],AXIS["east (E)",east],AXIS["north (N)",north],'
+               f'AXIS["up (U)",up],LENGTHUNIT["metre",1]]')
+        items = []
+        for s in sorted((s for s in summaries if s.city == city.name), key=lambda s: s.sequence):
+            x0, y0, z0, x1, y1, z1 = s.bbox_enu
+            import numpy as np
+
+            corners = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0]])
+            llh = frame.enu_to_geodetic(corners)
+            lat, lon = llh[:, 0], llh[:, 1]
+            ring = [[round(float(a), 8), round(float(b), 8)] for a, b in zip(lon, lat, strict=True)]
+            geom = {"type": "Polygon", "coordinates": [[*ring, ring[0]]]}
+            bbox = [min(r[0] for r in ring), min(r[1] for r in ring), max(r[0] for r in ring),
+                    max(r[1] for r in ring)]
+            item = pystac.Item(id=f"{s.city}-{s.sequence}", geometry=geom, bbox=bbox, datetime=None,
+                               start_datetime=when(s.t_start), end_datetime=when(s.t_end),
+                               properties={"agloc:split": s.split, "agloc:pairs": s.n_pairs,
+                                           "agloc:patches": s.n_patches, "agloc:length_m": s.length_m,
+                                           "agloc:patch_size_m": s.patch_size_m})
+            proj = ProjectionExtension.ext(item, add_if_missing=True)
+            proj.apply(wkt2=wkt, bbox=[float(v) for v in s.bbox_enu])
+            pc = PointcloudExtension.ext(item, add_if_missing=True)
+            pc.apply(count=s.n_als_points, type="lidar",
+                     encoding="application/vnd.laszip" if s.patch_format == "laz" else "application/vnd.las",
+                     schemas=[Schema.create("X", 4, SchemaType.SIGNED), Schema.create("Y", 4, SchemaType.SIGNED),
+                              Schema.create("Z", 4, SchemaType.SIGNED),
+                              Schema.create("Classification", 1, SchemaType.UNSIGNED)],
+                     density=s.n_als_points / max((x1 - x0) * (y1 - y0), 1e-9))
+            base = release_dir / s.path
+            for key, rel, mt, role in (("poses", "poses.txt", "text/plain", "data"),
+                                       ("times", "times.txt", "text/plain", "data"),
+                                       ("patch_index", "patch_index.txt", "text/plain", "data"),
+                                       ("poses_sigma", "poses_sigma.txt", "text/plain", "data"),
+                                       ("intrinsics", "calib/intrinsics.txt", "text/plain", "metadata"),
+                                       ("T_cam_lidar", "calib/T_cam_lidar.txt", "text/plain", "metadata"),
+                                       ("contact_sheet", "projections/contact_sheet.jpg", "image/jpeg",
+                                        "overview")):
+                if (base / rel).is_file():
+                    item.add_asset(key, pystac.Asset(href=str((base / rel).resolve()), media_type=mt, roles=[role]))
+            items.append(item)
+        if not items:
+            continue
+        bb = [min(i.bbox[0] for i in items), min(i.bbox[1] for i in items),  # type: ignore[index]
+              max(i.bbox[2] for i in items), max(i.bbox[3] for i in items)]  # type: ignore[index]
+        t0 = min(s.t_start for s in summaries if s.city == city.name)
+        t1 = max(s.t_end for s in summaries if s.city == city.name)
+        col = pystac.Collection(
+            id=city.name, description=f"{city.name}: ground images and ALS patches (source CRS {city.crs})",
+            extent=pystac.Extent(pystac.SpatialExtent([bb]), pystac.TemporalExtent([[when(t0), when(t1)]])),
+            license="other")
+        for item in items:
+            col.add_item(item)
+        cat.add_child(col)
+    stac_dir = release_dir / "stac"
+    cat.normalize_hrefs(str(stac_dir.resolve()))
+    cat.make_all_asset_hrefs_relative()
+    cat.save(catalog_type=pystac.CatalogType.SELF_CONTAINED)
+
+
+def write_release(
+    release_dir: Path,
+    *,
+    version: str,
+    cities: list[CityConfig],
+    summaries: list[SequenceSummary],
+    inputs: list[dict[str, Any]],
+    accuracy: dict[str, Any] | None,
+    notes: str | None = None,
+) -> Path:
+    """Write README.md, CHANGELOG.md, stac/, MANIFEST.sha256 and (last) release.json; returns its path.
+
+    inputs: one dict per input tile or bag (``path`` or ``url``, ``sha256``, anything else useful);
+    credential-looking keys and values are redacted. accuracy: ground-truth accuracy figures.
+    """
+    import datetime
+
+    import agloc
+
+    root = Path(release_dir)
+    if not _SEMVER.match(version):
+        raise ReleaseError(f"release version {version!r} is not MAJOR.MINOR.PATCH")
+    if not root.is_dir():
+        raise ReleaseError(f"{root}: release folder does not exist; package the sequences first")
+    for s in summaries:
+        if not (root / s.path / "poses.txt").is_file():
+            raise ReleaseError(f"{root}: sequence {s.path} has no poses.txt; package it before writing the release")
+    splits_path = root / "splits" / "splits.json"
+    splits = json.loads(splits_path.read_text(encoding="utf-8")) if splits_path.is_file() else None
+
+    rf.write_text_atomic(root / "README.md", _readme(version, cities, summaries, accuracy, splits))
+    rf.write_text_atomic(root / "CHANGELOG.md", _changelog(root, version, summaries, notes))
+    _write_stac(root, version, cities, summaries)
+    manifest = build_manifest(root)
+    rf.write_bytes_atomic(root / MANIFEST, manifest)
+
+    city_entries = []
+    for c in sorted(cities, key=lambda c: c.name):
+        dump = scrub(c.model_dump(mode="json"))
+        city_entries.append({"name": c.name, "sha256": _canonical_sha256(dump), "config": dump})
+    pairs: dict[str, dict[str, int]] = {}
+    for s in summaries:
+        pairs.setdefault(s.city, {})[s.sequence] = s.n_pairs
+    doc = {
+        "format": "agloc-release",
+        "format_version": FORMAT_VERSION,
+        "version": version,
+        "created_utc": datetime.datetime.now(tz=datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "agloc_version": agloc.__version__,
+        "cities": city_entries,
+        "inputs": scrub(list(inputs)),
+        "sequences": [s.to_dict() for s in sorted(summaries, key=lambda s: (s.city, s.sequence))],
+        "pairs": pairs,
+        "total_pairs": sum(s.n_pairs for s in summaries),
+        "accuracy": scrub(accuracy) if accuracy is not None else None,
+        "splits": splits,
+        "manifest": {"path": MANIFEST, "sha256": hashlib.sha256(manifest).hexdigest(),
+                     "files": manifest.count(b"\n"), "bytes": sum(
+                         (root / line.split("  ", 1)[1]).stat().st_size
+                         for line in manifest.decode().splitlines())},
+    }
+    text = redact_text(json.dumps(doc, indent=2, sort_keys=True)) + "\n"
+    rf.write_text_atomic(root / RELEASE_JSON, text)
+    log.info("release %s written to %s (%d files)", version, root, doc["manifest"]["files"])  # type: ignore[index]
+    return root / RELEASE_JSON
+
+
+# ----------------------------------------------------------------------------------------------
+# Verification
+
+
+@dataclass
+class VerifyReport:
+    """Outcome of ``verify_release``: ``ok`` when ``problems`` is empty."""
+
+    path: str
+    version: str | None = None
+    files: int = 0
+    bytes: int = 0
+    sequences: dict[str, dict[str, int]] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def raise_if_failed(self) -> None:
+        if self.problems:
+            shown = "\n  ".join(self.problems[:20])
+            more = f"\n  ... and {len(self.problems) - 20} more" if len(self.problems) > 20 else ""
+            raise ReleaseError(f"{self.path}: release verification failed ({len(self.problems)} problem(s)):"
+                               f"\n  {shown}{more}")
+
+
+def load_release_json(data: bytes, where: str) -> dict[str, Any]:
+    if len(data) > MAX_RELEASE_JSON_BYTES:
+        raise ReleaseError(f"{where}: larger than {MAX_RELEASE_JSON_BYTES} bytes")
+    try:
+        doc = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReleaseError(f"{where}: not valid JSON: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != "agloc-release":
+        raise ReleaseError(f"{where}: not an agloc release.json (format must be 'agloc-release')")
+    if not isinstance(doc.get("version"), str) or not _SEMVER.match(doc["version"]):
+        raise ReleaseError(f"{where}: version must be MAJOR.MINOR.PATCH")
+    return doc
+
+
+def _read_small(path: Path, limit: int) -> bytes:
+    st = os.lstat(path)
+    if stat.S_ISLNK(st.st_mode) or not stat.S_ISREG(st.st_mode):
+        raise SecurityError(f"{path}: not a regular file; refused")
+    if st.st_size > limit:
+        raise SecurityError(f"{path}: {st.st_size} bytes exceeds the {limit}-byte limit; refused")
+    return path.read_bytes()
+
+
+def verify_release(path_or_s3_url: str | Path, endpoint_url: str | None = None) -> VerifyReport:
+    """Check a release folder or ``s3://bucket/prefix`` (a release, or a prefix with ``latest.json``).
+
+    Checks: the manifest (every listed file present with its hash, nothing unlisted), release.json
+    (the manifest's hash, per-sequence counts), per sequence: poses (finite, orthonormal rotations,
+    last row 0 0 0 1), times, sigmas, patch index (one row per image, in the order of ``images/``,
+    every image paired with a patch that exists and opens with laspy), calibration, image sizes.
+    Hostile manifests and symlinks raise ``SecurityError``; other findings are ``problems``.
+    """
+    target = str(path_or_s3_url)
+    if target.startswith("s3://"):
+        import tempfile
+
+        from agloc.storage import fetch_release
+
+        with tempfile.TemporaryDirectory(prefix="agloc-verify-") as tmp:
+            url, extra = fetch_release(target, Path(tmp), endpoint_url=endpoint_url)
+            report = _verify_local(Path(tmp), shown=url)
+            report.problems.extend(f"{url}: object {k} is not in the manifest" for k in extra)
+            return report
+    return _verify_local(Path(target), shown=target)
+
+
+def _verify_local(root: Path, shown: str) -> VerifyReport:
+    rep = VerifyReport(path=shown)
+    if not root.is_dir() or root.is_symlink():
+        raise ReleaseError(f"{shown}: not a release folder")
+    mpath = root / MANIFEST
+    if not mpath.exists():
+        rep.problems.append(f"{MANIFEST} is missing")
+        return rep
+    manifest_bytes = _read_small(mpath, MAX_MANIFEST_BYTES)
+    entries = parse_manifest(manifest_bytes, f"{shown}/{MANIFEST}")
+    present = dict(_walk(root))  # refuses symlinks before any file is opened
+    listed = {rel for _, rel in entries}
+
+    doc: dict[str, Any] | None = None
+    if (root / RELEASE_JSON).exists():
+        try:
+            doc = load_release_json(_read_small(root / RELEASE_JSON, MAX_RELEASE_JSON_BYTES), RELEASE_JSON)
+            rep.version = doc["version"]
+            want = (doc.get("manifest") or {}).get("sha256")
+            if want != hashlib.sha256(manifest_bytes).hexdigest():
+                rep.problems.append(f"{MANIFEST} does not match the hash recorded in {RELEASE_JSON} "
+                                    "(the manifest was altered)")
+        except ReleaseError as exc:
+            rep.problems.append(str(exc))
+    else:
+        rep.problems.append(f"{RELEASE_JSON} is missing (an unfinished publish?)")
+
+    for digest, rel in entries:
+        if rel not in present:
+            rep.problems.append(f"{rel}: listed in the manifest but missing")
+            continue
+        got, size = sha256_file(root / rel)
+        rep.files += 1
+        rep.bytes += size
+        if got != digest:
+            rep.problems.append(f"{rel}: sha256 {got[:12]}… does not match the manifest's {digest[:12]}… "
+                                "(file altered)")
+    for rel in sorted(set(present) - listed - {MANIFEST, RELEASE_JSON}):
+        rep.problems.append(f"{rel}: present but not in the manifest")
+
+    seq_dirs = sorted({rel.rsplit("/", 1)[0] for rel in listed if rel.count("/") == 2 and
+                       rel.endswith("/poses.txt")})
+    declared: dict[str, dict[str, Any]] = {}
+    if doc is not None:
+        for s in doc.get("sequences") or []:
+            if isinstance(s, dict) and isinstance(s.get("path"), str):
+                declared[s["path"]] = s
+        for p in sorted(set(declared) - set(seq_dirs)):
+            rep.problems.append(f"{RELEASE_JSON}: sequence {p!r} has no poses.txt in the manifest")
+    for sd in seq_dirs:
+        rep.sequences[sd] = _verify_sequence(root, sd, declared.get(sd), rep.problems)
+    if not seq_dirs:
+        rep.problems.append("the release holds no sequence (no <city>/<sequence>/poses.txt)")
+    return rep
+
+
+def _verify_sequence(root: Path, sd: str, declared: dict[str, Any] | None, problems: list[str]) -> dict[str, int]:
+    import numpy as np
+    from PIL import Image
+
+    base = root / sd
+    counts: dict[str, int] = {}
+
+    def attempt(fn, *args):  # noqa: ANN001, ANN202 - small local helper
+        try:
+            return fn(*args)
+        except ReleaseError as exc:
+            problems.append(str(exc).replace(str(root) + "/", ""))
+            return None
+
+    poses = attempt(rf.read_poses, base / "poses.txt")
+    times = attempt(rf.read_times, base / "times.txt")
+    rows = attempt(rf.read_patch_index, base / "patch_index.txt")
+    calib = attempt(rf.read_calibration, base / "calib")
+    sig = attempt(rf.read_poses_sigma, base / "poses_sigma.txt") if (base / "poses_sigma.txt").exists() else None
+    gnss = attempt(rf.read_positions, base / "gnss_prior.txt") if (base / "gnss_prior.txt").exists() else None
+    images = sorted(p.name for p in (base / "images").iterdir()) if (base / "images").is_dir() else []
+    patches = sorted(p.name for p in (base / "als_patches").iterdir()) if (base / "als_patches").is_dir() else []
+    counts["images"] = len(images)
+    counts["patches"] = len(patches)
+    n = len(images)
+    if poses is not None:
+        counts["poses"] = len(poses)
+        if len(poses) != n:
+            problems.append(f"{sd}/poses.txt: {len(poses)} poses for {n} images")
+        for k, T in enumerate(poses):
+            why = rf.rotation_problem(T)
+            if why:
+                problems.append(f"{sd}/poses.txt:{k + 1}: pose {why}")
+    for name, arr in (("times.txt", times), ("poses_sigma.txt", sig), ("gnss_prior.txt", gnss)):
+        if arr is not None and len(arr) != n:
+            problems.append(f"{sd}/{name}: {len(arr)} lines for {n} images")
+    if rows is not None:
+        counts["pairs"] = len(rows)
+        if [r.image for r in rows] != images:
+            problems.append(f"{sd}/patch_index.txt: its image column does not list images/ in order "
+                            f"({len(rows)} rows, {n} images)")
+        paired = {r.patch for r in rows}
+        for r in rows:
+            if r.patch not in patches:
+                problems.append(f"{sd}/patch_index.txt: image {r.image} is paired with {r.patch}, which is "
+                                "not in als_patches/")
+        for p in patches:
+            if p not in paired:
+                problems.append(f"{sd}/als_patches/{p}: not paired with any image")
+    for p in patches:
+        try:
+            pts, _ = rf.read_patch(base / "als_patches" / p)
+            if len(pts) == 0:
+                problems.append(f"{sd}/als_patches/{p}: holds no points")
+            elif not np.all(np.isfinite(pts)):
+                problems.append(f"{sd}/als_patches/{p}: holds non-finite coordinates")
+        except ReleaseError as exc:
+            problems.append(f"{sd}/als_patches/{p}: {str(exc).split(': ', 1)[-1]}")
+    for name in images:
+        try:
+            with Image.open(base / "images" / name) as im:
+                im.verify()
+                size = im.size
+        except Exception as exc:  # PIL raises many types on corrupt data
+            problems.append(f"{sd}/images/{name}: does not open as an image ({type(exc).__name__})")
+            continue
+        if calib is not None and size != (calib.width, calib.height):
+            problems.append(f"{sd}/images/{name}: {size[0]}x{size[1]} px, calibration says "
+                            f"{calib.width}x{calib.height}")
+    if declared is not None:
+        for key, have in (("n_images", len(images)), ("n_patches", len(patches))):
+            if declared.get(key) != have:
+                problems.append(f"{sd}: {RELEASE_JSON} says {key} = {declared.get(key)}, the tree has {have}")
+    return counts
+
+
+def release_version(release_dir: Path) -> str:
+    """The version recorded in a release folder's release.json."""
+    p = Path(release_dir) / RELEASE_JSON
+    try:
+        return load_release_json(_read_small(p, MAX_RELEASE_JSON_BYTES), str(p))["version"]
+    except FileNotFoundError:
+        raise ReleaseError(f"{p}: missing; write the release before publishing it") from None
+    except AglocError:
+        raise

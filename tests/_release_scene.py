@@ -1,0 +1,93 @@
+"""A tiny packaged release for the package/release/storage/benchmark tests.
+
+A 40 m drive with a stop, 48x32 px random images, an ALS cloud of boxes on a ground plane, patches
+of 20 m: a release of about 20 images that builds in well under a second.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from agloc.config import CityConfig, city_from_dict
+from agloc.sensors import ImageFrame
+from agloc.trajectory import Trajectory, make_T
+
+W, H = 48, 32
+
+
+def tiny_city(name: str = "testcity") -> CityConfig:
+    return city_from_dict({
+        "name": name,
+        "crs": "EPSG:2326",
+        "enu_origin": {"lat": 22.3, "lon": 114.171, "h": 0.0},
+        "als": {"tile_index": "als/index.geojson"},
+        "sensors": {"profile": "urbannav",
+                    "camera": {"width": W * 2, "height": H * 2, "fx": 60.0, "fy": 60.0, "cx": 47.5, "cy": 31.5,
+                               "downscale": 0.5, "distortion": [-0.05, 0.01, 0.0, 0.0, 0.0]}},
+        "sequences": [{"name": "loop1", "bag": "bags/a.bag", "split": "train"},
+                      {"name": "loop2", "bag": "bags/b.bag", "split": "eval"}],
+        "processing": {"packaging": {"image_spacing_m": 2.0, "als_patch_size_m": 20.0, "als_resolution_m": 0.5},
+                       "splits": {"query_spacing_m": 6.0, "positive_radius_m": 8.0, "negative_radius_m": 16.0}},
+        "release": {"version": "1.0.0"},
+    }, where="tiny-city")
+
+
+def boxes_als(rng: np.random.Generator, n_ground: int = 6000) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) ENU points of a ground plane (class 2) with box buildings (class 6), and classes."""
+    g = np.column_stack([rng.uniform(-10, 50, n_ground), rng.uniform(-15, 15, n_ground),
+                         rng.normal(0, 0.02, n_ground)])
+    parts = [g]
+    cls = [np.full(n_ground, 2)]
+    for cx, cy in ((5, 9), (20, -9), (35, 9)):
+        n = 800
+        b = np.column_stack([rng.uniform(cx - 3, cx + 3, n), rng.uniform(cy - 3, cy + 3, n), rng.uniform(0, 8, n)])
+        parts.append(b)
+        cls.append(np.full(n, 6))
+    return np.vstack(parts), np.concatenate(cls).astype(np.uint8)
+
+
+def drive(offset_y: float = 0.0, t0: float = 1000.0) -> Trajectory:
+    """Camera-stamp LiDAR poses: 10 Hz along +x for 40 m with a 1 s stop in the middle, small yaw wiggle."""
+    x = np.concatenate([np.linspace(0, 20, 41), np.full(10, 20.0), np.linspace(20.5, 40, 40)])
+    n = len(x)
+    yaw = 0.05 * np.sin(np.arange(n) / 7.0)
+    poses = []
+    for i in range(n):
+        c, s = np.cos(yaw[i]), np.sin(yaw[i])
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        poses.append(make_T(R, np.array([x[i], offset_y, 1.8])))
+    return Trajectory(t0 + 0.1 * np.arange(n), np.asarray(poses), "lidar")
+
+
+def images_for(traj: Trajectory, rng: np.random.Generator) -> list[ImageFrame]:
+    return [ImageFrame(float(t), rng.integers(0, 256, (H * 2, W * 2, 3), dtype=np.uint8)) for t in traj.stamps]
+
+
+def build_release(root: Path, seed: int = 7, version: str = "1.0.0") -> Path:
+    """Package both sequences, write splits and release metadata; returns the release folder."""
+    from agloc.package import package_sequence, select_image_stamps, write_splits
+    from agloc.release import write_release
+
+    rng = np.random.default_rng(seed)
+    city = tiny_city()
+    als, cls = boxes_als(rng)
+    release = root / f"agloc-{version}"
+    summaries = []
+    for name, dy in (("loop1", 0.0), ("loop2", 1.0)):
+        full = drive(dy)
+        idx = select_image_stamps(full, city.processing.packaging.image_spacing_m)
+        traj = Trajectory(full.stamps[idx], full.poses[idx])
+        imgs = [images_for(full, rng)[i] for i in idx]
+        sig = np.column_stack([np.full(len(idx), 0.05), np.full(len(idx), 0.1)])
+        gnss = traj.positions + rng.normal(0, 2.0, (len(idx), 3))
+        summaries.append(package_sequence(release, city=city, sequence=name, lidar_poses=traj, sigmas=sig,
+                                          images=imgs, als_points_enu=als, als_classification=cls,
+                                          gnss_prior_enu=gnss, sample_projections=3))
+    write_splits(release, summaries, city.processing.splits)
+    inputs = [{"kind": "tile", "url": "https://example.org/tiles/a.laz", "sha256": "0" * 64},
+              {"kind": "bag", "path": "bags/a.bag", "sha256": "1" * 64}]
+    write_release(release, version=version, cities=[city], summaries=summaries, inputs=inputs,
+                  accuracy={"testcity": {"rmse_position_m": 0.05}})
+    return release
