@@ -64,15 +64,15 @@ _UNITS = {"UTCTime": "(sec)", "Week": "(weeks)", "GPSTime": "(sec)", "Latitude":
 _WIDTH = {"Latitude": 3, "Longitude": 3}
 
 
-def gps_to_unix(week: np.ndarray, seconds_of_week: np.ndarray, leap_seconds: int = GPS_UTC_LEAP_SECONDS,
-                ) -> np.ndarray:
+def gps_to_unix(week: np.ndarray | float, seconds_of_week: np.ndarray | float,
+                leap_seconds: int = GPS_UTC_LEAP_SECONDS) -> np.ndarray:
     """GPS week and seconds of week -> unix seconds (UTC), float64."""
     w = np.asarray(week, dtype=np.float64)
     s = np.asarray(seconds_of_week, dtype=np.float64)
     return GPS_EPOCH_UNIX + w * SECONDS_PER_WEEK + s - float(leap_seconds)
 
 
-def unix_to_gps(stamps: np.ndarray, leap_seconds: int = GPS_UTC_LEAP_SECONDS) -> tuple[np.ndarray, np.ndarray]:
+def unix_to_gps(stamps: np.ndarray | float, leap_seconds: int = GPS_UTC_LEAP_SECONDS) -> tuple[np.ndarray, np.ndarray]:
     """Unix seconds (UTC) -> (GPS week (int64), seconds of week (float64))."""
     gps = np.asarray(stamps, dtype=np.float64) - GPS_EPOCH_UNIX + float(leap_seconds)
     week = np.floor(gps / SECONDS_PER_WEEK)
