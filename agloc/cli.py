@@ -192,6 +192,188 @@ def city_new(
     typer.echo(f"wrote {path} (validated); add sequences and calibration, then: agloc build {path} --out releases")
 
 
+# ---- verify, publish, bench (release) ------------------------------------------------------
+@app.command("verify")
+def verify(
+    target: Annotated[str, typer.Argument(help="release folder, or s3://bucket/prefix (a release or latest.json)")],
+    endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint")] = None,
+) -> None:
+    """Check a release: manifest hashes, counts, pairing, pose validity, every patch opens."""
+    from agloc.release import verify_release
+
+    try:
+        report = verify_release(target, endpoint_url=endpoint_url)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    for seq, counts in report.sequences.items():
+        typer.echo(f"{seq}: {counts.get('images', 0)} images, {counts.get('patches', 0)} patches")
+    if not report.ok:
+        for p in report.problems:
+            typer.echo(f"agloc: problem: {p}", err=True)
+        typer.echo(f"agloc: error: {target}: verification failed ({len(report.problems)} problem(s))", err=True)
+        raise typer.Exit(code=1)
+    typer.echo(f"{target}: ok (version {report.version}, {report.files} files, {report.bytes} bytes)")
+
+
+@app.command("publish")
+def publish_cmd(
+    release_dir: Annotated[Path, typer.Argument(help="release folder agloc-X.Y.Z")],
+    to: Annotated[str, typer.Option("--to", help="target folder or s3://bucket/prefix")],
+    endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint")] = None,
+) -> None:
+    """Publish a verified release: staged, verified object by object, release.json and latest.json last."""
+    from agloc.storage import publish
+
+    try:
+        rep = publish(release_dir, to, endpoint_url=endpoint_url)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    if rep.already_published:
+        typer.echo(f"{rep.url}: version {rep.version} already published, byte-identical; nothing uploaded")
+    else:
+        typer.echo(f"{rep.url}: published {rep.version} ({rep.uploaded} uploaded, {rep.skipped} already "
+                   f"verified, {rep.bytes_uploaded} bytes)")
+
+
+bench_app = typer.Typer(help="Score benchmark submissions and run the reference baselines.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+
+def _write_json(path: Path | None, data: dict) -> None:
+    if path is not None:
+        import json
+
+        path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+@bench_app.command("global")
+def bench_global(
+    release: Annotated[Path, typer.Option("--release", help="release folder")],
+    ranking: Annotated[Path, typer.Option("--ranking", help="ranking file: query key, then database keys")],
+    split: Annotated[str, typer.Option("--split", help="split to score")] = "eval",
+    json_out: Annotated[Path | None, typer.Option("--json", help="also write the scores as JSON")] = None,
+) -> None:
+    """Recall@1/5/20 per sequence (a query is right when an item within the positive radius is retrieved)."""
+    from agloc.benchmark import score_global
+
+    try:
+        res = score_global(release, ranking, split=split)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    typer.echo(f"{'sequence':<32} {'queries':>7} {'R@1 %':>7} {'R@5 %':>7} {'R@20 %':>7}")
+    for name, r in [*res["per_sequence"].items(), ("overall", res["overall"])]:
+        vals = " ".join(f"{100 * r.get(f'recall@{k}', float('nan')):7.2f}" for k in res["ks"])
+        typer.echo(f"{name:<32} {r['queries']:>7} {vals}")
+    _write_json(json_out, res)
+
+
+@bench_app.command("fine")
+def bench_fine(
+    release: Annotated[Path, typer.Option("--release", help="release folder")],
+    poses: Annotated[Path, typer.Option("--poses", help="pose file: image key, then 16 values of T_map_lidar")],
+    json_out: Annotated[Path | None, typer.Option("--json", help="also write the scores as JSON")] = None,
+) -> None:
+    """RRE (deg) and RTE (m), mean ± std per region and per sequence."""
+    from agloc.benchmark import score_fine
+
+    try:
+        res = score_fine(release, poses)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    typer.echo(f"{'region / sequence':<32} {'n':>6} {'RRE (deg)':>18} {'RTE (m)':>18}")
+    for name, r in [*res["per_region"].items(), *res["per_sequence"].items()]:
+        typer.echo(f"{name:<32} {r['n']:>6} {r['rre_deg']['mean']:9.2f} ± {r['rre_deg']['std']:6.2f} "
+                   f"{r['rte_m']['mean']:9.2f} ± {r['rte_m']['std']:6.2f}")
+    _write_json(json_out, res)
+
+
+@bench_app.command("baseline")
+def bench_baseline(
+    kind: Annotated[str, typer.Argument(help="random or gnss")],
+    release: Annotated[Path, typer.Option("--release", help="release folder")],
+    out: Annotated[Path, typer.Option("--out", help="ranking file to write")],
+    split: Annotated[str, typer.Option("--split", help="split to rank")] = "eval",
+    k: Annotated[int, typer.Option("--k", help="items per query")] = 20,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the random baseline")] = 0,
+) -> None:
+    """Write a reference ranking: random, or the database items nearest the noisy GNSS fix."""
+    from agloc.benchmark import baseline_gnss, baseline_random
+
+    try:
+        if kind == "random":
+            path = baseline_random(release, out, split=split, k=k, seed=seed)
+        elif kind == "gnss":
+            path = baseline_gnss(release, out, split=split, k=k)
+        else:
+            raise AglocError(f"unknown baseline {kind!r}; use random or gnss")
+    except AglocError as exc:
+        _fail(exc)
+        return
+    typer.echo(f"wrote {path}; score it with: agloc bench global --release {release} --ranking {path}")
+
+
+# ---- bag info -------------------------------------------------------------------------------
+bag_app = typer.Typer(help="Inspect ROS bags against a sensor profile.", no_args_is_help=True)
+app.add_typer(bag_app, name="bag")
+
+
+@bag_app.command("info")
+def bag_info(
+    bag: Annotated[Path, typer.Argument(help="ROS1 .bag file or ROS2 bag folder")],
+    profile: Annotated[str, typer.Option("--profile", help="sensor profile: urbannav, urbanloco or helmet")] = "urbannav",
+) -> None:
+    """Per topic: type, count, rate, first/last stamp, and what the profile expects. Exit 1 if a topic is missing."""
+    import datetime as _dt
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from agloc.io.rosbag import bag_summary, check_profile
+    from agloc.profiles import get_profile
+
+    try:
+        prof = get_profile(profile)
+        summary = bag_summary(bag)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    checks = check_profile(summary, prof)
+    roles: dict[str, list[str]] = {}
+    for c in checks:
+        roles.setdefault(c.topic, []).append(c.role)
+
+    def _utc(t: object) -> str:
+        if not isinstance(t, float) or t != t:
+            return "-"
+        return _dt.datetime.fromtimestamp(t, _dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+
+    table = Table(title=f"{bag} ({summary.duration_s:.1f} s) against profile {prof.name!r}")
+    for col in ("topic", "type", "count", "rate Hz", "first (UTC)", "last (UTC)", "profile role", "status"):
+        table.add_column(col, justify="right" if col in ("count", "rate Hz") else "left")
+    status = {c.topic: c.status for c in checks}
+    for topic, info in summary.topics.items():
+        rate = info["rate_hz"]
+        table.add_row(topic, str(info["msgtype"]), str(info["count"]),
+                      f"{rate:.2f}" if isinstance(rate, float) and rate == rate else "-",
+                      _utc(info["first_stamp"]), _utc(info["last_stamp"]), ", ".join(roles.get(topic, [])) or "-",
+                      status.get(topic, "unused"))
+    for c in checks:
+        if c.status == "missing":
+            table.add_row(c.topic, c.msgtype, "0", "-", "-", "-", ", ".join(roles[c.topic]), "[red]MISSING[/red]")
+    Console().print(table)
+    bad = [c for c in checks if c.status != "ok"]
+    if prof.gnss.source == "span":
+        typer.echo(f"GNSS comes from the SPAN-CPT file (reference.span_file: {prof.reference.span_file or 'not set'})")
+    if bad:
+        typer.echo("agloc: error: " + "; ".join(f"{c.role} topic {c.topic!r} ({c.msgtype}): {c.status}"
+                                                for c in bad), err=True)
+        raise typer.Exit(code=1)
+
+
 def main() -> None:
     """Entry point: known errors become one line and exit code 1."""
     try:

@@ -389,7 +389,29 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
 # Benchmark splits
 
 
-def write_splits(release_dir: Path, sequences: Sequence[SequenceSummary], params: SplitParams) -> dict[str, Any]:
+@dataclass(frozen=True)
+class _Member:
+    city: str
+    sequence: str
+    split: str
+
+
+def _split_member(root: Path, item: Any) -> _Member:
+    """A summary, its dict, or a (CityConfig, SequenceConfig) pair -> (city, sequence, split)."""
+    if isinstance(item, SequenceSummary):
+        m = _Member(item.city, item.sequence, item.split)
+    elif isinstance(item, dict):
+        m = _Member(str(item["city"]), str(item["sequence"]), str(item["split"]))
+    elif isinstance(item, tuple) and len(item) == 2:
+        m = _Member(item[0].name, item[1].name, item[1].split)
+    else:
+        raise ReleaseError(f"write_splits: cannot read a sequence from {type(item).__name__}")
+    if not (root / m.city / m.sequence / "poses.txt").is_file():
+        raise ReleaseError(f"{root}: sequence {m.city}/{m.sequence} is not packaged (no poses.txt)")
+    return m
+
+
+def write_splits(release_dir: Path, sequences: Sequence[Any], params: SplitParams) -> dict[str, Any]:
     """Write ``splits/`` for global localization from the packaged sequences' poses.
 
     Per split (``train``, ``eval``, from each sequence's ``split``): queries are images one per
@@ -403,6 +425,7 @@ def write_splits(release_dir: Path, sequences: Sequence[SequenceSummary], params
     from scipy.spatial import cKDTree
 
     root = Path(release_dir)
+    sequences = [_split_member(root, s) for s in sequences]
     out: dict[str, Any] = {"query_spacing_m": params.query_spacing_m,
                            "positive_radius_m": params.positive_radius_m,
                            "negative_radius_m": params.negative_radius_m, "splits": {}}

@@ -48,28 +48,21 @@ _HASH_CHUNK = 1 << 20
 
 _SECRET_KEY = re.compile(r"(secret|passw|token|credential|access[_-]?key|api[_-]?key|private[_-]?key|"
                          r"session|signature|auth)", re.IGNORECASE)
-_AWS_KEY_ID = re.compile(r"\b(?:AKIA|ASIA)[0-9A-Z]{16}\b")
 _URL_USERINFO = re.compile(r"(?P<scheme>[a-zA-Z][a-zA-Z0-9+.-]*://)[^/@\s]+@")
 _SECRET_QUERY = re.compile(r"(?P<k>[?&](?:X-Amz-[A-Za-z-]+|Signature|AWSAccessKeyId|sig|token|key|"
                            r"access_token|password)=)[^&#\s]*", re.IGNORECASE)
 REDACTED = "[redacted]"
 
 
-def _env_secrets() -> list[str]:
-    """Values of environment variables whose names look like credentials (AWS_SECRET_ACCESS_KEY, ...)."""
-    out = []
-    for k, v in os.environ.items():
-        if _SECRET_KEY.search(k) and len(v) >= 8:
-            out.append(v)
-    return sorted(out, key=len, reverse=True)
-
-
 def redact_text(text: str, extra: Sequence[str] = ()) -> str:
-    """``text`` with URL user-info, signed-URL parameters, AWS key ids and secret env values redacted."""
-    s = _URL_USERINFO.sub(lambda m: f"{m.group('scheme')}{REDACTED}@", text)
+    """``text`` through ``agloc.redact.redact`` (key ids, ``key=value`` secrets, secret env values), plus
+    any URL user-info (a bare token before ``@`` too) and signed-URL query parameters, and ``extra``."""
+    from agloc.redact import redact
+
+    s = redact(text)
+    s = _URL_USERINFO.sub(lambda m: f"{m.group('scheme')}{REDACTED}@", s)
     s = _SECRET_QUERY.sub(lambda m: f"{m.group('k')}{REDACTED}", s)
-    s = _AWS_KEY_ID.sub(REDACTED, s)
-    for secret in (*extra, *_env_secrets()):
+    for secret in extra:
         if secret:
             s = s.replace(secret, REDACTED)
     return s
@@ -346,7 +339,7 @@ def write_release(
     *,
     version: str,
     cities: list[CityConfig],
-    summaries: list[SequenceSummary],
+    summaries: Sequence[SequenceSummary | dict[str, Any]],
     inputs: list[dict[str, Any]],
     accuracy: dict[str, Any] | None,
     notes: str | None = None,
@@ -361,6 +354,16 @@ def write_release(
     import agloc
 
     root = Path(release_dir)
+    sums = [s if isinstance(s, SequenceSummary) else SequenceSummary.from_dict(s) for s in summaries]
+    return _write_release(root, version, cities, sums, inputs, accuracy, notes)
+
+
+def _write_release(root: Path, version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
+                   inputs: list[dict[str, Any]], accuracy: dict[str, Any] | None, notes: str | None) -> Path:
+    import datetime
+
+    import agloc
+
     if not _SEMVER.match(version):
         raise ReleaseError(f"release version {version!r} is not MAJOR.MINOR.PATCH")
     if not root.is_dir():
@@ -426,6 +429,10 @@ class VerifyReport:
     @property
     def ok(self) -> bool:
         return not self.problems
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "ok": self.ok, "version": self.version, "files": self.files,
+                "bytes": self.bytes, "sequences": self.sequences, "problems": list(self.problems)}
 
     def raise_if_failed(self) -> None:
         if self.problems:

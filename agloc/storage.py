@@ -356,6 +356,9 @@ class PublishReport:
     already_published: bool = False
     latest_updated: bool = False
 
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
 
 def _semver_key(v: str) -> tuple[int, ...]:
     return tuple(int(x) for x in v.split("."))
