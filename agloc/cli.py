@@ -349,7 +349,7 @@ def bag_info(
     def _utc(t: object) -> str:
         if not isinstance(t, float) or t != t:
             return "-"
-        return _dt.datetime.fromtimestamp(t, _dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+        return _dt.datetime.fromtimestamp(t, _dt.UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
 
     table = Table(title=f"{bag} ({summary.duration_s:.1f} s) against profile {prof.name!r}")
     for col in ("topic", "type", "count", "rate Hz", "first (UTC)", "last (UTC)", "profile role", "status"):
@@ -364,7 +364,10 @@ def bag_info(
     for c in checks:
         if c.status == "missing":
             table.add_row(c.topic, c.msgtype, "0", "-", "-", "-", ", ".join(roles[c.topic]), "[red]MISSING[/red]")
-    Console().print(table)
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=200)  # piped output: keep the full topic names and stamps
+    console.print(table)
     bad = [c for c in checks if c.status != "ok"]
     if prof.gnss.source == "span":
         typer.echo(f"GNSS comes from the SPAN-CPT file (reference.span_file: {prof.reference.span_file or 'not set'})")

@@ -572,3 +572,48 @@ def iter_images(path: str | Path, camera: CameraSensor, stamps: Sequence[float] 
         missing = want[~found]
         raise BagError(f"{path}: topic {camera.topic!r} has no image at {missing.size} requested stamp(s), "
                        f"first {missing[0]:.6f}")
+
+
+# --------------------------------------------------------------------------------------------
+# what a profile expects of a bag
+
+
+@dataclass(frozen=True)
+class TopicExpectation:
+    """One topic a profile reads: its role, topic, message type, and how the bag matches it."""
+
+    role: str
+    topic: str
+    msgtype: str
+    status: str  # "ok", "missing", "empty" or "wrong type: <type in the bag>"
+
+
+def profile_topics(profile: SensorProfile) -> list[tuple[str, str, str]]:
+    """(role, topic, msgtype) of every topic ``profile`` reads from a bag."""
+    from agloc.io.msgdefs import INSPVAX_TYPE
+
+    out = [("lidar", profile.lidar.topic, profile.lidar.msgtype), ("imu", profile.imu.topic, profile.imu.msgtype),
+           ("camera", profile.camera.topic, profile.camera.msgtype)]
+    if profile.gnss.source == "fix" and profile.gnss.topic:
+        out.append(("gnss", profile.gnss.topic, profile.gnss.msgtype))
+    if profile.reference.inspvax_topic:
+        role = "gnss+reference" if profile.gnss.source == "inspvax" else "reference"
+        out.append((role, profile.reference.inspvax_topic, INSPVAX_TYPE))
+    return out
+
+
+def check_profile(summary: BagSummary, profile: SensorProfile) -> list[TopicExpectation]:
+    """How the bag summarised in ``summary`` meets each topic ``profile`` expects."""
+    result = []
+    for role, topic, msgtype in profile_topics(profile):
+        info = summary.topics.get(topic)
+        if info is None:
+            status = "missing"
+        elif info["msgtype"] != msgtype:
+            status = f"wrong type: {info['msgtype']}"
+        elif not info["count"]:
+            status = "empty"
+        else:
+            status = "ok"
+        result.append(TopicExpectation(role, topic, msgtype, status))
+    return result
