@@ -190,10 +190,10 @@ def _check_count(value: Any, where: str) -> int | None:
 def _check_footprint(geom: BaseGeometry, where: str) -> BaseGeometry:
     if geom.geom_type not in ("Polygon", "MultiPolygon"):
         raise TileError(f"{where}: footprint must be a Polygon or MultiPolygon, got {geom.geom_type}")
-    if geom.is_empty or not math.isfinite(geom.area) or geom.area <= 0:
-        raise TileError(f"{where}: footprint is empty or has no area")
     if not geom.is_valid:
         raise TileError(f"{where}: footprint is not a valid polygon (self-intersecting ring?)")
+    if geom.is_empty or not math.isfinite(geom.area) or geom.area <= 0:
+        raise TileError(f"{where}: footprint is empty or has no area")
     return geom
 
 
