@@ -7,6 +7,8 @@ come from that dataset's calibration files and are set in the city file.
 
 from __future__ import annotations
 
+import numpy as np
+
 from agloc.config import (
     CameraSensor,
     GnssSensor,
@@ -40,6 +42,24 @@ URBANNAV = SensorProfile(
     gnss_lever_arm_m=[0.0, 0.0, 1.0],
 )
 
+# UrbanLoco California cam0 (front camera), from calibration_CA/calibration_CA.txt of the
+# UrbanLoco repository: the file's "Extrinsic [to LIDAR]" maps camera points into the LiDAR frame
+# (camera z lands on LiDAR x forward), so T_cam_lidar below is its inverse.
+_URBANLOCO_CA_T_LIDAR_CAM0 = np.array([
+    [-4.7324731432882849e-03, 1.2489446573634877e-02, 9.9991080473321836e-01, 1.8499563388803192e-01],
+    [-9.9990518155032682e-01, -1.2990043852130206e-02, -4.5701935984787667e-03, -2.4227446820327757e-02],
+    [1.2931806012923930e-02, -9.9983762305936663e-01, 1.2549737377333781e-02, -3.3589470159409335e-01],
+    [0.0, 0.0, 0.0, 1.0],
+])
+
+
+def _inverse_rigid(T: np.ndarray) -> list[list[float]]:
+    inv = np.eye(4)
+    inv[:3, :3] = T[:3, :3].T
+    inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return [[float(v) for v in row] for row in inv]
+
+
 URBANLOCO = SensorProfile(
     name="urbanloco",
     platform="vehicle",
@@ -47,11 +67,15 @@ URBANLOCO = SensorProfile(
                       time_field="timestamp", time_relative=False),
     imu=ImuSensor(topic="/imu_raw", rate_hz=100.0),
     gnss=GnssSensor(source="fix", topic="/ublox_node/fix", rate_hz=1.0),
-    camera=CameraSensor(topic="/camera1/image_raw/compressed", msgtype="sensor_msgs/msg/CompressedImage",
-                        rate_hz=10.0, width=1280, height=1024, fx=850.0, fy=850.0, cx=640.0, cy=512.0,
+    camera=CameraSensor(topic="/camera_array/cam0/image_raw/compressed",
+                        msgtype="sensor_msgs/msg/CompressedImage", rate_hz=10.0, width=1024, height=768,
+                        fx=928.73763988079941, fy=934.60779548808728, cx=519.84632940552206,
+                        cy=369.66811314970727,
+                        distortion=[-0.30451652061637519, 0.038894492749157322, 0.0010517466490567872,
+                                    -0.00055095449411338973, 0.17054732639063463],
                         downscale=0.25),
-    reference=ReferenceTrajectory(),
-    T_cam_lidar=_T_CAM_LIDAR_FORWARD,
+    reference=ReferenceTrajectory(inspvax_topic="/novatel_data/inspvax"),
+    T_cam_lidar=_inverse_rigid(_URBANLOCO_CA_T_LIDAR_CAM0),
     gnss_lever_arm_m=[0.0, 0.0, 1.2],
 )
 
