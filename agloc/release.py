@@ -51,7 +51,7 @@ _SECRET_KEY = re.compile(r"(secret|passw|token|credential|access[_-]?key|api[_-]
 _URL_USERINFO = re.compile(r"(?P<scheme>[a-zA-Z][a-zA-Z0-9+.-]*://)[^/@\s]+@")
 _SECRET_QUERY = re.compile(r"(?P<k>[?&](?:X-Amz-[A-Za-z-]+|Signature|AWSAccessKeyId|sig|token|key|"
                            r"access_token|password)=)[^&#\s]*", re.IGNORECASE)
-REDACTED = "[redacted]"
+REDACTED = "***"  # the mask agloc.redact uses, so one marker means "removed" everywhere
 
 
 def redact_text(text: str, extra: Sequence[str] = ()) -> str:
@@ -349,9 +349,7 @@ def write_release(
     inputs: one dict per input tile or bag (``path`` or ``url``, ``sha256``, anything else useful);
     credential-looking keys and values are redacted. accuracy: ground-truth accuracy figures.
     """
-    import datetime
 
-    import agloc
 
     root = Path(release_dir)
     sums = [s if isinstance(s, SequenceSummary) else SequenceSummary.from_dict(s) for s in summaries]

@@ -1,0 +1,247 @@
+"""Release metadata and verification: alterations caught with a reason, hostile trees refused, no secrets."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+from _release_scene import build_release, tiny_city
+from typer.testing import CliRunner
+
+from agloc import release as release_mod
+from agloc.cli import app
+from agloc.errors import ReleaseError, SecurityError
+from agloc.release import MANIFEST, REDACTED, redact_text, scrub, verify_release, write_release
+
+SEQ = "testcity/loop1"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return build_release(tmp_path_factory.mktemp("rel"))
+
+
+@pytest.fixture
+def release(built, tmp_path):
+    dst = tmp_path / built.name
+    shutil.copytree(built, dst)
+    return dst
+
+
+def _rewrite_manifest(root: Path, text: str) -> None:
+    """Replace the manifest and record its hash in release.json, as a careful attacker would."""
+    (root / MANIFEST).write_text(text)
+    doc = json.loads((root / "release.json").read_text())
+    doc["manifest"]["sha256"] = hashlib.sha256(text.encode()).hexdigest()
+    (root / "release.json").write_text(json.dumps(doc))
+
+
+def test_verify_passes_and_counts(release):
+    rep = verify_release(release)
+    assert rep.ok, rep.problems
+    assert rep.version == "1.0.0"
+    assert rep.sequences[SEQ]["images"] == 21 and rep.sequences[SEQ]["pairs"] == 21
+    doc = json.loads((release / "release.json").read_text())
+    assert doc["pairs"] == {"testcity": {"loop1": 21, "loop2": 21}} and doc["total_pairs"] == 42
+    assert doc["cities"][0]["sha256"] and doc["inputs"][0]["sha256"] == "0" * 64
+    assert doc["accuracy"] == {"testcity": {"rmse_position_m": 0.05}}
+    assert doc["manifest"]["sha256"] == hashlib.sha256((release / MANIFEST).read_bytes()).hexdigest()
+    assert "| testcity | loop1 | train | 21 |" in (release / "README.md").read_text()
+    assert "## 1.0.0" in (release / "CHANGELOG.md").read_text()
+
+
+def test_altered_image_fails(release):
+    p = release / SEQ / "images" / "000003.jpg"
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    rep = verify_release(release)
+    assert not rep.ok
+    assert any("images/000003.jpg: sha256" in m and "altered" in m for m in rep.problems)
+
+
+def test_altered_patch_fails_and_says_it_does_not_open(release):
+    p = next((release / SEQ / "als_patches").glob("*.las"))
+    p.write_bytes(p.read_bytes()[:200])
+    rep = verify_release(release)
+    msgs = "\n".join(rep.problems)
+    assert f"als_patches/{p.name}: sha256" in msgs and "does not open as LAS" in msgs
+
+
+def test_altered_pose_line_fails(release):
+    p = release / SEQ / "poses.txt"
+    lines = p.read_text().splitlines()
+    vals = lines[4].split(" ")
+    vals[0] = "0.5"  # the rotation is no longer orthonormal
+    lines[4] = " ".join(vals)
+    p.write_text("\n".join(lines) + "\n")
+    msgs = "\n".join(verify_release(release).problems)
+    assert f"{SEQ}/poses.txt: sha256" in msgs
+    assert f"{SEQ}/poses.txt:5: pose rotation block is not orthonormal" in msgs
+
+
+def test_non_finite_pose_fails(release):
+    p = release / SEQ / "poses.txt"
+    lines = p.read_text().splitlines()
+    lines[0] = lines[0].replace("1.800000000", "nan", 1)
+    p.write_text("\n".join(lines) + "\n")
+    assert any("poses.txt:1" in m and "not a decimal number" in m for m in verify_release(release).problems)
+
+
+def test_altered_manifest_line_fails(release):
+    m = release / MANIFEST
+    lines = m.read_text().splitlines()
+    lines[2] = ("f" * 64) + lines[2][64:]
+    m.write_text("\n".join(lines) + "\n")
+    msgs = verify_release(release).problems
+    assert any("does not match the hash recorded in release.json" in x for x in msgs)
+    assert any("does not match the manifest" in x for x in msgs)
+
+
+def test_missing_and_unlisted_files_and_unpaired_image(release):
+    (release / SEQ / "images" / "000001.jpg").unlink()
+    (release / "extra.txt").write_text("x")
+    msgs = "\n".join(verify_release(release).problems)
+    assert "images/000001.jpg: listed in the manifest but missing" in msgs
+    assert "extra.txt: present but not in the manifest" in msgs
+    assert "does not list images/ in order" in msgs and "poses for 20 images" in msgs
+
+
+def test_release_json_counts_checked(release):
+    doc = json.loads((release / "release.json").read_text())
+    doc["sequences"][0]["n_images"] = 99
+    (release / "release.json").write_text(json.dumps(doc))
+    assert any("n_images = 99" in m for m in verify_release(release).problems)
+
+
+# ----------------------------------------------------------------------------------------------
+# Hostile releases: refused before anything outside is read
+
+
+@pytest.fixture
+def no_outside_reads(monkeypatch, release):
+    """Fail the test if verification hashes a file outside the release."""
+    real = release_mod.sha256_file
+    root = release.resolve()
+
+    def guarded(path):
+        assert Path(path).resolve().is_relative_to(root), f"read outside the release: {path}"
+        return real(path)
+
+    monkeypatch.setattr(release_mod, "sha256_file", guarded)
+
+
+@pytest.mark.parametrize("path, rule", [
+    ("../secret.txt", "climbs out with '..'"),
+    ("testcity/../../secret.txt", "climbs out with '..'"),
+    ("/etc/passwd", "is absolute"),
+    ("C:/Windows/win.ini", "is absolute"),
+    ("testcity\\..\\x", "backslash"),
+    (".hidden/x", "not a plain name"),
+])
+def test_hostile_manifest_paths_refused(release, no_outside_reads, path, rule):
+    (release.parent / "secret.txt").write_text("outside")
+    text = (release / MANIFEST).read_text() + f"{'0' * 64}  {path}\n"
+    _rewrite_manifest(release, text)
+    with pytest.raises(SecurityError, match=rule):
+        verify_release(release)
+
+
+def test_manifest_listing_a_file_twice_refused(release, no_outside_reads):
+    lines = (release / MANIFEST).read_text().splitlines()
+    _rewrite_manifest(release, "\n".join([*lines, lines[3]]) + "\n")
+    with pytest.raises(SecurityError, match="listed twice"):
+        verify_release(release)
+
+
+def test_symlink_pointing_outside_refused(release, no_outside_reads):
+    outside = release.parent / "outside.txt"
+    outside.write_text("not yours")
+    img = release / SEQ / "images" / "000002.jpg"
+    img.unlink()
+    os.symlink(outside, img)
+    with pytest.raises(SecurityError, match="symlink"):
+        verify_release(release)
+
+
+def test_symlinked_folder_refused(release, no_outside_reads, tmp_path):
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    shutil.rmtree(release / "splits")
+    os.symlink(outside, release / "splits")
+    with pytest.raises(SecurityError, match="symlink"):
+        verify_release(release)
+
+
+def test_manifest_garbage_is_a_release_error(release):
+    _rewrite_manifest(release, "not a manifest\n")
+    with pytest.raises(ReleaseError, match="not a sha256sum line"):
+        verify_release(release)
+
+
+# ----------------------------------------------------------------------------------------------
+# Credentials
+
+
+def test_secrets_never_reach_release_json(tmp_path, monkeypatch):
+    secret = "wJalrXUtnFEMI/K7MDENG/bPxRfiCYzzSECRET"
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", secret)
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "AKIAIOSFODNN7EXAMPLE")
+    rel = build_release(tmp_path)
+    city = tiny_city()
+    city.release.s3 = {"url": "s3://agloc-bucket/releases", "endpoint_url": "http://127.0.0.1:9000"}
+    inputs = [{"kind": "tile", "url": f"https://user:{secret}@example.org/t.laz?X-Amz-Signature=abc123&x=1",
+               "sha256": "0" * 64},
+              {"kind": "tile", "url": "https://example.org/t2.laz", "aws_secret_access_key": secret,
+               "note": "key AKIAIOSFODNN7EXAMPLE"}]
+    summaries = [release_mod.SequenceSummary.from_dict(s)
+                 for s in json.loads((rel / "release.json").read_text())["sequences"]]
+    write_release(rel, version="1.0.0", cities=[city], summaries=summaries, inputs=inputs, accuracy=None)
+    for p in rel.rglob("*"):
+        if p.is_file():
+            data = p.read_bytes()
+            assert secret.encode() not in data and b"AKIAIOSFODNN7EXAMPLE" not in data, p
+            assert b"abc123" not in data, p
+    doc = json.loads((rel / "release.json").read_text())
+    assert doc["inputs"][0]["url"].startswith(f"https://{REDACTED}@example.org/t.laz?X-Amz-Signature={REDACTED}")
+    assert doc["inputs"][1]["aws_secret_access_key"] == REDACTED
+    assert doc["cities"][0]["config"]["release"]["s3"]["url"] == "s3://agloc-bucket/releases"
+    assert verify_release(rel).ok
+
+
+def test_scrub_and_redact():
+    assert scrub({"password": "hunter22", "n": 3, "ok": "x"}) == {"password": REDACTED, "n": 3, "ok": "x"}
+    assert "tok" not in redact_text("https://tok@host/x")
+
+
+# ----------------------------------------------------------------------------------------------
+# STAC and the CLI
+
+
+def test_stac_catalog_reads_back(release):
+    import pystac
+
+    cat = pystac.Catalog.from_file(str(release / "stac" / "catalog.json"))
+    cols = list(cat.get_children())
+    assert [c.id for c in cols] == ["testcity"]
+    items = sorted(cols[0].get_items(), key=lambda i: i.id)
+    assert [i.id for i in items] == ["testcity-loop1", "testcity-loop2"]
+    it = items[0]
+    assert any("pointcloud" in e for e in it.stac_extensions) and any("projection" in e for e in it.stac_extensions)
+    assert it.properties["pc:count"] > 0 and "ENGCRS" in it.properties["proj:wkt2"]
+    assert Path(it.assets["poses"].get_absolute_href()).resolve() == (release / SEQ / "poses.txt").resolve()
+
+
+def test_cli_verify_ok_and_failure(release):
+    runner = CliRunner()
+    res = runner.invoke(app, ["verify", str(release)])
+    assert res.exit_code == 0, res.output
+    assert "ok (version 1.0.0" in res.output
+    (release / SEQ / "times.txt").write_text("1.0\n")
+    res = runner.invoke(app, ["verify", str(release)])
+    assert res.exit_code == 1
+    assert "times.txt" in res.output and "verification failed" in res.output

@@ -1,0 +1,197 @@
+"""Release text formats: round trips, strict errors naming file and line, fuzzing (only AglocError)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agloc.errors import AglocError, ReleaseError, SecurityError
+from agloc.io import release_files as rf
+from agloc.release import parse_manifest
+from agloc.trajectory import make_T
+
+# CI runs a bounded number of examples; AGLOC_FUZZ_EXAMPLES=5000 for a longer local run
+FUZZ = settings(max_examples=int(os.environ.get("AGLOC_FUZZ_EXAMPLES", "150")), deadline=None,
+                suppress_health_check=[HealthCheck.too_slow])
+
+
+def _random_poses(rng: np.random.Generator, n: int) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(n, random_state=1).as_matrix()
+    return np.stack([make_T(R[i], rng.uniform(-500, 500, 3)) for i in range(n)])
+
+
+def test_poses_round_trip_and_bytes_are_stable(tmp_path, rng):
+    P = _random_poses(rng, 5)
+    rf.write_poses(tmp_path / "poses.txt", P)
+    back = rf.read_poses(tmp_path / "poses.txt")
+    assert np.allclose(back, P, atol=1e-9)
+    first = (tmp_path / "poses.txt").read_bytes()
+    rf.write_poses(tmp_path / "poses.txt", back)
+    assert (tmp_path / "poses.txt").read_bytes() == first
+    assert all(len(line.split(" ")) == 16 for line in first.decode().splitlines())
+
+
+def test_negative_zero_written_as_zero(tmp_path):
+    T = np.eye(4)
+    T[0, 3] = -0.0
+    T[1, 3] = -1e-12
+    rf.write_poses(tmp_path / "p.txt", T[None])
+    assert "-0.000000000" not in (tmp_path / "p.txt").read_text()
+
+
+@pytest.mark.parametrize("line, rule", [
+    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0", "needs 16 values"),
+    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 nan", "not a decimal number"),
+    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1e999", "not finite"),
+    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 1 1", "last row must be 0 0 0 1"),
+    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1_0", "not a decimal number"),
+    ("1\t0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", "tab"),
+])
+def test_poses_reader_names_file_line_and_rule(tmp_path, line, rule):
+    good = " ".join(["1", "0", "0", "0", "0", "1", "0", "0", "0", "0", "1", "0", "0", "0", "0", "1"])
+    (tmp_path / "poses.txt").write_text(good + "\n" + line + "\n")
+    with pytest.raises(ReleaseError, match=rule) as ei:
+        rf.read_poses(tmp_path / "poses.txt")
+    assert "poses.txt" in str(ei.value)
+    if "last row" not in rule:
+        assert ":2:" in str(ei.value)
+
+
+def test_missing_file_is_a_release_error(tmp_path):
+    with pytest.raises(ReleaseError, match="missing"):
+        rf.read_times(tmp_path / "times.txt")
+
+
+def test_times_sigma_positions_round_trip(tmp_path):
+    t = np.array([1.5e9 + 0.123456789, 1.5e9 + 0.5, 1.5e9 + 1.0])
+    rf.write_times(tmp_path / "times.txt", t)
+    first = (tmp_path / "times.txt").read_text().splitlines()[0]
+    assert first.startswith("1500000000.123456") and len(first.split(".")[1]) == 9  # float64 keeps ~0.1 us
+    assert np.allclose(rf.read_times(tmp_path / "times.txt"), t, atol=1e-6)
+    (tmp_path / "bad.txt").write_text("2.0\n1.0\n")
+    with pytest.raises(ReleaseError, match="line 2: stamps must increase"):
+        rf.read_times(tmp_path / "bad.txt")
+    s = np.array([[0.05, 0.1], [0.07, 0.12]])
+    rf.write_poses_sigma(tmp_path / "s.txt", s)
+    assert np.allclose(rf.read_poses_sigma(tmp_path / "s.txt"), s)
+    (tmp_path / "neg.txt").write_text("0.1 0.1\n-0.1 0.1\n")
+    with pytest.raises(ReleaseError, match="cannot be negative"):
+        rf.read_poses_sigma(tmp_path / "neg.txt")
+
+
+def test_patch_index_round_trip_and_refuses_paths(tmp_path):
+    rows = [rf.PatchIndexRow("000000.jpg", "patch_0_-1.las", (10.0, -10.0, 3.25))]
+    rf.write_patch_index(tmp_path / "pi.txt", rows)
+    assert (tmp_path / "pi.txt").read_text() == "000000.jpg patch_0_-1.las 10.000 -10.000 3.250\n"
+    assert rf.read_patch_index(tmp_path / "pi.txt") == rows
+    for bad in ("../000000.jpg patch.las 0 0 0", "000000.jpg /etc/passwd 0 0 0", "a.jpg .hidden 0 0 0",
+                "a.jpg sub/p.las 0 0 0"):
+        (tmp_path / "bad.txt").write_text(bad + "\n")
+        with pytest.raises(ReleaseError, match="not a plain file name"):
+            rf.read_patch_index(tmp_path / "bad.txt")
+    (tmp_path / "bad.txt").write_text("a.jpg p.las 0 0\n")
+    with pytest.raises(ReleaseError, match=r"bad.txt:1: needs 5 fields"):
+        rf.read_patch_index(tmp_path / "bad.txt")
+
+
+def test_calibration_round_trip(tmp_path):
+    K = np.array([[300.0, 0, 159.5], [0, 301.0, 119.5], [0, 0, 1]])
+    T = make_T(np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0.0]]), np.array([0.0, 0.1, -0.3]))
+    cal = rf.Calibration(320, 240, K, "plumb_bob", np.array([-0.1, 0.02, 0.001, -0.001, 0.0]), T)
+    rf.write_calibration(tmp_path / "calib", cal)
+    back = rf.read_calibration(tmp_path / "calib")
+    assert (back.width, back.height, back.distortion_model) == (320, 240, "plumb_bob")
+    assert np.allclose(back.K, K) and np.allclose(back.T_cam_lidar, T) and np.allclose(back.distortion, cal.distortion)
+    header = (tmp_path / "calib" / "T_cam_lidar.txt").read_text()
+    assert "X_cam = T_cam_lidar * X_lidar" in header
+    bad = "".join(" ".join(f"{v:.9f}" for v in row) + "\n" for row in np.diag([2.0, 1.0, 1.0, 1.0]))
+    (tmp_path / "calib" / "T_cam_lidar.txt").write_text(bad)
+    with pytest.raises(ReleaseError, match="not a rigid transform"):
+        rf.read_calibration(tmp_path / "calib")
+
+
+def test_patch_bytes_deterministic_and_read_back(tmp_path, rng):
+    pts = rng.uniform(0, 20, (200, 3))
+    cls = rng.integers(1, 7, 200).astype(np.uint8)
+    for suffix in ("las", "laz"):
+        rf.write_patch(tmp_path / f"a.{suffix}", pts, cls)
+        rf.write_patch(tmp_path / f"b.{suffix}", pts, cls)
+        assert (tmp_path / f"a.{suffix}").read_bytes() == (tmp_path / f"b.{suffix}").read_bytes()
+        back, bcls = rf.read_patch(tmp_path / f"a.{suffix}")
+        assert np.allclose(back, pts, atol=1e-3) and np.array_equal(bcls, cls)
+    (tmp_path / "junk.las").write_bytes(b"LASF" + b"\x00" * 50)
+    with pytest.raises(ReleaseError, match="does not open as LAS"):
+        rf.read_patch(tmp_path / "junk.las")
+
+
+def test_keyed_poses_refuses_non_rigid():
+    good = "c/s/000001 " + " ".join(str(v) for v in np.eye(4).reshape(16)) + "\n"
+    assert set(rf.parse_keyed_poses(good.encode(), "sub.txt")) == {"c/s/000001"}
+    bad = "c/s/000001 " + " ".join(str(v) for v in (2 * np.eye(4)).reshape(16)) + "\n"
+    with pytest.raises(ReleaseError, match="sub.txt:1: not a rigid pose"):
+        rf.parse_keyed_poses(bad.encode(), "sub.txt")
+    with pytest.raises(ReleaseError, match="listed twice"):
+        rf.parse_keyed_poses((good + good).encode(), "sub.txt")
+
+
+# ----------------------------------------------------------------------------------------------
+# Fuzzing: arbitrary bytes give an AglocError subclass, never another exception
+
+_NUMERIC_TEXT = st.lists(
+    st.one_of(st.sampled_from(["0", "1", "-1", "1e3", "nan", "inf", "1e999", "0.5", "", " ", "x", "1_0", "\t",
+                               "\r", "#", "\x00", "é", "..", "/", "a.jpg", "p.las", "0x10", "+.5", "-.e1"]),
+              st.text(max_size=6)),
+    max_size=60).map(lambda toks: " ".join(toks).replace("  ", "\n").encode("utf-8", "surrogatepass"))
+
+_BYTES = st.one_of(st.binary(max_size=400), _NUMERIC_TEXT)
+
+
+def _only_agloc_errors(fn, data: bytes) -> None:
+    with contextlib.suppress(AglocError):
+        fn(data)
+
+
+@FUZZ
+@given(_BYTES)
+def test_fuzz_poses_reader(data):
+    _only_agloc_errors(lambda d: rf.parse_poses(d, "poses.txt"), data)
+
+
+@FUZZ
+@given(_BYTES)
+def test_fuzz_patch_index_reader(data):
+    _only_agloc_errors(lambda d: rf.parse_patch_index(d, "patch_index.txt"), data)
+
+
+@FUZZ
+@given(_BYTES)
+def test_fuzz_times_sigmas_intrinsics_keyed(data):
+    for fn in (rf.parse_times, rf.parse_poses_sigma, rf.parse_intrinsics, rf.parse_positions):
+        _only_agloc_errors(lambda d, fn=fn: fn(d, "f.txt"), data)
+    for fn in (rf.parse_keyed_poses, rf.parse_key_lists, rf.parse_keyed_positions):
+        _only_agloc_errors(lambda d, fn=fn: fn(d, "f.txt"), data)
+
+
+_MANIFEST_TEXT = st.lists(
+    st.tuples(st.sampled_from(["0" * 64, "a" * 64, "xyz", "A" * 64]), st.sampled_from(["  ", " *", " ", "\t"]),
+              st.one_of(st.sampled_from(["a/b.txt", "../x", "/etc/passwd", "C:\\x", "a//b", "a/./b", ".hid",
+                                         "MANIFEST.sha256", "a/b.txt", "x\x00y", "A/B.TXT"]), st.text(max_size=12))),
+    max_size=8).map(lambda rows: "".join(f"{h}{sep}{p}\n" for h, sep, p in rows).encode("utf-8", "surrogatepass"))
+
+
+@FUZZ
+@given(st.one_of(st.binary(max_size=300), _MANIFEST_TEXT))
+def test_fuzz_manifest_parser(data):
+    try:
+        entries = parse_manifest(data, "MANIFEST.sha256")
+    except (ReleaseError, SecurityError):
+        return
+    for _, rel in entries:  # anything accepted stays inside the release
+        assert not rel.startswith("/") and ".." not in rel.split("/") and "\\" not in rel
