@@ -211,28 +211,100 @@ class OdometryParams(_Model):
     max_correspondence_m: float = Field(1.5, gt=0, description="GICP correspondence distance, m")
     keyframe_distance_m: float = Field(1.0, gt=0, description="distance between graph keyframes, m")
     deskew: bool = Field(True, description="undistort scans with per-point time and the IMU")
+    map_voxel_m: float = Field(1.0, gt=0, description="voxel of the local Gaussian voxel map (VGICP), m")
+    num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")
+    max_iterations: int = Field(20, ge=1, description="GICP iterations per scan")
+    lru_horizon: int = Field(100, ge=1, description="voxels unseen for this many scans leave the local map")
+    lru_clear_cycle: int = Field(10, ge=1, description="local map clean-up every this many scans")
+    min_points: int = Field(100, ge=10, description="a scan with fewer points after downsampling is an error")
+    keyframe_voxel_m: float = Field(0.2, gt=0, description="voxel of the stored keyframe clouds, m")
+    sensor_height_m: float | None = Field(None, gt=0, description="LiDAR height above the road, a hint for "
+                                          "ground segmentation, m (None: estimated per scan)")
+    min_sigma_translation_m: float = Field(0.02, gt=0, description="edge information is capped so no "
+                                           "direction is surer than this per keyframe edge, m")
+    min_sigma_rotation_deg: float = Field(0.05, gt=0, description="the same cap for rotation, degrees")
+    num_threads: int = Field(1, ge=1, le=64, description="threads for small_gicp")
 
 
 class SubmapParams(_Model):
     length_m: float = Field(50.0, gt=0, description="submap length along the trajectory, m")
     overlap_m: float = Field(10.0, ge=0, description="overlap between consecutive submaps, m")
     voxel_size_m: float = Field(0.2, gt=0, description="submap voxel size, m")
+    footprint_radius_m: float = Field(40.0, gt=0, description="submap footprint: points within this of the "
+                                      "keyframe track, m")
+
+    @model_validator(mode="after")
+    def _overlap_below_length(self) -> SubmapParams:
+        if self.overlap_m >= self.length_m:
+            raise ValueError("overlap_m must be smaller than length_m (submaps must advance)")
+        return self
 
 
 class RegistrationParams(_Model):
+    # -- ALS features (agloc.als_features)
+    als_voxel_m: float = Field(0.25, ge=0, description="ALS thinning before features, one real point a voxel, m")
+    feature_k: int = Field(16, ge=5, description="neighbours for ALS eigenvalue features")
+    supervoxel_m: float = Field(1.0, gt=0, description="supervoxel seed size for roof segmentation, m")
+    merge_angle_deg: float = Field(12.0, gt=0, le=90, description="supervoxels merge below this normal angle, deg")
+    merge_distance_m: float = Field(0.25, gt=0, description="...and when each centroid is this close to the "
+                                    "other's plane, m")
+    roof_min_planarity: float = Field(0.5, ge=0, le=1, description="a roof segment's planarity is above this")
+    roof_max_verticality: float = Field(0.3, ge=0, le=1, description="a roof segment's verticality is below this")
+    roof_min_area_m2: float = Field(12.0, gt=0, description="smaller roof segments are dropped, m^2")
+    roof_link_m: float = Field(0.8, gt=0, description="roof planes closer than this (in plan) form one roof, m")
+    hull: Literal["convex", "concave", "auto"] = Field(
+        "auto", description="roof outline: convex hull (paper), concave hull, or auto (convex unless the concave "
+        "hull is clearly smaller, as for L-shaped buildings)")
+    concave_ratio: float = Field(0.3, ge=0, le=1, description="shapely concave_hull ratio")
+    auto_convexity: float = Field(0.93, gt=0, le=1, description="auto: concave when its area is below this "
+                                  "fraction of the convex hull's")
+    facade_offset_factor: float = Field(0.0, ge=0, le=2, description="outline pushed outward by this times the "
+                                        "ALS spacing (expected gap of the outermost roof points to the wall)")
+    facade_step_m: float = Field(0.0, ge=0, description="façade sampling step; 0 = the ALS spacing, m")
+    facade_min_height_m: float = Field(2.0, ge=0, description="no façade below this wall height, m")
+    ground_weight: float = Field(1.0, gt=0, description="registration weight of ALS ground points")
+    roof_weight: float = Field(1.0, gt=0, description="registration weight of roof points")
+    facade_weight: float = Field(0.5, gt=0, description="registration weight of completed façade points")
+    other_weight: float = Field(0.5, gt=0, description="registration weight of other non-ground planar points")
+    other_max_scattering: float = Field(0.15, gt=0, le=1, description="non-roof points kept below this scattering")
+    region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")
+    region_margin_m: float = Field(30.0, ge=0, description="margin read around a streaming region, m")
+    # -- registration (agloc.registration)
     voxel_schedule_m: list[float] = Field(default_factory=lambda: [2.0, 1.0, 0.5],
                                           description="coarse-to-fine voxel sizes, m")
-    max_correspondence_schedule_m: list[float] = Field(default_factory=lambda: [5.0, 2.0, 1.0],
+    max_correspondence_schedule_m: list[float] = Field(default_factory=lambda: [6.0, 2.0, 1.0],
                                                        description="correspondence distances per level, m")
+    max_iterations: int = Field(30, ge=1, description="GICP iterations per level")
+    coarse_starts_m: float = Field(3.0, ge=0, description="extra coarse-level starts this far around the initial "
+                                   "position (0: none) when the first fit is poor; the best by inlier count wins")
+    coarse_retry_fraction: float = Field(0.6, ge=0, le=1, description="the coarse fit is poor when fewer than "
+                                         "this fraction of points have an ALS point within the finest distance")
+    ground_first: bool = Field(True, description="level the submap on the ALS ground (z) before GICP")
     use_facades: bool = Field(True, description="add completed façade points to the ALS target")
+    robust_kernel: Literal["huber", "cauchy"] = Field("cauchy", description="robust kernel of the final refinement")
+    robust_k_m: float = Field(0.1, gt=0, description="robust kernel width, m")
+    refine_iterations: int = Field(4, ge=0, description="weighted robust point-to-plane refinement steps")
+    inlier_distance_m: float = Field(0.3, gt=0, description="a residual below this is an inlier, m")
+    sigma_floor_m: float = Field(0.03, gt=0, description="smallest per-point sigma used for the information, m")
+    information_scale: float = Field(0.1, gt=0, le=1, description="information shrink for correlated residuals")
     min_inlier_ratio: float = Field(0.5, ge=0, le=1, description="reject below this inlier ratio")
-    max_rmse_m: float = Field(0.25, gt=0, description="reject above this inlier RMSE, m")
-    degeneracy_ratio: float = Field(1e-3, gt=0, description="eigenvalue ratio flagging a weak direction")
+    min_structure_inlier_ratio: float = Field(0.35, ge=0, le=1, description="reject below this inlier ratio of the "
+                                              "non-ground points (a horizontal mismatch hides behind the ground)")
+    max_rmse_m: float = Field(0.12, gt=0, description="reject above this inlier RMSE, m")
+    max_correction_m: float = Field(12.0, gt=0, description="reject a correction larger than this from the "
+                                    "initial pose, m")
+    degeneracy_ratio: float = Field(1e-2, gt=0, description="eigenvalue ratio flagging a weak direction")
+    degeneracy_length_m: float = Field(10.0, gt=0, description="lever arm that puts rotation and translation "
+                                       "eigenvalues on one scale, m")
+    degenerate_shrink: float = Field(0.01, gt=0, le=1, description="weak-direction information is multiplied by this")
+    num_threads: int = Field(2, ge=1, description="GICP threads")
 
     @model_validator(mode="after")
     def _same_length(self) -> RegistrationParams:
         if len(self.voxel_schedule_m) != len(self.max_correspondence_schedule_m):
             raise ValueError("voxel_schedule_m and max_correspondence_schedule_m need the same length")
+        if not self.voxel_schedule_m:
+            raise ValueError("voxel_schedule_m needs at least one level")
         return self
 
 
@@ -240,6 +312,20 @@ class LoopParams(_Model):
     enabled: bool = True
     iou_threshold: float = Field(0.3, gt=0, le=1, description="footprint IoU for a candidate pair")
     min_time_gap_s: float = Field(30.0, ge=0, description="a revisit must be at least this much later, s")
+    voxel_m: float = Field(0.5, gt=0, description="downsampling before keypoints and descriptors, m")
+    iss_salient_radius_m: float = Field(2.0, gt=0, description="ISS salient radius, m")
+    iss_non_max_radius_m: float = Field(1.5, gt=0, description="ISS non-maximum suppression radius, m")
+    fpfh_radius_m: float = Field(2.5, gt=0, description="FPFH feature radius, m")
+    ransac_distance_m: float = Field(1.0, gt=0, description="RANSAC inlier distance, m")
+    ransac_iterations: int = Field(100_000, ge=100, description="RANSAC iterations")
+    gicp_voxel_m: float = Field(0.5, gt=0, description="GICP refinement voxel, m")
+    gicp_max_correspondence_m: float = Field(1.0, gt=0, description="GICP refinement correspondence distance, m")
+    min_fitness: float = Field(0.4, ge=0, le=1, description="reject below this overlap fitness after GICP")
+    max_rmse_m: float = Field(0.15, gt=0, description="reject above this inlier RMSE, m")
+    max_deviation_m: float = Field(10.0, gt=0, description="reject a loop this far from the odometry prior, m")
+    max_deviation_deg: float = Field(10.0, gt=0, description="...or this much rotation away from it, deg")
+    consistency_m: float = Field(1.0, gt=0, description="loops whose corrections disagree with the others' "
+                                 "consensus by more than this are rejected, m")
 
 
 class GraphParams(_Model):
@@ -250,7 +336,21 @@ class GraphParams(_Model):
     use_loops: bool = True
     gnss_robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"
     gnss_robust_k: float = Field(1.0, gt=0, description="robust kernel width, in sigmas")
+    loop_robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"
+    loop_robust_k: float = Field(1.0, gt=0, description="loop-closure robust kernel width, in sigmas")
+    gnss_max_dt_s: float = Field(0.25, gt=0, description="a fix farther than this from every keyframe is skipped, s")
+    gnss_velocity_sigma_m_s: float = Field(0.5, ge=0, description="velocity uncertainty used to inflate a fix "
+                                           "moved to its nearest keyframe's stamp, m/s")
+    bias_prior_acc_sigma: float = Field(0.1, gt=0, description="prior 1-sigma of the first accelerometer bias, m/s^2")
+    bias_prior_gyro_sigma: float = Field(0.01, gt=0, description="prior 1-sigma of the first gyroscope bias, rad/s")
+    imu_integration_sigma: float = Field(1e-4, gt=0, description="preintegration position integration noise")
     max_iterations: int = Field(100, ge=1)
+    relative_error_tol: float = Field(1e-6, gt=0, description="LM stops when the error changes less than this")
+    linear_solver: Literal["multifrontal_cholesky", "multifrontal_qr", "sequential_cholesky", "sequential_qr",
+                           "cholmod"] = Field("multifrontal_cholesky",
+                                              description="LM linear solver (chosen by benchmarks/bench_graph.py)")
+    ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
+    compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
 
 
 class PackagingParams(_Model):

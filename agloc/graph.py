@@ -1,0 +1,575 @@
+"""The tightly coupled multi-sensor pose graph (paper section 4.3) and its solution.
+
+States, one set per LiDAR keyframe k:
+  ``X_k`` gtsam ``Pose3`` = ``T_map_imu`` at the keyframe stamp (the IMU/body pose, so the IMU and the
+  GNSS lever arm act on it directly), ``V_k`` velocity of the IMU in the map frame (m/s) and ``B_k``
+  ``imuBias.ConstantBias`` (accelerometer m/s^2, gyroscope rad/s).
+LiDAR measurements (odometry, loops, aerial priors) are about ``T_map_lidar`` and are moved onto the
+body frame here with ``T_imu_lidar`` (measurement and information), so callers never see the body frame:
+the result is ``T_map_lidar`` again.
+
+Factors (each switchable in ``GraphParams``):
+  IMU ``CombinedImuFactor`` between consecutive keyframes (noise and bias random walk from the profile),
+  GNSS ``GPSFactorArm`` with the antenna lever arm under a robust kernel, odometry ``BetweenFactorPose3``,
+  loops ``BetweenFactorPose3`` under a robust kernel, aerial-ground ``PriorFactorPose3`` carrying the ALS
+  registration's information (degenerate directions weak). The map frame is the city ENU frame, i.e.
+  the ALS frame, so the aerial priors tie the solution to the ALS.
+
+Information matrices are (6, 6) in GTSAM's Pose3 tangent order ``[rot (rad), trans (m)]`` and in the
+local (right) tangent space: a measured pose ``T`` with error ``xi`` means ``T_true = T @ Exp(xi)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from agloc.errors import CalibrationError, GraphError
+from agloc.trajectory import Trajectory, invert_T
+
+if TYPE_CHECKING:
+    from agloc.config import GraphParams, ImuSensor
+    from agloc.geo import EnuFrame
+    from agloc.sensors import GnssData, ImuData
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "AerialPrior",
+    "GnssPositions",
+    "GraphInputs",
+    "GraphResult",
+    "RelativePose",
+    "RelativePoseLike",
+    "ablation",
+    "camera_trajectory",
+    "gnss_to_enu",
+    "lidar_poses_at",
+    "optimize",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Input containers
+
+
+@runtime_checkable
+class RelativePoseLike(Protocol):
+    """Anything shaped like ``agloc.odometry.RelativePose`` (odometry and loop edges)."""
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+
+
+@dataclass
+class RelativePose:
+    """A relative LiDAR pose between keyframes i and j.
+
+    T_i_j: (4, 4) maps keyframe j's LiDAR frame into keyframe i's (``T_map_i^-1 @ T_map_j``).
+    information: (6, 6) in GTSAM Pose3 tangent order [rot, trans], local tangent of ``T_i_j``.
+    """
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+
+
+@dataclass
+class AerialPrior:
+    """Pose of one keyframe measured by registering its submap to the ALS.
+
+    T_map_lidar: (4, 4) measured ``T_map_lidar`` of that keyframe, city ENU (= ALS) frame.
+    information: (6, 6) GTSAM order [rot, trans], local tangent; degenerate directions already weak.
+    """
+
+    keyframe: int
+    T_map_lidar: np.ndarray
+    information: np.ndarray
+
+
+@dataclass
+class GnssPositions:
+    """GNSS antenna positions: stamps (N,) s; positions_enu (N, 3) m city ENU; cov (N, 3, 3) m^2 ENU."""
+
+    stamps: np.ndarray
+    positions_enu: np.ndarray
+    cov: np.ndarray
+
+    def __len__(self) -> int:
+        return int(np.asarray(self.stamps).shape[0])
+
+
+def _identity() -> np.ndarray:
+    return np.eye(4)
+
+
+def _zeros3() -> np.ndarray:
+    return np.zeros(3)
+
+
+@dataclass
+class GraphInputs:
+    """Everything the graph is built from.
+
+    stamps: (K,) s keyframe stamps, strictly increasing. T_map_lidar_init: (K, 4, 4) initial poses
+    (LiDAR odometry aligned to the map). odometry, loops: relative LiDAR poses (``RelativePoseLike``).
+    aerial: ALS registration priors. gnss: antenna positions or None. imu: IMU samples (IMU frame) or
+    None. imu_params: the profile's IMU noise. T_imu_lidar: (4, 4) maps LiDAR points into the IMU
+    frame. lever_arm_imu: (3,) m, GNSS antenna phase centre in the IMU frame.
+    """
+
+    stamps: np.ndarray
+    T_map_lidar_init: np.ndarray
+    odometry: list[Any]
+    loops: list[Any]
+    aerial: list[AerialPrior]
+    gnss: GnssPositions | None
+    imu: ImuData | None
+    imu_params: ImuSensor
+    T_imu_lidar: np.ndarray = field(default_factory=_identity)
+    lever_arm_imu: np.ndarray = field(default_factory=_zeros3)
+
+
+@dataclass
+class GraphResult:
+    """The solved graph.
+
+    trajectory: ``T_map_lidar`` at the keyframe stamps. sigma_position_m: (K,) sqrt of the trace of
+    the LiDAR position marginal covariance, m (NaN if marginals were off). sigma_rotation_deg: (K,)
+    sqrt of the trace of the rotation marginal, degrees. velocities: (K, 3) IMU velocity, m/s, map
+    frame (NaN without IMU). biases: (K, 6) [acc m/s^2 (3), gyro rad/s (3)] in the IMU frame.
+    iterations, initial_error, final_error (GTSAM's 0.5 * sum of squared whitened errors), time_s
+    (build + solve + marginals), factor_counts: factors per kind.
+    """
+
+    trajectory: Trajectory
+    sigma_position_m: np.ndarray
+    sigma_rotation_deg: np.ndarray
+    velocities: np.ndarray
+    biases: np.ndarray
+    iterations: int
+    initial_error: float
+    final_error: float
+    time_s: float
+    factor_counts: dict[str, int]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def gnss_to_enu(gnss: GnssData, frame: EnuFrame) -> GnssPositions:
+    """Antenna fixes in the city ENU frame; NO_FIX samples are skipped.
+
+    The NavSatFix covariance is already in local ENU axes; over a city the local and the city ENU
+    axes differ by well under a milliradian, so it is used as is.
+    """
+    from agloc.sensors import STATUS_NO_FIX
+
+    status = np.asarray(gnss.status)
+    keep = status != STATUS_NO_FIX if status.size else np.ones(len(gnss), dtype=bool)
+    stamps = np.asarray(gnss.stamps, dtype=np.float64)[keep]
+    if len(stamps) == 0:
+        return GnssPositions(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    positions = frame.geodetic_to_enu(np.asarray(gnss.lat)[keep], np.asarray(gnss.lon)[keep],
+                                      np.asarray(gnss.h)[keep])
+    cov = np.asarray(gnss.cov_enu, dtype=np.float64)[keep]
+    return GnssPositions(stamps, np.asarray(positions, dtype=np.float64).reshape(-1, 3), cov)
+
+
+# --------------------------------------------------------------------------------------------
+# Pose transfer
+
+
+def _check_rigid(T: np.ndarray, name: str) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise CalibrationError(f"{name} must be a finite (4, 4) matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or \
+            not np.allclose(T[3], [0, 0, 0, 1]):
+        raise CalibrationError(f"{name} is not a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+    return T
+
+
+def lidar_poses_at(lidar: Trajectory, stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` (inside the keyframe span) by SE(3) interpolation."""
+    return lidar.interpolate(np.asarray(stamps, dtype=np.float64))
+
+
+def camera_trajectory(lidar: Trajectory, stamps: np.ndarray, T_cam_lidar: np.ndarray) -> Trajectory:
+    """Camera poses ``T_map_cam = T_map_lidar(t) @ T_cam_lidar^-1`` at the image ``stamps``.
+
+    With these, an ALS point projects as ``p_img = K @ T_map_cam^-1 @ p_als``
+    ``= K @ T_cam_lidar @ T_map_lidar^-1 @ p_als`` (the paper's projection equation).
+    """
+    T = _check_rigid(T_cam_lidar, "T_cam_lidar")
+    return lidar_poses_at(lidar, stamps).transformed(invert_T(T), "camera")
+
+
+# --------------------------------------------------------------------------------------------
+# Graph construction
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a rigid transform in GTSAM order [rot, trans]."""
+    R = T[:3, :3]
+    t = T[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = tx @ R
+    return A
+
+
+def _robust(kernel: str, k: float, base: Any) -> Any:
+    import gtsam
+
+    if kernel == "none":
+        return base
+    m = gtsam.noiseModel.mEstimator
+    est = m.Cauchy.Create(k) if kernel == "cauchy" else m.Huber.Create(k)
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def _information_model(info: np.ndarray, what: str) -> Any:
+    import gtsam
+
+    info = np.asarray(info, dtype=np.float64)
+    if info.shape != (6, 6) or not np.all(np.isfinite(info)):
+        raise GraphError(f"{what}: information must be a finite (6, 6) matrix, got shape {info.shape}")
+    info = 0.5 * (info + info.T)
+    if np.linalg.eigvalsh(info).min() <= 0:
+        raise GraphError(f"{what}: information matrix must be positive definite (give degenerate "
+                         "directions a small positive weight, not zero)")
+    return gtsam.noiseModel.Gaussian.Information(info)
+
+
+def _check_inputs(inputs: GraphInputs) -> tuple[np.ndarray, np.ndarray]:
+    stamps = np.asarray(inputs.stamps, dtype=np.float64)
+    T_init = np.asarray(inputs.T_map_lidar_init, dtype=np.float64)
+    K = stamps.shape[0]
+    if stamps.ndim != 1 or K < 2:
+        raise GraphError(f"graph needs at least two keyframe stamps as a (K,) array, got shape {stamps.shape}")
+    if np.any(np.diff(stamps) <= 0):
+        raise GraphError("keyframe stamps must be strictly increasing")
+    if T_init.shape != (K, 4, 4):
+        raise GraphError(f"T_map_lidar_init must be (K, 4, 4) with K={K} keyframes, got {T_init.shape}")
+    for name, edges in (("odometry", inputs.odometry), ("loops", inputs.loops)):
+        for e in edges:
+            if not (0 <= int(e.i) < K and 0 <= int(e.j) < K) or int(e.i) == int(e.j):
+                raise GraphError(f"{name} edge ({e.i}, {e.j}) must join two different keyframes in [0, {K})")
+    for a in inputs.aerial:
+        if not 0 <= int(a.keyframe) < K:
+            raise GraphError(f"aerial prior on keyframe {a.keyframe} outside [0, {K})")
+    return stamps, T_init
+
+
+def _velocities_init(stamps: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(K, 3) finite-difference velocities of the initial body positions, m/s."""
+    return np.column_stack([np.gradient(positions[:, k], stamps) for k in range(3)])
+
+
+def _imu_preintegration_params(p: ImuSensor, params: GraphParams) -> Any:
+    import gtsam
+
+    pp = gtsam.PreintegrationCombinedParams.MakeSharedU(p.gravity_m_s2)
+    pp.setAccelerometerCovariance(np.eye(3) * p.accel_noise_density**2)
+    pp.setGyroscopeCovariance(np.eye(3) * p.gyro_noise_density**2)
+    pp.setIntegrationCovariance(np.eye(3) * params.imu_integration_sigma**2)
+    pp.setBiasAccCovariance(np.eye(3) * p.accel_bias_random_walk**2)
+    pp.setBiasOmegaCovariance(np.eye(3) * p.gyro_bias_random_walk**2)
+    return pp
+
+
+def _imu_intervals(imu: ImuData, stamps: np.ndarray, max_gap_s: float) -> list[list[tuple[int, float]]]:
+    """Per keyframe interval [t_k, t_k+1]: (sample index, dt) pieces, or [] if the IMU has a gap there.
+
+    Sample i's measurement is held from its stamp to the next sample's stamp (zero-order hold).
+    """
+    ts = np.asarray(imu.stamps, dtype=np.float64)
+    n = len(ts)
+    out: list[list[tuple[int, float]]] = []
+    for k in range(len(stamps) - 1):
+        ta, tb = stamps[k], stamps[k + 1]
+        if n == 0 or ts[0] > ta + max_gap_s or ts[-1] < tb - max_gap_s:
+            out.append([])
+            continue
+        i0 = max(int(np.searchsorted(ts, ta, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(ts, tb, side="left"))
+        pieces: list[tuple[int, float]] = []
+        ok = True
+        for i in range(i0, min(i1, n)):
+            s0 = max(ts[i], ta)
+            s1 = min(ts[i + 1], tb) if i + 1 < n else tb
+            if i + 1 < n and ts[i + 1] - ts[i] > max_gap_s and ts[i + 1] > ta and ts[i] < tb:
+                ok = False
+                break
+            if s1 > s0:
+                pieces.append((i, s1 - s0))
+        covered = sum(dt for _, dt in pieces)
+        out.append(pieces if ok and covered > (tb - ta) - max_gap_s else [])
+    return out
+
+
+def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str, int], dict[str, Any]]:
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    stamps, T_init = _check_inputs(inputs)
+    K = len(stamps)
+    T_imu_lidar = _check_rigid(inputs.T_imu_lidar, "T_imu_lidar")
+    T_lidar_imu = invert_T(T_imu_lidar)
+    # information in the LiDAR tangent -> body tangent: xi_b = Ad(T_imu_lidar) xi_l
+    A_inv = _adjoint(T_lidar_imu)
+    lever = np.asarray(inputs.lever_arm_imu, dtype=np.float64).reshape(3)
+
+    def to_body_info(info: np.ndarray) -> np.ndarray:
+        return A_inv.T @ np.asarray(info, dtype=np.float64) @ A_inv
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    counts = {"imu": 0, "gnss": 0, "odometry": 0, "loop": 0, "aerial": 0, "prior": 0}
+    touched = np.zeros(K, dtype=bool)
+
+    T_init_body = T_init @ T_lidar_imu
+    for k in range(K):
+        values.insert(X(k), gtsam.Pose3(T_init_body[k]))
+
+    use_imu = params.use_imu and inputs.imu is not None and len(inputs.imu) > 1
+    if use_imu:
+        assert inputs.imu is not None
+        imu = inputs.imu
+        vel0 = _velocities_init(stamps, T_init_body[:, :3, 3])
+        for k in range(K):
+            values.insert(V(k), vel0[k])
+            values.insert(B(k), gtsam.imuBias.ConstantBias())
+        bias_sigmas = np.r_[np.full(3, params.bias_prior_acc_sigma), np.full(3, params.bias_prior_gyro_sigma)]
+        graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(),
+                                                gtsam.noiseModel.Diagonal.Sigmas(bias_sigmas)))
+        counts["prior"] += 1
+        pp = _imu_preintegration_params(inputs.imu_params, params)
+        acc = np.asarray(imu.acc, dtype=np.float64)
+        gyro = np.asarray(imu.gyro, dtype=np.float64)
+        intervals = _imu_intervals(imu, stamps, inputs.imu_params.max_gap_s)
+        weak_v = gtsam.noiseModel.Isotropic.Sigma(3, 30.0)
+        for k, pieces in enumerate(intervals):
+            if not pieces:
+                # an IMU outage: keep the bias chain and the velocities determined
+                dt = stamps[k + 1] - stamps[k]
+                rw = np.r_[np.full(3, inputs.imu_params.accel_bias_random_walk),
+                           np.full(3, inputs.imu_params.gyro_bias_random_walk)] * np.sqrt(dt)
+                graph.add(gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(),
+                                                          gtsam.noiseModel.Diagonal.Sigmas(np.maximum(rw, 1e-9))))
+                for kk in (k, k + 1):
+                    graph.add(gtsam.PriorFactorVector(V(kk), vel0[kk], weak_v))
+                counts["prior"] += 2
+                continue
+            pim = gtsam.PreintegratedCombinedMeasurements(pp, gtsam.imuBias.ConstantBias())
+            for i, dt in pieces:
+                pim.integrateMeasurement(acc[i], gyro[i], dt)
+            graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
+            counts["imu"] += 1
+            touched[k] = touched[k + 1] = True
+
+    if params.use_odometry:
+        for e in inputs.odometry:
+            i, j = int(e.i), int(e.j)
+            T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
+            model = _information_model(to_body_info(e.information), f"odometry edge ({i}, {j})")
+            graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_b), model))
+            counts["odometry"] += 1
+            touched[i] = touched[j] = True
+
+    if params.use_loops:
+        for e in inputs.loops:
+            i, j = int(e.i), int(e.j)
+            T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
+            base = _information_model(to_body_info(e.information), f"loop edge ({i}, {j})")
+            model = _robust(params.loop_robust_kernel, params.loop_robust_k, base)
+            graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_b), model))
+            counts["loop"] += 1
+
+    if params.use_aerial:
+        for a in inputs.aerial:
+            k = int(a.keyframe)
+            T_b = _check_rigid(a.T_map_lidar, f"aerial prior on keyframe {k}") @ T_lidar_imu
+            model = _information_model(to_body_info(a.information), f"aerial prior on keyframe {k}")
+            graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_b), model))
+            counts["aerial"] += 1
+            touched[k] = True
+
+    if params.use_gnss and inputs.gnss is not None and len(inputs.gnss):
+        g = inputs.gnss
+        gs = np.asarray(g.stamps, dtype=np.float64)
+        gp = np.asarray(g.positions_enu, dtype=np.float64).reshape(-1, 3)
+        gc = np.asarray(g.cov, dtype=np.float64).reshape(-1, 3, 3)
+        if not (len(gs) == len(gp) == len(gc)):
+            raise GraphError(f"GNSS stamps {gs.shape}, positions {gp.shape} and cov {gc.shape} differ in length")
+        vel_body = _velocities_init(stamps, T_init_body[:, :3, 3])
+        idx = np.clip(np.searchsorted(stamps, gs), 1, K - 1)
+        nearest = np.where(np.abs(gs - stamps[idx - 1]) <= np.abs(gs - stamps[idx]), idx - 1, idx)
+        for n in range(len(gs)):
+            k = int(nearest[n])
+            dt = stamps[k] - gs[n]
+            if abs(dt) > params.gnss_max_dt_s or not np.all(np.isfinite(gp[n])):
+                continue
+            # move the fix to the keyframe stamp along the initial velocity, and say so in its noise
+            meas = gp[n] + vel_body[k] * dt
+            cov = 0.5 * (gc[n] + gc[n].T) + np.eye(3) * (params.gnss_velocity_sigma_m_s * dt) ** 2
+            if np.linalg.eigvalsh(cov).min() <= 0:
+                raise GraphError(f"GNSS fix {n} at t={gs[n]:.3f}: covariance is not positive definite")
+            base = gtsam.noiseModel.Gaussian.Covariance(cov)
+            model = _robust(params.gnss_robust_kernel, params.gnss_robust_k, base)
+            graph.add(gtsam.GPSFactorArm(X(k), meas, lever, model))
+            counts["gnss"] += 1
+            touched[k] = True
+
+    if counts["gnss"] == 0 and counts["aerial"] == 0:
+        # no absolute information: hold the first pose where the initial trajectory puts it
+        graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_init_body[0]),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+        counts["prior"] += 1
+        touched[0] = True
+    if not touched.all():
+        missing = np.flatnonzero(~touched)
+        raise GraphError(f"{len(missing)} keyframe(s) have no factor (first: {missing[:5].tolist()}); "
+                         "enable odometry or IMU, or give those keyframes measurements")
+    meta = {"use_imu": use_imu, "T_imu_lidar": T_imu_lidar, "K": K, "stamps": stamps}
+    return graph, values, counts, meta
+
+
+def _lm_params(params: GraphParams) -> Any:
+    import gtsam
+
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(params.max_iterations)
+    lm.setRelativeErrorTol(params.relative_error_tol)
+    lm.setAbsoluteErrorTol(1e-9)
+    lm.setLinearSolverType(params.linear_solver.upper())
+    lm.setOrderingType(params.ordering.upper())
+    return lm
+
+
+def _bayes_tree(graph: Any, result: Any, params: GraphParams) -> Any:
+    """Bayes tree of the graph linearised at the solution, for marginal covariances.
+
+    Cholesky first (fast). IMU bias chains are stiff (information ~1e10) while a GNSS outage
+    leaves drift directions weak (~1e-6), a condition number past 1e16 where Cholesky without LM's
+    damping breaks down; QR works on the square root and survives that, so it is the fallback.
+    """
+    import gtsam
+
+    lin = graph.linearize(result)
+    if params.ordering == "metis":
+        ordering = gtsam.Ordering.MetisGaussianFactorGraph(lin)
+    else:
+        ordering = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
+    try:
+        return lin.eliminateMultifrontal(ordering)  # the default elimination: Cholesky
+    except RuntimeError:
+        log.info("graph: Cholesky marginals ill-conditioned, using QR")
+    try:
+        return lin.eliminateMultifrontal(ordering, gtsam.EliminateQR)
+    except RuntimeError as exc:
+        raise GraphError(f"marginal covariances could not be computed: {exc}") from None
+
+
+def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
+    """Build the graph, solve it with Levenberg-Marquardt, and keep per-keyframe marginal sigmas."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    t0 = time.perf_counter()
+    graph, values, counts, meta = _build(inputs, params)
+    t1 = time.perf_counter()
+    initial_error = float(graph.error(values))
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(params))
+    try:
+        result = optimizer.optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"pose graph could not be solved ({len(inputs.stamps)} keyframes, factors "
+                         f"{counts}): {exc}") from None
+    t2 = time.perf_counter()
+    final_error = float(graph.error(result))
+    if not np.isfinite(final_error):
+        raise GraphError(f"pose graph solution is not finite (factors {counts})")
+
+    K = meta["K"]
+    T_imu_lidar = meta["T_imu_lidar"]
+    poses = np.stack([result.atPose3(X(k)).matrix() for k in range(K)]) @ T_imu_lidar
+    vel = np.full((K, 3), np.nan)
+    bias = np.zeros((K, 6))
+    if meta["use_imu"]:
+        vel = np.stack([result.atVector(V(k)) for k in range(K)])
+        bias = np.stack([result.atConstantBias(B(k)).vector() for k in range(K)])
+
+    sig_p = np.full(K, np.nan)
+    sig_r = np.full(K, np.nan)
+    if params.compute_marginals:
+        tree = _bayes_tree(graph, result, params)
+        # body tangent -> LiDAR tangent: xi_l = Ad(T_lidar_imu) xi_b
+        A = _adjoint(invert_T(T_imu_lidar))
+        for k in range(K):
+            C = A @ tree.marginalCovariance(X(k)) @ A.T
+            sig_r[k] = np.degrees(np.sqrt(max(np.trace(C[:3, :3]), 0.0)))
+            sig_p[k] = np.sqrt(max(np.trace(C[3:, 3:]), 0.0))
+    t3 = time.perf_counter()
+    log.info("graph: %d keyframes, factors %s, error %.3g -> %.3g in %d iterations (%.2f s)",
+             K, counts, initial_error, final_error, optimizer.iterations(), t3 - t0)
+    return GraphResult(
+        trajectory=Trajectory(meta["stamps"], poses, "lidar"),
+        sigma_position_m=sig_p,
+        sigma_rotation_deg=sig_r,
+        velocities=vel,
+        biases=bias,
+        iterations=int(optimizer.iterations()),
+        initial_error=initial_error,
+        final_error=final_error,
+        time_s=t3 - t0,
+        factor_counts=counts,
+        timings={"build_s": t1 - t0, "solve_s": t2 - t1, "marginals_s": t3 - t2},
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Ablation
+
+_ABLATION_STEPS: Sequence[tuple[str, dict[str, bool]]] = (
+    ("GNSS+IMU", {"use_gnss": True, "use_imu": True, "use_odometry": False, "use_aerial": False,
+                  "use_loops": False}),
+    ("+odometry", {"use_gnss": True, "use_imu": True, "use_odometry": True, "use_aerial": False,
+                   "use_loops": False}),
+    ("+aerial", {"use_gnss": True, "use_imu": True, "use_odometry": True, "use_aerial": True,
+                 "use_loops": False}),
+    ("+loops", {"use_gnss": True, "use_imu": True, "use_odometry": True, "use_aerial": True,
+                "use_loops": True}),
+)
+
+
+def ablation(inputs: GraphInputs, params: GraphParams, *, reference: Trajectory | None = None,
+             checkpoints: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """Solve the same sequence with factors added one kind at a time.
+
+    Rows, in order: ``GNSS+IMU``, ``+odometry``, ``+aerial``, ``+loops``; each holds ``name``,
+    ``factor_counts``, ``iterations``, ``final_error``, ``time_s``, ``result`` (the GraphResult) and,
+    with a ``reference`` trajectory, the ``agloc.evaluation.evaluate`` metrics under ``metrics``.
+    """
+    from agloc.evaluation import evaluate
+
+    rows: list[dict[str, Any]] = []
+    for name, switches in _ABLATION_STEPS:
+        p = params.model_copy(update={**switches, "compute_marginals": False})
+        res = optimize(replace(inputs), p)
+        row: dict[str, Any] = {"name": name, "factor_counts": res.factor_counts, "iterations": res.iterations,
+                               "final_error": res.final_error, "time_s": res.time_s, "result": res}
+        if reference is not None:
+            row["metrics"] = evaluate(res.trajectory, reference, checkpoints=checkpoints)
+        rows.append(row)
+    return rows
