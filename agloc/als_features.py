@@ -1,0 +1,395 @@
+"""ALS registration features: ground, building roofs and completed façades (paper section 4.2).
+
+Airborne LiDAR sees roofs and ground well but walls hardly at all, while a street-level scanner
+sees mostly walls. To give the aerial-ground registration something to hold on to, the roofs'
+outlines are projected down to the ground to complete the missing façades:
+
+1. ground = points whose LAS class is a ground class;
+2. non-ground points are grouped into supervoxels (voxel-seeded clusters), merged across adjacent
+   voxels when their normals agree and their centroids lie on each other's planes;
+3. a merged segment is a roof plane where planarity > 0.5 and verticality < 0.3 (eigenvalue
+   features, :mod:`agloc.features`); adjacent roof planes form one roof;
+4. each roof's outline (convex hull as in the paper, or a concave hull) is pushed outward by the
+   expected gap between the outermost roof points and the true wall (half the point spacing, on a
+   jittered grid), and sampled as vertical façade points from the roof edge down to the ALS ground
+   height near it. Façade points carry their own weight for the registration.
+
+Everything is in the city ENU frame. ``extract_als_features_streaming`` processes a large area in
+square regions with a margin so memory stays bounded.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from agloc.config import RegistrationParams
+from agloc.errors import AglocError, TileError
+from agloc.features import eigen_features
+
+log = logging.getLogger(__name__)
+
+KIND_GROUND, KIND_ROOF, KIND_FACADE, KIND_OTHER = 0, 1, 2, 3
+KIND_NAMES = {KIND_GROUND: "ground", KIND_ROOF: "roof", KIND_FACADE: "facade", KIND_OTHER: "other"}
+
+
+@dataclass
+class AlsFeatures:
+    """The ALS side of the registration.
+
+    points: (N, 3) float64, metres, city ENU frame.
+    normals: (N, 3) float32, unit (façade normals horizontal, pointing out of the building).
+    kind: (N,) uint8: 0 ground, 1 roof, 2 completed façade, 3 other non-ground kept.
+    weight: (N,) float32, relative weight of each point in the registration.
+    spacing_m: nominal ALS point spacing the features were built for.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    kind: np.ndarray
+    weight: np.ndarray
+    spacing_m: float = 0.0
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def select(self, mask: np.ndarray) -> AlsFeatures:
+        return AlsFeatures(self.points[mask], self.normals[mask], self.kind[mask], self.weight[mask], self.spacing_m)
+
+    def counts(self) -> dict[str, int]:
+        """Number of points of each kind, by name."""
+        return {name: int(np.count_nonzero(self.kind == k)) for k, name in KIND_NAMES.items()}
+
+    @staticmethod
+    def concatenate(parts: Iterable[AlsFeatures]) -> AlsFeatures:
+        ps = list(parts)
+        if not ps:
+            return _empty(0.0)
+        return AlsFeatures(np.concatenate([p.points for p in ps]), np.concatenate([p.normals for p in ps]),
+                           np.concatenate([p.kind for p in ps]), np.concatenate([p.weight for p in ps]),
+                           max(p.spacing_m for p in ps))
+
+
+def _empty(spacing: float) -> AlsFeatures:
+    return AlsFeatures(np.zeros((0, 3)), np.zeros((0, 3), np.float32), np.zeros(0, np.uint8),
+                       np.zeros(0, np.float32), spacing)
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks
+
+
+def _voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one input point per voxel (the first): keeps real positions, unlike averaging."""
+    if voxel <= 0 or len(points) == 0:
+        return np.arange(len(points))
+    key = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: RegistrationParams) -> np.ndarray:
+    """Segment id per point: voxel-seeded clusters merged across neighbouring voxels on normals and centroids."""
+    size = params.supervoxel_m
+    key = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
+    vox, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    nv = len(vox)
+    cnt = np.bincount(inv, minlength=nv).astype(np.float64)
+    cen = np.stack([np.bincount(inv, points[:, i], nv) for i in range(3)], 1) / cnt[:, None]
+    nsum = np.stack([np.bincount(inv, normals[:, i].astype(np.float64), nv) for i in range(3)], 1)
+    nrm = nsum / np.maximum(np.linalg.norm(nsum, axis=1, keepdims=True), 1e-12)
+    coherent = np.linalg.norm(nsum, axis=1) / cnt  # 1 when every normal in the voxel agrees
+
+    # neighbour pairs among the 13 forward offsets of the 26-neighbourhood, via a hash of voxel keys
+    span = vox.max(axis=0) + 3
+    code = ((vox[:, 0] + 1) * span[1] + (vox[:, 1] + 1)) * span[2] + (vox[:, 2] + 1)
+    order = np.argsort(code)
+    sorted_code = code[order]
+    rows, cols = [], []
+    offs = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) > (0, 0, 0)]
+    for a, b, o in offs:
+        q = ((vox[:, 0] + 1 + a) * span[1] + (vox[:, 1] + 1 + b)) * span[2] + (vox[:, 2] + 1 + o)
+        pos = np.clip(np.searchsorted(sorted_code, q), 0, nv - 1)
+        hit = sorted_code[pos] == q
+        rows.append(np.nonzero(hit)[0])
+        cols.append(order[pos[hit]])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    cos_ang = np.abs(np.sum(nrm[r] * nrm[c], axis=1))
+    d = cen[c] - cen[r]
+    off_r = np.abs(np.sum(nrm[r] * d, axis=1))
+    off_c = np.abs(np.sum(nrm[c] * d, axis=1))
+    good = ((cos_ang > np.cos(np.deg2rad(params.merge_angle_deg)))
+            & (np.maximum(off_r, off_c) < params.merge_distance_m)
+            & (coherent[r] > 0.8) & (coherent[c] > 0.8))
+    g = coo_matrix((np.ones(int(good.sum())), (r[good], c[good])), shape=(nv, nv))
+    _, lab = connected_components(g, directed=False)
+    return lab[inv]
+
+
+def _roofs(points: np.ndarray, planarity: np.ndarray, normals: np.ndarray, spacing: float,
+           params: RegistrationParams) -> np.ndarray:
+    """Roof id per non-ground point (-1: not a roof)."""
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    seg = _supervoxel_segments(points, normals, params)
+    nseg = int(seg.max()) + 1
+    cnt = np.bincount(seg, minlength=nseg)
+    pla = np.nan_to_num(planarity, nan=0.0).astype(np.float64)
+    med_pla = np.bincount(seg, pla, nseg) / np.maximum(cnt, 1)
+    nsum = np.stack([np.bincount(seg, normals[:, i].astype(np.float64), nseg) for i in range(3)], 1)
+    seg_vert = 1.0 - np.abs(nsum[:, 2]) / np.maximum(np.linalg.norm(nsum, axis=1), 1e-12)
+    min_pts = max(10, int(params.roof_min_area_m2 / max(spacing, 1e-3) ** 2))
+    is_roof_seg = (med_pla > params.roof_min_planarity) & (seg_vert < params.roof_max_verticality) & (cnt >= min_pts)
+    roof_pt = is_roof_seg[seg]
+    roof_id = np.full(n, -1, np.int64)
+    if not roof_pt.any():
+        return roof_id
+    # adjacent roof planes (a ridge, an L) make one roof: connectivity of roof points at ~2 spacings
+    rp = points[roof_pt]
+    tree = cKDTree(rp[:, :2])
+    pairs = tree.query_pairs(params.roof_link_m, output_type="ndarray")
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rp), len(rp)))
+    _, lab = connected_components(g, directed=False)
+    sizes = np.bincount(lab)
+    lab = np.where(sizes[lab] >= min_pts, lab, -1)
+    roof_id[roof_pt] = lab
+    return roof_id
+
+
+def _outline(xy: np.ndarray, params: RegistrationParams, offset: float):  # type: ignore[no-untyped-def]
+    """Roof outline polygon pushed outward by ``offset`` metres (shapely Polygon)."""
+    import shapely
+    from shapely.geometry import MultiPoint
+
+    mp = MultiPoint(xy)
+    hull = mp.convex_hull
+    if params.hull in ("concave", "auto") and hull.geom_type == "Polygon":
+        concave = shapely.concave_hull(mp, ratio=params.concave_ratio)
+        # a convex roof keeps its convex hull (straight walls through the outermost points); an L or
+        # a courtyard shape, whose convex hull would invent walls, takes the concave one
+        if params.hull == "concave" or concave.area < params.auto_convexity * hull.area:
+            hull = concave
+    if hull.geom_type != "Polygon" or hull.area <= 0:
+        return None
+    poly = hull.buffer(offset, join_style="mitre", mitre_limit=3.0)
+    if poly.geom_type == "MultiPolygon":
+        poly = max(poly.geoms, key=lambda p: p.area)
+    return poly
+
+
+def _facades(roof_pts: np.ndarray, roof_id: np.ndarray, ground_pts: np.ndarray, spacing: float,
+             params: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
+    """Completed façade points (F, 3) and outward normals (F, 3) for every roof."""
+    if len(roof_pts) == 0 or len(ground_pts) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    gtree = cKDTree(ground_pts[:, :2])
+    step_h = params.facade_step_m if params.facade_step_m > 0 else spacing
+    step_v = step_h
+    offset = params.facade_offset_factor * spacing
+    out_p, out_n = [], []
+    for rid in np.unique(roof_id[roof_id >= 0]):
+        pts = roof_pts[roof_id == rid]
+        poly = _outline(pts[:, :2], params, offset)
+        if poly is None:
+            continue
+        ring = np.asarray(poly.exterior.coords)
+        # counter-clockwise ring: the outward normal of edge (dx, dy) is (dy, -dx)
+        if poly.exterior.is_ccw is False:
+            ring = ring[::-1]
+        rtree = cKDTree(pts[:, :2])
+        for a, b in zip(ring[:-1], ring[1:], strict=True):
+            e = b - a
+            length = float(np.hypot(*e))
+            if length < 1e-6:
+                continue
+            m = max(1, int(np.ceil(length / step_h)))
+            s = (np.arange(m) + 0.5) / m
+            xy = a + s[:, None] * e
+            nrm = np.array([e[1], -e[0], 0.0]) / length
+            # the wall top: the roof height just inside the edge; the foot: the ALS ground near it
+            _, ri = rtree.query(xy, k=min(4, len(pts)))
+            top = np.median(pts[np.atleast_2d(ri.reshape(len(xy), -1)), 2], axis=1)
+            _, gi = gtree.query(xy, k=min(8, len(ground_pts)))
+            foot = np.median(ground_pts[np.atleast_2d(gi.reshape(len(xy), -1)), 2], axis=1)
+            for x, t, f in zip(xy, top, foot, strict=True):
+                h = t - f - 0.5 * spacing
+                if h < params.facade_min_height_m:
+                    continue
+                z = f + (np.arange(int(h // step_v) + 1) + 0.5) * step_v
+                z = z[z < t - 0.5 * spacing]
+                out_p.append(np.c_[np.repeat(x[None], len(z), 0), z])
+                out_n.append(np.repeat(nrm[None], len(z), 0))
+    if not out_p:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(out_p), np.concatenate(out_n)
+
+
+# --------------------------------------------------------------------------------------------
+# Public API
+
+
+def extract_als_features(
+    points_enu: np.ndarray,
+    classification: np.ndarray,
+    *,
+    spacing_m: float,
+    ground_classes: tuple[int, ...] | list[int] = (2,),
+    params: RegistrationParams | None = None,
+) -> AlsFeatures:
+    """Ground, roof, completed-façade and other planar points of one ALS region.
+
+    points_enu: (N, 3) float64, metres, city ENU frame. classification: (N,) uint8 LAS classes.
+    spacing_m: nominal ALS point spacing (sets the roof-size threshold and the façade offset).
+    Returns :class:`AlsFeatures`; with ``params.use_facades`` False no façade points are added.
+    """
+    params = params if params is not None else RegistrationParams()
+    pts = np.asarray(points_enu, dtype=np.float64)
+    cls = np.asarray(classification)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise TileError(f"extract_als_features: points_enu must have shape (N, 3), got {pts.shape}")
+    if cls.shape != (len(pts),):
+        raise TileError(f"extract_als_features: classification must have shape ({len(pts)},), got {cls.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise TileError("extract_als_features: points_enu holds NaN or inf; drop invalid returns first")
+    if spacing_m <= 0:
+        raise AglocError(f"extract_als_features: spacing_m must be positive, got {spacing_m}")
+    if len(pts) == 0:
+        return _empty(spacing_m)
+    keep = _voxel_keep_one(pts, params.als_voxel_m)
+    pts, cls = pts[keep], cls[keep]
+    spacing = max(spacing_m, params.als_voxel_m)
+    is_ground = np.isin(cls, np.asarray(list(ground_classes)))
+    g_pts, ng_pts = pts[is_ground], pts[~is_ground]
+    k = params.feature_k
+    parts: list[AlsFeatures] = []
+    if len(g_pts) >= 3:
+        fg = eigen_features(g_pts, k=min(k, len(g_pts)))
+        ok = np.isfinite(fg.planarity)
+        parts.append(AlsFeatures(g_pts[ok], fg.normals[ok], np.full(int(ok.sum()), KIND_GROUND, np.uint8),
+                                 np.full(int(ok.sum()), params.ground_weight, np.float32), spacing_m))
+    if len(ng_pts) >= 3:
+        fn = eigen_features(ng_pts, k=min(k, len(ng_pts)))
+        finite = np.isfinite(fn.planarity)
+        roof_id = _roofs(ng_pts, fn.planarity, fn.normals, spacing, params)
+        is_roof = roof_id >= 0
+        parts.append(AlsFeatures(ng_pts[is_roof], fn.normals[is_roof], np.full(int(is_roof.sum()), KIND_ROOF, np.uint8),
+                                 np.full(int(is_roof.sum()), params.roof_weight, np.float32), spacing_m))
+        other = ~is_roof & finite & (np.nan_to_num(fn.scattering, nan=1.0) < params.other_max_scattering)
+        parts.append(AlsFeatures(ng_pts[other], fn.normals[other], np.full(int(other.sum()), KIND_OTHER, np.uint8),
+                                 np.full(int(other.sum()), params.other_weight, np.float32), spacing_m))
+        if params.use_facades and len(g_pts):
+            fp, fnrm = _facades(ng_pts[is_roof], roof_id[is_roof], g_pts, spacing, params)
+            parts.append(AlsFeatures(fp, fnrm.astype(np.float32), np.full(len(fp), KIND_FACADE, np.uint8),
+                                     np.full(len(fp), params.facade_weight, np.float32), spacing_m))
+    out = AlsFeatures.concatenate(parts)
+    out.spacing_m = spacing_m
+    log.debug("ALS features: %s", out.counts())
+    return out
+
+
+def extract_als_features_streaming(
+    read_region: Callable[[tuple[float, float, float, float]], tuple[np.ndarray, np.ndarray]],
+    bounds_enu: tuple[float, float, float, float],
+    *,
+    spacing_m: float,
+    ground_classes: tuple[int, ...] | list[int] = (2,),
+    params: RegistrationParams | None = None,
+) -> Iterable[AlsFeatures]:
+    """Features of a large area, one square region at a time (memory bounded by one region).
+
+    read_region: given (xmin, ymin, xmax, ymax) in ENU metres, returns (points_enu (N, 3), classes (N,))
+    of the ALS inside it (e.g. a COPC bounds query). bounds_enu: the area (xmin, ymin, xmax, ymax).
+    Each region of ``params.region_size_m`` is read with ``params.region_margin_m`` around it so roofs
+    crossing its border are whole; a region yields only the points inside its core, and only façades
+    of roofs whose outline lies in the read window.
+    """
+    params = params if params is not None else RegistrationParams()
+    x0, y0, x1, y1 = bounds_enu
+    if not (x1 > x0 and y1 > y0):
+        raise AglocError(f"extract_als_features_streaming: empty bounds {bounds_enu}")
+    size, margin = params.region_size_m, params.region_margin_m
+    for xa in np.arange(x0, x1, size):
+        for ya in np.arange(y0, y1, size):
+            xb, yb = min(xa + size, x1), min(ya + size, y1)
+            pts, cls = read_region((xa - margin, ya - margin, xb + margin, yb + margin))
+            if len(pts) == 0:
+                continue
+            f = extract_als_features(pts, cls, spacing_m=spacing_m, ground_classes=ground_classes, params=params)
+            p = f.points
+            core = (p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb)
+            yield f.select(core)
+
+
+def save_features(features: AlsFeatures, path: str | Path) -> Path:
+    """Write features as an npz (atomically: temp name, then rename)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, points=features.points, normals=features.normals.astype(np.float32),
+                        kind=features.kind.astype(np.uint8), weight=features.weight.astype(np.float32),
+                        spacing_m=np.float64(features.spacing_m), format=np.array("agloc-als-features-1"))
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, p)
+    return p
+
+
+def load_features(path: str | Path) -> AlsFeatures:
+    """Read features written by :func:`save_features`."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if str(z["format"]) != "agloc-als-features-1":
+                raise TileError(f"{p}: not an agloc ALS feature file (format {z['format']!s})")
+            f = AlsFeatures(z["points"].astype(np.float64), z["normals"], z["kind"], z["weight"], float(z["spacing_m"]))
+    except FileNotFoundError:
+        raise TileError(f"{p}: ALS feature file not found") from None
+    except (KeyError, ValueError, OSError) as exc:
+        raise TileError(f"{p}: unreadable ALS feature file ({exc}); rebuild it with extract_als_features") from None
+    n = len(f.points)
+    if f.points.shape != (n, 3) or f.normals.shape != (n, 3) or f.kind.shape != (n,) or f.weight.shape != (n,):
+        raise TileError(f"{p}: ALS feature arrays disagree in length; rebuild the file")
+    return f
+
+
+def plot_facades(features: AlsFeatures, path_png: str | Path, *, max_points: int = 400_000) -> Path:
+    """Top view of ground, roofs and completed façades, for the report (PNG, written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = Path(path_png)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
+    styles = {KIND_GROUND: ("0.82", 0.3, "ground"), KIND_OTHER: ("tab:green", 0.6, "other"),
+              KIND_ROOF: ("tab:blue", 0.6, "roof"), KIND_FACADE: ("tab:red", 1.2, "completed façade")}
+    for k, (color, size, label) in styles.items():
+        sel = np.nonzero(features.kind == k)[0]
+        if len(sel) > max_points:
+            sel = rng.choice(sel, max_points, replace=False)
+        ax.scatter(features.points[sel, 0], features.points[sel, 1], s=size, c=color, label=f"{label} ({len(sel)})",
+                   linewidths=0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title("ALS features: roofs and completed façades")
+    ax.legend(loc="upper right", markerscale=8)
+    tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, p)
+    return p

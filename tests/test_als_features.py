@@ -1,0 +1,141 @@
+"""ALS features on a seeded city: roofs found, façades completed on the true walls, formats."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from als_scene import BUILDING, make_city, sample_als
+from scipy.spatial import cKDTree
+
+from agloc.als_features import (
+    KIND_FACADE,
+    KIND_GROUND,
+    KIND_ROOF,
+    extract_als_features,
+    extract_als_features_streaming,
+    load_features,
+    plot_facades,
+    save_features,
+)
+from agloc.config import RegistrationParams
+from agloc.errors import AglocError, TileError
+
+SPACING = 0.3
+
+
+@pytest.fixture(scope="module")
+def city():  # type: ignore[no-untyped-def]
+    scene = make_city(seed=11, half_length_m=60.0)
+    pts, cls = sample_als(scene, spacing_m=SPACING, seed=4)
+    buildings = o3d.t.geometry.RaycastingScene()
+    for m, c in zip(scene.meshes, scene.classes, strict=True):
+        if c == BUILDING:
+            buildings.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    return scene, pts, cls, buildings
+
+
+@pytest.fixture(scope="module")
+def features(city):  # type: ignore[no-untyped-def]
+    _, pts, cls, _ = city
+    return extract_als_features(pts, cls, spacing_m=SPACING)
+
+
+def _dist(rc: o3d.t.geometry.RaycastingScene, p: np.ndarray) -> np.ndarray:
+    return rc.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+
+
+def test_kinds_and_roofs_on_buildings(city, features) -> None:  # type: ignore[no-untyped-def]
+    _, pts, cls, buildings = city
+    c = features.counts()
+    assert c["ground"] > 0.5 * np.count_nonzero(cls == 2) * 0.5
+    assert c["roof"] > 0.5 * np.count_nonzero(cls == BUILDING)
+    roof = features.points[features.kind == KIND_ROOF]
+    assert np.percentile(_dist(buildings, roof), 95) < 0.1
+    assert np.all(np.abs(features.normals[features.kind == KIND_GROUND][:, 2]) > 0.9)
+
+
+def test_facades_lie_on_true_walls(city, features) -> None:  # type: ignore[no-untyped-def]
+    _, _, _, buildings = city
+    fp = features.points[features.kind == KIND_FACADE]
+    assert len(fp) > 1000
+    mid = fp[(fp[:, 2] > 2.5) & (fp[:, 2] < 5.5)]  # away from the ground and the roof edges
+    d = _dist(buildings, mid)
+    # sub-spacing placement: the median façade point lies well within a sixth of the ALS spacing
+    assert np.median(d) < SPACING / 6
+    assert np.percentile(d, 75) < SPACING / 2
+
+
+def test_facade_normals_are_horizontal_and_outward(features) -> None:  # type: ignore[no-untyped-def]
+    f = features
+    n = f.normals[f.kind == KIND_FACADE]
+    p = f.points[f.kind == KIND_FACADE]
+    np.testing.assert_allclose(n[:, 2], 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    roof = f.points[f.kind == KIND_ROOF]
+    tree = cKDTree(roof[:, :2])
+    d_in, _ = tree.query(p[:, :2] - 0.6 * n[:, :2])
+    d_out, _ = tree.query(p[:, :2] + 0.6 * n[:, :2])
+    assert np.mean(d_in < d_out) > 0.95
+
+
+def test_auto_hull_avoids_invented_walls(city) -> None:  # type: ignore[no-untyped-def]
+    _, pts, cls, buildings = city
+    far = {}
+    for hull in ("convex", "auto"):
+        f = extract_als_features(pts, cls, spacing_m=SPACING, params=RegistrationParams(hull=hull))
+        fp = f.points[f.kind == KIND_FACADE]
+        far[hull] = float(np.mean(_dist(buildings, fp[(fp[:, 2] > 2.5) & (fp[:, 2] < 5.5)]) > 1.0))
+    assert far["auto"] < far["convex"]
+
+
+def test_without_facades(city) -> None:  # type: ignore[no-untyped-def]
+    _, pts, cls, _ = city
+    f = extract_als_features(pts, cls, spacing_m=SPACING, params=RegistrationParams(use_facades=False))
+    assert f.counts()["facade"] == 0 and f.counts()["roof"] > 0
+
+
+def test_streaming_matches_whole_area(city, features) -> None:  # type: ignore[no-untyped-def]
+    _, pts, cls, _ = city
+
+    def read(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+        m = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
+        return pts[m], cls[m]
+
+    bounds = (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()) + 1, float(pts[:, 1].max()) + 1)
+    params = RegistrationParams(region_size_m=60.0, region_margin_m=30.0)
+    parts = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params))
+    assert len(parts) > 2
+    total = {k: sum(p.counts()[k] for p in parts) for k in ("ground", "roof", "facade")}
+    whole = features.counts()
+    for k, v in total.items():
+        assert abs(v - whole[k]) <= 0.08 * whole[k], (k, v, whole[k])
+
+
+def test_save_load_plot_round_trip(tmp_path: Path, features) -> None:  # type: ignore[no-untyped-def]
+    p = save_features(features, tmp_path / "f" / "als.npz")
+    g = load_features(p)
+    np.testing.assert_array_equal(g.points, features.points)
+    np.testing.assert_array_equal(g.kind, features.kind)
+    assert g.spacing_m == SPACING
+    png = plot_facades(features, tmp_path / "facades.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(tmp_path.rglob("*.tmp*"))
+
+
+def test_errors(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(TileError, match="bad.npz: unreadable"):
+        load_features(bad)
+    with pytest.raises(TileError, match="not found"):
+        load_features(tmp_path / "none.npz")
+    with pytest.raises(TileError, match=r"shape \(N, 3\)"):
+        extract_als_features(np.zeros((4, 2)), np.zeros(4, np.uint8), spacing_m=0.3)
+    with pytest.raises(TileError, match="classification"):
+        extract_als_features(np.zeros((4, 3)), np.zeros(3, np.uint8), spacing_m=0.3)
+    with pytest.raises(AglocError, match="spacing_m"):
+        extract_als_features(np.zeros((4, 3)), np.zeros(4, np.uint8), spacing_m=0.0)
+    assert len(extract_als_features(np.zeros((0, 3)), np.zeros(0, np.uint8), spacing_m=0.3)) == 0
