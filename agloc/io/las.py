@@ -259,11 +259,12 @@ def _header_crs(p: Path, header: Any) -> Any:
                         "als.tile_crs and strip the VLR") from None
 
 
-def _plausible_crs(crs: Any, header: Any) -> bool:
-    """False for a CRS the coordinates cannot be in (geocentric tags on projected coordinates)."""
+def plausible_crs(crs: Any, mins: np.ndarray, maxs: np.ndarray) -> bool:
+    """False for a pyproj CRS the coordinates (box ``mins``..``maxs``) cannot be in: a geocentric CRS
+    for points nowhere near the earth's surface (writers tag projected coordinates so)."""
     if not crs.is_geocentric:
         return True
-    corners = np.array([header.mins, header.maxs], dtype=np.float64)
+    corners = np.array([mins, maxs], dtype=np.float64)
     radius = np.linalg.norm(corners, axis=1)
     return bool(np.all((radius > 6.30e6) & (radius < 6.42e6)))
 
@@ -275,7 +276,7 @@ def _resolve_crs(p: Path, header: Any, crs_fallback: str | None) -> tuple[str, f
 
     crs = _header_crs(p, header)
     why = "no WKT or GeoTIFF VLR"
-    if crs is not None and not _plausible_crs(crs, header):
+    if crs is not None and not plausible_crs(crs, header.mins, header.maxs):
         why = f"its CRS VLR says {crs.type_name}, which the coordinates cannot be in"
         if crs_fallback is not None:
             log.warning("%s: %s; using the fallback %s", p, why, crs_fallback)
@@ -288,11 +289,12 @@ def _resolve_crs(p: Path, header: Any, crs_fallback: str | None) -> tuple[str, f
             crs = CRS.from_user_input(crs_fallback)
         except CRSError as exc:
             raise TileError(f"{p}: fallback CRS {crs_fallback!r} is not valid: {exc}") from None
-    return crs.to_wkt(), _z_unit_m(crs)
+    return crs.to_wkt(), z_unit_m(crs)
 
 
-def _z_unit_m(crs: Any) -> float:
-    """Metres per unit of the file's z: the vertical axis's unit, else the horizontal unit of a 2D CRS."""
+def z_unit_m(crs: Any) -> float:
+    """Metres per unit of z for points in the pyproj ``crs``: 1 when the CRS has a vertical axis (pyproj
+    converts it), else the horizontal linear unit of a 2D projected CRS (heights in feet for a feet CRS)."""
     axes = crs.axis_info
     if len(axes) >= 3:  # compound or 3D: pyproj converts the vertical unit itself
         return 1.0
@@ -419,7 +421,7 @@ def read_las_enu(
             except GeoError as exc:
                 raise TileError(f"{p}: {exc}") from None
             if footprint is not None:
-                keep = _inside(enu, footprint)
+                keep = points_inside(enu, footprint)
                 enu, cls, inten = enu[keep], cls[keep], inten[keep]
             pts_parts.append(enu)
             cls_parts.append(cls)
@@ -429,8 +431,8 @@ def read_las_enu(
     return AlsCloud(np.concatenate(pts_parts), np.concatenate(cls_parts), np.concatenate(int_parts), str(p))
 
 
-def _inside(points_enu: np.ndarray, footprint: BaseGeometry) -> np.ndarray:
-    """(N,) bool: the ENU x, y lie inside (or on) the footprint; a bounding-box test first."""
+def points_inside(points_enu: np.ndarray, footprint: BaseGeometry) -> np.ndarray:
+    """(N,) bool: the points' x, y (columns 0, 1) lie inside or on ``footprint``; a box test first."""
     import shapely
 
     minx, miny, maxx, maxy = footprint.bounds
