@@ -1,0 +1,422 @@
+"""LiDAR odometry: deskewing and scan-to-map GICP against an incremental Gaussian voxel map.
+
+The pipeline follows KISS-ICP's structure with small_gicp's VGICP as the registration: each sweep
+is undistorted with its per-point time (rotation from the IMU gyro where there is one, translation
+from a constant-velocity model), downsampled, registered to a local ``small_gicp.GaussianVoxelMap``
+starting from a motion prediction, then inserted into that map (old voxels expire by LRU, so memory
+stays bounded). The first pose comes from the reference INS/GNSS trajectory ``initial`` (which may be
+metres off: only relative motion is estimated here). Every ``keyframe_distance_m`` of travel a
+keyframe is kept: its pose, an edge to the previous keyframe with a 6x6 information matrix from the
+GICP Hessian, and its deskewed cloud with ground labels written to an npz file. Scans are consumed
+one at a time and never held, so sequences of any length run in bounded memory.
+
+Frames: map = the frame of ``initial`` (the city ENU frame) or of the first scan; lidar = the LiDAR
+frame at a scan's header stamp (the time every deskewed point is brought to).
+
+Information matrices are in GTSAM ``Pose3`` tangent order ``[rot_x, rot_y, rot_z, t_x, t_y, t_z]``
+with the perturbation on the right (``T_i_j * Exp(xi)``), which is also small_gicp's convention
+(its update is ``T * se3_exp(delta)`` with ``delta = [omega, v]``); the Hessian is rescaled from
+small_gicp's normalised covariances to metres and radians (see ``_edge_information``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from agloc.config import OdometryParams
+from agloc.errors import AglocError, RegistrationError
+from agloc.sensors import ImuData, LidarScan
+from agloc.trajectory import Trajectory, invert_T
+
+log = logging.getLogger(__name__)
+
+MotionModel = Callable[[np.ndarray], np.ndarray]
+"""``f(t) -> T_start_t``: (N,) s since the scan stamp -> (N, 4, 4) maps LiDAR points at time t into
+the LiDAR frame at the stamp."""
+
+_TIME_QUANTUM_S = 1e-5
+"""Per-point times are grouped to 10 us for deskewing: < 1 mm at 50 m range and 2 rad/s."""
+
+_INITIAL_MAX_GAP_S = 5.0
+"""The first scan may lie this far outside ``initial`` (its end pose is then used)."""
+
+
+@dataclass
+class RelativePose:
+    """A relative pose constraint between keyframes i and j.
+
+    T_i_j: (4, 4) maps points of keyframe j's LiDAR frame into keyframe i's.
+    information: (6, 6) in GTSAM Pose3 tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z]
+    (radians, metres), right perturbation ``T_i_j * Exp(xi)``.
+    """
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+
+
+@dataclass
+class OdometryResult:
+    """Keyframe poses ``T_map_lidar``, the edges between consecutive keyframes, one npz file per
+    keyframe (see ``load_keyframe_cloud``; empty when no keyframe_dir was given), and run statistics."""
+
+    keyframes: Trajectory
+    edges: list[RelativePose]
+    keyframe_clouds: list[Path]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------
+# Motion models and deskewing
+
+
+def constant_velocity(twist: np.ndarray) -> MotionModel:
+    """Motion model of a constant body twist ``[w_x, w_y, w_z, v_x, v_y, v_z]`` (rad/s, m/s, LiDAR frame
+    at the start): ``T_start_t = (Exp_SO3(t w), t v)``."""
+    xi = np.asarray(twist, dtype=np.float64).reshape(6)
+
+    def model(t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=np.float64)
+        T = np.tile(np.eye(4), (t.shape[0], 1, 1))
+        T[:, :3, :3] = Rotation.from_rotvec(t[:, None] * xi[None, :3]).as_matrix()
+        T[:, :3, 3] = t[:, None] * xi[None, 3:]
+        return T
+
+    return model
+
+
+def _gyro_rotation(imu: ImuData, R_lidar_imu: np.ndarray, t0: float, t1: float) -> Slerp | None:
+    """Rotation of the LiDAR frame from t0 to t in [t0, t1] from integrated gyro rates.
+
+    Returns a Slerp over time offsets (s since t0) giving ``R_start_t`` in the LiDAR frame, or None
+    when the IMU does not cover [t0, t1]. The gyro is taken at interval midpoints (linear interpolation).
+    """
+    if len(imu) < 2 or imu.stamps[0] > t0 or imu.stamps[-1] < t1 or t1 <= t0:
+        return None
+    inner = imu.stamps[(imu.stamps > t0) & (imu.stamps < t1)]
+    grid = np.concatenate([[t0], inner, [t1]])
+    mid = 0.5 * (grid[1:] + grid[:-1])
+    w = np.column_stack([np.interp(mid, imu.stamps, imu.gyro[:, k]) for k in range(3)])
+    steps = Rotation.from_rotvec(w * np.diff(grid)[:, None]).as_matrix()
+    cum = np.empty((len(grid), 3, 3))
+    cum[0] = np.eye(3)
+    for k in range(len(steps)):
+        cum[k + 1] = cum[k] @ steps[k]
+    # IMU-frame relative rotation -> LiDAR frame: R_l = R_li R_i R_li^T
+    cum_l = R_lidar_imu @ cum @ R_lidar_imu.T
+    return Slerp(grid - t0, Rotation.from_matrix(cum_l))
+
+
+def imu_motion(imu: ImuData, T_imu_lidar: np.ndarray, t0: float, duration_s: float,
+               velocity_lidar: np.ndarray) -> MotionModel | None:
+    """Motion model over [t0, t0 + duration]: rotation from the gyro, translation ``t * velocity_lidar``
+    (m/s in the LiDAR frame at t0). None when the IMU does not cover the interval."""
+    R_lidar_imu = invert_T(np.asarray(T_imu_lidar, dtype=np.float64))[:3, :3]
+    slerp = _gyro_rotation(imu, R_lidar_imu, t0, t0 + max(duration_s, 1e-6))
+    if slerp is None:
+        return None
+    v = np.asarray(velocity_lidar, dtype=np.float64).reshape(3)
+    span = float(slerp.times[-1])
+
+    def model(t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=np.float64)
+        T = np.tile(np.eye(4), (t.shape[0], 1, 1))
+        T[:, :3, :3] = slerp(np.clip(t, 0.0, span)).as_matrix()
+        T[:, :3, 3] = t[:, None] * v[None, :]
+        return T
+
+    return model
+
+
+def deskew(scan: LidarScan, T_start_t: MotionModel | np.ndarray) -> np.ndarray:
+    """Undistort a sweep: every point moved into the LiDAR frame at ``scan.stamp``.
+
+    T_start_t: a ``MotionModel`` (``f(t) -> (N, 4, 4)``), or a (6,) constant twist
+    ``[w_x, w_y, w_z, v_x, v_y, v_z]`` (rad/s, m/s, LiDAR frame at the stamp).
+    Returns (N, 3) float64, metres, LiDAR frame at the scan stamp.
+    """
+    pts = np.asarray(scan.points_lidar, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise AglocError(f"deskew: scan at {scan.stamp:.3f} needs (N, 3) points, got {pts.shape}")
+    t = np.asarray(scan.time_offset, dtype=np.float64).reshape(-1)
+    if t.shape[0] != pts.shape[0]:
+        raise AglocError(f"deskew: scan at {scan.stamp:.3f} has {pts.shape[0]} points but "
+                         f"{t.shape[0]} time offsets")
+    if pts.shape[0] == 0 or not np.any(t):
+        return pts.copy()
+    model = T_start_t if callable(T_start_t) else constant_velocity(np.asarray(T_start_t))
+    q = np.round(t / _TIME_QUANTUM_S).astype(np.int64)
+    uq, inv = np.unique(q, return_inverse=True)
+    T = model(uq * _TIME_QUANTUM_S)
+    if T.shape != (len(uq), 4, 4):
+        raise AglocError(f"deskew: motion model returned shape {T.shape}, expected ({len(uq)}, 4, 4)")
+    R = T[inv, :3, :3]
+    return np.einsum("nij,nj->ni", R, pts) + T[inv, :3, 3]
+
+
+# --------------------------------------------------------------------------------------------
+# Keyframe clouds
+
+
+def _write_npz_atomic(path: Path, **arrays: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_keyframe_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A keyframe npz -> (points_lidar (M, 3) float32, metres, keyframe LiDAR frame; ground (M,) bool)."""
+    p = Path(path)
+    try:
+        with np.load(p) as z:
+            pts = np.asarray(z["points_lidar"], dtype=np.float32)
+            ground = np.asarray(z["ground"], dtype=bool)
+    except (OSError, KeyError, ValueError) as exc:
+        raise AglocError(f"{p}: not a keyframe cloud (needs arrays points_lidar and ground): {exc}") from None
+    if pts.ndim != 2 or pts.shape[1] != 3 or ground.shape != (pts.shape[0],):
+        raise AglocError(f"{p}: keyframe cloud needs points_lidar (M, 3) and ground (M,), "
+                         f"got {pts.shape} and {ground.shape}")
+    return pts, ground
+
+
+def _voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return np.asarray(pc.voxel_down_sample(voxel).points)
+
+
+# --------------------------------------------------------------------------------------------
+# Information from the GICP Hessian
+
+
+def _edge_information(H: np.ndarray, error: float, n_inliers: int, params: OdometryParams) -> np.ndarray:
+    """(6, 6) information of a keyframe's pose from small_gicp's Hessian, GTSAM [rot, trans] order.
+
+    small_gicp sums ``J^T M J`` with covariances normalised to a fixed shape, so H's scale is not
+    metric. It is first rescaled so the mean Mahalanobis residual per inlier matches its expected
+    value of 3 (the residual spread actually observed), then uniformly shrunk so that no direction is
+    more certain than ``min_sigma_translation_m`` / ``min_sigma_rotation_deg``: GICP residuals are far
+    from independent, and a uniform factor keeps the shape (weak, degenerate directions stay weak).
+    """
+    H = 0.5 * (np.asarray(H, dtype=np.float64) + np.asarray(H, dtype=np.float64).T)
+    if n_inliers > 0 and error > 0:
+        H = H * (3.0 * n_inliers / (2.0 * error))
+    lam_r = float(np.linalg.eigvalsh(H[:3, :3]).max())
+    lam_t = float(np.linalg.eigvalsh(H[3:, 3:]).max())
+    s_t = params.min_sigma_translation_m
+    s_r = np.radians(params.min_sigma_rotation_deg)
+    caps = [1.0]
+    if lam_t > 0:
+        caps.append(1.0 / (s_t**2 * lam_t))
+    if lam_r > 0:
+        caps.append(1.0 / (s_r**2 * lam_r))
+    return H * min(caps)
+
+
+# --------------------------------------------------------------------------------------------
+# Odometry
+
+
+def _initial_pose(initial: Trajectory, stamp: float) -> np.ndarray:
+    lo, hi = float(initial.stamps[0]), float(initial.stamps[-1])
+    if stamp < lo - _INITIAL_MAX_GAP_S or stamp > hi + _INITIAL_MAX_GAP_S:
+        raise AglocError(f"odometry: first scan at {stamp:.3f} s is more than {_INITIAL_MAX_GAP_S} s outside "
+                         f"the initial trajectory [{lo:.3f}, {hi:.3f}]; give an initial trajectory that "
+                         "covers the sequence")
+    if len(initial) == 1:
+        return initial.poses[0].copy()
+    return initial.interpolate(np.array([min(max(stamp, lo), hi)])).poses[0]
+
+
+def _initial_twist(initial: Trajectory | None, t0: float, t1: float) -> np.ndarray | None:
+    """Twist of the LiDAR over [t0, t1] from the initial trajectory (its relative motion is good even
+    when its absolute position is metres off), or None outside it."""
+    if initial is None or len(initial) < 2 or t0 < initial.stamps[0] or t1 > initial.stamps[-1] or t1 <= t0:
+        return None
+    T = initial.interpolate(np.array([t0, t1])).poses
+    return _twist_of(invert_T(T[0]) @ T[1], t1 - t0)
+
+
+def _twist_of(T_a_b: np.ndarray, dt: float) -> np.ndarray:
+    """Constant twist (rad/s, m/s in frame a) that moves a to b in dt seconds (decoupled SO(3) x R^3)."""
+    w = Rotation.from_matrix(T_a_b[:3, :3]).as_rotvec() / dt
+    return np.concatenate([w, T_a_b[:3, 3] / dt])
+
+
+def _predict(T_map_prev: np.ndarray, twist: np.ndarray, dt: float, R_prev_cur: np.ndarray | None) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R_prev_cur if R_prev_cur is not None else Rotation.from_rotvec(twist[:3] * dt).as_matrix()
+    T[:3, 3] = twist[3:] * dt
+    return T_map_prev @ T
+
+
+def run_odometry(
+    scans: Iterable[LidarScan],
+    *,
+    imu: ImuData | None,
+    T_imu_lidar: np.ndarray,
+    initial: Trajectory | None,
+    params: OdometryParams,
+    keyframe_dir: Path | None = None,
+) -> OdometryResult:
+    """Scan-to-map LiDAR odometry over a stream of sweeps.
+
+    scans: sweeps in increasing stamp order, consumed one at a time. imu: gyro for deskewing and
+    rotation prediction (None: constant velocity only). T_imu_lidar: (4, 4) maps LiDAR points into
+    the IMU frame. initial: T_map_lidar reference trajectory (INS/GNSS) giving the first pose and the
+    first velocity; None starts at the identity. keyframe_dir: where keyframe npz files go (None:
+    no clouds written). Raises RegistrationError when a sweep has too few points to register.
+    """
+    import small_gicp
+
+    from agloc.ground import segment_ground
+
+    T_imu_lidar = np.asarray(T_imu_lidar, dtype=np.float64)
+    if T_imu_lidar.shape != (4, 4):
+        raise AglocError(f"odometry: T_imu_lidar must be a (4, 4) matrix, got {T_imu_lidar.shape}")
+    nt = params.num_threads
+    voxelmap = small_gicp.GaussianVoxelMap(params.map_voxel_m)
+    voxelmap.set_lru(horizon=params.lru_horizon, clear_cycle=params.lru_clear_cycle)
+
+    kf_stamps: list[float] = []
+    kf_poses: list[np.ndarray] = []
+    kf_paths: list[Path] = []
+    edges: list[RelativePose] = []
+    n_scans = 0
+    n_not_converged = 0
+    iterations: list[int] = []
+    inlier_frac: list[float] = []
+    t_start = time.perf_counter()
+    t_register = 0.0
+
+    T_map_prev: np.ndarray | None = None
+    t_prev = 0.0
+    twist = np.zeros(6)
+    travel_since_kf = 0.0
+    T_map_last_kf: np.ndarray | None = None
+    R_lidar_imu = invert_T(T_imu_lidar)[:3, :3]
+
+    for scan in scans:
+        stamp = float(scan.stamp)
+        pts_raw = np.asarray(scan.points_lidar, dtype=np.float64)
+        finite = np.all(np.isfinite(pts_raw), axis=1)
+        if not np.all(finite):
+            scan = LidarScan(stamp, scan.points_lidar[finite], np.asarray(scan.time_offset)[finite])
+        t_off = np.asarray(scan.time_offset, dtype=np.float64)
+        t_lo, t_hi = (float(t_off.min()), float(t_off.max())) if len(scan) else (0.0, 0.0)
+        # The pose is estimated at mid-sweep (KISS-ICP's choice): a velocity error then stretches the
+        # deskewed cloud symmetrically instead of shifting it, which would feed back into the next
+        # velocity estimate and oscillate.
+        mid = 0.5 * (t_lo + t_hi)
+        t_ref = stamp + mid
+        if T_map_prev is not None and t_ref <= t_prev:
+            raise AglocError(f"odometry: scan times must increase, got a sweep at {t_ref:.6f} s after "
+                             f"{t_prev:.6f} s (scan stamp {stamp:.6f})")
+        if T_map_prev is None:
+            cv = _initial_twist(initial, t_ref, t_ref + 0.1)
+            if cv is not None:
+                twist = cv
+
+        # deskew with the gyro and the current velocity estimate, into the LiDAR frame at mid-sweep
+        if params.deskew and len(scan) and t_hi > t_lo:
+            model: MotionModel | None = None
+            if imu is not None:
+                model = imu_motion(imu, T_imu_lidar, stamp, t_hi, twist[3:])
+            if model is None:
+                model = constant_velocity(twist)
+            pts = deskew(scan, model)
+            if mid != 0.0:
+                T_mid_start = invert_T(model(np.array([mid]))[0])
+                pts = pts @ T_mid_start[:3, :3].T + T_mid_start[:3, 3]
+        else:
+            pts = np.asarray(scan.points_lidar, dtype=np.float64)
+
+        t0 = time.perf_counter()
+        src, _ = small_gicp.preprocess_points(pts, downsampling_resolution=params.voxel_size_m,
+                                              num_neighbors=params.num_neighbors, num_threads=nt)
+        if src.size() < params.min_points:
+            raise RegistrationError(f"odometry: scan at {stamp:.3f} s has {src.size()} points after "
+                                    f"{params.voxel_size_m} m downsampling, fewer than min_points="
+                                    f"{params.min_points}; check the LiDAR topic and range limits")
+        H = np.zeros((6, 6))
+        err, n_in = 0.0, 0
+        if T_map_prev is None:
+            T_map_cur = (_initial_pose(initial, t_ref) if initial is not None else np.eye(4))
+        else:
+            dt = t_ref - t_prev
+            R_pc = None
+            if imu is not None:
+                slerp = _gyro_rotation(imu, R_lidar_imu, t_prev, t_ref)
+                R_pc = None if slerp is None else slerp([dt]).as_matrix()[0]
+            T_guess = _predict(T_map_prev, twist, dt, R_pc)
+            res = small_gicp.align(voxelmap, src, T_guess,
+                                   max_correspondence_distance=params.max_correspondence_m,
+                                   num_threads=nt, max_iterations=params.max_iterations)
+            T_map_cur = np.asarray(res.T_target_source)
+            H, err, n_in = np.asarray(res.H), float(res.error), int(res.num_inliers)
+            iterations.append(int(res.iterations))
+            inlier_frac.append(n_in / max(src.size(), 1))
+            if not res.converged:
+                n_not_converged += 1
+            twist = _twist_of(invert_T(T_map_prev) @ T_map_cur, dt)
+            travel_since_kf += float(np.linalg.norm(T_map_cur[:3, 3] - T_map_prev[:3, 3]))
+        voxelmap.insert(src, T_map_cur)
+        t_register += time.perf_counter() - t0
+
+        if T_map_last_kf is None or travel_since_kf >= params.keyframe_distance_m:
+            k = len(kf_stamps)
+            if T_map_last_kf is not None:
+                edges.append(RelativePose(k - 1, k, invert_T(T_map_last_kf) @ T_map_cur,
+                                          _edge_information(H, err, n_in, params)))
+            kf_stamps.append(t_ref)
+            kf_poses.append(T_map_cur.copy())
+            if keyframe_dir is not None:
+                kpts = _voxel_downsample(pts, params.keyframe_voxel_m)
+                ground = segment_ground(kpts, sensor_height_hint=params.sensor_height_m, rng_seed=k)
+                path = Path(keyframe_dir) / f"keyframe_{k:06d}.npz"
+                _write_npz_atomic(path, points_lidar=kpts.astype(np.float32), ground=ground,
+                                  stamp=np.float64(t_ref), T_map_lidar=T_map_cur, index=np.int64(k))
+                kf_paths.append(path)
+            T_map_last_kf = T_map_cur.copy()
+            travel_since_kf = 0.0
+
+        T_map_prev = T_map_cur
+        t_prev = t_ref
+        n_scans += 1
+
+    if n_scans == 0:
+        raise AglocError("odometry: no LiDAR scans were given")
+    wall = time.perf_counter() - t_start
+    stats: dict[str, Any] = {
+        "scans": n_scans,
+        "keyframes": len(kf_stamps),
+        "not_converged": n_not_converged,
+        "mean_iterations": float(np.mean(iterations)) if iterations else 0.0,
+        "mean_inlier_fraction": float(np.mean(inlier_frac)) if inlier_frac else 0.0,
+        "min_inlier_fraction": float(np.min(inlier_frac)) if inlier_frac else 0.0,
+        "wall_s": wall,
+        "register_s": t_register,
+        "scans_per_s": n_scans / wall if wall > 0 else 0.0,
+        "voxelmap_size": int(voxelmap.size()),
+    }
+    log.info("odometry: %d scans, %d keyframes, %.1f scans/s", n_scans, len(kf_stamps), stats["scans_per_s"])
+    traj = Trajectory(np.asarray(kf_stamps), np.asarray(kf_poses).reshape(-1, 4, 4), "lidar")
+    return OdometryResult(traj, edges, kf_paths, stats)
