@@ -194,42 +194,50 @@ def _lidar_scan_from_fields(f: dict[str, np.ndarray], stamp: float, lidar: Lidar
     for k in ("x", "y", "z"):
         if f[k].ndim != 1:
             raise BagError(f"{where}: cloud field {k!r} must have count 1")
-    xyz = np.column_stack([f["x"].astype(np.float64), f["y"].astype(np.float64), f["z"].astype(np.float64)])
-    n = xyz.shape[0]
+    x, y, z = (f[k].astype(np.float64) for k in ("x", "y", "z"))
+    n = x.shape[0]
     if lidar.time_field in f and f[lidar.time_field].ndim == 1:
         t = f[lidar.time_field].astype(np.float64) * lidar.time_scale
         offset = t if lidar.time_relative else t - stamp
     else:
         offset = np.zeros(n)
-    ok = np.all(np.isfinite(xyz), axis=1) & np.isfinite(offset)
-    n_bad = int(n - np.count_nonzero(ok))
-    r = np.linalg.norm(np.where(ok[:, None], xyz, 0.0), axis=1)
-    in_range = ok & (r >= lidar.min_range_m) & (r <= lidar.max_range_m)
-    n_far = int(np.count_nonzero(ok) - np.count_nonzero(in_range))
-    report.n_nonfinite += n_bad
-    report.n_out_of_range += n_far
-    offset = offset[in_range]
+    r2 = x * x
+    r2 += y * y
+    r2 += z * z
+    ok = np.isfinite(r2) & np.isfinite(offset)
+    if not np.all(ok):
+        # r2 also overflows for huge finite coordinates: count only true NaN/Inf as non-finite
+        finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(z) & np.isfinite(offset)
+        report.n_nonfinite += int(n - np.count_nonzero(finite))
+        ok &= finite
+    in_range = ok & (r2 >= lidar.min_range_m**2) & (r2 <= lidar.max_range_m**2)
+    report.n_out_of_range += int(np.count_nonzero(ok) - np.count_nonzero(in_range))
+    idx = np.flatnonzero(in_range)
+    offset = offset[idx]
     if offset.size:
         limit = max(1.0, 5.0 / lidar.rate_hz)
         worst = float(np.max(np.abs(offset)))
         if worst > limit:
             raise BagError(f"{where}: per-point time field {lidar.time_field!r} puts points {worst:.3f} s from "
                            f"the header stamp (limit {limit:.1f} s); check time_relative/time_scale")
+    points = np.empty((idx.size, 3), dtype=np.float32)
+    points[:, 0], points[:, 1], points[:, 2] = f["x"][idx], f["y"][idx], f["z"][idx]
     inten = f.get("intensity", f.get("reflectivity"))
     ring = f.get("ring")
     if ring is not None and ring.ndim == 1:
-        ring_kept = ring[in_range]
-        if ring_kept.size and (np.min(ring_kept) < 0 or np.max(ring_kept) > np.iinfo(np.uint16).max):
+        ring_kept = ring[idx]
+        if ring_kept.size and (not np.all(np.isfinite(ring_kept)) or np.min(ring_kept) < 0
+                               or np.max(ring_kept) > np.iinfo(np.uint16).max):
             raise BagError(f"{where}: ring values outside 0-65535 in cloud at {stamp:.6f}")
         ring_out: np.ndarray | None = ring_kept.astype(np.uint16)
     else:
         ring_out = None
     inten_out = None
     if inten is not None and inten.ndim == 1:
-        inten_out = inten[in_range].astype(np.float32)
+        inten_out = inten[idx].astype(np.float32)
         if not np.all(np.isfinite(inten_out)):
             raise BagError(f"{where}: intensity holds NaN/Inf in cloud at {stamp:.6f}")
-    return LidarScan(stamp=stamp, points_lidar=xyz[in_range].astype(np.float32), time_offset=offset,
+    return LidarScan(stamp=stamp, points_lidar=points, time_offset=offset,
                      intensity=inten_out, ring=ring_out)
 
 
@@ -592,8 +600,9 @@ def profile_topics(profile: SensorProfile) -> list[tuple[str, str, str]]:
     """(role, topic, msgtype) of every topic ``profile`` reads from a bag."""
     from agloc.io.msgdefs import INSPVAX_TYPE
 
-    out = [("lidar", profile.lidar.topic, profile.lidar.msgtype), ("imu", profile.imu.topic, profile.imu.msgtype),
-           ("camera", profile.camera.topic, profile.camera.msgtype)]
+    out: list[tuple[str, str, str]] = [
+        ("lidar", profile.lidar.topic, profile.lidar.msgtype), ("imu", profile.imu.topic, profile.imu.msgtype),
+        ("camera", profile.camera.topic, profile.camera.msgtype)]
     if profile.gnss.source == "fix" and profile.gnss.topic:
         out.append(("gnss", profile.gnss.topic, profile.gnss.msgtype))
     if profile.reference.inspvax_topic:
