@@ -249,9 +249,13 @@ def plot_error_histogram(estimate: Trajectory, reference: Trajectory, path: str 
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     sets = [("after", estimate)] + ([("before", before)] if before is not None else [])
-    for name, tr in sets:
-        axes[0].hist(position_errors(tr, reference), bins=50, alpha=0.6, label=name)
-        axes[1].hist(rotation_errors_deg(tr, reference), bins=50, alpha=0.6, label=name)
+    errs = [(name, position_errors(tr, reference), rotation_errors_deg(tr, reference)) for name, tr in sets]
+    # shared bins from zero, so before and after compare and constant errors still plot
+    top_p = max(float(e[1].max()) for e in errs) * 1.05 + 1e-6
+    top_r = max(float(e[2].max()) for e in errs) * 1.05 + 1e-6
+    for name, pe, re in errs:
+        axes[0].hist(pe, bins=np.linspace(0.0, top_p, 51), alpha=0.6, label=name)
+        axes[1].hist(re, bins=np.linspace(0.0, top_r, 51), alpha=0.6, label=name)
     axes[0].set_xlabel("position error (m)")
     axes[1].set_xlabel("rotation error (deg)")
     for a in axes:
