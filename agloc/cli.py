@@ -377,6 +377,86 @@ def bag_info(
         raise typer.Exit(code=1)
 
 
+# ---- eval (agloc.evaluation) ---------------------------------------------------------------
+def _json_safe(obj: object) -> object:
+    """NaN and infinities become null, so the JSON is strict."""
+    import math
+
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+@app.command("eval")
+def eval_sequence(
+    sequence_dir: Annotated[Path, typer.Argument(help="release sequence folder (poses.txt, times.txt)")],
+    truth: Annotated[Path, typer.Option("--truth", help="truth folder: <sequence>/T_map_lidar.tum, checkpoints.csv")],
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the metrics as JSON here")] = None,
+    plots: Annotated[Path | None, typer.Option("--plots", help="write trajectory.png and error_histogram.png here")] = None,
+    before: Annotated[Path | None, typer.Option("--before", help="TUM T_map_lidar before optimisation, for the plots")] = None,
+    observe_radius_m: Annotated[float, typer.Option("--observe-radius", help="checkpoint observation radius, m")] = 40.0,
+) -> None:
+    """Accuracy of a release sequence's poses against a reference trajectory and checkpoints."""
+    import json
+    import os
+    import tempfile
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from agloc.evaluation import (
+        evaluate,
+        load_checkpoints,
+        load_release_trajectory,
+        plot_error_histogram,
+        plot_trajectory,
+    )
+    from agloc.trajectory import Trajectory
+
+    try:
+        est = load_release_trajectory(sequence_dir)
+        seq = sequence_dir.resolve().name
+        tum = truth / seq / "T_map_lidar.tum"
+        if not tum.is_file():
+            raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
+        ref = Trajectory.load_tum(tum).interpolate(est.stamps)
+        cp_file = truth / "checkpoints.csv"
+        checkpoints = load_checkpoints(cp_file)[2] if cp_file.is_file() else None
+        metrics = evaluate(est, ref, checkpoints=checkpoints, observe_radius_m=observe_radius_m)
+        metrics["sequence"] = seq
+        if json_out is not None:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=json_out.parent)
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                json.dump(_json_safe(metrics), fh, indent=2)
+            os.replace(tmp, json_out)
+        if plots is not None:
+            pre = Trajectory.load_tum(before).interpolate(est.stamps) if before is not None else None
+            plot_trajectory(pre, est, ref, plots / "trajectory.png")
+            plot_error_histogram(est, ref, plots / "error_histogram.png", before=pre)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    table = Table(title=f"{seq}: {metrics['n_poses']} poses against {tum}")
+    for col in ("metric", "mean", "median", "max", "rmse"):
+        table.add_column(col, justify="left" if col == "metric" else "right")
+    for name in ("position_error_m", "rotation_error_deg"):
+        m = metrics[name]
+        table.add_row(name, *(f"{m[k]:.4f}" for k in ("mean", "median", "max", "rmse")))
+    r = metrics["rpe_100m"]
+    table.add_row("rpe_100m translation %", f"{r['translation_pct']:.4f}", "", "", "")
+    table.add_row("rpe_100m rotation deg/100 m", f"{r['rotation_deg_per_100m']:.4f}", "", "", "")
+    cp = metrics.get("checkpoint_error_m")
+    if cp:
+        table.add_row(f"checkpoint_error_m avg/min/max ({cp['n_observed']}/{cp['n_total']} seen)",
+                      f"{cp['avg']:.4f}", f"{cp['min']:.4f}", f"{cp['max']:.4f}", "")
+    Console().print(table)
+
+
 def main() -> None:
     """Entry point: known errors become one line and exit code 1."""
     try:
