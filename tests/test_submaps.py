@@ -1,0 +1,126 @@
+"""Submaps: cutting with overlap, aggregation in the anchor frame, labels, content-addressed cache."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from _scene_frontend import Drive, SpinningLidar, Street, make_street, simulate_scan
+from shapely.geometry import Point
+
+from agloc.config import SubmapParams
+from agloc.errors import AglocError
+from agloc.odometry import OdometryResult, _write_npz_atomic
+from agloc.submaps import _cut, build_submaps, load_submap_points
+from agloc.trajectory import Trajectory, invert_T, transform_points
+
+LIDAR = SpinningLidar(columns=256)
+
+
+@pytest.fixture(scope="module")
+def street() -> Street:
+    return make_street(seed=21, grade=0.05, grade_start_m=30.0)
+
+
+@pytest.fixture(scope="module")
+def odom(street: Street, tmp_path_factory: pytest.TempPathFactory) -> OdometryResult:
+    """Keyframes every 2 m over about 70 m at the true poses, clouds deskewed exactly, truth ground labels."""
+    drive = Drive(street, speed_m_s=10.0)
+    rng = np.random.default_rng(7)
+    kdir = tmp_path_factory.mktemp("kf")
+    stamps = np.arange(0.0, 7.0, 0.2)
+    paths = []
+    for k, t in enumerate(stamps):
+        scan, ground = simulate_scan(street, drive, float(t), LIDAR, rng)
+        T_s_t = invert_T(drive.poses(np.array([t]))[0]) @ drive.poses(t + scan.time_offset)
+        pts = np.einsum("nij,nj->ni", T_s_t[:, :3, :3], scan.points_lidar.astype(np.float64)) + T_s_t[:, :3, 3]
+        path = kdir / f"keyframe_{k:06d}.npz"
+        _write_npz_atomic(path, points_lidar=pts.astype(np.float32), ground=ground)
+        paths.append(path)
+    traj = drive.trajectory(stamps)
+    return OdometryResult(traj, [], paths, {})
+
+
+def test_cut_windows_overlap_and_cover() -> None:
+    dist = np.arange(0.0, 101.0, 1.0)
+    w = _cut(dist, 40.0, 10.0)
+    starts = [dist[i[0]] for i in w]
+    assert starts == [0.0, 30.0, 60.0]
+    assert all(dist[i[-1]] - dist[i[0]] == 40.0 for i in w)
+    assert w[-1][-1] == 100  # the last one is stretched back to end at the sequence's end
+    covered = np.unique(np.concatenate(w))
+    np.testing.assert_array_equal(covered, np.arange(101))
+    assert len(np.intersect1d(w[0], w[1])) == 11  # 10 m of 1 m keyframes, ends included
+    assert len(_cut(dist[:20], 40.0, 10.0)) == 1
+
+
+def test_submaps_lengths_overlap_and_anchor(odom: OdometryResult, tmp_path: Path) -> None:
+    params = SubmapParams(length_m=30.0, overlap_m=10.0, voxel_size_m=0.2)
+    subs = build_submaps(odom, params, tmp_path)
+    assert len(subs) >= 3
+    dist = odom.keyframes.distances()
+    for s in subs:
+        assert s.keyframes == sorted(s.keyframes)
+        assert s.anchor in s.keyframes
+        assert 28.0 <= s.length_m <= 32.0
+        mid = 0.5 * (dist[s.keyframes[0]] + dist[s.keyframes[-1]])
+        assert abs(dist[s.anchor] - mid) <= 2.1
+        np.testing.assert_allclose(s.T_map_anchor, odom.keyframes.poses[s.anchor])
+        assert s.footprint.contains(Point(odom.keyframes.positions[s.anchor, :2]))
+    for a, b in zip(subs[:-1], subs[1:], strict=True):
+        assert set(a.keyframes) & set(b.keyframes)  # overlap
+
+
+def test_submap_points_lie_on_the_scene_in_anchor_frame(odom: OdometryResult, street: Street,
+                                                        tmp_path: Path) -> None:
+    subs = build_submaps(odom, SubmapParams(length_m=30.0, overlap_m=10.0, voxel_size_m=0.2), tmp_path)
+    s = subs[1]
+    pts, ground = load_submap_points(s)
+    assert pts.dtype == np.float32 and ground.dtype == bool and len(pts) == len(ground)
+    # voxelized: far fewer points than the keyframes hold together
+    raw = sum(len(np.load(odom.keyframe_clouds[j])["ground"]) for j in s.keyframes)
+    assert len(pts) < 0.5 * raw
+    pw = transform_points(s.T_map_anchor, pts.astype(np.float64)).astype(np.float32)
+    d = street.scene.compute_distance(o3d.core.Tensor.from_numpy(np.ascontiguousarray(pw))).numpy()
+    assert np.median(d) < 0.05
+    # ground points lie on the ground surface, non-ground mostly above it
+    gz = street.ground_height(pw[:, 0], pw[:, 1])
+    assert np.abs(pw[ground, 2] - gz[ground]).max() < 0.3
+    assert 0.2 < ground.mean() < 0.8
+    with np.load(s.path) as z:
+        np.testing.assert_array_equal(z["keyframes"], s.keyframes)
+
+
+def test_cache_hit_on_second_build_and_miss_on_changed_input(odom: OdometryResult, tmp_path: Path) -> None:
+    params = SubmapParams(length_m=30.0, overlap_m=10.0, voxel_size_m=0.2)
+    first = build_submaps(odom, params, tmp_path)
+    assert not any(s.from_cache for s in first)
+    mtimes = {s.path: os.stat(s.path).st_mtime_ns for s in first}
+    second = build_submaps(odom, params, tmp_path)
+    assert all(s.from_cache for s in second)
+    assert [s.path for s in second] == [s.path for s in first]
+    assert {s.path: os.stat(s.path).st_mtime_ns for s in second} == mtimes
+    assert [s.footprint.area for s in second] == pytest.approx([s.footprint.area for s in first])
+    # another voxel size, or a moved keyframe, is another content address
+    other = build_submaps(odom, SubmapParams(length_m=30.0, overlap_m=10.0, voxel_size_m=0.3), tmp_path)
+    assert not set(s.path for s in other) & set(mtimes)
+    poses = odom.keyframes.poses.copy()
+    poses[2, 0, 3] += 0.05
+    moved = OdometryResult(Trajectory(odom.keyframes.stamps, poses), [], odom.keyframe_clouds, {})
+    m = build_submaps(moved, params, tmp_path)
+    assert m[0].path != first[0].path and not m[0].from_cache
+    assert m[-1].path == first[-1].path  # keyframe 2 is only in the first submap
+
+
+def test_errors(odom: OdometryResult, tmp_path: Path) -> None:
+    no_clouds = OdometryResult(odom.keyframes, [], [], {})
+    with pytest.raises(AglocError, match="keyframe_dir"):
+        build_submaps(no_clouds, SubmapParams(), tmp_path)
+    missing = OdometryResult(odom.keyframes, [], [tmp_path / "nope.npz"] * len(odom.keyframes), {})
+    with pytest.raises(AglocError, match="nope.npz"):
+        build_submaps(missing, SubmapParams(), tmp_path)
+    with pytest.raises(ValueError, match="overlap_m must be smaller"):
+        SubmapParams(length_m=10.0, overlap_m=10.0)
