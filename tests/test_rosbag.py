@@ -211,6 +211,9 @@ def test_helmet_livox_custom_msg(tmp_path: Path, rng: np.random.Generator, ros2:
     np.testing.assert_allclose(s.time_offset, off[keep] * 1e-9 + 1e-6, atol=2e-7)
     g = read_gnss(path, prof)
     assert len(g) == 1 and g.lat[0] == 30.5
+    summary = bag_summary(path)
+    assert summary.topics[prof.lidar.topic]["count"] == 2
+    assert summary.topics[prof.lidar.topic]["rate_hz"] == pytest.approx(10.0, rel=1e-6)
 
 
 # --------------------------------------------------------------------------------------------

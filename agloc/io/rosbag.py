@@ -157,16 +157,34 @@ def _stamp(msg: Any) -> float:
 # summary
 
 
+def _record_times(bag: _Bag) -> Iterator[tuple[str, int]]:
+    """(topic, record time ns) of each topic's first and last message, or of every message.
+
+    ROS1 bags index every message's record time per connection, so the first and last come
+    without reading any message data; other bags are read through.
+    """
+    owners: dict[int, Any] = {id(c.owner): c.owner for c in bag.reader.connections}
+    if owners and all(isinstance(getattr(o, "indexes", None), dict) for o in owners.values()):
+        for o in owners.values():
+            for c in o.connections:
+                idx = o.indexes.get(c.id) or []
+                if idx:
+                    yield c.topic, int(idx[0].time)
+                    yield c.topic, int(idx[-1].time)
+        return
+    for conn, t_ns, _raw in bag.messages(list(bag.reader.connections), "*"):
+        yield conn.topic, t_ns
+
+
 def bag_summary(path: str | Path) -> BagSummary:
     """Per topic: message type, count, first/last bag record time (s) and mean rate (Hz)."""
     with _Bag(path) as bag:
         topics: dict[str, dict[str, object]] = {}
         first: dict[str, int] = {}
         last: dict[str, int] = {}
-        for conn, t_ns, _raw in bag.messages(list(bag.reader.connections), "*"):
-            first.setdefault(conn.topic, t_ns)
-            first[conn.topic] = min(first[conn.topic], t_ns)
-            last[conn.topic] = max(last.get(conn.topic, t_ns), t_ns)
+        for topic, t_ns in _record_times(bag):
+            first[topic] = min(first.get(topic, t_ns), t_ns)
+            last[topic] = max(last.get(topic, t_ns), t_ns)
         for topic, (msgtype, count) in sorted(bag.topics().items()):
             t0 = first[topic] * 1e-9 if topic in first else float("nan")
             t1 = last[topic] * 1e-9 if topic in last else float("nan")
