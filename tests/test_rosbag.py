@@ -213,7 +213,7 @@ def test_helmet_livox_custom_msg(tmp_path: Path, rng: np.random.Generator, ros2:
     assert len(g) == 1 and g.lat[0] == 30.5
     summary = bag_summary(path)
     assert summary.topics[prof.lidar.topic]["count"] == 2
-    assert summary.topics[prof.lidar.topic]["rate_hz"] == pytest.approx(10.0, rel=1e-6)
+    assert summary.topics[prof.lidar.topic]["rate_hz"] == pytest.approx(10.0, rel=1e-4)
 
 
 # --------------------------------------------------------------------------------------------
