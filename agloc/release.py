@@ -99,8 +99,11 @@ def sha256_file(path: Path) -> tuple[str, int]:
     return h.hexdigest(), n
 
 
-def check_relpath(rel: str, where: str) -> str:
-    """A manifest path must stay inside the release: relative, ``/``-separated, plain components."""
+def check_relpath(rel: str, where: str, *, manifest_entry: bool = True) -> str:
+    """A manifest path must stay inside the release: relative, ``/``-separated, plain components.
+
+    ``manifest_entry``: also refuse the two files a manifest never lists (itself, release.json).
+    """
     if "\x00" in rel or any(ord(c) < 32 for c in rel):
         raise SecurityError(f"{where}: path {rel[:80]!r} holds a control or NUL character; refused")
     if rel.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", rel):
@@ -115,7 +118,7 @@ def check_relpath(rel: str, where: str) -> str:
         if not _COMPONENT.match(p):
             raise SecurityError(f"{where}: path {rel[:80]!r} has component {p[:40]!r} that is not a plain name "
                                 "(letters, digits, _ . -, not starting with '.'); refused")
-    if rel in (MANIFEST, RELEASE_JSON):
+    if manifest_entry and rel in (MANIFEST, RELEASE_JSON):
         raise SecurityError(f"{where}: the manifest may not list {rel}")
     return rel
 

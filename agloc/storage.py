@@ -89,7 +89,7 @@ class LocalBackend:
         self.url = str(self.root)
 
     def _path(self, key: str) -> Path:
-        check_relpath(key, self.url)
+        check_relpath(key, self.url, manifest_entry=False)
         p = self.root
         for part in key.split("/"):
             p = p / part
@@ -202,7 +202,7 @@ def parse_s3_url(url: str) -> tuple[str, str]:
         raise StorageError(f"{redact_text(url)!r}: bad bucket name (credentials never go in the URL)")
     prefix = prefix.strip("/")
     if prefix:
-        check_relpath(prefix, url)
+        check_relpath(prefix, url, manifest_entry=False)
     return bucket, prefix
 
 
@@ -221,7 +221,7 @@ class S3Backend:
         return cls(bucket, prefix, s3_client(endpoint_url))
 
     def _key(self, key: str) -> str:
-        check_relpath(key, self.url)
+        check_relpath(key, self.url, manifest_entry=False)
         return f"{self.prefix}/{key}" if self.prefix else key
 
     def _err(self, exc: Exception, what: str) -> StorageError:
