@@ -147,8 +147,11 @@ class _CountingS3(S3Backend):
         super().put_file(local, key, sha256)
 
 
-def test_s3_interrupt_resume_verify_immutable(release, s3, tmp_path):
+def test_s3_interrupt_resume_verify_immutable(release, s3, tmp_path, caplog):
+    import logging
+
     client, bucket, endpoint = s3
+    caplog.set_level(logging.DEBUG, logger="agloc")
     url = f"s3://{bucket}/datasets"
     n = _n_objects(release)
     with pytest.raises(_InterruptError):
@@ -164,6 +167,9 @@ def test_s3_interrupt_resume_verify_immutable(release, s3, tmp_path):
     assert "datasets/agloc-1.0.0/release.json" in keys and "datasets/latest.json" in keys
     head = client.head_object(Bucket=bucket, Key="datasets/agloc-1.0.0/MANIFEST.sha256")
     assert head["Metadata"]["sha256"]
+    for key in keys:  # the secret key of the credential chain is nowhere in the bucket or the logs
+        assert b"testing-secret" not in client.get_object(Bucket=bucket, Key=key)["Body"].read(), key
+    assert "testing-secret" not in caplog.text and "published 1.0.0" in caplog.text
 
     # verify straight from S3: by version prefix and through latest.json
     assert verify_release(f"{url}/agloc-1.0.0", endpoint_url=endpoint).ok
@@ -183,18 +189,6 @@ def test_s3_interrupt_resume_verify_immutable(release, s3, tmp_path):
     client.put_object(Bucket=bucket, Key="datasets/agloc-1.0.0/testcity/loop1/times.txt", Body=b"1.0\n")
     rep = verify_release(f"{url}/agloc-1.0.0", endpoint_url=endpoint)
     assert any("times.txt: sha256" in p for p in rep.problems)
-
-
-def test_s3_publish_leaks_no_credentials(release, s3, caplog):
-    import logging
-
-    client, bucket, endpoint = s3
-    caplog.set_level(logging.DEBUG, logger="agloc")
-    publish(release, f"s3://{bucket}/x", endpoint_url=endpoint)
-    for o in client.list_objects_v2(Bucket=bucket)["Contents"]:
-        body = client.get_object(Bucket=bucket, Key=o["Key"])["Body"].read()
-        assert b"testing-secret" not in body, o["Key"]
-    assert "testing-secret" not in caplog.text
 
 
 def test_s3_hostile_manifest_refused_before_download(s3, tmp_path):
