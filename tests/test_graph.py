@@ -311,3 +311,13 @@ def test_bad_inputs_raise_graph_errors(scene: Scene) -> None:
         optimize(replace(scene.inputs, odometry=bad), p)
     with pytest.raises(GraphError, match="outside"):
         optimize(replace(scene.inputs, aerial=[AerialPrior(10**6, np.eye(4), np.eye(6))]), p)
+
+
+def test_accepts_odometry_module_edges(scene: Scene) -> None:
+    from agloc.odometry import RelativePose as OdometryEdge
+
+    edges = [OdometryEdge(e.i, e.j, e.T_i_j, e.information) for e in scene.inputs.odometry]
+    p = GraphParams(compute_marginals=False)
+    a = optimize(replace(scene.inputs, odometry=edges), p)
+    b = optimize(scene.inputs, p)
+    np.testing.assert_allclose(a.trajectory.poses, b.trajectory.poses, atol=1e-9)
