@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -390,3 +391,101 @@ def test_real_bag_imu_fix_to_enu(realdata: Path) -> None:
     assert 10.0 < extent.max() < 2000.0  # a few hundred metres of driving
     steps = np.linalg.norm(np.diff(enu[:, :2], axis=0), axis=1)
     assert np.median(steps) < 5.0  # successive fixes at ~1 Hz are metres apart, not kilometres
+
+
+# --------------------------------------------------------------------------------------------
+# INSPVAX as novatel_span_driver defines it (UrbanNav's bags): a NovAtel CommonHeader, no ROS header
+
+_COMMON_HEADER = """
+uint16 id
+uint8 msg_type
+uint8 port_addr
+uint16 length
+uint16 sequence
+uint8 idle_time
+uint8 time_status
+uint16 gps_week
+uint32 gps_week_seconds
+uint32 receiver_status
+uint16 reserved
+uint16 software_version
+"""
+
+_SPAN_DRIVER_INSPVAX = """
+novatel_msgs/CommonHeader header
+uint32 ins_status
+uint32 position_type
+float64 latitude
+float64 longitude
+float64 altitude
+float32 undulation
+float64 north_velocity
+float64 east_velocity
+float64 up_velocity
+float64 roll
+float64 pitch
+float64 azimuth
+float32 latitude_std
+float32 longitude_std
+float32 altitude_std
+float32 north_velocity_std
+float32 east_velocity_std
+float32 up_velocity_std
+float32 roll_std
+float32 pitch_std
+float32 azimuth_std
+uint32 extended_status
+uint16 seconds_since_update
+"""
+
+
+def _foreign_store(defs: dict[str, str], base: bool = True) -> object:
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC if base else Stores.EMPTY)
+    types: dict = {}
+    for name, text in defs.items():
+        types.update(get_types_from_msg(text, name))
+    ts.register(types)
+    return ts
+
+
+def test_inspvax_with_novatel_common_header_uses_gps_time(tmp_path: Path) -> None:
+    from rosbags.rosbag1 import Writer
+
+    ts: Any = _foreign_store({"novatel_msgs/msg/CommonHeader": _COMMON_HEADER,
+                              "novatel_msgs/msg/INSPVAX": _SPAN_DRIVER_INSPVAX})
+    T = ts.types
+    p = tmp_path / "urbannav_real_layout.bag"
+    with Writer(p) as w:
+        c = w.add_connection("/novatel_data/inspvax", INSPVAX_TYPE, typestore=ts)
+        for k, pt in enumerate([56, 0, 56]):
+            hdr = T["novatel_msgs/msg/CommonHeader"](id=1465, msg_type=0, port_addr=32, length=126, sequence=0,
+                                                     idle_time=0, time_status=180, gps_week=2158,
+                                                     gps_week_seconds=95593000 + 1000 * k, receiver_status=0,
+                                                     reserved=0, software_version=0)
+            m = T["novatel_msgs/msg/INSPVAX"](
+                header=hdr, ins_status=3, position_type=pt, latitude=22.3, longitude=114.17, altitude=3.0,
+                undulation=-2.5, north_velocity=1.0, east_velocity=0.0, up_velocity=0.0, roll=0.0, pitch=0.0,
+                azimuth=10.0, latitude_std=0.01, longitude_std=0.02, altitude_std=0.03, north_velocity_std=0.0,
+                east_velocity_std=0.0, up_velocity_std=0.0, roll_std=0.0, pitch_std=0.0, azimuth_std=0.0,
+                extended_status=0, seconds_since_update=0)
+            w.write(c, int((T0 + k + 0.01) * 1e9), ts.serialize_ros1(m, INSPVAX_TYPE))
+    ins = read_inspvax(p, "/novatel_data/inspvax")
+    np.testing.assert_allclose(ins.stamps, [T0, T0 + 2.0])  # GPS 2158/95593 s = 1621218775 UTC; NONE skipped
+    np.testing.assert_allclose(ins.h, 0.5)
+
+
+def test_foreign_message_definition_is_a_bag_error(tmp_path: Path) -> None:
+    from rosbags.rosbag1 import Writer
+
+    ts: Any = _foreign_store({"std_msgs/msg/Header": "uint32 seq\ntime stamp\nstring frame_id\n",
+                              "sensor_msgs/msg/Imu": "std_msgs/Header header\nfloat64 value\n"}, base=False)
+    T = ts.types
+    p = tmp_path / "foreign.bag"
+    with Writer(p) as w:
+        c = w.add_connection("/imu/data", IMU, typestore=ts)
+        hdr = T["std_msgs/msg/Header"](seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="")
+        w.write(c, 1_000_000_000, ts.serialize_ros1(T["sensor_msgs/msg/Imu"](header=hdr, value=1.0), IMU))
+    with pytest.raises(BagError, match=r"foreign\.bag: topic '/imu/data': a sensor_msgs/msg/Imu message lacks"):
+        read_imu(p, get_profile("urbannav").imu)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import io
 import logging
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -146,6 +147,16 @@ class _Bag:
         except Exception as exc:
             raise BagError(f"{self.where}: topic {topic!r}: a {msgtype} message does not deserialize "
                            f"(truncated or malformed): {exc}") from None
+
+
+@contextmanager
+def _msg_fields(where: str, msgtype: str) -> Iterator[None]:
+    """Turn a message that lacks the fields agloc reads (a foreign definition) into a BagError."""
+    try:
+        yield
+    except (AttributeError, TypeError, ValueError, IndexError, KeyError) as exc:
+        raise BagError(f"{where}: a {msgtype} message lacks the fields agloc reads ({exc}); the bag's "
+                       "message definition differs from the standard one") from None
 
 
 def _stamp(msg: Any) -> float:
@@ -290,7 +301,8 @@ def iter_scans(path: str | Path, lidar: LidarSensor, *, start: float | None = No
                 sensor = lidar if lidar.time_relative else lidar.model_copy(update={"time_relative": True})
             else:
                 msg = bag.deserialize(raw, conn.msgtype, lidar.topic)
-                stamp = _stamp(msg)
+                with _msg_fields(where, conn.msgtype):
+                    stamp = _stamp(msg)
                 if (start is not None and stamp < start) or (end is not None and stamp > end):
                     continue
                 fields = decode_pointcloud2(msg, where=f"{where} at {stamp:.6f}", wanted=wanted)
@@ -333,10 +345,12 @@ def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = 
         has_orientation = True
         for conn, _t, raw in bag.messages(conns, imu.topic):
             m = bag.deserialize(raw, conn.msgtype, imu.topic)
-            q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
-            rows.append((_stamp(m), a.x, a.y, a.z, w.x, w.y, w.z, q.x, q.y, q.z, q.w))
-            if has_orientation and float(m.orientation_covariance[0]) == -1.0:
-                has_orientation = False
+            with _msg_fields(where, conn.msgtype):
+                q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
+                rows.append((_stamp(m), float(a.x), float(a.y), float(a.z), float(w.x), float(w.y), float(w.z),
+                             float(q.x), float(q.y), float(q.z), float(q.w)))
+                if has_orientation and float(m.orientation_covariance[0]) == -1.0:
+                    has_orientation = False
     data = np.asarray(rows, dtype=np.float64)
     rep.n_messages = data.shape[0]
     if not np.all(np.isfinite(data[:, :7])):
@@ -381,18 +395,19 @@ def _navsatfix(bag: _Bag, topic: str, default_sigma_m: float, rep: StreamReport)
     for conn, _t, raw in bag.messages(conns, topic):
         m = bag.deserialize(raw, conn.msgtype, topic)
         rep.n_messages += 1
-        st = int(m.status.status)
-        if st == STATUS_NO_FIX:
-            n_no_fix += 1
-            continue
-        t = _stamp(m)
-        vals = (t, float(m.latitude), float(m.longitude), float(m.altitude))
+        with _msg_fields(where, conn.msgtype):
+            st = int(m.status.status)
+            if st == STATUS_NO_FIX:
+                n_no_fix += 1
+                continue
+            t = _stamp(m)
+            vals = (t, float(m.latitude), float(m.longitude), float(m.altitude))
+            c = np.asarray(m.position_covariance, dtype=np.float64).reshape(3, 3)
+            ctype = int(m.position_covariance_type)
         if not all(np.isfinite(vals)):
             raise BagError(f"{where}: fix at {t!r} (status {st}) holds NaN or Inf")
         if not (-90.0 <= vals[1] <= 90.0 and -180.0 <= vals[2] <= 180.0):
             raise BagError(f"{where}: fix at {t:.6f} has latitude {vals[1]} / longitude {vals[2]} out of range")
-        c = np.asarray(m.position_covariance, dtype=np.float64).reshape(3, 3)
-        ctype = int(m.position_covariance_type)
         if ctype == _COV_DIAGONAL_KNOWN:
             c = np.diag(np.diag(c))
         if ctype == _COV_UNKNOWN or not np.all(np.isfinite(c)) or np.any(np.diag(c) <= 0):
@@ -417,26 +432,58 @@ def _navsatfix(bag: _Bag, topic: str, default_sigma_m: float, rep: StreamReport)
                     n_no_fix=n_no_fix)
 
 
-def read_inspvax(path: str | Path, topic: str) -> InsSolution:
-    """NovAtel INSPVAX messages of ``topic`` as an InsSolution (sorted by header stamp).
+INSPVAX_TYPES = ("novatel_msgs/msg/INSPVAX", "novatel_gps_msgs/msg/Inspvax")
+"""INSPVAX message types read: novatel_span_driver's (UrbanNav, UrbanLoco) and novatel_gps_driver's."""
 
-    h = altitude (above mean sea level) + undulation, so ellipsoidal; rpy_deg = roll, pitch,
-    azimuth; vel_enu = east, north, up velocity; std_enu = longitude, latitude, altitude std.
-    Messages with position_type NONE (0) carry no solution and are skipped.
+
+def _inspvax_stamp(m: Any, leap_seconds: int) -> tuple[float, str]:
+    """Stamp of one INSPVAX message and where it came from ("header" or "gps")."""
+    h = m.header
+    if hasattr(h, "stamp"):
+        return _stamp(m), "header"
+    # novatel_span_driver's CommonHeader: GPS week and milliseconds of week, no ROS stamp
+    from agloc.io.span import gps_to_unix
+
+    return float(gps_to_unix(float(h.gps_week), float(h.gps_week_seconds) * 1e-3, leap_seconds)), "gps"
+
+
+def _has_solution(m: Any) -> bool:
+    pt = m.position_type
+    if isinstance(pt, str):
+        return pt.strip().upper() not in ("", "NONE")
+    return int(pt) != 0
+
+
+def read_inspvax(path: str | Path, topic: str, *, leap_seconds: int = 18) -> InsSolution:
+    """NovAtel INSPVAX messages of ``topic`` as an InsSolution (sorted by stamp).
+
+    The stamp is the ROS header stamp; messages of novatel_span_driver's definition (a NovAtel
+    CommonHeader instead of a ROS header, as in UrbanNav's bags) are stamped with their GPS week and
+    milliseconds of week converted to unix time (``leap_seconds``). h = altitude (above mean sea
+    level) + undulation, so ellipsoidal; rpy_deg = roll, pitch, azimuth; vel_enu = east, north, up
+    velocity; std_enu = longitude, latitude, altitude std. Messages with position_type NONE carry
+    no solution and are skipped.
     """
-    from agloc.io.msgdefs import INSPVAX_TYPE
-
     with _Bag(path) as bag:
         where = f"{bag.where}: topic {topic!r}"
-        conns = bag.connections(topic, [INSPVAX_TYPE], "reference INSPVAX")
+        conns = bag.connections(topic, INSPVAX_TYPES, "reference INSPVAX")
         rows = []
+        sources: set[str] = set()
         for conn, _t, raw in bag.messages(conns, topic):
             m = bag.deserialize(raw, conn.msgtype, topic)
-            if int(m.position_type) == 0:
-                continue
-            rows.append((_stamp(m), m.latitude, m.longitude, float(m.altitude) + float(m.undulation),
-                         m.roll, m.pitch, m.azimuth, m.east_velocity, m.north_velocity, m.up_velocity,
-                         m.longitude_std, m.latitude_std, m.altitude_std))
+            try:
+                if not _has_solution(m):
+                    continue
+                stamp, src = _inspvax_stamp(m, leap_seconds)
+                rows.append((stamp, m.latitude, m.longitude, float(m.altitude) + float(m.undulation),
+                             m.roll, m.pitch, m.azimuth, m.east_velocity, m.north_velocity, m.up_velocity,
+                             m.longitude_std, m.latitude_std, m.altitude_std))
+            except (AttributeError, TypeError, ValueError) as exc:
+                raise BagError(f"{where}: a {conn.msgtype} message lacks the fields agloc reads ({exc}); "
+                               "the bag's definition differs from NovAtel INSPVAX") from None
+            sources.add(src)
+        if "gps" in sources:
+            log.info("%s: INSPVAX stamped from its GPS week/seconds (%d leap seconds)", where, leap_seconds)
     if not rows:
         raise BagError(f"{where}: no INSPVAX message carries a solution (all position_type NONE)")
     a = np.asarray(rows, dtype=np.float64)
@@ -512,7 +559,9 @@ def image_stamps(path: str | Path, camera: CameraSensor) -> np.ndarray:
         conns = bag.connections(camera.topic, [camera.msgtype], "camera")
         out = []
         for conn, _t, raw in bag.messages(conns, camera.topic):
-            out.append(_stamp(bag.deserialize(raw, conn.msgtype, camera.topic)))
+            m = bag.deserialize(raw, conn.msgtype, camera.topic)
+            with _msg_fields(f"{bag.where}: topic {camera.topic!r}", conn.msgtype):
+                out.append(_stamp(m))
     s = np.asarray(out, dtype=np.float64)
     if not np.all(np.isfinite(s)):
         raise BagError(f"{path}: topic {camera.topic!r}: an image header stamp is not finite")
@@ -581,15 +630,17 @@ def iter_images(path: str | Path, camera: CameraSensor, stamps: Sequence[float] 
         conns = bag.connections(camera.topic, [camera.msgtype], "camera")
         for conn, _t, raw in bag.messages(conns, camera.topic):
             m = bag.deserialize(raw, conn.msgtype, camera.topic)
-            t = _stamp(m)
+            with _msg_fields(f"{bag.where}: topic {camera.topic!r}", conn.msgtype):
+                t = _stamp(m)
             if want is not None:
                 i = int(np.searchsorted(want, t - _STAMP_MATCH_S))
                 if i >= want.size or abs(want[i] - t) > _STAMP_MATCH_S:
                     continue
                 found[i] = True
             where = f"{bag.where}: topic {camera.topic!r} at {t:.6f}"
-            img = (_decode_compressed_image(m, camera, where) if conn.msgtype == COMPRESSED_IMAGE
-                   else _decode_raw_image(m, camera, where))
+            with _msg_fields(where, conn.msgtype):
+                img = (_decode_compressed_image(m, camera, where) if conn.msgtype == COMPRESSED_IMAGE
+                       else _decode_raw_image(m, camera, where))
             if img.shape[:2] != (camera.height, camera.width):
                 raise BagError(f"{where}: image is {img.shape[1]} x {img.shape[0]}, the profile's camera is "
                                f"{camera.width} x {camera.height}; fix the profile (intrinsics depend on it)")
@@ -636,7 +687,7 @@ def check_profile(summary: BagSummary, profile: SensorProfile) -> list[TopicExpe
         info = summary.topics.get(topic)
         if info is None:
             status = "missing"
-        elif info["msgtype"] != msgtype:
+        elif info["msgtype"] != msgtype and not (msgtype in INSPVAX_TYPES and info["msgtype"] in INSPVAX_TYPES):
             status = f"wrong type: {info['msgtype']}"
         elif not info["count"]:
             status = "empty"
