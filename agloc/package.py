@@ -148,6 +148,26 @@ def _cell(xy: np.ndarray, size_m: float) -> np.ndarray:
     return np.floor(np.asarray(xy) / size_m).astype(np.int64)
 
 
+def _group_by_cell(pt_cells: np.ndarray, wanted_cells: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    """{cell: indices of the points in it} for the wanted cells that hold points (sorted indices)."""
+    if len(pt_cells) == 0:
+        return {}
+
+    def code(c: np.ndarray) -> np.ndarray:
+        return (c[:, 0].astype(np.int64) << 32) + (c[:, 1].astype(np.int64) + (1 << 31))
+
+    pc = code(pt_cells)
+    order = np.argsort(pc, kind="stable")
+    sorted_pc = pc[order]
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for c in np.unique(wanted_cells, axis=0):
+        k = code(c[None])[0]
+        lo, hi = np.searchsorted(sorted_pc, [k, k + 1])
+        if hi > lo:
+            out[(int(c[0]), int(c[1]))] = order[lo:hi]
+    return out
+
+
 def patch_name(cell: tuple[int, int], fmt: str) -> str:
     """File name of the patch of grid cell (i, j): covers [i*s, (i+1)*s) x [j*s, (j+1)*s) in ENU."""
     return f"patch_{cell[0]}_{cell[1]}.{fmt}"
@@ -237,16 +257,7 @@ def package_sequence(
 
     pts, pcls = voxel_downsample(als, als_cls, pk.als_resolution_m)
     pt_cells = _cell(pts[:, :2], pk.als_patch_size_m)
-    wanted = {tuple(c) for c in cells.tolist()}
-    patches: dict[tuple[int, int], np.ndarray] = {}
-    if len(pts):
-        in_wanted = np.array([tuple(c) in wanted for c in pt_cells.tolist()], dtype=bool)
-        sel = np.nonzero(in_wanted)[0]
-        keys = [tuple(c) for c in pt_cells[sel].tolist()]
-        groups: dict[tuple[int, int], list[int]] = {}
-        for idx, key in zip(sel.tolist(), keys, strict=True):
-            groups.setdefault(key, []).append(idx)
-        patches = {k: np.asarray(v, dtype=np.int64) for k, v in groups.items()}
+    patches = _group_by_cell(pt_cells, cells)
     keep = np.array([tuple(c) in patches for c in cells.tolist()], dtype=bool)
     n_skipped = int((~keep).sum())
     if not keep.any():
