@@ -283,7 +283,7 @@ class RegistrationParams(_Model):
     use_facades: bool = Field(True, description="add completed façade points to the ALS target")
     robust_kernel: Literal["huber", "cauchy"] = Field("cauchy", description="robust kernel of the final refinement")
     robust_k_m: float = Field(0.1, gt=0, description="robust kernel width, m")
-    refine_iterations: int = Field(4, ge=0, description="weighted robust point-to-plane refinement steps")
+    refine_iterations: int = Field(8, ge=0, description="weighted robust point-to-plane refinement steps")
     inlier_distance_m: float = Field(0.3, gt=0, description="a residual below this is an inlier, m")
     sigma_floor_m: float = Field(0.03, gt=0, description="smallest per-point sigma used for the information, m")
     information_scale: float = Field(0.1, gt=0, le=1, description="information shrink for correlated residuals")
@@ -293,7 +293,7 @@ class RegistrationParams(_Model):
     max_rmse_m: float = Field(0.12, gt=0, description="reject above this inlier RMSE, m")
     max_correction_m: float = Field(12.0, gt=0, description="reject a correction larger than this from the "
                                     "initial pose, m")
-    degeneracy_ratio: float = Field(1e-2, gt=0, description="eigenvalue ratio flagging a weak direction")
+    degeneracy_ratio: float = Field(1e-3, gt=0, description="eigenvalue ratio flagging a weak direction")
     degeneracy_length_m: float = Field(10.0, gt=0, description="lever arm that puts rotation and translation "
                                        "eigenvalues on one scale, m")
     degenerate_shrink: float = Field(0.01, gt=0, le=1, description="weak-direction information is multiplied by this")

@@ -294,7 +294,8 @@ def register_submap(
         T = _level_on_ground(T, g[_voxel_keep_one(g, 1.0)], target)
 
     iterations = 0
-    converged = True
+    gicp_converged = True
+    converged = params.refine_iterations == 0
     levels = list(zip(params.voxel_schedule_m, params.max_correspondence_schedule_m, target.levels, strict=True))
     fine_idx = _voxel_keep_one(src_all, min(params.voxel_schedule_m))
     fine_src = src_all[fine_idx]
@@ -323,7 +324,7 @@ def register_submap(
                 if cand[0] > best[0]:
                     best = cand
         T = np.asarray(best[1].T_target_source)
-        converged = bool(best[1].converged)
+        gicp_converged = bool(best[1].converged)
 
     # weighted robust refinement; no steps along weak directions
     lin = _linearize(T, fine_src, target, params, check_dist)
@@ -336,11 +337,15 @@ def register_submap(
         # solve in the scaled space restricted to strong directions
         ys = (strong.T @ (D @ lin.g)) / lam[~weak]
         xi = -(D @ (strong @ ys))
+        log.debug("refine step %s", xi)
         T = _exp_right(T, xi)
         iterations += 1
         lin = _linearize(T, fine_src, target, params, check_dist)
-        if np.linalg.norm(xi[3:]) < 1e-4 and np.linalg.norm(xi[:3]) < 1e-5:
+        if np.linalg.norm(xi[3:]) < 1e-3 and np.linalg.norm(xi[:3]) < 1e-4:
+            converged = True
             break
+    if params.refine_iterations == 0:
+        converged = gicp_converged
 
     m = len(fine_src)
     inl = lin.matched & (np.abs(lin.residual) < params.inlier_distance_m)
@@ -365,7 +370,7 @@ def register_submap(
 
     problems = []
     if not converged:
-        problems.append("GICP did not converge")
+        problems.append("refinement did not converge")
     if inlier_ratio < params.min_inlier_ratio:
         problems.append(f"inlier ratio {inlier_ratio:.2f} < {params.min_inlier_ratio}")
     if structure.sum() >= 0.1 * m and structure_ratio < params.min_structure_inlier_ratio:
@@ -382,7 +387,7 @@ def register_submap(
         T_map_anchor=T, inlier_ratio=inlier_ratio, rmse_m=rmse, information=info, eigenvalues=lam,
         degenerate=bool(weak.any()), weak_directions=weak_names, accepted=accepted, reason=reason,
         iterations=iterations, time_s=time.perf_counter() - t0, structure_inlier_ratio=structure_ratio,
-        correction_m=correction)
+        correction_m=correction, extras={"gicp_converged": gicp_converged})
 
 
 def _rejected(T0: np.ndarray, t0: float, reason: str) -> RegistrationResult:
