@@ -7,6 +7,7 @@ longer local run.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from dataclasses import dataclass, field
 from typing import Any
@@ -187,17 +188,22 @@ def test_fuzz_livox_bytes(raw: bytes, cdr: bool) -> None:
     assert c.xyz.shape == (len(c), 3)
 
 
-@FUZZ
-@given(cut=st.integers(0, 120), flips=st.lists(st.tuples(st.integers(0, 500), st.integers(0, 255)), max_size=4),
-       cdr=st.booleans())
-def test_fuzz_livox_damaged_message(cut: int, flips: list[tuple[int, int]], cdr: bool) -> None:
+@functools.cache
+def _livox_message(cdr: bool) -> bytes:
     ts = typestore(ros2=cdr)
     P, M = ts.types["livox_ros_driver2/msg/CustomPoint"], ts.types["livox_ros_driver2/msg/CustomMsg"]
     H, T = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
     pts = [P(offset_time=i, x=1.0, y=2.0, z=3.0, reflectivity=1, tag=0, line=0) for i in range(4)]
     hdr = H(stamp=T(sec=1, nanosec=0), frame_id="f") if cdr else H(seq=0, stamp=T(sec=1, nanosec=0), frame_id="f")
     msg = M(header=hdr, timebase=0, point_num=4, lidar_id=0, rsvd=np.zeros(3, np.uint8), points=pts)
-    raw = bytearray(ts.serialize_cdr(msg, M.__msgtype__) if cdr else ts.serialize_ros1(msg, M.__msgtype__))
+    return bytes(ts.serialize_cdr(msg, M.__msgtype__) if cdr else ts.serialize_ros1(msg, M.__msgtype__))
+
+
+@FUZZ
+@given(cut=st.integers(0, 120), flips=st.lists(st.tuples(st.integers(0, 500), st.integers(0, 255)), max_size=4),
+       cdr=st.booleans())
+def test_fuzz_livox_damaged_message(cut: int, flips: list[tuple[int, int]], cdr: bool) -> None:
+    raw = bytearray(_livox_message(cdr))
     for pos, val in flips:
         raw[pos % len(raw)] = val
     with contextlib.suppress(AglocError):
