@@ -15,8 +15,10 @@ from agloc.io import release_files as rf
 from agloc.release import parse_manifest
 from agloc.trajectory import make_T
 
-# CI runs a bounded number of examples; AGLOC_FUZZ_EXAMPLES=5000 for a longer local run
-FUZZ = settings(max_examples=int(os.environ.get("AGLOC_FUZZ_EXAMPLES", "150")), deadline=None,
+# CI runs a bounded number of examples (seconds); a long local run: AGLOC_FUZZ_PROFILE=...-long (as the
+# other fuzz tests) or AGLOC_FUZZ_EXAMPLES=N
+_LONG = os.environ.get("AGLOC_FUZZ_PROFILE", "").endswith("-long")
+FUZZ = settings(max_examples=int(os.environ.get("AGLOC_FUZZ_EXAMPLES", "5000" if _LONG else "150")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
 
 
