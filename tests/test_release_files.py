@@ -197,3 +197,14 @@ def test_fuzz_manifest_parser(data):
         return
     for _, rel in entries:  # anything accepted stays inside the release
         assert not rel.startswith("/") and ".." not in rel.split("/") and "\\" not in rel
+
+
+def test_patch_with_a_lying_point_count_refused_before_allocation(tmp_path, rng):
+    import struct
+
+    rf.write_patch(tmp_path / "p.las", rng.uniform(0, 10, (50, 3)), np.full(50, 2, np.uint8))
+    data = bytearray((tmp_path / "p.las").read_bytes())
+    struct.pack_into("<Q", data, 247, 10**9)  # LAS 1.4 64-bit point count
+    (tmp_path / "p.las").write_bytes(bytes(data))
+    with pytest.raises(ReleaseError, match="does not open as LAS"):
+        rf.read_patch(tmp_path / "p.las")

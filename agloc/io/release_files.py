@@ -438,7 +438,15 @@ def read_patch(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(points_enu (N, 3) float64, classification (N,) uint8) of a patch; ReleaseError if it does not open."""
     import laspy
 
+    from agloc.errors import TileError
+    from agloc.io.las import check_las_header
+
     p = Path(path)
+    try:
+        # a hostile header claiming more points than the file holds is refused before allocation
+        check_las_header(p, allow_empty=True)
+    except TileError as exc:
+        raise ReleaseError(f"{p}: does not open as LAS/LAZ: {str(exc).split(': ', 1)[-1]}") from None
     try:
         las = laspy.read(p)
         pts = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
