@@ -21,10 +21,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--images", type=int, default=300)
+    ap.add_argument("--images", type=int, default=200)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--als-points", type=int, default=2_000_000)
+    ap.add_argument("--als-points", type=int, default=1_000_000)
     args = ap.parse_args()
 
     from _release_scene import tiny_city
