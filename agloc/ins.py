@@ -3,9 +3,10 @@
 Everything downstream (tile selection, the odometry's first pose, submap anchors) starts from it,
 and it may be metres off in street canyons; the aerial-ground registration corrects that.
 
-Attitude convention of ``InsSolution.rpy_deg`` (NovAtel INSPVAX / SPAN): roll about the body's
-forward axis, pitch about its left axis, azimuth clockwise from north, degrees; the body frame is
-REP-103 (x forward, y left, z up). ENU yaw (counter-clockwise from east) = 90 deg - azimuth.
+Attitude convention of ``InsSolution.rpy_deg`` (NovAtel INSPVAX / SPAN-CPT): roll, pitch,
+heading (clockwise from north) in degrees of the SPAN body frame (x right, y forward, z up), composed
+as NovAtel documents (``agloc.io.span.R_enu_body``). The IMU frame here is REP-103 (x forward,
+y left, z up); ``R_IMU_SPAN`` maps between the two.
 """
 
 from __future__ import annotations
@@ -18,29 +19,33 @@ from agloc.geo import EnuFrame
 from agloc.sensors import GnssData, InsSolution
 from agloc.trajectory import Trajectory
 
-
-def R_enu_body(rpy_deg: np.ndarray) -> np.ndarray:
-    """(N, 3) roll, pitch, azimuth (deg) -> (N, 3, 3) rotations body -> ENU."""
-    rpy = np.atleast_2d(np.asarray(rpy_deg, dtype=np.float64))
-    yaw = np.radians(90.0 - rpy[:, 2])
-    # Pitch positive nose-up; with y to the left, nose-up is a negative rotation about y.
-    return Rotation.from_euler("ZYX", np.column_stack([yaw, -np.radians(rpy[:, 1]), np.radians(rpy[:, 0])])).as_matrix()
+R_IMU_SPAN = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+"""SPAN body axes (x right, y forward, z up) expressed in the IMU frame (x forward, y left, z up)."""
 
 
-def rpy_from_R_enu_body(R: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`R_enu_body`: (N, 3, 3) -> (N, 3) roll, pitch, azimuth (deg, azimuth in [0, 360))."""
-    zyx = Rotation.from_matrix(np.asarray(R).reshape(-1, 3, 3)).as_euler("ZYX")
-    azimuth = np.mod(90.0 - np.degrees(zyx[:, 0]), 360.0)
-    return np.column_stack([np.degrees(zyx[:, 2]), -np.degrees(zyx[:, 1]), azimuth])
+def R_enu_imu(rpy_deg: np.ndarray) -> np.ndarray:
+    """(N, 3) SPAN roll, pitch, heading (deg) -> (N, 3, 3) rotations IMU frame -> ENU."""
+    from agloc.io.span import R_enu_body
+
+    return R_enu_body(rpy_deg) @ R_IMU_SPAN.T
+
+
+def rpy_from_R_enu_imu(R: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`R_enu_imu`: (N, 3, 3) -> (N, 3) SPAN roll, pitch, heading (deg, heading in [0, 360))."""
+    Rs = np.asarray(R).reshape(-1, 3, 3) @ R_IMU_SPAN
+    pitch = np.arcsin(np.clip(Rs[:, 2, 1], -1.0, 1.0))
+    roll = np.arctan2(-Rs[:, 2, 0], Rs[:, 2, 2])
+    heading = np.mod(np.arctan2(Rs[:, 0, 1], Rs[:, 1, 1]), 2 * np.pi)
+    return np.degrees(np.column_stack([roll, pitch, heading]))
 
 
 def ins_trajectory(ins: InsSolution, frame: EnuFrame) -> Trajectory:
-    """``T_map_imu`` from an INS solution, assuming the INS body frame is the IMU frame."""
+    """``T_map_imu`` from an INS solution (the SPAN body frame rotated into the IMU frame's axes)."""
     if len(ins) < 2:
         raise AglocError("the reference INS trajectory has fewer than two epochs")
     p = frame.geodetic_to_enu(ins.lat, ins.lon, ins.h)
     poses = np.tile(np.eye(4), (len(ins), 1, 1))
-    poses[:, :3, :3] = R_enu_body(ins.rpy_deg)
+    poses[:, :3, :3] = R_enu_imu(ins.rpy_deg)
     poses[:, :3, 3] = p
     order = np.argsort(ins.stamps, kind="stable")
     keep = np.concatenate([[True], np.diff(ins.stamps[order]) > 0])

@@ -7,25 +7,25 @@ import pytest
 
 from agloc.errors import AglocError
 from agloc.geo import EnuFrame
-from agloc.ins import R_enu_body, gnss_trajectory, ins_trajectory, rpy_from_R_enu_body
+from agloc.ins import R_enu_imu, gnss_trajectory, ins_trajectory, rpy_from_R_enu_imu
 from agloc.sensors import GnssData, InsSolution
 
 FRAME = EnuFrame(22.3, 114.17, 0.0)
 
 
 def test_azimuth_convention() -> None:
-    # Azimuth 0 = facing north: body x (forward) maps to ENU +y; azimuth 90 = east.
-    np.testing.assert_allclose(R_enu_body(np.array([[0.0, 0.0, 0.0]]))[0] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
-    np.testing.assert_allclose(R_enu_body(np.array([[0.0, 0.0, 90.0]]))[0] @ [1, 0, 0], [1, 0, 0], atol=1e-12)
+    # Heading 0 = facing north: the IMU's x (forward) maps to ENU +y; heading 90 = east.
+    np.testing.assert_allclose(R_enu_imu(np.array([[0.0, 0.0, 0.0]]))[0] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(R_enu_imu(np.array([[0.0, 0.0, 90.0]]))[0] @ [1, 0, 0], [1, 0, 0], atol=1e-12)
     # Nose up (positive pitch) lifts the forward axis.
-    assert (R_enu_body(np.array([[0.0, 10.0, 90.0]]))[0] @ [1, 0, 0])[2] > 0.17
-    # Positive roll (right wing down, REP-103 x forward) lowers the left axis... about +x: y -> +z.
-    assert (R_enu_body(np.array([[10.0, 0.0, 90.0]]))[0] @ [0, 1, 0])[2] > 0.17
+    assert (R_enu_imu(np.array([[0.0, 10.0, 90.0]]))[0] @ [1, 0, 0])[2] > 0.17
+    # Positive roll (NovAtel: right side down) lifts the left axis.
+    assert (R_enu_imu(np.array([[10.0, 0.0, 90.0]]))[0] @ [0, 1, 0])[2] > 0.17
 
 
 def test_rpy_round_trip(rng: np.random.Generator) -> None:
     rpy = np.column_stack([rng.uniform(-20, 20, 50), rng.uniform(-20, 20, 50), rng.uniform(0, 360, 50)])
-    back = rpy_from_R_enu_body(R_enu_body(rpy))
+    back = rpy_from_R_enu_imu(R_enu_imu(rpy))
     np.testing.assert_allclose(back[:, :2], rpy[:, :2], atol=1e-9)
     np.testing.assert_allclose(np.mod(back[:, 2] - rpy[:, 2] + 180, 360) - 180, 0, atol=1e-9)
 
