@@ -163,11 +163,12 @@ class GraphResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def gnss_to_enu(gnss: GnssData, frame: EnuFrame) -> GnssPositions:
+def gnss_to_enu(gnss: GnssData, frame: EnuFrame, *, default_sigma_m: float = 3.0) -> GnssPositions:
     """Antenna fixes in the city ENU frame; NO_FIX samples are skipped.
 
     The NavSatFix covariance is already in local ENU axes; over a city the local and the city ENU
-    axes differ by well under a milliradian, so it is used as is.
+    axes differ by well under a milliradian, so it is used as is. A fix whose covariance is not
+    positive definite (receivers that report none send zeros) gets ``default_sigma_m`` on each axis.
     """
     from agloc.sensors import STATUS_NO_FIX
 
@@ -178,7 +179,10 @@ def gnss_to_enu(gnss: GnssData, frame: EnuFrame) -> GnssPositions:
         return GnssPositions(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
     positions = frame.geodetic_to_enu(np.asarray(gnss.lat)[keep], np.asarray(gnss.lon)[keep],
                                       np.asarray(gnss.h)[keep])
-    cov = np.asarray(gnss.cov_enu, dtype=np.float64)[keep]
+    cov = np.array(np.asarray(gnss.cov_enu, dtype=np.float64)[keep])
+    bad = ~np.all(np.isfinite(cov), axis=(1, 2))
+    bad[~bad] = np.linalg.eigvalsh(0.5 * (cov[~bad] + np.swapaxes(cov[~bad], 1, 2))).min(axis=1) <= 0
+    cov[bad] = np.eye(3) * default_sigma_m**2
     return GnssPositions(stamps, np.asarray(positions, dtype=np.float64).reshape(-1, 3), cov)
 
 

@@ -297,6 +297,9 @@ def test_gnss_to_enu_skips_no_fix_and_round_trips() -> None:
     np.testing.assert_allclose(out.stamps, [1.0, 3.0])
     np.testing.assert_allclose(out.positions_enu, pts[[0, 2]], atol=1e-4)
     assert out.cov.shape == (2, 3, 3)
+    np.testing.assert_allclose(out.cov, np.tile(np.eye(3), (2, 1, 1)))
+    data.cov_enu = np.zeros((3, 3, 3))
+    np.testing.assert_allclose(gnss_to_enu(data, frame, default_sigma_m=2.0).cov, np.tile(4 * np.eye(3), (2, 1, 1)))
 
 
 def test_bad_inputs_raise_graph_errors(scene: Scene) -> None:
