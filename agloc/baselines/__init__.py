@@ -1,0 +1,1 @@
+"""Reference baselines for the benchmark (methods that need no learning and run on a CPU)."""
