@@ -82,12 +82,13 @@ class EnuFrame:
     def ecef_to_enu(self, points_ecef: np.ndarray) -> np.ndarray:
         """points_ecef (N, 3) metres -> points_enu (N, 3) metres."""
         p = _as_points(points_ecef, "points_ecef")
-        return (p - self.origin_ecef) @ self.R_enu_ecef.T
+        # einsum, not `@`: a BLAS gemm on (N, 3) x (3, 3) can be 10x slower when BLAS threads compete
+        return np.einsum("ij,nj->ni", self.R_enu_ecef, p - self.origin_ecef)
 
     def enu_to_ecef(self, points_enu: np.ndarray) -> np.ndarray:
         """points_enu (N, 3) metres -> points_ecef (N, 3) metres."""
         p = _as_points(points_enu, "points_enu")
-        return p @ self.R_enu_ecef + self.origin_ecef
+        return np.einsum("ji,nj->ni", self.R_enu_ecef, p) + self.origin_ecef
 
     # geodetic <-> ENU ---------------------------------------------------------------------
     def geodetic_to_enu(self, lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike, h_m: npt.ArrayLike) -> np.ndarray:

@@ -207,3 +207,18 @@ def test_copc_bounds_query(realdata: Path) -> None:
     want = (x >= c[0] - 6) & (x <= c[0] + 3) & (y >= c[1] - 4) & (y <= c[1] + 5)
     assert 0 < len(part) == want.sum() < len(full)
     np.testing.assert_allclose(np.sort(part.points_enu[:, 2]), np.sort(full.points_enu[want, 2]), atol=1e-9)
+
+
+def test_pipeline_reprojection_equals_frame_crs_to_enu(tmp_path: Path, rng: np.random.Generator) -> None:
+    """The one-pass PROJ pipeline and frame.crs_to_enu agree (feet CRS with a datum shift too)."""
+    frame = EnuFrame(44.05, -123.07, 30.0)
+    enu = np.column_stack([rng.uniform(-800, 800, 30_000), rng.uniform(-800, 800, 30_000),
+                           rng.uniform(-20, 200, 30_000)])
+    pts = frame.enu_to_crs(enu, "EPSG:2994")
+    pts[:, 2] /= 0.3048
+    f = tmp_path / "t.laz"
+    write_las(f, pts, crs="EPSG:2994", scale=0.001)
+    fast = read_las_enu(f, frame, chunk_size=7000)
+    exact = read_las_enu(f, frame, exact=True)
+    np.testing.assert_allclose(fast.points_enu, exact.points_enu, atol=1e-6)
+    np.testing.assert_allclose(fast.points_enu, enu, atol=0.005)

@@ -24,8 +24,12 @@ import logging
 import os
 import struct
 import tempfile
+import threading
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -46,6 +50,8 @@ _INT32_MAX = 2**31 - 1
 # LAZ of a million identical points (the best case for the arithmetic coder) measures 0.0105 bytes a
 # point with lazrs; half of that is a floor no honest LAZ file goes under.
 _MIN_LAZ_BYTES_PER_POINT = 0.005
+# decode step of read_las_enu: small enough that decoding and reprojection overlap within a tile
+_PIPELINE_STEP = 500_000
 _LAS_HEADER_MIN = 227
 _VLR_HEADER = 54
 _EVLR_HEADER = 60
@@ -250,9 +256,25 @@ def _check_evlrs(p: Path, fh: Any, head: bytes, size: int) -> None:
 # CRS
 
 
+@lru_cache(maxsize=64)
+def _crs_from_wkt(wkt: str) -> Any:
+    from pyproj import CRS
+
+    return CRS.from_wkt(wkt)
+
+
+@lru_cache(maxsize=64)
+def _wkt_of(crs: Any) -> str:
+    return str(crs.to_wkt())
+
+
 def _header_crs(p: Path, header: Any) -> Any:
-    """The pyproj CRS of a laspy header, or None; an unparsable CRS VLR is a TileError."""
+    """The pyproj CRS of a laspy header (WKT VLR first, then GeoTIFF keys), or None; an unparsable
+    CRS VLR is a TileError. WKT parses are cached: the tiles of a city share one CRS."""
     try:
+        for vlr in header.vlrs:
+            if type(vlr).__name__ == "WktCoordinateSystemVlr" and vlr.string.strip("\x00 "):
+                return _crs_from_wkt(vlr.string.strip("\x00 "))
         return header.parse_crs()
     except Exception as exc:  # pyproj and laspy raise many types for a broken VLR
         raise TileError(f"{p}: the file's CRS VLR cannot be parsed ({exc}); fix the file or set "
@@ -289,7 +311,7 @@ def _resolve_crs(p: Path, header: Any, crs_fallback: str | None) -> tuple[str, f
             crs = CRS.from_user_input(crs_fallback)
         except CRSError as exc:
             raise TileError(f"{p}: fallback CRS {crs_fallback!r} is not valid: {exc}") from None
-    return crs.to_wkt(), z_unit_m(crs)
+    return _wkt_of(crs), z_unit_m(crs)
 
 
 def z_unit_m(crs: Any) -> float:
@@ -343,18 +365,17 @@ def _chunks(p: Path, reader: Any, chunk_size: int) -> Iterator[Any]:
         raise _read_error(p, exc) from None
 
 
-def _chunk_arrays(chunk: Any, classes: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(points (M, 3) file CRS units, classification (M,), intensity (M,)) of a chunk, class-filtered."""
+def _chunk_columns(chunk: Any, classes: np.ndarray | None) -> tuple[np.ndarray, ...]:
+    """(x, y, z (M,) float64 file CRS units, classification (M,), intensity (M,)) of a chunk, class-filtered."""
     cls = np.asarray(chunk.classification, dtype=np.uint8)
     inten = np.asarray(chunk.intensity, dtype=np.uint16)
-    pts = np.empty((len(cls), 3), dtype=np.float64)
-    pts[:, 0] = chunk.x
-    pts[:, 1] = chunk.y
-    pts[:, 2] = chunk.z
+    x = np.asarray(chunk.x, dtype=np.float64)
+    y = np.asarray(chunk.y, dtype=np.float64)
+    z = np.asarray(chunk.z, dtype=np.float64)
     if classes is not None:
         keep = np.isin(cls, classes)
-        return pts[keep], cls[keep], inten[keep]
-    return pts, cls, inten
+        return x[keep], y[keep], z[keep], cls[keep], inten[keep]
+    return x, y, z, cls, inten
 
 
 def read_las_raw(
@@ -370,12 +391,26 @@ def read_las_raw(
     pts_parts, cls_parts = [], []
     with _open(p) as reader:
         for chunk in _chunks(p, reader, chunk_size):
-            pts, cls, _ = _chunk_arrays(chunk, cls_filter)
-            pts_parts.append(pts)
+            x, y, z, cls, _ = _chunk_columns(chunk, cls_filter)
+            pts_parts.append(np.column_stack([x, y, z]))
             cls_parts.append(cls)
     if not pts_parts:
         return np.empty((0, 3)), np.empty(0, np.uint8)
     return np.concatenate(pts_parts), np.concatenate(cls_parts)
+
+
+_pool: ThreadPoolExecutor | None = None
+_pool_guard = threading.Lock()
+
+
+def _reprojector() -> ThreadPoolExecutor:
+    """The reprojection worker, made on first use and kept: pyproj builds its transformers once per
+    thread, so a fresh thread per tile would pay that (a datum-shift lookup) again for every tile."""
+    global _pool
+    with _pool_guard:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="agloc-las-reproject")
+        return _pool
 
 
 def read_las_enu(
@@ -386,6 +421,7 @@ def read_las_enu(
     footprint: BaseGeometry | None = None,
     classes: set[int] | None = None,
     chunk_size: int = 2_000_000,
+    exact: bool = False,
 ) -> AlsCloud:
     """Stream a LAS/LAZ (or COPC) tile into the city ENU frame, chunk by chunk.
 
@@ -395,6 +431,8 @@ def read_las_enu(
         whose ENU x, y fall inside it are kept. For a COPC file it also bounds the octree query, so
         only the nodes that overlap are decoded.
     classes: ASPRS classes to keep (None keeps all).
+    exact: reproject every point with pyproj instead of through the checked fitted transform
+        (``to_enu``); both agree to better than 0.1 mm.
     Returns an ``AlsCloud``: points_enu (N, 3) float64 metres city ENU, classification, intensity.
     Errors (``TileError`` naming the file): truncated/corrupt data, an empty tile, no usable CRS.
     """
@@ -408,27 +446,100 @@ def read_las_enu(
         if footprint is not None and _is_copc(reader.header):
             chunks: Iterator[Any] = _copc_chunks(p, reader.header, frame, crs, footprint)
         else:
-            chunks = _chunks(p, reader, chunk_size)
-        pts_parts, cls_parts, int_parts = [], [], []
-        for chunk in chunks:
-            pts, cls, inten = _chunk_arrays(chunk, cls_filter)
-            if not len(pts):
-                continue
+            chunks = _chunks(p, reader, min(chunk_size, _PIPELINE_STEP))
+        def project(x: np.ndarray, y: np.ndarray, z: np.ndarray, cls: np.ndarray,
+                    inten: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             if z_unit != 1.0:
-                pts[:, 2] *= z_unit
-            try:
-                enu = frame.crs_to_enu(pts, crs)
-            except GeoError as exc:
-                raise TileError(f"{p}: {exc}") from None
+                z *= z_unit
+            enu = to_enu(frame, x, y, z, crs, exact=exact)
             if footprint is not None:
                 keep = points_inside(enu, footprint)
-                enu, cls, inten = enu[keep], cls[keep], inten[keep]
+                return enu[keep], cls[keep], inten[keep]
+            return enu, cls, inten
+
+        pts_parts, cls_parts, int_parts = [], [], []
+
+        def collect(fut: Future) -> None:
+            try:
+                enu, cls, inten = fut.result()
+            except GeoError as exc:
+                raise TileError(f"{p}: {exc}") from None
             pts_parts.append(enu)
             cls_parts.append(cls)
             int_parts.append(inten)
+
+        # decoding (laspy, mostly holding the GIL) overlaps with reprojecting the previous chunk
+        # (PROJ, which releases it); at most two decoded chunks wait, so memory stays bounded
+        pending: deque[Future] = deque()
+        pool = _reprojector()
+        try:
+            for chunk in chunks:
+                cols = _chunk_columns(chunk, cls_filter)
+                if len(cols[0]):
+                    pending.append(pool.submit(project, *cols))
+                while len(pending) > 1:
+                    collect(pending.popleft())
+            while pending:
+                collect(pending.popleft())
+        finally:
+            for fut in pending:
+                fut.cancel()
     if not pts_parts:
         return AlsCloud(np.empty((0, 3)), np.empty(0, np.uint8), np.empty(0, np.uint16), str(p))
     return AlsCloud(np.concatenate(pts_parts), np.concatenate(cls_parts), np.concatenate(int_parts), str(p))
+
+
+_CHECK_POINTS = 16
+PIPELINE_TOLERANCE_M = 1e-6
+"""Largest difference allowed between the single PROJ pipeline and ``frame.crs_to_enu``, metres."""
+
+
+@lru_cache(maxsize=32)
+def _enu_pipeline(frame: EnuFrame, crs: str) -> Any:
+    """One PROJ pipeline ``crs`` -> ECEF -> topocentric ENU at the frame origin, or None.
+
+    It is ``frame.crs_to_enu``'s own transform to ECEF (the same operation pyproj chose) with PROJ's
+    ``topocentric`` step appended, so a chunk is reprojected in place in one pass that releases the
+    GIL, with no (N, 3) temporaries.
+    """
+    from pyproj import Transformer
+    from pyproj.exceptions import ProjError
+
+    from agloc.geo import _transformer
+
+    try:
+        definition = _transformer(crs, "EPSG:4978").definition
+        if not definition.startswith("proj=pipeline"):
+            definition = f"proj=pipeline step {definition}"
+        return Transformer.from_pipeline(
+            f"{definition} step proj=topocentric lat_0={frame.lat0!r} lon_0={frame.lon0!r} h_0={frame.h0!r} "
+            "ellps=WGS84")
+    except (ProjError, GeoError, ValueError):
+        return None
+
+
+def to_enu(frame: EnuFrame, x: np.ndarray, y: np.ndarray, z: np.ndarray, crs: str, *,
+           exact: bool = False) -> np.ndarray:
+    """Columns x, y, z (N,) float64 in ``crs`` (z in metres) -> (N, 3) metres, city ENU frame.
+
+    The transform is ``frame.crs_to_enu``'s (CRS -> ECEF -> ENU). For speed it runs as one in-place
+    PROJ pipeline (``_enu_pipeline``; ``x``, ``y``, ``z`` are then overwritten), after checking it
+    against ``frame.crs_to_enu`` on evenly spread points of the chunk: a difference above
+    ``PIPELINE_TOLERANCE_M`` (PROJ would choose another operation for part of the area) sends the
+    chunk through ``frame.crs_to_enu`` instead, as does ``exact=True``.
+    """
+    pipe = None if exact else _enu_pipeline(frame, crs)
+    if pipe is not None:
+        n = len(x)
+        check = np.unique(np.linspace(0, n - 1, min(n, _CHECK_POINTS)).astype(np.int64))
+        sample = np.column_stack([x[check], y[check], z[check]])
+        ref = frame.crs_to_enu(sample, crs)
+        got = np.column_stack(pipe.transform(sample[:, 0], sample[:, 1], sample[:, 2]))
+        if np.abs(got - ref).max() <= PIPELINE_TOLERANCE_M:
+            pipe.transform(x, y, z, inplace=True)
+            return np.column_stack([x, y, z])
+        log.debug("PROJ pipeline for %s differs from frame.crs_to_enu here; using it point by point", crs[:60])
+    return frame.crs_to_enu(np.column_stack([x, y, z]), crs)
 
 
 def points_inside(points_enu: np.ndarray, footprint: BaseGeometry) -> np.ndarray:
