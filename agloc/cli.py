@@ -316,6 +316,32 @@ def bench_baseline(
     typer.echo(f"wrote {path}; score it with: agloc bench global --release {release} --ranking {path}")
 
 
+# ---- bench fine-baseline (SfM + GICP reference baseline) -----------------------------------
+@bench_app.command("fine-baseline")
+def bench_fine_baseline(
+    release: Annotated[Path, typer.Option("--release", help="release folder")],
+    out: Annotated[Path, typer.Option("--out", help="pose file to write (the `agloc bench fine` format)")],
+    window_spacing_m: Annotated[float, typer.Option("--window-spacing-m", help="one window per this much travel, m")] = 100.0,
+    window_radius_m: Annotated[float, typer.Option("--window-radius-m", help="images within this travel of the query, m")] = 15.0,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the initial-pose perturbation")] = 0,
+    max_windows: Annotated[int | None, typer.Option("--max-windows", help="at most this many windows a sequence")] = None,
+    threads: Annotated[int, typer.Option("--threads", help="CPU threads for SfM and GICP")] = 2,
+) -> None:
+    """SfM on each window, metric scale from the GNSS fixes, GICP to the ALS; writes poses and the RRE/RTE table."""
+    from agloc.baselines.sfm_icp import BaselineParams, format_table, run_release
+
+    try:
+        params = BaselineParams(window_spacing_m=window_spacing_m, window_radius_m=window_radius_m, seed=seed,
+                                num_threads=threads)
+        report = run_release(release, out, params, max_windows=max_windows)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    typer.echo(format_table(report), nl=False)
+    typer.echo(f"wrote {report.submission} and {report.report}; score it with: "
+               f"agloc bench fine --release {release} --poses {report.submission}")
+
+
 # ---- bag info -------------------------------------------------------------------------------
 bag_app = typer.Typer(help="Inspect ROS bags against a sensor profile.", no_args_is_help=True)
 app.add_typer(bag_app, name="bag")
