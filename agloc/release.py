@@ -486,7 +486,18 @@ def verify_release(path_or_s3_url: str | Path, endpoint_url: str | None = None) 
             report = _verify_local(Path(tmp), shown=url)
             report.problems.extend(f"{url}: object {k} is not in the manifest" for k in extra)
             return report
-    return _verify_local(Path(target), shown=target)
+    root = Path(target)
+    if not (root / MANIFEST).exists() and (root / "latest.json").is_file():
+        # a publish target folder: follow its pointer to the latest version
+        try:
+            v = json.loads(_read_small(root / "latest.json", 1 << 20).decode("utf-8"))["version"]
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+            raise ReleaseError(f"{root}/latest.json: not a valid pointer") from None
+        if not isinstance(v, str) or not _SEMVER.match(v):
+            raise ReleaseError(f"{root}/latest.json: version {str(v)[:40]!r} is not MAJOR.MINOR.PATCH")
+        root = root / f"agloc-{v}"
+        target = str(root)
+    return _verify_local(root, shown=target)
 
 
 def _verify_local(root: Path, shown: str) -> VerifyReport:

@@ -39,6 +39,7 @@ def test_local_publish_verify_and_immutability(release, tmp_path):
     rep = publish(release, str(target))
     assert rep.uploaded == _n_objects(release) and not rep.already_published
     assert verify_release(target / "agloc-1.0.0").ok
+    assert verify_release(target).path.endswith("agloc-1.0.0")  # a target folder: follows latest.json
     assert json.loads((target / "latest.json").read_text())["version"] == "1.0.0"
     assert not (target / "_staging").exists()
     again = publish(release, str(target))  # byte-identical: allowed, nothing uploaded
