@@ -483,6 +483,51 @@ def eval_sequence(
     Console().print(table)
 
 
+# ---- synth (agloc.synthetic) ---------------------------------------------------------------
+@app.command("synth")
+def synth(
+    out: Annotated[Path, typer.Option("--out", help="folder to write the synthetic city into")],
+    length_m: Annotated[float, typer.Option("--length-m", help="length of the drive, m")] = 1000.0,
+    seed: Annotated[int, typer.Option("--seed", help="random seed (same seed, same bytes)")] = 0,
+    profile: Annotated[str, typer.Option("--profile", help="sensor profile: urbannav, urbanloco or helmet")] = "urbannav",
+    als_offset: Annotated[str, typer.Option("--als-offset", help="shift of the ALS georeferencing DX,DY,DZ in metres (ENU)")] = "0,0,0",
+    als_spacing_m: Annotated[float, typer.Option("--als-spacing-m", help="ALS point spacing, m (0.15..0.25 realistic)")] = 0.25,
+    camera_rate_hz: Annotated[float, typer.Option("--camera-rate-hz", help="camera frame rate, Hz")] = 2.0,
+    epoch_change: Annotated[float, typer.Option("--epoch-change", help="fraction of buildings changed between ALS and MLS")] = 0.0,
+) -> None:
+    """Simulate a city and a drive through it, written as the real data is: LAZ tiles, a ROS bag, a city file."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from agloc.synthetic import simulate
+
+    try:
+        parts = [float(v) for v in als_offset.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) != 3:
+        _fail(AglocError(f"--als-offset {als_offset!r}: needs three numbers DX,DY,DZ (metres east, north, up)"))
+    stages = {"scene": "city mesh and drive", "als": "ALS tiles", "lidar": "LiDAR sweeps", "camera": "camera images"}
+    try:
+        with Progress(TextColumn("{task.description:<22}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TimeElapsedColumn()) as bars:
+            tasks: dict[str, object] = {}
+
+            def progress(stage: str, done: int, total: int) -> None:
+                if stage not in tasks:
+                    tasks[stage] = bars.add_task(stages.get(stage, stage), total=total)
+                bars.update(tasks[stage], completed=done, total=total)  # type: ignore[arg-type]
+
+            summary = simulate(out, length_m=length_m, seed=seed, profile=profile, als_offset_enu=tuple(parts),
+                               als_spacing_m=als_spacing_m, camera_rate_hz=camera_rate_hz,
+                               epoch_change=epoch_change, progress=progress)
+    except AglocError as exc:
+        _fail(exc)
+    c = summary.counts
+    typer.echo(f"{summary.city_file}: {summary.length_m:.0f} m drive, {summary.duration_s:.0f} s; "
+               f"{c['tiles']} ALS tiles ({c['als_points']} points), bag {summary.bag.name}; "
+               f"truth in {summary.truth_dir}")
+
+
 def main() -> None:
     """Entry point: known errors become one line and exit code 1."""
     try:

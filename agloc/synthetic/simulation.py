@@ -1,0 +1,385 @@
+"""``simulate``: the whole synthetic city written in the real formats (what ``agloc synth`` runs).
+
+Output folder::
+
+    city.yaml                       the city file the build uses as is
+    als/index.geojson, als/tiles/   LAZ tiles in the profile city's projected CRS
+    bags/<sequence>.bag             ROS1 bag: LiDAR, IMU, GNSS, camera (+ INSPVAX for urbannav)
+    bags/<sequence>_span.txt        SPAN-CPT reference trajectory text file
+    truth/                          true poses, extrinsics, checkpoints (never read by the build)
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agloc.errors import ConfigError
+from agloc.geo import EnuFrame
+from agloc.synthetic.als import AlsParams, scan_als
+from agloc.synthetic.camera import CameraModel, Renderer
+from agloc.synthetic.gnss import simulate_gnss, simulate_ins
+from agloc.synthetic.imu import ImuNoise, simulate_imu
+from agloc.synthetic.mls import LidarParams, simulate_sweeps
+from agloc.synthetic.scene import build_scene
+from agloc.synthetic.trajectory import DriveParams, PoseSampler, drive, plan_route
+from agloc.synthetic.writer import MessageFactory, Stream, _ns, write_als_tiles, write_bag, write_text
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]
+"""progress(stage, done, total): called as each stage advances."""
+
+START_UNIX = 1558069200.0
+"""2019-05-17 05:00:00 UTC, when the synthetic drive starts (UrbanNav-HK was recorded in May 2019)."""
+
+
+@dataclass(frozen=True)
+class CitySite:
+    """Where a profile's city lies: projected CRS, ENU origin, geoid undulation, traffic side."""
+
+    crs: str
+    lat: float
+    lon: float
+    h: float
+    undulation_m: float
+    left_hand_traffic: bool
+    gnss_topic: str
+
+
+SITES: dict[str, CitySite] = {
+    "urbannav": CitySite("EPSG:2326", 22.3000, 114.1710, 0.0, -2.6, True, "/ublox_node/fix"),
+    "urbanloco": CitySite("EPSG:6339", 37.7937, -122.3965, 0.0, -32.2, False, "/ublox_node/fix"),
+    "helmet": CitySite("EPSG:4547", 30.5900, 114.2800, 20.0, -13.6, False, "/gnss/fix"),
+}
+"""Registry of the synthetic city sites by sensor profile name (Tsim Sha Tsui, San Francisco, Hankou)."""
+
+
+def _rot(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", [roll_deg, pitch_deg, yaw_deg], degrees=True).as_matrix()
+
+
+def _T(R: np.ndarray, t: list[float]) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+@dataclass
+class _Rig:
+    """What the simulator's sensors really are (written into city.yaml as overrides)."""
+
+    platform: str
+    lidar: LidarParams
+    lidar_topic: str
+    lidar_msgtype: str
+    lidar_time_field: str
+    lidar_time_relative: bool
+    lidar_time_scale: float
+    lidar_frame: str
+    imu_topic: str
+    imu_rate_hz: float
+    imu_noise: ImuNoise
+    gnss_topic: str
+    gnss_rate_hz: float
+    camera_topic: str
+    camera_msgtype: str
+    camera: CameraModel
+    camera_rate_hz: float
+    camera_downscale: float
+    inspvax_topic: str | None
+    T_imu_lidar: np.ndarray
+    T_cam_lidar: np.ndarray
+    lever_arm_m: list[float]
+
+
+def _rig(profile: str, camera_rate_hz: float, azimuth_step_deg: float) -> _Rig:
+    from agloc.profiles import get_profile
+
+    prof = get_profile(profile)
+    T_cam_lidar_nominal = np.asarray(prof.T_cam_lidar, np.float64)
+    # the camera is mounted a little off the nominal rotation, as a real calibration finds it
+    T_cam_lidar = _T(_rot(0.6, -0.8, 0.4), [0.0, 0.0, 0.0]) @ T_cam_lidar_nominal
+    T_cam_lidar[:3, 3] = [0.02, 0.11, -0.28]
+    dist = (-0.04, 0.012, 0.0006, -0.0004, 0.0)
+    noise = ImuNoise(accel_noise_density=prof.imu.accel_noise_density, gyro_noise_density=prof.imu.gyro_noise_density,
+                     accel_bias_random_walk=prof.imu.accel_bias_random_walk,
+                     gyro_bias_random_walk=prof.imu.gyro_bias_random_walk, gravity_m_s2=prof.imu.gravity_m_s2)
+    site = SITES[profile]
+    if profile == "urbannav":
+        lidar = LidarParams(azimuth_step_deg=azimuth_step_deg, max_range_m=prof.lidar.max_range_m,
+                            min_range_m=prof.lidar.min_range_m)
+        cam = CameraModel(prof.camera.width, prof.camera.height, prof.camera.fx, prof.camera.fy,
+                          prof.camera.cx + 1.7, prof.camera.cy - 1.2, dist)
+        T_imu_lidar = _T(_rot(0.3, -0.4, 1.2), [0.12, 0.0, 0.95])
+        downscale = 1.0
+    elif profile == "urbanloco":
+        vert = tuple(float(a) for a in np.round(np.linspace(-25.0, 15.0, 32), 3))
+        lidar = LidarParams(vertical_deg=vert, azimuth_step_deg=azimuth_step_deg,
+                            max_range_m=prof.lidar.max_range_m, min_range_m=prof.lidar.min_range_m)
+        cam = CameraModel(640, 512, 425.0, 425.0, 321.3, 255.1, dist)
+        T_imu_lidar = _T(_rot(-0.2, 0.5, -0.9), [0.05, 0.02, 1.05])
+        downscale = 0.5
+    elif profile == "helmet":
+        lidar = LidarParams(pattern="livox", max_range_m=prof.lidar.max_range_m, min_range_m=prof.lidar.min_range_m,
+                            livox_lines=prof.lidar.rings)
+        cam = CameraModel(720, 540, 500.0, 500.0, 361.2, 269.4, dist)
+        T_imu_lidar = _T(_rot(0.0, 0.0, 0.0), [-0.011, -0.02344, 0.04412])  # Mid-360's built-in IMU offset
+        downscale = 1.0
+    else:
+        raise ConfigError(f"unknown synthetic profile {profile!r}; known: {', '.join(sorted(SITES))}")
+    return _Rig(prof.platform, lidar, prof.lidar.topic, prof.lidar.msgtype, prof.lidar.time_field,
+                prof.lidar.time_relative, prof.lidar.time_scale, "velodyne" if profile == "urbannav" else "lidar",
+                prof.imu.topic, prof.imu.rate_hz, noise, site.gnss_topic, 1.0, prof.camera.topic,
+                prof.camera.msgtype, cam, camera_rate_hz, downscale, prof.reference.inspvax_topic,
+                T_imu_lidar, T_cam_lidar, [0.05, -0.02, 1.0] if prof.platform == "vehicle" else [0.0, 0.0, 0.25])
+
+
+@dataclass
+class SimulationSummary:
+    """What ``simulate`` wrote: paths, counts and per-stage timings (s)."""
+
+    out_dir: Path
+    city_file: Path
+    bag: Path
+    span_file: Path
+    tile_index: Path
+    tiles: list[Path]
+    truth_dir: Path
+    length_m: float
+    duration_s: float
+    counts: dict[str, int] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: str = "urbannav",
+             **options: Any) -> SimulationSummary:
+    """Simulate a city and one drive through it, and write everything under ``out_dir``.
+
+    Options (defaults sized for a 1 km drive in under 3 minutes on two cores):
+      als_spacing_m (0.25), als_offset_enu (0, 0, 0) m: shift of the ALS georeferencing,
+      epoch_change (0.0): fraction of buildings in only one epoch, camera_rate_hz (2.0),
+      lidar_azimuth_step_deg (1.0), margin_m (120): ALS and city beyond the route's blocks,
+      pitch_m (from the length): block pitch, tile_m (250), sequence ("seq01"),
+      progress (callable(stage, done, total)).
+    """
+    known = {"als_spacing_m", "als_offset_enu", "epoch_change", "camera_rate_hz", "lidar_azimuth_step_deg",
+             "margin_m", "pitch_m", "tile_m", "sequence", "progress"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ConfigError(f"simulate: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    if profile not in SITES:
+        raise ConfigError(f"unknown synthetic profile {profile!r}; known: {', '.join(sorted(SITES))}")
+    spacing = float(options.get("als_spacing_m", 0.25))
+    if not 0.1 <= spacing <= 0.5:
+        raise ConfigError(f"als_spacing_m must be within 0.1..0.5 m, got {spacing}")
+    offset = tuple(float(v) for v in options.get("als_offset_enu", (0.0, 0.0, 0.0)))
+    if len(offset) != 3:
+        raise ConfigError(f"als_offset_enu needs 3 values (east, north, up metres), got {offset}")
+    epoch_change = float(options.get("epoch_change", 0.0))
+    camera_rate = float(options.get("camera_rate_hz", 2.0))
+    az_step = float(options.get("lidar_azimuth_step_deg", 1.0))
+    margin = float(options.get("margin_m", 120.0))
+    tile_m = float(options.get("tile_m", 250.0))
+    seq = str(options.get("sequence", "seq01"))
+    progress: Progress = options.get("progress") or (lambda stage, done, total: None)
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = now - clock
+        clock = now
+
+    site = SITES[profile]
+    rig = _rig(profile, camera_rate, az_step)
+    frame = EnuFrame(site.lat, site.lon, site.h)
+    ss = np.random.SeedSequence(seed)
+    r_route, r_scene, r_drive, r_als, r_mls, r_imu, r_gnss, r_ins = (np.random.default_rng(s) for s in ss.spawn(8))
+
+    progress("scene", 0, 1)
+    route = plan_route(length_m, r_route, pitch_m=options.get("pitch_m"), left_hand_traffic=site.left_hand_traffic)
+    scene = build_scene(route, r_scene, margin_m=margin, epoch_change=epoch_change)
+    mesh_mls = scene.mesh("mls")
+    mesh_als = scene.mesh("als")
+    motion = drive(route, scene.layout.warp, scene.layout.terrain, scene.layout.terrain_gradient, length_m,
+                   rig.imu_rate_hz, START_UNIX, r_drive, DriveParams.for_platform(rig.platform))
+    progress("scene", 1, 1)
+    lap("scene")
+
+    progress("als", 0, 1)
+    als = scan_als(mesh_als, scene.extent, r_als, AlsParams(spacing_m=spacing))
+    lap("als_scan")
+    tiles = write_als_tiles(als, frame, site.crs, out / "als", tile_m=tile_m, offset_enu=offset,
+                            survey_date=_dt.date(2020, 11, 16), progress=lambda d, t: progress("als", d, t))
+    lap("als_tiles")
+
+    # sensor stamps: LiDAR sweeps start at 10 Hz, camera frames and GNSS fixes on their own clocks
+    t_first, t_last = float(motion.stamps[0]), float(motion.stamps[-1])
+    period = 1.0 / rig.lidar.rate_hz
+    lidar_stamps = np.arange(t_first + 0.05, t_last - period - 1e-3, period)
+    cam_stamps = np.arange(t_first + 0.033, t_last - 1e-3, 1.0 / rig.camera_rate_hz)
+    gnss_stamps = np.arange(np.ceil(t_first), t_last - 1e-3, 1.0 / rig.gnss_rate_hz)
+    imu_sampler = PoseSampler(motion)
+    lidar_sampler = PoseSampler(motion, rig.T_imu_lidar)
+    T_lidar_cam = np.linalg.inv(rig.T_cam_lidar)
+    cam_sampler = PoseSampler(motion, rig.T_imu_lidar @ T_lidar_cam)
+
+    imu = simulate_imu(motion, rig.imu_noise, r_imu)
+    T_gnss = imu_sampler.poses(gnss_stamps)
+    antenna = T_gnss[:, :3, :3] @ np.asarray(rig.lever_arm_m) + T_gnss[:, :3, 3]
+    fixes = simulate_gnss(mesh_mls, gnss_stamps, antenna, frame, r_gnss)
+    ins_stamps = gnss_stamps
+    vel_ins = np.column_stack([np.interp(ins_stamps, motion.stamps, motion.vel_map[:, k]) for k in range(3)])
+    ins = simulate_ins(mesh_mls, ins_stamps, imu_sampler.poses(ins_stamps), vel_ins, frame, r_ins)
+    lap("imu_gnss")
+
+    fac = MessageFactory()
+    topics: dict[str, str] = {rig.lidar_topic: rig.lidar_msgtype, rig.imu_topic: "sensor_msgs/msg/Imu",
+                              rig.gnss_topic: "sensor_msgs/msg/NavSatFix", rig.camera_topic: rig.camera_msgtype}
+    if rig.inspvax_topic:
+        topics[rig.inspvax_topic] = "novatel_msgs/msg/INSPVAX"
+
+    def imu_stream() -> Iterator[tuple[int, str, bytes]]:
+        nz = rig.imu_noise
+        acc_var = (nz.accel_noise_density**2) * rig.imu_rate_hz
+        gyro_var = (nz.gyro_noise_density**2) * rig.imu_rate_hz
+        for k0 in range(0, len(imu), 4096):
+            sl = slice(k0, k0 + 4096)
+            msgs = fac.imu_batch(imu.stamps[sl], "imu_link", imu.acc[sl], imu.gyro[sl], acc_var, gyro_var)
+            for t, data in zip(imu.stamps[sl], msgs, strict=True):
+                yield _ns(float(t)), rig.imu_topic, data
+
+    def gnss_stream() -> Iterator[tuple[int, str, bytes]]:
+        for k in range(len(fixes.stamps)):
+            t = float(fixes.stamps[k])
+            yield _ns(t), rig.gnss_topic, fac.navsatfix(t, "gps", fixes.lat[k], fixes.lon[k], fixes.h[k],
+                                                         fixes.cov_enu[k], int(fixes.status[k]))
+
+    def ins_stream() -> Iterator[tuple[int, str, bytes]]:
+        s = ins.solution
+        assert s.vel_enu is not None and s.std_enu is not None and rig.inspvax_topic is not None
+        for k in range(len(s)):
+            t = float(s.stamps[k])
+            yield _ns(t), rig.inspvax_topic, fac.inspvax(t, "novatel", s.lat[k], s.lon[k], s.h[k],
+                                                         site.undulation_m, s.vel_enu[k], s.rpy_deg[k], s.std_enu[k])
+
+    n_points = [0]
+
+    def lidar_stream() -> Iterator[tuple[int, str, bytes]]:
+        for k, sw in enumerate(simulate_sweeps(mesh_mls, lidar_sampler, lidar_stamps, rig.lidar, r_mls)):
+            n_points[0] += len(sw.points_lidar)
+            if rig.lidar_msgtype == "sensor_msgs/msg/PointCloud2":
+                cols: dict[str, np.ndarray] = {"x": sw.points_lidar[:, 0], "y": sw.points_lidar[:, 1],
+                                               "z": sw.points_lidar[:, 2], "intensity": sw.intensity,
+                                               "ring": sw.ring.astype(np.uint16)}
+                if rig.lidar_time_relative:
+                    cols[rig.lidar_time_field] = (sw.time_offset / rig.lidar_time_scale).astype(np.float32)
+                else:
+                    cols[rig.lidar_time_field] = ((sw.stamp + sw.time_offset) / rig.lidar_time_scale)
+                data = fac.pointcloud2(sw.stamp, rig.lidar_frame, cols)
+            else:
+                data = fac.livox(sw.stamp, rig.lidar_frame, rig.lidar_msgtype, sw.points_lidar,
+                                 np.round(sw.time_offset / rig.lidar_time_scale).astype(np.uint32),
+                                 np.clip(sw.intensity, 0, 255).astype(np.uint8), sw.ring.astype(np.uint8))
+            progress("lidar", k + 1, len(lidar_stamps))
+            yield _ns(sw.stamp), rig.lidar_topic, data
+
+    renderer = Renderer(mesh_mls, scene.layout, rig.camera)
+    cam_poses = cam_sampler.poses(cam_stamps)
+
+    def camera_stream() -> Iterator[tuple[int, str, bytes]]:
+        for k, t in enumerate(cam_stamps):
+            rgb = renderer.render(cam_poses[k], geometry=False).rgb
+            if rig.camera_msgtype == "sensor_msgs/msg/Image":
+                data = fac.image(float(t), "camera", rgb)
+            else:
+                data = fac.compressed_image(float(t), "camera", rgb)
+            progress("camera", k + 1, len(cam_stamps))
+            yield _ns(float(t)), rig.camera_topic, data
+
+    streams: list[Stream] = [imu_stream(), gnss_stream(), lidar_stream(), camera_stream()]
+    if rig.inspvax_topic:
+        streams.append(ins_stream())
+    bag = out / "bags" / f"{seq}.bag"
+    counts = write_bag(bag, topics, streams, fac)
+    lap("bag")
+
+    from agloc.io.span import write_span_file
+
+    span = out / "bags" / f"{seq}_span.txt"
+    write_span_file(span, ins.solution)
+    from agloc.synthetic.truth import write_truth
+
+    truth_dir = out / "truth"
+    write_truth(truth_dir, seq, motion=motion, imu=imu, lidar_stamps=lidar_stamps,
+                lidar_poses=lidar_sampler.poses(lidar_stamps), cam_stamps=cam_stamps, cam_poses=cam_poses,
+                T_cam_lidar=rig.T_cam_lidar, T_imu_lidar=rig.T_imu_lidar, lever_arm_m=rig.lever_arm_m,
+                scene=scene, mesh=mesh_mls, gnss=fixes, ins=ins, als_offset_enu=offset, profile=profile,
+                seed=seed, length_m=length_m)
+    city_file = out / "city.yaml"
+    _write_city(city_file, profile, site, rig, seq, spacing, bag, span)
+    lap("truth_city")
+    counts = {**counts, "als_points": len(als), "tiles": len(tiles), "lidar_points": n_points[0]}
+    return SimulationSummary(out, city_file, bag, span, out / "als" / "index.geojson", [t.path for t in tiles],
+                             truth_dir, length_m, motion.duration_s, counts, timings)
+
+
+def city_document(profile: str, site: CitySite, rig: _Rig, seq: str, spacing: float, bag_rel: str,
+                  span_rel: str) -> dict[str, Any]:
+    """The city file as a dict: the profile plus overrides for what the simulator really produced."""
+    cam = rig.camera
+    nz = rig.imu_noise
+    sensors: dict[str, Any] = {
+        "profile": profile,
+        "lidar": {"rate_hz": rig.lidar.rate_hz, "max_range_m": rig.lidar.max_range_m,
+                  "min_range_m": rig.lidar.min_range_m},
+        "imu": {"rate_hz": rig.imu_rate_hz, "accel_noise_density": nz.accel_noise_density,
+                "gyro_noise_density": nz.gyro_noise_density, "accel_bias_random_walk": nz.accel_bias_random_walk,
+                "gyro_bias_random_walk": nz.gyro_bias_random_walk, "gravity_m_s2": nz.gravity_m_s2},
+        "gnss": {"source": "fix", "topic": rig.gnss_topic, "rate_hz": rig.gnss_rate_hz},
+        "camera": {"rate_hz": rig.camera_rate_hz, "width": cam.width, "height": cam.height, "fx": cam.fx,
+                   "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "distortion_model": "plumb_bob",
+                   "distortion": list(cam.distortion), "downscale": rig.camera_downscale},
+        "T_cam_lidar": np.round(rig.T_cam_lidar, 12).tolist(),
+        "T_imu_lidar": np.round(rig.T_imu_lidar, 12).tolist(),
+        "gnss_lever_arm_m": list(rig.lever_arm_m),
+    }
+    return {
+        "name": "synthetic",
+        "crs": site.crs,
+        "enu_origin": {"lat": site.lat, "lon": site.lon, "h": site.h},
+        "als": {"tile_index": "als/index.geojson", "buffer_m": 100.0, "point_spacing_m": spacing,
+                "allowed_schemes": ["file", "https", "s3"]},
+        "sensors": sensors,
+        "sequences": [{"name": seq, "bag": bag_rel, "span_file": span_rel, "split": "eval"}],
+    }
+
+
+def _write_city(path: Path, profile: str, site: CitySite, rig: _Rig, seq: str, spacing: float, bag: Path,
+                span: Path) -> None:
+    import yaml
+
+    from agloc.config import city_from_dict
+
+    doc = city_document(profile, site, rig, seq, spacing, bag.relative_to(path.parent).as_posix(),
+                        span.relative_to(path.parent).as_posix())
+    city_from_dict(doc, where=str(path))  # what we write must load
+    text = ("# Synthetic city written by `agloc synth` (agloc.synthetic). The truth/ folder beside this\n"
+            "# file holds the true poses; nothing in the build reads it.\n"
+            + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=110))
+    write_text(path, text)

@@ -1,0 +1,120 @@
+"""The ``truth/`` folder: what really happened in the synthetic city (the build never reads it)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agloc.synthetic.gnss import GnssFixes, InsReference
+from agloc.synthetic.imu import ImuSamples
+from agloc.synthetic.scene import Scene, SceneMesh
+from agloc.synthetic.trajectory import TrueMotion
+from agloc.synthetic.writer import atomic_path, write_text
+from agloc.trajectory import Trajectory
+
+README = """# Ground truth of the synthetic city
+
+Written by `agloc synth` beside `city.yaml`. The build never reads this folder; it exists so the
+accuracy of agloc can be measured against what really happened.
+
+Frames: `map` is the city ENU frame of `city.yaml` (`enu_origin`: x east, y north, z up, metres;
+ECEF-based, `agloc.geo.EnuFrame`). `imu` is the vehicle body (x forward, y left, z up); `lidar`
+is the LiDAR frame the bag's clouds are in; `camera` is the optical frame (x right, y down,
+z forward). `T_a_b` maps points from frame b into frame a. Times are unix seconds, the bag's
+header stamps.
+
+| file | what it holds |
+|---|---|
+| `<seq>/T_map_lidar.tum` | true `T_map_lidar` at every LiDAR header stamp (start of sweep), TUM lines `t x y z qx qy qz qw` |
+| `<seq>/T_map_camera.tum` | true `T_map_camera` at every camera header stamp |
+| `<seq>/T_map_imu.tum` | true `T_map_imu` at every IMU stamp |
+| `<seq>/imu_bias.csv` | `t,bax,bay,baz,bgx,bgy,bgz`: the accelerometer (m/s^2) and gyroscope (rad/s) biases inside each IMU message |
+| `<seq>/gnss.csv` | per NavSatFix: stamp, NavSatStatus, sky visibility (0..1), true antenna position and the error put on it (ENU m) |
+| `<seq>/ins.csv` | per INSPVAX / SPAN epoch: stamp, true IMU position, the error of the reference INS (ENU m) |
+| `extrinsics.yaml` | `T_cam_lidar`, `T_imu_lidar` (4x4 row-major), `gnss_lever_arm_m` (antenna in the imu frame) |
+| `checkpoints.csv` | `id,kind,x,y,z`: building corners (`building_corner`, at ground and roof-edge height) and pedestrian-overpass deck corners (`overpass_corner`), map frame, each visible from the drive |
+| `als.yaml` | the ALS georeferencing offset (`als_offset_enu_m`: the tiles were written shifted by this much in the map frame, so poses registered to the ALS should come out shifted by it), the CRS, survey date |
+| `scene.yaml` | the scene: extent, block pitch, buildings per kind, buildings only in the ALS epoch or only in the MLS epoch |
+
+Checkpoints and poses are in the true map frame, without the ALS offset.
+"""
+
+
+def _yaml(path: Path, doc: dict[str, Any]) -> None:
+    import yaml
+
+    write_text(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=110))
+
+
+def _csv(path: Path, header: str, data: np.ndarray, fmt: list[str]) -> None:
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, data, fmt=fmt, delimiter=",", header=header, comments="")
+
+
+def _tum(path: Path, traj: Trajectory) -> None:
+    with atomic_path(path) as tmp:
+        traj.save_tum(tmp)
+
+
+def visible_checkpoints(scene: Scene, mesh: SceneMesh, lidar_positions: np.ndarray, max_range_m: float = 45.0,
+                        ) -> list[tuple[str, np.ndarray]]:
+    """The checkpoint candidates that a LiDAR position of the drive sees unoccluded within range."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(lidar_positions[:, :2])
+    out = []
+    for kind, p in scene.checkpoint_candidates:
+        idx = tree.query_ball_point(p[:2], max_range_m)
+        if not idx:
+            continue
+        cand = lidar_positions[np.asarray(idx)[:: max(1, len(idx) // 12)]]
+        # seen from a few points of the drive, just outside the corner (a ray aimed exactly at an
+        # edge may graze either face)
+        target = np.repeat(p[None], len(cand), axis=0)
+        occl = mesh.occluded(cand, target, tolerance_m=0.3)
+        if int((~occl).sum()) >= 2:
+            out.append((kind, p))
+    return out
+
+
+def write_truth(truth_dir: Path, seq: str, *, motion: TrueMotion, imu: ImuSamples, lidar_stamps: np.ndarray,
+                lidar_poses: np.ndarray, cam_stamps: np.ndarray, cam_poses: np.ndarray, T_cam_lidar: np.ndarray,
+                T_imu_lidar: np.ndarray, lever_arm_m: list[float], scene: Scene, mesh: SceneMesh,
+                gnss: GnssFixes, ins: InsReference, als_offset_enu: tuple[float, float, float], profile: str,
+                seed: int, length_m: float) -> None:
+    """Write every truth file (see ``README``)."""
+    d = truth_dir / seq
+    d.mkdir(parents=True, exist_ok=True)
+    _tum(d / "T_map_lidar.tum", Trajectory(lidar_stamps, lidar_poses, "lidar"))
+    _tum(d / "T_map_camera.tum", Trajectory(cam_stamps, cam_poses, "camera"))
+    _tum(d / "T_map_imu.tum", motion.trajectory())
+    _csv(d / "imu_bias.csv", "t,bax,bay,baz,bgx,bgy,bgz",
+         np.column_stack([imu.stamps, imu.acc_bias, imu.gyro_bias]), ["%.6f"] + ["%.8e"] * 6)
+    _csv(d / "gnss.csv", "t,status,visibility,x,y,z,ex,ey,ez",
+         np.column_stack([gnss.stamps, gnss.status, gnss.visibility, gnss.true_enu, gnss.error_enu]),
+         ["%.6f", "%d", "%.3f"] + ["%.4f"] * 6)
+    s = ins.solution
+    pos = motion.trajectory().interpolate(s.stamps).positions
+    _csv(d / "ins.csv", "t,x,y,z,ex,ey,ez", np.column_stack([s.stamps, pos, ins.error_enu]),
+         ["%.6f"] + ["%.4f"] * 6)
+    _yaml(truth_dir / "extrinsics.yaml", {
+        "T_cam_lidar": np.round(T_cam_lidar, 12).tolist(), "T_imu_lidar": np.round(T_imu_lidar, 12).tolist(),
+        "gnss_lever_arm_m": [float(v) for v in lever_arm_m]})
+    cps = visible_checkpoints(scene, mesh, lidar_poses[:, :3, 3])
+    lines = ["id,kind,x,y,z"] + [f"{i},{k},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f}" for i, (k, p) in enumerate(cps)]
+    write_text(truth_dir / "checkpoints.csv", "\n".join(lines) + "\n")
+    _yaml(truth_dir / "als.yaml", {"als_offset_enu_m": [float(v) for v in als_offset_enu],
+                                   "survey_date": "2020-11-16", "profile": profile})
+    kinds: dict[str, int] = {}
+    for b in scene.buildings:
+        kinds[b.kind] = kinds.get(b.kind, 0) + 1
+    _yaml(truth_dir / "scene.yaml", {
+        "seed": seed, "length_m": float(length_m), "duration_s": motion.duration_s,
+        "extent_enu_m": [float(v) for v in scene.extent], "block_pitch_m": scene.layout.pitch_m,
+        "max_terrain_slope": float(scene.layout.max_slope()), "buildings": kinds, "trees": len(scene.trees),
+        "buildings_only_in_als": [b.id for b in scene.buildings if b.epoch == "als"],
+        "buildings_only_in_mls": [b.id for b in scene.buildings if b.epoch == "mls"],
+        "stops": [[float(t), float(dw)] for t, dw in motion.stops]})
+    write_text(truth_dir / "README.md", README)
