@@ -1,0 +1,46 @@
+"""ALS tile download: one Prefect task per tile, over ``agloc.download.fetch``.
+
+The ``agloc-tile-download`` tag carries a Prefect concurrency limit so that however many city builds
+run, they do not flood a public server; create it once per Prefect server::
+
+    prefect concurrency-limit create agloc-tile-download 4
+
+Prefect retries come on top of the library's own (HTTP 5xx, cut connections, with Range resume): they
+cover a whole failed fetch, e.g. a checksum that still fails after the library's one re-download
+while the server is being fixed. The cache key is the task inputs plus whether the cached file is
+still there, so a deleted cache is fetched again instead of returning a stale path.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prefect import get_run_logger, task
+
+from agloc.download import cache_path, fetch_with_stats
+from agloc.redact import redact
+from tasks.caching import content_key
+
+TILE_DOWNLOAD_TAG = "agloc-tile-download"
+
+
+def _tile_outputs(p: dict[str, Any]) -> list[Path]:
+    return [cache_path(p["url"], p.get("sha256"), p["cache_dir"])]
+
+
+@task(name="fetch-tile", task_run_name="fetch tile {url}", tags=[TILE_DOWNLOAD_TAG], retries=2,
+      retry_delay_seconds=[30, 120], retry_jitter_factor=0.5, timeout_seconds=3600,
+      cache_policy=content_key(_tile_outputs), persist_result=True)
+def fetch_tile(url: str, sha256: str | None, cache_dir: str, allowed_schemes: list[str], max_bytes: int,
+               s3_endpoint_url: str | None = None, retries: int = 4) -> str:
+    """Fetch one tile into ``cache_dir`` (verified, resumable); returns the local path."""
+    stats = fetch_with_stats(url, cache_dir, sha256=sha256, allowed_schemes=allowed_schemes, max_bytes=max_bytes,
+                             retries=retries, s3_endpoint_url=s3_endpoint_url)
+    log = get_run_logger()
+    if stats.cached:
+        log.info("tile %s: in the cache (%s)", redact(url), stats.path.name)
+    else:
+        log.info("tile %s: downloaded %d bytes in %d attempt(s), sha256 %s", redact(url), stats.bytes_downloaded,
+                 stats.attempts, "verified" if sha256 else "not given by the index")
+    return str(stats.path)
