@@ -49,6 +49,7 @@ __all__ = [
     "ablation",
     "camera_trajectory",
     "gnss_to_enu",
+    "imu_poses_at",
     "lidar_poses_at",
     "optimize",
 ]
@@ -214,6 +215,76 @@ def camera_trajectory(lidar: Trajectory, stamps: np.ndarray, T_cam_lidar: np.nda
     """
     T = _check_rigid(T_cam_lidar, "T_cam_lidar")
     return lidar_poses_at(lidar, stamps).transformed(invert_T(T), "camera")
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of a rotation vector (rad), Rodrigues."""
+    th = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-9:
+        return np.eye(3) + W
+    return np.eye(3) + np.sin(th) / th * W + (1.0 - np.cos(th)) / th**2 * (W @ W)
+
+
+def imu_poses_at(result: GraphResult, inputs: GraphInputs, stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` by IMU integration between the optimised keyframes.
+
+    From keyframe k's solved pose, velocity and bias, the bias-corrected IMU samples are integrated
+    (zero-order hold, the preintegration's model) up to each stamp; the mismatch of that dead
+    reckoning with keyframe k+1 is spread linearly in time (right-multiplied by
+    ``Exp(s * Log(pred(t_k+1)^-1 X_k+1))``), so the poses meet both keyframes exactly. Between
+    keyframes this follows the measured angular motion, where SE(3) interpolation assumes a constant
+    twist (it matters for a helmet's head turns). Intervals without IMU samples (an outage) fall back
+    to SE(3) interpolation, as does everything when the result has no velocities (no IMU in the graph).
+    """
+    import gtsam
+
+    q = np.asarray(stamps, dtype=np.float64)
+    traj = result.trajectory
+    out = lidar_poses_at(traj, q)  # also checks the span
+    if inputs.imu is None or len(inputs.imu) < 2 or not np.all(np.isfinite(result.velocities)):
+        return out
+    kf = traj.stamps
+    T_imu_lidar = _check_rigid(inputs.T_imu_lidar, "T_imu_lidar")
+    X = traj.poses @ invert_T(T_imu_lidar)
+    acc = np.asarray(inputs.imu.acc, dtype=np.float64)
+    gyro = np.asarray(inputs.imu.gyro, dtype=np.float64)
+    g = np.array([0.0, 0.0, -inputs.imu_params.gravity_m_s2])
+    intervals = _imu_intervals(inputs.imu, kf, inputs.imu_params.max_gap_s)
+    k_of = np.clip(np.searchsorted(kf, q, side="right") - 1, 0, len(kf) - 2)
+    poses = out.poses.copy()
+    for k in np.unique(k_of):
+        pieces = intervals[int(k)]
+        if not pieces:
+            continue
+        sel = np.flatnonzero(k_of == k)
+        ta, tb = kf[k], kf[k + 1]
+        targets = np.r_[q[sel], tb]
+        order = np.argsort(targets, kind="stable")
+        preds = np.tile(X[k], (len(targets), 1, 1))
+        R, v, p = X[k, :3, :3].copy(), result.velocities[k].copy(), X[k, :3, 3].copy()
+        b_acc, b_gyro = result.biases[k, :3], result.biases[k, 3:]
+        n_done, t_cur = 0, ta
+        for i, dt in pieces:
+            a_w = R @ (acc[i] - b_acc) + g
+            w = gyro[i] - b_gyro
+            t_end = t_cur + dt
+            last = i == pieces[-1][0]
+            while n_done < len(order) and (targets[order[n_done]] <= t_end + 1e-12 or last):
+                m = order[n_done]
+                h = min(targets[m] - t_cur, dt) if not last else targets[m] - t_cur
+                preds[m, :3, :3] = R @ _so3_exp(w * h)
+                preds[m, :3, 3] = p + v * h + 0.5 * a_w * h * h
+                n_done += 1
+            p = p + v * dt + 0.5 * a_w * dt * dt
+            v = v + a_w * dt
+            R = R @ _so3_exp(w * dt)
+            t_cur = t_end
+        corr = gtsam.Pose3.Logmap(gtsam.Pose3(invert_T(preds[-1]) @ X[k + 1]))
+        for m, n in enumerate(sel):
+            frac = (q[n] - ta) / (tb - ta)
+            poses[n] = preds[m] @ gtsam.Pose3.Expmap(frac * corr).matrix() @ T_imu_lidar
+    return Trajectory(q, poses, "lidar")
 
 
 # --------------------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ from test_graph import make_scene  # noqa: E402
 
 from agloc.config import GraphParams  # noqa: E402
 from agloc.evaluation import evaluate  # noqa: E402
-from agloc.graph import _build, _lm_params, ablation, camera_trajectory, optimize  # noqa: E402
+from agloc.graph import _build, _lm_params, ablation, camera_trajectory, imu_poses_at, optimize  # noqa: E402
 
 
 def _solve_only(inputs, params: GraphParams) -> tuple[float, int, float]:  # noqa: ANN001
@@ -77,16 +77,17 @@ def accuracy_1km() -> None:
               f"{m['rotation_error_deg']['mean']:>9.4f} {m['rotation_error_deg']['max']:>8.4f} "
               f"{m['checkpoint_error_m']['avg']:>7.4f} {m['checkpoint_error_m']['max']:>7.4f} "
               f"{m['rpe_100m']['translation_pct']:>6.3f} {r['time_s']:>5.2f}")
-    # image poses: 15 Hz camera stamps, transferred from the optimised keyframes
-    full = rows[-1]["result"].trajectory
-    img = np.arange(full.stamps[0], full.stamps[-1], 1 / 15.0)
-    T_cam_lidar = np.eye(4)
-    cams = camera_trajectory(full, img, T_cam_lidar)
-    m = evaluate(cams, s.truth_dense.interpolate(img), checkpoints=cps)
-    print(f"image poses ({len(img)} at 15 Hz): position mean {m['position_error_m']['mean']:.4f} m, "
-          f"max {m['position_error_m']['max']:.4f} m; rotation mean {m['rotation_error_deg']['mean']:.4f} deg, "
-          f"max {m['rotation_error_deg']['max']:.4f} deg; checkpoints avg {m['checkpoint_error_m']['avg']:.4f} m, "
-          f"max {m['checkpoint_error_m']['max']:.4f} m")
+    # image poses: 15 Hz camera stamps, transferred from the optimised keyframes (LiDAR frame poses)
+    full = rows[-1]["result"]
+    img = np.arange(full.trajectory.stamps[0], full.trajectory.stamps[-1], 1 / 15.0)
+    truth = s.truth_dense.interpolate(img)
+    for name, lidar in (("SE(3) interpolation", full.trajectory), ("IMU integration", imu_poses_at(full, s.inputs, img))):
+        poses = camera_trajectory(lidar, img, np.eye(4))
+        m = evaluate(poses, truth, checkpoints=cps)
+        print(f"image poses by {name} ({len(img)} at 15 Hz): position mean {m['position_error_m']['mean']:.4f} m, "
+              f"max {m['position_error_m']['max']:.4f} m; rotation mean {m['rotation_error_deg']['mean']:.4f} deg, "
+              f"max {m['rotation_error_deg']['max']:.4f} deg; checkpoints avg {m['checkpoint_error_m']['avg']:.4f} m, "
+              f"max {m['checkpoint_error_m']['max']:.4f} m")
 
 
 def main() -> None:

@@ -24,6 +24,7 @@ from agloc.graph import (
     ablation,
     camera_trajectory,
     gnss_to_enu,
+    imu_poses_at,
     lidar_poses_at,
     optimize,
 )
@@ -324,3 +325,21 @@ def test_accepts_odometry_module_edges(scene: Scene) -> None:
     a = optimize(replace(scene.inputs, odometry=edges), p)
     b = optimize(scene.inputs, p)
     np.testing.assert_allclose(a.trajectory.poses, b.trajectory.poses, atol=1e-9)
+
+
+def test_imu_transfer_beats_se3_interpolation_between_keyframes(scene: Scene, full) -> None:  # noqa: ANN001
+    traj = full.trajectory
+    img = np.arange(traj.stamps[0], traj.stamps[-1], 1 / 15.0)
+    truth = scene.truth_dense.interpolate(img)
+    by_imu = imu_poses_at(full, scene.inputs, img)
+    by_se3 = lidar_poses_at(traj, img)
+    d_imu, r_imu = _errors(by_imu, truth)
+    d_se3, r_se3 = _errors(by_se3, truth)
+    assert r_imu.max() < 0.6 * r_se3.max(), (r_imu.max(), r_se3.max())
+    assert r_imu.max() <= 0.1 and d_imu.mean() <= 0.05 and d_imu.max() <= 0.15
+    # it meets the keyframes exactly, and composes with the camera transfer
+    at_kf = imu_poses_at(full, scene.inputs, traj.stamps[10:13])
+    np.testing.assert_allclose(at_kf.poses, traj.poses[10:13], atol=1e-9)
+    T_cam_lidar = make_T(np.eye(3), np.array([0.0, 0.1, -0.1]))
+    cams = camera_trajectory(by_imu, img, T_cam_lidar)
+    np.testing.assert_allclose(cams.poses, by_imu.poses @ invert_T(T_cam_lidar), atol=1e-12)
