@@ -528,6 +528,62 @@ def synth(
                f"truth in {summary.truth_dir}")
 
 
+# ---- tiles fetch ----------------------------------------------------------------------------
+tiles_app = typer.Typer(help="ALS tiles: select and download a city's tiles into the cache.", no_args_is_help=True)
+app.add_typer(tiles_app, name="tiles")
+
+
+@tiles_app.command("fetch")
+def tiles_fetch(
+    city_file: Annotated[Path, typer.Argument(help="city YAML file")],
+    cache: Annotated[Path, typer.Option("--cache", help="tile cache folder (a build uses WORK/cache/tiles)")] = Path(
+        "work/cache/tiles"),
+    trajectory: Annotated[list[Path] | None, typer.Option(
+        "--trajectory", help="TUM trajectory in the city ENU frame (e.g. WORK/<city>/<seq>/ingest/initial_lidar.tum); "
+        "repeatable; tiles within als.buffer_m of any are fetched")] = None,
+    all_tiles: Annotated[bool, typer.Option("--all", help="fetch every tile of the index")] = False,
+) -> None:
+    """Download (or find in the cache) the city's ALS tiles, verified, with a progress bar."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from agloc.config import load_city
+    from agloc.download import FetchStats, fetch_all, select_city_tiles
+    from agloc.tiles import TileEntry, load_tile_index
+
+    try:
+        cfg = load_city(city_file)
+        als = cfg.als
+        if all_tiles == bool(trajectory):
+            raise AglocError("give either --trajectory FILE (one or more) or --all")
+        if all_tiles:
+            entries = load_tile_index(cfg.resolve(als.tile_index), default_crs=als.index_crs or cfg.crs,
+                                      allowed_schemes=als.allowed_schemes, s3_endpoint_url=als.s3_endpoint_url).tiles
+        else:
+            import numpy as np
+
+            from agloc.trajectory import Trajectory
+
+            positions = np.concatenate([Trajectory.load_tum(t).positions for t in trajectory or []])
+            entries = select_city_tiles(cfg, positions)
+        stats: list[FetchStats] = []
+        with Progress(TextColumn("[bold]tiles[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
+                      TimeElapsedColumn()) as bars:
+            bar = bars.add_task("", total=len(entries))
+
+            def done(entry: TileEntry, s: FetchStats) -> None:
+                stats.append(s)
+                bars.update(bar, advance=1, description=f"{entry.id} ({'cached' if s.cached else 'downloaded'})")
+
+            fetch_all(entries, cache, concurrency=als.concurrency, allowed_schemes=als.allowed_schemes,
+                      max_bytes=als.max_tile_bytes, retries=als.retries, s3_endpoint_url=als.s3_endpoint_url,
+                      on_done=done)
+    except AglocError as exc:
+        _fail(exc)
+    fresh = [s for s in stats if not s.cached]
+    typer.echo(f"{len(stats)} tile(s) in {cache}: {len(fresh)} downloaded "
+               f"({sum(s.bytes_downloaded for s in fresh) / 1e6:.1f} MB), {len(stats) - len(fresh)} already cached")
+
+
 def main() -> None:
     """Entry point: known errors become one line and exit code 1."""
     try:
