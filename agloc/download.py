@@ -53,7 +53,12 @@ _USER_AGENT = "agloc-tile-fetch/0.1"
 
 
 class _RetryableError(Exception):
-    """A transient failure (5xx, cut connection, timeout): try again after a pause."""
+    """A transient failure (5xx, cut connection, timeout): try again after a pause; ``restart``:
+    the partial file cannot be resumed and is started again from byte 0."""
+
+    def __init__(self, message: str, *, restart: bool = False) -> None:
+        super().__init__(message)
+        self.restart = restart
 
 
 @dataclass(frozen=True)
@@ -169,7 +174,7 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
     except urllib.error.HTTPError as exc:
         exc.close()
         if exc.code == 416 and offset:
-            raise _RetryableError("416 range not satisfiable for the partial file; restarting") from None
+            raise _RetryableError("416 range not satisfiable for the partial file", restart=True) from None
         if exc.code >= 500 or exc.code == 429:
             raise _RetryableError(f"HTTP {exc.code} {exc.reason}") from None
         raise DownloadError(f"{redact(url)}: HTTP {exc.code} {exc.reason}; check the tile index url") from None
@@ -251,7 +256,7 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
         err = exc.response.get("Error", {})
         status = int(exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode", 0) or 0)
         if err.get("Code") == "InvalidRange" and offset:
-            raise _RetryableError("range not satisfiable for the partial file; restarting") from None
+            raise _RetryableError("range not satisfiable for the partial file", restart=True) from None
         if status >= 500 or status == 429 or err.get("Code") in ("SlowDown", "RequestTimeout"):
             raise _RetryableError(f"S3 {status} {err.get('Code')}") from None
         raise DownloadError(f"{url}: S3 {err.get('Code', status)}: {redact(str(err.get('Message', '')))}") from None
@@ -304,7 +309,7 @@ def _download(url: str, part: Path, *, limit: int, retries: int, backoff_s: floa
                 return downloaded, attempt + 1
             except _RetryableError as exc:
                 last = str(exc)
-                if "restarting" in last:
+                if exc.restart:
                     out.truncate(0)
         if attempt < retries:
             pause = min(backoff_s * 2**attempt, _MAX_BACKOFF_S)
