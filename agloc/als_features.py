@@ -93,7 +93,9 @@ def _voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
     if voxel <= 0 or len(points) == 0:
         return np.arange(len(points))
     key = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
+    span = key.max(axis=0) + 1
+    code = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, first = np.unique(code, return_index=True)
     return np.sort(first)
 
 

@@ -316,6 +316,7 @@ class LoopParams(_Model):
     iss_salient_radius_m: float = Field(2.0, gt=0, description="ISS salient radius, m")
     iss_non_max_radius_m: float = Field(1.5, gt=0, description="ISS non-maximum suppression radius, m")
     fpfh_radius_m: float = Field(2.5, gt=0, description="FPFH feature radius, m")
+    fpfh_matches: int = Field(8, ge=1, description="FPFH nearest matches per keypoint, gated by the prior")
     ransac_distance_m: float = Field(1.0, gt=0, description="RANSAC inlier distance, m")
     ransac_iterations: int = Field(100_000, ge=100, description="RANSAC iterations")
     gicp_voxel_m: float = Field(0.5, gt=0, description="GICP refinement voxel, m")

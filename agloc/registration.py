@@ -337,7 +337,6 @@ def register_submap(
         # solve in the scaled space restricted to strong directions
         ys = (strong.T @ (D @ lin.g)) / lam[~weak]
         xi = -(D @ (strong @ ys))
-        log.debug("refine step %s", xi)
         T = _exp_right(T, xi)
         iterations += 1
         lin = _linearize(T, fine_src, target, params, check_dist)
