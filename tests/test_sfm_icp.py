@@ -185,6 +185,18 @@ def test_submission_reads_back_with_the_benchmark_reader() -> None:
     np.testing.assert_allclose(got["town/s1/000003"], T)
 
 
+def test_without_pycolmap_the_module_imports_and_names_the_package(monkeypatch: pytest.MonkeyPatch,
+                                                                     tmp_path: Path) -> None:
+    import importlib
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pycolmap", None)  # makes `import pycolmap` raise ImportError
+    mod = importlib.reload(sfm_icp)
+    assert not mod.is_available()
+    with pytest.raises(RegistrationError, match="pip install pycolmap"):
+        mod.run_release(tmp_path, tmp_path / "out.txt")
+
+
 def test_release_without_sequences_is_refused(tmp_path: Path) -> None:
     if not sfm_icp.is_available():
         pytest.skip("pycolmap not installed")

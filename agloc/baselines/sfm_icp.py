@@ -55,10 +55,12 @@ SCALE_SOURCE_GNSS = "gnss_prior: similarity fit of SfM camera centres to gnss_pr
 
 
 def is_available() -> bool:
-    """True when pycolmap (the optional ``sfm`` extra) is installed."""
-    import importlib.util
-
-    return importlib.util.find_spec("pycolmap") is not None
+    """True when pycolmap (the optional ``sfm`` extra) imports."""
+    try:
+        _colmap()
+    except RegistrationError:
+        return False
+    return True
 
 
 def _colmap() -> Any:
@@ -84,6 +86,7 @@ class BaselineParams:
     max_num_features: int = 4096
     min_registered: int = 3
     mapper: str = "global"
+    colmap_log: bool = False
     min_track_length: int = 3
     max_reprojection_error_px: float = 2.0
     max_point_range_m: float = 80.0
@@ -291,7 +294,16 @@ def reconstruct_window(image_dir: Path, names: list[str], calib: rf.Calibration,
     RegistrationError when no model registers ``params.min_registered`` images.
     """
     pc = _colmap()
-    work_dir = Path(work_dir)
+    level = pc.logging.minloglevel
+    pc.logging.minloglevel = 0 if params.colmap_log else 2  # COLMAP logs every step at INFO
+    try:
+        return _reconstruct(pc, Path(image_dir), names, calib, Path(work_dir), params)
+    finally:
+        pc.logging.minloglevel = level
+
+
+def _reconstruct(pc: Any, image_dir: Path, names: list[str], calib: rf.Calibration, work_dir: Path,
+                 params: BaselineParams) -> SfmWindow:
     work_dir.mkdir(parents=True, exist_ok=True)
     db = work_dir / "database.db"
     db.unlink(missing_ok=True)
