@@ -277,7 +277,10 @@ class S3Backend:
         if info.size > limit:
             raise SecurityError(f"{self.url}/{key}: {info.size} bytes exceeds the {limit}-byte limit")
         r = self._call(f"get {key}", self.client.get_object, Bucket=self.bucket, Key=self._key(key))
-        return r["Body"].read(limit + 1)[: limit + 1]
+        data = r["Body"].read(limit + 1)
+        if len(data) > limit:  # the object grew since the head request
+            raise SecurityError(f"{self.url}/{key}: more than {limit} bytes")
+        return data
 
     def sha256(self, key: str) -> str:
         r = self._call(f"get {key}", self.client.get_object, Bucket=self.bucket, Key=self._key(key))
