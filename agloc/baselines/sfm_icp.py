@@ -94,6 +94,8 @@ class BaselineParams:
     icp_voxel_m: float = 0.5
     icp_distances_m: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
     min_icp_inlier_ratio: float = 0.2
+    max_correction_m: float = 15.0
+    max_correction_deg: float = 30.0
     num_threads: int = 2
 
     def __post_init__(self) -> None:
@@ -457,9 +459,16 @@ def localize_window(image_dir: Path, names: list[str], query: str, calib: rf.Cal
         res.status, res.message = "icp_failed", str(exc)
         res.seconds = time.perf_counter() - t0
         return res
+    moved_m = float(np.linalg.norm(T_map_cam[:3, 3] - T_map_cam_init[:3, 3]))
+    cos = (np.trace(T_map_cam_init[:3, :3].T @ T_map_cam[:3, :3]) - 1.0) / 2.0
+    turned_deg = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
     if res.icp_inlier_ratio < params.min_icp_inlier_ratio:
         res.status = "icp_failed"
         res.message = f"GICP inlier ratio {res.icp_inlier_ratio:.2f} below {params.min_icp_inlier_ratio}"
+    elif moved_m > params.max_correction_m or turned_deg > params.max_correction_deg:
+        res.status = "icp_failed"
+        res.message = (f"GICP moved the pose {moved_m:.1f} m / {turned_deg:.1f} deg, beyond "
+                       f"{params.max_correction_m} m / {params.max_correction_deg} deg of the initial pose")
     else:
         res.T_map_lidar_est = T_map_cam @ T_cam_lidar
     res.seconds = time.perf_counter() - t0
