@@ -203,3 +203,13 @@ def test_s3_hostile_manifest_refused_before_download(s3, tmp_path):
 def test_s3_bad_url_and_no_credentials_in_url():
     with pytest.raises(StorageError, match="credentials never go in the URL"):
         open_target("s3://AKIAX:secret@bucket/x")
+
+
+def test_latest_never_moves_back(release, tmp_path):
+    target = tmp_path / "target"
+    publish(release, str(target))
+    older = build_release(tmp_path / "older", version="0.9.0")
+    rep = publish(older, str(target))
+    assert not rep.latest_updated
+    assert json.loads((target / "latest.json").read_text())["version"] == "1.0.0"
+    assert verify_release(target / "agloc-0.9.0").ok and verify_release(target / "agloc-1.0.0").ok
