@@ -1,6 +1,7 @@
 """Property-based fuzzing of the tile-index parser: arbitrary input gives an AglocError, nothing else.
 
-CI runs a bounded number of examples; ``AGLOC_FUZZ_PROFILE=agloc-tiles-long`` runs many more locally.
+CI runs a bounded number of examples; ``AGLOC_FUZZ_EXAMPLES=5000`` (or ``AGLOC_FUZZ_PROFILE=...-long``)
+runs many more locally.
 """
 
 from __future__ import annotations
@@ -14,12 +15,15 @@ from hypothesis import strategies as st
 from agloc.errors import AglocError
 from agloc.tiles import TileIndex, parse_tile_index
 
+# CI: a bounded run. Long local run: AGLOC_FUZZ_EXAMPLES=<n> (as the other fuzz tests), or
+# AGLOC_FUZZ_PROFILE=...-long (5000 examples).
+_LONG = os.environ.get("AGLOC_FUZZ_EXAMPLES")
 settings.register_profile("agloc-tiles-ci", max_examples=100, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
-settings.register_profile("agloc-tiles-long", max_examples=5000, deadline=None,
+settings.register_profile("agloc-tiles-long", max_examples=int(_LONG or 5000), deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
-# AGLOC_FUZZ_PROFILE=agloc-tiles-long for a long local run; CI uses the bounded one
-PROFILE = settings.get_profile(os.environ.get("AGLOC_FUZZ_PROFILE", "agloc-tiles-ci"))
+_LONG_RUN = bool(_LONG) or os.environ.get("AGLOC_FUZZ_PROFILE", "").endswith("long")
+PROFILE = settings.get_profile("agloc-tiles-long" if _LONG_RUN else "agloc-tiles-ci")
 
 CRS = "EPSG:32650"
 ALLOWED = ["https", "s3", "file"]
