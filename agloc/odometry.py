@@ -11,7 +11,11 @@ GICP Hessian, and its deskewed cloud with ground labels written to an npz file. 
 one at a time and never held, so sequences of any length run in bounded memory.
 
 Frames: map = the frame of ``initial`` (the city ENU frame) or of the first scan; lidar = the LiDAR
-frame at a scan's header stamp (the time every deskewed point is brought to).
+frame at a keyframe's stamp. Keyframe stamps are mid-sweep times (header stamp + the middle of the
+per-point time span; the header stamp itself when a cloud has no per-point time), as in KISS-ICP:
+estimated at mid-sweep, a velocity error stretches the deskewed cloud symmetrically instead of
+shifting it, and the constant-velocity loop stays stable (at the sweep start it oscillates).
+``deskew`` itself brings points to the header stamp.
 
 Information matrices are in GTSAM ``Pose3`` tangent order ``[rot_x, rot_y, rot_z, t_x, t_y, t_z]``
 with the perturbation on the right (``T_i_j * Exp(xi)``), which is also small_gicp's convention
@@ -68,8 +72,10 @@ class RelativePose:
 
 @dataclass
 class OdometryResult:
-    """Keyframe poses ``T_map_lidar``, the edges between consecutive keyframes, one npz file per
-    keyframe (see ``load_keyframe_cloud``; empty when no keyframe_dir was given), and run statistics."""
+    """Keyframe poses ``T_map_lidar`` (at mid-sweep stamps), the edges between consecutive keyframes,
+    one npz file per keyframe (points_lidar (M, 3) float32 in the keyframe's LiDAR frame, ground (M,)
+    bool, stamp, T_map_lidar, index; see ``load_keyframe_cloud``; empty when no keyframe_dir was
+    given), and run statistics (scans, keyframes, not_converged, large_corrections, scans_per_s, ...)."""
 
     keyframes: Trajectory
     edges: list[RelativePose]
@@ -302,6 +308,7 @@ def run_odometry(
     edges: list[RelativePose] = []
     n_scans = 0
     n_not_converged = 0
+    n_large = 0
     iterations: list[int] = []
     inlier_frac: list[float] = []
     t_start = time.perf_counter()
@@ -376,6 +383,13 @@ def run_odometry(
             inlier_frac.append(n_in / max(src.size(), 1))
             if not res.converged:
                 n_not_converged += 1
+            # a correction far beyond the prediction's typical error hints at a wrong local minimum
+            corr = invert_T(T_guess) @ T_map_cur
+            if (np.linalg.norm(corr[:3, 3]) > params.max_correspondence_m
+                    or Rotation.from_matrix(corr[:3, :3]).magnitude() > np.radians(5.0)):
+                n_large += 1
+                log.warning("odometry: scan at %.3f s moved %.2f m from its prediction", stamp,
+                            float(np.linalg.norm(corr[:3, 3])))
             twist = _twist_of(invert_T(T_map_prev) @ T_map_cur, dt)
             travel_since_kf += float(np.linalg.norm(T_map_cur[:3, 3] - T_map_prev[:3, 3]))
         voxelmap.insert(src, T_map_cur)
@@ -409,6 +423,7 @@ def run_odometry(
         "scans": n_scans,
         "keyframes": len(kf_stamps),
         "not_converged": n_not_converged,
+        "large_corrections": n_large,
         "mean_iterations": float(np.mean(iterations)) if iterations else 0.0,
         "mean_inlier_fraction": float(np.mean(inlier_frac)) if inlier_frac else 0.0,
         "min_inlier_fraction": float(np.min(inlier_frac)) if inlier_frac else 0.0,

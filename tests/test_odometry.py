@@ -143,7 +143,7 @@ def test_odometry_drift_below_one_percent_from_offset_initial_guess(odom_imu: Od
     assert dist > 45.0
     assert t_err / dist < 0.01
     assert r_err < 0.3
-    assert odom_imu.stats["not_converged"] == 0
+    assert odom_imu.stats["not_converged"] == 0 and odom_imu.stats["large_corrections"] == 0
 
 
 def test_odometry_first_pose_comes_from_initial_and_frame_is_map(odom_imu: OdometryResult, drive: Drive) -> None:
