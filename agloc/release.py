@@ -502,8 +502,9 @@ def verify_release(path_or_s3_url: str | Path, endpoint_url: str | None = None) 
 
 def _verify_local(root: Path, shown: str) -> VerifyReport:
     rep = VerifyReport(path=shown)
-    if not root.is_dir() or root.is_symlink():
+    if not root.is_dir():
         raise ReleaseError(f"{shown}: not a release folder")
+    root = root.resolve()  # the folder the user named may be a link; what lies inside it may not
     mpath = root / MANIFEST
     if not mpath.exists():
         rep.problems.append(f"{MANIFEST} is missing")

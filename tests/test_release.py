@@ -177,6 +177,18 @@ def test_symlinked_folder_refused(release, no_outside_reads, tmp_path):
         verify_release(release)
 
 
+def test_cli_refuses_a_hostile_release_in_one_line(release):
+    _rewrite_manifest(release, (release / MANIFEST).read_text() + f"{'0' * 64}  ../../etc/passwd\n")
+    res = CliRunner().invoke(app, ["verify", str(release)])
+    assert res.exit_code == 1 and "climbs out with '..'; refused" in res.output
+
+
+def test_release_folder_given_through_a_link_verifies(release, tmp_path):
+    link = tmp_path / "link"
+    os.symlink(release, link)
+    assert verify_release(link).ok
+
+
 def test_manifest_garbage_is_a_release_error(release):
     _rewrite_manifest(release, "not a manifest\n")
     with pytest.raises(ReleaseError, match="not a sha256sum line"):
