@@ -245,7 +245,8 @@ def _geojson_crs(doc: dict[str, Any], where: str) -> str | None:
         return _check_crs(crs, f"{where}: member 'crs'")
     if isinstance(crs, dict) and isinstance(crs.get("properties"), dict):
         return _check_crs(crs["properties"].get("name"), f"{where}: member 'crs'")
-    raise TileError(f"{where}: member 'crs' must be a string or {{'type': 'name', 'properties': {{'name': ...}}}}")
+    raise TileError(f"{where}: member 'crs' must be a string or "
+                    "{'type': 'name', 'properties': {'name': ...}}")
 
 
 def parse_geojson_index(text: str, *, source: str, default_crs: str, allowed_schemes: Sequence[str],
@@ -525,3 +526,35 @@ def verify_footprint(
             f"{entry.id!r} in the index — wrong CRS? The points centre on ({c[0]:.1f}, {c[1]:.1f}) and the "
             f"footprint spans x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f} in {index_crs}; check the "
             "file's CRS VLR or the city's als.tile_crs")
+
+
+def read_tile(
+    entry: TileEntry,
+    path: str | Path,
+    frame: EnuFrame,
+    index_crs: str,
+    *,
+    crs_fallback: str | None = None,
+    classes: set[int] | None = None,
+    footprint_enu: BaseGeometry | None = None,
+    tolerance_m: float = 5.0,
+) -> AlsCloud:
+    """Read a fetched tile into the city ENU frame and check it against its index entry.
+
+    The header's point count must match the entry's ``point_count`` (when the index gives one) and
+    the points must fall inside the entry's footprint (``verify_footprint``); only then are they
+    clipped to ``footprint_enu`` (a shapely geometry in ENU metres), if given.
+    Returns an ``AlsCloud`` (points_enu (N, 3) float64 metres, city ENU frame).
+    """
+    from agloc.io.las import check_las_header, points_inside, read_las_enu
+
+    info = check_las_header(path)
+    if entry.point_count is not None and info.point_count != entry.point_count:
+        raise TileError(f"{path}: the file holds {info.point_count} points but the index says tile "
+                        f"{entry.id!r} has {entry.point_count}; the index or the file is out of date")
+    cloud = read_las_enu(path, frame, crs_fallback=crs_fallback, classes=classes)
+    verify_footprint(cloud, entry, frame, index_crs, tolerance_m=tolerance_m)
+    if footprint_enu is not None:
+        keep = points_inside(cloud.points_enu, footprint_enu)
+        cloud = type(cloud)(cloud.points_enu[keep], cloud.classification[keep], cloud.intensity[keep], cloud.source)
+    return cloud

@@ -227,3 +227,23 @@ def test_points_outside_footprint_means_wrong_crs(tmp_path: Path, rng: np.random
     with pytest.raises(TileError, match=r"t\.laz: 100% of the tile's points fall outside the footprint of tile "
                                         r"'t' in the index — wrong CRS\?"):
         verify_footprint(wrong, entry, frame, CRS)
+
+
+def test_read_tile_checks_count_footprint_and_clips(tmp_path: Path, rng: np.random.Generator) -> None:
+    from agloc.tiles import read_tile
+
+    frame = EnuFrame(22.30, 114.17, 0.0)
+    enu = np.column_stack([rng.uniform(-100, 100, 3000), rng.uniform(-100, 100, 3000), rng.uniform(0, 20, 3000)])
+    pts = frame.enu_to_crs(enu, CRS)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    f = tmp_path / "t.laz"
+    write_las(f, pts, crs=CRS)
+    entry = TileEntry("t", f.as_uri(), box(lo[0], lo[1], hi[0], hi[1]), point_count=3000)
+    cloud = read_tile(entry, f, frame, CRS, footprint_enu=box(0, 0, 50, 50))
+    assert 0 < len(cloud) < 3000 and cloud.points_enu[:, :2].min() >= 0
+    stale = TileEntry("t", f.as_uri(), entry.footprint, point_count=2999)
+    with pytest.raises(TileError, match=r"t\.laz: the file holds 3000 points but the index says tile 't' has 2999"):
+        read_tile(stale, f, frame, CRS)
+    moved = TileEntry("t", f.as_uri(), box(lo[0] + 5000, lo[1], hi[0] + 5000, hi[1]))
+    with pytest.raises(TileError, match="fall outside the footprint of tile 't' in the index — wrong CRS"):
+        read_tile(moved, f, frame, CRS)
