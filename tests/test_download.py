@@ -27,6 +27,7 @@ class FaultServer:
         self.faults: dict[str, list[str]] = {}
         self.log: list[tuple[str, str | None, int]] = []  # (path, Range header, status)
         self.ranges = True
+        self.redirects: dict[str, str] = {}
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -41,6 +42,12 @@ class FaultServer:
 
             def do_GET(self) -> None:  # noqa: N802 - http.server API
                 fault = server.faults.get(self.path, [None]).pop(0) if server.faults.get(self.path) else None
+                if self.path in server.redirects:
+                    self._status(302)
+                    self.send_header("Location", server.redirects[self.path])
+                    self.send_header("Content-Length", "0")
+                    self.end_headers()
+                    return
                 if fault in ("500", "404") or self.path not in server.files:
                     code = int(fault) if fault else 404
                     self._status(code)
@@ -301,3 +308,15 @@ def test_s3_index(s3: tuple[str, object], blob: bytes, tmp_path: Path) -> None:
     idx = load_tile_index("s3://als/hk/index.geojson", default_crs="EPSG:32650", allowed_schemes=ALLOWED,
                           s3_endpoint_url=endpoint)
     assert idx.crs == "EPSG:2326" and idx.tiles[0].url == "s3://als/hk/tiles/x.laz"
+
+
+def test_redirects_only_to_allowed_schemes(server: FaultServer, blob: bytes, tmp_path: Path) -> None:
+    server.files["/real.laz"] = blob
+    server.redirects["/moved.laz"] = server.base + "/real.laz"
+    assert _fetch(server.base + "/moved.laz", tmp_path, _sha(blob)).read_bytes() == blob
+    server.redirects["/up.laz"] = server.base.replace("http://", "https://") + "/real.laz"
+    with pytest.raises(SecurityError, match=r"/up\.laz: redirected to 'https://.*whose scheme is not allowed"):
+        fetch(server.base + "/up.laz", tmp_path, sha256=None, allowed_schemes=["http"], max_bytes=10**7)
+    server.redirects["/evil.laz"] = "file:///etc/passwd"
+    with pytest.raises(DownloadError, match=r"/evil\.laz: HTTP 302 .*file:///etc/passwd' is not allowed"):
+        _fetch(server.base + "/evil.laz", tmp_path, None)

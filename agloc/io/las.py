@@ -431,6 +431,8 @@ def read_las_enu(
         whose ENU x, y fall inside it are kept. For a COPC file it also bounds the octree query, so
         only the nodes that overlap are decoded.
     classes: ASPRS classes to keep (None keeps all).
+    chunk_size: most points decoded at once (internally at most 500,000, so that decoding one chunk
+        overlaps reprojecting the one before; at most three chunks are in memory besides the result).
     exact: reproject every point with pyproj instead of through the checked fitted transform
         (``to_enu``); both agree to better than 0.1 mm.
     Returns an ``AlsCloud``: points_enu (N, 3) float64 metres city ENU, classification, intensity.
