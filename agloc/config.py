@@ -227,8 +227,10 @@ class OdometryParams(_Model):
 
 
 class SubmapParams(_Model):
-    length_m: float = Field(50.0, gt=0, description="submap length along the trajectory, m")
-    overlap_m: float = Field(10.0, ge=0, description="overlap between consecutive submaps, m")
+    length_m: float = Field(50.0, gt=0, description="submap length along the trajectory, m; odometry drift "
+                            "inside 50 m measured <= 3 cm / 0.08 deg (benchmarks/bench_odometry.py)")
+    overlap_m: float = Field(25.0, ge=0, description="overlap between consecutive submaps, m (25: every keyframe "
+                             "in two submaps, anchors every 25 m)")
     voxel_size_m: float = Field(0.2, gt=0, description="submap voxel size, m")
     footprint_radius_m: float = Field(40.0, gt=0, description="submap footprint: points within this of the "
                                       "keyframe track, m")

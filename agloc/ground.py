@@ -89,7 +89,7 @@ def segment_ground(
     rng_seed: int = 0,
     distance_m: float = 0.15,
     cell_m: float = 8.0,
-    k: int = 16,
+    k: int = 10,
     max_tilt_deg: float = 15.0,
     max_cell_turn_deg: float = 6.0,
 ) -> np.ndarray:
