@@ -38,6 +38,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--file", type=Path, default=None, help="an existing LAS/LAZ file with a CRS")
     ap.add_argument("--chunk", type=int, default=2_000_000)
+    ap.add_argument("--crs", default=None, help="CRS for a file without a usable one (lone-star: EPSG:32612)")
     args = ap.parse_args()
 
     frame = EnuFrame(22.30, 114.17, 0.0)
@@ -58,12 +59,13 @@ def main() -> None:
 
             with laspy.open(path) as r:
                 c = (r.header.mins + r.header.maxs) / 2
-            lon, lat = Transformer.from_crs(CRS(las_crs(path)), "EPSG:4326", always_xy=True).transform(c[0], c[1])
+            src = CRS(args.crs) if args.crs else CRS(las_crs(path))
+            lon, lat = Transformer.from_crs(src, "EPSG:4326", always_xy=True).transform(c[0], c[1])
             frame = EnuFrame(lat, lon, 0.0)
         n = check_las_header(path).point_count
         t_raw = _best(lambda: laspy.read(path), args.repeat)
         t_xyz = _best(lambda: laspy.read(path).xyz, args.repeat)
-        t_agloc = _best(lambda: read_las_enu(path, frame, chunk_size=args.chunk), args.repeat)
+        t_agloc = _best(lambda: read_las_enu(path, frame, chunk_size=args.chunk, crs_fallback=args.crs), args.repeat)
         print(f"file: {path} ({n} points, {path.stat().st_size / 1e6:.1f} MB), laz backend "
               f"{laspy.LazBackend.detect_available()[0].name}")
         print(f"laspy raw decode (laspy.read):          {n / t_raw / 1e6:7.2f} Mpts/s  ({t_raw:.3f} s)")

@@ -431,10 +431,11 @@ def read_las_enu(
         whose ENU x, y fall inside it are kept. For a COPC file it also bounds the octree query, so
         only the nodes that overlap are decoded.
     classes: ASPRS classes to keep (None keeps all).
-    chunk_size: most points decoded at once (internally at most 500,000, so that decoding one chunk
-        overlaps reprojecting the one before; at most three chunks are in memory besides the result).
-    exact: reproject every point with pyproj instead of through the checked fitted transform
-        (``to_enu``); both agree to better than 0.1 mm.
+    chunk_size: most points decoded at once (internally about a quarter of the tile, 50,000 to
+        500,000 points, so that decoding one chunk overlaps reprojecting the one before; at most
+        three chunks are in memory besides the result).
+    exact: send every point through ``frame.crs_to_enu`` instead of the checked one-pass PROJ
+        pipeline (``to_enu``); the two agree to 1 micrometre.
     Returns an ``AlsCloud``: points_enu (N, 3) float64 metres city ENU, classification, intensity.
     Errors (``TileError`` naming the file): truncated/corrupt data, an empty tile, no usable CRS.
     """
@@ -448,7 +449,9 @@ def read_las_enu(
         if footprint is not None and _is_copc(reader.header):
             chunks: Iterator[Any] = _copc_chunks(p, reader.header, frame, crs, footprint)
         else:
-            chunks = _chunks(p, reader, min(chunk_size, _PIPELINE_STEP))
+            # about four steps a tile (whole LAZ chunks of 50,000 points), 50,000 to 500,000 points each
+            step = int(np.clip(reader.header.point_count // 4 // 50_000 * 50_000, 50_000, _PIPELINE_STEP))
+            chunks = _chunks(p, reader, min(chunk_size, step))
         def project(x: np.ndarray, y: np.ndarray, z: np.ndarray, cls: np.ndarray,
                     inten: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             if z_unit != 1.0:
