@@ -404,19 +404,6 @@ def bag_info(
 
 
 # ---- eval (agloc.evaluation) ---------------------------------------------------------------
-def _json_safe(obj: object) -> object:
-    """NaN and infinities become null, so the JSON is strict."""
-    import math
-
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 @app.command("eval")
 def eval_sequence(
     sequence_dir: Annotated[Path, typer.Argument(help="release sequence folder (poses.txt, times.txt)")],
@@ -427,46 +414,20 @@ def eval_sequence(
     observe_radius_m: Annotated[float, typer.Option("--observe-radius", help="checkpoint observation radius, m")] = 40.0,
 ) -> None:
     """Accuracy of a release sequence's poses against a reference trajectory and checkpoints."""
-    import json
-    import os
-    import tempfile
-
     from rich.console import Console
     from rich.table import Table
 
-    from agloc.evaluation import (
-        evaluate,
-        load_checkpoints,
-        load_release_trajectory,
-        plot_error_histogram,
-        plot_trajectory,
-    )
+    from agloc.evaluation import evaluate_release_sequence
     from agloc.trajectory import Trajectory
 
     try:
-        est = load_release_trajectory(sequence_dir)
-        seq = sequence_dir.resolve().name
-        tum = truth / seq / "T_map_lidar.tum"
-        if not tum.is_file():
-            raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
-        ref = Trajectory.load_tum(tum).interpolate(est.stamps)
-        cp_file = truth / "checkpoints.csv"
-        checkpoints = load_checkpoints(cp_file)[2] if cp_file.is_file() else None
-        metrics = evaluate(est, ref, checkpoints=checkpoints, observe_radius_m=observe_radius_m)
-        metrics["sequence"] = seq
-        if json_out is not None:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=json_out.parent)
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(_json_safe(metrics), fh, indent=2)
-            os.replace(tmp, json_out)
-        if plots is not None:
-            pre = Trajectory.load_tum(before).interpolate(est.stamps) if before is not None else None
-            plot_trajectory(pre, est, ref, plots / "trajectory.png")
-            plot_error_histogram(est, ref, plots / "error_histogram.png", before=pre)
+        pre = Trajectory.load_tum(before) if before is not None else None
+        metrics = evaluate_release_sequence(sequence_dir, truth, json_out=json_out, plots_dir=plots, before=pre,
+                                            observe_radius_m=observe_radius_m)
     except AglocError as exc:
         _fail(exc)
         return
+    seq, tum = metrics["sequence"], metrics["reference"]
     table = Table(title=f"{seq}: {metrics['n_poses']} poses against {tum}")
     for col in ("metric", "mean", "median", "max", "rmse"):
         table.add_column(col, justify="left" if col == "metric" else "right")

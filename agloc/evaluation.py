@@ -263,3 +263,62 @@ def plot_error_histogram(estimate: Trajectory, reference: Trajectory, path: str 
         a.legend()
     _save_atomic(fig, path)
     plt.close(fig)
+
+
+def _json_safe(obj: object) -> object:
+    """NaN and infinities become null, so the JSON is strict."""
+    import math
+
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.floating):
+        return _json_safe(float(obj))
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def evaluate_release_sequence(sequence_dir: str | Path, truth_dir: str | Path, *, json_out: str | Path | None = None,
+                              plots_dir: str | Path | None = None, before: Trajectory | None = None,
+                              observe_radius_m: float = 40.0) -> dict[str, Any]:
+    """Accuracy of a released sequence (``poses.txt``, ``times.txt``) against a truth folder.
+
+    The truth folder holds ``<sequence>/T_map_lidar.tum`` and optionally ``checkpoints.csv``
+    (``agloc synth`` writes both; a survey's reference can be brought in the same form). The
+    reference is interpolated at the release's image stamps. Returns the metrics of :func:`evaluate`
+    plus ``sequence``, ``reference`` and ``plots`` (PNG paths written).
+    """
+    import json
+
+    seq_dir, truth = Path(sequence_dir), Path(truth_dir)
+    est = load_release_trajectory(seq_dir)
+    seq = seq_dir.resolve().name
+    tum = truth / seq / "T_map_lidar.tum"
+    if not tum.is_file():
+        raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
+    ref = Trajectory.load_tum(tum).interpolate(est.stamps)
+    cp_file = truth / "checkpoints.csv"
+    checkpoints = load_checkpoints(cp_file)[2] if cp_file.is_file() else None
+    metrics = evaluate(est, ref, checkpoints=checkpoints, observe_radius_m=observe_radius_m)
+    metrics["sequence"] = seq
+    metrics["reference"] = str(tum)
+    metrics["plots"] = []
+    if plots_dir is not None:
+        pdir = Path(plots_dir)
+        pre = before.interpolate(est.stamps) if before is not None else None
+        plot_trajectory(pre, est, ref, pdir / "trajectory.png")
+        plot_error_histogram(est, ref, pdir / "error_histogram.png", before=pre)
+        metrics["plots"] = [str(pdir / "trajectory.png"), str(pdir / "error_histogram.png")]
+    metrics = dict(_json_safe(metrics))  # type: ignore[call-overload]
+    if json_out is not None:
+        out = Path(json_out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=out.parent)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(metrics, fh, indent=2)
+        os.replace(tmp, out)
+    return metrics

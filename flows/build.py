@@ -84,7 +84,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     if truth_dir:
         with _timed(timings, "evaluate"):
             seq_dir = Path(release_dir) / city.name / sequence
-            accuracy = package.evaluate_against_truth(str(seq_dir), truth_dir, city.name, sequence)
+            accuracy = package.evaluate_against_truth(ctx, str(seq_dir), truth_dir)
     report = _report(city.name, sequence, ing, als, odo, regs, loops, g, pkg, accuracy, timings)
     markdown(f"{key}-report", report, f"Build report of {city.name}/{sequence}")
     log.info("built %s/%s in %.1f s", city.name, sequence, sum(timings.values()))
@@ -109,7 +109,8 @@ def _report(city: str, sequence: str, ing: dict, als: dict, odo: dict, regs: lis
              f"- registration: {sum(r['accepted'] for r in regs)}/{len(regs)} submaps accepted",
              f"- loops: {sum(lp['accepted'] for lp in loops)}/{len(loops)} accepted",
              f"- graph: {g['iterations']} LM iterations, error {g['initial_error']:.4g} -> {g['final_error']:.4g}",
-             f"- released images: {pkg.get('images')}", ""]
+             f"- released: {pkg.get('n_images')} images, {pkg.get('n_patches')} ALS patches, "
+             f"{pkg.get('n_pairs')} image-ALS pairs", ""]
     if accuracy:
         lines += ["## Accuracy against the reference", "", "| metric | mean | median | max | rmse |",
                   "|---|---|---|---|---|"]

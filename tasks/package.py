@@ -15,16 +15,25 @@ from agloc.pipeline import SequenceContext
 def package_sequence(ctx: SequenceContext, release_dir: str, trajectory: str) -> dict[str, Any]:
     """Write the released tree of one sequence (``trajectory`` is the graph output it packages)."""
     summary = pipeline.stage_package(ctx, Path(release_dir))
-    get_run_logger().info("packaged %s/%s: %s images", ctx.city.name, ctx.sequence, summary.get("images"))
+    get_run_logger().info("packaged %s/%s: %s images, %s patches", ctx.city.name, ctx.sequence,
+                          summary.get("n_images"), summary.get("n_patches"))
     return summary
 
 
-@task(name="evaluate-sequence", task_run_name="evaluate {city}/{sequence}", timeout_seconds=600)
-def evaluate_against_truth(sequence_dir: str, truth_dir: str, city: str, sequence: str) -> dict[str, Any]:
-    """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's)."""
+@task(name="evaluate-sequence", task_run_name="evaluate {ctx.sequence}", timeout_seconds=600)
+def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
+    """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with plots."""
     from agloc.evaluation import evaluate_release_sequence
+    from agloc.trajectory import Trajectory
 
-    return evaluate_release_sequence(Path(sequence_dir), Path(truth_dir))
+    out = ctx.work / "evaluation"
+    before = Trajectory.load_tum(ctx.work / "ingest" / "initial_lidar.tum")
+    metrics = evaluate_release_sequence(Path(sequence_dir), Path(truth_dir), json_out=out / "accuracy.json",
+                                        plots_dir=out, before=before)
+    p, r = metrics["position_error_m"], metrics["rotation_error_deg"]
+    get_run_logger().info("accuracy of %s: position mean %.3f m (max %.3f), rotation mean %.3f deg (max %.3f)",
+                          ctx.sequence, p["mean"], p["max"], r["mean"], r["max"])
+    return metrics
 
 
 @task(name="write-release", timeout_seconds=3600)
