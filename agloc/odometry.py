@@ -344,15 +344,16 @@ def run_odometry(
 
         # deskew with the gyro and the current velocity estimate, into the LiDAR frame at mid-sweep
         if params.deskew and len(scan) and t_hi > t_lo:
+            # motion from the sweep's first point (drivers that stamp the sweep end give negative offsets)
+            first = LidarScan(stamp + t_lo, scan.points_lidar, t_off - t_lo)
             model: MotionModel | None = None
             if imu is not None:
-                model = imu_motion(imu, T_imu_lidar, stamp, t_hi, twist[3:])
+                model = imu_motion(imu, T_imu_lidar, stamp + t_lo, t_hi - t_lo, twist[3:])
             if model is None:
                 model = constant_velocity(twist)
-            pts = deskew(scan, model)
-            if mid != 0.0:
-                T_mid_start = invert_T(model(np.array([mid]))[0])
-                pts = pts @ T_mid_start[:3, :3].T + T_mid_start[:3, 3]
+            pts = deskew(first, model)
+            T_mid_first = invert_T(model(np.array([mid - t_lo]))[0])
+            pts = pts @ T_mid_first[:3, :3].T + T_mid_first[:3, 3]
         else:
             pts = np.asarray(scan.points_lidar, dtype=np.float64)
 

@@ -265,3 +265,19 @@ def test_real_velodyne_pair_recovers_reference_transform(realdata: Path) -> None
     assert np.linalg.norm(T[:3, 3] - ref[:3, 3]) < 0.05
     ang = np.degrees(Rotation.from_matrix(T[:3, :3].T @ ref[:3, :3]).magnitude())
     assert ang < 0.5
+
+
+def test_sweeps_stamped_at_their_end_give_the_same_keyframes(street: Street, drive: Drive) -> None:
+    """Drivers that stamp the sweep end (negative per-point offsets) yield the same mid-sweep poses."""
+    n = 12
+    initial = drive.trajectory(np.arange(-1.0, 3.0, 0.05))
+    imu = simulate_imu(drive, -1.0, 3.0, np.eye(4), seed=3)
+    start = list(scans(street, drive, n, LIDAR, seed=8))
+    end = [LidarScan(s.stamp + 0.1, s.points_lidar, s.time_offset - 0.1) for s in start]
+    params = OdometryParams(keyframe_distance_m=1.0)
+    a = run_odometry(start, imu=imu, T_imu_lidar=np.eye(4), initial=initial, params=params)
+    b = run_odometry(end, imu=imu, T_imu_lidar=np.eye(4), initial=initial, params=params)
+    np.testing.assert_allclose(a.keyframes.stamps, b.keyframes.stamps, atol=1e-9)
+    np.testing.assert_allclose(a.keyframes.poses, b.keyframes.poses, atol=1e-6)
+    truth = drive.trajectory(b.keyframes.stamps)
+    assert np.linalg.norm(truth.positions - b.keyframes.positions, axis=1).max() < 0.05
