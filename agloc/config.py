@@ -220,9 +220,9 @@ class OdometryParams(_Model):
     keyframe_voxel_m: float = Field(0.2, gt=0, description="voxel of the stored keyframe clouds, m")
     sensor_height_m: float | None = Field(None, gt=0, description="LiDAR height above the road, a hint for "
                                           "ground segmentation, m (None: estimated per scan)")
-    min_sigma_translation_m: float = Field(0.02, gt=0, description="edge information is capped so no "
+    min_sigma_translation_m: float = Field(0.01, gt=0, description="edge information is capped so no "
                                            "direction is surer than this per keyframe edge, m")
-    min_sigma_rotation_deg: float = Field(0.05, gt=0, description="the same cap for rotation, degrees")
+    min_sigma_rotation_deg: float = Field(0.02, gt=0, description="the same cap for rotation, degrees")
     num_threads: int = Field(1, ge=1, le=64, description="threads for small_gicp")
 
 
@@ -286,6 +286,8 @@ class RegistrationParams(_Model):
     robust_kernel: Literal["huber", "cauchy"] = Field("cauchy", description="robust kernel of the final refinement")
     robust_k_m: float = Field(0.1, gt=0, description="robust kernel width, m")
     refine_iterations: int = Field(8, ge=0, description="weighted robust point-to-plane refinement steps")
+    refine_max_points: int = Field(12000, ge=100, description="submap points (evenly thinned) used by the "
+                                   "refinement and the quality figures")
     inlier_distance_m: float = Field(0.3, gt=0, description="a residual below this is an inlier, m")
     sigma_floor_m: float = Field(0.03, gt=0, description="smallest per-point sigma used for the information, m")
     information_scale: float = Field(0.1, gt=0, le=1, description="information shrink for correlated residuals")

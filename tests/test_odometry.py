@@ -168,9 +168,10 @@ def test_odometry_keyframes_edges_and_clouds(odom_imu: OdometryResult) -> None:
         assert e.information.shape == (6, 6)
         np.testing.assert_allclose(e.information, e.information.T)
         assert np.linalg.eigvalsh(e.information).min() > 0
-        # capped: no direction surer than 2 cm / 0.05 deg
+        # capped: no direction surer than the configured floors (1 cm / 0.02 deg)
         cov = np.linalg.inv(e.information)
-        assert np.sqrt(np.diag(cov)[3:]).min() >= 0.02 - 1e-9
+        assert np.sqrt(np.diag(cov)[3:]).min() >= 0.01 - 1e-9
+        assert np.degrees(np.sqrt(np.diag(cov)[:3])).min() >= 0.02 - 1e-9
     assert len(odom_imu.keyframe_clouds) == len(kf)
     pts, ground = load_keyframe_cloud(odom_imu.keyframe_clouds[3])
     assert pts.dtype == np.float32 and pts.shape[1] == 3 and ground.shape == (len(pts),)
