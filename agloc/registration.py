@@ -207,7 +207,7 @@ def _linearize(T: np.ndarray, src: np.ndarray, target: AlsTarget, params: Regist
                max_dist: float) -> _Linear:
     """Point-to-plane residuals and the weighted Gauss-Newton system at T (right perturbation)."""
     q = _transform(T, src)
-    d, idx = target.fine_tree.query(q, k=1, distance_upper_bound=max_dist)
+    d, idx = target.fine_tree.query(q, k=1, distance_upper_bound=max_dist, workers=params.num_threads)
     matched = np.isfinite(d)
     m = len(src)
     residual = np.full(m, np.inf)
@@ -298,6 +298,8 @@ def register_submap(
     converged = params.refine_iterations == 0
     levels = list(zip(params.voxel_schedule_m, params.max_correspondence_schedule_m, target.levels, strict=True))
     fine_idx = _voxel_keep_one(src_all, min(params.voxel_schedule_m))
+    if len(fine_idx) > params.refine_max_points:
+        fine_idx = fine_idx[:: int(np.ceil(len(fine_idx) / params.refine_max_points))]
     fine_src = src_all[fine_idx]
     check_dist = params.max_correspondence_schedule_m[-1]
     probe = fine_src[:: max(1, len(fine_src) // 3000)]

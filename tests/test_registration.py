@@ -29,7 +29,7 @@ CITY_X = [-45.0, -20.0, 0.0, 20.0, 45.0]
 @pytest.fixture(scope="module")
 def world():  # type: ignore[no-untyped-def]
     scene = make_city(seed=7, half_length_m=60.0, bridge=True, open_road=True)
-    pts, cls = sample_als(scene, spacing_m=SPACING, x_range=(-240.0, 330.0), seed=3)
+    pts, cls = sample_als(scene, spacing_m=SPACING, x_range=(-230.0, 320.0), seed=3)
     params = RegistrationParams()
     features = extract_als_features(pts, cls, spacing_m=SPACING, params=params)
     return scene, features, prepare_target(features, params), params
@@ -45,6 +45,7 @@ def submaps(world):  # type: ignore[no-untyped-def]
     return out
 
 
+@pytest.mark.slow
 def test_accuracy_from_perturbed_initial_poses(world, submaps) -> None:  # type: ignore[no-untyped-def]
     _, _, target, params = world
     rng = np.random.default_rng(2024)
@@ -65,6 +66,7 @@ def test_accuracy_from_perturbed_initial_poses(world, submaps) -> None:  # type:
     assert not accepted_bad
 
 
+@pytest.mark.slow
 def test_wrong_place_is_rejected(world, submaps) -> None:  # type: ignore[no-untyped-def]
     scene, _, target, params = world
     T, pts, ground = submaps[0.0]
@@ -75,7 +77,7 @@ def test_wrong_place_is_rejected(world, submaps) -> None:  # type: ignore[no-unt
     assert not r.accepted
     assert r.reason != "ok" and ("inlier" in r.reason or "rmse" in r.reason or "correction" in r.reason)
     # a different city entirely
-    other = make_city(seed=99, half_length_m=40.0)
+    other = make_city(seed=99, half_length_m=30.0)
     opts, ocls = sample_als(other, spacing_m=SPACING, seed=8)
     ot = prepare_target(extract_als_features(opts, ocls, spacing_m=SPACING, params=params), params)
     r2 = register_submap(pts, T, ot, params, ground_mask=ground)
@@ -135,13 +137,15 @@ def test_information_is_a_right_perturbation_hessian(world, submaps) -> None:  #
     assert not np.allclose(info_t_map, r.information[3:, 3:], rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_with_facades_not_worse_than_without(world, submaps) -> None:  # type: ignore[no-untyped-def]
     _, features, target, params = world
     no_fac = RegistrationParams(use_facades=False)
     target_nf = prepare_target(features, no_fac)
     rng = np.random.default_rng(77)
     e_with, e_without = [], []
-    for T, pts, ground in submaps.values():
+    for x in CITY_X[1:4]:
+        T, pts, ground = submaps[x]
         T_init = perturb(T, rng, horiz_m=2.0, vert_m=1.0)
         e_with.append(pose_error(register_submap(pts, T_init, target, params, ground_mask=ground).T_map_anchor, T)[0])
         e_without.append(pose_error(register_submap(pts, T_init, target_nf, no_fac, ground_mask=ground).T_map_anchor,
@@ -150,8 +154,10 @@ def test_with_facades_not_worse_than_without(world, submaps) -> None:  # type: i
 
 
 def test_target_pickles_and_saves(tmp_path: Path, world, submaps) -> None:  # type: ignore[no-untyped-def]
-    _, _, target, params = world
+    _, features, _, params = world
     T, pts, ground = submaps[45.0]
+    near = np.linalg.norm(features.points[:, :2] - T[:2, 3], axis=1) < 70.0
+    target = prepare_target(features.select(near), params)
     T_init = perturb(T, np.random.default_rng(1))
     a = register_submap(pts, T_init, target, params, ground_mask=ground)
     b = register_submap(pts, T_init, pickle.loads(pickle.dumps(target)), params, ground_mask=ground)

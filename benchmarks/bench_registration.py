@@ -1,0 +1,170 @@
+"""Benchmark of the aerial-ground registration and the ALS feature extraction (prints figures).
+
+    .venv/bin/python benchmarks/bench_registration.py [--submaps 8] [--area-m 500] [--spacing 0.15]
+
+Scenes are the seeded cities of ``tests/als_scene.py``. Figures:
+
+1. ALS features of the street city: time, points/s;
+2. registration of 50 m submaps from initial poses off by up to 5 m / 2 m / 3 deg: median time,
+   errors, for three ALS targets: no façades, completed façades on the roof outline (default),
+   and the outline pushed out by half the ALS spacing;
+3. small_gicp against Open3D's generalized ICP on the same pairs, same schedule, same start;
+4. streaming feature extraction over a large area (square ``--area-m``, ``--spacing``):
+   points/s, extrapolated time for 1 km^2, peak memory (RSS).
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from als_scene import make_city, perturb, pose, sample_als, sample_mls  # noqa: E402
+
+from agloc.als_features import extract_als_features, extract_als_features_streaming  # noqa: E402
+from agloc.config import RegistrationParams  # noqa: E402
+from agloc.registration import _level_on_ground, pose_error, prepare_target, register_submap  # noqa: E402
+
+
+def _rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+
+
+def _open3d_gicp(points: np.ndarray, ground: np.ndarray, T_init: np.ndarray, features, params: RegistrationParams,
+                 target) -> tuple[np.ndarray, float]:  # type: ignore[no-untyped-def]
+    """Open3D generalized ICP with the same levels, distances and ground levelling."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    t0 = time.perf_counter()
+    g = points[ground]
+    T = _level_on_ground(T_init, g[:: max(1, len(g) // 20000)], target)
+    src_full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    for voxel, corr, tgt in zip(params.voxel_schedule_m, params.max_correspondence_schedule_m, features, strict=True):
+        src = src_full.voxel_down_sample(voxel)
+        res = reg.registration_generalized_icp(
+            src, tgt, corr, T, reg.TransformationEstimationForGeneralizedICP(),
+            reg.ICPConvergenceCriteria(max_iteration=params.max_iterations))
+        T = np.asarray(res.transformation)
+    return T, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--submaps", type=int, default=8)
+    ap.add_argument("--area-m", type=float, default=500.0, help="side of the square streaming area, m")
+    ap.add_argument("--spacing", type=float, default=0.15, help="ALS spacing of the streaming area, m")
+    ap.add_argument("--skip-area", action="store_true")
+    args = ap.parse_args()
+    import open3d as o3d
+
+    print("== ALS features (street city, 0.25 m spacing)")
+    scene = make_city(seed=7, half_length_m=120.0)
+    pts, cls = sample_als(scene, spacing_m=0.25, seed=3)
+    variants = {"no facades": RegistrationParams(use_facades=False),
+                "facades (default)": RegistrationParams(),
+                "facades pushed out 0.5 spacing": RegistrationParams(facade_offset_factor=0.5)}
+    t0 = time.perf_counter()
+    feats = {k: extract_als_features(pts, cls, spacing_m=0.25, params=p) for k, p in variants.items()}
+    dt = (time.perf_counter() - t0) / len(variants)
+    print(f"  {len(pts)} points in {dt:.2f} s = {len(pts) / dt:,.0f} points/s; kinds {feats['facades (default)'].counts()}")
+    targets = {}
+    for k, p in variants.items():
+        t0 = time.perf_counter()
+        targets[k] = prepare_target(feats[k], p)
+        print(f"  prepare_target [{k}]: {time.perf_counter() - t0:.2f} s")
+
+    print(f"== registration of {args.submaps} submaps of 50 m (init off by <= 5 m / 2 m / 3 deg)")
+    rng = np.random.default_rng(11)
+    xs = np.linspace(-90, 90, args.submaps)
+    subs = []
+    for i, x in enumerate(xs):
+        T = pose(scene, float(x), heading_deg=float(rng.uniform(-3, 3)))
+        p, g = sample_mls(scene, T, seed=100 + i)
+        subs.append((T, p, g, perturb(T, rng)))
+    print(f"  submap size: median {int(np.median([len(s[1]) for s in subs]))} points (0.2 m voxels)")
+    for k, p in variants.items():
+        times, et, er, acc = [], [], [], []
+        for T, sp, g, Ti in subs:
+            r = register_submap(sp, Ti, targets[k], p, ground_mask=g)
+            e = pose_error(r.T_map_anchor, T)
+            times.append(r.time_s)
+            et.append(e[0])
+            er.append(e[1])
+            acc.append(r.accepted)
+        et_cm = 100 * np.array(et)
+        print(f"  [{k:32s}] time median {np.median(times):.3f} s max {np.max(times):.3f} s | error median "
+              f"{np.median(et_cm):.1f} cm max {et_cm.max():.1f} cm, rot median {np.median(er):.3f} deg | "
+              f"accepted {sum(acc)}/{len(acc)}")
+
+    print("== small_gicp vs Open3D generalized ICP (same pairs, levels, distances, ground levelling)")
+    p = variants["facades (default)"]
+    f = feats["facades (default)"]
+    f_pts = f.points
+    o3d_levels = []
+    for voxel in p.voxel_schedule_m:
+        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(f_pts)).voxel_down_sample(voxel)
+        o3d_levels.append(tgt)
+    rows = []
+    for T, sp, g, Ti in subs:
+        r = register_submap(sp, Ti, targets["facades (default)"], p, ground_mask=g)
+        T_o3d, t_o3d = _open3d_gicp(sp, g, Ti, o3d_levels, p, targets["facades (default)"])
+        rows.append((r.time_s, pose_error(r.T_map_anchor, T)[0], t_o3d, pose_error(T_o3d, T)[0]))
+    a = np.array(rows)
+    print(f"  {'':12s} {'median time':>12s} {'median err':>11s} {'max err':>9s}")
+    print(f"  {'small_gicp':12s} {np.median(a[:, 0]):10.3f} s {100 * np.median(a[:, 1]):8.1f} cm "
+          f"{100 * a[:, 1].max():6.1f} cm")
+    print(f"  {'open3d gicp':12s} {np.median(a[:, 2]):10.3f} s {100 * np.median(a[:, 3]):8.1f} cm "
+          f"{100 * a[:, 3].max():6.1f} cm")
+
+    if args.skip_area:
+        return
+    side = args.area_m
+    print(f"== streaming feature extraction: {side:.0f} m x {side:.0f} m at {args.spacing} m spacing")
+    big = make_city(seed=5, half_length_m=side / 2 + 40)
+    rows_y = 90.0  # the street scene is 90 m wide; repeat it north to fill the square
+
+    sim_time = [0.0]
+    n_points = [0]
+
+    def read_region(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        out_p, out_c = [], []
+        k0, k1 = int(np.floor(b[1] / rows_y)), int(np.ceil(b[3] / rows_y))
+        for k in range(k0, k1 + 1):
+            pp, cc = sample_als(big, spacing_m=args.spacing, x_range=(b[0], b[2]), half_width_m=rows_y / 2,
+                                seed=abs(k * 7919 + int(b[0]) * 31 + 100000))
+            # the scene is rotated by 20 deg; keep it simple: use scene-aligned coordinates
+            pp[:, 1] += k * rows_y
+            m = (pp[:, 1] >= b[1]) & (pp[:, 1] < b[3]) & (pp[:, 0] >= b[0]) & (pp[:, 0] < b[2])
+            out_p.append(pp[m])
+            out_c.append(cc[m])
+        sim_time[0] += time.perf_counter() - t0
+        pts_r = np.concatenate(out_p)
+        n_points[0] += len(pts_r)
+        return pts_r, np.concatenate(out_c)
+
+    params = RegistrationParams()
+    t0 = time.perf_counter()
+    n_out = 0
+    for part in extract_als_features_streaming(read_region, (-side / 2, -side / 2, side / 2, side / 2),
+                                               spacing_m=args.spacing, params=params):
+        n_out += len(part)
+    total = time.perf_counter() - t0
+    feat_time = total - sim_time[0]
+    rate = n_points[0] / feat_time
+    print(f"  {n_points[0]:,} points read (margins included), {n_out:,} feature points out")
+    print(f"  feature time {feat_time:.1f} s (simulation {sim_time[0]:.1f} s excluded) = {rate:,.0f} points/s")
+    per_km2 = n_points[0] * (1e6 / side**2)
+    print(f"  1 km^2 at this spacing: ~{per_km2 / 1e6:.0f} M points -> ~{per_km2 / rate:.0f} s extrapolated")
+    print(f"  peak RSS {_rss_gib():.2f} GiB (whole process)")
+
+
+if __name__ == "__main__":
+    main()
