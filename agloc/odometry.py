@@ -324,6 +324,9 @@ def run_odometry(
     for scan in scans:
         stamp = float(scan.stamp)
         pts_raw = np.asarray(scan.points_lidar, dtype=np.float64)
+        if pts_raw.ndim != 2 or pts_raw.shape[1] != 3 or len(scan.time_offset) != len(pts_raw):
+            raise AglocError(f"odometry: scan at {stamp:.3f} s needs (N, 3) points and N time offsets, got "
+                             f"{pts_raw.shape} and {len(scan.time_offset)}")
         finite = np.all(np.isfinite(pts_raw), axis=1)
         if not np.all(finite):
             scan = LidarScan(stamp, scan.points_lidar[finite], np.asarray(scan.time_offset)[finite])

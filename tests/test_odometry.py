@@ -240,6 +240,9 @@ def test_odometry_errors() -> None:
     far = Trajectory(np.array([100.0, 101.0]), np.tile(np.eye(4), (2, 1, 1)))
     with pytest.raises(AglocError, match="outside the initial trajectory"):
         run_odometry([s], imu=None, T_imu_lidar=np.eye(4), initial=far, params=OdometryParams())
+    with pytest.raises(AglocError, match="N time offsets"):
+        run_odometry([LidarScan(1.0, s.points_lidar, np.zeros(7))], imu=None, T_imu_lidar=np.eye(4), initial=None,
+                     params=OdometryParams())
     with pytest.raises(AglocError, match="T_imu_lidar"):
         run_odometry([s], imu=None, T_imu_lidar=np.eye(3), initial=None, params=OdometryParams())
 
