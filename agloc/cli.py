@@ -455,6 +455,7 @@ def synth(
     als_spacing_m: Annotated[float, typer.Option("--als-spacing-m", help="ALS point spacing, m (0.15..0.25 realistic)")] = 0.25,
     camera_rate_hz: Annotated[float, typer.Option("--camera-rate-hz", help="camera frame rate, Hz")] = 2.0,
     epoch_change: Annotated[float, typer.Option("--epoch-change", help="fraction of buildings changed between ALS and MLS")] = 0.0,
+    margin_m: Annotated[float, typer.Option("--margin-m", help="how far the city and its ALS reach beyond the drive's blocks, m")] = 120.0,
 ) -> None:
     """Simulate a city and a drive through it, written as the real data is: LAZ tiles, a ROS bag, a city file."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -480,7 +481,7 @@ def synth(
 
             summary = simulate(out, length_m=length_m, seed=seed, profile=profile, als_offset_enu=tuple(parts),
                                als_spacing_m=als_spacing_m, camera_rate_hz=camera_rate_hz,
-                               epoch_change=epoch_change, progress=progress)
+                               epoch_change=epoch_change, margin_m=margin_m, progress=progress)
     except AglocError as exc:
         _fail(exc)
     c = summary.counts

@@ -192,7 +192,7 @@ def surface_albedo(mesh: SceneMesh, layout: CityLayout, points: np.ndarray, tri:
     wall = mesh.is_wall[tri]
     s_wall = np.einsum("ij,ij->i", points, mesh.tangent[tri])
     uv = np.where(wall[:, None], np.column_stack([s_wall, points[:, 2]]), points[:, :2])
-    n1 = value_noise_2d(uv, 0.35, 1)
+    n1 = value_noise_2d(uv, 0.15, 1)
     n2 = value_noise_2d(uv, 2.0, 2)
 
     m = mat == MAT_ROAD

@@ -7,7 +7,7 @@ the zenith is covered) the receiver reports NO_FIX. The reported covariance grow
 canyon but stays optimistic, as real receivers' do.
 
 The reference INS (NovAtel SPAN-like) is the truth plus a slowly varying error of 0.1 m in the
-open growing to about 1 m in canyons, and small attitude errors.
+open growing to about 1 m in canyons (3D), and small attitude errors.
 """
 
 from __future__ import annotations
@@ -132,7 +132,7 @@ def simulate_ins(mesh: SceneMesh, stamps: np.ndarray, T_map_imu: np.ndarray, vel
     pos = T_map_imu[:, :3, 3]
     vis, _ = sky_visibility(mesh, pos + np.array([0.0, 0.0, 1.0]))
     c = gaussian_filter1d(canyon_factor(vis), 5.0 / dt, mode="nearest")
-    sigma = 0.1 + 0.9 * c
+    sigma = 0.06 + 0.5 * c  # per axis: 0.1 m (3D) in the open, about 1 m deep in a canyon
     err = _gauss_markov(m, dt, 60.0, 1.0, rng, 3) * sigma[:, None] * np.array([1.0, 1.0, 1.3])
     llh = frame.enu_to_geodetic(pos + err)
     rpy = span_rpy_deg(T_map_imu[:, :3, :3])

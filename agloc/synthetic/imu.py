@@ -53,7 +53,7 @@ def true_specific_force(motion: TrueMotion, gravity_m_s2: float) -> np.ndarray:
 def simulate_imu(motion: TrueMotion, noise: ImuNoise, rng: np.random.Generator) -> ImuSamples:
     """IMU samples at the motion's own stamps (the motion is sampled at the IMU rate)."""
     n = len(motion.stamps)
-    dt = float(np.median(np.diff(motion.stamps)))
+    dt = float(motion.stamps[-1] - motion.stamps[0]) / (n - 1)
     rate = 1.0 / dt
     ba = noise.accel_bias_sigma * rng.standard_normal(3) + np.cumsum(
         noise.accel_bias_random_walk * np.sqrt(dt) * rng.standard_normal((n, 3)), axis=0)

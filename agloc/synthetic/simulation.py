@@ -28,8 +28,8 @@ from agloc.synthetic.camera import CameraModel, Renderer
 from agloc.synthetic.gnss import simulate_gnss, simulate_ins
 from agloc.synthetic.imu import ImuNoise, simulate_imu
 from agloc.synthetic.mls import LidarParams, simulate_sweeps
-from agloc.synthetic.scene import build_scene
-from agloc.synthetic.trajectory import DriveParams, PoseSampler, drive, plan_route
+from agloc.synthetic.scene import Scene, build_scene
+from agloc.synthetic.trajectory import DriveParams, PoseSampler, Route, TrueMotion, drive, plan_route
 from agloc.synthetic.writer import MessageFactory, Stream, _ns, write_als_tiles, write_bag, write_text
 
 log = logging.getLogger(__name__)
@@ -146,6 +146,40 @@ def _rig(profile: str, camera_rate_hz: float, azimuth_step_deg: float) -> _Rig:
 
 
 @dataclass
+class World:
+    """The simulated world before any sensor file is written: the site, the rig, the city, the
+    true motion, and the generators the sensors draw from (one per sensor, from the seed)."""
+
+    profile: str
+    site: CitySite
+    rig: _Rig
+    frame: EnuFrame
+    route: Route
+    scene: Scene
+    motion: TrueMotion
+    rngs: dict[str, np.random.Generator]
+
+
+def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: float = 2.0,
+               lidar_azimuth_step_deg: float = 1.0, pitch_m: float | None = None, margin_m: float = 120.0,
+               epoch_change: float = 0.0) -> World:
+    """The deterministic world of ``simulate`` (the same arguments give the same city and drive)."""
+    if profile not in SITES:
+        raise ConfigError(f"unknown synthetic profile {profile!r}; known: {', '.join(sorted(SITES))}")
+    site = SITES[profile]
+    rig = _rig(profile, camera_rate_hz, lidar_azimuth_step_deg)
+    frame = EnuFrame(site.lat, site.lon, site.h)
+    names = ("route", "scene", "drive", "als", "mls", "imu", "gnss", "ins")
+    rngs = {n: np.random.default_rng(s) for n, s in zip(names, np.random.SeedSequence(seed).spawn(len(names)),
+                                                        strict=True)}
+    route = plan_route(length_m, rngs["route"], pitch_m=pitch_m, left_hand_traffic=site.left_hand_traffic)
+    scene = build_scene(route, rngs["scene"], margin_m=margin_m, epoch_change=epoch_change)
+    motion = drive(route, scene.layout.warp, scene.layout.terrain, scene.layout.terrain_gradient, length_m,
+                   rig.imu_rate_hz, START_UNIX, rngs["drive"], DriveParams.for_platform(rig.platform))
+    return World(profile, site, rig, frame, route, scene, motion, rngs)
+
+
+@dataclass
 class SimulationSummary:
     """What ``simulate`` wrote: paths, counts and per-stage timings (s)."""
 
@@ -178,8 +212,6 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     unknown = sorted(set(options) - known)
     if unknown:
         raise ConfigError(f"simulate: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    if profile not in SITES:
-        raise ConfigError(f"unknown synthetic profile {profile!r}; known: {', '.join(sorted(SITES))}")
     spacing = float(options.get("als_spacing_m", 0.25))
     if not 0.1 <= spacing <= 0.5:
         raise ConfigError(f"als_spacing_m must be within 0.1..0.5 m, got {spacing}")
@@ -205,19 +237,13 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
         timings[name] = now - clock
         clock = now
 
-    site = SITES[profile]
-    rig = _rig(profile, camera_rate, az_step)
-    frame = EnuFrame(site.lat, site.lon, site.h)
-    ss = np.random.SeedSequence(seed)
-    r_route, r_scene, r_drive, r_als, r_mls, r_imu, r_gnss, r_ins = (np.random.default_rng(s) for s in ss.spawn(8))
-
     progress("scene", 0, 1)
-    route = plan_route(length_m, r_route, pitch_m=options.get("pitch_m"), left_hand_traffic=site.left_hand_traffic)
-    scene = build_scene(route, r_scene, margin_m=margin, epoch_change=epoch_change)
+    w = make_world(length_m, seed, profile, camera_rate_hz=camera_rate, lidar_azimuth_step_deg=az_step,
+                   pitch_m=options.get("pitch_m"), margin_m=margin, epoch_change=epoch_change)
+    site, rig, frame, scene, motion, rngs = w.site, w.rig, w.frame, w.scene, w.motion, w.rngs
+    r_als, r_mls, r_imu, r_gnss, r_ins = (rngs[k] for k in ("als", "mls", "imu", "gnss", "ins"))
     mesh_mls = scene.mesh("mls")
     mesh_als = scene.mesh("als")
-    motion = drive(route, scene.layout.warp, scene.layout.terrain, scene.layout.terrain_gradient, length_m,
-                   rig.imu_rate_hz, START_UNIX, r_drive, DriveParams.for_platform(rig.platform))
     progress("scene", 1, 1)
     lap("scene")
 

@@ -371,7 +371,8 @@ class PoseSampler:
         from scipy.spatial.transform import Rotation
 
         self.t0 = float(motion.stamps[0])
-        self.rate = 1.0 / float(np.median(np.diff(motion.stamps)))
+        # from the span, not a median step: unix stamps carry only ~0.2 us of float64 resolution
+        self.rate = (len(motion.stamps) - 1) / float(motion.stamps[-1] - motion.stamps[0])
         T = motion.T_map_imu if T_imu_sensor is None else motion.T_map_imu @ T_imu_sensor
         R = Rotation.from_matrix(T[:, :3, :3])
         self.q = R.as_quat()

@@ -58,6 +58,8 @@ def sha256_file(path: Path) -> str:
 # --------------------------------------------------------------------------------------------
 # ALS tiles
 
+_SCALE = 0.01  # LAS coordinate resolution, m
+
 
 @dataclass
 class TileInfo:
@@ -81,6 +83,7 @@ def write_als_tiles(als: AlsPoints, frame: EnuFrame, crs: str, als_dir: Path, *,
 
     crs_obj = CRS.from_user_input(crs)
     pts = frame.enu_to_crs(als.points_enu + np.asarray(offset_enu, np.float64), crs)
+    pts = np.round(pts / _SCALE) * _SCALE  # cut tiles on the stored (quantised) coordinates
     tx = np.floor(pts[:, 0] / tile_m).astype(np.int64)
     ty = np.floor(pts[:, 1] / tile_m).astype(np.int64)
     key = tx * 1_000_003 + ty
@@ -98,7 +101,7 @@ def write_als_tiles(als: AlsPoints, frame: EnuFrame, crs: str, als_dir: Path, *,
         tid = f"tile_{int(x0)}_{int(y0)}"
         path = tiles_dir / f"{tid}.laz"
         header = laspy.LasHeader(point_format=6, version="1.4")
-        header.scales = np.array([0.01, 0.01, 0.01])
+        header.scales = np.array([_SCALE, _SCALE, _SCALE])
         header.offsets = np.array([x0, y0, 0.0])
         header.add_crs(crs_obj)
         header.creation_date = survey_date
