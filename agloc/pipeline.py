@@ -223,16 +223,21 @@ def load_initial(ctx: SequenceContext) -> Trajectory:
 # Stage 2: ALS tiles
 
 
+def _tile_index(ctx: SequenceContext) -> Any:
+    from agloc import tiles
+
+    cfg = ctx.city
+    return tiles.load_tile_index(cfg.resolve(cfg.als.tile_index), default_crs=cfg.als.index_crs or cfg.crs,
+                                 allowed_schemes=cfg.als.allowed_schemes, s3_endpoint_url=cfg.als.s3_endpoint_url)
+
+
 def stage_select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
     """The tiles of the city's index that cover the initial trajectory plus the buffer."""
     from agloc import tiles
 
-    cfg = ctx.city
-    index = tiles.load_tile_index(cfg.resolve(cfg.als.tile_index), default_crs=cfg.als.index_crs or cfg.crs,
-                                  allowed_schemes=cfg.als.allowed_schemes,
-                                  s3_endpoint_url=cfg.als.s3_endpoint_url)
+    index = _tile_index(ctx)
     pts = tiles.trajectory_to_index_crs(ctx.frame, load_initial(ctx).positions, index.crs)
-    chosen = tiles.select_tiles(index, pts, cfg.als.buffer_m)
+    chosen = tiles.select_tiles(index, pts, ctx.city.als.buffer_m)
     return [{"id": t.id, "url": t.url, "sha256": t.sha256, "point_count": t.point_count} for t in chosen]
 
 
@@ -247,30 +252,37 @@ def fetch_one_tile(ctx: SequenceContext, tile: dict[str, Any]) -> str:
     return str(path)
 
 
-def stage_als(ctx: SequenceContext, tile_paths: list[str]) -> dict[str, Any]:
-    """Read the tiles into the ENU frame, keep the corridor around the trajectory, extract features."""
+def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
+    """Read the fetched tiles ((tile id, local path) pairs) into the ENU frame, each checked against
+    its index entry (point count, footprint: a wrong CRS is caught here), keep the corridor around
+    the trajectory, and extract the registration features."""
     from agloc.als_features import extract_als_features, save_features
-    from agloc.io.las import read_las_enu
+    from agloc.tiles import read_tile
 
     cfg, out = ctx.city, ctx.work / "als"
     t0 = time.perf_counter()
+    index = _tile_index(ctx)
+    entries = {t.id: t for t in index.tiles}
     traj = load_initial(ctx)
     corridor = _corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
     pts, cls = [], []
-    for p in sorted(tile_paths):
-        cloud = read_las_enu(p, ctx.frame, crs_fallback=cfg.als.tile_crs or cfg.crs)
+    for tile_id, path in sorted(tiles_fetched):
+        if tile_id not in entries:
+            raise AglocError(f"{path}: tile {tile_id!r} is no longer in the index {index.source}")
+        cloud = read_tile(entries[tile_id], path, ctx.frame, index.crs, crs_fallback=cfg.als.tile_crs or cfg.crs)
         keep = corridor(cloud.points_enu[:, :2])
         pts.append(cloud.points_enu[keep])
         cls.append(cloud.classification[keep])
     if not pts or sum(len(p) for p in pts) == 0:
-        raise AglocError(f"no ALS point of tiles {tile_paths} lies within {cfg.als.buffer_m} m of the trajectory")
+        raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies within {cfg.als.buffer_m} m "
+                         f"of the trajectory of {ctx.sequence}")
     points = np.concatenate(pts)
     classification = np.concatenate(cls)
     atomic_save_npz(out / "als.npz", points_enu=points, classification=classification)
     feats = extract_als_features(points, classification, spacing_m=cfg.als.point_spacing_m,
                                  ground_classes=tuple(cfg.als.ground_classes), params=cfg.processing.registration)
     save_features(feats, out / "features.npz")
-    summary = {"tiles": len(tile_paths), "points": int(len(points)), "feature_points": int(len(feats.points)),
+    summary = {"tiles": len(tiles_fetched), "points": int(len(points)), "feature_points": int(len(feats.points)),
                "facade_points": int(np.sum(feats.kind == 2)), "roof_points": int(np.sum(feats.kind == 1)),
                "time_s": time.perf_counter() - t0}
     atomic_write_json(out / "summary.json", summary)

@@ -15,7 +15,8 @@ from typing import Any
 
 from prefect import flow, get_run_logger, unmapped
 
-from agloc.pipeline import SequenceContext
+from agloc.pipeline import SequenceContext, file_sha256
+from agloc.redact import redact
 from tasks import frontend, graph, ingest, package
 from tasks.artifacts import artifact_key, markdown, table
 from tasks.tiles import fetch_tile
@@ -48,10 +49,14 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
         tile_paths = [f.result() for f in fetch_tile.map(
             url=[t["url"] for t in chosen], sha256=[t.get("sha256") for t in chosen],
             cache_dir=unmapped(str(ctx.tile_cache)), allowed_schemes=unmapped(list(city.als.allowed_schemes)),
-            max_bytes=unmapped(city.als.max_tile_bytes), s3_endpoint_url=unmapped(city.als.s3_endpoint_url))]
+            max_bytes=unmapped(city.als.max_tile_bytes), s3_endpoint_url=unmapped(city.als.s3_endpoint_url),
+            retries=unmapped(city.als.retries))]
+        fetched = [(t["id"], p) for t, p in zip(chosen, tile_paths, strict=True)]
+        tile_inputs = [{"kind": "tile", "city": city.name, "id": t["id"], "url": redact(t["url"]),
+                        "sha256": t.get("sha256") or file_sha256(p)} for t, p in zip(chosen, tile_paths, strict=True)]
 
     with _timed(timings, "als_features"):
-        als = ingest.als_features(ctx, tile_paths)
+        als = ingest.als_features(ctx, fetched)
     features = str(ctx.work / "als" / "features.npz")
 
     with _timed(timings, "odometry"):
@@ -89,6 +94,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     markdown(f"{key}-report", report, f"Build report of {city.name}/{sequence}")
     log.info("built %s/%s in %.1f s", city.name, sequence, sum(timings.values()))
     return {"city": city.name, "sequence": sequence, "package": pkg, "accuracy": accuracy, "timings": timings,
+            "tiles": tile_inputs,
             "graph": g, "registration": {"submaps": len(regs), "accepted": sum(r["accepted"] for r in regs)}}
 
 
@@ -172,7 +178,6 @@ def build_release(city_files: list[str], version: str, out_root: str, work_root:
     """All cities -> the versioned release tree (manifest, STAC, splits) -> verified -> published."""
     from agloc.config import load_city
     from agloc.package import write_splits
-    from agloc.pipeline import file_sha256
 
     log = get_run_logger()
     release_dir = Path(out_root).resolve() / f"agloc-{version}"
@@ -187,8 +192,11 @@ def build_release(city_files: list[str], version: str, out_root: str, work_root:
     for cf in city_files:
         city = load_city(cf)
         truth = (truth_dirs or {}).get(city.name)
-        results += build_city(str(Path(cf).resolve()), work_root, str(release_dir), truth, runner, workers,
-                              dask_address)
+        city_results = build_city(str(Path(cf).resolve()), work_root, str(release_dir), truth, runner, workers,
+                                  dask_address)
+        results += city_results
+        seen = {(i["city"], i.get("id")) for i in inputs}
+        inputs += [t for r in city_results for t in r["tiles"] if (t["city"], t["id"]) not in seen]
         for s in city.sequences:
             bag = Path(city.resolve(s.bag))
             inputs.append({"kind": "bag", "city": city.name, "sequence": s.name, "path": bag.name,
@@ -196,9 +204,9 @@ def build_release(city_files: list[str], version: str, out_root: str, work_root:
     cities = [load_city(cf) for cf in city_files]
     write_splits(release_dir, [(c, s) for c in cities for s in c.sequences], cities[0].processing.splits)
     accuracy = {f"{r['city']}/{r['sequence']}": r["accuracy"] for r in results if r.get("accuracy")}
-    path = package.write_release(str(release_dir), version, [str(Path(c).resolve()) for c in city_files],
-                                 [r["package"] for r in results], inputs, accuracy or None)
-    report = package.verify_release(path)
-    published = package.publish_release(path, publish_to, endpoint_url) if publish_to else None
-    log.info("release %s written to %s in %.1f s", version, path, time.perf_counter() - t0)
-    return {"release": path, "verify": report, "published": published, "sequences": results}
+    package.write_release(str(release_dir), version, [str(Path(c).resolve()) for c in city_files],
+                          [r["package"] for r in results], inputs, accuracy or None)
+    report = package.verify_release(str(release_dir))
+    published = package.publish_release(str(release_dir), publish_to, endpoint_url) if publish_to else None
+    log.info("release %s written to %s in %.1f s", version, release_dir, time.perf_counter() - t0)
+    return {"release": str(release_dir), "verify": report, "published": published, "sequences": results}

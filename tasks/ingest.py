@@ -45,8 +45,9 @@ def _als_outputs(p: dict[str, Any]) -> list[Path]:
 
 @task(name="als-features", task_run_name="ALS features {ctx.sequence}", timeout_seconds=3600,
       cache_policy=content_key(_als_outputs), persist_result=True)
-def als_features(ctx: SequenceContext, tile_paths: list[str]) -> dict[str, Any]:
-    summary = pipeline.stage_als(ctx, tile_paths)
+def als_features(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
+    """ALS of the fetched tiles ((id, path) pairs; their content keys the cache) -> features."""
+    summary = pipeline.stage_als(ctx, tiles_fetched)
     get_run_logger().info("ALS: %d points, %d roof and %d completed façade feature points",
                           summary["points"], summary["roof_points"], summary["facade_points"])
     return summary
