@@ -210,29 +210,34 @@ def _facades(roof_pts: np.ndarray, roof_id: np.ndarray, ground_pts: np.ndarray, 
         # counter-clockwise ring: the outward normal of edge (dx, dy) is (dy, -dx)
         if poly.exterior.is_ccw is False:
             ring = ring[::-1]
-        rtree = cKDTree(pts[:, :2])
-        for a, b in zip(ring[:-1], ring[1:], strict=True):
-            e = b - a
-            length = float(np.hypot(*e))
-            if length < 1e-6:
-                continue
-            m = max(1, int(np.ceil(length / step_h)))
-            s = (np.arange(m) + 0.5) / m
-            xy = a + s[:, None] * e
-            nrm = np.array([e[1], -e[0], 0.0]) / length
-            # the wall top: the roof height just inside the edge; the foot: the ALS ground near it
-            _, ri = rtree.query(xy, k=min(4, len(pts)))
-            top = np.median(pts[np.atleast_2d(ri.reshape(len(xy), -1)), 2], axis=1)
-            _, gi = gtree.query(xy, k=min(8, len(ground_pts)))
-            foot = np.median(ground_pts[np.atleast_2d(gi.reshape(len(xy), -1)), 2], axis=1)
-            for x, t, f in zip(xy, top, foot, strict=True):
-                h = t - f - 0.5 * spacing
-                if h < params.facade_min_height_m:
-                    continue
-                z = f + (np.arange(int(h // step_v) + 1) + 0.5) * step_v
-                z = z[z < t - 0.5 * spacing]
-                out_p.append(np.c_[np.repeat(x[None], len(z), 0), z])
-                out_n.append(np.repeat(nrm[None], len(z), 0))
+        e = ring[1:] - ring[:-1]
+        length = np.hypot(e[:, 0], e[:, 1])
+        keep = length > 1e-6
+        a0, e, length = ring[:-1][keep], e[keep], length[keep]
+        if len(e) == 0:
+            continue
+        m = np.maximum(1, np.ceil(length / step_h).astype(np.int64))
+        edge = np.repeat(np.arange(len(e)), m)
+        s = (np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m) + 0.5) / m[edge]
+        xy = a0[edge] + s[:, None] * e[edge]
+        nrm = np.c_[e[:, 1], -e[:, 0], np.zeros(len(e))] / length[:, None]
+        # the wall top: the roof height just inside the edge; the foot: the ALS ground near it
+        kr = min(4, len(pts))
+        _, ri = cKDTree(pts[:, :2]).query(xy, k=kr)
+        top = np.median(pts[np.asarray(ri).reshape(len(xy), kr), 2], axis=1)
+        kg = min(8, len(ground_pts))
+        _, gi = gtree.query(xy, k=kg)
+        foot = np.median(ground_pts[np.asarray(gi).reshape(len(xy), kg), 2], axis=1)
+        h = top - foot - 0.5 * spacing
+        ok = h >= params.facade_min_height_m
+        xy, top, foot, edge, h = xy[ok], top[ok], foot[ok], edge[ok], h[ok]
+        nz = (h // step_v).astype(np.int64) + 1
+        col = np.repeat(np.arange(len(xy)), nz)
+        level = np.arange(int(nz.sum())) - np.repeat(np.cumsum(nz) - nz, nz)
+        z = foot[col] + (level + 0.5) * step_v
+        inside = z < top[col] - 0.5 * spacing
+        out_p.append(np.c_[xy[col[inside]], z[inside]])
+        out_n.append(nrm[edge[col[inside]]])
     if not out_p:
         return np.zeros((0, 3)), np.zeros((0, 3))
     return np.concatenate(out_p), np.concatenate(out_n)
@@ -274,6 +279,8 @@ def extract_als_features(
     spacing = max(spacing_m, params.als_voxel_m)
     is_ground = np.isin(cls, np.asarray(list(ground_classes)))
     g_pts, ng_pts = pts[is_ground], pts[~is_ground]
+    # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
+    g_pts = g_pts[_voxel_keep_one(g_pts, params.ground_voxel_m)]
     k = params.feature_k
     parts: list[AlsFeatures] = []
     if len(g_pts) >= 3:

@@ -245,6 +245,7 @@ class SubmapParams(_Model):
 class RegistrationParams(_Model):
     # -- ALS features (agloc.als_features)
     als_voxel_m: float = Field(0.25, ge=0, description="ALS thinning before features, one real point a voxel, m")
+    ground_voxel_m: float = Field(0.4, ge=0, description="ALS ground thinning (one real point a voxel), m")
     feature_k: int = Field(16, ge=5, description="neighbours for ALS eigenvalue features")
     supervoxel_m: float = Field(1.0, gt=0, description="supervoxel seed size for roof segmentation, m")
     merge_angle_deg: float = Field(12.0, gt=0, le=90, description="supervoxels merge below this normal angle, deg")

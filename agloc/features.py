@@ -8,8 +8,8 @@ eigenvector of ``l3`` is the surface normal. The dimensionality features are
 * scattering ``l3 / l1``
 
 (they sum to one), and verticality ``1 - |n_z|`` (0 for a horizontal surface such as a road or a
-flat roof, 1 for a wall). Neighbourhoods are the ``k`` nearest points, or every point within
-``radius`` (capped at ``max_neighbours``), found with scipy's cKDTree.
+flat roof, 1 for a wall). Neighbourhoods are the ``k`` nearest points (Open3D's KD-tree and
+covariances), or every point within ``radius`` (capped at ``max_neighbours``, scipy's cKDTree).
 """
 
 from __future__ import annotations
@@ -69,6 +69,20 @@ def _block_features(points: np.ndarray, idx: np.ndarray, valid: np.ndarray) -> t
     return evals, normal, cnt[:, 0].astype(np.int32)
 
 
+def _open3d_knn(pts: np.ndarray, k: int, evals: np.ndarray, normals: np.ndarray) -> None:
+    """Fill evals (N, 3) descending and normals (N, 3) from Open3D k-NN covariances, in blocks."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(k))
+    cov = np.asarray(pcd.covariances)
+    for s in range(0, len(pts), _CHUNK):
+        w, v = np.linalg.eigh(cov[s:s + _CHUNK])
+        evals[s:s + _CHUNK] = np.clip(w[:, ::-1], 0.0, None)
+        n = v[:, :, 0]
+        normals[s:s + _CHUNK] = n * np.where(n[:, 2:3] < 0, -1.0, 1.0)
+
+
 def eigen_features(
     points: np.ndarray,
     *,
@@ -101,13 +115,16 @@ def eigen_features(
         raise AglocError(f"eigen_features: k must be at least 3 (a plane needs 3 points), got {k}")
     if radius is not None and radius <= 0:
         raise AglocError(f"eigen_features: radius must be positive, got {radius}")
-    tree = tree if tree is not None else cKDTree(pts)
     kk = min(k if radius is None else max_neighbours, pts.shape[0])
-
     evals = np.empty((n_q, 3), np.float64)
     normals = np.empty((n_q, 3), np.float64)
     counts = np.empty(n_q, np.int32)
-    for s in range(0, n_q, _CHUNK):
+    if radius is None and query_points is None and tree is None:
+        # k nearest of every point: Open3D's multithreaded KD-tree and covariances (C++)
+        _open3d_knn(pts, kk, evals, normals)
+        counts[:] = kk
+    tree = tree if tree is not None else (cKDTree(pts) if radius is not None or query_points is not None else None)
+    for s in range(0, n_q, _CHUNK) if tree is not None else ():
         e = min(s + _CHUNK, n_q)
         if radius is None:
             _, idx = tree.query(q[s:e], k=kk)

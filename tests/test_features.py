@@ -67,3 +67,14 @@ def test_bad_input_is_rejected() -> None:
         eigen_features(np.array([[0, 0, np.nan]] * 4))
     with pytest.raises(AglocError, match="at least 3"):
         eigen_features(np.zeros((5, 3)), k=2)
+
+
+def test_open3d_and_scipy_neighbourhoods_agree(rng: np.random.Generator) -> None:
+    from scipy.spatial import cKDTree
+
+    pts = np.r_[_plane(rng, 1500, np.array([0.3, 0.0, 1.0])), rng.normal(0, 2, (300, 3))]
+    fast = eigen_features(pts, k=12)  # Open3D k-NN covariances
+    ref = eigen_features(pts, k=12, tree=cKDTree(pts))  # scipy k-NN, numpy covariances
+    np.testing.assert_allclose(fast.planarity, ref.planarity, atol=1e-4)
+    np.testing.assert_allclose(fast.verticality, ref.verticality, atol=1e-4)
+    np.testing.assert_allclose(np.abs(np.sum(fast.normals * ref.normals, axis=1)), 1.0, atol=1e-4)
