@@ -119,19 +119,21 @@ def eigen_features(
     evals = np.empty((n_q, 3), np.float64)
     normals = np.empty((n_q, 3), np.float64)
     counts = np.empty(n_q, np.int32)
-    if radius is None and query_points is None and tree is None:
+    use_o3d = radius is None and query_points is None and tree is None
+    if use_o3d:
         # k nearest of every point: Open3D's multithreaded KD-tree and covariances (C++)
         _open3d_knn(pts, kk, evals, normals)
         counts[:] = kk
-    tree = tree if tree is not None else (cKDTree(pts) if radius is not None or query_points is not None else None)
-    for s in range(0, n_q, _CHUNK) if tree is not None else ():
+    kd = tree if tree is not None else cKDTree(pts) if not use_o3d else None
+    for s in range(0, n_q, _CHUNK) if kd is not None else ():
+        assert kd is not None
         e = min(s + _CHUNK, n_q)
         if radius is None:
-            _, idx = tree.query(q[s:e], k=kk)
+            _, idx = kd.query(q[s:e], k=kk)
             idx = np.asarray(idx).reshape(e - s, kk)
             valid = np.ones(idx.shape, bool)
         else:
-            dist, idx = tree.query(q[s:e], k=kk, distance_upper_bound=radius)
+            dist, idx = kd.query(q[s:e], k=kk, distance_upper_bound=radius)
             idx = np.asarray(idx).reshape(e - s, kk)
             valid = np.isfinite(np.asarray(dist).reshape(e - s, kk))
         evals[s:e], normals[s:e], counts[s:e] = _block_features(pts, idx, valid)
