@@ -51,6 +51,11 @@ the LiDAR frame at the stamp."""
 _TIME_QUANTUM_S = 1e-5
 """Per-point times are grouped to 10 us for deskewing: < 1 mm at 50 m range and 2 rad/s."""
 
+_REDESKEW_RAD_S = 0.02
+_REDESKEW_M_S = 0.2
+"""A sweep is deskewed and registered again when its estimated twist differs from the one used by
+more than this (rotation rate rad/s, or velocity m/s): 0.02 rad/s bends a 50 m return by 1 cm."""
+
 _INITIAL_MAX_GAP_S = 5.0
 """The first scan may lie this far outside ``initial`` (its end pose is then used)."""
 
@@ -274,6 +279,37 @@ def _predict(T_map_prev: np.ndarray, twist: np.ndarray, dt: float, R_prev_cur: n
     return T_map_prev @ T
 
 
+def _prepare_sweep(first: LidarScan, t_mid: float, twist: np.ndarray, imu: ImuData | None,
+                   T_imu_lidar: np.ndarray, can_deskew: bool, params: OdometryParams) -> tuple[np.ndarray, Any]:
+    """Deskew a sweep into the LiDAR frame at ``t_mid`` (s after its first point) with the gyro (if it
+    covers the sweep) and ``twist``, then downsample with covariances for GICP.
+
+    first: the sweep with time offsets from its first point. Returns (points (N, 3) float64, LiDAR
+    frame at mid-sweep; small_gicp.PointCloud downsampled).
+    """
+    import small_gicp
+
+    if can_deskew:
+        model: MotionModel | None = None
+        duration = float(np.max(first.time_offset))
+        if imu is not None:
+            model = imu_motion(imu, T_imu_lidar, first.stamp, duration, twist[3:])
+        if model is None:
+            model = constant_velocity(twist)
+        p = deskew(first, model)
+        T_mid_first = invert_T(model(np.array([t_mid]))[0])
+        p = p @ T_mid_first[:3, :3].T + T_mid_first[:3, 3]
+    else:
+        p = np.asarray(first.points_lidar, dtype=np.float64)
+    pc, _ = small_gicp.preprocess_points(p, downsampling_resolution=params.voxel_size_m,
+                                         num_neighbors=params.num_neighbors, num_threads=params.num_threads)
+    if pc.size() < params.min_points:
+        raise RegistrationError(f"odometry: scan at {first.stamp:.3f} s has {pc.size()} points after "
+                                f"{params.voxel_size_m} m downsampling, fewer than min_points="
+                                f"{params.min_points}; check the LiDAR topic and range limits")
+    return p, pc
+
+
 def run_odometry(
     scans: Iterable[LidarScan],
     *,
@@ -309,6 +345,7 @@ def run_odometry(
     n_scans = 0
     n_not_converged = 0
     n_large = 0
+    n_redeskewed = 0
     iterations: list[int] = []
     inlier_frac: list[float] = []
     t_start = time.perf_counter()
@@ -345,28 +382,12 @@ def run_odometry(
             if cv is not None:
                 twist = cv
 
-        # deskew with the gyro and the current velocity estimate, into the LiDAR frame at mid-sweep
-        if params.deskew and len(scan) and t_hi > t_lo:
-            # motion from the sweep's first point (drivers that stamp the sweep end give negative offsets)
-            first = LidarScan(stamp + t_lo, scan.points_lidar, t_off - t_lo)
-            model: MotionModel | None = None
-            if imu is not None:
-                model = imu_motion(imu, T_imu_lidar, stamp + t_lo, t_hi - t_lo, twist[3:])
-            if model is None:
-                model = constant_velocity(twist)
-            pts = deskew(first, model)
-            T_mid_first = invert_T(model(np.array([mid - t_lo]))[0])
-            pts = pts @ T_mid_first[:3, :3].T + T_mid_first[:3, 3]
-        else:
-            pts = np.asarray(scan.points_lidar, dtype=np.float64)
+        can_deskew = params.deskew and len(scan) > 0 and t_hi > t_lo
+        # motion runs from the sweep's first point (drivers that stamp the sweep end give negative offsets)
+        first = LidarScan(stamp + t_lo, scan.points_lidar, t_off - t_lo)
 
         t0 = time.perf_counter()
-        src, _ = small_gicp.preprocess_points(pts, downsampling_resolution=params.voxel_size_m,
-                                              num_neighbors=params.num_neighbors, num_threads=nt)
-        if src.size() < params.min_points:
-            raise RegistrationError(f"odometry: scan at {stamp:.3f} s has {src.size()} points after "
-                                    f"{params.voxel_size_m} m downsampling, fewer than min_points="
-                                    f"{params.min_points}; check the LiDAR topic and range limits")
+        pts, src = _prepare_sweep(first, mid - t_lo, twist, imu, T_imu_lidar, can_deskew, params)
         H = np.zeros((6, 6))
         err, n_in = 0.0, 0
         if T_map_prev is None:
@@ -381,6 +402,17 @@ def run_odometry(
             res = small_gicp.align(voxelmap, src, T_guess,
                                    max_correspondence_distance=params.max_correspondence_m,
                                    num_threads=nt, max_iterations=params.max_iterations)
+            new_twist = _twist_of(invert_T(T_map_prev) @ np.asarray(res.T_target_source), dt)
+            # the motion changed within a sweep (a turn begins, a stop): deskew again with the new
+            # estimate and refine, so the sweep's cloud is not bent by the previous sweep's motion
+            if can_deskew and (np.linalg.norm(new_twist[:3] - twist[:3]) > _REDESKEW_RAD_S
+                               or np.linalg.norm(new_twist[3:] - twist[3:]) > _REDESKEW_M_S):
+                pts, src = _prepare_sweep(first, mid - t_lo, new_twist, imu, T_imu_lidar, can_deskew,
+                                          params)
+                res = small_gicp.align(voxelmap, src, np.asarray(res.T_target_source),
+                                       max_correspondence_distance=params.max_correspondence_m,
+                                       num_threads=nt, max_iterations=params.max_iterations)
+                n_redeskewed += 1
             T_map_cur = np.asarray(res.T_target_source)
             H, err, n_in = np.asarray(res.H), float(res.error), int(res.num_inliers)
             iterations.append(int(res.iterations))
@@ -428,6 +460,7 @@ def run_odometry(
         "keyframes": len(kf_stamps),
         "not_converged": n_not_converged,
         "large_corrections": n_large,
+        "redeskewed": n_redeskewed,
         "mean_iterations": float(np.mean(iterations)) if iterations else 0.0,
         "mean_inlier_fraction": float(np.mean(inlier_frac)) if inlier_frac else 0.0,
         "min_inlier_fraction": float(np.min(inlier_frac)) if inlier_frac else 0.0,
