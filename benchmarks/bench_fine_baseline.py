@@ -26,6 +26,9 @@ def main() -> int:
     ap.add_argument("--max-windows", type=int, default=None)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--spacing-m", type=float, default=100.0)
+    ap.add_argument("--scale-search", type=float, default=None, help="ALS scale search range factor")
+    ap.add_argument("--scale-steps", type=int, default=None, help="ALS scale search steps (1: GNSS scale only)")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
     from agloc.baselines import sfm_icp
@@ -40,7 +43,10 @@ def main() -> int:
             from test_sfm_icp import write_street_release
 
             release = write_street_release(Path(tmp) / "release")
-        params = sfm_icp.BaselineParams(window_spacing_m=args.spacing_m, num_threads=args.threads)
+        extra = {k: v for k, v in (("scale_search", args.scale_search), ("scale_steps", args.scale_steps))
+                 if v is not None}
+        params = sfm_icp.BaselineParams(window_spacing_m=args.spacing_m, num_threads=args.threads, seed=args.seed,
+                                        **extra)  # type: ignore[arg-type]
         t0 = time.perf_counter()
         report = sfm_icp.run_release(release, Path(tmp) / "fine.txt", params, max_windows=args.max_windows)
         wall = time.perf_counter() - t0

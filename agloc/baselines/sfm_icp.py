@@ -16,8 +16,11 @@ ALS. This module reproduces that method on a released sequence (layout in docs/r
    global mapping (GLOMAP; incremental mapping on request), with the released intrinsics
    (``calib/``) held fixed.
 4. *Metric scale*: the release ships no IMU (the paper used VINS-Mono); the scale comes from the
-   camera baseline of the noisy GNSS fixes in ``gnss_prior.txt`` (a similarity fit of the SfM
-   camera centres to the fixes; only its scale is used, never its rotation or position).
+   camera baselines of the noisy GNSS fixes in ``gnss_prior.txt`` (median ratio of long GNSS to
+   SfM baselines; the fixes' positions are never used), then refined by the ALS: the GICP runs at
+   ``scale_steps`` factors over ``[1/scale_search, scale_search]`` of it and keeps the one whose
+   cloud agrees best with the ALS (a GNSS fix in a street canyon is off by metres, so the GNSS
+   scale of a 30 m window alone is off by tens of percent).
 5. *Point cloud*: the triangulated SfM points (track length >= ``min_track_length``, reprojection
    error <= ``max_reprojection_error_px``), semi-dense; pycolmap's MVS needs CUDA, so no
    densification runs on a CPU.
@@ -51,7 +54,8 @@ from agloc.trajectory import invert_T, make_T, transform_points
 log = logging.getLogger(__name__)
 
 
-SCALE_SOURCE_GNSS = "gnss_prior: similarity fit of SfM camera centres to gnss_prior.txt (no IMU in the release)"
+SCALE_SOURCE_GNSS = ("gnss_prior: GNSS baselines (gnss_prior.txt) over SfM baselines, refined by the ALS fit "
+                     "(no IMU in the release)")
 
 
 def is_available() -> bool:
@@ -94,6 +98,9 @@ class BaselineParams:
     icp_voxel_m: float = 0.5
     icp_distances_m: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
     min_icp_inlier_ratio: float = 0.2
+    agreement_distance_m: float = 0.75
+    scale_search: float = 2.0
+    scale_steps: int = 13
     max_correction_m: float = 15.0
     max_correction_deg: float = 30.0
     num_threads: int = 2
@@ -105,6 +112,8 @@ class BaselineParams:
             raise RegistrationError("a window needs max_window_images >= 3 and min_registered >= 2")
         if self.init_translation_m < 0 or self.init_rotation_deg < 0:
             raise RegistrationError("initial-pose noise levels must be non-negative")
+        if self.scale_search < 1.0 or self.scale_steps < 1:
+            raise RegistrationError("scale_search must be >= 1 and scale_steps >= 1")
         if self.mapper not in ("global", "incremental"):
             raise RegistrationError(f"mapper must be 'global' or 'incremental', got {self.mapper!r}")
         if not self.icp_distances_m or min(self.icp_distances_m) <= 0:
@@ -138,7 +147,7 @@ class WindowResult:
     n_points: int = 0
     scale: float = float("nan")
     scale_rms_m: float = float("nan")
-    icp_inlier_ratio: float = float("nan")
+    icp_inlier_ratio: float = float("nan")  # share of image points within agreement_distance_m of the ALS
     seconds: float = 0.0
     message: str = ""
 
@@ -352,65 +361,91 @@ def _reconstruct(pc: Any, image_dir: Path, names: list[str], calib: rf.Calibrati
 
 
 def metric_scale(centres_sfm: np.ndarray, positions_enu: np.ndarray) -> tuple[float, float]:
-    """(scale, rms residual m) of the similarity fit of SfM camera centres to metric positions.
+    """(scale, rms m) of SfM camera centres against metric positions, from pairwise distances.
 
-    centres_sfm: (n, 3) SfM units; positions_enu: (n, 3) metres (the noisy GNSS fixes). Only the
-    scale is used by the baseline. Raises RegistrationError when the camera centres do not span
-    a baseline.
+    centres_sfm: (n, 3) SfM units; positions_enu: (n, 3) metres (the noisy GNSS fixes). The scale
+    is the median ratio ``|g_i - g_j| / |c_i - c_j|`` over the pairs at least half the window's
+    largest SfM baseline apart (long baselines dilute the GNSS error; a median shrugs off a
+    multipath jump); rms is the residual ``|g_i - g_j| - scale |c_i - c_j|`` over those pairs.
+    Raises RegistrationError when the camera centres do not span a baseline.
     """
-    import open3d as o3d
-
     src = np.asarray(centres_sfm, dtype=np.float64).reshape(-1, 3)
     dst = np.asarray(positions_enu, dtype=np.float64).reshape(-1, 3)
     if len(src) < 2 or len(src) != len(dst):
         raise RegistrationError(f"metric scale needs matching camera centres and positions, got {len(src)} "
                                 f"and {len(dst)}")
-    spread = float(np.linalg.norm(src - src.mean(axis=0), axis=1).max())
-    if spread <= 1e-9:
+    i, j = np.triu_indices(len(src), k=1)
+    dc = np.linalg.norm(src[i] - src[j], axis=1)
+    dg = np.linalg.norm(dst[i] - dst[j], axis=1)
+    if dc.max() <= 1e-9:
         raise RegistrationError("the SfM camera centres coincide; no baseline to take the scale from")
-    a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
-    b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dst))
-    corres = o3d.utility.Vector2iVector(np.column_stack([np.arange(len(src)), np.arange(len(src))]))
-    S = o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True) \
-        .compute_transformation(a, b, corres)
-    scale = float(np.cbrt(np.linalg.det(S[:3, :3])))
+    use = dc >= 0.5 * dc.max()
+    scale = float(np.median(dg[use] / dc[use]))
     if not np.isfinite(scale) or scale <= 0:
-        raise RegistrationError("metric scale fit failed (degenerate camera baseline)")
-    rms = float(np.sqrt(np.mean(np.sum((transform_points(S, src) - dst) ** 2, axis=1))))
+        raise RegistrationError("the GNSS fixes of the window do not move; no metric baseline")
+    rms = float(np.sqrt(np.mean((dg[use] - scale * dc[use]) ** 2)))
     return scale, rms
 
 
-def register_to_als(points_cam: np.ndarray, T_map_cam_init: np.ndarray, als_enu: np.ndarray,
-                    params: BaselineParams) -> tuple[np.ndarray, float]:
-    """GICP of a metric camera-frame cloud, placed by the initial pose, against the ALS.
+@dataclass
+class AlsFit:
+    """Result of ``register_to_als``: the pose, the scale factor chosen and how well the cloud fits.
 
-    points_cam: (M, 3) float64, metres, query camera frame. T_map_cam_init: (4, 4).
-    als_enu: (N, 3) float64, metres, city ENU frame. Returns (``T_map_cam`` estimate (4, 4),
-    inlier ratio of the last stage).
+    T_map_cam: (4, 4) estimate. factor: the chosen multiple of the input scale. agreement: fraction
+    of the cloud's points within ``params.agreement_distance_m`` of an ALS point after alignment.
+    """
+
+    T_map_cam: np.ndarray
+    factor: float
+    agreement: float
+
+
+def register_to_als(points_cam: np.ndarray, T_map_cam_init: np.ndarray, als_enu: np.ndarray,
+                    params: BaselineParams, factors: np.ndarray | None = None) -> AlsFit:
+    """GICP of a camera-frame cloud, placed by the initial pose, against the ALS; scale refined.
+
+    points_cam: (M, 3) float64, metres (up to the scale factor), query camera frame.
+    T_map_cam_init: (4, 4). als_enu: (N, 3) float64, metres, city ENU frame. For each scale factor
+    in ``factors`` (default ``[1]``) the cloud is scaled about the camera and aligned coarse to fine;
+    the factor whose aligned cloud agrees best with the ALS (share of points within
+    ``params.agreement_distance_m`` of an ALS point: scale-fair, unlike GICP's inlier count on a
+    voxelised cloud) wins. The ALS is metric, so this corrects a noisy GNSS scale.
     """
     import small_gicp
+    from scipy.spatial import cKDTree
 
     c0 = np.asarray(T_map_cam_init)[:3, 3]
     # a local frame at the initial camera centre keeps the rotation well conditioned
     T_loc_map = make_T(np.eye(3), -c0)
-    src = transform_points(T_loc_map @ T_map_cam_init, np.asarray(points_cam, dtype=np.float64))
+    base = np.asarray(points_cam, dtype=np.float64)
     tgt = np.asarray(als_enu, dtype=np.float64) - c0
     tgt = tgt[np.linalg.norm(tgt[:, :2], axis=1) <= params.als_radius_m]
-    if len(src) < 20 or len(tgt) < 20:
-        raise RegistrationError(f"GICP needs points on both sides: {len(src)} image points, {len(tgt)} ALS points "
+    if len(base) < 20 or len(tgt) < 20:
+        raise RegistrationError(f"GICP needs points on both sides: {len(base)} image points, {len(tgt)} ALS points "
                                 f"within {params.als_radius_m} m")
     tgt_pc, tgt_tree = small_gicp.preprocess_points(tgt, downsampling_resolution=params.icp_voxel_m,
                                                     num_neighbors=10, num_threads=params.num_threads)
-    src_pc, _ = small_gicp.preprocess_points(src, downsampling_resolution=params.icp_voxel_m,
-                                             num_neighbors=10, num_threads=params.num_threads)
-    T = np.eye(4)
-    ratio = 0.0
-    for d in params.icp_distances_m:
-        res = small_gicp.align(tgt_pc, src_pc, tgt_tree, init_T_target_source=T, registration_type="GICP",
-                               max_correspondence_distance=d, num_threads=params.num_threads, max_iterations=50)
-        T = np.asarray(res.T_target_source)
-        ratio = res.num_inliers / max(src_pc.size(), 1)
-    return invert_T(T_loc_map) @ T @ T_loc_map @ T_map_cam_init, float(ratio)
+    nn = cKDTree(tgt)
+    best: AlsFit | None = None
+    for f in (np.asarray([1.0]) if factors is None else np.asarray(factors, dtype=np.float64)):
+        src = transform_points(T_loc_map @ T_map_cam_init, f * base)
+        src_pc, _ = small_gicp.preprocess_points(src, downsampling_resolution=params.icp_voxel_m,
+                                                 num_neighbors=10, num_threads=params.num_threads)
+        if src_pc.size() < 20:
+            continue
+        T = np.eye(4)
+        for d in params.icp_distances_m:
+            res = small_gicp.align(tgt_pc, src_pc, tgt_tree, init_T_target_source=T, registration_type="GICP",
+                                   max_correspondence_distance=d, num_threads=params.num_threads,
+                                   max_iterations=50)
+            T = np.asarray(res.T_target_source)
+        dist, _ = nn.query(transform_points(T, src), distance_upper_bound=params.agreement_distance_m)
+        agreement = float(np.mean(np.isfinite(dist)))
+        if best is None or agreement > best.agreement:
+            best = AlsFit(invert_T(T_loc_map) @ T @ T_loc_map @ T_map_cam_init, float(f), agreement)
+    if best is None:
+        raise RegistrationError("GICP: the image cloud keeps fewer than 20 voxels at every scale")
+    return best
 
 
 def localize_window(image_dir: Path, names: list[str], query: str, calib: rf.Calibration,
@@ -453,8 +488,12 @@ def localize_window(image_dir: Path, names: list[str], query: str, calib: rf.Cal
     pts_q = pts_q[(pts_q[:, 2] > 0) & (np.linalg.norm(pts_q, axis=1) <= params.max_point_range_m)]
     res.n_points = len(pts_q)
     T_map_cam_init = res.T_map_lidar_init @ invert_T(T_cam_lidar)
+    steps = max(1, params.scale_steps)
+    factors = np.geomspace(1.0 / params.scale_search, params.scale_search, steps) if steps > 1 else None
     try:
-        T_map_cam, res.icp_inlier_ratio = register_to_als(pts_q, T_map_cam_init, als_enu, params)
+        fit = register_to_als(pts_q, T_map_cam_init, als_enu, params, factors=factors)
+        T_map_cam, res.icp_inlier_ratio = fit.T_map_cam, fit.agreement
+        res.scale *= fit.factor
     except RegistrationError as exc:
         res.status, res.message = "icp_failed", str(exc)
         res.seconds = time.perf_counter() - t0
@@ -492,9 +531,29 @@ def _sequence_dirs(release_dir: Path) -> list[tuple[str, str, Path]]:
     return out
 
 
-def _load_patches(seq_dir: Path, names: list[str]) -> np.ndarray:
-    pts = [rf.read_patch(seq_dir / "als_patches" / n)[0] for n in sorted(set(names))]
+def _load_patches(seq_dir: Path, names: list[str], centres: dict[str, np.ndarray], near_enu: np.ndarray,
+                  radius_m: float, patch_size_m: float) -> np.ndarray:
+    """ALS points of the window: its images' patches and every patch of the sequence whose square
+    (centre from patch_index.txt) comes within ``radius_m`` of ``near_enu`` (the initial camera
+    centre), so a cloud reaching across a patch border finds the ALS on both sides."""
+    want = set(names)
+    half = 0.5 * patch_size_m
+    for n, c in centres.items():
+        gap = np.maximum(np.abs(np.asarray(near_enu[:2]) - c[:2]) - half, 0.0)
+        if float(np.hypot(*gap)) <= radius_m:
+            want.add(n)
+    pts = [rf.read_patch(seq_dir / "als_patches" / n)[0] for n in sorted(want)]
     return np.vstack(pts) if pts else np.zeros((0, 3))
+
+
+def _patch_size(centres: dict[str, np.ndarray]) -> float:
+    """Side of the patch grid, from the spacing of the patch centres (100 m when there is one patch)."""
+    xy = np.asarray([c[:2] for c in centres.values()])
+    if len(xy) < 2:
+        return 100.0
+    d = np.abs(xy[:, None, :] - xy[None, :, :]).reshape(-1)
+    d = d[d > 1e-6]
+    return float(d.min()) if len(d) else 100.0
 
 
 def run_sequence(seq_dir: Path, city: str, sequence: str, params: BaselineParams,
@@ -518,12 +577,15 @@ def run_sequence(seq_dir: Path, city: str, sequence: str, params: BaselineParams
     windows = select_windows(cam_pos, params.window_spacing_m, params.window_radius_m, params.max_window_images)
     if max_windows is not None:
         windows = windows[:max_windows]
+    centres = {r.patch: np.asarray(r.center, dtype=np.float64) for r in rows}
+    patch_size = _patch_size(centres)
     out = []
     for w, (q, members) in enumerate(windows):
         names = [rows[i].image for i in members]
         key = rf.item_key(city, sequence, rows[q].image)
         T_init = initial_pose(key, poses_true[q], T_cam_lidar, params)
-        als = _load_patches(seq_dir, [rows[i].patch for i in members])
+        als = _load_patches(seq_dir, [rows[i].patch for i in members], centres,
+                            (T_init @ invert_T(T_cam_lidar))[:3, 3], params.als_radius_m, patch_size)
         r = localize_window(seq_dir / "images", names, rows[q].image, calib, gnss[members], als, T_init,
                             Path(work_dir) / f"{city}_{sequence}_{w:04d}", params, key=key)
         log.info("%s: %s, %d/%d registered, %.1f s", key, r.status, r.n_registered, len(names), r.seconds)
