@@ -131,8 +131,9 @@ def _rig(profile: str, camera_rate_hz: float, azimuth_step_deg: float) -> _Rig:
         T_imu_lidar = _T(_rot(-0.2, 0.5, -0.9), [0.05, 0.02, 1.05])
         downscale = 0.5
     elif profile == "helmet":
+        # the Mid-360's 200,000 points a second at a 1 degree step; coarser steps thin it alike
         lidar = LidarParams(pattern="livox", max_range_m=prof.lidar.max_range_m, min_range_m=prof.lidar.min_range_m,
-                            livox_lines=prof.lidar.rings)
+                            livox_lines=prof.lidar.rings, livox_points=int(round(20000 / azimuth_step_deg)))
         cam = CameraModel(720, 540, 500.0, 500.0, 361.2, 269.4, dist)
         T_imu_lidar = _T(_rot(0.0, 0.0, 0.0), [-0.011, -0.02344, 0.04412])  # Mid-360's built-in IMU offset
         downscale = 1.0
