@@ -17,10 +17,10 @@ ALS. This module reproduces that method on a released sequence (layout in docs/r
    (``calib/``) held fixed.
 4. *Metric scale*: the release ships no IMU (the paper used VINS-Mono); the scale comes from the
    camera baselines of the noisy GNSS fixes in ``gnss_prior.txt`` (median ratio of long GNSS to
-   SfM baselines; the fixes' positions are never used), then refined by the ALS: the GICP runs at
-   ``scale_steps`` factors over ``[1/scale_search, scale_search]`` of it and keeps the one whose
-   cloud agrees best with the ALS (a GNSS fix in a street canyon is off by metres, so the GNSS
-   scale of a 30 m window alone is off by tens of percent).
+   SfM baselines; the fixes' positions are never used). Optionally (``scale_steps > 1``) the GICP
+   runs at that many factors over ``[1/scale_search, scale_search]`` of it and keeps the one whose
+   cloud agrees best with the ALS; off by default, since a sparse, façade-heavy cloud against a
+   nadir ALS with few wall points often agrees best at a shrunken scale.
 5. *Point cloud*: the triangulated SfM points (track length >= ``min_track_length``, reprojection
    error <= ``max_reprojection_error_px``), semi-dense; pycolmap's MVS needs CUDA, so no
    densification runs on a CPU.
@@ -29,7 +29,11 @@ ALS. This module reproduces that method on a released sequence (layout in docs/r
    submitted as ``T_map_lidar = T_map_cam · T_cam_lidar``.
 
 A window whose SfM or registration fails keeps its initial pose in the submission (a method
-always answers) and is flagged in the report. pycolmap is optional (the ``sfm`` extra): the
+always answers) and is flagged in the report: SfM without the query image, no GNSS baseline,
+fewer than ``min_icp_inlier_ratio`` of the image points within ``agreement_distance_m`` of the
+ALS after GICP (low by default: even at the true pose only about 10 % of a street-level cloud
+lies on the nadir ALS, the rest are façade points under roof edges), or a correction beyond
+``max_correction_m`` / ``max_correction_deg``. pycolmap is optional (the ``sfm`` extra): the
 module imports without it; ``is_available()`` tells, and the entry points raise an error naming
 the package.
 """
@@ -97,10 +101,10 @@ class BaselineParams:
     als_radius_m: float = 80.0
     icp_voxel_m: float = 0.5
     icp_distances_m: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
-    min_icp_inlier_ratio: float = 0.2
+    min_icp_inlier_ratio: float = 0.05
     agreement_distance_m: float = 0.75
-    scale_search: float = 2.0
-    scale_steps: int = 13
+    scale_search: float = 1.5
+    scale_steps: int = 1
     max_correction_m: float = 15.0
     max_correction_deg: float = 30.0
     num_threads: int = 2
