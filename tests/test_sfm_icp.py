@@ -231,3 +231,35 @@ def test_sfm_registers_the_window_and_gicp_beats_the_initial_pose(street: Path, 
     assert report.score is not None
     assert report.score["per_region"]["town"]["rte_m"]["mean"] == pytest.approx(rte)
     assert "gnss_prior" in sfm_icp.format_table(report)
+
+
+def test_a_window_without_texture_keeps_its_initial_pose_and_is_flagged(street: Path, tmp_path: Path) -> None:
+    if not sfm_icp.is_available():
+        pytest.skip("pycolmap not installed")
+    import shutil
+
+    from PIL import Image
+
+    flat = tmp_path / "flat"
+    shutil.copytree(street, flat)
+    for p in (flat / "town" / "s1" / "images").iterdir():
+        Image.new("RGB", (W, H), (128, 128, 128)).save(p, quality=95)
+    report = sfm_icp.run_release(flat, tmp_path / "fine.txt", sfm_icp.BaselineParams(max_window_images=12))
+    w = report.windows[0]
+    assert w.status == "sfm_failed" and w.message
+    np.testing.assert_array_equal(w.T_map_lidar_est, w.T_map_lidar_init)
+    assert rf.read_keyed_poses(tmp_path / "fine.txt")[w.key] == pytest.approx(w.T_map_lidar_init, abs=1e-6)
+    assert report.score_init is not None
+    assert report.score is not None
+    assert report.score["per_region"]["town"]["rte_m"]["mean"] == pytest.approx(
+        report.score_init["per_region"]["town"]["rte_m"]["mean"])
+
+
+def test_neighbouring_patches_within_the_radius_are_loaded(tmp_path: Path) -> None:
+    root = tmp_path / "als_patches"
+    for i, x in enumerate((50.0, 150.0, 450.0)):
+        rf.write_patch(root / f"p{i}.laz", np.array([[x, 50.0, 0.0], [x + 1, 50.0, 0.0]]), np.full(2, 2, np.uint8))
+    centres = {f"p{i}.laz": np.array([x, 50.0, 0.0]) for i, x in enumerate((50.0, 150.0, 450.0))}
+    assert sfm_icp._patch_size(centres) == pytest.approx(100.0)
+    pts = sfm_icp._load_patches(tmp_path, ["p0.laz"], centres, np.array([90.0, 50.0, 2.0]), 80.0, 100.0)
+    assert sorted(set(pts[:, 0].round().tolist())) == [50.0, 51.0, 150.0, 151.0]  # p2 is 310 m away

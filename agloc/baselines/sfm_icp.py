@@ -58,8 +58,15 @@ from agloc.trajectory import invert_T, make_T, transform_points
 log = logging.getLogger(__name__)
 
 
-SCALE_SOURCE_GNSS = ("gnss_prior: GNSS baselines (gnss_prior.txt) over SfM baselines, refined by the ALS fit "
-                     "(no IMU in the release)")
+SCALE_SOURCE_GNSS = "gnss_prior: GNSS baselines (gnss_prior.txt) over SfM baselines (no IMU in the release)"
+
+
+def scale_source(params: BaselineParams) -> str:
+    """The metric-scale source the report names for these settings."""
+    if params.scale_steps > 1:
+        return (f"{SCALE_SOURCE_GNSS}, refined by the ALS fit over x1/{params.scale_search:g}..x{params.scale_search:g} "
+                f"({params.scale_steps} steps)")
+    return SCALE_SOURCE_GNSS
 
 
 def is_available() -> bool:
@@ -640,7 +647,7 @@ def run_release(release_dir: Path, out_file: Path, params: BaselineParams | None
     report_path = out_file.with_name(out_file.name + ".json")
     report = BaselineReport(submission=out_file, report=report_path, windows=results, params=params,
                             seconds=time.perf_counter() - t0, score=score, score_init=score_init,
-                            sequences=[f"{c}/{s}" for c, s, _ in seqs])
+                            scale_source=scale_source(params), sequences=[f"{c}/{s}" for c, s, _ in seqs])
     doc = {"method": "sfm_icp", "scale_source": report.scale_source, "params": asdict(params),
            "sequences": report.sequences, "seconds": round(report.seconds, 3),
            "status_counts": _status_counts(results), "score": score, "score_initial": score_init,
