@@ -210,6 +210,8 @@ class OdometryParams(_Model):
     voxel_size_m: float = Field(0.5, gt=0, description="scan downsampling for scan-to-map GICP, m")
     max_correspondence_m: float = Field(1.5, gt=0, description="GICP correspondence distance, m")
     keyframe_distance_m: float = Field(1.0, gt=0, description="distance between graph keyframes, m")
+    keyframe_max_interval_s: float = Field(1.0, gt=0, description="a keyframe at least this often, also when "
+                                           "standing still, s")
     deskew: bool = Field(True, description="undistort scans with per-point time and the IMU")
     map_voxel_m: float = Field(1.0, gt=0, description="voxel of the local Gaussian voxel map (VGICP), m")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")

@@ -431,7 +431,11 @@ def run_odometry(
         voxelmap.insert(src, T_map_cur)
         t_register += time.perf_counter() - t0
 
-        if T_map_last_kf is None or travel_since_kf >= params.keyframe_distance_m:
+        # Keyframes by distance, and by time during stops: a pose only every metre would leave a stop's
+        # seconds to interpolation between poses many seconds apart, which misplaces the images taken
+        # while the vehicle pulls away.
+        if (T_map_last_kf is None or travel_since_kf >= params.keyframe_distance_m
+                or t_ref - kf_stamps[-1] >= params.keyframe_max_interval_s):
             k = len(kf_stamps)
             if T_map_last_kf is not None:
                 edges.append(RelativePose(k - 1, k, invert_T(T_map_last_kf) @ T_map_cur,
