@@ -608,3 +608,79 @@ def test_geo_frame_is_the_ecef_one(city: dict[str, Any]) -> None:
     cfg = city["cfg"]
     frame = frame_from_config(cfg.enu_origin)
     assert isinstance(frame, EnuFrame) and city["world"].frame == frame
+
+
+def test_epoch_change_removes_adds_and_grows() -> None:
+    from agloc.synthetic.scene import MAT_CROWN, build_scene
+    from agloc.synthetic.trajectory import plan_route
+
+    rng = np.random.default_rng(7)
+    scene = build_scene(plan_route(400.0, rng), rng, margin_m=40.0, epoch_change=0.3)
+    epochs = [b.epoch for b in scene.buildings]
+    assert "als" in epochs and "mls" in epochs and "both" in epochs
+    als, mls = scene.mesh("als"), scene.mesh("mls")
+    only_als = {b.id for b in scene.buildings if b.epoch == "als"}
+    only_mls = {b.id for b in scene.buildings if b.epoch == "mls"}
+    assert only_als <= set(np.unique(als.object_id)) and not only_als & set(np.unique(mls.object_id))
+    assert only_mls <= set(np.unique(mls.object_id)) and not only_mls & set(np.unique(als.object_id))
+
+    def crown_extent(m: Any) -> float:
+        v = m.vertices[np.unique(m.triangles[m.material == MAT_CROWN])]
+        return float(np.ptp(v[:, 2]))
+
+    assert crown_extent(mls) > crown_extent(als)  # vegetation grew between the epochs
+    # no change asked, no change made
+    rng = np.random.default_rng(7)
+    same = build_scene(plan_route(400.0, rng), rng, margin_m=40.0)
+    assert {b.epoch for b in same.buildings} == {"both"} and same.vegetation_growth == 0.0
+
+
+def test_gnss_in_a_street_canyon_is_visibly_wrong() -> None:
+    from agloc.sensors import STATUS_NO_FIX
+    from agloc.synthetic.gnss import simulate_gnss
+    from agloc.synthetic.scene import CityLayout, _MeshBuilder
+
+    b = _MeshBuilder(CityLayout(pitch_m=100.0, warp_amp_m=0.0))
+    b.box(-400, -100, 400, 100, -1.0, 0.0, 2, 2, -1)  # ground
+    for y0 in (-30.0, 9.0):  # two rows of 60 m towers 18 m apart, from x = 0 on
+        b.box(0, y0, 400, y0 + 21.0, -1.0, 60.0, 2, 3, 1)
+    mesh = b.finish()
+    x = np.linspace(-300.0, 300.0, 601)
+    antenna = np.column_stack([x, np.zeros_like(x), np.full_like(x, 2.0)])
+    fixes = simulate_gnss(mesh, np.arange(601.0), antenna, EnuFrame(22.3, 114.17, 0.0), np.random.default_rng(1))
+    open_sky = (x < -60) & (fixes.status != STATUS_NO_FIX)
+    canyon = x > 60
+    err_open = np.linalg.norm(fixes.error_enu[open_sky, :2], axis=1)
+    assert 0.5 < np.sqrt(np.mean(err_open**2)) < 4.0  # 1-3 m in the open
+    assert fixes.visibility[canyon].max() < fixes.visibility[open_sky].min()
+    fixed_in_canyon = canyon & (fixes.status != STATUS_NO_FIX)
+    bad = np.linalg.norm(fixes.error_enu[fixed_in_canyon, :2], axis=1)
+    assert np.mean(fixes.status[canyon] == STATUS_NO_FIX) > 0.3 or np.percentile(bad, 90) > 5.0
+    if fixed_in_canyon.any():
+        assert np.percentile(bad, 90) > 5.0 and bad.max() < 60.0  # multipath 5-30 m
+
+
+def test_dead_reckoning_drifts_metres_within_a_minute(city: dict[str, Any]) -> None:
+    from scipy.spatial.transform import Rotation
+
+    cfg = city["cfg"]
+    msgs = _messages(city["summary"].bag, cfg.sensors.imu.topic)
+    acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for _, m in msgs])
+    gyro = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for _, m in msgs])
+    truth = Trajectory.load_tum(city["dir"] / "truth" / "seq01" / "T_map_imu.tum", "imu")
+    rate = cfg.sensors.imu.rate_hz
+    i0 = 10
+    n = min(int(60.0 * rate), len(acc) - i0 - 2)  # up to a minute (the small drive is ~55 s)
+    assert n > 40 * rate
+    R = truth.poses[i0, :3, :3].copy()
+    p = truth.positions[i0].copy()
+    v = (truth.positions[i0 + 1] - truth.positions[i0 - 1]) * rate / 2.0
+    g = np.array([0.0, 0.0, -cfg.sensors.imu.gravity_m_s2])
+    dt = 1.0 / rate
+    steps = Rotation.from_rotvec(gyro[i0:i0 + n] * dt).as_matrix()
+    for k in range(n):
+        f = R @ acc[i0 + k] + g
+        p = p + v * dt + 0.5 * f * dt * dt
+        v = v + f * dt
+        R = R @ steps[k]
+    assert np.linalg.norm(p - truth.positions[i0 + n]) > 2.0

@@ -126,6 +126,10 @@ def write_als_tiles(als: AlsPoints, frame: EnuFrame, crs: str, als_dir: Path, *,
     if not infos:
         raise TileError(f"{als_dir}: the ALS simulation produced no points; nothing to tile")
     write_tile_index(als_dir / "index.geojson", infos, crs)
+    written = {t.path.name for t in infos}
+    for stale in tiles_dir.glob("tile_*.laz"):  # left by an earlier run over a different area
+        if stale.name not in written:
+            stale.unlink()
     return infos
 
 
