@@ -52,7 +52,9 @@ def main() -> int:
         wall = time.perf_counter() - t0
     for w in report.windows:
         print(f"{w.key:<40} {w.status:<12} {w.n_registered:>3}/{len(w.images):<3} images {w.n_points:>6} pts "
-              f"scale {w.scale:8.4f} (rms {w.scale_rms_m:.2f} m) inliers {w.icp_inlier_ratio:.2f} {w.seconds:6.1f} s")
+              f"scale {w.scale:8.4f} (rms {w.scale_rms_m:.2f} m) inliers {w.icp_inlier_ratio:.2f} {w.seconds:6.1f} s"
+              f"  RRE/RTE {w.errors.get('rre_deg_initial', float('nan')):5.2f}/{w.errors.get('rte_m_initial', float('nan')):4.2f}"
+              f" -> {w.errors.get('rre_deg', float('nan')):5.2f}/{w.errors.get('rte_m', float('nan')):4.2f}")
     print()
     print(sfm_icp.format_table(report), end="")
     n = max(len(report.windows), 1)

@@ -161,6 +161,8 @@ class WindowResult:
     icp_inlier_ratio: float = float("nan")  # share of image points within agreement_distance_m of the ALS
     seconds: float = 0.0
     message: str = ""
+    errors: dict[str, float] = field(default_factory=dict)
+    """Scores once known: ``rre_deg``, ``rte_m`` of the estimate and ``*_initial`` of the initial pose."""
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -644,6 +646,7 @@ def run_release(release_dir: Path, out_file: Path, params: BaselineParams | None
         rf.write_text_atomic(init_file, format_submission(results, initial=True))
         score = score_fine(Path(release_dir), out_file) if results else None
         score_init = score_fine(Path(release_dir), init_file) if results else None
+        _window_errors(Path(release_dir), results)
     report_path = out_file.with_name(out_file.name + ".json")
     report = BaselineReport(submission=out_file, report=report_path, windows=results, params=params,
                             seconds=time.perf_counter() - t0, score=score, score_init=score_init,
@@ -654,6 +657,23 @@ def run_release(release_dir: Path, out_file: Path, params: BaselineParams | None
            "windows": [r.to_dict() for r in results]}
     rf.write_text_atomic(report_path, json.dumps(doc, indent=2, sort_keys=True, default=float) + "\n")
     return report
+
+
+def _window_errors(release_dir: Path, results: list[WindowResult]) -> None:
+    """Per-window RRE/RTE with agloc.benchmark's metric (scoring, after the method has run)."""
+    from agloc.benchmark import pose_errors
+
+    truth: dict[str, dict[str, np.ndarray]] = {}
+    for r in results:
+        seq, stem = r.key.rsplit("/", 1)
+        if seq not in truth:
+            rows = rf.read_patch_index(release_dir / seq / "patch_index.txt")
+            poses = rf.read_poses(release_dir / seq / "poses.txt")
+            truth[seq] = {row.image.removesuffix(".jpg"): T for row, T in zip(rows, poses, strict=True)}
+        T_gt = truth[seq][stem]
+        rre, rte = pose_errors(T_gt, r.T_map_lidar_est)
+        rre0, rte0 = pose_errors(T_gt, r.T_map_lidar_init)
+        r.errors = {"rre_deg": rre, "rte_m": rte, "rre_deg_initial": rre0, "rte_m_initial": rte0}
 
 
 def _status_counts(results: list[WindowResult]) -> dict[str, int]:
@@ -670,10 +690,16 @@ def format_table(report: BaselineReport) -> str:
         return lines[0] + "\n(no windows)\n"
     for region, s in report.score["per_region"].items():
         si = report.score_init["per_region"][region]
-        ok = sum(1 for r in report.windows if r.key.split("/", 1)[0] == region and r.status == "ok")
-        lines.append(f"{region:<12} {s['n']:>7} {ok:>3}   {s['rre_deg']['mean']:6.2f} ± {s['rre_deg']['std']:<6.2f}"
+        n_ok = sum(1 for r in report.windows if r.key.split("/", 1)[0] == region and r.status == "ok")
+        lines.append(f"{region:<12} {s['n']:>7} {n_ok:>3}   {s['rre_deg']['mean']:6.2f} ± {s['rre_deg']['std']:<6.2f}"
                      f"   {s['rte_m']['mean']:6.2f} ± {s['rte_m']['std']:<6.2f}"
                      f"   {si['rre_deg']['mean']:.2f} / {si['rte_m']['mean']:.2f}")
+    ok = [r for r in report.windows if r.status == "ok" and r.errors]
+    if ok:
+        rre = np.asarray([r.errors["rre_deg"] for r in ok])
+        rte = np.asarray([r.errors["rte_m"] for r in ok])
+        lines.append(f"{'(ok only)':<12} {len(ok):>7} {len(ok):>3}   {rre.mean():6.2f} ± {rre.std():<6.2f}"
+                     f"   {rte.mean():6.2f} ± {rte.std():<6.2f}")
     lines.append(f"scale: {report.scale_source}")
     lines.append(f"initial pose: {report.params.init_translation_m} m / {report.params.init_rotation_deg} deg, "
                  f"seed {report.params.seed}; {report.seconds:.1f} s")
