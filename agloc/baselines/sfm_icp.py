@@ -24,8 +24,8 @@ ALS. This module reproduces that method on a released sequence (layout in docs/r
 5. *Point cloud*: the triangulated SfM points (track length >= ``min_track_length``, reprojection
    error <= ``max_reprojection_error_px``), semi-dense; pycolmap's MVS needs CUDA, so no
    densification runs on a CPU.
-6. *GICP* (small_gicp) of that cloud, placed by the initial pose, against the ALS patches of the
-   window, coarse to fine over ``icp_distances_m``; the correction gives the camera pose estimate,
+6. *GICP* (small_gicp) of that cloud, placed by the initial pose, against the ALS patches within
+   ``als_radius_m`` of the initial camera, coarse to fine over ``icp_distances_m``; the correction gives the camera pose estimate,
    submitted as ``T_map_lidar = T_map_cam · T_cam_lidar``.
 
 A window whose SfM or registration fails keeps its initial pose in the submission (a method
@@ -422,7 +422,7 @@ def register_to_als(points_cam: np.ndarray, T_map_cam_init: np.ndarray, als_enu:
     in ``factors`` (default ``[1]``) the cloud is scaled about the camera and aligned coarse to fine;
     the factor whose aligned cloud agrees best with the ALS (share of points within
     ``params.agreement_distance_m`` of an ALS point: scale-fair, unlike GICP's inlier count on a
-    voxelised cloud) wins. The ALS is metric, so this corrects a noisy GNSS scale.
+    voxelised cloud) wins.
     """
     import small_gicp
     from scipy.spatial import cKDTree
