@@ -99,39 +99,38 @@ class Renderer:
         self.layout = layout
         self.camera = camera
         rays = camera.pixel_rays().reshape(-1, 3)
-        self._zdir = rays
-        self._unit = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        self._unit32 = (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
 
     def render(self, T_map_cam: np.ndarray, geometry: bool = True) -> Render:
         """The view from the camera pose ``T_map_cam`` (4, 4); ``geometry=False`` skips the normal
         image (what the bag writer needs is the colour image only)."""
+        import open3d as o3d
+
         cam = self.camera
-        R = T_map_cam[:3, :3]
-        d_w = (self._unit @ R.T).astype(np.float32)
+        R = T_map_cam[:3, :3].astype(np.float32)
         origin = T_map_cam[:3, 3]
-        t, tri, nrm = self.mesh.cast(np.broadcast_to(origin.astype(np.float32), d_w.shape), d_w)
-        hit = np.flatnonzero(np.isfinite(t))
-        n_pix = len(t)
-        depth = np.full(n_pix, np.inf, np.float32)
-        depth[hit] = t[hit] * self._unit[hit, 2]
-        dh = d_w[hit]
-        nh = nrm[hit]
-        nh *= -np.sign(np.einsum("ij,ij->i", nh, dh))[:, None]  # normals face the camera
-        rgb = np.empty((n_pix, 3), np.float32)
-        up = np.clip(d_w[:, 2], 0.0, 1.0)  # sky: brighter towards the horizon
-        rgb[:, 0] = 0.62 - 0.25 * up
-        rgb[:, 1] = 0.75 - 0.2 * up
-        rgb[:, 2] = 0.95 - 0.05 * up
-        pts = origin + dh * t[hit, None]
-        albedo = surface_albedo(self.mesh, self.layout, pts, tri[hit])
-        lam = np.clip(nh @ _SUN.astype(np.float32), 0.0, 1.0)
-        rgb[hit] = albedo * (0.5 + 0.6 * lam)[:, None]
-        img = np.clip(rgb * 255.0, 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
+        rays = np.empty((len(self._unit32), 6), np.float32)
+        rays[:, :3] = origin
+        np.matmul(self._unit32, R.T, out=rays[:, 3:])
+        ans = self.mesh.raycaster().cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t = ans["t_hit"].numpy()
+        hit = np.isfinite(t)
+        tri = np.where(hit, ans["primitive_ids"].numpy().astype(np.int64), -1)
+        nrm = ans["primitive_normals"].numpy()
+        d_w = rays[:, 3:]
+        depth = np.where(hit, t * self._unit32[:, 2], np.float32(np.inf)).astype(np.float32)
+        t0 = np.where(hit, t, 0.0).astype(np.float32)
+        nrm *= -np.sign(np.einsum("ij,ij->i", nrm, d_w))[:, None]  # normals face the camera
+        pts = origin + d_w * t0[:, None]
+        albedo = surface_albedo(self.mesh, self.layout, pts, np.maximum(tri, 0))
+        shade = (0.5 + 0.6 * np.clip(nrm @ _SUN.astype(np.float32), 0.0, 1.0))[:, None]
+        up = np.clip(d_w[:, 2:3], 0.0, 1.0)  # sky: brighter towards the horizon
+        sky = np.array([0.62, 0.75, 0.95], np.float32) - up * np.array([0.25, 0.2, 0.05], np.float32)
+        rgb = np.where(hit[:, None], albedo * shade, sky)
+        img = (np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8).reshape(cam.height, cam.width, 3)
         normal = np.zeros((0, 0, 3), np.float32)
         if geometry:
-            normal = np.zeros((n_pix, 3), np.float32)
-            normal[hit] = nh
-            normal = normal.reshape(cam.height, cam.width, 3)
+            normal = np.where(hit[:, None], nrm, 0.0).astype(np.float32).reshape(cam.height, cam.width, 3)
         return Render(img, depth.reshape(cam.height, cam.width), normal, tri.reshape(cam.height, cam.width))
 
 

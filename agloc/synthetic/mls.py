@@ -81,9 +81,10 @@ def simulate_sweeps(mesh: SceneMesh, poses: PoseSampler, stamps: np.ndarray, par
                     rng: np.random.Generator, batch: int = 8) -> Iterator[Sweep]:
     """Sweeps at header ``stamps`` (start of each sweep), from the LiDAR poses in ``poses``."""
     p = params
+    fixed = _beam_pattern(p, 0) if p.pattern != "livox" else None  # a spinning pattern repeats
     for b0 in range(0, len(stamps), batch):
         st = stamps[b0:b0 + batch]
-        pats = [_beam_pattern(p, b0 + k) for k in range(len(st))]
+        pats = [fixed if fixed is not None else _beam_pattern(p, b0 + k) for k in range(len(st))]
         times = np.concatenate([s + pt[1] for s, pt in zip(st, pats, strict=True)])
         # one pose per firing instant (a spinning column shares one), repeated over its rays
         uniq, inv = np.unique(times, return_inverse=True)
