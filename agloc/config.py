@@ -269,8 +269,11 @@ class RegistrationParams(_Model):
     facade_min_height_m: float = Field(2.0, ge=0, description="no façade below this wall height, m")
     ground_weight: float = Field(1.0, gt=0, description="registration weight of ALS ground points")
     roof_weight: float = Field(1.0, gt=0, description="registration weight of roof points")
-    facade_weight: float = Field(0.5, gt=0, description="registration weight of completed façade points")
-    other_weight: float = Field(0.5, gt=0, description="registration weight of other non-ground planar points")
+    facade_weight: float = Field(0.03, gt=0, description="weight of completed façade points in the final "
+                                 "refinement (they guide the coarse levels; measured: benchmarks/bench_registration.py)")
+    facade_information_weight: float = Field(0.5, gt=0, le=1, description="weight of façade residuals in the "
+                                             "information matrix and the degeneracy test")
+    other_weight: float = Field(1.0, gt=0, description="registration weight of other non-ground planar points")
     other_max_scattering: float = Field(0.15, gt=0, le=1, description="non-roof points kept below this scattering")
     region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")
     region_margin_m: float = Field(30.0, ge=0, description="margin read around a streaming region, m")

@@ -196,6 +196,7 @@ def _robust_weight(r: np.ndarray, kernel: str, k: float) -> np.ndarray:
 @dataclass
 class _Linear:
     H: np.ndarray
+    H_info: np.ndarray  # the same system with the information weights (façades at facade_information_weight)
     g: np.ndarray
     residual: np.ndarray  # (M,) point-to-plane residual, m (inf where no correspondence)
     matched: np.ndarray  # (M,) bool
@@ -216,13 +217,14 @@ def _linearize(T: np.ndarray, src: np.ndarray, target: AlsTarget, params: Regist
     H = np.zeros((6, 6))
     g = np.zeros(6)
     if not matched.any():
-        return _Linear(H, g, residual, matched, kind, weight)
+        return _Linear(H, H.copy(), g, residual, matched, kind, weight)
     j = idx[matched]
     n = target.fine_normals[j]
     r = np.sum(n * (q[matched] - target.fine_points[j]), axis=1)
     residual[matched] = r
     kind[matched] = target.fine_kind[j]
-    w = target.fine_weight[j] * _robust_weight(r, params.robust_kernel, params.robust_k_m)
+    robust = _robust_weight(r, params.robust_kernel, params.robust_k_m)
+    w = target.fine_weight[j] * robust
     weight[matched] = w
     mloc = n @ T[:3, :3]  # normals in the anchor frame
     p = src[matched]
@@ -230,7 +232,11 @@ def _linearize(T: np.ndarray, src: np.ndarray, target: AlsTarget, params: Regist
     Jw = J * w[:, None]
     H = J.T @ Jw
     g = Jw.T @ r
-    return _Linear(H, g, residual, matched, kind, weight)
+    # the estimate leans on the real ALS points, but what the façades observe (along a street: the
+    # cross walls) still counts for the information and the degeneracy test
+    w_info = robust * np.where(target.fine_kind[j] == KIND_FACADE, params.facade_information_weight, 1.0)
+    H_info = J.T @ (J * w_info[:, None])
+    return _Linear(H, H_info, g, residual, matched, kind, weight)
 
 
 def _exp_right(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -359,7 +365,7 @@ def register_submap(
     structure = ~src_ground
     structure_ratio = float((inl & structure).sum()) / max(int(structure.sum()), 1)
     sigma = max(rmse if np.isfinite(rmse) else params.sigma_floor_m, params.sigma_floor_m)
-    info = lin.H * (params.information_scale / sigma**2)
+    info = lin.H_info * (params.information_scale / sigma**2)
     lam, V, weak, weak_names = _degeneracy(info, params)
     if weak.any():
         D = np.diag([1.0 / params.degeneracy_length_m] * 3 + [1.0] * 3)

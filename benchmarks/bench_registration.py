@@ -69,6 +69,7 @@ def main() -> None:
     pts, cls = sample_als(scene, spacing_m=0.25, seed=3)
     variants = {"no facades": RegistrationParams(use_facades=False),
                 "facades (default)": RegistrationParams(),
+                "facades, refined at weight 0.5": RegistrationParams(facade_weight=0.5, other_weight=0.5),
                 "facades pushed out 0.5 spacing": RegistrationParams(facade_offset_factor=0.5)}
     t0 = time.perf_counter()
     feats = {k: extract_als_features(pts, cls, spacing_m=0.25, params=p) for k, p in variants.items()}
