@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/bench_registration.py [--submaps 8] [--area-m 500] [--spacing 0.15]
 
-Scenes are the seeded cities of ``tests/als_scene.py``. Figures:
+Scenes are the seeded cities of ``tests/als_scene.py`` (and, with ``--synth DIR``, a city written by
+``agloc synth``; its truth/ poses build the submaps, so that run measures registration alone). Figures:
 
 1. ALS features of the street city: time, points/s;
 2. registration of 50 m submaps from initial poses off by up to 5 m / 2 m / 3 deg: median time,
@@ -20,6 +21,7 @@ import resource
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -55,13 +57,97 @@ def _open3d_gicp(points: np.ndarray, ground: np.ndarray, T_init: np.ndarray, fea
     return T, time.perf_counter() - t0
 
 
+def _synthetic_city(root: Path, variants: dict[str, RegistrationParams], stride: int = 2) -> None:
+    """Submaps of 50 m (every 25 m) from the bag's sweeps, deskewed with the TRUE poses of truth/
+    (a measurement of the registration alone, not of odometry), registered from perturbed poses."""
+    import glob
+
+    from rosbags.highlevel import AnyReader
+
+    from agloc.config import load_city
+    from agloc.geo import frame_from_config
+    from agloc.io.las import read_las_enu
+    from agloc.io.msgdefs import typestore
+    from agloc.io.pointcloud2 import decode_pointcloud2
+    from agloc.trajectory import Trajectory
+
+    cfg = load_city(root / "city.yaml")
+    frame = frame_from_config(cfg.enu_origin)
+    clouds = [read_las_enu(t, frame, crs_fallback=cfg.crs) for t in sorted(glob.glob(str(root / "als/tiles/*.la[sz]")))]
+    P = np.concatenate([c.points_enu for c in clouds])
+    C = np.concatenate([c.classification for c in clouds])
+    truth = Trajectory.load_tum(root / "truth" / cfg.sequences[0].name / "T_map_lidar.tum")
+    lidar = cfg.sensors.lidar
+    scans = []
+    with AnyReader([Path(cfg.resolve(cfg.sequences[0].bag))], default_typestore=typestore()) as reader:
+        con = [c for c in reader.connections if c.topic == lidar.topic]
+        for i, (c, _, raw) in enumerate(reader.messages(connections=con)):
+            if i % stride:
+                continue
+            m: Any = reader.deserialize(raw, c.msgtype)
+            d = decode_pointcloud2(m)
+            xyz = np.c_[d["x"], d["y"], d["z"]].astype(float)
+            ok = np.isfinite(xyz).all(1)
+            st = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+            tt = st + np.asarray(d[lidar.time_field], float) * lidar.time_scale
+            scans.append((st, xyz[ok][::3], tt[ok][::3]))
+    stamps = np.array([s[0] for s in scans])
+    Tt = truth.interpolate(stamps).poses
+    dist = np.r_[0, np.cumsum(np.linalg.norm(np.diff(Tt[:, :3, 3], axis=0), axis=1))]
+    subs = []
+    rng = np.random.default_rng(0)
+    for s0 in np.arange(0, dist[-1] - 50, 25.0):
+        sel = np.nonzero((dist >= s0) & (dist < s0 + 50))[0]
+        TA = Tt[sel[len(sel) // 2]]
+        iA = np.linalg.inv(TA)
+        parts = []
+        for k in sel:
+            xyz, tt = scans[k][1], scans[k][2]
+            bins = np.linspace(tt.min(), tt.max() + 1e-6, 11)
+            b = np.clip(np.digitize(tt, bins) - 1, 0, 9)
+            Tb = truth.interpolate(0.5 * (bins[:-1] + bins[1:])).poses
+            for q in range(10):
+                M = iA @ Tb[q]
+                parts.append(xyz[b == q] @ M[:3, :3].T + M[:3, 3])
+        pts = np.concatenate(parts)
+        key = np.floor(pts / 0.2).astype(np.int64)
+        _, first = np.unique(key, axis=0, return_index=True)
+        pts = pts[first]
+        subs.append((TA, pts, pts[:, 2] < -1.5, perturb(TA, rng)))
+    print(f"== synthetic city {root}: {len(P):,} ALS points, {len(subs)} submaps of 50 m")
+    for name, prm in variants.items():
+        t0 = time.perf_counter()
+        f = extract_als_features(P, C, spacing_m=cfg.als.point_spacing_m, params=prm)
+        tf = time.perf_counter() - t0
+        tg = prepare_target(f, prm)
+        rows = []
+        for TA, pts, g, Ti in subs:
+            r = register_submap(pts, Ti, tg, prm, ground_mask=g)
+            et, er = pose_error(r.T_map_anchor, TA)
+            rows.append((et, er, r.accepted, r.time_s, et < 0.1 and er < 0.1))
+        a = np.array(rows, float)
+        bad_acc = int(np.sum((a[:, 2] == 1) & (a[:, 4] == 0)))
+        print(f"  [{name:32s}] features {tf:.1f} s | error median {100 * np.median(a[:, 0]):.1f} cm max "
+              f"{100 * a[:, 0].max():.1f} cm | accepted {int(a[:, 2].sum())}/{len(a)}, accepted but off: {bad_acc} | "
+              f"time median {np.median(a[:, 3]):.2f} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--submaps", type=int, default=8)
     ap.add_argument("--area-m", type=float, default=500.0, help="side of the square streaming area, m")
     ap.add_argument("--spacing", type=float, default=0.15, help="ALS spacing of the streaming area, m")
     ap.add_argument("--skip-area", action="store_true")
+    ap.add_argument("--synth", type=Path, default=None, help="also run on a city written by `agloc synth`")
+    ap.add_argument("--synth-only", action="store_true")
     args = ap.parse_args()
+    synth_variants = {"no facades": RegistrationParams(use_facades=False),
+                      "facades (default)": RegistrationParams(),
+                      "facades, refined at weight 0.5": RegistrationParams(facade_weight=0.5, other_weight=0.5)}
+    if args.synth is not None:
+        _synthetic_city(args.synth, synth_variants)
+        if args.synth_only:
+            return
     import open3d as o3d
 
     print("== ALS features (street city, 0.25 m spacing)")
