@@ -176,8 +176,13 @@ def _level_on_ground(T: np.ndarray, ground_anchor: np.ndarray, target: AlsTarget
     if ok.sum() < 50:
         return T
     dz = np.median(target.ground_z[i[ok]], axis=1) - g[ok, 2]
+    shift = float(np.median(dz))
+    # a submap ground that is not the ALS ground (a bridge deck over a valley, a car park deck) gives
+    # scattered differences: then leave the height to GICP
+    if float(np.median(np.abs(dz - shift))) > 0.5:
+        return T
     T = T.copy()
-    T[2, 3] += float(np.median(dz))
+    T[2, 3] += shift
     return T
 
 

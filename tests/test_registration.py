@@ -182,3 +182,18 @@ def test_errors(tmp_path: Path, world) -> None:  # type: ignore[no-untyped-def]
     bad.write_bytes(b"junk")
     with pytest.raises(RegistrationError, match="t.npz: unreadable"):
         load_target(bad)
+
+
+def test_ground_levelling_removes_a_vertical_offset(world, submaps) -> None:  # type: ignore[no-untyped-def]
+    from agloc.registration import _level_on_ground
+
+    _, _, target, _ = world
+    T, pts, ground = submaps[0.0]
+    T_up = T.copy()
+    T_up[2, 3] += 1.7
+    T_level = _level_on_ground(T_up, pts[ground][::5], target)
+    assert abs(T_level[2, 3] - T[2, 3]) < 0.05
+    # points that are not on the ALS ground (scattered heights) leave the pose alone
+    scattered = pts[ground][::5] + np.c_[np.zeros((len(pts[ground][::5]), 2)),
+                                         np.random.default_rng(0).uniform(-8, 8, len(pts[ground][::5]))]
+    np.testing.assert_array_equal(_level_on_ground(T_up, scattered, target), T_up)
