@@ -149,6 +149,23 @@ class SequenceContext:
     def tile_cache(self) -> Path:
         return self.work_root / "cache" / "tiles"
 
+    @property
+    def generation(self) -> str:
+        """Id of this work folder's life: a new one once the folder is deleted (resume caches key on it)."""
+        try:
+            return (self.work / ".generation").read_text().strip()
+        except (OSError, AglocError):
+            return ""
+
+    def ensure_generation(self) -> str:
+        """Create the work folder's generation id if it has none; returns it."""
+        import uuid
+
+        if not self.generation:
+            self.work.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(self.work / ".generation", uuid.uuid4().hex.encode())
+        return self.generation
+
 
 # ------------------------------------------------------------------------------------------
 # Stage 1: ingestion of the bag's small streams and the initial trajectory

@@ -35,6 +35,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     """Build one sequence into ``release_dir``; returns its summary, per-stage timings and accuracy."""
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
+    ctx.ensure_generation()
     city = ctx.city
     key = artifact_key(city.name, sequence)
     timings: dict[str, float] = {}

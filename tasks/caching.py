@@ -3,8 +3,9 @@
 Prefect's default policy includes the flow run id, so nothing would be reused by a new run. Here a
 key is built from the task source, the parameters, and the content of every file a parameter names
 (large files by size, mtime and their first and last MiB, so a 5 GB bag is not read to hash it).
-A task whose declared outputs are missing is never a cache hit, so deleting a work folder forces
-the work to be redone rather than returning stale paths.
+Tasks over a sequence's work folder also key on the folder's generation id
+(``SequenceContext.generation``), so deleting a work folder forces the work to be redone rather
+than returning paths to files that are gone, while a killed build resumes from its cached tasks.
 """
 
 from __future__ import annotations
@@ -41,7 +42,10 @@ def _file_digest(path: Path) -> str:
 def _normalise(value: Any) -> Any:
     """JSON-able view of a parameter, with files replaced by their digests."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _normalise(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        out = {f.name: _normalise(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if hasattr(value, "generation"):
+            out["generation"] = value.generation
+        return out
     if isinstance(value, dict):
         return {str(k): _normalise(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
     if isinstance(value, list | tuple):

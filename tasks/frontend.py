@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from prefect import get_run_logger, task
@@ -13,13 +12,8 @@ from tasks.artifacts import artifact_key, progress_reporter
 from tasks.caching import content_key
 
 
-def _odom_outputs(p: dict[str, Any]) -> list[Path]:
-    w = p["ctx"].work / "odometry"
-    return [w / "keyframes.tum", w / "edges.npz", w / "clouds.json"]
-
-
 @task(name="odometry", task_run_name="odometry {ctx.sequence}", timeout_seconds=4 * 3600,
-      cache_policy=content_key(_odom_outputs), persist_result=True)
+      cache_policy=content_key(), persist_result=True)
 def odometry(ctx: SequenceContext, bag: str, initial: str) -> dict[str, Any]:
     key = artifact_key(ctx.city.name, ctx.sequence, "odometry-progress")
     summary = pipeline.stage_odometry(ctx, progress=progress_reporter(key, f"LiDAR odometry of {ctx.sequence}"))
@@ -28,19 +22,15 @@ def odometry(ctx: SequenceContext, bag: str, initial: str) -> dict[str, Any]:
 
 
 @task(name="submaps", task_run_name="submaps {ctx.sequence}", timeout_seconds=3600,
-      cache_policy=content_key(lambda p: [p["ctx"].work / "submaps" / "index.json"]), persist_result=True)
+      cache_policy=content_key(), persist_result=True)
 def submaps(ctx: SequenceContext, keyframes: str) -> list[dict[str, Any]]:
     recs = pipeline.stage_submaps(ctx)
     get_run_logger().info("%d submaps", len(recs))
     return recs
 
 
-def _reg_output(p: dict[str, Any]) -> list[Path]:
-    return [p["ctx"].work / "registration" / f"{p['submap']['id']:05d}.json"]
-
-
 @task(name="register-submap", task_run_name="register {ctx.sequence} submap {submap[id]}", retries=1,
-      retry_delay_seconds=2, timeout_seconds=600, cache_policy=content_key(_reg_output), persist_result=True)
+      retry_delay_seconds=2, timeout_seconds=600, cache_policy=content_key(), persist_result=True)
 def register_submap(ctx: SequenceContext, submap: dict[str, Any], features: str) -> dict[str, Any]:
     """One submap against the ALS (``features`` keys the cache on the ALS side's content)."""
     rec = pipeline.register_one_submap(ctx, submap)

@@ -12,7 +12,7 @@ from tasks.caching import content_key
 
 
 @task(name="pose-graph", task_run_name="graph {ctx.sequence}", timeout_seconds=3600,
-      cache_policy=content_key(lambda p: [p["ctx"].work / "graph" / "lidar.tum"]), persist_result=True)
+      cache_policy=content_key(), persist_result=True)
 def pose_graph(ctx: SequenceContext, registrations: list[dict[str, Any]], loops: list[dict[str, Any]]) -> dict[str, Any]:
     summary = pipeline.stage_graph(ctx, registrations, loops)
     get_run_logger().info("graph: %d keyframes, %d aerial and %d loop factors, error %.3g -> %.3g in %d iterations",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from prefect import get_run_logger, task
@@ -12,13 +11,8 @@ from agloc.pipeline import SequenceContext
 from tasks.caching import content_key
 
 
-def _ingest_outputs(p: dict[str, Any]) -> list[Path]:
-    w = p["ctx"].work / "ingest"
-    return [w / "imu.npz", w / "gnss.npz", w / "camera_stamps.npz", w / "initial_lidar.tum"]
-
-
 @task(name="ingest-bag", task_run_name="ingest {ctx.sequence}", retries=1, retry_delay_seconds=5,
-      timeout_seconds=3600, cache_policy=content_key(_ingest_outputs), persist_result=True)
+      timeout_seconds=3600, cache_policy=content_key(), persist_result=True)
 def ingest(ctx: SequenceContext, bag: str) -> dict[str, Any]:
     """IMU, GNSS, camera stamps and the initial trajectory from the bag (``bag`` keys the cache)."""
     summary = pipeline.stage_ingest(ctx)
@@ -38,13 +32,8 @@ def select_tiles(ctx: SequenceContext, initial: str) -> list[dict[str, Any]]:
     return chosen
 
 
-def _als_outputs(p: dict[str, Any]) -> list[Path]:
-    w = p["ctx"].work / "als"
-    return [w / "als.npz", w / "features.npz"]
-
-
 @task(name="als-features", task_run_name="ALS features {ctx.sequence}", timeout_seconds=3600,
-      cache_policy=content_key(_als_outputs), persist_result=True)
+      cache_policy=content_key(), persist_result=True)
 def als_features(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
     """ALS of the fetched tiles ((id, path) pairs; their content keys the cache) -> features."""
     summary = pipeline.stage_als(ctx, tiles_fetched)

@@ -7,8 +7,9 @@ run, they do not flood a public server; create it once per Prefect server::
 
 Prefect retries come on top of the library's own (HTTP 5xx, cut connections, with Range resume): they
 cover a whole failed fetch, e.g. a checksum that still fails after the library's one re-download
-while the server is being fixed. The cache key is the task inputs plus whether the cached file is
-still there, so a deleted cache is fetched again instead of returning a stale path.
+while the server is being fixed. The task keeps no Prefect result cache: the library's own cache
+(keyed by URL and checksum, verified on every use) makes a second build download nothing, and a
+Prefect cache could hand back the path of a cached file that has since been removed.
 """
 
 from __future__ import annotations
@@ -17,21 +18,22 @@ from pathlib import Path
 from typing import Any
 
 from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
 
 from agloc.download import cache_path, fetch_with_stats
 from agloc.redact import redact
-from tasks.caching import content_key
 
 TILE_DOWNLOAD_TAG = "agloc-tile-download"
 
 
-def _tile_outputs(p: dict[str, Any]) -> list[Path]:
-    return [cache_path(p["url"], p.get("sha256"), p["cache_dir"])]
+def tile_cache_path(p: dict[str, Any]) -> Path:
+    """Where the tile of task parameters ``p`` lands in the cache."""
+    return cache_path(p["url"], p.get("sha256"), p["cache_dir"])
 
 
 @task(name="fetch-tile", task_run_name="fetch tile {url}", tags=[TILE_DOWNLOAD_TAG], retries=2,
       retry_delay_seconds=[30, 120], retry_jitter_factor=0.5, timeout_seconds=3600,
-      cache_policy=content_key(_tile_outputs), persist_result=True)
+      cache_policy=NO_CACHE)
 def fetch_tile(url: str, sha256: str | None, cache_dir: str, allowed_schemes: list[str], max_bytes: int,
                s3_endpoint_url: str | None = None, retries: int = 4) -> str:
     """Fetch one tile into ``cache_dir`` (verified, resumable); returns the local path."""

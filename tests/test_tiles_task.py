@@ -8,13 +8,12 @@ from typing import Any
 
 from prefect.logging import disable_run_logger
 
-from tasks.tiles import TILE_DOWNLOAD_TAG, _tile_outputs, fetch_tile
+from tasks.tiles import TILE_DOWNLOAD_TAG, fetch_tile, tile_cache_path
 
 
 def test_task_settings() -> None:
     assert TILE_DOWNLOAD_TAG in fetch_tile.tags
     assert fetch_tile.retries == 2 and fetch_tile.timeout_seconds == 3600
-    assert fetch_tile.cache_policy is not None
 
 
 def test_fetch_tile_fn_and_outputs(tmp_path: Path) -> None:
@@ -23,9 +22,9 @@ def test_fetch_tile_fn_and_outputs(tmp_path: Path) -> None:
     sha = hashlib.sha256(src.read_bytes()).hexdigest()
     params: dict[str, Any] = {"url": src.as_uri(), "sha256": sha, "cache_dir": str(tmp_path / "cache"),
               "allowed_schemes": ["file"], "max_bytes": 10_000}
-    (expected,) = _tile_outputs(params)
+    expected = tile_cache_path(params)
     assert not expected.exists()
     with disable_run_logger():
         out = fetch_tile.fn(**params)
-        assert fetch_tile.fn(**params) == out  # second call: from the cache
+        assert fetch_tile.fn(**params) == out  # second call: from the library's cache
     assert Path(out) == expected and expected.read_bytes() == src.read_bytes()
