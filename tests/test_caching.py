@@ -37,3 +37,17 @@ def test_large_file_digest_without_reading_it_all(tmp_path: Path) -> None:
         fh.seek(-10, 2)
         fh.write(b"x" * 10)
     assert input_digest({"bag": str(big)}) != k1
+
+
+def test_deleting_the_work_folder_changes_the_key(tmp_path: Path) -> None:
+    import shutil
+
+    city = Path(__file__).resolve().parents[1] / "cities" / "synthetic.yaml"
+    ctx = SequenceContext(city, "seq01", tmp_path / "work")
+    gen = ctx.ensure_generation()
+    assert gen and ctx.ensure_generation() == gen, "stable while the folder lives"
+    k1 = input_digest({"ctx": ctx})
+    assert input_digest({"ctx": ctx}) == k1
+    shutil.rmtree(ctx.work)
+    ctx.ensure_generation()
+    assert input_digest({"ctx": ctx}) != k1
