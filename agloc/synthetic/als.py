@@ -75,14 +75,15 @@ def scan_als(mesh: SceneMesh, extent: tuple[float, float, float, float], rng: np
     xmin, ymin, xmax, ymax = extent
     d_theta = p.spacing_m / p.altitude_m
     theta = np.arange(-np.radians(p.scan_angle_deg), np.radians(p.scan_angle_deg) + 1e-12, d_theta)
-    z_air = float(mesh.vertices[:, 2].max()) + p.altitude_m - 120.0
+    z_ground = float(np.median(mesh.vertices[:, 2]))
+    z_air = z_ground + p.altitude_m  # flying height above the typical ground
     xs = np.arange(xmin, xmax, p.spacing_m)
     out: list[dict[str, np.ndarray]] = []
     for k, y_line in enumerate(flight_lines(extent, p)):
         forward = 1.0 if k % 2 == 0 else -1.0
         along = xs if forward > 0 else xs[::-1]
         # ground footprint on a flat plane decides which pulses land in the survey area
-        reach = (z_air - float(np.median(mesh.vertices[:, 2]))) * np.tan(theta)
+        reach = p.altitude_m * np.tan(theta)
         keep_th = (y_line + reach > ymin) & (y_line + reach < ymax)
         th = theta[keep_th]
         if th.size == 0:

@@ -320,7 +320,7 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
                     cols[rig.lidar_time_field] = ((sw.stamp + sw.time_offset) / rig.lidar_time_scale)
                 data = fac.pointcloud2(sw.stamp, rig.lidar_frame, cols)
             else:
-                data = fac.livox(sw.stamp, rig.lidar_frame, rig.lidar_msgtype, sw.points_lidar,
+                data = fac.livox(sw.stamp, rig.lidar_frame, sw.points_lidar,
                                  np.round(sw.time_offset / rig.lidar_time_scale).astype(np.uint32),
                                  np.clip(sw.intensity, 0, 255).astype(np.uint8), sw.ring.astype(np.uint8))
             progress("lidar", k + 1, len(lidar_stamps))

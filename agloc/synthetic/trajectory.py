@@ -15,10 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from agloc.errors import ConfigError
+
+if TYPE_CHECKING:
+    from agloc.trajectory import Trajectory
 
 _DIRS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # east, north, west, south (grid steps)
 
@@ -188,8 +192,8 @@ class TrueMotion:
 
     stamps: (N,) float64 s, unix epoch. T_map_imu: (N, 4, 4). vel_map: (N, 3) m/s, acc_map: (N, 3)
     m/s^2 (kinematic, gravity not included), both in the city ENU frame. omega_imu: (N, 3) rad/s,
-    angular rate in the IMU frame. junction_s: arc lengths of the junctions passed, m;
-    arc_length: (N,) m travelled at each stamp.
+    angular rate in the IMU frame. arc_length: (N,) m travelled at each stamp.
+    stops: (unix time the vehicle comes to rest, dwell s) for each junction stop.
     """
 
     stamps: np.ndarray
@@ -204,7 +208,8 @@ class TrueMotion:
     def duration_s(self) -> float:
         return float(self.stamps[-1] - self.stamps[0])
 
-    def trajectory(self):  # noqa: ANN201 - agloc.trajectory.Trajectory
+    def trajectory(self) -> Trajectory:
+        """The true motion as ``T_map_imu`` poses."""
         from agloc.trajectory import Trajectory
 
         return Trajectory(self.stamps, self.T_map_imu, "imu")

@@ -194,7 +194,7 @@ class MessageFactory:
             data=np.frombuffer(data, np.uint8), is_dense=True)
         return self.serialize(msg, "sensor_msgs/msg/PointCloud2")
 
-    def livox(self, stamp: float, frame_id: str, msgtype: str, points: np.ndarray, offset_ns: np.ndarray,
+    def livox(self, stamp: float, frame_id: str, points: np.ndarray, offset_ns: np.ndarray,
               reflectivity: np.ndarray, line: np.ndarray) -> bytes:
         """Livox CustomMsg, serialized directly (ROS1 layout) since it holds ~20k sub-messages."""
         head = self.serialize(self.header(stamp, frame_id), "std_msgs/msg/Header")
