@@ -173,8 +173,8 @@ def main() -> None:
     subs = []
     for i, x in enumerate(xs):
         T = pose(scene, float(x), heading_deg=float(rng.uniform(-3, 3)))
-        p, g = sample_mls(scene, T, seed=100 + i)
-        subs.append((T, p, g, perturb(T, rng)))
+        sub_pts, g = sample_mls(scene, T, seed=100 + i)
+        subs.append((T, sub_pts, g, perturb(T, rng)))
     print(f"  submap size: median {int(np.median([len(s[1]) for s in subs]))} points (0.2 m voxels)")
     for k, p in variants.items():
         times, et, er, acc = [], [], [], []

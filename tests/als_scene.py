@@ -17,6 +17,11 @@ import open3d as o3d
 GROUND, BUILDING, BRIDGE = 2, 6, 17
 
 
+def tensor(a: np.ndarray) -> o3d.core.Tensor:
+    """An Open3D tensor of a numpy array (the stubs only know the dtype/device overloads)."""
+    return o3d.core.Tensor(np.ascontiguousarray(a))  # type: ignore[call-overload]
+
+
 def _rot_z(deg: float) -> np.ndarray:
     a = np.deg2rad(deg)
     return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
@@ -141,7 +146,7 @@ def sample_als(scene: Scene, *, spacing_m: float = 0.3, x_range: tuple[float, fl
     o_scene = P - 600.0 * d_scene
     rays = np.c_[scene.to_map(o_scene), scene.to_map(d_scene)].astype(np.float32)
     rc, cls = scene.raycasting()
-    ans = rc.cast_rays(o3d.core.Tensor(rays))
+    ans = rc.cast_rays(tensor(rays))
     t = ans["t_hit"].numpy().astype(np.float64)
     gid = ans["geometry_ids"].numpy()
     ok = np.isfinite(t)
@@ -178,12 +183,12 @@ def sample_mls(scene: Scene, T_map_anchor: np.ndarray, *, length_m: float = 50.0
         o_anchor = np.array([s, lane_y_m, 0.0])
         o_map = R @ o_anchor + T_map_anchor[:3, 3]
         # the vehicle sits on the surface below it
-        down = rc.cast_rays(o3d.core.Tensor(np.r_[o_map + [0, 0, 5.0], [0, 0, -1.0]][None].astype(np.float32)))
+        down = rc.cast_rays(tensor(np.r_[o_map + [0, 0, 5.0], [0, 0, -1.0]][None].astype(np.float32)))
         zg = o_map[2] + 5.0 - float(down["t_hit"].numpy()[0])
         o_map = np.r_[o_map[:2], zg + sensor_height_m]
         d_map = d_sensor @ R.T
         rays = np.c_[np.repeat(o_map[None], len(d_map), 0), d_map].astype(np.float32)
-        ans = rc.cast_rays(o3d.core.Tensor(rays))
+        ans = rc.cast_rays(tensor(rays))
         t = ans["t_hit"].numpy().astype(np.float64)
         ok = np.isfinite(t) & (t < max_range_m) & (t > 1.0)
         p = o_map + t[ok, None] * d_map[ok]

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
-from als_scene import BUILDING, make_city, sample_als
+from als_scene import BUILDING, make_city, sample_als, tensor
 from scipy.spatial import cKDTree
 
 from agloc.als_features import (
@@ -44,7 +44,7 @@ def features(city):  # type: ignore[no-untyped-def]
 
 
 def _dist(rc: o3d.t.geometry.RaycastingScene, p: np.ndarray) -> np.ndarray:
-    return rc.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+    return rc.compute_distance(tensor(p.astype(np.float32))).numpy()
 
 
 def test_kinds_and_roofs_on_buildings(city, features) -> None:  # type: ignore[no-untyped-def]
