@@ -11,6 +11,7 @@ Frames: a transform ``T_a_b`` is a 4x4 rigid matrix mapping points from frame b 
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -457,7 +458,7 @@ class CityConfig(_Model):
         p = Path(path_or_url).expanduser()
         if not p.is_absolute() and self._source is not None:
             p = self._source.parent / p
-        return str(p)
+        return os.path.normpath(p)
 
     def sequence(self, name: str) -> SequenceConfig:
         for s in self.sequences:
