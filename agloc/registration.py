@@ -186,6 +186,17 @@ def _level_on_ground(T: np.ndarray, ground_anchor: np.ndarray, target: AlsTarget
     return T
 
 
+def _align_level(T: np.ndarray, src_pc: Any, tgt_pc: Any, tgt_tree: Any, corr: float, target: AlsTarget,
+                 probe: np.ndarray, check_dist: float, params: RegistrationParams) -> tuple[int, Any]:
+    """One small_gicp GICP level from T; scored by the probe points with an ALS point within check_dist."""
+    import small_gicp
+
+    res = small_gicp.align(tgt_pc, src_pc, tgt_tree, init_T_target_source=T, registration_type="GICP",
+                           max_correspondence_distance=corr, num_threads=params.num_threads,
+                           max_iterations=params.max_iterations)
+    return _count_close(target.fine_tree, _transform(res.T_target_source, probe), check_dist), res
+
+
 def _count_close(tree: cKDTree, pts: np.ndarray, dist: float) -> int:
     d, _ = tree.query(pts, k=1, distance_upper_bound=dist)
     return int(np.count_nonzero(np.isfinite(d)))
@@ -317,22 +328,14 @@ def register_submap(
     for li, (voxel, corr, (tgt_pc, tgt_tree)) in enumerate(levels):
         src_pc = small_gicp.voxelgrid_sampling(small_gicp.PointCloud(src_all), voxel)
         small_gicp.estimate_covariances(src_pc, num_neighbors=10, num_threads=params.num_threads)
-        def _try(Ts: np.ndarray, voxel_corr: float = corr, pc: Any = src_pc, tp: Any = tgt_pc,
-                 tt: Any = tgt_tree) -> tuple[int, Any]:
-            res = small_gicp.align(tp, pc, tt, init_T_target_source=Ts, registration_type="GICP",
-                                   max_correspondence_distance=voxel_corr, num_threads=params.num_threads,
-                                   max_iterations=params.max_iterations)
-            score = _count_close(target.fine_tree, _transform(res.T_target_source, probe), check_dist)
-            return score, res
-
-        best = _try(T)
+        best = _align_level(T, src_pc, tgt_pc, tgt_tree, corr, target, probe, check_dist, params)
         iterations += int(best[1].iterations)
         if li == 0 and params.coarse_starts_m > 0 and best[0] < params.coarse_retry_fraction * len(probe):
             # a poor coarse fit: try starts around the initial position, keep the one with most inliers
             for ang in np.deg2rad(np.arange(0, 360, 60)):
                 Ts = T.copy()
                 Ts[:2, 3] += params.coarse_starts_m * np.array([np.cos(ang), np.sin(ang)])
-                cand = _try(Ts)
+                cand = _align_level(Ts, src_pc, tgt_pc, tgt_tree, corr, target, probe, check_dist, params)
                 iterations += int(cand[1].iterations)
                 if cand[0] > best[0]:
                     best = cand
