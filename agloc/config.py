@@ -69,9 +69,10 @@ class _Model(BaseModel):
 
 
 class LidarSensor(_Model):
+    """The LiDAR: topic, message type and the per-point time convention of its driver."""
     topic: str = Field(description="ROS topic of the LiDAR scans")
     msgtype: Literal["sensor_msgs/msg/PointCloud2", "livox_ros_driver2/msg/CustomMsg",
-                     "livox_ros_driver/msg/CustomMsg"] = "sensor_msgs/msg/PointCloud2"
+                     "livox_ros_driver/msg/CustomMsg"] = Field("sensor_msgs/msg/PointCloud2", description="ROS message type")
     model: str = Field("HDL-32E", description="sensor model, informative (HDL-32E, RS-32, Mid360)")
     rate_hz: float = Field(10.0, gt=0, description="scan rate, Hz")
     rings: int = Field(32, ge=1, description="number of laser rings (1 for non-repetitive Livox)")
@@ -83,8 +84,9 @@ class LidarSensor(_Model):
 
 
 class ImuSensor(_Model):
+    """The IMU: topic and noise model (continuous-time densities, as Kalibr reports them)."""
     topic: str = Field(description="ROS topic of sensor_msgs/Imu")
-    msgtype: Literal["sensor_msgs/msg/Imu"] = "sensor_msgs/msg/Imu"
+    msgtype: Literal["sensor_msgs/msg/Imu"] = Field("sensor_msgs/msg/Imu", description="ROS message type")
     rate_hz: float = Field(400.0, gt=0, description="nominal sample rate, Hz")
     accel_noise_density: float = Field(2.0e-3, gt=0, description="accelerometer white noise, m/s^2/sqrt(Hz)")
     gyro_noise_density: float = Field(1.7e-4, gt=0, description="gyroscope white noise, rad/s/sqrt(Hz)")
@@ -95,11 +97,12 @@ class ImuSensor(_Model):
 
 
 class GnssSensor(_Model):
+    """GNSS: the source of positions (NavSatFix topic, INSPVAX topic or SPAN file)."""
     source: Literal["fix", "inspvax", "span", "none"] = Field(
         "fix", description="where GNSS positions come from: a NavSatFix topic, the INSPVAX topic, "
         "the SPAN-CPT text file, or none")
     topic: str | None = Field(None, description="NavSatFix topic (source=fix)")
-    msgtype: Literal["sensor_msgs/msg/NavSatFix"] = "sensor_msgs/msg/NavSatFix"
+    msgtype: Literal["sensor_msgs/msg/NavSatFix"] = Field("sensor_msgs/msg/NavSatFix", description="ROS message type")
     rate_hz: float = Field(1.0, gt=0, description="nominal fix rate, Hz")
     default_sigma_m: float = Field(3.0, gt=0, description="1-sigma used when a fix carries no covariance, m")
 
@@ -111,8 +114,9 @@ class GnssSensor(_Model):
 
 
 class CameraSensor(_Model):
+    """The released camera: topic, pinhole intrinsics at full resolution, plumb_bob distortion."""
     topic: str = Field(description="ROS topic of the camera used for the release")
-    msgtype: Literal["sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"] = "sensor_msgs/msg/Image"
+    msgtype: Literal["sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"] = Field("sensor_msgs/msg/Image", description="ROS message type")
     rate_hz: float = Field(15.0, gt=0, description="frame rate, Hz")
     width: int = Field(672, gt=0, description="image width, px")
     height: int = Field(376, gt=0, description="image height, px")
@@ -120,7 +124,7 @@ class CameraSensor(_Model):
     fy: float = Field(336.0, gt=0, description="focal length y, px")
     cx: float = Field(336.0, description="principal point x, px")
     cy: float = Field(188.0, description="principal point y, px")
-    distortion_model: Literal["plumb_bob", "none"] = "plumb_bob"
+    distortion_model: Literal["plumb_bob", "none"] = Field("plumb_bob", description="lens distortion model")
     distortion: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0],
                                     description="plumb_bob k1 k2 p1 p2 k3")
     downscale: float = Field(1.0, gt=0, le=1.0, description="release image scale (Wuhan 0.5, California 0.25)")
@@ -138,18 +142,21 @@ class CameraSensor(_Model):
 
 
 class ReferenceTrajectory(_Model):
+    """A reference INS trajectory shipped with the dataset (initial guess only, never ground truth)."""
     inspvax_topic: str | None = Field(None, description="NovAtel INSPVAX topic in the bag, if any")
     span_file: str | None = Field(None, description="SPAN-CPT text file (per sequence override possible)")
 
 
 class SensorProfile(_Model):
+    """The ground platform: sensors, extrinsics (T_a_b maps frame b into a) and the GNSS lever arm."""
     name: str = Field(description="profile name (urbannav, urbanloco, helmet, or a custom one)")
-    platform: Literal["vehicle", "helmet"] = "vehicle"
-    lidar: LidarSensor
-    imu: ImuSensor
-    gnss: GnssSensor
-    camera: CameraSensor
-    reference: ReferenceTrajectory = Field(default_factory=ReferenceTrajectory)
+    platform: Literal["vehicle", "helmet"] = Field("vehicle", description="what carries the sensors")
+    lidar: LidarSensor = Field(description="the LiDAR")
+    imu: ImuSensor = Field(description="the IMU (its frame is the body frame)")
+    gnss: GnssSensor = Field(description="GNSS positions and where they come from")
+    camera: CameraSensor = Field(description="the camera whose images are released")
+    reference: ReferenceTrajectory = Field(default_factory=ReferenceTrajectory,
+                                           description="reference INS trajectory, if the dataset ships one")
     T_cam_lidar: Transform = Field(default_factory=lambda: copy.deepcopy(IDENTITY),
                                    description="LiDAR to camera extrinsic (maps LiDAR points into the camera frame)")
     T_imu_lidar: Transform = Field(default_factory=lambda: copy.deepcopy(IDENTITY),
@@ -170,6 +177,7 @@ class SensorProfile(_Model):
 
 
 class EnuOrigin(_Model):
+    """Origin of the city ENU frame (x east, y north, z up)."""
     lat: float = Field(ge=-90, le=90, description="geodetic latitude, degrees")
     lon: float = Field(ge=-180, le=180, description="geodetic longitude, degrees")
     h: float = Field(0.0, description="ellipsoidal height, m")
@@ -179,6 +187,7 @@ Scheme = Literal["https", "s3", "http", "file"]
 
 
 class AlsSource(_Model):
+    """The ALS tile index, how tiles may be fetched, and how to read their classes."""
     tile_index: str = Field(description="tile index (GeoJSON or CSV): a path, http(s):// or s3:// URL")
     index_crs: str | None = Field(None, description="CRS of the index footprints; default: the city CRS")
     tile_crs: str | None = Field(None, description="CRS for tiles whose files carry none; default: the city CRS")
@@ -197,6 +206,7 @@ class AlsSource(_Model):
 
 
 class SequenceConfig(_Model):
+    """One ground sequence: its bag and benchmark split."""
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="sequence name, used as a folder name")
     bag: str = Field(description="ROS1/ROS2 bag: a path (relative to the city file) or a folder for ROS2")
     span_file: str | None = Field(None, description="SPAN-CPT reference trajectory text file, if shipped")
@@ -208,6 +218,7 @@ class SequenceConfig(_Model):
 
 
 class OdometryParams(_Model):
+    """Scan-to-map LiDAR odometry and keyframing."""
     voxel_size_m: float = Field(0.5, gt=0, description="scan downsampling for scan-to-map GICP, m")
     max_correspondence_m: float = Field(1.5, gt=0, description="GICP correspondence distance, m")
     keyframe_distance_m: float = Field(1.0, gt=0, description="distance between graph keyframes, m")
@@ -230,6 +241,7 @@ class OdometryParams(_Model):
 
 
 class SubmapParams(_Model):
+    """Submaps registered rigidly to the ALS."""
     length_m: float = Field(50.0, gt=0, description="submap length along the trajectory, m; odometry drift "
                             "inside 50 m measured <= 3 cm / 0.08 deg (benchmarks/bench_odometry.py)")
     overlap_m: float = Field(25.0, ge=0, description="overlap between consecutive submaps, m (25: every keyframe "
@@ -246,6 +258,7 @@ class SubmapParams(_Model):
 
 
 class RegistrationParams(_Model):
+    """ALS feature extraction and MLS->ALS GICP registration."""
     # -- ALS features (agloc.als_features)
     als_voxel_m: float = Field(0.25, ge=0, description="ALS thinning before features, one real point a voxel, m")
     ground_voxel_m: float = Field(0.4, ge=0, description="ALS ground thinning (one real point a voxel), m")
@@ -276,6 +289,8 @@ class RegistrationParams(_Model):
                                              "information matrix and the degeneracy test")
     other_weight: float = Field(1.0, gt=0, description="registration weight of other non-ground planar points")
     other_max_scattering: float = Field(0.15, gt=0, le=1, description="non-roof points kept below this scattering")
+    other_exclude_classes: list[int] = Field(default_factory=lambda: [3, 4, 5, 7, 18],
+                                             description="LAS classes never kept as 'other' (vegetation, noise)")
     region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")
     region_margin_m: float = Field(30.0, ge=0, description="margin read around a streaming region, m")
     # -- registration (agloc.registration)
@@ -292,7 +307,7 @@ class RegistrationParams(_Model):
     use_facades: bool = Field(True, description="add completed façade points to the ALS target")
     robust_kernel: Literal["huber", "cauchy"] = Field("cauchy", description="robust kernel of the final refinement")
     robust_k_m: float = Field(0.1, gt=0, description="robust kernel width, m")
-    refine_iterations: int = Field(8, ge=0, description="weighted robust point-to-plane refinement steps")
+    refine_iterations: int = Field(15, ge=0, description="weighted robust point-to-plane refinement steps")
     refine_max_points: int = Field(12000, ge=100, description="submap points (evenly thinned) used by the "
                                    "refinement and the quality figures")
     inlier_distance_m: float = Field(0.3, gt=0, description="a residual below this is an inlier, m")
@@ -320,7 +335,8 @@ class RegistrationParams(_Model):
 
 
 class LoopParams(_Model):
-    enabled: bool = True
+    """Loop closures between revisited submaps."""
+    enabled: bool = Field(True, description="look for loop closures at all")
     iou_threshold: float = Field(0.3, gt=0, le=1, description="footprint IoU for a candidate pair")
     min_time_gap_s: float = Field(30.0, ge=0, description="a revisit must be at least this much later, s")
     voxel_m: float = Field(0.5, gt=0, description="downsampling before keypoints and descriptors, m")
@@ -341,14 +357,15 @@ class LoopParams(_Model):
 
 
 class GraphParams(_Model):
-    use_imu: bool = True
-    use_gnss: bool = True
-    use_odometry: bool = True
-    use_aerial: bool = True
-    use_loops: bool = True
-    gnss_robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"
+    """The factor graph: which factors, robust kernels, solver."""
+    use_imu: bool = Field(True, description="IMU preintegration factors (CombinedImuFactor)")
+    use_gnss: bool = Field(True, description="GNSS factors with the lever arm, robust")
+    use_odometry: bool = Field(True, description="LiDAR odometry between factors")
+    use_aerial: bool = Field(True, description="aerial-ground (ALS registration) priors")
+    use_loops: bool = Field(True, description="loop-closure between factors, robust")
+    gnss_robust_kernel: Literal["huber", "cauchy", "none"] = Field("cauchy", description="robust kernel on GNSS factors")
     gnss_robust_k: float = Field(1.0, gt=0, description="robust kernel width, in sigmas")
-    loop_robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"
+    loop_robust_kernel: Literal["huber", "cauchy", "none"] = Field("cauchy", description="robust kernel on loop factors")
     loop_robust_k: float = Field(1.0, gt=0, description="loop-closure robust kernel width, in sigmas")
     gnss_max_dt_s: float = Field(0.25, gt=0, description="a fix farther than this from every keyframe is skipped, s")
     gnss_velocity_sigma_m_s: float = Field(0.5, ge=0, description="velocity uncertainty used to inflate a fix "
@@ -356,7 +373,7 @@ class GraphParams(_Model):
     bias_prior_acc_sigma: float = Field(0.1, gt=0, description="prior 1-sigma of the first accelerometer bias, m/s^2")
     bias_prior_gyro_sigma: float = Field(0.01, gt=0, description="prior 1-sigma of the first gyroscope bias, rad/s")
     imu_integration_sigma: float = Field(1e-4, gt=0, description="preintegration position integration noise")
-    max_iterations: int = Field(100, ge=1)
+    max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iteration limit")
     relative_error_tol: float = Field(1e-6, gt=0, description="LM stops when the error changes less than this")
     linear_solver: Literal["multifrontal_cholesky", "multifrontal_qr", "sequential_cholesky", "sequential_qr",
                            "cholmod"] = Field("multifrontal_cholesky",
@@ -366,14 +383,16 @@ class GraphParams(_Model):
 
 
 class PackagingParams(_Model):
+    """The released tree: image spacing, ALS patches."""
     image_spacing_m: float = Field(0.5, gt=0, description="one released image per this much travel, m")
     als_patch_size_m: float = Field(100.0, gt=0, description="side of a square ALS patch, m")
     als_resolution_m: float = Field(0.5, gt=0, description="ALS downsampling voxel for patches, m")
-    patch_format: Literal["las", "laz"] = "las"
-    jpeg_quality: int = Field(92, ge=50, le=100)
+    patch_format: Literal["las", "laz"] = Field("las", description="ALS patch file format")
+    jpeg_quality: int = Field(92, ge=50, le=100, description="JPEG quality of released images")
 
 
 class SplitParams(_Model):
+    """Global-localization splits (the paper: queries every 3 m, 20 m positives, 40 m negatives)."""
     query_spacing_m: float = Field(3.0, gt=0, description="one query image per this much travel, m")
     positive_radius_m: float = Field(20.0, gt=0, description="database items within are positives, m")
     negative_radius_m: float = Field(40.0, gt=0, description="database items beyond are negatives, m")
@@ -386,23 +405,27 @@ class SplitParams(_Model):
 
 
 class ProcessingParams(_Model):
-    odometry: OdometryParams = Field(default_factory=OdometryParams)
-    submaps: SubmapParams = Field(default_factory=SubmapParams)
-    registration: RegistrationParams = Field(default_factory=RegistrationParams)
-    loops: LoopParams = Field(default_factory=LoopParams)
-    graph: GraphParams = Field(default_factory=GraphParams)
-    packaging: PackagingParams = Field(default_factory=PackagingParams)
-    splits: SplitParams = Field(default_factory=SplitParams)
+    """All processing parameters, one section per stage."""
+    odometry: OdometryParams = Field(default_factory=OdometryParams, description="LiDAR odometry")
+    submaps: SubmapParams = Field(default_factory=SubmapParams, description="submap cutting")
+    registration: RegistrationParams = Field(default_factory=RegistrationParams,
+                                             description="ALS features and MLS->ALS registration")
+    loops: LoopParams = Field(default_factory=LoopParams, description="loop closures")
+    graph: GraphParams = Field(default_factory=GraphParams, description="the factor graph")
+    packaging: PackagingParams = Field(default_factory=PackagingParams, description="the released sequence tree")
+    splits: SplitParams = Field(default_factory=SplitParams, description="global-localization benchmark splits")
 
 
 class S3Target(_Model):
+    """An S3 (or S3-compatible) publishing target; credentials come from the AWS chain only."""
     url: str = Field(pattern=r"^s3://[a-z0-9][a-z0-9.-]{1,61}[a-z0-9](/.*)?$",
                      description="s3://bucket/prefix the release is published under")
     endpoint_url: str | None = Field(None, description="S3-compatible endpoint, if not AWS")
-    region: str | None = None
+    region: str | None = Field(None, description="S3 region")
 
 
 class ReleaseSettings(_Model):
+    """Version and destination of the release."""
     version: str = Field("0.1.0", pattern=r"^\d+\.\d+\.\d+$", description="semantic version of the data")
     output_root: str = Field("releases", description="folder the release tree is written under")
     s3: S3Target | None = Field(None, description="optional S3 publishing target (credentials never here)")
@@ -413,14 +436,15 @@ class ReleaseSettings(_Model):
 
 
 class CityConfig(_Model):
+    """A city: CRS, ENU origin, ALS source, sensors, sequences, processing and release settings."""
     name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$", description="city id, lower case")
     crs: str = Field(description="projected CRS of the ALS and the tile index, e.g. EPSG:2326")
-    enu_origin: EnuOrigin
-    als: AlsSource
-    sensors: SensorProfile
-    sequences: list[SequenceConfig] = Field(min_length=1)
-    processing: ProcessingParams = Field(default_factory=ProcessingParams)
-    release: ReleaseSettings = Field(default_factory=ReleaseSettings)
+    enu_origin: EnuOrigin = Field(description="origin of the city ENU (map) frame")
+    als: AlsSource = Field(description="where the airborne LiDAR comes from")
+    sensors: SensorProfile = Field(description="the ground platform's sensors (a profile plus overrides)")
+    sequences: list[SequenceConfig] = Field(min_length=1, description="the ground sequences (bags)")
+    processing: ProcessingParams = Field(default_factory=ProcessingParams, description="processing parameters")
+    release: ReleaseSettings = Field(default_factory=ReleaseSettings, description="release settings")
 
     _source: Path | None = PrivateAttr(default=None)
 
