@@ -279,6 +279,7 @@ def extract_als_features(
     spacing = max(spacing_m, params.als_voxel_m)
     is_ground = np.isin(cls, np.asarray(list(ground_classes)))
     g_pts, ng_pts = pts[is_ground], pts[~is_ground]
+    ng_cls = cls[~is_ground]
     # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
     g_pts = g_pts[_voxel_keep_one(g_pts, params.ground_voxel_m)]
     k = params.feature_k
@@ -296,6 +297,8 @@ def extract_als_features(
         parts.append(AlsFeatures(ng_pts[is_roof], fn.normals[is_roof], np.full(int(is_roof.sum()), KIND_ROOF, np.uint8),
                                  np.full(int(is_roof.sum()), params.roof_weight, np.float32), spacing_m))
         other = ~is_roof & finite & (np.nan_to_num(fn.scattering, nan=1.0) < params.other_max_scattering)
+        # vegetation moves with wind and season, noise is noise: neither is a registration surface
+        other &= ~np.isin(ng_cls, np.asarray(params.other_exclude_classes, dtype=np.int64))
         parts.append(AlsFeatures(ng_pts[other], fn.normals[other], np.full(int(other.sum()), KIND_OTHER, np.uint8),
                                  np.full(int(other.sum()), params.other_weight, np.float32), spacing_m))
         if params.use_facades and len(g_pts):
@@ -388,9 +391,10 @@ def plot_facades(features: AlsFeatures, path_png: str | Path, *, max_points: int
               KIND_ROOF: ("tab:blue", 0.6, "roof"), KIND_FACADE: ("tab:red", 1.2, "completed façade")}
     for k, (color, size, label) in styles.items():
         sel = np.nonzero(features.kind == k)[0]
-        if len(sel) > max_points:
+        total = len(sel)
+        if total > max_points:
             sel = rng.choice(sel, max_points, replace=False)
-        ax.scatter(features.points[sel, 0], features.points[sel, 1], s=size, c=color, label=f"{label} ({len(sel)})",
+        ax.scatter(features.points[sel, 0], features.points[sel, 1], s=size, c=color, label=f"{label} ({total})",
                    linewidths=0)
     ax.set_aspect("equal")
     ax.set_xlabel("east (m)")
