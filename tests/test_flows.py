@@ -1,0 +1,197 @@
+"""The Prefect flows end to end on a tiny synthetic city: state, task runs, artifacts, resume, Dask, secrets.
+
+One Prefect test server for the whole module (it takes ~12 s to start); one tiny city simulated once.
+Each build here is a real build: ingestion, tiles, odometry, registration, graph, packaging.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+pytestmark = [pytest.mark.prefect, pytest.mark.slow]
+
+SECRET_KEY = "wJalrXUtnFEMIplantedK7MDENGbPxRfiCYEXAMPLE"
+SECRET_TOKEN = "planted-token-4b8c1e2f9a7d"
+
+
+@pytest.fixture(scope="module")
+def harness() -> Iterator[str]:
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield str(PREFECT_API_URL.value())
+
+
+@pytest.fixture(scope="module")
+def tiny_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from agloc.synthetic import simulate
+
+    out = tmp_path_factory.mktemp("tiny-city")
+    simulate(out, length_m=80.0, seed=1, margin_m=50.0, als_spacing_m=0.35)
+    # Short submaps so the 80 m drive has several registrations to run in parallel and to resume.
+    city_file = out / "city.yaml"
+    doc = yaml.safe_load(city_file.read_text())
+    doc.setdefault("processing", {}).setdefault("submaps", {}).update({"length_m": 25.0, "overlap_m": 5.0})
+    city_file.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def s3_server() -> Iterator[str]:
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0)
+    server.start()
+    host, port = server.get_host_and_port()
+    yield f"http://{host}:{port}"
+    server.stop()
+
+
+def _client() -> Any:
+    from prefect.client.orchestration import get_client
+
+    return get_client(sync_client=True)
+
+
+def _flow_runs(name: str) -> list[Any]:
+    from prefect.client.schemas.filters import FlowFilter, FlowFilterName
+    from prefect.client.schemas.sorting import FlowRunSort
+
+    with _client() as c:
+        return c.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=[name])),
+                                sort=FlowRunSort.EXPECTED_START_TIME_DESC)
+
+
+def _task_runs(flow_run_id: Any) -> list[Any]:
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    with _client() as c:
+        return c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
+
+
+def test_build_release_through_prefect(harness: str, tiny_city: Path, s3_server: str, tmp_path: Path,
+                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey, LogFilter
+
+    from agloc.release import verify_release
+    from flows.build import build_release
+
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "AKIAPLANTEDEXAMPLE00")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", SECRET_KEY)
+    monkeypatch.setenv("AGLOC_TEST_API_TOKEN", SECRET_TOKEN)
+    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+    import boto3
+
+    boto3.client("s3", endpoint_url=s3_server).create_bucket(Bucket="agloc-test")
+
+    out = tmp_path / "releases"
+    result = build_release(city_files=[str(tiny_city / "city.yaml")], version="0.1.0", out_root=str(out),
+                           work_root=str(tmp_path / "work"), truth_dirs={"synthetic": str(tiny_city / "truth")},
+                           publish_to="s3://agloc-test/releases", endpoint_url=s3_server, workers=2)
+    release = Path(result["release"])
+    assert verify_release(release).ok
+    seq = result["sequences"][0]
+    assert seq["registration"]["accepted"] >= 1
+    assert seq["accuracy"]["position_error_m"]["mean"] < 0.5
+    assert set(seq["timings"]) >= {"ingest", "tiles", "odometry", "registration", "graph", "package"}
+    assert verify_release("s3://agloc-test/releases", endpoint_url=s3_server).ok
+
+    runs = _flow_runs("build-release")
+    assert runs and runs[0].state.is_completed()
+    seq_run = _flow_runs("build-sequence")[0]
+    assert seq_run.state.is_completed()
+    names = {tr.name for tr in _task_runs(seq_run.id)}
+    assert any(n.startswith("register seq01 submap") for n in names)
+    assert any(n.startswith("odometry") for n in names)
+
+    keys = ["synthetic-seq01-registration", "synthetic-seq01-report", "synthetic-seq01-tiles",
+            "synthetic-seq01-odometry-progress"]
+    with _client() as c:
+        arts = c.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
+        logs = c.read_logs(log_filter=LogFilter())
+    found = {a.key: a for a in arts}
+    assert set(keys) <= set(found)
+    assert "Accuracy against the reference" in str(found["synthetic-seq01-report"].data)
+    assert "rmse_m" in str(found["synthetic-seq01-registration"].data)
+
+    # The planted secrets appear nowhere: release files, artifacts, logs.
+    for p in release.rglob("*"):
+        if p.is_file() and p.suffix in {".json", ".txt", ".md", ".yaml", ".sha256"}:
+            text = p.read_text(errors="replace")
+            assert SECRET_KEY not in text and SECRET_TOKEN not in text, p
+    for a in arts:
+        assert SECRET_KEY not in str(a.data) and SECRET_TOKEN not in str(a.data)
+    for line in logs:
+        assert SECRET_KEY not in line.message and SECRET_TOKEN not in line.message
+
+
+def _cli_build(city: Path, out: Path, work: Path, api_url: str, *extra: str) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "PREFECT_API_URL": api_url, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "agloc.cli", "build", str(city / "city.yaml"), "--out", str(out),
+                             "--work", str(work), "--version", "0.2.0", "--workers", "2", *extra],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def test_resume_after_sigkill_recomputes_only_submaps_in_flight(harness: str, tiny_city: Path, tmp_path: Path) -> None:
+    work, out = tmp_path / "work", tmp_path / "releases"
+    reg_dir = work / "synthetic" / "seq01" / "registration"
+    proc = _cli_build(tiny_city, out, work, harness)
+    index = work / "synthetic" / "seq01" / "submaps" / "index.json"
+    finished: set[str] = set()
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        if reg_dir.is_dir() and any(reg_dir.glob("*.json")):
+            # A result file exists: kill as soon as Prefect has recorded one registration as finished.
+            runs = _flow_runs("build-sequence")
+            finished = {tr.name for tr in _task_runs(runs[0].id)
+                        if tr.name.startswith("register seq01 submap") and tr.state and tr.state.is_completed()}
+            if finished:
+                break
+        time.sleep(0.1)
+    assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_submaps = len(yaml.safe_load(index.read_text()))
+    assert 1 <= len(finished) < n_submaps, "the kill must land mid-registration"
+
+    again = _cli_build(tiny_city, out, work, harness)
+    output = again.communicate(timeout=900)[0].decode()
+    assert again.returncode == 0, output
+    seq_run = _flow_runs("build-sequence")[0]
+    runs = _task_runs(seq_run.id)
+    regs = [tr for tr in runs if tr.name.startswith("register seq01 submap")]
+    assert len(regs) == n_submaps
+    recomputed = {tr.name for tr in regs if tr.state.name != "Cached"}
+    # Only the submaps not finished before the kill (in flight or not started) are computed again.
+    assert not recomputed & finished
+    assert len(recomputed) <= n_submaps - len(finished)
+    for stage in ("ingest seq01", "odometry seq01", "submaps seq01"):
+        assert [tr.state.name for tr in runs if tr.name == stage] == ["Cached"], stage
+
+
+def test_flow_on_a_dask_local_cluster(harness: str, tiny_city: Path, tmp_path: Path) -> None:
+    pytest.importorskip("prefect_dask")
+    from distributed import LocalCluster
+
+    from flows.build import build_city
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        results = build_city(str(tiny_city / "city.yaml"), str(tmp_path / "work"), str(tmp_path / "release"),
+                             None, "dask", 2, cluster.scheduler_address)
+        n_workers = len(cluster.workers)
+        prefixes = set(cluster.scheduler.task_prefixes)
+    assert n_workers == 2
+    assert any("register" in p for p in prefixes), f"no registration ran on the cluster: {sorted(prefixes)}"
+    assert results[0]["registration"]["submaps"] >= 2
+    assert (tmp_path / "release" / "synthetic" / "seq01" / "poses.txt").is_file()
