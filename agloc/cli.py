@@ -103,10 +103,13 @@ def build(
         # Results persist beside the work files, so a killed build resumes from its cached tasks.
         os.environ.setdefault("PREFECT_LOCAL_STORAGE_PATH", str(work_root / "prefect-results"))
         os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+        os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
         from agloc.redact import install_log_redaction
         from flows.build import build_release
 
-        install_log_redaction()
+        # Task timeouts in worker threads take effect once the blocking call returns; Prefect warns
+        # about it on every task run, which buries the messages an operator needs.
+        install_log_redaction(drop_prefixes=("Timeout of ",))
         result = build_release(city_files=[str(f.resolve()) for f in city_files], version=ver,
                                out_root=str(out.resolve()), work_root=str(work_root), truth_dirs=truth_dirs or None,
                                publish_to=publish, endpoint_url=endpoint_url, runner=runner, workers=workers,

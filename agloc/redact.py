@@ -51,9 +51,32 @@ class RedactingFilter(logging.Filter):
         return True
 
 
-def install_log_redaction(logger_names: tuple[str, ...] = ("agloc", "prefect", "flows", "tasks")) -> None:
-    """Attach the redacting filter to the handlers of agloc's and Prefect's loggers (idempotent)."""
-    for name in logger_names:
-        lg = logging.getLogger(name)
-        if not any(isinstance(f, RedactingFilter) for f in lg.filters):
-            lg.addFilter(RedactingFilter())
+class DropMessages(logging.Filter):
+    """Drops records whose message starts with one of the given prefixes (known, documented noise)."""
+
+    def __init__(self, prefixes: tuple[str, ...]) -> None:
+        super().__init__()
+        self.prefixes = prefixes
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            return not record.getMessage().startswith(self.prefixes)
+        except Exception:  # noqa: BLE001
+            return True
+
+
+def install_log_redaction(drop_prefixes: tuple[str, ...] = ()) -> None:
+    """Attach the redacting filter to every configured logging handler (idempotent).
+
+    Filters on a logger see only records logged to that very logger, not those propagated from its
+    children, so the filter goes on the handlers: the console, files, and Prefect's API handler that
+    ships logs to the server and UI.
+    """
+    loggers = [logging.getLogger()] + [lg for lg in logging.root.manager.loggerDict.values()
+                                        if isinstance(lg, logging.Logger)]
+    for lg in loggers:
+        for handler in lg.handlers:
+            if not any(isinstance(f, RedactingFilter) for f in handler.filters):
+                handler.addFilter(RedactingFilter())
+            if drop_prefixes and not any(isinstance(f, DropMessages) for f in handler.filters):
+                handler.addFilter(DropMessages(drop_prefixes))

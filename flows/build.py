@@ -16,7 +16,7 @@ from typing import Any
 from prefect import flow, get_run_logger, unmapped
 
 from agloc.pipeline import SequenceContext, file_sha256
-from agloc.redact import redact
+from agloc.redact import install_log_redaction, redact
 from tasks import frontend, graph, ingest, package
 from tasks.artifacts import artifact_key, markdown, table
 from tasks.tiles import fetch_tile
@@ -33,6 +33,7 @@ def _timed(timings: dict[str, float], stage: str):  # noqa: ANN202
 def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: str,
                    truth_dir: str | None = None) -> dict[str, Any]:
     """Build one sequence into ``release_dir``; returns its summary, per-stage timings and accuracy."""
+    install_log_redaction()
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
     ctx.ensure_generation()
@@ -177,6 +178,7 @@ def build_release(city_files: list[str], version: str, out_root: str, work_root:
                   endpoint_url: str | None = None, runner: str = "thread", workers: int | None = None,
                   dask_address: str | None = None) -> dict[str, Any]:
     """All cities -> the versioned release tree (manifest, STAC, splits) -> verified -> published."""
+    install_log_redaction()
     from agloc.config import load_city
     from agloc.package import write_splits
 

@@ -42,3 +42,23 @@ def test_logging_filter(caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.INFO, logger="agloc.test_redact"):
         lg.info("key %s", "AKIAIOSFODNN7EXAMPLE")
     assert "AKIAIOSFODNN7EXAMPLE" not in caplog.text
+
+
+def test_handlers_redact_records_of_child_loggers() -> None:
+    import io
+
+    from agloc.redact import install_log_redaction
+
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    parent = logging.getLogger("agloc_redact_parent")
+    parent.addHandler(handler)
+    parent.setLevel(logging.INFO)
+    try:
+        install_log_redaction(drop_prefixes=("noise:",))
+        logging.getLogger("agloc_redact_parent.child").info("secret key AKIAIOSFODNN7EXAMPLE here")
+        logging.getLogger("agloc_redact_parent.child").info("noise: dropped")
+    finally:
+        parent.removeHandler(handler)
+    assert "AKIAIOSFODNN7EXAMPLE" not in stream.getvalue() and MASK in stream.getvalue()
+    assert "noise:" not in stream.getvalue()
