@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 from collections.abc import Callable
 from typing import Any
+from uuid import UUID
 
 from prefect.artifacts import (
     create_markdown_artifact,
@@ -25,6 +26,7 @@ def artifact_key(*parts: str) -> str:
 def progress_reporter(key: str, description: str) -> Callable[[float, str], None]:
     """A progress callback for the library that updates one progress artifact, at most every 2 %."""
     artifact_id = create_progress_artifact(progress=0.0, key=key, description=description)
+    assert isinstance(artifact_id, UUID)  # the sync call returns the id, not a coroutine
     last = [0.0]
 
     def report(fraction: float, message: str) -> None:

@@ -144,7 +144,7 @@ class BagBuilder:
                 key = (topic, msgtype)
                 if key not in conns:
                     conns[key] = writer.add_connection(topic, msgtype, typestore=self.ts)
-                raw = msg if isinstance(msg, bytes | bytearray) else self.serialize(msg, msgtype)
+                raw = bytes(msg) if isinstance(msg, bytes | bytearray) else bytes(self.serialize(msg, msgtype))
                 if mutate is not None:
                     raw = mutate(topic, raw)
                 writer.write(conns[key], int(round(stamp * 1e9)), raw)
