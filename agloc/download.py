@@ -221,13 +221,10 @@ def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int) -> tuple[in
 
 
 def s3_client(endpoint_url: str | None = None, region: str | None = None, timeout_s: float = 60.0) -> Any:
-    """A boto3 S3 client from the standard credential chain, checksums only where required."""
-    import boto3
-    from botocore.config import Config
+    """An S3 client without boto3's own retries: downloads retry and resume themselves."""
+    from agloc.s3 import s3_client as _make
 
-    cfg = Config(request_checksum_calculation="when_required", response_checksum_validation="when_required",
-                 connect_timeout=timeout_s, read_timeout=timeout_s, retries={"max_attempts": 1})
-    return boto3.client("s3", endpoint_url=endpoint_url, region_name=region, config=cfg)
+    return _make(endpoint_url, region, timeout_s=timeout_s, max_attempts=1)
 
 
 def _s3_split(url: str) -> tuple[str, str]:

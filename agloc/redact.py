@@ -14,8 +14,11 @@ _PATTERNS = [
     re.compile(r"(?<![A-Z0-9])(AKIA|ASIA)[A-Z0-9]{16}(?![A-Z0-9])"),  # AWS access key ids
     re.compile(r"(?i)(aws_secret_access_key|secret[_-]?key|password|passwd|token|api[_-]?key|auth[_-]?string)"
                r"(\s*[=:]\s*|\"\s*:\s*\")([^\s\"',;&]+)"),
-    re.compile(r"(?i)(X-Amz-Signature|X-Amz-Credential|X-Amz-Security-Token|Signature)=([^&\s]+)"),
-    re.compile(r"(?<=://)([^/\s:@]+):([^/\s@]+)@"),  # user:password@ in URLs
+    # signed-URL and credential query parameters
+    re.compile(r"(?i)([?&](?:X-Amz-[A-Za-z-]+|Signature|AWSAccessKeyId|sig|token|key|access_token|password))"
+               r"=([^&#\s]*)"),
+    # user-info in URLs: user:password@ or a bare token@
+    re.compile(r"(?P<scheme>[a-zA-Z][a-zA-Z0-9+.-]*://)[^/@\s]+@"),
 ]
 _SECRET_ENV = re.compile(r"(?i)(SECRET|TOKEN|PASSWORD|PASSWD|API_KEY|AUTH_STRING|ACCESS_KEY)")
 MASK = "***"
@@ -25,15 +28,19 @@ def _secret_env_values() -> list[str]:
     return [v for k, v in os.environ.items() if _SECRET_ENV.search(k) and len(v) >= 8]
 
 
-def redact(text: str) -> str:
-    """``text`` with credential-looking substrings and the values of secret environment variables masked."""
+def redact(text: str, extra: tuple[str, ...] | list[str] = ()) -> str:
+    """``text`` with credential-looking substrings, the values of secret environment variables and
+    the ``extra`` strings masked."""
     out = text
+    for value in extra:
+        if value:
+            out = out.replace(value, MASK)
     for value in _secret_env_values():
         out = out.replace(value, MASK)
     out = _PATTERNS[0].sub(MASK, out)
     out = _PATTERNS[1].sub(lambda m: f"{m.group(1)}{m.group(2)}{MASK}", out)
     out = _PATTERNS[2].sub(lambda m: f"{m.group(1)}={MASK}", out)
-    out = _PATTERNS[3].sub(f"{MASK}:{MASK}@", out)
+    out = _PATTERNS[3].sub(lambda m: f"{m.group('scheme')}{MASK}@", out)
     return out
 
 

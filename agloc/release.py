@@ -48,24 +48,14 @@ _HASH_CHUNK = 1 << 20
 
 _SECRET_KEY = re.compile(r"(secret|passw|token|credential|access[_-]?key|api[_-]?key|private[_-]?key|"
                          r"session|signature|auth)", re.IGNORECASE)
-_URL_USERINFO = re.compile(r"(?P<scheme>[a-zA-Z][a-zA-Z0-9+.-]*://)[^/@\s]+@")
-_SECRET_QUERY = re.compile(r"(?P<k>[?&](?:X-Amz-[A-Za-z-]+|Signature|AWSAccessKeyId|sig|token|key|"
-                           r"access_token|password)=)[^&#\s]*", re.IGNORECASE)
 REDACTED = "***"  # the mask agloc.redact uses, so one marker means "removed" everywhere
 
 
 def redact_text(text: str, extra: Sequence[str] = ()) -> str:
-    """``text`` through ``agloc.redact.redact`` (key ids, ``key=value`` secrets, secret env values), plus
-    any URL user-info (a bare token before ``@`` too) and signed-URL query parameters, and ``extra``."""
+    """``text`` through ``agloc.redact.redact`` (key ids, secrets, URL user-info, signed queries), plus ``extra``."""
     from agloc.redact import redact
 
-    s = redact(text)
-    s = _URL_USERINFO.sub(lambda m: f"{m.group('scheme')}{REDACTED}@", s)
-    s = _SECRET_QUERY.sub(lambda m: f"{m.group('k')}{REDACTED}", s)
-    for secret in extra:
-        if secret:
-            s = s.replace(secret, REDACTED)
-    return s
+    return redact(text, tuple(extra))
 
 
 def scrub(obj: Any) -> Any:

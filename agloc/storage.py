@@ -179,17 +179,10 @@ class LocalBackend:
 
 
 def s3_client(endpoint_url: str | None = None, region: str | None = None) -> Any:
-    """A boto3 S3 client from the standard credential chain, with retries.
+    """An S3 client with retries (``agloc.s3``: checksums only when required, credential chain)."""
+    from agloc.s3 import s3_client as _make
 
-    Checksums are computed and validated only when an operation requires them, since several
-    S3-compatible stores reject the newer default CRC trailers; integrity comes from our sha256.
-    """
-    import boto3
-    from botocore.config import Config
-
-    cfg = Config(request_checksum_calculation="when_required", response_checksum_validation="when_required",
-                 retries={"max_attempts": 8, "mode": "standard"}, signature_version="s3v4")
-    return boto3.client("s3", endpoint_url=endpoint_url, region_name=region, config=cfg)
+    return _make(endpoint_url, region, max_attempts=8)
 
 
 def parse_s3_url(url: str) -> tuple[str, str]:

@@ -547,8 +547,9 @@ def test_camera_projection_inverts_pixel_rays() -> None:
 def test_span_attitude_round_trip(rng: np.random.Generator) -> None:
     from scipy.spatial.transform import Rotation
 
+    from agloc.ins import R_IMU_SPAN
+    from agloc.ins import rpy_from_R_enu_imu as span_rpy_deg
     from agloc.io.span import R_enu_body
-    from agloc.synthetic.gnss import R_IMU_SPAN, span_rpy_deg
 
     R = Rotation.random(50, random_state=rng).as_matrix()
     np.testing.assert_allclose(R_enu_body(span_rpy_deg(R)), R @ R_IMU_SPAN, atol=1e-12)

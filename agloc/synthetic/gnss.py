@@ -18,6 +18,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from agloc.geo import EnuFrame
+from agloc.ins import rpy_from_R_enu_imu
 from agloc.sensors import STATUS_FIX, STATUS_NO_FIX, InsSolution
 from agloc.synthetic.scene import SceneMesh
 
@@ -108,22 +109,6 @@ class InsReference:
     visibility: np.ndarray
 
 
-R_IMU_SPAN = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-"""SPAN body axes (x right, y forward, z up) in the IMU frame (x forward, y left, z up)."""
-
-
-def span_rpy_deg(R_enu_imu: np.ndarray) -> np.ndarray:
-    """(M, 3) SPAN roll, pitch, heading (deg, heading clockwise from north) of IMU attitudes (M, 3, 3).
-
-    NovAtel's order R_enu_span = Rz(-heading) Rx(pitch) Ry(roll), as ``agloc.io.span.R_enu_body``.
-    """
-    R = R_enu_imu @ R_IMU_SPAN
-    pitch = np.arcsin(np.clip(R[:, 2, 1], -1.0, 1.0))
-    roll = np.arctan2(-R[:, 2, 0], R[:, 2, 2])
-    heading = np.mod(np.arctan2(R[:, 0, 1], R[:, 1, 1]), 2 * np.pi)
-    return np.degrees(np.column_stack([roll, pitch, heading]))
-
-
 def simulate_ins(mesh: SceneMesh, stamps: np.ndarray, T_map_imu: np.ndarray, vel_map: np.ndarray,
                  frame: EnuFrame, rng: np.random.Generator) -> InsReference:
     """The reference INS at ``stamps`` from true IMU poses (M, 4, 4) and velocities (M, 3)."""
@@ -135,7 +120,7 @@ def simulate_ins(mesh: SceneMesh, stamps: np.ndarray, T_map_imu: np.ndarray, vel
     sigma = 0.06 + 0.5 * c  # per axis: 0.1 m (3D) in the open, about 1 m deep in a canyon
     err = _gauss_markov(m, dt, 60.0, 1.0, rng, 3) * sigma[:, None] * np.array([1.0, 1.0, 1.3])
     llh = frame.enu_to_geodetic(pos + err)
-    rpy = span_rpy_deg(T_map_imu[:, :3, :3])
+    rpy = rpy_from_R_enu_imu(T_map_imu[:, :3, :3])
     rpy += _gauss_markov(m, dt, 100.0, 1.0, rng, 3) * np.array([0.02, 0.02, 0.08])
     rpy[:, 2] = np.mod(rpy[:, 2], 360.0)
     std = np.column_stack([sigma, sigma, 1.3 * sigma])
