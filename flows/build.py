@@ -15,7 +15,7 @@ from typing import Any
 
 from prefect import flow, get_run_logger, unmapped
 
-from agloc.pipeline import SequenceContext, file_sha256
+from agloc.pipeline import SequenceContext, atomic_write_json, file_sha256
 from agloc.redact import install_log_redaction, redact
 from tasks import frontend, graph, ingest, package
 from tasks.artifacts import artifact_key, markdown, table
@@ -92,6 +92,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
         with _timed(timings, "evaluate"):
             seq_dir = Path(release_dir) / city.name / sequence
             accuracy = package.evaluate_against_truth(ctx, str(seq_dir), truth_dir)
+    atomic_write_json(ctx.work / "timings.json", timings)
     report = _report(city.name, sequence, ing, als, odo, regs, loops, g, pkg, accuracy, timings)
     markdown(f"{key}-report", report, f"Build report of {city.name}/{sequence}")
     log.info("built %s/%s in %.1f s", city.name, sequence, sum(timings.values()))

@@ -1,0 +1,70 @@
+"""End-to-end benchmark: simulate a synthetic city, build it through the Prefect flow, report time,
+peak memory, the per-stage breakdown and the accuracy against the truth.
+
+    .venv/bin/python benchmarks/bench_pipeline.py [--length-m 1000] [--out /tmp/agloc-bench] [--keep-city]
+
+Targets (issues 3 and 8): simulation of 1 km <= 3 min, <= 4 GiB; build after simulation <= 2 min,
+<= 4 GiB; a 2 km build <= 2.2x the 1 km one (run twice with --length-m 1000 and 2000).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+AGLOC = [sys.executable, "-m", "agloc.cli"]
+
+
+def _run(cmd: list[str]) -> tuple[float, float]:
+    """Wall seconds and peak RSS (GiB) of the largest process the command ran."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    peak_kib = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
+    return wall, peak_kib / 1024**2
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--length-m", type=float, default=1000.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/agloc-bench"))
+    ap.add_argument("--keep-city", action="store_true", help="reuse a city simulated before in --out")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+
+    city = args.out / f"city-{int(args.length_m)}m-seed{args.seed}"
+    if not (args.keep_city and (city / "city.yaml").is_file()):
+        shutil.rmtree(city, ignore_errors=True)
+        sim_s, sim_gib = _run([*AGLOC, "synth", "--out", str(city), "--length-m", str(args.length_m),
+                               "--seed", str(args.seed)])
+        print(f"simulation: {sim_s:.1f} s, peak {sim_gib:.2f} GiB (largest process)")
+    work, rel = args.out / "work", args.out / "releases"
+    shutil.rmtree(work, ignore_errors=True)
+    shutil.rmtree(rel, ignore_errors=True)
+    build_s, build_gib = _run([*AGLOC, "build", str(city / "city.yaml"), "--out", str(rel), "--work", str(work),
+                               "--version", "0.1.0", "--truth", str(city / "truth"), "--workers",
+                               str(args.workers)])
+    timings = json.loads((work / "synthetic" / "seq01" / "timings.json").read_text())
+    acc = json.loads((work / "synthetic" / "seq01" / "evaluation" / "accuracy.json").read_text())
+    stages = {k: v for k, v in timings.items() if k != "evaluate"}
+    print(f"build (incl. Prefect start-up, verify): {build_s:.1f} s wall, peak {build_gib:.2f} GiB")
+    print(f"stages: {sum(stages.values()):.1f} s in all")
+    for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
+        print(f"  {k:14s} {v:8.2f} s  {100 * v / max(sum(stages.values()), 1e-9):5.1f} %")
+    p, r, c = acc["position_error_m"], acc["rotation_error_deg"], acc.get("checkpoint_error_m") or {}
+    print(f"image poses: position mean {p['mean']:.4f} m, max {p['max']:.4f} m; rotation mean "
+          f"{r['mean']:.4f} deg, max {r['max']:.4f} deg; checkpoints avg {c.get('avg', float('nan')):.4f} m, "
+          f"max {c.get('max', float('nan')):.4f} m over {acc['n_poses']} poses")
+
+
+if __name__ == "__main__":
+    main()
