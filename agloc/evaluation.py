@@ -15,8 +15,6 @@ person picks in the accumulated map), and its error is the distance of that mean
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -202,16 +200,11 @@ def load_checkpoints(path: str | Path) -> tuple[list[str], list[str], np.ndarray
 
 
 def _save_atomic(fig: Any, path: str | Path) -> None:
+    from agloc.io.atomic import atomic_path
+
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=p.suffix or ".png", dir=p.parent)
-    os.close(fd)
-    try:
+    with atomic_path(p, suffix=p.suffix or ".png") as tmp:
         fig.savefig(tmp, dpi=120, bbox_inches="tight")
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def plot_trajectory(before: Trajectory | None, after: Trajectory, reference: Trajectory,
@@ -315,10 +308,7 @@ def evaluate_release_sequence(sequence_dir: str | Path, truth_dir: str | Path, *
         metrics["plots"] = [str(pdir / "trajectory.png"), str(pdir / "error_histogram.png")]
     metrics = dict(_json_safe(metrics))  # type: ignore[call-overload]
     if json_out is not None:
-        out = Path(json_out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=out.parent)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(metrics, fh, indent=2)
-        os.replace(tmp, out)
+        from agloc.io.atomic import write_text_atomic
+
+        write_text_atomic(json_out, json.dumps(metrics, indent=2))
     return metrics

@@ -20,9 +20,7 @@ Files (one line per released image, in the order of ``images/``):
 from __future__ import annotations
 
 import datetime
-import os
 import re
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from agloc.errors import ReleaseError
+from agloc.io.atomic import write_bytes_atomic  # noqa: F401 - re-exported for the release writers
 
 MAX_TEXT_BYTES = 256 * 1024 * 1024
 """Largest text file a reader accepts; a release's text files are a few MB."""
@@ -48,20 +47,6 @@ _LAS_DATE = datetime.date(2000, 1, 1)  # fixed so patch bytes do not depend on t
 def write_text_atomic(path: str | Path, text: str) -> None:
     """Write UTF-8 text with ``\\n`` line ends to a temporary name, then rename it into place."""
     write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    """Write bytes to a temporary name beside ``path``, then rename (no half-written file remains)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _fmt(values: Iterable[float], fmt: str) -> str:

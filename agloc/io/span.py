@@ -27,8 +27,6 @@ the line and the broken rule.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -311,12 +309,6 @@ def write_span_file(path: str | Path, ins: InsSolution, *, leap_seconds: int = G
             std = np.asarray(ins.std_enu, dtype=np.float64)
             parts += [str(int(_quality(std[i:i + 1])[0]))] + [f"{x:.4f}" for x in std[i]]
         lines.append(" ".join(parts))
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="ascii") as f:
-            f.write("\n".join(lines) + "\n")
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from agloc.io.atomic import write_text_atomic
+
+    write_text_atomic(p, "\n".join(lines) + "\n", encoding="ascii")
