@@ -151,6 +151,45 @@ def _print_build_result(result: dict) -> None:
         con.print(f"published: {result['published']}")
 
 
+# ---- ablation (agloc.graph.ablation over a built sequence) ----------------------------------
+@app.command("ablation")
+def ablation_cmd(
+    city_file: Annotated[Path, typer.Argument(help="city YAML file the sequence was built from")],
+    work: Annotated[Path, typer.Option("--work", help="the build's work folder (agloc build --work)")],
+    sequence: Annotated[str | None, typer.Option("--sequence", help="sequence name (default: the first)")] = None,
+    truth: Annotated[Path | None, typer.Option("--truth", help="truth folder to score each row against")] = None,
+) -> None:
+    """What each factor buys: the graph re-solved as GNSS+IMU, +odometry, +aerial, +loops (one table)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from agloc.config import load_city
+    from agloc.pipeline import SequenceContext, stage_ablation
+
+    try:
+        city = load_city(city_file)
+        seq = sequence or city.sequences[0].name
+        city.sequence(seq)
+        rows = stage_ablation(SequenceContext(city_file.resolve(), seq, work.resolve()), truth)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    table = Table(title=f"{city.name}/{seq}: factor ablation (keyframe poses)")
+    for col in ("factors", "aerial", "loops", "iterations", "pos mean m", "pos max m", "rot mean deg",
+                "rot max deg", "checkpoint avg m"):
+        table.add_column(col, justify="left" if col == "factors" else "right")
+    for r in rows:
+        m = r.get("metrics") or {}
+        p, q, c = m.get("position_error_m", {}), m.get("rotation_error_deg", {}), m.get("checkpoint_error_m") or {}
+
+        def f(d: dict, k: str) -> str:
+            return f"{d[k]:.4f}" if k in d else "-"
+
+        table.add_row(r["name"], str(r["factor_counts"].get("aerial", 0)), str(r["factor_counts"].get("loop", 0)),
+                      str(r["iterations"]), f(p, "mean"), f(p, "max"), f(q, "mean"), f(q, "max"), f(c, "avg"))
+    Console().print(table)
+
+
 # ---- serve (local Prefect server and worker) ------------------------------------------------
 @app.command("serve")
 def serve(

@@ -411,33 +411,50 @@ def register_one_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[s
     pj = np.load(sub_j["path"])["points_anchor"].astype(np.float64)
     T_i_j0 = invert_T(np.asarray(sub_i["T_map_anchor"])) @ np.asarray(sub_j["T_map_anchor"])
     res = register_loop(pi, pj, T_i_j0, ctx.city.processing.loops)
-    return {"i": sub_i["id"], "j": sub_j["id"], "anchor_i": sub_i["anchor"], "anchor_j": sub_j["anchor"],
-            "T_i_j": np.asarray(res.T_i_j).tolist(), "information": np.asarray(res.information).tolist(),
-            "fitness": float(res.fitness), "rmse": float(res.rmse), "accepted": bool(res.accepted),
-            "reason": res.reason}
+    rec = {"i": sub_i["id"], "j": sub_j["id"], "anchor_i": sub_i["anchor"], "anchor_j": sub_j["anchor"],
+           "T_i_j": np.asarray(res.T_i_j).tolist(), "information": np.asarray(res.information).tolist(),
+           "fitness": float(res.fitness), "rmse": float(res.rmse), "accepted": bool(res.accepted),
+           "reason": res.reason}
+    atomic_write_json(ctx.work / "loops" / f"{sub_i['id']:05d}-{sub_j['id']:05d}.json", rec)
+    return rec
 
 
 # ------------------------------------------------------------------------------------------
 # Stage 5: graph
 
 
-def stage_graph(ctx: SequenceContext, registrations: list[dict[str, Any]],
-                loops: list[dict[str, Any]]) -> dict[str, Any]:
-    from agloc.graph import AerialPrior, GraphInputs, gnss_to_enu, optimize
+def graph_inputs(ctx: SequenceContext, registrations: list[dict[str, Any]], loops: list[dict[str, Any]]) -> Any:
+    """The factor graph's inputs from the work files: odometry, accepted aerial and loop results, IMU, GNSS."""
+    from agloc.graph import AerialPrior, GraphInputs, gnss_to_enu
     from agloc.odometry import RelativePose
 
-    cfg, out = ctx.city, ctx.work / "graph"
+    cfg = ctx.city
     odom = load_odometry(ctx)
     kf = odom.keyframes
     aerial = [AerialPrior(int(r["anchor"]), np.asarray(r["T_map_anchor"]), np.asarray(r["information"]))
               for r in registrations if r.get("accepted")]
     loop_edges = [RelativePose(int(lp["anchor_i"]), int(lp["anchor_j"]), np.asarray(lp["T_i_j"]),
                                np.asarray(lp["information"])) for lp in loops if lp.get("accepted")]
-    inputs = GraphInputs(
+    return GraphInputs(
         stamps=kf.stamps, T_map_lidar_init=kf.poses, odometry=odom.edges, loops=loop_edges, aerial=aerial,
-        gnss=gnss_to_enu(load_gnss(ctx), ctx.frame), imu=load_imu(ctx), imu_params=cfg.sensors.imu,
-        T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), lever_arm_imu=np.asarray(cfg.sensors.gnss_lever_arm_m),
+        gnss=gnss_to_enu(load_gnss(ctx), ctx.frame, default_sigma_m=cfg.sensors.gnss.default_sigma_m),
+        imu=load_imu(ctx), imu_params=cfg.sensors.imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar),
+        lever_arm_imu=np.asarray(cfg.sensors.gnss_lever_arm_m),
     )
+
+
+def load_json_records(folder: Path) -> list[dict[str, Any]]:
+    """Every ``*.json`` record of a stage folder (registration/, loops/), in name order."""
+    return [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))] if folder.is_dir() else []
+
+
+def stage_graph(ctx: SequenceContext, registrations: list[dict[str, Any]],
+                loops: list[dict[str, Any]]) -> dict[str, Any]:
+    from agloc.graph import optimize
+
+    cfg, out = ctx.city, ctx.work / "graph"
+    inputs = graph_inputs(ctx, registrations, loops)
+    aerial, loop_edges = inputs.aerial, inputs.loops
     res = optimize(inputs, cfg.processing.graph)
     atomic_save_tum(out / "lidar.tum", res.trajectory)
     # Image-time poses by IMU integration between the solved keyframes (measured better than SE(3)
@@ -495,3 +512,31 @@ def _gnss_prior(ctx: SequenceContext, stamps: np.ndarray) -> np.ndarray | None:
     p = ctx.frame.geodetic_to_enu(gnss.lat, gnss.lon, gnss.h)
     j = np.clip(np.searchsorted(gnss.stamps, stamps), 0, len(gnss) - 1)
     return p[j]
+
+
+def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[dict[str, Any]]:
+    """The paper's factor ablation on a built sequence: GNSS+IMU only, +odometry, +aerial, +loops.
+
+    Uses the work files of a finished build (registration/ and loops/ records); with a truth folder
+    each row carries the keyframe pose errors against it.
+    """
+    from agloc.evaluation import load_checkpoints
+    from agloc.graph import ablation
+
+    inputs = graph_inputs(ctx, load_json_records(ctx.work / "registration"), load_json_records(ctx.work / "loops"))
+    reference = checkpoints = None
+    if truth_dir is not None:
+        tum = Path(truth_dir) / ctx.sequence / "T_map_lidar.tum"
+        if not tum.is_file():
+            raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
+        ref = Trajectory.load_tum(tum)
+        inside = (inputs.stamps >= ref.stamps[0]) & (inputs.stamps <= ref.stamps[-1])
+        if not np.all(inside):
+            raise AglocError(f"{tum}: the reference does not span the sequence's keyframes")
+        reference = ref.interpolate(inputs.stamps)
+        cp = Path(truth_dir) / "checkpoints.csv"
+        checkpoints = load_checkpoints(cp)[2] if cp.is_file() else None
+    rows = ablation(inputs, ctx.city.processing.graph, reference=reference, checkpoints=checkpoints)
+    out = [{k: v for k, v in r.items() if k != "result"} for r in rows]
+    atomic_write_json(ctx.work / "graph" / "ablation.json", out)
+    return out
