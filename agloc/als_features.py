@@ -235,7 +235,7 @@ def _facades(roof_pts: np.ndarray, roof_id: np.ndarray, ground_pts: np.ndarray, 
         col = np.repeat(np.arange(len(xy)), nz)
         level = np.arange(int(nz.sum())) - np.repeat(np.cumsum(nz) - nz, nz)
         z = foot[col] + (level + 0.5) * step_v
-        inside = z < top[col] - 0.5 * spacing
+        inside = (z < top[col] - 0.5 * spacing) & (z < foot[col] + params.facade_max_height_m)
         out_p.append(np.c_[xy[col[inside]], z[inside]])
         out_n.append(nrm[edge[col[inside]]])
     if not out_p:

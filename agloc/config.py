@@ -281,6 +281,8 @@ class RegistrationParams(_Model):
                                         "ALS spacing (expected gap of the outermost roof points to the wall)")
     facade_step_m: float = Field(0.0, ge=0, description="façade sampling step; 0 = the ALS spacing, m")
     facade_min_height_m: float = Field(2.0, ge=0, description="no façade below this wall height, m")
+    facade_max_height_m: float = Field(30.0, gt=0, description="façades completed up to this height above the "
+                                       "ground only: a street-level LiDAR sees little of a wall above it, m")
     ground_weight: float = Field(1.0, gt=0, description="registration weight of ALS ground points")
     roof_weight: float = Field(1.0, gt=0, description="registration weight of roof points")
     facade_weight: float = Field(0.03, gt=0, description="weight of completed façade points in the final "

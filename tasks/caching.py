@@ -2,7 +2,8 @@
 
 Prefect's default policy includes the flow run id, so nothing would be reused by a new run. Here a
 key is built from the task source, the parameters, and the content of every file a parameter names
-(large files by size, mtime and their first and last MiB, so a 5 GB bag is not read to hash it).
+(large files by size, mtime and their first and last MiB, so a 5 GB bag is not read to hash it),
+and agloc's own source (a changed algorithm or default must not be served from an old cache).
 Tasks over a sequence's work folder also key on the folder's generation id
 (``SequenceContext.generation``), so deleting a work folder forces the work to be redone rather
 than returning paths to files that are gone, while a killed build resumes from its cached tasks.
@@ -15,6 +16,7 @@ import hashlib
 import json
 import os
 from collections.abc import Callable, Iterable
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +38,22 @@ def _file_digest(path: Path) -> str:
             h.update(fh.read(1 << 20))
             fh.seek(-(1 << 20), os.SEEK_END)
             h.update(fh.read(1 << 20))
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=1)
+def library_digest() -> str:
+    """sha256 over agloc's own source files: a changed algorithm or default invalidates the cache.
+
+    TASK_SOURCE covers only the thin task function, not the library code it calls.
+    """
+    import agloc
+
+    root = Path(agloc.__file__).parent
+    h = hashlib.sha256(agloc.__version__.encode())
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
     return h.hexdigest()
 
 
@@ -72,7 +90,7 @@ def input_digest(parameters: dict[str, Any], outputs: OutputsFn | None = None) -
     """sha256 of the parameters with files replaced by their content digests; None while outputs are missing."""
     if outputs is not None and not all(Path(p).exists() for p in outputs(parameters)):
         return None
-    blob = json.dumps(_normalise(parameters), sort_keys=True).encode()
+    blob = json.dumps({"params": _normalise(parameters), "agloc": library_digest()}, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()
 
 
