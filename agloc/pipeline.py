@@ -22,6 +22,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -363,19 +364,25 @@ def stage_submaps(ctx: SequenceContext) -> list[dict[str, Any]]:
 
 
 _TARGET_CACHE: dict[str, Any] = {}
+_TARGET_LOCK = threading.Lock()
 
 
 def _target(ctx: SequenceContext) -> Any:
-    """The ALS target, prepared once per process (workers of a pool each build their own)."""
+    """The ALS target, prepared once per process and shared by its threads.
+
+    The lock matters: a thread pool starts all its registrations at once, and each preparing its own
+    copy of a 1 km target (~1.4 GB) exhausted the machine's memory.
+    """
     from agloc.als_features import load_features
     from agloc.registration import prepare_target
 
     key = str(ctx.work / "als" / "features.npz")
     stamp = f"{key}:{os.path.getmtime(key)}"
-    if stamp not in _TARGET_CACHE:
-        _TARGET_CACHE.clear()
-        _TARGET_CACHE[stamp] = prepare_target(load_features(key), ctx.city.processing.registration)
-    return _TARGET_CACHE[stamp]
+    with _TARGET_LOCK:
+        if stamp not in _TARGET_CACHE:
+            _TARGET_CACHE.clear()
+            _TARGET_CACHE[stamp] = prepare_target(load_features(key), ctx.city.processing.registration)
+        return _TARGET_CACHE[stamp]
 
 
 def register_one_submap(ctx: SequenceContext, submap: dict[str, Any]) -> dict[str, Any]:

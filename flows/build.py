@@ -140,8 +140,12 @@ def _report(city: str, sequence: str, ing: dict, als: dict, odo: dict, regs: lis
 def task_runner(kind: str = "thread", *, workers: int | None = None, dask_address: str | None = None) -> Any:
     """The task runner for the per-submap work: threads (default; small_gicp releases the GIL), processes,
     or an existing Dask cluster (``prefect-dask``, the ``dask`` extra)."""
+    import os
+
     from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
 
+    # Bounded by default: every registration holds its submap and work arrays in memory.
+    workers = workers or os.cpu_count() or 2
     if kind == "thread":
         return ThreadPoolTaskRunner(max_workers=workers)
     if kind == "process":
