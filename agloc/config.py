@@ -237,7 +237,7 @@ class OdometryParams(_Model):
     min_sigma_translation_m: float = Field(0.01, gt=0, description="edge information is capped so no "
                                            "direction is surer than this per keyframe edge, m")
     min_sigma_rotation_deg: float = Field(0.02, gt=0, description="the same cap for rotation, degrees")
-    num_threads: int = Field(1, ge=1, le=64, description="threads for small_gicp")
+    num_threads: int = Field(2, ge=1, le=64, description="threads for small_gicp (the odometry stage runs alone: 2 measured 16 % faster than 1 on 2 cores)")
 
 
 class SubmapParams(_Model):
