@@ -125,6 +125,14 @@ def test_build_release_through_prefect(harness: str, tiny_city: Path, s3_server:
     assert "Accuracy against the reference" in str(found["synthetic-seq01-report"].data)
     assert "rmse_m" in str(found["synthetic-seq01-registration"].data)
 
+    # The factor ablation on the same build: the ALS factors are what makes the poses accurate.
+    from agloc.pipeline import SequenceContext, stage_ablation
+
+    rows = stage_ablation(SequenceContext(tiny_city / "city.yaml", "seq01", tmp_path / "work"), tiny_city / "truth")
+    assert [r["name"] for r in rows] == ["GNSS+IMU", "+odometry", "+aerial", "+loops"]
+    gnss_only, with_aerial = rows[0]["metrics"]["position_error_m"], rows[2]["metrics"]["position_error_m"]
+    assert gnss_only["mean"] > 5 * with_aerial["mean"]
+
     # The planted secrets appear nowhere: release files, artifacts, logs.
     for p in release.rglob("*"):
         if p.is_file() and p.suffix in {".json", ".txt", ".md", ".yaml", ".sha256"}:
