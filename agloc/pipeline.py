@@ -547,3 +547,43 @@ def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[
     out = [{k: v for k, v in r.items() if k != "result"} for r in rows]
     atomic_write_json(ctx.work / "graph" / "ablation.json", out)
     return out
+
+
+# ------------------------------------------------------------------------------------------
+# Without an orchestrator
+
+
+def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+    """Every stage of one sequence in order, in this process, without Prefect.
+
+    The same stages the ``build_sequence`` flow runs (the flow adds caching, retries, parallel
+    registration and artifacts); for scripts, notebooks and tests. Returns per-stage summaries and
+    timings.
+    """
+    timings: dict[str, float] = {}
+    out: dict[str, Any] = {"timings": timings}
+
+    def timed(name: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        progress(len(timings) / 9.0, name)
+        result = fn()
+        timings[name] = time.perf_counter() - t0
+        out[name] = result
+        return result
+
+    ctx.ensure_generation()
+    timed("ingest", lambda: stage_ingest(ctx))
+    chosen = timed("tiles", lambda: [(t["id"], fetch_one_tile(ctx, t)) for t in stage_select_tiles(ctx)])
+    timed("als_features", lambda: stage_als(ctx, chosen))
+    timed("odometry", lambda: stage_odometry(ctx))
+    subs = timed("submaps", lambda: stage_submaps(ctx))
+    regs = timed("registration", lambda: [register_one_submap(ctx, s) for s in subs])
+    loops: list[dict[str, Any]] = []
+    if ctx.city.processing.loops.enabled and ctx.city.processing.graph.use_loops:
+        by_id = {s["id"]: s for s in subs}
+        loops = timed("loops", lambda: [register_one_loop(ctx, by_id[i], by_id[j])
+                                        for i, j in stage_loop_candidates(ctx, subs)])
+    timed("graph", lambda: stage_graph(ctx, regs, loops))
+    timed("package", lambda: stage_package(ctx, release_dir))
+    progress(1.0, "done")
+    return out
