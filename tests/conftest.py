@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+# The test Prefect server must not try to reach the internet (CI has no network beyond registries).
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 
