@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from scipy.spatial import cKDTree
 from agloc.config import RegistrationParams
 from agloc.errors import AglocError, TileError
 from agloc.features import eigen_features
+from agloc.io.atomic import atomic_path, write_bytes_atomic
 
 log = logging.getLogger(__name__)
 
@@ -352,9 +352,7 @@ def save_features(features: AlsFeatures, path: str | Path) -> Path:
     np.savez_compressed(buf, points=features.points, normals=features.normals.astype(np.float32),
                         kind=features.kind.astype(np.uint8), weight=features.weight.astype(np.float32),
                         spacing_m=np.float64(features.spacing_m), format=np.array("agloc-als-features-1"))
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, p)
+    write_bytes_atomic(p, buf.getvalue())
     return p
 
 
@@ -401,8 +399,9 @@ def plot_facades(features: AlsFeatures, path_png: str | Path, *, max_points: int
     ax.set_ylabel("north (m)")
     ax.set_title("ALS features: roofs and completed façades")
     ax.legend(loc="upper right", markerscale=8)
-    tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, p)
+    try:
+        with atomic_path(p, suffix=".png") as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
     return p

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import yaml
 
 from agloc.config import city_from_dict
 from agloc.errors import ConfigError
+from agloc.io.atomic import write_text_atomic
 
 
 def _origin(text: str) -> dict[str, float]:
@@ -46,11 +45,7 @@ def new_city_file(name: str, *, crs: str, origin: str, tile_index: str, profile:
     city_from_dict(doc, where=str(out))
     if out.exists() and not force:
         raise ConfigError(f"{out}: exists already; pass --force to overwrite it")
-    out.parent.mkdir(parents=True, exist_ok=True)
     header = (f"# City {name}: written by `agloc city new`. Set the sequences' bags, the calibration\n"
               f"# (sensors.T_cam_lidar, T_imu_lidar, gnss_lever_arm_m, camera intrinsics) and check the CRS.\n")
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(header + yaml.safe_dump(doc, sort_keys=False))
-    os.replace(tmp, out)
+    write_text_atomic(out, header + yaml.safe_dump(doc, sort_keys=False))
     return out

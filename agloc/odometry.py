@@ -26,8 +26,6 @@ small_gicp's normalised covariances to metres and radians (see ``_edge_informati
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -39,6 +37,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from agloc.config import OdometryParams
 from agloc.errors import AglocError, RegistrationError
+from agloc.io.atomic import atomic_path
 from agloc.sensors import ImuData, LidarScan
 from agloc.trajectory import Trajectory, invert_T
 
@@ -181,15 +180,8 @@ def deskew(scan: LidarScan, T_start_t: MotionModel | np.ndarray) -> np.ndarray:
 
 
 def _write_npz_atomic(path: Path, **arrays: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
 
 
 def load_keyframe_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from scipy.spatial.transform import Rotation
 from agloc.als_features import KIND_FACADE, KIND_GROUND, AlsFeatures, _voxel_keep_one
 from agloc.config import RegistrationParams
 from agloc.errors import RegistrationError
+from agloc.io.atomic import write_bytes_atomic
 
 log = logging.getLogger(__name__)
 
@@ -134,9 +134,7 @@ def save_target(target: AlsTarget, path: str | Path) -> Path:
     buf = io.BytesIO()
     np.savez(buf, points=f.points, normals=f.normals, kind=f.kind, weight=f.weight, spacing_m=f.spacing_m,
              params=np.array(json.dumps(target.params.model_dump())), format=np.array("agloc-als-target-1"))
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, p)
+    write_bytes_atomic(p, buf.getvalue())
     return p
 
 
