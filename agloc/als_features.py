@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -39,6 +39,13 @@ from agloc.io.atomic import atomic_path, write_bytes_atomic
 log = logging.getLogger(__name__)
 
 KIND_GROUND, KIND_ROOF, KIND_FACADE, KIND_OTHER = 0, 1, 2, 3
+Bounds = tuple[float, float, float, float]
+"""(xmin, ymin, xmax, ymax), metres, city ENU frame."""
+
+_GROUND_MARGIN_M = 5.0
+"""Ground read around a streaming core: ground features need ~1 m of neighbours (16 at 0.4 m) and the
+feet of the core's façades the ground within ~1 m of them; roofs need the full margin, ground does not."""
+
 KIND_NAMES = {KIND_GROUND: "ground", KIND_ROOF: "roof", KIND_FACADE: "facade", KIND_OTHER: "other"}
 
 
@@ -89,21 +96,44 @@ def _empty(spacing: float) -> AlsFeatures:
 
 
 def _voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Indices of one input point per voxel (the first): keeps real positions, unlike averaging."""
+    """Indices of one input point per voxel (the first): keeps real positions, unlike averaging.
+
+    An unstable (SIMD) argsort of the voxel codes and the smallest index of each run: the same
+    indices as ``np.unique(code, return_index=True)`` at half its cost (that one sorts stably).
+    """
     if voxel <= 0 or len(points) == 0:
         return np.arange(len(points))
-    key = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+    # a grid fixed in the ENU frame (not at the region's corner): overlapping streaming regions thin alike
+    key = np.floor(points / voxel).astype(np.int64)
+    key -= key.min(axis=0)
     span = key.max(axis=0) + 1
     code = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
-    _, first = np.unique(code, return_index=True)
-    return np.sort(first)
+    order = np.argsort(code)
+    sc = code[order]
+    start = np.flatnonzero(np.r_[True, sc[1:] != sc[:-1]])
+    return np.sort(np.minimum.reduceat(order, start))
+
+
+def _components(pairs: np.ndarray, n: int) -> np.ndarray:
+    """Connected-component label (n,) of a graph on n nodes given by (M, 2) edges.
+
+    Weak components of the directed graph are the undirected ones, without the transpose scipy
+    builds for ``directed=False``.
+    """
+    g = csr_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=True, connection="weak")
+    return lab
 
 
 def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: RegistrationParams) -> np.ndarray:
     """Segment id per point: voxel-seeded clusters merged across neighbouring voxels on normals and centroids."""
     size = params.supervoxel_m
-    key = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
-    vox, inv = np.unique(key, axis=0, return_inverse=True)
+    key = np.floor(points / size).astype(np.int64)  # ENU-fixed grid, as in _voxel_keep_one
+    key -= key.min(axis=0)
+    kspan = key.max(axis=0) + 1
+    # a 1-D code sorts like the rows (np.unique(axis=0) is several times slower on the same keys)
+    ucode, inv = np.unique((key[:, 0] * kspan[1] + key[:, 1]) * kspan[2] + key[:, 2], return_inverse=True)
+    vox = np.stack([ucode // (kspan[1] * kspan[2]), (ucode // kspan[2]) % kspan[1], ucode % kspan[2]], 1)
     inv = inv.ravel()
     nv = len(vox)
     cnt = np.bincount(inv, minlength=nv).astype(np.float64)
@@ -134,8 +164,7 @@ def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: Regist
     good = ((cos_ang > np.cos(np.deg2rad(params.merge_angle_deg)))
             & (np.maximum(off_r, off_c) < params.merge_distance_m)
             & (coherent[r] > 0.8) & (coherent[c] > 0.8))
-    g = coo_matrix((np.ones(int(good.sum())), (r[good], c[good])), shape=(nv, nv))
-    _, lab = connected_components(g, directed=False)
+    lab = _components(np.c_[r[good], c[good]], nv)
     return lab[inv]
 
 
@@ -162,8 +191,7 @@ def _roofs(points: np.ndarray, planarity: np.ndarray, normals: np.ndarray, spaci
     rp = points[roof_pt]
     tree = cKDTree(rp[:, :2])
     pairs = tree.query_pairs(params.roof_link_m, output_type="ndarray")
-    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rp), len(rp)))
-    _, lab = connected_components(g, directed=False)
+    lab = _components(pairs, len(rp))
     sizes = np.bincount(lab)
     lab = np.where(sizes[lab] >= min_pts, lab, -1)
     roof_id[roof_pt] = lab
@@ -192,8 +220,12 @@ def _outline(xy: np.ndarray, params: RegistrationParams, offset: float):  # type
 
 
 def _facades(roof_pts: np.ndarray, roof_id: np.ndarray, ground_pts: np.ndarray, spacing: float,
-             params: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
-    """Completed façade points (F, 3) and outward normals (F, 3) for every roof."""
+             params: RegistrationParams, core: Bounds | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Completed façade points (F, 3) and outward normals (F, 3) for every roof.
+
+    core: (xmin, ymin, xmax, ymax) ENU; when given, roofs whose outline cannot reach it are skipped
+    (a streaming region keeps only its core's points).
+    """
     if len(roof_pts) == 0 or len(ground_pts) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
     gtree = cKDTree(ground_pts[:, :2])
@@ -201,8 +233,17 @@ def _facades(roof_pts: np.ndarray, roof_id: np.ndarray, ground_pts: np.ndarray, 
     step_v = step_h
     offset = params.facade_offset_factor * spacing
     out_p, out_n = [], []
-    for rid in np.unique(roof_id[roof_id >= 0]):
-        pts = roof_pts[roof_id == rid]
+    # one sort by roof id instead of a mask over all roof points per roof
+    sel = np.nonzero(roof_id >= 0)[0]
+    order = sel[np.argsort(roof_id[sel], kind="stable")]
+    _, starts = np.unique(roof_id[order], return_index=True)
+    ends = np.r_[starts[1:], len(order)]
+    for a, b in zip(starts, ends, strict=True):
+        pts = roof_pts[order[a:b]]
+        if core is not None:
+            lo, hi = pts[:, :2].min(axis=0) - offset - spacing, pts[:, :2].max(axis=0) + offset + spacing
+            if hi[0] < core[0] or hi[1] < core[1] or lo[0] >= core[2] or lo[1] >= core[3]:
+                continue
         poly = _outline(pts[:, :2], params, offset)
         if poly is None:
             continue
@@ -247,6 +288,21 @@ def _facades(roof_pts: np.ndarray, roof_id: np.ndarray, ground_pts: np.ndarray, 
 # Public API
 
 
+def _checked(points_enu: np.ndarray, classification: np.ndarray, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """points (N, 3) float64 and classes (N,) of one region, or the error saying what is wrong with them."""
+    pts = np.asarray(points_enu, dtype=np.float64)
+    cls = np.asarray(classification)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise TileError(f"extract_als_features: points_enu must have shape (N, 3), got {pts.shape}")
+    if cls.shape != (len(pts),):
+        raise TileError(f"extract_als_features: classification must have shape ({len(pts)},), got {cls.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise TileError("extract_als_features: points_enu holds NaN or inf; drop invalid returns first")
+    if spacing_m <= 0:
+        raise AglocError(f"extract_als_features: spacing_m must be positive, got {spacing_m}")
+    return pts, cls
+
+
 def extract_als_features(
     points_enu: np.ndarray,
     classification: np.ndarray,
@@ -262,22 +318,28 @@ def extract_als_features(
     Returns :class:`AlsFeatures`; with ``params.use_facades`` False no façade points are added.
     """
     params = params if params is not None else RegistrationParams()
-    pts = np.asarray(points_enu, dtype=np.float64)
-    cls = np.asarray(classification)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise TileError(f"extract_als_features: points_enu must have shape (N, 3), got {pts.shape}")
-    if cls.shape != (len(pts),):
-        raise TileError(f"extract_als_features: classification must have shape ({len(pts)},), got {cls.shape}")
-    if not np.all(np.isfinite(pts)):
-        raise TileError("extract_als_features: points_enu holds NaN or inf; drop invalid returns first")
-    if spacing_m <= 0:
-        raise AglocError(f"extract_als_features: spacing_m must be positive, got {spacing_m}")
+    pts, cls = _checked(points_enu, classification, spacing_m)
     if len(pts) == 0:
         return _empty(spacing_m)
+    return _extract(pts, cls, spacing_m, ground_classes, params)
+
+
+def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes: tuple[int, ...] | list[int],
+             params: RegistrationParams, core: Bounds | None = None) -> AlsFeatures:
+    """:func:`extract_als_features` on checked input; ``core`` (streaming) limits the work to what a
+    region's core needs: ground within ``_GROUND_MARGIN_M`` of it, façades of roofs that reach it."""
+    ground_ids = np.asarray(list(ground_classes))
+    if core is not None:
+        m = _GROUND_MARGIN_M
+        far = ((pts[:, 0] < core[0] - m) | (pts[:, 0] >= core[2] + m)
+               | (pts[:, 1] < core[1] - m) | (pts[:, 1] >= core[3] + m))
+        drop = far & np.isin(cls, ground_ids)
+        if drop.any():
+            pts, cls = pts[~drop], cls[~drop]
     keep = _voxel_keep_one(pts, params.als_voxel_m)
     pts, cls = pts[keep], cls[keep]
     spacing = max(spacing_m, params.als_voxel_m)
-    is_ground = np.isin(cls, np.asarray(list(ground_classes)))
+    is_ground = np.isin(cls, ground_ids)
     g_pts, ng_pts = pts[is_ground], pts[~is_ground]
     ng_cls = cls[~is_ground]
     # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
@@ -302,7 +364,7 @@ def extract_als_features(
         parts.append(AlsFeatures(ng_pts[other], fn.normals[other], np.full(int(other.sum()), KIND_OTHER, np.uint8),
                                  np.full(int(other.sum()), params.other_weight, np.float32), spacing_m))
         if params.use_facades and len(g_pts):
-            fp, fnrm = _facades(ng_pts[is_roof], roof_id[is_roof], g_pts, spacing, params)
+            fp, fnrm = _facades(ng_pts[is_roof], roof_id[is_roof], g_pts, spacing, params, core)
             parts.append(AlsFeatures(fp, fnrm.astype(np.float32), np.full(len(fp), KIND_FACADE, np.uint8),
                                      np.full(len(fp), params.facade_weight, np.float32), spacing_m))
     out = AlsFeatures.concatenate(parts)
@@ -324,8 +386,9 @@ def extract_als_features_streaming(
     read_region: given (xmin, ymin, xmax, ymax) in ENU metres, returns (points_enu (N, 3), classes (N,))
     of the ALS inside it (e.g. a COPC bounds query). bounds_enu: the area (xmin, ymin, xmax, ymax).
     Each region of ``params.region_size_m`` is read with ``params.region_margin_m`` around it so roofs
-    crossing its border are whole; a region yields only the points inside its core, and only façades
-    of roofs whose outline lies in the read window.
+    crossing its border are whole; a region yields only the points inside its core. Work outside the
+    core is limited to what the core needs: roofs (and so non-ground features) over the whole window,
+    ground only within a few metres of the core, façades only of roofs that reach the core.
     """
     params = params if params is not None else RegistrationParams()
     x0, y0, x1, y1 = bounds_enu
@@ -338,7 +401,8 @@ def extract_als_features_streaming(
             pts, cls = read_region((xa - margin, ya - margin, xb + margin, yb + margin))
             if len(pts) == 0:
                 continue
-            f = extract_als_features(pts, cls, spacing_m=spacing_m, ground_classes=ground_classes, params=params)
+            pts, cls = _checked(pts, cls, spacing_m)
+            f = _extract(pts, cls, spacing_m, ground_classes, params, core=(xa, ya, xb, yb))
             p = f.points
             core = (p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb)
             yield f.select(core)

@@ -78,3 +78,20 @@ def test_open3d_and_scipy_neighbourhoods_agree(rng: np.random.Generator) -> None
     np.testing.assert_allclose(fast.planarity, ref.planarity, atol=1e-4)
     np.testing.assert_allclose(fast.verticality, ref.verticality, atol=1e-4)
     np.testing.assert_allclose(np.abs(np.sum(fast.normals * ref.normals, axis=1)), 1.0, atol=1e-4)
+
+
+def test_closed_form_eigen_matches_lapack(rng: np.random.Generator) -> None:
+    from agloc.features import _sym3_eigen
+
+    a = rng.normal(0, 1, (2000, 3, 3))
+    cov = np.einsum("bij,bkj->bik", a, a)  # symmetric positive semi-definite
+    cov[:5] = np.diag([1.0, 1e-3, 1e-9])  # planar, nearly degenerate in the plane normal
+    cov[5:8] = np.eye(3)  # isotropic: any unit normal will do
+    cov[8] = 0.0
+    evals, normal = _sym3_eigen(cov)
+    w, v = np.linalg.eigh(cov)
+    np.testing.assert_allclose(evals, np.clip(w[:, ::-1], 0, None), atol=1e-10 * np.abs(w).max())
+    np.testing.assert_allclose(np.linalg.norm(normal, axis=1), 1.0, atol=1e-12)
+    assert np.all(normal[:, 2] >= 0)
+    gap = w[:, 1] - w[:, 0] > 1e-6 * w[:, 2]
+    np.testing.assert_allclose(np.abs(np.sum(normal[gap] * v[gap, :, 0], axis=1)), 1.0, atol=1e-8)
