@@ -30,23 +30,18 @@ _MIN_CELL_SPREAD_M = 0.3
 least this: far cells hold only a ring or two, and points on one ring (a line) do not fix a plane."""
 
 
-def _fit_plane(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-    """Least-squares plane: (unit normal with n_z >= 0, offset d) so that n.p + d = 0."""
-    w = np.ones(len(points)) if weights is None else weights
-    c = (points * w[:, None]).sum(0) / w.sum()
-    d = points - c
-    cov = (d * w[:, None]).T @ d
-    _, vecs = np.linalg.eigh(cov)
+def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares plane: (unit normal with n_z >= 0, offset d so that n.p + d = 0, spread), where
+    spread is the second principal standard deviation of the points, m (0 for points on a line).
+    One eigen decomposition gives both: the cell loop needs both for every cell."""
+    c = points.mean(axis=0)
+    dev = points - c
+    evals, vecs = np.linalg.eigh(dev.T @ dev)
     n = vecs[:, 0]
     if n[2] < 0:
         n = -n
-    return n, float(-n @ c)
-
-
-def _spread(points: np.ndarray) -> float:
-    """Second principal standard deviation of a point set, m (0 for points on a line)."""
-    ev = np.linalg.eigvalsh(np.cov(points.T))
-    return float(np.sqrt(max(ev[1], 0.0)))
+    spread = float(np.sqrt(max(float(evals[1]), 0.0) / max(len(points) - 1, 1)))
+    return n, float(-n @ c), spread
 
 
 def _tilt_deg(n: np.ndarray) -> float:
@@ -75,7 +70,7 @@ def _ransac_plane(points: np.ndarray, distance_m: float, rng_seed: int, max_tilt
             n, d = -n, -d
         if _tilt_deg(n) <= max_tilt_deg:
             inl = remaining[np.asarray(inliers)]
-            return _fit_plane(inl)
+            return _fit_plane(inl)[:2]
         keep = np.ones(len(remaining), bool)
         keep[np.asarray(inliers)] = False
         remaining = remaining[keep]
@@ -117,13 +112,13 @@ def segment_ground(
     r_xy = np.hypot(p[:, 0], p[:, 1])
     # features only where ground can be: below the sensor's horizon tilted up by max_tilt_deg
     low = p[:, 2] < np.tan(np.radians(max_tilt_deg)) * r_xy - 0.3
-    ver = np.ones(len(p))
-    pla = np.zeros(len(p))
     if low.sum() < _MIN_POINTS:
         return out
-    feats = eigen_features(p, k=min(k, len(p)), query_points=p[low])
-    ver[low] = np.nan_to_num(feats.verticality, nan=1.0)
-    pla[low] = np.nan_to_num(feats.planarity, nan=0.0)
+    # every point's features in one Open3D k-NN pass (cheaper than querying the low ones through a
+    # cKDTree even when all of them are low, as for a spinning LiDAR's whole sweep)
+    feats = eigen_features(p, k=min(k, len(p)))
+    ver = np.where(low, np.nan_to_num(feats.verticality, nan=1.0), 1.0)
+    pla = np.where(low, np.nan_to_num(feats.planarity, nan=0.0), 0.0)
 
     # seeds: horizontal and planar, below the sensor, near the expected road height
     flat = (ver < 1.0 - np.cos(np.radians(max_tilt_deg))) & (p[:, 2] < 0.0) & (r_xy < 40.0)
@@ -153,19 +148,24 @@ def segment_ground(
         near = not_wall & (np.abs(p @ n0 + d0) < 2 * distance_m) & (r_xy < 25.0)
         if near.sum() < _MIN_POINTS:
             break
-        n0, d0 = _fit_plane(p[near])
+        n0, d0, _ = _fit_plane(p[near])
 
     # local planes, grown outwards from the sensor's cell
     ij = np.floor(p[:, :2] / cell_m).astype(np.int64)
-    keys, inv = np.unique(ij, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
+    # one int64 code per cell, ordered as (i, j) lexicographically (1-D sorting is far cheaper than
+    # np.unique over rows)
+    ij0 = ij.min(axis=0)
+    ij -= ij0
+    code = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    members = np.argsort(code, kind="stable")  # point indices grouped by cell, in input order per cell
+    sorted_code = code[members]
+    starts = np.flatnonzero(np.r_[True, sorted_code[1:] != sorted_code[:-1]])
+    ends = np.r_[starts[1:], len(members)]
+    keys = ij[members[starts]] + ij0
     order = np.argsort(np.hypot(keys[:, 0] + 0.5, keys[:, 1] + 0.5))
     # per fitted cell: its plane and up to _SUPPORT ground points, which help fit the next cell out
     # (far cells hold a single ring, which cannot fix a plane alone)
     planes: dict[tuple[int, int], tuple[np.ndarray, float, np.ndarray]] = {}
-    members = np.argsort(inv, kind="stable")
-    starts = np.searchsorted(inv[members], np.arange(len(keys)))
-    ends = np.searchsorted(inv[members], np.arange(len(keys)), side="right")
     ground_f = np.zeros(len(p), bool)
     search = 0.4 + np.tan(np.radians(max_cell_turn_deg)) * cell_m
     rng = np.random.default_rng(rng_seed)
@@ -188,12 +188,14 @@ def segment_ground(
         fitted = False
         if cand_c.sum() >= _MIN_CELL_POINTS:
             both = np.concatenate([q[cand_c], ref[2]])
-            if _spread(both) >= _MIN_CELL_SPREAD_M:
-                n_f, d_f = _fit_plane(both)
+            n_f, d_f, spread = _fit_plane(both)
+            if spread >= _MIN_CELL_SPREAD_M:
                 # a second pass on the points near the fitted plane removes kerbs and car bodies
                 tight = np.abs(both @ n_f + d_f) < distance_m
-                if tight.sum() >= _MIN_CELL_POINTS and _spread(both[tight]) >= _MIN_CELL_SPREAD_M:
-                    n_f, d_f = _fit_plane(both[tight])
+                if tight.sum() >= _MIN_CELL_POINTS:
+                    n_t, d_t, spread_t = _fit_plane(both[tight])
+                    if spread_t >= _MIN_CELL_SPREAD_M:
+                        n_f, d_f = n_t, d_t
                 turn = float(np.degrees(np.arccos(np.clip(n_f @ ref[0], -1.0, 1.0))))
                 if _tilt_deg(n_f) <= max_tilt_deg and turn <= max_cell_turn_deg:
                     n_c, d_c, fitted = n_f, d_f, True
