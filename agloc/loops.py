@@ -1,12 +1,20 @@
 """Loop closures between revisited submaps (paper section 4.3).
 
 Candidates are submap pairs whose footprints overlap (IoU over a threshold) and that were
-recorded at least ``min_time_gap_s`` apart. Each candidate is registered globally, without
-trusting the odometry prior: ISS keypoints, Open3D FPFH descriptors and feature-matching RANSAC
-(``open3d.pipelines.registration``), then refined by small_gicp GICP. The prior is refined as a
-second hypothesis; the better fit wins. A loop is accepted on overlap fitness, inlier RMSE and its
-distance from the prior; :func:`reject_inconsistent` then keeps the largest set of loops whose
-corrections of the prior agree with each other.
+recorded at least ``min_time_gap_s`` apart; each submap keeps only its few best-IoU partners, so a
+block driven many times costs pairs in proportion to its submaps, not to their square. Each
+candidate is first refined from the odometry prior by small_gicp GICP; when that passes every check
+and moved the prior by less than the RANSAC inlier distance (an ambiguity the global stage could not
+resolve either), it is the answer. Otherwise the pair is registered globally, without trusting the
+prior: ISS keypoints, Open3D FPFH descriptors and feature-matching RANSAC
+(``open3d.pipelines.registration``), refined by GICP; the better fit of the two hypotheses wins.
+A loop is accepted on overlap fitness, inlier RMSE and its distance from the prior;
+:func:`reject_inconsistent` then keeps the largest set of loops whose corrections of the prior agree
+with each other.
+
+Every submap takes part in several pairs, so its downsampled cloud, normals, GICP clouds and
+(only when a pair needs them) keypoints and descriptors are computed once per process and cached
+by content (:func:`prepare_submap`).
 
 Relative poses are ``T_i_j`` (maps points of submap j's anchor frame into submap i's), with
 information in GTSAM Pose3 tangent order ``[rot_x, rot_y, rot_z, t_x, t_y, t_z]`` for a right
@@ -16,8 +24,11 @@ perturbation ``T_i_j * Exp(xi)``.
 from __future__ import annotations
 
 import copy
+import hashlib
 import logging
-from dataclasses import asdict, dataclass
+import threading
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,6 +39,21 @@ from agloc.config import LoopParams
 from agloc.errors import RegistrationError
 
 log = logging.getLogger(__name__)
+
+MAX_PAIRS_PER_SUBMAP = 2
+"""Each submap keeps its this-many best-IoU candidate partners (a pair stays if either end keeps it).
+
+On the 1 km city the revisit of a block gave every submap ~5 overlapping partners, the outer ones at
+IoU ~0.4 and fitness ~0.55; keeping 2 (13 of 17 pairs) moved the graph's keyframe ATE from 0.0183 to
+0.0186 m RMS, while all of them grow with the square of the passes over a block."""
+
+PRIOR_TRUST_DEG = 2.0
+"""A prior-refined loop skips the global stage only if GICP rotated the prior by less than this (and
+moved it by less than ``ransac_distance_m``): 2 deg moves a point 25 m away (half a submap) ~0.9 m."""
+
+CACHE_SUBMAPS = 12
+"""Prepared submaps kept per process (~14 MB each for a 100k-point submap): pairs come sorted by i,
+so the j's recur within a few rows. :func:`clear_cache` frees them after the loop stage."""
 
 
 @dataclass
@@ -56,19 +82,25 @@ class LoopResult:
         return d
 
 
-def find_candidates(footprints: list[Any], stamps: list[float], params: LoopParams) -> list[tuple[int, int]]:
+def find_candidates(footprints: list[Any], stamps: list[float], params: LoopParams, *,
+                    max_per_submap: int | None = MAX_PAIRS_PER_SUBMAP) -> list[tuple[int, int]]:
     """Pairs (i, j), i < j, whose footprints overlap by IoU >= threshold and whose stamps differ enough.
 
     footprints: shapely Polygons in the map frame (ENU metres), one per submap. stamps: (S,) seconds.
+    max_per_submap: a pair is kept only if it is among the ``max_per_submap`` highest-IoU pairs of i
+    or of j (ties by index), so every submap with a revisit keeps its best ones and the number of pairs
+    stays linear in the number of submaps; None keeps them all.
     """
     from shapely.strtree import STRtree
 
     if len(footprints) != len(stamps):
         raise RegistrationError(f"find_candidates: {len(footprints)} footprints but {len(stamps)} stamps")
+    if max_per_submap is not None and max_per_submap < 1:
+        raise RegistrationError(f"find_candidates: max_per_submap must be >= 1 or None, got {max_per_submap}")
     if not footprints:
         return []
     tree = STRtree(footprints)
-    out: set[tuple[int, int]] = set()
+    iou: dict[tuple[int, int], float] = {}
     for a, fa in enumerate(footprints):
         if fa.is_empty:
             continue
@@ -78,21 +110,118 @@ def find_candidates(footprints: list[Any], stamps: list[float], params: LoopPara
                 continue
             fb = footprints[b]
             union = fa.union(fb).area
-            if union > 0 and fa.intersection(fb).area / union >= params.iou_threshold:
-                out.add((a, b))
-    return sorted(out)
+            if union > 0 and (v := fa.intersection(fb).area / union) >= params.iou_threshold:
+                iou[(a, b)] = v
+    if max_per_submap is None:
+        return sorted(iou)
+    partners: dict[int, list[tuple[float, tuple[int, int]]]] = {}
+    for pair, v in iou.items():
+        for end in pair:
+            partners.setdefault(end, []).append((-v, pair))
+    keep: set[tuple[int, int]] = set()
+    for lst in partners.values():
+        keep.update(pair for _, pair in sorted(lst)[:max_per_submap])
+    return sorted(keep)
 
 
 # --------------------------------------------------------------------------------------------
 
 
-def _o3d_cloud(points: np.ndarray, params: LoopParams) -> Any:
+@dataclass(eq=False)
+class PreparedSubmap:
+    """What the loop registration needs of one submap, computed once however many pairs it is in.
+
+    cloud: Open3D cloud voxelised at ``voxel_m`` with normals (the fit is measured on it).
+    points, normals: (M, 3) float64 views of it, submap anchor frame. tree: cKDTree over ``points``.
+    gicp: per GICP level (coarse, fine), small_gicp (PointCloud, KdTree) of the raw points.
+    Keypoints and FPFH descriptors are made on first use (:meth:`features`): most pairs never need them.
+    """
+
+    cloud: Any
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+    gicp: list[tuple[Any, Any]]
+    params: LoopParams
+    _features: tuple[Any, Any] | RegistrationError | None = field(default=None, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def features(self) -> tuple[Any, Any]:
+        """(keypoint cloud, FPFH feature) of the ISS keypoints; raises RegistrationError (cached) if too few."""
+        with self._lock:
+            if self._features is None:
+                try:
+                    self._features = _keypoints_and_features(self.cloud, self.params)
+                except RegistrationError as exc:
+                    self._features = exc
+            if isinstance(self._features, RegistrationError):
+                raise self._features
+            return self._features
+
+
+def _gicp_levels(params: LoopParams) -> tuple[tuple[float, float], ...]:
+    """(voxel, correspondence distance) per GICP level, coarse to fine."""
+    return ((2 * params.gicp_voxel_m, 4 * params.gicp_max_correspondence_m),
+            (params.gicp_voxel_m, params.gicp_max_correspondence_m))
+
+
+def _prepare(points: np.ndarray, params: LoopParams) -> PreparedSubmap:
     import open3d as o3d
+    import small_gicp
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd = pcd.voxel_down_sample(params.voxel_m)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * params.voxel_m, max_nn=30))
-    return pcd
+    pts = np.asarray(pcd.points)
+    gicp = [small_gicp.preprocess_points(points, downsampling_resolution=voxel, num_neighbors=10)
+            for voxel, _ in _gicp_levels(params)]
+    return PreparedSubmap(pcd, pts, np.asarray(pcd.normals), cKDTree(pts), gicp, params)
+
+
+_CACHE: OrderedDict[str, PreparedSubmap] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+_KEY_LOCKS: dict[str, threading.Lock] = {}
+
+
+def prepare_submap(points: np.ndarray, params: LoopParams) -> PreparedSubmap:
+    """The prepared submap for ``points`` ((N, 3) float64, anchor frame), from a per-process cache.
+
+    Keyed by the points' bytes and the parameters, so a changed submap or setting never reuses a stale
+    entry; threads asking for the same submap at once compute it once (a Prefect thread pool maps
+    all the loop tasks together).
+    """
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    h = hashlib.blake2b(params.model_dump_json().encode(), digest_size=16)
+    h.update(str(p.shape).encode())
+    h.update(p.tobytes())
+    key = h.hexdigest()
+    with _CACHE_LOCK:
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
+    with lock:
+        with _CACHE_LOCK:
+            hit = _CACHE.get(key)
+        if hit is not None:
+            return hit
+        try:
+            hit = _prepare(p, params)
+        finally:
+            with _CACHE_LOCK:
+                _KEY_LOCKS.pop(key, None)
+        with _CACHE_LOCK:
+            _CACHE[key] = hit
+            while len(_CACHE) > CACHE_SUBMAPS:
+                _CACHE.popitem(last=False)
+        return hit
+
+
+def clear_cache() -> None:
+    """Forget every prepared submap (frees their memory)."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
 
 
 def _keypoints_and_features(pcd: Any, params: LoopParams) -> tuple[Any, Any]:
@@ -113,14 +242,11 @@ def _keypoints_and_features(pcd: Any, params: LoopParams) -> tuple[Any, Any]:
     return kp_cloud, feat
 
 
-def _gicp(tgt: np.ndarray, src: np.ndarray, T_init: np.ndarray, params: LoopParams) -> np.ndarray:
+def _gicp(tgt: PreparedSubmap, src: PreparedSubmap, T_init: np.ndarray, params: LoopParams) -> np.ndarray:
     import small_gicp
 
     T = T_init
-    for voxel, corr in ((2 * params.gicp_voxel_m, 4 * params.gicp_max_correspondence_m),
-                        (params.gicp_voxel_m, params.gicp_max_correspondence_m)):
-        t_pc, t_tree = small_gicp.preprocess_points(tgt, downsampling_resolution=voxel, num_neighbors=10)
-        s_pc, _ = small_gicp.preprocess_points(src, downsampling_resolution=voxel, num_neighbors=10)
+    for (_, corr), (t_pc, t_tree), (s_pc, _) in zip(_gicp_levels(params), tgt.gicp, src.gicp, strict=True):
         res = small_gicp.align(t_pc, s_pc, t_tree, init_T_target_source=T, max_correspondence_distance=corr,
                                max_iterations=30)
         T = np.asarray(res.T_target_source)
@@ -147,6 +273,47 @@ def _deviation(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(E[:3, 3])), float(np.rad2deg(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec())))
 
 
+def _problems(fitness: float, rmse: float, dev_m: float, dev_deg: float, params: LoopParams) -> list[str]:
+    problems = []
+    if fitness < params.min_fitness:
+        problems.append(f"fitness {fitness:.2f} < {params.min_fitness}")
+    if rmse > params.max_rmse_m:
+        problems.append(f"rmse {rmse:.3f} m > {params.max_rmse_m}")
+    if dev_m > params.max_deviation_m or dev_deg > params.max_deviation_deg:
+        problems.append(f"{dev_m:.1f} m / {dev_deg:.1f} deg from the prior (max {params.max_deviation_m} m / "
+                        f"{params.max_deviation_deg} deg)")
+    return problems
+
+
+def _ransac(prep_i: PreparedSubmap, prep_j: PreparedSubmap, T0: np.ndarray, params: LoopParams,
+            seed: int) -> np.ndarray | None:
+    """The FPFH + RANSAC hypothesis of T_i_j, or None where there is none."""
+    import open3d as o3d
+
+    ki, fi = prep_i.features()
+    kj, fj = prep_j.features()
+    reg = o3d.pipelines.registration
+    # FPFH matches (k nearest in descriptor space) gated by the prior: a street looks much the same
+    # driven the other way, and ungated RANSAC then finds the 180-degree twin
+    Pi, Pj = np.asarray(ki.points), np.asarray(kj.points)
+    _, nn = cKDTree(np.asarray(fi.data).T).query(np.asarray(fj.data).T, k=min(params.fpfh_matches, len(Pi)))
+    nn = np.asarray(nn).reshape(len(Pj), -1)
+    qj = Pj @ T0[:3, :3].T + T0[:3, 3]
+    a = np.repeat(np.arange(len(Pj)), nn.shape[1])
+    b = nn.ravel()
+    gate = np.linalg.norm(qj[a] - Pi[b], axis=1) < params.max_deviation_m
+    if gate.sum() < 3:
+        return None
+    o3d.utility.random.seed(seed)
+    corres = o3d.utility.Vector2iVector(np.c_[a[gate], b[gate]].astype(np.int32))
+    ransac = reg.registration_ransac_based_on_correspondence(
+        kj, ki, corres, params.ransac_distance_m, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         reg.CorrespondenceCheckerBasedOnDistance(params.ransac_distance_m)],
+        reg.RANSACConvergenceCriteria(params.ransac_iterations, 0.999))
+    return np.asarray(ransac.transformation) if len(ransac.correspondence_set) >= 3 else None
+
+
 def register_loop(
     points_i: np.ndarray,
     points_j: np.ndarray,
@@ -156,14 +323,18 @@ def register_loop(
     i: int = -1,
     j: int = -1,
     seed: int = 0,
+    prior_first: bool = True,
 ) -> LoopResult:
     """Relative pose of submap j in submap i from their points, with a quality verdict.
 
     points_i, points_j: (N, 3) float64, metres, in each submap's anchor frame. T_i_j_init: (4, 4)
     prior from the initial trajectory. Never raises for a poor fit: ``accepted`` says it.
+    prior_first: accept the prior's GICP refinement without the global stage when it passes every
+    check and moved the prior by less than ``ransac_distance_m`` / :data:`PRIOR_TRUST_DEG` (RANSAC,
+    with that inlier distance, could not tell such poses apart); False always runs both hypotheses.
+    ``method`` says which hypothesis won: "prior" (global stage run and lost, or skipped: "prior-only")
+    or "fpfh-ransac".
     """
-    import open3d as o3d
-
     pi = np.asarray(points_i, dtype=np.float64)
     pj = np.asarray(points_j, dtype=np.float64)
     T0 = np.asarray(T_i_j_init, dtype=np.float64)
@@ -173,62 +344,38 @@ def register_loop(
     if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
         raise RegistrationError("register_loop: T_i_j_init must be a finite (4, 4) matrix")
 
-    def _reject(reason: str) -> LoopResult:
-        return LoopResult(i, j, T0.copy(), np.zeros((6, 6)), 0.0, float("inf"), False, reason)
-
     if len(pi) < 100 or len(pj) < 100:
-        return _reject(f"too few points ({len(pi)}, {len(pj)})")
-    ci, cj = _o3d_cloud(pi, params), _o3d_cloud(pj, params)
-    hyps: list[tuple[str, np.ndarray]] = [("prior", T0)]
-    try:
-        o3d.utility.random.seed(seed)
-        ki, fi = _keypoints_and_features(ci, params)
-        kj, fj = _keypoints_and_features(cj, params)
-        reg = o3d.pipelines.registration
-        # FPFH matches (k nearest in descriptor space) gated by the prior: a street looks much the same
-        # driven the other way, and ungated RANSAC then finds the 180-degree twin
-        Pi, Pj = np.asarray(ki.points), np.asarray(kj.points)
-        _, nn = cKDTree(np.asarray(fi.data).T).query(np.asarray(fj.data).T, k=min(params.fpfh_matches, len(Pi)))
-        nn = np.asarray(nn).reshape(len(Pj), -1)
-        qj = Pj @ T0[:3, :3].T + T0[:3, 3]
-        a = np.repeat(np.arange(len(Pj)), nn.shape[1])
-        b = nn.ravel()
-        gate = np.linalg.norm(qj[a] - Pi[b], axis=1) < params.max_deviation_m
-        if gate.sum() >= 3:
-            corres = o3d.utility.Vector2iVector(np.c_[a[gate], b[gate]].astype(np.int32))
-            ransac = reg.registration_ransac_based_on_correspondence(
-                kj, ki, corres, params.ransac_distance_m, reg.TransformationEstimationPointToPoint(False), 3,
-                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-                 reg.CorrespondenceCheckerBasedOnDistance(params.ransac_distance_m)],
-                reg.RANSACConvergenceCriteria(params.ransac_iterations, 0.999))
-            if len(ransac.correspondence_set) >= 3:
-                hyps.append(("fpfh-ransac", np.asarray(ransac.transformation)))
-    except RegistrationError as exc:
-        log.debug("loop %d-%d: no global hypothesis: %s", i, j, exc)
-    ti = np.asarray(ci.points)
-    tn = np.asarray(ci.normals)
-    tj = np.asarray(cj.points)
-    tree = cKDTree(ti)
-    best: tuple[float, float, np.ndarray, np.ndarray, str] | None = None
-    for name, Th in hyps:
-        Tr = _gicp(pi, pj, Th, params)
-        fitness, rmse, H = _fit(Tr, tj, tree, tn, ti, params.gicp_max_correspondence_m)
+        return LoopResult(i, j, T0.copy(), np.zeros((6, 6)), 0.0, float("inf"), False,
+                          f"too few points ({len(pi)}, {len(pj)})")
+    prep_i, prep_j = prepare_submap(pi, params), prepare_submap(pj, params)
+
+    def refine(name: str, Th: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray, str]:
+        Tr = _gicp(prep_i, prep_j, Th, params)
+        fitness, rmse, H = _fit(Tr, prep_j.points, prep_i.tree, prep_i.normals, prep_i.points,
+                                params.gicp_max_correspondence_m)
         log.debug("loop %d-%d: %s fitness %.2f rmse %.3f", i, j, name, fitness, rmse)
-        if best is None or fitness > best[0] + 0.02 or (abs(fitness - best[0]) <= 0.02 and rmse < best[1]):
-            best = (fitness, rmse, Tr, H, name)
-    assert best is not None
+        return fitness, rmse, Tr, H, name
+
+    best = refine("prior", T0)
+    dev = _deviation(T0, best[2])
+    trusted = (prior_first and not _problems(best[0], best[1], *dev, params)
+               and dev[0] <= params.ransac_distance_m and dev[1] <= PRIOR_TRUST_DEG)
+    if trusted:
+        best = (*best[:4], "prior-only")
+    else:
+        try:
+            T_global = _ransac(prep_i, prep_j, T0, params, seed)
+        except RegistrationError as exc:
+            log.debug("loop %d-%d: no global hypothesis: %s", i, j, exc)
+            T_global = None
+        if T_global is not None:
+            cand = refine("fpfh-ransac", T_global)
+            if cand[0] > best[0] + 0.02 or (abs(cand[0] - best[0]) <= 0.02 and cand[1] < best[1]):
+                best = cand
     fitness, rmse, T, H, method = best
     sigma = max(rmse, 0.03)
     info = 0.5 * (H + H.T) * (0.1 / sigma**2)
-    dev_m, dev_deg = _deviation(T0, T)
-    problems = []
-    if fitness < params.min_fitness:
-        problems.append(f"fitness {fitness:.2f} < {params.min_fitness}")
-    if rmse > params.max_rmse_m:
-        problems.append(f"rmse {rmse:.3f} m > {params.max_rmse_m}")
-    if dev_m > params.max_deviation_m or dev_deg > params.max_deviation_deg:
-        problems.append(f"{dev_m:.1f} m / {dev_deg:.1f} deg from the prior (max {params.max_deviation_m} m / "
-                        f"{params.max_deviation_deg} deg)")
+    problems = _problems(fitness, rmse, *_deviation(T0, T), params)
     return LoopResult(i, j, T, info, fitness, rmse, not problems, "; ".join(problems) or "ok", method)
 
 

@@ -1,17 +1,19 @@
-"""Loop closures: footprint candidates, FPFH + RANSAC + GICP registration, consistency."""
+"""Loop closures: footprint candidates, prior-first GICP, FPFH + RANSAC + GICP registration, consistency."""
 
 from __future__ import annotations
 
 import json
+import threading
 
 import numpy as np
 import pytest
 from als_scene import make_city, perturb, pose, sample_mls
 from shapely.geometry import box
 
+from agloc import loops
 from agloc.config import LoopParams
 from agloc.errors import RegistrationError
-from agloc.loops import LoopResult, find_candidates, register_loop, reject_inconsistent
+from agloc.loops import LoopResult, find_candidates, prepare_submap, register_loop, reject_inconsistent
 from agloc.registration import pose_error
 
 
@@ -35,9 +37,28 @@ def test_candidates_by_iou_and_time_gap() -> None:
     pairs = find_candidates(fps, stamps, params)
     # 0-1 overlap but only 10 s apart; 0-3 and 1-3 are revisits; 4 overlaps 3 by too little
     assert pairs == [(0, 3), (1, 3)]
+    assert find_candidates(fps, stamps, params, max_per_submap=None) == pairs
     assert find_candidates([], [], params) == []
     with pytest.raises(RegistrationError, match="2 footprints but 1 stamps"):
         find_candidates(fps[:2], [0.0], params)
+    with pytest.raises(RegistrationError, match="max_per_submap"):
+        find_candidates(fps, stamps, params, max_per_submap=0)
+
+
+def test_candidates_bounded_per_submap() -> None:
+    # a 10-submap street driven three times, submaps every 10 m, 50 m long: each submap overlaps ~7
+    # of every other pass, so all pairs grow with the square of the passes
+    fps = [box(10.0 * k, 0, 10.0 * k + 50, 20) for _ in range(3) for k in range(10)]
+    stamps = [100.0 * p + 5.0 * k for p in range(3) for k in range(10)]
+    params = LoopParams(iou_threshold=0.3, min_time_gap_s=30.0)
+    everything = find_candidates(fps, stamps, params, max_per_submap=None)
+    bounded = find_candidates(fps, stamps, params, max_per_submap=2)
+    assert set(bounded) < set(everything)
+    assert len(bounded) <= 2 * len(fps)
+    # every submap keeps its best partners: those of the same place on the other passes
+    for s in range(len(fps)):
+        same_place = {t for t in range(s % 10, len(fps), 10) if t != s}
+        assert same_place <= {b for a, b in bounded if a == s} | {a for a, b in bounded if b == s}
 
 
 def test_true_revisit_found_from_a_poor_prior(street) -> None:  # type: ignore[no-untyped-def]
@@ -46,6 +67,7 @@ def test_true_revisit_found_from_a_poor_prior(street) -> None:  # type: ignore[n
     prior = perturb(true, np.random.default_rng(0), horiz_m=7.0, vert_m=1.0, yaw_deg=12.0)
     r = register_loop(A, B, prior, LoopParams(), i=0, j=1)
     assert r.accepted, r.reason
+    assert r.method == "fpfh-ransac"  # GICP alone cannot correct 7 m and 12 deg: the global stage ran
     et, er = pose_error(r.T_i_j, true)
     assert et < 0.10 and er < 0.1, (et, er, r.method)
     assert r.fitness > 0.5
@@ -53,6 +75,53 @@ def test_true_revisit_found_from_a_poor_prior(street) -> None:  # type: ignore[n
     np.testing.assert_allclose(info, info.T)
     assert np.all(np.linalg.eigvalsh(info) > 0)
     json.dumps(r.to_dict())
+
+
+@pytest.mark.parametrize(("horiz_m", "yaw_deg", "method"), [(0.3, 0.5, "prior-only"), (2.0, 3.0, "fpfh-ransac")])
+def test_prior_first(street, horiz_m: float, yaw_deg: float, method: str) -> None:  # type: ignore[no-untyped-def]
+    """A prior GICP barely corrects is the answer without the global stage; one it moved far is checked by it."""
+    (TA, A), (TB, B) = street["A"], street["B"]
+    true = np.linalg.inv(TA) @ TB
+    prior = perturb(true, np.random.default_rng(2), horiz_m=horiz_m, vert_m=0.2, yaw_deg=yaw_deg)
+    r = register_loop(A, B, prior, LoopParams())
+    both = register_loop(A, B, prior, LoopParams(), prior_first=False)
+    assert r.accepted and both.accepted, (r.reason, both.reason)
+    assert r.method == method
+    for res in (r, both):
+        et, er = pose_error(res.T_i_j, true)
+        assert et < 0.05 and er < 0.05, (et, er, res.method)
+    np.testing.assert_allclose(r.T_i_j, both.T_i_j, atol=1e-3)
+    assert abs(r.fitness - both.fitness) < 0.01
+
+
+def test_prepared_submaps_are_cached(street, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    A = street["A"][1]
+    params = LoopParams()
+    loops.clear_cache()
+    calls: list[int] = []
+    real = loops._prepare
+
+    def counting(points: np.ndarray, p: LoopParams) -> loops.PreparedSubmap:
+        calls.append(len(points))
+        return real(points, p)
+
+    monkeypatch.setattr(loops, "_prepare", counting)
+    got: list[loops.PreparedSubmap] = []
+    threads = [threading.Thread(target=lambda: got.append(prepare_submap(A, params))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and all(g is got[0] for g in got)  # four threads at once: computed once
+    assert prepare_submap(A.copy(), params) is got[0]  # keyed by content, not identity
+    assert prepare_submap(A, LoopParams(voxel_m=0.6)) is not got[0]
+    moved = A.copy()
+    moved[0, 0] += 0.01
+    assert prepare_submap(moved, params) is not got[0]
+    assert len(calls) == 3
+    kp, feat = got[0].features()
+    assert got[0].features()[1] is feat and len(kp.points) == feat.data.shape[1] >= 3
+    loops.clear_cache()
 
 
 def test_false_loop_rejected(street) -> None:  # type: ignore[no-untyped-def]
