@@ -420,3 +420,26 @@ def reject_inconsistent(loops: list[LoopResult], T_map_submaps_init: list[np.nda
             out[k].accepted = False
             out[k].reason = f"inconsistent with the other loops (agrees with {int(A[cand.index(k)].sum()) - 1})"
     return out
+
+
+def reject_inconsistent_records(records: list[dict[str, Any]], submaps: list[dict[str, Any]],
+                                params: LoopParams | None = None) -> list[dict[str, Any]]:
+    """:func:`reject_inconsistent` over the pipeline's loop records, for the stage after all pairs.
+
+    records: loop dicts with ``i``, ``j`` (submap ids), ``T_i_j``, ``information``, ``fitness``,
+    ``rmse``, ``accepted``, ``reason``. submaps: submap records with ``id`` and ``T_map_anchor``
+    (the prior each loop corrects). Returns copies, those that disagree with the consensus with
+    ``accepted`` False and the reason; the inputs are untouched.
+    """
+    pos = {int(s["id"]): k for k, s in enumerate(submaps)}
+    missing = sorted({int(r[e]) for r in records for e in ("i", "j")} - pos.keys())
+    if missing:
+        raise RegistrationError(f"loop records name submaps {missing[:5]} that are not in the submap index")
+    Ts = np.asarray([s["T_map_anchor"] for s in submaps], dtype=np.float64)
+    loops = [LoopResult(pos[int(r["i"])], pos[int(r["j"])], np.asarray(r["T_i_j"], dtype=np.float64),
+                        np.asarray(r["information"], dtype=np.float64), float(r["fitness"]), float(r["rmse"]),
+                        bool(r["accepted"]), str(r["reason"])) for r in records]
+    out = []
+    for r, lp in zip(records, reject_inconsistent(loops, Ts, params), strict=True):
+        out.append({**r, "accepted": lp.accepted, "reason": lp.reason})
+    return out

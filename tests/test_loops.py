@@ -13,7 +13,14 @@ from shapely.geometry import box
 from agloc import loops
 from agloc.config import LoopParams
 from agloc.errors import RegistrationError
-from agloc.loops import LoopResult, find_candidates, prepare_submap, register_loop, reject_inconsistent
+from agloc.loops import (
+    LoopResult,
+    find_candidates,
+    prepare_submap,
+    register_loop,
+    reject_inconsistent,
+    reject_inconsistent_records,
+)
 from agloc.registration import pose_error
 
 
@@ -156,6 +163,28 @@ def test_reject_inconsistent_keeps_the_agreeing_loops(rng: np.random.Generator) 
     assert loops[3].accepted  # inputs untouched
     with pytest.raises(RegistrationError, match="outside"):
         reject_inconsistent([_loop(0, 9, np.eye(4)), _loop(1, 2, np.eye(4))], init)
+
+
+def test_reject_inconsistent_records() -> None:
+    """The same verdicts over the pipeline's dict records, submaps named by id, not by position."""
+    truth = [np.eye(4) for _ in range(4)]
+    for k, T in enumerate(truth):
+        T[:3, 3] = [20.0 * k, 0.0, 0.0]
+    subs = [{"id": 10 + k, "T_map_anchor": T.tolist()} for k, T in enumerate(truth)]
+
+    def rec(i: int, j: int, shift: float) -> dict[str, object]:
+        T = np.linalg.inv(truth[i - 10]) @ truth[j - 10]
+        T[0, 3] += shift
+        return {"i": i, "j": j, "T_i_j": T.tolist(), "information": np.eye(6).tolist(), "fitness": 0.9,
+                "rmse": 0.05, "accepted": True, "reason": "ok", "anchor_i": 0, "anchor_j": 1}
+
+    recs = [rec(10, 12, 0.0), rec(11, 13, 0.1), rec(10, 13, 0.05), rec(11, 12, 5.0)]
+    out = reject_inconsistent_records(recs, subs)
+    assert [r["accepted"] for r in out] == [True, True, True, False]
+    assert "inconsistent" in out[3]["reason"] and out[3]["anchor_j"] == 1
+    assert recs[3]["accepted"]
+    with pytest.raises(RegistrationError, match="not in the submap index"):
+        reject_inconsistent_records([rec(10, 12, 0.0) | {"j": 99}], subs)
 
 
 def test_register_loop_input_errors() -> None:
