@@ -12,7 +12,9 @@ from shapely.geometry import box
 from agloc.errors import TileError
 from agloc.geo import EnuFrame
 from agloc.io.las import (
+    PIPELINE_TOLERANCE_M,
     AlsCloud,
+    TilePolynomial,
     check_las_header,
     las_crs,
     read_las_enu,
@@ -210,7 +212,7 @@ def test_copc_bounds_query(realdata: Path) -> None:
 
 
 def test_pipeline_reprojection_equals_frame_crs_to_enu(tmp_path: Path, rng: np.random.Generator) -> None:
-    """The one-pass PROJ pipeline and frame.crs_to_enu agree (feet CRS with a datum shift too)."""
+    """The fast path (tile polynomial) and frame.crs_to_enu agree (feet CRS with a datum shift too)."""
     frame = EnuFrame(44.05, -123.07, 30.0)
     enu = np.column_stack([rng.uniform(-800, 800, 30_000), rng.uniform(-800, 800, 30_000),
                            rng.uniform(-20, 200, 30_000)])
@@ -222,3 +224,72 @@ def test_pipeline_reprojection_equals_frame_crs_to_enu(tmp_path: Path, rng: np.r
     exact = read_las_enu(f, frame, exact=True)
     np.testing.assert_allclose(fast.points_enu, exact.points_enu, atol=1e-6)
     np.testing.assert_allclose(fast.points_enu, enu, atol=0.005)
+
+
+# -- the tile polynomial (fast CRS -> ENU) ------------------------------------------------------
+
+
+def test_tile_polynomial_equals_proj_and_ignores_chunking(tmp_path: Path, rng: np.random.Generator) -> None:
+    """A 2 km UTM tile with 300 m of relief: the polynomial is PROJ to a few nanometres, and a point's
+    ENU does not depend on how the file is chunked (one fit per tile), so COPC queries match full reads."""
+    centre = FRAME.enu_to_crs(np.zeros((1, 3)), CRS)[0]
+    pts = centre + np.column_stack([rng.uniform(-1000, 1000, 20_000), rng.uniform(-1000, 1000, 20_000),
+                                    rng.uniform(-20, 300, 20_000)])
+    f = tmp_path / "t.laz"
+    write_las(f, pts, crs=CRS, scale=0.001)
+    fast = read_las_enu(f, FRAME)
+    exact = read_las_enu(f, FRAME, exact=True)
+    assert np.abs(fast.points_enu - exact.points_enu).max() < 1e-8
+    # the same polynomial for every chunking; only BLAS's blocking may differ, in the last bits
+    np.testing.assert_allclose(read_las_enu(f, FRAME, chunk_size=777).points_enu, fast.points_enu, rtol=0, atol=1e-9)
+
+
+def _spy_polynomial(monkeypatch: pytest.MonkeyPatch) -> list[bool]:
+    """The results of every TilePolynomial.apply call from now on."""
+    calls: list[bool] = []
+    apply = TilePolynomial.apply
+
+    def spy(self: TilePolynomial, *args: np.ndarray) -> bool:
+        calls.append(apply(self, *args))
+        return calls[-1]
+
+    monkeypatch.setattr(TilePolynomial, "apply", spy)
+    return calls
+
+
+def test_points_outside_the_header_box_go_through_proj(tmp_path: Path, tile_points,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """A header whose bounding box is too small (the polynomial's box) must not extrapolate it: those
+    chunks are reprojected by PROJ, the others still by the polynomial."""
+    pts, cls = tile_points
+    f = tmp_path / "box.laz"
+    write_las(f, pts[np.argsort(pts[:, 0])], cls, crs=CRS)  # sorted by x: the last chunks leave the box
+    data = bytearray(f.read_bytes())
+    (max_x,) = struct.unpack_from("<d", data, 179)
+    struct.pack_into("<d", data, 179, max_x - 100.0)  # LAS max X, 100 m short of the points
+    f.write_bytes(bytes(data))
+    calls = _spy_polynomial(monkeypatch)
+    cloud = read_las_enu(f, FRAME, chunk_size=1000)
+    assert True in calls and False in calls
+    np.testing.assert_allclose(cloud.points_enu, read_las_enu(f, FRAME, exact=True).points_enu,
+                               atol=PIPELINE_TOLERANCE_M)
+
+
+def test_tile_too_large_for_the_polynomial_uses_proj(tmp_path: Path, rng: np.random.Generator,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 40 km tile: the cubic misses PROJ by more than the tolerance on the check grid, so it is not
+    used and every chunk goes through PROJ."""
+    centre = FRAME.enu_to_crs(np.zeros((1, 3)), CRS)[0]
+    lo, hi = centre - [20_000, 20_000, 0], centre + [20_000, 20_000, 100]
+    assert TilePolynomial.fit(FRAME, CRS, lo, hi) is None
+    small = TilePolynomial.fit(FRAME, CRS, centre - [500, 500, 0], centre + [500, 500, 100])
+    assert small is not None and small.max_error_m < 1e-8
+    pts = lo + (hi - lo) * rng.uniform(0, 1, (3000, 3))
+    f = tmp_path / "big.laz"
+    write_las(f, pts, crs=CRS)
+    calls = _spy_polynomial(monkeypatch)
+    cloud = read_las_enu(f, FRAME)
+    assert not calls
+    np.testing.assert_allclose(cloud.points_enu, read_las_enu(f, FRAME, exact=True).points_enu,
+                               atol=PIPELINE_TOLERANCE_M)
+    np.testing.assert_allclose(cloud.points_enu, FRAME.crs_to_enu(pts, CRS), atol=0.01)

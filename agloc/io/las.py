@@ -1,7 +1,16 @@
 """LAS/LAZ files: write (LAS 1.4, point format 6) and stream-read into the city ENU frame.
 
 Reading goes through laspy with the lazrs backend, chunk by chunk (``chunk_iterator``), so a tile is
-never held in memory twice: each chunk is filtered (classes, footprint), reprojected and appended.
+never held in memory twice: each chunk is filtered (classes, footprint) and reprojected straight into
+the result's rows. For LAS 1.4 point formats 6-10 LAZ decodes only the layers kept (x, y, z,
+classification, intensity; not GPS time, flags, scan angle, user data, point source).
+
+Reprojection speed: lazrs decodes on all cores but holds the GIL, so nothing else in Python runs
+beside it; PROJ (inverse projection, ECEF, ENU: ~180 ns a point) would cost as much CPU as decoding.
+``TilePolynomial`` replaces it, per tile, by a polynomial fitted to ``frame.crs_to_enu`` over the
+header's bounding box and checked against it (accepted within a quarter of ``PIPELINE_TOLERANCE_M``,
+1 um; a few nm for a 2 km UTM tile), ~15 ns a point. Chunks with points outside the box, tiles too
+large for it (about 10 km across and more) and ``exact=True`` go through PROJ (``to_enu``).
 
 CRS: from the file's WKT VLR or GeoTIFF keys (``header.parse_crs()``, WKT preferred), else the
 caller's ``crs_fallback`` (the city's ``als.tile_crs``), else a ``TileError`` naming the file. A file
@@ -24,10 +33,7 @@ import logging
 import os
 import struct
 import tempfile
-import threading
-from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -50,8 +56,8 @@ _INT32_MAX = 2**31 - 1
 # LAZ of a million identical points (the best case for the arithmetic coder) measures 0.0105 bytes a
 # point with lazrs; half of that is a floor no honest LAZ file goes under.
 _MIN_LAZ_BYTES_PER_POINT = 0.005
-# decode step of read_las_enu: small enough that decoding and reprojection overlap within a tile
-_PIPELINE_STEP = 500_000
+# most points read_las_enu decodes at once (lazrs decodes the LAZ chunks of one step in parallel)
+_DECODE_STEP = 500_000
 _LAS_HEADER_MIN = 227
 _VLR_HEADER = 54
 _EVLR_HEADER = 60
@@ -163,6 +169,11 @@ class LasHeaderInfo:
     point_count: int
     offset_to_points: int
     file_size: int
+
+    @property
+    def point_bytes(self) -> int:
+        """Bytes of point data (and EVLRs) after the header and VLRs."""
+        return self.file_size - self.offset_to_points
 
 
 def check_las_header(path: str | Path, *, allow_empty: bool = False) -> LasHeaderInfo:
@@ -338,10 +349,14 @@ def las_crs(path: str | Path) -> str | None:
 # Reading
 
 
-def _open(p: Path) -> Any:
+def _open(p: Path, selection: Any = None) -> Any:
+    """A laspy reader of ``p``; ``selection`` (a ``laspy.DecompressionSelection``) names the fields
+    LAZ decoding may not skip (LAS 1.4 point formats 6 to 10 store each in its own layer)."""
     import laspy
 
     try:
+        if selection is not None:
+            return laspy.open(p, decompression_selection=selection)
         return laspy.open(p)
     except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, struct.error) as exc:
         raise TileError(f"{p}: cannot open LAS/LAZ file: {exc}") from None
@@ -399,18 +414,12 @@ def read_las_raw(
     return np.concatenate(pts_parts), np.concatenate(cls_parts)
 
 
-_pool: ThreadPoolExecutor | None = None
-_pool_guard = threading.Lock()
+@lru_cache(maxsize=1)
+def _needed_fields() -> Any:
+    """The LAZ layers read_las_enu reads: x, y (with the returns), z, classification, intensity."""
+    import laspy
 
-
-def _reprojector() -> ThreadPoolExecutor:
-    """The reprojection worker, made on first use and kept: pyproj builds its transformers once per
-    thread, so a fresh thread per tile would pay that (a datum-shift lookup) again for every tile."""
-    global _pool
-    with _pool_guard:
-        if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="agloc-las-reproject")
-        return _pool
+    return laspy.DecompressionSelection.base().decompress_z().decompress_classification().decompress_intensity()
 
 
 def read_las_enu(
@@ -431,72 +440,245 @@ def read_las_enu(
         whose ENU x, y fall inside it are kept. For a COPC file it also bounds the octree query, so
         only the nodes that overlap are decoded.
     classes: ASPRS classes to keep (None keeps all).
-    chunk_size: most points decoded at once (internally about a quarter of the tile, 50,000 to
-        500,000 points, so that decoding one chunk overlaps reprojecting the one before; at most
-        three chunks are in memory besides the result).
-    exact: send every point through ``frame.crs_to_enu`` instead of the checked one-pass PROJ
-        pipeline (``to_enu``); the two agree to 1 micrometre.
+    chunk_size: most points decoded at once (internally at most ``_DECODE_STEP``).
+    exact: send every point through ``frame.crs_to_enu`` instead of the tile polynomial
+        (``TilePolynomial``) or the one-pass PROJ pipeline (``to_enu``); all agree to 1 micrometre.
     Returns an ``AlsCloud``: points_enu (N, 3) float64 metres city ENU, classification, intensity.
     Errors (``TileError`` naming the file): truncated/corrupt data, an empty tile, no usable CRS.
     """
     p = Path(path)
-    check_las_header(p)
+    info = check_las_header(p)
     if chunk_size < 1:
         raise TileError(f"{p}: chunk_size must be positive, got {chunk_size}")
     cls_filter = None if classes is None else np.fromiter(classes, dtype=np.int64)
-    with _open(p) as reader:
-        crs, z_unit = _resolve_crs(p, reader.header, crs_fallback)
-        if footprint is not None and _is_copc(reader.header):
-            chunks: Iterator[Any] = _copc_chunks(p, reader.header, frame, crs, footprint)
+    with _open(p, _needed_fields()) as reader:
+        header = reader.header
+        crs, z_unit = _resolve_crs(p, header, crs_fallback)
+        poly = None if exact else _tile_polynomial(frame, crs, header, z_unit)
+        unit = np.array([1.0, 1.0, z_unit])
+        copc_query = footprint is not None and _is_copc(header)
+        if copc_query:
+            chunks: Iterator[Any] = _copc_chunks(p, header, frame, crs, footprint)
         else:
-            # about four steps a tile (whole LAZ chunks of 50,000 points), 50,000 to 500,000 points each
-            step = int(np.clip(reader.header.point_count // 4 // 50_000 * 50_000, 50_000, _PIPELINE_STEP))
-            chunks = _chunks(p, reader, min(chunk_size, step))
-        def project(x: np.ndarray, y: np.ndarray, z: np.ndarray, cls: np.ndarray,
-                    inten: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            if z_unit != 1.0:
-                z *= z_unit
-            enu = to_enu(frame, x, y, z, crs, exact=exact)
+            chunks = _chunks(p, reader, min(chunk_size, _DECODE_STEP))
+
+        # filled in place chunk by chunk, no concatenation at the end; sized by the header for a
+        # whole-file read (trusting it up to one point per byte of point data, then growing)
+        cols = _Columns(0 if copc_query else min(header.point_count, max(_DECODE_STEP, info.point_bytes)))
+
+        def project(chunk: Any) -> None:
+            cls = np.asarray(chunk.classification, dtype=np.uint8)
+            inten = np.asarray(chunk.intensity, dtype=np.uint16)
+            xyz = [np.asarray(chunk.X), np.asarray(chunk.Y), np.asarray(chunk.Z)]
+            if cls_filter is not None:
+                keep = np.isin(cls, cls_filter)
+                cls, inten, xyz = cls[keep], inten[keep], [c[keep] for c in xyz]
+            pts, cls_out, int_out = cols.take(len(cls))
+            # scaled coordinates in the CRS's units, z in metres: integers * scales + offsets
+            scales, offsets = np.asarray(chunk.scales) * unit, np.asarray(chunk.offsets) * unit
+            if poly is None or not poly.apply(xyz[0], xyz[1], xyz[2], scales, offsets, pts):
+                # outside the polynomial's box, or no polynomial: PROJ point by point
+                x, y, z = (c * s + o for c, s, o in zip(xyz, scales, offsets, strict=True))
+                pts[:] = to_enu(frame, x, y, z, crs, exact=exact)
+            cls_out[:], int_out[:] = cls, inten
+            kept = len(cls)
             if footprint is not None:
-                keep = points_inside(enu, footprint)
-                return enu[keep], cls[keep], inten[keep]
-            return enu, cls, inten
+                inside = points_inside(pts, footprint)
+                kept = int(np.count_nonzero(inside))
+                if kept < len(inside):
+                    pts[:kept], cls_out[:kept], int_out[:kept] = pts[inside], cls_out[inside], int_out[inside]
+            cols.advance(kept)
 
-        pts_parts, cls_parts, int_parts = [], [], []
-
-        def collect(fut: Future) -> None:
-            try:
-                enu, cls, inten = fut.result()
-            except GeoError as exc:
-                raise TileError(f"{p}: {exc}") from None
-            pts_parts.append(enu)
-            cls_parts.append(cls)
-            int_parts.append(inten)
-
-        # decoding (laspy, mostly holding the GIL) overlaps with reprojecting the previous chunk
-        # (PROJ, which releases it); at most two decoded chunks wait, so memory stays bounded
-        pending: deque[Future] = deque()
-        pool = _reprojector()
         try:
             for chunk in chunks:
-                cols = _chunk_columns(chunk, cls_filter)
-                if len(cols[0]):
-                    pending.append(pool.submit(project, *cols))
-                while len(pending) > 1:
-                    collect(pending.popleft())
-            while pending:
-                collect(pending.popleft())
-        finally:
-            for fut in pending:
-                fut.cancel()
-    if not pts_parts:
-        return AlsCloud(np.empty((0, 3)), np.empty(0, np.uint8), np.empty(0, np.uint16), str(p))
-    return AlsCloud(np.concatenate(pts_parts), np.concatenate(cls_parts), np.concatenate(int_parts), str(p))
+                if len(chunk):
+                    project(chunk)
+        except GeoError as exc:
+            raise TileError(f"{p}: {exc}") from None
+    return cols.cloud(str(p))
 
 
-_CHECK_POINTS = 16
+class _Columns:
+    """``read_las_enu``'s result, filled in place chunk by chunk: points (capacity, 3) float64 metres
+    ENU, classification (capacity,) uint8, intensity (capacity,) uint16; ``n`` rows are filled."""
+
+    def __init__(self, capacity: int) -> None:
+        self.points = np.empty((capacity, 3))
+        self.cls = np.empty(capacity, np.uint8)
+        self.inten = np.empty(capacity, np.uint16)
+        self.n = 0
+
+    def take(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Views of the next m rows (grown, doubling, when the capacity is short)."""
+        if self.n + m > len(self.cls):
+            cap = max(self.n + m, 2 * len(self.cls))
+            for name in ("points", "cls", "inten"):
+                old = getattr(self, name)
+                new = np.empty((cap, *old.shape[1:]), old.dtype)
+                new[: self.n] = old[: self.n]
+                setattr(self, name, new)
+        rows = slice(self.n, self.n + m)
+        return self.points[rows], self.cls[rows], self.inten[rows]
+
+    def advance(self, k: int) -> None:
+        self.n += k
+
+    def cloud(self, source: str) -> AlsCloud:
+        if self.n == len(self.cls):
+            return AlsCloud(self.points, self.cls, self.inten, source)
+        n = self.n  # filtered (or a header that claimed more): copy, so the spare rows are freed
+        return AlsCloud(self.points[:n].copy(), self.cls[:n].copy(), self.inten[:n].copy(), source)
+
+
 PIPELINE_TOLERANCE_M = 1e-6
-"""Largest difference allowed between the single PROJ pipeline and ``frame.crs_to_enu``, metres."""
+"""Largest difference allowed between a fast path (tile polynomial, one-pass PROJ pipeline) and
+``frame.crs_to_enu``, metres: 10^4 times below the usual LAS resolution of 1 cm."""
+_CHECK_POINTS = 16
+# (x, y) grid and z levels the tile polynomial is fitted on, and the finer grid it is checked on
+_FIT_NODES, _FIT_LEVELS = 9, 3
+_TEST_NODES, _TEST_LEVELS = 17, 4
+# points a block: the (block, 16) x (16, 3) gemm stays under OpenBLAS's threading threshold
+# (m n k < 2^18), so it runs on the calling thread, and the (16, block) design matrix fits in L2
+_POLY_BLOCK = 4096
+# |u|, |v|, |w| a point may have in the box's normalised coordinates (1 + rounding)
+_BOX_SLACK = 1.0 + 1e-9
+
+
+def _monomials(u: np.ndarray, v: np.ndarray, w: np.ndarray, d: np.ndarray) -> None:
+    """Fill d (16, K) with the tile polynomial's terms of u, v, w (K,): the 10 monomials of u, v up to
+    degree 3, then w times the 6 up to degree 2 (the map is affine in the height)."""
+    d[0] = 1.0
+    d[1], d[2] = u, v
+    np.multiply(u, u, out=d[3])
+    np.multiply(u, v, out=d[4])
+    np.multiply(v, v, out=d[5])
+    np.multiply(d[3], u, out=d[6])
+    np.multiply(d[3], v, out=d[7])
+    np.multiply(d[5], u, out=d[8])
+    np.multiply(d[5], v, out=d[9])
+    d[10] = w
+    np.multiply(d[1:6], w, out=d[11:16])
+
+
+@dataclass(frozen=True)
+class TilePolynomial:
+    """``frame.crs_to_enu`` over one tile's bounding box as a polynomial, checked against PROJ.
+
+    Why: PROJ's inverse projection, geodetic -> ECEF and ENU steps cost about as much CPU per point
+    as LAZ decoding (~180 ns), the polynomial ~15 ns. Over a tile the map is smooth: in normalised
+    coordinates u, v, w in [-1, 1] of the box, ENU = A(u, v) + w B(u, v) (affine in w: ECEF is affine
+    in the ellipsoidal height), with A cubic and B quadratic fitting PROJ to its own rounding for a
+    2 km UTM tile (~3 nm; 20 nm at 5 km, 0.3 um at 10 km). It is fitted once per tile (not per
+    chunk), so a point gets the same ENU however the file is chunked or queried.
+
+    Bounded: the fit is accepted only when it matches ``frame.crs_to_enu`` within a quarter of
+    ``PIPELINE_TOLERANCE_M`` (the rest is margin for the error between check nodes; a dense random
+    check agrees with the grid's figure) on a grid twice as fine as the fit's, spanning the box; a
+    chunk is only evaluated with it when all its points lie in the box, and its result is compared
+    with PROJ on ``_CHECK_POINTS`` of the chunk's own points. Anything else goes to PROJ (``to_enu``).
+
+    lo, hi: (3,) the box in file CRS units (z in metres). coef: (16, 3) terms -> ENU metres.
+    """
+
+    frame: EnuFrame
+    crs: str
+    lo: np.ndarray
+    hi: np.ndarray
+    coef: np.ndarray
+    max_error_m: float
+
+    @property
+    def _centre_half(self) -> tuple[np.ndarray, np.ndarray]:
+        return (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
+
+    @classmethod
+    def fit(cls, frame: EnuFrame, crs: str, lo: np.ndarray, hi: np.ndarray) -> TilePolynomial | None:
+        """The polynomial over the box lo..hi (file CRS units, z metres), or None when it does not
+        match ``frame.crs_to_enu`` within ``PIPELINE_TOLERANCE_M`` (a very large or odd tile)."""
+        centre, half = (lo + hi) / 2, (hi - lo) / 2
+
+        def grid(n: int, levels: int) -> np.ndarray:
+            g = np.linspace(-1.0, 1.0, n)
+            u, v, w = np.meshgrid(g, g, np.linspace(-1.0, 1.0, levels), indexing="ij")
+            return np.column_stack([u.ravel(), v.ravel(), w.ravel()])
+
+        fit_uvw, test_pts = grid(_FIT_NODES, _FIT_LEVELS), centre + half * grid(_TEST_NODES, _TEST_LEVELS)
+        try:
+            fit_enu = frame.crs_to_enu(centre + half * fit_uvw, crs)
+            test_enu = frame.crs_to_enu(test_pts, crs)
+        except GeoError:
+            return None
+        if not (np.all(np.isfinite(fit_enu)) and np.all(np.isfinite(test_enu))):
+            return None
+        d = np.empty((16, len(fit_uvw)))
+        _monomials(fit_uvw[:, 0], fit_uvw[:, 1], fit_uvw[:, 2], d)
+        coef, *_ = np.linalg.lstsq(d.T, fit_enu, rcond=None)
+        poly = cls(frame, crs, lo, hi, coef, 0.0)
+        got = np.empty_like(test_enu)
+        ok = poly._evaluate(test_pts[:, 0], test_pts[:, 1], test_pts[:, 2], np.ones(3), np.zeros(3), got)
+        err = float(np.abs(got - test_enu).max()) if ok else np.inf
+        if not err <= PIPELINE_TOLERANCE_M / 4:  # a margin for the error between the test nodes
+            log.debug("tile polynomial for %s misses PROJ by %.3g m; using PROJ", crs[:60], err)
+            return None
+        return cls(frame, crs, lo, hi, coef, err)
+
+    def _evaluate(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, scales: np.ndarray,
+                  offsets: np.ndarray, out: np.ndarray) -> bool:
+        """Write into out (N, 3) the ENU metres of the points (x, y, z) * scales + offsets (file CRS
+        units, z metres); False when one lies outside the box (checked block by block, on the
+        normalised coordinates), out then partly written."""
+        centre, half = self._centre_half
+        a, b = scales / half, (offsets - centre) / half  # u = x a + b, in one pass from the raw integers
+        n = len(x)
+        d = np.empty((16, min(n, _POLY_BLOCK)))
+        uvw = np.empty((3, d.shape[1]))
+        for i in range(0, n, _POLY_BLOCK):
+            j = min(i + _POLY_BLOCK, n)
+            k = j - i
+            for axis, col in enumerate((x, y, z)):
+                np.multiply(col[i:j], a[axis], out=uvw[axis, :k])
+                uvw[axis, :k] += b[axis]
+            if not (uvw[:, :k].min() >= -_BOX_SLACK and uvw[:, :k].max() <= _BOX_SLACK):  # also NaN
+                return False
+            _monomials(uvw[0, :k], uvw[1, :k], uvw[2, :k], d[:, :k])
+            np.matmul(d[:, :k].T, self.coef, out=out[i:j])
+        return True
+
+    def apply(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, scales: np.ndarray,
+              offsets: np.ndarray, out: np.ndarray) -> bool:
+        """Write into out (N, 3) the ENU metres of the points (x, y, z) * scales + offsets (LAS
+        integers, or any numbers with scales 1 and offsets 0; z in metres after scaling). False when
+        a point lies outside the box or the check against PROJ fails: the caller then uses PROJ."""
+        n = len(x)
+        if n == 0:
+            return True
+        if not self._evaluate(x, y, z, scales, offsets, out):
+            return False
+        check = np.unique(np.linspace(0, n - 1, min(n, _CHECK_POINTS)).astype(np.int64))
+        sample = np.column_stack([c[check] * s + o for c, s, o in zip((x, y, z), scales, offsets, strict=True)])
+        err = np.abs(out[check] - self.frame.crs_to_enu(sample, self.crs)).max()
+        if not err <= PIPELINE_TOLERANCE_M:
+            log.warning("tile polynomial for %s misses PROJ by %.3g m on a chunk; using PROJ", self.crs[:60], err)
+            return False
+        return True
+
+
+@lru_cache(maxsize=64)
+def _cached_polynomial(frame: EnuFrame, crs: str, lo: tuple[float, ...], hi: tuple[float, ...]) -> TilePolynomial | None:
+    return TilePolynomial.fit(frame, crs, np.array(lo), np.array(hi))
+
+
+def _tile_polynomial(frame: EnuFrame, crs: str, header: Any, z_unit: float) -> TilePolynomial | None:
+    """The tile polynomial over the header's bounding box (z in metres), grown by 1 % and two LAS
+    steps so that rounding in the header's bounds leaves no point outside; None for a box that is
+    not finite or that the polynomial does not fit."""
+    unit = np.array([1.0, 1.0, z_unit])
+    mins, maxs = np.asarray(header.mins, np.float64) * unit, np.asarray(header.maxs, np.float64) * unit
+    step = np.abs(np.asarray(header.scales, np.float64)) * unit
+    if not (np.all(np.isfinite(mins)) and np.all(np.isfinite(maxs)) and np.all(maxs >= mins)):
+        return None
+    margin = 0.01 * (maxs - mins) + 2 * step + 1e-9
+    return _cached_polynomial(frame, crs, tuple(mins - margin), tuple(maxs + margin))
 
 
 @lru_cache(maxsize=32)
@@ -580,7 +762,7 @@ def _copc_chunks(p: Path, header: Any, frame: EnuFrame, crs: str, footprint: Bas
     lo = np.array([*(lo - margin), header.mins[2] - 1.0])
     hi = np.array([*(hi + margin), header.maxs[2] + 1.0])
     try:
-        with laspy.CopcReader.open(p) as copc:
+        with laspy.CopcReader.open(p, decompression_selection=_needed_fields()) as copc:
             yield copc.query(bounds=laspy.copc.Bounds(lo, hi))
     except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, EOFError, struct.error) as exc:
         raise _read_error(p, exc) from None
