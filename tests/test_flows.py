@@ -38,7 +38,7 @@ def tiny_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from agloc.synthetic import simulate
 
     out = tmp_path_factory.mktemp("tiny-city")
-    simulate(out, length_m=80.0, seed=1, margin_m=50.0, als_spacing_m=0.35)
+    simulate(out, length_m=80.0, seed=1, margin_m=50.0, als_spacing_m=0.35, camera_rate_hz=2.0)
     # Short submaps so the 80 m drive has several registrations to run in parallel and to resume.
     city_file = out / "city.yaml"
     doc = yaml.safe_load(city_file.read_text())

@@ -22,7 +22,8 @@ def test_poses_follow_a_shifted_als(tmp_path: Path) -> None:
     from agloc.synthetic import simulate
 
     city = tmp_path / "city"
-    simulate(city, length_m=80.0, seed=2, margin_m=50.0, als_spacing_m=0.35, als_offset_enu=tuple(OFFSET))
+    simulate(city, length_m=80.0, seed=2, margin_m=50.0, als_spacing_m=0.35, camera_rate_hz=2.0,
+             als_offset_enu=tuple(OFFSET))
     doc = yaml.safe_load((city / "city.yaml").read_text())
     doc.setdefault("processing", {}).setdefault("submaps", {}).update({"length_m": 25.0, "overlap_m": 5.0})
     (city / "city.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))

@@ -94,7 +94,10 @@ class Render:
 class Renderer:
     """Renders one camera model's view of a mesh from any pose (pixel rays cached)."""
 
-    def __init__(self, mesh: SceneMesh, layout: CityLayout, camera: CameraModel) -> None:
+    def __init__(self, mesh: SceneMesh, layout: CityLayout, camera: CameraModel, cast_threads: int = 0) -> None:
+        """``cast_threads``: threads of open3d's ray caster (0 = all cores; 1 in a render worker
+        process, where the parallelism comes from the processes)."""
+        self.cast_threads = cast_threads
         self.mesh = mesh
         self.layout = layout
         self.camera = camera
@@ -103,37 +106,72 @@ class Renderer:
 
     def render(self, T_map_cam: np.ndarray, geometry: bool = True) -> Render:
         """The view from the camera pose ``T_map_cam`` (4, 4); ``geometry=False`` skips the normal
-        image (what the bag writer needs is the colour image only)."""
+        image (what the bag writer needs is the colour image only).
+
+        Shading and texture are computed for the pixels that hit the scene only, in float32: the
+        bag writer renders ten or more frames a second of drive, so this is the simulator's
+        hottest loop (map coordinates of a few km keep better than 1 mm in float32)."""
         import open3d as o3d
 
         cam = self.camera
+        n_pix = len(self._unit32)
         R = T_map_cam[:3, :3].astype(np.float32)
-        origin = T_map_cam[:3, 3]
-        rays = np.empty((len(self._unit32), 6), np.float32)
+        origin = T_map_cam[:3, 3].astype(np.float32)
+        d_w = _rotate(self._unit32, R)  # (N, 3) map-frame ray directions
+        rays = np.empty((n_pix, 6), np.float32)
         rays[:, :3] = origin
-        np.matmul(self._unit32, R.T, out=rays[:, 3:])
-        ans = self.mesh.raycaster().cast_rays(o3d.core.Tensor.from_numpy(rays))
+        rays[:, 3:] = d_w
+        ans = self.mesh.raycaster().cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.cast_threads)
         t = ans["t_hit"].numpy()
         hit = np.isfinite(t)
-        tri = np.where(hit, ans["primitive_ids"].numpy().astype(np.int64), -1)
-        nrm = ans["primitive_normals"].numpy()
-        d_w = rays[:, 3:]
-        depth = np.where(hit, t * self._unit32[:, 2], np.float32(np.inf)).astype(np.float32)
-        t0 = np.where(hit, t, 0.0).astype(np.float32)
-        nrm *= -np.sign(np.einsum("ij,ij->i", nrm, d_w))[:, None]  # normals face the camera
-        pts = origin + d_w * t0[:, None]
-        albedo = surface_albedo(self.mesh, self.layout, pts, np.maximum(tri, 0))
-        shade = (0.5 + 0.6 * np.clip(nrm @ _SUN.astype(np.float32), 0.0, 1.0))[:, None]
-        up = np.clip(d_w[:, 2:3], 0.0, 1.0)  # sky: brighter towards the horizon
-        sky = np.array([0.62, 0.75, 0.95], np.float32) - up * np.array([0.25, 0.2, 0.05], np.float32)
-        rgb = np.where(hit[:, None], albedo * shade, sky)
-        img = (np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8).reshape(cam.height, cam.width, 3)
+        idx = np.flatnonzero(hit)
+        tri_hit = ans["primitive_ids"].numpy()[idx].astype(np.int64)
+        nrm = ans["primitive_normals"].numpy()[idx]
+        d_hit = d_w[idx]
+        t_hit = t[idx]
+        flip = np.einsum("ij,ij->i", nrm, d_hit) > 0  # normals face the camera
+        nrm[flip] *= -1.0
+        pts = d_hit * t_hit[:, None]
+        pts += origin
+        albedo = surface_albedo(self.mesh, self.layout, pts, tri_hit)
+        shade = nrm[:, 0] * _SUN32[0] + nrm[:, 1] * _SUN32[1] + nrm[:, 2] * _SUN32[2]
+        np.clip(shade, 0.0, 1.0, out=shade)
+        shade *= 0.6
+        shade += 0.5
+        albedo *= shade[:, None]
+        np.clip(albedo, 0.0, 1.0, out=albedo)
+        albedo *= 255.0
+        flat = np.empty((n_pix, 3), np.uint8)
+        flat[idx] = albedo
+        sky = np.flatnonzero(~hit)  # brighter towards the horizon
+        up = np.clip(d_w[sky, 2:3], 0.0, 1.0)
+        flat[sky] = (_SKY - up * _SKY_GRADIENT) * 255.0
+        img = flat.reshape(cam.height, cam.width, 3)
+        depth = np.full(n_pix, np.inf, np.float32)
+        depth[idx] = t_hit * self._unit32[idx, 2]
+        tri = np.full(n_pix, -1, np.int64)
+        tri[idx] = tri_hit
         normal = np.zeros((0, 0, 3), np.float32)
         if geometry:
-            normal = np.where(hit[:, None], nrm, 0.0).astype(np.float32).reshape(cam.height, cam.width, 3)
+            full = np.zeros((n_pix, 3), np.float32)
+            full[idx] = nrm
+            normal = full.reshape(cam.height, cam.width, 3)
         return Render(img, depth.reshape(cam.height, cam.width), normal, tri.reshape(cam.height, cam.width))
 
 
+def _rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(N, 3) rows of ``v`` rotated by ``R`` (3, 3), without BLAS: right after open3d's ray
+    casting its worker threads still spin, and a BLAS call that wakes its own threads then takes
+    tens of milliseconds instead of one."""
+    out = v[:, 0:1] * R[:, 0]
+    out += v[:, 1:2] * R[:, 1]
+    out += v[:, 2:3] * R[:, 2]
+    return out
+
+
+_SUN32 = _SUN.astype(np.float32)
+_SKY = np.array([0.62, 0.75, 0.95], np.float32)
+_SKY_GRADIENT = np.array([0.25, 0.2, 0.05], np.float32)
 _LATTICE = np.random.default_rng(20190517).random(1 << 16)
 
 
@@ -162,20 +200,43 @@ def value_noise(p: np.ndarray, scale_m: float, seed: int) -> np.ndarray:
     return out
 
 
+_NOISE_PERIOD = 1024
+"""Lattice cells before the 2D noise repeats: 154 m at the finest (0.15 m) scale, far beyond what
+one image or one SfM window sees, so the repetition cannot create false matches."""
+_NOISE_TABLES: dict[int, np.ndarray] = {}
+
+
+def _noise_table(seed: int) -> np.ndarray:
+    """Flattened (P + 1) x (P + 1) float32 lattice values, wrapped by one row and column so the
+    (i + 1) neighbours need no modulo."""
+    table = _NOISE_TABLES.get(seed)
+    if table is None:
+        base = np.random.default_rng([20190517, seed]).random((_NOISE_PERIOD, _NOISE_PERIOD), dtype=np.float32)
+        table = np.pad(base, ((0, 1), (0, 1)), mode="wrap").ravel()
+        _NOISE_TABLES[seed] = table
+    return table
+
+
 def value_noise_2d(uv: np.ndarray, scale_m: float, seed: int) -> np.ndarray:
-    """(N,) smooth value noise in [0, 1] of surface coordinates (N, 2) with feature size ``scale_m``."""
-    q = uv / scale_m
+    """(N,) float32 smooth value noise in [0, 1] of surface coordinates (N, 2) with feature size
+    ``scale_m`` (bilinear on a smoothstep, over a periodic lattice table)."""
+    table = _noise_table(seed)
+    q = np.asarray(uv, np.float32) * np.float32(1.0 / scale_m)
     i = np.floor(q)
     f = q - i
     f = f * f * (3 - 2 * f)
-    i = i.astype(np.int64)
-    a = _hash(i[:, 0], i[:, 1], 0, seed)
-    b = _hash(i[:, 0] + 1, i[:, 1], 0, seed)
-    c = _hash(i[:, 0], i[:, 1] + 1, 0, seed)
-    d = _hash(i[:, 0] + 1, i[:, 1] + 1, 0, seed)
-    top = a + (b - a) * f[:, 0]
-    bot = c + (d - c) * f[:, 0]
-    return top + (bot - top) * f[:, 1]
+    i32 = i.astype(np.int32) & (_NOISE_PERIOD - 1)
+    row = _NOISE_PERIOD + 1
+    k = i32[:, 0] * row + i32[:, 1]
+    a = table.take(k)
+    c = table.take(k + 1)
+    k += row
+    b = table.take(k)
+    d = table.take(k + 1)
+    fx, fy = f[:, 0], f[:, 1]
+    top = a + (b - a) * fx
+    bot = c + (d - c) * fx
+    return top + (bot - top) * fy
 
 
 _FACADE_COLOURS = np.array([[0.78, 0.74, 0.66], [0.62, 0.60, 0.58], [0.72, 0.56, 0.46], [0.85, 0.84, 0.80],
@@ -183,22 +244,33 @@ _FACADE_COLOURS = np.array([[0.78, 0.74, 0.66], [0.62, 0.60, 0.58], [0.72, 0.56,
 
 
 def surface_albedo(mesh: SceneMesh, layout: CityLayout, points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(N, 3) RGB albedo in [0, 1] of surface points (N, 3) on triangles (N,)."""
+    """(N, 3) float32 RGB albedo in [0, 1] of surface points (N, 3) on triangles (N,)."""
     mat = mesh.material[tri]
-    points = np.asarray(points, np.float64)
+    points = np.asarray(points, np.float32)
     out = np.zeros((len(points), 3), np.float32)
     # texture coordinates on the surface: (along the wall, height) on walls, (x, y) elsewhere
     wall = mesh.is_wall[tri]
-    s_wall = np.einsum("ij,ij->i", points, mesh.tangent[tri])
-    uv = np.where(wall[:, None], np.column_stack([s_wall, points[:, 2]]), points[:, :2])
+    uv = points[:, :2].copy()
+    w_idx = np.flatnonzero(wall)
+    s_wall = np.einsum("ij,ij->i", points[w_idx], mesh.tangent[tri[w_idx]].astype(np.float32))
+    uv[w_idx, 0] = s_wall
+    uv[w_idx, 1] = points[w_idx, 2]
     n1 = value_noise_2d(uv, 0.15, 1)
     n2 = value_noise_2d(uv, 2.0, 2)
+    s_of = np.zeros(len(points), np.float32)
+    s_of[w_idx] = s_wall
 
-    m = mat == MAT_ROAD
-    if m.any():
+    def rows(code: int) -> np.ndarray:
+        return np.flatnonzero(mat == code)
+
+    m = rows(MAT_ROAD)
+    if len(m):
         p = points[m]
-        uv = layout.unwarp(p[:, :2])
-        dist, along, _ = street_distance(layout, uv)
+        grid = np.empty((len(m), 2), np.float32)  # layout.unwarp in float32
+        grid[:, 0] = p[:, 0] - np.float32(layout.warp_amp_m) * np.sin(
+            np.float32(2 * np.pi / layout.warp_wavelength_m) * p[:, 1])
+        grid[:, 1] = p[:, 1]
+        dist, along, _ = street_distance(layout, grid)
         g = 0.26 + 0.10 * n1[m] + 0.08 * n2[m]
         half = layout.street_width_m / 2.0
         centre = (dist < 0.12) & (np.mod(along, 6.0) < 3.0)
@@ -207,41 +279,42 @@ def surface_albedo(mesh: SceneMesh, layout: CityLayout, points: np.ndarray, tri:
         to_junction = np.abs(along - P * np.round(along / P))
         zebra = (to_junction > half + 1.0) & (to_junction < half + 4.0) & (np.mod(dist, 1.2) < 0.6) & (dist < half - 1)
         g = np.where(centre | edge | zebra, 0.85 + 0.05 * n1[m], g)
-        out[m] = g[:, None] * np.array([1.0, 1.0, 1.02])
-    m = mat == MAT_SIDEWALK
-    if m.any():
+        out[m] = g[:, None] * np.array([1.0, 1.0, 1.02], np.float32)
+    m = rows(MAT_SIDEWALK)
+    if len(m):
         p = points[m]
         tile = (np.mod(p[:, 0], 0.6) < 0.04) | (np.mod(p[:, 1], 0.6) < 0.04)
         g = 0.55 + 0.12 * n1[m] + 0.1 * n2[m] - 0.18 * tile
-        out[m] = g[:, None] * np.array([1.0, 0.97, 0.92])
-    m = mat == MAT_GRASS
-    if m.any():
+        out[m] = g[:, None] * np.array([1.0, 0.97, 0.92], np.float32)
+    m = rows(MAT_GRASS)
+    if len(m):
         out[m] = np.column_stack([0.25 + 0.1 * n1[m], 0.45 + 0.2 * n1[m] * n2[m], 0.18 + 0.05 * n2[m]])
-    m = mat == MAT_FACADE
-    if m.any():
-        p = points[m]
+    m = rows(MAT_FACADE)
+    if len(m):
+        z = points[m, 2]
         obj = mesh.object_id[tri[m]]
-        base = _FACADE_COLOURS[np.mod(obj * 7 + 3, len(_FACADE_COLOURS))]
-        s = s_wall[m]
-        wpitch = 2.6 + 0.6 * _hash(obj, obj, obj, 5)
+        base = _FACADE_COLOURS[np.mod(obj * 7 + 3, len(_FACADE_COLOURS))].astype(np.float32)
+        s = s_of[m]
+        wpitch = (2.6 + 0.6 * _hash(obj, obj, obj, 5)).astype(np.float32)
         fx = np.mod(s / wpitch, 1.0)
-        fz = np.mod(p[:, 2] / 3.3, 1.0)
+        fz = np.mod(z / np.float32(3.3), 1.0)
         window = (fx > 0.18) & (fx < 0.82) & (fz > 0.28) & (fz < 0.85)
-        wid = _hash(np.floor(s / wpitch), np.floor(p[:, 2] / 3.3), obj, 11)
+        wid = _hash(np.floor(s / wpitch), np.floor(z / np.float32(3.3)), obj, 11).astype(np.float32)
         glass = np.column_stack([0.18 + 0.3 * wid, 0.22 + 0.3 * wid, 0.28 + 0.3 * wid])
-        wall = base * (0.8 + 0.25 * n2[m] + 0.1 * n1[m])[:, None]
-        out[m] = np.where(window[:, None], glass, wall)
-    m = mat == MAT_ROOF
-    if m.any():
-        out[m] = (0.42 + 0.15 * n1[m] + 0.15 * n2[m])[:, None] * np.array([0.95, 0.9, 0.88])
-    m = mat == MAT_CROWN
-    if m.any():
-        leaf = value_noise(points[m], 0.12, 3)
+        wall_rgb = base * (0.8 + 0.25 * n2[m] + 0.1 * n1[m])[:, None]
+        out[m] = np.where(window[:, None], glass, wall_rgb)
+    m = rows(MAT_ROOF)
+    if len(m):
+        out[m] = (0.42 + 0.15 * n1[m] + 0.15 * n2[m])[:, None] * np.array([0.95, 0.9, 0.88], np.float32)
+    m = rows(MAT_CROWN)
+    if len(m):
+        leaf = value_noise(points[m].astype(np.float64), 0.12, 3).astype(np.float32)
         out[m] = np.column_stack([0.12 + 0.12 * leaf, 0.30 + 0.25 * leaf * n1[m], 0.10 + 0.06 * leaf])
-    m = mat == MAT_TRUNK
-    if m.any():
-        out[m] = (0.3 + 0.1 * n1[m])[:, None] * np.array([1.0, 0.75, 0.5])
-    m = mat == MAT_CONCRETE
-    if m.any():
-        out[m] = (0.62 + 0.15 * n1[m] + 0.12 * n2[m])[:, None] * np.array([1.0, 0.98, 0.95])
-    return np.clip(out, 0.0, 1.0)
+    m = rows(MAT_TRUNK)
+    if len(m):
+        out[m] = (0.3 + 0.1 * n1[m])[:, None] * np.array([1.0, 0.75, 0.5], np.float32)
+    m = rows(MAT_CONCRETE)
+    if len(m):
+        out[m] = (0.62 + 0.15 * n1[m] + 0.12 * n2[m])[:, None] * np.array([1.0, 0.98, 0.95], np.float32)
+    np.clip(out, 0.0, 1.0, out=out)
+    return out

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import logging
+import os
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -24,10 +25,11 @@ import numpy as np
 from agloc.errors import ConfigError
 from agloc.geo import EnuFrame
 from agloc.synthetic.als import AlsParams, scan_als
-from agloc.synthetic.camera import CameraModel, Renderer
+from agloc.synthetic.camera import CameraModel
 from agloc.synthetic.gnss import simulate_gnss, simulate_ins
 from agloc.synthetic.imu import ImuNoise, simulate_imu
 from agloc.synthetic.mls import LidarParams, simulate_sweeps
+from agloc.synthetic.render_pool import render_frames
 from agloc.synthetic.scene import Scene, build_scene
 from agloc.synthetic.trajectory import DriveParams, PoseSampler, Route, TrueMotion, drive, plan_route
 from agloc.synthetic.writer import MessageFactory, Stream, _ns, write_als_tiles, write_bag, write_text
@@ -103,10 +105,14 @@ class _Rig:
     lever_arm_m: list[float]
 
 
-def _rig(profile: str, camera_rate_hz: float, azimuth_step_deg: float) -> _Rig:
+def _rig(profile: str, camera_rate_hz: float | None, azimuth_step_deg: float) -> _Rig:
     from agloc.profiles import get_profile
 
     prof = get_profile(profile)
+    if camera_rate_hz is None:
+        camera_rate_hz = prof.camera.rate_hz  # the real camera's rate (UrbanNav's ZED2: 15 Hz)
+    if not camera_rate_hz > 0:
+        raise ConfigError(f"camera_rate_hz must be positive, got {camera_rate_hz}")
     T_cam_lidar_nominal = np.asarray(prof.T_cam_lidar, np.float64)
     # the camera is mounted a little off the nominal rotation, as a real calibration finds it
     T_cam_lidar = _T(_rot(0.6, -0.8, 0.4), [0.0, 0.0, 0.0]) @ T_cam_lidar_nominal
@@ -161,7 +167,7 @@ class World:
     rngs: dict[str, np.random.Generator]
 
 
-def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: float = 2.0,
+def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: float | None = None,
                lidar_azimuth_step_deg: float = 1.0, pitch_m: float | None = None, margin_m: float = 120.0,
                epoch_change: float = 0.0) -> World:
     """The deterministic world of ``simulate`` (the same arguments give the same city and drive)."""
@@ -203,13 +209,15 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
 
     Options (defaults sized for a 1 km drive in under 3 minutes on two cores):
       als_spacing_m (0.25), als_offset_enu (0, 0, 0) m: shift of the ALS georeferencing,
-      epoch_change (0.0): fraction of buildings in only one epoch, camera_rate_hz (2.0),
+      epoch_change (0.0): fraction of buildings in only one epoch, camera_rate_hz (the profile's: 15 for urbannav, 10 otherwise),
       lidar_azimuth_step_deg (1.0), margin_m (120): ALS and city beyond the route's blocks,
       pitch_m (from the length): block pitch, tile_m (250), sequence ("seq01"),
+      render_workers (auto: up to 2 processes when there are 200 frames or more, else 0 = render
+      in this process; the images are the same bytes either way),
       progress (callable(stage, done, total)).
     """
     known = {"als_spacing_m", "als_offset_enu", "epoch_change", "camera_rate_hz", "lidar_azimuth_step_deg",
-             "margin_m", "pitch_m", "tile_m", "sequence", "progress"}
+             "margin_m", "pitch_m", "tile_m", "sequence", "progress", "render_workers"}
     unknown = sorted(set(options) - known)
     if unknown:
         raise ConfigError(f"simulate: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -220,7 +228,8 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     if len(offset) != 3:
         raise ConfigError(f"als_offset_enu needs 3 values (east, north, up metres), got {offset}")
     epoch_change = float(options.get("epoch_change", 0.0))
-    camera_rate = float(options.get("camera_rate_hz", 2.0))
+    camera_rate = options.get("camera_rate_hz")
+    camera_rate = None if camera_rate is None else float(camera_rate)
     az_step = float(options.get("lidar_azimuth_step_deg", 1.0))
     margin = float(options.get("margin_m", 120.0))
     tile_m = float(options.get("tile_m", 250.0))
@@ -326,16 +335,21 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
             progress("lidar", k + 1, len(lidar_stamps))
             yield _ns(sw.stamp), rig.lidar_topic, data
 
-    renderer = Renderer(mesh_mls, scene.layout, rig.camera)
     cam_poses = cam_sampler.poses(cam_stamps)
+    render_workers = options.get("render_workers")
+    if render_workers is None:
+        render_workers = min(2, os.cpu_count() or 1) if len(cam_stamps) >= 200 else 0
+    raw_image = rig.camera_msgtype == "sensor_msgs/msg/Image"
 
     def camera_stream() -> Iterator[tuple[int, str, bytes]]:
-        for k, t in enumerate(cam_stamps):
-            rgb = renderer.render(cam_poses[k], geometry=False).rgb
-            if rig.camera_msgtype == "sensor_msgs/msg/Image":
-                data = fac.image(float(t), "camera", rgb)
+        frames = render_frames(mesh_mls, scene.layout, rig.camera, cam_poses,
+                               encoding="rgb" if raw_image else "jpeg", workers=render_workers)
+        for k, (t, frame) in enumerate(zip(cam_stamps, frames, strict=True)):
+            if raw_image:
+                assert isinstance(frame, np.ndarray)
+                data = fac.image(float(t), "camera", frame)
             else:
-                data = fac.compressed_image(float(t), "camera", rgb)
+                data = fac.compressed_image(float(t), "camera", frame)
             progress("camera", k + 1, len(cam_stamps))
             yield _ns(float(t)), rig.camera_topic, data
 

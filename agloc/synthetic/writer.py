@@ -254,13 +254,18 @@ class MessageFactory:
                                                data=np.ascontiguousarray(rgb).reshape(-1))
         return self.serialize(msg, "sensor_msgs/msg/Image")
 
-    def compressed_image(self, stamp: float, frame_id: str, rgb: np.ndarray, quality: int = 90) -> bytes:
-        from PIL import Image
+    def compressed_image(self, stamp: float, frame_id: str, rgb: np.ndarray | bytes, quality: int = 90) -> bytes:
+        """``rgb``: (H, W, 3) uint8, or JPEG bytes already encoded (by a render worker)."""
+        if isinstance(rgb, bytes):
+            jpeg = rgb
+        else:
+            from PIL import Image
 
-        buf = io.BytesIO()
-        Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+            buf = io.BytesIO()
+            Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+            jpeg = buf.getvalue()
         msg = self.t["sensor_msgs/msg/CompressedImage"](header=self.header(stamp, frame_id), format="jpeg",
-                                                         data=np.frombuffer(buf.getvalue(), np.uint8))
+                                                         data=np.frombuffer(jpeg, np.uint8))
         return self.serialize(msg, "sensor_msgs/msg/CompressedImage")
 
     def inspvax(self, stamp: float, frame_id: str, lat: float, lon: float, h_ell: float, undulation: float,
