@@ -356,6 +356,12 @@ class LoopParams(_Model):
     max_deviation_deg: float = Field(10.0, gt=0, description="...or this much rotation away from it, deg")
     consistency_m: float = Field(1.0, gt=0, description="loops whose corrections disagree with the others' "
                                  "consensus by more than this are rejected, m")
+    max_pairs_per_submap: int | None = Field(2, ge=1, description="candidate pairs kept per submap, its best by "
+                                             "IoU (a pair stays if either end keeps it); null keeps all. Bounds "
+                                             "the pairs to linear in the submaps")
+    prior_trust_deg: float = Field(2.0, gt=0, description="a loop refined from its odometry prior skips the "
+                                   "global (FPFH + RANSAC) stage if GICP moved the prior by less than "
+                                   "ransac_distance_m and this rotation, deg")
 
 
 class GraphParams(_Model):

@@ -40,16 +40,12 @@ from agloc.errors import RegistrationError
 
 log = logging.getLogger(__name__)
 
-MAX_PAIRS_PER_SUBMAP = 2
-"""Each submap keeps its this-many best-IoU candidate partners (a pair stays if either end keeps it).
-
-On the 1 km city the revisit of a block gave every submap ~5 overlapping partners, the outer ones at
-IoU ~0.4 and fitness ~0.55; keeping 2 (13 of 17 pairs) moved the graph's keyframe ATE from 0.0183 to
-0.0186 m RMS, while all of them grow with the square of the passes over a block."""
-
-PRIOR_TRUST_DEG = 2.0
-"""A prior-refined loop skips the global stage only if GICP rotated the prior by less than this (and
-moved it by less than ``ransac_distance_m``): 2 deg moves a point 25 m away (half a submap) ~0.9 m."""
+# Why the defaults of LoopParams.max_pairs_per_submap (2) and prior_trust_deg (2.0):
+# On the 1 km city the revisit of a block gave every submap ~5 overlapping partners, the outer ones at
+# IoU ~0.4 and fitness ~0.55; keeping 2 (13 of 17 pairs) moved the graph's keyframe ATE from 0.0183 to
+# 0.0186 m RMS, while all of them grow with the square of the passes over a block. A prior-refined
+# loop skips the global stage only if GICP rotated the prior by less than prior_trust_deg (and moved
+# it by less than ransac_distance_m): 2 deg moves a point 25 m away (half a submap) ~0.9 m.
 
 CACHE_SUBMAPS = 12
 """Prepared submaps kept per process (~14 MB each for a 100k-point submap): pairs come sorted by i,
@@ -82,17 +78,22 @@ class LoopResult:
         return d
 
 
+_FROM_PARAMS: Any = object()
+
+
 def find_candidates(footprints: list[Any], stamps: list[float], params: LoopParams, *,
-                    max_per_submap: int | None = MAX_PAIRS_PER_SUBMAP) -> list[tuple[int, int]]:
+                    max_per_submap: int | None = _FROM_PARAMS) -> list[tuple[int, int]]:
     """Pairs (i, j), i < j, whose footprints overlap by IoU >= threshold and whose stamps differ enough.
 
     footprints: shapely Polygons in the map frame (ENU metres), one per submap. stamps: (S,) seconds.
     max_per_submap: a pair is kept only if it is among the ``max_per_submap`` highest-IoU pairs of i
     or of j (ties by index), so every submap with a revisit keeps its best ones and the number of pairs
-    stays linear in the number of submaps; None keeps them all.
+    stays linear in the number of submaps; None keeps them all (default: ``params.max_pairs_per_submap``).
     """
     from shapely.strtree import STRtree
 
+    if max_per_submap is _FROM_PARAMS:
+        max_per_submap = params.max_pairs_per_submap
     if len(footprints) != len(stamps):
         raise RegistrationError(f"find_candidates: {len(footprints)} footprints but {len(stamps)} stamps")
     if max_per_submap is not None and max_per_submap < 1:
@@ -330,7 +331,7 @@ def register_loop(
     points_i, points_j: (N, 3) float64, metres, in each submap's anchor frame. T_i_j_init: (4, 4)
     prior from the initial trajectory. Never raises for a poor fit: ``accepted`` says it.
     prior_first: accept the prior's GICP refinement without the global stage when it passes every
-    check and moved the prior by less than ``ransac_distance_m`` / :data:`PRIOR_TRUST_DEG` (RANSAC,
+    check and moved the prior by less than ``ransac_distance_m`` / ``prior_trust_deg`` (RANSAC,
     with that inlier distance, could not tell such poses apart); False always runs both hypotheses.
     ``method`` says which hypothesis won: "prior" (global stage run and lost, or skipped: "prior-only")
     or "fpfh-ransac".
@@ -359,7 +360,7 @@ def register_loop(
     best = refine("prior", T0)
     dev = _deviation(T0, best[2])
     trusted = (prior_first and not _problems(best[0], best[1], *dev, params)
-               and dev[0] <= params.ransac_distance_m and dev[1] <= PRIOR_TRUST_DEG)
+               and dev[0] <= params.ransac_distance_m and dev[1] <= params.prior_trust_deg)
     if trusted:
         best = (*best[:4], "prior-only")
     else:

@@ -583,6 +583,9 @@ def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn =
         by_id = {s["id"]: s for s in subs}
         loops = timed("loops", lambda: [register_one_loop(ctx, by_id[i], by_id[j])
                                         for i, j in stage_loop_candidates(ctx, subs)])
+        from agloc.loops import clear_cache
+
+        clear_cache()
     timed("graph", lambda: stage_graph(ctx, regs, loops))
     timed("package", lambda: stage_package(ctx, release_dir))
     progress(1.0, "done")

@@ -15,6 +15,7 @@ from typing import Any
 
 from prefect import flow, get_run_logger, unmapped
 
+from agloc.loops import clear_cache as clear_loop_cache
 from agloc.pipeline import SequenceContext, atomic_write_json, file_sha256
 from agloc.redact import install_log_redaction, redact
 from tasks import frontend, graph, ingest, package
@@ -79,6 +80,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
             by_id = {s["id"]: s for s in subs}
             loops = [f.result() for f in frontend.register_loop.map(
                 ctx=unmapped(ctx), sub_i=[by_id[i] for i, _ in pairs], sub_j=[by_id[j] for _, j in pairs])]
+            clear_loop_cache()  # the prepared submaps of the thread runner's loop tasks (bounded LRU)
         table(f"{key}-loops", [{k: v for k, v in lp.items() if k not in ("T_i_j", "information")} for lp in loops]
               or [{"loops": "none found"}], f"Loop closures of {city.name}/{sequence}")
 
