@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import subprocess
 import sys
@@ -23,13 +22,19 @@ AGLOC = [sys.executable, "-m", "agloc.cli"]
 
 
 def _run(cmd: list[str]) -> tuple[float, float]:
-    """Wall seconds and peak RSS (GiB) of the largest process the command ran."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    """Wall seconds and peak resident memory (GiB) of the command's whole process tree (render
+    workers and process task runners included)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _memory import PeakTreeMemory
+
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=ROOT)
+    proc = subprocess.Popen(cmd, cwd=ROOT)
+    with PeakTreeMemory(proc.pid) as mem:
+        rc = proc.wait()
     wall = time.perf_counter() - t0
-    peak_kib = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
-    return wall, peak_kib / 1024**2
+    if rc != 0:
+        raise subprocess.CalledProcessError(rc, cmd)
+    return wall, mem.peak_gib
 
 
 def main() -> None:
@@ -46,7 +51,7 @@ def main() -> None:
         shutil.rmtree(city, ignore_errors=True)
         sim_s, sim_gib = _run([*AGLOC, "synth", "--out", str(city), "--length-m", str(args.length_m),
                                "--seed", str(args.seed)])
-        print(f"simulation: {sim_s:.1f} s, peak {sim_gib:.2f} GiB (largest process)")
+        print(f"simulation: {sim_s:.1f} s, peak {sim_gib:.2f} GiB (process tree)")
     work, rel = args.out / "work", args.out / "releases"
     shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(rel, ignore_errors=True)

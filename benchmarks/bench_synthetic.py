@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import resource
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,18 +24,26 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="keep the city here (default: temporary)")
     args = ap.parse_args()
 
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _memory import PeakTreeMemory
+
     from agloc.synthetic import simulate
 
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_synthetic_"))
     try:
         t0 = time.perf_counter()
-        s = simulate(out, length_m=args.length_m, seed=args.seed, profile=args.profile)
+        c0 = time.process_time()
+        with PeakTreeMemory() as mem:
+            s = simulate(out, length_m=args.length_m, seed=args.seed, profile=args.profile)
         wall = time.perf_counter() - t0
-        peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # Linux: KiB
+        cpu_main = time.process_time() - c0
+        cpu_children = sum(resource.getrusage(resource.RUSAGE_CHILDREN)[:2])
+        peak_gib = mem.peak_gib
         size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1024**2
         print(f"synthetic city: profile {args.profile}, {args.length_m:.0f} m drive ({s.duration_s:.0f} s)")
         print(f"  wall time       {wall:7.1f} s   (target <= 180 s)")
-        print(f"  peak memory     {peak_gib:7.2f} GiB (target <= 4 GiB)")
+        print(f"  peak memory     {peak_gib:7.2f} GiB (target <= 4 GiB; this process and its render workers)")
+        print(f"  CPU             {cpu_main + cpu_children:7.1f} s   ({cpu_main:.1f} s main, {cpu_children:.1f} s workers)")
         print(f"  output size     {size:7.0f} MiB")
         for stage, sec in s.timings.items():
             print(f"  stage {stage:<10} {sec:7.1f} s")

@@ -1,0 +1,67 @@
+"""Peak resident memory of a whole process tree (this process or a child and all their
+descendants), sampled from /proc: ``ru_maxrss`` reports one process only, and the simulator and the
+build run work in child processes (render workers, process task runners)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+from pathlib import Path
+
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def _children() -> dict[int, list[int]]:
+    tree: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        tree.setdefault(ppid, []).append(int(d.name))
+    return tree
+
+
+def tree_rss_bytes(root: int) -> int:
+    """Current resident bytes of ``root`` and all its descendants."""
+    tree = _children()
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            total += int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * _PAGE
+        todo.extend(tree.get(pid, []))
+    return total
+
+
+class PeakTreeMemory:
+    """Context manager sampling the tree's resident memory every ``interval_s``; ``peak_gib`` after."""
+
+    def __init__(self, root: int | None = None, interval_s: float = 0.25) -> None:
+        self.root = root or os.getpid()
+        self.interval_s = interval_s
+        self.peak_bytes = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak_bytes = max(self.peak_bytes, tree_rss_bytes(self.root))
+            self._stop.wait(self.interval_s)
+
+    def __enter__(self) -> PeakTreeMemory:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak_bytes = max(self.peak_bytes, tree_rss_bytes(self.root))
+
+    @property
+    def peak_gib(self) -> float:
+        return self.peak_bytes / 1024**3
