@@ -489,3 +489,23 @@ def test_foreign_message_definition_is_a_bag_error(tmp_path: Path) -> None:
         w.write(c, 1_000_000_000, ts.serialize_ros1(T["sensor_msgs/msg/Imu"](header=hdr, value=1.0), IMU))
     with pytest.raises(BagError, match=r"foreign\.bag: topic '/imu/data': a sensor_msgs/msg/Imu message lacks"):
         read_imu(p, get_profile("urbannav").imu)
+
+
+@pytest.mark.parametrize("ros2", [False, True])
+def test_image_stamps_from_the_header_bytes_match_deserialized(tmp_path: Path, rng: np.random.Generator,
+                                                               ros2: bool) -> None:
+    """Image stamps are read from the serialized header (ROS1 and CDR) without deserializing frames:
+    they must be the stamps the full deserialization gives, to the nanosecond."""
+    cam = get_profile("urbannav").camera.model_copy(update={"width": 8, "height": 6})
+    b = BagBuilder(ros2=ros2)
+    stamps = [T0 + 0.066666667 * k + 1e-9 * k for k in range(5)]
+    imgs = [rng.integers(0, 255, (6, 8, 3), dtype=np.uint8) for _ in stamps]
+    for t, img in zip(stamps, imgs, strict=True):
+        b.add(cam.topic, "sensor_msgs/msg/Image", t, b.image(t, img))
+    path = b.write(tmp_path / ("cam_ros2" if ros2 else "cam.bag"))
+    st = image_stamps(path, cam)
+    full = [f.stamp for f in iter_images(path, cam)]
+    np.testing.assert_array_equal(st, np.asarray(full))
+    np.testing.assert_allclose(st, stamps, atol=1e-9)
+    (frame,) = list(iter_images(path, cam, stamps=[st[3]]))
+    np.testing.assert_array_equal(frame.image, imgs[3])

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import io
 import logging
+import struct
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -553,15 +554,27 @@ def read_gnss(path: str | Path, profile: SensorProfile, *, span_file: str | None
 # camera
 
 
+def _header_stamp(raw: bytes, ros2: bool, where: str) -> float:
+    """The header stamp (s) of a serialized message whose first field is a std_msgs/Header (Image,
+    CompressedImage), read without deserializing the rest: a camera topic is most of a bag's bytes,
+    and its stamps are needed for every frame, its pixels only for the frames released."""
+    if ros2:  # CDR: 4-byte encapsulation header (byte 1: 0 big, 1 little endian), then int32 sec, uint32 nanosec
+        if len(raw) < 12:
+            raise BagError(f"{where}: a message of {len(raw)} bytes is too short for its header (truncated)")
+        sec, nsec = struct.unpack("<iI" if raw[1] == 1 else ">iI", raw[4:12])
+    else:  # ROS1: uint32 seq, uint32 sec, uint32 nsec
+        if len(raw) < 12:
+            raise BagError(f"{where}: a message of {len(raw)} bytes is too short for its header (truncated)")
+        _seq, sec, nsec = struct.unpack("<III", raw[:12])
+    return float(sec) + float(nsec) * 1e-9
+
+
 def image_stamps(path: str | Path, camera: CameraSensor) -> np.ndarray:
     """(N,) header stamps (s) of ``camera.topic`` in bag order; no image is decoded."""
     with _Bag(path) as bag:
         conns = bag.connections(camera.topic, [camera.msgtype], "camera")
-        out = []
-        for conn, _t, raw in bag.messages(conns, camera.topic):
-            m = bag.deserialize(raw, conn.msgtype, camera.topic)
-            with _msg_fields(f"{bag.where}: topic {camera.topic!r}", conn.msgtype):
-                out.append(_stamp(m))
+        where = f"{bag.where}: topic {camera.topic!r}"
+        out = [_header_stamp(raw, bag.ros2, where) for _conn, _t, raw in bag.messages(conns, camera.topic)]
     s = np.asarray(out, dtype=np.float64)
     if not np.all(np.isfinite(s)):
         raise BagError(f"{path}: topic {camera.topic!r}: an image header stamp is not finite")
@@ -629,14 +642,15 @@ def iter_images(path: str | Path, camera: CameraSensor, stamps: Sequence[float] 
     with _Bag(path) as bag:
         conns = bag.connections(camera.topic, [camera.msgtype], "camera")
         for conn, _t, raw in bag.messages(conns, camera.topic):
-            m = bag.deserialize(raw, conn.msgtype, camera.topic)
-            with _msg_fields(f"{bag.where}: topic {camera.topic!r}", conn.msgtype):
-                t = _stamp(m)
-            if want is not None:
+            if want is not None:  # skip the frames not asked for before deserializing them
+                t = _header_stamp(raw, bag.ros2, f"{bag.where}: topic {camera.topic!r}")
                 i = int(np.searchsorted(want, t - _STAMP_MATCH_S))
                 if i >= want.size or abs(want[i] - t) > _STAMP_MATCH_S:
                     continue
                 found[i] = True
+            m = bag.deserialize(raw, conn.msgtype, camera.topic)
+            with _msg_fields(f"{bag.where}: topic {camera.topic!r}", conn.msgtype):
+                t = _stamp(m)
             where = f"{bag.where}: topic {camera.topic!r} at {t:.6f}"
             with _msg_fields(where, conn.msgtype):
                 img = (_decode_compressed_image(m, camera, where) if conn.msgtype == COMPRESSED_IMAGE
