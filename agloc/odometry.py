@@ -114,10 +114,15 @@ def _gyro_rotation(imu: ImuData, R_lidar_imu: np.ndarray, t0: float, t1: float) 
     """
     if len(imu) < 2 or imu.stamps[0] > t0 or imu.stamps[-1] < t1 or t1 <= t0:
         return None
-    inner = imu.stamps[(imu.stamps > t0) & (imu.stamps < t1)]
+    # only the samples around [t0, t1] matter (linear interpolation between neighbours): slicing them
+    # first keeps this O(log n) in the sequence's IMU length instead of O(n) per sweep
+    lo = max(int(np.searchsorted(imu.stamps, t0, side="right")) - 1, 0)
+    hi = min(int(np.searchsorted(imu.stamps, t1, side="left")) + 1, len(imu))
+    stamps, gyro = imu.stamps[lo:hi], imu.gyro[lo:hi]
+    inner = stamps[(stamps > t0) & (stamps < t1)]
     grid = np.concatenate([[t0], inner, [t1]])
     mid = 0.5 * (grid[1:] + grid[:-1])
-    w = np.column_stack([np.interp(mid, imu.stamps, imu.gyro[:, k]) for k in range(3)])
+    w = np.column_stack([np.interp(mid, stamps, gyro[:, k]) for k in range(3)])
     steps = Rotation.from_rotvec(w * np.diff(grid)[:, None]).as_matrix()
     cum = np.empty((len(grid), 3, 3))
     cum[0] = np.eye(3)
@@ -171,8 +176,8 @@ def deskew(scan: LidarScan, T_start_t: MotionModel | np.ndarray) -> np.ndarray:
     T = model(uq * _TIME_QUANTUM_S)
     if T.shape != (len(uq), 4, 4):
         raise AglocError(f"deskew: motion model returned shape {T.shape}, expected ({len(uq)}, 4, 4)")
-    R = T[inv, :3, :3]
-    return np.einsum("nij,nj->ni", R, pts) + T[inv, :3, 3]
+    A = T[inv, :3, :]  # (N, 3, 4): each point's [R | t]; columns times coordinates beat a batched einsum
+    return A[:, :, 0] * pts[:, 0:1] + A[:, :, 1] * pts[:, 1:2] + A[:, :, 2] * pts[:, 2:3] + A[:, :, 3]
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,9 +293,15 @@ def _prepare_sweep(first: LidarScan, t_mid: float, twist: np.ndarray, imu: ImuDa
             model = imu_motion(imu, T_imu_lidar, first.stamp, duration, twist[3:])
         if model is None:
             model = constant_velocity(twist)
-        p = deskew(first, model)
         T_mid_first = invert_T(model(np.array([t_mid]))[0])
-        p = p @ T_mid_first[:3, :3].T + T_mid_first[:3, 3]
+        start_model = model
+
+        def mid_model(t: np.ndarray) -> np.ndarray:
+            # straight into the mid-sweep frame: one transform per firing time, not a second pass
+            # over every point
+            return T_mid_first @ start_model(t)
+
+        p = deskew(first, mid_model)
     else:
         p = np.asarray(first.points_lidar, dtype=np.float64)
     pc, _ = small_gicp.preprocess_points(p, downsampling_resolution=params.voxel_size_m,
