@@ -65,10 +65,50 @@ def main() -> None:
     print(f"stages: {sum(stages.values()):.1f} s in all")
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
         print(f"  {k:14s} {v:8.2f} s  {100 * v / max(sum(stages.values()), 1e-9):5.1f} %")
+    seq_rel = next(rel.glob("*/synthetic/seq01"))
+    print("floors (the same files decoded and encoded, nothing else):")
+    for k, v in floors(city / "city.yaml", work, seq_rel).items():
+        print(f"  {k:40s} {v:8.2f} s")
     p, r, c = acc["position_error_m"], acc["rotation_error_deg"], acc.get("checkpoint_error_m") or {}
     print(f"image poses: position mean {p['mean']:.4f} m, max {p['max']:.4f} m; rotation mean "
           f"{r['mean']:.4f} deg, max {r['max']:.4f} deg; checkpoints avg {c.get('avg', float('nan')):.4f} m, "
           f"max {c.get('max', float('nan')):.4f} m over {acc['n_poses']} poses")
+
+
+def floors(city_file: Path, work: Path, release_seq: Path) -> dict[str, float]:
+    """Seconds of the work no implementation of a stage can avoid, measured here on the same files:
+    decoding every LiDAR sweep of the bag (odometry's floor), decoding every LAZ tile the build
+    fetched (ALS features' floor), decoding the released frames from the bag and JPEG-encoding them
+    (packaging's floor)."""
+    import io
+
+    import laspy
+    import numpy as np
+    from PIL import Image
+
+    from agloc.config import load_city
+    from agloc.io import rosbag
+
+    city = load_city(city_file)
+    seq = city.sequences[0]
+    bag = city.resolve(seq.bag)
+    out: dict[str, float] = {}
+    t0 = time.perf_counter()
+    n = sum(1 for _ in rosbag.iter_scans(bag, city.sensors.lidar))
+    out[f"bag decode, {n} LiDAR sweeps"] = time.perf_counter() - t0
+    tiles = sorted((work / "cache" / "tiles").rglob("*.la[sz]"))
+    t0 = time.perf_counter()
+    pts = sum(len(laspy.read(p).points) for p in tiles)
+    out[f"LAZ decode, {len(tiles)} tiles, {pts / 1e6:.1f} M points"] = time.perf_counter() - t0
+    stamps = np.loadtxt(release_seq / "times.txt", ndmin=1)
+    t0 = time.perf_counter()
+    frames = [f.image for f in rosbag.iter_images(bag, city.sensors.camera, stamps)]
+    out[f"bag decode, {len(frames)} released images"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for img in frames:
+        Image.fromarray(img).save(io.BytesIO(), format="JPEG", quality=city.processing.packaging.jpeg_quality)
+    out[f"JPEG encode, {len(frames)} images"] = time.perf_counter() - t0
+    return out
 
 
 if __name__ == "__main__":
