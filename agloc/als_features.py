@@ -22,7 +22,10 @@ from __future__ import annotations
 
 import io
 import logging
-from collections.abc import Callable, Iterable
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,11 +106,15 @@ def _voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
     """
     if voxel <= 0 or len(points) == 0:
         return np.arange(len(points))
-    # a grid fixed in the ENU frame (not at the region's corner): overlapping streaming regions thin alike
-    key = np.floor(points / voxel).astype(np.int64)
-    key -= key.min(axis=0)
-    span = key.max(axis=0) + 1
-    code = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    # a grid fixed in the ENU frame (not at the region's corner): overlapping streaming regions thin alike;
+    # one column at a time, so the temporaries are (N,) and not (N, 3)
+    code = np.zeros(len(points), np.int64)
+    for i in range(3):
+        k = np.floor(points[:, i] / voxel).astype(np.int64)
+        k -= k.min()
+        code *= int(k.max()) + 1
+        code += k
+        del k
     order = np.argsort(code)
     sc = code[order]
     start = np.flatnonzero(np.r_[True, sc[1:] != sc[:-1]])
@@ -117,12 +124,25 @@ def _voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
 def _components(pairs: np.ndarray, n: int) -> np.ndarray:
     """Connected-component label (n,) of a graph on n nodes given by (M, 2) edges.
 
-    Weak components of the directed graph are the undirected ones, without the transpose scipy
-    builds for ``directed=False``.
+    The CSR matrix is built directly (no COO sum of duplicates, no index sort, float64 data as
+    csgraph wants it); weak components of the directed graph are the undirected ones.
     """
-    g = csr_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    rows = pairs[:, 0]
+    order = np.argsort(rows)
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+    g = csr_matrix((np.ones(len(pairs)), pairs[order, 1], indptr), shape=(n, n))
     _, lab = connected_components(g, directed=True, connection="weak")
     return lab
+
+
+def _class_mask(cls: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    """``np.isin(cls, classes)``; a 256-entry table for uint8 LAS classes (several times faster)."""
+    if cls.dtype == np.uint8:
+        table = np.zeros(256, bool)
+        table[classes[(classes >= 0) & (classes < 256)]] = True
+        return table[cls]
+    return np.isin(cls, classes)
 
 
 def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: RegistrationParams) -> np.ndarray:
@@ -166,6 +186,46 @@ def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: Regist
             & (coherent[r] > 0.8) & (coherent[c] > 0.8))
     lab = _components(np.c_[r[good], c[good]], nv)
     return lab[inv]
+
+
+def _reaching(points: np.ndarray, core: Bounds, reach: float, params: RegistrationParams) -> np.ndarray:
+    """Mask of the non-ground points (N, 3) that can shape a region core's features.
+
+    Points are grouped by plan connectivity: cells of ``supervoxel_m`` (the supervoxel grid seen from
+    above), joined when within ``ceil(roof_link_m / supervoxel_m)`` cells of each other. A supervoxel
+    segment, a linked roof and a point's nearest neighbours (within a cell size) never span two
+    groups, so a group none of whose points lies within ``reach`` of the core affects nothing that
+    the core keeps: such groups (buildings and trees wholly inside the margin) are dropped before
+    the eigen features. Only a point whose k nearest neighbours reach beyond a cell size (an isolated
+    return) can see a dropped neighbour.
+    """
+    cell = params.supervoxel_m
+    n_off = max(1, int(np.ceil(params.roof_link_m / cell)))
+    kx = np.floor(points[:, 0] / cell).astype(np.int64)
+    ky = np.floor(points[:, 1] / cell).astype(np.int64)
+    kx -= kx.min()
+    ky -= ky.min()
+    sy = int(ky.max()) + 1
+    ucode, inv = np.unique(kx * sy + ky, return_inverse=True)
+    inv = inv.ravel()
+    ux, uy = ucode // sy, ucode % sy
+    rows, cols = [], []
+    for a in range(n_off + 1):
+        for b in range(-n_off, n_off + 1):
+            if (a, b) <= (0, 0):
+                continue  # the forward half of the neighbourhood
+            qy = uy + b
+            q = (ux + a) * sy + qy
+            pos = np.minimum(np.searchsorted(ucode, q), len(ucode) - 1)
+            hit = (qy >= 0) & (qy < sy) & (ucode[pos] == q)
+            rows.append(np.nonzero(hit)[0])
+            cols.append(pos[hit])
+    lab = _components(np.c_[np.concatenate(rows), np.concatenate(cols)], len(ucode))
+    near = ((points[:, 0] >= core[0] - reach) & (points[:, 0] < core[2] + reach)
+            & (points[:, 1] >= core[1] - reach) & (points[:, 1] < core[3] + reach))
+    keep = np.zeros(int(lab.max()) + 1, bool)
+    keep[lab[inv[near]]] = True
+    return keep[lab[inv]]
 
 
 def _roofs(points: np.ndarray, planarity: np.ndarray, normals: np.ndarray, spacing: float,
@@ -327,21 +387,26 @@ def extract_als_features(
 def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes: tuple[int, ...] | list[int],
              params: RegistrationParams, core: Bounds | None = None) -> AlsFeatures:
     """:func:`extract_als_features` on checked input; ``core`` (streaming) limits the work to what a
-    region's core needs: ground within ``_GROUND_MARGIN_M`` of it, façades of roofs that reach it."""
-    ground_ids = np.asarray(list(ground_classes))
+    region's core needs: ground within ``_GROUND_MARGIN_M`` of it, non-ground points plan-connected
+    to it (:func:`_reaching`), façades of roofs that reach it."""
+    ground_ids = np.asarray(list(ground_classes), dtype=np.int64)
     if core is not None:
         m = _GROUND_MARGIN_M
         far = ((pts[:, 0] < core[0] - m) | (pts[:, 0] >= core[2] + m)
                | (pts[:, 1] < core[1] - m) | (pts[:, 1] >= core[3] + m))
-        drop = far & np.isin(cls, ground_ids)
+        drop = far & _class_mask(cls, ground_ids)
         if drop.any():
             pts, cls = pts[~drop], cls[~drop]
     keep = _voxel_keep_one(pts, params.als_voxel_m)
     pts, cls = pts[keep], cls[keep]
     spacing = max(spacing_m, params.als_voxel_m)
-    is_ground = np.isin(cls, ground_ids)
+    is_ground = _class_mask(cls, ground_ids)
     g_pts, ng_pts = pts[is_ground], pts[~is_ground]
     ng_cls = cls[~is_ground]
+    if core is not None and len(ng_pts):
+        # reach: façade points lie up to the outline offset outside their roof's points
+        reaching = _reaching(ng_pts, core, params.facade_offset_factor * spacing + spacing, params)
+        ng_pts, ng_cls = ng_pts[reaching], ng_cls[reaching]
     # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
     g_pts = g_pts[_voxel_keep_one(g_pts, params.ground_voxel_m)]
     k = params.feature_k
@@ -360,7 +425,7 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
                                  np.full(int(is_roof.sum()), params.roof_weight, np.float32), spacing_m))
         other = ~is_roof & finite & (np.nan_to_num(fn.scattering, nan=1.0) < params.other_max_scattering)
         # vegetation moves with wind and season, noise is noise: neither is a registration surface
-        other &= ~np.isin(ng_cls, np.asarray(params.other_exclude_classes, dtype=np.int64))
+        other &= ~_class_mask(ng_cls, np.asarray(params.other_exclude_classes, dtype=np.int64))
         parts.append(AlsFeatures(ng_pts[other], fn.normals[other], np.full(int(other.sum()), KIND_OTHER, np.uint8),
                                  np.full(int(other.sum()), params.other_weight, np.float32), spacing_m))
         if params.use_facades and len(g_pts):
@@ -374,38 +439,71 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
 
 
 def extract_als_features_streaming(
-    read_region: Callable[[tuple[float, float, float, float]], tuple[np.ndarray, np.ndarray]],
-    bounds_enu: tuple[float, float, float, float],
+    read_region: Callable[[Bounds], tuple[np.ndarray, np.ndarray]],
+    bounds_enu: Bounds,
     *,
     spacing_m: float,
     ground_classes: tuple[int, ...] | list[int] = (2,),
     params: RegistrationParams | None = None,
-) -> Iterable[AlsFeatures]:
-    """Features of a large area, one square region at a time (memory bounded by one region).
+    workers: int = 2,
+) -> Iterator[AlsFeatures]:
+    """Features of a large area, one square region at a time (memory bounded by ``workers`` regions).
 
     read_region: given (xmin, ymin, xmax, ymax) in ENU metres, returns (points_enu (N, 3), classes (N,))
-    of the ALS inside it (e.g. a COPC bounds query). bounds_enu: the area (xmin, ymin, xmax, ymax).
+    of the ALS inside it (e.g. a COPC bounds query); it is called from one thread at a time, so it
+    need not be thread-safe. bounds_enu: the area (xmin, ymin, xmax, ymax).
     Each region of ``params.region_size_m`` is read with ``params.region_margin_m`` around it so roofs
     crossing its border are whole; a region yields only the points inside its core. Work outside the
     core is limited to what the core needs: roofs (and so non-ground features) over the whole window,
     ground only within a few metres of the core, façades only of roofs that reach the core.
+    workers: regions processed at once, in threads (numpy, scipy, Open3D and shapely release the GIL
+    for most of the work); results come in the same order as with one worker.
     """
     params = params if params is not None else RegistrationParams()
     x0, y0, x1, y1 = bounds_enu
     if not (x1 > x0 and y1 > y0):
         raise AglocError(f"extract_als_features_streaming: empty bounds {bounds_enu}")
+    if spacing_m <= 0:
+        raise AglocError(f"extract_als_features_streaming: spacing_m must be positive, got {spacing_m}")
+    if workers < 1:
+        raise AglocError(f"extract_als_features_streaming: workers must be at least 1, got {workers}")
     size, margin = params.region_size_m, params.region_margin_m
-    for xa in np.arange(x0, x1, size):
-        for ya in np.arange(y0, y1, size):
-            xb, yb = min(xa + size, x1), min(ya + size, y1)
+    cores = [(float(xa), float(ya), min(float(xa) + size, x1), min(float(ya) + size, y1))
+             for xa in np.arange(x0, x1, size) for ya in np.arange(y0, y1, size)]
+    read_lock = threading.Lock()
+
+    def one(core: Bounds) -> AlsFeatures | None:
+        xa, ya, xb, yb = core
+        with read_lock:
             pts, cls = read_region((xa - margin, ya - margin, xb + margin, yb + margin))
-            if len(pts) == 0:
-                continue
-            pts, cls = _checked(pts, cls, spacing_m)
-            f = _extract(pts, cls, spacing_m, ground_classes, params, core=(xa, ya, xb, yb))
-            p = f.points
-            core = (p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb)
-            yield f.select(core)
+        if len(pts) == 0:
+            return None
+        pts, cls = _checked(pts, cls, spacing_m)
+        f = _extract(pts, cls, spacing_m, ground_classes, params, core=core)
+        p = f.points
+        return f.select((p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb))
+
+    if workers == 1:
+        for core in cores:
+            part = one(core)
+            if part is not None:
+                yield part
+        return
+    ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="als-region")
+    try:
+        pending: deque[Future[AlsFeatures | None]] = deque()
+        for core in cores:
+            pending.append(ex.submit(one, core))
+            if len(pending) >= workers:
+                part = pending.popleft().result()
+                if part is not None:
+                    yield part
+        while pending:
+            part = pending.popleft().result()
+            if part is not None:
+                yield part
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
 
 
 def save_features(features: AlsFeatures, path: str | Path) -> Path:

@@ -114,6 +114,48 @@ def test_streaming_matches_whole_area(city, features) -> None:  # type: ignore[n
         assert abs(v - whole[k]) <= 0.08 * whole[k], (k, v, whole[k])
 
 
+def test_streaming_core_work_changes_nothing_in_the_core(city) -> None:  # type: ignore[no-untyped-def]
+    """Dropping far ground, unconnected margin objects and their façades keeps the core's features exact."""
+    from agloc.als_features import _extract
+
+    _, pts, cls, _ = city
+    core = (-30.0, -25.0, 20.0, 25.0)
+    params = RegistrationParams()
+
+    def in_core(f):  # type: ignore[no-untyped-def]
+        p = f.points
+        return f.select((p[:, 0] >= core[0]) & (p[:, 0] < core[2]) & (p[:, 1] >= core[1]) & (p[:, 1] < core[3]))
+
+    full = in_core(_extract(pts, cls, SPACING, (2,), params))
+    lean = in_core(_extract(pts, cls, SPACING, (2,), params, core=core))
+    assert full.counts() == lean.counts() and len(full) > 1000
+    for f in (full, lean):
+        order = np.lexsort(f.points.T)
+        f.points, f.normals, f.kind = f.points[order], f.normals[order], f.kind[order]
+    np.testing.assert_array_equal(full.points, lean.points)
+    np.testing.assert_array_equal(full.kind, lean.kind)
+    np.testing.assert_allclose(full.normals, lean.normals, atol=1e-6)
+
+
+def test_streaming_workers_give_the_same_parts(city) -> None:  # type: ignore[no-untyped-def]
+    _, pts, cls, _ = city
+
+    def read(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+        m = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
+        return pts[m], cls[m]
+
+    bounds = (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()) + 1, float(pts[:, 1].max()) + 1)
+    params = RegistrationParams(region_size_m=60.0, region_margin_m=30.0)
+    one = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=1))
+    two = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=2))
+    assert len(one) == len(two) > 2
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.kind, b.kind)
+    with pytest.raises(AglocError, match="workers"):
+        list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=0))
+
+
 def test_save_load_plot_round_trip(tmp_path: Path, features) -> None:  # type: ignore[no-untyped-def]
     p = save_features(features, tmp_path / "f" / "als.npz")
     g = load_features(p)
