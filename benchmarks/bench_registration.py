@@ -10,8 +10,9 @@ Scenes are the seeded cities of ``tests/als_scene.py`` (and, with ``--synth DIR`
    errors, for three ALS targets: no façades, completed façades on the roof outline (default),
    and the outline pushed out by half the ALS spacing;
 3. small_gicp against Open3D's generalized ICP on the same pairs, same schedule, same start;
-4. streaming feature extraction over a large area (square ``--area-m``, ``--spacing``):
-   points/s, extrapolated time for 1 km^2, peak memory (RSS).
+4. streaming feature extraction over a large area (square ``--area-m``, ``--spacing``; ``--area-only``
+   runs this alone): the area is simulated first as 50 m tiles on disk, then streamed in a fresh
+   process (reads included): wall and CPU seconds, per km^2, peak RSS of that process.
 """
 
 from __future__ import annotations
@@ -138,12 +139,19 @@ def main() -> None:
     ap.add_argument("--area-m", type=float, default=500.0, help="side of the square streaming area, m")
     ap.add_argument("--spacing", type=float, default=0.15, help="ALS spacing of the streaming area, m")
     ap.add_argument("--skip-area", action="store_true")
+    ap.add_argument("--area-only", action="store_true", help="only the streaming feature extraction (4.)")
+    ap.add_argument("--region-m", type=float, default=0.0, help="streaming region side, m (0: the default)")
+    ap.add_argument("--workers", type=int, default=2, help="streaming regions processed at once")
+    ap.add_argument("--repeats", type=int, default=1, help="streaming runs (each in a fresh process)")
     ap.add_argument("--synth", type=Path, default=None, help="also run on a city written by `agloc synth`")
     ap.add_argument("--synth-only", action="store_true")
     args = ap.parse_args()
     synth_variants = {"no facades": RegistrationParams(use_facades=False),
                       "facades (default)": RegistrationParams(),
                       "facades, refined at weight 0.5": RegistrationParams(facade_weight=0.5, other_weight=0.5)}
+    if args.area_only:
+        _streaming_area(args)
+        return
     if args.synth is not None:
         _synthetic_city(args.synth, synth_variants)
         if args.synth_only:
@@ -212,45 +220,108 @@ def main() -> None:
 
     if args.skip_area:
         return
-    side = args.area_m
-    print(f"== streaming feature extraction: {side:.0f} m x {side:.0f} m at {args.spacing} m spacing")
-    big = make_city(seed=5, half_length_m=side / 2 + 40)
-    rows_y = 90.0  # the street scene is 90 m wide; repeat it north to fill the square
+    _streaming_area(args)
 
-    sim_time = [0.0]
-    n_points = [0]
+
+_TILE_M = 50.0  # the simulated ALS is stored as tiles of this side, read back like a tiled COPC
+
+
+def _simulate_tiles(root: Path, side: float, spacing: float, margin: float) -> int:
+    """Simulate the square area (plus margin) once, as .npy tiles under root; returns the point count.
+
+    The 90 m wide street scene is repeated north to fill the square: each strip is rotated back into
+    scene coordinates, so that strips meet without gaps and the area has the full density of
+    ``spacing`` (1 / spacing^2 points per m^2 top-down).
+    """
+    big = make_city(seed=5, half_length_m=side / 2 + margin + 40)
+    rows_y = 90.0
+    lo, hi = -side / 2 - margin, side / 2 + margin
+    n = 0
+    for i, xa in enumerate(np.arange(lo, hi, _TILE_M)):
+        xb = min(xa + _TILE_M, hi)
+        strips_p, strips_c = [], []
+        for k in range(int(np.floor(lo / rows_y)), int(np.ceil(hi / rows_y)) + 1):
+            pp, cc = sample_als(big, spacing_m=spacing, x_range=(xa, xb), half_width_m=rows_y / 2,
+                                seed=abs(k * 7919 + i * 31 + 100000))
+            pp = pp @ big.R_map_scene  # map -> scene coordinates (row vectors)
+            pp[:, 1] += k * rows_y
+            strips_p.append(pp)
+            strips_c.append(cc)
+        p, c = np.concatenate(strips_p), np.concatenate(strips_c)
+        keep = (p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= lo) & (p[:, 1] < hi)
+        p, c = p[keep], c[keep]
+        j = np.floor((p[:, 1] - lo) / _TILE_M).astype(int)
+        for jj in np.unique(j):
+            m = j == jj
+            np.save(root / f"p_{i}_{jj}.npy", p[m])
+            np.save(root / f"c_{i}_{jj}.npy", c[m])
+        n += len(p)
+    return n
+
+
+def _stream_child(root: str, side: float, spacing: float, margin: float, region_m: float, region_margin_m: float,
+                  workers: int, queue: Any) -> None:
+    """Streaming feature extraction over the tiles, in a fresh process so its peak RSS is its own."""
+    import open3d  # noqa: F401  (imports out of the timing)
+    import shapely.geometry  # noqa: F401
+
+    lo = -side / 2 - margin
+    read_s = [0.0]
+    n_read = [0]
 
     def read_region(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
-        out_p, out_c = [], []
-        k0, k1 = int(np.floor(b[1] / rows_y)), int(np.ceil(b[3] / rows_y))
-        for k in range(k0, k1 + 1):
-            pp, cc = sample_als(big, spacing_m=args.spacing, x_range=(b[0], b[2]), half_width_m=rows_y / 2,
-                                seed=abs(k * 7919 + int(b[0]) * 31 + 100000))
-            # the scene is rotated by 20 deg; keep it simple: use scene-aligned coordinates
-            pp[:, 1] += k * rows_y
-            m = (pp[:, 1] >= b[1]) & (pp[:, 1] < b[3]) & (pp[:, 0] >= b[0]) & (pp[:, 0] < b[2])
-            out_p.append(pp[m])
-            out_c.append(cc[m])
-        sim_time[0] += time.perf_counter() - t0
-        pts_r = np.concatenate(out_p)
-        n_points[0] += len(pts_r)
-        return pts_r, np.concatenate(out_c)
+        ps, cs = [], []
+        for i in range(int((b[0] - lo) // _TILE_M), int((b[2] - lo) // _TILE_M) + 1):
+            for j in range(int((b[1] - lo) // _TILE_M), int((b[3] - lo) // _TILE_M) + 1):
+                f = Path(root) / f"p_{i}_{j}.npy"
+                if f.exists():
+                    p = np.load(f)
+                    m = (p[:, 0] >= b[0]) & (p[:, 0] < b[2]) & (p[:, 1] >= b[1]) & (p[:, 1] < b[3])
+                    ps.append(p[m])
+                    cs.append(np.load(Path(root) / f"c_{i}_{j}.npy")[m])
+        read_s[0] += time.perf_counter() - t0
+        n_read[0] += sum(len(p) for p in ps)
+        if not ps:
+            return np.zeros((0, 3)), np.zeros(0, np.uint8)
+        return np.concatenate(ps), np.concatenate(cs)
 
-    params = RegistrationParams()
-    t0 = time.perf_counter()
+    params = RegistrationParams(region_size_m=region_m, region_margin_m=region_margin_m)
+    t0, c0 = time.perf_counter(), time.process_time()
     n_out = 0
     for part in extract_als_features_streaming(read_region, (-side / 2, -side / 2, side / 2, side / 2),
-                                               spacing_m=args.spacing, params=params):
+                                               spacing_m=spacing, params=params, workers=workers):
         n_out += len(part)
-    total = time.perf_counter() - t0
-    feat_time = total - sim_time[0]
-    rate = n_points[0] / feat_time
-    print(f"  {n_points[0]:,} points read (margins included), {n_out:,} feature points out")
-    print(f"  feature time {feat_time:.1f} s (simulation {sim_time[0]:.1f} s excluded) = {rate:,.0f} points/s")
-    per_km2 = n_points[0] * (1e6 / side**2)
-    print(f"  1 km^2 at this spacing: ~{per_km2 / 1e6:.0f} M points -> ~{per_km2 / rate:.0f} s extrapolated")
-    print(f"  peak RSS {_rss_gib():.2f} GiB (whole process)")
+    queue.put((time.perf_counter() - t0, time.process_time() - c0, read_s[0], n_read[0], n_out, _rss_gib()))
+
+
+def _streaming_area(args: argparse.Namespace) -> None:
+    """4. streaming features over a square area: wall and CPU seconds, per km^2, peak RSS of the streaming."""
+    import multiprocessing as mp
+    import tempfile
+
+    side, spacing = args.area_m, args.spacing
+    defaults = RegistrationParams()
+    region_m = args.region_m if args.region_m else defaults.region_size_m
+    margin_m = defaults.region_margin_m
+    print(f"== streaming feature extraction: {side:.0f} m x {side:.0f} m at {spacing} m spacing, regions of "
+          f"{region_m:.0f} m + {margin_m:.0f} m margin, {args.workers} worker(s)")
+    with tempfile.TemporaryDirectory(prefix="agloc-bench-als-") as tmp:
+        t0 = time.perf_counter()
+        n = _simulate_tiles(Path(tmp), side, spacing, margin_m)
+        print(f"  simulated {n:,} points as {_TILE_M:.0f} m tiles in {time.perf_counter() - t0:.0f} s (not timed below)")
+        ctx = mp.get_context("spawn")
+        for rep in range(args.repeats):
+            q = ctx.Queue()
+            proc = ctx.Process(target=_stream_child, args=(tmp, side, spacing, margin_m, region_m, margin_m,
+                                                           args.workers, q))
+            proc.start()
+            wall, cpu, read_s, n_read, n_out, rss = q.get()
+            proc.join()
+            km2 = side**2 / 1e6
+            print(f"  [{rep + 1}/{args.repeats}] {n_read:,} points read (margins included), {n_out:,} feature points "
+                  f"out | wall {wall:.1f} s (reads {read_s:.1f} s), CPU {cpu:.1f} s | per km^2: wall "
+                  f"{wall / km2:.0f} s, CPU {cpu / km2:.0f} s | peak RSS {rss:.2f} GiB")
 
 
 if __name__ == "__main__":
