@@ -495,7 +495,7 @@ def synth(
     profile: Annotated[str, typer.Option("--profile", help="sensor profile: urbannav, urbanloco or helmet")] = "urbannav",
     als_offset: Annotated[str, typer.Option("--als-offset", help="shift of the ALS georeferencing DX,DY,DZ in metres (ENU)")] = "0,0,0",
     als_spacing_m: Annotated[float, typer.Option("--als-spacing-m", help="ALS point spacing, m (0.15..0.25 realistic)")] = 0.25,
-    camera_rate_hz: Annotated[float | None, typer.Option("--camera-rate-hz", help="camera frame rate, Hz (default: the profile's camera, 15 for urbannav, 10 for urbanloco and helmet)")] = None,
+    camera_rate_hz: Annotated[float | None, typer.Option("--camera-rate-hz", help="camera frame rate, Hz (default 10; UrbanNav's ZED2 records at 15)")] = None,
     epoch_change: Annotated[float, typer.Option("--epoch-change", help="fraction of buildings changed between ALS and MLS")] = 0.0,
     margin_m: Annotated[float, typer.Option("--margin-m", help="how far the city and its ALS reach beyond the drive's blocks, m")] = 120.0,
 ) -> None:

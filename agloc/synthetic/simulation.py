@@ -64,6 +64,13 @@ SITES: dict[str, CitySite] = {
 """Registry of the synthetic city sites by sensor profile name (Tsim Sha Tsui, San Francisco, Hankou)."""
 
 
+DEFAULT_CAMERA_RATE_HZ = 10.0
+"""The synthetic camera's default frame rate, or the profile camera's if lower. UrbanNav's ZED2
+records at 15 Hz; 10 Hz (a frame every 0.5 m at the drive's 5 m/s, the spacing the release samples
+images at) keeps a 1 km city within 3 minutes on two cores, where rendering is most of the work.
+``camera_rate_hz=15`` simulates the ZED2's real rate."""
+
+
 def _rot(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
@@ -110,7 +117,7 @@ def _rig(profile: str, camera_rate_hz: float | None, azimuth_step_deg: float) ->
 
     prof = get_profile(profile)
     if camera_rate_hz is None:
-        camera_rate_hz = prof.camera.rate_hz  # the real camera's rate (UrbanNav's ZED2: 15 Hz)
+        camera_rate_hz = min(prof.camera.rate_hz, DEFAULT_CAMERA_RATE_HZ)
     if not camera_rate_hz > 0:
         raise ConfigError(f"camera_rate_hz must be positive, got {camera_rate_hz}")
     T_cam_lidar_nominal = np.asarray(prof.T_cam_lidar, np.float64)
@@ -209,7 +216,7 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
 
     Options (defaults sized for a 1 km drive in under 3 minutes on two cores):
       als_spacing_m (0.25), als_offset_enu (0, 0, 0) m: shift of the ALS georeferencing,
-      epoch_change (0.0): fraction of buildings in only one epoch, camera_rate_hz (the profile's: 15 for urbannav, 10 otherwise),
+      epoch_change (0.0): fraction of buildings in only one epoch, camera_rate_hz (10, or the profile camera's if lower),
       lidar_azimuth_step_deg (1.0), margin_m (120): ALS and city beyond the route's blocks,
       pitch_m (from the length): block pitch, tile_m (250), sequence ("seq01"),
       render_workers (auto: up to 2 processes when there are 200 frames or more, else 0 = render
