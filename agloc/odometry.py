@@ -7,8 +7,9 @@ starting from a motion prediction, then inserted into that map (old voxels expir
 stays bounded). The first pose comes from the reference INS/GNSS trajectory ``initial`` (which may be
 metres off: only relative motion is estimated here). Every ``keyframe_distance_m`` of travel a
 keyframe is kept: its pose, an edge to the previous keyframe with a 6x6 information matrix from the
-GICP Hessian, and its deskewed cloud with ground labels written to an npz file. Scans are consumed
-one at a time and never held, so sequences of any length run in bounded memory.
+GICP Hessian, and its deskewed cloud with ground labels written to an npz file (by a worker process
+when there are two threads or more: see ``run_odometry``). Scans are consumed one at a time and
+never held, so sequences of any length run in bounded memory.
 
 Frames: map = the frame of ``initial`` (the city ENU frame) or of the first scan; lidar = the LiDAR
 frame at a keyframe's stamp. Keyframe stamps are mid-sweep times (header stamp + the middle of the
@@ -25,7 +26,11 @@ small_gicp's normalised covariances to metres and radians (see ``_edge_informati
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -211,6 +216,111 @@ def _voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     return np.asarray(pc.voxel_down_sample(voxel).points)
 
 
+def write_keyframe_cloud(path: Path, points_lidar: np.ndarray, *, index: int, stamp: float,
+                         T_map_lidar: np.ndarray, voxel_m: float, sensor_height_m: float | None) -> None:
+    """Voxelize a deskewed sweep (N, 3) float64 (keyframe LiDAR frame), label its ground and write the
+    keyframe npz (see ``load_keyframe_cloud``). The ground RANSAC is seeded with the keyframe index,
+    so a keyframe's labels do not depend on where (which process) they were computed."""
+    from agloc.ground import segment_ground
+
+    kpts = _voxel_downsample(points_lidar, voxel_m)
+    ground = segment_ground(kpts, sensor_height_hint=sensor_height_m, rng_seed=index)
+    _write_npz_atomic(path, points_lidar=kpts.astype(np.float32), ground=ground, stamp=np.float64(stamp),
+                      T_map_lidar=T_map_lidar, index=np.int64(index))
+
+
+class _KeyframeInline:
+    """Keyframe clouds written in this process, one at a time."""
+
+    def __init__(self, params: OdometryParams) -> None:
+        self._params = params
+
+    def add(self, path: Path, points_lidar: np.ndarray, index: int, stamp: float, T_map_lidar: np.ndarray) -> None:
+        write_keyframe_cloud(path, points_lidar, index=index, stamp=stamp, T_map_lidar=T_map_lidar,
+                             voxel_m=self._params.keyframe_voxel_m, sensor_height_m=self._params.sensor_height_m)
+
+    def close(self) -> None:
+        pass
+
+    def abort(self) -> None:
+        pass
+
+
+class _KeyframeWorker:
+    """Keyframe clouds written by a worker process (``agloc.keyframe_worker``) while this one registers.
+
+    small_gicp and Open3D hold the GIL, so only a second process overlaps the two. Each sweep goes
+    over as an ``.npy`` beside its keyframe (a pipe would block this process while the worker
+    computes); at most ``max_pending`` keyframes are in flight, which bounds memory and disk.
+    ``close`` waits for every keyframe and raises the worker's error, if any.
+    """
+
+    def __init__(self, params: OdometryParams, keyframe_dir: Path, max_pending: int = 8) -> None:
+        self._params = params
+        self._dir = keyframe_dir
+        self._max = max_pending
+        self._pending: list[tuple[int, Path]] = []
+        env = dict(os.environ)
+        env["OMP_NUM_THREADS"] = "1"  # one core for the worker, the rest for the registration
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self._proc = subprocess.Popen([sys.executable, "-m", "agloc.keyframe_worker"], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, text=True, env=env)
+
+    def add(self, path: Path, points_lidar: np.ndarray, index: int, stamp: float, T_map_lidar: np.ndarray) -> None:
+        assert self._proc.stdin is not None
+        src = self._dir / f".sweep_{index:06d}.npy"
+        np.save(src, np.ascontiguousarray(points_lidar, dtype=np.float64))
+        job = {"index": index, "points": str(src), "path": str(path), "stamp": stamp,
+               "T_map_lidar": np.asarray(T_map_lidar, dtype=np.float64).tolist(),
+               "voxel_m": self._params.keyframe_voxel_m, "sensor_height_m": self._params.sensor_height_m}
+        try:
+            self._proc.stdin.write(json.dumps(job) + "\n")
+            self._proc.stdin.flush()
+        except OSError:  # the worker is gone: report its error (or its exit)
+            src.unlink(missing_ok=True)
+            while self._pending:
+                self._wait_one()
+            self.abort()
+            raise AglocError(f"odometry: keyframe worker exited with status {self._proc.returncode} "
+                             f"before keyframe {index}") from None
+        self._pending.append((index, src))
+        while len(self._pending) > self._max:
+            self._wait_one()
+
+    def _wait_one(self) -> None:
+        assert self._proc.stdout is not None
+        line = self._proc.stdout.readline().strip()
+        if not line.startswith("ok "):
+            k = self._pending[0][0] if self._pending else -1
+            self.abort()
+            detail = line.split(" ", 2)[2] if line.startswith("error ") and line.count(" ") >= 2 else \
+                f"the worker exited with status {self._proc.returncode}"
+            raise AglocError(f"odometry: writing keyframe cloud {k} failed: {detail} (see the worker's "
+                             "traceback above)")
+        k = int(line.split()[1])
+        if not self._pending or self._pending[0][0] != k:
+            self.abort()
+            raise AglocError(f"odometry: keyframe worker answered for keyframe {k} out of order")
+        self._pending.pop(0)
+
+    def close(self) -> None:
+        assert self._proc.stdin is not None
+        while self._pending:
+            self._wait_one()
+        self._proc.stdin.close()
+        if self._proc.wait() != 0:
+            raise AglocError(f"odometry: keyframe worker exited with status {self._proc.returncode}")
+
+    def abort(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.kill()
+        self._proc.wait()
+        for _, src in self._pending:
+            src.unlink(missing_ok=True)
+        self._pending.clear()
+
+
 # --------------------------------------------------------------------------------------------
 # Information from the GICP Hessian
 
@@ -277,7 +387,8 @@ def _predict(T_map_prev: np.ndarray, twist: np.ndarray, dt: float, R_prev_cur: n
 
 
 def _prepare_sweep(first: LidarScan, t_mid: float, twist: np.ndarray, imu: ImuData | None,
-                   T_imu_lidar: np.ndarray, can_deskew: bool, params: OdometryParams) -> tuple[np.ndarray, Any]:
+                   T_imu_lidar: np.ndarray, can_deskew: bool, params: OdometryParams,
+                   num_threads: int) -> tuple[np.ndarray, Any]:
     """Deskew a sweep into the LiDAR frame at ``t_mid`` (s after its first point) with the gyro (if it
     covers the sweep) and ``twist``, then downsample with covariances for GICP.
 
@@ -305,7 +416,7 @@ def _prepare_sweep(first: LidarScan, t_mid: float, twist: np.ndarray, imu: ImuDa
     else:
         p = np.asarray(first.points_lidar, dtype=np.float64)
     pc, _ = small_gicp.preprocess_points(p, downsampling_resolution=params.voxel_size_m,
-                                         num_neighbors=params.num_neighbors, num_threads=params.num_threads)
+                                         num_neighbors=params.num_neighbors, num_threads=num_threads)
     if pc.size() < params.min_points:
         raise RegistrationError(f"odometry: scan at {first.stamp:.3f} s has {pc.size()} points after "
                                 f"{params.voxel_size_m} m downsampling, fewer than min_points="
@@ -329,15 +440,36 @@ def run_odometry(
     the IMU frame. initial: T_map_lidar reference trajectory (INS/GNSS) giving the first pose and the
     first velocity; None starts at the identity. keyframe_dir: where keyframe npz files go (None:
     no clouds written). Raises RegistrationError when a sweep has too few points to register.
+
+    With ``params.num_threads >= 2`` and a keyframe_dir, the keyframe clouds (voxelizing, ground,
+    writing: as much CPU as the registration) run in a worker process on one of those threads while
+    this one registers the sweeps with the others; the files are the same as the inline ones for the
+    same registration threads (tests/test_odometry.py).
     """
-    import small_gicp
-
-    from agloc.ground import segment_ground
-
     T_imu_lidar = np.asarray(T_imu_lidar, dtype=np.float64)
     if T_imu_lidar.shape != (4, 4):
         raise AglocError(f"odometry: T_imu_lidar must be a (4, 4) matrix, got {T_imu_lidar.shape}")
     nt = params.num_threads
+    keyframes: _KeyframeInline | _KeyframeWorker | None = None
+    if keyframe_dir is not None:
+        Path(keyframe_dir).mkdir(parents=True, exist_ok=True)
+        if nt >= 2:
+            keyframes, nt = _KeyframeWorker(params, Path(keyframe_dir)), nt - 1
+        else:
+            keyframes = _KeyframeInline(params)
+    try:
+        return _odometry_loop(scans, imu, T_imu_lidar, initial, params, keyframe_dir, keyframes, nt)
+    except BaseException:
+        if keyframes is not None:
+            keyframes.abort()
+        raise
+
+
+def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar: np.ndarray,
+                   initial: Trajectory | None, params: OdometryParams, keyframe_dir: Path | None,
+                   keyframes: _KeyframeInline | _KeyframeWorker | None, nt: int) -> OdometryResult:
+    import small_gicp
+
     voxelmap = small_gicp.GaussianVoxelMap(params.map_voxel_m)
     voxelmap.set_lru(horizon=params.lru_horizon, clear_cycle=params.lru_clear_cycle)
 
@@ -390,7 +522,7 @@ def run_odometry(
         first = LidarScan(stamp + t_lo, scan.points_lidar, t_off - t_lo)
 
         t0 = time.perf_counter()
-        pts, src = _prepare_sweep(first, mid - t_lo, twist, imu, T_imu_lidar, can_deskew, params)
+        pts, src = _prepare_sweep(first, mid - t_lo, twist, imu, T_imu_lidar, can_deskew, params, nt)
         H = np.zeros((6, 6))
         err, n_in = 0.0, 0
         if T_map_prev is None:
@@ -411,7 +543,7 @@ def run_odometry(
             if can_deskew and (np.linalg.norm(new_twist[:3] - twist[:3]) > _REDESKEW_RAD_S
                                or np.linalg.norm(new_twist[3:] - twist[3:]) > _REDESKEW_M_S):
                 pts, src = _prepare_sweep(first, mid - t_lo, new_twist, imu, T_imu_lidar, can_deskew,
-                                          params)
+                                          params, nt)
                 res = small_gicp.align(voxelmap, src, np.asarray(res.T_target_source),
                                        max_correspondence_distance=params.max_correspondence_m,
                                        num_threads=nt, max_iterations=params.max_iterations)
@@ -445,12 +577,9 @@ def run_odometry(
                                           _edge_information(H, err, n_in, params)))
             kf_stamps.append(t_ref)
             kf_poses.append(T_map_cur.copy())
-            if keyframe_dir is not None:
-                kpts = _voxel_downsample(pts, params.keyframe_voxel_m)
-                ground = segment_ground(kpts, sensor_height_hint=params.sensor_height_m, rng_seed=k)
-                path = Path(keyframe_dir) / f"keyframe_{k:06d}.npz"
-                _write_npz_atomic(path, points_lidar=kpts.astype(np.float32), ground=ground,
-                                  stamp=np.float64(t_ref), T_map_lidar=T_map_cur, index=np.int64(k))
+            if keyframes is not None:
+                path = Path(keyframe_dir or ".") / f"keyframe_{k:06d}.npz"
+                keyframes.add(path, pts, k, t_ref, T_map_cur.copy())
                 kf_paths.append(path)
             T_map_last_kf = T_map_cur.copy()
             travel_since_kf = 0.0
@@ -461,6 +590,8 @@ def run_odometry(
 
     if n_scans == 0:
         raise AglocError("odometry: no LiDAR scans were given")
+    if keyframes is not None:
+        keyframes.close()
     wall = time.perf_counter() - t_start
     stats: dict[str, Any] = {
         "scans": n_scans,

@@ -79,9 +79,18 @@ def print_drift(title: str, rows: list[dict[str, float]]) -> None:
 
 
 def _timed_odometry(scans: Iterator, **kw: object) -> tuple[OdometryResult, float]:
-    t = time.perf_counter()
+    """Run and time the odometry; CPU seconds of this process and of its keyframe worker (children)
+    go into ``stats["cpu_s"]`` and ``stats["worker_cpu_s"]`` (wall time alone misleads on a shared machine)."""
+    import resource
+
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    c, t = time.process_time(), time.perf_counter()
     res = run_odometry(scans, **kw)  # type: ignore[arg-type]
-    return res, time.perf_counter() - t
+    wall = time.perf_counter() - t
+    ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    res.stats["cpu_s"] = time.process_time() - c
+    res.stats["worker_cpu_s"] = (ch1.ru_utime + ch1.ru_stime) - (ch.ru_utime + ch.ru_stime)
+    return res, wall
 
 
 def bench_street(length_m: float, keyframe_dir: Path) -> None:
@@ -105,7 +114,8 @@ def bench_street(length_m: float, keyframe_dir: Path) -> None:
         res, wall = _timed_odometry(iter(sweeps), imu=imu if use_imu else None, T_imu_lidar=T_il, initial=initial,
                                     params=OdometryParams(), keyframe_dir=kdir)
         print(f"odometry [{label}]: {res.stats['scans'] / wall:.1f} scans/s ({wall:.1f} s, registration "
-              f"{res.stats['register_s']:.1f} s), {res.stats['keyframes']} keyframes, "
+              f"{res.stats['register_s']:.1f} s, CPU {res.stats['cpu_s']:.1f} s + keyframe worker "
+              f"{res.stats['worker_cpu_s']:.1f} s), {res.stats['keyframes']} keyframes, "
               f"not converged {res.stats['not_converged']}")
         if kdir is None:
             print_drift(f"drift [{label}]", drift_table(res.keyframes, drive.trajectory(res.keyframes.stamps)))
@@ -162,7 +172,8 @@ def bench_city(city_dir: Path) -> None:
             res, wall = _timed_odometry(iter_scans(bag, cfg.sensors.lidar), imu=imu if use_imu else None,
                                         T_imu_lidar=T_il, initial=initial, params=OdometryParams(), keyframe_dir=kd)
             print(f"odometry [{label}]: {res.stats['scans'] / wall:.1f} scans/s incl. bag reading "
-                  f"({res.stats['scans']} scans, {wall:.1f} s), {res.stats['keyframes']} keyframes, "
+                  f"({res.stats['scans']} scans, {wall:.1f} s, CPU {res.stats['cpu_s']:.1f} s + keyframe worker "
+                  f"{res.stats['worker_cpu_s']:.1f} s), {res.stats['keyframes']} keyframes, "
                   f"not converged {res.stats['not_converged']}")
             if kd is None:
                 keep = (res.keyframes.stamps >= truth.stamps[0]) & (res.keyframes.stamps <= truth.stamps[-1])

@@ -285,3 +285,36 @@ def test_sweeps_stamped_at_their_end_give_the_same_keyframes(street: Street, dri
     np.testing.assert_allclose(a.keyframes.poses, b.keyframes.poses, atol=1e-6)
     truth = drive.trajectory(b.keyframes.stamps)
     assert np.linalg.norm(truth.positions - b.keyframes.positions, axis=1).max() < 0.05
+
+
+def test_keyframe_worker_writes_the_same_clouds_as_inline(street: Street, drive: Drive, tmp_path: Path) -> None:
+    """num_threads=2 hands the keyframe clouds to a worker process (registration keeps one thread);
+    num_threads=1 writes them inline with the same one registration thread: the files must agree."""
+    n = 20
+    T_il = _T_imu_lidar()
+    initial = offset_trajectory(drive.trajectory(np.arange(-1.0, n / RATE + 1.0, 0.1)), 1.0, 1.0, 1.0)
+    imu = simulate_imu(drive, -1.0, n / RATE + 1.0, T_il, gyro_noise=1e-3, seed=1)
+    sweeps = list(scans(street, drive, n, LIDAR, seed=6))
+    out = {}
+    for nt in (1, 2):
+        kdir = tmp_path / f"nt{nt}"
+        out[nt] = run_odometry(iter(sweeps), imu=imu, T_imu_lidar=T_il, initial=initial,
+                               params=OdometryParams(keyframe_distance_m=2.0, num_threads=nt), keyframe_dir=kdir)
+        assert sorted(p.name for p in kdir.iterdir()) == sorted(p.name for p in out[nt].keyframe_clouds)
+    np.testing.assert_array_equal(out[1].keyframes.poses, out[2].keyframes.poses)
+    assert len(out[1].keyframe_clouds) == len(out[2].keyframe_clouds) > 5
+    for a, b in zip(out[1].keyframe_clouds, out[2].keyframe_clouds, strict=True):
+        with np.load(a) as za, np.load(b) as zb:
+            assert sorted(za.files) == sorted(zb.files)
+            for key in za.files:
+                np.testing.assert_array_equal(za[key], zb[key])
+
+
+def test_keyframe_worker_error_is_raised(tmp_path: Path) -> None:
+    from agloc.odometry import _KeyframeWorker
+
+    w = _KeyframeWorker(OdometryParams(), tmp_path)
+    w.add(tmp_path / "keyframe_000000.npz", np.zeros((0, 2)), 0, 0.0, np.eye(4))  # (N, 2): not a cloud
+    with pytest.raises(AglocError, match="keyframe cloud 0 failed"):
+        w.close()
+    assert not list(tmp_path.glob(".sweep_*"))
