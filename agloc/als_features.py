@@ -15,7 +15,8 @@ outlines are projected down to the ground to complete the missing façades:
    height near it. Façade points carry their own weight for the registration.
 
 Everything is in the city ENU frame. ``extract_als_features_streaming`` processes a large area in
-square regions with a margin so memory stays bounded.
+square regions with a margin so memory stays bounded (two regions at a time, in threads), and in each
+region does only the work its core needs.
 """
 
 from __future__ import annotations
