@@ -243,6 +243,12 @@ _FACADE_COLOURS = np.array([[0.78, 0.74, 0.66], [0.62, 0.60, 0.58], [0.72, 0.56,
                             [0.55, 0.62, 0.66], [0.70, 0.68, 0.52], [0.60, 0.47, 0.42], [0.80, 0.77, 0.72]])
 
 
+def _frac(x: np.ndarray, period: float) -> np.ndarray:
+    """Fractional part of ``x / period`` in [0, 1) (np.mod without its sign fix-ups: cheaper)."""
+    q = x * np.float32(1.0 / period)
+    return q - np.floor(q)
+
+
 def surface_albedo(mesh: SceneMesh, layout: CityLayout, points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """(N, 3) float32 RGB albedo in [0, 1] of surface points (N, 3) on triangles (N,)."""
     mat = mesh.material[tri]
@@ -252,7 +258,7 @@ def surface_albedo(mesh: SceneMesh, layout: CityLayout, points: np.ndarray, tri:
     wall = mesh.is_wall[tri]
     uv = points[:, :2].copy()
     w_idx = np.flatnonzero(wall)
-    s_wall = np.einsum("ij,ij->i", points[w_idx], mesh.tangent[tri[w_idx]].astype(np.float32))
+    s_wall = np.einsum("ij,ij->i", points[w_idx], np.asarray(mesh.tangent[tri[w_idx]], np.float32))
     uv[w_idx, 0] = s_wall
     uv[w_idx, 1] = points[w_idx, 2]
     n1 = value_noise_2d(uv, 0.15, 1)
@@ -273,17 +279,17 @@ def surface_albedo(mesh: SceneMesh, layout: CityLayout, points: np.ndarray, tri:
         dist, along, _ = street_distance(layout, grid)
         g = 0.26 + 0.10 * n1[m] + 0.08 * n2[m]
         half = layout.street_width_m / 2.0
-        centre = (dist < 0.12) & (np.mod(along, 6.0) < 3.0)
+        centre = (dist < 0.12) & (_frac(along, 6.0) < 0.5)
         edge = np.abs(dist - (half - 0.6)) < 0.1
         P = layout.pitch_m
         to_junction = np.abs(along - P * np.round(along / P))
-        zebra = (to_junction > half + 1.0) & (to_junction < half + 4.0) & (np.mod(dist, 1.2) < 0.6) & (dist < half - 1)
+        zebra = (to_junction > half + 1.0) & (to_junction < half + 4.0) & (_frac(dist, 1.2) < 0.5) & (dist < half - 1)
         g = np.where(centre | edge | zebra, 0.85 + 0.05 * n1[m], g)
         out[m] = g[:, None] * np.array([1.0, 1.0, 1.02], np.float32)
     m = rows(MAT_SIDEWALK)
     if len(m):
         p = points[m]
-        tile = (np.mod(p[:, 0], 0.6) < 0.04) | (np.mod(p[:, 1], 0.6) < 0.04)
+        tile = (_frac(p[:, 0], 0.6) < 0.04 / 0.6) | (_frac(p[:, 1], 0.6) < 0.04 / 0.6)
         g = 0.55 + 0.12 * n1[m] + 0.1 * n2[m] - 0.18 * tile
         out[m] = g[:, None] * np.array([1.0, 0.97, 0.92], np.float32)
     m = rows(MAT_GRASS)
@@ -296,10 +302,12 @@ def surface_albedo(mesh: SceneMesh, layout: CityLayout, points: np.ndarray, tri:
         base = _FACADE_COLOURS[np.mod(obj * 7 + 3, len(_FACADE_COLOURS))].astype(np.float32)
         s = s_of[m]
         wpitch = (2.6 + 0.6 * _hash(obj, obj, obj, 5)).astype(np.float32)
-        fx = np.mod(s / wpitch, 1.0)
-        fz = np.mod(z / np.float32(3.3), 1.0)
+        qx = s / wpitch
+        qz = z * np.float32(1.0 / 3.3)
+        ix, iz = np.floor(qx), np.floor(qz)
+        fx, fz = qx - ix, qz - iz
         window = (fx > 0.18) & (fx < 0.82) & (fz > 0.28) & (fz < 0.85)
-        wid = _hash(np.floor(s / wpitch), np.floor(z / np.float32(3.3)), obj, 11).astype(np.float32)
+        wid = _hash(ix, iz, obj, 11).astype(np.float32)
         glass = np.column_stack([0.18 + 0.3 * wid, 0.22 + 0.3 * wid, 0.28 + 0.3 * wid])
         wall_rgb = base * (0.8 + 0.25 * n2[m] + 0.1 * n1[m])[:, None]
         out[m] = np.where(window[:, None], glass, wall_rgb)
