@@ -454,7 +454,11 @@ def run_odometry(
     if keyframe_dir is not None:
         Path(keyframe_dir).mkdir(parents=True, exist_ok=True)
         if nt >= 2:
-            keyframes, nt = _KeyframeWorker(params, Path(keyframe_dir)), nt - 1
+            try:
+                keyframes, nt = _KeyframeWorker(params, Path(keyframe_dir)), nt - 1
+            except OSError as exc:  # no interpreter to start (embedded Python): everything inline
+                log.warning("odometry: no keyframe worker process (%s); keyframe clouds are written inline", exc)
+                keyframes = _KeyframeInline(params)
         else:
             keyframes = _KeyframeInline(params)
     try:
