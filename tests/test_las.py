@@ -293,3 +293,26 @@ def test_tile_too_large_for_the_polynomial_uses_proj(tmp_path: Path, rng: np.ran
     np.testing.assert_allclose(cloud.points_enu, read_las_enu(f, FRAME, exact=True).points_enu,
                                atol=PIPELINE_TOLERANCE_M)
     np.testing.assert_allclose(cloud.points_enu, FRAME.crs_to_enu(pts, CRS), atol=0.01)
+
+
+def test_damaged_laz_chunk_table_is_refused_before_lazrs(tmp_path: Path, tile_points) -> None:
+    """lazrs allocates what the chunk table and the LASzip VLR say and aborts the process when that
+    fails (a fuzzed file asked for 68 GB): such files are refused with a TileError first."""
+    import laspy
+
+    pts, cls = tile_points
+    f = tmp_path / "good.laz"
+    write_las(f, pts, cls, crs=CRS)
+    data = f.read_bytes()
+    offset = check_las_header(f).offset_to_points
+    with laspy.open(f) as r:
+        record = r.header.vlrs.get("LasZipVlr")[0].record_data
+    table = bytearray(data)
+    table[offset + 7] = 0x40  # the chunk table offset, 2^62
+    vlr = bytearray(data)
+    struct.pack_into("<I", vlr, data.index(record) + 12, 3_573_597_008)  # the VLR's chunk size
+    for name, bad in (("table", table), ("vlr", vlr)):
+        g = tmp_path / f"{name}.laz"
+        g.write_bytes(bytes(bad))
+        with pytest.raises(TileError, match=rf"{name}\.laz: corrupt or truncated LAZ file, damaged chunk table"):
+            read_las_enu(g, FRAME)

@@ -59,6 +59,8 @@ _MIN_LAZ_BYTES_PER_POINT = 0.005
 # most points read_las_enu decodes at once (lazrs decodes the LAZ chunks of one step in parallel)
 _DECODE_STEP = 500_000
 _LAS_HEADER_MIN = 227
+# largest LAZ chunk (points) accepted in a file holding fewer points; writers use 50,000
+_MAX_LAZ_CHUNK_POINTS = 1_000_000
 _VLR_HEADER = 54
 _EVLR_HEADER = 60
 # the point record length each LAS point format needs at least (extra bytes come on top)
@@ -192,6 +194,8 @@ def check_las_header(path: str | Path, *, allow_empty: bool = False) -> LasHeade
             head = fh.read(375)
             info = _check_fixed_header(p, head, size)
             _check_evlrs(p, fh, head, size)
+            if info.compressed and info.point_count:
+                _check_chunk_table(p, fh, info)
     except FileNotFoundError:
         raise TileError(f"{p}: LAS file not found") from None
     except OSError as exc:
@@ -241,6 +245,65 @@ def _check_fixed_header(p: Path, head: bytes, size: int) -> LasHeaderInfo:
         raise TileError(f"{p}: header claims {count} points of {record_len} bytes "
                         f"({count * record_len} bytes) but the file holds {available} (truncated or corrupt)")
     return LasHeaderInfo(str(p), (major, minor), fmt, compressed, int(count), int(offset), int(size))
+
+
+def _check_chunk_table(p: Path, fh: Any, info: LasHeaderInfo) -> None:
+    """The LAZ chunk table, checked before lazrs reads it for decoding: lazrs allocates 16 bytes a
+    chunk and then each chunk's bytes as the table says, and a failed allocation aborts the whole
+    process (a damaged offset gave 2^32 chunks, a 68 GB request). Offset inside the file, a chunk
+    count the points and bytes can hold, entries that add up. Files laspy cannot parse are left to
+    ``_open``, which names the problem."""
+    import laspy
+
+    try:
+        fh.seek(0)
+        header = laspy.LasHeader.read_from(fh)
+        vlrs = header.vlrs.get("LasZipVlr")
+    except Exception:  # laspy raises many types for a broken header; _open reports them
+        return
+    if not vlrs:
+        return
+    fh.seek(info.offset_to_points)
+    raw = fh.read(8)
+    if len(raw) < 8:
+        raise _chunk_table_error(p, f"no chunk table offset at byte {info.offset_to_points}")
+    (table,) = struct.unpack("<q", raw)
+    if table == -1:  # written at the end by a streaming writer: the file's last 8 bytes say where
+        fh.seek(info.file_size - 8)
+        (table,) = struct.unpack("<q", fh.read(8))
+    if not info.offset_to_points + 8 <= table <= info.file_size - 8:
+        raise _chunk_table_error(p, f"the chunk table offset {table} lies outside the point data, bytes "
+                                    f"{info.offset_to_points}..{info.file_size}")
+    fh.seek(table)
+    _, n_chunks = struct.unpack("<II", fh.read(8))
+    if n_chunks > info.point_count or n_chunks > info.point_bytes:
+        raise _chunk_table_error(p, f"{n_chunks} chunks for {info.point_count} points in {info.point_bytes} bytes")
+    import lazrs
+
+    try:
+        fh.seek(info.offset_to_points)
+        laz_vlr = lazrs.LazVlr(vlrs[0].record_data)
+        item_size = int(laz_vlr.item_size())
+        entries = lazrs.read_chunk_table(fh, laz_vlr) or []
+    except BaseException as exc:  # lazrs errors, and Rust panics (pyo3's PanicException is a BaseException)
+        if isinstance(exc, (KeyboardInterrupt, SystemExit, MemoryError)):
+            raise
+        raise _chunk_table_error(p, f"{type(exc).__name__}: {exc}") from None
+    if item_size != header.point_format.size:
+        raise _chunk_table_error(p, f"LASzip VLR says {item_size} bytes a point, the header "
+                                    f"{header.point_format.size}")
+    if sum(int(b) for _, b in entries) > info.point_bytes:
+        raise _chunk_table_error(p, "its chunks add up to more bytes than the file holds")
+    # lazrs allocates a whole chunk (fixed chunking: the VLR's chunk size) however few points are left
+    most = max(info.point_count, _MAX_LAZ_CHUNK_POINTS)
+    if any(int(n) > most for n, _ in entries):
+        raise _chunk_table_error(p, f"a chunk of {max(int(n) for n, _ in entries)} points in a file of "
+                                    f"{info.point_count}")
+
+
+def _chunk_table_error(p: Path, why: str) -> TileError:
+    return TileError(f"{p}: corrupt or truncated LAZ file, damaged chunk table ({why}); delete the cached "
+                     "file so it is downloaded again")
 
 
 def _check_evlrs(p: Path, fh: Any, head: bytes, size: int) -> None:
