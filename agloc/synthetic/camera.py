@@ -117,7 +117,7 @@ class Renderer:
         n_pix = len(self._unit32)
         R = T_map_cam[:3, :3].astype(np.float32)
         origin = T_map_cam[:3, 3].astype(np.float32)
-        d_w = _rotate(self._unit32, R)  # (N, 3) map-frame ray directions
+        d_w = self._unit32 @ R.T  # (N, 3) map-frame ray directions (one BLAS thread: see agloc/__init__)
         rays = np.empty((n_pix, 6), np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = d_w

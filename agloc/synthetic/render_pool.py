@@ -59,43 +59,88 @@ def _render_in_worker(T_map_cam: np.ndarray, encoding: Encoding) -> np.ndarray |
     return _frame(_worker_renderer, T_map_cam, encoding)
 
 
-def render_frames(mesh: SceneMesh, layout: CityLayout, camera: CameraModel, poses_map_cam: np.ndarray, *,
-                  encoding: Encoding = "rgb", workers: int = 0, in_flight: int = 8) -> Iterator[np.ndarray | bytes]:
-    """The frames of camera poses ``poses_map_cam`` (N, 4, 4), in order.
+class FrameSource:
+    """The frames of camera poses ``poses_map_cam`` (N, 4, 4), in order, as an iterator.
 
-    ``workers`` 0 renders in this process; otherwise that many spawned processes render up to
-    ``in_flight`` frames ahead (so memory stays bounded however slowly the frames are consumed).
+    ``workers`` 0 renders in this process, frame by frame as they are asked for. Otherwise that
+    many spawned processes start rendering as soon as the source is made (the simulator makes it
+    before scanning the ALS, so the workers use the core that scan leaves idle) and stay up to
+    ``in_flight`` frames ahead of the consumer, so memory stays bounded however slowly the frames
+    are consumed. ``close()`` (or the context manager) stops the workers.
     """
-    poses = np.asarray(poses_map_cam, np.float64)
-    # frame k repeats frame src[k] when the pose is unchanged (a standing vehicle)
-    same = np.zeros(len(poses), bool)
-    if len(poses) > 1:
-        same[1:] = np.all(poses[1:] == poses[:-1], axis=(1, 2))
-    if workers <= 0:
-        renderer = Renderer(mesh, layout, camera)
-        last: np.ndarray | bytes | None = None
-        for k in range(len(poses)):
-            if not same[k] or last is None:
-                last = _frame(renderer, poses[k], encoding)
-            yield last
-        return
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(_bare_mesh(mesh), layout, camera)) as pool:
-        pending: deque[Future[np.ndarray | bytes] | None] = deque()
-        nxt = 0
-        last_future: Future[np.ndarray | bytes] | None = None
-        for k in range(len(poses)):
-            while nxt < len(poses) and len(pending) < in_flight:
-                if same[nxt] and nxt > 0:
-                    pending.append(None)  # the previous frame again
-                else:
-                    pending.append(pool.submit(_render_in_worker, poses[nxt], encoding))
-                nxt += 1
-            fut = pending.popleft()
-            if fut is None:
-                assert last_future is not None or k == 0
-                fut = last_future
-            assert fut is not None
-            last_future = fut
-            yield fut.result()
+
+    def __init__(self, mesh: SceneMesh, layout: CityLayout, camera: CameraModel, poses_map_cam: np.ndarray, *,
+                 encoding: Encoding = "rgb", workers: int = 0, in_flight: int = 64) -> None:
+        self.poses = np.asarray(poses_map_cam, np.float64)
+        self.encoding: Encoding = encoding
+        self.in_flight = max(1, int(in_flight))
+        # frame k repeats frame k - 1 when the pose is unchanged (a standing vehicle)
+        self.same = np.zeros(len(self.poses), bool)
+        if len(self.poses) > 1:
+            self.same[1:] = np.all(self.poses[1:] == self.poses[:-1], axis=(1, 2))
+        self._k = 0
+        self._last: np.ndarray | bytes | None = None
+        self._renderer: Renderer | None = None
+        self._pool: ProcessPoolExecutor | None = None
+        self._pending: deque[Future[np.ndarray | bytes] | None] = deque()
+        self._next_submit = 0
+        self._last_future: Future[np.ndarray | bytes] | None = None
+        if workers <= 0:
+            self._renderer = Renderer(mesh, layout, camera)
+        else:
+            self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_init_worker, initargs=(_bare_mesh(mesh), layout, camera))
+            self._fill()
+
+    def _fill(self) -> None:
+        assert self._pool is not None
+        while self._next_submit < len(self.poses) and len(self._pending) < self.in_flight:
+            k = self._next_submit
+            if self.same[k] and k > 0:
+                self._pending.append(None)  # the previous frame again
+            else:
+                self._pending.append(self._pool.submit(_render_in_worker, self.poses[k], self.encoding))
+            self._next_submit += 1
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def __iter__(self) -> Iterator[np.ndarray | bytes]:
+        return self
+
+    def __next__(self) -> np.ndarray | bytes:
+        k = self._k
+        if k >= len(self.poses):
+            self.close()
+            raise StopIteration
+        self._k += 1
+        if self._renderer is not None:
+            if not self.same[k] or self._last is None:
+                self._last = _frame(self._renderer, self.poses[k], self.encoding)
+            return self._last
+        fut = self._pending.popleft()
+        self._fill()
+        if fut is None:
+            fut = self._last_future
+        assert fut is not None, "the first frame cannot repeat a previous one"
+        self._last_future = fut
+        return fut.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> FrameSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def render_frames(mesh: SceneMesh, layout: CityLayout, camera: CameraModel, poses_map_cam: np.ndarray, *,
+                  encoding: Encoding = "rgb", workers: int = 0, in_flight: int = 64) -> Iterator[np.ndarray | bytes]:
+    """The frames of camera poses ``poses_map_cam`` (N, 4, 4), in order (see :class:`FrameSource`)."""
+    with FrameSource(mesh, layout, camera, poses_map_cam, encoding=encoding, workers=workers,
+                     in_flight=in_flight) as source:
+        yield from source

@@ -29,7 +29,7 @@ from agloc.synthetic.camera import CameraModel
 from agloc.synthetic.gnss import simulate_gnss, simulate_ins
 from agloc.synthetic.imu import ImuNoise, simulate_imu
 from agloc.synthetic.mls import LidarParams, simulate_sweeps
-from agloc.synthetic.render_pool import render_frames
+from agloc.synthetic.render_pool import FrameSource
 from agloc.synthetic.scene import Scene, build_scene
 from agloc.synthetic.trajectory import DriveParams, PoseSampler, Route, TrueMotion, drive, plan_route
 from agloc.synthetic.writer import MessageFactory, Stream, _ns, write_als_tiles, write_bag, write_text
@@ -264,127 +264,131 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     progress("scene", 1, 1)
     lap("scene")
 
-    progress("als", 0, 1)
-    als = scan_als(mesh_als, scene.extent, r_als, AlsParams(spacing_m=spacing))
-    lap("als_scan")
-    tiles = write_als_tiles(als, frame, site.crs, out / "als", tile_m=tile_m, offset_enu=offset,
-                            survey_date=_dt.date(2020, 11, 16), progress=lambda d, t: progress("als", d, t))
-    lap("als_tiles")
-
-    # sensor stamps: LiDAR sweeps start at 10 Hz, camera frames and GNSS fixes on their own clocks
+    # the camera frames render in worker processes from here on, while the ALS is scanned and the
+    # LiDAR simulated in this one (the frames are the dearest part of the simulation)
     t_first, t_last = float(motion.stamps[0]), float(motion.stamps[-1])
-    period = 1.0 / rig.lidar.rate_hz
-    lidar_stamps = np.arange(t_first + 0.05, t_last - period - 1e-3, period)
     cam_stamps = np.arange(t_first + 0.033, t_last - 1e-3, 1.0 / rig.camera_rate_hz)
-    gnss_stamps = np.arange(np.ceil(t_first), t_last - 1e-3, 1.0 / rig.gnss_rate_hz)
-    imu_sampler = PoseSampler(motion)
-    lidar_sampler = PoseSampler(motion, rig.T_imu_lidar)
     T_lidar_cam = np.linalg.inv(rig.T_cam_lidar)
     cam_sampler = PoseSampler(motion, rig.T_imu_lidar @ T_lidar_cam)
-
-    imu = simulate_imu(motion, rig.imu_noise, r_imu)
-    T_gnss = imu_sampler.poses(gnss_stamps)
-    antenna = T_gnss[:, :3, :3] @ np.asarray(rig.lever_arm_m) + T_gnss[:, :3, 3]
-    fixes = simulate_gnss(mesh_mls, gnss_stamps, antenna, frame, r_gnss)
-    ins_stamps = gnss_stamps
-    vel_ins = np.column_stack([np.interp(ins_stamps, motion.stamps, motion.vel_map[:, k]) for k in range(3)])
-    ins = simulate_ins(mesh_mls, ins_stamps, imu_sampler.poses(ins_stamps), vel_ins, frame, r_ins)
-    lap("imu_gnss")
-
-    fac = MessageFactory()
-    topics: dict[str, str] = {rig.lidar_topic: rig.lidar_msgtype, rig.imu_topic: "sensor_msgs/msg/Imu",
-                              rig.gnss_topic: "sensor_msgs/msg/NavSatFix", rig.camera_topic: rig.camera_msgtype}
-    if rig.inspvax_topic:
-        topics[rig.inspvax_topic] = "novatel_msgs/msg/INSPVAX"
-
-    def imu_stream() -> Iterator[tuple[int, str, bytes]]:
-        nz = rig.imu_noise
-        acc_var = (nz.accel_noise_density**2) * rig.imu_rate_hz
-        gyro_var = (nz.gyro_noise_density**2) * rig.imu_rate_hz
-        for k0 in range(0, len(imu), 4096):
-            sl = slice(k0, k0 + 4096)
-            msgs = fac.imu_batch(imu.stamps[sl], "imu_link", imu.acc[sl], imu.gyro[sl], acc_var, gyro_var)
-            for t, data in zip(imu.stamps[sl], msgs, strict=True):
-                yield _ns(float(t)), rig.imu_topic, data
-
-    def gnss_stream() -> Iterator[tuple[int, str, bytes]]:
-        for k in range(len(fixes.stamps)):
-            t = float(fixes.stamps[k])
-            yield _ns(t), rig.gnss_topic, fac.navsatfix(t, "gps", fixes.lat[k], fixes.lon[k], fixes.h[k],
-                                                         fixes.cov_enu[k], int(fixes.status[k]))
-
-    def ins_stream() -> Iterator[tuple[int, str, bytes]]:
-        s = ins.solution
-        assert s.vel_enu is not None and s.std_enu is not None and rig.inspvax_topic is not None
-        for k in range(len(s)):
-            t = float(s.stamps[k])
-            yield _ns(t), rig.inspvax_topic, fac.inspvax(t, "novatel", s.lat[k], s.lon[k], s.h[k],
-                                                         site.undulation_m, s.vel_enu[k], s.rpy_deg[k], s.std_enu[k])
-
-    n_points = [0]
-
-    def lidar_stream() -> Iterator[tuple[int, str, bytes]]:
-        for k, sw in enumerate(simulate_sweeps(mesh_mls, lidar_sampler, lidar_stamps, rig.lidar, r_mls)):
-            n_points[0] += len(sw.points_lidar)
-            if rig.lidar_msgtype == "sensor_msgs/msg/PointCloud2":
-                cols: dict[str, np.ndarray] = {"x": sw.points_lidar[:, 0], "y": sw.points_lidar[:, 1],
-                                               "z": sw.points_lidar[:, 2], "intensity": sw.intensity,
-                                               "ring": sw.ring.astype(np.uint16)}
-                if rig.lidar_time_relative:
-                    cols[rig.lidar_time_field] = (sw.time_offset / rig.lidar_time_scale).astype(np.float32)
-                else:
-                    cols[rig.lidar_time_field] = ((sw.stamp + sw.time_offset) / rig.lidar_time_scale)
-                data = fac.pointcloud2(sw.stamp, rig.lidar_frame, cols)
-            else:
-                data = fac.livox(sw.stamp, rig.lidar_frame, sw.points_lidar,
-                                 np.round(sw.time_offset / rig.lidar_time_scale).astype(np.uint32),
-                                 np.clip(sw.intensity, 0, 255).astype(np.uint8), sw.ring.astype(np.uint8))
-            progress("lidar", k + 1, len(lidar_stamps))
-            yield _ns(sw.stamp), rig.lidar_topic, data
-
     cam_poses = cam_sampler.poses(cam_stamps)
     render_workers = options.get("render_workers")
     if render_workers is None:
         render_workers = min(2, os.cpu_count() or 1) if len(cam_stamps) >= 200 else 0
     raw_image = rig.camera_msgtype == "sensor_msgs/msg/Image"
+    frames = FrameSource(mesh_mls, scene.layout, rig.camera, cam_poses, encoding="rgb" if raw_image else "jpeg",
+                         workers=int(render_workers))
+    try:
+        progress("als", 0, 1)
+        als = scan_als(mesh_als, scene.extent, r_als, AlsParams(spacing_m=spacing))
+        lap("als_scan")
+        tiles = write_als_tiles(als, frame, site.crs, out / "als", tile_m=tile_m, offset_enu=offset,
+                                survey_date=_dt.date(2020, 11, 16), progress=lambda d, t: progress("als", d, t))
+        lap("als_tiles")
 
-    def camera_stream() -> Iterator[tuple[int, str, bytes]]:
-        frames = render_frames(mesh_mls, scene.layout, rig.camera, cam_poses,
-                               encoding="rgb" if raw_image else "jpeg", workers=render_workers)
-        for k, (t, frame) in enumerate(zip(cam_stamps, frames, strict=True)):
-            if raw_image:
-                assert isinstance(frame, np.ndarray)
-                data = fac.image(float(t), "camera", frame)
-            else:
-                data = fac.compressed_image(float(t), "camera", frame)
-            progress("camera", k + 1, len(cam_stamps))
-            yield _ns(float(t)), rig.camera_topic, data
+        # sensor stamps: LiDAR sweeps start at 10 Hz, camera frames and GNSS fixes on their own clocks
+        period = 1.0 / rig.lidar.rate_hz
+        lidar_stamps = np.arange(t_first + 0.05, t_last - period - 1e-3, period)
+        gnss_stamps = np.arange(np.ceil(t_first), t_last - 1e-3, 1.0 / rig.gnss_rate_hz)
+        imu_sampler = PoseSampler(motion)
+        lidar_sampler = PoseSampler(motion, rig.T_imu_lidar)
 
-    streams: list[Stream] = [imu_stream(), gnss_stream(), lidar_stream(), camera_stream()]
-    if rig.inspvax_topic:
-        streams.append(ins_stream())
-    bag = out / "bags" / f"{seq}.bag"
-    counts = write_bag(bag, topics, streams, fac)
-    lap("bag")
+        imu = simulate_imu(motion, rig.imu_noise, r_imu)
+        T_gnss = imu_sampler.poses(gnss_stamps)
+        antenna = T_gnss[:, :3, :3] @ np.asarray(rig.lever_arm_m) + T_gnss[:, :3, 3]
+        fixes = simulate_gnss(mesh_mls, gnss_stamps, antenna, frame, r_gnss)
+        ins_stamps = gnss_stamps
+        vel_ins = np.column_stack([np.interp(ins_stamps, motion.stamps, motion.vel_map[:, k]) for k in range(3)])
+        ins = simulate_ins(mesh_mls, ins_stamps, imu_sampler.poses(ins_stamps), vel_ins, frame, r_ins)
+        lap("imu_gnss")
 
-    from agloc.io.span import write_span_file
+        fac = MessageFactory()
+        topics: dict[str, str] = {rig.lidar_topic: rig.lidar_msgtype, rig.imu_topic: "sensor_msgs/msg/Imu",
+                                  rig.gnss_topic: "sensor_msgs/msg/NavSatFix", rig.camera_topic: rig.camera_msgtype}
+        if rig.inspvax_topic:
+            topics[rig.inspvax_topic] = "novatel_msgs/msg/INSPVAX"
 
-    span = out / "bags" / f"{seq}_span.txt"
-    write_span_file(span, ins.solution)
-    from agloc.synthetic.truth import write_truth
+        def imu_stream() -> Iterator[tuple[int, str, bytes]]:
+            nz = rig.imu_noise
+            acc_var = (nz.accel_noise_density**2) * rig.imu_rate_hz
+            gyro_var = (nz.gyro_noise_density**2) * rig.imu_rate_hz
+            for k0 in range(0, len(imu), 4096):
+                sl = slice(k0, k0 + 4096)
+                msgs = fac.imu_batch(imu.stamps[sl], "imu_link", imu.acc[sl], imu.gyro[sl], acc_var, gyro_var)
+                for t, data in zip(imu.stamps[sl], msgs, strict=True):
+                    yield _ns(float(t)), rig.imu_topic, data
 
-    truth_dir = out / "truth"
-    write_truth(truth_dir, seq, motion=motion, imu=imu, lidar_stamps=lidar_stamps,
-                lidar_poses=lidar_sampler.poses(lidar_stamps), cam_stamps=cam_stamps, cam_poses=cam_poses,
-                T_cam_lidar=rig.T_cam_lidar, T_imu_lidar=rig.T_imu_lidar, lever_arm_m=rig.lever_arm_m,
-                scene=scene, mesh=mesh_mls, gnss=fixes, ins=ins, als_offset_enu=offset, profile=profile,
-                seed=seed, length_m=length_m)
-    city_file = out / "city.yaml"
-    _write_city(city_file, profile, site, rig, seq, spacing, bag, span)
-    lap("truth_city")
-    counts = {**counts, "als_points": len(als), "tiles": len(tiles), "lidar_points": n_points[0]}
-    return SimulationSummary(out, city_file, bag, span, out / "als" / "index.geojson", [t.path for t in tiles],
-                             truth_dir, length_m, motion.duration_s, counts, timings)
+        def gnss_stream() -> Iterator[tuple[int, str, bytes]]:
+            for k in range(len(fixes.stamps)):
+                t = float(fixes.stamps[k])
+                yield _ns(t), rig.gnss_topic, fac.navsatfix(t, "gps", fixes.lat[k], fixes.lon[k], fixes.h[k],
+                                                             fixes.cov_enu[k], int(fixes.status[k]))
+
+        def ins_stream() -> Iterator[tuple[int, str, bytes]]:
+            s = ins.solution
+            assert s.vel_enu is not None and s.std_enu is not None and rig.inspvax_topic is not None
+            for k in range(len(s)):
+                t = float(s.stamps[k])
+                yield _ns(t), rig.inspvax_topic, fac.inspvax(t, "novatel", s.lat[k], s.lon[k], s.h[k],
+                                                             site.undulation_m, s.vel_enu[k], s.rpy_deg[k], s.std_enu[k])
+
+        n_points = [0]
+
+        def lidar_stream() -> Iterator[tuple[int, str, bytes]]:
+            for k, sw in enumerate(simulate_sweeps(mesh_mls, lidar_sampler, lidar_stamps, rig.lidar, r_mls)):
+                n_points[0] += len(sw.points_lidar)
+                if rig.lidar_msgtype == "sensor_msgs/msg/PointCloud2":
+                    cols: dict[str, np.ndarray] = {"x": sw.points_lidar[:, 0], "y": sw.points_lidar[:, 1],
+                                                   "z": sw.points_lidar[:, 2], "intensity": sw.intensity,
+                                                   "ring": sw.ring.astype(np.uint16)}
+                    if rig.lidar_time_relative:
+                        cols[rig.lidar_time_field] = (sw.time_offset / rig.lidar_time_scale).astype(np.float32)
+                    else:
+                        cols[rig.lidar_time_field] = ((sw.stamp + sw.time_offset) / rig.lidar_time_scale)
+                    data = fac.pointcloud2(sw.stamp, rig.lidar_frame, cols)
+                else:
+                    data = fac.livox(sw.stamp, rig.lidar_frame, sw.points_lidar,
+                                     np.round(sw.time_offset / rig.lidar_time_scale).astype(np.uint32),
+                                     np.clip(sw.intensity, 0, 255).astype(np.uint8), sw.ring.astype(np.uint8))
+                progress("lidar", k + 1, len(lidar_stamps))
+                yield _ns(sw.stamp), rig.lidar_topic, data
+
+        def camera_stream() -> Iterator[tuple[int, str, bytes]]:
+            for k, (t, frame) in enumerate(zip(cam_stamps, frames, strict=True)):
+                if raw_image:
+                    assert isinstance(frame, np.ndarray)
+                    data = fac.image(float(t), "camera", frame)
+                else:
+                    data = fac.compressed_image(float(t), "camera", frame)
+                progress("camera", k + 1, len(cam_stamps))
+                yield _ns(float(t)), rig.camera_topic, data
+
+        streams: list[Stream] = [imu_stream(), gnss_stream(), lidar_stream(), camera_stream()]
+        if rig.inspvax_topic:
+            streams.append(ins_stream())
+        bag = out / "bags" / f"{seq}.bag"
+        counts = write_bag(bag, topics, streams, fac)
+        lap("bag")
+
+        from agloc.io.span import write_span_file
+
+        span = out / "bags" / f"{seq}_span.txt"
+        write_span_file(span, ins.solution)
+        from agloc.synthetic.truth import write_truth
+
+        truth_dir = out / "truth"
+        write_truth(truth_dir, seq, motion=motion, imu=imu, lidar_stamps=lidar_stamps,
+                    lidar_poses=lidar_sampler.poses(lidar_stamps), cam_stamps=cam_stamps, cam_poses=cam_poses,
+                    T_cam_lidar=rig.T_cam_lidar, T_imu_lidar=rig.T_imu_lidar, lever_arm_m=rig.lever_arm_m,
+                    scene=scene, mesh=mesh_mls, gnss=fixes, ins=ins, als_offset_enu=offset, profile=profile,
+                    seed=seed, length_m=length_m)
+        city_file = out / "city.yaml"
+        _write_city(city_file, profile, site, rig, seq, spacing, bag, span)
+        lap("truth_city")
+        counts = {**counts, "als_points": len(als), "tiles": len(tiles), "lidar_points": n_points[0]}
+        return SimulationSummary(out, city_file, bag, span, out / "als" / "index.geojson", [t.path for t in tiles],
+                                 truth_dir, length_m, motion.duration_s, counts, timings)
+    finally:
+        frames.close()
 
 
 def city_document(profile: str, site: CitySite, rig: _Rig, seq: str, spacing: float, bag_rel: str,
