@@ -247,7 +247,6 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dic
     """Read the fetched tiles ((tile id, local path) pairs) into the ENU frame, each checked against
     its index entry (point count, footprint: a wrong CRS is caught here), keep the corridor around
     the trajectory, and extract the registration features."""
-    from agloc.als_features import extract_als_features, save_features
     from agloc.tiles import read_tile
 
     cfg, out = ctx.city, ctx.work / "als"
@@ -269,15 +268,54 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dic
                          f"of the trajectory of {ctx.sequence}")
     points = np.concatenate(pts)
     classification = np.concatenate(cls)
+    n_points = len(points)
     atomic_save_npz(out / "als.npz", points_enu=points, classification=classification)
-    feats = extract_als_features(points, classification, spacing_m=cfg.als.point_spacing_m,
-                                 ground_classes=tuple(cfg.als.ground_classes), params=cfg.processing.registration)
-    save_features(feats, out / "features.npz")
-    summary = {"tiles": len(tiles_fetched), "points": int(len(points)), "feature_points": int(len(feats.points)),
-               "facade_points": int(np.sum(feats.kind == 2)), "roof_points": int(np.sum(feats.kind == 1)),
-               "time_s": time.perf_counter() - t0}
+    del pts, cls, points, classification
+    job = (str(out / "als.npz"), str(out / "features.npz"), float(cfg.als.point_spacing_m),
+           tuple(int(c) for c in cfg.als.ground_classes), cfg.processing.registration.model_dump_json())
+    counts = _features_in_process(job) if (os.cpu_count() or 1) >= 2 else _features_job(*job)
+    summary = {"tiles": len(tiles_fetched), "points": int(n_points), **counts, "time_s": time.perf_counter() - t0}
     atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def _features_job(als_npz: str, features_npz: str, spacing_m: float, ground_classes: tuple[int, ...],
+                  params_json: str) -> dict[str, int]:
+    """ALS features from ``als_npz`` into ``features_npz``; the feature counts."""
+    from agloc.als_features import extract_als_features, save_features
+    from agloc.config import RegistrationParams
+
+    with np.load(als_npz) as d:
+        points, classification = d["points_enu"], d["classification"]
+    feats = extract_als_features(points, classification, spacing_m=spacing_m, ground_classes=ground_classes,
+                                 params=RegistrationParams.model_validate_json(params_json))
+    save_features(feats, features_npz)
+    return {"feature_points": int(len(feats.points)), "facade_points": int(np.sum(feats.kind == 2)),
+            "roof_points": int(np.sum(feats.kind == 1))}
+
+
+def _features_in_process(job: tuple[str, str, float, tuple[int, ...], str]) -> dict[str, int]:
+    """:func:`_features_job` in a spawned process. The build runs the ALS features while the LiDAR
+    odometry runs; Open3D and small_gicp hold the GIL for their whole calls, so in threads of one
+    process the two stages would mostly take turns (1 km: 60 s for both in one process). Where no
+    process can be started (a daemonic worker of some task runners), it runs here."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        fut = pool.submit(_features_job, *job)
+    except (AssertionError, OSError, RuntimeError) as exc:
+        log.warning("ALS features in this process (no worker process: %s)", exc)
+        return _features_job(*job)
+    try:
+        return fut.result()
+    except BrokenProcessPool as exc:
+        raise AglocError(f"{job[0]}: the ALS feature worker process died ({exc}); "
+                         f"rerun, or check memory (it holds the corridor's points)") from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _corridor_filter(track_xy: np.ndarray, radius: float) -> Callable[[np.ndarray], np.ndarray]:

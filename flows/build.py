@@ -58,12 +58,18 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
         tile_inputs = [{"kind": "tile", "city": city.name, "id": t["id"], "url": redact(t["url"]),
                         "sha256": t.get("sha256") or file_sha256(p)} for t, p in zip(chosen, tile_paths, strict=True)]
 
-    with _timed(timings, "als_features"):
-        als = ingest.als_features(ctx, fetched)
-    features = str(ctx.work / "als" / "features.npz")
-
+    # ALS features and LiDAR odometry are independent: the ALS task runs on the task runner while the
+    # odometry runs here, and registration waits for both
+    t_als = time.perf_counter()
+    als_future = ingest.als_features.submit(ctx, fetched)
     with _timed(timings, "odometry"):
         odo = frontend.odometry(ctx, bag=str(ctx.bag), initial=initial)
+    als = als_future.result()
+    elapsed = time.perf_counter() - t_als
+    # the task's own duration (concurrent with the odometry); a cached result reports its first run's
+    timings["als_features"] = round(min(float(als.get("time_s", elapsed)), elapsed), 3)
+    timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
+    features = str(ctx.work / "als" / "features.npz")
     with _timed(timings, "submaps"):
         subs = frontend.submaps(ctx, keyframes=str(ctx.work / "odometry" / "keyframes.tum"))
 
