@@ -612,8 +612,15 @@ def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn =
     ctx.ensure_generation()
     timed("ingest", lambda: stage_ingest(ctx))
     chosen = timed("tiles", lambda: [(t["id"], fetch_one_tile(ctx, t)) for t in stage_select_tiles(ctx)])
-    timed("als_features", lambda: stage_als(ctx, chosen))
-    timed("odometry", lambda: stage_odometry(ctx))
+    # the ALS features (their heavy part in a process of their own) while the odometry runs here
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="als") as ex:
+        t_als = time.perf_counter()
+        als = ex.submit(stage_als, ctx, chosen)
+        timed("odometry", lambda: stage_odometry(ctx))
+        out["als_features"] = als.result()
+        timings["als_features"] = float(out["als_features"].get("time_s", time.perf_counter() - t_als))
     subs = timed("submaps", lambda: stage_submaps(ctx))
     regs = timed("registration", lambda: [register_one_submap(ctx, s) for s in subs])
     loops: list[dict[str, Any]] = []
