@@ -17,7 +17,7 @@ sensors:
     gyro_bias_random_walk: 2.0e-05, gravity_m_s2: 9.80665}
   gnss: {source: fix, topic: /ublox_node/fix, rate_hz: 1.0}
   camera:
-    rate_hz: 2.0
+    rate_hz: 10.0
     width: 672
     height: 376
     fx: 264.0

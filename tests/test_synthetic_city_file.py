@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_cities_synthetic_matches_the_simulator() -> None:
     shipped = yaml.safe_load((ROOT / "cities" / "synthetic.yaml").read_text())
-    doc = city_document("urbannav", SITES["urbannav"], _rig("urbannav", 2.0, 1.0), "seq01", 0.25,
+    doc = city_document("urbannav", SITES["urbannav"], _rig("urbannav", None, 1.0), "seq01", 0.25,
                         "../data/synthetic/bags/seq01.bag", "../data/synthetic/bags/seq01_span.txt")
     for key in ("name", "crs", "enu_origin", "sensors", "sequences"):
         assert shipped[key] == doc[key], key
