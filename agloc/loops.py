@@ -10,7 +10,7 @@ prior: ISS keypoints, Open3D FPFH descriptors and feature-matching RANSAC
 (``open3d.pipelines.registration``), refined by GICP; the better fit of the two hypotheses wins.
 A loop is accepted on overlap fitness, inlier RMSE and its distance from the prior;
 :func:`reject_inconsistent` then keeps the largest set of loops whose corrections of the prior agree
-with each other.
+with each other, within each revisit (:func:`revisit_groups`; the build's loop-consistency step).
 
 Every submap takes part in several pairs, so its downsampled cloud, normals, GICP clouds and
 (only when a pair needs them) keypoints and descriptors are computed once per process and cached
@@ -423,14 +423,41 @@ def reject_inconsistent(loops: list[LoopResult], T_map_submaps_init: list[np.nda
     return out
 
 
+def revisit_groups(pairs: list[tuple[int, int]], gap: int) -> list[list[int]]:
+    """Indices of ``pairs`` (i, j) grouped by revisit: two loops belong to one revisit when their i
+    and their j each lie within ``gap`` submaps (single linkage). Loops of one revisit correct nearly
+    the same drift; loops of different revisits may correct very different drifts."""
+    parent = list(range(len(pairs)))
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, (ia, ja) in enumerate(pairs):
+        for b in range(a):
+            ib, jb = pairs[b]
+            if abs(ia - ib) <= gap and abs(ja - jb) <= gap:
+                parent[root(a)] = root(b)
+    groups: dict[int, list[int]] = {}
+    for a in range(len(pairs)):
+        groups.setdefault(root(a), []).append(a)
+    return sorted(groups.values())
+
+
 def reject_inconsistent_records(records: list[dict[str, Any]], submaps: list[dict[str, Any]],
-                                params: LoopParams | None = None) -> list[dict[str, Any]]:
+                                params: LoopParams | None = None, *, revisit_gap: int | None = 3,
+                                ) -> list[dict[str, Any]]:
     """:func:`reject_inconsistent` over the pipeline's loop records, for the stage after all pairs.
 
     records: loop dicts with ``i``, ``j`` (submap ids), ``T_i_j``, ``information``, ``fitness``,
     ``rmse``, ``accepted``, ``reason``. submaps: submap records with ``id`` and ``T_map_anchor``
     (the prior each loop corrects). Returns copies, those that disagree with the consensus with
     ``accepted`` False and the reason; the inputs are untouched.
+    revisit_gap: the check runs within each revisit (:func:`revisit_groups`), not across the whole
+    sequence, where the drift each revisit corrects may differ by more than ``consistency_m``;
+    None checks all loops together.
     """
     pos = {int(s["id"]): k for k, s in enumerate(submaps)}
     missing = sorted({int(r[e]) for r in records for e in ("i", "j")} - pos.keys())
@@ -440,7 +467,14 @@ def reject_inconsistent_records(records: list[dict[str, Any]], submaps: list[dic
     loops = [LoopResult(pos[int(r["i"])], pos[int(r["j"])], np.asarray(r["T_i_j"], dtype=np.float64),
                         np.asarray(r["information"], dtype=np.float64), float(r["fitness"]), float(r["rmse"]),
                         bool(r["accepted"]), str(r["reason"])) for r in records]
+    groups = ([list(range(len(loops)))] if revisit_gap is None
+              else revisit_groups([(lp.i, lp.j) for lp in loops], revisit_gap))
+    checked: list[LoopResult | None] = [None] * len(loops)
+    for g in groups:
+        for k, lp in zip(g, reject_inconsistent([loops[k] for k in g], Ts, params), strict=True):
+            checked[k] = lp
     out = []
-    for r, lp in zip(records, reject_inconsistent(loops, Ts, params), strict=True):
-        out.append({**r, "accepted": lp.accepted, "reason": lp.reason})
+    for r, verdict in zip(records, checked, strict=True):
+        assert verdict is not None
+        out.append({**r, "accepted": verdict.accepted, "reason": verdict.reason})
     return out

@@ -464,6 +464,20 @@ def register_one_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[s
     return rec
 
 
+def check_loops(ctx: SequenceContext, submaps: list[dict[str, Any]], loops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The loop records after the consistency check within each revisit
+    (:func:`agloc.loops.reject_inconsistent_records`); a verdict it changes is written back to the
+    loop's file, which the graph and the ablation read."""
+    from agloc.loops import reject_inconsistent_records
+
+    checked = reject_inconsistent_records(loops, submaps, ctx.city.processing.loops)
+    for before, after in zip(loops, checked, strict=True):
+        if before["accepted"] != after["accepted"]:
+            log.warning("loop %d-%d rejected: %s", after["i"], after["j"], after["reason"])
+            atomic_write_json(ctx.work / "loops" / f"{after['i']:05d}-{after['j']:05d}.json", after)
+    return checked
+
+
 # ------------------------------------------------------------------------------------------
 # Stage 5: graph
 
@@ -626,8 +640,8 @@ def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn =
     loops: list[dict[str, Any]] = []
     if ctx.city.processing.loops.enabled and ctx.city.processing.graph.use_loops:
         by_id = {s["id"]: s for s in subs}
-        loops = timed("loops", lambda: [register_one_loop(ctx, by_id[i], by_id[j])
-                                        for i, j in stage_loop_candidates(ctx, subs)])
+        loops = timed("loops", lambda: check_loops(ctx, subs, [register_one_loop(ctx, by_id[i], by_id[j])
+                                                             for i, j in stage_loop_candidates(ctx, subs)]))
         from agloc.loops import clear_cache
 
         clear_cache()

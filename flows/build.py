@@ -87,6 +87,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
             loops = [f.result() for f in frontend.register_loop.map(
                 ctx=unmapped(ctx), sub_i=[by_id[i] for i, _ in pairs], sub_j=[by_id[j] for _, j in pairs])]
             clear_loop_cache()  # the prepared submaps of the thread runner's loop tasks (bounded LRU)
+            loops = frontend.check_loops(ctx, subs, loops)
         table(f"{key}-loops", [{k: v for k, v in lp.items() if k not in ("T_i_j", "information")} for lp in loops]
               or [{"loops": "none found"}], f"Loop closures of {city.name}/{sequence}")
 

@@ -55,3 +55,9 @@ def register_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[str, 
     get_run_logger().info("loop %d-%d %s (%s)", rec["i"], rec["j"], "accepted" if rec["accepted"] else "rejected",
                           rec["reason"])
     return rec
+
+
+@task(name="loop-consistency", task_run_name="loop consistency {ctx.sequence}", timeout_seconds=600)
+def check_loops(ctx: SequenceContext, submaps: list[dict[str, Any]], loops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Loops that disagree with the other loops of their revisit are rejected (files updated)."""
+    return pipeline.check_loops(ctx, submaps, loops)

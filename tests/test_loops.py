@@ -20,6 +20,7 @@ from agloc.loops import (
     register_loop,
     reject_inconsistent,
     reject_inconsistent_records,
+    revisit_groups,
 )
 from agloc.registration import pose_error
 
@@ -194,3 +195,28 @@ def test_register_loop_input_errors() -> None:
         register_loop(np.zeros((5, 3)), np.zeros((5, 3)), np.full((4, 4), np.nan), LoopParams())
     r = register_loop(np.zeros((5, 3)), np.zeros((500, 3)), np.eye(4), LoopParams())
     assert not r.accepted and "too few points" in r.reason
+
+
+def test_consistency_is_checked_within_each_revisit() -> None:
+    """Two revisits correct different drifts (3 m apart, beyond consistency_m): both keep their loops;
+    a loop that disagrees with the rest of its own revisit is rejected."""
+    truth = [np.eye(4) for _ in range(40)]
+    for k, T in enumerate(truth):
+        T[:3, 3] = [10.0 * k, 0.0, 0.0]
+    init = [T.copy() for T in truth]
+    for k in range(20, 40):
+        init[k][:3, 3] += [1.0, 0.5, 0.0] if k < 30 else [4.0, -1.0, 0.0]  # drift of each revisit
+    subs = [{"id": k, "T_map_anchor": init[k].tolist()} for k in range(40)]
+    pairs = [(0, 20), (1, 21), (2, 22), (3, 23), (10, 30), (11, 31), (12, 32)]
+    recs = []
+    for i, j in pairs:
+        T = np.linalg.inv(truth[i]) @ truth[j]
+        if (i, j) == (2, 22):
+            T[:3, 3] += [5.0, 3.0, 0.0]  # a false loop inside the first revisit
+        recs.append({"i": i, "j": j, "T_i_j": T.tolist(), "information": np.eye(6).tolist(), "fitness": 0.8,
+                     "rmse": 0.05, "accepted": True, "reason": "ok"})
+    assert revisit_groups(pairs, 3) == [[0, 1, 2, 3], [4, 5, 6]]
+    out = reject_inconsistent_records(recs, subs)
+    assert [r["accepted"] for r in out] == [True, True, False, True, True, True, True]
+    everything = reject_inconsistent_records(recs, subs, revisit_gap=None)  # one check over the sequence
+    assert sum(r["accepted"] for r in everything) < 6  # would lose one revisit's true loops
