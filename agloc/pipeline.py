@@ -423,6 +423,15 @@ def _target(ctx: SequenceContext) -> Any:
         return _TARGET_CACHE[stamp]
 
 
+def warm_target(ctx: SequenceContext) -> dict[str, Any]:
+    """Prepare this process's ALS target now (downsampling, covariances, KD-trees of every level:
+    ~8 s on 1 km), so that a build can do it beside the submap stage instead of in its first
+    registration."""
+    t0 = time.perf_counter()
+    target = _target(ctx)
+    return {"target_points": int(len(target.features)), "time_s": time.perf_counter() - t0}
+
+
 def register_one_submap(ctx: SequenceContext, submap: dict[str, Any]) -> dict[str, Any]:
     """Register one submap to the ALS; the result (accepted or not, with reason) is written as JSON."""
     from agloc.registration import register_submap

@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, unmapped
+from prefect.context import FlowRunContext
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from agloc.loops import clear_cache as clear_loop_cache
 from agloc.pipeline import SequenceContext, atomic_write_json, file_sha256
@@ -70,10 +72,17 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     timings["als_features"] = round(min(float(als.get("time_s", elapsed)), elapsed), 3)
     timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
     features = str(ctx.work / "als" / "features.npz")
+    # on the thread runner the registrations share this process's ALS target: prepare it while the
+    # submaps are cut (another runner's workers each prepare their own)
+    warm = None
+    if isinstance(getattr(FlowRunContext.get(), "task_runner", None), ThreadPoolTaskRunner):
+        warm = frontend.warm_target.submit(ctx, features)
     with _timed(timings, "submaps"):
         subs = frontend.submaps(ctx, keyframes=str(ctx.work / "odometry" / "keyframes.tum"))
 
     with _timed(timings, "registration"):
+        if warm is not None:
+            warm.result()
         regs = [f.result() for f in frontend.register_submap.map(ctx=unmapped(ctx), submap=subs,
                                                                   features=unmapped(features))]
     table(f"{key}-registration", [_reg_row(r) for r in regs],

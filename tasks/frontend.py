@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
 
 from agloc import pipeline
 from agloc.pipeline import SequenceContext
@@ -41,6 +42,13 @@ def register_submap(ctx: SequenceContext, submap: dict[str, Any], features: str)
     else:
         log.warning("submap %d rejected: %s", rec["submap"], rec["reason"])
     return rec
+
+
+@task(name="warm-als-target", task_run_name="ALS target {ctx.sequence}", timeout_seconds=3600,
+      cache_policy=NO_CACHE)
+def warm_target(ctx: SequenceContext, features: str) -> dict[str, Any]:
+    """The registration target prepared in this process ahead of the registrations (thread runner)."""
+    return pipeline.warm_target(ctx)
 
 
 @task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}", timeout_seconds=600)
