@@ -194,19 +194,25 @@ def _write_npz_atomic(path: Path, **arrays: Any) -> None:
         np.savez(tmp, **arrays)
 
 
-def load_keyframe_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """A keyframe npz -> (points_lidar (M, 3) float32, metres, keyframe LiDAR frame; ground (M,) bool)."""
+def load_points_and_ground(path: str | Path, points_key: str, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """(points (M, 3) float32, ground (M,) bool) from an npz holding ``points_key`` and ``ground``;
+    a missing, unreadable or misshapen file is an AglocError naming it as ``what``."""
     p = Path(path)
     try:
         with np.load(p) as z:
-            pts = np.asarray(z["points_lidar"], dtype=np.float32)
+            pts = np.asarray(z[points_key], dtype=np.float32)
             ground = np.asarray(z["ground"], dtype=bool)
     except (OSError, KeyError, ValueError) as exc:
-        raise AglocError(f"{p}: not a keyframe cloud (needs arrays points_lidar and ground): {exc}") from None
+        raise AglocError(f"{p}: not a {what} (needs arrays {points_key} and ground): {exc}") from None
     if pts.ndim != 2 or pts.shape[1] != 3 or ground.shape != (pts.shape[0],):
-        raise AglocError(f"{p}: keyframe cloud needs points_lidar (M, 3) and ground (M,), "
+        raise AglocError(f"{p}: {what} needs {points_key} (M, 3) and ground (M,), "
                          f"got {pts.shape} and {ground.shape}")
     return pts, ground
+
+
+def load_keyframe_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A keyframe npz -> (points_lidar (M, 3) float32, metres, keyframe LiDAR frame; ground (M,) bool)."""
+    return load_points_and_ground(path, "points_lidar", "keyframe cloud")
 
 
 def _voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:

@@ -28,7 +28,7 @@ from shapely.geometry import LineString, MultiPoint, Point, Polygon
 
 from agloc.config import SubmapParams
 from agloc.errors import AglocError
-from agloc.odometry import OdometryResult, _write_npz_atomic, load_keyframe_cloud
+from agloc.odometry import OdometryResult, _write_npz_atomic, load_keyframe_cloud, load_points_and_ground
 from agloc.trajectory import invert_T, transform_points
 
 log = logging.getLogger(__name__)
@@ -59,16 +59,7 @@ class Submap:
 
 def load_submap_points(submap: Submap) -> tuple[np.ndarray, np.ndarray]:
     """(points_anchor (M, 3) float32, metres, anchor LiDAR frame; ground (M,) bool) of a submap."""
-    p = Path(submap.path)
-    try:
-        with np.load(p) as z:
-            pts = np.asarray(z["points_anchor"], dtype=np.float32)
-            ground = np.asarray(z["ground"], dtype=bool)
-    except (OSError, KeyError, ValueError) as exc:
-        raise AglocError(f"{p}: not a submap file (needs points_anchor and ground): {exc}") from None
-    if pts.ndim != 2 or pts.shape[1] != 3 or ground.shape != (pts.shape[0],):
-        raise AglocError(f"{p}: submap needs points_anchor (M, 3) and ground (M,), got {pts.shape}, {ground.shape}")
-    return pts, ground
+    return load_points_and_ground(submap.path, "points_anchor", "submap file")
 
 
 def _cut(dist: np.ndarray, length: float, overlap: float) -> list[np.ndarray]:

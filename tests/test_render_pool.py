@@ -7,7 +7,7 @@ import io
 import numpy as np
 import pytest
 
-from agloc.synthetic.render_pool import render_frames
+from agloc.synthetic.render_pool import FrameSource
 from agloc.synthetic.simulation import make_world
 from agloc.synthetic.trajectory import PoseSampler
 
@@ -25,8 +25,9 @@ def world_and_poses():  # noqa: ANN201 - a fixture
 def test_workers_give_the_in_process_frames(world_and_poses) -> None:  # noqa: ANN001
     w, poses = world_and_poses
     mesh, layout, cam = w.scene.mesh("mls"), w.scene.layout, w.rig.camera
-    local = list(render_frames(mesh, layout, cam, poses, workers=0))
-    pooled = list(render_frames(mesh, layout, cam, poses, workers=1, in_flight=2))
+    local = list(FrameSource(mesh, layout, cam, poses, workers=0))
+    with FrameSource(mesh, layout, cam, poses, workers=1, in_flight=2) as source:
+        pooled = list(source)
     assert len(local) == len(pooled) == len(poses)
     for a, b in zip(local, pooled, strict=True):
         assert isinstance(a, np.ndarray) and isinstance(b, np.ndarray)
@@ -40,7 +41,7 @@ def test_jpeg_frames_decode_to_the_camera_size(world_and_poses) -> None:  # noqa
     from PIL import Image
 
     w, poses = world_and_poses
-    frames = list(render_frames(w.scene.mesh("mls"), w.scene.layout, w.rig.camera, poses[:2], encoding="jpeg"))
+    frames = list(FrameSource(w.scene.mesh("mls"), w.scene.layout, w.rig.camera, poses[:2], encoding="jpeg"))
     assert all(isinstance(f, bytes) and f[:2] == b"\xff\xd8" for f in frames)
     first = frames[0]
     assert isinstance(first, bytes)

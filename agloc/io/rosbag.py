@@ -558,13 +558,11 @@ def _header_stamp(raw: bytes, ros2: bool, where: str) -> float:
     """The header stamp (s) of a serialized message whose first field is a std_msgs/Header (Image,
     CompressedImage), read without deserializing the rest: a camera topic is most of a bag's bytes,
     and its stamps are needed for every frame, its pixels only for the frames released."""
+    if len(raw) < 12:
+        raise BagError(f"{where}: a message of {len(raw)} bytes is too short for its header (truncated)")
     if ros2:  # CDR: 4-byte encapsulation header (byte 1: 0 big, 1 little endian), then int32 sec, uint32 nanosec
-        if len(raw) < 12:
-            raise BagError(f"{where}: a message of {len(raw)} bytes is too short for its header (truncated)")
         sec, nsec = struct.unpack("<iI" if raw[1] == 1 else ">iI", raw[4:12])
     else:  # ROS1: uint32 seq, uint32 sec, uint32 nsec
-        if len(raw) < 12:
-            raise BagError(f"{where}: a message of {len(raw)} bytes is too short for its header (truncated)")
         _seq, sec, nsec = struct.unpack("<III", raw[:12])
     return float(sec) + float(nsec) * 1e-9
 

@@ -159,16 +159,6 @@ class Renderer:
         return Render(img, depth.reshape(cam.height, cam.width), normal, tri.reshape(cam.height, cam.width))
 
 
-def _rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """(N, 3) rows of ``v`` rotated by ``R`` (3, 3), without BLAS: right after open3d's ray
-    casting its worker threads still spin, and a BLAS call that wakes its own threads then takes
-    tens of milliseconds instead of one."""
-    out = v[:, 0:1] * R[:, 0]
-    out += v[:, 1:2] * R[:, 1]
-    out += v[:, 2:3] * R[:, 2]
-    return out
-
-
 _SUN32 = _SUN.astype(np.float32)
 _SKY = np.array([0.62, 0.75, 0.95], np.float32)
 _SKY_GRADIENT = np.array([0.25, 0.2, 0.05], np.float32)

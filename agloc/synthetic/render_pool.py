@@ -137,10 +137,3 @@ class FrameSource:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-def render_frames(mesh: SceneMesh, layout: CityLayout, camera: CameraModel, poses_map_cam: np.ndarray, *,
-                  encoding: Encoding = "rgb", workers: int = 0, in_flight: int = 64) -> Iterator[np.ndarray | bytes]:
-    """The frames of camera poses ``poses_map_cam`` (N, 4, 4), in order (see :class:`FrameSource`)."""
-    with FrameSource(mesh, layout, camera, poses_map_cam, encoding=encoding, workers=workers,
-                     in_flight=in_flight) as source:
-        yield from source
