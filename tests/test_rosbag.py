@@ -509,3 +509,18 @@ def test_image_stamps_from_the_header_bytes_match_deserialized(tmp_path: Path, r
     np.testing.assert_allclose(st, stamps, atol=1e-9)
     (frame,) = list(iter_images(path, cam, stamps=[st[3]]))
     np.testing.assert_array_equal(frame.image, imgs[3])
+
+
+def test_truncated_image_message_names_the_bag_and_topic(tmp_path: Path) -> None:
+    """A camera message too short to hold its header is a BagError naming the bag and the topic."""
+    from rosbags.rosbag1 import Writer
+
+    from agloc.io.msgdefs import typestore
+
+    cam = get_profile("urbannav").camera
+    path = tmp_path / "short.bag"
+    with Writer(path) as w:
+        conn = w.add_connection(cam.topic, "sensor_msgs/msg/Image", typestore=typestore())
+        w.write(conn, int(T0 * 1e9), b"\x00\x01\x02\x03\x04")
+    with pytest.raises(BagError, match=r"short\.bag.*image_raw.*too short for its header"):
+        image_stamps(path, cam)

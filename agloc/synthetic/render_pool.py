@@ -17,10 +17,12 @@ import multiprocessing as mp
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Literal
 
 import numpy as np
 
+from agloc.errors import AglocError
 from agloc.synthetic.camera import CameraModel, Renderer
 from agloc.synthetic.scene import CityLayout, SceneMesh
 
@@ -124,7 +126,12 @@ class FrameSource:
             fut = self._last_future
         assert fut is not None, "the first frame cannot repeat a previous one"
         self._last_future = fut
-        return fut.result()
+        try:
+            return fut.result()
+        except BrokenProcessPool as exc:
+            self.close()
+            raise AglocError(f"camera frame {k}: a render worker process died ({exc}); nothing of the bag "
+                             "is kept; rerun, with render_workers=0 or a lower camera rate if memory is short") from None
 
     def close(self) -> None:
         if self._pool is not None:
