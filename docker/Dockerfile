@@ -1,23 +1,33 @@
 # Worker image for agloc: the same installation the README's set-up performs.
 FROM python:3.11-slim-bookworm
 
-# libusb-1.0-0: open3d links against it; libgomp1: open3d/small_gicp OpenMP runtime.
-RUN apt-get update \
- && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 make \
- && rm -rf /var/lib/apt/lists/*
-
 ENV AGLOC_HOME=/opt/agloc \
     PYTHONUNBUFFERED=1 \
     PREFECT_LOCAL_STORAGE_PATH=/var/lib/agloc/prefect-results
 WORKDIR /opt/agloc
+
+# System libraries the wheels link against but do not bundle (open3d: libGL, libEGL, libX11, libusb).
+# The list is docker/system-packages.txt, installed by the same script scripts/setup runs, and
+# tests/test_system_libs.py checks it against the DT_NEEDED entries of the installed wheels.
+# make: for `make demo` / `make test` inside the container. (system-libs runs its own apt-get update.)
+COPY docker/system-packages.txt ./docker/system-packages.txt
+COPY scripts/system-libs ./scripts/system-libs
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends make \
+ && scripts/system-libs \
+ && rm -rf /var/lib/apt/lists/*
+
 COPY pyproject.toml README.md ./
 COPY agloc ./agloc
 COPY flows ./flows
 COPY tasks ./tasks
 COPY cities ./cities
 COPY deployments ./deployments
-RUN pip install --no-cache-dir ".[dask]"
+COPY docker/ensure_bucket.py ./docker/ensure_bucket.py
+RUN pip install --no-cache-dir ".[dask]" \
+ && python -c "import open3d, gtsam, laspy, small_gicp, rosbags, boto3"
 RUN mkdir -p /var/lib/agloc/work /var/lib/agloc/releases /var/lib/agloc/prefect-results
 
 # A process worker polling the agloc pool; PREFECT_API_URL comes from the environment (compose).
-CMD ["prefect", "worker", "start", "--pool", "agloc-process", "--type", "process"]
+# --with-healthcheck serves GET :8080/health (PREFECT_WORKER_WEBSERVER_PORT) for compose's healthcheck.
+CMD ["prefect", "worker", "start", "--pool", "agloc-process", "--type", "process", "--with-healthcheck"]
