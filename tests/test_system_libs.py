@@ -26,8 +26,7 @@ debian_only = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def measured() -> _syslibs.Measured:
-    pytest.importorskip("elftools", reason="pyelftools (dev extra) reads the ELF files")
-    return _syslibs.measure()
+    return _syslibs.measure()  # pyelftools (dev extra) reads the ELF files
 
 
 @pytest.fixture(scope="module")
