@@ -243,10 +243,12 @@ def fetch_one_tile(ctx: SequenceContext, tile: dict[str, Any]) -> str:
     return str(path)
 
 
-def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
+def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
+              progress: ProgressFn = _noop_progress) -> dict[str, Any]:
     """Read the fetched tiles ((tile id, local path) pairs) into the ENU frame, each checked against
     its index entry (point count, footprint: a wrong CRS is caught here), keep the corridor around
-    the trajectory, and extract the registration features."""
+    the trajectory, and extract the registration features. Progress: reading the tiles is the
+    first 40 %, the features (one call in a worker process) the rest."""
     from agloc.tiles import read_tile
 
     cfg, out = ctx.city, ctx.work / "als"
@@ -256,7 +258,8 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dic
     traj = load_initial(ctx)
     corridor = _corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
     pts, cls = [], []
-    for tile_id, path in sorted(tiles_fetched):
+    for k, (tile_id, path) in enumerate(sorted(tiles_fetched)):
+        progress(0.4 * k / max(1, len(tiles_fetched)), f"reading tile {k + 1}/{len(tiles_fetched)}")
         if tile_id not in entries:
             raise AglocError(f"{path}: tile {tile_id!r} is no longer in the index {index.source}")
         cloud = read_tile(entries[tile_id], path, ctx.frame, index.crs, crs_fallback=cfg.als.tile_crs or cfg.crs)
@@ -273,9 +276,11 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dic
     del pts, cls, points, classification
     job = (str(out / "als.npz"), str(out / "features.npz"), float(cfg.als.point_spacing_m),
            tuple(int(c) for c in cfg.als.ground_classes), cfg.processing.registration.model_dump_json())
+    progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = _features_in_process(job) if (os.cpu_count() or 1) >= 2 else _features_job(*job)
     summary = {"tiles": len(tiles_fetched), "points": int(n_points), **counts, "time_s": time.perf_counter() - t0}
     atomic_write_json(out / "summary.json", summary)
+    progress(1.0, f"{counts['feature_points']} feature points")
     return summary
 
 
@@ -384,12 +389,12 @@ def load_odometry(ctx: SequenceContext) -> Any:
     return OdometryResult(keyframes=kf, edges=edges, keyframe_clouds=clouds, stats={})
 
 
-def stage_submaps(ctx: SequenceContext) -> list[dict[str, Any]]:
+def stage_submaps(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> list[dict[str, Any]]:
     """Cut the odometry into submaps; returns one small record per submap (paths, not points)."""
     from agloc.submaps import build_submaps
 
     out = ctx.work / "submaps"
-    subs = build_submaps(load_odometry(ctx), ctx.city.processing.submaps, out)
+    subs = build_submaps(load_odometry(ctx), ctx.city.processing.submaps, out, progress=progress)
     records = [{"id": s.id, "anchor": s.anchor, "keyframes": list(map(int, s.keyframes)),
                 "T_map_anchor": np.asarray(s.T_map_anchor).tolist(), "path": str(s.path),
                 "length_m": float(s.length_m), "footprint_wkt": s.footprint.wkt} for s in subs]
@@ -547,8 +552,16 @@ def stage_graph(ctx: SequenceContext, registrations: list[dict[str, Any]],
 # Stage 6: packaging
 
 
-def stage_package(ctx: SequenceContext, release_dir: Path) -> dict[str, Any]:
-    """Images every 0.5 m with their LiDAR poses, ALS patches, projections: the released sequence tree."""
+def _counted(items: Iterator[Any], total: int, progress: ProgressFn, what: str) -> Iterator[Any]:
+    """``items`` passed through, reporting each one's arrival as a fraction of ``total``."""
+    for k, item in enumerate(items):
+        progress(k / max(1, total), f"{what} {k + 1}/{total}")
+        yield item
+
+
+def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+    """Images every 0.5 m with their LiDAR poses, ALS patches, projections: the released sequence tree.
+    Progress follows the images as the packager consumes them."""
     from agloc.io import rosbag
     from agloc.package import package_sequence, select_image_stamps
 
@@ -566,10 +579,12 @@ def stage_package(ctx: SequenceContext, release_dir: Path) -> dict[str, Any]:
                               np.interp(stamps, lidar.stamps, sig["rotation_deg"])])
     gnss_prior = _gnss_prior(ctx, stamps)
     als = np.load(ctx.work / "als" / "als.npz")
-    images = rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps))
+    images = _counted(rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps)), len(stamps), progress,
+                      "image")
     summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
                                images=images, als_points_enu=als["points_enu"],
                                als_classification=als["classification"], gnss_prior_enu=gnss_prior)
+    progress(1.0, f"{len(stamps)} images packaged")
     return summary if isinstance(summary, dict) else summary.to_dict()
 
 

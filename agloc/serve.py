@@ -2,6 +2,15 @@
 
 agloc itself never imports Prefect; this module drives Prefect's own command line, so the library
 stays usable without it. For production use the compose stack in docker/ (PostgreSQL server).
+
+What an operator gets from ``agloc serve``:
+
+- the server, waited for as long as it is alive and starting (a busy machine can take minutes to
+  migrate a new database), and given up on at once when it exits;
+- the ``agloc-process`` work pool and the ``agloc-tile-download`` concurrency limit;
+- a worker whose flow runs start in the repository (``AGLOC_HOME``: the pull step of
+  ``deployments/prefect.yaml`` changes into it, so entry points and relative data paths resolve);
+- a clean stop: SIGINT or SIGTERM stops worker and server, each with its own children.
 """
 
 from __future__ import annotations
@@ -14,8 +23,16 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
 
 from agloc.errors import AglocError
+
+TILE_DOWNLOAD_TAG = "agloc-tile-download"
+"""Tag of the tile download tasks; its concurrency limit bounds downloads across all builds."""
+
+DEFAULT_POOL = "agloc-process"
 
 
 def _prefect_cli() -> list[str]:
@@ -25,41 +42,128 @@ def _prefect_cli() -> list[str]:
     return [exe]
 
 
-def wait_healthy(api_url: str, timeout_s: float = 60.0) -> None:
-    """Poll ``{api_url}/health`` until the server answers."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+def agloc_home() -> Path:
+    """The folder deployments run in: ``AGLOC_HOME``, else the checkout this package runs from."""
+    env = os.environ.get("AGLOC_HOME")
+    if env:
+        home = Path(env).expanduser().resolve()
+        if not (home / "deployments" / "prefect.yaml").is_file():
+            raise AglocError(f"AGLOC_HOME={home}: no deployments/prefect.yaml there; point it at the agloc "
+                             "repository (or the image's /opt/agloc)")
+        return home
+    here = Path(__file__).resolve().parents[1]
+    for cand in (here, Path.cwd().resolve()):
+        if (cand / "deployments" / "prefect.yaml").is_file() and (cand / "flows" / "build.py").is_file():
+            return cand
+    raise AglocError("cannot find the agloc repository (deployments/prefect.yaml, flows/build.py): run from it "
+                     "or set AGLOC_HOME")
+
+
+def wait_healthy(api_url: str, alive: Callable[[], bool] | None = None, timeout_s: float = 600.0,
+                 say: Callable[[str], None] | None = None) -> float:
+    """Poll ``{api_url}/health`` until the server answers; the seconds it took.
+
+    Waits while ``alive()`` is true (the server process runs) up to ``timeout_s``, saying every
+    15 s that it still waits; a server process that exits ends the wait at once.
+    """
+    t0 = time.monotonic()
+    next_note = t0 + 15.0
+    while True:
         try:
-            with urllib.request.urlopen(f"{api_url}/health", timeout=2) as resp:  # noqa: S310 - loopback
+            with urllib.request.urlopen(f"{api_url}/health", timeout=5) as resp:  # noqa: S310 - loopback
                 if resp.status == 200:
-                    return
+                    return time.monotonic() - t0
         except (urllib.error.URLError, OSError):
-            time.sleep(0.5)
-    raise AglocError(f"the Prefect server at {api_url} did not become healthy within {timeout_s:.0f} s")
+            pass
+        now = time.monotonic()
+        if alive is not None and not alive():
+            raise AglocError(f"the Prefect server for {api_url} exited while starting (see its output above)")
+        if now - t0 > timeout_s:
+            raise AglocError(f"the Prefect server at {api_url} did not become healthy within {timeout_s:.0f} s; "
+                             "raise --startup-timeout on a busy machine")
+        if say is not None and now >= next_note:
+            say(f"still waiting for the Prefect server ({now - t0:.0f} s)")
+            next_note = now + 15.0
+        time.sleep(0.5)
 
 
-def run_local_stack(*, host: str = "127.0.0.1", port: int = 4200, pool: str = "agloc-process") -> None:
-    """Start server and worker, print where the UI is, and stop both on Ctrl-C."""
+def _run(cli: list[str], args: list[str], env: dict[str, str], what: str) -> str:
+    res = subprocess.run([*cli, *args], env=env, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise AglocError(f"{what} failed: {(res.stderr or res.stdout).strip()[-400:]}")
+    return res.stdout
+
+
+DEFAULT_TILE_LIMIT = 4
+
+
+def prepare_server(env: dict[str, str], *, pool: str = DEFAULT_POOL, tile_limit: int | None = None) -> None:
+    """The work pool and the tile download concurrency limit on the server of ``env`` (idempotent).
+
+    ``tile_limit`` None keeps an existing limit (creating it at ``DEFAULT_TILE_LIMIT`` when there is none).
+    """
     cli = _prefect_cli()
-    api = f"http://{host}:{port}/api"
-    env = {**os.environ, "PREFECT_API_URL": api}
-    server = subprocess.Popen([*cli, "server", "start", "--host", host, "--port", str(port)], env=env)
-    worker = None
+    _run(cli, ["work-pool", "create", pool, "--type", "process", "--overwrite"], env, f"creating work pool {pool}")
+    if tile_limit is None:
+        have = subprocess.run([*cli, "concurrency-limit", "inspect", TILE_DOWNLOAD_TAG], env=env, capture_output=True,
+                              check=False)
+        if have.returncode == 0:
+            return
+        tile_limit = DEFAULT_TILE_LIMIT
+    _run(cli, ["concurrency-limit", "create", TILE_DOWNLOAD_TAG, str(tile_limit)], env,
+         f"creating the {TILE_DOWNLOAD_TAG} concurrency limit")
+
+
+def _stop(proc: subprocess.Popen[bytes] | None, timeout_s: float = 15.0) -> None:
+    """SIGTERM to the process group of ``proc`` (it and its children), SIGKILL after ``timeout_s``."""
+    if proc is None or proc.poll() is not None:
+        return
     try:
-        wait_healthy(api)
-        subprocess.run([*cli, "work-pool", "create", pool, "--type", "process", "--overwrite"], env=env,
-                       check=False, capture_output=True)
-        worker = subprocess.Popen([*cli, "worker", "start", "--pool", pool], env=env)
-        print(f"Prefect UI: http://{host}:{port}  (PREFECT_API_URL={api})")
-        print(f"worker polling pool {pool!r}; deploy with: cd deployments && prefect deploy --all")
-        server.wait()
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def run_local_stack(*, host: str = "127.0.0.1", port: int = 4200, pool: str = DEFAULT_POOL,
+                    startup_timeout_s: float = 600.0, tile_limit: int = DEFAULT_TILE_LIMIT) -> None:
+    """Start server and worker, print where the UI is and how to deploy, stop both on SIGINT/SIGTERM."""
+    cli = _prefect_cli()
+    home = agloc_home()
+    api = f"http://{host}:{port}/api"
+    env = {**os.environ, "PREFECT_API_URL": api, "AGLOC_HOME": str(home),
+           "PREFECT_SERVER_ANALYTICS_ENABLED": os.environ.get("PREFECT_SERVER_ANALYTICS_ENABLED", "false")}
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+    server = worker = None
+    try:
+        # each child leads its own process group, so stopping it stops what it started
+        server = subprocess.Popen([*cli, "server", "start", "--host", host, "--port", str(port)], env=env,
+                                  start_new_session=True)
+        took = wait_healthy(api, alive=lambda: server is not None and server.poll() is None,
+                            timeout_s=startup_timeout_s, say=lambda m: print(f"agloc serve: {m}", flush=True))
+        prepare_server(env, pool=pool, tile_limit=tile_limit)
+        worker = subprocess.Popen([*cli, "worker", "start", "--pool", pool, "--type", "process"], env=env, cwd=home,
+                                  start_new_session=True)
+        print(f"Prefect UI: http://{host}:{port}  (server healthy after {took:.0f} s; PREFECT_API_URL={api})",
+              flush=True)
+        print(f"worker polling pool {pool!r} in {home}; tile downloads limited to {tile_limit} at a time", flush=True)
+        print(f"register the deployments and their schedules with:\n  PREFECT_API_URL={api} agloc deploy", flush=True)
+        while server.poll() is None and worker.poll() is None:
+            time.sleep(0.5)
+        dead = "server" if server.poll() is not None else "worker"
+        raise AglocError(f"the Prefect {dead} exited (code {(server if dead == 'server' else worker).returncode}); "
+                         "stopping the stack")
     except KeyboardInterrupt:
-        pass
+        print("agloc serve: stopping worker and server", flush=True)
     finally:
-        for proc in (worker, server):
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        _stop(worker)
+        _stop(server)
+        signal.signal(signal.SIGTERM, previous)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -123,11 +124,13 @@ def _footprint(points_map_xy: np.ndarray, track_xy: np.ndarray, radius: float) -
     return Polygon(zone)
 
 
-def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path) -> list[Submap]:
+def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path,
+                  progress: Callable[[float, str], None] | None = None) -> list[Submap]:
     """Cut, aggregate, voxelize and cache the submaps of one odometry run.
 
     cache_dir: folder of the content-addressed npz files (created if missing). Raises AglocError
     when the odometry result has no keyframe clouds or a cloud file is missing or malformed.
+    progress: called with the fraction of submaps done (a long sequence takes tens of seconds).
     """
     kf = odom.keyframes
     if len(kf) == 0:
@@ -180,5 +183,7 @@ def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path) -
         out.append(Submap(id=sid, anchor=anchor, keyframes=[int(j) for j in idx], T_map_anchor=T_map_anchor,
                           path=path, length_m=float(dist[idx[-1]] - dist[idx[0]]), footprint=footprint,
                           from_cache=from_cache))
+        if progress is not None:
+            progress((sid + 1) / len(windows), f"submap {sid + 1}/{len(windows)}")
     log.info("build_submaps: %d submaps (%d from cache)", len(out), sum(s.from_cache for s in out))
     return out

@@ -15,7 +15,10 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
+from agloc import progress as events
 from agloc.redact import redact
+
+_DATA_URI = re.compile(r"(data:image/(?:png|jpeg);base64,[A-Za-z0-9+/=]+)")
 
 
 def artifact_key(*parts: str) -> str:
@@ -23,19 +26,29 @@ def artifact_key(*parts: str) -> str:
     return re.sub(r"[^a-z0-9-]+", "-", "-".join(parts).lower()).strip("-")
 
 
-def progress_reporter(key: str, description: str) -> Callable[[float, str], None]:
-    """A progress callback for the library that updates one progress artifact, at most every 2 %."""
-    artifact_id = create_progress_artifact(progress=0.0, key=key, description=description)
+def progress_reporter(key: str, description: str, *, scope: str = "", stage: str = "") -> Callable[[float, str], None]:
+    """A progress callback for the library that updates one progress artifact, at most every 2 %,
+    and tells the in-process watchers (the CLI's display) through ``agloc.progress`` when ``stage`` is set."""
+    artifact_id = create_progress_artifact(progress=0.0, key=key, description=redact(description))
     assert isinstance(artifact_id, UUID)  # the sync call returns the id, not a coroutine
     last = [0.0]
 
     def report(fraction: float, message: str) -> None:
+        if stage:
+            events.emit(scope, stage, fraction, message)
         pct = round(100.0 * max(0.0, min(1.0, fraction)), 1)
-        if pct - last[0] >= 2.0 or pct >= 100.0:
+        if pct - last[0] >= 2.0 or (pct >= 100.0 > last[0]):
             last[0] = pct
-            update_progress_artifact(artifact_id=artifact_id, progress=pct, description=redact(message))
+            update_progress_artifact(artifact_id=artifact_id, progress=pct,
+                                     description=redact(f"{description}: {message}"))
 
     return report
+
+
+def stage_progress(city: str, sequence: str, stage: str, description: str) -> Callable[[float, str], None]:
+    """The progress artifact ``<city>-<sequence>-<stage>-progress`` of one stage, also fed to the CLI."""
+    return progress_reporter(artifact_key(city, sequence, stage, "progress"), description,
+                             scope=f"{city}/{sequence}", stage=stage)
 
 
 def table(key: str, rows: list[dict[str, Any]], description: str) -> None:
@@ -44,4 +57,8 @@ def table(key: str, rows: list[dict[str, Any]], description: str) -> None:
 
 
 def markdown(key: str, text: str, description: str) -> None:
-    create_markdown_artifact(markdown=redact(text), key=key, description=redact(description))
+    """A Markdown artifact, redacted; embedded images (data URIs) pass untouched, since their base64
+    could match a credential pattern by chance and a masked image is a broken one."""
+    parts = _DATA_URI.split(text)
+    clean = "".join(p if i % 2 else redact(p) for i, p in enumerate(parts))
+    create_markdown_artifact(markdown=clean, key=key, description=redact(description))

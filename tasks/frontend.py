@@ -9,29 +9,30 @@ from prefect.cache_policies import NO_CACHE
 
 from agloc import pipeline
 from agloc.pipeline import SequenceContext
-from tasks.artifacts import artifact_key, progress_reporter
+from tasks.artifacts import stage_progress
 from tasks.caching import content_key
 
 
-@task(name="odometry", task_run_name="odometry {ctx.sequence}", timeout_seconds=4 * 3600,
+@task(name="odometry", task_run_name="odometry {ctx.sequence}",
       cache_policy=content_key(), persist_result=True)
 def odometry(ctx: SequenceContext, bag: str, initial: str) -> dict[str, Any]:
-    key = artifact_key(ctx.city.name, ctx.sequence, "odometry-progress")
-    summary = pipeline.stage_odometry(ctx, progress=progress_reporter(key, f"LiDAR odometry of {ctx.sequence}"))
+    summary = pipeline.stage_odometry(ctx, progress=stage_progress(ctx.city.name, ctx.sequence, "odometry",
+                                                                   f"LiDAR odometry of {ctx.sequence}"))
     get_run_logger().info("odometry: %d keyframes in %.1f s", summary["keyframes"], summary["time_s"])
     return summary
 
 
-@task(name="submaps", task_run_name="submaps {ctx.sequence}", timeout_seconds=3600,
+@task(name="submaps", task_run_name="submaps {ctx.sequence}",
       cache_policy=content_key(), persist_result=True)
 def submaps(ctx: SequenceContext, keyframes: str) -> list[dict[str, Any]]:
-    recs = pipeline.stage_submaps(ctx)
+    recs = pipeline.stage_submaps(ctx, progress=stage_progress(ctx.city.name, ctx.sequence, "submaps",
+                                                               f"submaps of {ctx.sequence}"))
     get_run_logger().info("%d submaps", len(recs))
     return recs
 
 
 @task(name="register-submap", task_run_name="register {ctx.sequence} submap {submap[id]}", retries=1,
-      retry_delay_seconds=2, timeout_seconds=600, cache_policy=content_key(), persist_result=True)
+      retry_delay_seconds=2, cache_policy=content_key(), persist_result=True)
 def register_submap(ctx: SequenceContext, submap: dict[str, Any], features: str) -> dict[str, Any]:
     """One submap against the ALS (``features`` keys the cache on the ALS side's content)."""
     rec = pipeline.register_one_submap(ctx, submap)
@@ -44,20 +45,19 @@ def register_submap(ctx: SequenceContext, submap: dict[str, Any], features: str)
     return rec
 
 
-@task(name="warm-als-target", task_run_name="ALS target {ctx.sequence}", timeout_seconds=3600,
+@task(name="warm-als-target", task_run_name="ALS target {ctx.sequence}",
       cache_policy=NO_CACHE)
 def warm_target(ctx: SequenceContext, features: str) -> dict[str, Any]:
     """The registration target prepared in this process ahead of the registrations (thread runner)."""
     return pipeline.warm_target(ctx)
 
 
-@task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}", timeout_seconds=600)
+@task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}")
 def loop_candidates(ctx: SequenceContext, submaps: list[dict[str, Any]]) -> list[tuple[int, int]]:
     return pipeline.stage_loop_candidates(ctx, submaps)
 
 
-@task(name="register-loop", task_run_name="loop {ctx.sequence} {sub_i[id]}-{sub_j[id]}", retries=1,
-      timeout_seconds=600, cache_policy=content_key(), persist_result=True)
+@task(name="register-loop", task_run_name="loop {ctx.sequence} {sub_i[id]}-{sub_j[id]}", retries=1, cache_policy=content_key(), persist_result=True)
 def register_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[str, Any]) -> dict[str, Any]:
     rec = pipeline.register_one_loop(ctx, sub_i, sub_j)
     get_run_logger().info("loop %d-%d %s (%s)", rec["i"], rec["j"], "accepted" if rec["accepted"] else "rejected",
@@ -65,7 +65,7 @@ def register_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[str, 
     return rec
 
 
-@task(name="loop-consistency", task_run_name="loop consistency {ctx.sequence}", timeout_seconds=600)
+@task(name="loop-consistency", task_run_name="loop consistency {ctx.sequence}")
 def check_loops(ctx: SequenceContext, submaps: list[dict[str, Any]], loops: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Loops that disagree with the other loops of their revisit are rejected (files updated)."""
     return pipeline.check_loops(ctx, submaps, loops)

@@ -11,7 +11,7 @@ from agloc.pipeline import SequenceContext
 from tasks.caching import content_key
 
 
-@task(name="pose-graph", task_run_name="graph {ctx.sequence}", timeout_seconds=3600,
+@task(name="pose-graph", task_run_name="graph {ctx.sequence}",
       cache_policy=content_key(), persist_result=True)
 def pose_graph(ctx: SequenceContext, registrations: list[dict[str, Any]], loops: list[dict[str, Any]]) -> dict[str, Any]:
     summary = pipeline.stage_graph(ctx, registrations, loops)

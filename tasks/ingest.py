@@ -8,11 +8,11 @@ from prefect import get_run_logger, task
 
 from agloc import pipeline
 from agloc.pipeline import SequenceContext
+from tasks.artifacts import stage_progress
 from tasks.caching import content_key
 
 
-@task(name="ingest-bag", task_run_name="ingest {ctx.sequence}", retries=1, retry_delay_seconds=5,
-      timeout_seconds=3600, cache_policy=content_key(), persist_result=True)
+@task(name="ingest-bag", task_run_name="ingest {ctx.sequence}", retries=1, retry_delay_seconds=5, cache_policy=content_key(), persist_result=True)
 def ingest(ctx: SequenceContext, bag: str) -> dict[str, Any]:
     """IMU, GNSS, camera stamps and the initial trajectory from the bag (``bag`` keys the cache)."""
     summary = pipeline.stage_ingest(ctx)
@@ -23,8 +23,7 @@ def ingest(ctx: SequenceContext, bag: str) -> dict[str, Any]:
     return summary
 
 
-@task(name="select-tiles", task_run_name="select tiles {ctx.sequence}", retries=2, retry_delay_seconds=[2, 10],
-      timeout_seconds=600, cache_policy=content_key(), persist_result=True)
+@task(name="select-tiles", task_run_name="select tiles {ctx.sequence}", retries=2, retry_delay_seconds=[2, 10], cache_policy=content_key(), persist_result=True)
 def select_tiles(ctx: SequenceContext, initial: str) -> list[dict[str, Any]]:
     """Tiles intersecting the buffered initial trajectory (``initial`` keys the cache)."""
     chosen = pipeline.stage_select_tiles(ctx)
@@ -32,11 +31,12 @@ def select_tiles(ctx: SequenceContext, initial: str) -> list[dict[str, Any]]:
     return chosen
 
 
-@task(name="als-features", task_run_name="ALS features {ctx.sequence}", timeout_seconds=3600,
+@task(name="als-features", task_run_name="ALS features {ctx.sequence}",
       cache_policy=content_key(), persist_result=True)
 def als_features(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
     """ALS of the fetched tiles ((id, path) pairs; their content keys the cache) -> features."""
-    summary = pipeline.stage_als(ctx, tiles_fetched)
+    summary = pipeline.stage_als(ctx, tiles_fetched, progress=stage_progress(
+        ctx.city.name, ctx.sequence, "als-features", f"ALS features of {ctx.sequence}"))
     get_run_logger().info("ALS: %d points, %d roof and %d completed façade feature points",
                           summary["points"], summary["roof_points"], summary["facade_points"])
     return summary

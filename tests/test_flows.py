@@ -195,11 +195,47 @@ def test_flow_on_a_dask_local_cluster(harness: str, tiny_city: Path, tmp_path: P
     from flows.build import build_city
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        results = build_city(str(tiny_city / "city.yaml"), str(tmp_path / "work"), str(tmp_path / "release"),
-                             None, "dask", 2, cluster.scheduler_address)
+        result = build_city(str(tiny_city / "city.yaml"), out_root=str(tmp_path / "release"),
+                            work_root=str(tmp_path / "work"), runner="dask", workers=2,
+                            dask_address=cluster.scheduler_address)
         n_workers = len(cluster.workers)
         prefixes = set(cluster.scheduler.task_prefixes)
     assert n_workers == 2
     assert any("register" in p for p in prefixes), f"no registration ran on the cluster: {sorted(prefixes)}"
-    assert results[0]["registration"]["submaps"] >= 2
-    assert (tmp_path / "release" / "synthetic" / "seq01" / "poses.txt").is_file()
+    assert result["sequences"][0]["registration"]["submaps"] >= 2
+    # a city build is a complete release: verifiable on its own
+    from agloc.release import verify_release
+
+    release = Path(result["release"])
+    assert release == tmp_path / "release" / "agloc-0.1.0"
+    assert (release / "synthetic" / "seq01" / "poses.txt").is_file()
+    assert verify_release(release).ok
+
+
+def test_cli_build_stops_within_seconds_of_sigterm(harness: str, tiny_city: Path, tmp_path: Path) -> None:
+    """A worker cancelling a run, ``timeout`` or systemd send one SIGTERM: the build, its child
+    processes included, is gone within seconds, keeps its finished stages and leaves no release folder."""
+    import psutil
+
+    work, out = tmp_path / "work", tmp_path / "releases"
+    proc = _cli_build(tiny_city, out, work, harness)
+    odometry = work / "synthetic" / "seq01" / "odometry"
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        if odometry.is_dir() and any(odometry.rglob("*.npz")):
+            break
+        time.sleep(0.1)
+    assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+    family = psutil.Process(proc.pid).children(recursive=True)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=60)
+    took = time.monotonic() - t0
+    output = proc.stdout.read().decode() if proc.stdout else ""
+    assert took < 10.0, output
+    assert proc.returncode != 0
+    assert "finished stages are kept" in output and "Traceback" not in output, output
+    _gone, alive = psutil.wait_procs(family, timeout=5)
+    assert not [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
+    assert not (out / "agloc-0.2.0").exists()
+    assert (work / "synthetic" / "seq01" / "ingest" / "summary.json").is_file(), "finished stages are kept"

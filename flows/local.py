@@ -1,0 +1,126 @@
+"""Running a flow from the command line: its environment, its log file, its Prefect server.
+
+``agloc build`` runs the release flow in its own process. Three things make that robust for an
+operator, and they live here rather than in the CLI so a script can do the same:
+
+- Prefect's console output (tracebacks of failed tasks, state changes) goes to a log file unless
+  asked for, so a failure reads as one line: Prefect's own logging configuration file
+  (``PREFECT_LOGGING_SETTINGS_PATH``) is written with its console handlers replaced by a file.
+- Without ``PREFECT_API_URL`` Prefect starts a temporary server and waits
+  ``PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS`` (default 20 s) for it; on a loaded 2-core
+  machine that was too short. The build sets it to 180 s unless the user did, starts the server
+  before the flow, and tries once more with a clear message if it still did not answer.
+- With ``PREFECT_API_URL`` set, the server is asked for its health first, so an unreachable one
+  is one line instead of minutes of client retries.
+
+``configure_environment`` must run before Prefect is imported (Prefect reads its settings and
+logging configuration at import).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import urllib.error
+import urllib.request
+from datetime import UTC, datetime
+from pathlib import Path
+
+from agloc.errors import AglocError
+from agloc.redact import redact
+
+EPHEMERAL_STARTUP_TIMEOUT_S = 180
+"""How long a build waits for its temporary Prefect server (Prefect's default of 20 s is too short
+for a busy 2-core machine)."""
+
+
+def _prefect_logging_yaml() -> Path:
+    import importlib.util
+
+    spec = importlib.util.find_spec("prefect")
+    if spec is None or spec.origin is None:
+        raise AglocError("prefect is not installed in this environment (pip install prefect)")
+    return Path(spec.origin).parent / "logging" / "logging.yml"
+
+
+def write_logging_config(log_file: Path, out: Path) -> Path:
+    """Prefect's logging configuration with every console handler writing to ``log_file`` instead."""
+    import yaml
+
+    doc = yaml.safe_load(_prefect_logging_yaml().read_text())
+    for name in ("console", "debug"):
+        handler = doc["handlers"][name]
+        doc["handlers"][name] = {"level": handler.get("level", 0), "class": "logging.FileHandler",
+                                 "formatter": "debug" if name == "debug" else "standard",
+                                 "filename": str(log_file), "encoding": "utf-8"}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def configure_environment(work_root: Path, *, verbose: bool) -> Path | None:
+    """Prefect settings for a command-line build (before Prefect is imported); the log file, if any."""
+    # Results persist beside the work files, so a killed build resumes from its cached tasks.
+    os.environ.setdefault("PREFECT_LOCAL_STORAGE_PATH", str(work_root / "prefect-results"))
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", str(EPHEMERAL_STARTUP_TIMEOUT_S))
+    if verbose:
+        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
+        return None
+    logs = work_root / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    log_file = logs / f"build-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}.log"
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
+    if "PREFECT_LOGGING_SETTINGS_PATH" not in os.environ:
+        cfg = write_logging_config(log_file, logs / "prefect-logging.yml")
+        os.environ["PREFECT_LOGGING_SETTINGS_PATH"] = str(cfg)
+    return log_file
+
+
+def check_remote_server(api_url: str, wait_s: float = 15.0) -> None:
+    """The server at ``api_url`` answers ``/health`` within ``wait_s`` seconds, or one clear error."""
+    deadline = time.monotonic() + wait_s
+    last: Exception | None = None
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"{api_url.rstrip('/')}/health", timeout=5) as resp:  # noqa: S310
+                if resp.status == 200:
+                    return
+        except (urllib.error.URLError, OSError) as exc:
+            last = exc
+        time.sleep(1.0)
+    raise AglocError(f"cannot reach the Prefect server at PREFECT_API_URL={redact(api_url)} ({last}); start it "
+                     "(agloc serve) or unset PREFECT_API_URL to let the build start a temporary one")
+
+
+def ensure_server() -> str:
+    """The API URL the flow will use: the configured server (checked) or a started temporary one."""
+    from prefect.settings import PREFECT_API_URL
+
+    url = PREFECT_API_URL.value()
+    if url:
+        check_remote_server(str(url))
+        return str(url)
+    from prefect.server.api.server import SubprocessASGIServer
+    from prefect.settings import PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS
+
+    timeout = int(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
+    server = SubprocessASGIServer()
+    for attempt in (1, 2):
+        try:
+            server.start(timeout=timeout)
+            return server.api_url
+        except RuntimeError as exc:
+            proc = getattr(server, "server_process", None)
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            if attempt == 2:
+                raise AglocError(f"the temporary Prefect server did not answer within {timeout} s, twice "
+                                 f"({str(exc).splitlines()[0][:200]}); the machine may be overloaded: raise "
+                                 "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, or run a server (agloc serve) "
+                                 "and set PREFECT_API_URL") from None
+            print(f"agloc: the temporary Prefect server did not answer within {timeout} s (busy machine?); "
+                  "trying once more", file=sys.stderr, flush=True)
+    raise AssertionError("unreachable")
