@@ -26,7 +26,10 @@ COPY deployments ./deployments
 COPY docker/ensure_bucket.py ./docker/ensure_bucket.py
 RUN pip install --no-cache-dir ".[dask]" \
  && python -c "import open3d, gtsam, laspy, small_gicp, rosbags, boto3"
-RUN mkdir -p /var/lib/agloc/work /var/lib/agloc/releases /var/lib/agloc/prefect-results
+# The deployments' data paths are relative to AGLOC_HOME (data/work, data/releases, data/synthetic):
+# data/ is the volume, so releases and work files outlive the container.
+RUN mkdir -p /var/lib/agloc/work /var/lib/agloc/releases /var/lib/agloc/prefect-results \
+ && ln -s /var/lib/agloc /opt/agloc/data
 
 # A process worker polling the agloc pool; PREFECT_API_URL comes from the environment (compose).
 # --with-healthcheck serves GET :8080/health (PREFECT_WORKER_WEBSERVER_PORT) for compose's healthcheck.

@@ -36,7 +36,8 @@ def test_prefect_yaml_deployments_point_at_real_flows_and_cities() -> None:
 def test_dockerfile_installs_what_setup_installs() -> None:
     docker = (ROOT / "docker" / "Dockerfile").read_text()
     setup = (ROOT / "scripts" / "setup").read_text()
-    assert "libusb-1.0-0" in docker and "libusb-1.0-0" in setup
+    # one list of system packages, installed by the same script in both (tests/test_system_libs.py checks it)
+    assert "scripts/system-libs" in docker and "system-libs" in setup
     assert re.search(r"pip install [^\n]*\.\[", docker), "the image installs the agloc package itself"
     for src in re.findall(r"^COPY (\S+)", docker, flags=re.M):
         assert (ROOT / src).exists(), f"Dockerfile copies missing {src}"
@@ -47,7 +48,7 @@ def test_dockerfile_installs_what_setup_installs() -> None:
 def test_compose_references_existing_files_and_keeps_secrets_out() -> None:
     compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
     services = compose["services"]
-    assert {"postgres", "prefect-server", "minio", "worker", "dask-scheduler", "dask-worker"} <= set(services)
+    assert {"postgres", "prefect-server", "seaweedfs", "bucket-init", "worker", "dask-scheduler", "dask-worker"} <= set(services)
     assert "postgresql" in services["prefect-server"]["environment"]["PREFECT_API_DATABASE_CONNECTION_URL"]
     build = services["worker"]["build"]
     assert (ROOT / "docker" / build["context"] / build["dockerfile"]).resolve().is_file()
