@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -91,13 +92,18 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
 
 @dataclass(frozen=True)
 class SequenceContext:
-    """Where one sequence's inputs come from and its intermediate files go."""
+    """Where one sequence's inputs come from and its intermediate files go.
+
+    The city file is read and validated once per context (the first time a stage asks), so every
+    stage of a build sees the same configuration even if the file is edited while it runs; the
+    content digest of the file keys the caches (tasks/caching.py hashes the ``city_file`` field).
+    """
 
     city_file: Path
     sequence: str
     work_root: Path
 
-    @property
+    @cached_property
     def city(self) -> CityConfig:
         from agloc.config import load_city
 
@@ -365,6 +371,8 @@ def stage_odometry(ctx: SequenceContext, progress: ProgressFn = _noop_progress) 
     res = run_odometry(tracked(), imu=imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), initial=initial,
                        params=cfg.processing.odometry, keyframe_dir=out / "clouds")
     atomic_save_tum(out / "keyframes.tum", res.keyframes)
+    if res.scans is not None:
+        atomic_save_tum(out / "scans.tum", res.scans)
     atomic_save_npz(out / "edges.npz",
                     ij=np.array([[e.i, e.j] for e in res.edges], dtype=np.int64).reshape(-1, 2),
                     T=np.array([e.T_i_j for e in res.edges]).reshape(-1, 4, 4),
@@ -386,7 +394,8 @@ def load_odometry(ctx: SequenceContext) -> Any:
     edges = [RelativePose(int(i), int(j), T, info) for (i, j), T, info in zip(e["ij"], e["T"], e["information"],
                                                                               strict=True)]
     clouds = [Path(p) for p in json.loads((out / "clouds.json").read_text())]
-    return OdometryResult(keyframes=kf, edges=edges, keyframe_clouds=clouds, stats={})
+    scans = Trajectory.load_tum(out / "scans.tum", frame="lidar") if (out / "scans.tum").is_file() else None
+    return OdometryResult(keyframes=kf, edges=edges, keyframe_clouds=clouds, stats={}, scans=scans)
 
 
 def stage_submaps(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> list[dict[str, Any]]:
@@ -530,14 +539,9 @@ def stage_graph(ctx: SequenceContext, registrations: list[dict[str, Any]],
     aerial, loop_edges = inputs.aerial, inputs.loops
     res = optimize(inputs, cfg.processing.graph)
     atomic_save_tum(out / "lidar.tum", res.trajectory)
-    # Image-time poses by IMU integration between the solved keyframes (measured better than SE(3)
-    # interpolation: max rotation error 0.047 deg vs 0.12 deg on the 1 km graph benchmark).
-    from agloc.graph import imu_poses_at
-
-    cam = np.load(ctx.work / "ingest" / "camera_stamps.npz")["stamps"]
-    cam = cam[(cam >= res.trajectory.stamps[0]) & (cam <= res.trajectory.stamps[-1])]
-    if len(cam):
-        atomic_save_tum(out / "lidar_at_camera.tum", imu_poses_at(res, inputs, cam))
+    at_cam = image_poses(ctx, res, inputs)
+    if at_cam is not None:
+        atomic_save_tum(out / "lidar_at_camera.tum", at_cam)
     atomic_save_npz(out / "sigmas.npz", position_m=res.sigma_position_m, rotation_deg=res.sigma_rotation_deg)
     summary = {"keyframes": len(res.trajectory), "aerial_factors": len(aerial), "loop_factors": len(loop_edges),
                "rejected_submaps": sum(1 for r in registrations if not r.get("accepted")),
@@ -546,6 +550,37 @@ def stage_graph(ctx: SequenceContext, registrations: list[dict[str, Any]],
                "factor_counts": dict(res.factor_counts)}
     atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def image_poses(ctx: SequenceContext, res: Any, inputs: Any, method: str | None = None) -> Trajectory | None:
+    """``T_map_lidar`` at every camera frame's capture time (header stamp + ``camera.time_offset_s``),
+    keyed by the frame's header stamp, or None when no frame lies within the optimised scans.
+
+    Every scan gets an optimised pose (keyframe pose + the odometry's scan-to-keyframe motion,
+    ``graph/scans.tum``) and each image is interpolated between the two scans around it
+    (``processing.graph.image_poses``; ``method`` overrides it, for measurements).
+    """
+    from agloc.graph import image_poses_at, imu_poses_at, scan_poses
+
+    cfg = ctx.city
+    method = method or cfg.processing.graph.image_poses
+    cam = np.load(ctx.work / "ingest" / "camera_stamps.npz")["stamps"]
+    capture = cam + cfg.sensors.camera.time_offset_s
+    odom = load_odometry(ctx)
+    if method == "keyframes_imu" or odom.scans is None:
+        span = res.trajectory
+        keep = (capture >= span.stamps[0]) & (capture <= span.stamps[-1])
+        if not keep.any():
+            return None
+        poses = imu_poses_at(res, inputs, capture[keep])
+    else:
+        scans = scan_poses(res.trajectory, odom.keyframes, odom.scans)
+        atomic_save_tum(ctx.work / "graph" / "scans.tum", scans)
+        keep = (capture >= scans.stamps[0]) & (capture <= scans.stamps[-1])
+        if not keep.any():
+            return None
+        poses = image_poses_at(scans, capture[keep], result=res, inputs=inputs, use_imu=method == "scans_imu")
+    return Trajectory(cam[keep], poses.poses, "lidar")
 
 
 # ------------------------------------------------------------------------------------------
