@@ -294,21 +294,28 @@ def _write_json(path: Path | None, data: dict) -> None:
 def bench_global(
     release: Annotated[Path, typer.Option("--release", help="release folder")],
     ranking: Annotated[Path, typer.Option("--ranking", help="ranking file: query key, then database keys")],
-    split: Annotated[str, typer.Option("--split", help="split to score")] = "eval",
+    split: Annotated[str, typer.Option("--split", help="split to score (train or eval)")] = "eval",
+    allow_partial: Annotated[bool, typer.Option("--allow-partial", help="score a ranking that omits queries "
+                                                "(they count as misses; the result is marked partial)")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="also write the scores as JSON")] = None,
 ) -> None:
-    """Recall@1/5/20 per sequence (a query is right when an item within the positive radius is retrieved)."""
+    """Recall@1/5/20 per sequence (a query is right when a positive is retrieved), with coverage."""
     from agloc.benchmark import score_global
 
     try:
-        res = score_global(release, ranking, split=split)
+        res = score_global(release, ranking, split=split, allow_partial=allow_partial)
     except AglocError as exc:
         _fail(exc)
         return
-    typer.echo(f"{'sequence':<32} {'queries':>7} {'R@1 %':>7} {'R@5 %':>7} {'R@20 %':>7}")
+    cov = res["coverage"]
+    typer.echo(f"split {res['split']}: {cov['scored']}/{cov['expected']} queries submitted"
+               + (" (PARTIAL: missing queries count as misses)" if res["partial"] else "")
+               + f"; positives within {res['positive_radius_m']:g} m, same pass within "
+               f"{res['exclusion_window_s']:g} s excluded")
+    typer.echo(f"{'sequence':<32} {'queries':>7} {'no pos.':>7} {'R@1 %':>7} {'R@5 %':>7} {'R@20 %':>7}")
     for name, r in [*res["per_sequence"].items(), ("overall", res["overall"])]:
         vals = " ".join(f"{100 * r.get(f'recall@{k}', float('nan')):7.2f}" for k in res["ks"])
-        typer.echo(f"{name:<32} {r['queries']:>7} {vals}")
+        typer.echo(f"{name:<32} {r['queries']:>7} {r['without_positive']:>7} {vals}")
     _write_json(json_out, res)
 
 
@@ -316,20 +323,28 @@ def bench_global(
 def bench_fine(
     release: Annotated[Path, typer.Option("--release", help="release folder")],
     poses: Annotated[Path, typer.Option("--poses", help="pose file: image key, then 16 values of T_map_lidar")],
+    split: Annotated[str, typer.Option("--split", help="sequences to score: train, eval or all")] = "eval",
+    frame: Annotated[str, typer.Option("--frame", help="what the pose file holds: lidar (T_map_lidar, as "
+                                       "poses.txt) or camera (T_map_cam, as poses_cam.tum)")] = "lidar",
+    allow_partial: Annotated[bool, typer.Option("--allow-partial", help="score a file that omits images "
+                                                "(they are left out; the result is marked partial)")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="also write the scores as JSON")] = None,
 ) -> None:
-    """RRE (deg) and RTE (m), mean ± std per region and per sequence."""
+    """RRE (deg) and RTE (m), mean ± std per region and per sequence, with coverage."""
     from agloc.benchmark import score_fine
 
     try:
-        res = score_fine(release, poses)
+        res = score_fine(release, poses, split=split, allow_partial=allow_partial, frame=frame)
     except AglocError as exc:
         _fail(exc)
         return
-    typer.echo(f"{'region / sequence':<32} {'n':>6} {'RRE (deg)':>18} {'RTE (m)':>18}")
+    cov = res["coverage"]
+    typer.echo(f"split {res['split']}, {res['frame']} poses: {cov['scored']}/{cov['expected']} images scored"
+               + (" (PARTIAL: means over the submitted images only)" if res["partial"] else ""))
+    typer.echo(f"{'region / sequence':<32} {'n/images':>12} {'RRE (deg)':>18} {'RTE (m)':>18}")
     for name, r in [*res["per_region"].items(), *res["per_sequence"].items()]:
-        typer.echo(f"{name:<32} {r['n']:>6} {r['rre_deg']['mean']:9.2f} ± {r['rre_deg']['std']:6.2f} "
-                   f"{r['rte_m']['mean']:9.2f} ± {r['rte_m']['std']:6.2f}")
+        typer.echo(f"{name:<32} {str(r['n']) + '/' + str(r['images']):>12} {r['rre_deg']['mean']:9.2f} ± "
+                   f"{r['rre_deg']['std']:6.2f} {r['rte_m']['mean']:9.2f} ± {r['rte_m']['std']:6.2f}")
     _write_json(json_out, res)
 
 

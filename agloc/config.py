@@ -203,6 +203,10 @@ class AlsSource(_Model):
     point_spacing_m: float = Field(0.25, gt=0, description="nominal ALS point spacing, m")
     ground_classes: list[int] = Field(default_factory=lambda: [2], description="LAS classes taken as ground")
     building_classes: list[int] = Field(default_factory=lambda: [6], description="LAS classes taken as building")
+    source: str | None = Field(None, description="who publishes the ALS survey (agency, programme, landing page); "
+                               "recorded with each tile in release.json and STAC")
+    license: str = Field("unknown", description="licence of the ALS tiles (an SPDX id such as CC-BY-4.0, or the "
+                         "survey's own terms); recorded with each tile in release.json and STAC")
 
 
 class SequenceConfig(_Model):
@@ -211,6 +215,10 @@ class SequenceConfig(_Model):
     bag: str = Field(description="ROS1/ROS2 bag: a path (relative to the city file) or a folder for ROS2")
     span_file: str | None = Field(None, description="SPAN-CPT reference trajectory text file, if shipped")
     split: Literal["train", "eval"] = Field("train", description="global-localization benchmark split")
+    source: str | None = Field(None, description="where the bag comes from (dataset name, landing page); recorded "
+                               "with the bag in release.json and STAC")
+    license: str = Field("unknown", description="licence of the bag's data (an SPDX id such as CC-BY-NC-SA-4.0, or "
+                         "the dataset's own terms); recorded with the bag in release.json and STAC")
 
 
 # --------------------------------------------------------------------------------------------
@@ -396,6 +404,8 @@ class PackagingParams(_Model):
     als_patch_size_m: float = Field(100.0, gt=0, description="side of a square ALS patch, m")
     als_resolution_m: float = Field(0.5, gt=0, description="ALS downsampling voxel for patches, m")
     patch_format: Literal["las", "laz"] = Field("las", description="ALS patch file format")
+    pairing_range_m: float = Field(60.0, gt=0, description="an image is paired with the patch holding most of the "
+                                   "ALS points in its view up to this depth, m")
     jpeg_quality: int = Field(92, ge=50, le=100, description="JPEG quality of released images")
 
 
@@ -404,6 +414,9 @@ class SplitParams(_Model):
     query_spacing_m: float = Field(3.0, gt=0, description="one query image per this much travel, m")
     positive_radius_m: float = Field(20.0, gt=0, description="database items within are positives, m")
     negative_radius_m: float = Field(40.0, gt=0, description="database items beyond are negatives, m")
+    exclusion_window_s: float = Field(30.0, ge=0, description="database items of the query's own sequence taken "
+                                      "within this many seconds of it are neither positives nor scored (the "
+                                      "neighbouring frames of the same pass); 0 keeps them, s")
 
     @model_validator(mode="after")
     def _ordered(self) -> SplitParams:

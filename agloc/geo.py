@@ -160,3 +160,33 @@ def crs_linear_unit_m(crs: str) -> float:
         if axis.unit_conversion_factor:
             return float(axis.unit_conversion_factor)
     raise GeoError(f"CRS {crs!r} has no linear unit")
+
+
+def enu_crs_wkt2(frame: EnuFrame, name: str) -> str:
+    """WKT2 (ISO 19162:2019) of ``frame`` as a CRS that PROJ can transform.
+
+    The city ENU frame is written as a projected CRS on WGS 84 (3D, EPSG:4979) whose conversion is
+    EPSG method 9837 "Geographic/topocentric conversions" at the frame's origin: x east, y north,
+    z up, metres, the same tangent plane ``EnuFrame`` computes through ECEF. An ``ENGCRS`` described
+    only by name (what earlier releases carried) cannot be transformed; this one can, so
+    ``pyproj.Transformer.from_crs(wkt, "EPSG:4979")`` takes released coordinates to latitude,
+    longitude and ellipsoidal height. The values are written with ``repr`` so they round-trip.
+    """
+    if not (np.isfinite(frame.lat0) and np.isfinite(frame.lon0) and np.isfinite(frame.h0)):
+        raise GeoError(f"ENU origin {frame} is not finite")
+    label = name.replace('"', "'")
+    deg = 'ANGLEUNIT["degree",0.0174532925199433]'
+    metre = 'LENGTHUNIT["metre",1]'
+    return (
+        f'PROJCRS["{label}",'
+        'BASEGEOGCRS["WGS 84",DATUM["World Geodetic System 1984",ELLIPSOID["WGS 84",6378137,298.257223563,'
+        f'{metre}]],PRIMEM["Greenwich",0,{deg}],ID["EPSG",4979]],'
+        f'CONVERSION["{label} topocentric origin",'
+        'METHOD["Geographic/topocentric conversions",ID["EPSG",9837]],'
+        f'PARAMETER["Latitude of topocentric origin",{float(frame.lat0)!r},{deg},ID["EPSG",8834]],'
+        f'PARAMETER["Longitude of topocentric origin",{float(frame.lon0)!r},{deg},ID["EPSG",8835]],'
+        f'PARAMETER["Ellipsoidal height of topocentric origin",{float(frame.h0)!r},{metre},ID["EPSG",8836]]],'
+        f'CS[Cartesian,3],AXIS["topocentric East (U)",east,ORDER[1],{metre}],'
+        f'AXIS["topocentric North (V)",north,ORDER[2],{metre}],'
+        f'AXIS["topocentric height (W)",up,ORDER[3],{metre}]]'
+    )

@@ -4,8 +4,12 @@
 ALS voxel-downsampled to ``packaging.als_resolution_m`` and cut into square patches of side
 ``packaging.als_patch_size_m`` on a grid aligned to multiples of that side in the city ENU frame
 (the paper's "patches of 100 m²" read as 100 m patches, i.e. a side of 100 m); each image is paired
-with the patch whose cell holds its camera centre. Images are downscaled by the camera's
-``downscale`` and keep their lens distortion; the intrinsics are scaled to match.
+with the patch holding most of the ALS points inside its view frustum up to
+``packaging.pairing_range_m`` (a street along a patch boundary sees the neighbouring patch more than
+the one under the camera). Patches keep the source tiles' intensity and return numbers and carry
+the map frame's WKT2 in their LAS header. Images are downscaled by the camera's ``downscale`` and
+keep their lens distortion; the intrinsics are scaled to match. Beside ``poses.txt`` (the paper's
+``T_map_lidar``), the camera poses ``T_map_cam`` are written as TUM and KITTI files.
 
 The same inputs give the same bytes (fixed number formats, fixed LAS header date, deterministic
 JPEG encoding), so a release's manifest is reproducible. The sequence is written under a temporary
@@ -64,6 +68,8 @@ class SequenceSummary:
     patch_size_m: float
     als_resolution_m: float
     image_size: list[int] = field(default_factory=list)
+    pairing_range_m: float = 0.0
+    n_paired_off_camera_cell: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -115,16 +121,57 @@ def _spaced(positions: np.ndarray, spacing_m: float) -> np.ndarray:
 # ALS preparation
 
 
-def voxel_downsample(points: np.ndarray, classification: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """One point per occupied voxel: the centroid, with the voxel's most frequent class.
+@dataclass
+class VoxelCloud:
+    """ALS points after voxel downsampling, one per occupied voxel, sorted by voxel.
 
-    points: (N, 3) float64 metres; classification: (N,) uint8. Voxels are aligned to multiples of
-    ``voxel_m`` so patches cut from different runs agree. Output is sorted by voxel (deterministic).
+    points: (M, 3) float64 metres, the centroid of the voxel's points. classification: (M,) uint8,
+    the voxel's most frequent class (lowest on ties). intensity: (M,) uint16, the mean of the
+    voxel's points. return_number, number_of_returns: (M,) uint8, those of the point of the
+    majority class nearest the centroid (a return number does not average).
+    """
+
+    points: np.ndarray
+    classification: np.ndarray
+    intensity: np.ndarray
+    return_number: np.ndarray
+    number_of_returns: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def subset(self, idx: np.ndarray) -> VoxelCloud:
+        return VoxelCloud(self.points[idx], self.classification[idx], self.intensity[idx],
+                          self.return_number[idx], self.number_of_returns[idx])
+
+
+def _attribute(values: np.ndarray | None, n: int, name: str, dtype: type) -> np.ndarray:
+    if values is None:
+        return np.zeros(n, dtype)
+    a = np.asarray(values)
+    if a.shape != (n,):
+        raise ReleaseError(f"ALS {name} needs shape ({n},) like the points, got {a.shape}")
+    return a
+
+
+def voxel_downsample_cloud(points: np.ndarray, classification: np.ndarray, voxel_m: float, *,
+                           intensity: np.ndarray | None = None, return_number: np.ndarray | None = None,
+                           number_of_returns: np.ndarray | None = None) -> VoxelCloud:
+    """One point per occupied voxel with its attributes (see ``VoxelCloud``).
+
+    points: (N, 3) float64 metres; classification: (N,) uint8; intensity (N,) uint16 and return
+    numbers (N,) uint8, each None for zeros. Voxels are aligned to multiples of ``voxel_m`` so
+    patches cut from different runs agree. Output is sorted by voxel (deterministic).
     """
     pts = np.asarray(points, dtype=np.float64)
     cls = np.asarray(classification).astype(np.int64)
-    if len(pts) == 0:
-        return pts.reshape(0, 3), cls.astype(np.uint8)
+    n = len(pts)
+    inten = _attribute(intensity, n, "intensity", np.uint16).astype(np.float64)
+    ret = _attribute(return_number, n, "return_number", np.uint8)
+    nret = _attribute(number_of_returns, n, "number_of_returns", np.uint8)
+    if n == 0:
+        z = np.zeros(0, np.uint8)
+        return VoxelCloud(pts.reshape(0, 3), z, np.zeros(0, np.uint16), z.copy(), z.copy())
     ijk = np.floor(pts / voxel_m).astype(np.int64)
     ijk -= ijk.min(axis=0)
     dims = ijk.max(axis=0) + 1
@@ -141,7 +188,25 @@ def voxel_downsample(points: np.ndarray, classification: np.ndarray, voxel_m: fl
     first[1:] = vox[order][1:] != vox[order][:-1]
     vox_cls = np.zeros(len(counts), np.uint8)
     vox_cls[vox[order][first]] = pcls[order][first]
-    return centroid, vox_cls
+    mean_int = np.rint(np.bincount(inv, weights=inten) / counts)
+    # the representative point: of the majority class, nearest the centroid (then the first in input)
+    d2 = np.sum((pts - centroid[inv]) ** 2, axis=1)
+    d2[cls != vox_cls[inv]] = np.inf
+    rep_order = np.lexsort((np.arange(n), d2, inv))
+    rfirst = np.ones(n, bool)
+    rfirst[1:] = inv[rep_order][1:] != inv[rep_order][:-1]
+    rep = rep_order[rfirst]  # one per voxel, in voxel order
+    return VoxelCloud(centroid, vox_cls, np.clip(mean_int, 0, 65535).astype(np.uint16),
+                      ret[rep].astype(np.uint8), nret[rep].astype(np.uint8))
+
+
+def voxel_downsample(points: np.ndarray, classification: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point per occupied voxel: the centroid, with the voxel's most frequent class.
+
+    points: (N, 3) float64 metres; classification: (N,) uint8. See ``voxel_downsample_cloud``.
+    """
+    v = voxel_downsample_cloud(points, classification, voxel_m)
+    return v.points, v.classification
 
 
 def _cell(xy: np.ndarray, size_m: float) -> np.ndarray:
@@ -166,6 +231,56 @@ def _group_by_cell(pt_cells: np.ndarray, wanted_cells: np.ndarray) -> dict[tuple
         if hi > lo:
             out[(int(c[0]), int(c[1]))] = order[lo:hi]
     return out
+
+
+def pair_by_view(lidar_poses: np.ndarray, calib: rf.Calibration, points: np.ndarray, size_m: float,
+                 range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The patch cell each image sees most of: the cell holding most ALS points inside its view.
+
+    lidar_poses: (K, 4, 4) ``T_map_lidar`` at the image stamps. points: (N, 3) float64 metres, map
+    frame (the released, downsampled ALS). A point is in view when it lies within ``range_m`` of the
+    camera centre, in front of the camera and projects inside the image (``project_points``, lens
+    distortion included); occlusion is not modelled. Ties go to the cell under the camera, then to
+    the lowest (i, j). An image with no point in view falls back to the cell under its camera.
+    Returns cells (K, 2) int64, in_view (K,) int64 points seen, in_cell (K,) int64 of them in the
+    chosen cell (0 and 0 for a fallback).
+    """
+    from scipy.spatial import cKDTree
+
+    from agloc.projection import project_points
+
+    K = len(lidar_poses)
+    cam_pos = (np.asarray(lidar_poses) @ invert_T(calib.T_cam_lidar))[:, :3, 3]
+    cam_cells = _cell(cam_pos[:, :2], size_m)
+    cells = cam_cells.copy()
+    in_view = np.zeros(K, np.int64)
+    in_cell = np.zeros(K, np.int64)
+    if len(points) == 0:
+        return cells, in_view, in_cell
+    tree = cKDTree(points)
+    for k in range(K):
+        near = np.asarray(tree.query_ball_point(cam_pos[k], range_m), dtype=np.int64)
+        if near.size == 0:
+            continue
+        _, _, idx = project_points(points[near], lidar_poses[k], calib.T_cam_lidar, calib.K, calib.distortion,
+                                   calib.width, calib.height)
+        if idx.size == 0:
+            continue
+        c = _cell(points[near[idx], :2], size_m)
+        uniq, counts = np.unique(c, axis=0, return_counts=True)
+        under = np.all(uniq == cam_cells[k], axis=1)
+        best = np.lexsort((uniq[:, 1], uniq[:, 0], ~under, -counts))[0]
+        cells[k] = uniq[best]
+        in_view[k] = idx.size
+        in_cell[k] = counts[best]
+    return cells, in_view, in_cell
+
+
+def map_crs_wkt2(city: CityConfig) -> str:
+    """WKT2 of the city's ENU (map) frame, as the patches, release.json and STAC carry it."""
+    from agloc.geo import enu_crs_wkt2, frame_from_config
+
+    return enu_crs_wkt2(frame_from_config(city.enu_origin), f"agloc {city.name} ENU")
 
 
 def patch_name(cell: tuple[int, int], fmt: str) -> str:
@@ -220,6 +335,9 @@ def package_sequence(
     als_classification: np.ndarray,
     gnss_prior_enu: np.ndarray | None,
     sample_projections: int = 12,
+    als_intensity: np.ndarray | None = None,
+    als_return_number: np.ndarray | None = None,
+    als_number_of_returns: np.ndarray | None = None,
 ) -> SequenceSummary:
     """Write ``<out_dir>/<city>/<sequence>/`` and return its summary.
 
@@ -227,8 +345,11 @@ def package_sequence(
     sigmas: (K, 2) 1-sigma position (m) and rotation (deg) per pose, or None.
     images: K frames, same order and stamps as ``lidar_poses``, full sensor resolution RGB.
     als_points_enu: (N, 3) float64 metres, city ENU; als_classification: (N,) ASPRS classes.
+    als_intensity (N,) uint16, als_return_number and als_number_of_returns (N,) uint8: the source
+    tiles' values, kept in the patches (None writes zeros: a source without them).
     gnss_prior_enu: (K, 3) noisy GNSS position per image, ENU metres, or None.
-    Images whose patch cell holds no ALS point are left out (counted in ``n_skipped_no_als``).
+    Each image is paired with the patch holding most ALS points in its view (``pair_by_view``);
+    images that see no ALS point and whose own cell holds none are left out (``n_skipped_no_als``).
     """
     seq_cfg = city.sequence(sequence)
     pk = city.processing.packaging
@@ -253,30 +374,35 @@ def package_sequence(
     calib = release_calibration(city)
     T_cam_lidar = calib.T_cam_lidar
     cam_pos = (lidar_poses.poses @ invert_T(T_cam_lidar))[:, :3, 3]
-    cells = _cell(cam_pos[:, :2], pk.als_patch_size_m)
+    cam_cells = _cell(cam_pos[:, :2], pk.als_patch_size_m)
 
-    pts, pcls = voxel_downsample(als, als_cls, pk.als_resolution_m)
-    pt_cells = _cell(pts[:, :2], pk.als_patch_size_m)
+    cloud = voxel_downsample_cloud(als, als_cls, pk.als_resolution_m, intensity=als_intensity,
+                                   return_number=als_return_number, number_of_returns=als_number_of_returns)
+    cells, _, _ = pair_by_view(lidar_poses.poses, calib, cloud.points, pk.als_patch_size_m, pk.pairing_range_m)
+    pt_cells = _cell(cloud.points[:, :2], pk.als_patch_size_m)
     patches = _group_by_cell(pt_cells, cells)
     keep = np.array([tuple(c) in patches for c in cells.tolist()], dtype=bool)
     n_skipped = int((~keep).sum())
     if not keep.any():
-        raise ReleaseError(f"{city.name}/{sequence}: no image lies over ALS points; check the ALS tiles "
+        raise ReleaseError(f"{city.name}/{sequence}: no image sees or lies over ALS points; check the ALS tiles "
                            "cover the trajectory and share its ENU frame")
     if n_skipped:
-        log.warning("%s/%s: %d image(s) over cells without ALS points left out", city.name, sequence, n_skipped)
+        log.warning("%s/%s: %d image(s) seeing no ALS point and over cells without any left out", city.name,
+                    sequence, n_skipped)
+    n_off = int(np.sum(keep & np.any(cells != cam_cells, axis=1)))
 
     seq_root = Path(out_dir) / city.name
     seq_root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{sequence}.", suffix=".part", dir=seq_root))
     try:
         summary = _write_tree(tmp, city=city, sequence=sequence, split=seq_cfg.split, lidar_poses=lidar_poses,
-                              sigmas=sigmas, images=images, keep=keep, cells=cells, pts=pts, pcls=pcls,
+                              sigmas=sigmas, images=images, keep=keep, cells=cells, cloud=cloud,
                               patches=patches, gnss_prior_enu=gnss_prior_enu, calib=calib,
                               sample_projections=sample_projections, jpeg_quality=pk.jpeg_quality,
                               patch_format=pk.patch_format, size=(calib.width, calib.height),
-                              sensor_size=(cam.width, cam.height))
+                              sensor_size=(cam.width, cam.height), crs_wkt=map_crs_wkt2(city))
         summary.n_skipped_no_als = n_skipped
+        summary.n_paired_off_camera_cell = n_off
         final = seq_root / sequence
         old = None
         if final.exists():
@@ -296,10 +422,10 @@ def package_sequence(
 
 def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lidar_poses: Trajectory,
                 sigmas: np.ndarray | None, images: Iterable[ImageFrame], keep: np.ndarray, cells: np.ndarray,
-                pts: np.ndarray, pcls: np.ndarray, patches: dict[tuple[int, int], np.ndarray],
+                cloud: VoxelCloud, patches: dict[tuple[int, int], np.ndarray],
                 gnss_prior_enu: np.ndarray | None, calib: rf.Calibration, sample_projections: int,
                 jpeg_quality: int, patch_format: str, size: tuple[int, int],
-                sensor_size: tuple[int, int]) -> SequenceSummary:
+                sensor_size: tuple[int, int], crs_wkt: str) -> SequenceSummary:
     from agloc.projection import contact_sheet, overlay, project_points
 
     kept = np.nonzero(keep)[0]
@@ -316,10 +442,13 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
     size_m = city.processing.packaging.als_patch_size_m
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
+    pts = cloud.points
     for c in used:
         idx = patches[c]
         p = pts[idx]
-        rf.write_patch(root / "als_patches" / patch_name(c, patch_format), p, pcls[idx])
+        rf.write_patch(root / "als_patches" / patch_name(c, patch_format), p, cloud.classification[idx],
+                       intensity=cloud.intensity[idx], return_number=cloud.return_number[idx],
+                       number_of_returns=cloud.number_of_returns[idx], crs_wkt=crs_wkt)
         zc = 0.5 * (float(p[:, 2].min()) + float(p[:, 2].max()))
         centers[c] = ((c[0] + 0.5) * size_m, (c[1] + 0.5) * size_m, zc)
         lo = np.minimum(lo, [c[0] * size_m, c[1] * size_m, p[:, 2].min()])
@@ -359,6 +488,10 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
     poses = lidar_poses.poses[kept]
     rf.write_poses(root / "poses.txt", poses)
     rf.write_times(root / "times.txt", lidar_poses.stamps[kept])
+    # the camera poses a localization method is scored on, in the formats evo and KITTI tools read
+    T_map_cam = poses @ invert_T(calib.T_cam_lidar)
+    rf.write_poses_tum(root / "poses_cam.tum", lidar_poses.stamps[kept], T_map_cam)
+    rf.write_poses_kitti(root / "poses_cam_kitti.txt", T_map_cam)
     rf.write_patch_index(root / "patch_index.txt", rows)
     if sigmas is not None:
         rf.write_poses_sigma(root / "poses_sigma.txt", np.asarray(sigmas)[kept])
@@ -393,7 +526,7 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
         t_start=float(lidar_poses.stamps[kept[0]]), t_end=float(lidar_poses.stamps[kept[-1]]),
         patch_format=patch_format, has_sigmas=sigmas is not None, has_gnss_prior=gnss_prior_enu is not None,
         patch_size_m=size_m, als_resolution_m=city.processing.packaging.als_resolution_m,
-        image_size=[size[0], size[1]])
+        image_size=[size[0], size[1]], pairing_range_m=city.processing.packaging.pairing_range_m)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -428,59 +561,57 @@ def write_splits(release_dir: Path, sequences: Sequence[Any], params: SplitParam
     Per split (``train``, ``eval``, from each sequence's ``split``): queries are images one per
     ``query_spacing_m`` of travel, the database is the other images of the split's sequences of the
     same city, positives are database items within ``positive_radius_m`` of a query (negatives are
-    those beyond ``negative_radius_m``; items in between are neither). Returns the counts written
-    to ``splits/splits.json``.
+    those beyond ``negative_radius_m``; items in between are neither) that lie outside the query's
+    exclusion window: database items of the query's own sequence within ``exclusion_window_s``
+    seconds of it (the neighbouring frames of the same pass) are never positives
+    (``agloc.benchmark.positives_within``). Returns the counts written to ``splits/splits.json``.
     """
     import json
 
-    from scipy.spatial import cKDTree
+    from agloc.benchmark import positives_within
 
     root = Path(release_dir)
     sequences = [_split_member(root, s) for s in sequences]
     out: dict[str, Any] = {"query_spacing_m": params.query_spacing_m,
                            "positive_radius_m": params.positive_radius_m,
-                           "negative_radius_m": params.negative_radius_m, "splits": {}}
+                           "negative_radius_m": params.negative_radius_m,
+                           "exclusion_window_s": params.exclusion_window_s, "splits": {}}
     for split in ("train", "eval"):
         members = sorted((s for s in sequences if s.split == split), key=lambda s: (s.city, s.sequence))
         if not members:
             continue
         q_keys: list[str] = []
         q_pos: list[np.ndarray] = []
-        q_city: list[str] = []
+        q_t: list[float] = []
         d_keys: list[str] = []
         d_pos: list[np.ndarray] = []
-        d_city: list[str] = []
+        d_t: list[float] = []
         per_seq = {}
         for s in members:
             seq_dir = root / s.city / s.sequence
             positions = rf.read_poses(seq_dir / "poses.txt")[:, :3, 3]
+            stamps = rf.read_times(seq_dir / "times.txt")
             names = [r.image for r in rf.read_patch_index(seq_dir / "patch_index.txt")]
-            if len(names) != len(positions):
-                raise ReleaseError(f"{seq_dir}: patch_index.txt and poses.txt disagree on the image count")
+            if not len(names) == len(positions) == len(stamps):
+                raise ReleaseError(f"{seq_dir}: patch_index.txt, poses.txt and times.txt disagree on the image count")
             qi = set(_spaced(positions, params.query_spacing_m).tolist())
-            for i, (nm, p) in enumerate(zip(names, positions, strict=True)):
+            for i, (nm, p, t) in enumerate(zip(names, positions, stamps, strict=True)):
                 key = rf.item_key(s.city, s.sequence, nm)
                 (q_keys if i in qi else d_keys).append(key)
                 (q_pos if i in qi else d_pos).append(p)
-                (q_city if i in qi else d_city).append(s.city)
+                (q_t if i in qi else d_t).append(float(t))
             per_seq[f"{s.city}/{s.sequence}"] = {"queries": len(qi), "database": len(names) - len(qi)}
         Q = np.asarray(q_pos).reshape(-1, 3)
         D = np.asarray(d_pos).reshape(-1, 3)
-        positives: list[tuple[str, list[str]]] = []
-        for c in sorted(set(q_city)):
-            qi_c = [i for i, x in enumerate(q_city) if x == c]
-            di_c = np.asarray([i for i, x in enumerate(d_city) if x == c], dtype=np.int64)
-            tree = cKDTree(D[di_c]) if len(di_c) else None
-            for i in qi_c:
-                hits = sorted(tree.query_ball_point(Q[i], params.positive_radius_m)) if tree is not None else []
-                positives.append((q_keys[i], [d_keys[di_c[h]] for h in hits]))
-        order = {k: i for i, k in enumerate(q_keys)}
-        positives.sort(key=lambda r: order[r[0]])
+        hits = positives_within(q_keys, Q, np.asarray(q_t), d_keys, D, np.asarray(d_t),
+                                params.positive_radius_m, params.exclusion_window_s)
+        positives = [(k, [d_keys[h] for h in hs]) for k, hs in zip(q_keys, hits, strict=True)]
         sdir = root / "splits" / split
         rf.write_keyed_positions(sdir / "queries.txt", q_keys, Q)
         rf.write_keyed_positions(sdir / "database.txt", d_keys, D)
         rf.write_key_lists(sdir / "positives.txt", positives)
         out["splits"][split] = {"sequences": sorted(per_seq), "queries": len(q_keys), "database": len(d_keys),
-                                "total": len(q_keys) + len(d_keys), "per_sequence": per_seq}
+                                "total": len(q_keys) + len(d_keys), "per_sequence": per_seq,
+                                "queries_without_positive": sum(1 for h in hits if not h)}
     rf.write_text_atomic(root / "splits" / "splits.json", json.dumps(out, indent=2, sort_keys=True) + "\n")
     return out

@@ -177,8 +177,94 @@ def _canonical_sha256(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
+UNKNOWN_LICENSE = "unknown"
+
+
+def with_provenance(inputs: Sequence[dict[str, Any]], cities: Sequence[CityConfig]) -> list[dict[str, Any]]:
+    """``inputs`` with ``source`` and ``license`` on every entry, from the city files where missing.
+
+    A tile (``kind: tile``) takes its city's ``als.source`` / ``als.license``, a bag (``kind: bag``)
+    its sequence's ``source`` / ``license``; the city is the entry's ``city`` (or the only city).
+    What a caller already set wins; what nobody knows stays ``unknown`` (never guessed).
+    """
+    by_name = {c.name: c for c in cities}
+    out = []
+    for entry in inputs:
+        e = dict(entry)
+        city = by_name.get(str(e.get("city"))) or (cities[0] if len(cities) == 1 else None)
+        src: str | None = None
+        lic = UNKNOWN_LICENSE
+        if city is not None and e.get("kind") == "tile":
+            src, lic = city.als.source, city.als.license
+        elif city is not None and e.get("kind") == "bag":
+            seq = next((s for s in city.sequences if s.name == e.get("sequence")), None)
+            if seq is not None:
+                src, lic = seq.source, seq.license
+        e.setdefault("source", src)
+        e.setdefault("license", lic)
+        out.append(e)
+    return out
+
+
+_ABSOLUTE = re.compile(r"^(?:file://|/|[A-Za-z]:[\\/])")
+_PLOT_SUFFIXES = (".png", ".jpg", ".jpeg", ".svg", ".pdf")
+
+
+def _portable(obj: Any, root: Path, dest: str, copied: dict[str, str]) -> Any:
+    """``obj`` with every absolute path made portable: a plot file is copied into the release under
+    ``dest`` and referenced by its path relative to the release; any other path keeps its name only
+    (a build machine's folders mean nothing to a user, and can say more than they should)."""
+    if isinstance(obj, dict):
+        return {k: _portable(v, root, dest, copied) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_portable(v, root, dest, copied) for v in obj]
+    if not isinstance(obj, str) or not _ABSOLUTE.match(obj):
+        return obj
+    path = Path(obj[7:] if obj.startswith("file://") else obj)
+    if path.suffix.lower() in _PLOT_SUFFIXES and path.is_file():
+        if obj not in copied:
+            name = path.name if rf.SAFE_NAME.match(path.name) else f"plot{len(copied)}{path.suffix.lower()}"
+            rel = f"{dest}/{name}"
+            rf.write_bytes_atomic(root / rel, path.read_bytes())
+            copied[obj] = rel
+        return copied[obj]
+    if path.suffix.lower() in _PLOT_SUFFIXES:
+        log.warning("accuracy plot %s is missing; left out of the release", path.name)
+        return None
+    return path.name
+
+
+def portable_accuracy(root: Path, accuracy: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Accuracy figures with their plots copied to ``evaluation/<key>/`` and referenced relative to
+    the release (``key`` is ``city/sequence`` as the build gives it); other machine paths become
+    file names. Plots that are gone are dropped from their list."""
+    if accuracy is None:
+        return None
+    out: dict[str, Any] = {}
+    for key, value in accuracy.items():
+        parts = [p for p in str(key).split("/") if p]
+        if not parts or not all(rf.SAFE_NAME.match(p) for p in parts):
+            parts = [re.sub(r"[^A-Za-z0-9_.-]", "_", str(key)).lstrip("._") or "accuracy"]
+        v = _portable(value, root, "evaluation/" + "/".join(parts), {})
+        if isinstance(v, dict) and isinstance(v.get("plots"), list):
+            v["plots"] = [x for x in v["plots"] if x is not None]
+        out[str(key)] = v
+    return out
+
+
+def _plot_lines(accuracy: dict[str, Any] | None) -> list[str]:
+    lines = []
+    for key, v in sorted((accuracy or {}).items()):
+        plots = v.get("plots") if isinstance(v, dict) else None
+        for rel in plots or []:
+            if isinstance(rel, str) and not _ABSOLUTE.match(rel):
+                lines.append(f"![{key}: {Path(rel).stem}]({rel})")
+    return lines
+
+
 def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
-            accuracy: dict[str, Any] | None, splits: dict[str, Any] | None) -> str:
+            accuracy: dict[str, Any] | None, splits: dict[str, Any] | None,
+            inputs: Sequence[dict[str, Any]] = ()) -> str:
     lines = [
         f"# agloc aerial-ground cross-modal localization dataset, version {version}",
         "",
@@ -197,8 +283,15 @@ def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSumm
     lines += ["## Per sequence (`<city>/<sequence>/`)", "",
               "- `images/NNNNNN.jpg`: ground images, downscaled by the city's factor, lens distortion kept.",
               "- `als_patches/patch_I_J.las|laz`: ALS at the release resolution, square cells of the release",
-              "  side (the paper's \"100 m²\" read as a 100 m side) on a grid aligned to multiples of the side.",
+              "  side (the paper's \"100 m²\" read as a 100 m side) on a grid aligned to multiples of the side;",
+              "  LAS 1.4 point format 6 with the map frame's WKT2 in the header, classification, intensity and",
+              "  return numbers of the source tiles. An image is paired with the patch holding most of the ALS",
+              "  points in its view (`patch_index.txt`).",
               "- `poses.txt`: 16 values a line, row-major 4x4 `T_map_lidar` (ground LiDAR in the city ENU frame).",
+              "- `poses_cam.tum`: `timestamp tx ty tz qx qy qz qw`, the camera pose `T_map_cam` (TUM format:",
+              "  `evo_traj tum poses_cam.tum`).",
+              "- `poses_cam_kitti.txt`: 12 values a line, the first three rows of `T_map_cam` (KITTI format,",
+              "  stamps in `times.txt`: `evo_traj kitti poses_cam_kitti.txt`).",
               "- `poses_sigma.txt`: 1-sigma position (m) and rotation (deg) of each pose (graph marginals).",
               "- `times.txt`: image stamps, seconds, sensor clock, 9 decimals.",
               "- `patch_index.txt`: `image patch cx cy cz` (patch centre, ENU metres).",
@@ -208,18 +301,32 @@ def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSumm
               "",
               "Projection of an ALS point: `p_img = P · T_cam_lidar · T⁻¹ · p_als` with `T` the line of",
               "`poses.txt`, `P` the intrinsics and plumb_bob distortion of `calib/intrinsics.txt`.", ""]
-    lines += ["## Frames", ""]
+    lines += ["## Frames", "",
+              "Each city's map frame is a local ENU frame, given as a WKT2 that PROJ transforms (a topocentric",
+              "conversion on WGS 84) in every patch header, in `release.json` (`cities[].map_crs_wkt2`) and in",
+              "the STAC items (`proj:wkt2`): `pyproj.Transformer.from_crs(wkt, \"EPSG:4979\")` gives latitude,",
+              "longitude and ellipsoidal height.", ""]
     for c in cities:
         o = c.enu_origin
         lines.append(f"- {c.name}: ENU origin lat {o.lat:.7f}, lon {o.lon:.7f}, h {o.h:.3f} m (ellipsoidal); "
                      f"ALS source CRS {c.crs}; patch side {c.processing.packaging.als_patch_size_m:g} m, "
                      f"ALS resolution {c.processing.packaging.als_resolution_m:g} m, image scale "
                      f"{c.sensors.camera.downscale:g}.")
-    lines.append("")
+    lines += ["", "## Reading it", "",
+              "```python",
+              "from agloc.dataset import Release   # needs numpy, laspy and pillow only",
+              "",
+              "rel = Release(\"path/to/this/folder\")",
+              "item = rel[0]                        # image, K, distortion, T_map_cam, T_cam_lidar, patch",
+              "queries, database = rel.split(\"eval\").queries, rel.split(\"eval\").database",
+              "```", ""]
     if splits:
+        window = float(splits.get("exclusion_window_s", 0.0))
         lines += ["## Benchmark splits (`splits/`)", "",
                   f"Queries every {splits['query_spacing_m']:g} m, positives within "
-                  f"{splits['positive_radius_m']:g} m, negatives beyond {splits['negative_radius_m']:g} m.", "",
+                  f"{splits['positive_radius_m']:g} m, negatives beyond {splits['negative_radius_m']:g} m; "
+                  f"database items of the query's own sequence within {window:g} s of it are excluded "
+                  "(neither positives nor scored).", "",
                   "| Split | Query | Database | Total |", "|---|---:|---:|---:|"]
         for name, s in sorted(splits.get("splits", {}).items()):
             lines.append(f"| {name} | {s['queries']} | {s['database']} | {s['total']} |")
@@ -227,13 +334,24 @@ def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSumm
     if accuracy:
         lines += ["## Ground-truth accuracy", "", "```json", json.dumps(accuracy, indent=2, sort_keys=True),
                   "```", ""]
+        plots = _plot_lines(accuracy)
+        if plots:
+            lines += [*plots, ""]
     lines += ["## Integrity", "",
               "`sha256sum -c MANIFEST.sha256` checks every file; `agloc verify <this folder>` also checks",
               "counts, pairing and pose validity. `release.json` records the manifest's hash, the inputs",
               "(ALS tiles, bags) with their hashes and the city configurations.", "",
               "## Licence and provenance", "",
-              "The ALS patches derive from public government surveys and the images from public ground",
-              "datasets; each keeps the licence of its source, listed in `release.json` under `inputs`.", ""]
+              "The ALS patches derive from public airborne surveys and the images from public ground",
+              "datasets; each keeps the licence of its source. Every input is listed in `release.json` under",
+              "`inputs` with its `source` and `license` (`unknown` where the city file does not state it:",
+              "check the source's terms before redistributing).", ""]
+    rows = sorted({(str(i.get("kind", "")), str(i.get("city", "")), str(i.get("sequence") or ""),
+                    str(i.get("source") or "unknown"), str(i.get("license") or UNKNOWN_LICENSE)) for i in inputs})
+    if rows:
+        lines += ["| Input | City | Sequence | Source | Licence |", "|---|---|---|---|---|"]
+        lines += [f"| {k} | {c} | {s} | {src} | {lic} |" for k, c, s, src, lic in rows]
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -250,7 +368,19 @@ def _changelog(release_dir: Path, version: str, summaries: list[SequenceSummary]
     return f"# Changelog\n\n{head}\n{body}{rest}"
 
 
-def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summaries: list[SequenceSummary]) -> None:
+_SPDX_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9.+-]*$")
+
+
+def stac_license(licenses: Sequence[str]) -> str:
+    """A STAC ``license``: one SPDX id, several joined with ``AND``, ``other`` when any is unknown."""
+    ids = sorted(set(licenses))
+    if not ids or any(x == UNKNOWN_LICENSE or not _SPDX_ID.match(x) for x in ids):
+        return "other"
+    return " AND ".join(ids)
+
+
+def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
+                inputs: Sequence[dict[str, Any]] = ()) -> None:
     import datetime
 
     import pystac
@@ -258,6 +388,7 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
     from pystac.extensions.projection import ProjectionExtension
 
     from agloc.geo import frame_from_config
+    from agloc.package import map_crs_wkt2
 
     def when(t: float) -> datetime.datetime:
         return datetime.datetime.fromtimestamp(t, tz=datetime.UTC)
@@ -266,10 +397,8 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
                          "6-DoF poses paired with airborne LiDAR patches")
     for city in sorted(cities, key=lambda c: c.name):
         frame = frame_from_config(city.enu_origin)
-        o = city.enu_origin
-        wkt = (f'ENGCRS["agloc {city.name} ENU",EDATUM["local tangent plane at lat {o.lat}, lon {o.lon}, '
-               f'h {o.h} (WGS 84 ellipsoidal)"],CS[Cartesian,3],AXIS["east (E)",east],AXIS["north (N)",north],'
-               f'AXIS["up (U)",up],LENGTHUNIT["metre",1]]')
+        wkt = map_crs_wkt2(city)
+        city_inputs = [i for i in inputs if i.get("city") in (city.name, None)]
         items = []
         for s in sorted((s for s in summaries if s.city == city.name), key=lambda s: s.sequence):
             x0, y0, z0, x1, y1, z1 = s.bbox_enu
@@ -282,11 +411,23 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
             geom = {"type": "Polygon", "coordinates": [[*ring, ring[0]]]}
             bbox = [min(r[0] for r in ring), min(r[1] for r in ring), max(r[0] for r in ring),
                     max(r[1] for r in ring)]
+            seq_inputs = [i for i in city_inputs if i.get("kind") != "bag" or i.get("sequence") == s.sequence]
+            licenses = sorted({str(i.get("license") or UNKNOWN_LICENSE) for i in seq_inputs})
             item = pystac.Item(id=f"{s.city}-{s.sequence}", geometry=geom, bbox=bbox, datetime=None,
                                start_datetime=when(s.t_start), end_datetime=when(s.t_end),
                                properties={"agloc:split": s.split, "agloc:pairs": s.n_pairs,
                                            "agloc:patches": s.n_patches, "agloc:length_m": s.length_m,
-                                           "agloc:patch_size_m": s.patch_size_m})
+                                           "agloc:patch_size_m": s.patch_size_m, "license": stac_license(licenses),
+                                           "agloc:inputs": sorted(
+                                               ({"kind": str(i.get("kind")), "source": i.get("source"),
+                                                 "license": str(i.get("license") or UNKNOWN_LICENSE)}
+                                                for i in seq_inputs),
+                                               key=lambda d: json.dumps(d, sort_keys=True))})
+            uniq: list[dict[str, Any]] = []
+            for d in item.properties["agloc:inputs"]:
+                if d not in uniq:
+                    uniq.append(d)
+            item.properties["agloc:inputs"] = uniq
             proj = ProjectionExtension.ext(item, add_if_missing=True)
             proj.apply(wkt2=wkt, bbox=[float(v) for v in s.bbox_enu])
             pc = PointcloudExtension.ext(item, add_if_missing=True)
@@ -294,17 +435,30 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
                      encoding="application/vnd.laszip" if s.patch_format == "laz" else "application/vnd.las",
                      schemas=[Schema.create("X", 4, SchemaType.SIGNED), Schema.create("Y", 4, SchemaType.SIGNED),
                               Schema.create("Z", 4, SchemaType.SIGNED),
+                              Schema.create("Intensity", 2, SchemaType.UNSIGNED),
+                              Schema.create("ReturnNumber", 1, SchemaType.UNSIGNED),
+                              Schema.create("NumberOfReturns", 1, SchemaType.UNSIGNED),
                               Schema.create("Classification", 1, SchemaType.UNSIGNED)],
                      density=s.n_als_points / max((x1 - x0) * (y1 - y0), 1e-9))
             base = release_dir / s.path
-            for key, rel, mt, role in (("poses", "poses.txt", "text/plain", "data"),
-                                       ("times", "times.txt", "text/plain", "data"),
-                                       ("patch_index", "patch_index.txt", "text/plain", "data"),
-                                       ("poses_sigma", "poses_sigma.txt", "text/plain", "data"),
-                                       ("intrinsics", "calib/intrinsics.txt", "text/plain", "metadata"),
-                                       ("T_cam_lidar", "calib/T_cam_lidar.txt", "text/plain", "metadata"),
-                                       ("contact_sheet", "projections/contact_sheet.jpg", "image/jpeg",
-                                        "overview")):
+            files = [("poses", "poses.txt", "text/plain", "data"),
+                     ("poses_cam_tum", "poses_cam.tum", "text/plain", "data"),
+                     ("poses_cam_kitti", "poses_cam_kitti.txt", "text/plain", "data"),
+                     ("times", "times.txt", "text/plain", "data"),
+                     ("patch_index", "patch_index.txt", "text/plain", "data"),
+                     ("poses_sigma", "poses_sigma.txt", "text/plain", "data"),
+                     ("gnss_prior", "gnss_prior.txt", "text/plain", "data"),
+                     ("intrinsics", "calib/intrinsics.txt", "text/plain", "metadata"),
+                     ("T_cam_lidar", "calib/T_cam_lidar.txt", "text/plain", "metadata"),
+                     ("contact_sheet", "projections/contact_sheet.jpg", "image/jpeg", "overview")]
+            patch_mt = "application/vnd.laszip" if s.patch_format == "laz" else "application/vnd.las"
+            if (base / "als_patches").is_dir():
+                files += [(f"als_{p.stem}", f"als_patches/{p.name}", patch_mt, "data")
+                          for p in sorted((base / "als_patches").iterdir()) if p.is_file()]
+            if (base / "images").is_dir():
+                files += [(f"image_{p.stem}", f"images/{p.name}", "image/jpeg", "data")
+                          for p in sorted((base / "images").iterdir()) if p.is_file()]
+            for key, rel, mt, role in files:
                 if (base / rel).is_file():
                     item.add_asset(key, pystac.Asset(href=str((base / rel).resolve()), media_type=mt, roles=[role]))
             items.append(item)
@@ -314,10 +468,12 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
               max(i.bbox[2] for i in items), max(i.bbox[3] for i in items)]  # type: ignore[index]
         t0 = min(s.t_start for s in summaries if s.city == city.name)
         t1 = max(s.t_end for s in summaries if s.city == city.name)
+        sources = sorted({str(i["source"]) for i in city_inputs if i.get("source")})
         col = pystac.Collection(
             id=city.name, description=f"{city.name}: ground images and ALS patches (source CRS {city.crs})",
             extent=pystac.Extent(pystac.SpatialExtent([bb]), pystac.TemporalExtent([[when(t0), when(t1)]])),
-            license="other")
+            license=stac_license([str(i.get("license") or UNKNOWN_LICENSE) for i in city_inputs]),
+            providers=[pystac.Provider(name=src, roles=[pystac.ProviderRole.PRODUCER]) for src in sources] or None)
         for item in items:
             col.add_item(item)
         cat.add_child(col)
@@ -339,8 +495,11 @@ def write_release(
 ) -> Path:
     """Write README.md, CHANGELOG.md, stac/, MANIFEST.sha256 and (last) release.json; returns its path.
 
-    inputs: one dict per input tile or bag (``path`` or ``url``, ``sha256``, anything else useful);
-    credential-looking keys and values are redacted. accuracy: ground-truth accuracy figures.
+    inputs: one dict per input tile or bag (``kind`` ``tile`` or ``bag``, ``city``, ``sequence`` for a
+    bag, ``path`` or ``url``, ``sha256``, anything else useful); ``source`` and ``license`` come from
+    the city files where an entry lacks them (``with_provenance``); credential-looking keys and
+    values are redacted. accuracy: ground-truth accuracy figures per ``city/sequence``; plot files
+    they name are copied under ``evaluation/`` and referenced relative to the release.
     """
 
 
@@ -354,6 +513,7 @@ def _write_release(root: Path, version: str, cities: list[CityConfig], summaries
     import datetime
 
     import agloc
+    from agloc.package import map_crs_wkt2
 
     if not _SEMVER.match(version):
         raise ReleaseError(f"release version {version!r} is not MAJOR.MINOR.PATCH")
@@ -365,27 +525,30 @@ def _write_release(root: Path, version: str, cities: list[CityConfig], summaries
     splits_path = root / "splits" / "splits.json"
     splits = json.loads(splits_path.read_text(encoding="utf-8")) if splits_path.is_file() else None
 
-    rf.write_text_atomic(root / "README.md", _readme(version, cities, summaries, accuracy, splits))
+    inputs = scrub(with_provenance(inputs, cities))
+    accuracy = portable_accuracy(root, accuracy)
+    rf.write_text_atomic(root / "README.md", _readme(version, cities, summaries, accuracy, splits, inputs))
     rf.write_text_atomic(root / "CHANGELOG.md", _changelog(root, version, summaries, notes))
-    _write_stac(root, version, cities, summaries)
+    _write_stac(root, version, cities, summaries, inputs)
     manifest = build_manifest(root)
     rf.write_bytes_atomic(root / MANIFEST, manifest)
 
     city_entries = []
     for c in sorted(cities, key=lambda c: c.name):
         dump = scrub(c.model_dump(mode="json"))
-        city_entries.append({"name": c.name, "sha256": _canonical_sha256(dump), "config": dump})
+        city_entries.append({"name": c.name, "sha256": _canonical_sha256(dump), "config": dump,
+                             "map_crs_wkt2": map_crs_wkt2(c)})
     pairs: dict[str, dict[str, int]] = {}
     for s in summaries:
         pairs.setdefault(s.city, {})[s.sequence] = s.n_pairs
-    doc = {
+    doc: dict[str, Any] = {
         "format": "agloc-release",
         "format_version": FORMAT_VERSION,
         "version": version,
         "created_utc": datetime.datetime.now(tz=datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "agloc_version": agloc.__version__,
         "cities": city_entries,
-        "inputs": scrub(list(inputs)),
+        "inputs": inputs,
         "sequences": [s.to_dict() for s in sorted(summaries, key=lambda s: (s.city, s.sequence))],
         "pairs": pairs,
         "total_pairs": sum(s.n_pairs for s in summaries),
@@ -398,7 +561,7 @@ def _write_release(root: Path, version: str, cities: list[CityConfig], summaries
     }
     text = redact_text(json.dumps(doc, indent=2, sort_keys=True)) + "\n"
     rf.write_text_atomic(root / RELEASE_JSON, text)
-    log.info("release %s written to %s (%d files)", version, root, doc["manifest"]["files"])  # type: ignore[index]
+    log.info("release %s written to %s (%d files)", version, root, doc["manifest"]["files"])
     return root / RELEASE_JSON
 
 
@@ -583,6 +746,23 @@ def _verify_sequence(root: Path, sd: str, declared: dict[str, Any] | None, probl
     for name, arr in (("times.txt", times), ("poses_sigma.txt", sig), ("gnss_prior.txt", gnss)):
         if arr is not None and len(arr) != n:
             problems.append(f"{sd}/{name}: {len(arr)} lines for {n} images")
+    if poses is not None and calib is not None:
+        # the camera pose files must say what poses.txt and the calibration say
+        want = poses @ np.linalg.inv(calib.T_cam_lidar)
+        tum = attempt(rf.read_poses_tum, base / "poses_cam.tum") if (base / "poses_cam.tum").exists() else None
+        kitti = (attempt(rf.read_poses_kitti, base / "poses_cam_kitti.txt")
+                 if (base / "poses_cam_kitti.txt").exists() else None)
+        for name, got in (("poses_cam.tum", None if tum is None else tum[1]), ("poses_cam_kitti.txt", kitti)):
+            if got is None:
+                continue
+            if len(got) != len(want):
+                problems.append(f"{sd}/{name}: {len(got)} poses for {len(want)} in poses.txt")
+            elif not np.allclose(got, want, atol=1e-6):
+                k = int(np.argmax(np.abs(got - want).reshape(len(want), -1).max(axis=1)))
+                problems.append(f"{sd}/{name}:{k + 1}: T_map_cam differs from poses.txt · T_cam_lidar⁻¹")
+        if tum is not None and times is not None and len(tum[0]) == len(times) and \
+                not np.allclose(tum[0], times, atol=1e-6):
+            problems.append(f"{sd}/poses_cam.tum: its stamps differ from times.txt")
     if rows is not None:
         counts["pairs"] = len(rows)
         if [r.image for r in rows] != images:

@@ -1,7 +1,9 @@
 """A tiny packaged release for the package/release/storage/benchmark tests.
 
-A 40 m drive with a stop, 48x32 px random images, an ALS cloud of boxes on a ground plane, patches
-of 20 m: a release of about 20 images that builds in well under a second.
+A 40 m drive with a stop, 48x32 px random images, an ALS cloud of boxes on a ground plane (with
+intensity and return numbers), patches of 20 m: three sequences of 21 images, one train, two eval
+passes a quarter of an hour apart (so the eval positives are the other pass, outside the exclusion
+window), built in about a second.
 """
 
 from __future__ import annotations
@@ -22,12 +24,14 @@ def tiny_city(name: str = "testcity") -> CityConfig:
         "name": name,
         "crs": "EPSG:2326",
         "enu_origin": {"lat": 22.3, "lon": 114.171, "h": 0.0},
-        "als": {"tile_index": "als/index.geojson"},
+        "als": {"tile_index": "als/index.geojson", "source": "Test survey office", "license": "CC-BY-4.0"},
         "sensors": {"profile": "urbannav",
                     "camera": {"width": W * 2, "height": H * 2, "fx": 60.0, "fy": 60.0, "cx": 47.5, "cy": 31.5,
                                "downscale": 0.5, "distortion": [-0.05, 0.01, 0.0, 0.0, 0.0]}},
-        "sequences": [{"name": "loop1", "bag": "bags/a.bag", "split": "train"},
-                      {"name": "loop2", "bag": "bags/b.bag", "split": "eval"}],
+        "sequences": [{"name": "loop1", "bag": "bags/a.bag", "split": "train", "license": "CC-BY-NC-SA-4.0",
+                       "source": "Test ground dataset"},
+                      {"name": "loop2", "bag": "bags/b.bag", "split": "eval"},
+                      {"name": "loop3", "bag": "bags/c.bag", "split": "eval"}],
         "processing": {"packaging": {"image_spacing_m": 2.0, "als_patch_size_m": 20.0, "als_resolution_m": 0.5},
                        "splits": {"query_spacing_m": 6.0, "positive_radius_m": 8.0, "negative_radius_m": 16.0}},
         "release": {"version": "1.0.0"},
@@ -65,18 +69,48 @@ def images_for(traj: Trajectory, rng: np.random.Generator) -> list[ImageFrame]:
     return [ImageFrame(float(t), rng.integers(0, 256, (H * 2, W * 2, 3), dtype=np.uint8)) for t in traj.stamps]
 
 
+SEQUENCES = (("loop1", 0.0, 1000.0), ("loop2", 1.0, 1000.0), ("loop3", -1.0, 1900.0))
+"""(name, lateral offset m, first stamp s) of the tiny release's sequences."""
+
+
+def als_attributes(n: int, seed: int = 11) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(intensity (n,) uint16, return_number, number_of_returns (n,) uint8) of the boxes' ALS."""
+    r = np.random.default_rng(seed)
+    nret = r.integers(1, 4, n).astype(np.uint8)
+    ret = np.minimum(r.integers(1, 4, n), nret).astype(np.uint8)
+    return r.integers(0, 4096, n).astype(np.uint16), ret, nret
+
+
+def write_work_plots(work: Path) -> list[str]:
+    """Two small PNGs where a build's evaluation writes them (absolute paths, like the build's)."""
+    from PIL import Image
+
+    out = []
+    for name in ("trajectory.png", "error_histogram.png"):
+        p = work / "evaluation" / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.full((8, 8, 3), 200, np.uint8)).save(p)
+        out.append(str(p.resolve()))
+    return out
+
+
 def build_release(root: Path, seed: int = 7, version: str = "1.0.0") -> Path:
-    """Package both sequences, write splits and release metadata; returns the release folder."""
+    """Package the sequences, write splits and release metadata; returns the release folder.
+
+    The accuracy figures name plots and a reference under ``root/work`` (a build's work folder),
+    which the release must copy or drop, never reference.
+    """
     from agloc.package import package_sequence, select_image_stamps, write_splits
     from agloc.release import write_release
 
     rng = np.random.default_rng(seed)
     city = tiny_city()
     als, cls = boxes_als(rng)
+    inten, ret, nret = als_attributes(len(als))
     release = root / f"agloc-{version}"
     summaries = []
-    for name, dy in (("loop1", 0.0), ("loop2", 1.0)):
-        full = drive(dy)
+    for name, dy, t0 in SEQUENCES:
+        full = drive(dy, t0)
         idx = select_image_stamps(full, city.processing.packaging.image_spacing_m)
         traj = Trajectory(full.stamps[idx], full.poses[idx])
         imgs = [images_for(full, rng)[i] for i in idx]
@@ -84,10 +118,14 @@ def build_release(root: Path, seed: int = 7, version: str = "1.0.0") -> Path:
         gnss = traj.positions + rng.normal(0, 2.0, (len(idx), 3))
         summaries.append(package_sequence(release, city=city, sequence=name, lidar_poses=traj, sigmas=sig,
                                           images=imgs, als_points_enu=als, als_classification=cls,
-                                          gnss_prior_enu=gnss, sample_projections=3))
+                                          gnss_prior_enu=gnss, sample_projections=3, als_intensity=inten,
+                                          als_return_number=ret, als_number_of_returns=nret))
     write_splits(release, summaries, city.processing.splits)
-    inputs = [{"kind": "tile", "url": "https://example.org/tiles/a.laz", "sha256": "0" * 64},
-              {"kind": "bag", "path": "bags/a.bag", "sha256": "1" * 64}]
-    write_release(release, version=version, cities=[city], summaries=summaries, inputs=inputs,
-                  accuracy={"testcity": {"rmse_position_m": 0.05}})
+    inputs = [{"kind": "tile", "city": "testcity", "url": "https://example.org/tiles/a.laz", "sha256": "0" * 64},
+              {"kind": "bag", "city": "testcity", "sequence": "loop1", "path": "a.bag", "sha256": "1" * 64},
+              {"kind": "bag", "city": "testcity", "sequence": "loop3", "path": "c.bag", "sha256": "2" * 64}]
+    work = root / "work" / "testcity" / "loop1"
+    accuracy = {"testcity/loop1": {"position_error_m": {"mean": 0.05}, "plots": write_work_plots(work),
+                                   "reference": str((root / "truth" / "loop1" / "T_map_lidar.tum").resolve())}}
+    write_release(release, version=version, cities=[city], summaries=summaries, inputs=inputs, accuracy=accuracy)
     return release

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from _release_scene import build_release
@@ -68,65 +70,171 @@ def _split_keys(release, split="eval"):
     return qk, qp, dk, dp
 
 
+def _best(release, split="eval", k=20):
+    """Per query its positives first (nearest first), then the other non-excluded items by distance."""
+    qk, qp, dk, dp = _split_keys(release, split)
+    pos = dict(rf.read_key_lists(release / "splits" / split / "positives.txt"))
+    dist = np.linalg.norm(qp[:, None] - dp[None], axis=2)
+    rows = []
+    for i, q in enumerate(qk):
+        order = [dk[j] for j in np.argsort(dist[i]) if dk[j].rsplit("/", 1)[0] != q.rsplit("/", 1)[0]]
+        rows.append((q, (sorted(pos[q], key=order.index) + [d for d in order if d not in pos[q]])[:k]))
+    return rows
+
+
 def test_score_global_perfect_and_worst_rankings(release, tmp_path):
     qk, qp, dk, dp = _split_keys(release)
-    dist = np.linalg.norm(qp[:, None] - dp[None], axis=2)
-    best = [(q, [dk[j] for j in np.argsort(dist[i])[:20]]) for i, q in enumerate(qk)]
-    rf.write_key_lists(tmp_path / "best.txt", best)
+    rf.write_key_lists(tmp_path / "best.txt", _best(release))
     res = score_global(release, tmp_path / "best.txt")
     assert res["overall"]["recall@1"] == 1.0 and res["per_sequence"]["testcity/loop2"]["recall@20"] == 1.0
-    worst = [(q, [dk[j] for j in np.argsort(-dist[i])[:1]]) for i, q in enumerate(qk)]
-    rf.write_key_lists(tmp_path / "worst.txt", worst[:3])  # 3 of 7 queries submitted, all wrong
-    res = score_global(release, tmp_path / "worst.txt")
-    assert res["overall"]["recall@20"] == 0.0 and res["queries_submitted"] == 3
+    assert res["coverage"] == {"scored": 14, "expected": 14, "missing": 0, "fraction": 1.0} and not res["partial"]
+    dist = np.linalg.norm(qp[:, None] - dp[None], axis=2)
+    worst = [(q, [dk[j] for j in np.argsort(-dist[i])[:20]]) for i, q in enumerate(qk)]
+    rf.write_key_lists(tmp_path / "worst.txt", worst[:3])  # 3 of 14 queries submitted, all wrong
+    with pytest.raises(ReleaseError, match=r"3 of 14 queries submitted, 11 missing .*--allow-partial"):
+        score_global(release, tmp_path / "worst.txt")
+    res = score_global(release, tmp_path / "worst.txt", allow_partial=True)
+    assert res["overall"]["recall@20"] == 0.0 and res["queries_submitted"] == 3 and res["partial"]
+    assert res["coverage"]["missing"] == 11
     # a ranking that gets exactly the first 2 queries right at rank 1
-    mixed = [(q, [dk[int(np.argmin(dist[i]))]]) if i < 2 else (q, [dk[int(np.argmax(dist[i]))]])
-             for i, q in enumerate(qk)]
+    best = _best(release)
+    mixed = [best[i] if i < 2 else w for i, w in enumerate(worst)]
     rf.write_key_lists(tmp_path / "mixed.txt", mixed)
     assert score_global(release, tmp_path / "mixed.txt")["overall"]["recall@1"] == pytest.approx(2 / len(qk))
 
 
-def test_score_global_refuses_unknown_keys(release, tmp_path):
+def test_neighbours_of_the_same_pass_are_not_positives_and_are_skipped(release, tmp_path):
+    """Ranking the query's own neighbours (inside the 30 s window) scores nothing; they take no rank."""
+    qk, qp, dk, dp = _split_keys(release)
+    dist = np.linalg.norm(qp[:, None] - dp[None], axis=2)
+    own = []
+    for i, q in enumerate(qk):
+        same = [dk[j] for j in np.argsort(dist[i]) if dk[j].rsplit("/", 1)[0] == q.rsplit("/", 1)[0]]
+        own.append((q, same[:14]))
+    best = dict(_best(release))
+    # 14 same-pass neighbours (within 8 m for the nearest: trivial matches), then the true positives
+    rf.write_key_lists(tmp_path / "own.txt", [(q, items + best[q][:6]) for q, items in own])
+    res = score_global(release, tmp_path / "own.txt")
+    # the neighbours are skipped, so the first real positive counts as rank 1
+    assert res["overall"]["recall@1"] == 1.0 and res["exclusion_window_s"] == 30.0
+    rf.write_key_lists(tmp_path / "own_only.txt", [(q, items + [d for d in dk if d not in items][:6])
+                                                   for q, items in own])
+    only = score_global(release, tmp_path / "own_only.txt", ks=(1,))
+    nearest_other = [min(np.linalg.norm(dp[j] - qp[i]) for j, d in enumerate(dk)
+                         if d.rsplit("/", 1)[0] != q.rsplit("/", 1)[0]) for i, q in enumerate(qk)]
+    assert max(nearest_other) <= 8.0  # every query has a positive in the other pass
+    assert only["overall"]["recall@1"] < 1.0
+
+
+def test_recall_excluded_items_skipped():
+    Q = np.array([[0.0, 0, 0]])
+    D = np.array([[1.0, 0, 0], [2.0, 0, 0], [500.0, 0, 0]])
+    # item 0 is excluded: item 1 (a positive) at position 2 of the list is rank 1
+    r = recall_at_k(Q, D, np.array([[0, 1, 2]]), ks=(1,), radius_m=5.0, excluded=[{0}])
+    assert r["recall@1"] == 1.0
+    # with every nearby item excluded the query has no positive and is left out
+    r = recall_at_k(Q, D, np.array([[0, 1, 2]]), ks=(1,), radius_m=5.0, excluded=[{0, 1}])
+    assert r["queries"] == 0 and r["without_positive"] == 1
+
+
+def test_score_global_refuses_unknown_keys_short_and_repeated_rankings(release, tmp_path):
     qk, _, dk, _ = _split_keys(release)
     (tmp_path / "r.txt").write_text(f"{qk[0]} testcity/loop2/999999\n")
+    # 14 items lie outside the query's window (the other pass): recall@20 needs all 14
+    with pytest.raises(ReleaseError, match="needs at least 14"):
+        score_global(release, tmp_path / "r.txt", allow_partial=True)
     with pytest.raises(ReleaseError, match="not a database item"):
-        score_global(release, tmp_path / "r.txt")
+        score_global(release, tmp_path / "r.txt", ks=(1,), allow_partial=True)
     (tmp_path / "r.txt").write_text(f"testcity/loop1/000000 {dk[0]}\n")
     with pytest.raises(ReleaseError, match="not a query"):
-        score_global(release, tmp_path / "r.txt")
+        score_global(release, tmp_path / "r.txt", ks=(1,), allow_partial=True)
+    rows = _best(release)
+    assert all(len(items) == 14 for _, items in rows)
+    rf.write_key_lists(tmp_path / "short.txt", [(q, items[:9]) for q, items in rows])
+    with pytest.raises(ReleaseError, match=r"line 1: 9 database items .* recall@10 needs at least 10"):
+        score_global(release, tmp_path / "short.txt", ks=(1, 5, 10))
+    assert score_global(release, tmp_path / "short.txt", ks=(1, 5))["overall"]["recall@5"] == 1.0
+    rf.write_key_lists(tmp_path / "dup.txt", [(q, [items[0], *items[:13]]) for q, items in rows])
+    with pytest.raises(ReleaseError, match="ranked twice"):
+        score_global(release, tmp_path / "dup.txt")
 
 
 def test_baselines_write_rankings_gnss_beats_random(release, tmp_path):
     baseline_random(release, tmp_path / "random.txt", k=5, seed=3)
     baseline_gnss(release, tmp_path / "gnss.txt", k=5)
     rows = rf.read_key_lists(tmp_path / "random.txt")
-    assert len(rows) == 7 and all(len(r) == 5 for _, r in rows)
+    assert len(rows) == 14 and all(len(r) == 5 for _, r in rows)
+    # neither baseline ranks an item of the query's own pass (all of it is inside the window)
+    for q, r in rows + rf.read_key_lists(tmp_path / "gnss.txt"):
+        assert all(d.rsplit("/", 1)[0] != q.rsplit("/", 1)[0] for d in r)
     r_rand = score_global(release, tmp_path / "random.txt", ks=(1, 5))
     r_gnss = score_global(release, tmp_path / "gnss.txt", ks=(1, 5))
     assert r_gnss["overall"]["recall@1"] >= 0.8  # 2 m GNSS noise, 8 m positive radius
     assert r_gnss["overall"]["recall@1"] >= r_rand["overall"]["recall@1"]
 
 
-def test_score_fine_per_region(release, tmp_path):
-    seq = release / "testcity" / "loop2"
-    poses = rf.read_poses(seq / "poses.txt")
-    names = [r.image[:-4] for r in rf.read_patch_index(seq / "patch_index.txt")]
+def _fine_submission(release, tmp_path, seqs=("loop2", "loop3"), frame="lidar", limit=None):
     dR = Rotation.from_euler("z", 4.0, degrees=True).as_matrix()
-    lines = []
-    for i, (n, T) in enumerate(zip(names, poses, strict=True)):
-        E = T.copy()
-        E[:3, :3] = T[:3, :3] @ dR
-        E[:3, 3] += [1.0 if i % 2 else 3.0, 0.0, 0.0]
-        lines.append(f"testcity/loop2/{n} " + " ".join(f"{v:.12f}" for v in E.reshape(16)))
-    (tmp_path / "poses.txt").write_text("\n".join(lines) + "\n")
-    res = score_fine(release, tmp_path / "poses.txt")
+    lines, n = [], 0
+    for s in seqs:
+        seq = release / "testcity" / s
+        poses = rf.read_poses(seq / "poses.txt")
+        if frame == "camera":
+            poses = poses @ np.linalg.inv(rf.read_calibration(seq / "calib").T_cam_lidar)
+        names = [r.image[:-4] for r in rf.read_patch_index(seq / "patch_index.txt")]
+        for i, (nm, T) in enumerate(zip(names, poses, strict=True)):
+            if limit is not None and n >= limit:
+                break
+            E = T.copy()
+            E[:3, :3] = T[:3, :3] @ dR
+            E[:3, 3] += [1.0 if i % 2 else 3.0, 0.0, 0.0]
+            lines.append(f"testcity/{s}/{nm} " + " ".join(f"{v:.12f}" for v in E.reshape(16)))
+            n += 1
+    path = tmp_path / f"poses-{frame}-{limit}.txt"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_score_fine_per_region(release, tmp_path):
+    sub = _fine_submission(release, tmp_path)
+    res = score_fine(release, sub)
     reg = res["per_region"]["testcity"]
-    assert reg["n"] == len(names)
+    assert reg["n"] == reg["images"] == 42 and res["coverage"]["fraction"] == 1.0 and not res["partial"]
     assert reg["rre_deg"]["mean"] == pytest.approx(4.0, abs=1e-6) and reg["rre_deg"]["std"] == pytest.approx(0, abs=1e-6)
-    assert reg["rte_m"]["mean"] == pytest.approx(np.mean([1.0 if i % 2 else 3.0 for i in range(len(names))]))
+    assert reg["rte_m"]["mean"] == pytest.approx(np.mean([1.0 if i % 2 else 3.0 for i in range(21)]))
     runner = CliRunner()
-    out = runner.invoke(app, ["bench", "fine", "--release", str(release), "--poses", str(tmp_path / "poses.txt")])
-    assert out.exit_code == 0 and "testcity" in out.output and "4.00" in out.output
+    out = runner.invoke(app, ["bench", "fine", "--release", str(release), "--poses", str(sub),
+                              "--json", str(tmp_path / "f.json")])
+    assert out.exit_code == 0 and "testcity" in out.output and "4.00" in out.output, out.output
+    assert "42/42 images scored" in out.output
+    assert json.loads((tmp_path / "f.json").read_text())["per_region"]["testcity"]["n"] == 42
+
+
+def test_score_fine_camera_poses(release, tmp_path):
+    """Camera-frame submissions are scored against T_map_cam: the same perturbation, the same error."""
+    res = score_fine(release, _fine_submission(release, tmp_path, frame="camera"), frame="camera")
+    reg = res["per_region"]["testcity"]
+    assert reg["rre_deg"]["mean"] == pytest.approx(4.0, abs=1e-6)
+    assert reg["rte_m"]["mean"] == pytest.approx(np.mean([1.0 if i % 2 else 3.0 for i in range(21)]))
+
+
+def test_score_fine_refuses_partial_and_other_splits(release, tmp_path):
+    sub = _fine_submission(release, tmp_path, limit=30)
+    with pytest.raises(ReleaseError, match=r"30 of 42 images submitted, 12 missing \(testcity/loop3/000009"):
+        score_fine(release, sub)
+    res = score_fine(release, sub, allow_partial=True)
+    assert res["partial"] and res["coverage"] == {"scored": 30, "expected": 42, "missing": 12, "fraction": 30 / 42}
+    assert res["per_sequence"]["testcity/loop3"]["coverage"]["scored"] == 9
+    out = CliRunner().invoke(app, ["bench", "fine", "--release", str(release), "--poses", str(sub)])
+    assert out.exit_code == 1 and "12 missing" in out.output and "--allow-partial" in out.output
+    out = CliRunner().invoke(app, ["bench", "fine", "--release", str(release), "--poses", str(sub),
+                                   "--allow-partial"])
+    assert out.exit_code == 0 and "30/42 images scored (PARTIAL" in out.output
+    train = _fine_submission(release, tmp_path, seqs=("loop1",))
+    with pytest.raises(ReleaseError, match="not in the 'eval' split"):
+        score_fine(release, train)
+    assert score_fine(release, train, split="train")["per_region"]["testcity"]["n"] == 21
+    assert score_fine(release, train, split="all", allow_partial=True)["coverage"]["expected"] == 63
 
 
 def test_cli_baseline_and_global(release, tmp_path):
@@ -135,6 +243,15 @@ def test_cli_baseline_and_global(release, tmp_path):
     assert out.exit_code == 0, out.output
     out = runner.invoke(app, ["bench", "global", "--release", str(release), "--ranking", str(tmp_path / "g.txt"),
                               "--json", str(tmp_path / "g.json")])
-    assert out.exit_code == 0 and "testcity/loop2" in out.output and (tmp_path / "g.json").is_file()
+    assert out.exit_code == 0 and "testcity/loop2" in out.output and (tmp_path / "g.json").is_file(), out.output
+    assert "14/14 queries submitted" in out.output
+    doc = json.loads((tmp_path / "g.json").read_text())
+    assert doc["coverage"]["scored"] == 14 and doc["exclusion_window_s"] == 30.0
+    rf.write_key_lists(tmp_path / "part.txt", rf.read_key_lists(tmp_path / "g.txt")[:5])
+    out = runner.invoke(app, ["bench", "global", "--release", str(release), "--ranking", str(tmp_path / "part.txt")])
+    assert out.exit_code == 1 and "9 missing" in out.output
+    out = runner.invoke(app, ["bench", "global", "--release", str(release), "--ranking", str(tmp_path / "part.txt"),
+                              "--allow-partial", "--split", "eval"])
+    assert out.exit_code == 0 and "5/14 queries submitted (PARTIAL" in out.output
     out = runner.invoke(app, ["bench", "baseline", "nope", "--release", str(release), "--out", str(tmp_path / "x")])
     assert out.exit_code == 1 and "unknown baseline" in out.output

@@ -10,7 +10,16 @@ from _release_scene import boxes_als, build_release, drive, images_for, tiny_cit
 
 from agloc.errors import ReleaseError
 from agloc.io import release_files as rf
-from agloc.package import package_sequence, release_calibration, select_image_stamps, voxel_downsample
+from agloc.package import (
+    map_crs_wkt2,
+    package_sequence,
+    pair_by_view,
+    release_calibration,
+    select_image_stamps,
+    voxel_downsample,
+    voxel_downsample_cloud,
+)
+from agloc.projection import project_points
 from agloc.trajectory import Trajectory, invert_T
 
 
@@ -48,13 +57,11 @@ def test_tree_layout_counts_and_pairing(release):
     images = sorted(p.name for p in (seq / "images").iterdir())
     assert len(poses) == len(rows) == len(images) == len(rf.read_times(seq / "times.txt")) == 21
     assert [r.image for r in rows] == images == [f"{i:06d}.jpg" for i in range(21)]
-    calib = rf.read_calibration(seq / "calib")
-    cam_pos = (poses @ invert_T(calib.T_cam_lidar))[:, :3, 3]
-    for r, c in zip(rows, cam_pos, strict=True):
-        # the camera centre lies in the patch's 20 m cell, whose centre patch_index records
-        assert abs(c[0] - r.center[0]) <= 10.0 and abs(c[1] - r.center[1]) <= 10.0
+    for r in rows:
+        # the patch covers its 20 m cell, whose centre patch_index records
         pts, _ = rf.read_patch(seq / "als_patches" / r.patch)
         assert pts[:, 0].min() >= r.center[0] - 10 and pts[:, 0].max() < r.center[0] + 10
+        assert pts[:, 1].min() >= r.center[1] - 10 and pts[:, 1].max() < r.center[1] + 10
     assert (seq / "projections" / "contact_sheet.jpg").is_file()
     assert len(list((seq / "projections").glob("0*.jpg"))) == 3
     assert len(rf.read_positions(seq / "gnss_prior.txt")) == 21
@@ -116,20 +123,24 @@ def test_bad_inputs_refused_and_previous_tree_kept(tmp_path, rng):
         _package(tmp_path, city, traj, imgs[:-1], als, cls)
     assert (tmp_path / "testcity" / "loop1" / "poses.txt").read_bytes() == before
     assert not [p for p in (tmp_path / "testcity").iterdir() if p.name.startswith(".")]
-    with pytest.raises(ReleaseError, match="no image lies over ALS"):
+    with pytest.raises(ReleaseError, match="no image sees or lies over ALS"):
         _package(tmp_path, city, traj, imgs, als + 1000.0, cls)
 
 
 def test_splits_queries_spacing_and_positive_radius(release):
     keys, q = rf.read_keyed_positions(release / "splits" / "eval" / "queries.txt")
     dkeys, d = rf.read_keyed_positions(release / "splits" / "eval" / "database.txt")
-    assert all(k.startswith("testcity/loop2/") for k in keys + dkeys)  # loop2 is the eval sequence
-    assert not set(keys) & set(dkeys) and len(keys) + len(dkeys) == 21
-    assert np.all(np.linalg.norm(np.diff(q, axis=0), axis=1) >= 6.0 - 1e-6)
+    assert all(k.startswith(("testcity/loop2/", "testcity/loop3/")) for k in keys + dkeys)  # the eval passes
+    assert not set(keys) & set(dkeys) and len(keys) + len(dkeys) == 42
+    for seq in ("loop2", "loop3"):
+        qs = q[[k.startswith(f"testcity/{seq}/") for k in keys]]
+        assert np.all(np.linalg.norm(np.diff(qs, axis=0), axis=1) >= 6.0 - 1e-6)
     pos = dict(rf.read_key_lists(release / "splits" / "eval" / "positives.txt"))
     dpos = dict(zip(dkeys, d, strict=True))
     for k, p in zip(keys, q, strict=True):
-        want = {dk for dk, dp in dpos.items() if np.linalg.norm(dp - p) <= 8.0}
+        # within 8 m, and not of the query's own pass (all of a 9 s pass is inside the 30 s window)
+        want = {dk for dk, dp in dpos.items() if np.linalg.norm(dp - p) <= 8.0
+                and dk.rsplit("/", 1)[0] != k.rsplit("/", 1)[0]}
         assert set(pos[k]) == want and want
 
 
@@ -139,3 +150,229 @@ def test_release_copy_still_verifies(tmp_path, release):
     dst = tmp_path / "copy"
     shutil.copytree(release, dst)
     assert verify_release(dst).ok
+
+
+def _released_cloud():
+    """The tiny release's downsampled ALS (what the patches are cut from), recomputed."""
+    from _release_scene import als_attributes
+
+    als, cls = boxes_als(np.random.default_rng(7))
+    inten, ret, nret = als_attributes(len(als))
+    return als, cls, voxel_downsample_cloud(als, cls, 0.5, intensity=inten, return_number=ret, number_of_returns=nret)
+
+
+def test_each_image_paired_with_the_patch_it_sees_most_of(release):
+    """Brute force over every cell: the paired patch holds the most ALS points in the view (60 m)."""
+    seq = release / "testcity" / "loop1"
+    poses = rf.read_poses(seq / "poses.txt")
+    rows = rf.read_patch_index(seq / "patch_index.txt")
+    calib = rf.read_calibration(seq / "calib")
+    _, _, cloud = _released_cloud()
+    cells = np.floor(cloud.points[:, :2] / 20.0).astype(int)
+    cam_cells = np.floor((poses @ invert_T(calib.T_cam_lidar))[:, :2, 3] / 20.0).astype(int)
+    off_camera = 0
+    for k, (T, r) in enumerate(zip(poses, rows, strict=True)):
+        cam = (T @ invert_T(calib.T_cam_lidar))[:3, 3]
+        near = np.linalg.norm(cloud.points - cam, axis=1) <= 60.0
+        _, _, idx = project_points(cloud.points[near], T, calib.T_cam_lidar, calib.K, calib.distortion,
+                                   calib.width, calib.height)
+        seen = cells[np.nonzero(near)[0][idx]]
+        counts = {tuple(c): int(n) for c, n in zip(*np.unique(seen, axis=0, return_counts=True), strict=True)}
+        i, j = (int(v) for v in r.patch[len("patch_"):-len(".las")].split("_"))
+        assert counts[(i, j)] == max(counts.values()), (k, counts, r.patch)
+        off_camera += (i, j) != tuple(cam_cells[k])
+    # the camera looks along the drive, so most images see the next cell more than their own
+    assert off_camera > 0
+    doc = __import__("json").loads((release / "release.json").read_text())
+    assert doc["sequences"][0]["n_paired_off_camera_cell"] == off_camera
+    assert doc["sequences"][0]["pairing_range_m"] == 60.0
+
+
+def test_street_along_a_patch_boundary_pairs_with_the_patch_in_view(rng):
+    """A camera just south of the y = 0 boundary looking north sees the northern patch only."""
+    from agloc.trajectory import make_T
+
+    city = tiny_city()
+    calib = release_calibration(city)
+    # ground and a façade north of the camera, all in cell (0, 0); nothing in cell (0, -1) in view
+    pts = np.column_stack([rng.uniform(0, 20, 4000), rng.uniform(0.0, 19.9, 4000), rng.uniform(0, 6, 4000)])
+    # camera at y = -0.5 (cell (0, -1)) looking north (+y): optical axis z_cam = +y_map
+    R_map_cam = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1.0, 0]])
+    T_map_cam = make_T(R_map_cam, np.array([10.0, -0.5, 1.5]))
+    T_map_lidar = T_map_cam @ calib.T_cam_lidar
+    cells, in_view, in_cell = pair_by_view(T_map_lidar[None], calib, pts, 20.0, 60.0)
+    assert tuple(cells[0]) == (0, 0) and in_view[0] > 100 and in_cell[0] == in_view[0]
+    # looking south instead, nothing is in view: the fallback is the cell under the camera
+    R_south = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1.0, 0]])
+    T_south = make_T(R_south, np.array([10.0, -0.5, 1.5])) @ calib.T_cam_lidar
+    cells, in_view, _ = pair_by_view(T_south[None], calib, pts, 20.0, 60.0)
+    assert tuple(cells[0]) == (0, -1) and in_view[0] == 0
+
+
+def test_patches_keep_source_attributes_and_carry_the_map_crs(release):
+    from pyproj import CRS, Transformer
+
+    from agloc.geo import frame_from_config
+
+    seq = release / "testcity" / "loop1"
+    _, _, cloud = _released_cloud()
+    city = tiny_city()
+    for path in sorted((seq / "als_patches").glob("*.las")):
+        pp = rf.read_patch_points(path)
+        # each patch point is one released voxel point, with its attributes
+        lookup = {tuple(np.round(p, 3)): i for i, p in enumerate(cloud.points)}
+        idx = np.array([lookup[tuple(np.round(p, 3))] for p in pp.points])
+        assert np.array_equal(pp.classification, cloud.classification[idx])
+        assert np.array_equal(pp.intensity, cloud.intensity[idx]) and pp.intensity.max() > 0
+        assert np.array_equal(pp.return_number, cloud.return_number[idx]) and pp.return_number.min() >= 1
+        assert np.array_equal(pp.number_of_returns, cloud.number_of_returns[idx])
+        assert pp.crs_wkt == map_crs_wkt2(city)
+    import laspy
+
+    las = laspy.read(path)
+    assert las.header.version.minor == 4 and las.header.point_format.id == 6
+    assert las.header.global_encoding.wkt and las.header.parse_crs() is not None
+    # PROJ takes the patch to geodetic coordinates exactly as agloc's own ENU -> geodetic does
+    frame = frame_from_config(city.enu_origin)
+    t = Transformer.from_crs(CRS.from_wkt(pp.crs_wkt), "EPSG:4979", always_xy=True)
+    lon, lat, h = t.transform(pp.points[:, 0], pp.points[:, 1], pp.points[:, 2])
+    ref = frame.enu_to_geodetic(pp.points)
+    north_m = np.radians(lat - ref[:, 0]) * 6.378e6
+    east_m = np.radians(lon - ref[:, 1]) * 6.378e6 * np.cos(np.radians(ref[:, 0]))
+    assert np.abs(north_m).max() <= 1e-3 and np.abs(east_m).max() <= 1e-3 and np.abs(h - ref[:, 2]).max() <= 1e-3
+    # far from the origin too (5 km), where a flat approximation would be metres off
+    far = np.array([[5000.0, -4000.0, 120.0]])
+    lon, lat, h = t.transform(far[:, 0], far[:, 1], far[:, 2])
+    assert np.abs(frame.geodetic_to_enu(lat, lon, h) - far).max() <= 1e-3
+
+
+def test_laz_patches_keep_attributes(tmp_path, rng):
+    from agloc.config import city_from_dict
+
+    d = tiny_city().model_dump(mode="json")
+    d["processing"]["packaging"]["patch_format"] = "laz"
+    city = city_from_dict(d, where="laz-city")
+    full = drive()
+    idx = select_image_stamps(full, 4.0)
+    traj = Trajectory(full.stamps[idx], full.poses[idx])
+    als, cls = boxes_als(rng)
+    inten = np.arange(len(als)) % 1000
+    s = package_sequence(tmp_path, city=city, sequence="loop1", lidar_poses=traj, sigmas=None,
+                         images=[images_for(full, rng)[i] for i in idx], als_points_enu=als, als_classification=cls,
+                         gnss_prior_enu=None, sample_projections=0, als_intensity=inten,
+                         als_return_number=np.ones(len(als)), als_number_of_returns=np.full(len(als), 2))
+    assert s.patch_format == "laz"
+    pp = rf.read_patch_points(next((tmp_path / "testcity" / "loop1" / "als_patches").glob("*.laz")))
+    assert pp.intensity.max() > 0 and set(pp.return_number.tolist()) == {1}
+    assert set(pp.number_of_returns.tolist()) == {2} and pp.crs_wkt == map_crs_wkt2(city)
+
+
+def test_voxel_attributes_mean_intensity_and_representative_returns():
+    pts = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [0.2, 0.2, 0.25], [1.2, 0.1, 0.1]])
+    cls = np.array([2, 6, 6, 1])
+    v = voxel_downsample_cloud(pts, cls, 0.5, intensity=np.array([10, 20, 40, 7]),
+                               return_number=np.array([1, 2, 1, 3]), number_of_returns=np.array([1, 2, 3, 3]))
+    assert v.intensity.tolist() == [23, 7]  # mean of 10, 20, 40 (rounded); the lone point's own
+    # the class-6 point nearest the centroid (0.2, 0.2, 0.217) is the third: its return numbers
+    assert v.return_number.tolist() == [1, 3] and v.number_of_returns.tolist() == [3, 3]
+    with pytest.raises(ReleaseError, match="intensity needs shape"):
+        voxel_downsample_cloud(pts, cls, 0.5, intensity=np.zeros(3))
+
+
+def test_camera_pose_files_match_poses_and_calibration(release):
+    seq = release / "testcity" / "loop2"
+    poses = rf.read_poses(seq / "poses.txt")
+    calib = rf.read_calibration(seq / "calib")
+    want = poses @ invert_T(calib.T_cam_lidar)
+    t, tum = rf.read_poses_tum(seq / "poses_cam.tum")
+    kitti = rf.read_poses_kitti(seq / "poses_cam_kitti.txt")
+    assert np.allclose(t, rf.read_times(seq / "times.txt"), atol=1e-9)
+    assert np.allclose(tum, want, atol=1e-8) and np.allclose(kitti, want, atol=1e-8)
+    # the camera looks where the LiDAR's x axis points (the drive direction): z_cam ~ x_lidar
+    assert np.all(np.einsum("ni,ni->n", want[:, :3, 2], poses[:, :3, 0]) > 0.9)
+
+
+def test_splits_exclude_the_same_pass_within_the_window(release):
+    import json
+
+    params = json.loads((release / "splits" / "splits.json").read_text())
+    assert params["exclusion_window_s"] == 30.0
+    # loop1 is the only train sequence, a single 9 s pass: every neighbour is in the window
+    assert params["splits"]["train"]["queries_without_positive"] == params["splits"]["train"]["queries"] == 7
+    assert all(not p for _, p in rf.read_key_lists(release / "splits" / "train" / "positives.txt"))
+    # eval: loop2 and loop3 are 900 s apart, so each query's positives are the other pass only
+    for q, pos in rf.read_key_lists(release / "splits" / "eval" / "positives.txt"):
+        other = "testcity/loop3" if q.startswith("testcity/loop2/") else "testcity/loop2"
+        assert pos and all(p.startswith(other + "/") for p in pos)
+
+
+def _evo_stats(cmd: list[str], home) -> dict:
+    """Run an evo command line with --save_results and return its stats.json."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import zipfile
+    from pathlib import Path
+
+    out = Path(home) / f"res{len(list(Path(home).glob('res*.zip')))}.zip"
+    exe = Path(sys.executable).parent / cmd[0]
+    env = {**os.environ, "HOME": str(home), "MPLBACKEND": "Agg"}  # evo keeps its settings under ~/.evo
+    res = subprocess.run([str(exe), *cmd[1:], "--save_results", str(out), "--no_warnings"], capture_output=True,
+                         text=True, timeout=120, env=env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    with zipfile.ZipFile(out) as z:
+        return json.loads(z.read("stats.json"))
+
+
+def test_evo_reads_the_camera_pose_files_and_agrees_with_agloc(release, tmp_path):
+    """evo_ape on poses_cam.tum (and the KITTI file) against a truth folder in the synthetic truth's
+    layout gives the errors agloc computes: the rotation agloc reports, the camera positions."""
+    pytest.importorskip("evo")
+    from scipy.spatial.transform import Rotation
+
+    from agloc.evaluation import evaluate, evaluate_release_sequence
+
+    seq = release / "testcity" / "loop2"
+    stamps = rf.read_times(seq / "times.txt")
+    T_est = rf.read_poses(seq / "poses.txt")
+    T_cam_lidar = rf.read_calibration(seq / "calib").T_cam_lidar
+    r = np.random.default_rng(5)
+    dR = Rotation.from_rotvec(r.normal(0, np.radians(0.4), (len(stamps), 3))).as_matrix()
+    dT = np.tile(np.eye(4), (len(stamps), 1, 1))
+    dT[:, :3, :3] = dR
+    dT[:, :3, 3] = r.normal(0, 0.05, (len(stamps), 3))
+    T_true = T_est @ dT  # the truth the release is wrong against
+    truth = tmp_path / "truth" / "loop2"
+    truth.mkdir(parents=True)
+    # truth at the image stamps, in the synthetic truth's files (agloc synth writes it at every camera frame)
+    Trajectory(stamps, T_true, "lidar").save_tum(truth / "T_map_lidar.tum")
+    Trajectory(stamps, T_true @ invert_T(T_cam_lidar), "camera").save_tum(truth / "T_map_camera.tum")
+
+    agloc_lidar = evaluate_release_sequence(seq, tmp_path / "truth")  # what agloc reports
+    ref_cam = Trajectory.load_tum(truth / "T_map_camera.tum", frame="camera")
+    agloc_cam = evaluate(Trajectory(stamps, T_est @ invert_T(T_cam_lidar), "camera"), ref_cam)
+
+    ape_t = _evo_stats(["evo_ape", "tum", str(truth / "T_map_camera.tum"), str(seq / "poses_cam.tum")], tmp_path)
+    ape_r = _evo_stats(["evo_ape", "tum", str(truth / "T_map_camera.tum"), str(seq / "poses_cam.tum"),
+                        "-r", "angle_deg"], tmp_path)
+    for stat in ("mean", "rmse", "max", "median"):
+        assert ape_t[stat] == pytest.approx(agloc_cam["position_error_m"][stat], abs=1e-6)
+        # the rotation error of a pose is the same in the camera and the LiDAR frame
+        assert ape_r[stat] == pytest.approx(agloc_lidar["rotation_error_deg"][stat], abs=1e-6)
+    assert agloc_lidar["n_poses"] == 21 and ape_t["rmse"] > 0.01
+
+    # the KITTI file, through evo's own reader, against the truth in KITTI form
+    from evo.core import metrics
+    from evo.tools import file_interface
+
+    rf.write_poses_kitti(tmp_path / "truth_kitti.txt", ref_cam.poses)
+    ref_k = file_interface.read_kitti_poses_file(str(tmp_path / "truth_kitti.txt"))
+    est_k = file_interface.read_kitti_poses_file(str(seq / "poses_cam_kitti.txt"))
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref_k, est_k))
+    assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(ape_t["rmse"], abs=1e-6)
+    print(f"evo_ape tum: translation rmse {ape_t['rmse']:.6f} m mean {ape_t['mean']:.6f} max {ape_t['max']:.6f}; "
+          f"agloc camera rmse {agloc_cam['position_error_m']['rmse']:.6f}; angle rmse {ape_r['rmse']:.6f} deg, "
+          f"agloc {agloc_lidar['rotation_error_deg']['rmse']:.6f} deg; agloc LiDAR position rmse "
+          f"{agloc_lidar['position_error_m']['rmse']:.6f} m")

@@ -8,6 +8,7 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 from _release_scene import build_release, tiny_city
 from typer.testing import CliRunner
@@ -46,9 +47,9 @@ def test_verify_passes_and_counts(release):
     assert rep.version == "1.0.0"
     assert rep.sequences[SEQ]["images"] == 21 and rep.sequences[SEQ]["pairs"] == 21
     doc = json.loads((release / "release.json").read_text())
-    assert doc["pairs"] == {"testcity": {"loop1": 21, "loop2": 21}} and doc["total_pairs"] == 42
+    assert doc["pairs"] == {"testcity": {"loop1": 21, "loop2": 21, "loop3": 21}} and doc["total_pairs"] == 63
     assert doc["cities"][0]["sha256"] and doc["inputs"][0]["sha256"] == "0" * 64
-    assert doc["accuracy"] == {"testcity": {"rmse_position_m": 0.05}}
+    assert doc["accuracy"]["testcity/loop1"]["position_error_m"] == {"mean": 0.05}
     assert doc["manifest"]["sha256"] == hashlib.sha256((release / MANIFEST).read_bytes()).hexdigest()
     assert "| testcity | loop1 | train | 21 |" in (release / "README.md").read_text()
     assert "## 1.0.0" in (release / "CHANGELOG.md").read_text()
@@ -241,11 +242,94 @@ def test_stac_catalog_reads_back(release):
     cols = list(cat.get_children())
     assert [c.id for c in cols] == ["testcity"]
     items = sorted(cols[0].get_items(), key=lambda i: i.id)
-    assert [i.id for i in items] == ["testcity-loop1", "testcity-loop2"]
+    assert [i.id for i in items] == ["testcity-loop1", "testcity-loop2", "testcity-loop3"]
     it = items[0]
     assert any("pointcloud" in e for e in it.stac_extensions) and any("projection" in e for e in it.stac_extensions)
-    assert it.properties["pc:count"] > 0 and "ENGCRS" in it.properties["proj:wkt2"]
+    assert it.properties["pc:count"] > 0
     assert Path(it.assets["poses"].get_absolute_href()).resolve() == (release / SEQ / "poses.txt").resolve()
+    # every patch and image of the sequence is an asset, beside the text files
+    patches = sorted(p.name for p in (release / SEQ / "als_patches").iterdir())
+    images = sorted(p.name for p in (release / SEQ / "images").iterdir())
+    got = {Path(a.get_absolute_href()).resolve() for a in it.assets.values()}
+    assert {(release / SEQ / "als_patches" / p).resolve() for p in patches} <= got
+    assert {(release / SEQ / "images" / i).resolve() for i in images} <= got
+    assert (release / SEQ / "poses_cam.tum").resolve() in got
+    assert it.assets[f"als_{Path(patches[0]).stem}"].media_type == "application/vnd.las"
+    # licences: the items carry their inputs' licences, the collection their SPDX conjunction
+    assert it.properties["license"] == "CC-BY-4.0 AND CC-BY-NC-SA-4.0"
+    assert items[2].properties["license"] == "other"  # loop3's bag licence is unknown
+    assert {"kind": "bag", "source": None, "license": "unknown"} in items[2].properties["agloc:inputs"]
+    assert cols[0].license == "other" and [p.name for p in cols[0].providers] == ["Test ground dataset",
+                                                                                 "Test survey office"]
+
+
+def test_stac_wkt2_transforms_to_geodetic(release):
+    """proj:wkt2 is a CRS PROJ can transform: the bbox corners land where agloc puts them."""
+    import pystac
+    from pyproj import CRS, Transformer
+
+    from agloc.geo import frame_from_config
+    from agloc.package import map_crs_wkt2
+
+    item = next(i for i in pystac.Catalog.from_file(str(release / "stac" / "catalog.json")).get_items(recursive=True))
+    wkt = item.properties["proj:wkt2"]
+    city = tiny_city()
+    assert wkt == map_crs_wkt2(city) == json.loads((release / "release.json").read_text())["cities"][0]["map_crs_wkt2"]
+    t = Transformer.from_crs(CRS.from_wkt(wkt), "EPSG:4979", always_xy=True)
+    x0, y0, z0, x1, y1, z1 = item.properties["proj:bbox"]
+    lon, lat, h = t.transform([x0, x1], [y0, y1], [z0, z1])
+    ref = frame_from_config(city.enu_origin).enu_to_geodetic(np.array([[x0, y0, z0], [x1, y1, z1]]))
+    assert np.allclose(lat, ref[:, 0], atol=1e-9) and np.allclose(lon, ref[:, 1], atol=1e-9)
+    assert np.allclose(h, ref[:, 2], atol=1e-4)
+    # and the item's footprint (lon, lat) is that bbox in WGS 84
+    assert item.bbox == pytest.approx([min(lon), min(lat), max(lon), max(lat)], abs=1e-7)
+
+
+def test_inputs_carry_source_and_license_from_the_city_file(release):
+    doc = json.loads((release / "release.json").read_text())
+    tile, bag1, bag3 = doc["inputs"]
+    assert (tile["source"], tile["license"]) == ("Test survey office", "CC-BY-4.0")
+    assert (bag1["source"], bag1["license"]) == ("Test ground dataset", "CC-BY-NC-SA-4.0")
+    assert (bag3["source"], bag3["license"]) == (None, "unknown")  # the default: never guessed
+    assert doc["cities"][0]["config"]["als"]["license"] == "CC-BY-4.0"
+    readme = (release / "README.md").read_text()
+    assert "| tile | testcity |  | Test survey office | CC-BY-4.0 |" in readme
+    assert "| bag | testcity | loop3 | unknown | unknown |" in readme
+    # what a caller sets wins over the city file
+    entry = release_mod.with_provenance([{"kind": "tile", "city": "testcity", "license": "ODbL-1.0"}],
+                                        [tiny_city()])[0]
+    assert entry["license"] == "ODbL-1.0" and entry["source"] == "Test survey office"
+
+
+def test_no_machine_paths_in_the_release(release, built):
+    """The build's work folder (where the accuracy plots were) and the build's output folder
+    appear in no released file; the plots are copied in and referenced relative to the release."""
+    work = (built.parent / "work").resolve()
+    assert work.is_dir()
+    needles = [str(work).encode(), str(built.parent.resolve()).encode(), b"file://"]
+    for p in release.rglob("*"):
+        if p.is_file():
+            data = p.read_bytes()
+            for n in needles:
+                assert n not in data, (p, n)
+    doc = json.loads((release / "release.json").read_text())
+    plots = doc["accuracy"]["testcity/loop1"]["plots"]
+    assert plots == ["evaluation/testcity/loop1/trajectory.png", "evaluation/testcity/loop1/error_histogram.png"]
+    assert all((release / p).is_file() for p in plots)
+    assert doc["accuracy"]["testcity/loop1"]["reference"] == "T_map_lidar.tum"
+    readme = (release / "README.md").read_text()
+    assert "](evaluation/testcity/loop1/trajectory.png)" in readme
+    assert "evaluation/testcity/loop1/trajectory.png" in (release / MANIFEST).read_text()
+
+
+def test_verify_catches_camera_pose_files_that_disagree(release):
+    p = release / SEQ / "poses_cam_kitti.txt"
+    lines = p.read_text().splitlines()
+    vals = lines[2].split(" ")
+    vals[3] = f"{float(vals[3]) + 0.5:.9f}"
+    lines[2] = " ".join(vals)
+    p.write_text("\n".join(lines) + "\n")
+    assert any(f"{SEQ}/poses_cam_kitti.txt:3: T_map_cam differs" in m for m in verify_release(release).problems)
 
 
 def test_cli_verify_ok_and_failure(release):

@@ -175,7 +175,8 @@ def test_fuzz_patch_index_reader(data):
 @FUZZ
 @given(_BYTES)
 def test_fuzz_times_sigmas_intrinsics_keyed(data):
-    for fn in (rf.parse_times, rf.parse_poses_sigma, rf.parse_intrinsics, rf.parse_positions):
+    for fn in (rf.parse_times, rf.parse_poses_sigma, rf.parse_intrinsics, rf.parse_positions, rf.parse_poses_tum,
+               rf.parse_poses_kitti):
         _only_agloc_errors(lambda d, fn=fn: fn(d, "f.txt"), data)
     for fn in (rf.parse_keyed_poses, rf.parse_key_lists, rf.parse_keyed_positions):
         _only_agloc_errors(lambda d, fn=fn: fn(d, "f.txt"), data)
@@ -208,3 +209,64 @@ def test_patch_with_a_lying_point_count_refused_before_allocation(tmp_path, rng)
     (tmp_path / "p.las").write_bytes(bytes(data))
     with pytest.raises(ReleaseError, match="does not open as LAS"):
         rf.read_patch(tmp_path / "p.las")
+
+
+def test_camera_pose_files_round_trip(tmp_path, rng):
+    poses = _random_poses(rng, 50)
+    # rotations near 180 degrees about each axis, where a naive quaternion formula divides by ~0
+    for k, axis in enumerate(np.eye(3)):
+        from scipy.spatial.transform import Rotation
+
+        poses[k, :3, :3] = Rotation.from_rotvec(axis * (np.pi - 1e-9)).as_matrix()
+    stamps = 1000.0 + np.arange(50) * 0.1
+    rf.write_poses_tum(tmp_path / "p.tum", stamps, poses)
+    rf.write_poses_kitti(tmp_path / "p_kitti.txt", poses)
+    t, back = rf.read_poses_tum(tmp_path / "p.tum")
+    assert np.allclose(t, stamps, atol=1e-9) and np.allclose(back, poses, atol=2e-8)
+    assert np.allclose(rf.read_poses_kitti(tmp_path / "p_kitti.txt"), poses, atol=1e-8)
+    first = (tmp_path / "p.tum").read_text().splitlines()[0].split(" ")
+    assert len(first) == 8 and float(first[7]) >= 0  # qw last and non-negative (one sign per rotation)
+    assert len((tmp_path / "p_kitti.txt").read_text().splitlines()[0].split(" ")) == 12
+    # the quaternion is scipy's (x, y, z, w) up to sign
+    from scipy.spatial.transform import Rotation
+
+    q = rf.rotation_to_quaternion(poses[:, :3, :3])
+    ref = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    assert np.allclose(np.abs(np.einsum("ni,ni->n", q, ref)), 1.0, atol=1e-9)
+    rf.write_poses_tum(tmp_path / "p2.tum", stamps, poses)
+    assert (tmp_path / "p2.tum").read_bytes() == (tmp_path / "p.tum").read_bytes()
+
+
+@pytest.mark.parametrize("line, rule", [
+    ("1.0 0 0 0 0 0 0 2\n", "quaternion norm"),
+    ("1.0 0 0 0 0 0 1\n", "needs 8 values"),
+])
+def test_tum_reader_names_file_line_and_rule(line, rule):
+    with pytest.raises(ReleaseError, match=rf"^poses_cam.tum:1: .*{rule}"):
+        rf.parse_poses_tum(line.encode(), "poses_cam.tum")
+
+
+def test_patch_attributes_and_crs_round_trip(tmp_path, rng):
+    from agloc.geo import EnuFrame, enu_crs_wkt2
+
+    wkt = enu_crs_wkt2(EnuFrame(30.5, 114.3, 20.0), "agloc wuhan ENU")
+    pts = rng.uniform(-50, 50, (300, 3))
+    cls = rng.integers(0, 20, 300).astype(np.uint8)
+    inten = rng.integers(0, 65535, 300).astype(np.uint16)
+    nret = rng.integers(1, 6, 300).astype(np.uint8)
+    ret = np.minimum(rng.integers(1, 6, 300), nret).astype(np.uint8)
+    for suffix in ("las", "laz"):
+        p = tmp_path / f"patch.{suffix}"
+        rf.write_patch(p, pts, cls, intensity=inten, return_number=ret, number_of_returns=nret, crs_wkt=wkt)
+        back = rf.read_patch_points(p)
+        assert np.allclose(back.points, pts, atol=5e-4) and np.array_equal(back.classification, cls)
+        assert np.array_equal(back.intensity, inten) and np.array_equal(back.return_number, ret)
+        assert np.array_equal(back.number_of_returns, nret) and back.crs_wkt == wkt
+    with pytest.raises(ReleaseError, match=r"return_number must lie in \[0, 15\]"):
+        rf.write_patch(tmp_path / "bad.las", pts, cls, return_number=np.full(300, 16))
+    with pytest.raises(ReleaseError, match="WKT does not parse"):
+        rf.write_patch(tmp_path / "bad.las", pts, cls, crs_wkt="PROJCRS[nonsense")
+    # no CRS given: no WKT VLR (and zeros for what the source lacks)
+    rf.write_patch(tmp_path / "plain.las", pts, cls)
+    plain = rf.read_patch_points(tmp_path / "plain.las")
+    assert plain.crs_wkt is None and not plain.intensity.any()

@@ -644,8 +644,9 @@ def run_release(release_dir: Path, out_file: Path, params: BaselineParams | None
         rf.write_text_atomic(out_file, text)
         init_file = Path(tmp) / "initial.txt"
         rf.write_text_atomic(init_file, format_submission(results, initial=True))
-        score = score_fine(Path(release_dir), out_file) if results else None
-        score_init = score_fine(Path(release_dir), init_file) if results else None
+        # the baseline localizes one window per 100 m of every sequence: a partial submission by design
+        score = score_fine(Path(release_dir), out_file, split="all", allow_partial=True) if results else None
+        score_init = score_fine(Path(release_dir), init_file, split="all", allow_partial=True) if results else None
         _window_errors(Path(release_dir), results)
     report_path = out_file.with_name(out_file.name + ".json")
     report = BaselineReport(submission=out_file, report=report_path, windows=results, params=params,

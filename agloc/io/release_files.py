@@ -9,6 +9,10 @@ Files (one line per released image, in the order of ``images/``):
 
 - ``poses.txt``: 16 numbers, the row-major 4x4 ``T_map_lidar`` (ground LiDAR pose in the city ENU
   mapping frame, metres).
+- ``poses_cam.tum``: ``timestamp tx ty tz qx qy qz qw``, the camera pose ``T_map_cam`` (TUM RGB-D
+  format, read by evo, COLMAP scripts and most SLAM tools).
+- ``poses_cam_kitti.txt``: 12 numbers, the first three rows of ``T_map_cam`` (KITTI odometry format;
+  its stamps are ``times.txt``).
 - ``poses_sigma.txt``: ``sigma_position_m sigma_rotation_deg`` (1-sigma from the graph marginals).
 - ``times.txt``: the image stamp, seconds on the sensor clock, 9 decimals.
 - ``patch_index.txt``: ``image patch cx cy cz`` (file names, then the patch centre in ENU metres).
@@ -159,6 +163,95 @@ def parse_poses(data: bytes, where: str = "poses.txt") -> np.ndarray:
 
 def read_poses(path: str | Path) -> np.ndarray:
     return parse_poses(_read(path), str(path))
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotations -> (K, 4) unit quaternions ``qx qy qz qw`` with ``qw >= 0`` (Shepperd).
+
+    numpy only, so the reader needs no scipy; the sign is fixed so equal poses give equal bytes.
+    """
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    q = np.empty((len(R), 4))
+    tr = np.trace(R, axis1=1, axis2=2)
+    diag = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
+    # per rotation, the largest of 4 qw^2, 4 qx^2, 4 qy^2, 4 qz^2 keeps the division well conditioned
+    big = np.argmax(np.column_stack([tr, diag]), axis=1)
+    for k in range(len(R)):
+        m = R[k]
+        if big[k] == 0:
+            w = 0.5 * np.sqrt(max(1.0 + tr[k], 0.0))
+            q[k] = [(m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w), w]
+        else:
+            i = int(big[k]) - 1
+            j, l = (i + 1) % 3, (i + 2) % 3
+            v = np.zeros(3)
+            v[i] = 0.5 * np.sqrt(max(1.0 + m[i, i] - m[j, j] - m[l, l], 0.0))
+            v[j] = (m[j, i] + m[i, j]) / (4 * v[i])
+            v[l] = (m[l, i] + m[i, l]) / (4 * v[i])
+            q[k] = [*v, (m[l, j] - m[j, l]) / (4 * v[i])]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    return q
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    """(K, 4) quaternions ``qx qy qz qw`` (normalised here) -> (K, 3, 3) rotations."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
+    ], axis=1)
+
+
+def write_poses_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """``timestamp tx ty tz qx qy qz qw`` per line (TUM RGB-D); stamps (K,) s, poses (K, 4, 4)."""
+    P = np.asarray(poses, dtype=np.float64)
+    t = np.asarray(stamps, dtype=np.float64).reshape(-1)
+    format_poses(P)  # shape and finiteness checks
+    if len(t) != len(P) or not np.all(np.isfinite(t)):
+        raise ReleaseError(f"TUM poses need one finite stamp per pose, got {len(t)} for {len(P)}")
+    q = rotation_to_quaternion(P[:, :3, :3])
+    write_text_atomic(path, "".join(f"{ti:.9f} " + _fmt([*T[:3, 3], *qi], "%.9f") + "\n"
+                                    for ti, T, qi in zip(t, P, q, strict=True)))
+
+
+def parse_poses_tum(data: bytes, where: str = "poses_cam.tum") -> tuple[np.ndarray, np.ndarray]:
+    """(stamps (K,) s, poses (K, 4, 4)) of a TUM file; quaternions must be unit length (1e-6)."""
+    rows = _table(data, where, 8, "timestamp tx ty tz qx qy qz qw")
+    norm = np.linalg.norm(rows[:, 4:], axis=1)
+    bad = np.nonzero(np.abs(norm - 1.0) > 1e-6)[0]
+    if bad.size:
+        raise ReleaseError(f"{where}:{int(bad[0]) + 1}: quaternion norm {norm[bad[0]]:.9f} is not 1")
+    P = np.tile(np.eye(4), (len(rows), 1, 1))
+    P[:, :3, :3] = quaternion_to_rotation(rows[:, 4:])
+    P[:, :3, 3] = rows[:, 1:4]
+    return rows[:, 0], P
+
+
+def read_poses_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    return parse_poses_tum(_read(path), str(path))
+
+
+def write_poses_kitti(path: str | Path, poses: np.ndarray) -> None:
+    """12 values a line, the first three rows of each (4, 4) pose, row-major (KITTI odometry)."""
+    P = np.asarray(poses, dtype=np.float64)
+    format_poses(P)
+    write_text_atomic(path, "".join(_fmt(T[:3].reshape(12), "%.9f") + "\n" for T in P))
+
+
+def parse_poses_kitti(data: bytes, where: str = "poses_cam_kitti.txt") -> np.ndarray:
+    """(K, 4, 4) from a KITTI pose file (12 values a line)."""
+    flat = _table(data, where, 12, "the first three rows of a 4x4 pose")
+    P = np.tile(np.eye(4), (len(flat), 1, 1))
+    P[:, :3, :] = flat.reshape(-1, 3, 4)
+    return P
+
+
+def read_poses_kitti(path: str | Path) -> np.ndarray:
+    return parse_poses_kitti(_read(path), str(path))
 
 
 def rotation_problem(T: np.ndarray, atol: float = 1e-6) -> str | None:
@@ -392,11 +485,47 @@ def read_calibration(calib_dir: str | Path) -> Calibration:
 # ALS patches
 
 
-def write_patch(path: str | Path, points_enu: np.ndarray, classification: np.ndarray) -> None:
+@dataclass
+class PatchPoints:
+    """The points of one ALS patch, as released.
+
+    points: (N, 3) float64 metres, city ENU (map) frame. classification: (N,) uint8 ASPRS classes.
+    intensity: (N,) uint16; return_number, number_of_returns: (N,) uint8, as in the source tiles
+    (0 where a source carries none). crs_wkt: the map frame's WKT2 from the LAS header, or None.
+    """
+
+    points: np.ndarray
+    classification: np.ndarray
+    intensity: np.ndarray
+    return_number: np.ndarray
+    number_of_returns: np.ndarray
+    crs_wkt: str | None = None
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def _column(values: np.ndarray | None, n: int, dtype: type, name: str, path: str | Path, hi: int) -> np.ndarray:
+    if values is None:
+        return np.zeros(n, dtype)
+    a = np.asarray(values)
+    if a.shape != (n,):
+        raise ReleaseError(f"{path}: {name} needs shape ({n},), got {a.shape}")
+    if n and (a.min() < 0 or a.max() > hi):
+        raise ReleaseError(f"{path}: {name} must lie in [0, {hi}], got [{a.min()}, {a.max()}]")
+    return a.astype(dtype)
+
+
+def write_patch(path: str | Path, points_enu: np.ndarray, classification: np.ndarray, *,
+                intensity: np.ndarray | None = None, return_number: np.ndarray | None = None,
+                number_of_returns: np.ndarray | None = None, crs_wkt: str | None = None) -> None:
     """Write an ALS patch as LAS 1.4 point format 6 (``.laz``: compressed), millimetre scale, atomically.
 
     points_enu: (N, 3) float64, metres, city ENU frame. classification: (N,) uint8 ASPRS classes.
-    The header's creation date is fixed, so the same points give the same bytes.
+    intensity (N,) uint16, return_number and number_of_returns (N,) 0..15: the source tiles' values
+    (zeros when None). crs_wkt: the map frame's WKT2 (``agloc.geo.enu_crs_wkt2``), stored as an
+    OGC WKT VLR with the header's WKT bit set, so laspy's ``parse_crs()``, PDAL and QGIS place the
+    patch. The header's creation date is fixed, so the same points give the same bytes.
     """
     import io
 
@@ -406,21 +535,43 @@ def write_patch(path: str | Path, points_enu: np.ndarray, classification: np.nda
     cls = np.asarray(classification).astype(np.uint8)
     if pts.ndim != 2 or pts.shape[1] != 3 or cls.shape != (pts.shape[0],):
         raise ReleaseError(f"{path}: patch needs (N, 3) points and (N,) classes, got {pts.shape}, {cls.shape}")
+    n = len(pts)
+    inten = _column(intensity, n, np.uint16, "intensity", path, 65535)
+    ret = _column(return_number, n, np.uint8, "return_number", path, 15)
+    nret = _column(number_of_returns, n, np.uint8, "number_of_returns", path, 15)
     header = laspy.LasHeader(point_format=6, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
     header.offsets = np.floor(pts.min(axis=0)) if len(pts) else np.zeros(3)
     header.creation_date = _LAS_DATE
     header.generating_software = "agloc"
+    if crs_wkt is not None:
+        from pyproj import CRS
+        from pyproj.exceptions import CRSError
+
+        try:
+            CRS.from_wkt(crs_wkt)
+        except CRSError as exc:
+            raise ReleaseError(f"{path}: the map frame's WKT does not parse: {exc}") from None
+        # the text itself (laspy's add_crs would re-serialise it), so the patch, release.json and
+        # STAC carry the same string; point format 6 requires the WKT bit with a WKT VLR
+        header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(crs_wkt))
+        header.global_encoding.wkt = True
     las = laspy.LasData(header)
     las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
     las.classification = cls
+    las.intensity = inten
+    las.return_number = ret
+    las.number_of_returns = nret
     buf = io.BytesIO()
     las.write(buf, do_compress=Path(path).suffix.lower() == ".laz")
     write_bytes_atomic(path, buf.getvalue())
 
 
-def read_patch(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(points_enu (N, 3) float64, classification (N,) uint8) of a patch; ReleaseError if it does not open."""
+def read_patch_points(path: str | Path) -> PatchPoints:
+    """Every released field of a patch; ReleaseError naming the file if it does not open.
+
+    Needs laspy (and lazrs for ``.laz``) only; the WKT is the VLR's text, not parsed (no pyproj).
+    """
     import laspy
 
     from agloc.errors import TileError
@@ -435,12 +586,24 @@ def read_patch(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         las = laspy.read(p)
         pts = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
-        cls = np.asarray(las.classification, dtype=np.uint8)
+        out = PatchPoints(pts, np.asarray(las.classification, dtype=np.uint8),
+                          np.asarray(las.intensity, dtype=np.uint16),
+                          np.asarray(las.return_number, dtype=np.uint8),
+                          np.asarray(las.number_of_returns, dtype=np.uint8))
+        for vlr in las.header.vlrs:
+            if type(vlr).__name__ == "WktCoordinateSystemVlr":
+                out.crs_wkt = str(vlr.string).rstrip("\x00")
     except FileNotFoundError:
         raise ReleaseError(f"{p}: patch file missing") from None
     except Exception as exc:  # laspy raises many types on corrupt data; all mean "not a LAS file"
         raise ReleaseError(f"{p}: does not open as LAS/LAZ: {type(exc).__name__}: {exc}") from None
-    return pts, cls
+    return out
+
+
+def read_patch(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(points_enu (N, 3) float64, classification (N,) uint8) of a patch; ReleaseError if it does not open."""
+    pp = read_patch_points(path)
+    return pp.points, pp.classification
 
 
 # ----------------------------------------------------------------------------------------------
