@@ -513,6 +513,8 @@ def synth(
     camera_rate_hz: Annotated[float | None, typer.Option("--camera-rate-hz", help="camera frame rate, Hz (default 10; UrbanNav's ZED2 records at 15)")] = None,
     epoch_change: Annotated[float, typer.Option("--epoch-change", help="fraction of buildings changed between ALS and MLS")] = 0.0,
     margin_m: Annotated[float, typer.Option("--margin-m", help="how far the city and its ALS reach beyond the drive's blocks, m")] = 120.0,
+    imu_grade: Annotated[str | None, typer.Option("--imu-grade", help="IMU grade: tactical or mems (default: the profile's IMU; figures in docs/synthetic.md)")] = None,
+    camera_time_offset_s: Annotated[float, typer.Option("--camera-time-offset", help="camera clock offset, s: a frame captured at LiDAR time t is stamped t - offset (city.yaml records it)")] = 0.0,
 ) -> None:
     """Simulate a city and a drive through it, written as the real data is: LAZ tiles, a ROS bag, a city file."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -538,7 +540,8 @@ def synth(
 
             summary = simulate(out, length_m=length_m, seed=seed, profile=profile, als_offset_enu=tuple(parts),
                                als_spacing_m=als_spacing_m, camera_rate_hz=camera_rate_hz,
-                               epoch_change=epoch_change, margin_m=margin_m, progress=progress)
+                               epoch_change=epoch_change, margin_m=margin_m, imu_grade=imu_grade,
+                               camera_time_offset_s=camera_time_offset_s, progress=progress)
     except AglocError as exc:
         _fail(exc)
     c = summary.counts

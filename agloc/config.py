@@ -128,6 +128,8 @@ class CameraSensor(_Model):
     distortion: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0],
                                     description="plumb_bob k1 k2 p1 p2 k3")
     downscale: float = Field(1.0, gt=0, le=1.0, description="release image scale (Wuhan 0.5, California 0.25)")
+    time_offset_s: float = Field(0.0, ge=-1.0, le=1.0, description="camera clock offset: a frame's capture time on "
+                                 "the LiDAR/IMU clock minus its header stamp, s (Kalibr's timeshift_cam_imu)")
 
     @field_validator("distortion")
     @classmethod

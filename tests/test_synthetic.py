@@ -685,3 +685,60 @@ def test_dead_reckoning_drifts_metres_within_a_minute(city: dict[str, Any]) -> N
         v = v + f * dt
         R = R @ steps[k]
     assert np.linalg.norm(p - truth.positions[i0 + n]) > 2.0
+
+
+def test_imu_grades_set_the_noise_the_bag_carries() -> None:
+    """``imu_grade`` replaces the profile's densities: the gyro white noise the MEMS grade writes is
+    about twelve times the tactical one, each at its density * sqrt(rate)."""
+    from agloc.errors import ConfigError
+    from agloc.synthetic.imu import IMU_GRADES, simulate_imu, true_specific_force
+    from agloc.synthetic.simulation import make_world
+
+    spread = {}
+    for grade in ("tactical", "mems"):
+        w = make_world(60.0, 4, "urbanloco", imu_grade=grade, margin_m=20.0)
+        nz = w.rig.imu_noise
+        assert nz == IMU_GRADES[grade]
+        imu = simulate_imu(w.motion, nz, np.random.default_rng(1))
+        rate = w.rig.imu_rate_hz
+        e_g = imu.gyro - imu.gyro_bias - w.motion.omega_imu
+        e_a = imu.acc - imu.acc_bias - true_specific_force(w.motion, nz.gravity_m_s2)
+        assert e_g.std() == pytest.approx(nz.gyro_noise_density * np.sqrt(rate), rel=0.05)
+        assert e_a.std() == pytest.approx(nz.accel_noise_density * np.sqrt(rate), rel=0.05)
+        spread[grade] = e_g.std()
+    assert spread["mems"] / spread["tactical"] == pytest.approx(2.0e-3 / 1.7e-4, rel=0.1)
+    with pytest.raises(ConfigError, match="unknown IMU grade"):
+        make_world(60.0, 4, "urbanloco", imu_grade="navigation")
+
+
+def test_camera_clock_offset_is_stamped_and_recorded(tmp_path: Path) -> None:
+    """With ``--camera-time-offset`` the frames carry header stamps ``capture - offset``; the truth
+    keys each camera pose by that stamp (the pose at its capture time), and city.yaml and the truth
+    record the offset, which the build adds back."""
+    from typer.testing import CliRunner
+
+    from agloc.cli import app
+
+    out = tmp_path / "c"
+    res = CliRunner().invoke(app, ["synth", "--out", str(out), "--length-m", "60", "--seed", "5",
+                                   "--camera-rate-hz", "2", "--als-spacing-m", "0.5", "--margin-m", "20",
+                                   "--camera-time-offset", "0.037", "--imu-grade", "mems"])
+    assert res.exit_code == 0, res.output
+    cfg = load_city(out / "city.yaml")
+    assert cfg.sensors.camera.time_offset_s == pytest.approx(0.037)
+    assert cfg.sensors.imu.gyro_noise_density == pytest.approx(2.0e-3)
+    ext = yaml.safe_load((out / "truth" / "extrinsics.yaml").read_text())
+    assert ext["camera_time_offset_s"] == pytest.approx(0.037) and ext["imu_grade"] == "mems"
+    stamps = np.array([_stamp(m) for _, m in _messages(out / "bags" / "seq01.bag", cfg.sensors.camera.topic)])
+    cam = Trajectory.load_tum(out / "truth" / "seq01" / "T_map_camera.tum", "camera")
+    np.testing.assert_allclose(cam.stamps, stamps, atol=1e-6)
+    imu = Trajectory.load_tum(out / "truth" / "seq01" / "T_map_imu.tum", "imu")
+    # the first frame is captured 0.033 s into the drive, on the LiDAR/IMU clock
+    assert stamps[0] == pytest.approx(imu.stamps[0] + 0.033 - 0.037, abs=1e-6)
+    T_imu_cam = as_matrix(cfg.sensors.T_imu_lidar) @ invert_T(as_matrix(cfg.sensors.T_cam_lidar))
+    moving = np.linalg.norm(np.diff(cam.positions, axis=0), axis=1) > 0.5
+    k = int(np.flatnonzero(moving)[0]) + 1
+    at_capture = imu.interpolate(np.array([stamps[k] + 0.037])).poses[0] @ T_imu_cam
+    at_stamp = imu.interpolate(np.array([stamps[k]])).poses[0] @ T_imu_cam
+    assert np.linalg.norm(cam.poses[k, :3, 3] - at_capture[:3, 3]) < 1e-3
+    assert np.linalg.norm(cam.poses[k, :3, 3] - at_stamp[:3, 3]) > 0.02

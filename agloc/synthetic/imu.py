@@ -28,6 +28,19 @@ class ImuNoise:
     gravity_m_s2: float = 9.80665
 
 
+IMU_GRADES: dict[str, ImuNoise] = {
+    # a fibre-optic / tactical unit (the default of the built-in profiles: an Xsens MTi-600 class
+    # gyro, 0.01 deg/s/sqrt(Hz))
+    "tactical": ImuNoise(),
+    # a consumer MEMS chip (BMI088 / ICM-42688 class as a helmet or phone carries it): gyro 0.11
+    # deg/s/sqrt(Hz), 12 times the tactical one, accelerometer 10 times, biases that wander
+    "mems": ImuNoise(accel_noise_density=2.0e-2, gyro_noise_density=2.0e-3, accel_bias_random_walk=1.0e-3,
+                     gyro_bias_random_walk=5.0e-5, accel_bias_sigma=0.08, gyro_bias_sigma=2.0e-3),
+}
+"""IMU grades of ``--imu-grade`` (docs/synthetic.md lists the figures); without a grade the
+simulator uses the profile's own densities."""
+
+
 @dataclass
 class ImuSamples:
     """stamps (N,) s; acc (N, 3) m/s^2 and gyro (N, 3) rad/s as measured, IMU frame;

@@ -27,7 +27,7 @@ from agloc.geo import EnuFrame
 from agloc.synthetic.als import AlsParams, scan_als
 from agloc.synthetic.camera import CameraModel
 from agloc.synthetic.gnss import simulate_gnss, simulate_ins
-from agloc.synthetic.imu import ImuNoise, simulate_imu
+from agloc.synthetic.imu import IMU_GRADES, ImuNoise, simulate_imu
 from agloc.synthetic.mls import LidarParams, simulate_sweeps
 from agloc.synthetic.render_pool import FrameSource
 from agloc.synthetic.scene import Scene, build_scene
@@ -106,16 +106,22 @@ class _Rig:
     camera: CameraModel
     camera_rate_hz: float
     camera_downscale: float
+    camera_time_offset_s: float
     inspvax_topic: str | None
     T_imu_lidar: np.ndarray
     T_cam_lidar: np.ndarray
     lever_arm_m: list[float]
 
 
-def _rig(profile: str, camera_rate_hz: float | None, azimuth_step_deg: float) -> _Rig:
+def _rig(profile: str, camera_rate_hz: float | None, azimuth_step_deg: float, imu_grade: str | None = None,
+         camera_time_offset_s: float = 0.0) -> _Rig:
     from agloc.profiles import get_profile
 
     prof = get_profile(profile)
+    if imu_grade is not None and imu_grade not in IMU_GRADES:
+        raise ConfigError(f"unknown IMU grade {imu_grade!r}; known: {', '.join(sorted(IMU_GRADES))}")
+    if not -1.0 <= camera_time_offset_s <= 1.0:
+        raise ConfigError(f"camera_time_offset_s must be within -1..1 s, got {camera_time_offset_s}")
     if camera_rate_hz is None:
         camera_rate_hz = min(prof.camera.rate_hz, DEFAULT_CAMERA_RATE_HZ)
     if not camera_rate_hz > 0:
@@ -125,9 +131,13 @@ def _rig(profile: str, camera_rate_hz: float | None, azimuth_step_deg: float) ->
     T_cam_lidar = _T(_rot(0.6, -0.8, 0.4), [0.0, 0.0, 0.0]) @ T_cam_lidar_nominal
     T_cam_lidar[:3, 3] = [0.02, 0.11, -0.28]
     dist = (-0.04, 0.012, 0.0006, -0.0004, 0.0)
-    noise = ImuNoise(accel_noise_density=prof.imu.accel_noise_density, gyro_noise_density=prof.imu.gyro_noise_density,
-                     accel_bias_random_walk=prof.imu.accel_bias_random_walk,
-                     gyro_bias_random_walk=prof.imu.gyro_bias_random_walk, gravity_m_s2=prof.imu.gravity_m_s2)
+    if imu_grade is None:  # the profile's own IMU
+        noise = ImuNoise(accel_noise_density=prof.imu.accel_noise_density,
+                         gyro_noise_density=prof.imu.gyro_noise_density,
+                         accel_bias_random_walk=prof.imu.accel_bias_random_walk,
+                         gyro_bias_random_walk=prof.imu.gyro_bias_random_walk, gravity_m_s2=prof.imu.gravity_m_s2)
+    else:
+        noise = IMU_GRADES[imu_grade]
     site = SITES[profile]
     if profile == "urbannav":
         lidar = LidarParams(azimuth_step_deg=azimuth_step_deg, max_range_m=prof.lidar.max_range_m,
@@ -155,7 +165,8 @@ def _rig(profile: str, camera_rate_hz: float | None, azimuth_step_deg: float) ->
     return _Rig(prof.platform, lidar, prof.lidar.topic, prof.lidar.msgtype, prof.lidar.time_field,
                 prof.lidar.time_relative, prof.lidar.time_scale, "velodyne" if profile == "urbannav" else "lidar",
                 prof.imu.topic, prof.imu.rate_hz, noise, site.gnss_topic, 1.0, prof.camera.topic,
-                prof.camera.msgtype, cam, camera_rate_hz, downscale, prof.reference.inspvax_topic,
+                prof.camera.msgtype, cam, camera_rate_hz, downscale, float(camera_time_offset_s),
+                prof.reference.inspvax_topic,
                 T_imu_lidar, T_cam_lidar, [0.05, -0.02, 1.0] if prof.platform == "vehicle" else [0.0, 0.0, 0.25])
 
 
@@ -176,12 +187,12 @@ class World:
 
 def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: float | None = None,
                lidar_azimuth_step_deg: float = 1.0, pitch_m: float | None = None, margin_m: float = 120.0,
-               epoch_change: float = 0.0) -> World:
+               epoch_change: float = 0.0, imu_grade: str | None = None, camera_time_offset_s: float = 0.0) -> World:
     """The deterministic world of ``simulate`` (the same arguments give the same city and drive)."""
     if profile not in SITES:
         raise ConfigError(f"unknown synthetic profile {profile!r}; known: {', '.join(sorted(SITES))}")
     site = SITES[profile]
-    rig = _rig(profile, camera_rate_hz, lidar_azimuth_step_deg)
+    rig = _rig(profile, camera_rate_hz, lidar_azimuth_step_deg, imu_grade, camera_time_offset_s)
     frame = EnuFrame(site.lat, site.lon, site.h)
     names = ("route", "scene", "drive", "als", "mls", "imu", "gnss", "ins")
     rngs = {n: np.random.default_rng(s) for n, s in zip(names, np.random.SeedSequence(seed).spawn(len(names)),
@@ -218,13 +229,18 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
       als_spacing_m (0.25), als_offset_enu (0, 0, 0) m: shift of the ALS georeferencing,
       epoch_change (0.0): fraction of buildings in only one epoch, camera_rate_hz (10, or the profile camera's if lower),
       lidar_azimuth_step_deg (1.0), margin_m (120): ALS and city beyond the route's blocks,
+      imu_grade (None: the profile's IMU; "tactical" or "mems", ``agloc.synthetic.imu.IMU_GRADES``),
+      camera_time_offset_s (0.0): the camera's clock runs this much behind the LiDAR's (a frame
+      captured at LiDAR time t carries header stamp t - offset; city.yaml records it as
+      ``camera.time_offset_s``, as a calibration would),
       pitch_m (from the length): block pitch, tile_m (250), sequence ("seq01"),
       render_workers (auto: up to 2 processes when there are 200 frames or more, else 0 = render
       in this process; the images are the same bytes either way),
       progress (callable(stage, done, total)).
     """
     known = {"als_spacing_m", "als_offset_enu", "epoch_change", "camera_rate_hz", "lidar_azimuth_step_deg",
-             "margin_m", "pitch_m", "tile_m", "sequence", "progress", "render_workers"}
+             "margin_m", "pitch_m", "tile_m", "sequence", "progress", "render_workers", "imu_grade",
+             "camera_time_offset_s"}
     unknown = sorted(set(options) - known)
     if unknown:
         raise ConfigError(f"simulate: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -255,8 +271,11 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
         clock = now
 
     progress("scene", 0, 1)
+    grade = options.get("imu_grade")
     w = make_world(length_m, seed, profile, camera_rate_hz=camera_rate, lidar_azimuth_step_deg=az_step,
-                   pitch_m=options.get("pitch_m"), margin_m=margin, epoch_change=epoch_change)
+                   pitch_m=options.get("pitch_m"), margin_m=margin, epoch_change=epoch_change,
+                   imu_grade=None if grade is None else str(grade),
+                   camera_time_offset_s=float(options.get("camera_time_offset_s", 0.0)))
     site, rig, frame, scene, motion, rngs = w.site, w.rig, w.frame, w.scene, w.motion, w.rngs
     r_als, r_mls, r_imu, r_gnss, r_ins = (rngs[k] for k in ("als", "mls", "imu", "gnss", "ins"))
     mesh_mls = scene.mesh("mls")
@@ -267,10 +286,12 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     # the camera frames render in worker processes from here on, while the ALS is scanned and the
     # LiDAR simulated in this one (the frames are the dearest part of the simulation)
     t_first, t_last = float(motion.stamps[0]), float(motion.stamps[-1])
-    cam_stamps = np.arange(t_first + 0.033, t_last - 1e-3, 1.0 / rig.camera_rate_hz)
+    # frames are captured at cam_capture (LiDAR/IMU clock) and stamped on the camera's own clock
+    cam_capture = np.arange(t_first + 0.033, t_last - 1e-3, 1.0 / rig.camera_rate_hz)
+    cam_stamps = cam_capture - rig.camera_time_offset_s
     T_lidar_cam = np.linalg.inv(rig.T_cam_lidar)
     cam_sampler = PoseSampler(motion, rig.T_imu_lidar @ T_lidar_cam)
-    cam_poses = cam_sampler.poses(cam_stamps)
+    cam_poses = cam_sampler.poses(cam_capture)
     render_workers = options.get("render_workers")
     if render_workers is None:
         render_workers = min(2, os.cpu_count() or 1) if len(cam_stamps) >= 200 else 0
@@ -380,7 +401,8 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
                     lidar_poses=lidar_sampler.poses(lidar_stamps), cam_stamps=cam_stamps, cam_poses=cam_poses,
                     T_cam_lidar=rig.T_cam_lidar, T_imu_lidar=rig.T_imu_lidar, lever_arm_m=rig.lever_arm_m,
                     scene=scene, mesh=mesh_mls, gnss=fixes, ins=ins, als_offset_enu=offset, profile=profile,
-                    seed=seed, length_m=length_m)
+                    seed=seed, length_m=length_m, camera_time_offset_s=rig.camera_time_offset_s,
+                    imu_grade=None if grade is None else str(grade))
         city_file = out / "city.yaml"
         _write_city(city_file, profile, site, rig, seq, spacing, bag, span)
         lap("truth_city")
@@ -406,7 +428,8 @@ def city_document(profile: str, site: CitySite, rig: _Rig, seq: str, spacing: fl
         "gnss": {"source": "fix", "topic": rig.gnss_topic, "rate_hz": rig.gnss_rate_hz},
         "camera": {"rate_hz": rig.camera_rate_hz, "width": cam.width, "height": cam.height, "fx": cam.fx,
                    "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "distortion_model": "plumb_bob",
-                   "distortion": list(cam.distortion), "downscale": rig.camera_downscale},
+                   "distortion": list(cam.distortion), "downscale": rig.camera_downscale,
+                   "time_offset_s": rig.camera_time_offset_s},
         "T_cam_lidar": np.round(rig.T_cam_lidar, 12).tolist(),
         "T_imu_lidar": np.round(rig.T_imu_lidar, 12).tolist(),
         "gnss_lever_arm_m": list(rig.lever_arm_m),

@@ -28,12 +28,12 @@ header stamps.
 | file | what it holds |
 |---|---|
 | `<seq>/T_map_lidar.tum` | true `T_map_lidar` at every LiDAR header stamp (start of sweep), TUM lines `t x y z qx qy qz qw` |
-| `<seq>/T_map_camera.tum` | true `T_map_camera` at every camera header stamp |
+| `<seq>/T_map_camera.tum` | true `T_map_camera` of every camera frame, keyed by its header stamp: the pose at its capture time, which is the header stamp plus `camera_time_offset_s` of `extrinsics.yaml` when the camera's clock is offset |
 | `<seq>/T_map_imu.tum` | true `T_map_imu` at every IMU stamp |
 | `<seq>/imu_bias.csv` | `t,bax,bay,baz,bgx,bgy,bgz`: the accelerometer (m/s^2) and gyroscope (rad/s) biases inside each IMU message |
 | `<seq>/gnss.csv` | per NavSatFix: stamp, NavSatStatus, sky visibility (0..1), true antenna position and the error put on it (ENU m) |
 | `<seq>/ins.csv` | per INSPVAX / SPAN epoch: stamp, true IMU position, the error of the reference INS (ENU m) |
-| `extrinsics.yaml` | `T_cam_lidar`, `T_imu_lidar` (4x4 row-major), `gnss_lever_arm_m` (antenna in the imu frame) |
+| `extrinsics.yaml` | `T_cam_lidar`, `T_imu_lidar` (4x4 row-major), `gnss_lever_arm_m` (antenna in the imu frame), `camera_time_offset_s` (capture time minus header stamp), `imu_grade` |
 | `checkpoints.csv` | `id,kind,x,y,z`: building corners (`building_corner`, at ground and roof-edge height) and pedestrian-overpass deck corners (`overpass_corner`), map frame, each visible from the drive |
 | `als.yaml` | the ALS georeferencing offset (`als_offset_enu_m`: the tiles were written shifted by this much in the map frame, so poses registered to the ALS should come out shifted by it), the CRS, survey date |
 | `scene.yaml` | the scene: extent, block pitch, buildings per kind, buildings only in the ALS epoch or only in the MLS epoch |
@@ -83,7 +83,8 @@ def write_truth(truth_dir: Path, seq: str, *, motion: TrueMotion, imu: ImuSample
                 lidar_poses: np.ndarray, cam_stamps: np.ndarray, cam_poses: np.ndarray, T_cam_lidar: np.ndarray,
                 T_imu_lidar: np.ndarray, lever_arm_m: list[float], scene: Scene, mesh: SceneMesh,
                 gnss: GnssFixes, ins: InsReference, als_offset_enu: tuple[float, float, float], profile: str,
-                seed: int, length_m: float) -> None:
+                seed: int, length_m: float, camera_time_offset_s: float = 0.0,
+                imu_grade: str | None = None) -> None:
     """Write every truth file (see ``README``)."""
     d = truth_dir / seq
     d.mkdir(parents=True, exist_ok=True)
@@ -101,7 +102,8 @@ def write_truth(truth_dir: Path, seq: str, *, motion: TrueMotion, imu: ImuSample
          ["%.6f"] + ["%.4f"] * 6)
     _yaml(truth_dir / "extrinsics.yaml", {
         "T_cam_lidar": np.round(T_cam_lidar, 12).tolist(), "T_imu_lidar": np.round(T_imu_lidar, 12).tolist(),
-        "gnss_lever_arm_m": [float(v) for v in lever_arm_m]})
+        "gnss_lever_arm_m": [float(v) for v in lever_arm_m], "camera_time_offset_s": float(camera_time_offset_s),
+        "imu_grade": imu_grade or "profile"})
     cps = visible_checkpoints(scene, mesh, lidar_poses[:, :3, 3])
     lines = ["id,kind,x,y,z"] + [f"{i},{k},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f}" for i, (k, p) in enumerate(cps)]
     write_text(truth_dir / "checkpoints.csv", "\n".join(lines) + "\n")
