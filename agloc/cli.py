@@ -263,12 +263,17 @@ def publish_cmd(
     release_dir: Annotated[Path, typer.Argument(help="release folder agloc-X.Y.Z")],
     to: Annotated[str, typer.Option("--to", help="target folder or s3://bucket/prefix")],
     endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint")] = None,
+    create_bucket: Annotated[bool, typer.Option(
+        "--create-bucket", help="create the S3 bucket if it does not exist (nothing happens if it is yours)")] = False,
 ) -> None:
-    """Publish a verified release: staged, verified object by object, release.json and latest.json last."""
+    """Publish a verified release: staged, verified object by object, release.json and latest.json last.
+
+    One publish of a version at a time: a second one stops with an error naming the lock or claim.
+    """
     from agloc.storage import publish
 
     try:
-        rep = publish(release_dir, to, endpoint_url=endpoint_url)
+        rep = publish(release_dir, to, endpoint_url=endpoint_url, create_bucket=create_bucket)
     except AglocError as exc:
         _fail(exc)
         return
@@ -409,7 +414,11 @@ def bag_info(
     bag: Annotated[Path, typer.Argument(help="ROS1 .bag file or ROS2 bag folder")],
     profile: Annotated[str, typer.Option("--profile", help="sensor profile: urbannav, urbanloco or helmet")] = "urbannav",
 ) -> None:
-    """Per topic: type, count, rate, first/last stamp, and what the profile expects. Exit 1 if a topic is missing."""
+    """Per topic: type, count, rate, first/last stamp, largest gap, and what the profile expects.
+
+    Exit 1 if a topic is missing, empty or of the wrong type; a gap above the profile's limit for its
+    role (``max_gap_s``, or a few nominal periods) is flagged in the table and warned about.
+    """
     import datetime as _dt
 
     from rich.console import Console
@@ -426,8 +435,11 @@ def bag_info(
         return
     checks = check_profile(summary, prof)
     roles: dict[str, list[str]] = {}
+    limits: dict[str, float] = {}
     for c in checks:
         roles.setdefault(c.topic, []).append(c.role)
+        if c.gap_limit_s is not None:
+            limits[c.topic] = min(limits.get(c.topic, c.gap_limit_s), c.gap_limit_s)
 
     def _utc(t: object) -> str:
         if not isinstance(t, float) or t != t:
@@ -435,23 +447,35 @@ def bag_info(
         return _dt.datetime.fromtimestamp(t, _dt.UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
 
     table = Table(title=f"{bag} ({summary.duration_s:.1f} s) against profile {prof.name!r}")
-    for col in ("topic", "type", "count", "rate Hz", "first (UTC)", "last (UTC)", "profile role", "status"):
-        table.add_column(col, justify="right" if col in ("count", "rate Hz") else "left")
+    for col in ("topic", "type", "count", "rate Hz", "first (UTC)", "last (UTC)", "largest gap s", "profile role",
+                "status"):
+        table.add_column(col, justify="right" if col in ("count", "rate Hz", "largest gap s") else "left")
     status = {c.topic: c.status for c in checks}
+    gaps = [c for c in checks if c.gap_flagged]
+    flagged = {c.topic for c in gaps}
     for topic, info in summary.topics.items():
-        rate = info["rate_hz"]
+        rate, gap = info["rate_hz"], info.get("max_gap_s")
+        gap_text = f"{gap:.3f}" if isinstance(gap, float) and gap == gap else "-"
+        if topic in flagged:
+            gap_text = f"[yellow]{gap_text} > {limits[topic]:.3g}[/yellow]"
         table.add_row(topic, str(info["msgtype"]), str(info["count"]),
                       f"{rate:.2f}" if isinstance(rate, float) and rate == rate else "-",
-                      _utc(info["first_stamp"]), _utc(info["last_stamp"]), ", ".join(roles.get(topic, [])) or "-",
-                      status.get(topic, "unused"))
+                      _utc(info["first_stamp"]), _utc(info["last_stamp"]), gap_text,
+                      ", ".join(roles.get(topic, [])) or "-",
+                      status.get(topic, "unused") + (" [yellow]GAP[/yellow]" if topic in flagged else ""))
     for c in checks:
         if c.status == "missing":
-            table.add_row(c.topic, c.msgtype, "0", "-", "-", "-", ", ".join(roles[c.topic]), "[red]MISSING[/red]")
+            table.add_row(c.topic, c.msgtype, "0", "-", "-", "-", "-", ", ".join(roles[c.topic]),
+                          "[red]MISSING[/red]")
     console = Console()
     if not console.is_terminal:
         console = Console(width=200)  # piped output: keep the full topic names and stamps
     console.print(table)
     bad = [c for c in checks if c.status != "ok"]
+    for c in gaps:
+        typer.echo(f"agloc: warning: {c.role} topic {c.topic!r}: a gap of {c.max_gap_s:.3f} s from "
+                   f"{_utc(c.max_gap_at)} UTC, above the profile's {c.gap_limit_s:.3g} s (sensors.{c.role.split('+')[0]}"
+                   ".max_gap_s); the data has an outage there", err=True)
     if prof.gnss.source == "span":
         typer.echo(f"GNSS comes from the SPAN-CPT file (reference.span_file: {prof.reference.span_file or 'not set'})")
     if bad:

@@ -67,6 +67,15 @@ class _Model(BaseModel):
 # --------------------------------------------------------------------------------------------
 # Sensor profile
 
+GAP_PERIODS: dict[str, float] = {"lidar": 3.0, "camera": 3.0, "gnss": 3.0}
+"""Largest gap between a stream's messages, in nominal periods (1 / rate_hz), where a sensor's
+``max_gap_s`` is not set: three missed scans, frames or fixes in a row are an outage worth a flag.
+The IMU's limit is its own ``max_gap_s`` (a few samples; the graph breaks its IMU factors there)."""
+
+
+def _gap_limit(kind: str, max_gap_s: float | None, rate_hz: float) -> float:
+    return max_gap_s if max_gap_s is not None else GAP_PERIODS[kind] / rate_hz
+
 
 class LidarSensor(_Model):
     """The LiDAR: topic, message type and the per-point time convention of its driver."""
@@ -81,6 +90,12 @@ class LidarSensor(_Model):
     time_field: str = Field("time", description="PointCloud2 field holding per-point time")
     time_scale: float = Field(1.0, gt=0, description="seconds per unit of the per-point time field")
     time_relative: bool = Field(True, description="per-point time is relative to the header stamp")
+    max_gap_s: float | None = Field(None, gt=0, description="a larger gap between scans is flagged as an outage, "
+                                    "s; default GAP_PERIODS['lidar'] scan periods")
+
+    def gap_limit_s(self) -> float:
+        """Largest gap between scans before ``agloc bag info`` flags it, s."""
+        return _gap_limit("lidar", self.max_gap_s, self.rate_hz)
 
 
 class ImuSensor(_Model):
@@ -95,6 +110,10 @@ class ImuSensor(_Model):
     gravity_m_s2: float = Field(9.80665, gt=9.7, lt=9.9, description="local gravity magnitude, m/s^2")
     max_gap_s: float = Field(0.05, gt=0, description="a larger gap between samples is reported as an outage, s")
 
+    def gap_limit_s(self) -> float:
+        """Largest gap between samples before it is an outage (flagged, and no IMU factor spans it), s."""
+        return self.max_gap_s
+
 
 class GnssSensor(_Model):
     """GNSS: the source of positions (NavSatFix topic, INSPVAX topic or SPAN file)."""
@@ -105,6 +124,12 @@ class GnssSensor(_Model):
     msgtype: Literal["sensor_msgs/msg/NavSatFix"] = Field("sensor_msgs/msg/NavSatFix", description="ROS message type")
     rate_hz: float = Field(1.0, gt=0, description="nominal fix rate, Hz")
     default_sigma_m: float = Field(3.0, gt=0, description="1-sigma used when a fix carries no covariance, m")
+    max_gap_s: float | None = Field(None, gt=0, description="a larger gap between fixes is flagged as an outage, s; "
+                                    "default GAP_PERIODS['gnss'] fix periods")
+
+    def gap_limit_s(self) -> float:
+        """Largest gap between fixes before ``agloc bag info`` flags it, s."""
+        return _gap_limit("gnss", self.max_gap_s, self.rate_hz)
 
     @model_validator(mode="after")
     def _topic_for_fix(self) -> GnssSensor:
@@ -128,6 +153,12 @@ class CameraSensor(_Model):
     distortion: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0],
                                     description="plumb_bob k1 k2 p1 p2 k3")
     downscale: float = Field(1.0, gt=0, le=1.0, description="release image scale (Wuhan 0.5, California 0.25)")
+    max_gap_s: float | None = Field(None, gt=0, description="a larger gap between frames is flagged as an outage, "
+                                    "s; default GAP_PERIODS['camera'] frame periods")
+
+    def gap_limit_s(self) -> float:
+        """Largest gap between frames before ``agloc bag info`` flags it, s."""
+        return _gap_limit("camera", self.max_gap_s, self.rate_hz)
     time_offset_s: float = Field(0.0, ge=-1.0, le=1.0, description="camera clock offset: a frame's capture time on "
                                  "the LiDAR/IMU clock minus its header stamp, s (Kalibr's timeshift_cam_imu)")
 
@@ -187,6 +218,10 @@ class EnuOrigin(_Model):
 
 Scheme = Literal["https", "s3", "http", "file"]
 
+MIN_DOWNLOAD_BYTES_PER_S = 32 * 1024
+"""Default floor of a download's average rate after its first ``timeout_s`` (60 s), bytes/s: a 4 GiB
+tile still gets 36 h, a server trickling a byte every few seconds is dropped within minutes."""
+
 
 class AlsSource(_Model):
     """The ALS tile index, how tiles may be fetched, and how to read their classes."""
@@ -200,6 +235,12 @@ class AlsSource(_Model):
     concurrency: int = Field(4, ge=1, le=64, description="concurrent tile downloads")
     max_tile_bytes: int = Field(4 * 1024**3, gt=0, description="largest tile accepted, bytes")
     retries: int = Field(4, ge=0, description="download retries per tile")
+    min_download_bytes_per_s: float = Field(
+        MIN_DOWNLOAD_BYTES_PER_S, gt=0, description="slowest average rate a download may keep after its first "
+        "minute, bytes/s: a tile of S bytes has 60 s + S / this in all, a stalling server is dropped")
+    local_tile_roots: list[str] = Field(
+        default_factory=list, description="folders besides the tile index's own that local tiles (relative paths, "
+        "file://) may resolve into, symlinks included; relative to the city file")
     s3_endpoint_url: str | None = Field(None, description="S3-compatible endpoint (MinIO), if not AWS")
     s3_region: str | None = Field(None, description="S3 region")
     point_spacing_m: float = Field(0.25, gt=0, description="nominal ALS point spacing, m")

@@ -11,6 +11,17 @@ Failure policy: HTTP 5xx, 429, cut connections and timeouts are retried with exp
 deletes the file and downloads it once more from scratch; a second mismatch is a ``DownloadError``.
 Size limit, scheme and cache symlinks are ``SecurityError``s.
 
+Every transfer has an overall deadline: after ``timeout_s`` (connecting, the first byte) it must
+keep an average of at least ``min_bytes_per_s`` (the city's ``als.min_download_bytes_per_s``), so a
+tile of ``size`` bytes has ``timeout_s + size / min_bytes_per_s`` seconds in all. Reads return as
+soon as any bytes arrive, so a server that trickles a byte every few seconds is caught within one
+read of the floor, not after the socket timeout of each read. A refused download (too slow, too
+large, not found) deletes its ``.part``; only a transient failure keeps it for the resume.
+
+Local tiles (``file://``) are read only from regular files (a FIFO would block forever, a device
+never ends) whose real path, symlinks resolved, lies inside ``local_roots`` (the tile index's
+folder and the city's ``als.local_tile_roots``).
+
 S3 uses boto3 with the standard AWS credential chain (environment, profile, instance role); no
 credentials are ever taken from a city file. ``request_checksum_calculation="when_required"`` keeps
 boto3 compatible with S3-like stores (MinIO, Ceph) that reject its default CRC headers.
@@ -24,6 +35,7 @@ import hashlib
 import http.client
 import logging
 import os
+import stat
 import threading
 import time
 import urllib.error
@@ -35,9 +47,10 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any, BinaryIO
 from urllib.parse import unquote, urlsplit
 
-from agloc.errors import DownloadError, SecurityError, TileError
+from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
+from agloc.errors import AglocError, DownloadError, SecurityError, TileError
 from agloc.redact import redact
-from agloc.tiles import TileEntry, check_url, url_scheme
+from agloc.tiles import TileEntry, TileIndex, check_url, url_scheme
 
 if TYPE_CHECKING:
     import numpy as np
@@ -52,6 +65,7 @@ _SUFFIXES = (".laz", ".las")
 _USER_AGENT = "agloc-tile-fetch/0.1"
 
 
+
 class _RetryableError(Exception):
     """A transient failure (5xx, cut connection, timeout): try again after a pause; ``restart``:
     the partial file cannot be resumed and is started again from byte 0."""
@@ -59,6 +73,28 @@ class _RetryableError(Exception):
     def __init__(self, message: str, *, restart: bool = False) -> None:
         super().__init__(message)
         self.restart = restart
+
+
+class _Pace:
+    """The overall deadline of one transfer: ``grace_s`` to start, then at least ``min_bytes_per_s``
+    on average, so ``size`` bytes are due ``grace_s + size / min_bytes_per_s`` after the start."""
+
+    def __init__(self, url: str, min_bytes_per_s: float, grace_s: float) -> None:
+        self.url = url
+        self.min_rate = float(min_bytes_per_s)
+        self.grace_s = float(grace_s)
+        self.start = time.monotonic()
+        self.size: int | None = None  # bytes this transfer should bring, once the server said
+
+    def check(self, received: int) -> None:
+        elapsed = time.monotonic() - self.start
+        if elapsed > self.grace_s and received < self.min_rate * (elapsed - self.grace_s):
+            due = "" if self.size is None else (
+                f"; {self.size} bytes were due within {self.grace_s + self.size / self.min_rate:.1f} s")
+            raise DownloadError(
+                f"{redact(self.url)}: {received} bytes in {elapsed:.1f} s, slower than the "
+                f"{self.min_rate:g} bytes/s allowed after {self.grace_s:g} s{due}; refused (the server is "
+                "stalling, or lower als.min_download_bytes_per_s for this link)")
 
 
 @dataclass(frozen=True)
@@ -151,19 +187,31 @@ class _SchemeRedirects(urllib.request.HTTPRedirectHandler):
         return super().redirect_request(req, fp, code, msg, headers, newurl)
 
 
-def _copy_limited(src: BinaryIO, out: BinaryIO, limit: int, url: str, already: int) -> int:
+def _reader(src: Any) -> Callable[[int], bytes]:
+    """A read returning as soon as some bytes arrived (one system call): ``read1`` of an HTTP
+    response or of the raw urllib3 stream under botocore's body; ``read`` for files."""
+    for obj in (src, getattr(src, "_raw_stream", None)):
+        read1 = getattr(obj, "read1", None)
+        if callable(read1):
+            return read1  # type: ignore[no-any-return]
+    return src.read  # type: ignore[no-any-return]
+
+
+def _copy_limited(read: Callable[[int], bytes], out: BinaryIO, limit: int, url: str, already: int,
+                  pace: _Pace) -> int:
     written = 0
-    while block := src.read(_BLOCK):
+    while block := read(_BLOCK):
         written += len(block)
         if already + written > limit:
             raise SecurityError(f"{redact(url)}: more than the {limit} bytes allowed per tile "
                                 "(als.max_tile_bytes); refused")
         out.write(block)
+        pace.check(written)
     return written
 
 
 def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: float,
-                allowed: Sequence[str]) -> tuple[int, bool]:
+                allowed: Sequence[str], pace: _Pace) -> tuple[int, bool]:
     """(bytes written, whether the server resumed at ``offset``)."""
     req = urllib.request.Request(url, headers={"User-Agent": _USER_AGENT})
     if offset:
@@ -190,8 +238,10 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
         if length is not None and length.isdigit() and start + int(length) > limit:
             raise SecurityError(f"{redact(url)}: the server announces {start + int(length)} bytes, more than "
                                 f"the {limit} allowed per tile (als.max_tile_bytes); refused")
+        if length is not None and length.isdigit():
+            pace.size = int(length)
         try:
-            n = _copy_limited(resp, out, limit, url, start)
+            n = _copy_limited(_reader(resp), out, limit, url, start, pace)
         except (http.client.HTTPException, OSError) as exc:
             out.flush()
             raise _RetryableError(f"connection cut after {out.tell()} bytes: {type(exc).__name__}") from None
@@ -202,19 +252,74 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
         return n, resumed
 
 
-def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int) -> tuple[int, bool]:
-    src = Path(urllib.request.url2pathname(urlsplit(url).path))
+_FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+               (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+               (stat.S_ISSOCK, "a socket"))
+
+
+def _inside(real: str, roots: Sequence[str | Path]) -> bool:
+    for root in roots:
+        r = os.path.realpath(root)
+        if real == r or real.startswith(r.rstrip(os.sep) + os.sep):
+            return True
+    return False
+
+
+def check_local_path(path: str | Path, roots: Sequence[str | Path] | None, *, where: str) -> str:
+    """The real path of ``path`` (symlinks resolved), refused unless it lies inside one of ``roots``
+    (None: any folder). ``where`` names the index row or URL for the message."""
+    real = os.path.realpath(path)
+    if roots is not None and not _inside(real, roots):
+        shown = ", ".join(str(r) for r in roots) or "none"
+        raise SecurityError(f"{where}: the local tile {str(path)!r} resolves to {real!r}, outside the folders "
+                            f"local tiles may be read from ({shown}); move the tile there or add its folder to "
+                            "als.local_tile_roots if you trust it")
+    return real
+
+
+def open_regular_file(path: str | Path, *, what: str = "tile file") -> BinaryIO:
+    """``path`` opened for reading, refused unless it is a regular file.
+
+    The open is non-blocking (a FIFO with no writer would block ``open`` forever) and does not
+    follow a final symlink swapped in after the caller resolved it; the type is checked on the
+    open descriptor, so nothing can be substituted between the check and the read.
+    """
+    p = Path(path)
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
-        size = src.stat().st_size
-        if size > limit:
-            raise SecurityError(f"{src}: {size} bytes, more than the {limit} allowed per tile; refused")
-        out.seek(0)
-        out.truncate()
-        with src.open("rb") as fh:
-            return _copy_limited(fh, out, limit, url, 0), False
+        fd = os.open(p, flags)
     except FileNotFoundError:
-        raise DownloadError(f"{src}: tile file not found (from {url})") from None
-    except (IsADirectoryError, PermissionError) as exc:
+        raise DownloadError(f"{p}: {what} not found") from None
+    except OSError as exc:
+        if p.is_symlink():
+            raise SecurityError(f"{p}: {what} became a symlink after it was checked; refused") from None
+        raise DownloadError(f"{p}: cannot open {what}: {exc.strerror or exc}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = next((name for test, name in _FILE_KINDS if test(mode)), "not a regular file")
+            raise SecurityError(f"{p}: the {what} is {kind}, not a regular file; refused")
+        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~os.O_NONBLOCK)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, pace: _Pace,
+                local_roots: Sequence[str | Path] | None) -> tuple[int, bool]:
+    src = Path(urllib.request.url2pathname(urlsplit(url).path))
+    real = check_local_path(src, local_roots, where=redact(url))
+    try:
+        with open_regular_file(real) as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size > limit:
+                raise SecurityError(f"{src}: {size} bytes, more than the {limit} allowed per tile; refused")
+            pace.size = size
+            out.seek(0)
+            out.truncate()
+            return _copy_limited(fh.read, out, limit, url, 0, pace), False
+    except PermissionError as exc:
         raise DownloadError(f"{src}: cannot read tile file: {exc}") from None
     except OSError as exc:
         raise _RetryableError(f"{type(exc).__name__}: {exc}") from None
@@ -236,7 +341,7 @@ def _s3_split(url: str) -> tuple[str, str]:
 
 
 def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url: str | None,
-              timeout_s: float) -> tuple[int, bool]:
+              timeout_s: float, pace: _Pace) -> tuple[int, bool]:
     from botocore.exceptions import BotoCoreError, ClientError, NoCredentialsError
 
     bucket, key = _s3_split(url)
@@ -265,12 +370,18 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
         out.seek(0)
         out.truncate()
     start = offset if resumed else 0
-    if start + int(resp.get("ContentLength", 0)) > limit:
+    length = int(resp.get("ContentLength", 0))
+    if start + length > limit:
         body.close()
-        raise SecurityError(f"{url}: {start + int(resp['ContentLength'])} bytes, more than the {limit} allowed "
+        raise SecurityError(f"{redact(url)}: {start + length} bytes, more than the {limit} allowed "
                             "per tile (als.max_tile_bytes); refused")
+    pace.size = length
     try:
-        return _copy_limited(body, out, limit, url, start), resumed
+        n = _copy_limited(_reader(body), out, limit, url, start, pace)
+        if "ContentLength" in resp and n != length:  # the raw stream ends early on a cut connection
+            out.flush()
+            raise _RetryableError(f"connection cut after {start + n} of {start + length} bytes")
+        return n, resumed
     except (BotoCoreError, OSError) as exc:
         raise _RetryableError(f"connection cut after {out.tell()} bytes: {type(exc).__name__}") from None
     finally:
@@ -278,22 +389,32 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
 
 
 def _transfer(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: float,
-              allowed: Sequence[str], s3_endpoint_url: str | None) -> int:
+              allowed: Sequence[str], s3_endpoint_url: str | None, min_bytes_per_s: float,
+              local_roots: Sequence[str | Path] | None) -> int:
     scheme = url_scheme(url)
+    pace = _Pace(url, min_bytes_per_s, timeout_s)
     if scheme in ("http", "https"):
-        n, _ = _http_fetch(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=allowed)
+        n, _ = _http_fetch(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=allowed, pace=pace)
     elif scheme == "file":
-        n, _ = _file_fetch(url, out, offset, limit=limit)
+        n, _ = _file_fetch(url, out, offset, limit=limit, pace=pace, local_roots=local_roots)
     elif scheme == "s3":
-        n, _ = _s3_fetch(url, out, offset, limit=limit, endpoint_url=s3_endpoint_url, timeout_s=timeout_s)
+        n, _ = _s3_fetch(url, out, offset, limit=limit, endpoint_url=s3_endpoint_url, timeout_s=timeout_s,
+                         pace=pace)
     else:  # check_url ran first; this is a scheme in the allow-list agloc cannot fetch
         raise SecurityError(f"{url}: agloc cannot fetch scheme {scheme!r}")
     return n
 
 
 def _download(url: str, part: Path, *, limit: int, retries: int, backoff_s: float, timeout_s: float,
-              allowed: Sequence[str], s3_endpoint_url: str | None) -> tuple[int, int]:
-    """Download into ``part`` (resuming what is there); (bytes downloaded, attempts)."""
+              allowed: Sequence[str], s3_endpoint_url: str | None, min_bytes_per_s: float,
+              local_roots: Sequence[str | Path] | None) -> tuple[int, int]:
+    """Download into ``part`` (resuming what is there); (bytes downloaded, attempts).
+
+    A refusal (``AglocError``: too large, too slow, not found, not allowed) deletes ``part``: it
+    cannot be resumed and would otherwise keep up to ``limit`` bytes per tile in the cache.
+    """
+    if min_bytes_per_s <= 0:
+        raise TileError(f"min_bytes_per_s must be positive, got {min_bytes_per_s}")
     downloaded = 0
     last = ""
     for attempt in range(retries + 1):
@@ -302,12 +423,17 @@ def _download(url: str, part: Path, *, limit: int, retries: int, backoff_s: floa
             offset = out.tell()
             try:
                 downloaded += _transfer(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=allowed,
-                                        s3_endpoint_url=s3_endpoint_url)
+                                        s3_endpoint_url=s3_endpoint_url, min_bytes_per_s=min_bytes_per_s,
+                                        local_roots=local_roots)
                 return downloaded, attempt + 1
             except _RetryableError as exc:
                 last = str(exc)
                 if exc.restart:
                     out.truncate(0)
+            except AglocError:
+                out.close()
+                part.unlink(missing_ok=True)
+                raise
         if attempt < retries:
             pause = min(backoff_s * 2**attempt, _MAX_BACKOFF_S)
             log.info("%s: %s; retry %d of %d in %.1f s", redact(url), last, attempt + 1, retries, pause)
@@ -330,11 +456,18 @@ def fetch(
     backoff_s: float = 0.5,
     s3_endpoint_url: str | None = None,
     timeout_s: float = 60,
+    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
+    local_roots: Sequence[str | Path] | None = None,
 ) -> Path:
-    """Fetch ``url`` into the cache and return the verified file; a cached file is not downloaded again."""
+    """Fetch ``url`` into the cache and return the verified file; a cached file is not downloaded again.
+
+    timeout_s: per read, and the time a transfer has before ``min_bytes_per_s`` (bytes/s) applies.
+    local_roots: folders a ``file://`` tile must resolve into (None: anywhere; the city's are
+        ``city_local_roots(cfg)``).
+    """
     return fetch_with_stats(url, cache_dir, sha256=sha256, allowed_schemes=allowed_schemes, max_bytes=max_bytes,
                             retries=retries, backoff_s=backoff_s, s3_endpoint_url=s3_endpoint_url,
-                            timeout_s=timeout_s).path
+                            timeout_s=timeout_s, min_bytes_per_s=min_bytes_per_s, local_roots=local_roots).path
 
 
 def fetch_with_stats(
@@ -348,6 +481,8 @@ def fetch_with_stats(
     backoff_s: float = 0.5,
     s3_endpoint_url: str | None = None,
     timeout_s: float = 60,
+    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
+    local_roots: Sequence[str | Path] | None = None,
 ) -> FetchStats:
     """``fetch``, also saying whether the cache had the file and how many bytes were transferred."""
     check_url(url, allowed_schemes, where="tile")
@@ -370,7 +505,8 @@ def fetch_with_stats(
         total, attempts = 0, 0
         for round_ in range(2):
             n, a = _download(url, part, limit=max_bytes, retries=retries, backoff_s=backoff_s,
-                             timeout_s=timeout_s, allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url)
+                             timeout_s=timeout_s, allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url,
+                             min_bytes_per_s=min_bytes_per_s, local_roots=local_roots)
             total, attempts = total + n, attempts + a
             got = sha256_file(part) if expected is not None else None
             if got == expected:
@@ -395,6 +531,8 @@ def fetch_all(
     backoff_s: float = 0.5,
     s3_endpoint_url: str | None = None,
     timeout_s: float = 60,
+    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
+    local_roots: Sequence[str | Path] | None = None,
     on_done: Callable[[TileEntry, FetchStats], None] | None = None,
 ) -> list[Path]:
     """Fetch tiles with at most ``concurrency`` downloads at once; paths in the order of ``entries``.
@@ -409,7 +547,8 @@ def fetch_all(
     def one(entry: TileEntry) -> FetchStats:
         stats = fetch_with_stats(entry.url, cache_dir, sha256=entry.sha256, allowed_schemes=allowed_schemes,
                                  max_bytes=max_bytes, retries=retries, backoff_s=backoff_s,
-                                 s3_endpoint_url=s3_endpoint_url, timeout_s=timeout_s)
+                                 s3_endpoint_url=s3_endpoint_url, timeout_s=timeout_s,
+                                 min_bytes_per_s=min_bytes_per_s, local_roots=local_roots)
         if on_done is not None:
             on_done(entry, stats)
         return stats
@@ -440,6 +579,7 @@ def read_url_bytes(
     backoff_s: float = 0.5,
     s3_endpoint_url: str | None = None,
     timeout_s: float = 60,
+    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
 ) -> bytes:
     """The whole content of a small remote file (a tile index), size-limited, with retries, no cache."""
     import tempfile
@@ -448,7 +588,8 @@ def read_url_bytes(
     with tempfile.TemporaryDirectory(prefix="agloc-get-") as tmp:
         part = Path(tmp) / "data.part"
         _download(url, part, limit=max_bytes, retries=retries, backoff_s=backoff_s, timeout_s=timeout_s,
-                  allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url)
+                  allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url, min_bytes_per_s=min_bytes_per_s,
+                  local_roots=None)
         return part.read_bytes()
 
 
@@ -465,20 +606,48 @@ def fetch_city_tiles(
     Returns (entry, cached file) pairs for the selected tiles, in index order.
     """
     entries = select_city_tiles(cfg, positions_enu)
-    als = cfg.als
-    paths = fetch_all(entries, cache_dir, concurrency=als.concurrency, allowed_schemes=als.allowed_schemes,
-                      max_bytes=als.max_tile_bytes, retries=als.retries, s3_endpoint_url=als.s3_endpoint_url,
-                      on_done=on_done)
+    paths = fetch_all(entries, cache_dir, concurrency=cfg.als.concurrency, on_done=on_done,
+                      **city_fetch_options(cfg))
     return list(zip(entries, paths, strict=True))
+
+
+def city_local_roots(cfg: CityConfig) -> list[str]:
+    """Folders the city's local tiles may resolve into: the tile index's own folder (when the index is
+    local) and ``als.local_tile_roots`` (relative to the city file), as absolute paths."""
+    roots = []
+    index = cfg.resolve(cfg.als.tile_index)
+    scheme = url_scheme(index)
+    if scheme is None or scheme == "file":
+        local = urllib.request.url2pathname(urlsplit(index).path) if scheme == "file" else index
+        roots.append(os.path.dirname(os.path.abspath(local)))
+    roots += [os.path.abspath(cfg.resolve(r)) for r in cfg.als.local_tile_roots]
+    return roots
+
+
+def city_fetch_options(cfg: CityConfig) -> dict[str, Any]:
+    """The keyword arguments of ``fetch``/``fetch_all``/``tasks.tiles.fetch_tile`` from the city's ``als``
+    section (all but the URL, checksum, cache and concurrency), so every caller applies the same limits."""
+    als = cfg.als
+    return {"allowed_schemes": list(als.allowed_schemes),
+            "max_bytes": als.max_tile_bytes, "retries": als.retries, "s3_endpoint_url": als.s3_endpoint_url,
+            "min_bytes_per_s": als.min_download_bytes_per_s, "local_roots": city_local_roots(cfg)}
+
+
+def city_tile_index(cfg: CityConfig) -> TileIndex:
+    """The city's tile index, loaded with its schemes, endpoint, rate floor and local folders."""
+    from agloc.tiles import load_tile_index
+
+    als = cfg.als
+    return load_tile_index(cfg.resolve(als.tile_index), default_crs=als.index_crs or cfg.crs,
+                           allowed_schemes=als.allowed_schemes, s3_endpoint_url=als.s3_endpoint_url,
+                           min_bytes_per_s=als.min_download_bytes_per_s, local_roots=city_local_roots(cfg))
 
 
 def select_city_tiles(cfg: CityConfig, positions_enu: np.ndarray) -> list[TileEntry]:
     """The city's index tiles near the trajectory ``positions_enu`` ((N, 3) metres, city ENU)."""
     from agloc.geo import frame_from_config
-    from agloc.tiles import load_tile_index, select_tiles, trajectory_to_index_crs
+    from agloc.tiles import select_tiles, trajectory_to_index_crs
 
-    als = cfg.als
-    index = load_tile_index(cfg.resolve(als.tile_index), default_crs=als.index_crs or cfg.crs,
-                            allowed_schemes=als.allowed_schemes, s3_endpoint_url=als.s3_endpoint_url)
+    index = city_tile_index(cfg)
     pts = trajectory_to_index_crs(frame_from_config(cfg.enu_origin), positions_enu, index.crs)
-    return select_tiles(index, pts, als.buffer_m)
+    return select_tiles(index, pts, cfg.als.buffer_m)

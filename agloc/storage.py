@@ -13,20 +13,34 @@ of multipart uploads are not content hashes), promotes them to the version prefi
 read-back hash matches are not uploaded again. A published version is immutable: publishing it
 again is refused unless its manifest is byte-identical.
 
+One publish of a version at a time: on a folder target an exclusive ``flock`` on
+``T/_staging/agloc-<version>.lock`` (released by the kernel if the process dies), on S3 a claim
+object ``T/_staging/agloc-<version>.claim`` created with ``If-None-Match: *`` (a conditional write
+AWS S3 and moto honour) and deleted when the publish ends. The publish that does not get it stops
+at once with a ``StorageError`` saying so; ``release.json`` is written with ``If-None-Match`` too.
+A missing bucket is an error that names ``--create-bucket`` (``create_bucket=True`` creates it,
+and is a no-op when the bucket is already yours). Every boto3/S3 failure becomes one
+``StorageError`` line naming the bucket and key.
+
 Credentials come from boto3's standard chain (environment, shared files, instance roles); agloc
 never takes or stores them, and error messages pass through ``redact_text``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import datetime
+import fcntl
 import hashlib
 import json
 import logging
 import os
 import shutil
+import socket
 import stat
 import tempfile
-from collections.abc import Callable
+import uuid
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -75,6 +89,21 @@ class Backend(Protocol):
     def list(self, prefix: str) -> list[str]: ...
     def delete_prefix(self, prefix: str) -> None: ...
     def child(self, prefix: str) -> Backend: ...
+    def prepare(self, *, create_bucket: bool = False) -> None: ...
+    def exclusive(self, name: str) -> contextlib.AbstractContextManager[None]: ...
+
+
+def _owner() -> dict[str, Any]:
+    """Who holds a publish lock or claim, for the message the other publish shows."""
+    return {"host": socket.gethostname(), "pid": os.getpid(),
+            "since": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
+
+
+def _busy(where: str, name: str, holder: dict[str, Any] | None, how: str) -> StorageError:
+    who = "" if not holder else (f" (host {holder.get('host', '?')}, pid {holder.get('pid', '?')}, since "
+                                 f"{holder.get('since', '?')})")
+    return StorageError(f"{where}: another publish of {name} holds this {how}{who}; it wins and this one "
+                        "stops; run again when it has finished (an identical release then needs no upload)")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -173,6 +202,53 @@ class LocalBackend:
     def child(self, prefix: str) -> LocalBackend:
         return LocalBackend(self._path(prefix.rstrip("/")))
 
+    def prepare(self, *, create_bucket: bool = False) -> None:
+        """A folder target needs nothing up front (folders are created as objects are written)."""
+
+    @contextlib.contextmanager
+    def exclusive(self, name: str) -> Iterator[None]:
+        """Hold ``_staging/<name>.lock`` (``flock``, not blocking) for one publish of ``name``.
+
+        The lock file is unlinked by its holder when done, so a waiter may have locked an unlinked
+        inode: after locking, the path must still name the locked file, else the lock is taken again.
+        """
+        path = self._path(f"{STAGING}/{name}.lock")
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        for _ in range(5):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                fd = os.open(path, flags, 0o644)
+            except FileNotFoundError:  # the staging folder was removed by a publish that just ended
+                continue
+            except OSError as exc:
+                raise StorageError(f"{path}: cannot open the publish lock: {exc.strerror or exc}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = None
+                with contextlib.suppress(OSError, ValueError):
+                    holder = json.loads(os.pread(fd, 4096, 0).decode("utf-8") or "null")
+                os.close(fd)
+                raise _busy(str(path), name, holder if isinstance(holder, dict) else None, "lock") from None
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(path, follow_symlinks=False))
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
+                continue
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, json.dumps(_owner()).encode(), 0)
+                yield
+            finally:
+                path.unlink(missing_ok=True)
+                with contextlib.suppress(OSError):  # not empty: other versions are staged there
+                    path.parent.rmdir()
+                os.close(fd)
+            return
+        raise StorageError(f"{path}: the publish lock kept changing hands; run again")
+
 
 # ----------------------------------------------------------------------------------------------
 # S3
@@ -195,7 +271,10 @@ def parse_s3_url(url: str) -> tuple[str, str]:
         raise StorageError(f"{redact_text(url)!r}: bad bucket name (credentials never go in the URL)")
     prefix = prefix.strip("/")
     if prefix:
-        check_relpath(prefix, url, manifest_entry=False)
+        try:
+            check_relpath(prefix, url, manifest_entry=False)
+        except SecurityError as exc:  # the message quotes the prefix, which may hold a query
+            raise SecurityError(redact_text(str(exc))) from None
     return bucket, prefix
 
 
@@ -217,28 +296,27 @@ class S3Backend:
         check_relpath(key, self.url, manifest_entry=False)
         return f"{self.prefix}/{key}" if self.prefix else key
 
-    def _err(self, exc: Exception, what: str) -> StorageError:
-        return StorageError(redact_text(f"{self.url}: {what} failed: {exc}"))
+    def _err(self, exc: BaseException, what: str, key: str | None = None) -> StorageError:
+        """One line naming the bucket and key for any boto3/botocore/s3transfer failure."""
+        return s3_error(exc, self.bucket, self._key(key) if key else self.prefix, what)
 
-    def _call(self, what: str, fn: Callable[..., Any], **kw: Any) -> Any:
-        from botocore.exceptions import BotoCoreError, ClientError
-
+    def _call(self, what: str, fn: Callable[..., Any], key: str | None = None, **kw: Any) -> Any:
         try:
             return fn(**kw)
-        except (ClientError, BotoCoreError) as exc:
-            raise self._err(exc, what) from None
+        except _s3_errors() as exc:
+            raise self._err(exc, what, key) from None
 
     def head(self, key: str) -> ObjectInfo | None:
-        from botocore.exceptions import BotoCoreError, ClientError
+        from botocore.exceptions import ClientError
 
         try:
             r = self.client.head_object(Bucket=self.bucket, Key=self._key(key))
         except ClientError as exc:
             if exc.response.get("Error", {}).get("Code") in ("404", "NoSuchKey", "NotFound"):
                 return None
-            raise self._err(exc, f"head {key}") from None
-        except BotoCoreError as exc:
-            raise self._err(exc, f"head {key}") from None
+            raise self._err(exc, "head", key) from None
+        except _s3_errors() as exc:
+            raise self._err(exc, "head", key) from None
         return ObjectInfo(int(r["ContentLength"]), (r.get("Metadata") or {}).get("sha256"))
 
     def put_file(self, local: Path, key: str, sha256: str) -> None:
@@ -246,7 +324,7 @@ class S3Backend:
 
         # multipart above 64 MiB, each part retried by botocore's standard retry mode
         tc = TransferConfig(multipart_threshold=_MULTIPART_BYTES, multipart_chunksize=_MULTIPART_BYTES)
-        self._call(f"upload {key}", self.client.upload_file, Filename=str(local), Bucket=self.bucket,
+        self._call("upload", self.client.upload_file, key, Filename=str(local), Bucket=self.bucket,
                    Key=self._key(key), ExtraArgs={"Metadata": {"sha256": sha256}}, Config=tc)
 
     def put_bytes(self, key: str, data: bytes, *, if_absent: bool = False) -> None:
@@ -261,7 +339,9 @@ class S3Backend:
         except ClientError as exc:
             if exc.response.get("Error", {}).get("Code") in ("PreconditionFailed", "412"):
                 raise StorageError(f"{self.url}/{key}: already exists (another publish of this version?)") from None
-            raise self._err(exc, f"put {key}") from None
+            raise self._err(exc, "put", key) from None
+        except _s3_errors() as exc:
+            raise self._err(exc, "put", key) from None
 
     def read_bytes(self, key: str, limit: int) -> bytes | None:
         info = self.head(key)
@@ -269,26 +349,29 @@ class S3Backend:
             return None
         if info.size > limit:
             raise SecurityError(f"{self.url}/{key}: {info.size} bytes exceeds the {limit}-byte limit")
-        r = self._call(f"get {key}", self.client.get_object, Bucket=self.bucket, Key=self._key(key))
-        data = r["Body"].read(limit + 1)
+        r = self._call("get", self.client.get_object, key, Bucket=self.bucket, Key=self._key(key))
+        data = self._call("get", r["Body"].read, key, amt=limit + 1)
         if len(data) > limit:  # the object grew since the head request
             raise SecurityError(f"{self.url}/{key}: more than {limit} bytes")
         return data
 
     def sha256(self, key: str) -> str:
-        r = self._call(f"get {key}", self.client.get_object, Bucket=self.bucket, Key=self._key(key))
+        r = self._call("get", self.client.get_object, key, Bucket=self.bucket, Key=self._key(key))
         h = hashlib.sha256()
-        for chunk in r["Body"].iter_chunks(1 << 20):
-            h.update(chunk)
+        try:
+            for chunk in r["Body"].iter_chunks(1 << 20):
+                h.update(chunk)
+        except _s3_errors() as exc:
+            raise self._err(exc, "read", key) from None
         return h.hexdigest()
 
     def download(self, key: str, dest: Path) -> None:
         dest.parent.mkdir(parents=True, exist_ok=True)
-        self._call(f"download {key}", self.client.download_file, Bucket=self.bucket, Key=self._key(key),
+        self._call("download", self.client.download_file, key, Bucket=self.bucket, Key=self._key(key),
                    Filename=str(dest))
 
     def promote(self, src: str, dst: str, sha256: str) -> None:
-        self._call(f"copy {src}", self.client.copy, CopySource={"Bucket": self.bucket, "Key": self._key(src)},
+        self._call("copy", self.client.copy, src, CopySource={"Bucket": self.bucket, "Key": self._key(src)},
                    Bucket=self.bucket, Key=self._key(dst),
                    ExtraArgs={"Metadata": {"sha256": sha256}, "MetadataDirective": "REPLACE"})
 
@@ -296,26 +379,129 @@ class S3Backend:
         full = self._key(prefix.rstrip("/")) + "/" if prefix else (f"{self.prefix}/" if self.prefix else "")
         out = []
         pages = self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=full)
-        from botocore.exceptions import BotoCoreError, ClientError
-
         try:
             for page in pages:
                 for obj in page.get("Contents", []):
                     k = obj["Key"]
                     out.append(k[len(self.prefix) + 1:] if self.prefix else k)
-        except (ClientError, BotoCoreError) as exc:
-            raise self._err(exc, f"list {prefix}") from None
+        except _s3_errors() as exc:
+            raise s3_error(exc, self.bucket, full, "list") from None
         return sorted(out)
 
     def delete_prefix(self, prefix: str) -> None:
         keys = self.list(prefix)
         for i in range(0, len(keys), 1000):
             batch = [{"Key": self._key(k)} for k in keys[i:i + 1000]]
-            self._call("delete staging", self.client.delete_objects, Bucket=self.bucket,
+            self._call("delete", self.client.delete_objects, prefix, Bucket=self.bucket,
                        Delete={"Objects": batch, "Quiet": True})
 
     def child(self, prefix: str) -> S3Backend:
         return S3Backend(self.bucket, self._key(prefix.rstrip("/")), self.client)
+
+    def prepare(self, *, create_bucket: bool = False) -> None:
+        """Check that the bucket exists and is reachable; create it when asked (a no-op if it is ours)."""
+        from botocore.exceptions import ClientError
+
+        try:
+            self.client.head_bucket(Bucket=self.bucket)
+            return
+        except ClientError as exc:
+            code = str(exc.response.get("Error", {}).get("Code", ""))
+            if code not in ("404", "NoSuchBucket", "NotFound"):
+                raise self._err(exc, "check bucket") from None
+        except _s3_errors() as exc:
+            raise self._err(exc, "check bucket") from None
+        if not create_bucket:
+            raise StorageError(f"s3://{self.bucket}: the bucket does not exist; create it, or publish with "
+                               "--create-bucket (create_bucket=True)")
+        region = self.client.meta.region_name
+        kw: dict[str, Any] = {"Bucket": self.bucket}
+        if region and region != "us-east-1":  # us-east-1 refuses an explicit LocationConstraint
+            kw["CreateBucketConfiguration"] = {"LocationConstraint": region}
+        try:
+            self.client.create_bucket(**kw)
+        except ClientError as exc:
+            if exc.response.get("Error", {}).get("Code") != "BucketAlreadyOwnedByYou":  # a concurrent create
+                raise self._err(exc, "create bucket") from None
+        except _s3_errors() as exc:
+            raise self._err(exc, "create bucket") from None
+        log.info("s3://%s: bucket created (region %s)", self.bucket, region or "default")
+
+    @contextlib.contextmanager
+    def exclusive(self, name: str) -> Iterator[None]:
+        """Hold the claim object ``_staging/<name>.claim`` for one publish of ``name``.
+
+        Created with ``If-None-Match: *``, so of two publishes exactly one gets it; read back, so a
+        store that ignores the condition still cannot hand it to both unnoticed. Deleted at the end,
+        whether the publish succeeded or raised; only a killed process leaves it behind (the message
+        of the next publish says so and names the object).
+        """
+        from botocore.exceptions import ClientError
+
+        key = f"{STAGING}/{name}.claim"
+        body = json.dumps({**_owner(), "token": uuid.uuid4().hex}).encode()
+        where = f"s3://{self.bucket}/{self._key(key)}"
+        try:
+            self.client.put_object(Bucket=self.bucket, Key=self._key(key), Body=body, IfNoneMatch="*")
+        except ClientError as exc:
+            if exc.response.get("Error", {}).get("Code") not in ("PreconditionFailed", "412",
+                                                                 "ConditionalRequestConflict", "409"):
+                raise self._err(exc, "claim", key) from None
+            raise self._claimed(where, name, key) from None
+        except _s3_errors() as exc:
+            raise self._err(exc, "claim", key) from None
+        if self.read_bytes(key, 1 << 16) != body:
+            raise self._claimed(where, name, key)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(StorageError, *_s3_errors()):
+                if self.read_bytes(key, 1 << 16) == body:
+                    self.client.delete_object(Bucket=self.bucket, Key=self._key(key))
+
+    def _claimed(self, where: str, name: str, key: str) -> StorageError:
+        holder = None
+        with contextlib.suppress(StorageError, ValueError, UnicodeDecodeError):
+            raw = self.read_bytes(key, 1 << 16)
+            holder = json.loads(raw.decode("utf-8")) if raw else None
+        err = _busy(where, name, holder if isinstance(holder, dict) else None, "claim")
+        return StorageError(f"{err} (if that publish was killed, delete {where} and run again)")
+
+
+def _s3_errors() -> tuple[type[Exception], ...]:
+    """The boto3, botocore and s3transfer exception bases, imported when an ``except`` needs them."""
+    from boto3.exceptions import Boto3Error
+    from botocore.exceptions import BotoCoreError, ClientError
+
+    return (ClientError, BotoCoreError, Boto3Error)
+
+
+def s3_error(exc: BaseException, bucket: str, key: str, what: str) -> StorageError:
+    """One redacted line naming ``s3://bucket/key`` for a boto3, botocore or s3transfer failure.
+
+    boto3's ``upload_file`` wraps the ``ClientError`` in an ``S3UploadFailedError`` whose text quotes
+    the local file and the whole botocore message; the error code underneath is what a user acts on.
+    """
+    from botocore.exceptions import ClientError, NoCredentialsError
+
+    where = f"s3://{bucket}/{key}".rstrip("/")
+    client_error = next((e for e in (exc, exc.__cause__, exc.__context__) if isinstance(e, ClientError)), None)
+    if isinstance(exc, NoCredentialsError):
+        return StorageError(f"{where}: {what} failed: no AWS credentials found; provide them through the standard "
+                            "AWS chain (environment, ~/.aws profile, instance role)")
+    if client_error is not None:
+        err = client_error.response.get("Error", {})
+        code = str(err.get("Code") or client_error.response.get("ResponseMetadata", {}).get("HTTPStatusCode", "?"))
+        message = str(err.get("Message") or "").strip()
+        if code == "NoSuchBucket":
+            return StorageError(f"s3://{bucket}: the bucket does not exist ({what} {key or '/'}); create it, or "
+                                "publish with --create-bucket")
+        hint = ("; check the credentials of the AWS chain and the bucket policy"
+                if code in ("AccessDenied", "403", "Forbidden", "AllAccessDisabled") else "")
+        text = f"{where}: {what} failed: {code}" + (f" ({message})" if message else "") + hint
+    else:
+        text = f"{where}: {what} failed: {type(exc).__name__}: {exc}"
+    return StorageError(redact_text(" ".join(text.split())))
 
 
 TARGETS: dict[str, Callable[[str, str | None], Backend]] = {
@@ -326,7 +512,14 @@ TARGETS: dict[str, Callable[[str, str | None], Backend]] = {
 
 
 def open_target(target: str, endpoint_url: str | None = None) -> Backend:
-    """The backend of ``s3://bucket/prefix``, ``file:///path`` or a plain folder path."""
+    """The backend of ``s3://bucket/prefix``, ``file:///path`` or a plain folder path.
+
+    An endpoint URL with user-info or a query is refused: credentials come from the AWS
+    chain, and a URL holding them would be stored verbatim wherever it is a run parameter.
+    """
+    from agloc.redact import refuse_url_credentials
+
+    refuse_url_credentials(endpoint_url, "endpoint url")  # an s3:// target: parse_s3_url refuses user-info
     scheme = target.split("://", 1)[0] if "://" in target else "file"
     if scheme not in TARGETS:
         raise StorageError(f"{redact_text(target)!r}: unsupported target scheme {scheme!r}; "
@@ -360,18 +553,31 @@ def _semver_key(v: str) -> tuple[int, ...]:
     return tuple(int(x) for x in v.split("."))
 
 
-def publish(release_dir: Path, target: str, *, endpoint_url: str | None = None) -> PublishReport:
-    """Publish a verified release folder to a folder or ``s3://bucket/prefix`` (layout in the module doc)."""
-    return publish_to(open_target(target, endpoint_url), Path(release_dir))
+def publish(release_dir: Path, target: str, *, endpoint_url: str | None = None,
+            create_bucket: bool = False) -> PublishReport:
+    """Publish a verified release folder to a folder or ``s3://bucket/prefix`` (layout in the module doc).
+
+    create_bucket: create a missing S3 bucket (a no-op when it exists and is yours); without it a
+    missing bucket is a ``StorageError`` naming ``--create-bucket``.
+    """
+    return publish_to(open_target(target, endpoint_url), Path(release_dir), create_bucket=create_bucket)
 
 
-def publish_to(backend: Backend, release_dir: Path) -> PublishReport:
+def publish_to(backend: Backend, release_dir: Path, *, create_bucket: bool = False) -> PublishReport:
     """``publish`` on an opened backend (tests wrap a backend to interrupt a publish)."""
     root = Path(release_dir)
     verify_release(root).raise_if_failed()
     manifest_bytes = (root / MANIFEST).read_bytes()
     release_bytes = (root / RELEASE_JSON).read_bytes()
     version = load_release_json(release_bytes, str(root / RELEASE_JSON))["version"]
+    backend.prepare(create_bucket=create_bucket)
+    with backend.exclusive(f"agloc-{version}"):
+        return _publish_locked(backend, root, version, manifest_bytes, release_bytes)
+
+
+def _publish_locked(backend: Backend, root: Path, version: str, manifest_bytes: bytes,
+                    release_bytes: bytes) -> PublishReport:
+    """The publish itself, run while this process alone holds the version's lock or claim."""
     final = f"agloc-{version}"
     staging = f"{STAGING}/agloc-{version}"
     rep = PublishReport(target=backend.url, version=version, url=f"{backend.url.rstrip('/')}/{final}")

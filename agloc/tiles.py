@@ -4,9 +4,11 @@ A tile index lists a city's ALS tiles with their footprints (in the index CRS), 
 and optionally their sha256 and point count. docs/tile-index.md describes the format. An index is
 untrusted input (it may come from a public server): every field is checked, a relative ``url`` may
 not climb out of the index's folder (``..``), absolute paths, drive letters, backslashes, NUL and
-control characters are refused, URL schemes are allow-listed by the city file, and a remote index
-may not point at local files. Anything wrong is a ``TileError`` (or ``SecurityError``) naming the
-index and the feature or row.
+control characters are refused, URL schemes are allow-listed by the city file, a remote index
+may not point at local files, and a local tile (relative or ``file://``) must resolve, symlinks
+included, inside the index's folder or another folder the city allows (``als.local_tile_roots``).
+Anything wrong is a ``TileError`` (or ``SecurityError``) naming the index and the feature or row;
+URLs in messages are redacted (a presigned URL's signature never reaches a log).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import io
 import json
 import logging
 import math
+import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,6 +29,7 @@ from urllib.parse import unquote, urlsplit
 import numpy as np
 
 from agloc.errors import AglocError, GeoError, SecurityError, TileError
+from agloc.redact import redact
 
 if TYPE_CHECKING:
     from shapely.geometry.base import BaseGeometry
@@ -96,16 +100,16 @@ def check_url(url: str, allowed_schemes: Sequence[str], *, where: str) -> str:
     scheme = url_scheme(url)
     allowed = [s.lower() for s in allowed_schemes]
     if scheme is None:
-        raise SecurityError(f"{where}: url {url!r} has no scheme; expected one of {', '.join(allowed)}")
+        raise SecurityError(f"{where}: url {redact(url)!r} has no scheme; expected one of {', '.join(allowed)}")
     if scheme not in allowed:
         raise SecurityError(f"{where}: url scheme {scheme!r} is not allowed for this city "
                             f"(allowed: {', '.join(allowed) or 'none'}); add it to als.allowed_schemes "
                             "only if you trust the source")
     parts = urlsplit(url)
     if scheme in ("http", "https", "s3") and not parts.netloc:
-        raise TileError(f"{where}: url {url!r} names no host or bucket")
+        raise TileError(f"{where}: url {redact(url)!r} names no host or bucket")
     if scheme == "file" and parts.netloc not in ("", "localhost"):
-        raise SecurityError(f"{where}: file url {url!r} names a remote host; refused")
+        raise SecurityError(f"{where}: file url {redact(url)!r} names a remote host; refused")
     return url
 
 
@@ -125,18 +129,33 @@ def _check_relative(ref: str, where: str) -> None:
         raise TileError(f"{where}: url {ref!r} names no file")
 
 
-def _resolve_url(ref: str, base: str, base_is_local: bool, allowed: Sequence[str], where: str) -> str:
-    """An index ``url`` made absolute against the index location ``base``, then checked."""
+def _resolve_url(ref: str, base: str, base_is_local: bool, allowed: Sequence[str], where: str,
+                 local_roots: Sequence[str | Path] | None = None) -> str:
+    """An index ``url`` made absolute against the index location ``base``, then checked.
+
+    A local tile must resolve (symlinks included) inside ``local_roots``; None means the folder of
+    a local index ``base``.
+    """
+    from agloc.download import check_local_path
+
+    roots = [os.path.dirname(os.path.abspath(base))] if local_roots is None else list(local_roots)
     scheme = url_scheme(ref)
     if scheme is None:
         _check_relative(ref, where)
         if base_is_local:
-            return check_url((Path(base).parent / unquote(ref)).absolute().as_uri(), allowed, where=where)
+            path = (Path(base).parent / unquote(ref)).absolute()
+            check_local_path(path, roots, where=where)
+            return check_url(path.as_uri(), allowed, where=where)
         head, _, _ = base.rpartition("/")
         return check_url(f"{head}/{ref}", allowed, where=where)
     if scheme == "file" and not base_is_local:
-        raise SecurityError(f"{where}: a remote index may not point at local files ({ref!r}); refused")
-    return check_url(ref, allowed, where=where)
+        raise SecurityError(f"{where}: a remote index may not point at local files ({redact(ref)!r}); refused")
+    url = check_url(ref, allowed, where=where)
+    if scheme == "file":
+        from urllib.request import url2pathname
+
+        check_local_path(url2pathname(urlsplit(url).path), roots, where=where)
+    return url
 
 
 # ----------------------------------------------------------------------------------------------
@@ -250,7 +269,7 @@ def _geojson_crs(doc: dict[str, Any], where: str) -> str | None:
 
 
 def parse_geojson_index(text: str, *, source: str, default_crs: str, allowed_schemes: Sequence[str],
-                        base_is_local: bool) -> TileIndex:
+                        base_is_local: bool, local_roots: Sequence[str | Path] | None = None) -> TileIndex:
     """Parse a GeoJSON FeatureCollection tile index (see docs/tile-index.md)."""
     try:
         doc = json.loads(text)
@@ -279,7 +298,7 @@ def parse_geojson_index(text: str, *, source: str, default_crs: str, allowed_sch
             raise TileError(f"{where}: property 'url' is missing or not a string")
         tiles.append(TileEntry(
             id=tid,
-            url=_resolve_url(url, source, base_is_local, allowed_schemes, where),
+            url=_resolve_url(url, source, base_is_local, allowed_schemes, where, local_roots),
             footprint=_geojson_geometry(feat.get("geometry"), where),
             sha256=_check_sha(props.get("sha256"), where),
             point_count=_check_count(props.get("point_count"), where),
@@ -292,7 +311,7 @@ _CSV_BOX = ("minx", "miny", "maxx", "maxy")
 
 
 def parse_csv_index(text: str, *, source: str, default_crs: str, allowed_schemes: Sequence[str],
-                    base_is_local: bool) -> TileIndex:
+                    base_is_local: bool, local_roots: Sequence[str | Path] | None = None) -> TileIndex:
     """Parse a CSV tile index: ``id,url,sha256,point_count,wkt`` or ``...,minx,miny,maxx,maxy``."""
     from shapely import wkt as shapely_wkt
     from shapely.errors import ShapelyError
@@ -339,7 +358,7 @@ def parse_csv_index(text: str, *, source: str, default_crs: str, allowed_schemes
             raise TileError(f"{where}: url is empty")
         tiles.append(TileEntry(
             id=tid,
-            url=_resolve_url(url, source, base_is_local, allowed_schemes, where),
+            url=_resolve_url(url, source, base_is_local, allowed_schemes, where, local_roots),
             footprint=_check_footprint(geom, where),
             sha256=_check_sha(row[col["sha256"]].strip(), where),
             point_count=_check_count(row[col["point_count"]].strip(), where),
@@ -358,10 +377,11 @@ def _finish(index: TileIndex) -> TileIndex:
 
 
 def parse_tile_index(data: bytes, *, source: str, default_crs: str, allowed_schemes: Sequence[str],
-                     base_is_local: bool = True) -> TileIndex:
+                     base_is_local: bool = True, local_roots: Sequence[str | Path] | None = None) -> TileIndex:
     """Parse tile-index bytes (GeoJSON or CSV, told apart by suffix, else by the first character).
 
     ``source`` names the index in messages and is the base relative ``url``s resolve against.
+    ``local_roots``: folders local tiles may resolve into (None: the folder of ``source``).
     Every failure is an ``AglocError`` subclass naming ``source``.
     """
     if len(data) > MAX_INDEX_BYTES:
@@ -378,7 +398,7 @@ def parse_tile_index(data: bytes, *, source: str, default_crs: str, allowed_sche
     parse = parse_geojson_index if is_json else parse_csv_index
     try:
         return parse(text, source=source, default_crs=default_crs, allowed_schemes=allowed_schemes,
-                      base_is_local=base_is_local)
+                      base_is_local=base_is_local, local_roots=local_roots)
     except AglocError:
         raise
     except RecursionError:
@@ -392,13 +412,20 @@ def load_tile_index(
     allowed_schemes: Sequence[str],
     s3_endpoint_url: str | None = None,
     timeout_s: float = 60.0,
+    min_bytes_per_s: float | None = None,
+    local_roots: Sequence[str | Path] | None = None,
 ) -> TileIndex:
     """Load a tile index from a path, ``file://``, ``http(s)://`` or ``s3://`` URL.
 
     default_crs: CRS of the footprints when the index names none (the city's ``als.index_crs``).
     allowed_schemes: URL schemes the index and its tiles may use (the city's ``als.allowed_schemes``);
         a plain path always loads (it comes from the city file), its tiles' schemes are still checked.
+    min_bytes_per_s: rate floor of a remote index's download (None: the library default).
+    local_roots: folders local tiles may resolve into (None: the index's own folder;
+        ``agloc.download.city_local_roots`` gives a city's).
     """
+    from agloc.download import MIN_DOWNLOAD_BYTES_PER_S, open_regular_file, read_url_bytes
+
     scheme = url_scheme(source)
     if scheme is None or scheme == "file":
         if scheme == "file":
@@ -409,21 +436,20 @@ def load_tile_index(
         else:
             path = Path(source)
         try:
-            size = path.stat().st_size
-            if size > MAX_INDEX_BYTES:
-                raise SecurityError(f"{path}: tile index is {size} bytes, more than {MAX_INDEX_BYTES}")
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise TileError(f"{path}: tile index not found") from None
-        except (IsADirectoryError, PermissionError, OSError) as exc:
+            # the index may be a symlink (it is named by the city file); a FIFO would block forever
+            with open_regular_file(os.path.realpath(path), what="tile index") as fh:
+                size = os.fstat(fh.fileno()).st_size
+                if size > MAX_INDEX_BYTES:
+                    raise SecurityError(f"{path}: tile index is {size} bytes, more than {MAX_INDEX_BYTES}")
+                data = fh.read(MAX_INDEX_BYTES + 1)
+        except OSError as exc:
             raise TileError(f"{path}: cannot read tile index: {exc}") from None
         return parse_tile_index(data, source=str(path.absolute()), default_crs=default_crs,
-                                allowed_schemes=allowed_schemes, base_is_local=True)
+                                allowed_schemes=allowed_schemes, base_is_local=True, local_roots=local_roots)
     check_url(source, allowed_schemes, where="tile index")
-    from agloc.download import read_url_bytes
-
     data = read_url_bytes(source, allowed_schemes=allowed_schemes, max_bytes=MAX_INDEX_BYTES,
-                          s3_endpoint_url=s3_endpoint_url, timeout_s=timeout_s)
+                          s3_endpoint_url=s3_endpoint_url, timeout_s=timeout_s,
+                          min_bytes_per_s=MIN_DOWNLOAD_BYTES_PER_S if min_bytes_per_s is None else min_bytes_per_s)
     return parse_tile_index(data, source=source, default_crs=default_crs, allowed_schemes=allowed_schemes,
                             base_is_local=False)
 

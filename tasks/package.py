@@ -56,8 +56,15 @@ def verify_release(release_dir: str) -> dict[str, Any]:
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=[5, 30, 120], timeout_seconds=6 * 3600)
-def publish_release(release_dir: str, target: str, endpoint_url: str | None = None) -> dict[str, Any]:
+def publish_release(release_dir: str, target: str, endpoint_url: str | None = None,
+                    create_bucket: bool = False) -> dict[str, Any]:
+    """Publish a verified release (``agloc.storage.publish``); ``create_bucket`` creates a missing S3 bucket.
+
+    Prefect's retries cover transient store failures; a second concurrent publish of the version
+    fails at once on the lock or claim and its retries then find the version published (identical
+    bytes: nothing uploaded) or still locked (the same clear error).
+    """
     from agloc.storage import publish
 
-    report = publish(Path(release_dir), target, endpoint_url=endpoint_url)
+    report = publish(Path(release_dir), target, endpoint_url=endpoint_url, create_bucket=create_bucket)
     return report.to_dict() if hasattr(report, "to_dict") else dict(report.__dict__)

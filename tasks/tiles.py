@@ -7,7 +7,9 @@ run, they do not flood a public server; create it once per Prefect server::
 
 Prefect retries come on top of the library's own (HTTP 5xx, cut connections, with Range resume): they
 cover a whole failed fetch, e.g. a checksum that still fails after the library's one re-download
-while the server is being fixed. The task keeps no Prefect result cache: the library's own cache
+while the server is being fixed. The run name is the URL redacted (``agloc.redact.run_name``): a
+presigned URL's signature and session token never reach the console or the server's
+``task_run.name`` and event rows. The task keeps no Prefect result cache: the library's own cache
 (keyed by URL and checksum, verified on every use) makes a second build download nothing, and a
 Prefect cache could hand back the path of a cached file that has since been removed.
 """
@@ -20,8 +22,9 @@ from typing import Any
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
 from agloc.download import cache_path, fetch_with_stats
-from agloc.redact import redact
+from agloc.redact import redact, run_name
 
 TILE_DOWNLOAD_TAG = "agloc-tile-download"
 
@@ -31,14 +34,20 @@ def tile_cache_path(p: dict[str, Any]) -> Path:
     return cache_path(p["url"], p.get("sha256"), p["cache_dir"])
 
 
-@task(name="fetch-tile", task_run_name="fetch tile {url}", tags=[TILE_DOWNLOAD_TAG], retries=2,
-      retry_delay_seconds=[30, 120], retry_jitter_factor=0.5, timeout_seconds=3600,
+@task(name="fetch-tile", task_run_name=run_name("fetch tile {url}"), tags=[TILE_DOWNLOAD_TAG], retries=2,
+      retry_delay_seconds=[30, 120], retry_jitter_factor=0.5,
       cache_policy=NO_CACHE)
 def fetch_tile(url: str, sha256: str | None, cache_dir: str, allowed_schemes: list[str], max_bytes: int,
-               s3_endpoint_url: str | None = None, retries: int = 4) -> str:
-    """Fetch one tile into ``cache_dir`` (verified, resumable); returns the local path."""
+               s3_endpoint_url: str | None = None, retries: int = 4,
+               min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S, local_roots: list[str] | None = None) -> str:
+    """Fetch one tile into ``cache_dir`` (verified, resumable); returns the local path.
+
+    The keyword arguments after ``cache_dir`` are ``agloc.download.city_fetch_options(city)``;
+    ``local_roots`` are the folders a ``file://`` tile must resolve into (None: anywhere).
+    """
     stats = fetch_with_stats(url, cache_dir, sha256=sha256, allowed_schemes=allowed_schemes, max_bytes=max_bytes,
-                             retries=retries, s3_endpoint_url=s3_endpoint_url)
+                             retries=retries, s3_endpoint_url=s3_endpoint_url, min_bytes_per_s=min_bytes_per_s,
+                             local_roots=local_roots)
     log = get_run_logger()
     if stats.cached:
         log.info("tile %s: in the cache (%s)", redact(url), stats.path.name)

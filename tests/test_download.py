@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agloc.download import cache_path, fetch, fetch_all, fetch_with_stats
+from agloc.download import cache_key, cache_path, fetch, fetch_all, fetch_with_stats
 from agloc.errors import DownloadError, SecurityError
 from agloc.tiles import TileEntry, load_tile_index
 
@@ -121,7 +121,10 @@ def test_download_verified_then_cached(server: FaultServer, blob: bytes, tmp_pat
     url = server.base + "/a.laz"
     p = _fetch(url, tmp_path, _sha(blob))
     assert p.read_bytes() == blob and p == cache_path(url, _sha(blob), tmp_path)
-    assert p.suffix == ".laz" and "a.laz" not in str(p.relative_to(tmp_path))  # path from a hash, not the URL
+    # the path comes from a hash, not the URL: <cache>/<key[:2]>/<key>.laz (a substring test on the URL's file
+    # name failed whenever the hex digest, which depends on the server's random port, ended in "a")
+    key = cache_key(url, _sha(blob))
+    assert p.relative_to(tmp_path).parts == (key[:2], f"{key}.laz") and len(key) == 64
     stats = fetch_with_stats(url, tmp_path, sha256=_sha(blob), allowed_schemes=ALLOWED, max_bytes=10**7)
     assert stats.cached and stats.bytes_downloaded == 0 and stats.path == p
     assert len(server.requests("/a.laz")) == 1  # the second call downloaded nothing

@@ -18,10 +18,10 @@ from agloc.errors import AglocError
 from agloc.geo import EnuFrame
 from agloc.io.las import read_las_enu, write_las
 
-# CI: a bounded run. Long local run: AGLOC_FUZZ_EXAMPLES=<n> (as the other fuzz tests), or
+# CI: a bounded run of fixed examples (derandomized: a failure is a change, not chance). Long local run: AGLOC_FUZZ_EXAMPLES=<n> (as the other fuzz tests), or
 # AGLOC_FUZZ_PROFILE=...-long (3000 examples).
 _LONG = os.environ.get("AGLOC_FUZZ_EXAMPLES")
-settings.register_profile("agloc-las-ci", max_examples=60, deadline=None,
+settings.register_profile("agloc-las-ci", max_examples=60, deadline=None, derandomize=True,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("agloc-las-long", max_examples=int(_LONG or 3000), deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])

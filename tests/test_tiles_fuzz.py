@@ -15,10 +15,10 @@ from hypothesis import strategies as st
 from agloc.errors import AglocError
 from agloc.tiles import TileIndex, parse_tile_index
 
-# CI: a bounded run. Long local run: AGLOC_FUZZ_EXAMPLES=<n> (as the other fuzz tests), or
+# CI: a bounded run of fixed examples (derandomized: a failure is a change, not chance). Long local run: AGLOC_FUZZ_EXAMPLES=<n> (as the other fuzz tests), or
 # AGLOC_FUZZ_PROFILE=...-long (5000 examples).
 _LONG = os.environ.get("AGLOC_FUZZ_EXAMPLES")
-settings.register_profile("agloc-tiles-ci", max_examples=100, deadline=None,
+settings.register_profile("agloc-tiles-ci", max_examples=100, deadline=None, derandomize=True,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("agloc-tiles-long", max_examples=int(_LONG or 5000), deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])

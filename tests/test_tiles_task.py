@@ -13,7 +13,12 @@ from tasks.tiles import TILE_DOWNLOAD_TAG, fetch_tile, tile_cache_path
 
 def test_task_settings() -> None:
     assert TILE_DOWNLOAD_TAG in fetch_tile.tags
-    assert fetch_tile.retries == 2 and fetch_tile.timeout_seconds == 3600
+    # no Prefect timeout (it cannot interrupt a thread); the library's download deadline bounds a fetch
+    assert fetch_tile.retries == 2 and fetch_tile.timeout_seconds is None
+    name: Any = fetch_tile.task_run_name  # Prefect calls it with parameters=
+    assert callable(name)
+    shown = name(parameters={"url": "https://h/t.laz?X-Amz-Signature=abc123secret&X-Amz-Security-Token=tok987"})
+    assert shown == "fetch tile https://h/t.laz?X-Amz-Signature=***&X-Amz-Security-Token=***"
 
 
 def test_fetch_tile_fn_and_outputs(tmp_path: Path) -> None:

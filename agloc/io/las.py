@@ -30,6 +30,7 @@ file holds *before* anything is allocated, so a header claiming 10^9 points in a
 from __future__ import annotations
 
 import logging
+import math
 import os
 import struct
 import tempfile
@@ -224,6 +225,7 @@ def _check_fixed_header(p: Path, head: bytes, size: int) -> LasHeaderInfo:
     if record_len < _POINT_SIZE[fmt]:
         raise TileError(f"{p}: point record length {record_len} is shorter than format {fmt} needs "
                         f"({_POINT_SIZE[fmt]} bytes)")
+    _check_scales(p, struct.unpack_from("<3d", head, 131), struct.unpack_from("<3d", head, 155))
     count = legacy_count
     if minor >= 4:
         if len(head) < 375:
@@ -245,6 +247,23 @@ def _check_fixed_header(p: Path, head: bytes, size: int) -> LasHeaderInfo:
         raise TileError(f"{p}: header claims {count} points of {record_len} bytes "
                         f"({count * record_len} bytes) but the file holds {available} (truncated or corrupt)")
     return LasHeaderInfo(str(p), (major, minor), fmt, compressed, int(count), int(offset), int(size))
+
+
+def _check_scales(p: Path, scales: tuple[float, ...], offsets: tuple[float, ...]) -> None:
+    """Coordinates are ``integer * scale + offset``: a zero scale puts every point on one coordinate
+    and a NaN or infinite scale or offset makes every coordinate NaN (which only surfaces later as
+    points outside their footprint), so each is refused here with its own message."""
+    for axis, scale in zip("XYZ", scales, strict=True):
+        if not math.isfinite(scale):
+            raise TileError(f"{p}: the header's {axis} scale factor is {scale!r}, not a finite number; the header "
+                            "is corrupt (re-download or re-export the tile)")
+        if scale == 0.0:
+            raise TileError(f"{p}: the header's {axis} scale factor is 0, which would put every point on one "
+                            "coordinate; the header is corrupt (re-download or re-export the tile)")
+    for axis, offset in zip("XYZ", offsets, strict=True):
+        if not math.isfinite(offset):
+            raise TileError(f"{p}: the header's {axis} offset is {offset!r}, not a finite number; the header is "
+                            "corrupt (re-download or re-export the tile)")
 
 
 def _check_chunk_table(p: Path, fh: Any, info: LasHeaderInfo) -> None:
@@ -429,7 +448,12 @@ def _is_copc(header: Any) -> bool:
     return any(type(v).__name__ == "CopcInfoVlr" for v in header.vlrs)
 
 
-def _read_error(p: Path, exc: BaseException) -> TileError:
+def _read_error(p: Path, exc: BaseException, claimed: int | None = None, decoded: int = 0) -> TileError:
+    if claimed is not None and (isinstance(exc, EOFError) or "fill whole buffer" in str(exc)):
+        # the decoder ran out of data before the header's count: LAZ cannot be size-checked up front
+        return TileError(f"{p}: the header claims {claimed} points but the compressed point data runs out after "
+                         f"at least {decoded}; the header's point count exceeds the points present (corrupt header "
+                         "or truncated download); delete the cached file so it is downloaded again")
     return TileError(f"{p}: corrupt or truncated LAS/LAZ point data ({type(exc).__name__}: {exc}); "
                      "delete the cached file so it is downloaded again")
 
@@ -437,10 +461,14 @@ def _read_error(p: Path, exc: BaseException) -> TileError:
 def _chunks(p: Path, reader: Any, chunk_size: int) -> Iterator[Any]:
     import laspy
 
+    decoded = 0
     try:
-        yield from reader.chunk_iterator(chunk_size)
+        for chunk in reader.chunk_iterator(chunk_size):
+            decoded += len(chunk)
+            yield chunk
     except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, EOFError, struct.error) as exc:
-        raise _read_error(p, exc) from None
+        claimed = int(reader.header.point_count) if reader.header.are_points_compressed else None
+        raise _read_error(p, exc, claimed, decoded) from None
 
 
 def _chunk_columns(chunk: Any, classes: np.ndarray | None) -> tuple[np.ndarray, ...]:

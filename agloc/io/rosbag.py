@@ -169,40 +169,57 @@ def _stamp(msg: Any) -> float:
 # summary
 
 
-def _record_times(bag: _Bag) -> Iterator[tuple[str, int]]:
-    """(topic, record time ns) of each topic's first and last message, or of every message.
+def _record_times(bag: _Bag) -> dict[str, np.ndarray]:
+    """Per topic, the sorted record times (int64 ns) of all its messages.
 
-    ROS1 bags index every message's record time per connection, so the first and last come
-    without reading any message data; other bags are read through.
+    ROS1 bags index every message's record time per connection, so the times come without reading
+    any message data; other bags are read through.
     """
+    parts: dict[str, list[np.ndarray]] = {}
     owners: dict[int, Any] = {id(c.owner): c.owner for c in bag.reader.connections}
     if owners and all(isinstance(getattr(o, "indexes", None), dict) for o in owners.values()):
         for o in owners.values():
             for c in o.connections:
                 idx = o.indexes.get(c.id) or []
                 if idx:
-                    yield c.topic, int(idx[0].time)
-                    yield c.topic, int(idx[-1].time)
-        return
-    for conn, t_ns, _raw in bag.messages(list(bag.reader.connections), "*"):
-        yield conn.topic, t_ns
+                    parts.setdefault(c.topic, []).append(
+                        np.fromiter((int(e.time) for e in idx), dtype=np.int64, count=len(idx)))
+    else:
+        seen: dict[str, list[int]] = {}
+        for conn, t_ns, _raw in bag.messages(list(bag.reader.connections), "*"):
+            seen.setdefault(conn.topic, []).append(int(t_ns))
+        parts = {t: [np.asarray(v, dtype=np.int64)] for t, v in seen.items()}
+    return {t: np.sort(np.concatenate(v)) for t, v in parts.items()}
+
+
+def largest_gap(times_s: np.ndarray) -> tuple[float, float]:
+    """(largest step between consecutive sorted ``times_s``, the time it starts at), s; (nan, nan)
+    with fewer than two times."""
+    t = np.asarray(times_s, dtype=np.float64)
+    if t.size < 2:
+        return float("nan"), float("nan")
+    steps = np.diff(t)
+    k = int(np.argmax(steps))
+    return float(steps[k]), float(t[k])
 
 
 def bag_summary(path: str | Path) -> BagSummary:
-    """Per topic: message type, count, first/last bag record time (s) and mean rate (Hz)."""
+    """Per topic: message type, count, first/last bag record time (s), mean rate (Hz) and the
+    largest gap between consecutive record times (``max_gap_s``, starting at ``max_gap_at``, s)."""
     with _Bag(path) as bag:
         topics: dict[str, dict[str, object]] = {}
-        first: dict[str, int] = {}
-        last: dict[str, int] = {}
-        for topic, t_ns in _record_times(bag):
-            first[topic] = min(first.get(topic, t_ns), t_ns)
-            last[topic] = max(last.get(topic, t_ns), t_ns)
+        times = _record_times(bag)
+        first = {t: int(v[0]) for t, v in times.items() if v.size}
+        last = {t: int(v[-1]) for t, v in times.items() if v.size}
         for topic, (msgtype, count) in sorted(bag.topics().items()):
             t0 = first[topic] * 1e-9 if topic in first else float("nan")
             t1 = last[topic] * 1e-9 if topic in last else float("nan")
             rate = (count - 1) / (t1 - t0) if count > 1 and t1 > t0 else float("nan")
+            # steps in integer ns first: float seconds of 1.6e9 carry only ~0.2 us
+            ns = times.get(topic, np.empty(0, np.int64))
+            gap, at = largest_gap((ns - ns[0]) * 1e-9) if ns.size else (float("nan"), float("nan"))
             topics[topic] = {"msgtype": msgtype, "count": count, "first_stamp": t0, "last_stamp": t1,
-                             "rate_hz": rate}
+                             "rate_hz": rate, "max_gap_s": gap, "max_gap_at": at + t0 if ns.size else at}
         if not topics or all(v["count"] == 0 for v in topics.values()):
             raise BagError(f"{bag.where}: the bag is empty (no messages)")
         starts = [v for v in first.values()]
@@ -669,12 +686,25 @@ def iter_images(path: str | Path, camera: CameraSensor, stamps: Sequence[float] 
 
 @dataclass(frozen=True)
 class TopicExpectation:
-    """One topic a profile reads: its role, topic, message type, and how the bag matches it."""
+    """One topic a profile reads: its role, topic, message type, and how the bag matches it.
+
+    max_gap_s: the largest gap between its messages' record times in the bag, s (nan: fewer than 2).
+    gap_limit_s: the profile's limit for the role (``gap_limit_s()`` of the sensor; None: no limit).
+    """
 
     role: str
     topic: str
     msgtype: str
     status: str  # "ok", "missing", "empty" or "wrong type: <type in the bag>"
+    max_gap_s: float = float("nan")
+    max_gap_at: float = float("nan")
+    gap_limit_s: float | None = None
+
+    @property
+    def gap_flagged(self) -> bool:
+        """The largest gap exceeds the profile's limit (an outage the pipeline will see)."""
+        return self.gap_limit_s is not None and self.max_gap_s == self.max_gap_s and \
+            self.max_gap_s > self.gap_limit_s
 
 
 def profile_topics(profile: SensorProfile) -> list[tuple[str, str, str]]:
@@ -692,8 +722,18 @@ def profile_topics(profile: SensorProfile) -> list[tuple[str, str, str]]:
     return out
 
 
+def role_gap_limit_s(profile: SensorProfile, role: str) -> float | None:
+    """The profile's largest allowed gap for a topic role, s (None for a reference-only topic,
+    whose rate the profile does not know)."""
+    limits = {"lidar": profile.lidar.gap_limit_s(), "imu": profile.imu.gap_limit_s(),
+              "camera": profile.camera.gap_limit_s(), "gnss": profile.gnss.gap_limit_s(),
+              "gnss+reference": profile.gnss.gap_limit_s()}
+    return limits.get(role)
+
+
 def check_profile(summary: BagSummary, profile: SensorProfile) -> list[TopicExpectation]:
-    """How the bag summarised in ``summary`` meets each topic ``profile`` expects."""
+    """How the bag summarised in ``summary`` meets each topic ``profile`` expects, with each topic's
+    largest gap against the profile's limit for its role."""
     result = []
     for role, topic, msgtype in profile_topics(profile):
         info = summary.topics.get(topic)
@@ -705,5 +745,7 @@ def check_profile(summary: BagSummary, profile: SensorProfile) -> list[TopicExpe
             status = "empty"
         else:
             status = "ok"
-        result.append(TopicExpectation(role, topic, msgtype, status))
+        gap = float(info.get("max_gap_s", float("nan"))) if info is not None else float("nan")  # type: ignore[arg-type]
+        at = float(info.get("max_gap_at", float("nan"))) if info is not None else float("nan")  # type: ignore[arg-type]
+        result.append(TopicExpectation(role, topic, msgtype, status, gap, at, role_gap_limit_s(profile, role)))
     return result
