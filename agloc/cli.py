@@ -26,6 +26,22 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+def _version_callback(value: bool) -> None:
+    if value:
+        from agloc import __version__
+
+        typer.echo(f"agloc {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[bool, typer.Option("--version", help="print the package version and exit",
+                                          callback=_version_callback, is_eager=True)] = False,
+) -> None:
+    """Build an aerial-ground cross-modal localization dataset: ground images and MLS tied to ALS."""
+
+
 config_app = typer.Typer(help="Validate and show city configuration files.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
 
@@ -70,6 +86,48 @@ def config_show(file: Annotated[Path, typer.Argument(help="city YAML file")]) ->
 
 
 # ---- build (Prefect flow) -----------------------------------------------------------------
+def _truth_dirs(truth: list[str] | None, city_names: list[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in truth or []:
+        name, sep, path = item.partition("=")
+        if not sep:
+            if len(city_names) != 1:
+                raise AglocError(f"--truth {item!r}: with several cities use CITY=DIR")
+            name, path = city_names[0], item
+        out[name] = str(Path(path).resolve())
+    return out
+
+
+class _StageDisplay:
+    """A rich progress bar per stage and sequence, fed by ``agloc.progress`` events from the flow."""
+
+    def __init__(self) -> None:
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+
+        self.progress = Progress(TextColumn("{task.description:<34}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                                 TextColumn("{task.fields[note]}"), TimeElapsedColumn(),
+                                 console=Console(stderr=True), transient=False)
+        self.rows: dict[tuple[str, str], TaskID] = {}
+
+    def __call__(self, scope: str, stage: str, fraction: float, message: str) -> None:
+        key = (scope, stage)
+        if key not in self.rows:
+            self.rows[key] = self.progress.add_task(f"{scope} {stage}", total=1.0, note="")
+        self.progress.update(self.rows[key], completed=fraction, note=message[:40])
+
+    def __enter__(self) -> _StageDisplay:
+        from agloc import progress as events
+
+        self._unsubscribe = events.subscribe(self)
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._unsubscribe()
+        self.progress.stop()
+
+
 @app.command("build")
 def build(
     city_files: Annotated[list[Path], typer.Argument(help="city YAML file(s)")],
@@ -79,45 +137,64 @@ def build(
     truth: Annotated[list[str] | None, typer.Option("--truth", help="[CITY=]DIR reference (e.g. the synthetic truth/) to evaluate against")] = None,
     publish: Annotated[str | None, typer.Option("--publish", help="publish to a directory or s3://bucket/prefix")] = None,
     endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint for --publish")] = None,
+    create_bucket: Annotated[bool, typer.Option("--create-bucket", help="with --publish s3://...: create the bucket when it is missing")] = False,
     runner: Annotated[str, typer.Option("--runner", help="task runner: thread, process or dask")] = "thread",
     workers: Annotated[int | None, typer.Option("--workers", help="parallel workers for the per-submap work")] = None,
     dask_address: Annotated[str | None, typer.Option("--dask-address", help="existing Dask scheduler (runner dask)")] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Prefect's log on the console instead of WORK/logs/")] = False,
 ) -> None:
-    """Build a release through the Prefect flow (ephemeral, or against PREFECT_API_URL when set)."""
-    import os
+    """Build a release through the Prefect flow (a temporary server, or PREFECT_API_URL when set).
 
-    from agloc.config import load_city
+    Every input is checked before any work starts. A failure is one line (Prefect's log and
+    tracebacks go to WORK/logs/build-*.log, or the console with --verbose) and leaves no partial
+    release folder. SIGTERM or Ctrl-C stops the build within seconds, its child processes included;
+    finished stages stay in the work folder and the next run resumes from them.
+    """
+    from agloc.preflight import check_build
 
+    work_root = (work or out.parent / "work").resolve()
     try:
-        cities = [load_city(f) for f in city_files]
-        ver = version or cities[0].release.version
-        work_root = (work or out.parent / "work").resolve()
-        truth_dirs: dict[str, str] = {}
-        for item in truth or []:
-            name, sep, path = item.partition("=")
-            if not sep:
-                if len(cities) != 1:
-                    raise AglocError(f"--truth {item!r}: with several cities use CITY=DIR")
-                name, path = cities[0].name, item
-            truth_dirs[name] = str(Path(path).resolve())
-        # Results persist beside the work files, so a killed build resumes from its cached tasks.
-        os.environ.setdefault("PREFECT_LOCAL_STORAGE_PATH", str(work_root / "prefect-results"))
-        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
-        os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        from agloc.redact import install_log_redaction
-        from flows.build import build_release
+        from agloc.config import load_city
 
-        # Task timeouts in worker threads take effect once the blocking call returns; Prefect warns
-        # about it on every task run, which buries the messages an operator needs.
-        install_log_redaction(drop_prefixes=("Timeout of ",))
-        result = build_release(city_files=[str(f.resolve()) for f in city_files], version=ver,
-                               out_root=str(out.resolve()), work_root=str(work_root), truth_dirs=truth_dirs or None,
-                               publish_to=publish, endpoint_url=endpoint_url, runner=runner, workers=workers,
-                               dask_address=dask_address)
+        names = [load_city(f).name for f in city_files]
+        truth_dirs = _truth_dirs(truth, names)
+        plan = check_build(city_files, out_root=out, version=version, work_root=work_root, truth_dirs=truth_dirs)
     except AglocError as exc:
         _fail(exc)
         return
+    from agloc.stopping import hard_exit, install_stop_handler
+    from flows.local import configure_environment
+
+    log_file = configure_environment(work_root, verbose=verbose)
+    where = f" (log: {log_file})" if log_file else ""
+    install_stop_handler()
+    try:
+        from flows.build import build_release
+        from flows.local import ensure_server
+
+        ensure_server()
+        with _StageDisplay():
+            result = build_release(city_files=[str(f.resolve()) for f in city_files], version=plan.version,
+                                   out_root=str(out.resolve()), work_root=str(work_root), truth_dirs=truth_dirs or None,
+                                   publish_to=publish, endpoint_url=endpoint_url, runner=runner, workers=workers,
+                                   dask_address=dask_address, create_bucket=create_bucket)
+    except KeyboardInterrupt:
+        typer.echo(f"agloc: stopped; finished stages are kept in {work_root}, rerun the same command to resume{where}",
+                   err=True)
+        hard_exit(130)
+        return
+    except AglocError as exc:
+        typer.echo(f"agloc: error: {exc}{where}", err=True)
+        raise typer.Exit(code=1) from None
+    except Exception as exc:  # noqa: BLE001 - Prefect or a bug: one line here, the traceback in the log
+        from agloc.redact import redact
+
+        first = (str(exc).strip().splitlines() or [""])[0][:300]
+        typer.echo(f"agloc: error: build failed: {type(exc).__name__}: {redact(first)}{where}", err=True)
+        raise typer.Exit(code=1) from None
     _print_build_result(result)
+    if log_file:
+        typer.echo(f"log: {log_file}")
 
 
 def _print_build_result(result: dict) -> None:
@@ -190,20 +267,50 @@ def ablation_cmd(
     Console().print(table)
 
 
-# ---- serve (local Prefect server and worker) ------------------------------------------------
+# ---- serve, deploy (operations) -------------------------------------------------------------
 @app.command("serve")
 def serve(
     port: Annotated[int, typer.Option("--port", help="Prefect server port")] = 4200,
     pool: Annotated[str, typer.Option("--pool", help="process work pool the worker polls")] = "agloc-process",
     host: Annotated[str, typer.Option("--host", help="address the server binds")] = "127.0.0.1",
+    startup_timeout: Annotated[float, typer.Option("--startup-timeout", help="seconds to wait for a starting server")] = 600.0,
+    tile_limit: Annotated[int, typer.Option("--tile-limit", help="tile downloads at a time, over all builds")] = 4,
 ) -> None:
-    """Start a local Prefect server (SQLite) and a process worker; deploy with deployments/prefect.yaml."""
+    """Start a local Prefect server (SQLite) and a process worker in this repository (AGLOC_HOME).
+
+    Creates the work pool and the tile download concurrency limit, prints the UI address and the
+    deploy command, and stops both on Ctrl-C or SIGTERM.
+    """
     from agloc.serve import run_local_stack
 
     try:
-        run_local_stack(host=host, port=port, pool=pool)
+        run_local_stack(host=host, port=port, pool=pool, startup_timeout_s=startup_timeout, tile_limit=tile_limit)
     except AglocError as exc:
         _fail(exc)
+
+
+@app.command("deploy")
+def deploy_cmd(
+    prefect_file: Annotated[Path | None, typer.Option("--prefect-file", help="deployments file (default deployments/prefect.yaml)")] = None,
+    pool: Annotated[str, typer.Option("--pool", help="process work pool")] = "agloc-process",
+    tile_limit: Annotated[int | None, typer.Option("--tile-limit", help="tile downloads at a time, over all builds (default: keep the server's, else 4)")] = None,
+    notify_url: Annotated[str | None, typer.Option("--notify-url", envvar="AGLOC_NOTIFY_URL", help="webhook that is told of every failed or crashed deployment run")] = None,
+) -> None:
+    """Register every deployment (with its schedule) on the server at PREFECT_API_URL, from the
+    repository root; also the work pool, the tile limit and, with --notify-url, the failure alert."""
+    try:
+        from flows.operations import deploy
+
+        res = deploy(prefect_file=prefect_file, pool=pool, tile_limit=tile_limit, notify_url=notify_url)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    typer.echo(f"{len(res['deployments'])} deployment(s) on {res['api']}: {', '.join(res['deployments'])}")
+    typer.echo(f"flow runs start in {res['home']}")
+    if res["alert_automation"]:
+        typer.echo("failed or crashed deployment runs are posted to the --notify-url webhook")
+    else:
+        typer.echo("no --notify-url: failed runs show in the UI only (Flow Runs, filtered by state)")
 
 
 # ---- city new -------------------------------------------------------------------------------

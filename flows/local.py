@@ -64,6 +64,8 @@ def configure_environment(work_root: Path, *, verbose: bool) -> Path | None:
     # Results persist beside the work files, so a killed build resumes from its cached tasks.
     os.environ.setdefault("PREFECT_LOCAL_STORAGE_PATH", str(work_root / "prefect-results"))
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    # the client's usage telemetry notice would be the first thing a build prints (set DO_NOT_TRACK=0 to allow)
+    os.environ.setdefault("DO_NOT_TRACK", "1")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", str(EPHEMERAL_STARTUP_TIMEOUT_S))
     if verbose:
         os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")

@@ -9,18 +9,20 @@ from prefect import get_run_logger, task
 
 from agloc import pipeline
 from agloc.pipeline import SequenceContext
+from tasks.artifacts import stage_progress
 
 
-@task(name="package-sequence", task_run_name="package {ctx.sequence}", timeout_seconds=4 * 3600)
+@task(name="package-sequence", task_run_name="package {ctx.sequence}")
 def package_sequence(ctx: SequenceContext, release_dir: str, trajectory: str) -> dict[str, Any]:
     """Write the released tree of one sequence (``trajectory`` is the graph output it packages)."""
-    summary = pipeline.stage_package(ctx, Path(release_dir))
+    summary = pipeline.stage_package(ctx, Path(release_dir), progress=stage_progress(
+        ctx.city.name, ctx.sequence, "package", f"packaging {ctx.sequence}"))
     get_run_logger().info("packaged %s/%s: %s images, %s patches", ctx.city.name, ctx.sequence,
                           summary.get("n_images"), summary.get("n_patches"))
     return summary
 
 
-@task(name="evaluate-sequence", task_run_name="evaluate {ctx.sequence}", timeout_seconds=600)
+@task(name="evaluate-sequence", task_run_name="evaluate {ctx.sequence}")
 def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
     """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with plots."""
     from agloc.evaluation import evaluate_release_sequence
@@ -36,7 +38,7 @@ def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: s
     return metrics
 
 
-@task(name="write-release", timeout_seconds=3600)
+@task(name="write-release")
 def write_release(release_dir: str, version: str, city_files: list[str], summaries: list[dict[str, Any]],
                   inputs: list[dict[str, Any]], accuracy: dict[str, Any] | None) -> str:
     from agloc.config import load_city
@@ -47,7 +49,7 @@ def write_release(release_dir: str, version: str, city_files: list[str], summari
     return str(path)
 
 
-@task(name="verify-release", timeout_seconds=3600)
+@task(name="verify-release")
 def verify_release(release_dir: str) -> dict[str, Any]:
     from agloc.release import verify_release as _verify
 
@@ -55,7 +57,7 @@ def verify_release(release_dir: str) -> dict[str, Any]:
     return report.to_dict() if hasattr(report, "to_dict") else dict(report.__dict__)
 
 
-@task(name="publish-release", retries=3, retry_delay_seconds=[5, 30, 120], timeout_seconds=6 * 3600)
+@task(name="publish-release", retries=3, retry_delay_seconds=[5, 30, 120])
 def publish_release(release_dir: str, target: str, endpoint_url: str | None = None,
                     create_bucket: bool = False) -> dict[str, Any]:
     """Publish a verified release (``agloc.storage.publish``); ``create_bucket`` creates a missing S3 bucket.
