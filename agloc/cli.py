@@ -158,7 +158,8 @@ def build(
 
         names = [load_city(f).name for f in city_files]
         truth_dirs = _truth_dirs(truth, names)
-        plan = check_build(city_files, out_root=out, version=version, work_root=work_root, truth_dirs=truth_dirs)
+        plan = check_build(city_files, out_root=out, version=version, work_root=work_root, truth_dirs=truth_dirs,
+                           publish_to=publish, endpoint_url=endpoint_url)
     except AglocError as exc:
         _fail(exc)
         return
@@ -700,8 +701,8 @@ def tiles_fetch(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from agloc.config import load_city
-    from agloc.download import FetchStats, fetch_all, select_city_tiles
-    from agloc.tiles import TileEntry, load_tile_index
+    from agloc.download import FetchStats, city_fetch_options, city_tile_index, fetch_all, select_city_tiles
+    from agloc.tiles import TileEntry
 
     try:
         cfg = load_city(city_file)
@@ -709,8 +710,7 @@ def tiles_fetch(
         if all_tiles == bool(trajectory):
             raise AglocError("give either --trajectory FILE (one or more) or --all")
         if all_tiles:
-            entries = load_tile_index(cfg.resolve(als.tile_index), default_crs=als.index_crs or cfg.crs,
-                                      allowed_schemes=als.allowed_schemes, s3_endpoint_url=als.s3_endpoint_url).tiles
+            entries = city_tile_index(cfg).tiles
         else:
             import numpy as np
 
@@ -727,9 +727,7 @@ def tiles_fetch(
                 stats.append(s)
                 bars.update(bar, advance=1, description=f"{entry.id} ({'cached' if s.cached else 'downloaded'})")
 
-            fetch_all(entries, cache, concurrency=als.concurrency, allowed_schemes=als.allowed_schemes,
-                      max_bytes=als.max_tile_bytes, retries=als.retries, s3_endpoint_url=als.s3_endpoint_url,
-                      on_done=done)
+            fetch_all(entries, cache, concurrency=als.concurrency, on_done=done, **city_fetch_options(cfg))
     except AglocError as exc:
         _fail(exc)
     fresh = [s for s in stats if not s.cached]

@@ -221,11 +221,9 @@ def load_initial(ctx: SequenceContext) -> Trajectory:
 
 
 def _tile_index(ctx: SequenceContext) -> Any:
-    from agloc import tiles
+    from agloc.download import city_tile_index
 
-    cfg = ctx.city
-    return tiles.load_tile_index(cfg.resolve(cfg.als.tile_index), default_crs=cfg.als.index_crs or cfg.crs,
-                                 allowed_schemes=cfg.als.allowed_schemes, s3_endpoint_url=cfg.als.s3_endpoint_url)
+    return city_tile_index(ctx.city)
 
 
 def stage_select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
@@ -263,7 +261,9 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     entries = {t.id: t for t in index.tiles}
     traj = load_initial(ctx)
     corridor = _corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
-    pts, cls = [], []
+    pts: list[np.ndarray] = []
+    cls: list[np.ndarray] = []
+    extra: dict[str, list[np.ndarray]] = {"intensity": [], "return_number": [], "number_of_returns": []}
     for k, (tile_id, path) in enumerate(sorted(tiles_fetched)):
         progress(0.4 * k / max(1, len(tiles_fetched)), f"reading tile {k + 1}/{len(tiles_fetched)}")
         if tile_id not in entries:
@@ -272,14 +272,21 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
         keep = corridor(cloud.points_enu[:, :2])
         pts.append(cloud.points_enu[keep])
         cls.append(cloud.classification[keep])
+        n_keep = int(np.count_nonzero(keep))
+        for name, parts in extra.items():
+            col = getattr(cloud, name)
+            parts.append(col[keep] if col is not None else np.zeros(n_keep, np.uint16 if name == "intensity"
+                                                                       else np.uint8))
     if not pts or sum(len(p) for p in pts) == 0:
         raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies within {cfg.als.buffer_m} m "
                          f"of the trajectory of {ctx.sequence}")
     points = np.concatenate(pts)
     classification = np.concatenate(cls)
     n_points = len(points)
-    atomic_save_npz(out / "als.npz", points_enu=points, classification=classification)
-    del pts, cls, points, classification
+    # intensity and returns travel to the released patches (the features use points and classes only)
+    atomic_save_npz(out / "als.npz", points_enu=points, classification=classification,
+                    **{name: np.concatenate(parts) for name, parts in extra.items()})
+    del pts, cls, points, classification, extra
     job = (str(out / "als.npz"), str(out / "features.npz"), float(cfg.als.point_spacing_m),
            tuple(int(c) for c in cfg.als.ground_classes), cfg.processing.registration.model_dump_json())
     progress(0.4, f"roof, façade and ground features of {n_points} points")
@@ -618,7 +625,10 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
                       "image")
     summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
                                images=images, als_points_enu=als["points_enu"],
-                               als_classification=als["classification"], gnss_prior_enu=gnss_prior)
+                               als_classification=als["classification"], gnss_prior_enu=gnss_prior,
+                               # an als.npz of an older build has no such columns: zeros in the patches
+                               **{f"als_{name}": als[name] for name in ("intensity", "return_number",
+                                                                        "number_of_returns") if name in als.files})
     progress(1.0, f"{len(stamps)} images packaged")
     return summary if isinstance(summary, dict) else summary.to_dict()
 

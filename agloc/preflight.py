@@ -16,6 +16,7 @@ from pathlib import Path
 
 from agloc.config import CityConfig
 from agloc.errors import AglocError, ConfigError, ReleaseError
+from agloc.redact import refuse_url_credentials
 
 SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
 """A release version: MAJOR.MINOR.PATCH (the release tree and its manifest carry it)."""
@@ -70,11 +71,9 @@ def check_bag(city: CityConfig, sequence: str) -> Path:
 
 def check_tile_index(city: CityConfig) -> int:
     """The city's tile index loads and parses; returns its number of tiles."""
-    from agloc import tiles
+    from agloc.download import city_tile_index
 
-    index = tiles.load_tile_index(city.resolve(city.als.tile_index), default_crs=city.als.index_crs or city.crs,
-                                  allowed_schemes=city.als.allowed_schemes,
-                                  s3_endpoint_url=city.als.s3_endpoint_url)
+    index = city_tile_index(city)
     if not index.tiles:
         raise ConfigError(f"{index.source}: the tile index of city {city.name!r} lists no tile")
     return len(index.tiles)
@@ -95,8 +94,10 @@ def check_truth(truth_dir: str, city: CityConfig) -> str:
 
 def check_build(city_files: Sequence[str | Path], *, out_root: str | Path, version: str | None,
                 work_root: str | Path, truth_dirs: dict[str, str] | None = None,
+                publish_to: str | None = None, endpoint_url: str | None = None,
                 check_inputs: bool = True) -> BuildPlan:
-    """Validate a build's version, folders, city files, bags, tile indexes and truth folders.
+    """Validate a build's version, folders, city files, bags, tile indexes, truth folders, and that the
+    publish target and endpoint carry no credentials (they would be stored as run parameters).
 
     Raises the first problem found as an :class:`AglocError`; nothing is written.
     """
@@ -104,6 +105,8 @@ def check_build(city_files: Sequence[str | Path], *, out_root: str | Path, versi
 
     if not city_files:
         raise ConfigError("no city file given")
+    refuse_url_credentials(publish_to, "--publish")
+    refuse_url_credentials(endpoint_url, "--endpoint-url")
     cities = [load_city(f) for f in city_files]
     names = [c.name for c in cities]
     dupes = sorted({n for n in names if names.count(n) > 1})

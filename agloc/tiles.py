@@ -582,5 +582,5 @@ def read_tile(
     verify_footprint(cloud, entry, frame, index_crs, tolerance_m=tolerance_m)
     if footprint_enu is not None:
         keep = points_inside(cloud.points_enu, footprint_enu)
-        cloud = type(cloud)(cloud.points_enu[keep], cloud.classification[keep], cloud.intensity[keep], cloud.source)
+        cloud = cloud.subset(keep)
     return cloud

@@ -25,6 +25,7 @@ from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from agloc import progress as events
+from agloc.download import city_fetch_options
 from agloc.errors import AglocError
 from agloc.loops import clear_cache as clear_loop_cache
 from agloc.pipeline import SequenceContext, atomic_write_json, file_sha256
@@ -102,11 +103,10 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     with _timed(timings, scope, "tiles"):
         chosen = ingest.select_tiles(ctx, initial)
         table(f"{key}-tiles", chosen, f"ALS tiles selected for {city.name}/{sequence}")
+        limits: dict[str, Any] = {k: unmapped(v) for k, v in city_fetch_options(city).items()}
         tile_paths = [f.result() for f in fetch_tile.map(
             url=[t["url"] for t in chosen], sha256=[t.get("sha256") for t in chosen],
-            cache_dir=unmapped(str(ctx.tile_cache)), allowed_schemes=unmapped(list(city.als.allowed_schemes)),
-            max_bytes=unmapped(city.als.max_tile_bytes), s3_endpoint_url=unmapped(city.als.s3_endpoint_url),
-            retries=unmapped(city.als.retries))]
+            cache_dir=unmapped(str(ctx.tile_cache)), **limits)]
         fetched = [(t["id"], p) for t, p in zip(chosen, tile_paths, strict=True)]
         tile_inputs = [{"kind": "tile", "city": city.name, "id": t["id"], "url": redact(t["url"]),
                         "sha256": t.get("sha256") or file_sha256(p)} for t, p in zip(chosen, tile_paths, strict=True)]
@@ -260,12 +260,14 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
 
 
 def _preflight(city_files: list[str], out_root: str, version: str | None, work_root: str,
-               truth_dirs: dict[str, str] | None) -> tuple[BuildPlan, list[str]]:
+               truth_dirs: dict[str, str] | None, publish_to: str | None = None,
+               endpoint_url: str | None = None) -> tuple[BuildPlan, list[str]]:
     install_log_redaction()
     install_stop_handler()  # main thread only: a worker's flow-run process stops on its SIGTERM
     files = [str(Path(f).resolve()) for f in city_files]
     bar = progress_reporter(artifact_key("preflight", *[Path(f).stem for f in files]), "checking the inputs")
-    plan = check_build(files, out_root=out_root, version=version, work_root=work_root, truth_dirs=truth_dirs)
+    plan = check_build(files, out_root=out_root, version=version, work_root=work_root, truth_dirs=truth_dirs,
+                       publish_to=publish_to, endpoint_url=endpoint_url)
     bar(1.0, f"{len(plan.cities)} city file(s), {len(plan.bags)} bag(s), tile indexes: ok")
     return plan, files
 
@@ -276,7 +278,7 @@ def build_release(city_files: list[str], version: str, out_root: str, work_root:
                   endpoint_url: str | None = None, runner: str = "thread", workers: int | None = None,
                   dask_address: str | None = None, create_bucket: bool = False) -> dict[str, Any]:
     """All cities -> the versioned release tree (manifest, STAC, splits) -> verified -> published."""
-    plan, files = _preflight(city_files, out_root, version, work_root, truth_dirs)
+    plan, files = _preflight(city_files, out_root, version, work_root, truth_dirs, publish_to, endpoint_url)
     return _build_release(plan, files, publish_to=publish_to, endpoint_url=endpoint_url, create_bucket=create_bucket,
                           runner=runner, workers=workers, dask_address=dask_address)
 
@@ -299,7 +301,7 @@ def build_city(city_file: str, out_root: str, work_root: str, version: str | Non
 
     root = dated_folder(out_root) if dated else out_root
     truth = {load_city(city_file).name: truth_dir} if truth_dir else None
-    plan, files = _preflight([city_file], root, version, work_root, truth)
+    plan, files = _preflight([city_file], root, version, work_root, truth, publish_to, endpoint_url)
     return _build_release(plan, files, publish_to=publish_to, endpoint_url=endpoint_url, create_bucket=create_bucket,
                           runner=runner, workers=workers, dask_address=dask_address)
 

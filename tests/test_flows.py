@@ -101,6 +101,13 @@ def test_build_release_through_prefect(harness: str, tiny_city: Path, s3_server:
                            publish_to="s3://agloc-test/releases", endpoint_url=s3_server, workers=2)
     release = Path(result["release"])
     assert verify_release(release).ok
+    # the patches carry the source tiles' intensity and returns, and a CRS pyproj understands
+    import laspy
+
+    patch = laspy.read(next((release / "synthetic" / "seq01" / "als_patches").glob("*.la[sz]")))
+    assert patch.header.parse_crs() is not None
+    assert int(patch.intensity.max()) > 0 and int(patch.return_number.min()) >= 1
+    assert int(patch.number_of_returns.max()) >= 1
     seq = result["sequences"][0]
     assert seq["registration"]["accepted"] >= 1
     assert seq["accuracy"]["position_error_m"]["mean"] < 0.5

@@ -316,3 +316,29 @@ def test_damaged_laz_chunk_table_is_refused_before_lazrs(tmp_path: Path, tile_po
         g.write_bytes(bytes(bad))
         with pytest.raises(TileError, match=rf"{name}\.laz: corrupt or truncated LAZ file, damaged chunk table"):
             read_las_enu(g, FRAME)
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_returns_survive_filters_and_reprojection(tmp_path: Path, tile_points, suffix: str) -> None:
+    """Return number and number of returns are read with the points (patches carry them), and stay
+    aligned with their points through the class and footprint filters."""
+    import laspy
+
+    pts, cls = tile_points
+    rng = np.random.default_rng(7)
+    nret = rng.integers(1, 5, len(pts)).astype(np.uint8)
+    ret = (rng.integers(0, 4, len(pts)) % nret + 1).astype(np.uint8)
+    f = tmp_path / f"t{suffix}"
+    write_las(f, pts, cls, crs=CRS, scale=0.001)
+    las = laspy.read(f)
+    las.return_number, las.number_of_returns = ret, nret
+    las.write(f)
+    fp = box(-50, -80, 60, 40)
+    cloud = read_las_enu(f, FRAME, classes={2, 6}, footprint=fp, chunk_size=777)
+    enu = FRAME.crs_to_enu(pts, CRS)
+    want = np.isin(cls, [2, 6]) & (enu[:, 0] >= -50) & (enu[:, 0] <= 60) & (enu[:, 1] >= -80) & (enu[:, 1] <= 40)
+    assert cloud.return_number is not None and cloud.number_of_returns is not None
+    np.testing.assert_array_equal(cloud.return_number, ret[want])
+    np.testing.assert_array_equal(cloud.number_of_returns, nret[want])
+    half = cloud.subset(np.arange(len(cloud)) % 2 == 0)
+    np.testing.assert_array_equal(half.return_number, ret[want][::2])

@@ -3,7 +3,7 @@
 Reading goes through laspy with the lazrs backend, chunk by chunk (``chunk_iterator``), so a tile is
 never held in memory twice: each chunk is filtered (classes, footprint) and reprojected straight into
 the result's rows. For LAS 1.4 point formats 6-10 LAZ decodes only the layers kept (x, y, z,
-classification, intensity; not GPS time, flags, scan angle, user data, point source).
+classification, intensity and the returns; not GPS time, flags, scan angle, user data, point source).
 
 Reprojection speed: lazrs decodes on all cores but holds the GIL, so nothing else in Python runs
 beside it; PROJ (inverse projection, ECEF, ENU: ~180 ns a point) would cost as much CPU as decoding.
@@ -76,12 +76,22 @@ class AlsCloud:
     classification: (N,) uint8, ASPRS LAS classes.
     intensity: (N,) uint16.
     source: the file the points were read from.
+    return_number, number_of_returns: (N,) uint8 (None when the reader did not keep them); the
+        released patches carry them, as the source tiles do.
     """
 
     points_enu: np.ndarray
     classification: np.ndarray
     intensity: np.ndarray
     source: str
+    return_number: np.ndarray | None = None
+    number_of_returns: np.ndarray | None = None
+
+    def subset(self, keep: np.ndarray) -> AlsCloud:
+        """The points selected by ``keep`` (boolean mask or indices), every column kept."""
+        return AlsCloud(self.points_enu[keep], self.classification[keep], self.intensity[keep], self.source,
+                        None if self.return_number is None else self.return_number[keep],
+                        None if self.number_of_returns is None else self.number_of_returns[keep])
 
     def __len__(self) -> int:
         return int(self.points_enu.shape[0])
@@ -534,7 +544,8 @@ def read_las_enu(
     chunk_size: most points decoded at once (internally at most ``_DECODE_STEP``).
     exact: send every point through ``frame.crs_to_enu`` instead of the tile polynomial
         (``TilePolynomial``) or the one-pass PROJ pipeline (``to_enu``); all agree to 1 micrometre.
-    Returns an ``AlsCloud``: points_enu (N, 3) float64 metres city ENU, classification, intensity.
+    Returns an ``AlsCloud``: points_enu (N, 3) float64 metres city ENU, classification, intensity,
+    return number and number of returns.
     Errors (``TileError`` naming the file): truncated/corrupt data, an empty tile, no usable CRS.
     """
     p = Path(path)
@@ -560,24 +571,27 @@ def read_las_enu(
         def project(chunk: Any) -> None:
             cls = np.asarray(chunk.classification, dtype=np.uint8)
             inten = np.asarray(chunk.intensity, dtype=np.uint16)
+            rn = np.asarray(chunk.return_number, dtype=np.uint8)
+            nr = np.asarray(chunk.number_of_returns, dtype=np.uint8)
             xyz = [np.asarray(chunk.X), np.asarray(chunk.Y), np.asarray(chunk.Z)]
             if cls_filter is not None:
                 keep = np.isin(cls, cls_filter)
-                cls, inten, xyz = cls[keep], inten[keep], [c[keep] for c in xyz]
-            pts, cls_out, int_out = cols.take(len(cls))
+                cls, inten, rn, nr, xyz = cls[keep], inten[keep], rn[keep], nr[keep], [c[keep] for c in xyz]
+            pts, cls_out, int_out, rn_out, nr_out = cols.take(len(cls))
             # scaled coordinates in the CRS's units, z in metres: integers * scales + offsets
             scales, offsets = np.asarray(chunk.scales) * unit, np.asarray(chunk.offsets) * unit
             if poly is None or not poly.apply(xyz[0], xyz[1], xyz[2], scales, offsets, pts):
                 # outside the polynomial's box, or no polynomial: PROJ point by point
                 x, y, z = (c * s + o for c, s, o in zip(xyz, scales, offsets, strict=True))
                 pts[:] = to_enu(frame, x, y, z, crs, exact=exact)
-            cls_out[:], int_out[:] = cls, inten
+            cls_out[:], int_out[:], rn_out[:], nr_out[:] = cls, inten, rn, nr
             kept = len(cls)
             if footprint is not None:
                 inside = points_inside(pts, footprint)
                 kept = int(np.count_nonzero(inside))
                 if kept < len(inside):
                     pts[:kept], cls_out[:kept], int_out[:kept] = pts[inside], cls_out[inside], int_out[inside]
+                    rn_out[:kept], nr_out[:kept] = rn_out[inside], nr_out[inside]
             cols.advance(kept)
 
         try:
@@ -591,34 +605,40 @@ def read_las_enu(
 
 class _Columns:
     """``read_las_enu``'s result, filled in place chunk by chunk: points (capacity, 3) float64 metres
-    ENU, classification (capacity,) uint8, intensity (capacity,) uint16; ``n`` rows are filled."""
+    ENU, classification (capacity,) uint8, intensity (capacity,) uint16, return number and number of
+    returns (capacity,) uint8; ``n`` rows are filled."""
+
+    _NAMES = ("points", "cls", "inten", "rn", "nr")
 
     def __init__(self, capacity: int) -> None:
         self.points = np.empty((capacity, 3))
         self.cls = np.empty(capacity, np.uint8)
         self.inten = np.empty(capacity, np.uint16)
+        self.rn = np.empty(capacity, np.uint8)
+        self.nr = np.empty(capacity, np.uint8)
         self.n = 0
 
-    def take(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def take(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Views of the next m rows (grown, doubling, when the capacity is short)."""
         if self.n + m > len(self.cls):
             cap = max(self.n + m, 2 * len(self.cls))
-            for name in ("points", "cls", "inten"):
+            for name in self._NAMES:
                 old = getattr(self, name)
                 new = np.empty((cap, *old.shape[1:]), old.dtype)
                 new[: self.n] = old[: self.n]
                 setattr(self, name, new)
         rows = slice(self.n, self.n + m)
-        return self.points[rows], self.cls[rows], self.inten[rows]
+        return self.points[rows], self.cls[rows], self.inten[rows], self.rn[rows], self.nr[rows]
 
     def advance(self, k: int) -> None:
         self.n += k
 
     def cloud(self, source: str) -> AlsCloud:
         if self.n == len(self.cls):
-            return AlsCloud(self.points, self.cls, self.inten, source)
+            return AlsCloud(self.points, self.cls, self.inten, source, self.rn, self.nr)
         n = self.n  # filtered (or a header that claimed more): copy, so the spare rows are freed
-        return AlsCloud(self.points[:n].copy(), self.cls[:n].copy(), self.inten[:n].copy(), source)
+        return AlsCloud(self.points[:n].copy(), self.cls[:n].copy(), self.inten[:n].copy(), source,
+                        self.rn[:n].copy(), self.nr[:n].copy())
 
 
 PIPELINE_TOLERANCE_M = 1e-6
