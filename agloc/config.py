@@ -153,14 +153,14 @@ class CameraSensor(_Model):
     distortion: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0],
                                     description="plumb_bob k1 k2 p1 p2 k3")
     downscale: float = Field(1.0, gt=0, le=1.0, description="release image scale (Wuhan 0.5, California 0.25)")
+    time_offset_s: float = Field(0.0, ge=-1.0, le=1.0, description="camera clock offset: a frame's capture time on "
+                                 "the LiDAR/IMU clock minus its header stamp, s (Kalibr's timeshift_cam_imu)")
     max_gap_s: float | None = Field(None, gt=0, description="a larger gap between frames is flagged as an outage, "
                                     "s; default GAP_PERIODS['camera'] frame periods")
 
     def gap_limit_s(self) -> float:
         """Largest gap between frames before ``agloc bag info`` flags it, s."""
         return _gap_limit("camera", self.max_gap_s, self.rate_hz)
-    time_offset_s: float = Field(0.0, ge=-1.0, le=1.0, description="camera clock offset: a frame's capture time on "
-                                 "the LiDAR/IMU clock minus its header stamp, s (Kalibr's timeshift_cam_imu)")
 
     @field_validator("distortion")
     @classmethod
@@ -276,6 +276,9 @@ class OdometryParams(_Model):
     keyframe_max_interval_s: float = Field(1.0, gt=0, description="a keyframe at least this often, also when "
                                            "standing still, s")
     deskew: bool = Field(True, description="undistort scans with per-point time and the IMU")
+    gyro_fit_window_s: float = Field(0.3, ge=0, description="deskewing rotation from a quadratic fitted to the "
+                                     "gyro over this window around each sweep (0: the raw samples), s; it averages "
+                                     "a MEMS gyro's noise away (benchmarks/bench_accuracy.py)")
     map_voxel_m: float = Field(1.0, gt=0, description="voxel of the local Gaussian voxel map (VGICP), m")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")
     max_iterations: int = Field(20, ge=1, description="GICP iterations per scan")
@@ -439,6 +442,11 @@ class GraphParams(_Model):
                                               description="LM linear solver (chosen by benchmarks/bench_graph.py)")
     ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
     compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
+    image_poses: Literal["scans", "scans_linear", "scans_imu", "keyframes_imu"] = Field(
+        "scans", description="image poses from every scan's optimised pose: a cubic through the four scans around "
+        "each image (scans), SE(3) interpolation between the two (scans_linear), the latter with the IMU for the "
+        "sub-scan remainder (scans_imu); or IMU integration between graph keyframes (keyframes_imu); measured in "
+        "benchmarks/bench_accuracy.py")
 
 
 class PackagingParams(_Model):

@@ -24,12 +24,14 @@ from agloc.errors import AglocError, ReleaseError
 from agloc.trajectory import Trajectory, invert_T
 
 __all__ = [
+    "als_offset",
     "evaluate",
     "load_checkpoints",
     "load_release_trajectory",
     "plot_error_histogram",
     "plot_trajectory",
     "position_errors",
+    "reference_at",
     "rotation_errors_deg",
     "rpe",
 ]
@@ -275,6 +277,58 @@ def _json_safe(obj: object) -> object:
     return obj
 
 
+def reference_at(truth_dir: str | Path, sequence: str, stamps: np.ndarray) -> Trajectory:
+    """True ``T_map_lidar`` at the release's image ``stamps`` (header stamps).
+
+    Where the truth has the camera's own poses (``T_map_camera.tum``, keyed by header stamp, each the
+    pose at the frame's capture time) and the extrinsics, and every stamp is one of its frames, the
+    reference is ``T_map_camera @ T_cam_lidar`` at exactly those frames: exact at the capture time,
+    also when the camera's clock is offset from the LiDAR's. Otherwise ``T_map_lidar.tum`` is
+    interpolated at the stamps. Either is moved by the truth's ALS georeferencing offset
+    (:func:`als_offset`): the release's frame is the ALS frame, so that is where its poses belong.
+    """
+    import yaml
+
+    truth = Path(truth_dir)
+    shift = als_offset(truth)
+    q = np.asarray(stamps, dtype=np.float64)
+    cam_f, ext_f = truth / sequence / "T_map_camera.tum", truth / "extrinsics.yaml"
+    if cam_f.is_file() and ext_f.is_file() and len(q):
+        cam = Trajectory.load_tum(cam_f, frame="camera")
+        j = np.clip(np.searchsorted(cam.stamps, q), 1, len(cam) - 1) if len(cam) > 1 else np.zeros(len(q), int)
+        if len(cam) > 1:
+            j = np.where(np.abs(cam.stamps[j - 1] - q) < np.abs(cam.stamps[j] - q), j - 1, j)
+        if np.all(np.abs(cam.stamps[j] - q) < 2e-6):
+            ext = yaml.safe_load(ext_f.read_text()) or {}
+            if "T_cam_lidar" in ext:
+                T_cam_lidar = np.asarray(ext["T_cam_lidar"], dtype=np.float64)
+                poses = cam.poses[j] @ T_cam_lidar
+                poses[:, :3, 3] += shift
+                return Trajectory(q, poses, "lidar")
+    tum = truth / sequence / "T_map_lidar.tum"
+    if not tum.is_file():
+        raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
+    ref = Trajectory.load_tum(tum).interpolate(q)
+    ref.poses[:, :3, 3] += shift
+    return ref
+
+
+def als_offset(truth_dir: str | Path) -> np.ndarray:
+    """(3,) m: the ALS georeferencing offset of a truth folder (``als.yaml``'s ``als_offset_enu_m``;
+    zeros without one). The synthetic tiles were written shifted by it, so poses registered to
+    them, and checkpoints picked in them, lie shifted by it too."""
+    import yaml
+
+    f = Path(truth_dir) / "als.yaml"
+    if not f.is_file():
+        return np.zeros(3)
+    doc = yaml.safe_load(f.read_text()) or {}
+    off = np.asarray(doc.get("als_offset_enu_m", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
+    if off.shape != (3,) or not np.all(np.isfinite(off)):
+        raise AglocError(f"{f}: als_offset_enu_m needs three finite numbers (east, north, up m), got {off.tolist()}")
+    return off
+
+
 def evaluate_release_sequence(sequence_dir: str | Path, truth_dir: str | Path, *, json_out: str | Path | None = None,
                               plots_dir: str | Path | None = None, before: Trajectory | None = None,
                               observe_radius_m: float = 40.0) -> dict[str, Any]:
@@ -282,7 +336,7 @@ def evaluate_release_sequence(sequence_dir: str | Path, truth_dir: str | Path, *
 
     The truth folder holds ``<sequence>/T_map_lidar.tum`` and optionally ``checkpoints.csv``
     (``agloc synth`` writes both; a survey's reference can be brought in the same form). The
-    reference is interpolated at the release's image stamps. Returns the metrics of :func:`evaluate`
+    reference at the release's image stamps is :func:`reference_at`'s. Returns the metrics of :func:`evaluate`
     plus ``sequence``, ``reference`` and ``plots`` (PNG paths written).
     """
     import json
@@ -293,9 +347,9 @@ def evaluate_release_sequence(sequence_dir: str | Path, truth_dir: str | Path, *
     tum = truth / seq / "T_map_lidar.tum"
     if not tum.is_file():
         raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
-    ref = Trajectory.load_tum(tum).interpolate(est.stamps)
+    ref = reference_at(truth, seq, est.stamps)
     cp_file = truth / "checkpoints.csv"
-    checkpoints = load_checkpoints(cp_file)[2] if cp_file.is_file() else None
+    checkpoints = load_checkpoints(cp_file)[2] + als_offset(truth) if cp_file.is_file() else None
     metrics = evaluate(est, ref, checkpoints=checkpoints, observe_radius_m=observe_radius_m)
     metrics["sequence"] = seq
     metrics["reference"] = str(tum)

@@ -49,9 +49,11 @@ __all__ = [
     "ablation",
     "camera_trajectory",
     "gnss_to_enu",
+    "image_poses_at",
     "imu_poses_at",
     "lidar_poses_at",
     "optimize",
+    "scan_poses",
 ]
 
 
@@ -232,28 +234,43 @@ def imu_poses_at(result: GraphResult, inputs: GraphInputs, stamps: np.ndarray) -
     From keyframe k's solved pose, velocity and bias, the bias-corrected IMU samples are integrated
     (zero-order hold, the preintegration's model) up to each stamp; the mismatch of that dead
     reckoning with keyframe k+1 is spread linearly in time (right-multiplied by
-    ``Exp(s * Log(pred(t_k+1)^-1 X_k+1))``), so the poses meet both keyframes exactly. Between
-    keyframes this follows the measured angular motion, where SE(3) interpolation assumes a constant
-    twist (it matters for a helmet's head turns). Intervals without IMU samples (an outage) fall back
-    to SE(3) interpolation, as does everything when the result has no velocities (no IMU in the graph).
+    ``Exp(s * Log(pred(t_k+1)^-1 X_k+1))``), so the poses meet both keyframes exactly. Intervals
+    without IMU samples (an outage) fall back to SE(3) interpolation, as does everything when the
+    result has no velocities (no IMU in the graph). The image poses of a build come from
+    :func:`image_poses_at` (between every scan's optimised pose) instead; this is the keyframe
+    variant it was measured against.
+    """
+    traj = result.trajectory
+    q = np.asarray(stamps, dtype=np.float64)
+    if inputs.imu is None or len(inputs.imu) < 2 or not np.all(np.isfinite(result.velocities)):
+        return lidar_poses_at(traj, q)
+    return _imu_bridge(traj, result.velocities, result.biases, inputs, q)
+
+
+def _imu_bridge(nodes: Trajectory, velocities: np.ndarray, biases: np.ndarray, inputs: GraphInputs,
+                stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` by bias-corrected IMU integration from the node before each
+    stamp, its mismatch with the next node spread linearly in time (see :func:`imu_poses_at`).
+
+    nodes: ``T_map_lidar`` at the node stamps; velocities (K, 3) m/s map frame and biases (K, 6)
+    [acc, gyro] of the IMU at those stamps.
     """
     import gtsam
 
+    assert inputs.imu is not None
     q = np.asarray(stamps, dtype=np.float64)
-    traj = result.trajectory
-    out = lidar_poses_at(traj, q)  # also checks the span
-    if inputs.imu is None or len(inputs.imu) < 2 or not np.all(np.isfinite(result.velocities)):
-        return out
-    kf = traj.stamps
+    out = lidar_poses_at(nodes, q)  # also checks the span
+    kf = nodes.stamps
     T_imu_lidar = _check_rigid(inputs.T_imu_lidar, "T_imu_lidar")
-    X = traj.poses @ invert_T(T_imu_lidar)
+    X = nodes.poses @ invert_T(T_imu_lidar)
     acc = np.asarray(inputs.imu.acc, dtype=np.float64)
     gyro = np.asarray(inputs.imu.gyro, dtype=np.float64)
     g = np.array([0.0, 0.0, -inputs.imu_params.gravity_m_s2])
-    intervals = _imu_intervals(inputs.imu, kf, inputs.imu_params.max_gap_s)
     k_of = np.clip(np.searchsorted(kf, q, side="right") - 1, 0, len(kf) - 2)
+    needed = np.unique(k_of)
+    intervals = _imu_intervals(inputs.imu, kf, inputs.imu_params.max_gap_s, only=needed)
     poses = out.poses.copy()
-    for k in np.unique(k_of):
+    for k in needed:
         pieces = intervals[int(k)]
         if not pieces:
             continue
@@ -262,8 +279,8 @@ def imu_poses_at(result: GraphResult, inputs: GraphInputs, stamps: np.ndarray) -
         targets = np.r_[q[sel], tb]
         order = np.argsort(targets, kind="stable")
         preds = np.tile(X[k], (len(targets), 1, 1))
-        R, v, p = X[k, :3, :3].copy(), result.velocities[k].copy(), X[k, :3, 3].copy()
-        b_acc, b_gyro = result.biases[k, :3], result.biases[k, 3:]
+        R, v, p = X[k, :3, :3].copy(), velocities[k].copy(), X[k, :3, 3].copy()
+        b_acc, b_gyro = biases[k, :3], biases[k, 3:]
         n_done, t_cur = 0, ta
         for i, dt in pieces:
             a_w = R @ (acc[i] - b_acc) + g
@@ -285,6 +302,113 @@ def imu_poses_at(result: GraphResult, inputs: GraphInputs, stamps: np.ndarray) -
             frac = (q[n] - ta) / (tb - ta)
             poses[n] = preds[m] @ gtsam.Pose3.Expmap(frac * corr).matrix() @ T_imu_lidar
     return Trajectory(q, poses, "lidar")
+
+
+def scan_poses(optimised: Trajectory, keyframes: Trajectory, scans: Trajectory) -> Trajectory:
+    """Every scan's optimised ``T_map_lidar``: its keyframe's optimised pose plus the odometry's
+    scan-to-keyframe motion.
+
+    optimised: the graph's keyframe poses; keyframes: the same keyframes' odometry poses (same
+    stamps); scans: the odometry pose of every scan (the keyframes among them). A scan between
+    keyframes k and k+1 gets ``P_k @ (O_k^-1 @ O(t)) @ Exp(f * Log(D_k))`` with ``D_k`` the mismatch
+    of the odometry's k -> k+1 motion with the optimised one and ``f`` the time fraction, so the
+    scan poses meet both keyframes exactly and carry the registered motion in between; scans after
+    the last keyframe (its partial last interval) follow the last keyframe rigidly, and scans
+    before the first keyframe the first one.
+    """
+    import gtsam
+
+    kf = np.asarray(optimised.stamps, dtype=np.float64)
+    if len(keyframes) != len(kf) or not np.allclose(keyframes.stamps, kf, atol=1e-6):
+        raise GraphError(f"scan poses: {len(kf)} optimised keyframes but {len(keyframes)} odometry keyframes "
+                         "(or their stamps differ); the graph and the odometry files are from different runs")
+    P, O = optimised.poses, keyframes.poses
+    t = np.asarray(scans.stamps, dtype=np.float64)
+    K = len(kf)
+    k_of = np.clip(np.searchsorted(kf, t + 1e-9, side="right") - 1, 0, K - 1)
+    out = np.empty((len(t), 4, 4))
+    logD = np.zeros((max(K - 1, 0), 6))
+    for k in range(K - 1):
+        D = invert_T(P[k] @ invert_T(O[k]) @ O[k + 1]) @ P[k + 1]
+        logD[k] = gtsam.Pose3.Logmap(gtsam.Pose3(D))
+    for n in range(len(t)):
+        k = int(k_of[n])
+        pred = P[k] @ invert_T(O[k]) @ scans.poses[n]
+        if k < K - 1 and t[n] > kf[k]:
+            f = min((t[n] - kf[k]) / (kf[k + 1] - kf[k]), 1.0)
+            pred = pred @ gtsam.Pose3.Expmap(f * logD[k]).matrix()
+        out[n] = pred
+    return Trajectory(t, out, "lidar")
+
+
+def cubic_poses_at(nodes: Trajectory, stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` by cubic interpolation through the four nodes around each.
+
+    In the frame of the node just before a stamp, the rotation vectors and positions of the nodes
+    i-1 .. i+2 are interpolated by the cubic through them (Lagrange, any spacing); at the ends the
+    four nearest nodes are used, and where their spacing is uneven (a gap: the longest of the three
+    intervals over 2.5 times the shortest) slerp between the two around the stamp. Where scans are 0.1 s apart, slerp's constant-rate assumption is
+    off by ``alpha * dt^2 / 8`` when the turn rate changes (0.05 deg entering a corner at
+    0.7 rad/s^2); the cubic follows the change and is left with the third derivative.
+    """
+    import gtsam
+
+    q = np.asarray(stamps, dtype=np.float64)
+    out = lidar_poses_at(nodes, q)  # also checks the span
+    n = len(nodes)
+    if n < 4:
+        return out
+    ts, P = nodes.stamps, nodes.poses
+    i_of = np.clip(np.searchsorted(ts, q, side="right") - 1, 0, n - 2)
+    poses = out.poses.copy()
+    for i in np.unique(i_of):
+        sel = np.flatnonzero(i_of == i)
+        j0 = int(np.clip(i - 1, 0, n - 4))
+        idx = np.arange(j0, j0 + 4)
+        gaps = np.diff(ts[idx])
+        if gaps.max() > 2.5 * gaps.min():
+            continue
+        Ri = P[i, :3, :3]
+        rv = np.stack([gtsam.Rot3.Logmap(gtsam.Rot3(Ri.T @ P[j, :3, :3])) for j in idx])
+        pos = P[idx, :3, 3]
+        tj = ts[idx] - ts[i]
+        x = q[sel] - ts[i]
+        # Lagrange basis of the four nodes at x: (len(sel), 4)
+        L = np.ones((len(sel), 4))
+        for a in range(4):
+            for b in range(4):
+                if a != b:
+                    L[:, a] *= (x - tj[b]) / (tj[a] - tj[b])
+        r = L @ rv
+        for m, nn in enumerate(sel):
+            poses[nn, :3, :3] = Ri @ gtsam.Rot3.Expmap(r[m]).matrix()
+        poses[sel, :3, 3] = L @ pos
+    return Trajectory(q, poses, nodes.frame)
+
+
+def image_poses_at(scans: Trajectory, stamps: np.ndarray, *, result: GraphResult | None = None,
+                   inputs: GraphInputs | None = None, method: str = "scans") -> Trajectory:
+    """``T_map_lidar`` at image ``stamps`` between the optimised scan poses around each.
+
+    method ``scans``: cubic through the four scans around the stamp (:func:`cubic_poses_at`);
+    ``scans_linear``: SE(3) interpolation (slerp + linear) between the two scans; ``scans_imu``:
+    the sub-scan remainder follows the bias-corrected IMU between the two scan poses
+    (:func:`imu_poses_at`'s bridge, node velocities and biases from the keyframes; needs a graph
+    result with velocities, else linear). Measured in benchmarks/bench_accuracy.py.
+    """
+    q = np.asarray(stamps, dtype=np.float64)
+    if method == "scans":
+        return cubic_poses_at(scans, q)
+    if method not in ("scans_linear", "scans_imu"):
+        raise GraphError(f"image poses: unknown method {method!r} (scans, scans_linear, scans_imu)")
+    if (method == "scans_linear" or result is None or inputs is None or inputs.imu is None or len(inputs.imu) < 2
+            or not np.all(np.isfinite(result.velocities))):
+        return lidar_poses_at(scans, q)
+    kf = result.trajectory.stamps
+    ts = np.clip(scans.stamps, kf[0], kf[-1])
+    vel = np.column_stack([np.interp(ts, kf, result.velocities[:, i]) for i in range(3)])
+    k_of = np.clip(np.searchsorted(kf, ts, side="right") - 1, 0, len(kf) - 1)
+    return _imu_bridge(scans, vel, result.biases[k_of], inputs, q)
 
 
 # --------------------------------------------------------------------------------------------
@@ -363,16 +487,22 @@ def _imu_preintegration_params(p: ImuSensor, params: GraphParams) -> Any:
     return pp
 
 
-def _imu_intervals(imu: ImuData, stamps: np.ndarray, max_gap_s: float) -> list[list[tuple[int, float]]]:
-    """Per keyframe interval [t_k, t_k+1]: (sample index, dt) pieces, or [] if the IMU has a gap there.
+def _imu_intervals(imu: ImuData, stamps: np.ndarray, max_gap_s: float,
+                   only: np.ndarray | None = None) -> list[list[tuple[int, float]]]:
+    """Per keyframe interval [t_k, t_k+1]: (sample index, dt) pieces, or [] if the IMU has a gap there
+    (or, with ``only``, if k is not among those intervals).
 
     Sample i's measurement is held from its stamp to the next sample's stamp (zero-order hold).
     """
     ts = np.asarray(imu.stamps, dtype=np.float64)
     n = len(ts)
     out: list[list[tuple[int, float]]] = []
+    wanted = None if only is None else set(int(k) for k in only)
     for k in range(len(stamps) - 1):
         ta, tb = stamps[k], stamps[k + 1]
+        if wanted is not None and k not in wanted:
+            out.append([])
+            continue
         if n == 0 or ts[0] > ta + max_gap_s or ts[-1] < tb - max_gap_s:
             out.append([])
             continue

@@ -84,12 +84,18 @@ class OdometryResult:
     """Keyframe poses ``T_map_lidar`` (at mid-sweep stamps), the edges between consecutive keyframes,
     one npz file per keyframe (points_lidar (M, 3) float32 in the keyframe's LiDAR frame, ground (M,)
     bool, stamp, T_map_lidar, index; see ``load_keyframe_cloud``; empty when no keyframe_dir was
-    given), and run statistics (scans, keyframes, not_converged, large_corrections, scans_per_s, ...)."""
+    given), and run statistics (scans, keyframes, not_converged, large_corrections, scans_per_s, ...).
+
+    scans: ``T_map_lidar`` of every scan at its mid-sweep stamp (the keyframes among them), the
+    odometry's scan-to-map poses; with the keyframes' optimised poses they give every scan an
+    optimised pose (``agloc.graph.scan_poses``), which the image poses are interpolated between.
+    None where an older work folder has no scans file."""
 
     keyframes: Trajectory
     edges: list[RelativePose]
     keyframe_clouds: list[Path]
     stats: dict[str, Any] = field(default_factory=dict)
+    scans: Trajectory | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -111,23 +117,35 @@ def constant_velocity(twist: np.ndarray) -> MotionModel:
     return model
 
 
-def _gyro_rotation(imu: ImuData, R_lidar_imu: np.ndarray, t0: float, t1: float) -> Slerp | None:
+def _gyro_rotation(imu: ImuData, R_lidar_imu: np.ndarray, t0: float, t1: float,
+                   fit_window_s: float = 0.0) -> Slerp | None:
     """Rotation of the LiDAR frame from t0 to t in [t0, t1] from integrated gyro rates.
 
     Returns a Slerp over time offsets (s since t0) giving ``R_start_t`` in the LiDAR frame, or None
-    when the IMU does not cover [t0, t1]. The gyro is taken at interval midpoints (linear interpolation).
+    when the IMU does not cover [t0, t1]. The gyro is taken at interval midpoints (linear
+    interpolation), or, with ``fit_window_s`` > 0, from a quadratic in time fitted per axis to the
+    samples of a window that long centred on [t0, t1] (at least [t0, t1] itself): a MEMS gyro's white
+    noise (2e-3 rad/s/sqrt(Hz): 0.03 deg over half a sweep) bends each deskewed sweep by as much as
+    the registration's own error, the fit averages it away and keeps the turn rate's change.
     """
     if len(imu) < 2 or imu.stamps[0] > t0 or imu.stamps[-1] < t1 or t1 <= t0:
         return None
+    pad = max(0.0, 0.5 * (fit_window_s - (t1 - t0)))
     # only the samples around [t0, t1] matter (linear interpolation between neighbours): slicing them
     # first keeps this O(log n) in the sequence's IMU length instead of O(n) per sweep
-    lo = max(int(np.searchsorted(imu.stamps, t0, side="right")) - 1, 0)
-    hi = min(int(np.searchsorted(imu.stamps, t1, side="left")) + 1, len(imu))
+    lo = max(int(np.searchsorted(imu.stamps, t0 - pad, side="right")) - 1, 0)
+    hi = min(int(np.searchsorted(imu.stamps, t1 + pad, side="left")) + 1, len(imu))
     stamps, gyro = imu.stamps[lo:hi], imu.gyro[lo:hi]
     inner = stamps[(stamps > t0) & (stamps < t1)]
     grid = np.concatenate([[t0], inner, [t1]])
     mid = 0.5 * (grid[1:] + grid[:-1])
-    w = np.column_stack([np.interp(mid, stamps, gyro[:, k]) for k in range(3)])
+    if fit_window_s > 0 and len(stamps) >= 8:
+        tc = 0.5 * (t0 + t1)
+        V = np.vander(stamps - tc, 3)
+        coef, *_ = np.linalg.lstsq(V, gyro, rcond=None)
+        w = np.vander(mid - tc, 3) @ coef
+    else:
+        w = np.column_stack([np.interp(mid, stamps, gyro[:, k]) for k in range(3)])
     steps = Rotation.from_rotvec(w * np.diff(grid)[:, None]).as_matrix()
     cum = np.empty((len(grid), 3, 3))
     cum[0] = np.eye(3)
@@ -139,11 +157,12 @@ def _gyro_rotation(imu: ImuData, R_lidar_imu: np.ndarray, t0: float, t1: float) 
 
 
 def imu_motion(imu: ImuData, T_imu_lidar: np.ndarray, t0: float, duration_s: float,
-               velocity_lidar: np.ndarray) -> MotionModel | None:
-    """Motion model over [t0, t0 + duration]: rotation from the gyro, translation ``t * velocity_lidar``
-    (m/s in the LiDAR frame at t0). None when the IMU does not cover the interval."""
+               velocity_lidar: np.ndarray, fit_window_s: float = 0.0) -> MotionModel | None:
+    """Motion model over [t0, t0 + duration]: rotation from the gyro (fitted over ``fit_window_s``,
+    see ``_gyro_rotation``), translation ``t * velocity_lidar`` (m/s in the LiDAR frame at t0). None
+    when the IMU does not cover the interval."""
     R_lidar_imu = invert_T(np.asarray(T_imu_lidar, dtype=np.float64))[:3, :3]
-    slerp = _gyro_rotation(imu, R_lidar_imu, t0, t0 + max(duration_s, 1e-6))
+    slerp = _gyro_rotation(imu, R_lidar_imu, t0, t0 + max(duration_s, 1e-6), fit_window_s)
     if slerp is None:
         return None
     v = np.asarray(velocity_lidar, dtype=np.float64).reshape(3)
@@ -407,7 +426,7 @@ def _prepare_sweep(first: LidarScan, t_mid: float, twist: np.ndarray, imu: ImuDa
         model: MotionModel | None = None
         duration = float(np.max(first.time_offset))
         if imu is not None:
-            model = imu_motion(imu, T_imu_lidar, first.stamp, duration, twist[3:])
+            model = imu_motion(imu, T_imu_lidar, first.stamp, duration, twist[3:], params.gyro_fit_window_s)
         if model is None:
             model = constant_velocity(twist)
         T_mid_first = invert_T(model(np.array([t_mid]))[0])
@@ -486,6 +505,8 @@ def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar:
     kf_stamps: list[float] = []
     kf_poses: list[np.ndarray] = []
     kf_paths: list[Path] = []
+    scan_stamps: list[float] = []
+    scan_poses: list[np.ndarray] = []
     edges: list[RelativePose] = []
     n_scans = 0
     n_not_converged = 0
@@ -594,6 +615,8 @@ def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar:
             T_map_last_kf = T_map_cur.copy()
             travel_since_kf = 0.0
 
+        scan_stamps.append(t_ref)
+        scan_poses.append(T_map_cur.copy())
         T_map_prev = T_map_cur
         t_prev = t_ref
         n_scans += 1
@@ -619,4 +642,5 @@ def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar:
     }
     log.info("odometry: %d scans, %d keyframes, %.1f scans/s", n_scans, len(kf_stamps), stats["scans_per_s"])
     traj = Trajectory(np.asarray(kf_stamps), np.asarray(kf_poses).reshape(-1, 4, 4), "lidar")
-    return OdometryResult(traj, edges, kf_paths, stats)
+    scans_traj = Trajectory(np.asarray(scan_stamps), np.asarray(scan_poses).reshape(-1, 4, 4), "lidar")
+    return OdometryResult(traj, edges, kf_paths, stats, scans_traj)

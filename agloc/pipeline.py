@@ -586,7 +586,7 @@ def image_poses(ctx: SequenceContext, res: Any, inputs: Any, method: str | None 
         keep = (capture >= scans.stamps[0]) & (capture <= scans.stamps[-1])
         if not keep.any():
             return None
-        poses = image_poses_at(scans, capture[keep], result=res, inputs=inputs, use_imu=method == "scans_imu")
+        poses = image_poses_at(scans, capture[keep], result=res, inputs=inputs, method=method)
     return Trajectory(cam[keep], poses.poses, "lidar")
 
 

@@ -162,3 +162,39 @@ def test_cli_eval_prints_table_and_writes_json_and_plots(tmp_path: Path) -> None
     res = CliRunner().invoke(app, ["eval", str(tmp_path / "release" / "seq02"), "--truth", str(tmp_path / "truth")])
     assert res.exit_code == 1
     assert "T_map_lidar.tum" in res.output
+
+
+def test_reference_at_images_uses_the_camera_truth_and_the_als_offset(tmp_path: Path) -> None:
+    """At image stamps the reference is the camera truth (its pose at capture time, keyed by header
+    stamp) moved into the LiDAR frame, shifted by the ALS offset; elsewhere T_map_lidar is
+    interpolated, also shifted."""
+    import yaml
+
+    from agloc.evaluation import als_offset, reference_at
+    from agloc.trajectory import invert_T
+
+    truth = tmp_path / "truth"
+    (truth / "s").mkdir(parents=True)
+    lidar = _track(50)
+    lidar = Trajectory(1000.0 + np.arange(50) * 0.1, lidar.poses)
+    lidar.save_tum(truth / "s" / "T_map_lidar.tum")
+    T_cam_lidar = make_T(Rotation.from_euler("xyz", [90, 0, 90], degrees=True).as_matrix(), np.array([0.1, 0, 0]))
+    # frames captured 0.02 s after their header stamps: the camera truth holds the capture poses
+    stamps = 1000.0 + np.arange(2, 40) * 0.1 + 0.03
+    cam = lidar.interpolate(stamps + 0.02).transformed(invert_T(T_cam_lidar), "camera")
+    Trajectory(stamps, cam.poses, "camera").save_tum(truth / "s" / "T_map_camera.tum")
+    (truth / "extrinsics.yaml").write_text(yaml.safe_dump({"T_cam_lidar": T_cam_lidar.tolist()}))
+    off = [1.5, -1.0, 0.25]
+    (truth / "als.yaml").write_text(yaml.safe_dump({"als_offset_enu_m": off}))
+    np.testing.assert_allclose(als_offset(truth), off)
+    ref = reference_at(truth, "s", stamps[::3])
+    want = lidar.interpolate(stamps[::3] + 0.02).poses
+    np.testing.assert_allclose(ref.poses[:, :3, :3], want[:, :3, :3], atol=1e-6)
+    np.testing.assert_allclose(ref.positions, want[:, :3, 3] + off, atol=1e-5)
+    np.testing.assert_allclose(ref.stamps, stamps[::3])
+    other = reference_at(truth, "s", np.array([1001.0, 1002.05]))  # not camera frames
+    np.testing.assert_allclose(other.positions, lidar.interpolate(np.array([1001.0, 1002.05])).positions + off,
+                               atol=1e-5)
+    (truth / "als.yaml").write_text(yaml.safe_dump({"als_offset_enu_m": [1.0, 2.0]}))
+    with pytest.raises(AglocError, match="three finite numbers"):
+        als_offset(truth)

@@ -24,9 +24,11 @@ from agloc.graph import (
     ablation,
     camera_trajectory,
     gnss_to_enu,
+    image_poses_at,
     imu_poses_at,
     lidar_poses_at,
     optimize,
+    scan_poses,
 )
 from agloc.sensors import STATUS_FIX, STATUS_NO_FIX, GnssData, ImuData
 from agloc.trajectory import Trajectory, invert_T, make_T
@@ -343,3 +345,44 @@ def test_imu_transfer_beats_se3_interpolation_between_keyframes(scene: Scene, fu
     T_cam_lidar = make_T(np.eye(3), np.array([0.0, 0.1, -0.1]))
     cams = camera_trajectory(by_imu, img, T_cam_lidar)
     np.testing.assert_allclose(cams.poses, by_imu.poses @ invert_T(T_cam_lidar), atol=1e-12)
+
+
+def test_scan_poses_carry_the_registered_motion_between_keyframes(scene: Scene) -> None:
+    """Every scan gets its keyframe's optimised pose plus the odometry's scan-to-keyframe motion, with
+    the odometry's drift against the next keyframe spread out: the scans meet the keyframes exactly,
+    follow the truth in between to the odometry's own noise, and the images between two scans land
+    within millimetres."""
+    rng = np.random.default_rng(3)
+    stamps = np.arange(scene.truth_dense.stamps[0], scene.truth_dense.stamps[-1], 0.1)
+    truth = scene.truth_dense.interpolate(stamps)
+    kf = stamps[:-3:2]  # keyframes among the scans, every 1.6 m; the last 0.2 s a partial interval
+    optimised = Trajectory(kf, truth.poses[:-3:2])
+    # odometry: the true scan-to-scan motion with a drift (0.3 % of the distance, 0.01 deg/s of yaw)
+    # and a little noise on each step
+    steps = invert_T(truth.poses[:-1]) @ truth.poses[1:]
+    O = [truth.poses[0] @ _exp_se3(np.r_[0.0, 0.0, 0.01, 0.5, -0.3, 0.1])]  # the odometry's own frame
+    for S in steps:
+        xi = np.r_[rng.normal(0, 2e-5, 3), rng.normal(0, 3e-4, 3)]
+        xi[2] += np.radians(0.01) * 0.1
+        xi[3:] += 0.003 * S[:3, 3]
+        O.append(O[-1] @ S @ _exp_se3(xi))
+    odom = Trajectory(stamps, np.stack(O))
+    odom_kf = Trajectory(kf, odom.poses[np.searchsorted(stamps, kf)])
+    out = scan_poses(optimised, odom_kf, odom)
+    at_kf = np.searchsorted(stamps, kf)
+    np.testing.assert_allclose(out.poses[at_kf], optimised.poses, atol=1e-9)
+    d, r = _errors(out, truth)
+    tail = stamps > kf[-1]
+    assert d[~tail].max() < 3e-3 and r.max() < 0.01, (d[~tail].max(), r.max())
+    assert tail.any() and d[tail].max() < 1e-2  # after the last keyframe: the odometry (1.6 m) from the last one
+    # images between the scans: the cubic through four scans follows the turns, where slerp between
+    # two (0.1 s apart) cuts the corners
+    img = np.arange(kf[0] + 0.013, stamps[-1], 1 / 15.0)
+    ref = scene.truth_dense.interpolate(img)
+    d_c, r_c = _errors(image_poses_at(out, img), ref)
+    d_l, r_l = _errors(image_poses_at(out, img, method="scans_linear"), ref)
+    assert d_c.max() < 1e-2 and r_c.max() < 0.01, (d_c.max(), r_c.max())
+    assert r_c.max() < 0.5 * r_l.max(), (r_c.max(), r_l.max())
+    np.testing.assert_allclose(image_poses_at(out, stamps[5:9]).poses, out.poses[5:9], atol=1e-9)
+    with pytest.raises(GraphError, match="different runs"):
+        scan_poses(optimised, Trajectory(kf[:-1], odom_kf.poses[:-1]), odom)

@@ -1,0 +1,171 @@
+"""Accuracy across platforms: for each profile (urbannav, urbanloco, helmet) and IMU grade (tactical,
+MEMS), simulate a city with an ALS georeferencing offset, changed buildings and a camera clock offset,
+build it without Prefect (``agloc.pipeline.run_sequence``) and compare the released image poses with
+the truth.
+
+    .venv/bin/python benchmarks/bench_accuracy.py [--length-m 600] [--profiles urbannav,urbanloco,helmet]
+        [--grades tactical,mems] [--out /tmp/agloc-bench-accuracy] [--keep-city] [--seed 1]
+        [--method scans|scans_linear|scans_imu|keyframes_imu] [--json FILE]
+
+Per row: position mean / p95 / max (m), rotation mean / p95 / max (deg) of every released image pose
+(against ``truth/<seq>/T_map_camera.tum`` at its capture time, moved by the ALS offset: the release's
+frame is the ALS frame), the share of images whose position error is within 2 sigma of the released
+``poses_sigma.txt`` (and the same for rotation), the error of the first 10 s and the last 2 s of the
+drive, and the build time (all stages, packaging included). Target of every row (issue 16): position
+mean <= 0.03 m and max <= 0.10 m, rotation mean <= 0.03 deg and max <= 0.15 deg, 2-sigma coverage
+between 90 and 99 %.
+
+``--method`` re-solves the graph of the built rows (no rebuild) and compares the image-pose methods
+of ``processing.graph.image_poses`` on them: the measurement that chose ``scans``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+ALS_OFFSET = (1.2, -0.8, 0.3)
+EPOCH_CHANGE = 0.1
+CAMERA_TIME_OFFSET_S = 0.012
+TARGET = {"pos_mean": 0.03, "pos_max": 0.10, "rot_mean": 0.03, "rot_max": 0.15, "cov_lo": 0.90, "cov_hi": 0.99}
+
+
+def simulate_city(out: Path, profile: str, grade: str, length_m: float, seed: int, keep: bool) -> Path:
+    """The city folder of one row (simulated again unless ``keep`` and it exists)."""
+    from agloc.synthetic import simulate
+
+    city = out / f"{profile}-{grade}-{int(length_m)}m-seed{seed}"
+    if keep and (city / "city.yaml").is_file():
+        return city
+    shutil.rmtree(city, ignore_errors=True)
+    t0 = time.perf_counter()
+    simulate(city, length_m=length_m, seed=seed, profile=profile, imu_grade=grade, als_offset_enu=ALS_OFFSET,
+             epoch_change=EPOCH_CHANGE, camera_time_offset_s=CAMERA_TIME_OFFSET_S)
+    print(f"  simulated {city.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return city
+
+
+def row_metrics(seq_dir: Path, truth: Path, duration_s: float | None = None) -> dict[str, Any]:
+    """Image-pose errors of a released sequence against the truth, with the 2-sigma coverage."""
+    from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
+
+    est = load_release_trajectory(seq_dir)
+    ref = reference_at(truth, seq_dir.name, est.stamps)
+    sig = np.loadtxt(seq_dir / "poses_sigma.txt", ndmin=2)
+    return error_metrics(est.stamps, position_errors(est, ref), rotation_errors_deg(est, ref), sig[:, 0], sig[:, 1])
+
+
+def error_metrics(stamps: np.ndarray, pe: np.ndarray, re: np.ndarray, sig_p: np.ndarray,
+                  sig_r: np.ndarray) -> dict[str, Any]:
+    t = stamps - stamps[0]
+    first, last = t < 10.0, t > t[-1] - 2.0
+    return {
+        "n": int(len(pe)),
+        "pos_mean": float(pe.mean()), "pos_p95": float(np.percentile(pe, 95)), "pos_max": float(pe.max()),
+        "rot_mean": float(re.mean()), "rot_p95": float(np.percentile(re, 95)), "rot_max": float(re.max()),
+        "cov_pos": float(np.mean(pe <= 2 * sig_p)), "cov_rot": float(np.mean(re <= 2 * sig_r)),
+        "first10s_pos_max": float(pe[first].max()), "last2s_pos_max": float(pe[last].max()),
+        "first10s_rot_max": float(re[first].max()), "last2s_rot_max": float(re[last].max()),
+    }
+
+
+def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path]:
+    from agloc.pipeline import SequenceContext, run_sequence
+
+    work, rel = out / "work" / city.name, out / "releases" / city.name
+    shutil.rmtree(work, ignore_errors=True)
+    shutil.rmtree(rel, ignore_errors=True)
+    ctx = SequenceContext(city / "city.yaml", "seq01", work)
+    t0 = time.perf_counter()
+    run_sequence(ctx, rel)
+    build_s = time.perf_counter() - t0
+    seq = rel / "synthetic" / "seq01"
+    return row_metrics(seq, city / "truth"), build_s, work
+
+
+def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
+    """Every image-pose method on a built row's graph (re-solved), errors at every camera frame."""
+    from agloc import pipeline as pl
+    from agloc.evaluation import position_errors, reference_at, rotation_errors_deg
+    from agloc.graph import optimize
+
+    ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
+    inputs = pl.graph_inputs(ctx, pl.load_json_records(ctx.work / "registration"),
+                             pl.load_json_records(ctx.work / "loops"))
+    res = optimize(inputs, ctx.city.processing.graph)
+    out = {}
+    for method in ("keyframes_imu", "scans_linear", "scans_imu", "scans"):
+        est = pl.image_poses(ctx, res, inputs, method=method)
+        assert est is not None
+        ref = reference_at(city / "truth", "seq01", est.stamps)
+        sp = np.interp(est.stamps, res.trajectory.stamps, res.sigma_position_m)
+        sr = np.interp(est.stamps, res.trajectory.stamps, res.sigma_rotation_deg)
+        out[method] = error_metrics(est.stamps, position_errors(est, ref), rotation_errors_deg(est, ref), sp, sr)
+    return out
+
+
+def _ok(m: dict[str, Any]) -> bool:
+    return (m["pos_mean"] <= TARGET["pos_mean"] and m["pos_max"] <= TARGET["pos_max"]
+            and m["rot_mean"] <= TARGET["rot_mean"] and m["rot_max"] <= TARGET["rot_max"]
+            and all(TARGET["cov_lo"] <= m[k] <= TARGET["cov_hi"] for k in ("cov_pos", "cov_rot")))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--length-m", type=float, default=600.0)
+    ap.add_argument("--profiles", default="urbannav,urbanloco,helmet")
+    ap.add_argument("--grades", default="tactical,mems")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/agloc-bench-accuracy"))
+    ap.add_argument("--keep-city", action="store_true", help="reuse cities simulated before in --out")
+    ap.add_argument("--methods", action="store_true", help="also compare the image-pose methods on each row")
+    ap.add_argument("--json", type=Path, help="write the rows as JSON here")
+    args = ap.parse_args()
+
+    rows = []
+    for profile in args.profiles.split(","):
+        for grade in args.grades.split(","):
+            print(f"{profile} / {grade}:", flush=True)
+            city = simulate_city(args.out, profile, grade, args.length_m, args.seed, args.keep_city)
+            m, build_s, work = build_row(city, args.out)
+            row: dict[str, Any] = {"profile": profile, "imu": grade, "build_s": build_s, **m}
+            if args.methods:
+                row["methods"] = compare_methods(city, work)
+            rows.append(row)
+            print(f"  built in {build_s:.0f} s: position mean {m['pos_mean']:.4f} max {m['pos_max']:.4f} m, "
+                  f"rotation mean {m['rot_mean']:.4f} max {m['rot_max']:.4f} deg", flush=True)
+    print()
+    print(f"{args.length_m:.0f} m cities, seed {args.seed}, ALS offset {ALS_OFFSET} m, epoch change {EPOCH_CHANGE}, "
+          f"camera clock offset {CAMERA_TIME_OFFSET_S} s")
+    print("| profile | IMU | images | position mean / p95 / max (m) | rotation mean / p95 / max (deg) | "
+          "within 2σ position / rotation | first 10 s / last 2 s max (m) | build (s) | target |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['profile']} | {r['imu']} | {r['n']} | {r['pos_mean']:.3f} / {r['pos_p95']:.3f} / "
+              f"{r['pos_max']:.3f} | {r['rot_mean']:.3f} / {r['rot_p95']:.3f} / {r['rot_max']:.3f} | "
+              f"{100 * r['cov_pos']:.1f} / {100 * r['cov_rot']:.1f} % | {r['first10s_pos_max']:.3f} / "
+              f"{r['last2s_pos_max']:.3f} | {r['build_s']:.0f} | {'met' if _ok(r) else 'missed'} |")
+    if args.methods:
+        print()
+        print("| profile | IMU | method | position mean / max (m) | rotation mean / p95 / max (deg) |")
+        print("|---|---|---|---|---|")
+        for r in rows:
+            for name, m in r["methods"].items():
+                print(f"| {r['profile']} | {r['imu']} | {name} | {m['pos_mean']:.4f} / {m['pos_max']:.4f} | "
+                      f"{m['rot_mean']:.4f} / {m['rot_p95']:.4f} / {m['rot_max']:.4f} |")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
