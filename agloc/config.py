@@ -288,9 +288,11 @@ class OdometryParams(_Model):
     keyframe_voxel_m: float = Field(0.2, gt=0, description="voxel of the stored keyframe clouds, m")
     sensor_height_m: float | None = Field(None, gt=0, description="LiDAR height above the road, a hint for "
                                           "ground segmentation, m (None: estimated per scan)")
-    min_sigma_translation_m: float = Field(0.01, gt=0, description="edge information is capped so no "
-                                           "direction is surer than this per keyframe edge, m")
-    min_sigma_rotation_deg: float = Field(0.02, gt=0, description="the same cap for rotation, degrees")
+    min_sigma_translation_m: float = Field(0.004, gt=0, description="sigma of the surest translation direction "
+                                           "of each keyframe edge (the GICP Hessian gives the shape), m; the "
+                                           "edges' true errors on the synthetic cities are 1-6 mm")
+    min_sigma_rotation_deg: float = Field(0.008, gt=0, description="the same for rotation, degrees (true errors "
+                                          "0.006-0.01 deg); whichever of the two is reached first sets the scale")
     num_threads: int = Field(2, ge=1, le=64, description="threads for small_gicp (the odometry stage runs alone: 2 measured 16 % faster than 1 on 2 cores)")
 
 
@@ -432,6 +434,11 @@ class GraphParams(_Model):
     gnss_max_dt_s: float = Field(0.25, gt=0, description="a fix farther than this from every keyframe is skipped, s")
     gnss_velocity_sigma_m_s: float = Field(0.5, ge=0, description="velocity uncertainty used to inflate a fix "
                                            "moved to its nearest keyframe's stamp, m/s")
+    aerial_information_scale: float = Field(0.12, gt=0, le=1, description="the ALS registration priors' "
+                                            "information is multiplied by this: overlapping submaps share keyframes "
+                                            "and the ALS's own errors are correlated over tens of metres, so the "
+                                            "priors are not independent (at 1 the released sigmas covered 57 % of "
+                                            "the errors at 2 sigma on a tactical-IMU city; benchmarks/bench_accuracy.py)")
     bias_prior_acc_sigma: float = Field(0.1, gt=0, description="prior 1-sigma of the first accelerometer bias, m/s^2")
     bias_prior_gyro_sigma: float = Field(0.01, gt=0, description="prior 1-sigma of the first gyroscope bias, rad/s")
     imu_integration_sigma: float = Field(1e-4, gt=0, description="preintegration position integration noise")
@@ -442,11 +449,12 @@ class GraphParams(_Model):
                                               description="LM linear solver (chosen by benchmarks/bench_graph.py)")
     ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
     compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
-    image_poses: Literal["scans", "scans_linear", "scans_imu", "keyframes_imu"] = Field(
-        "scans", description="image poses from every scan's optimised pose: a cubic through the four scans around "
+    image_poses: Literal["auto", "scans", "scans_linear", "scans_imu", "keyframes_imu"] = Field(
+        "auto", description="image poses from every scan's optimised pose: a cubic through the four scans around "
         "each image (scans), SE(3) interpolation between the two (scans_linear), the latter with the IMU for the "
-        "sub-scan remainder (scans_imu); or IMU integration between graph keyframes (keyframes_imu); measured in "
-        "benchmarks/bench_accuracy.py")
+        "sub-scan remainder (scans_imu), auto: scans_imu for a gyro of at most 5e-4 rad/s/sqrt(Hz) else scans; "
+        "or IMU integration between graph keyframes (keyframes_imu, the former method); measured in "
+        "benchmarks/bench_accuracy.py and agloc.graph.AUTO_IMU_GYRO_DENSITY")
 
 
 class PackagingParams(_Model):

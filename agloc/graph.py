@@ -386,21 +386,33 @@ def cubic_poses_at(nodes: Trajectory, stamps: np.ndarray) -> Trajectory:
     return Trajectory(q, poses, nodes.frame)
 
 
+AUTO_IMU_GYRO_DENSITY = 5.0e-4
+"""rad/s/sqrt(Hz): image poses use the IMU between scans (``scans_imu``) for gyros at most this noisy,
+a cubic through the scans (``scans``) otherwise (method ``auto``). Measured on a 600 m city, the
+same city with each IMU: tactical (1.7e-4) rotation mean / max 0.0187 / 0.056 deg with the IMU,
+0.0193 / 0.103 with the cubic; MEMS (2e-3) 0.036 / 0.107 with the IMU, 0.024 / 0.076 with the cubic
+(IMU integration between keyframes, the former method: 0.047 / 0.172)."""
+
+
 def image_poses_at(scans: Trajectory, stamps: np.ndarray, *, result: GraphResult | None = None,
-                   inputs: GraphInputs | None = None, method: str = "scans") -> Trajectory:
+                   inputs: GraphInputs | None = None, method: str = "auto") -> Trajectory:
     """``T_map_lidar`` at image ``stamps`` between the optimised scan poses around each.
 
-    method ``scans``: cubic through the four scans around the stamp (:func:`cubic_poses_at`);
+    method ``auto``: ``scans_imu`` where the IMU's gyro noise density is at most
+    :data:`AUTO_IMU_GYRO_DENSITY`, else ``scans``; ``scans``: cubic through the four scans around the stamp (:func:`cubic_poses_at`);
     ``scans_linear``: SE(3) interpolation (slerp + linear) between the two scans; ``scans_imu``:
     the sub-scan remainder follows the bias-corrected IMU between the two scan poses
     (:func:`imu_poses_at`'s bridge, node velocities and biases from the keyframes; needs a graph
     result with velocities, else linear). Measured in benchmarks/bench_accuracy.py.
     """
     q = np.asarray(stamps, dtype=np.float64)
+    if method == "auto":
+        good_gyro = inputs is not None and inputs.imu_params.gyro_noise_density <= AUTO_IMU_GYRO_DENSITY
+        method = "scans_imu" if good_gyro else "scans"
     if method == "scans":
         return cubic_poses_at(scans, q)
     if method not in ("scans_linear", "scans_imu"):
-        raise GraphError(f"image poses: unknown method {method!r} (scans, scans_linear, scans_imu)")
+        raise GraphError(f"image poses: unknown method {method!r} (auto, scans, scans_linear, scans_imu)")
     if (method == "scans_linear" or result is None or inputs is None or inputs.imu is None or len(inputs.imu) < 2
             or not np.all(np.isfinite(result.velocities))):
         return lidar_poses_at(scans, q)
@@ -605,7 +617,8 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
         for a in inputs.aerial:
             k = int(a.keyframe)
             T_b = _check_rigid(a.T_map_lidar, f"aerial prior on keyframe {k}") @ T_lidar_imu
-            model = _information_model(to_body_info(a.information), f"aerial prior on keyframe {k}")
+            info = np.asarray(a.information, dtype=np.float64) * params.aerial_information_scale
+            model = _information_model(to_body_info(info), f"aerial prior on keyframe {k}")
             graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_b), model))
             counts["aerial"] += 1
             touched[k] = True

@@ -6,8 +6,8 @@ from a constant-velocity model), downsampled, registered to a local ``small_gicp
 starting from a motion prediction, then inserted into that map (old voxels expire by LRU, so memory
 stays bounded). The first pose comes from the reference INS/GNSS trajectory ``initial`` (which may be
 metres off: only relative motion is estimated here). Every ``keyframe_distance_m`` of travel a
-keyframe is kept: its pose, an edge to the previous keyframe with a 6x6 information matrix from the
-GICP Hessian, and its deskewed cloud with ground labels written to an npz file (by a worker process
+keyframe is kept: its pose, an edge to the previous keyframe with a 6x6 information matrix shaped
+like the GICP Hessian, and its deskewed cloud with ground labels written to an npz file (by a worker process
 when there are two threads or more: see ``run_odometry``). Scans are consumed one at a time and
 never held, so sequences of any length run in bounded memory.
 
@@ -354,24 +354,26 @@ def _edge_information(H: np.ndarray, error: float, n_inliers: int, params: Odome
     """(6, 6) information of a keyframe's pose from small_gicp's Hessian, GTSAM [rot, trans] order.
 
     small_gicp sums ``J^T M J`` with covariances normalised to a fixed shape, so H's scale is not
-    metric. It is first rescaled so the mean Mahalanobis residual per inlier matches its expected
-    value of 3 (the residual spread actually observed), then uniformly shrunk so that no direction is
-    more certain than ``min_sigma_translation_m`` / ``min_sigma_rotation_deg``: GICP residuals are far
-    from independent, and a uniform factor keeps the shape (weak, degenerate directions stay weak).
+    metric; only its shape (which directions the scene constrains, and how much less the weak ones)
+    is kept. It is scaled uniformly so that its surest direction has the sigma
+    ``min_sigma_translation_m`` in translation or ``min_sigma_rotation_deg`` in rotation, whichever
+    is reached first. The scale once came from the residuals (mean Mahalanobis residual 3 per
+    inlier), which on the synthetic cities gave per-edge sigmas 5 to 10 times the edges' true errors
+    (0.05 deg against 0.006-0.01 deg, 1-2 cm against 1-6 mm): harmless beside a tactical gyro,
+    but a MEMS gyro then outweighed the odometry and its noise went into every pose (rotation mean
+    0.06 deg instead of 0.02). ``error`` and ``n_inliers`` (the residuals) no longer enter it.
     """
     H = 0.5 * (np.asarray(H, dtype=np.float64) + np.asarray(H, dtype=np.float64).T)
-    if n_inliers > 0 and error > 0:
-        H = H * (3.0 * n_inliers / (2.0 * error))
     lam_r = float(np.linalg.eigvalsh(H[:3, :3]).max())
     lam_t = float(np.linalg.eigvalsh(H[3:, 3:]).max())
     s_t = params.min_sigma_translation_m
     s_r = np.radians(params.min_sigma_rotation_deg)
-    caps = [1.0]
+    scales = []
     if lam_t > 0:
-        caps.append(1.0 / (s_t**2 * lam_t))
+        scales.append(1.0 / (s_t**2 * lam_t))
     if lam_r > 0:
-        caps.append(1.0 / (s_r**2 * lam_r))
-    return H * min(caps)
+        scales.append(1.0 / (s_r**2 * lam_r))
+    return H * min(scales) if scales else H
 
 
 # --------------------------------------------------------------------------------------------

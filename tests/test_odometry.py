@@ -168,10 +168,12 @@ def test_odometry_keyframes_edges_and_clouds(odom_imu: OdometryResult) -> None:
         assert e.information.shape == (6, 6)
         np.testing.assert_allclose(e.information, e.information.T)
         assert np.linalg.eigvalsh(e.information).min() > 0
-        # capped: no direction surer than the configured floors (1 cm / 0.02 deg)
-        cov = np.linalg.inv(e.information)
-        assert np.sqrt(np.diag(cov)[3:]).min() >= 0.01 - 1e-9
-        assert np.degrees(np.sqrt(np.diag(cov)[:3])).min() >= 0.02 - 1e-9
+        # the Hessian's shape, scaled so its surest direction has the configured sigma (4 mm or
+        # 0.008 deg, whichever comes first)
+        lam_t = np.linalg.eigvalsh(e.information[3:, 3:]).max()
+        lam_r = np.linalg.eigvalsh(e.information[:3, :3]).max()
+        ratios = [lam_t * 0.004**2, lam_r * np.radians(0.008) ** 2]
+        assert max(ratios) == pytest.approx(1.0, rel=1e-6) and min(ratios) <= 1.0 + 1e-6
     assert len(odom_imu.keyframe_clouds) == len(kf)
     pts, ground = load_keyframe_cloud(odom_imu.keyframe_clouds[3])
     assert pts.dtype == np.float32 and pts.shape[1] == 3 and ground.shape == (len(pts),)
