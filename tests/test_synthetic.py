@@ -742,3 +742,22 @@ def test_camera_clock_offset_is_stamped_and_recorded(tmp_path: Path) -> None:
     at_stamp = imu.interpolate(np.array([stamps[k]])).poses[0] @ T_imu_cam
     assert np.linalg.norm(cam.poses[k, :3, 3] - at_capture[:3, 3]) < 1e-3
     assert np.linalg.norm(cam.poses[k, :3, 3] - at_stamp[:3, 3]) > 0.02
+
+
+def test_imu_and_lidar_gaps_leave_holes_in_the_bag(tmp_path: Path) -> None:
+    """``imu_gaps`` / ``lidar_gaps`` drop the messages of those spans (the truth keeps every stamp and
+    lists the spans in gaps.yaml); a malformed span is a ConfigError."""
+    from agloc.errors import ConfigError
+    from agloc.synthetic import simulate
+
+    s = simulate(tmp_path / "g", length_m=60, seed=5, imu_gaps=[(6.0, 2.0)], lidar_gaps=[(9.0, 1.0)], **TINY)
+    cfg = load_city(s.city_file)
+    gaps = yaml.safe_load((s.truth_dir / "seq01" / "gaps.yaml").read_text())
+    t0 = Trajectory.load_tum(s.truth_dir / "seq01" / "T_map_imu.tum", "imu").stamps[0]
+    np.testing.assert_allclose(gaps["imu_gaps"], [[t0 + 6.0, t0 + 8.0]])
+    imu = np.array([_stamp(m) for _, m in _messages(s.bag, cfg.sensors.imu.topic)]) - t0
+    assert not np.any((imu >= 6.0) & (imu < 8.0)) and np.diff(imu).max() == pytest.approx(2.0, abs=0.01)
+    lidar = np.array([_stamp(m) for _, m in _messages(s.bag, cfg.sensors.lidar.topic)]) - t0
+    assert not np.any((lidar >= 9.0) & (lidar < 10.0)) and np.diff(lidar).max() == pytest.approx(1.1, abs=0.01)
+    with pytest.raises(ConfigError, match="imu_gaps"):
+        simulate(tmp_path / "h", length_m=60, seed=5, imu_gaps=[(1.0, -2.0)], **TINY)

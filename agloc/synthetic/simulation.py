@@ -233,6 +233,8 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
       camera_time_offset_s (0.0): the camera's clock runs this much behind the LiDAR's (a frame
       captured at LiDAR time t carries header stamp t - offset; city.yaml records it as
       ``camera.time_offset_s``, as a calibration would),
+      imu_gaps, lidar_gaps (()): (start s after the drive's start, duration s) spans in which the
+      bag has no IMU samples / no LiDAR sweeps (a driver that stalled; the truth keeps every stamp),
       pitch_m (from the length): block pitch, tile_m (250), sequence ("seq01"),
       render_workers (auto: up to 2 processes when there are 200 frames or more, else 0 = render
       in this process; the images are the same bytes either way),
@@ -240,7 +242,7 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     """
     known = {"als_spacing_m", "als_offset_enu", "epoch_change", "camera_rate_hz", "lidar_azimuth_step_deg",
              "margin_m", "pitch_m", "tile_m", "sequence", "progress", "render_workers", "imu_grade",
-             "camera_time_offset_s"}
+             "camera_time_offset_s", "imu_gaps", "lidar_gaps"}
     unknown = sorted(set(options) - known)
     if unknown:
         raise ConfigError(f"simulate: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -258,6 +260,7 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     tile_m = float(options.get("tile_m", 250.0))
     seq = str(options.get("sequence", "seq01"))
     progress: Progress = options.get("progress") or (lambda stage, done, total: None)
+    gaps = {k: _spans(options.get(k, ()), k) for k in ("imu_gaps", "lidar_gaps")}
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -309,6 +312,8 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
         # sensor stamps: LiDAR sweeps start at 10 Hz, camera frames and GNSS fixes on their own clocks
         period = 1.0 / rig.lidar.rate_hz
         lidar_stamps = np.arange(t_first + 0.05, t_last - period - 1e-3, period)
+        lidar_sent = lidar_stamps[~_in_spans(lidar_stamps - t_first, gaps["lidar_gaps"])]
+        imu_sent = ~_in_spans(motion.stamps - t_first, gaps["imu_gaps"])
         gnss_stamps = np.arange(np.ceil(t_first), t_last - 1e-3, 1.0 / rig.gnss_rate_hz)
         imu_sampler = PoseSampler(motion)
         lidar_sampler = PoseSampler(motion, rig.T_imu_lidar)
@@ -332,8 +337,9 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
             nz = rig.imu_noise
             acc_var = (nz.accel_noise_density**2) * rig.imu_rate_hz
             gyro_var = (nz.gyro_noise_density**2) * rig.imu_rate_hz
-            for k0 in range(0, len(imu), 4096):
-                sl = slice(k0, k0 + 4096)
+            sent = np.flatnonzero(imu_sent)
+            for k0 in range(0, len(sent), 4096):
+                sl = sent[k0:k0 + 4096]
                 msgs = fac.imu_batch(imu.stamps[sl], "imu_link", imu.acc[sl], imu.gyro[sl], acc_var, gyro_var)
                 for t, data in zip(imu.stamps[sl], msgs, strict=True):
                     yield _ns(float(t)), rig.imu_topic, data
@@ -355,7 +361,7 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
         n_points = [0]
 
         def lidar_stream() -> Iterator[tuple[int, str, bytes]]:
-            for k, sw in enumerate(simulate_sweeps(mesh_mls, lidar_sampler, lidar_stamps, rig.lidar, r_mls)):
+            for k, sw in enumerate(simulate_sweeps(mesh_mls, lidar_sampler, lidar_sent, rig.lidar, r_mls)):
                 n_points[0] += len(sw.points_lidar)
                 if rig.lidar_msgtype == "sensor_msgs/msg/PointCloud2":
                     cols: dict[str, np.ndarray] = {"x": sw.points_lidar[:, 0], "y": sw.points_lidar[:, 1],
@@ -370,7 +376,7 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
                     data = fac.livox(sw.stamp, rig.lidar_frame, sw.points_lidar,
                                      np.round(sw.time_offset / rig.lidar_time_scale).astype(np.uint32),
                                      np.clip(sw.intensity, 0, 255).astype(np.uint8), sw.ring.astype(np.uint8))
-                progress("lidar", k + 1, len(lidar_stamps))
+                progress("lidar", k + 1, len(lidar_sent))
                 yield _ns(sw.stamp), rig.lidar_topic, data
 
         def camera_stream() -> Iterator[tuple[int, str, bytes]]:
@@ -403,6 +409,10 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
                     scene=scene, mesh=mesh_mls, gnss=fixes, ins=ins, als_offset_enu=offset, profile=profile,
                     seed=seed, length_m=length_m, camera_time_offset_s=rig.camera_time_offset_s,
                     imu_grade=None if grade is None else str(grade))
+        import yaml
+
+        write_text(truth_dir / seq / "gaps.yaml", yaml.safe_dump(
+            {k: [[t_first + a, t_first + a + b] for a, b in v] for k, v in gaps.items()}))
         city_file = out / "city.yaml"
         _write_city(city_file, profile, site, rig, seq, spacing, bag, span)
         lap("truth_city")
@@ -411,6 +421,26 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
                                  truth_dir, length_m, motion.duration_s, counts, timings)
     finally:
         frames.close()
+
+
+def _spans(value: Any, name: str) -> list[tuple[float, float]]:
+    """``[(start_s, duration_s), ...]`` checked: finite, start >= 0, duration > 0."""
+    try:
+        spans = [(float(a), float(b)) for a, b in value]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} needs (start_s, duration_s) pairs, got {value!r}") from None
+    for a, b in spans:
+        if not (np.isfinite(a) and np.isfinite(b) and a >= 0 and b > 0):
+            raise ConfigError(f"{name}: span ({a}, {b}) needs a start >= 0 s and a duration > 0 s")
+    return spans
+
+
+def _in_spans(t_rel: np.ndarray, spans: list[tuple[float, float]]) -> np.ndarray:
+    """(N,) bool: which of the times (s after the drive's start) fall inside one of the spans."""
+    out = np.zeros(len(t_rel), dtype=bool)
+    for a, b in spans:
+        out |= (t_rel >= a) & (t_rel < a + b)
+    return out
 
 
 def city_document(profile: str, site: CitySite, rig: _Rig, seq: str, spacing: float, bag_rel: str,

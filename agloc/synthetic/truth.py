@@ -33,6 +33,7 @@ header stamps.
 | `<seq>/imu_bias.csv` | `t,bax,bay,baz,bgx,bgy,bgz`: the accelerometer (m/s^2) and gyroscope (rad/s) biases inside each IMU message |
 | `<seq>/gnss.csv` | per NavSatFix: stamp, NavSatStatus, sky visibility (0..1), true antenna position and the error put on it (ENU m) |
 | `<seq>/ins.csv` | per INSPVAX / SPAN epoch: stamp, true IMU position, the error of the reference INS (ENU m) |
+| `<seq>/gaps.yaml` | `imu_gaps`, `lidar_gaps`: [start, end] unix s of each span simulated without IMU samples / LiDAR sweeps |
 | `extrinsics.yaml` | `T_cam_lidar`, `T_imu_lidar` (4x4 row-major), `gnss_lever_arm_m` (antenna in the imu frame), `camera_time_offset_s` (capture time minus header stamp), `imu_grade` |
 | `checkpoints.csv` | `id,kind,x,y,z`: building corners (`building_corner`, at ground and roof-edge height) and pedestrian-overpass deck corners (`overpass_corner`), map frame, each visible from the drive |
 | `als.yaml` | the ALS georeferencing offset (`als_offset_enu_m`: the tiles were written shifted by this much in the map frame, so poses registered to the ALS should come out shifted by it), the CRS, survey date |
