@@ -349,10 +349,10 @@ def verify(
     endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint")] = None,
 ) -> None:
     """Check a release: manifest hashes, counts, pairing, pose validity, every patch opens."""
-    from agloc.release import verify_release
+    from agloc.storage import verify as verify_target
 
     try:
-        report = verify_release(target, endpoint_url=endpoint_url)
+        report = verify_target(target, endpoint_url=endpoint_url)
     except AglocError as exc:
         _fail(exc)
         return
@@ -701,8 +701,8 @@ def tiles_fetch(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from agloc.config import load_city
-    from agloc.download import FetchStats, city_fetch_options, city_tile_index, fetch_all, select_city_tiles
-    from agloc.tiles import TileEntry
+    from agloc.download import FetchStats, city_fetch_options, fetch_all
+    from agloc.tiles import TileEntry, city_tile_index, select_city_tiles
 
     try:
         cfg = load_city(city_file)

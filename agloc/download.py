@@ -35,6 +35,7 @@ import hashlib
 import http.client
 import logging
 import os
+import re
 import stat
 import threading
 import time
@@ -50,12 +51,51 @@ from urllib.parse import unquote, urlsplit
 from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
 from agloc.errors import AglocError, DownloadError, SecurityError, TileError
 from agloc.redact import redact
-from agloc.tiles import TileEntry, TileIndex, check_url, url_scheme
 
 if TYPE_CHECKING:
-    import numpy as np
-
     from agloc.config import CityConfig
+    from agloc.tiles import TileEntry
+
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+# ----------------------------------------------------------------------------------------------
+# URLs: which ones agloc may fetch (the tile index checks its entries with these too)
+
+
+def url_scheme(url: str) -> str | None:
+    """The lower-case scheme of ``url``, or None for a relative reference or a plain path."""
+    m = _SCHEME.match(url)
+    if m is None or len(m.group(1)) == 1:  # "C:" is a drive letter, not a scheme
+        return None
+    return m.group(1).lower()
+
+
+def check_url(url: str, allowed_schemes: Sequence[str], *, where: str) -> str:
+    """Refuse a URL whose scheme is not allowed or that carries NUL/control characters; return it.
+
+    ``where`` names the file (and row) the URL came from, for the message.
+    """
+    if not isinstance(url, str) or not url:
+        raise TileError(f"{where}: url must be a non-empty string")
+    if _CONTROL.search(url) or "\x00" in unquote(url):
+        raise SecurityError(f"{where}: url contains NUL or control characters; refused")
+    scheme = url_scheme(url)
+    allowed = [s.lower() for s in allowed_schemes]
+    if scheme is None:
+        raise SecurityError(f"{where}: url {redact(url)!r} has no scheme; expected one of {', '.join(allowed)}")
+    if scheme not in allowed:
+        raise SecurityError(f"{where}: url scheme {scheme!r} is not allowed for this city "
+                            f"(allowed: {', '.join(allowed) or 'none'}); add it to als.allowed_schemes "
+                            "only if you trust the source")
+    parts = urlsplit(url)
+    if scheme in ("http", "https", "s3") and not parts.netloc:
+        raise TileError(f"{where}: url {redact(url)!r} names no host or bucket")
+    if scheme == "file" and parts.netloc not in ("", "localhost"):
+        raise SecurityError(f"{where}: file url {redact(url)!r} names a remote host; refused")
+    return url
+
 
 log = logging.getLogger(__name__)
 
@@ -593,24 +633,6 @@ def read_url_bytes(
         return part.read_bytes()
 
 
-def fetch_city_tiles(
-    cfg: CityConfig,
-    positions_enu: np.ndarray,
-    cache_dir: str | Path,
-    *,
-    on_done: Callable[[TileEntry, FetchStats], None] | None = None,
-) -> list[tuple[TileEntry, Path]]:
-    """Load the city's tile index, select the tiles along the trajectory and fetch them.
-
-    positions_enu: (N, 3) float64, metres, city ENU frame (the initial GNSS/INS trajectory).
-    Returns (entry, cached file) pairs for the selected tiles, in index order.
-    """
-    entries = select_city_tiles(cfg, positions_enu)
-    paths = fetch_all(entries, cache_dir, concurrency=cfg.als.concurrency, on_done=on_done,
-                      **city_fetch_options(cfg))
-    return list(zip(entries, paths, strict=True))
-
-
 def city_local_roots(cfg: CityConfig) -> list[str]:
     """Folders the city's local tiles may resolve into: the tile index's own folder (when the index is
     local) and ``als.local_tile_roots`` (relative to the city file), as absolute paths."""
@@ -631,23 +653,3 @@ def city_fetch_options(cfg: CityConfig) -> dict[str, Any]:
     return {"allowed_schemes": list(als.allowed_schemes),
             "max_bytes": als.max_tile_bytes, "retries": als.retries, "s3_endpoint_url": als.s3_endpoint_url,
             "min_bytes_per_s": als.min_download_bytes_per_s, "local_roots": city_local_roots(cfg)}
-
-
-def city_tile_index(cfg: CityConfig) -> TileIndex:
-    """The city's tile index, loaded with its schemes, endpoint, rate floor and local folders."""
-    from agloc.tiles import load_tile_index
-
-    als = cfg.als
-    return load_tile_index(cfg.resolve(als.tile_index), default_crs=als.index_crs or cfg.crs,
-                           allowed_schemes=als.allowed_schemes, s3_endpoint_url=als.s3_endpoint_url,
-                           min_bytes_per_s=als.min_download_bytes_per_s, local_roots=city_local_roots(cfg))
-
-
-def select_city_tiles(cfg: CityConfig, positions_enu: np.ndarray) -> list[TileEntry]:
-    """The city's index tiles near the trajectory ``positions_enu`` ((N, 3) metres, city ENU)."""
-    from agloc.geo import frame_from_config
-    from agloc.tiles import select_tiles, trajectory_to_index_crs
-
-    index = city_tile_index(cfg)
-    pts = trajectory_to_index_crs(frame_from_config(cfg.enu_origin), positions_enu, index.crs)
-    return select_tiles(index, pts, cfg.als.buffer_m)

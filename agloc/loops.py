@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from agloc.config import LoopParams
 from agloc.errors import RegistrationError
+from agloc.records import LoopRecord
 
 log = logging.getLogger(__name__)
 
@@ -446,27 +447,27 @@ def revisit_groups(pairs: list[tuple[int, int]], gap: int) -> list[list[int]]:
     return sorted(groups.values())
 
 
-def reject_inconsistent_records(records: list[dict[str, Any]], submaps: list[dict[str, Any]],
+def reject_inconsistent_records(records: list[LoopRecord], T_map_anchor: dict[int, np.ndarray],
                                 params: LoopParams | None = None, *, revisit_gap: int | None = 3,
-                                ) -> list[dict[str, Any]]:
-    """:func:`reject_inconsistent` over the pipeline's loop records, for the stage after all pairs.
+                                ) -> list[LoopRecord]:
+    """:func:`reject_inconsistent` over loop records, for the stage after all pairs.
 
-    records: loop dicts with ``i``, ``j`` (submap ids), ``T_i_j``, ``information``, ``fitness``,
-    ``rmse``, ``accepted``, ``reason``. submaps: submap records with ``id`` and ``T_map_anchor``
-    (the prior each loop corrects). Returns copies, those that disagree with the consensus with
-    ``accepted`` False and the reason; the inputs are untouched.
+    records: the loops (submap ids ``i``, ``j``, ``T_i_j``, information, fit, verdict).
+    T_map_anchor: submap id -> (4, 4) prior pose of its anchor in the map frame (what each loop
+    corrects). Returns new records, those that disagree with the consensus with ``accepted`` False
+    and the reason; the inputs are untouched.
     revisit_gap: the check runs within each revisit (:func:`revisit_groups`), not across the whole
     sequence, where the drift each revisit corrects may differ by more than ``consistency_m``;
     None checks all loops together.
     """
-    pos = {int(s["id"]): k for k, s in enumerate(submaps)}
-    missing = sorted({int(r[e]) for r in records for e in ("i", "j")} - pos.keys())
+    ids = sorted(T_map_anchor)
+    pos = {sid: k for k, sid in enumerate(ids)}
+    missing = sorted({int(e) for r in records for e in (r.i, r.j)} - pos.keys())
     if missing:
         raise RegistrationError(f"loop records name submaps {missing[:5]} that are not in the submap index")
-    Ts = np.asarray([s["T_map_anchor"] for s in submaps], dtype=np.float64)
-    loops = [LoopResult(pos[int(r["i"])], pos[int(r["j"])], np.asarray(r["T_i_j"], dtype=np.float64),
-                        np.asarray(r["information"], dtype=np.float64), float(r["fitness"]), float(r["rmse"]),
-                        bool(r["accepted"]), str(r["reason"])) for r in records]
+    Ts = np.asarray([T_map_anchor[sid] for sid in ids], dtype=np.float64).reshape(-1, 4, 4)
+    loops = [LoopResult(pos[r.i], pos[r.j], r.T_i_j, r.information, r.fitness, r.rmse, r.accepted, r.reason)
+             for r in records]
     groups = ([list(range(len(loops)))] if revisit_gap is None
               else revisit_groups([(lp.i, lp.j) for lp in loops], revisit_gap))
     checked: list[LoopResult | None] = [None] * len(loops)
@@ -476,5 +477,5 @@ def reject_inconsistent_records(records: list[dict[str, Any]], submaps: list[dic
     out = []
     for r, verdict in zip(records, checked, strict=True):
         assert verdict is not None
-        out.append({**r, "accepted": verdict.accepted, "reason": verdict.reason})
+        out.append(r.with_verdict(verdict.accepted, verdict.reason))
     return out

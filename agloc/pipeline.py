@@ -5,15 +5,8 @@ Stages pass paths, never arrays, so an orchestrator (the Prefect flows in ``flow
 per-submap work in parallel or on other machines. Every output is written under the sequence's
 work folder with a temporary name and renamed, so a killed build leaves complete files or none.
 
-Work folder of a sequence (``<work>/<city>/<sequence>/``)::
-
-    ingest/     imu.npz gnss.npz camera_stamps.npy initial_lidar.tum summary.json
-    als/        als.npz features.npz tiles.json
-    odometry/   keyframes.tum edges.npz clouds/*.npz summary.json
-    submaps/    <sha256>.npz index.json
-    registration/<submap id>.json
-    loops/      loops.json
-    graph/      lidar.tum (keyframes) lidar_at_camera.tum sigmas.npz summary.json
+The work folder's files are named in :mod:`agloc.work` (``WorkLayout``); the stage graph that
+reads and writes them is :mod:`agloc.stages`.
 """
 
 from __future__ import annotations
@@ -36,7 +29,9 @@ from agloc.config import CityConfig, SequenceConfig, as_matrix
 from agloc.errors import AglocError
 from agloc.geo import EnuFrame, frame_from_config
 from agloc.io.atomic import atomic_path, write_bytes_atomic
+from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord, load_records
 from agloc.trajectory import Trajectory
+from agloc.work import WorkLayout, WorkRoot
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +110,12 @@ class SequenceContext:
 
     @property
     def work(self) -> Path:
-        return self.work_root / self.city.name / self.sequence
+        return self.layout.root
+
+    @property
+    def layout(self) -> WorkLayout:
+        """Every intermediate file of this sequence (``agloc.work``)."""
+        return WorkRoot(self.work_root).sequence(self.city.name, self.sequence)
 
     @property
     def frame(self) -> EnuFrame:
@@ -127,13 +127,13 @@ class SequenceContext:
 
     @property
     def tile_cache(self) -> Path:
-        return self.work_root / "cache" / "tiles"
+        return WorkRoot(self.work_root).tile_cache
 
     @property
     def generation(self) -> str:
         """Id of this work folder's life: a new one once the folder is deleted (resume caches key on it)."""
         try:
-            return (self.work / ".generation").read_text().strip()
+            return self.layout.generation.read_text().strip()
         except (OSError, AglocError):
             return ""
 
@@ -143,7 +143,7 @@ class SequenceContext:
 
         if not self.generation:
             self.work.mkdir(parents=True, exist_ok=True)
-            write_bytes_atomic(self.work / ".generation", uuid.uuid4().hex.encode())
+            write_bytes_atomic(self.layout.generation, uuid.uuid4().hex.encode())
         return self.generation
 
 
@@ -156,7 +156,7 @@ def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
     from agloc.ins import gnss_trajectory, ins_trajectory
     from agloc.io import rosbag
 
-    cfg, seq, out = ctx.city, ctx.seq, ctx.work / "ingest"
+    cfg, seq, w = ctx.city, ctx.seq, ctx.layout
     bag = ctx.bag
     if not bag.exists():
         raise AglocError(f"{bag}: bag of sequence {seq.name!r} not found (city file {ctx.city_file})")
@@ -182,11 +182,11 @@ def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
         source = "span"
     traj_imu = ins_trajectory(ins, frame) if ins is not None else gnss_trajectory(gnss, frame)
     initial = traj_imu.transformed(T_imu_lidar, "lidar")
-    atomic_save_npz(out / "imu.npz", stamps=imu.stamps, acc=imu.acc, gyro=imu.gyro)
-    atomic_save_npz(out / "gnss.npz", stamps=gnss.stamps, lat=gnss.lat, lon=gnss.lon, h=gnss.h,
+    atomic_save_npz(w.imu, stamps=imu.stamps, acc=imu.acc, gyro=imu.gyro)
+    atomic_save_npz(w.gnss, stamps=gnss.stamps, lat=gnss.lat, lon=gnss.lon, h=gnss.h,
                     cov_enu=gnss.cov_enu, status=gnss.status, n_no_fix=np.array(gnss.n_no_fix))
-    atomic_save_npz(out / "camera_stamps.npz", stamps=np.asarray(cam_stamps, dtype=np.float64))
-    atomic_save_tum(out / "initial_lidar.tum", initial)
+    atomic_save_npz(w.camera_stamps, stamps=np.asarray(cam_stamps, dtype=np.float64))
+    atomic_save_tum(w.initial, initial)
     summary = {
         "bag": str(bag), "imu_samples": len(imu), "gnss_fixes": len(gnss), "gnss_no_fix": gnss.n_no_fix,
         "camera_frames": len(cam_stamps), "initial_source": source,
@@ -194,26 +194,26 @@ def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
         "length_m": float(initial.distances()[-1]) if len(initial) else 0.0,
         "time_s": time.perf_counter() - t0,
     }
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(w.ingest_summary, summary)
     return summary
 
 
 def load_imu(ctx: SequenceContext) -> Any:
     from agloc.sensors import ImuData
 
-    d = np.load(ctx.work / "ingest" / "imu.npz")
+    d = np.load(ctx.layout.imu)
     return ImuData(d["stamps"], d["acc"], d["gyro"])
 
 
 def load_gnss(ctx: SequenceContext) -> Any:
     from agloc.sensors import GnssData
 
-    d = np.load(ctx.work / "ingest" / "gnss.npz")
+    d = np.load(ctx.layout.gnss)
     return GnssData(d["stamps"], d["lat"], d["lon"], d["h"], d["cov_enu"], d["status"], int(d["n_no_fix"]))
 
 
 def load_initial(ctx: SequenceContext) -> Trajectory:
-    return Trajectory.load_tum(ctx.work / "ingest" / "initial_lidar.tum", frame="lidar")
+    return Trajectory.load_tum(ctx.layout.initial, frame="lidar")
 
 
 # ------------------------------------------------------------------------------------------
@@ -221,7 +221,7 @@ def load_initial(ctx: SequenceContext) -> Trajectory:
 
 
 def _tile_index(ctx: SequenceContext) -> Any:
-    from agloc.download import city_tile_index
+    from agloc.tiles import city_tile_index
 
     return city_tile_index(ctx.city)
 
@@ -236,17 +236,6 @@ def stage_select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
     return [{"id": t.id, "url": t.url, "sha256": t.sha256, "point_count": t.point_count} for t in chosen]
 
 
-def fetch_one_tile(ctx: SequenceContext, tile: dict[str, Any]) -> str:
-    """Download (or find in the cache) one tile; returns the verified local path."""
-    from agloc import download
-
-    cfg = ctx.city
-    path = download.fetch(tile["url"], ctx.tile_cache, sha256=tile.get("sha256"),
-                          allowed_schemes=cfg.als.allowed_schemes, max_bytes=cfg.als.max_tile_bytes,
-                          retries=cfg.als.retries, s3_endpoint_url=cfg.als.s3_endpoint_url)
-    return str(path)
-
-
 def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
               progress: ProgressFn = _noop_progress) -> dict[str, Any]:
     """Read the fetched tiles ((tile id, local path) pairs) into the ENU frame, each checked against
@@ -255,7 +244,7 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     first 40 %, the features (one call in a worker process) the rest."""
     from agloc.tiles import read_tile
 
-    cfg, out = ctx.city, ctx.work / "als"
+    cfg, w = ctx.city, ctx.layout
     t0 = time.perf_counter()
     index = _tile_index(ctx)
     entries = {t.id: t for t in index.tiles}
@@ -284,15 +273,15 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     classification = np.concatenate(cls)
     n_points = len(points)
     # intensity and returns travel to the released patches (the features use points and classes only)
-    atomic_save_npz(out / "als.npz", points_enu=points, classification=classification,
+    atomic_save_npz(w.als_points, points_enu=points, classification=classification,
                     **{name: np.concatenate(parts) for name, parts in extra.items()})
     del pts, cls, points, classification, extra
-    job = (str(out / "als.npz"), str(out / "features.npz"), float(cfg.als.point_spacing_m),
+    job = (str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
            tuple(int(c) for c in cfg.als.ground_classes), cfg.processing.registration.model_dump_json())
     progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = _features_in_process(job) if (os.cpu_count() or 1) >= 2 else _features_job(*job)
     summary = {"tiles": len(tiles_fetched), "points": int(n_points), **counts, "time_s": time.perf_counter() - t0}
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(w.als_summary, summary)
     progress(1.0, f"{counts['feature_points']} feature points")
     return summary
 
@@ -362,7 +351,7 @@ def stage_odometry(ctx: SequenceContext, progress: ProgressFn = _noop_progress) 
     from agloc.io import rosbag
     from agloc.odometry import run_odometry
 
-    cfg, out = ctx.city, ctx.work / "odometry"
+    cfg, w = ctx.city, ctx.layout
     t0 = time.perf_counter()
     imu = load_imu(ctx)
     initial = load_initial(ctx)
@@ -376,18 +365,18 @@ def stage_odometry(ctx: SequenceContext, progress: ProgressFn = _noop_progress) 
             yield scan
 
     res = run_odometry(tracked(), imu=imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), initial=initial,
-                       params=cfg.processing.odometry, keyframe_dir=out / "clouds")
-    atomic_save_tum(out / "keyframes.tum", res.keyframes)
+                       params=cfg.processing.odometry, keyframe_dir=w.clouds)
+    atomic_save_tum(w.keyframes, res.keyframes)
     if res.scans is not None:
-        atomic_save_tum(out / "scans.tum", res.scans)
-    atomic_save_npz(out / "edges.npz",
+        atomic_save_tum(w.odometry_scans, res.scans)
+    atomic_save_npz(w.edges,
                     ij=np.array([[e.i, e.j] for e in res.edges], dtype=np.int64).reshape(-1, 2),
                     T=np.array([e.T_i_j for e in res.edges]).reshape(-1, 4, 4),
                     information=np.array([e.information for e in res.edges]).reshape(-1, 6, 6))
-    atomic_write_json(out / "clouds.json", [str(p) for p in res.keyframe_clouds])
+    atomic_write_json(w.clouds_index, [str(p) for p in res.keyframe_clouds])
     summary = {"keyframes": len(res.keyframes), "edges": len(res.edges), "time_s": time.perf_counter() - t0,
                **{k: v for k, v in res.stats.items() if isinstance(v, int | float | str)}}
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(w.odometry_summary, summary)
     progress(1.0, "odometry done")
     return summary
 
@@ -395,27 +384,31 @@ def stage_odometry(ctx: SequenceContext, progress: ProgressFn = _noop_progress) 
 def load_odometry(ctx: SequenceContext) -> Any:
     from agloc.odometry import OdometryResult, RelativePose
 
-    out = ctx.work / "odometry"
-    kf = Trajectory.load_tum(out / "keyframes.tum", frame="lidar")
-    e = np.load(out / "edges.npz")
+    w = ctx.layout
+    kf = Trajectory.load_tum(w.keyframes, frame="lidar")
+    e = np.load(w.edges)
     edges = [RelativePose(int(i), int(j), T, info) for (i, j), T, info in zip(e["ij"], e["T"], e["information"],
                                                                               strict=True)]
-    clouds = [Path(p) for p in json.loads((out / "clouds.json").read_text())]
-    scans = Trajectory.load_tum(out / "scans.tum", frame="lidar") if (out / "scans.tum").is_file() else None
+    clouds = [Path(p) for p in json.loads(w.clouds_index.read_text())]
+    scans = Trajectory.load_tum(w.odometry_scans, frame="lidar") if w.odometry_scans.is_file() else None
     return OdometryResult(keyframes=kf, edges=edges, keyframe_clouds=clouds, stats={}, scans=scans)
 
 
-def stage_submaps(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> list[dict[str, Any]]:
+def stage_submaps(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> list[SubmapRecord]:
     """Cut the odometry into submaps; returns one small record per submap (paths, not points)."""
     from agloc.submaps import build_submaps
 
-    out = ctx.work / "submaps"
-    subs = build_submaps(load_odometry(ctx), ctx.city.processing.submaps, out, progress=progress)
-    records = [{"id": s.id, "anchor": s.anchor, "keyframes": list(map(int, s.keyframes)),
-                "T_map_anchor": np.asarray(s.T_map_anchor).tolist(), "path": str(s.path),
-                "length_m": float(s.length_m), "footprint_wkt": s.footprint.wkt} for s in subs]
-    atomic_write_json(out / "index.json", records)
+    w = ctx.layout
+    subs = build_submaps(load_odometry(ctx), ctx.city.processing.submaps, w.submaps, progress=progress)
+    records = [SubmapRecord(s.id, s.anchor, [int(k) for k in s.keyframes], np.asarray(s.T_map_anchor, np.float64),
+                            str(s.path), float(s.length_m), s.footprint.wkt) for s in subs]
+    atomic_write_json(w.submap_index, [r.to_json() for r in records])
     return records
+
+
+def load_submaps(ctx: SequenceContext) -> list[SubmapRecord]:
+    """The submap records of a finished submap stage (``submaps/index.json``)."""
+    return [SubmapRecord.from_json(d) for d in json.loads(ctx.layout.submap_index.read_text())]
 
 
 # ------------------------------------------------------------------------------------------
@@ -435,7 +428,7 @@ def _target(ctx: SequenceContext) -> Any:
     from agloc.als_features import load_features
     from agloc.registration import prepare_target
 
-    key = str(ctx.work / "als" / "features.npz")
+    key = str(ctx.layout.als_features)
     stamp = f"{key}:{os.path.getmtime(key)}"
     with _TARGET_LOCK:
         if stamp not in _TARGET_CACHE:
@@ -453,58 +446,58 @@ def warm_target(ctx: SequenceContext) -> dict[str, Any]:
     return {"target_points": int(len(target.features)), "time_s": time.perf_counter() - t0}
 
 
-def register_one_submap(ctx: SequenceContext, submap: dict[str, Any]) -> dict[str, Any]:
+def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationRecord:
     """Register one submap to the ALS; the result (accepted or not, with reason) is written as JSON."""
     from agloc.registration import register_submap
 
-    d = np.load(submap["path"])
+    d = np.load(submap.path)
     ground = d["ground"] if "ground" in d.files else None
-    res = register_submap(d["points_anchor"].astype(np.float64), np.asarray(submap["T_map_anchor"]),
+    res = register_submap(d["points_anchor"].astype(np.float64), submap.T_map_anchor,
                           _target(ctx), ctx.city.processing.registration, ground_mask=ground)
-    rec = {"submap": submap["id"], "anchor": submap["anchor"], **res.to_dict()}
-    atomic_write_json(ctx.work / "registration" / f"{submap['id']:05d}.json", rec)
+    rec = RegistrationRecord.from_json({"submap": submap.id, "anchor": submap.anchor, **res.to_dict()})
+    atomic_write_json(ctx.layout.registration_record(submap.id), rec.to_json())
     return rec
 
 
-def stage_loop_candidates(ctx: SequenceContext, submaps: list[dict[str, Any]]) -> list[tuple[int, int]]:
+def stage_loop_candidates(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[tuple[int, int]]:
     from shapely import wkt
 
     from agloc.loops import find_candidates
 
-    odom = Trajectory.load_tum(ctx.work / "odometry" / "keyframes.tum", frame="lidar")
-    footprints = [wkt.loads(s["footprint_wkt"]) for s in submaps]
-    stamps = [float(odom.stamps[s["anchor"]]) for s in submaps]
+    odom = Trajectory.load_tum(ctx.layout.keyframes, frame="lidar")
+    footprints = [wkt.loads(s.footprint_wkt) for s in submaps]
+    stamps = [float(odom.stamps[s.anchor]) for s in submaps]
     pairs = find_candidates(footprints, stamps, ctx.city.processing.loops)
     return [(int(i), int(j)) for i, j in pairs]
 
 
-def register_one_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[str, Any]) -> dict[str, Any]:
+def register_one_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRecord) -> LoopRecord:
+    """Register submap j to submap i from their odometry prior; the record is written as JSON."""
     from agloc.loops import register_loop
     from agloc.trajectory import invert_T
 
-    pi = np.load(sub_i["path"])["points_anchor"].astype(np.float64)
-    pj = np.load(sub_j["path"])["points_anchor"].astype(np.float64)
-    T_i_j0 = invert_T(np.asarray(sub_i["T_map_anchor"])) @ np.asarray(sub_j["T_map_anchor"])
+    pi = np.load(sub_i.path)["points_anchor"].astype(np.float64)
+    pj = np.load(sub_j.path)["points_anchor"].astype(np.float64)
+    T_i_j0 = invert_T(sub_i.T_map_anchor) @ sub_j.T_map_anchor
     res = register_loop(pi, pj, T_i_j0, ctx.city.processing.loops)
-    rec = {"i": sub_i["id"], "j": sub_j["id"], "anchor_i": sub_i["anchor"], "anchor_j": sub_j["anchor"],
-           "T_i_j": np.asarray(res.T_i_j).tolist(), "information": np.asarray(res.information).tolist(),
-           "fitness": float(res.fitness), "rmse": float(res.rmse), "accepted": bool(res.accepted),
-           "reason": res.reason}
-    atomic_write_json(ctx.work / "loops" / f"{sub_i['id']:05d}-{sub_j['id']:05d}.json", rec)
+    rec = LoopRecord(sub_i.id, sub_j.id, sub_i.anchor, sub_j.anchor, np.asarray(res.T_i_j, np.float64),
+                     np.asarray(res.information, np.float64), float(res.fitness), float(res.rmse),
+                     bool(res.accepted), str(res.reason))
+    atomic_write_json(ctx.layout.loop_record(sub_i.id, sub_j.id), rec.to_json())
     return rec
 
 
-def check_loops(ctx: SequenceContext, submaps: list[dict[str, Any]], loops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def check_loops(ctx: SequenceContext, submaps: list[SubmapRecord], loops: list[LoopRecord]) -> list[LoopRecord]:
     """The loop records after the consistency check within each revisit
     (:func:`agloc.loops.reject_inconsistent_records`); a verdict it changes is written back to the
     loop's file, which the graph and the ablation read."""
     from agloc.loops import reject_inconsistent_records
 
-    checked = reject_inconsistent_records(loops, submaps, ctx.city.processing.loops)
+    checked = reject_inconsistent_records(loops, {s.id: s.T_map_anchor for s in submaps}, ctx.city.processing.loops)
     for before, after in zip(loops, checked, strict=True):
-        if before["accepted"] != after["accepted"]:
-            log.warning("loop %d-%d rejected: %s", after["i"], after["j"], after["reason"])
-            atomic_write_json(ctx.work / "loops" / f"{after['i']:05d}-{after['j']:05d}.json", after)
+        if before.accepted != after.accepted:
+            log.warning("loop %d-%d rejected: %s", after.i, after.j, after.reason)
+            atomic_write_json(ctx.layout.loop_record(after.i, after.j), after.to_json())
     return checked
 
 
@@ -512,7 +505,7 @@ def check_loops(ctx: SequenceContext, submaps: list[dict[str, Any]], loops: list
 # Stage 5: graph
 
 
-def graph_inputs(ctx: SequenceContext, registrations: list[dict[str, Any]], loops: list[dict[str, Any]]) -> Any:
+def graph_inputs(ctx: SequenceContext, registrations: list[RegistrationRecord], loops: list[LoopRecord]) -> Any:
     """The factor graph's inputs from the work files: odometry, accepted aerial and loop results, IMU, GNSS."""
     from agloc.graph import AerialPrior, GraphInputs, gnss_to_enu
     from agloc.odometry import RelativePose
@@ -520,10 +513,8 @@ def graph_inputs(ctx: SequenceContext, registrations: list[dict[str, Any]], loop
     cfg = ctx.city
     odom = load_odometry(ctx)
     kf = odom.keyframes
-    aerial = [AerialPrior(int(r["anchor"]), np.asarray(r["T_map_anchor"]), np.asarray(r["information"]))
-              for r in registrations if r.get("accepted")]
-    loop_edges = [RelativePose(int(lp["anchor_i"]), int(lp["anchor_j"]), np.asarray(lp["T_i_j"]),
-                               np.asarray(lp["information"])) for lp in loops if lp.get("accepted")]
+    aerial = [AerialPrior(r.anchor, r.T_map_anchor, r.information) for r in registrations if r.accepted]
+    loop_edges = [RelativePose(lp.anchor_i, lp.anchor_j, lp.T_i_j, lp.information) for lp in loops if lp.accepted]
     return GraphInputs(
         stamps=kf.stamps, T_map_lidar_init=kf.poses, odometry=odom.edges, loops=loop_edges, aerial=aerial,
         gnss=gnss_to_enu(load_gnss(ctx), ctx.frame, default_sigma_m=cfg.sensors.gnss.default_sigma_m),
@@ -532,30 +523,35 @@ def graph_inputs(ctx: SequenceContext, registrations: list[dict[str, Any]], loop
     )
 
 
-def load_json_records(folder: Path) -> list[dict[str, Any]]:
-    """Every ``*.json`` record of a stage folder (registration/, loops/), in name order."""
-    return [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))] if folder.is_dir() else []
+def load_registrations(ctx: SequenceContext) -> list[RegistrationRecord]:
+    """The registration records of a finished registration stage, in submap order."""
+    return load_records(ctx.layout.registration, RegistrationRecord)
 
 
-def stage_graph(ctx: SequenceContext, registrations: list[dict[str, Any]],
-                loops: list[dict[str, Any]]) -> dict[str, Any]:
+def load_loops(ctx: SequenceContext) -> list[LoopRecord]:
+    """The loop records of a finished loop stage, in pair order."""
+    return load_records(ctx.layout.loops, LoopRecord)
+
+
+def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
+                loops: list[LoopRecord]) -> dict[str, Any]:
     from agloc.graph import optimize
 
-    cfg, out = ctx.city, ctx.work / "graph"
+    cfg, w = ctx.city, ctx.layout
     inputs = graph_inputs(ctx, registrations, loops)
     aerial, loop_edges = inputs.aerial, inputs.loops
     res = optimize(inputs, cfg.processing.graph)
-    atomic_save_tum(out / "lidar.tum", res.trajectory)
+    atomic_save_tum(w.lidar, res.trajectory)
     at_cam = image_poses(ctx, res, inputs)
     if at_cam is not None:
-        atomic_save_tum(out / "lidar_at_camera.tum", at_cam)
-    atomic_save_npz(out / "sigmas.npz", position_m=res.sigma_position_m, rotation_deg=res.sigma_rotation_deg)
+        atomic_save_tum(w.lidar_at_camera, at_cam)
+    atomic_save_npz(w.sigmas, position_m=res.sigma_position_m, rotation_deg=res.sigma_rotation_deg)
     summary = {"keyframes": len(res.trajectory), "aerial_factors": len(aerial), "loop_factors": len(loop_edges),
-               "rejected_submaps": sum(1 for r in registrations if not r.get("accepted")),
+               "rejected_submaps": sum(1 for r in registrations if not r.accepted),
                "iterations": int(res.iterations), "initial_error": float(res.initial_error),
                "final_error": float(res.final_error), "time_s": float(res.time_s),
                "factor_counts": dict(res.factor_counts)}
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(w.graph_summary, summary)
     return summary
 
 
@@ -571,7 +567,7 @@ def image_poses(ctx: SequenceContext, res: Any, inputs: Any, method: str | None 
 
     cfg = ctx.city
     method = method or cfg.processing.graph.image_poses
-    cam = np.load(ctx.work / "ingest" / "camera_stamps.npz")["stamps"]
+    cam = np.load(ctx.layout.camera_stamps)["stamps"]
     capture = cam + cfg.sensors.camera.time_offset_s
     odom = load_odometry(ctx)
     if method == "keyframes_imu" or odom.scans is None:
@@ -582,7 +578,7 @@ def image_poses(ctx: SequenceContext, res: Any, inputs: Any, method: str | None 
         poses = imu_poses_at(res, inputs, capture[keep])
     else:
         scans = scan_poses(res.trajectory, odom.keyframes, odom.scans)
-        atomic_save_tum(ctx.work / "graph" / "scans.tum", scans)
+        atomic_save_tum(ctx.layout.graph_scans, scans)
         keep = (capture >= scans.stamps[0]) & (capture <= scans.stamps[-1])
         if not keep.any():
             return None
@@ -608,9 +604,9 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
     from agloc.package import package_sequence, select_image_stamps
 
     cfg = ctx.city
-    lidar = Trajectory.load_tum(ctx.work / "graph" / "lidar.tum", frame="lidar")
-    sig = np.load(ctx.work / "graph" / "sigmas.npz")
-    at_cam_file = ctx.work / "graph" / "lidar_at_camera.tum"
+    lidar = Trajectory.load_tum(ctx.layout.lidar, frame="lidar")
+    sig = np.load(ctx.layout.sigmas)
+    at_cam_file = ctx.layout.lidar_at_camera
     if not at_cam_file.is_file():
         raise AglocError(f"{at_cam_file}: no camera frame lies within the optimised trajectory of {ctx.sequence}")
     at_cam = Trajectory.load_tum(at_cam_file, frame="lidar")
@@ -620,7 +616,7 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
     sigmas = np.column_stack([np.interp(stamps, lidar.stamps, sig["position_m"]),
                               np.interp(stamps, lidar.stamps, sig["rotation_deg"])])
     gnss_prior = _gnss_prior(ctx, stamps)
-    als = np.load(ctx.work / "als" / "als.npz")
+    als = np.load(ctx.layout.als_points)
     images = _counted(rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps)), len(stamps), progress,
                       "image")
     summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
@@ -651,7 +647,7 @@ def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[
     from agloc.evaluation import load_checkpoints
     from agloc.graph import ablation
 
-    inputs = graph_inputs(ctx, load_json_records(ctx.work / "registration"), load_json_records(ctx.work / "loops"))
+    inputs = graph_inputs(ctx, load_registrations(ctx), load_loops(ctx))
     reference = checkpoints = None
     if truth_dir is not None:
         tum = Path(truth_dir) / ctx.sequence / "T_map_lidar.tum"
@@ -666,55 +662,60 @@ def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[
         checkpoints = load_checkpoints(cp)[2] if cp.is_file() else None
     rows = ablation(inputs, ctx.city.processing.graph, reference=reference, checkpoints=checkpoints)
     out = [{k: v for k, v in r.items() if k != "result"} for r in rows]
-    atomic_write_json(ctx.work / "graph" / "ablation.json", out)
+    atomic_write_json(ctx.layout.ablation, out)
     return out
+
+
+# ------------------------------------------------------------------------------------------
+# Evaluation
+
+
+def stage_evaluate(ctx: SequenceContext, sequence_dir: Path, truth_dir: Path) -> dict[str, Any]:
+    """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with
+    plots beside ``evaluation/accuracy.json`` in the work folder."""
+    from agloc.evaluation import evaluate_release_sequence
+
+    w = ctx.layout
+    before = Trajectory.load_tum(w.initial)
+    return evaluate_release_sequence(Path(sequence_dir), Path(truth_dir), json_out=w.accuracy,
+                                     plots_dir=w.evaluation, before=before)
 
 
 # ------------------------------------------------------------------------------------------
 # Without an orchestrator
 
 
-def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn = _noop_progress) -> dict[str, Any]:
-    """Every stage of one sequence in order, in this process, without Prefect.
+def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn | None = None,
+                 truth_dir: Path | None = None, workers: int = 2) -> dict[str, Any]:
+    """Every stage of one sequence in this process, without Prefect: the stage graph of
+    :mod:`agloc.stages` on its :class:`~agloc.stages.LocalRunner` (the flows run the same graph with
+    caching, retries and artifacts). For scripts, notebooks and tests.
 
-    The same stages the ``build_sequence`` flow runs (the flow adds caching, retries, parallel
-    registration and artifacts); for scripts, notebooks and tests. Returns per-stage summaries and
-    timings.
+    progress: called with (fraction of the stages done, stage name) as stages start.
+    Returns per-stage summaries and records (``registration``, ``loops``) and ``timings``.
     """
-    timings: dict[str, float] = {}
-    out: dict[str, Any] = {"timings": timings}
+    from agloc import progress as events
+    from agloc.stages import LocalRunner, run_sequence_stages
 
-    def timed(name: str, fn: Callable[[], Any]) -> Any:
-        t0 = time.perf_counter()
-        progress(len(timings) / 9.0, name)
-        result = fn()
-        timings[name] = time.perf_counter() - t0
-        out[name] = result
-        return result
+    names = ("ingest", "tiles", "odometry", "submaps", "registration", "loops", "graph", "package", "evaluate")
+    unsubscribe = None
+    if progress is not None:
+        report = progress
 
-    ctx.ensure_generation()
-    timed("ingest", lambda: stage_ingest(ctx))
-    chosen = timed("tiles", lambda: [(t["id"], fetch_one_tile(ctx, t)) for t in stage_select_tiles(ctx)])
-    # the ALS features (their heavy part in a process of their own) while the odometry runs here
-    from concurrent.futures import ThreadPoolExecutor
+        def on_event(_scope: str, stage: str, fraction: float, _message: str) -> None:
+            if fraction == 0.0 and stage in names:
+                report(names.index(stage) / len(names), stage)
 
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="als") as ex:
-        t_als = time.perf_counter()
-        als = ex.submit(stage_als, ctx, chosen)
-        timed("odometry", lambda: stage_odometry(ctx))
-        out["als_features"] = als.result()
-        timings["als_features"] = float(out["als_features"].get("time_s", time.perf_counter() - t_als))
-    subs = timed("submaps", lambda: stage_submaps(ctx))
-    regs = timed("registration", lambda: [register_one_submap(ctx, s) for s in subs])
-    loops: list[dict[str, Any]] = []
-    if ctx.city.processing.loops.enabled and ctx.city.processing.graph.use_loops:
-        by_id = {s["id"]: s for s in subs}
-        loops = timed("loops", lambda: check_loops(ctx, subs, [register_one_loop(ctx, by_id[i], by_id[j])
-                                                             for i, j in stage_loop_candidates(ctx, subs)]))
-        from agloc.loops import clear_cache
-
-        clear_cache()
-    timed("graph", lambda: stage_graph(ctx, regs, loops))
-    timed("package", lambda: stage_package(ctx, release_dir))
-    progress(1.0, "done")
-    return out
+        unsubscribe = events.subscribe(on_event)
+    try:
+        with LocalRunner(workers) as runner:
+            b = run_sequence_stages(ctx, Path(release_dir), runner, str(truth_dir) if truth_dir else None)
+    finally:
+        if unsubscribe is not None:
+            unsubscribe()
+    if progress is not None:
+        progress(1.0, "done")
+    return {"timings": b.timings, "ingest": b.ingest, "tiles": list(zip([t["id"] for t in b.tiles], b.tile_paths,
+                                                                          strict=True)),
+            "als_features": b.als, "odometry": b.odometry, "submaps": b.submaps, "registration": b.registrations,
+            "loops": b.loops, "graph": b.graph, "package": b.package, "accuracy": b.accuracy}

@@ -71,7 +71,7 @@ def check_bag(city: CityConfig, sequence: str) -> Path:
 
 def check_tile_index(city: CityConfig) -> int:
     """The city's tile index loads and parses; returns its number of tiles."""
-    from agloc.download import city_tile_index
+    from agloc.tiles import city_tile_index
 
     index = city_tile_index(city)
     if not index.tiles:

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from agloc.config import CityConfig
-from agloc.errors import AglocError, ReleaseError, SecurityError
+from agloc.errors import ReleaseError, SecurityError
 from agloc.io import release_files as rf
 from agloc.package import SequenceSummary
 
@@ -619,8 +619,9 @@ def _read_small(path: Path, limit: int) -> bytes:
     return path.read_bytes()
 
 
-def verify_release(path_or_s3_url: str | Path, endpoint_url: str | None = None) -> VerifyReport:
-    """Check a release folder or ``s3://bucket/prefix`` (a release, or a prefix with ``latest.json``).
+def verify_release(path: str | Path) -> VerifyReport:
+    """Check a release folder (or a publish target folder with ``latest.json``); a release on S3 is
+    checked by ``agloc.storage.verify``, which fetches it first.
 
     Checks: the manifest (every listed file present with its hash, nothing unlisted), release.json
     (the manifest's hash, per-sequence counts), per sequence: poses (finite, orthonormal rotations,
@@ -628,17 +629,9 @@ def verify_release(path_or_s3_url: str | Path, endpoint_url: str | None = None) 
     every image paired with a patch that exists and opens with laspy), calibration, image sizes.
     Hostile manifests and symlinks raise ``SecurityError``; other findings are ``problems``.
     """
-    target = str(path_or_s3_url)
-    if target.startswith("s3://"):
-        import tempfile
-
-        from agloc.storage import fetch_release
-
-        with tempfile.TemporaryDirectory(prefix="agloc-verify-") as tmp:
-            url, extra = fetch_release(target, Path(tmp), endpoint_url=endpoint_url)
-            report = _verify_local(Path(tmp), shown=url)
-            report.problems.extend(f"{url}: object {k} is not in the manifest" for k in extra)
-            return report
+    target = str(path)
+    if "://" in target:
+        raise ReleaseError(f"{redact_text(target)}: a URL; verify it with agloc.storage.verify (agloc verify does)")
     root = Path(target)
     if not (root / MANIFEST).exists() and (root / "latest.json").is_file():
         # a publish target folder: follow its pointer to the latest version
@@ -651,6 +644,11 @@ def verify_release(path_or_s3_url: str | Path, endpoint_url: str | None = None) 
         root = root / f"agloc-{v}"
         target = str(root)
     return _verify_local(root, shown=target)
+
+
+def verify_local_as(root: Path, shown: str) -> VerifyReport:
+    """``verify_release`` of the folder ``root``, reported under the name ``shown`` (e.g. its S3 URL)."""
+    return _verify_local(root, shown)
 
 
 def _verify_local(root: Path, shown: str) -> VerifyReport:
@@ -802,13 +800,3 @@ def _verify_sequence(root: Path, sd: str, declared: dict[str, Any] | None, probl
                 problems.append(f"{sd}: {RELEASE_JSON} says {key} = {declared.get(key)}, the tree has {have}")
     return counts
 
-
-def release_version(release_dir: Path) -> str:
-    """The version recorded in a release folder's release.json."""
-    p = Path(release_dir) / RELEASE_JSON
-    try:
-        return load_release_json(_read_small(p, MAX_RELEASE_JSON_BYTES), str(p))["version"]
-    except FileNotFoundError:
-        raise ReleaseError(f"{p}: missing; write the release before publishing it") from None
-    except AglocError:
-        raise

@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from agloc.records import LoopRecord, RegistrationRecord
 from agloc.redact import redact
 
 MAX_EMBED_PX = 720
@@ -55,7 +56,7 @@ def accuracy_rows(accuracy: dict[str, Any]) -> list[str]:
 
 
 def sequence_report(city: str, sequence: str, ing: dict[str, Any], als: dict[str, Any], odo: dict[str, Any],
-                    regs: list[dict[str, Any]], loops: list[dict[str, Any]], graph: dict[str, Any],
+                    regs: list[RegistrationRecord], loops: list[LoopRecord], graph: dict[str, Any],
                     pkg: dict[str, Any], accuracy: dict[str, Any] | None, timings: dict[str, float],
                     *, embed_plots: bool = True) -> str:
     """The build report of one sequence: inputs, what each stage found, accuracy with plots, timings."""
@@ -64,8 +65,8 @@ def sequence_report(city: str, sequence: str, ing: dict[str, Any], als: dict[str
              f"{ing['gnss_fixes']} GNSS fixes ({ing['gnss_no_fix']} NO_FIX dropped)",
              f"- ALS: {als['tiles']} tiles, {als['points']} points, {als['facade_points']} completed façade points",
              f"- odometry: {odo['keyframes']} keyframes",
-             f"- registration: {sum(bool(r['accepted']) for r in regs)}/{len(regs)} submaps accepted",
-             f"- loops: {sum(bool(lp['accepted']) for lp in loops)}/{len(loops)} accepted",
+             f"- registration: {sum(r.accepted for r in regs)}/{len(regs)} submaps accepted",
+             f"- loops: {sum(lp.accepted for lp in loops)}/{len(loops)} accepted",
              f"- graph: {graph['iterations']} LM iterations, error {graph['initial_error']:.4g} -> "
              f"{graph['final_error']:.4g}",
              f"- released: {pkg.get('n_images')} images, {pkg.get('n_patches')} ALS patches, "
@@ -84,6 +85,19 @@ def sequence_report(city: str, sequence: str, ing: dict[str, Any], als: dict[str
     lines += ["", "## Stage timings (s)", "", "| stage | s |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in timings.items()]
     return "\n".join(lines)
+
+
+def registration_rows(regs: list[RegistrationRecord]) -> list[dict[str, Any]]:
+    """The per-submap registration table an operator reads."""
+    return [{"submap": r.submap, "accepted": r.accepted, "reason": r.reason, "rmse_m": round(r.rmse_m, 4),
+             "inlier_ratio": round(r.inlier_ratio, 3), "degenerate": r.degenerate,
+             "weak": ",".join(r.weak_directions)} for r in regs]
+
+
+def loop_rows(loops: list[LoopRecord]) -> list[dict[str, Any]]:
+    """The loop-closure table: pair, anchors, fit, verdict."""
+    return [{"i": lp.i, "j": lp.j, "anchor_i": lp.anchor_i, "anchor_j": lp.anchor_j, "fitness": round(lp.fitness, 3),
+             "rmse": round(lp.rmse, 4), "accepted": lp.accepted, "reason": lp.reason} for lp in loops]
 
 
 def release_summary_rows(sequences: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -51,11 +51,13 @@ from agloc.release import (
     MAX_MANIFEST_BYTES,
     MAX_RELEASE_JSON_BYTES,
     RELEASE_JSON,
+    VerifyReport,
     check_relpath,
     load_release_json,
     parse_manifest,
     redact_text,
     sha256_file,
+    verify_local_as,
     verify_release,
 )
 
@@ -692,3 +694,19 @@ def fetch_release(url: str, dest: Path, *, endpoint_url: str | None = None) -> t
             backend.download(rel, dest.joinpath(*rel.split("/")))
     extra = [k for k in backend.list("") if k not in listed and k not in (MANIFEST, RELEASE_JSON)]
     return backend.url, extra
+
+
+def verify(target: str | Path, *, endpoint_url: str | None = None) -> VerifyReport:
+    """Check a release folder, a publish target folder, or ``s3://bucket/prefix`` (a release, or a prefix
+    with ``latest.json``): an S3 release is fetched to a temporary folder, verified object by object
+    against its manifest, and objects the manifest does not list are problems."""
+    import tempfile
+
+    text = str(target)
+    if not text.startswith("s3://"):
+        return verify_release(text)
+    with tempfile.TemporaryDirectory(prefix="agloc-verify-") as tmp:
+        url, extra = fetch_release(text, Path(tmp), endpoint_url=endpoint_url)
+        report = verify_local_as(Path(tmp), shown=url)
+        report.problems.extend(f"{url}: object {k} is not in the manifest" for k in extra)
+        return report

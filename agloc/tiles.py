@@ -28,12 +28,22 @@ from urllib.parse import unquote, urlsplit
 
 import numpy as np
 
+from agloc.download import (
+    MIN_DOWNLOAD_BYTES_PER_S,
+    check_local_path,
+    check_url,
+    city_local_roots,
+    open_regular_file,
+    read_url_bytes,
+    url_scheme,
+)
 from agloc.errors import AglocError, GeoError, SecurityError, TileError
 from agloc.redact import redact
 
 if TYPE_CHECKING:
     from shapely.geometry.base import BaseGeometry
 
+    from agloc.config import CityConfig
     from agloc.geo import EnuFrame
     from agloc.io.las import AlsCloud
 
@@ -44,7 +54,6 @@ MAX_INDEX_BYTES = 64 * 1024 * 1024
 MAX_TILES = 1_000_000
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,127}$")
 _SHA256 = re.compile(r"^[0-9a-fA-F]{64}$")
-_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 KNOWN_SCHEMES = ("https", "http", "s3", "file")
 
@@ -80,39 +89,6 @@ class TileIndex:
 # URLs
 
 
-def url_scheme(url: str) -> str | None:
-    """The lower-case scheme of ``url``, or None for a relative reference or a plain path."""
-    m = _SCHEME.match(url)
-    if m is None or len(m.group(1)) == 1:  # "C:" is a drive letter, not a scheme
-        return None
-    return m.group(1).lower()
-
-
-def check_url(url: str, allowed_schemes: Sequence[str], *, where: str) -> str:
-    """Refuse a URL whose scheme is not allowed or that carries NUL/control characters; return it.
-
-    ``where`` names the file (and row) the URL came from, for the message.
-    """
-    if not isinstance(url, str) or not url:
-        raise TileError(f"{where}: url must be a non-empty string")
-    if _CONTROL.search(url) or "\x00" in unquote(url):
-        raise SecurityError(f"{where}: url contains NUL or control characters; refused")
-    scheme = url_scheme(url)
-    allowed = [s.lower() for s in allowed_schemes]
-    if scheme is None:
-        raise SecurityError(f"{where}: url {redact(url)!r} has no scheme; expected one of {', '.join(allowed)}")
-    if scheme not in allowed:
-        raise SecurityError(f"{where}: url scheme {scheme!r} is not allowed for this city "
-                            f"(allowed: {', '.join(allowed) or 'none'}); add it to als.allowed_schemes "
-                            "only if you trust the source")
-    parts = urlsplit(url)
-    if scheme in ("http", "https", "s3") and not parts.netloc:
-        raise TileError(f"{where}: url {redact(url)!r} names no host or bucket")
-    if scheme == "file" and parts.netloc not in ("", "localhost"):
-        raise SecurityError(f"{where}: file url {redact(url)!r} names a remote host; refused")
-    return url
-
-
 def _check_relative(ref: str, where: str) -> None:
     """A relative tile reference stays below the index's folder: no '..', no absolute path."""
     if _CONTROL.search(ref) or "\x00" in unquote(ref):
@@ -136,8 +112,6 @@ def _resolve_url(ref: str, base: str, base_is_local: bool, allowed: Sequence[str
     A local tile must resolve (symlinks included) inside ``local_roots``; None means the folder of
     a local index ``base``.
     """
-    from agloc.download import check_local_path
-
     roots = [os.path.dirname(os.path.abspath(base))] if local_roots is None else list(local_roots)
     scheme = url_scheme(ref)
     if scheme is None:
@@ -424,8 +398,6 @@ def load_tile_index(
     local_roots: folders local tiles may resolve into (None: the index's own folder;
         ``agloc.download.city_local_roots`` gives a city's).
     """
-    from agloc.download import MIN_DOWNLOAD_BYTES_PER_S, open_regular_file, read_url_bytes
-
     scheme = url_scheme(source)
     if scheme is None or scheme == "file":
         if scheme == "file":
@@ -584,3 +556,24 @@ def read_tile(
         keep = points_inside(cloud.points_enu, footprint_enu)
         cloud = cloud.subset(keep)
     return cloud
+
+
+# ----------------------------------------------------------------------------------------------
+# A city's index
+
+
+def city_tile_index(cfg: CityConfig) -> TileIndex:
+    """The city's tile index, loaded with its schemes, endpoint, rate floor and local folders."""
+    als = cfg.als
+    return load_tile_index(cfg.resolve(als.tile_index), default_crs=als.index_crs or cfg.crs,
+                           allowed_schemes=als.allowed_schemes, s3_endpoint_url=als.s3_endpoint_url,
+                           min_bytes_per_s=als.min_download_bytes_per_s, local_roots=city_local_roots(cfg))
+
+
+def select_city_tiles(cfg: CityConfig, positions_enu: np.ndarray) -> list[TileEntry]:
+    """The city's index tiles near the trajectory ``positions_enu`` ((N, 3) metres, city ENU)."""
+    from agloc.geo import frame_from_config
+
+    index = city_tile_index(cfg)
+    pts = trajectory_to_index_crs(frame_from_config(cfg.enu_origin), positions_enu, index.crs)
+    return select_tiles(index, pts, cfg.als.buffer_m)

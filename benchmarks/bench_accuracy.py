@@ -100,8 +100,7 @@ def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
     from agloc.graph import optimize
 
     ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
-    inputs = pl.graph_inputs(ctx, pl.load_json_records(ctx.work / "registration"),
-                             pl.load_json_records(ctx.work / "loops"))
+    inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
     res = optimize(inputs, ctx.city.processing.graph)
     out = {}
     for method in ("keyframes_imu", "scans_linear", "scans_imu", "scans"):

@@ -5,7 +5,8 @@ release tree: per sequence a ``build_sequence`` subflow (tiles -> bag ingestion 
 submaps -> per-submap registration, mapped in parallel -> loops -> graph -> packaging), then the
 splits, ``release.json``, the manifest and verification, optionally publishing. ``build_synthetic``
 simulates the synthetic city when it is missing and builds it against its truth (the nightly
-health check). Parameters are paths and plain values so the UI shows and validates them; tasks pass
+health check). The stages of a sequence and their order are declared once in ``agloc.stages``;
+``PrefectRunner`` runs each as a task. Parameters are paths and plain values so the UI shows and validates them; tasks pass
 file paths and small summaries, never large arrays. Relative paths resolve against the working
 directory, which a deployment's pull step sets to the repository (``AGLOC_HOME``).
 """
@@ -13,8 +14,6 @@ directory, which a deployment's pull step sets to the repository (``AGLOC_HOME``
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -24,29 +23,17 @@ from prefect.context import FlowRunContext
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from agloc import progress as events
-from agloc.download import city_fetch_options
 from agloc.errors import AglocError
-from agloc.loops import clear_cache as clear_loop_cache
-from agloc.pipeline import SequenceContext, atomic_write_json, file_sha256
+from agloc.pipeline import SequenceContext, file_sha256
 from agloc.preflight import BuildPlan, check_build, remove_partial_release
 from agloc.redact import install_log_redaction, redact
-from agloc.report import release_summary, release_summary_rows, sequence_report
+from agloc.report import loop_rows, registration_rows, release_summary, release_summary_rows, sequence_report
+from agloc.stages import STAGES, missing_outputs, run_sequence_stages
 from agloc.stopping import install_stop_handler
 from tasks import frontend, graph, ingest, package
 from tasks.artifacts import artifact_key, markdown, progress_reporter, stage_progress, table
 from tasks.synthetic import simulate_city
 from tasks.tiles import fetch_tile
-
-
-@contextmanager
-def _timed(timings: dict[str, float], scope: str, stage: str) -> Iterator[None]:
-    """Time a stage and tell the in-process watchers (the CLI's display) when it starts and ends."""
-    events.emit(scope, stage, 0.0, "started")
-    t0 = time.perf_counter()
-    yield
-    timings[stage] = round(time.perf_counter() - t0, 3)
-    events.emit(scope, stage, 1.0, f"{timings[stage]:.1f} s")
 
 
 def _city_name(city_file: str) -> str:
@@ -72,115 +59,104 @@ def _city_run_name() -> str:
     return redact(f"city {_city_name(str(flow_run.parameters.get('city_file', '?')))}")
 
 
-def _mapped_in_order(futures: list[Any], report: Any, what: str) -> list[Any]:
-    """Results of mapped task futures in submission order, reporting progress as each finishes."""
-    index = {id(f): k for k, f in enumerate(futures)}
-    results: list[Any] = [None] * len(futures)
-    report(0.0, f"0/{len(futures)} {what}")
-    for done, fut in enumerate(as_completed(futures), start=1):
-        results[index[id(fut)]] = fut.result()
-        report(done / len(futures), f"{done}/{len(futures)} {what}")
-    return results
+class PrefectRunner:
+    """The stages of ``agloc.stages`` as Prefect tasks: ``call`` runs a task in the flow (waiting for
+    the tasks its stage is declared to need, so the UI draws the real graph), ``submit`` and ``map``
+    on the flow's task runner, mapped stages reporting progress as each item finishes."""
+
+    def __init__(self, ctx: SequenceContext) -> None:
+        self.ctx = ctx
+        runner = getattr(FlowRunContext.get(), "task_runner", None)
+        self.shares_memory = isinstance(runner, ThreadPoolTaskRunner)
+        self.done: dict[str, list[Any]] = {}
+        self.tasks: dict[str, Any] = {
+            "ingest": ingest.ingest, "select_tiles": ingest.select_tiles, "fetch_tile": fetch_tile,
+            "als_features": ingest.als_features, "odometry": frontend.odometry, "submaps": frontend.submaps,
+            "warm_target": frontend.warm_target, "register_submap": frontend.register_submap,
+            "loop_candidates": frontend.loop_candidates, "register_loop": frontend.register_loop,
+            "loop_consistency": frontend.check_loops, "graph": graph.pose_graph,
+            "package": package.package_sequence, "evaluate": package.evaluate_against_truth}
+
+    def _after(self, stage: str) -> list[Any]:
+        return [h for name in STAGES[stage].after for h in self.done.get(name, [])]
+
+    def _again_if_gone(self, stage: str, args: tuple[Any, ...], kwargs: dict[str, Any], result: Any) -> Any:
+        """A cached result whose output files were deleted since is computed again."""
+        ctx = args[0] if args and isinstance(args[0], SequenceContext) else kwargs.get("ctx")
+        if ctx is None:
+            return result
+        rest = args[1:] if args and args[0] is ctx else args
+        gone = missing_outputs(stage, ctx, *rest, **{k: v for k, v in kwargs.items() if k != "ctx"})
+        if not gone:
+            return result
+        get_run_logger().warning("%s: cached, but %s is gone: running it again", stage, gone[0])
+        return self.tasks[stage].with_options(refresh_cache=True)(*args, **kwargs)
+
+    def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
+        state = self.tasks[stage](*args, return_state=True, wait_for=self._after(stage), **kwargs)
+        self.done[stage] = [state]
+        return self._again_if_gone(stage, args, kwargs, state.result())
+
+    def submit(self, stage: str, *args: Any, **kwargs: Any) -> Any:
+        fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
+        self.done[stage] = [fut]
+        runner = self
+
+        class _Checked:
+            def result(self) -> Any:
+                return runner._again_if_gone(stage, args, kwargs, fut.result())
+
+        return _Checked()
+
+    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
+        results = self._map(stage, mapped, fixed, what)
+        for k, res in enumerate(results):  # an item's record deleted since it was cached: run it again
+            item = {name: values[k] for name, values in mapped.items()}
+            results[k] = self._again_if_gone(stage, (), {**fixed, **item}, res)
+        return results
+
+    def _map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
+        futures = list(self.tasks[stage].map(**mapped, **{k: unmapped(v) for k, v in fixed.items()},
+                                             wait_for=self._after(stage)))
+        self.done[stage] = futures
+        name = {"register_submap": "registration", "register_loop": "loops"}.get(stage)
+        report = (stage_progress(self.ctx.city.name, self.ctx.sequence, name, f"{what}: {self.ctx.sequence}")
+                  if name else None)
+        index = {id(f): k for k, f in enumerate(futures)}
+        results: list[Any] = [None] * len(futures)
+        if report is not None:
+            report(0.0 if futures else 1.0, f"0/{len(futures)} {what}")
+        for n, fut in enumerate(as_completed(futures), start=1):
+            results[index[id(fut)]] = fut.result()
+            if report is not None:
+                report(n / len(futures), f"{n}/{len(futures)} {what}")
+        return results
 
 
 @flow(name="build-sequence", flow_run_name=_sequence_run_name, log_prints=False)
 def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: str,
                    truth_dir: str | None = None) -> dict[str, Any]:
-    """Build one sequence into ``release_dir``; returns its summary, per-stage timings and accuracy."""
+    """Build one sequence into ``release_dir`` (the stage graph of ``agloc.stages``); returns its
+    summary, per-stage timings and accuracy."""
     install_log_redaction()
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
-    ctx.ensure_generation()
-    city = ctx.city
-    key = artifact_key(city.name, sequence)
-    scope = f"{city.name}/{sequence}"
-    timings: dict[str, float] = {}
-
-    with _timed(timings, scope, "ingest"):
-        ing = ingest.ingest(ctx, bag=str(ctx.bag))
-    initial = str(ctx.work / "ingest" / "initial_lidar.tum")
-
-    with _timed(timings, scope, "tiles"):
-        chosen = ingest.select_tiles(ctx, initial)
-        table(f"{key}-tiles", chosen, f"ALS tiles selected for {city.name}/{sequence}")
-        limits: dict[str, Any] = {k: unmapped(v) for k, v in city_fetch_options(city).items()}
-        tile_paths = [f.result() for f in fetch_tile.map(
-            url=[t["url"] for t in chosen], sha256=[t.get("sha256") for t in chosen],
-            cache_dir=unmapped(str(ctx.tile_cache)), **limits)]
-        fetched = [(t["id"], p) for t, p in zip(chosen, tile_paths, strict=True)]
-        tile_inputs = [{"kind": "tile", "city": city.name, "id": t["id"], "url": redact(t["url"]),
-                        "sha256": t.get("sha256") or file_sha256(p)} for t, p in zip(chosen, tile_paths, strict=True)]
-
-    # ALS features and LiDAR odometry are independent: the ALS task runs on the task runner while the
-    # odometry runs here, and registration waits for both
-    t_als = time.perf_counter()
-    events.emit(scope, "als-features", 0.0, "started")
-    als_future = ingest.als_features.submit(ctx, fetched)
-    with _timed(timings, scope, "odometry"):
-        odo = frontend.odometry(ctx, bag=str(ctx.bag), initial=initial)
-    als = als_future.result()
-    elapsed = time.perf_counter() - t_als
-    events.emit(scope, "als-features", 1.0, "done")
-    # the task's own duration (concurrent with the odometry); a cached result reports its first run's
-    timings["als_features"] = round(min(float(als.get("time_s", elapsed)), elapsed), 3)
-    timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
-    features = str(ctx.work / "als" / "features.npz")
-    # on the thread runner the registrations share this process's ALS target: prepare it while the
-    # submaps are cut (another runner's workers each prepare their own)
-    warm = None
-    if isinstance(getattr(FlowRunContext.get(), "task_runner", None), ThreadPoolTaskRunner):
-        warm = frontend.warm_target.submit(ctx, features)
-    with _timed(timings, scope, "submaps"):
-        subs = frontend.submaps(ctx, keyframes=str(ctx.work / "odometry" / "keyframes.tum"))
-
-    with _timed(timings, scope, "registration"):
-        if warm is not None:
-            warm.result()
-        regs = _mapped_in_order(
-            list(frontend.register_submap.map(ctx=unmapped(ctx), submap=subs, features=unmapped(features))),
-            stage_progress(city.name, sequence, "registration", f"MLS->ALS registration of {sequence}"),
-            "submaps registered")
-    table(f"{key}-registration", [_reg_row(r) for r in regs],
-          f"Per-submap MLS->ALS registration of {city.name}/{sequence}")
-
-    with _timed(timings, scope, "loops"):
-        loops: list[dict[str, Any]] = []
-        if city.processing.loops.enabled and city.processing.graph.use_loops:
-            pairs = frontend.loop_candidates(ctx, subs)
-            by_id = {s["id"]: s for s in subs}
-            loops = _mapped_in_order(
-                list(frontend.register_loop.map(ctx=unmapped(ctx), sub_i=[by_id[i] for i, _ in pairs],
-                                                sub_j=[by_id[j] for _, j in pairs])),
-                stage_progress(city.name, sequence, "loops", f"loop closures of {sequence}"), "loop pairs")
-            clear_loop_cache()  # the prepared submaps of the thread runner's loop tasks (bounded LRU)
-            loops = frontend.check_loops(ctx, subs, loops)
-        table(f"{key}-loops", [{k: v for k, v in lp.items() if k not in ("T_i_j", "information")} for lp in loops]
-              or [{"loops": "none found"}], f"Loop closures of {city.name}/{sequence}")
-
-    with _timed(timings, scope, "graph"):
-        g = graph.pose_graph(ctx, regs, loops)
-    with _timed(timings, scope, "package"):
-        pkg = package.package_sequence(ctx, release_dir, trajectory=str(ctx.work / "graph" / "lidar.tum"))
-
-    accuracy = None
-    if truth_dir:
-        with _timed(timings, scope, "evaluate"):
-            seq_dir = Path(release_dir) / city.name / sequence
-            accuracy = package.evaluate_against_truth(ctx, str(seq_dir), truth_dir)
-    atomic_write_json(ctx.work / "timings.json", timings)
-    report = sequence_report(city.name, sequence, ing, als, odo, regs, loops, g, pkg, accuracy, timings)
-    markdown(f"{key}-report", report, f"Build report of {city.name}/{sequence}")
-    log.info("built %s/%s in %.1f s", city.name, sequence, sum(timings.values()))
-    return {"city": city.name, "sequence": sequence, "package": pkg, "accuracy": accuracy, "timings": timings,
-            "tiles": tile_inputs,
-            "graph": g, "registration": {"submaps": len(regs), "accepted": sum(r["accepted"] for r in regs)}}
-
-
-def _reg_row(r: dict[str, Any]) -> dict[str, Any]:
-    return {"submap": r["submap"], "accepted": r["accepted"], "reason": r.get("reason", ""),
-            "rmse_m": round(float(r.get("rmse_m", float("nan"))), 4),
-            "inlier_ratio": round(float(r.get("inlier_ratio", float("nan"))), 3),
-            "degenerate": r.get("degenerate", False), "weak": ",".join(r.get("weak_directions", []))}
+    b = run_sequence_stages(ctx, Path(release_dir), PrefectRunner(ctx), truth_dir)
+    city = ctx.city.name
+    key = artifact_key(city, sequence)
+    table(f"{key}-tiles", b.tiles, f"ALS tiles selected for {city}/{sequence}")
+    table(f"{key}-registration", registration_rows(b.registrations),
+          f"Per-submap MLS->ALS registration of {city}/{sequence}")
+    table(f"{key}-loops", loop_rows(b.loops) or [{"loops": "none found"}], f"Loop closures of {city}/{sequence}")
+    report = sequence_report(city, sequence, b.ingest, b.als, b.odometry, b.registrations, b.loops, b.graph,
+                             b.package, b.accuracy, b.timings)
+    markdown(f"{key}-report", report, f"Build report of {city}/{sequence}")
+    log.info("built %s/%s in %.1f s", city, sequence, sum(b.timings.values()))
+    tile_inputs = [{"kind": "tile", "city": city, "id": t["id"], "url": redact(t["url"]),
+                    "sha256": t.get("sha256") or file_sha256(p)} for t, p in zip(b.tiles, b.tile_paths, strict=True)]
+    return {"city": city, "sequence": sequence, "package": b.package, "accuracy": b.accuracy, "timings": b.timings,
+            "tiles": tile_inputs, "graph": b.graph,
+            "registration": {"submaps": len(b.registrations), "accepted": sum(r.accepted for r in b.registrations)}}
 
 
 def task_runner(kind: str = "thread", *, workers: int | None = None, dask_address: str | None = None) -> Any:

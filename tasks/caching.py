@@ -20,6 +20,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from prefect.cache_policies import TASK_SOURCE, CacheKeyFnPolicy, CachePolicy
 from prefect.context import TaskRunContext
 
@@ -80,6 +81,11 @@ def _normalise(value: Any) -> Any:
         return s
     if hasattr(value, "model_dump"):
         return value.model_dump(mode="json")
+    if isinstance(value, np.ndarray):
+        arr = np.ascontiguousarray(value)
+        return {"array": hashlib.sha256(arr.tobytes()).hexdigest(), "shape": list(arr.shape), "dtype": str(arr.dtype)}
+    if isinstance(value, bool | int | float) or value is None:
+        return value
     return repr(value)
 
 
@@ -99,5 +105,38 @@ def content_key(outputs: OutputsFn | None = None) -> CachePolicy:
 
     def key(_context: TaskRunContext, parameters: dict[str, Any]) -> str | None:
         return input_digest(parameters, outputs)
+
+    return TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key)
+
+
+def stage_digest(stage: str, parameters: dict[str, Any]) -> str | None:
+    """The cache key of a stage of ``agloc.stages``: the content of the work files the stage declares
+    it reads, its other parameters (records, paths: files by content), the city file's content and
+    agloc's source; None (run it) while a file it reads is missing. That the files a cached stage
+    wrote are still there is checked by the runner after the stage returns (``flows.build.PrefectRunner``)."""
+    from agloc.stages import read_paths
+
+    ctx = parameters.get("ctx")
+    params = {k: v for k, v in parameters.items() if k != "ctx"}
+    reads: dict[str, str] = {}
+    scope: dict[str, Any] = {}
+    if ctx is not None:
+        for path in read_paths(stage, ctx):
+            if not path.is_file():
+                return None
+            reads[path.name if path.parent == ctx.work else str(path.relative_to(ctx.work))
+                  if path.is_relative_to(ctx.work) else str(path)] = _file_digest(path)
+        scope = {"city_file": _file_digest(Path(ctx.city_file)), "sequence": ctx.sequence,
+                 "work": str(ctx.work), "generation": ctx.generation}
+    blob = json.dumps({"stage": stage, "scope": scope, "reads": reads, "params": _normalise(params),
+                       "agloc": library_digest()}, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+def stage_cache(stage: str) -> CachePolicy:
+    """A cache policy keyed on what ``stage`` declares it reads (``agloc.stages.SEQUENCE_STAGES``)."""
+
+    def key(_context: TaskRunContext, parameters: dict[str, Any]) -> str | None:
+        return stage_digest(stage, parameters)
 
     return TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key)

@@ -1,4 +1,4 @@
-"""Odometry, submaps, per-submap registration and loop tasks."""
+"""Odometry, submaps, per-submap registration and loop tasks (stages of ``agloc.stages``)."""
 
 from __future__ import annotations
 
@@ -9,63 +9,64 @@ from prefect.cache_policies import NO_CACHE
 
 from agloc import pipeline
 from agloc.pipeline import SequenceContext
+from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord
 from tasks.artifacts import stage_progress
-from tasks.caching import content_key
+from tasks.caching import stage_cache
 
 
-@task(name="odometry", task_run_name="odometry {ctx.sequence}",
-      cache_policy=content_key(), persist_result=True)
-def odometry(ctx: SequenceContext, bag: str, initial: str) -> dict[str, Any]:
+@task(name="odometry", task_run_name="odometry {ctx.sequence}", cache_policy=stage_cache("odometry"),
+      persist_result=True)
+def odometry(ctx: SequenceContext) -> dict[str, Any]:
     summary = pipeline.stage_odometry(ctx, progress=stage_progress(ctx.city.name, ctx.sequence, "odometry",
                                                                    f"LiDAR odometry of {ctx.sequence}"))
     get_run_logger().info("odometry: %d keyframes in %.1f s", summary["keyframes"], summary["time_s"])
     return summary
 
 
-@task(name="submaps", task_run_name="submaps {ctx.sequence}",
-      cache_policy=content_key(), persist_result=True)
-def submaps(ctx: SequenceContext, keyframes: str) -> list[dict[str, Any]]:
+@task(name="submaps", task_run_name="submaps {ctx.sequence}", cache_policy=stage_cache("submaps"),
+      persist_result=True)
+def submaps(ctx: SequenceContext) -> list[SubmapRecord]:
     recs = pipeline.stage_submaps(ctx, progress=stage_progress(ctx.city.name, ctx.sequence, "submaps",
                                                                f"submaps of {ctx.sequence}"))
     get_run_logger().info("%d submaps", len(recs))
     return recs
 
 
-@task(name="register-submap", task_run_name="register {ctx.sequence} submap {submap[id]}", retries=1,
-      retry_delay_seconds=2, cache_policy=content_key(), persist_result=True)
-def register_submap(ctx: SequenceContext, submap: dict[str, Any], features: str) -> dict[str, Any]:
-    """One submap against the ALS (``features`` keys the cache on the ALS side's content)."""
+@task(name="register-submap", task_run_name="register {ctx.sequence} submap {submap.id}", retries=1,
+      retry_delay_seconds=2, cache_policy=stage_cache("register_submap"), persist_result=True)
+def register_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationRecord:
+    """One submap against the ALS (the submap's points file and the ALS features key the cache)."""
     rec = pipeline.register_one_submap(ctx, submap)
     log = get_run_logger()
-    if rec["accepted"]:
-        log.info("submap %d accepted: rmse %.3f m, inliers %.2f%s", rec["submap"], rec["rmse_m"],
-                 rec["inlier_ratio"], f", weak {rec['weak_directions']}" if rec.get("degenerate") else "")
+    if rec.accepted:
+        log.info("submap %d accepted: rmse %.3f m, inliers %.2f%s", rec.submap, rec.rmse_m, rec.inlier_ratio,
+                 f", weak {rec.weak_directions}" if rec.degenerate else "")
     else:
-        log.warning("submap %d rejected: %s", rec["submap"], rec["reason"])
+        log.warning("submap %d rejected: %s", rec.submap, rec.reason)
     return rec
 
 
-@task(name="warm-als-target", task_run_name="ALS target {ctx.sequence}",
-      cache_policy=NO_CACHE)
-def warm_target(ctx: SequenceContext, features: str) -> dict[str, Any]:
+@task(name="warm-als-target", task_run_name="ALS target {ctx.sequence}", cache_policy=NO_CACHE)
+def warm_target(ctx: SequenceContext) -> dict[str, Any]:
     """The registration target prepared in this process ahead of the registrations (thread runner)."""
     return pipeline.warm_target(ctx)
 
 
-@task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}")
-def loop_candidates(ctx: SequenceContext, submaps: list[dict[str, Any]]) -> list[tuple[int, int]]:
+@task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}",
+      cache_policy=stage_cache("loop_candidates"), persist_result=True)
+def loop_candidates(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[tuple[int, int]]:
     return pipeline.stage_loop_candidates(ctx, submaps)
 
 
-@task(name="register-loop", task_run_name="loop {ctx.sequence} {sub_i[id]}-{sub_j[id]}", retries=1, cache_policy=content_key(), persist_result=True)
-def register_loop(ctx: SequenceContext, sub_i: dict[str, Any], sub_j: dict[str, Any]) -> dict[str, Any]:
+@task(name="register-loop", task_run_name="loop {ctx.sequence} {sub_i.id}-{sub_j.id}", retries=1,
+      cache_policy=stage_cache("register_loop"), persist_result=True)
+def register_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRecord) -> LoopRecord:
     rec = pipeline.register_one_loop(ctx, sub_i, sub_j)
-    get_run_logger().info("loop %d-%d %s (%s)", rec["i"], rec["j"], "accepted" if rec["accepted"] else "rejected",
-                          rec["reason"])
+    get_run_logger().info("loop %d-%d %s (%s)", rec.i, rec.j, "accepted" if rec.accepted else "rejected", rec.reason)
     return rec
 
 
-@task(name="loop-consistency", task_run_name="loop consistency {ctx.sequence}")
-def check_loops(ctx: SequenceContext, submaps: list[dict[str, Any]], loops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+@task(name="loop-consistency", task_run_name="loop consistency {ctx.sequence}", cache_policy=NO_CACHE)
+def check_loops(ctx: SequenceContext, submaps: list[SubmapRecord], loops: list[LoopRecord]) -> list[LoopRecord]:
     """Loops that disagree with the other loops of their revisit are rejected (files updated)."""
     return pipeline.check_loops(ctx, submaps, loops)

@@ -1,4 +1,4 @@
-"""Bag ingestion and tile selection tasks."""
+"""Bag ingestion, tile selection and ALS feature tasks (stages of ``agloc.stages``)."""
 
 from __future__ import annotations
 
@@ -9,30 +9,32 @@ from prefect import get_run_logger, task
 from agloc import pipeline
 from agloc.pipeline import SequenceContext
 from tasks.artifacts import stage_progress
-from tasks.caching import content_key
+from tasks.caching import stage_cache
 
 
-@task(name="ingest-bag", task_run_name="ingest {ctx.sequence}", retries=1, retry_delay_seconds=5, cache_policy=content_key(), persist_result=True)
-def ingest(ctx: SequenceContext, bag: str) -> dict[str, Any]:
-    """IMU, GNSS, camera stamps and the initial trajectory from the bag (``bag`` keys the cache)."""
+@task(name="ingest-bag", task_run_name="ingest {ctx.sequence}", retries=1, retry_delay_seconds=5,
+      cache_policy=stage_cache("ingest"), persist_result=True)
+def ingest(ctx: SequenceContext) -> dict[str, Any]:
+    """IMU, GNSS, camera stamps and the initial trajectory from the bag (its content keys the cache)."""
     summary = pipeline.stage_ingest(ctx)
     get_run_logger().info("ingested %s: %d IMU samples, %d GNSS fixes (%d NO_FIX dropped), %d images, "
-                          "initial trajectory from %s, %.0f m", bag, summary["imu_samples"], summary["gnss_fixes"],
-                          summary["gnss_no_fix"], summary["camera_frames"], summary["initial_source"],
-                          summary["length_m"])
+                          "initial trajectory from %s, %.0f m", ctx.bag.name, summary["imu_samples"],
+                          summary["gnss_fixes"], summary["gnss_no_fix"], summary["camera_frames"],
+                          summary["initial_source"], summary["length_m"])
     return summary
 
 
-@task(name="select-tiles", task_run_name="select tiles {ctx.sequence}", retries=2, retry_delay_seconds=[2, 10], cache_policy=content_key(), persist_result=True)
-def select_tiles(ctx: SequenceContext, initial: str) -> list[dict[str, Any]]:
-    """Tiles intersecting the buffered initial trajectory (``initial`` keys the cache)."""
+@task(name="select-tiles", task_run_name="select tiles {ctx.sequence}", retries=2, retry_delay_seconds=[2, 10],
+      cache_policy=stage_cache("select_tiles"), persist_result=True)
+def select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
+    """Tiles intersecting the buffered initial trajectory."""
     chosen = pipeline.stage_select_tiles(ctx)
     get_run_logger().info("%d tile(s) cover the trajectory of %s", len(chosen), ctx.sequence)
     return chosen
 
 
-@task(name="als-features", task_run_name="ALS features {ctx.sequence}",
-      cache_policy=content_key(), persist_result=True)
+@task(name="als-features", task_run_name="ALS features {ctx.sequence}", cache_policy=stage_cache("als_features"),
+      persist_result=True)
 def als_features(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
     """ALS of the fetched tiles ((id, path) pairs; their content keys the cache) -> features."""
     summary = pipeline.stage_als(ctx, tiles_fetched, progress=stage_progress(

@@ -13,8 +13,9 @@ from tasks.artifacts import stage_progress
 
 
 @task(name="package-sequence", task_run_name="package {ctx.sequence}")
-def package_sequence(ctx: SequenceContext, release_dir: str, trajectory: str) -> dict[str, Any]:
-    """Write the released tree of one sequence (``trajectory`` is the graph output it packages)."""
+def package_sequence(ctx: SequenceContext, release_dir: str) -> dict[str, Any]:
+    """Write the released tree of one sequence from the graph's outputs (never cached: the release
+    folder is new for every build)."""
     summary = pipeline.stage_package(ctx, Path(release_dir), progress=stage_progress(
         ctx.city.name, ctx.sequence, "package", f"packaging {ctx.sequence}"))
     get_run_logger().info("packaged %s/%s: %s images, %s patches", ctx.city.name, ctx.sequence,
@@ -25,13 +26,7 @@ def package_sequence(ctx: SequenceContext, release_dir: str, trajectory: str) ->
 @task(name="evaluate-sequence", task_run_name="evaluate {ctx.sequence}")
 def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
     """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with plots."""
-    from agloc.evaluation import evaluate_release_sequence
-    from agloc.trajectory import Trajectory
-
-    out = ctx.work / "evaluation"
-    before = Trajectory.load_tum(ctx.work / "ingest" / "initial_lidar.tum")
-    metrics = evaluate_release_sequence(Path(sequence_dir), Path(truth_dir), json_out=out / "accuracy.json",
-                                        plots_dir=out, before=before)
+    metrics = pipeline.stage_evaluate(ctx, Path(sequence_dir), Path(truth_dir))
     p, r = metrics["position_error_m"], metrics["rotation_error_deg"]
     get_run_logger().info("accuracy of %s: position mean %.3f m (max %.3f), rotation mean %.3f deg (max %.3f)",
                           ctx.sequence, p["mean"], p["max"], r["mean"], r["max"])

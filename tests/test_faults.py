@@ -40,6 +40,7 @@ from agloc.profiles import get_profile
 from agloc.redact import redact_url, run_name
 from agloc.release import verify_release
 from agloc.storage import LocalBackend, S3Backend, publish, publish_to, s3_client
+from agloc.storage import verify as verify_s3
 from agloc.tiles import load_tile_index
 
 CRS = "EPSG:2326"
@@ -429,7 +430,7 @@ def test_concurrent_s3_publishes_one_wins(built: Path, s3_endpoint: str, aws: No
     assert f"s3://{bucket}/d/_staging/agloc-1.0.0.claim" in str(err)
     keys = [o["Key"] for o in client.list_objects_v2(Bucket=bucket)["Contents"]]
     assert "d/agloc-1.0.0/MANIFEST.sha256" in keys and not [k for k in keys if "_staging" in k]
-    assert verify_release(f"s3://{bucket}/d", endpoint_url=s3_endpoint).ok
+    assert verify_s3(f"s3://{bucket}/d", endpoint_url=s3_endpoint).ok
 
 
 def test_missing_bucket_is_one_line_and_create_bucket_creates_it(built: Path, s3_endpoint: str, aws: None,
@@ -451,7 +452,7 @@ def test_missing_bucket_is_one_line_and_create_bucket_creates_it(built: Path, s3
     assert r.exit_code == 1 and "--create-bucket" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, [*args, "--create-bucket"])
     assert r.exit_code == 0, r.output
-    assert verify_release(f"s3://{bucket}/x", endpoint_url=s3_endpoint).ok
+    assert verify_s3(f"s3://{bucket}/x", endpoint_url=s3_endpoint).ok
     r = runner.invoke(app, [*args, "--create-bucket"])  # the bucket is ours already: nothing to create
     assert r.exit_code == 0 and "already published" in r.output, r.output
 

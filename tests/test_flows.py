@@ -85,6 +85,7 @@ def test_build_release_through_prefect(harness: str, tiny_city: Path, s3_server:
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey, LogFilter
 
     from agloc.release import verify_release
+    from agloc.storage import verify as verify_s3
     from flows.build import build_release
 
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "AKIAPLANTEDEXAMPLE00")
@@ -112,7 +113,7 @@ def test_build_release_through_prefect(harness: str, tiny_city: Path, s3_server:
     assert seq["registration"]["accepted"] >= 1
     assert seq["accuracy"]["position_error_m"]["mean"] < 0.5
     assert set(seq["timings"]) >= {"ingest", "tiles", "odometry", "registration", "graph", "package"}
-    assert verify_release("s3://agloc-test/releases", endpoint_url=s3_server).ok
+    assert verify_s3("s3://agloc-test/releases", endpoint_url=s3_server).ok
 
     runs = _flow_runs("build-release")
     assert runs and runs[0].state.is_completed()

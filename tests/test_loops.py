@@ -22,6 +22,7 @@ from agloc.loops import (
     reject_inconsistent_records,
     revisit_groups,
 )
+from agloc.records import LoopRecord
 from agloc.registration import pose_error
 
 
@@ -167,25 +168,27 @@ def test_reject_inconsistent_keeps_the_agreeing_loops(rng: np.random.Generator) 
 
 
 def test_reject_inconsistent_records() -> None:
-    """The same verdicts over the pipeline's dict records, submaps named by id, not by position."""
+    """The same verdicts over loop records, submaps named by id, not by position."""
     truth = [np.eye(4) for _ in range(4)]
     for k, T in enumerate(truth):
         T[:3, 3] = [20.0 * k, 0.0, 0.0]
-    subs = [{"id": 10 + k, "T_map_anchor": T.tolist()} for k, T in enumerate(truth)]
+    subs = {10 + k: T for k, T in enumerate(truth)}
 
-    def rec(i: int, j: int, shift: float) -> dict[str, object]:
+    def rec(i: int, j: int, shift: float) -> LoopRecord:
         T = np.linalg.inv(truth[i - 10]) @ truth[j - 10]
         T[0, 3] += shift
-        return {"i": i, "j": j, "T_i_j": T.tolist(), "information": np.eye(6).tolist(), "fitness": 0.9,
-                "rmse": 0.05, "accepted": True, "reason": "ok", "anchor_i": 0, "anchor_j": 1}
+        return LoopRecord(i, j, 0, 1, T, np.eye(6), 0.9, 0.05, True, "ok")
 
     recs = [rec(10, 12, 0.0), rec(11, 13, 0.1), rec(10, 13, 0.05), rec(11, 12, 5.0)]
     out = reject_inconsistent_records(recs, subs)
-    assert [r["accepted"] for r in out] == [True, True, True, False]
-    assert "inconsistent" in out[3]["reason"] and out[3]["anchor_j"] == 1
-    assert recs[3]["accepted"]
+    assert [r.accepted for r in out] == [True, True, True, False]
+    assert "inconsistent" in out[3].reason and out[3].anchor_j == 1
+    assert recs[3].accepted
+    # the JSON round trip the loop files go through keeps every field
+    back = LoopRecord.from_json(out[3].to_json())
+    assert back.to_json() == out[3].to_json() and np.allclose(back.T_i_j, out[3].T_i_j)
     with pytest.raises(RegistrationError, match="not in the submap index"):
-        reject_inconsistent_records([rec(10, 12, 0.0) | {"j": 99}], subs)
+        reject_inconsistent_records([LoopRecord(10, 99, 0, 1, np.eye(4), np.eye(6), 0.9, 0.05, True, "ok")], subs)
 
 
 def test_register_loop_input_errors() -> None:
@@ -206,17 +209,16 @@ def test_consistency_is_checked_within_each_revisit() -> None:
     init = [T.copy() for T in truth]
     for k in range(20, 40):
         init[k][:3, 3] += [1.0, 0.5, 0.0] if k < 30 else [4.0, -1.0, 0.0]  # drift of each revisit
-    subs = [{"id": k, "T_map_anchor": init[k].tolist()} for k in range(40)]
+    subs = {k: init[k] for k in range(40)}
     pairs = [(0, 20), (1, 21), (2, 22), (3, 23), (10, 30), (11, 31), (12, 32)]
     recs = []
     for i, j in pairs:
         T = np.linalg.inv(truth[i]) @ truth[j]
         if (i, j) == (2, 22):
             T[:3, 3] += [5.0, 3.0, 0.0]  # a false loop inside the first revisit
-        recs.append({"i": i, "j": j, "T_i_j": T.tolist(), "information": np.eye(6).tolist(), "fitness": 0.8,
-                     "rmse": 0.05, "accepted": True, "reason": "ok"})
+        recs.append(LoopRecord(i, j, i, j, T, np.eye(6), 0.8, 0.05, True, "ok"))
     assert revisit_groups(pairs, 3) == [[0, 1, 2, 3], [4, 5, 6]]
     out = reject_inconsistent_records(recs, subs)
-    assert [r["accepted"] for r in out] == [True, True, False, True, True, True, True]
+    assert [r.accepted for r in out] == [True, True, False, True, True, True, True]
     everything = reject_inconsistent_records(recs, subs, revisit_gap=None)  # one check over the sequence
-    assert sum(r["accepted"] for r in everything) < 6  # would lose one revisit's true loops
+    assert sum(r.accepted for r in everything) < 6  # would lose one revisit's true loops

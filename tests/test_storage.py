@@ -12,6 +12,7 @@ from _release_scene import build_release
 from agloc.errors import ReleaseError, SecurityError, StorageError
 from agloc.release import MANIFEST, verify_release
 from agloc.storage import LocalBackend, S3Backend, open_target, publish, publish_to, s3_client
+from agloc.storage import verify as verify_s3
 
 
 @pytest.fixture(scope="module")
@@ -173,8 +174,8 @@ def test_s3_interrupt_resume_verify_immutable(release, s3, tmp_path, caplog):
     assert "testing-secret" not in caplog.text and "published 1.0.0" in caplog.text
 
     # verify straight from S3: by version prefix and through latest.json
-    assert verify_release(f"{url}/agloc-1.0.0", endpoint_url=endpoint).ok
-    rep_latest = verify_release(url, endpoint_url=endpoint)
+    assert verify_s3(f"{url}/agloc-1.0.0", endpoint_url=endpoint).ok
+    rep_latest = verify_s3(url, endpoint_url=endpoint)
     assert rep_latest.ok and rep_latest.path.endswith("agloc-1.0.0")
 
     # byte-identical republish is allowed and uploads nothing
@@ -188,7 +189,7 @@ def test_s3_interrupt_resume_verify_immutable(release, s3, tmp_path, caplog):
 
     # an altered object in the bucket is caught by verify
     client.put_object(Bucket=bucket, Key="datasets/agloc-1.0.0/testcity/loop1/times.txt", Body=b"1.0\n")
-    rep = verify_release(f"{url}/agloc-1.0.0", endpoint_url=endpoint)
+    rep = verify_s3(f"{url}/agloc-1.0.0", endpoint_url=endpoint)
     assert any("times.txt: sha256" in p for p in rep.problems)
 
 
@@ -197,7 +198,7 @@ def test_s3_hostile_manifest_refused_before_download(s3, tmp_path):
     client.put_object(Bucket=bucket, Key="evil/MANIFEST.sha256", Body=f"{'0' * 64}  ../../etc/passwd\n".encode())
     client.put_object(Bucket=bucket, Key="evil/release.json", Body=b"{}")
     with pytest.raises(SecurityError, match="climbs out"):
-        verify_release(f"s3://{bucket}/evil", endpoint_url=endpoint)
+        verify_s3(f"s3://{bucket}/evil", endpoint_url=endpoint)
 
 
 def test_s3_bad_url_and_no_credentials_in_url():

@@ -1,0 +1,143 @@
+"""The small records the stages hand each other: a submap, a registration, a loop closure.
+
+They travel between processes (Prefect results, Dask workers) and live on disk as JSON in the work
+folder (``registration/<id>.json``, ``loops/<i>-<j>.json``, ``submaps/index.json``), so each has an
+exact JSON round trip; arrays are (4, 4) and (6, 6) float64 in memory, nested lists on disk.
+Frames: ``T_map_anchor`` maps the submap's anchor keyframe frame to the city ENU map frame;
+``T_i_j`` maps submap j's anchor frame to submap i's. Information matrices are in GTSAM Pose3
+tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z] (rad, m).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _mat(value: Any, shape: tuple[int, int], what: str) -> np.ndarray:
+    m = np.asarray(value, dtype=np.float64)
+    if m.shape != shape or not np.all(np.isfinite(m)):
+        raise ValueError(f"{what}: expected a finite {shape} matrix, got shape {m.shape}")
+    return m
+
+
+@dataclass(eq=False)
+class SubmapRecord:
+    """One submap: its id, anchor keyframe, keyframes, pose prior, points file, length, footprint."""
+
+    id: int
+    anchor: int
+    keyframes: list[int]
+    T_map_anchor: np.ndarray
+    path: str
+    length_m: float
+    footprint_wkt: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"id": int(self.id), "anchor": int(self.anchor), "keyframes": [int(k) for k in self.keyframes],
+                "T_map_anchor": np.asarray(self.T_map_anchor).tolist(), "path": str(self.path),
+                "length_m": float(self.length_m), "footprint_wkt": self.footprint_wkt}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> SubmapRecord:
+        return cls(int(d["id"]), int(d["anchor"]), [int(k) for k in d["keyframes"]],
+                   _mat(d["T_map_anchor"], (4, 4), f"submap {d.get('id')} T_map_anchor"), str(d["path"]),
+                   float(d["length_m"]), str(d["footprint_wkt"]))
+
+
+_REG_CORE = ("submap", "anchor", "accepted", "reason", "T_map_anchor", "information", "rmse_m", "inlier_ratio",
+             "degenerate", "weak_directions")
+
+
+@dataclass(eq=False)
+class RegistrationRecord:
+    """One submap's MLS->ALS registration: accepted or not (with the reason), the registered pose and
+    its information; ``details`` keeps the registration's other diagnostics (eigenvalues, iterations,
+    timings, ...) as they were reported."""
+
+    submap: int
+    anchor: int
+    accepted: bool
+    reason: str
+    T_map_anchor: np.ndarray
+    information: np.ndarray
+    rmse_m: float
+    inlier_ratio: float
+    degenerate: bool = False
+    weak_directions: list[str] = field(default_factory=list)
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {**self.details, "submap": int(self.submap), "anchor": int(self.anchor),
+                "accepted": bool(self.accepted), "reason": str(self.reason),
+                "T_map_anchor": np.asarray(self.T_map_anchor).tolist(),
+                "information": np.asarray(self.information).tolist(), "rmse_m": float(self.rmse_m),
+                "inlier_ratio": float(self.inlier_ratio), "degenerate": bool(self.degenerate),
+                "weak_directions": list(self.weak_directions)}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> RegistrationRecord:
+        where = f"registration of submap {d.get('submap')}"
+        return cls(int(d["submap"]), int(d["anchor"]), bool(d["accepted"]), str(d.get("reason", "")),
+                   _mat(d["T_map_anchor"], (4, 4), f"{where} T_map_anchor"),
+                   _mat(d["information"], (6, 6), f"{where} information"),
+                   float(d.get("rmse_m", float("nan"))), float(d.get("inlier_ratio", float("nan"))),
+                   bool(d.get("degenerate", False)), [str(w) for w in d.get("weak_directions", [])],
+                   {k: v for k, v in d.items() if k not in _REG_CORE})
+
+
+_LOOP_CORE = ("i", "j", "anchor_i", "anchor_j", "T_i_j", "information", "fitness", "rmse", "accepted", "reason")
+
+
+@dataclass(eq=False)
+class LoopRecord:
+    """One loop closure between submaps i and j: ``T_i_j`` with its information, fit and verdict."""
+
+    i: int
+    j: int
+    anchor_i: int
+    anchor_j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+    fitness: float
+    rmse: float
+    accepted: bool
+    reason: str
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {**self.details, "i": int(self.i), "j": int(self.j), "anchor_i": int(self.anchor_i),
+                "anchor_j": int(self.anchor_j), "T_i_j": np.asarray(self.T_i_j).tolist(),
+                "information": np.asarray(self.information).tolist(), "fitness": float(self.fitness),
+                "rmse": float(self.rmse), "accepted": bool(self.accepted), "reason": str(self.reason)}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> LoopRecord:
+        where = f"loop {d.get('i')}-{d.get('j')}"
+        return cls(int(d["i"]), int(d["j"]), int(d["anchor_i"]), int(d["anchor_j"]),
+                   _mat(d["T_i_j"], (4, 4), f"{where} T_i_j"), _mat(d["information"], (6, 6), f"{where} information"),
+                   float(d["fitness"]), float(d["rmse"]), bool(d["accepted"]), str(d.get("reason", "")),
+                   {k: v for k, v in d.items() if k not in _LOOP_CORE})
+
+    def with_verdict(self, accepted: bool, reason: str) -> LoopRecord:
+        return LoopRecord(self.i, self.j, self.anchor_i, self.anchor_j, self.T_i_j, self.information, self.fitness,
+                          self.rmse, accepted, reason, dict(self.details))
+
+
+def load_records(folder: Path, kind: type[RegistrationRecord] | type[LoopRecord]) -> list[Any]:
+    """Every ``*.json`` record of a stage folder (registration/, loops/), in name order."""
+    from agloc.errors import AglocError
+
+    if not folder.is_dir():
+        return []
+    out = []
+    for p in sorted(folder.glob("*.json")):
+        try:
+            out.append(kind.from_json(json.loads(p.read_text())))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise AglocError(f"{p}: not a {kind.__name__} ({exc}); delete it to recompute that stage") from None
+    return out

@@ -1,0 +1,213 @@
+"""Where a build keeps its intermediate files: one layout that owns every path.
+
+Every stage reads and writes only paths named here, so the stage graph (``agloc.stages``) can
+say which files each stage reads, and a cache key can be the content of exactly those files.
+A new stage adds its files here, never a path literal of its own.
+
+Work folder of one build (``work_root``)::
+
+    cache/tiles/            downloaded ALS tiles, keyed by URL and checksum (shared by every sequence)
+    logs/                   command-line build logs
+    prefect-results/        Prefect's persisted task results (resume)
+    <city>/<sequence>/      one sequence: the folders below
+
+Work folder of one sequence::
+
+    .generation             id of this folder's life (a deleted folder starts a new one)
+    ingest/     imu.npz gnss.npz camera_stamps.npz initial_lidar.tum summary.json
+    als/        als.npz features.npz summary.json
+    odometry/   keyframes.tum scans.tum edges.npz clouds/*.npz clouds.json summary.json
+    submaps/    <sha256>.npz index.json
+    registration/<submap id>.json
+    loops/      <i>-<j>.json
+    graph/      lidar.tum scans.tum lidar_at_camera.tum sigmas.npz summary.json ablation.json
+    evaluation/ accuracy.json trajectory.png error_histogram.png
+    timings.json
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class WorkRoot:
+    """The folders a build shares between its sequences."""
+
+    root: Path
+
+    @property
+    def tile_cache(self) -> Path:
+        return self.root / "cache" / "tiles"
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    @property
+    def prefect_results(self) -> Path:
+        return self.root / "prefect-results"
+
+    def sequence(self, city: str, sequence: str) -> WorkLayout:
+        return WorkLayout(self.root / city / sequence)
+
+
+@dataclass(frozen=True)
+class WorkLayout:
+    """Every intermediate file of one sequence, by name (see the module docstring for the tree)."""
+
+    root: Path
+
+    # -- bookkeeping
+    @property
+    def generation(self) -> Path:
+        return self.root / ".generation"
+
+    @property
+    def timings(self) -> Path:
+        return self.root / "timings.json"
+
+    # -- ingest
+    @property
+    def ingest(self) -> Path:
+        return self.root / "ingest"
+
+    @property
+    def imu(self) -> Path:
+        return self.ingest / "imu.npz"
+
+    @property
+    def gnss(self) -> Path:
+        return self.ingest / "gnss.npz"
+
+    @property
+    def camera_stamps(self) -> Path:
+        return self.ingest / "camera_stamps.npz"
+
+    @property
+    def initial(self) -> Path:
+        """The initial LiDAR trajectory (INS or GNSS), TUM."""
+        return self.ingest / "initial_lidar.tum"
+
+    @property
+    def ingest_summary(self) -> Path:
+        return self.ingest / "summary.json"
+
+    # -- ALS
+    @property
+    def als(self) -> Path:
+        return self.root / "als"
+
+    @property
+    def als_points(self) -> Path:
+        """The corridor's ALS points in the city ENU frame, with classes, intensity and returns."""
+        return self.als / "als.npz"
+
+    @property
+    def als_features(self) -> Path:
+        return self.als / "features.npz"
+
+    @property
+    def als_summary(self) -> Path:
+        return self.als / "summary.json"
+
+    # -- odometry
+    @property
+    def odometry(self) -> Path:
+        return self.root / "odometry"
+
+    @property
+    def keyframes(self) -> Path:
+        return self.odometry / "keyframes.tum"
+
+    @property
+    def odometry_scans(self) -> Path:
+        """Every scan's odometry pose (TUM), for image poses between scans."""
+        return self.odometry / "scans.tum"
+
+    @property
+    def edges(self) -> Path:
+        return self.odometry / "edges.npz"
+
+    @property
+    def clouds(self) -> Path:
+        return self.odometry / "clouds"
+
+    @property
+    def clouds_index(self) -> Path:
+        return self.odometry / "clouds.json"
+
+    @property
+    def odometry_summary(self) -> Path:
+        return self.odometry / "summary.json"
+
+    # -- submaps, registration, loops
+    @property
+    def submaps(self) -> Path:
+        return self.root / "submaps"
+
+    @property
+    def submap_index(self) -> Path:
+        return self.submaps / "index.json"
+
+    @property
+    def registration(self) -> Path:
+        return self.root / "registration"
+
+    def registration_record(self, submap_id: int) -> Path:
+        return self.registration / f"{submap_id:05d}.json"
+
+    @property
+    def loops(self) -> Path:
+        return self.root / "loops"
+
+    def loop_record(self, i: int, j: int) -> Path:
+        return self.loops / f"{i:05d}-{j:05d}.json"
+
+    # -- graph
+    @property
+    def graph(self) -> Path:
+        return self.root / "graph"
+
+    @property
+    def lidar(self) -> Path:
+        """Optimised keyframe poses ``T_map_lidar`` (TUM)."""
+        return self.graph / "lidar.tum"
+
+    @property
+    def graph_scans(self) -> Path:
+        """Optimised pose of every scan (TUM)."""
+        return self.graph / "scans.tum"
+
+    @property
+    def lidar_at_camera(self) -> Path:
+        """``T_map_lidar`` at every camera frame (TUM, keyed by the frame's header stamp)."""
+        return self.graph / "lidar_at_camera.tum"
+
+    @property
+    def sigmas(self) -> Path:
+        return self.graph / "sigmas.npz"
+
+    @property
+    def graph_summary(self) -> Path:
+        return self.graph / "summary.json"
+
+    @property
+    def ablation(self) -> Path:
+        return self.graph / "ablation.json"
+
+    # -- evaluation
+    @property
+    def evaluation(self) -> Path:
+        return self.root / "evaluation"
+
+    @property
+    def accuracy(self) -> Path:
+        return self.evaluation / "accuracy.json"
+
+
+FILES = ("imu", "gnss", "camera_stamps", "initial", "ingest_summary", "als_points", "als_features", "als_summary",
+         "keyframes", "odometry_scans", "edges", "clouds_index", "odometry_summary", "submap_index", "lidar",
+         "graph_scans", "lidar_at_camera", "sigmas", "graph_summary", "ablation", "accuracy", "timings")
+"""The layout's single files by name (the stage graph refers to them)."""

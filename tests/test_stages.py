@@ -1,0 +1,118 @@
+"""The stage graph: a consistent declaration, the picture in the docs, cache keys from declared reads."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agloc.stages import (
+    SEQUENCE_STAGES,
+    STAGES,
+    check_declaration,
+    mermaid,
+    missing_outputs,
+    read_paths,
+    write_paths,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_declaration_is_a_dag_over_known_files() -> None:
+    check_declaration()
+    assert [s.name for s in SEQUENCE_STAGES][:2] == ["ingest", "select_tiles"]
+    assert "odometry" in STAGES["als_features"].beside
+    assert STAGES["register_submap"].per == "submap"
+
+
+def test_every_stage_has_a_local_function_and_a_prefect_task() -> None:
+    from agloc.stages import local_stage_functions
+
+    assert set(local_stage_functions()) == set(STAGES)
+    from agloc.pipeline import SequenceContext
+    from flows.build import PrefectRunner
+
+    runner = PrefectRunner(SequenceContext(ROOT / "cities" / "synthetic.yaml", "seq01", ROOT / "data" / "work"))
+    assert set(runner.tasks) == set(STAGES)
+
+
+def test_architecture_doc_draws_the_declared_graph() -> None:
+    doc = (ROOT / "docs" / "architecture.md").read_text()
+    assert mermaid() in doc, "regenerate docs/architecture.md: python -m agloc.stages > the mermaid block"
+
+
+def _ctx(tmp_path: Path):  # noqa: ANN202
+    import shutil
+
+    from agloc.pipeline import SequenceContext
+
+    city = tmp_path / "city.yaml"
+    shutil.copy(ROOT / "cities" / "synthetic.yaml", city)
+    return SequenceContext(city, "seq01", tmp_path / "work")
+
+
+def test_stage_cache_keys_follow_the_files_a_stage_reads(tmp_path: Path) -> None:
+    from agloc.records import SubmapRecord
+    from tasks.caching import stage_digest
+
+    ctx = _ctx(tmp_path)
+    w = ctx.layout
+    for name in ("keyframes", "edges", "clouds_index", "imu", "initial", "submap_index"):
+        p = getattr(w, name)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(name)
+    assert read_paths("submaps", ctx) == [w.keyframes, w.edges, w.clouds_index]
+    k1 = stage_digest("submaps", {"ctx": ctx})
+    assert k1 is not None and k1 == stage_digest("submaps", {"ctx": _ctx(tmp_path)})
+    w.imu.write_text("other IMU")  # not read by the submaps: same key
+    assert stage_digest("submaps", {"ctx": ctx}) == k1
+    w.edges.write_text("new odometry")  # read: a new key
+    k2 = stage_digest("submaps", {"ctx": ctx})
+    assert k2 not in (None, k1)
+    w.submap_index.unlink()  # an output gone: the runner sees it and runs the stage again
+    assert write_paths("submaps", ctx) == [w.submap_index]
+    assert missing_outputs("submaps", ctx) == [w.submap_index]
+    w.edges.unlink()
+    w.submap_index.write_text("x")
+    assert stage_digest("submaps", {"ctx": ctx}) is None, "a missing input cannot be keyed"
+
+    npz = tmp_path / "s.npz"
+    np.savez(npz, points_anchor=np.zeros((3, 3)))
+    (tmp_path / "work" / "synthetic" / "seq01" / "als").mkdir(parents=True, exist_ok=True)
+    w.als_features.write_text("features")
+    sub = SubmapRecord(0, 3, [1, 2, 3], np.eye(4), str(npz), 20.0, "POLYGON EMPTY")
+    assert missing_outputs("register_submap", ctx, submap=sub) == [w.registration_record(0)]
+    r1 = stage_digest("register_submap", {"ctx": ctx, "submap": sub})
+    moved = SubmapRecord(0, 3, [1, 2, 3], np.diag([1.0, 1.0, 1.0, 1.0]) + np.eye(4, k=3) * 0.01, str(npz), 20.0,
+                         "POLYGON EMPTY")
+    assert r1 != stage_digest("register_submap", {"ctx": ctx, "submap": moved}), "the prior pose keys the cache"
+    np.savez(npz, points_anchor=np.ones((3, 3)))
+    assert r1 != stage_digest("register_submap", {"ctx": ctx, "submap": sub}), "the submap's points key the cache"
+
+
+@pytest.mark.parametrize("kind", ["registration", "loop", "submap"])
+def test_records_round_trip_through_json(kind: str) -> None:
+    import json
+
+    from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord
+
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    rec: SubmapRecord | RegistrationRecord | LoopRecord
+    if kind == "registration":
+        rec = RegistrationRecord(4, 17, True, "ok", T, np.eye(6) * 3, 0.05, 0.8, True, ["t_x"],
+                                 {"iterations": 12, "eigenvalues": [1, 2, 3, 4, 5, 6]})
+    elif kind == "loop":
+        rec = LoopRecord(1, 9, 10, 90, T, np.eye(6), 0.7, 0.04, False, "inconsistent", {"time_s": 0.5})
+    else:
+        rec = SubmapRecord(3, 40, [38, 39, 40, 41], T, "/tmp/s.npz", 25.0, "POLYGON ((0 0, 1 0, 1 1, 0 0))")
+    text = json.dumps(rec.to_json())
+    back = type(rec).from_json(json.loads(text))
+    assert back.to_json() == rec.to_json()
+    with pytest.raises(ValueError, match="finite"):
+        bad = rec.to_json()
+        key = "T_i_j" if kind == "loop" else "T_map_anchor"
+        bad[key] = [[float("nan")] * 4] * 4
+        type(rec).from_json(bad)
