@@ -303,6 +303,9 @@ class SubmapParams(_Model):
     overlap_m: float = Field(25.0, ge=0, description="overlap between consecutive submaps, m (25: every keyframe "
                              "in two submaps, anchors every 25 m)")
     voxel_size_m: float = Field(0.2, gt=0, description="submap voxel size, m")
+    end_submaps: bool = Field(True, description="also a half-length submap at each end of the sequence, anchored at "
+                              "its middle, so the first and last half submaps are tied to the ALS near the ends "
+                              "(without them only one anchor, half a submap in, holds each end)")
     footprint_radius_m: float = Field(40.0, gt=0, description="submap footprint: points within this of the "
                                       "keyframe track, m")
 

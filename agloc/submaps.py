@@ -63,16 +63,24 @@ def load_submap_points(submap: Submap) -> tuple[np.ndarray, np.ndarray]:
     return load_points_and_ground(submap.path, "points_anchor", "submap file")
 
 
-def _cut(dist: np.ndarray, length: float, overlap: float) -> list[np.ndarray]:
+def _cut(dist: np.ndarray, length: float, overlap: float, ends: bool = False) -> list[np.ndarray]:
     """Keyframe index ranges: windows [s, s + length] every (length - overlap) of travel.
 
     The last window is stretched back to full length when the sequence ends inside it, and a
-    sequence shorter than one window is one submap.
+    sequence shorter than one window is one submap. With ``ends``, a window of half the length
+    opens and closes the list, ``[0, length / 2]`` and ``[total - length / 2, total]``: the full
+    windows' anchors (their middles) lie half a window in from each end, so without these the
+    first and last stretches hang on one anchor through the odometry alone.
     """
     total = float(dist[-1]) if len(dist) else 0.0
     step = length - overlap
     if total <= length:
         return [np.arange(len(dist))]
+    if ends:
+        inner = _cut(dist, length, overlap)
+        first = np.flatnonzero(dist <= 0.5 * length + 1e-9)
+        last = np.flatnonzero(dist >= total - 0.5 * length - 1e-9)
+        return [first, *inner, last]
     out: list[np.ndarray] = []
     s = 0.0
     while True:
@@ -141,7 +149,7 @@ def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path,
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
     dist = kf.distances()
-    windows = _cut(dist, params.length_m, params.overlap_m)
+    windows = _cut(dist, params.length_m, params.overlap_m, ends=params.end_submaps)
     digests: dict[Path, bytes] = {}
     out: list[Submap] = []
     for sid, idx in enumerate(windows):

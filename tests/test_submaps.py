@@ -55,6 +55,11 @@ def test_cut_windows_overlap_and_cover() -> None:
     np.testing.assert_array_equal(covered, np.arange(101))
     assert len(np.intersect1d(w[0], w[1])) == 11  # 10 m of 1 m keyframes, ends included
     assert len(_cut(dist[:20], 40.0, 10.0)) == 1
+    # the end submaps: half a window at each end, around the full ones
+    e = _cut(dist, 40.0, 10.0, ends=True)
+    assert len(e) == len(w) + 2 and all(np.array_equal(a, b) for a, b in zip(e[1:-1], w, strict=True))
+    assert (dist[e[0][0]], dist[e[0][-1]]) == (0.0, 20.0) and (dist[e[-1][0]], dist[e[-1][-1]]) == (80.0, 100.0)
+    assert len(_cut(dist[:20], 40.0, 10.0, ends=True)) == 1
 
 
 def test_submaps_lengths_overlap_and_anchor(odom: OdometryResult, tmp_path: Path) -> None:
@@ -62,10 +67,12 @@ def test_submaps_lengths_overlap_and_anchor(odom: OdometryResult, tmp_path: Path
     subs = build_submaps(odom, params, tmp_path)
     assert len(subs) >= 3
     dist = odom.keyframes.distances()
-    for s in subs:
+    assert 13.0 <= subs[0].length_m <= 17.0 and 13.0 <= subs[-1].length_m <= 17.0  # the end submaps
+    assert subs[0].keyframes[0] == 0 and subs[-1].keyframes[-1] == len(dist) - 1
+    for k, s in enumerate(subs):
         assert s.keyframes == sorted(s.keyframes)
         assert s.anchor in s.keyframes
-        assert 28.0 <= s.length_m <= 32.0
+        assert k in (0, len(subs) - 1) or 28.0 <= s.length_m <= 32.0
         mid = 0.5 * (dist[s.keyframes[0]] + dist[s.keyframes[-1]])
         assert abs(dist[s.anchor] - mid) <= 2.1
         np.testing.assert_allclose(s.T_map_anchor, odom.keyframes.poses[s.anchor])
