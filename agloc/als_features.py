@@ -99,7 +99,7 @@ def _empty(spacing: float) -> AlsFeatures:
 # Building blocks
 
 
-def _voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
+def voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
     """Indices of one input point per voxel (the first): keeps real positions, unlike averaging.
 
     An unstable (SIMD) argsort of the voxel codes and the smallest index of each run: the same
@@ -149,7 +149,7 @@ def _class_mask(cls: np.ndarray, classes: np.ndarray) -> np.ndarray:
 def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: RegistrationParams) -> np.ndarray:
     """Segment id per point: voxel-seeded clusters merged across neighbouring voxels on normals and centroids."""
     size = params.supervoxel_m
-    key = np.floor(points / size).astype(np.int64)  # ENU-fixed grid, as in _voxel_keep_one
+    key = np.floor(points / size).astype(np.int64)  # ENU-fixed grid, as in voxel_keep_one
     key -= key.min(axis=0)
     kspan = key.max(axis=0) + 1
     # a 1-D code sorts like the rows (np.unique(axis=0) is several times slower on the same keys)
@@ -398,7 +398,7 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         drop = far & _class_mask(cls, ground_ids)
         if drop.any():
             pts, cls = pts[~drop], cls[~drop]
-    keep = _voxel_keep_one(pts, params.als_voxel_m)
+    keep = voxel_keep_one(pts, params.als_voxel_m)
     pts, cls = pts[keep], cls[keep]
     spacing = max(spacing_m, params.als_voxel_m)
     is_ground = _class_mask(cls, ground_ids)
@@ -409,7 +409,7 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         reaching = _reaching(ng_pts, core, params.facade_offset_factor * spacing + spacing, params)
         ng_pts, ng_cls = ng_pts[reaching], ng_cls[reaching]
     # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
-    g_pts = g_pts[_voxel_keep_one(g_pts, params.ground_voxel_m)]
+    g_pts = g_pts[voxel_keep_one(g_pts, params.ground_voxel_m)]
     k = params.feature_k
     parts: list[AlsFeatures] = []
     if len(g_pts) >= 3:

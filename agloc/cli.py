@@ -737,6 +737,9 @@ def tiles_fetch(
 
 def main() -> None:
     """Entry point: known errors become one line and exit code 1."""
+    from agloc.runtime import configure_process
+
+    configure_process()  # before any command imports numpy
     try:
         app()
     except AglocError as exc:  # raised from inside a command that did not catch it

@@ -50,6 +50,7 @@ from urllib.parse import unquote, urlsplit
 
 from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
 from agloc.errors import AglocError, DownloadError, SecurityError, TileError
+from agloc.io.digest import sha256_file
 from agloc.redact import redact
 
 if TYPE_CHECKING:
@@ -178,15 +179,6 @@ def _checked_dir(cache_dir: Path, shard: Path) -> None:
 def _refuse_symlink(p: Path) -> None:
     if p.is_symlink():
         raise SecurityError(f"{p}: a symlink in the tile cache; refused (delete it)")
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file, read in 1 MiB blocks."""
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        while block := fh.read(_BLOCK):
-            h.update(block)
-    return h.hexdigest()
 
 
 _locks: dict[str, threading.Lock] = {}

@@ -11,7 +11,6 @@ reads and writes them is :mod:`agloc.stages`.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -28,7 +27,7 @@ import numpy as np
 from agloc.config import CityConfig, SequenceConfig, as_matrix
 from agloc.errors import AglocError
 from agloc.geo import EnuFrame, frame_from_config
-from agloc.io.atomic import atomic_path, write_bytes_atomic
+from agloc.io.atomic import atomic_path, save_npz_atomic, write_bytes_atomic, write_json_atomic
 from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord, load_records
 from agloc.trajectory import Trajectory
 from agloc.work import WorkLayout, WorkRoot
@@ -47,38 +46,9 @@ def _noop_progress(_fraction: float, _message: str) -> None:
 # Files
 
 
-def atomic_write_json(path: Path, obj: Any) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n").encode())
-
-
-def atomic_save_npz(path: Path, **arrays: Any) -> None:
-    with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(tmp, **arrays)  # type: ignore[arg-type]
-
-
 def atomic_save_tum(path: Path, traj: Trajectory) -> None:
     with atomic_path(path) as tmp:
         traj.save_tum(tmp)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ------------------------------------------------------------------------------------------
@@ -182,10 +152,10 @@ def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
         source = "span"
     traj_imu = ins_trajectory(ins, frame) if ins is not None else gnss_trajectory(gnss, frame)
     initial = traj_imu.transformed(T_imu_lidar, "lidar")
-    atomic_save_npz(w.imu, stamps=imu.stamps, acc=imu.acc, gyro=imu.gyro)
-    atomic_save_npz(w.gnss, stamps=gnss.stamps, lat=gnss.lat, lon=gnss.lon, h=gnss.h,
+    save_npz_atomic(w.imu, stamps=imu.stamps, acc=imu.acc, gyro=imu.gyro)
+    save_npz_atomic(w.gnss, stamps=gnss.stamps, lat=gnss.lat, lon=gnss.lon, h=gnss.h,
                     cov_enu=gnss.cov_enu, status=gnss.status, n_no_fix=np.array(gnss.n_no_fix))
-    atomic_save_npz(w.camera_stamps, stamps=np.asarray(cam_stamps, dtype=np.float64))
+    save_npz_atomic(w.camera_stamps, stamps=np.asarray(cam_stamps, dtype=np.float64))
     atomic_save_tum(w.initial, initial)
     summary = {
         "bag": str(bag), "imu_samples": len(imu), "gnss_fixes": len(gnss), "gnss_no_fix": gnss.n_no_fix,
@@ -194,7 +164,7 @@ def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
         "length_m": float(initial.distances()[-1]) if len(initial) else 0.0,
         "time_s": time.perf_counter() - t0,
     }
-    atomic_write_json(w.ingest_summary, summary)
+    write_json_atomic(w.ingest_summary, summary)
     return summary
 
 
@@ -273,7 +243,7 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     classification = np.concatenate(cls)
     n_points = len(points)
     # intensity and returns travel to the released patches (the features use points and classes only)
-    atomic_save_npz(w.als_points, points_enu=points, classification=classification,
+    save_npz_atomic(w.als_points, points_enu=points, classification=classification,
                     **{name: np.concatenate(parts) for name, parts in extra.items()})
     del pts, cls, points, classification, extra
     job = (str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
@@ -281,7 +251,7 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = _features_in_process(job) if (os.cpu_count() or 1) >= 2 else _features_job(*job)
     summary = {"tiles": len(tiles_fetched), "points": int(n_points), **counts, "time_s": time.perf_counter() - t0}
-    atomic_write_json(w.als_summary, summary)
+    write_json_atomic(w.als_summary, summary)
     progress(1.0, f"{counts['feature_points']} feature points")
     return summary
 
@@ -369,14 +339,14 @@ def stage_odometry(ctx: SequenceContext, progress: ProgressFn = _noop_progress) 
     atomic_save_tum(w.keyframes, res.keyframes)
     if res.scans is not None:
         atomic_save_tum(w.odometry_scans, res.scans)
-    atomic_save_npz(w.edges,
+    save_npz_atomic(w.edges,
                     ij=np.array([[e.i, e.j] for e in res.edges], dtype=np.int64).reshape(-1, 2),
                     T=np.array([e.T_i_j for e in res.edges]).reshape(-1, 4, 4),
                     information=np.array([e.information for e in res.edges]).reshape(-1, 6, 6))
-    atomic_write_json(w.clouds_index, [str(p) for p in res.keyframe_clouds])
+    write_json_atomic(w.clouds_index, [str(p) for p in res.keyframe_clouds])
     summary = {"keyframes": len(res.keyframes), "edges": len(res.edges), "time_s": time.perf_counter() - t0,
                **{k: v for k, v in res.stats.items() if isinstance(v, int | float | str)}}
-    atomic_write_json(w.odometry_summary, summary)
+    write_json_atomic(w.odometry_summary, summary)
     progress(1.0, "odometry done")
     return summary
 
@@ -402,7 +372,7 @@ def stage_submaps(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -
     subs = build_submaps(load_odometry(ctx), ctx.city.processing.submaps, w.submaps, progress=progress)
     records = [SubmapRecord(s.id, s.anchor, [int(k) for k in s.keyframes], np.asarray(s.T_map_anchor, np.float64),
                             str(s.path), float(s.length_m), s.footprint.wkt) for s in subs]
-    atomic_write_json(w.submap_index, [r.to_json() for r in records])
+    write_json_atomic(w.submap_index, [r.to_json() for r in records])
     return records
 
 
@@ -455,7 +425,7 @@ def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> Registrat
     res = register_submap(d["points_anchor"].astype(np.float64), submap.T_map_anchor,
                           _target(ctx), ctx.city.processing.registration, ground_mask=ground)
     rec = RegistrationRecord.from_json({"submap": submap.id, "anchor": submap.anchor, **res.to_dict()})
-    atomic_write_json(ctx.layout.registration_record(submap.id), rec.to_json())
+    write_json_atomic(ctx.layout.registration_record(submap.id), rec.to_json())
     return rec
 
 
@@ -483,7 +453,7 @@ def register_one_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRe
     rec = LoopRecord(sub_i.id, sub_j.id, sub_i.anchor, sub_j.anchor, np.asarray(res.T_i_j, np.float64),
                      np.asarray(res.information, np.float64), float(res.fitness), float(res.rmse),
                      bool(res.accepted), str(res.reason))
-    atomic_write_json(ctx.layout.loop_record(sub_i.id, sub_j.id), rec.to_json())
+    write_json_atomic(ctx.layout.loop_record(sub_i.id, sub_j.id), rec.to_json())
     return rec
 
 
@@ -497,7 +467,7 @@ def check_loops(ctx: SequenceContext, submaps: list[SubmapRecord], loops: list[L
     for before, after in zip(loops, checked, strict=True):
         if before.accepted != after.accepted:
             log.warning("loop %d-%d rejected: %s", after.i, after.j, after.reason)
-            atomic_write_json(ctx.layout.loop_record(after.i, after.j), after.to_json())
+            write_json_atomic(ctx.layout.loop_record(after.i, after.j), after.to_json())
     return checked
 
 
@@ -545,14 +515,51 @@ def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
     at_cam = image_poses(ctx, res, inputs)
     if at_cam is not None:
         atomic_save_tum(w.lidar_at_camera, at_cam)
-    atomic_save_npz(w.sigmas, position_m=res.sigma_position_m, rotation_deg=res.sigma_rotation_deg)
+    save_npz_atomic(w.sigmas, position_m=res.sigma_position_m, rotation_deg=res.sigma_rotation_deg)
+    quality = write_quality(ctx, res, registrations)
     summary = {"keyframes": len(res.trajectory), "aerial_factors": len(aerial), "loop_factors": len(loop_edges),
+               "flagged_images": quality["flagged_images"], "spans": quality["span_counts"],
                "rejected_submaps": sum(1 for r in registrations if not r.accepted),
                "iterations": int(res.iterations), "initial_error": float(res.initial_error),
                "final_error": float(res.final_error), "time_s": float(res.time_s),
                "factor_counts": dict(res.factor_counts)}
-    atomic_write_json(w.graph_summary, summary)
+    write_json_atomic(w.graph_summary, summary)
     return summary
+
+
+def write_quality(ctx: SequenceContext, res: Any, registrations: list[RegistrationRecord]) -> dict[str, Any]:
+    """The sequence's gap and degraded spans and every camera frame's sigmas and flag
+    (``agloc.quality``), written to ``graph/quality.json``; returns the counts for the summary."""
+    from agloc.quality import image_quality, sequence_spans
+    from agloc.sensors import STATUS_NO_FIX
+
+    cfg, w = ctx.city, ctx.layout
+    imu = np.load(w.imu)["stamps"]
+    gnss = np.load(w.gnss)
+    odom = load_odometry(ctx)
+    scans = odom.scans.stamps if odom.scans is not None else odom.keyframes.stamps
+    kf = odom.keyframes.stamps
+    submaps = {s.id: s for s in load_submaps(ctx)}
+    rejected = [(float(kf[min(submaps[r.submap].keyframes)]), float(kf[max(submaps[r.submap].keyframes)]))
+                for r in registrations if not r.accepted and r.submap in submaps]
+    t0, t1 = float(scans[0]), float(scans[-1])
+    spans = sequence_spans(imu_stamps=imu, imu_limit_s=cfg.sensors.imu.gap_limit_s(), scan_stamps=scans,
+                           lidar_limit_s=cfg.sensors.lidar.gap_limit_s(), gnss_stamps=gnss["stamps"],
+                           gnss_usable=gnss["status"] != STATUS_NO_FIX, gnss_limit_s=cfg.sensors.gnss.gap_limit_s(),
+                           rejected_submap_spans=rejected, t_start=t0, t_end=t1)
+    at_cam = Trajectory.load_tum(w.lidar_at_camera, frame="lidar") if w.lidar_at_camera.is_file() else None
+    stamps = at_cam.stamps if at_cam is not None else np.zeros(0)
+    g = cfg.processing.graph
+    q = image_quality(stamps + cfg.sensors.camera.time_offset_s, stamps, res.trajectory.stamps,
+                      res.sigma_position_m, res.sigma_rotation_deg, scans, spans,
+                      lidar_limit_s=cfg.sensors.lidar.gap_limit_s(), bar_position_m=g.quality_position_m,
+                      bar_rotation_deg=g.quality_rotation_deg)
+    doc = {"spans": spans.to_json(), "bar": {"position_m": g.quality_position_m, "rotation_deg": g.quality_rotation_deg},
+           "images": {"stamps": q.stamps.tolist(), "sigma_position_m": q.sigma_position_m.tolist(),
+                      "sigma_rotation_deg": q.sigma_rotation_deg.tolist(), "flagged": q.flagged.tolist(),
+                      "spans": q.spans}}
+    write_json_atomic(w.quality, doc)
+    return {"flagged_images": int(q.flagged.sum()), "span_counts": {k: len(v) for k, v in spans.spans.items()}}
 
 
 def image_poses(ctx: SequenceContext, res: Any, inputs: Any, method: str | None = None) -> Trajectory | None:
@@ -615,6 +622,10 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
     poses = Trajectory(stamps, at_cam.poses[idx], "lidar")
     sigmas = np.column_stack([np.interp(stamps, lidar.stamps, sig["position_m"]),
                               np.interp(stamps, lidar.stamps, sig["rotation_deg"])])
+    if ctx.layout.quality.is_file():  # the per-image sigmas, grown where the image lies in a LiDAR gap
+        iq = json.loads(ctx.layout.quality.read_text())["images"]
+        j = np.searchsorted(np.asarray(iq["stamps"]), stamps)
+        sigmas = np.column_stack([np.asarray(iq["sigma_position_m"])[j], np.asarray(iq["sigma_rotation_deg"])[j]])
     gnss_prior = _gnss_prior(ctx, stamps)
     als = np.load(ctx.layout.als_points)
     images = _counted(rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps)), len(stamps), progress,
@@ -662,7 +673,7 @@ def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[
         checkpoints = load_checkpoints(cp)[2] if cp.is_file() else None
     rows = ablation(inputs, ctx.city.processing.graph, reference=reference, checkpoints=checkpoints)
     out = [{k: v for k, v in r.items() if k != "result"} for r in rows]
-    atomic_write_json(ctx.layout.ablation, out)
+    write_json_atomic(ctx.layout.ablation, out)
     return out
 
 

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from agloc.als_features import KIND_FACADE, KIND_GROUND, AlsFeatures, _voxel_keep_one
+from agloc.als_features import KIND_FACADE, KIND_GROUND, AlsFeatures, voxel_keep_one
 from agloc.config import RegistrationParams
 from agloc.errors import RegistrationError
 from agloc.io.atomic import write_bytes_atomic
@@ -101,14 +101,14 @@ class AlsTarget:
             pc, tree = small_gicp.preprocess_points(f.points, downsampling_resolution=v, num_neighbors=10,
                                                     num_threads=params.num_threads)
             self.levels.append((pc, tree))
-        fine = _voxel_keep_one(f.points, min(params.voxel_schedule_m) / 2)
+        fine = voxel_keep_one(f.points, min(params.voxel_schedule_m) / 2)
         self.fine_points = f.points[fine]
         self.fine_normals = f.normals[fine].astype(np.float64)
         self.fine_weight = f.weight[fine].astype(np.float64)
         self.fine_kind = f.kind[fine]
         self.fine_tree = cKDTree(self.fine_points)
         g = f.points[f.kind == KIND_GROUND]
-        g = g[_voxel_keep_one(g, 1.0)] if len(g) else g
+        g = g[voxel_keep_one(g, 1.0)] if len(g) else g
         self.ground_z = g[:, 2]
         self.ground_tree = cKDTree(g[:, :2]) if len(g) else None
 
@@ -311,13 +311,13 @@ def register_submap(
     if params.ground_first and ground_mask is not None:
         gm = np.asarray(ground_mask, bool)
         g = src_all[gm]
-        T = _level_on_ground(T, g[_voxel_keep_one(g, 1.0)], target)
+        T = _level_on_ground(T, g[voxel_keep_one(g, 1.0)], target)
 
     iterations = 0
     gicp_converged = True
     converged = params.refine_iterations == 0
     levels = list(zip(params.voxel_schedule_m, params.max_correspondence_schedule_m, target.levels, strict=True))
-    fine_idx = _voxel_keep_one(src_all, min(params.voxel_schedule_m))
+    fine_idx = voxel_keep_one(src_all, min(params.voxel_schedule_m))
     if len(fine_idx) > params.refine_max_points:
         fine_idx = fine_idx[:: int(np.ceil(len(fine_idx) / params.refine_max_points))]
     fine_src = src_all[fine_idx]

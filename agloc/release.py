@@ -28,6 +28,7 @@ from typing import Any
 from agloc.config import CityConfig
 from agloc.errors import ReleaseError, SecurityError
 from agloc.io import release_files as rf
+from agloc.io.digest import sha256_regular_file as sha256_file
 from agloc.package import SequenceSummary
 
 log = logging.getLogger(__name__)
@@ -72,21 +73,6 @@ def scrub(obj: Any) -> Any:
 
 # ----------------------------------------------------------------------------------------------
 # Manifest
-
-
-def sha256_file(path: Path) -> tuple[str, int]:
-    """(hex digest, size) of a regular file, opened without following a symlink."""
-    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
-    fd = os.open(path, flags)
-    h = hashlib.sha256()
-    n = 0
-    with os.fdopen(fd, "rb") as fh:
-        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
-            raise SecurityError(f"{path}: not a regular file; a release holds regular files only")
-        while chunk := fh.read(_HASH_CHUNK):
-            h.update(chunk)
-            n += len(chunk)
-    return h.hexdigest(), n
 
 
 def check_relpath(rel: str, where: str, *, manifest_entry: bool = True) -> str:
@@ -800,3 +786,34 @@ def _verify_sequence(root: Path, sd: str, declared: dict[str, Any] | None, probl
                 problems.append(f"{sd}: {RELEASE_JSON} says {key} = {declared.get(key)}, the tree has {have}")
     return counts
 
+
+# ----------------------------------------------------------------------------------------------
+# Provenance
+
+
+def tile_inputs(city: str, tiles: list[dict[str, Any]], paths: list[str]) -> list[dict[str, Any]]:
+    """``release.json`` input entries of a sequence's ALS tiles: id, URL (credentials redacted) and the
+    sha256 of the file used (the index's, else computed)."""
+    from agloc.io.digest import sha256_file
+
+    return [{"kind": "tile", "city": city, "id": t["id"], "url": redact_text(t["url"]),
+             "sha256": t.get("sha256") or sha256_file(p)} for t, p in zip(tiles, paths, strict=True)]
+
+
+def release_inputs(cities: list[CityConfig], tiles: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every input of a release once: the tiles (first mention of each city/id) and each sequence's bag
+    with its sha256 (source and licence are filled in from the city files when the release is written)."""
+    from agloc.io.digest import sha256_file
+
+    out: list[dict[str, Any]] = []
+    seen: set[tuple[str, str]] = set()
+    for t in tiles:
+        if (t["city"], t["id"]) not in seen:
+            seen.add((t["city"], t["id"]))
+            out.append(t)
+    for city in cities:
+        for s in city.sequences:
+            bag = Path(city.resolve(s.bag))
+            out.append({"kind": "bag", "city": city.name, "sequence": s.name, "path": bag.name,
+                        "sha256": sha256_file(bag)})
+    return out

@@ -135,6 +135,9 @@ def run_local_stack(*, host: str = "127.0.0.1", port: int = 4200, pool: str = DE
     cli = _prefect_cli()
     home = agloc_home()
     api = f"http://{host}:{port}/api"
+    from agloc.runtime import configure_process
+
+    configure_process()  # the worker's flow-run processes inherit it
     env = {**os.environ, "PREFECT_API_URL": api, "AGLOC_HOME": str(home),
            "PREFECT_SERVER_ANALYTICS_ENABLED": os.environ.get("PREFECT_SERVER_ANALYTICS_ENABLED", "false")}
 

@@ -71,10 +71,10 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
           after=("register_loop",)),
     Stage("graph", "GTSAM factor graph (IMU, GNSS, odometry, loops, aerial) by Levenberg-Marquardt",
           reads=("imu", "gnss", "keyframes", "edges", "camera_stamps"),
-          writes=("lidar", "lidar_at_camera", "sigmas", "graph_summary"),
+          writes=("lidar", "lidar_at_camera", "sigmas", "graph_summary", "quality"),
           after=("register_submap", "loop_consistency")),
     Stage("package", "released images, poses, ALS patches and projections of the sequence",
-          reads=("bag", "lidar", "lidar_at_camera", "sigmas", "als_points", "gnss"), after=("graph",)),
+          reads=("bag", "lidar", "lidar_at_camera", "sigmas", "quality", "als_points", "gnss"), after=("graph",)),
     Stage("evaluate", "released poses against a reference (when one is given)", reads=("initial",),
           writes=("accuracy",), after=("package",)),
 )
@@ -256,9 +256,9 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     if truth_dir:
         with _timed(timings, scope, "evaluate"):
             accuracy = runner.call("evaluate", ctx, str(Path(release_dir) / city.name / ctx.sequence), truth_dir)
-    from agloc.pipeline import atomic_write_json
+    from agloc.io.atomic import write_json_atomic
 
-    atomic_write_json(ctx.layout.timings, timings)
+    write_json_atomic(ctx.layout.timings, timings)
     return SequenceBuild(ing, chosen, list(tile_paths), als, odo, subs, regs, loops, graph, pkg, accuracy, timings)
 
 

@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from agloc.errors import ReleaseError, SecurityError, StorageError
+from agloc.io.atomic import atomic_path
 from agloc.release import (
     MANIFEST,
     MAX_MANIFEST_BYTES,
@@ -139,15 +140,8 @@ class LocalBackend:
         return ObjectInfo(st.st_size, None)
 
     def _write(self, p: Path, fill: Callable[[Any], None]) -> None:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fill(fh)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_path(p) as tmp, open(tmp, "wb") as fh:
+            fill(fh)
 
     def put_file(self, local: Path, key: str, sha256: str) -> None:
         def fill(fh: Any) -> None:
@@ -700,7 +694,6 @@ def verify(target: str | Path, *, endpoint_url: str | None = None) -> VerifyRepo
     """Check a release folder, a publish target folder, or ``s3://bucket/prefix`` (a release, or a prefix
     with ``latest.json``): an S3 release is fetched to a temporary folder, verified object by object
     against its manifest, and objects the manifest does not list are problems."""
-    import tempfile
 
     text = str(target)
     if not text.startswith("s3://"):

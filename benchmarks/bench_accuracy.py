@@ -21,6 +21,10 @@ of ``processing.graph.image_poses`` on them: the measurement that chose ``scans`
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import json
 import shutil

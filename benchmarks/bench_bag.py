@@ -13,6 +13,10 @@ Usage: .venv/bin/python benchmarks/bench_bag.py [--scans 60] [--points 60000] [-
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import tempfile
 import time

@@ -9,6 +9,10 @@ for the estimates and for the initial poses, and the paper's figures.
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import sys
 import tempfile

@@ -8,6 +8,10 @@ Prints figures; asserts nothing (speed targets are not test assertions).
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import sys
 import time

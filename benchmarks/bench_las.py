@@ -17,6 +17,10 @@ cores are free while CPU time does not.
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import os
 import tempfile

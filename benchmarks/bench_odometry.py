@@ -16,6 +16,10 @@ Scenes: the ray-cast test street of ``tests/_scene_frontend.py`` (always), and t
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import sys
 import tempfile

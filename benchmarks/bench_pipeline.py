@@ -9,6 +9,10 @@ Targets (issues 3 and 8): simulation of 1 km <= 3 min, <= 4 GiB; build after sim
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import json
 import shutil

@@ -17,6 +17,10 @@ Scenes are the seeded cities of ``tests/als_scene.py`` (and, with ``--synth DIR`
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import resource
 import sys

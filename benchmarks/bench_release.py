@@ -8,6 +8,10 @@ parsing, every patch opened) and for a local publish (copy, read-back hash, prom
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import sys
 import tempfile

@@ -7,6 +7,10 @@ Target (issue 3): a 1 km sequence with defaults in <= 3 minutes and <= 4 GiB pea
 
 from __future__ import annotations
 
+from agloc.runtime import configure_process
+
+configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
+
 import argparse
 import resource
 import shutil

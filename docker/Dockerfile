@@ -2,6 +2,7 @@
 FROM python:3.11-slim-bookworm
 
 ENV AGLOC_HOME=/opt/agloc \
+    OPENBLAS_NUM_THREADS=1 \
     PYTHONUNBUFFERED=1 \
     PREFECT_LOCAL_STORAGE_PATH=/var/lib/agloc/prefect-results
 WORKDIR /opt/agloc

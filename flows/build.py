@@ -24,9 +24,11 @@ from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from agloc.errors import AglocError
-from agloc.pipeline import SequenceContext, file_sha256
+from agloc.io.digest import sha256_file as file_sha256
+from agloc.pipeline import SequenceContext
 from agloc.preflight import BuildPlan, check_build, remove_partial_release
 from agloc.redact import install_log_redaction, redact
+from agloc.release import release_inputs, tile_inputs
 from agloc.report import loop_rows, registration_rows, release_summary, release_summary_rows, sequence_report
 from agloc.stages import STAGES, missing_outputs, run_sequence_stages
 from agloc.stopping import install_stop_handler
@@ -152,10 +154,8 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
                              b.package, b.accuracy, b.timings)
     markdown(f"{key}-report", report, f"Build report of {city}/{sequence}")
     log.info("built %s/%s in %.1f s", city, sequence, sum(b.timings.values()))
-    tile_inputs = [{"kind": "tile", "city": city, "id": t["id"], "url": redact(t["url"]),
-                    "sha256": t.get("sha256") or file_sha256(p)} for t, p in zip(b.tiles, b.tile_paths, strict=True)]
     return {"city": city, "sequence": sequence, "package": b.package, "accuracy": b.accuracy, "timings": b.timings,
-            "tiles": tile_inputs, "graph": b.graph,
+            "tiles": tile_inputs(city, b.tiles, b.tile_paths), "graph": b.graph,
             "registration": {"submaps": len(b.registrations), "accepted": sum(r.accepted for r in b.registrations)}}
 
 
@@ -201,18 +201,9 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
     try:
         seq_flow = build_sequence.with_options(task_runner=task_runner(runner, workers=workers,
                                                                        dask_address=dask_address))
-        results: list[dict[str, Any]] = []
-        inputs: list[dict[str, Any]] = []
-        for cf, city in zip(city_files, plan.cities, strict=True):
-            truth = plan.truth_dirs.get(city.name)
-            city_results = [seq_flow(cf, s.name, str(plan.work_root), str(release_dir), truth)
-                            for s in city.sequences]
-            results += city_results
-            seen = {(i["city"], i.get("id")) for i in inputs}
-            inputs += [t for r in city_results for t in r["tiles"] if (t["city"], t["id"]) not in seen]
-            for s, bag in zip(city.sequences, [Path(city.resolve(s.bag)) for s in city.sequences], strict=True):
-                inputs.append({"kind": "bag", "city": city.name, "sequence": s.name, "path": bag.name,
-                               "sha256": file_sha256(bag)})
+        results = [seq_flow(cf, s.name, str(plan.work_root), str(release_dir), plan.truth_dirs.get(city.name))
+                   for cf, city in zip(city_files, plan.cities, strict=True) for s in city.sequences]
+        inputs = release_inputs(plan.cities, [t for r in results for t in r["tiles"]])
         write_splits(release_dir, [(c, s) for c in plan.cities for s in c.sequences],
                      plan.cities[0].processing.splits)
         accuracy = {f"{r['city']}/{r['sequence']}": r["accuracy"] for r in results if r.get("accuracy")}

@@ -5,8 +5,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-import pytest
+from agloc.runtime import configure_process
+
+configure_process()  # as the command line and the flows do, before numpy loads
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 # The test Prefect server must not try to reach the internet (CI has no network beyond registries).
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")

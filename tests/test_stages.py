@@ -116,3 +116,44 @@ def test_records_round_trip_through_json(kind: str) -> None:
         key = "T_i_j" if kind == "loop" else "T_map_anchor"
         bad[key] = [[float("nan")] * 4] * 4
         type(rec).from_json(bad)
+
+
+def test_importing_agloc_changes_no_environment() -> None:
+    """Thread limits are set where a process starts (agloc.runtime), never on import."""
+    import subprocess
+    import sys
+
+    code = ("import os; before = dict(os.environ); "
+            "import agloc, agloc.pipeline, agloc.stages, agloc.release, agloc.storage, agloc.tiles, agloc.download; "
+            "changed = sorted(k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)); "
+            "print(changed); assert not changed")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_no_import_circles_between_owners() -> None:
+    """tiles uses download (never back); storage uses release (never back)."""
+    import ast
+
+    def imports(mod: str) -> set[str]:
+        tree = ast.parse((ROOT / "agloc" / f"{mod}.py").read_text())
+        out = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("agloc."):
+                out.add(node.module.removeprefix("agloc."))
+        return out
+
+    assert "tiles" not in imports("download") or _only_type_checking("download", "agloc.tiles")
+    assert "storage" not in imports("release")
+    assert "download" in imports("tiles") and "release" in imports("storage")
+
+
+def _only_type_checking(mod: str, target: str) -> bool:
+    """``target`` is imported by ``mod`` only under ``if TYPE_CHECKING:``."""
+    import ast
+
+    tree = ast.parse((ROOT / "agloc" / f"{mod}.py").read_text())
+    guarded = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+               and getattr(node.test, "id", None) == "TYPE_CHECKING" for n in ast.walk(node)}
+    return all(id(n) in guarded for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module == target)

@@ -31,9 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import struct
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
@@ -43,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agloc.errors import GeoError, TileError
+from agloc.io.atomic import atomic_path
 
 if TYPE_CHECKING:
     from shapely.geometry.base import BaseGeometry
@@ -156,15 +155,8 @@ def write_las(
     las.classification = cls.astype(np.uint8)
     las.intensity = inten.astype(np.uint16)
 
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            las.write(fh, do_compress=p.suffix.lower() == ".laz")
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(p) as tmp, open(tmp, "wb") as fh:
+        las.write(fh, do_compress=p.suffix.lower() == ".laz")
 
 
 # ----------------------------------------------------------------------------------------------

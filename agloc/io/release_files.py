@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from agloc.errors import ReleaseError
-from agloc.io.atomic import write_bytes_atomic  # noqa: F401 - re-exported for the release writers
+from agloc.io.atomic import write_bytes_atomic, write_text_atomic  # noqa: F401 - re-exported for the release writers
 
 MAX_TEXT_BYTES = 256 * 1024 * 1024
 """Largest text file a reader accepts; a release's text files are a few MB."""
@@ -46,11 +46,6 @@ _LAS_DATE = datetime.date(2000, 1, 1)  # fixed so patch bytes do not depend on t
 
 # ----------------------------------------------------------------------------------------------
 # Writing helpers
-
-
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write UTF-8 text with ``\\n`` line ends to a temporary name, then rename it into place."""
-    write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def _fmt(values: Iterable[float], fmt: str) -> str:

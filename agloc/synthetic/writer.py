@@ -8,7 +8,6 @@ the wall clock (LAS creation dates are the survey date), so the same seed gives 
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import heapq
 import io
 import json
@@ -22,20 +21,13 @@ import numpy as np
 from agloc.errors import TileError
 from agloc.geo import EnuFrame
 from agloc.io.atomic import atomic_path
+from agloc.io.digest import sha256_file
 from agloc.synthetic.als import AlsPoints
 
 
 def write_text(path: Path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------
