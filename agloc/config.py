@@ -452,6 +452,9 @@ class GraphParams(_Model):
                                               description="LM linear solver (chosen by benchmarks/bench_graph.py)")
     ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
     compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
+    quality_position_m: float = Field(0.10, gt=0, description="accuracy bar: an image whose position sigma exceeds "
+                                      "this is flagged in the release (agloc.quality), m")
+    quality_rotation_deg: float = Field(0.15, gt=0, description="the same bar for the rotation sigma, degrees")
     image_poses: Literal["auto", "scans", "scans_linear", "scans_imu", "keyframes_imu"] = Field(
         "auto", description="image poses from every scan's optimised pose: a cubic through the four scans around "
         "each image (scans), SE(3) interpolation between the two (scans_linear), the latter with the IMU for the "

@@ -194,6 +194,11 @@ class WorkLayout:
         return self.graph / "summary.json"
 
     @property
+    def quality(self) -> Path:
+        """Gap and degraded spans of the sequence, every camera frame's sigmas and flag (``agloc.quality``)."""
+        return self.graph / "quality.json"
+
+    @property
     def ablation(self) -> Path:
         return self.graph / "ablation.json"
 
@@ -209,5 +214,5 @@ class WorkLayout:
 
 FILES = ("imu", "gnss", "camera_stamps", "initial", "ingest_summary", "als_points", "als_features", "als_summary",
          "keyframes", "odometry_scans", "edges", "clouds_index", "odometry_summary", "submap_index", "lidar",
-         "graph_scans", "lidar_at_camera", "sigmas", "graph_summary", "ablation", "accuracy", "timings")
+         "graph_scans", "lidar_at_camera", "sigmas", "graph_summary", "quality", "ablation", "accuracy", "timings")
 """The layout's single files by name (the stage graph refers to them)."""
