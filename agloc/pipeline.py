@@ -74,6 +74,14 @@ class SequenceContext:
 
         return load_city(self.city_file)
 
+    @cached_property
+    def city_digest(self) -> str:
+        """sha256 of the city file as it was read (cache keys include it)."""
+        from agloc.io.digest import sha256_file
+
+        _ = self.city  # read once: the digest and the configuration are of the same moment
+        return sha256_file(self.city_file)
+
     @property
     def seq(self) -> SequenceConfig:
         return self.city.sequence(self.sequence)
@@ -622,10 +630,14 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
     poses = Trajectory(stamps, at_cam.poses[idx], "lidar")
     sigmas = np.column_stack([np.interp(stamps, lidar.stamps, sig["position_m"]),
                               np.interp(stamps, lidar.stamps, sig["rotation_deg"])])
+    quality = spans = None
     if ctx.layout.quality.is_file():  # the per-image sigmas, grown where the image lies in a LiDAR gap
-        iq = json.loads(ctx.layout.quality.read_text())["images"]
+        qdoc = json.loads(ctx.layout.quality.read_text())
+        iq = qdoc["images"]
         j = np.searchsorted(np.asarray(iq["stamps"]), stamps)
         sigmas = np.column_stack([np.asarray(iq["sigma_position_m"])[j], np.asarray(iq["sigma_rotation_deg"])[j]])
+        quality = (np.asarray(iq["flagged"], dtype=bool)[j], [iq["spans"][k] for k in j])
+        spans = {"spans": qdoc["spans"], "accuracy_bar": qdoc["bar"]}
     gnss_prior = _gnss_prior(ctx, stamps)
     als = np.load(ctx.layout.als_points)
     images = _counted(rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps)), len(stamps), progress,
@@ -633,6 +645,7 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
     summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
                                images=images, als_points_enu=als["points_enu"],
                                als_classification=als["classification"], gnss_prior_enu=gnss_prior,
+                               quality=quality, spans=spans,
                                # an als.npz of an older build has no such columns: zeros in the patches
                                **{f"als_{name}": als[name] for name in ("intensity", "return_number",
                                                                         "number_of_returns") if name in als.files})

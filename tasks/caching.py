@@ -126,7 +126,7 @@ def stage_digest(stage: str, parameters: dict[str, Any]) -> str | None:
                 return None
             reads[path.name if path.parent == ctx.work else str(path.relative_to(ctx.work))
                   if path.is_relative_to(ctx.work) else str(path)] = _file_digest(path)
-        scope = {"city_file": _file_digest(Path(ctx.city_file)), "sequence": ctx.sequence,
+        scope = {"city_file": ctx.city_digest, "sequence": ctx.sequence,
                  "work": str(ctx.work), "generation": ctx.generation}
     blob = json.dumps({"stage": stage, "scope": scope, "reads": reads, "params": _normalise(params),
                        "agloc": library_digest()}, sort_keys=True).encode()
