@@ -202,13 +202,20 @@ def _print_build_result(result: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from agloc.stages import reused_text
+
     con = Console()
     for seq in result["sequences"]:
         t = Table(title=f"{seq['city']}/{seq['sequence']}: stage timings")
         t.add_column("stage")
         t.add_column("seconds", justify="right")
+        # a stage served from an earlier run's cache did not run in this one (als_features then shows
+        # its first run's time)
+        reused = seq.get("reused") or {}
+        if reused:
+            t.add_column("reused from an earlier run")
         for k, v in seq["timings"].items():
-            t.add_row(k, f"{v:.2f}")
+            t.add_row(k, f"{v:.2f}", *([reused_text(k, reused)] if reused else []))
         t.add_row("total", f"{sum(seq['timings'].values()):.2f}")
         con.print(t)
         acc = seq.get("accuracy")

@@ -81,6 +81,27 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
 
 STAGES: dict[str, Stage] = {s.name: s for s in SEQUENCE_STAGES}
 
+TIMED_STAGES: dict[str, tuple[str, ...]] = {
+    "ingest": ("ingest",), "tiles": ("select_tiles",), "odometry": ("odometry",),
+    "als_features": ("als_features",), "submaps": ("submaps",), "registration": ("register_submap",),
+    "loops": ("loop_candidates", "register_loop"), "graph": ("graph",)}
+"""The cached stages inside each entry of a build's timings (``run_sequence_stages``): what the stage
+table names as reused. The stages without a cache across runs (fetch_tile, which finds its tile in
+the tile cache, warm_target, loop_consistency, package, evaluate) run every time."""
+
+
+def reused_text(timing: str, reused: dict[str, bool | str]) -> str:
+    """How much of a timings entry an earlier run's cache supplied: "yes", "5/6" (a mapped stage's
+    items), "select_tiles" (the cached stages among several), "" (computed)."""
+    parts = []
+    for stage in TIMED_STAGES.get(timing, ()):
+        r = reused.get(stage)
+        if r is True or (isinstance(r, str) and not r.startswith("0/")):
+            parts.append((stage, "yes" if r is True else str(r)))
+    if len(TIMED_STAGES.get(timing, ())) == 1 and parts:
+        return parts[0][1]
+    return ", ".join(stage if v == "yes" else f"{stage} {v}" for stage, v in parts)
+
 
 def check_declaration() -> None:
     """Every name the declaration uses exists, and ``after`` only points backwards (a DAG in order)."""

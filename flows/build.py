@@ -71,6 +71,10 @@ class PrefectRunner:
         runner = getattr(FlowRunContext.get(), "task_runner", None)
         self.shares_memory = isinstance(runner, ThreadPoolTaskRunner)
         self.done: dict[str, list[Any]] = {}
+        self.reused: dict[str, bool | str] = {}
+        """Per stage: its result came from the cache of an earlier run (Prefect state "Cached", outputs
+        still there); mapped stages as "cached/items". What ``agloc build``'s stage table shows."""
+        self._ran_again: dict[str, int] = {}
         self.tasks: dict[str, Any] = {
             "ingest": ingest.ingest, "select_tiles": ingest.select_tiles, "fetch_tile": fetch_tile,
             "als_features": ingest.als_features, "odometry": frontend.odometry, "submaps": frontend.submaps,
@@ -92,12 +96,21 @@ class PrefectRunner:
         if not gone:
             return result
         get_run_logger().warning("%s: cached, but %s is gone: running it again", stage, gone[0])
+        self._ran_again[stage] = self._ran_again.get(stage, 0) + 1
         return self.tasks[stage].with_options(refresh_cache=True)(*args, **kwargs)
+
+    def _checked(self, stage: str, args: tuple[Any, ...], kwargs: dict[str, Any], result: Any,
+                 state: Any) -> tuple[Any, bool]:
+        """``_again_if_gone``'s result, and whether it was reused: cached and not computed again."""
+        before = self._ran_again.get(stage, 0)
+        result = self._again_if_gone(stage, args, kwargs, result)
+        return result, state.name == "Cached" and self._ran_again.get(stage, 0) == before
 
     def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
         state = self.tasks[stage](*args, return_state=True, wait_for=self._after(stage), **kwargs)
         self.done[stage] = [state]
-        return self._again_if_gone(stage, args, kwargs, state.result())
+        result, self.reused[stage] = self._checked(stage, args, kwargs, state.result(), state)
+        return result
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Any:
         fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
@@ -106,15 +119,21 @@ class PrefectRunner:
 
         class _Checked:
             def result(self) -> Any:
-                return runner._again_if_gone(stage, args, kwargs, fut.result())
+                value = fut.result()  # the future's state is final from here
+                value, runner.reused[stage] = runner._checked(stage, args, kwargs, value, fut.state)
+                return value
 
         return _Checked()
 
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
         results = self._map(stage, mapped, fixed, what)
-        for k, res in enumerate(results):  # an item's record deleted since it was cached: run it again
+        n_reused = 0
+        for k, (res, fut) in enumerate(zip(results, self.done[stage], strict=True)):
+            # an item's record deleted since it was cached: run it again
             item = {name: values[k] for name, values in mapped.items()}
-            results[k] = self._again_if_gone(stage, (), {**fixed, **item}, res)
+            results[k], reused = self._checked(stage, (), {**fixed, **item}, res, fut.state)
+            n_reused += reused
+        self.reused[stage] = f"{n_reused}/{len(results)}"
         return results
 
     def _map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
@@ -143,7 +162,8 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     install_log_redaction()
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
-    b = run_sequence_stages(ctx, Path(release_dir), PrefectRunner(ctx), truth_dir)
+    runner = PrefectRunner(ctx)
+    b = run_sequence_stages(ctx, Path(release_dir), runner, truth_dir)
     city = ctx.city.name
     key = artifact_key(city, sequence)
     table(f"{key}-tiles", b.tiles, f"ALS tiles selected for {city}/{sequence}")
@@ -156,7 +176,8 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     log.info("built %s/%s in %.1f s", city, sequence, sum(b.timings.values()))
     return {"city": city, "sequence": sequence, "package": b.package, "accuracy": b.accuracy, "timings": b.timings,
             "tiles": tile_inputs(city, b.tiles, b.tile_paths), "graph": b.graph,
-            "registration": {"submaps": len(b.registrations), "accepted": sum(r.accepted for r in b.registrations)}}
+            "registration": {"submaps": len(b.registrations), "accepted": sum(r.accepted for r in b.registrations)},
+            "reused": runner.reused}
 
 
 def task_runner(kind: str = "thread", *, workers: int | None = None, dask_address: str | None = None) -> Any:

@@ -194,6 +194,13 @@ def test_resume_after_sigkill_recomputes_only_submaps_in_flight(harness: str, ti
     assert len(recomputed) <= n_submaps - len(finished)
     for stage in ("ingest seq01", "odometry seq01", "submaps seq01"):
         assert [tr.state.name for tr in runs if tr.name == stage] == ["Cached"], stage
+    # the stage table says so: a "reused" column, "yes" for the cached stages, cached/all for registration
+    import re
+
+    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\W*(\w+)\W+[\d.]+\W+(\S*)\W*$", output, re.MULTILINE)}
+    for stage in ("ingest", "odometry", "submaps"):
+        assert rows.get(stage) == "yes", (stage, output[-3000:])
+    assert rows.get("registration") == f"{n_submaps - len(recomputed)}/{n_submaps}", output[-3000:]
 
 
 def test_flow_on_a_dask_local_cluster(harness: str, tiny_city: Path, tmp_path: Path) -> None:

@@ -10,10 +10,12 @@ import pytest
 from agloc.stages import (
     SEQUENCE_STAGES,
     STAGES,
+    TIMED_STAGES,
     check_declaration,
     mermaid,
     missing_outputs,
     read_paths,
+    reused_text,
     write_paths,
 )
 
@@ -25,6 +27,19 @@ def test_declaration_is_a_dag_over_known_files() -> None:
     assert [s.name for s in SEQUENCE_STAGES][:2] == ["ingest", "select_tiles"]
     assert "odometry" in STAGES["als_features"].beside
     assert STAGES["register_submap"].per == "submap"
+
+
+def test_reused_column_names_declared_stages() -> None:
+    """The build table's "reused" column: a timings entry names the cached stages inside it."""
+    assert {s for stages in TIMED_STAGES.values() for s in stages} <= set(STAGES)
+    reused: dict[str, bool | str] = {"ingest": True, "select_tiles": False, "register_submap": "5/6",
+                                     "loop_candidates": True, "register_loop": "0/2", "graph": False}
+    assert reused_text("ingest", reused) == "yes"
+    assert reused_text("tiles", reused) == ""
+    assert reused_text("registration", reused) == "5/6"
+    assert reused_text("loops", reused) == "loop_candidates"
+    assert reused_text("loops", {"loop_candidates": True, "register_loop": "2/2"}) == "loop_candidates, register_loop 2/2"
+    assert reused_text("graph", reused) == reused_text("als_wait", reused) == ""
 
 
 def test_every_stage_has_a_local_function_and_a_prefect_task() -> None:
