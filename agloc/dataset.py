@@ -122,6 +122,12 @@ class SequenceInfo:
     patches: list[rf.PatchIndexRow]
     sigmas: np.ndarray | None
     gnss_prior: np.ndarray | None
+    flagged: np.ndarray | None = None
+    """(K,) bool from ``quality.txt``: the image's sigma is above the release's accuracy bar (None:
+    a release without the file)."""
+    in_spans: list[list[str]] | None = None
+    """Per image, the kinds of the degraded spans it lies in (``imu_gap``, ``lidar_gap``,
+    ``gnss_outage``, ``rejected_submap``); the spans themselves are in ``spans.json``."""
 
     @property
     def path(self) -> str:
@@ -357,9 +363,13 @@ class Release:
                           ("gnss_prior.txt", gnss)):
             if arr is not None and len(arr) != n:
                 raise ReleaseError(f"{self.url}/{base}/{what}: {len(arr)} lines for {n} images in patch_index.txt")
+        flagged, in_spans = (rf.read_quality(p(f"{base}/quality.txt")) if self._src.exists(f"{base}/quality.txt")
+                             else (None, None))
+        if flagged is not None and len(flagged) != n:
+            raise ReleaseError(f"{self.url}/{base}/quality.txt: {len(flagged)} lines for {n} images in patch_index.txt")
         T_lidar_cam = _inv(calib.T_cam_lidar)
         return SequenceInfo(city, seq, split, [r.image for r in rows], stamps, poses, poses @ T_lidar_cam, calib,
-                            rows, sig, gnss)
+                            rows, sig, gnss, flagged, in_spans)
 
     def _patch(self, seq: SequenceInfo, name: str) -> rf.PatchPoints:
         key = f"{seq.path}/als_patches/{name}"

@@ -338,6 +338,8 @@ def package_sequence(
     als_intensity: np.ndarray | None = None,
     als_return_number: np.ndarray | None = None,
     als_number_of_returns: np.ndarray | None = None,
+    quality: tuple[np.ndarray, list[list[str]]] | None = None,
+    spans: dict[str, Any] | None = None,
 ) -> SequenceSummary:
     """Write ``<out_dir>/<city>/<sequence>/`` and return its summary.
 
@@ -348,6 +350,8 @@ def package_sequence(
     als_intensity (N,) uint16, als_return_number and als_number_of_returns (N,) uint8: the source
     tiles' values, kept in the patches (None writes zeros: a source without them).
     gnss_prior_enu: (K, 3) noisy GNSS position per image, ENU metres, or None.
+    quality: ((K,) bool flags, span kinds per image) written as ``quality.txt`` (``agloc.quality``);
+    spans: the sequence's degraded spans by kind (``[[start, end], ...]`` unix s) as ``spans.json``.
     Each image is paired with the patch holding most ALS points in its view (``pair_by_view``);
     images that see no ALS point and whose own cell holds none are left out (``n_skipped_no_als``).
     """
@@ -401,6 +405,14 @@ def package_sequence(
                               sample_projections=sample_projections, jpeg_quality=pk.jpeg_quality,
                               patch_format=pk.patch_format, size=(calib.width, calib.height),
                               sensor_size=(cam.width, cam.height), crs_wkt=map_crs_wkt2(city))
+        if quality is not None:
+            kept = np.nonzero(keep)[0]
+            rf.write_quality(tmp / "quality.txt", np.asarray(quality[0], dtype=bool)[kept],
+                             [quality[1][k] for k in kept])
+        if spans is not None:
+            from agloc.io.atomic import write_json_atomic
+
+            write_json_atomic(tmp / "spans.json", spans)
         summary.n_skipped_no_als = n_skipped
         summary.n_paired_off_camera_cell = n_off
         final = seq_root / sequence

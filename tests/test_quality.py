@@ -45,3 +45,20 @@ def test_images_in_a_lidar_gap_get_the_sigma_of_the_hole_and_a_flag() -> None:
     assert q.flagged[2] and q.spans[2] == ["lidar_gap"]
     assert q.sigma_position_m[3] < 0.03  # 0.05 s from the first scan after the gap
     assert q.flagged[4] and not q.flagged[0]  # the graph's own rotation sigma is above the bar
+
+
+def test_quality_file_round_trip_and_refuses_garbage(tmp_path) -> None:  # noqa: ANN001
+    from agloc.errors import ReleaseError
+    from agloc.io import release_files as rf
+
+    flags = np.array([False, True, True])
+    spans = [[], ["lidar_gap"], ["imu_gap", "gnss_outage"]]
+    rf.write_quality(tmp_path / "quality.txt", flags, spans)
+    assert (tmp_path / "quality.txt").read_text() == "0 -\n1 lidar_gap\n1 imu_gap,gnss_outage\n"
+    f, s = rf.read_quality(tmp_path / "quality.txt")
+    np.testing.assert_array_equal(f, flags)
+    assert s == spans
+    with pytest.raises(ReleaseError, match="line 2"):
+        rf.parse_quality(b"0 -\n2 imu_gap\n")
+    with pytest.raises(ReleaseError, match="span lists"):
+        rf.write_quality(tmp_path / "q.txt", flags, spans[:2])

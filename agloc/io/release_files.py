@@ -286,6 +286,37 @@ def read_poses_sigma(path: str | Path) -> np.ndarray:
     return parse_poses_sigma(_read(path), str(path))
 
 
+def write_quality(path: str | Path, flagged: np.ndarray, spans: Sequence[Sequence[str]]) -> None:
+    """``quality.txt``: per image ``flagged spans``: 1 where the image's sigma exceeds the accuracy bar
+    (the graph cannot constrain it that well), 0 otherwise; the kinds of the degraded spans it lies
+    in (``imu_gap``, ``lidar_gap``, ``gnss_outage``, ``rejected_submap``), comma-separated, or ``-``."""
+    f = np.asarray(flagged, dtype=bool).reshape(-1)
+    if len(spans) != len(f):
+        raise ReleaseError(f"image quality: {len(f)} flags but {len(spans)} span lists")
+    for kinds in spans:
+        if any(not re.fullmatch(r"[a-z_]+", k) for k in kinds):
+            raise ReleaseError(f"image quality: span kinds must be lower-case words, got {list(kinds)}")
+    write_text_atomic(path, "".join(f"{int(x)} {','.join(k) if k else '-'}\n" for x, k in zip(f, spans, strict=True)))
+
+
+def parse_quality(data: bytes, where: str = "quality.txt") -> tuple[np.ndarray, list[list[str]]]:
+    """(flagged (K,) bool, span kinds per image) of a ``quality.txt``."""
+    flags: list[bool] = []
+    spans: list[list[str]] = []
+    for n, line in enumerate(data.decode("utf-8", errors="replace").splitlines(), start=1):
+        parts = line.split()
+        if len(parts) != 2 or parts[0] not in ("0", "1") or not re.fullmatch(r"-|[a-z_]+(,[a-z_]+)*", parts[1]):
+            raise ReleaseError(f"{where}: line {n}: expected 'FLAG SPANS' (0 or 1, then kinds joined by ',' "
+                               f"or '-'), got {line!r}")
+        flags.append(parts[0] == "1")
+        spans.append([] if parts[1] == "-" else parts[1].split(","))
+    return np.asarray(flags, dtype=bool), spans
+
+
+def read_quality(path: str | Path) -> tuple[np.ndarray, list[list[str]]]:
+    return parse_quality(_read(path), str(path))
+
+
 def write_times(path: str | Path, stamps: np.ndarray) -> None:
     """stamps: (K,) float64 seconds on the sensor clock, written with 9 decimals."""
     t = np.asarray(stamps, dtype=np.float64).reshape(-1)
