@@ -1,0 +1,98 @@
+"""Accuracy of the released image poses on each platform the paper names, small and seeded.
+
+A short city per platform (a vehicle with a tactical IMU, a vehicle with a MEMS IMU and a camera
+whose clock is offset from the LiDAR's, the helmet with the Mid-360's Livox CustomMsg clouds and a
+walker's head motion), built end to end without Prefect and compared with the truth at each
+image's capture time, in the ALS frame (the ALS is shifted by a known offset). The full-size table
+is ``benchmarks/bench_accuracy.py``; these keep each platform from regressing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
+from agloc.pipeline import SequenceContext, run_sequence
+
+pytestmark = pytest.mark.slow
+
+OFFSET = (1.2, -0.8, 0.3)
+
+# (profile, IMU grade, camera clock offset s, drive m, bounds: position mean/max m, rotation mean/max deg)
+CASES = [
+    ("urbannav", "tactical", 0.0, 120.0, (0.04, 0.12, 0.05, 0.20)),
+    ("urbanloco", "mems", 0.015, 120.0, (0.04, 0.12, 0.06, 0.25)),
+    ("helmet", None, 0.01, 70.0, (0.05, 0.15, 0.08, 0.30)),
+]
+
+
+@pytest.mark.parametrize(("profile", "grade", "cam_offset", "length", "bounds"), CASES,
+                         ids=[c[0] + "-" + str(c[1]) for c in CASES])
+def test_platform_accuracy(tmp_path: Path, profile: str, grade: str | None, cam_offset: float, length: float,
+                           bounds: tuple[float, float, float, float]) -> None:
+    from agloc.synthetic import simulate
+
+    city = tmp_path / "city"
+    simulate(city, length_m=length, seed=11, profile=profile, imu_grade=grade, margin_m=50.0, als_spacing_m=0.35,
+             camera_rate_hz=2.0, lidar_azimuth_step_deg=2.0, als_offset_enu=OFFSET, epoch_change=0.1,
+             camera_time_offset_s=cam_offset)
+    doc = yaml.safe_load((city / "city.yaml").read_text())
+    doc.setdefault("processing", {}).setdefault("submaps", {}).update({"length_m": 25.0, "overlap_m": 12.5})
+    (city / "city.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    run_sequence(SequenceContext(city / "city.yaml", "seq01", tmp_path / "work"), tmp_path / "release")
+
+    seq = tmp_path / "release" / "synthetic" / "seq01"
+    est = load_release_trajectory(seq)
+    assert len(est) > 10
+    ref = reference_at(city / "truth", "seq01", est.stamps)
+    pe, re = position_errors(est, ref), rotation_errors_deg(est, ref)
+    p_mean, p_max, r_mean, r_max = bounds
+    msg = f"{profile}: position mean {pe.mean():.4f} max {pe.max():.4f}, rotation mean {re.mean():.4f} max {re.max():.4f}"
+    assert pe.mean() <= p_mean and pe.max() <= p_max, msg
+    assert re.mean() <= r_mean and re.max() <= r_max, msg
+    # the poses are in the ALS frame: against the true map frame they are shifted by the ALS offset
+    # (the GNSS, metres off in the canyons, does not pull them back)
+    true_map = ref.positions - np.asarray(OFFSET)
+    np.testing.assert_allclose(np.median(est.positions - true_map, axis=0), OFFSET, atol=0.05)
+
+
+def test_gaps_are_spans_and_flagged_images(tmp_path: Path) -> None:
+    """A 3 s IMU gap and a 1.5 s LiDAR gap in the bag: both are listed as spans of the sequence in
+    graph/quality.json, the images inside the LiDAR gap carry a sigma that says so (flagged), and
+    the images inside the IMU gap (the LiDAR carries on) stay accurate."""
+    import json
+
+    from agloc.synthetic import simulate
+
+    city = tmp_path / "city"
+    simulate(city, length_m=120.0, seed=12, margin_m=50.0, als_spacing_m=0.35, camera_rate_hz=4.0,
+             lidar_azimuth_step_deg=2.0, imu_gaps=[(12.0, 3.0)], lidar_gaps=[(20.0, 1.5)])
+    doc = yaml.safe_load((city / "city.yaml").read_text())
+    doc.setdefault("processing", {}).setdefault("submaps", {}).update({"length_m": 25.0, "overlap_m": 12.5})
+    (city / "city.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    ctx = SequenceContext(city / "city.yaml", "seq01", tmp_path / "work")
+    run_sequence(ctx, tmp_path / "release")
+
+    q = json.loads(ctx.layout.quality.read_text())
+    truth_gaps = yaml.safe_load((city / "truth" / "seq01" / "gaps.yaml").read_text())
+    (imu_a, imu_b), = truth_gaps["imu_gaps"]
+    (lid_a, lid_b), = truth_gaps["lidar_gaps"]
+    assert any(a <= imu_a + 0.01 and b >= imu_b - 0.01 for a, b in q["spans"]["imu_gap"]), q["spans"]
+    assert any(a <= lid_a + 0.15 and b >= lid_b - 0.15 for a, b in q["spans"]["lidar_gap"]), q["spans"]
+    img = q["images"]
+    t = np.asarray(img["stamps"])
+    flagged = np.asarray(img["flagged"])
+    in_lidar_gap = (t > lid_a + 0.4) & (t < lid_b - 0.4)
+    assert in_lidar_gap.any() and flagged[in_lidar_gap].all()
+    assert not flagged[(t < imu_a - 2.0)].any()
+    assert all("lidar_gap" in s for s, inside in zip(img["spans"], in_lidar_gap, strict=True) if inside)
+
+    est = load_release_trajectory(tmp_path / "release" / "synthetic" / "seq01")
+    ref = reference_at(city / "truth", "seq01", est.stamps)
+    pe = position_errors(est, ref)
+    in_imu_gap = (est.stamps > imu_a) & (est.stamps < imu_b)
+    assert in_imu_gap.any() and pe[in_imu_gap].max() < 0.10, pe[in_imu_gap].max()
