@@ -283,16 +283,21 @@ def serve(
     host: Annotated[str, typer.Option("--host", help="address the server binds")] = "127.0.0.1",
     startup_timeout: Annotated[float, typer.Option("--startup-timeout", help="seconds to wait for a starting server")] = 600.0,
     tile_limit: Annotated[int, typer.Option("--tile-limit", help="tile downloads at a time, over all builds")] = 4,
+    dask: Annotated[int, typer.Option("--dask", help="also start a Dask scheduler and this many worker processes (agloc build --runner dask)")] = 0,
+    dask_host: Annotated[str | None, typer.Option("--dask-host", help="address the Dask scheduler binds (default: --host; 0.0.0.0 for workers on other machines)")] = None,
+    dask_port: Annotated[int, typer.Option("--dask-port", help="Dask scheduler port")] = 8786,
 ) -> None:
     """Start a local Prefect server (SQLite) and a process worker in this repository (AGLOC_HOME).
 
     Creates the work pool and the tile download concurrency limit, prints the UI address and the
-    deploy command, and stops both on Ctrl-C or SIGTERM.
+    deploy command, and stops both on Ctrl-C or SIGTERM. With --dask N also a Dask scheduler and N
+    workers (printed: the address for ``agloc build --runner dask --dask-address``; docs/scaling.md).
     """
     from agloc.serve import run_local_stack
 
     try:
-        run_local_stack(host=host, port=port, pool=pool, startup_timeout_s=startup_timeout, tile_limit=tile_limit)
+        run_local_stack(host=host, port=port, pool=pool, startup_timeout_s=startup_timeout, tile_limit=tile_limit,
+                        dask_workers=dask, dask_host=dask_host, dask_port=dask_port)
     except AglocError as exc:
         _fail(exc)
 

@@ -10,7 +10,11 @@ What an operator gets from ``agloc serve``:
 - the ``agloc-process`` work pool and the ``agloc-tile-download`` concurrency limit;
 - a worker whose flow runs start in the repository (``AGLOC_HOME``: the pull step of
   ``deployments/prefect.yaml`` changes into it, so entry points and relative data paths resolve);
-- a clean stop: SIGINT or SIGTERM stops worker and server, each with its own children.
+- with ``--dask N``, a Dask scheduler and N single-threaded Dask worker processes beside them
+  (``dask scheduler``, ``dask worker`` of the ``dask`` extra) for ``agloc build --runner dask
+  --dask-address``; the scheduler's address is printed (docs/scaling.md: workers on other machines);
+- a clean stop: SIGINT or SIGTERM stops the Dask workers and scheduler, worker and server, each with
+  its own children.
 """
 
 from __future__ import annotations
@@ -129,9 +133,70 @@ def _stop(proc: subprocess.Popen[bytes] | None, timeout_s: float = 15.0) -> None
         proc.wait()
 
 
+def _dask_cli() -> list[str]:
+    exe = shutil.which("dask", path=os.path.dirname(sys.executable)) or shutil.which("dask")
+    if exe is None:
+        raise AglocError("the dask command is not installed in this environment: pip install 'agloc[dask]'")
+    return [exe]
+
+
+def start_dask(n_workers: int, *, host: str, port: int, env: dict[str, str], cwd: Path, run_dir: Path,
+               startup_timeout_s: float = 120.0) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], str]:
+    """A Dask scheduler on ``host:port`` and ``n_workers`` worker processes of one thread each (every
+    registration holds its submap and ALS target: processes, not threads, bound the memory and the GIL).
+
+    Each leads its own process group (``_stop`` stops a worker's nanny and processes together). The
+    workers run in ``cwd`` with it on PYTHONPATH, so the ``tasks`` and ``flows`` a build submits import
+    there. Returns (scheduler, workers, the scheduler's address) once all workers have joined.
+    """
+    if n_workers < 1:
+        raise AglocError(f"--dask {n_workers}: give the number of Dask workers to start (1 or more)")
+    cli = _dask_cli()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    info_file = run_dir / "dask-scheduler.json"
+    info_file.unlink(missing_ok=True)
+    path = os.pathsep.join(p for p in (str(cwd), env.get("PYTHONPATH", "")) if p)
+    denv = {**env, "PYTHONPATH": path}
+    scheduler = subprocess.Popen([*cli, "scheduler", "--host", host, "--port", str(port), "--no-dashboard",
+                                  "--scheduler-file", str(info_file)], env=denv, cwd=cwd, start_new_session=True)
+    workers: subprocess.Popen[bytes] | None = None
+    try:
+        deadline = time.monotonic() + startup_timeout_s
+        while not info_file.is_file():
+            if scheduler.poll() is not None:
+                raise AglocError(f"the Dask scheduler exited (code {scheduler.returncode}) while starting on "
+                                 f"{host}:{port}; is the port taken? (--dask-port)")
+            if time.monotonic() > deadline:
+                raise AglocError(f"the Dask scheduler did not start within {startup_timeout_s:.0f} s")
+            time.sleep(0.2)
+        import json
+
+        address = str(json.loads(info_file.read_text())["address"])
+        workers = subprocess.Popen([*cli, "worker", address, "--nworkers", str(n_workers), "--nthreads", "1",
+                                    "--name", "agloc", "--no-dashboard"], env=denv, cwd=cwd,
+                                   start_new_session=True)
+        from distributed import Client
+
+        with Client(address, timeout=startup_timeout_s) as client:
+            while len(client.scheduler_info(n_workers=-1)["workers"]) < n_workers:
+                if workers.poll() is not None:
+                    raise AglocError(f"the Dask workers exited (code {workers.returncode}) while starting")
+                if time.monotonic() > deadline:
+                    raise AglocError(f"{n_workers} Dask workers did not join {address} within "
+                                     f"{startup_timeout_s:.0f} s")
+                time.sleep(0.2)
+        return scheduler, workers, address
+    except BaseException:
+        _stop(workers)
+        _stop(scheduler)
+        raise
+
+
 def run_local_stack(*, host: str = "127.0.0.1", port: int = 4200, pool: str = DEFAULT_POOL,
-                    startup_timeout_s: float = 600.0, tile_limit: int = DEFAULT_TILE_LIMIT) -> None:
-    """Start server and worker, print where the UI is and how to deploy, stop both on SIGINT/SIGTERM."""
+                    startup_timeout_s: float = 600.0, tile_limit: int = DEFAULT_TILE_LIMIT,
+                    dask_workers: int = 0, dask_host: str | None = None, dask_port: int = 8786) -> None:
+    """Start server and worker (and, with ``dask_workers``, a Dask scheduler and workers), print where
+    the UI is and how to deploy, stop all of them on SIGINT/SIGTERM."""
     cli = _prefect_cli()
     home = agloc_home()
     api = f"http://{host}:{port}/api"
@@ -145,7 +210,8 @@ def run_local_stack(*, host: str = "127.0.0.1", port: int = 4200, pool: str = DE
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
     previous = signal.signal(signal.SIGTERM, on_signal)
-    server = worker = None
+    server = worker = dask_scheduler = dask_workers_proc = None
+    dask_dir: Path | None = None
     try:
         # each child leads its own process group, so stopping it stops what it started
         server = subprocess.Popen([*cli, "server", "start", "--host", host, "--port", str(port)], env=env,
@@ -159,14 +225,29 @@ def run_local_stack(*, host: str = "127.0.0.1", port: int = 4200, pool: str = DE
               flush=True)
         print(f"worker polling pool {pool!r} in {home}; tile downloads limited to {tile_limit} at a time", flush=True)
         print(f"register the deployments and their schedules with:\n  PREFECT_API_URL={api} agloc deploy", flush=True)
-        while server.poll() is None and worker.poll() is None:
+        children = {"Prefect server": server, "Prefect worker": worker}
+        if dask_workers:
+            import tempfile
+
+            dask_dir = Path(tempfile.mkdtemp(prefix="agloc-dask-"))
+            dask_scheduler, dask_workers_proc, address = start_dask(
+                dask_workers, host=dask_host or host, port=dask_port, env=env, cwd=home, run_dir=dask_dir,
+                startup_timeout_s=min(startup_timeout_s, 300.0))
+            children.update({"Dask scheduler": dask_scheduler, "Dask workers": dask_workers_proc})
+            print(f"Dask scheduler: {address} with {dask_workers} worker process(es); build on it with:\n"
+                  f"  agloc build CITY --runner dask --dask-address {address}", flush=True)
+        while all(p.poll() is None for p in children.values()):
             time.sleep(0.5)
-        dead = "server" if server.poll() is not None else "worker"
-        raise AglocError(f"the Prefect {dead} exited (code {(server if dead == 'server' else worker).returncode}); "
-                         "stopping the stack")
+        dead = next(name for name, p in children.items() if p.poll() is not None)
+        raise AglocError(f"the {dead} exited (code {children[dead].returncode}); stopping the stack")
     except KeyboardInterrupt:
-        print("agloc serve: stopping worker and server", flush=True)
+        print("agloc serve: stopping " + ("the Dask workers and scheduler, " if dask_scheduler else "")
+              + "worker and server", flush=True)
     finally:
+        _stop(dask_workers_proc)
+        _stop(dask_scheduler)
         _stop(worker)
         _stop(server)
+        if dask_dir is not None:
+            shutil.rmtree(dask_dir, ignore_errors=True)
         signal.signal(signal.SIGTERM, previous)

@@ -150,7 +150,9 @@ services:
     deploy:
       replicas: 2
     volumes:
+      # the same work root and city files as the worker, at the same paths: tasks hand each other paths
       - agloc-data:/var/lib/agloc
+      - ../cities:/opt/agloc/cities:ro
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8790/health', timeout=5)"]
       interval: 10s
