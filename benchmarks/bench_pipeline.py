@@ -13,6 +13,7 @@ from agloc.runtime import configure_process
 
 configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
 
+# ruff: noqa: E402
 import argparse
 import json
 import shutil
@@ -71,8 +72,13 @@ def main() -> None:
         print(f"  {k:14s} {v:8.2f} s  {100 * v / max(sum(stages.values()), 1e-9):5.1f} %")
     seq_rel = next(rel.glob("*/synthetic/seq01"))
     print("floors (the same files decoded and encoded, nothing else):")
-    for k, v in floors(city / "city.yaml", work, seq_rel).items():
+    floor = floors(city / "city.yaml", work, seq_rel)
+    for k, v in floor.items():
         print(f"  {k:40s} {v:8.2f} s")
+    floor_s = sum(floor.values())
+    # the target (#19): the build within 2x the work no implementation can avoid, measured in this run
+    print(f"floor: {floor_s:.1f} s in all; build / floor = {build_s / max(floor_s, 1e-9):.2f} (build wall incl. "
+          f"Prefect start-up and verify), stages / floor = {sum(stages.values()) / max(floor_s, 1e-9):.2f}")
     p, r, c = acc["position_error_m"], acc["rotation_error_deg"], acc.get("checkpoint_error_m") or {}
     print(f"image poses: position mean {p['mean']:.4f} m, max {p['max']:.4f} m; rotation mean "
           f"{r['mean']:.4f} deg, max {r['max']:.4f} deg; checkpoints avg {c.get('avg', float('nan')):.4f} m, "
@@ -106,7 +112,7 @@ def floors(city_file: Path, work: Path, release_seq: Path) -> dict[str, float]:
     out[f"LAZ decode, {len(tiles)} tiles, {pts / 1e6:.1f} M points"] = time.perf_counter() - t0
     stamps = np.loadtxt(release_seq / "times.txt", ndmin=1)
     t0 = time.perf_counter()
-    frames = [f.image for f in rosbag.iter_images(bag, city.sensors.camera, stamps)]
+    frames = [f.image for f in rosbag.iter_images(bag, city.sensors.camera, stamps.tolist())]
     out[f"bag decode, {len(frames)} released images"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     for img in frames:
