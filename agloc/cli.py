@@ -211,11 +211,12 @@ def _print_build_result(result: dict) -> None:
         t.add_column("seconds", justify="right")
         # a stage served from an earlier run's cache did not run in this one (als_features then shows
         # its first run's time)
-        reused = seq.get("reused") or {}
+        reused_rows = [reused_text(k, seq.get("reused") or {}) for k in seq["timings"]]
+        reused = any(reused_rows)  # the column only where something was reused
         if reused:
             t.add_column("reused from an earlier run")
-        for k, v in seq["timings"].items():
-            t.add_row(k, f"{v:.2f}", *([reused_text(k, reused)] if reused else []))
+        for (k, v), r in zip(seq["timings"].items(), reused_rows, strict=True):
+            t.add_row(k, f"{v:.2f}", *([r] if reused else []))
         t.add_row("total", f"{sum(seq['timings'].values()):.2f}")
         con.print(t)
         acc = seq.get("accuracy")
