@@ -263,8 +263,8 @@ def _imu_bridge(nodes: Trajectory, velocities: np.ndarray, biases: np.ndarray, i
     kf = nodes.stamps
     T_imu_lidar = _check_rigid(inputs.T_imu_lidar, "T_imu_lidar")
     X = nodes.poses @ invert_T(T_imu_lidar)
-    acc = np.asarray(inputs.imu.acc, dtype=np.float64)
-    gyro = np.asarray(inputs.imu.gyro, dtype=np.float64)
+    acc_mid = _midpoints(np.asarray(inputs.imu.acc, dtype=np.float64))
+    gyro_mid = _midpoints(np.asarray(inputs.imu.gyro, dtype=np.float64))
     g = np.array([0.0, 0.0, -inputs.imu_params.gravity_m_s2])
     k_of = np.clip(np.searchsorted(kf, q, side="right") - 1, 0, len(kf) - 2)
     needed = np.unique(k_of)
@@ -283,8 +283,8 @@ def _imu_bridge(nodes: Trajectory, velocities: np.ndarray, biases: np.ndarray, i
         b_acc, b_gyro = biases[k, :3], biases[k, 3:]
         n_done, t_cur = 0, ta
         for i, dt in pieces:
-            a_w = R @ (acc[i] - b_acc) + g
-            w = gyro[i] - b_gyro
+            a_w = R @ (acc_mid[i] - b_acc) + g
+            w = gyro_mid[i] - b_gyro
             t_end = t_cur + dt
             last = i == pieces[-1][0]
             while n_done < len(order) and (targets[order[n_done]] <= t_end + 1e-12 or last):
@@ -499,12 +499,25 @@ def _imu_preintegration_params(p: ImuSensor, params: GraphParams) -> Any:
     return pp
 
 
+def _midpoints(x: np.ndarray) -> np.ndarray:
+    """(N, 3) the mean of each sample and the next (the last one as is): the measurement held over
+    [t_i, t_i+1] in the preintegration and the dead reckoning. Holding sample i alone lags the
+    motion by half a sample: in a turn that grows the yaw rate by 1 rad/s^2 it puts 0.057 deg
+    between keyframes 0.2 s apart at 100 Hz, which a tactical gyro's factor (0.004 deg) then
+    forces onto the poses (measured on a 600 m UrbanLoco-like city: rotation p95 0.09 deg)."""
+    out = x.copy()
+    if len(x) > 1:
+        out[:-1] = 0.5 * (x[:-1] + x[1:])
+    return out
+
+
 def _imu_intervals(imu: ImuData, stamps: np.ndarray, max_gap_s: float,
                    only: np.ndarray | None = None) -> list[list[tuple[int, float]]]:
     """Per keyframe interval [t_k, t_k+1]: (sample index, dt) pieces, or [] if the IMU has a gap there
     (or, with ``only``, if k is not among those intervals).
 
-    Sample i's measurement is held from its stamp to the next sample's stamp (zero-order hold).
+    Piece i covers the stamp of sample i to the next sample's stamp (the measurement held over it is
+    the mean of the two: :func:`_midpoints`).
     """
     ts = np.asarray(imu.stamps, dtype=np.float64)
     n = len(ts)
@@ -572,8 +585,8 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
                                                 gtsam.noiseModel.Diagonal.Sigmas(bias_sigmas)))
         counts["prior"] += 1
         pp = _imu_preintegration_params(inputs.imu_params, params)
-        acc = np.asarray(imu.acc, dtype=np.float64)
-        gyro = np.asarray(imu.gyro, dtype=np.float64)
+        acc_mid = _midpoints(np.asarray(imu.acc, dtype=np.float64))
+        gyro_mid = _midpoints(np.asarray(imu.gyro, dtype=np.float64))
         intervals = _imu_intervals(imu, stamps, inputs.imu_params.max_gap_s)
         weak_v = gtsam.noiseModel.Isotropic.Sigma(3, 30.0)
         for k, pieces in enumerate(intervals):
@@ -590,7 +603,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
                 continue
             pim = gtsam.PreintegratedCombinedMeasurements(pp, gtsam.imuBias.ConstantBias())
             for i, dt in pieces:
-                pim.integrateMeasurement(acc[i], gyro[i], dt)
+                pim.integrateMeasurement(acc_mid[i], gyro_mid[i], dt)
             graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
             counts["imu"] += 1
             touched[k] = touched[k + 1] = True

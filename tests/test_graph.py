@@ -1,7 +1,7 @@
 """Pose graph on seeded synthetic scenes: accuracy, robustness, ALS consistency, pose transfer.
 
-``make_scene`` simulates a drive (turns, a revisit of the start), an IMU that the graph's
-preintegration model reproduces (zero-order hold), biased noisy IMU samples, GNSS with
+``make_scene`` simulates a drive (turns, a revisit of the start), an IMU sampled at its stamps
+(the graph's preintegration holds the mean of consecutive samples), biased noisy IMU samples, GNSS with
 multipath outliers and an outage, LiDAR odometry, ALS registration priors (one degenerate)
 and a loop closure. ``benchmarks/bench_graph.py`` builds its large scenes with it too.
 """
@@ -79,12 +79,13 @@ def make_scene(seed: int = 7, length_m: float = 400.0, speed: float = 8.0, imu_h
     pos = np.zeros((n, 3))
     pos[1:] = np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt, axis=0)
     pos += [100.0, -50.0, 10.0]
-    # IMU measurements the zero-order-hold preintegration reproduces exactly
+    # IMU measurements at the sample stamps (the mean of the two intervals around each, as an IMU
+    # samples the motion), whose midpoints the preintegration holds over each interval
     g = np.array([0.0, 0.0, -GRAVITY])
-    gyro = Rotation.from_matrix(np.einsum("nji,njk->nik", R[:-1], R[1:])).as_rotvec() / dt
-    acc = np.einsum("nji,nj->ni", R[:-1], (vel[1:] - vel[:-1]) / dt - g)
-    gyro = np.vstack([gyro, gyro[-1]])
-    acc = np.vstack([acc, acc[-1]])
+    gyro_i = Rotation.from_matrix(np.einsum("nji,njk->nik", R[:-1], R[1:])).as_rotvec() / dt
+    acc_i = np.einsum("nji,nj->ni", R[:-1], (vel[1:] - vel[:-1]) / dt - g)
+    gyro = np.vstack([gyro_i[:1], 0.5 * (gyro_i[:-1] + gyro_i[1:]), gyro_i[-1:]])
+    acc = np.vstack([acc_i[:1], 0.5 * (acc_i[:-1] + acc_i[1:]), acc_i[-1:]])
     b_acc = rng.normal(0, 0.05, 3)
     b_gyro = rng.normal(0, 2e-3, 3)
     walk_a = np.cumsum(rng.normal(0, imu_p.accel_bias_random_walk * np.sqrt(dt), (n, 3)), axis=0)
