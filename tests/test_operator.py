@@ -191,7 +191,7 @@ def test_failed_deployment_run_is_posted_to_the_operator(stack: dict[str, Any], 
     run = _wait_final(run.id, 300)
     assert run.state.is_failed()
     assert "bag" in (run.state.message or "") or "not found" in (run.state.message or "")
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + 300  # the server's trigger and action services run on their own loop
     while time.monotonic() < deadline and not any("Failed" in json.dumps(m) for m in _Hook.received):
         time.sleep(1.0)
     posted = [m for m in _Hook.received if "Failed" in json.dumps(m)]
