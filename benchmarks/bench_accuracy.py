@@ -5,7 +5,7 @@ the truth.
 
     .venv/bin/python benchmarks/bench_accuracy.py [--length-m 600] [--profiles urbannav,urbanloco,helmet]
         [--grades tactical,mems] [--out /tmp/agloc-bench-accuracy] [--keep-city] [--seed 1]
-        [--method scans|scans_linear|scans_imu|keyframes_imu] [--json FILE]
+        [--camera-rate-hz 5] [--helmet-length-m M] [--methods] [--json FILE]
 
 Per row: position mean / p95 / max (m), rotation mean / p95 / max (deg) of every released image pose
 (against ``truth/<seq>/T_map_camera.tum`` at its capture time, moved by the ALS offset: the release's
@@ -44,7 +44,8 @@ CAMERA_TIME_OFFSET_S = 0.012
 TARGET = {"pos_mean": 0.03, "pos_max": 0.10, "rot_mean": 0.03, "rot_max": 0.15, "cov_lo": 0.90, "cov_hi": 0.99}
 
 
-def simulate_city(out: Path, profile: str, grade: str, length_m: float, seed: int, keep: bool) -> Path:
+def simulate_city(out: Path, profile: str, grade: str, length_m: float, seed: int, keep: bool,
+                  camera_rate_hz: float | None = None) -> Path:
     """The city folder of one row (simulated again unless ``keep`` and it exists)."""
     from agloc.synthetic import simulate
 
@@ -54,7 +55,7 @@ def simulate_city(out: Path, profile: str, grade: str, length_m: float, seed: in
     shutil.rmtree(city, ignore_errors=True)
     t0 = time.perf_counter()
     simulate(city, length_m=length_m, seed=seed, profile=profile, imu_grade=grade, als_offset_enu=ALS_OFFSET,
-             epoch_change=EPOCH_CHANGE, camera_time_offset_s=CAMERA_TIME_OFFSET_S)
+             epoch_change=EPOCH_CHANGE, camera_time_offset_s=CAMERA_TIME_OFFSET_S, camera_rate_hz=camera_rate_hz)
     print(f"  simulated {city.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return city
 
@@ -129,6 +130,11 @@ def main() -> None:
     ap.add_argument("--profiles", default="urbannav,urbanloco,helmet")
     ap.add_argument("--grades", default="tactical,mems")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--camera-rate-hz", type=float, default=5.0,
+                    help="camera rate of the simulated cities (rendering is most of a simulation; the release "
+                    "samples an image every 0.5 m, every 1 m of a 5 m/s drive at 5 Hz)")
+    ap.add_argument("--helmet-length-m", type=float, help="a shorter walk for the helmet rows (1.4 m/s: 600 m is "
+                    "7 minutes of sweeps and frames)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/agloc-bench-accuracy"))
     ap.add_argument("--keep-city", action="store_true", help="reuse cities simulated before in --out")
     ap.add_argument("--methods", action="store_true", help="also compare the image-pose methods on each row")
@@ -139,22 +145,23 @@ def main() -> None:
     for profile in args.profiles.split(","):
         for grade in args.grades.split(","):
             print(f"{profile} / {grade}:", flush=True)
-            city = simulate_city(args.out, profile, grade, args.length_m, args.seed, args.keep_city)
+            length = args.helmet_length_m if profile == "helmet" and args.helmet_length_m else args.length_m
+            city = simulate_city(args.out, profile, grade, length, args.seed, args.keep_city, args.camera_rate_hz)
             m, build_s, work = build_row(city, args.out)
-            row: dict[str, Any] = {"profile": profile, "imu": grade, "build_s": build_s, **m}
+            row: dict[str, Any] = {"profile": profile, "imu": grade, "length_m": length, "build_s": build_s, **m}
             if args.methods:
                 row["methods"] = compare_methods(city, work)
             rows.append(row)
             print(f"  built in {build_s:.0f} s: position mean {m['pos_mean']:.4f} max {m['pos_max']:.4f} m, "
                   f"rotation mean {m['rot_mean']:.4f} max {m['rot_max']:.4f} deg", flush=True)
     print()
-    print(f"{args.length_m:.0f} m cities, seed {args.seed}, ALS offset {ALS_OFFSET} m, epoch change {EPOCH_CHANGE}, "
+    print(f"seed {args.seed}, camera {args.camera_rate_hz} Hz, ALS offset {ALS_OFFSET} m, epoch change {EPOCH_CHANGE}, "
           f"camera clock offset {CAMERA_TIME_OFFSET_S} s")
-    print("| profile | IMU | images | position mean / p95 / max (m) | rotation mean / p95 / max (deg) | "
+    print("| profile | IMU | length (m) | images | position mean / p95 / max (m) | rotation mean / p95 / max (deg) | "
           "within 2σ position / rotation | first 10 s / last 2 s max (m) | build (s) | target |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['profile']} | {r['imu']} | {r['n']} | {r['pos_mean']:.3f} / {r['pos_p95']:.3f} / "
+        print(f"| {r['profile']} | {r['imu']} | {r['length_m']:.0f} | {r['n']} | {r['pos_mean']:.3f} / {r['pos_p95']:.3f} / "
               f"{r['pos_max']:.3f} | {r['rot_mean']:.3f} / {r['rot_p95']:.3f} / {r['rot_max']:.3f} | "
               f"{100 * r['cov_pos']:.1f} / {100 * r['cov_rot']:.1f} % | {r['first10s_pos_max']:.3f} / "
               f"{r['last2s_pos_max']:.3f} | {r['build_s']:.0f} | {'met' if _ok(r) else 'missed'} |")
