@@ -25,11 +25,12 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agloc.errors import CalibrationError, GraphError
+from agloc.records import RelativePose
 from agloc.trajectory import Trajectory, invert_T
 
 if TYPE_CHECKING:
@@ -45,7 +46,6 @@ __all__ = [
     "GraphInputs",
     "GraphResult",
     "RelativePose",
-    "RelativePoseLike",
     "ablation",
     "camera_trajectory",
     "gnss_to_enu",
@@ -59,30 +59,6 @@ __all__ = [
 
 # --------------------------------------------------------------------------------------------
 # Input containers
-
-
-@runtime_checkable
-class RelativePoseLike(Protocol):
-    """Anything shaped like ``agloc.odometry.RelativePose`` (odometry and loop edges)."""
-
-    i: int
-    j: int
-    T_i_j: np.ndarray
-    information: np.ndarray
-
-
-@dataclass
-class RelativePose:
-    """A relative LiDAR pose between keyframes i and j.
-
-    T_i_j: (4, 4) maps keyframe j's LiDAR frame into keyframe i's (``T_map_i^-1 @ T_map_j``).
-    information: (6, 6) in GTSAM Pose3 tangent order [rot, trans], local tangent of ``T_i_j``.
-    """
-
-    i: int
-    j: int
-    T_i_j: np.ndarray
-    information: np.ndarray
 
 
 @dataclass
@@ -123,7 +99,7 @@ class GraphInputs:
     """Everything the graph is built from.
 
     stamps: (K,) s keyframe stamps, strictly increasing. T_map_lidar_init: (K, 4, 4) initial poses
-    (LiDAR odometry aligned to the map). odometry, loops: relative LiDAR poses (``RelativePoseLike``).
+    (LiDAR odometry aligned to the map). odometry, loops: relative LiDAR poses (``agloc.records.RelativePose``).
     aerial: ALS registration priors. gnss: antenna positions or None. imu: IMU samples (IMU frame) or
     None. imu_params: the profile's IMU noise. T_imu_lidar: (4, 4) maps LiDAR points into the IMU
     frame. lever_arm_imu: (3,) m, GNSS antenna phase centre in the IMU frame.

@@ -42,7 +42,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from agloc.config import OdometryParams
 from agloc.errors import AglocError, RegistrationError
-from agloc.io.atomic import atomic_path
+from agloc.io.atomic import save_npz_atomic
+from agloc.records import RelativePose
 from agloc.sensors import ImuData, LidarScan
 from agloc.trajectory import Trajectory, invert_T
 
@@ -62,21 +63,6 @@ more than this (rotation rate rad/s, or velocity m/s): 0.02 rad/s bends a 50 m r
 
 _INITIAL_MAX_GAP_S = 5.0
 """The first scan may lie this far outside ``initial`` (its end pose is then used)."""
-
-
-@dataclass
-class RelativePose:
-    """A relative pose constraint between keyframes i and j.
-
-    T_i_j: (4, 4) maps points of keyframe j's LiDAR frame into keyframe i's.
-    information: (6, 6) in GTSAM Pose3 tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z]
-    (radians, metres), right perturbation ``T_i_j * Exp(xi)``.
-    """
-
-    i: int
-    j: int
-    T_i_j: np.ndarray
-    information: np.ndarray
 
 
 @dataclass
@@ -208,9 +194,7 @@ def deskew(scan: LidarScan, T_start_t: MotionModel | np.ndarray) -> np.ndarray:
 # Keyframe clouds
 
 
-def _write_npz_atomic(path: Path, **arrays: Any) -> None:
-    with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(tmp, **arrays)
+
 
 
 def load_points_and_ground(path: str | Path, points_key: str, what: str) -> tuple[np.ndarray, np.ndarray]:
@@ -250,7 +234,7 @@ def write_keyframe_cloud(path: Path, points_lidar: np.ndarray, *, index: int, st
 
     kpts = _voxel_downsample(points_lidar, voxel_m)
     ground = segment_ground(kpts, sensor_height_hint=sensor_height_m, rng_seed=index)
-    _write_npz_atomic(path, points_lidar=kpts.astype(np.float32), ground=ground, stamp=np.float64(stamp),
+    save_npz_atomic(path, points_lidar=kpts.astype(np.float32), ground=ground, stamp=np.float64(stamp),
                       T_map_lidar=T_map_lidar, index=np.int64(index))
 
 

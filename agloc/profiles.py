@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agloc.config import (
+from agloc.sensor_models import (
     CameraSensor,
     GnssSensor,
     ImuSensor,

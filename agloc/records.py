@@ -26,6 +26,21 @@ def _mat(value: Any, shape: tuple[int, int], what: str) -> np.ndarray:
 
 
 @dataclass(eq=False)
+class RelativePose:
+    """A relative LiDAR pose constraint between keyframes i and j (odometry edges and loop closures).
+
+    T_i_j: (4, 4) maps keyframe j's LiDAR frame into keyframe i's (``T_map_i^-1 @ T_map_j``).
+    information: (6, 6) in GTSAM Pose3 tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z]
+    (radians, metres), right perturbation ``T_i_j * Exp(xi)``.
+    """
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+
+
+@dataclass(eq=False)
 class SubmapRecord:
     """One submap: its id, anchor keyframe, keyframes, pose prior, points file, length, footprint."""
 

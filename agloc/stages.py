@@ -70,7 +70,7 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
     Stage("loop_consistency", "loops that disagree with their revisit rejected", writes=("loops",),
           after=("register_loop",)),
     Stage("graph", "GTSAM factor graph (IMU, GNSS, odometry, loops, aerial) by Levenberg-Marquardt",
-          reads=("imu", "gnss", "keyframes", "edges", "camera_stamps"),
+          reads=("imu", "gnss", "keyframes", "edges", "odometry_scans", "camera_stamps"),
           writes=("lidar", "lidar_at_camera", "sigmas", "graph_summary", "quality"),
           after=("register_submap", "loop_consistency")),
     Stage("package", "released images, poses, ALS patches and projections of the sequence",

@@ -29,7 +29,8 @@ from shapely.geometry import LineString, MultiPoint, Point, Polygon
 
 from agloc.config import SubmapParams
 from agloc.errors import AglocError
-from agloc.odometry import OdometryResult, _write_npz_atomic, load_keyframe_cloud, load_points_and_ground
+from agloc.io.atomic import save_npz_atomic
+from agloc.odometry import OdometryResult, load_keyframe_cloud, load_points_and_ground
 from agloc.trajectory import invert_T, transform_points
 
 log = logging.getLogger(__name__)
@@ -183,7 +184,7 @@ def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path,
             n_vox = _voxelize(np.concatenate(n_parts), params.voxel_size_m)
             pts = np.concatenate([g_vox, n_vox]).astype(np.float32)
             ground = np.concatenate([np.ones(len(g_vox), bool), np.zeros(len(n_vox), bool)])
-            _write_npz_atomic(path, points_anchor=pts, ground=ground, keyframes=np.asarray(idx, np.int64),
+            save_npz_atomic(path, points_anchor=pts, ground=ground, keyframes=np.asarray(idx, np.int64),
                               anchor=np.int64(anchor))
             from_cache = False
         pts_map = transform_points(T_map_anchor, pts.astype(np.float64))

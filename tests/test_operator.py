@@ -146,7 +146,7 @@ def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], tmp
     params = {"synthetic_dir": str(data / "synthetic"), "out_root": str(data / "releases"),
               "work_root": str(data / "work"), "length_m": 80.0, "seed": 1, "dated": False,
               "simulation": {"margin_m": 50.0, "als_spacing_m": 0.35, "camera_rate_hz": 2.0}}
-    run = run_deployment("build-synthetic/synthetic-nightly", parameters=params, timeout=0)
+    run: Any = run_deployment("build-synthetic/synthetic-nightly", parameters=params, timeout=0)
     run = _wait_final(run.id, 900)
     assert run.state.is_completed(), f"{run.state}: {stack['log'].read_text()[-3000:]}"
 
@@ -187,7 +187,7 @@ def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], tmp
 def test_failed_deployment_run_is_posted_to_the_operator(stack: dict[str, Any], webhook: str) -> None:
     from prefect.deployments import run_deployment
 
-    run = run_deployment("build-city/hongkong-weekly", timeout=0)
+    run: Any = run_deployment("build-city/hongkong-weekly", timeout=0)
     run = _wait_final(run.id, 300)
     assert run.state.is_failed()
     assert "bag" in (run.state.message or "") or "not found" in (run.state.message or "")

@@ -148,7 +148,8 @@ def test_importing_agloc_changes_no_environment() -> None:
 
 
 def test_no_import_circles_between_owners() -> None:
-    """tiles uses download (never back); storage uses release (never back)."""
+    """tiles uses download (never back); storage uses release (never back); config uses profiles, which
+    uses the sensor models, not config."""
     import ast
 
     def imports(mod: str) -> set[str]:
@@ -162,6 +163,8 @@ def test_no_import_circles_between_owners() -> None:
     assert "tiles" not in imports("download") or _only_type_checking("download", "agloc.tiles")
     assert "storage" not in imports("release")
     assert "download" in imports("tiles") and "release" in imports("storage")
+    assert "config" not in imports("profiles") and "profiles" in imports("config")
+    assert "config" not in imports("sensor_models")
 
 
 def _only_type_checking(mod: str, target: str) -> bool:

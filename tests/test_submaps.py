@@ -13,7 +13,8 @@ from shapely.geometry import Point
 
 from agloc.config import SubmapParams
 from agloc.errors import AglocError
-from agloc.odometry import OdometryResult, _write_npz_atomic
+from agloc.io.atomic import save_npz_atomic
+from agloc.odometry import OdometryResult
 from agloc.submaps import _cut, build_submaps, load_submap_points
 from agloc.trajectory import Trajectory, invert_T, transform_points
 
@@ -38,7 +39,7 @@ def odom(street: Street, tmp_path_factory: pytest.TempPathFactory) -> OdometryRe
         T_s_t = invert_T(drive.poses(np.array([t]))[0]) @ drive.poses(t + scan.time_offset)
         pts = np.einsum("nij,nj->ni", T_s_t[:, :3, :3], scan.points_lidar.astype(np.float64)) + T_s_t[:, :3, 3]
         path = kdir / f"keyframe_{k:06d}.npz"
-        _write_npz_atomic(path, points_lidar=pts.astype(np.float32), ground=ground)
+        save_npz_atomic(path, points_lidar=pts.astype(np.float32), ground=ground)
         paths.append(path)
     traj = drive.trajectory(stamps)
     return OdometryResult(traj, [], paths, {})

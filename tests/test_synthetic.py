@@ -20,7 +20,7 @@ from agloc.config import as_matrix, load_city
 from agloc.geo import EnuFrame, frame_from_config
 from agloc.trajectory import Trajectory, invert_T, transform_points
 
-SMALL = {"camera_rate_hz": 0.5, "lidar_azimuth_step_deg": 2.0, "margin_m": 40.0}
+SMALL: dict[str, Any] = {"camera_rate_hz": 0.5, "lidar_azimuth_step_deg": 2.0, "margin_m": 40.0}
 LENGTH, SEED = 160.0, 3
 
 
@@ -433,7 +433,7 @@ def _digests(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-TINY = {"camera_rate_hz": 0.2, "lidar_azimuth_step_deg": 4.0, "margin_m": 20.0, "als_spacing_m": 0.5}
+TINY: dict[str, Any] = {"camera_rate_hz": 0.2, "lidar_azimuth_step_deg": 4.0, "margin_m": 20.0, "als_spacing_m": 0.5}
 
 
 def test_same_seed_same_bytes_and_the_als_offset(tmp_path: Path) -> None:
