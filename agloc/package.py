@@ -258,21 +258,28 @@ def pair_by_view(lidar_poses: np.ndarray, calib: rf.Calibration, points: np.ndar
     if len(points) == 0:
         return cells, in_view, in_cell
     tree = cKDTree(points)
-    for k in range(K):
-        near = np.asarray(tree.query_ball_point(cam_pos[k], range_m), dtype=np.int64)
-        if near.size == 0:
-            continue
-        _, _, idx = project_points(points[near], lidar_poses[k], calib.T_cam_lidar, calib.K, calib.distortion,
-                                   calib.width, calib.height)
-        if idx.size == 0:
-            continue
-        c = _cell(points[near[idx], :2], size_m)
-        uniq, counts = np.unique(c, axis=0, return_counts=True)
-        under = np.all(uniq == cam_cells[k], axis=1)
-        best = np.lexsort((uniq[:, 1], uniq[:, 0], ~under, -counts))[0]
-        cells[k] = uniq[best]
-        in_view[k] = idx.size
-        in_cell[k] = counts[best]
+    # cells as one int64 code each, ordered as (i, j) lexicographically, so a 1-D unique counts them
+    pc = _cell(points[:, :2], size_m)
+    lo = np.minimum(pc.min(axis=0), cam_cells.min(axis=0))
+    span = int(max(pc[:, 1].max(), cam_cells[:, 1].max()) - lo[1]) + 1
+    code = (pc[:, 0] - lo[0]) * span + (pc[:, 1] - lo[1])
+    cam_code = (cam_cells[:, 0] - lo[0]) * span + (cam_cells[:, 1] - lo[1])
+    batch = 16  # the neighbour lists of a batch of images at once, on every core
+    for b0 in range(0, K, batch):
+        lists = tree.query_ball_point(cam_pos[b0:b0 + batch], range_m, workers=-1)
+        for k, near_list in zip(range(b0, min(K, b0 + batch)), lists, strict=True):
+            if not near_list:
+                continue
+            near = np.asarray(near_list, dtype=np.int64)
+            _, _, idx = project_points(points[near], lidar_poses[k], calib.T_cam_lidar, calib.K, calib.distortion,
+                                       calib.width, calib.height)
+            if idx.size == 0:
+                continue
+            uniq, counts = np.unique(code[near[idx]], return_counts=True)
+            best = np.lexsort((uniq, uniq != cam_code[k], -counts))[0]
+            cells[k] = [uniq[best] // span + lo[0], uniq[best] % span + lo[1]]
+            in_view[k] = idx.size
+            in_cell[k] = counts[best]
     return cells, in_view, in_cell
 
 
