@@ -32,6 +32,7 @@ from agloc.release import release_inputs, tile_inputs
 from agloc.report import loop_rows, registration_rows, release_summary, release_summary_rows, sequence_report
 from agloc.stages import STAGES, missing_outputs, run_sequence_stages
 from agloc.stopping import install_stop_handler
+from flows.operations import notify_failed_run
 from tasks import frontend, graph, ingest, package
 from tasks.artifacts import artifact_key, markdown, progress_reporter, stage_progress, table
 from tasks.synthetic import simulate_city
@@ -260,7 +261,7 @@ def _preflight(city_files: list[str], out_root: str, version: str | None, work_r
     return plan, files
 
 
-@flow(name="build-release", flow_run_name="agloc-{version}")
+@flow(name="build-release", flow_run_name="agloc-{version}", on_failure=[notify_failed_run])
 def build_release(city_files: list[str], version: str, out_root: str, work_root: str,
                   truth_dirs: dict[str, str] | None = None, publish_to: str | None = None,
                   endpoint_url: str | None = None, runner: str = "thread", workers: int | None = None,
@@ -278,7 +279,7 @@ def dated_folder(out_root: str, now: datetime | None = None) -> str:
     return str(Path(out_root) / stamp)
 
 
-@flow(name="build-city", flow_run_name=_city_run_name)
+@flow(name="build-city", flow_run_name=_city_run_name, on_failure=[notify_failed_run])
 def build_city(city_file: str, out_root: str, work_root: str, version: str | None = None,
                truth_dir: str | None = None, runner: str = "thread", workers: int | None = None,
                dask_address: str | None = None, dated: bool = False, publish_to: str | None = None,
@@ -294,7 +295,8 @@ def build_city(city_file: str, out_root: str, work_root: str, version: str | Non
                           runner=runner, workers=workers, dask_address=dask_address)
 
 
-@flow(name="build-synthetic", flow_run_name="synthetic {length_m} m seed {seed}")
+@flow(name="build-synthetic", flow_run_name="synthetic {length_m} m seed {seed}",
+      on_failure=[notify_failed_run])
 def build_synthetic(synthetic_dir: str = "data/synthetic", out_root: str = "data/releases/nightly",
                     work_root: str = "data/work", length_m: float = 600.0, seed: int = 0, profile: str = "urbannav",
                     version: str | None = None, dated: bool = True, runner: str = "thread",

@@ -3,10 +3,19 @@
 ``agloc deploy`` calls :func:`deploy`. Everything here is idempotent: running it again after
 editing ``deployments/prefect.yaml`` updates the deployments, the alert and the limit in place.
 
-Failure alerts are a Prefect automation: when a flow run of any deployment ends Failed or
-Crashed (a scheduled run included), a notification block posts the run's name, state and message
-to the operator's webhook (``--notify-url``: Slack-compatible incoming webhooks, a chat bridge or
-any HTTP endpoint taking JSON). The UI shows each firing under Automations and in the event feed.
+Failure alerts go to the operator's webhook (``--notify-url``: Slack-compatible incoming webhooks,
+a chat bridge or any HTTP endpoint taking JSON) through one notification block, ``agloc-alerts``,
+by two routes, one per way a run can end badly:
+
+- **Failed** (the flow raised: a bad input, a stage error): the deployment flows' own
+  ``on_failure`` hook (:func:`notify_failed_run`) posts the run's name, state and message from the
+  flow-run process, as soon as the run is Failed. It does not depend on the server's event
+  pipeline, which in Prefect 3 does not deliver every state event to automations (seen here:
+  the same failed run alerted in some runs and not in others; PrefectHQ/prefect#21932 describes
+  flow-run events missing from trigger evaluation).
+- **Crashed** (the process was killed, ran out of memory, or its worker vanished: no code of the
+  run is left to report it): a Prefect automation, *agloc: deployment run crashed*, posts it from
+  the server. The UI shows each firing under Automations and in the event feed.
 """
 
 from __future__ import annotations
@@ -23,7 +32,8 @@ from agloc.errors import AglocError
 from agloc.redact import redact
 from agloc.serve import DEFAULT_POOL, _prefect_cli, agloc_home, prepare_server
 
-ALERT_AUTOMATION = "agloc: deployment run failed"
+ALERT_AUTOMATION = "agloc: deployment run crashed"
+OLD_ALERT_AUTOMATIONS = ("agloc: deployment run failed",)  # what earlier versions created
 ALERT_BLOCK = "agloc-alerts"
 
 
@@ -37,8 +47,8 @@ def _is_private(url: str) -> bool:
 
 
 def ensure_failure_alert(notify_url: str) -> str:
-    """The webhook block and the automation that posts every failed or crashed deployment run to it;
-    returns the automation's id."""
+    """The webhook block (used by :func:`notify_failed_run` for failed runs) and the automation that
+    posts every crashed deployment run to it; returns the automation's id."""
     from prefect.automations import Automation
     from prefect.blocks.notifications import CustomWebhookNotificationBlock
     from prefect.events.actions import SendNotification
@@ -55,13 +65,15 @@ def ensure_failure_alert(notify_url: str) -> str:
     from prefect.client.orchestration import get_client
 
     with get_client(sync_client=True) as client:  # replace, so a second deploy leaves one automation
-        for old in client.read_automations_by_name(name=ALERT_AUTOMATION):
-            client.delete_automation(old.id)
+        for name in (ALERT_AUTOMATION, *OLD_ALERT_AUTOMATIONS):
+            for old in client.read_automations_by_name(name=name):
+                client.delete_automation(old.id)
     automation: Any = Automation(
         name=ALERT_AUTOMATION,
-        description="Posts every failed or crashed agloc deployment run (scheduled or by hand) to the operator.",
+        description="Posts every crashed agloc deployment run (scheduled or by hand) to the operator; failed "
+                    "runs are posted by the flows' own failure hook.",
         trigger=EventTrigger(
-            expect={"prefect.flow-run.Failed", "prefect.flow-run.Crashed"},
+            expect={"prefect.flow-run.Crashed"},
             match={"prefect.resource.id": "prefect.flow-run.*"},
             match_related={"prefect.resource.role": "deployment"},
             posture=Posture.Reactive, threshold=1),
@@ -101,3 +113,32 @@ def _deployment_names(prefect_file: Path) -> list[str]:
 
     doc = yaml.safe_load(prefect_file.read_text())
     return [d["name"] for d in doc.get("deployments", [])]
+
+
+def notify_failed_run(flow: Any, flow_run: Any, state: Any) -> None:
+    """Prefect ``on_failure`` hook of the deployment flows: post a failed deployment run to the
+    operator's webhook block, when ``agloc deploy --notify-url`` saved one.
+
+    Only a deployment's own run posts (a subflow's failure fails its parent, which posts once; an
+    ``agloc build`` in a terminal has its user watching). The message is redacted like the logs."""
+    if getattr(flow_run, "deployment_id", None) is None:
+        return
+    from prefect.blocks.notifications import CustomWebhookNotificationBlock
+
+    try:
+        block: Any = CustomWebhookNotificationBlock.load(ALERT_BLOCK)
+    except ValueError:  # no block saved: nobody asked for alerts
+        return
+    deployment = ""
+    try:
+        from prefect.client.orchestration import get_client
+
+        with get_client(sync_client=True) as client:
+            deployment = client.read_deployment(flow_run.deployment_id).name
+    except Exception:  # noqa: BLE001 - the alert matters more than the deployment's name
+        deployment = str(flow_run.deployment_id)
+    state_name = getattr(state, "name", "Failed")
+    subject = f"agloc: {flow.name} run {flow_run.name} is {state_name}"
+    body = redact(f"Deployment {deployment}, flow run {flow_run.name} ({flow_run.id}) ended {state_name}: "
+                  f"{getattr(state, 'message', '') or ''}")
+    block.notify(body=body, subject=subject)

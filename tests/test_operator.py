@@ -117,7 +117,7 @@ def test_deploy_registers_every_deployment_with_its_schedule(stack: dict[str, An
     with _client() as c:
         deps = {d.name: d for d in c.read_deployments()}
         limit = c.read_concurrency_limit_by_tag("agloc-tile-download")
-        autos = c.read_automations_by_name("agloc: deployment run failed")
+        autos = c.read_automations_by_name("agloc: deployment run crashed")
     assert {"synthetic-nightly", "hongkong-weekly", "sanfrancisco-weekly", "wuhan-weekly", "full-release"} <= set(deps)
     nightly = deps["synthetic-nightly"]
     assert nightly.work_pool_name == "agloc-process"
@@ -133,7 +133,7 @@ def test_deploy_registers_every_deployment_with_its_schedule(stack: dict[str, An
                            capture_output=True, timeout=300)
     assert again.returncode == 0, again.stderr
     with _client() as c:
-        assert len(c.read_automations_by_name("agloc: deployment run failed")) == 1
+        assert len(c.read_automations_by_name("agloc: deployment run crashed")) == 1
 
 
 def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> None:
@@ -184,8 +184,6 @@ def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], tmp
     assert hashlib.sha256((release / "MANIFEST.sha256").read_bytes()).hexdigest() in summary
 
 
-@pytest.mark.xfail(strict=False, reason="the alert reached the webhook in the first runs of this session but not in "
-                   "the last two (issue #14 stays open until this is understood); the run itself must still fail")
 def test_failed_deployment_run_is_posted_to_the_operator(stack: dict[str, Any], webhook: str) -> None:
     from prefect.deployments import run_deployment
 
@@ -193,12 +191,16 @@ def test_failed_deployment_run_is_posted_to_the_operator(stack: dict[str, Any], 
     run = _wait_final(run.id, 300)
     assert run.state.is_failed()
     assert "bag" in (run.state.message or "") or "not found" in (run.state.message or "")
-    deadline = time.monotonic() + 120  # the server's trigger and action services run on their own loop
+    # the flow's failure hook posts from the flow-run process once the run is Failed
+    deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not any("Failed" in json.dumps(m) for m in _Hook.received):
-        time.sleep(1.0)
+        time.sleep(0.5)
+    time.sleep(2.0)  # and only once
     posted = [m for m in _Hook.received if "Failed" in json.dumps(m)]
-    assert posted, f"no alert reached the webhook: {_Hook.received}"
-    assert "hongkong" in json.dumps(posted[-1]) or "build-city" in json.dumps(posted[-1])
+    assert len(posted) == 1, f"one alert for the failed run, got: {_Hook.received}"
+    assert set(posted[0]) == {"text", "subject", "body"}
+    assert "build-city" in posted[0]["subject"] and "hongkong-weekly" in posted[0]["body"]
+    assert str(run.id) in posted[0]["body"] and (run.state.message or "")[-40:] in posted[0]["body"]
 
 
 def test_serve_stops_server_and_worker_on_sigterm(stack: dict[str, Any]) -> None:
