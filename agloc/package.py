@@ -233,53 +233,345 @@ def _group_by_cell(pt_cells: np.ndarray, wanted_cells: np.ndarray) -> dict[tuple
     return out
 
 
+_MIN_DEPTH_M = 0.5  # project_points' default: what "in front of the camera" means for pairing
+_PAIR_BOX_M = (8.0, 2.0)  # sides of the coarse and fine boxes pair_by_view decides whole (_ViewBoxes)
+_PAIR_BATCH = 16  # images whose boxes are decided in one vectorised pass
+# Margins of the whole-box decisions, far above the rounding of the per-point arithmetic (~1e-13 of
+# the values): a box that close to a boundary of the view has its points tested one by one instead.
+_REL_EPS = 1e-9
+_ABS_EPS = 1e-6
+
+
+def _box_ranges(start: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """The indices start[b], ..., start[b] + count[b] - 1 of every b, one range after the other."""
+    before = np.cumsum(count) - count
+    return np.arange(int(count.sum()), dtype=np.int64) + np.repeat(start - before, count)
+
+
+def _row_key(rows: np.ndarray) -> np.ndarray:
+    """(N,) int64 codes of (N, D) int64 rows, equal exactly where the rows are (ordered as the rows are)."""
+    rel = rows - rows.min(axis=0)
+    dims = rel.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) < 2.0**62:
+        return np.ravel_multi_index(rel.T, dims)
+    return np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+
+
+@dataclass
+class _ViewBoxes:
+    """The ALS points sorted into coarse boxes split into fine boxes, each box in one patch cell.
+
+    A view takes or drops a box whole where it can (``_classify_boxes``). Fine box f holds
+    ``points[start[f]:start[f] + count[f]]`` (``code``: the cell of each sorted point); coarse box c
+    holds fine boxes ``first[c]:first[c] + n_fine[c]``. lo, hi: (B, 3) float64 m, map frame, the
+    bounding box of each box's own points, so a box holds its points exactly whatever rounding put
+    a point in it. reach: the largest half diagonal of a coarse box, for the neighbour query.
+    """
+
+    points: np.ndarray
+    code: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+    cell: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    first: np.ndarray
+    n_fine: np.ndarray
+    c_count: np.ndarray
+    c_cell: np.ndarray
+    c_lo: np.ndarray
+    c_hi: np.ndarray
+    reach: float
+
+    @classmethod
+    def build(cls, points: np.ndarray, code: np.ndarray, coarse_m: float, fine_m: float) -> _ViewBoxes:
+        ckey = _row_key(np.column_stack([code, np.floor(points / coarse_m).astype(np.int64)]))
+        fkey = _row_key(np.floor(points / fine_m).astype(np.int64))
+        order = np.lexsort((fkey, ckey))
+        ckey, fkey = ckey[order], fkey[order]
+        c_new = np.ones(len(order), bool)
+        c_new[1:] = ckey[1:] != ckey[:-1]
+        f_new = c_new.copy()
+        f_new[1:] |= fkey[1:] != fkey[:-1]
+        start, c_start = np.nonzero(f_new)[0], np.nonzero(c_new)[0]
+        pts, scode = points[order], code[order]
+        first = np.searchsorted(start, c_start)
+        c_lo = np.minimum.reduceat(pts, c_start, axis=0)
+        c_hi = np.maximum.reduceat(pts, c_start, axis=0)
+        return cls(points=pts, code=scode, start=start, count=np.diff(np.append(start, len(pts))),
+                   cell=scode[start], lo=np.minimum.reduceat(pts, start, axis=0),
+                   hi=np.maximum.reduceat(pts, start, axis=0), first=first,
+                   n_fine=np.diff(np.append(first, len(start))), c_count=np.diff(np.append(c_start, len(pts))),
+                   c_cell=scode[c_start], c_lo=c_lo, c_hi=c_hi,
+                   reach=float(0.5 * np.sqrt(((c_hi - c_lo) ** 2).sum(axis=1)).max()))
+
+
+def _imul(alo: np.ndarray, ahi: np.ndarray, blo: np.ndarray, bhi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = np.stack([alo * blo, alo * bhi, ahi * blo, ahi * bhi])
+    return p.min(axis=0), p.max(axis=0)
+
+
+def _isq(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    l2, h2 = lo * lo, hi * hi
+    return np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(l2, h2)), np.maximum(l2, h2)
+
+
+def _iscale(c: float, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return (c * lo, c * hi) if c >= 0 else (c * hi, c * lo)
+
+
+def _widen(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = _ABS_EPS + _REL_EPS * np.maximum(np.abs(lo), np.abs(hi))
+    return lo - m, hi + m
+
+
+def _tiles_in_view(a_edges: np.ndarray, b_edges: np.ndarray, calib: rf.Calibration) -> tuple[np.ndarray, np.ndarray]:
+    """(surely (nb, na) bool, maybe (nb, na) bool): tiles of normalised image coordinates (x/z, y/z)
+    every point of which projects inside the image, and those of which some point may.
+
+    a_edges (na + 1,), b_edges (nb + 1,): the tile edges, increasing. Interval arithmetic through
+    ``project_points``' lens model (plumb_bob, points at a normalised radius of 2 or more dropped),
+    with margins, so "surely" and "not maybe" hold for the per-point arithmetic too.
+    """
+    a0, b0 = np.meshgrid(a_edges[:-1], b_edges[:-1])
+    a1, b1 = np.meshgrid(a_edges[1:], b_edges[1:])
+    alo, ahi = _widen(a0, a1)
+    blo, bhi = _widen(b0, b1)
+    inside_r: np.ndarray | bool = True
+    outside_r: np.ndarray | bool = False
+    dist = calib.distortion
+    if dist is not None and np.any(dist):
+        k1, k2, p1, p2, k3 = (float(x) for x in dist)
+        a2, b2 = _isq(alo, ahi), _isq(blo, bhi)
+        rr = (a2[0] + b2[0], a2[1] + b2[1])
+        rr4 = (rr[0] * rr[0], rr[1] * rr[1])  # r2 >= 0: its powers are monotone
+        rr6 = (rr4[0] * rr[0], rr4[1] * rr[1])
+        t1, t2, t3 = _iscale(k1, *rr), _iscale(k2, *rr4), _iscale(k3, *rr6)
+        radial = (1 + t1[0] + t2[0] + t3[0], 1 + t1[1] + t2[1] + t3[1])
+        ab = _imul(alo, ahi, blo, bhi)
+        x1, x2 = _imul(alo, ahi, *radial), _iscale(2 * p1, *ab)
+        x3 = _iscale(p2, rr[0] + 2 * a2[0], rr[1] + 2 * a2[1])
+        y1, y3 = _imul(blo, bhi, *radial), _iscale(2 * p2, *ab)
+        y2 = _iscale(p1, rr[0] + 2 * b2[0], rr[1] + 2 * b2[1])
+        alo, ahi = x1[0] + x2[0] + x3[0], x1[1] + x2[1] + x3[1]
+        blo, bhi = y1[0] + y2[0] + y3[0], y1[1] + y2[1] + y3[1]
+        inside_r = rr[1] < 4.0 - 1e-6
+        outside_r = rr[0] > 4.0 + 1e-6
+    Km = calib.K
+    u0, u1 = _iscale(float(Km[0, 0]), alo, ahi)
+    s0, s1 = _iscale(float(Km[0, 1]), blo, bhi)
+    ulo, uhi = _widen(u0 + s0 + Km[0, 2], u1 + s1 + Km[0, 2])
+    v0, v1 = _iscale(float(Km[1, 1]), blo, bhi)
+    vlo, vhi = _widen(v0 + Km[1, 2], v1 + Km[1, 2])
+    w, h = calib.width - 0.5, calib.height - 0.5
+    surely = inside_r & (ulo >= -0.5) & (uhi < w) & (vlo >= -0.5) & (vhi < h)
+    maybe = ~(outside_r | (uhi < -0.5) | (ulo >= w) | (vhi < -0.5) | (vlo >= h))
+    return np.asarray(surely), np.asarray(maybe)
+
+
+def _inner_rectangle(surely: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(r0, r1, c0, c1): rows r0:r1 and columns c0:c1 all True, a large such rectangle (None if none).
+
+    Starts from the bounding box of the True tiles and drops, one at a time, the border row or
+    column with the largest share of False ones: the view's tiles are nearly a rectangle (a lens
+    bends its edges a little), so this keeps nearly all of them.
+    """
+    rows, cols = np.nonzero(surely.any(axis=1))[0], np.nonzero(surely.any(axis=0))[0]
+    if rows.size == 0:
+        return None
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    while r0 < r1 and c0 < c1:
+        sub = surely[r0:r1, c0:c1]
+        if sub.all():
+            return r0, r1, c0, c1
+        bad = [(~sub[0]).mean(), (~sub[-1]).mean(), (~sub[:, 0]).mean(), (~sub[:, -1]).mean()]
+        side = int(np.argmax(bad))
+        r0, r1, c0, c1 = (r0 + (side == 0), r1 - (side == 1), c0 + (side == 2), c1 - (side == 3))
+    return None
+
+
+@dataclass(frozen=True)
+class _ViewCone:
+    """The image's view as planes through the camera centre, for deciding boxes whole.
+
+    Every point that projects inside the image has normalised coordinates (x/z, y/z) in the outer
+    rectangle ``outer`` = (a_lo, a_hi, b_lo, b_hi); every point in front of the camera whose
+    normalised coordinates lie in ``inner`` projects inside (``inner`` None: no such rectangle).
+    ``planes``: (9, 3) the camera-frame linear forms whose signs decide a box: z, then
+    x - a z and y - b z at the outer then the inner bounds.
+    """
+
+    outer: tuple[float, float, float, float]
+    inner: tuple[float, float, float, float] | None
+    planes: np.ndarray
+
+    @classmethod
+    def of(cls, calib: rf.Calibration) -> _ViewCone | None:
+        """The cone of ``calib``'s image, from tiles of normalised coordinates decided by interval
+        arithmetic (``_tiles_in_view``): a coarse pass over every place a visible point can be, a
+        fine pass over the outer rectangle it finds. None if no point can be in view."""
+        dist = calib.distortion
+        if dist is not None and np.any(dist):
+            box = (-2.0, 2.0, -2.0, 2.0)  # project_points drops normalised radii of 2 and more
+        else:  # the image rectangle through the inverse of K (no lens): its bounding box
+            Ki = np.linalg.inv(calib.K)
+            uv = np.array([[u, v, 1.0] for u in (-0.5, calib.width - 0.5) for v in (-0.5, calib.height - 0.5)])
+            ab = uv @ Ki.T
+            ab = ab[:, :2] / ab[:, 2:]
+            pad = 0.01 * (np.ptp(ab, axis=0) + 1e-3)
+            box = (ab[:, 0].min() - pad[0], ab[:, 0].max() + pad[0], ab[:, 1].min() - pad[1], ab[:, 1].max() + pad[1])
+        for n in (128, 256):
+            a_edges = np.linspace(box[0], box[1], n + 1)
+            b_edges = np.linspace(box[2], box[3], n + 1)
+            surely, maybe = _tiles_in_view(a_edges, b_edges, calib)
+            rows, cols = np.nonzero(maybe.any(axis=1))[0], np.nonzero(maybe.any(axis=0))[0]
+            if rows.size == 0:
+                return None
+            box = (a_edges[cols[0]], a_edges[cols[-1] + 1], b_edges[rows[0]], b_edges[rows[-1] + 1])
+        rect = _inner_rectangle(surely)
+        inner = None if rect is None else (a_edges[rect[2]], a_edges[rect[3]], b_edges[rect[0]], b_edges[rect[1]])
+        forms = [(0.0, 0.0, 1.0)]
+        for a_lo, a_hi, b_lo, b_hi in [box] + ([inner] if inner is not None else []):
+            forms += [(1.0, 0.0, -a_hi), (1.0, 0.0, -a_lo), (0.0, 1.0, -b_hi), (0.0, 1.0, -b_lo)]
+        def four(r: Sequence[float]) -> tuple[float, float, float, float]:
+            return float(r[0]), float(r[1]), float(r[2]), float(r[3])
+
+        return cls(four(box), None if inner is None else four(inner), np.array(forms))
+
+
+def _classify_boxes(lo: np.ndarray, hi: np.ndarray, owner: np.ndarray, cam: np.ndarray, T_cam_map: np.ndarray,
+                    cone: _ViewCone, range_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(all_in (B,) bool, all_out (B,) bool): boxes whose every point is in view, or none is.
+
+    lo, hi: (B, 3) float64 m, map frame, bounding boxes; owner: (B,) int, non-decreasing, the image
+    each box is seen from, indexing cam: (K, 3) the camera centres and T_cam_map: (K, 4, 4) the
+    camera poses. The view is ``pair_by_view``'s: within ``range_m`` of the camera, in front of it
+    (camera z above ``_MIN_DEPTH_M``), projecting inside the image (``cone``). A linear form's
+    range over a box is its value at the centre plus or minus the half extents weighted by its
+    coefficients' magnitudes, so each test is exact; each keeps a margin far above rounding, so a
+    box near a boundary of the view is neither in nor out, and its points are tested one by one.
+    """
+    if len(lo) == 0:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    r2 = range_m * range_m
+    c = cam[owner]
+    dlo, dhi = lo - c, hi - c
+    far2 = np.maximum(dlo * dlo, dhi * dhi).sum(axis=1)
+    gap = np.maximum(np.maximum(dlo, -dhi), 0.0)
+    all_in = far2 < r2 * (1 - 1e-7)
+    all_out = (gap * gap).sum(axis=1) > r2 * (1 + 1e-7)
+    cen, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    P = cone.planes
+    mid = np.empty((len(lo), len(P)))  # each form at the box centre
+    rad = np.empty((len(lo), len(P)))  # and its half range over the box
+    ks, first = np.unique(owner, return_index=True)
+    for k, s, e in zip(ks.tolist(), first.tolist(), [*first[1:].tolist(), len(owner)], strict=True):
+        PR = P @ T_cam_map[k, :3, :3]  # the forms on map-frame offsets
+        mid[s:e] = cen[s:e] @ PR.T + P @ T_cam_map[k, :3, 3]
+        rad[s:e] = half[s:e] @ np.abs(PR).T
+    m = _ABS_EPS + _REL_EPS * (np.abs(mid) + rad)
+    lo_f, hi_f = mid - rad - m, mid + rad + m
+    # in front, or wholly behind the nearest depth counted
+    all_in &= lo_f[:, 0] > _MIN_DEPTH_M
+    all_out |= hi_f[:, 0] < _MIN_DEPTH_M
+    # beyond one of the outer planes: a point in front there has x/z or y/z outside the outer rectangle
+    all_out |= (lo_f[:, 1] > 0) | (hi_f[:, 2] < 0) | (lo_f[:, 3] > 0) | (hi_f[:, 4] < 0)
+    if cone.inner is None:
+        return np.zeros(len(lo), bool), all_out
+    all_in &= (hi_f[:, 5] < 0) & (lo_f[:, 6] > 0) & (hi_f[:, 7] < 0) & (lo_f[:, 8] > 0)
+    return all_in & ~all_out, all_out
+
+
 def pair_by_view(lidar_poses: np.ndarray, calib: rf.Calibration, points: np.ndarray, size_m: float,
                  range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The patch cell each image sees most of: the cell holding most ALS points inside its view.
 
     lidar_poses: (K, 4, 4) ``T_map_lidar`` at the image stamps. points: (N, 3) float64 metres, map
     frame (the released, downsampled ALS). A point is in view when it lies within ``range_m`` of the
-    camera centre, in front of the camera and projects inside the image (``project_points``, lens
-    distortion included); occlusion is not modelled. Ties go to the cell under the camera, then to
-    the lowest (i, j). An image with no point in view falls back to the cell under its camera.
-    Returns cells (K, 2) int64, in_view (K,) int64 points seen, in_cell (K,) int64 of them in the
-    chosen cell (0 and 0 for a fallback).
+    camera centre (squared distance at most ``range_m**2``), in front of the camera and projects
+    inside the image (``project_points``, lens distortion included); occlusion is not modelled. Ties
+    go to the cell under the camera, then to the lowest (i, j). An image with no point in view falls
+    back to the cell under its camera. Returns cells (K, 2) int64, in_view (K,) int64 points seen,
+    in_cell (K,) int64 of them in the chosen cell (0 and 0 for a fallback).
+
+    The counts are exact, but few points are projected, which makes pairing several times faster
+    than projecting every point within range: the points are held in boxes (``_ViewBoxes``, of
+    ``_PAIR_BOX_M``: 8 m split into 2 m), a box wholly inside the view counts all its points at once
+    and a box wholly outside drops them (``_classify_boxes``, exact tests with margins far above
+    rounding); only the points of fine boxes across a boundary of the view get the per-point test.
+    tests/test_package_pairing.py holds this to the plain definition on scenes full of close calls.
     """
     from scipy.spatial import cKDTree
 
     from agloc.projection import project_points
 
-    K = len(lidar_poses)
-    cam_pos = (np.asarray(lidar_poses) @ invert_T(calib.T_cam_lidar))[:, :3, 3]
+    poses = np.asarray(lidar_poses, dtype=np.float64)
+    K = len(poses)
+    T_cam_map = calib.T_cam_lidar @ invert_T(poses)
+    cam_pos = (poses @ invert_T(calib.T_cam_lidar))[:, :3, 3]
     cam_cells = _cell(cam_pos[:, :2], size_m)
     cells = cam_cells.copy()
     in_view = np.zeros(K, np.int64)
     in_cell = np.zeros(K, np.int64)
     if len(points) == 0:
         return cells, in_view, in_cell
-    tree = cKDTree(points)
     # cells as one int64 code each, ordered as (i, j) lexicographically, so a 1-D unique counts them
     pc = _cell(points[:, :2], size_m)
     lo = np.minimum(pc.min(axis=0), cam_cells.min(axis=0))
     span = int(max(pc[:, 1].max(), cam_cells[:, 1].max()) - lo[1]) + 1
     code = (pc[:, 0] - lo[0]) * span + (pc[:, 1] - lo[1])
     cam_code = (cam_cells[:, 0] - lo[0]) * span + (cam_cells[:, 1] - lo[1])
-    batch = 16  # the neighbour lists of a batch of images at once, on every core
-    for b0 in range(0, K, batch):
-        lists = tree.query_ball_point(cam_pos[b0:b0 + batch], range_m, workers=-1)
-        for k, near_list in zip(range(b0, min(K, b0 + batch)), lists, strict=True):
-            if not near_list:
-                continue
-            near = np.asarray(near_list, dtype=np.int64)
-            _, _, idx = project_points(points[near], lidar_poses[k], calib.T_cam_lidar, calib.K, calib.distortion,
-                                       calib.width, calib.height)
-            if idx.size == 0:
-                continue
-            uniq, counts = np.unique(code[near[idx]], return_counts=True)
-            best = np.lexsort((uniq, uniq != cam_code[k], -counts))[0]
-            cells[k] = [uniq[best] // span + lo[0], uniq[best] % span + lo[1]]
-            in_view[k] = idx.size
-            in_cell[k] = counts[best]
+    n_codes = int(max(code.max(), cam_code.max())) + 1
+    cone = _ViewCone.of(calib)
+    if cone is None:
+        return cells, in_view, in_cell
+    boxes = _ViewBoxes.build(np.asarray(points, dtype=np.float64), code, *_PAIR_BOX_M)
+    tree = cKDTree(0.5 * (boxes.c_lo + boxes.c_hi))
+    r2 = range_m * range_m
+    for b0 in range(0, K, _PAIR_BATCH):
+        b1 = min(K, b0 + _PAIR_BATCH)
+        lists = tree.query_ball_point(cam_pos[b0:b1], range_m + boxes.reach + _ABS_EPS, workers=-1)
+        img = np.repeat(np.arange(b0, b1), [len(x) for x in lists])
+        cand = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
+        # coarse boxes: counted whole, dropped, or opened into their fine boxes
+        c_in, c_out = _classify_boxes(boxes.c_lo[cand], boxes.c_hi[cand], img, cam_pos, T_cam_map, cone,
+                                      range_m)
+        mixed = ~(c_in | c_out)
+        fine = _box_ranges(boxes.first[cand[mixed]], boxes.n_fine[cand[mixed]])
+        f_img = np.repeat(img[mixed], boxes.n_fine[cand[mixed]])
+        f_in, f_out = _classify_boxes(boxes.lo[fine], boxes.hi[fine], f_img, cam_pos, T_cam_map, cone,
+                                      range_m)
+        # the points of fine boxes across a boundary, one by one: the definition's own tests
+        f_mixed = ~(f_in | f_out)
+        pidx = _box_ranges(boxes.start[fine[f_mixed]], boxes.count[fine[f_mixed]])
+        p_img = np.repeat(f_img[f_mixed], boxes.count[fine[f_mixed]])
+        d = boxes.points[pidx] - cam_pos[p_img]
+        near = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2] <= r2
+        pidx, p_img = pidx[near], p_img[near]
+        bounds = np.searchsorted(p_img, np.arange(b0, b1 + 1))
+        seen = []
+        for k in range(b0, b1):
+            sel = pidx[bounds[k - b0]:bounds[k - b0 + 1]]
+            if sel.size:
+                _, _, idx = project_points(boxes.points[sel], poses[k], calib.T_cam_lidar, calib.K,
+                                           calib.distortion, calib.width, calib.height, _MIN_DEPTH_M)
+                seen.append((np.full(idx.size, k), boxes.code[sel[idx]]))
+        # (image, cell) counts of the batch, then per image the most seen cell with the tie rules
+        imgs = np.concatenate([img[c_in], f_img[f_in], *(s[0] for s in seen)])
+        codes = np.concatenate([boxes.c_cell[cand[c_in]], boxes.cell[fine[f_in]], *(s[1] for s in seen)])
+        weights = np.concatenate([boxes.c_count[cand[c_in]], boxes.count[fine[f_in]],
+                                  *(np.ones(s[1].size, np.int64) for s in seen)])
+        if imgs.size == 0:
+            continue
+        uniq, inv = np.unique(imgs.astype(np.int64) * n_codes + codes, return_inverse=True)
+        counts = np.bincount(inv.reshape(-1), weights=weights).astype(np.int64)
+        u_img, u_code = uniq // n_codes, uniq % n_codes
+        order = np.lexsort((u_code, u_code != cam_code[u_img], -counts, u_img))
+        head = order[np.r_[True, u_img[order][1:] != u_img[order][:-1]]]
+        k_img = u_img[head]
+        cells[k_img] = np.column_stack([u_code[head] // span + lo[0], u_code[head] % span + lo[1]])
+        in_cell[k_img] = counts[head]
+        in_view[b0:b1] = np.bincount(u_img - b0, weights=counts, minlength=b1 - b0).astype(np.int64)
     return cells, in_view, in_cell
 
 
