@@ -128,6 +128,19 @@ class OdometryParams(_Model):
     min_sigma_rotation_deg: float = Field(0.008, gt=0, description="the same for rotation, degrees (true errors "
                                           "0.006-0.01 deg); whichever of the two is reached first sets the scale")
     num_threads: int = Field(2, ge=1, le=64, description="threads for small_gicp (the odometry stage runs alone: 2 measured 16 % faster than 1 on 2 cores)")
+    chunk_length_m: float = Field(250.0, ge=0, description="the odometry runs as chunks of about this much travel "
+                                  "along the initial trajectory, one task each (in parallel on a runner's workers, "
+                                  "and each the unit of resume), joined through their overlaps "
+                                  "(docs/architecture.md); 0: one chain over the whole sequence, m")
+    chunk_overlap_m: float = Field(25.0, gt=0, description="each chunk after the first starts this far before its "
+                                   "cut: the scans it registers to build its local map before the join, m")
+
+    @model_validator(mode="after")
+    def _chunk_overlap(self) -> OdometryParams:
+        if self.chunk_length_m > 0 and not (2 * self.keyframe_distance_m <= self.chunk_overlap_m < self.chunk_length_m):
+            raise ValueError("chunk_overlap_m must be at least 2 keyframe distances (the join needs keyframes "
+                             "inside the overlap) and below chunk_length_m")
+        return self
 
 
 class SubmapParams(_Model):

@@ -28,7 +28,7 @@ from agloc.config import CityConfig, SequenceConfig, as_matrix
 from agloc.errors import AglocError
 from agloc.geo import EnuFrame, frame_from_config
 from agloc.io.atomic import atomic_path, save_npz_atomic, write_bytes_atomic, write_json_atomic
-from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord, load_records
+from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord, load_records
 from agloc.trajectory import Trajectory
 from agloc.work import WorkLayout, WorkRoot
 
@@ -325,51 +325,125 @@ def _corridor_filter(track_xy: np.ndarray, radius: float) -> Callable[[np.ndarra
 # Stage 3: odometry and submaps
 
 
-def stage_odometry(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+def stage_odometry_plan(ctx: SequenceContext) -> list[OdometryChunk]:
+    """The odometry's chunks along the initial trajectory (``processing.odometry.chunk_length_m``)."""
+    from agloc.chunks import plan_chunks
+
+    p = ctx.city.processing.odometry
+    return plan_chunks(load_initial(ctx), p.chunk_length_m, p.chunk_overlap_m)
+
+
+def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
+                         progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+    """The LiDAR odometry of one chunk's scans, written to its folder (``WorkLayout.odometry_chunk``);
+    returns its summary with the chunk and its files (whose content keys the join's cache)."""
     from agloc.io import rosbag
     from agloc.odometry import run_odometry
 
-    cfg, w = ctx.city, ctx.layout
+    cfg = ctx.city
+    c = ctx.layout.odometry_chunk(chunk.index)
     t0 = time.perf_counter()
     imu = load_imu(ctx)
     initial = load_initial(ctx)
-    scans = rosbag.iter_scans(ctx.bag, cfg.sensors.lidar)
-    span = max(float(initial.stamps[-1] - initial.stamps[0]), 1e-6)
+    c.summary.unlink(missing_ok=True)  # written last: a chunk without it is unfinished
+    if c.clouds.is_dir():  # an earlier run of this chunk (another plan) may have left more keyframes
+        for old in c.clouds.glob("*.npz"):
+            old.unlink()
+    scans = rosbag.iter_scans(ctx.bag, cfg.sensors.lidar, start=chunk.start, end=chunk.end)
+    lo = float(initial.stamps[0]) if chunk.start is None else chunk.start
+    hi = float(initial.stamps[-1]) if chunk.end is None else chunk.end
+    span = max(hi - lo, 1e-6)
 
     def tracked() -> Iterator[Any]:
         for k, scan in enumerate(scans):
             if k % 50 == 0:
-                progress(min(1.0, (scan.stamp - initial.stamps[0]) / span), f"odometry: scan {k}")
+                progress(min(1.0, max(0.0, (scan.stamp - lo) / span)), f"odometry chunk {chunk.index}: scan {k}")
             yield scan
 
     res = run_odometry(tracked(), imu=imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), initial=initial,
-                       params=cfg.processing.odometry, keyframe_dir=w.clouds)
-    atomic_save_tum(w.keyframes, res.keyframes)
+                       params=cfg.processing.odometry, keyframe_dir=c.clouds)
+    _save_odometry(res, c.keyframes, c.scans, c.edges, c.clouds_index)
+    summary = {"chunk": chunk.to_json(), "keyframes": len(res.keyframes), "edges": len(res.edges),
+               "time_s": time.perf_counter() - t0,
+               **{k: v for k, v in res.stats.items() if isinstance(v, int | float | str)},
+               "files": {"keyframes": str(c.keyframes), "scans": str(c.scans), "edges": str(c.edges),
+                         "clouds_index": str(c.clouds_index)}}
+    write_json_atomic(c.summary, summary)
+    progress(1.0, f"odometry chunk {chunk.index} done")
+    return summary
+
+
+def _save_odometry(res: Any, keyframes: Path, scans: Path, edges: Path, clouds_index: Path) -> None:
+    atomic_save_tum(keyframes, res.keyframes)
     if res.scans is not None:
-        atomic_save_tum(w.odometry_scans, res.scans)
-    save_npz_atomic(w.edges,
+        atomic_save_tum(scans, res.scans)
+    save_npz_atomic(edges,
                     ij=np.array([[e.i, e.j] for e in res.edges], dtype=np.int64).reshape(-1, 2),
                     T=np.array([e.T_i_j for e in res.edges]).reshape(-1, 4, 4),
                     information=np.array([e.information for e in res.edges]).reshape(-1, 6, 6))
-    write_json_atomic(w.clouds_index, [str(p) for p in res.keyframe_clouds])
-    summary = {"keyframes": len(res.keyframes), "edges": len(res.edges), "time_s": time.perf_counter() - t0,
-               **{k: v for k, v in res.stats.items() if isinstance(v, int | float | str)}}
+    write_json_atomic(clouds_index, [str(p) for p in res.keyframe_clouds])
+
+
+def _load_odometry_files(keyframes: Path, scans: Path, edges: Path, clouds_index: Path) -> Any:
+    from agloc.odometry import OdometryResult, RelativePose
+
+    kf = Trajectory.load_tum(keyframes, frame="lidar")
+    e = np.load(edges)
+    rel = [RelativePose(int(i), int(j), T, info) for (i, j), T, info in zip(e["ij"], e["T"], e["information"],
+                                                                            strict=True)]
+    clouds = [Path(p) for p in json.loads(clouds_index.read_text())]
+    sc = Trajectory.load_tum(scans, frame="lidar") if scans.is_file() else None
+    return OdometryResult(keyframes=kf, edges=rel, keyframe_clouds=clouds, stats={}, scans=sc)
+
+
+def stage_odometry(ctx: SequenceContext, chunks: list[dict[str, Any]] | None = None,
+                   progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+    """The odometry of the sequence: its chunks' results (``stage_odometry_chunk`` summaries, in order)
+    joined into one chain of keyframes (``agloc.chunks.join_chunks``), written as a single run's files.
+    ``chunks`` None plans and runs every chunk here, one after the other."""
+    from agloc.chunks import join_chunks
+
+    w = ctx.layout
+    t0 = time.perf_counter()
+    if chunks is None:
+        plan = stage_odometry_plan(ctx)
+        chunks = []
+        for spec in plan:
+            def part(fraction: float, message: str, k: int = spec.index) -> None:
+                progress((k + fraction) / len(plan), message)
+
+            chunks.append(stage_odometry_chunk(ctx, spec, progress=part))
+    t_join = time.perf_counter()
+    specs = [OdometryChunk.from_json(s["chunk"]) for s in chunks]
+    if [s.index for s in specs] != list(range(len(specs))):
+        raise AglocError(f"odometry: chunks {[s.index for s in specs]} are not 0..{len(specs) - 1} in order")
+    parts = []
+    for spec in specs:
+        c = w.odometry_chunk(spec.index)
+        parts.append(_load_odometry_files(c.keyframes, c.scans, c.edges, c.clouds_index))
+    joined, junctions = join_chunks(parts)
+    _save_odometry(joined, w.keyframes, w.odometry_scans, w.edges, w.clouds_index)
+    summed = ("scans", "not_converged", "large_corrections", "redeskewed")
+    summary: dict[str, Any] = {
+        "keyframes": len(joined.keyframes), "edges": len(joined.edges),
+        "scans": len(joined.scans) if joined.scans is not None else sum(int(s.get("scans", 0)) for s in chunks),
+        "chunks": len(chunks), "time_s": time.perf_counter() - t0,
+        # the odometry's critical path with a worker per chunk: the longest chunk, then the join
+        "critical_path_s": max(float(s.get("time_s", 0.0)) for s in chunks) + time.perf_counter() - t_join,
+        "chunk_time_s": [round(float(s.get("time_s", 0.0)), 3) for s in chunks],
+        **{f"chunk_{k}": sum(int(s.get(k, 0)) for s in chunks) for k in summed},
+        "junctions": [j.to_json() for j in junctions]}
+    if junctions:
+        summary["overlap_position_m"] = max(j.overlap_position_m for j in junctions)
+        summary["overlap_rotation_deg"] = max(j.overlap_rotation_deg for j in junctions)
     write_json_atomic(w.odometry_summary, summary)
     progress(1.0, "odometry done")
     return summary
 
 
 def load_odometry(ctx: SequenceContext) -> Any:
-    from agloc.odometry import OdometryResult, RelativePose
-
     w = ctx.layout
-    kf = Trajectory.load_tum(w.keyframes, frame="lidar")
-    e = np.load(w.edges)
-    edges = [RelativePose(int(i), int(j), T, info) for (i, j), T, info in zip(e["ij"], e["T"], e["information"],
-                                                                              strict=True)]
-    clouds = [Path(p) for p in json.loads(w.clouds_index.read_text())]
-    scans = Trajectory.load_tum(w.odometry_scans, frame="lidar") if w.odometry_scans.is_file() else None
-    return OdometryResult(keyframes=kf, edges=edges, keyframe_clouds=clouds, stats={}, scans=scans)
+    return _load_odometry_files(w.keyframes, w.odometry_scans, w.edges, w.clouds_index)
 
 
 def stage_submaps(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> list[SubmapRecord]:

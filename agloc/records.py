@@ -156,3 +156,26 @@ def load_records(folder: Path, kind: type[RegistrationRecord] | type[LoopRecord]
         except (ValueError, KeyError, TypeError) as exc:
             raise AglocError(f"{p}: not a {kind.__name__} ({exc}); delete it to recompute that stage") from None
     return out
+
+
+@dataclass(frozen=True)
+class OdometryChunk:
+    """One chunk of a sequence's odometry (``agloc.chunks``): the LiDAR scans with header stamps in
+    [start, end] (None: from the sequence's first scan / to its last), of which those before ``cut``
+    are its overlap with the chunk before (None for the first chunk: no overlap). Stamps in s, the
+    bag's clock."""
+
+    index: int
+    start: float | None
+    cut: float | None
+    end: float | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"index": int(self.index), "start": self.start, "cut": self.cut, "end": self.end}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> OdometryChunk:
+        def stamp(v: Any) -> float | None:
+            return None if v is None else float(v)
+
+        return cls(int(d["index"]), stamp(d.get("start")), stamp(d.get("cut")), stamp(d.get("end")))

@@ -52,10 +52,15 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
     Stage("fetch_tile", "download, verify and cache one tile", per="tile", after=("select_tiles",)),
     Stage("als_features", "ALS corridor into the ENU frame; ground, roof and completed façade features",
           reads=("tiles", "initial"), writes=("als_points", "als_features", "als_summary"), after=("fetch_tile",),
-          beside=("odometry", "submaps")),
-    Stage("odometry", "LiDAR odometry with IMU deskew; keyframes, scan poses, keyframe clouds",
-          reads=("bag", "imu", "initial"), writes=("keyframes", "edges", "clouds_index", "odometry_summary"),
-          after=("ingest",), beside=("als_features",)),
+          beside=("odometry_chunk", "odometry", "submaps")),
+    Stage("plan_chunks", "the odometry cut into chunks of equal travel along the initial trajectory, with overlap",
+          reads=("initial",), after=("ingest",)),
+    Stage("odometry_chunk", "LiDAR odometry with IMU deskew of one chunk: keyframes, scan poses, keyframe clouds",
+          per="chunk", reads=("bag", "imu", "initial"), writes=("chunks",), after=("plan_chunks",),
+          beside=("als_features",)),
+    Stage("odometry", "the chunks joined at a keyframe of each overlap into one chain of keyframes and edges",
+          writes=("keyframes", "edges", "odometry_scans", "clouds_index", "odometry_summary"),
+          after=("odometry_chunk",), beside=("als_features",)),
     Stage("submaps", "keyframes cut into overlapping submaps, aggregated and voxelised",
           reads=("keyframes", "edges", "clouds_index"), writes=("submap_index",), after=("odometry",),
           beside=("als_features", "warm_target")),
@@ -82,7 +87,7 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
 STAGES: dict[str, Stage] = {s.name: s for s in SEQUENCE_STAGES}
 
 TIMED_STAGES: dict[str, tuple[str, ...]] = {
-    "ingest": ("ingest",), "tiles": ("select_tiles",), "odometry": ("odometry",),
+    "ingest": ("ingest",), "tiles": ("select_tiles",), "odometry": ("plan_chunks", "odometry_chunk", "odometry"),
     "als_features": ("als_features",), "submaps": ("submaps",), "registration": ("register_submap",),
     "loops": ("loop_candidates", "register_loop"), "graph": ("graph",)}
 """The cached stages inside each entry of a build's timings (``run_sequence_stages``): what the stage
@@ -91,23 +96,33 @@ the tile cache, warm_target, loop_consistency, package, evaluate) run every time
 
 
 def reused_text(timing: str, reused: dict[str, bool | str]) -> str:
-    """How much of a timings entry an earlier run's cache supplied: "yes", "5/6" (a mapped stage's
-    items), "select_tiles" (the cached stages among several), "" (computed)."""
+    """How much of a timings entry an earlier run's cache supplied: "yes" (all of it), "5/6" (a mapped
+    stage's items), "odometry_chunk 3/4" (the cached stages among several), "" (computed)."""
     parts = []
-    for stage in TIMED_STAGES.get(timing, ()):
+    stages = TIMED_STAGES.get(timing, ())
+    for stage in stages:
         r = reused.get(stage)
         if r is True or (isinstance(r, str) and not r.startswith("0/")):
             parts.append((stage, "yes" if r is True else str(r)))
-    if len(TIMED_STAGES.get(timing, ())) == 1 and parts:
+    if len(stages) == 1 and parts:
         return parts[0][1]
+    if stages and len(parts) == len(stages) and all(_all_of(v) for _, v in parts):
+        return "yes"
     return ", ".join(stage if v == "yes" else f"{stage} {v}" for stage, v in parts)
+
+
+def _all_of(v: str) -> bool:
+    if v == "yes":
+        return True
+    done, _, total = v.partition("/")
+    return done == total
 
 
 def check_declaration() -> None:
     """Every name the declaration uses exists, and ``after`` only points backwards (a DAG in order)."""
     from agloc.work import FILES
 
-    inputs = {"bag", "tile_index", "tiles", "registration", "loops"}
+    inputs = {"bag", "tile_index", "tiles", "chunks", "registration", "loops"}
     seen: set[str] = set()
     for s in SEQUENCE_STAGES:
         unknown = [f for f in (*s.reads, *s.writes) if f not in FILES and f not in inputs]
@@ -155,8 +170,13 @@ def write_paths(stage: str, ctx: SequenceContext, *args: Any, **kwargs: Any) -> 
     """The files ``stage`` writes when called with these arguments (a cached result whose files are
     gone is run again): its single layout files, and a mapped stage's record of its item."""
     layout = ctx.layout
-    out = [Path(getattr(layout, name)) for name in STAGES[stage].writes if name not in ("registration", "loops")]
+    out = [Path(getattr(layout, name)) for name in STAGES[stage].writes
+           if name not in ("chunks", "registration", "loops")]
     item = {**dict(zip(("submap", "sub_i", "sub_j"), args, strict=False)), **kwargs}
+    if stage == "odometry_chunk" and args and "chunk" not in item:
+        item["chunk"] = args[0]
+    if stage == "odometry_chunk" and "chunk" in item:
+        out += layout.odometry_chunk(item["chunk"].index).files()
     if stage == "register_submap" and "submap" in item:
         out.append(layout.registration_record(item["submap"].id))
     if stage == "register_loop" and "sub_i" in item and "sub_j" in item:
@@ -242,7 +262,10 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     events.emit(scope, "als-features", 0.0, "started")
     als_handle = runner.submit("als_features", ctx, fetched)
     with _timed(timings, scope, "odometry"):
-        odo = runner.call("odometry", ctx)
+        # chunks of the odometry on the runner's workers, joined here (agloc.chunks)
+        plan = runner.call("plan_chunks", ctx)
+        chunks = runner.map("odometry_chunk", {"chunk": plan}, {"ctx": ctx}, "odometry chunks")
+        odo = runner.call("odometry", ctx, chunks)
     als = als_handle.result()
     elapsed = time.perf_counter() - t_als
     events.emit(scope, "als-features", 1.0, "done")
@@ -291,8 +314,12 @@ class LocalRunner:
     """
 
     shares_memory = True
+    parallel = frozenset({"odometry_chunk"})
+    """Mapped stages whose items run on ``workers`` threads at once (the others in order: each
+    registration holds its submap and work arrays, and they share the prepared ALS target)."""
 
     def __init__(self, workers: int = 2) -> None:
+        self.workers = max(1, workers)
         self.pool = ThreadPoolExecutor(max_workers=max(2, workers), thread_name_prefix="agloc-stage")
 
     def __enter__(self) -> LocalRunner:
@@ -313,7 +340,12 @@ class LocalRunner:
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
         fn = self._fn(stage)
         n = len(next(iter(mapped.values()))) if mapped else 0
-        return [fn(**{k: v[i] for k, v in mapped.items()}, **fixed) for i in range(n)]
+        items = [{k: v[i] for k, v in mapped.items()} for i in range(n)]
+        if stage in self.parallel and n > 1:
+            # a pool of its own: the shared one holds the ALS features beside the odometry
+            with ThreadPoolExecutor(max_workers=min(n, self.workers), thread_name_prefix=f"agloc-{stage}") as pool:
+                return list(pool.map(lambda item: fn(**item, **fixed), items))
+        return [fn(**item, **fixed) for item in items]
 
 
 def _reporter(ctx: SequenceContext, stage: str) -> Callable[[float, str], None]:
@@ -340,7 +372,10 @@ def local_stage_functions() -> dict[str, Callable[..., Any]]:
         "select_tiles": pipeline.stage_select_tiles,
         "fetch_tile": fetch_tile,
         "als_features": lambda ctx, fetched: pipeline.stage_als(ctx, fetched, progress=_reporter(ctx, "als-features")),
-        "odometry": lambda ctx: pipeline.stage_odometry(ctx, progress=_reporter(ctx, "odometry")),
+        "plan_chunks": pipeline.stage_odometry_plan,
+        "odometry_chunk": lambda ctx, chunk: pipeline.stage_odometry_chunk(
+            ctx, chunk, progress=_reporter(ctx, f"odometry-{chunk.index}")),
+        "odometry": lambda ctx, chunks: pipeline.stage_odometry(ctx, chunks, progress=_reporter(ctx, "odometry")),
         "submaps": lambda ctx: pipeline.stage_submaps(ctx, progress=_reporter(ctx, "submaps")),
         "warm_target": pipeline.warm_target,
         "register_submap": pipeline.register_one_submap,

@@ -16,7 +16,8 @@ Work folder of one sequence::
     .generation             id of this folder's life (a deleted folder starts a new one)
     ingest/     imu.npz gnss.npz camera_stamps.npz initial_lidar.tum summary.json
     als/        als.npz features.npz summary.json
-    odometry/   keyframes.tum scans.tum edges.npz clouds/*.npz clouds.json summary.json
+    odometry/   keyframes.tum scans.tum edges.npz clouds.json summary.json   (the chunks joined)
+                chunks/<k>/ keyframes.tum scans.tum edges.npz clouds/*.npz clouds.json summary.json
     submaps/    <sha256>.npz index.json
     registration/<submap id>.json
     loops/      <i>-<j>.json
@@ -131,16 +132,17 @@ class WorkLayout:
         return self.odometry / "edges.npz"
 
     @property
-    def clouds(self) -> Path:
-        return self.odometry / "clouds"
-
-    @property
     def clouds_index(self) -> Path:
+        """The keyframe cloud files of the joined keyframes, in order (they live in the chunks' folders)."""
         return self.odometry / "clouds.json"
 
     @property
     def odometry_summary(self) -> Path:
         return self.odometry / "summary.json"
+
+    def odometry_chunk(self, index: int) -> ChunkLayout:
+        """The files of one odometry chunk (``agloc.chunks``), before the join."""
+        return ChunkLayout(self.odometry / "chunks" / f"{index:03d}")
 
     # -- submaps, registration, loops
     @property
@@ -210,6 +212,41 @@ class WorkLayout:
     @property
     def accuracy(self) -> Path:
         return self.evaluation / "accuracy.json"
+
+
+@dataclass(frozen=True)
+class ChunkLayout:
+    """One odometry chunk's folder: the same files as a single odometry run; ``summary`` is written last."""
+
+    root: Path
+
+    @property
+    def keyframes(self) -> Path:
+        return self.root / "keyframes.tum"
+
+    @property
+    def scans(self) -> Path:
+        return self.root / "scans.tum"
+
+    @property
+    def edges(self) -> Path:
+        return self.root / "edges.npz"
+
+    @property
+    def clouds(self) -> Path:
+        return self.root / "clouds"
+
+    @property
+    def clouds_index(self) -> Path:
+        return self.root / "clouds.json"
+
+    @property
+    def summary(self) -> Path:
+        return self.root / "summary.json"
+
+    def files(self) -> list[Path]:
+        """What a finished chunk has written (a cached chunk whose files are gone runs again)."""
+        return [self.keyframes, self.scans, self.edges, self.clouds_index, self.summary]
 
 
 FILES = ("imu", "gnss", "camera_stamps", "initial", "ingest_summary", "als_points", "als_features", "als_summary",

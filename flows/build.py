@@ -78,7 +78,8 @@ class PrefectRunner:
         self._ran_again: dict[str, int] = {}
         self.tasks: dict[str, Any] = {
             "ingest": ingest.ingest, "select_tiles": ingest.select_tiles, "fetch_tile": fetch_tile,
-            "als_features": ingest.als_features, "odometry": frontend.odometry, "submaps": frontend.submaps,
+            "als_features": ingest.als_features, "plan_chunks": frontend.plan_chunks,
+            "odometry_chunk": frontend.odometry_chunk, "odometry": frontend.odometry, "submaps": frontend.submaps,
             "warm_target": frontend.warm_target, "register_submap": frontend.register_submap,
             "loop_candidates": frontend.loop_candidates, "register_loop": frontend.register_loop,
             "loop_consistency": frontend.check_loops, "graph": graph.pose_graph,

@@ -9,17 +9,36 @@ from prefect.cache_policies import NO_CACHE
 
 from agloc import pipeline
 from agloc.pipeline import SequenceContext
-from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord
+from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
 
 
+@task(name="plan-chunks", task_run_name="odometry chunks {ctx.sequence}", cache_policy=stage_cache("plan_chunks"),
+      persist_result=True)
+def plan_chunks(ctx: SequenceContext) -> list[OdometryChunk]:
+    return pipeline.stage_odometry_plan(ctx)
+
+
+@task(name="odometry-chunk", task_run_name="odometry {ctx.sequence} chunk {chunk.index}", retries=1,
+      retry_delay_seconds=2, cache_policy=stage_cache("odometry_chunk"), persist_result=True)
+def odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk) -> dict[str, Any]:
+    """One chunk's odometry (the bag, IMU, initial trajectory and the chunk's stamps key the cache):
+    a resumed build reruns only the chunks that had not finished."""
+    summary = pipeline.stage_odometry_chunk(
+        ctx, chunk, progress=stage_progress(ctx.city.name, ctx.sequence, f"odometry-{chunk.index}",
+                                            f"LiDAR odometry of {ctx.sequence}, chunk {chunk.index}"))
+    get_run_logger().info("odometry chunk %d: %d keyframes in %.1f s", chunk.index, summary["keyframes"],
+                          summary["time_s"])
+    return summary
+
+
 @task(name="odometry", task_run_name="odometry {ctx.sequence}", cache_policy=stage_cache("odometry"),
       persist_result=True)
-def odometry(ctx: SequenceContext) -> dict[str, Any]:
-    summary = pipeline.stage_odometry(ctx, progress=stage_progress(ctx.city.name, ctx.sequence, "odometry",
-                                                                   f"LiDAR odometry of {ctx.sequence}"))
-    get_run_logger().info("odometry: %d keyframes in %.1f s", summary["keyframes"], summary["time_s"])
+def odometry(ctx: SequenceContext, chunks: list[dict[str, Any]]) -> dict[str, Any]:
+    """The chunks joined (their files key the cache) into the sequence's keyframes and edges."""
+    summary = pipeline.stage_odometry(ctx, chunks)
+    get_run_logger().info("odometry: %d keyframes from %d chunk(s)", summary["keyframes"], summary["chunks"])
     return summary
 
 

@@ -38,7 +38,12 @@ def test_reused_column_names_declared_stages() -> None:
     assert reused_text("tiles", reused) == ""
     assert reused_text("registration", reused) == "5/6"
     assert reused_text("loops", reused) == "loop_candidates"
-    assert reused_text("loops", {"loop_candidates": True, "register_loop": "2/2"}) == "loop_candidates, register_loop 2/2"
+    assert reused_text("loops", {"loop_candidates": True, "register_loop": "1/2"}) == "loop_candidates, register_loop 1/2"
+    # every stage of an entry reused, every item of its mapped ones: "yes"
+    assert reused_text("loops", {"loop_candidates": True, "register_loop": "2/2"}) == "yes"
+    assert reused_text("odometry", {"plan_chunks": True, "odometry_chunk": "4/4", "odometry": True}) == "yes"
+    assert reused_text("odometry", {"plan_chunks": True, "odometry_chunk": "3/4", "odometry": False}) == \
+        "plan_chunks, odometry_chunk 3/4"
     assert reused_text("graph", reused) == reused_text("als_wait", reused) == ""
 
 
