@@ -355,10 +355,15 @@ def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
     span = max(hi - lo, 1e-6)
 
     def tracked() -> Iterator[Any]:
+        k = -1
         for k, scan in enumerate(scans):
             if k % 50 == 0:
                 progress(min(1.0, max(0.0, (scan.stamp - lo) / span)), f"odometry chunk {chunk.index}: scan {k}")
             yield scan
+        if k < 0 and (chunk.start is not None or chunk.end is not None):
+            raise AglocError(f"{ctx.bag}: odometry chunk {chunk.index} has no LiDAR scan between "
+                             f"{lo:.3f} and {hi:.3f} s (a LiDAR gap longer than the chunk?); set "
+                             "processing.odometry.chunk_length_m longer, or 0 for one chain")
 
     res = run_odometry(tracked(), imu=imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), initial=initial,
                        params=cfg.processing.odometry, keyframe_dir=c.clouds)

@@ -1,4 +1,4 @@
-"""The small records the stages hand each other: a submap, a registration, a loop closure.
+"""The small records the stages hand each other: an odometry chunk, a submap, a registration, a loop closure.
 
 They travel between processes (Prefect results, Dask workers) and live on disk as JSON in the work
 folder (``registration/<id>.json``, ``loops/<i>-<j>.json``, ``submaps/index.json``), so each has an
