@@ -177,9 +177,18 @@ def voxel_downsample_cloud(points: np.ndarray, classification: np.ndarray, voxel
     dims = ijk.max(axis=0) + 1
     if float(np.prod(dims.astype(np.float64))) > 2.0**62:
         raise ReleaseError(f"ALS extent too large for voxel {voxel_m} m")
-    lin = np.ravel_multi_index(ijk.T, dims)
-    _, inv, counts = np.unique(lin, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    lin = np.asarray(np.ravel_multi_index(ijk.T, dims), dtype=np.int64)
+    # one stable sort groups the points by voxel (voxels in increasing order, as np.unique numbers
+    # them) and keeps input order inside each voxel, which the tie rules below rely on
+    perm = np.argsort(lin, kind="stable")
+    sorted_lin = lin[perm]
+    new = np.ones(n, bool)
+    new[1:] = sorted_lin[1:] != sorted_lin[:-1]
+    starts = np.nonzero(new)[0]
+    counts = np.diff(np.append(starts, n))
+    group = np.cumsum(new) - 1  # the voxel of each sorted point
+    inv = np.empty(n, np.int64)
+    inv[perm] = group
     centroid = np.column_stack([np.bincount(inv, weights=pts[:, k]) for k in range(3)]) / counts[:, None]
     pair, pair_counts = np.unique(inv * 256 + cls, return_counts=True)
     vox, pcls = pair // 256, pair % 256
@@ -192,10 +201,9 @@ def voxel_downsample_cloud(points: np.ndarray, classification: np.ndarray, voxel
     # the representative point: of the majority class, nearest the centroid (then the first in input)
     d2 = np.sum((pts - centroid[inv]) ** 2, axis=1)
     d2[cls != vox_cls[inv]] = np.inf
-    rep_order = np.lexsort((np.arange(n), d2, inv))
-    rfirst = np.ones(n, bool)
-    rfirst[1:] = inv[rep_order][1:] != inv[rep_order][:-1]
-    rep = rep_order[rfirst]  # one per voxel, in voxel order
+    d2s = d2[perm]
+    at_min = np.nonzero(d2s == np.minimum.reduceat(d2s, starts)[group])[0]
+    rep = perm[at_min[np.r_[True, group[at_min][1:] != group[at_min][:-1]]]]  # one per voxel, in voxel order
     return VoxelCloud(centroid, vox_cls, np.clip(mean_int, 0, 65535).astype(np.uint16),
                       ret[rep].astype(np.uint8), nret[rep].astype(np.uint8))
 
@@ -608,14 +616,33 @@ def release_calibration(city: CityConfig) -> rf.Calibration:
 
 
 def _encode_jpeg(image: np.ndarray, size: tuple[int, int], quality: int) -> tuple[bytes, np.ndarray]:
+    """(JPEG bytes, the (h, w, 3) uint8 pixels encoded): ``image`` itself at its own size (no copy)."""
     from PIL import Image
 
     im = Image.fromarray(image)
-    if im.size != size:
+    resized = im.size != size
+    if resized:
         im = im.resize(size, Image.Resampling.LANCZOS)
     buf = io.BytesIO()
     im.save(buf, format="JPEG", quality=quality, optimize=False, progressive=False)
-    return buf.getvalue(), np.asarray(im)
+    return buf.getvalue(), np.asarray(im) if resized else image
+
+
+def _write_new_file(path: Path, data: bytes) -> None:
+    """Write a file of the sequence's temporary tree, with the mode the atomic writers give (0644).
+
+    The tree is renamed into place whole once complete, so its files need no atomic write (a
+    temporary sibling and a rename) of their own: on a thousand images that is most of the time
+    spent writing them.
+    """
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        os.fchmod(fd, 0o644)
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -787,11 +814,11 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
                                f"camera calibration is for {sensor_size[0]}x{sensor_size[1]}")
         name = f"{out_i:06d}.jpg"
         data, small = _encode_jpeg(img, size, jpeg_quality)
-        rf.write_bytes_atomic(root / "images" / name, data)
+        _write_new_file(root / "images" / name, data)
         c = tuple(cells[k].tolist())
         rows.append(rf.PatchIndexRow(name, patch_name(c, patch_format), centers[c]))  # type: ignore[arg-type]
         if out_i in sample:
-            samples.append((k, name, small))
+            samples.append((k, name, np.array(small)))  # a copy: the image source may reuse its buffer
         out_i += 1
     if n_seen != len(lidar_poses):
         raise ReleaseError(f"{city.name}/{sequence}: {n_seen} images for {len(lidar_poses)} poses")

@@ -1,7 +1,7 @@
 """Image-to-patch pairing and the packaging stage on a built work folder, against their references.
 
     .venv/bin/python benchmarks/bench_pairing.py --city CITY.yaml --work-root WORK [--sequence seq01]
-        [--images N] [--package]
+        [--images N] [--package [--baseline-rev REV]]
 
 Reads (never writes) a finished build's work folder: the camera-stamp poses, the ALS of the
 sequence, the bag's images. Runs, in one process and one after the other on the same inputs:
@@ -11,8 +11,10 @@ sequence, the bag's images. Runs, in one process and one after the other on the 
   projected), prints both times and checks the two agree exactly (cells, points in view, points in
   the chosen cell); also how many images are close calls (top two cells within 1 % or 10 points);
 * with ``--package``, the whole packaging stage (``stage_package`` into a temporary folder) with
-  the reference pairing and with the fast one, its profile by phase, and its floor: decoding the
-  released images from the bag and encoding their JPEGs, measured in the same run.
+  a baseline (agloc/package.py as it was at ``--baseline-rev``, e.g. a commit before a speed-up;
+  without it, today's with the reference pairing) and with today's, whether the two trees agree
+  byte for byte (and in file modes), the profile by phase, and the floor: decoding the released
+  images from the bag and encoding their JPEGs, measured in the same run.
 
 Absolute times depend on the machine and its load; compare the columns of one run.
 """
@@ -122,6 +124,9 @@ def main() -> None:
     ap.add_argument("--sequence", default=None, help="default: the city's first sequence")
     ap.add_argument("--images", type=int, default=0, help="pair only the first N images (0: all)")
     ap.add_argument("--package", action="store_true", help="also time the whole packaging stage and its floor")
+    ap.add_argument("--baseline-rev", default=None,
+                    help="git revision whose agloc/package.py is the packaging baseline (default: today's "
+                         "with the reference pairing)")
     args = ap.parse_args()
 
     from agloc.package import pair_by_view, release_calibration, select_image_stamps, voxel_downsample_cloud
@@ -159,64 +164,98 @@ def main() -> None:
     print(f"  close calls (runner-up within 1 % or 10 points): {close} of {n} images checked; "
           f"{int(np.sum(ref[1] > 0))} images see ALS, {float(np.mean(ref[1])):.0f} points in view on average")
     if args.package:
-        _package(ctx, pair_by_view_reference)
+        _package(ctx, args.baseline_rev)
 
 
-def _package(ctx: Any, reference: Any) -> None:
-    """The packaging stage with the reference pairing, then the fast one; its profile; its floor."""
+def _baseline_module(rev: str) -> Any:
+    """agloc/package.py as it was at git revision ``rev``, as a module of its own."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{rev}:agloc/package.py"], cwd=root, check=True, capture_output=True,
+                         text=True).stdout
+    path = Path(tempfile.mkdtemp(prefix="bench-pairing-src-")) / "package_baseline.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("agloc_package_baseline", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _tree(root: Path) -> dict[str, tuple[bytes, int]]:
+    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mode) for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def _package(ctx: Any, baseline_rev: str | None) -> None:
+    """The packaging stage with the baseline, then today's; its profile; its floor."""
+    import sys
+
     import agloc.package as pkg
     from agloc.io import rosbag
     from agloc.package import _encode_jpeg, release_calibration, select_image_stamps
     from agloc.pipeline import stage_package
     from agloc.trajectory import Trajectory
 
-    fast = pkg.pair_by_view
     with tempfile.TemporaryDirectory(prefix="bench-pairing-") as tmp:
-        try:
-            pkg.pair_by_view = reference  # type: ignore[assignment]
-            _, w_old, c_old = _timed(stage_package, ctx, Path(tmp) / "old")
-        finally:
-            pkg.pair_by_view = fast  # type: ignore[assignment]
+        if baseline_rev is not None:
+            label = f"agloc/package.py at {baseline_rev}"
+            sys.modules["agloc.package"] = _baseline_module(baseline_rev)  # stage_package imports it per call
+            try:
+                _, w_old, c_old = _timed(stage_package, ctx, Path(tmp) / "old")
+            finally:
+                sys.modules["agloc.package"] = pkg
+        else:
+            label = "reference pairing"
+            fast = pkg.pair_by_view
+            try:
+                pkg.pair_by_view = pair_by_view_reference  # type: ignore[assignment]
+                _, w_old, c_old = _timed(stage_package, ctx, Path(tmp) / "old")
+            finally:
+                pkg.pair_by_view = fast  # type: ignore[assignment]
         prof = cProfile.Profile()
         w0, c0 = time.perf_counter(), time.process_time()
         prof.enable()
         summary = stage_package(ctx, Path(tmp) / "new")
         prof.disable()
         w_new, c_new = time.perf_counter() - w0, time.process_time() - c0
-        old_tree = Path(tmp) / "old" / ctx.city.name / ctx.sequence
-        new_tree = Path(tmp) / "new" / ctx.city.name / ctx.sequence
-        same = sorted(p.relative_to(old_tree) for p in old_tree.rglob("*")) == \
-            sorted(p.relative_to(new_tree) for p in new_tree.rglob("*")) and all(
-                p.read_bytes() == (new_tree / p.relative_to(old_tree)).read_bytes()
-                for p in old_tree.rglob("*") if p.is_file())
-    print(f"packaging stage ({summary['n_images']} images, {summary['n_patches']} patches): reference pairing "
-          f"{w_old:.2f} s wall {c_old:.2f} s CPU | fast pairing {w_new:.2f} s wall {c_new:.2f} s CPU | "
-          f"same bytes: {same}")
+        same = _tree(Path(tmp) / "old" / ctx.city.name / ctx.sequence) == \
+            _tree(Path(tmp) / "new" / ctx.city.name / ctx.sequence)
+    print(f"packaging stage ({summary['n_images']} images, {summary['n_patches']} patches): {label} "
+          f"{w_old:.2f} s wall {c_old:.2f} s CPU | today {w_new:.2f} s wall {c_new:.2f} s CPU | "
+          f"{w_old / w_new:.1f}x wall, {c_old / c_new:.1f}x CPU | same bytes and modes: {same}")
     st = pstats.Stats(prof)
-    phases = {"pairing (pair_by_view)": "pair_by_view", "ALS downsampling": "voxel_downsample_cloud",
-              "image decode (bag)": "iter_images", "JPEG encode + resize": "_encode_jpeg",
-              "patch files": "write_patch", "projections (overlays)": "overlay", "image files": "write_bytes_atomic"}
+    phases = {"pairing (pair_by_view)": ("pair_by_view",), "ALS downsampling": ("voxel_downsample_cloud",),
+              "image decode (bag)": ("iter_images",), "JPEG encode (+ resize)": ("_encode_jpeg",),
+              "image files": ("_write_new_file", "write_bytes_atomic"), "patch files": ("write_patch",),
+              "projection overlays": ("overlay",)}
     stats: dict[tuple[str, int, str], Any] = st.stats  # type: ignore[attr-defined]
-    for label, fn in phases.items():
-        cum = sum(v[3] for k, v in stats.items() if k[2] == fn)
-        print(f"  {label:26s} {cum:7.2f} s")
+    print("  today's stage by phase (cumulative wall s under the profiler; the files include the overlays'):")
+    for phase, fns in phases.items():
+        cum = sum(v[3] for k, v in stats.items() if k[2] in fns)
+        print(f"    {phase:26s} {cum:7.2f} s")
 
     # the floor: decode the released images and encode their JPEGs, nothing else
     city = ctx.city
     at_cam = Trajectory.load_tum(ctx.layout.lidar_at_camera, frame="lidar")
     stamps = at_cam.stamps[select_image_stamps(at_cam, city.processing.packaging.image_spacing_m)]
     calib = release_calibration(city)
-    t_dec = t_enc = 0.0
-    t0 = time.perf_counter()
+    t_dec = t_enc = c_dec = c_enc = 0.0
+    t0, p0 = time.perf_counter(), time.process_time()
     for frame in rosbag.iter_images(ctx.bag, city.sensors.camera, stamps=list(stamps)):
-        t1 = time.perf_counter()
-        t_dec += t1 - t0
+        t1, p1 = time.perf_counter(), time.process_time()
+        t_dec, c_dec = t_dec + t1 - t0, c_dec + p1 - p0
         _encode_jpeg(np.asarray(frame.image), (calib.width, calib.height), city.processing.packaging.jpeg_quality)
-        t0 = time.perf_counter()
-        t_enc += t0 - t1
-    floor = t_dec + t_enc
-    print(f"floor: decode {t_dec:.2f} s + JPEG encode {t_enc:.2f} s = {floor:.2f} s; packaging stage "
-          f"{w_new:.2f} s = {w_new / floor:.2f}x floor (with the reference pairing {w_old / floor:.2f}x)")
+        t0, p0 = time.perf_counter(), time.process_time()
+        t_enc, c_enc = t_enc + t0 - t1, c_enc + p0 - p1
+    floor, c_floor = t_dec + t_enc, c_dec + c_enc
+    print(f"floor: decode {t_dec:.2f} s + JPEG encode {t_enc:.2f} s = {floor:.2f} s wall ({c_dec:.2f} + {c_enc:.2f} "
+          f"= {c_floor:.2f} s CPU); packaging stage today {w_new / floor:.2f}x floor wall, {c_new / c_floor:.2f}x CPU "
+          f"({label}: {w_old / floor:.2f}x wall, {c_old / c_floor:.2f}x CPU)")
     buf = io.StringIO()
     pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(12)
     print(buf.getvalue())

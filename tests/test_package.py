@@ -376,3 +376,30 @@ def test_evo_reads_the_camera_pose_files_and_agrees_with_agloc(release, tmp_path
           f"agloc camera rmse {agloc_cam['position_error_m']['rmse']:.6f}; angle rmse {ape_r['rmse']:.6f} deg, "
           f"agloc {agloc_lidar['rotation_error_deg']['rmse']:.6f} deg; agloc LiDAR position rmse "
           f"{agloc_lidar['position_error_m']['rmse']:.6f} m")
+
+
+def test_voxel_downsample_matches_a_per_voxel_reading_with_ties(rng):
+    """Centroid, majority class (lowest on ties), mean intensity and the representative's return
+    numbers (majority class, nearest the centroid, first in input on ties), voxel by voxel."""
+    n = 3000
+    pts = np.round(rng.uniform(0, 3, (n, 3)), 1)  # coarse coordinates: duplicate points, equal distances
+    cls = rng.integers(0, 4, n).astype(np.uint8)
+    inten, ret, nret = rng.integers(0, 65535, n), rng.integers(1, 4, n), rng.integers(1, 4, n)
+    v = voxel_downsample_cloud(pts, cls, 0.5, intensity=inten, return_number=ret, number_of_returns=nret)
+    keys = [tuple(k) for k in np.floor(pts / 0.5).astype(int).tolist()]
+    order = sorted(set(keys))
+    assert len(v) == len(order)
+    ties = 0
+    for m, key in enumerate(order):
+        idx = [i for i, k in enumerate(keys) if k == key]
+        c = pts[idx].mean(axis=0)
+        assert np.allclose(v.points[m], c, atol=1e-12)
+        votes = np.bincount(cls[idx], minlength=4)
+        assert v.classification[m] == int(np.argmax(votes))
+        ties += int(np.sum(votes == votes.max()) > 1)
+        assert v.intensity[m] == int(np.rint(inten[idx].mean()))
+        cand = [i for i in idx if cls[i] == v.classification[m]]
+        d2 = [float(np.sum((pts[i] - v.points[m]) ** 2)) for i in cand]
+        rep = cand[int(np.argmin(d2))]  # argmin: the first in input among the nearest
+        assert (v.return_number[m], v.number_of_returns[m]) == (ret[rep], nret[rep])
+    assert ties > 10
