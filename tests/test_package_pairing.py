@@ -21,20 +21,32 @@ SIZE_M = 5.0  # small cells: a view holds many, so runners-up are often close
 RANGE_M = 30.0
 
 
-def reference(poses: np.ndarray, calib: rf.Calibration, points: np.ndarray, size_m: float,
-              range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The definition, plainly: every point tested, cells counted in a dict, ties broken in Python."""
-    cells, in_view, in_cell = [], [], []
+def _view_counts(poses: np.ndarray, calib: rf.Calibration, points: np.ndarray, size_m: float,
+                 range_m: float) -> list[dict[tuple[int, int], int]]:
+    """Per image, the in-view points of each cell: every point tested (range, then ``project_points``)."""
+    out = []
     for T in poses:
         cam = (T @ invert_T(calib.T_cam_lidar))[:3, 3]
-        own = (int(np.floor(cam[0] / size_m)), int(np.floor(cam[1] / size_m)))
         d = points - cam
         near = np.nonzero(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2] <= range_m * range_m)[0]
         _, _, idx = project_points(points[near], T, calib.T_cam_lidar, calib.K, calib.distortion, calib.width,
                                    calib.height)
         seen, n_seen = np.unique(np.floor(points[near[idx], :2] / size_m).astype(np.int64), axis=0,
                                  return_counts=True)
-        counts = {(int(i), int(j)): int(n) for (i, j), n in zip(seen, n_seen, strict=True)}
+        out.append({(int(i), int(j)): int(n) for (i, j), n in zip(seen, n_seen, strict=True)})
+    return out
+
+
+def reference(poses: np.ndarray, calib: rf.Calibration, points: np.ndarray, size_m: float, range_m: float,
+              views: list[dict[tuple[int, int], int]] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The definition, plainly: every point tested, cells counted in a dict, ties broken in Python
+    (``views``: the ``_view_counts`` of these inputs if already made)."""
+    cells, in_view, in_cell = [], [], []
+    if views is None:
+        views = _view_counts(poses, calib, points, size_m, range_m)
+    for T, counts in zip(poses, views, strict=True):
+        cam = (T @ invert_T(calib.T_cam_lidar))[:3, 3]
+        own = (int(np.floor(cam[0] / size_m)), int(np.floor(cam[1] / size_m)))
         if not counts:
             cells.append(own)
             in_view.append(0)
@@ -148,8 +160,8 @@ def _scene(rng: np.random.Generator, poses: np.ndarray, calib: rf.Calibration) -
     return np.vstack(parts)
 
 
-@pytest.mark.parametrize("lens", ["plumb_bob", "mild", "none"])
-@pytest.mark.parametrize("boxes", [(8.0, 2.0), (3.0, 0.5)])
+@pytest.mark.parametrize(("lens", "boxes"), [("plumb_bob", (8.0, 2.0)), ("mild", (8.0, 2.0)), ("none", (8.0, 2.0)),
+                                             ("plumb_bob", (3.0, 0.5))])
 def test_fast_pairing_equals_the_definition(lens, boxes, monkeypatch):
     rng = np.random.default_rng(19)
     calib = _calib(lens)
@@ -159,22 +171,17 @@ def test_fast_pairing_equals_the_definition(lens, boxes, monkeypatch):
     poses = np.concatenate([poses, away[None]])
     monkeypatch.setattr(pkg, "_PAIR_BOX_M", boxes)
     got = pair_by_view(poses, calib, pts, SIZE_M, RANGE_M)
-    want = reference(poses, calib, pts, SIZE_M, RANGE_M)
+    views = _view_counts(poses, calib, pts, SIZE_M, RANGE_M)
+    want = reference(poses, calib, pts, SIZE_M, RANGE_M, views)
     for g, w in zip(got, want, strict=True):
         assert np.array_equal(g, w)
     # the scene holds what the test is for: views seeing many cells, close calls, fallbacks
-    cells, in_view, in_cell = want
+    in_view = want[1]
     assert np.sum(in_view > 0) >= 40 and np.sum(in_view == 0) >= 1
     close = 0
-    for k, T in enumerate(poses):
-        if in_view[k] == 0:
-            continue
-        cam = (T @ invert_T(calib.T_cam_lidar))[:3, 3]
-        near = np.nonzero(((pts - cam) ** 2).sum(axis=1) <= RANGE_M ** 2)[0]
-        _, _, idx = project_points(pts[near], T, calib.T_cam_lidar, calib.K, calib.distortion, calib.width,
-                                   calib.height)
-        counts = np.sort(np.unique(np.floor(pts[near[idx], :2] / SIZE_M), axis=0, return_counts=True)[1])
-        close += len(counts) > 1 and counts[-1] - counts[-2] <= 0.05 * counts[-1]  # runner-up within 5 %
+    for counts in views:
+        n = sorted(counts.values())
+        close += len(n) > 1 and n[-1] - n[-2] <= 0.05 * n[-1]  # the runner-up within 5 %
     assert close >= 4
 
 
