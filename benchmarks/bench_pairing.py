@@ -27,9 +27,6 @@ configure_process()  # one OpenBLAS thread, as agloc's command line sets (before
 
 # ruff: noqa: E402
 import argparse
-import cProfile
-import io
-import pstats
 import tempfile
 import time
 from pathlib import Path
@@ -191,6 +188,64 @@ def _tree(root: Path) -> dict[str, tuple[bytes, int]]:
             if p.is_file()}
 
 
+class _PhaseTimers:
+    """CPU seconds spent in the packaging stage's main calls, while in its ``with`` block.
+
+    Wraps, in their modules, the calls the stage makes through module attributes: pairing, ALS
+    downsampling, the bag's image iterator (time spent producing each image), JPEG encoding, the
+    image, patch and overlay writers.
+    """
+
+    def __init__(self) -> None:
+        import agloc.io.rosbag as rosbag
+        import agloc.package as pkg
+        import agloc.projection as projection
+
+        self.cpu: dict[str, float] = {}
+        self._patches: list[tuple[Any, str, Any]] = []
+        for label, mod, name in (("pairing (pair_by_view)", pkg, "pair_by_view"),
+                                 ("ALS downsampling", pkg, "voxel_downsample_cloud"),
+                                 ("JPEG encode (+ resize)", pkg, "_encode_jpeg"),
+                                 ("image files", pkg, "_write_new_file"), ("patch files", rf, "write_patch"),
+                                 ("projection overlays", projection, "overlay")):
+            self._wrap(label, mod, name)
+        self._wrap("image decode (bag)", rosbag, "iter_images", generator=True)
+
+    def _wrap(self, label: str, mod: Any, name: str, generator: bool = False) -> None:
+        orig = getattr(mod, name)
+        self.cpu[label] = 0.0
+        cpu = self.cpu
+
+        def call(*a: Any, **kw: Any) -> Any:
+            c0 = time.process_time()
+            try:
+                return orig(*a, **kw)
+            finally:
+                cpu[label] += time.process_time() - c0
+
+        def gen(*a: Any, **kw: Any) -> Any:
+            it = orig(*a, **kw)
+            while True:
+                c0 = time.process_time()
+                try:
+                    item = next(it)
+                except StopIteration:
+                    return
+                finally:
+                    cpu[label] += time.process_time() - c0
+                yield item
+
+        self._patches.append((mod, name, orig))
+        setattr(mod, name, gen if generator else call)
+
+    def __enter__(self) -> _PhaseTimers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for mod, name, orig in self._patches:
+            setattr(mod, name, orig)
+
+
 def _package(ctx: Any, baseline_rev: str | None) -> None:
     """The packaging stage with the baseline, then today's; its profile; its floor."""
     import sys
@@ -217,27 +272,17 @@ def _package(ctx: Any, baseline_rev: str | None) -> None:
                 _, w_old, c_old = _timed(stage_package, ctx, Path(tmp) / "old")
             finally:
                 pkg.pair_by_view = fast  # type: ignore[assignment]
-        prof = cProfile.Profile()
-        w0, c0 = time.perf_counter(), time.process_time()
-        prof.enable()
-        summary = stage_package(ctx, Path(tmp) / "new")
-        prof.disable()
-        w_new, c_new = time.perf_counter() - w0, time.process_time() - c0
+        with _PhaseTimers() as phases:
+            summary, w_new, c_new = _timed(stage_package, ctx, Path(tmp) / "new")
         same = _tree(Path(tmp) / "old" / ctx.city.name / ctx.sequence) == \
             _tree(Path(tmp) / "new" / ctx.city.name / ctx.sequence)
     print(f"packaging stage ({summary['n_images']} images, {summary['n_patches']} patches): {label} "
           f"{w_old:.2f} s wall {c_old:.2f} s CPU | today {w_new:.2f} s wall {c_new:.2f} s CPU | "
           f"{w_old / w_new:.1f}x wall, {c_old / c_new:.1f}x CPU | same bytes and modes: {same}")
-    st = pstats.Stats(prof)
-    phases = {"pairing (pair_by_view)": ("pair_by_view",), "ALS downsampling": ("voxel_downsample_cloud",),
-              "image decode (bag)": ("iter_images",), "JPEG encode (+ resize)": ("_encode_jpeg",),
-              "image files": ("_write_new_file", "write_bytes_atomic"), "patch files": ("write_patch",),
-              "projection overlays": ("overlay",)}
-    stats: dict[tuple[str, int, str], Any] = st.stats  # type: ignore[attr-defined]
-    print("  today's stage by phase (cumulative wall s under the profiler; the files include the overlays'):")
-    for phase, fns in phases.items():
-        cum = sum(v[3] for k, v in stats.items() if k[2] in fns)
-        print(f"    {phase:26s} {cum:7.2f} s")
+    print("  today's stage by phase, CPU s:")
+    for phase, cpu in phases.cpu.items():
+        print(f"    {phase:26s} {cpu:7.2f} s")
+    print(f"    {'the rest':26s} {c_new - sum(phases.cpu.values()):7.2f} s")
 
     # the floor: decode the released images and encode their JPEGs, nothing else
     city = ctx.city
@@ -256,9 +301,6 @@ def _package(ctx: Any, baseline_rev: str | None) -> None:
     print(f"floor: decode {t_dec:.2f} s + JPEG encode {t_enc:.2f} s = {floor:.2f} s wall ({c_dec:.2f} + {c_enc:.2f} "
           f"= {c_floor:.2f} s CPU); packaging stage today {w_new / floor:.2f}x floor wall, {c_new / c_floor:.2f}x CPU "
           f"({label}: {w_old / floor:.2f}x wall, {c_old / c_floor:.2f}x CPU)")
-    buf = io.StringIO()
-    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(12)
-    print(buf.getvalue())
 
 
 if __name__ == "__main__":
