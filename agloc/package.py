@@ -405,8 +405,8 @@ class _ViewCone:
     Every point that projects inside the image has normalised coordinates (x/z, y/z) in the outer
     rectangle ``outer`` = (a_lo, a_hi, b_lo, b_hi); every point in front of the camera whose
     normalised coordinates lie in ``inner`` projects inside (``inner`` None: no such rectangle).
-    ``planes``: (9, 3) the camera-frame linear forms whose signs decide a box: z, then
-    x - a z and y - b z at the outer then the inner bounds.
+    ``planes``: (9, 3), or (5, 3) without an inner rectangle: the camera-frame linear forms whose
+    signs decide a box: z, then x - a z and y - b z at the outer bounds, then at the inner ones.
     """
 
     outer: tuple[float, float, float, float]
