@@ -9,6 +9,7 @@ Run alone with ``pytest -m operator``. A few minutes on two cores.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -87,8 +88,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
-    if proc.poll() is None:
+    if proc.poll() is None:  # the SIGTERM test did not run or failed: stop everything serve started
+        import psutil
+
+        children = psutil.Process(proc.pid).children(recursive=True)
         os.killpg(proc.pid, signal.SIGKILL)
+        for child in children:  # server and worker run in process groups of their own
+            with contextlib.suppress(psutil.NoSuchProcess, ProcessLookupError):
+                os.killpg(child.pid, signal.SIGKILL)
+            with contextlib.suppress(psutil.NoSuchProcess):
+                child.kill()
     log.close()
 
 
