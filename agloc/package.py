@@ -243,7 +243,7 @@ def _group_by_cell(pt_cells: np.ndarray, wanted_cells: np.ndarray) -> dict[tuple
 
 _MIN_DEPTH_M = 0.5  # project_points' default: what "in front of the camera" means for pairing
 _PAIR_BOX_M = (8.0, 2.0)  # sides of the coarse and fine boxes pair_by_view decides whole (_ViewBoxes)
-_PAIR_BATCH = 16  # images whose boxes are decided in one vectorised pass
+_PAIR_BATCH = 32  # images whose boxes are decided in one vectorised pass
 # Margins of the whole-box decisions, far above the rounding of the per-point arithmetic (~1e-13 of
 # the values): a box that close to a boundary of the view has its points tested one by one instead.
 _REL_EPS = 1e-9
