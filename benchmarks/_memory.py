@@ -26,16 +26,22 @@ def _children() -> dict[int, list[int]]:
     return tree
 
 
-def tree_rss_bytes(root: int) -> int:
-    """Current resident bytes of ``root`` and all its descendants."""
+def tree_rss(root: int) -> dict[int, int]:
+    """Current resident bytes of ``root`` and each of its descendants, by pid."""
     tree = _children()
-    total, todo = 0, [root]
+    out: dict[int, int] = {}
+    todo = [root]
     while todo:
         pid = todo.pop()
         with contextlib.suppress(OSError, IndexError, ValueError):
-            total += int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * _PAGE
+            out[pid] = int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * _PAGE
         todo.extend(tree.get(pid, []))
-    return total
+    return out
+
+
+def tree_rss_bytes(root: int) -> int:
+    """Current resident bytes of ``root`` and all its descendants."""
+    return sum(tree_rss(root).values())
 
 
 class PeakTreeMemory:
@@ -45,13 +51,19 @@ class PeakTreeMemory:
         self.root = root or os.getpid()
         self.interval_s = interval_s
         self.peak_bytes = 0
+        self.peak_process_bytes = 0  # the largest single process of the tree (a worker's own memory)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.peak_bytes = max(self.peak_bytes, tree_rss_bytes(self.root))
+            self._sample()
             self._stop.wait(self.interval_s)
+
+    def _sample(self) -> None:
+        rss = tree_rss(self.root)
+        self.peak_bytes = max(self.peak_bytes, sum(rss.values()))
+        self.peak_process_bytes = max(self.peak_process_bytes, max(rss.values(), default=0))
 
     def __enter__(self) -> PeakTreeMemory:
         self._thread.start()
@@ -60,8 +72,12 @@ class PeakTreeMemory:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
-        self.peak_bytes = max(self.peak_bytes, tree_rss_bytes(self.root))
+        self._sample()
 
     @property
     def peak_gib(self) -> float:
         return self.peak_bytes / 1024**3
+
+    @property
+    def peak_process_gib(self) -> float:
+        return self.peak_process_bytes / 1024**3
