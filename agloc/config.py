@@ -289,6 +289,17 @@ class GraphParams(_Model):
                                             "and the ALS's own errors are correlated over tens of metres, so the "
                                             "priors are not independent (at 1 the released sigmas covered 57 % of "
                                             "the errors at 2 sigma on a tactical-IMU city; benchmarks/bench_accuracy.py)")
+    odometry_noise: Literal["scan_to_map", "increments"] = Field(
+        "scan_to_map", description="how the odometry edges' errors are modelled: scan_to_map (each keyframe's "
+        "own registration error plus a slow drift of the local map: a chain of odometry poses beside the states, "
+        "agloc.graph._add_scan_to_map_odometry) or increments (independent between-factors: n chained edges err "
+        "sqrt(n) times one, which the odometry does not)")
+    odometry_drift_rotation: float = Field(0.01, gt=0, lt=1, description="scan_to_map: the share of an odometry "
+                                           "edge's rotation covariance that accumulates from edge to edge (the "
+                                           "rest is the keyframes' own registration error; measured on the 600 m "
+                                           "synthetic cities: the rotation error of 50 chained edges is that of one)")
+    odometry_drift_translation: float = Field(0.05, gt=0, lt=1, description="the same for translation (measured: "
+                                              "50 chained edges err 2 times one, 7 -> 14.5 mm)")
     bias_prior_acc_sigma: float = Field(0.1, gt=0, description="prior 1-sigma of the first accelerometer bias, m/s^2")
     bias_prior_gyro_sigma: float = Field(0.01, gt=0, description="prior 1-sigma of the first gyroscope bias, rad/s")
     imu_integration_sigma: float = Field(1e-4, gt=0, description="preintegration position integration noise")

@@ -121,9 +121,11 @@ class GraphInputs:
 class GraphResult:
     """The solved graph.
 
-    trajectory: ``T_map_lidar`` at the keyframe stamps. sigma_position_m: (K,) sqrt of the trace of
-    the LiDAR position marginal covariance, m (NaN if marginals were off). sigma_rotation_deg: (K,)
-    sqrt of the trace of the rotation marginal, degrees. velocities: (K, 3) IMU velocity, m/s, map
+    trajectory: ``T_map_lidar`` at the keyframe stamps. sigma_position_m: (K,) the LiDAR position's
+    :func:`radial_sigma` (half the radius holding 95.45 % of its error, the 1-D 2-sigma share) from
+    the marginal covariance, m (NaN if marginals were off). sigma_rotation_deg: (K,) the same of the
+    rotation, degrees. covariance: (K, 6, 6) the marginal covariances themselves, GTSAM order [rot
+    (rad), trans (m)], LiDAR frame, right tangent (NaN if marginals were off). velocities: (K, 3) IMU velocity, m/s, map
     frame (NaN without IMU). biases: (K, 6) [acc m/s^2 (3), gyro rad/s (3)] in the IMU frame.
     iterations, initial_error, final_error (GTSAM's 0.5 * sum of squared whitened errors), time_s
     (build + solve + marginals), factor_counts: factors per kind.
@@ -140,6 +142,7 @@ class GraphResult:
     time_s: float
     factor_counts: dict[str, int]
     timings: dict[str, float] = field(default_factory=dict)
+    covariance: np.ndarray | None = None
 
 
 def gnss_to_enu(gnss: GnssData, frame: EnuFrame, *, default_sigma_m: float = 3.0) -> GnssPositions:
@@ -524,6 +527,67 @@ def _imu_intervals(imu: ImuData, stamps: np.ndarray, max_gap_s: float,
     return out
 
 
+def _add_scan_to_map_odometry(graph: Any, values: Any, edges: Sequence[RelativePose], T_init_body: np.ndarray,
+                              T_imu_lidar: np.ndarray, to_body_info: Any, drift: tuple[float, float],
+                              counts: dict[str, int], touched: np.ndarray) -> None:
+    """Odometry edges as scan-to-map registrations: a chain of odometry poses ``Y_k`` beside the states.
+
+    The odometry registers every scan to its local map, so a keyframe's error is mostly its own
+    registration error ``w_k`` (white), and an edge's error is ``w_j - w_i`` plus the map's slow
+    drift: consecutive edges are anti-correlated, and n edges chained err about as much as one, not
+    sqrt(n) times more (measured on the 600 m synthetic cities against the truth: rotation error of
+    the odometry over 1, 10 and 50 keyframes 0.030, 0.026, 0.028 deg; translation 7.0, 8.3, 14.5 mm).
+    Independent increments (``BetweenFactor(X_i, X_j)``, ``odometry_noise: increments``) overstate
+    the drift between aerial priors by that sqrt(n): with a MEMS gyro the marginals came out twice
+    the errors, and the solution under-weighted the odometry over tens of metres.
+
+    Here ``Y_k = X_k Exp(w_k)`` is the pose the odometry believes. ``Y_i -> Y_j`` carries the measured
+    motion with the drift share ``f`` of the edge's covariance ``C`` (``S_f C S_f``, ``S_f`` the
+    diagonal of ``sqrt(f)``, ``f = drift`` = (rotation, translation)); ``X_k -> Y_k`` (identity)
+    carries ``w_k`` with ``S_w C S_w``, ``S_w = sqrt((1 - f) / 2)``, ``C`` the covariance of the edge
+    ending at k (the first keyframe: the edge leaving it). One edge thus keeps its covariance, and n
+    chained edges have about ``(1 - f) + n f`` times it. Loops, aerial priors, GNSS and the IMU act
+    on ``X`` as before.
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    f6 = np.clip(np.r_[np.full(3, drift[0]), np.full(3, drift[1])], 1e-6, 1.0 - 1e-6)
+    S_d = np.diag(np.sqrt(f6))
+    S_w = np.diag(np.sqrt((1.0 - f6) / 2.0))
+    own: dict[int, np.ndarray] = {}
+    for e in edges:
+        own.setdefault(int(e.j), np.asarray(e.information, dtype=np.float64))
+    for e in edges:
+        own.setdefault(int(e.i), np.asarray(e.information, dtype=np.float64))
+    T_lidar_imu = invert_T(T_imu_lidar)
+
+    def covariance_of(info: np.ndarray, what: str) -> np.ndarray:
+        _information_model(info, what)  # checks shape, finiteness, positive definiteness
+        return np.linalg.inv(0.5 * (info + info.T))
+
+    for e in edges:
+        i, j = int(e.i), int(e.j)
+        T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
+        C = covariance_of(np.asarray(e.information, dtype=np.float64), f"odometry edge ({i}, {j})")
+        model = _information_model(to_body_info(np.linalg.inv(S_d @ C @ S_d)), f"odometry edge ({i}, {j})")
+        graph.add(gtsam.BetweenFactorPose3(_odometry_key(i), _odometry_key(j), gtsam.Pose3(T_b), model))
+        counts["odometry"] += 1
+        touched[i] = touched[j] = True
+    for k, info in sorted(own.items()):
+        values.insert(_odometry_key(k), gtsam.Pose3(T_init_body[k]))
+        C = covariance_of(info, f"odometry keyframe {k}")
+        model = _information_model(to_body_info(np.linalg.inv(S_w @ C @ S_w)), f"odometry keyframe {k}")
+        graph.add(gtsam.BetweenFactorPose3(X(k), _odometry_key(k), gtsam.Pose3(), model))
+
+
+def _odometry_key(k: int) -> int:
+    """The gtsam key of keyframe k's odometry pose ``Y_k`` (:func:`_add_scan_to_map_odometry`)."""
+    import gtsam
+
+    return int(gtsam.symbol("y", k))
+
+
 def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str, int], dict[str, Any]]:
     import gtsam
     from gtsam.symbol_shorthand import B, V, X
@@ -584,7 +648,11 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
             counts["imu"] += 1
             touched[k] = touched[k + 1] = True
 
-    if params.use_odometry:
+    if params.use_odometry and params.odometry_noise == "scan_to_map":
+        _add_scan_to_map_odometry(graph, values, inputs.odometry, T_init_body, T_imu_lidar, to_body_info,
+                                  (params.odometry_drift_rotation, params.odometry_drift_translation), counts,
+                                  touched)
+    elif params.use_odometry:
         for e in inputs.odometry:
             i, j = int(e.i), int(e.j)
             T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
@@ -650,6 +718,40 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
                          "enable odometry or IMU, or give those keyframes measurements")
     meta = {"use_imu": use_imu, "T_imu_lidar": T_imu_lidar, "K": K, "stamps": stamps}
     return graph, values, counts, meta
+
+
+RADIAL_SHARE = 0.9545
+"""The share of a 1-D Gaussian within 2 sigma: a released sigma is half the radius that holds this share
+of the 3-D error, so "within 2 sigma" means the same for a pose as for a scalar."""
+
+
+def radial_sigma(cov: np.ndarray) -> np.ndarray:
+    """(N,) half the radius that holds :data:`RADIAL_SHARE` of a zero-mean Gaussian 3-D error, from
+    its (N, 3, 3) covariances.
+
+    The squared norm of the error is a weighted sum of chi-square variables (weights the
+    covariance's eigenvalues); its quantile is taken from the Welch-Satterthwaite match
+    ``c * chi2(nu)`` with the same mean and variance (exact for isotropic and for one-dimensional
+    errors). Why not ``sqrt(trace)`` (the RMS of the error norm): for an isotropic error that
+    radius doubled holds 99.3 % of it, for a one-dimensional one 95.4 %, so the same honest
+    covariance read as "99 % within 2 sigma" on one pose and "95 %" on the next; sigmas from
+    this are 0.82 to 1 times ``sqrt(trace)``.
+    """
+    from scipy.stats import chi2
+
+    C = np.asarray(cov, dtype=np.float64)
+    out = np.full(C.shape[0], np.nan)
+    ok = np.all(np.isfinite(C), axis=(1, 2))
+    if not ok.any():
+        return out
+    lam = np.clip(np.linalg.eigvalsh(0.5 * (C[ok] + np.swapaxes(C[ok], 1, 2))), 0.0, None)
+    s1, s2 = lam.sum(axis=1), (lam**2).sum(axis=1)
+    pos = s1 > 0
+    r = np.zeros(len(lam))
+    c, nu = s2[pos] / s1[pos], s1[pos] ** 2 / s2[pos]
+    r[pos] = 0.5 * np.sqrt(c * chi2.ppf(RADIAL_SHARE, nu))
+    out[ok] = r
+    return out
 
 
 def _lm_params(params: GraphParams) -> Any:
@@ -719,14 +821,15 @@ def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
 
     sig_p = np.full(K, np.nan)
     sig_r = np.full(K, np.nan)
+    cov = np.full((K, 6, 6), np.nan)
     if params.compute_marginals:
         tree = _bayes_tree(graph, result, params)
         # body tangent -> LiDAR tangent: xi_l = Ad(T_lidar_imu) xi_b
         A = _adjoint(invert_T(T_imu_lidar))
         for k in range(K):
-            C = A @ tree.marginalCovariance(X(k)) @ A.T
-            sig_r[k] = np.degrees(np.sqrt(max(np.trace(C[:3, :3]), 0.0)))
-            sig_p[k] = np.sqrt(max(np.trace(C[3:, 3:]), 0.0))
+            cov[k] = A @ tree.marginalCovariance(X(k)) @ A.T
+        sig_r = np.degrees(radial_sigma(cov[:, :3, :3]))
+        sig_p = radial_sigma(cov[:, 3:, 3:])
     t3 = time.perf_counter()
     log.info("graph: %d keyframes, factors %s, error %.3g -> %.3g in %d iterations (%.2f s)",
              K, counts, initial_error, final_error, optimizer.iterations(), t3 - t0)
@@ -734,6 +837,7 @@ def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
         trajectory=Trajectory(meta["stamps"], poses, "lidar"),
         sigma_position_m=sig_p,
         sigma_rotation_deg=sig_r,
+        covariance=cov,
         velocities=vel,
         biases=bias,
         iterations=int(optimizer.iterations()),

@@ -10,8 +10,9 @@ A sequence's spans (unix s, ``[start, end]``) are listed per kind:
 - ``rejected_submap``: the keyframe time span of a submap whose ALS registration was rejected (no
   aerial prior there).
 
-Each image gets a position and rotation sigma (the graph's marginal, interpolated at its stamp,
-grown inside a LiDAR gap by the kinematic bound of interpolating across it) and a flag when either
+Each image gets a position and rotation sigma (the graph's marginal as ``agloc.graph.radial_sigma``:
+half the radius holding 95.45 % of the error, interpolated at its stamp, grown inside a LiDAR gap by
+the kinematic bound of interpolating across it) and a flag when either
 exceeds the accuracy bar (``GraphParams.quality_position_m`` / ``quality_rotation_deg``), with the
 kinds of the spans it lies in. The release carries both (see docs/release-format.md).
 """

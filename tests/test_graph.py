@@ -9,6 +9,7 @@ and a loop closure. ``benchmarks/bench_graph.py`` builds its large scenes with i
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Final
 
 import numpy as np
 import pytest
@@ -34,6 +35,9 @@ from agloc.sensors import STATUS_FIX, STATUS_NO_FIX, GnssData, ImuData
 from agloc.trajectory import Trajectory, invert_T, make_T
 
 GRAVITY = 9.80665
+ODOMETRY_NOISE: Final = "increments"
+"""make_scene draws each odometry edge's noise independently (errors that random-walk), so the graph is told
+so; a scan-to-map odometry's edges (the build's default model) are in tests/test_graph_sigma.py."""
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
@@ -190,7 +194,7 @@ def scene() -> Scene:
 
 @pytest.fixture(scope="module")
 def full(scene: Scene):  # noqa: ANN201 - GraphResult
-    return optimize(scene.inputs, GraphParams())
+    return optimize(scene.inputs, GraphParams(odometry_noise=ODOMETRY_NOISE))
 
 
 def test_full_graph_reaches_centimetre_accuracy(scene: Scene, full) -> None:  # noqa: ANN001
@@ -210,7 +214,7 @@ def test_marginals_and_states_are_sensible(scene: Scene, full) -> None:  # noqa:
     assert np.all(np.isfinite(sp)) and np.all(sp > 0) and np.all(np.isfinite(sr)) and np.all(sr > 0)
     assert np.median(sp) < 0.1
     # without the ALS priors only GNSS fixes the position: the marginals must say so
-    no_als = optimize(scene.inputs, GraphParams(use_aerial=False))
+    no_als = optimize(scene.inputs, GraphParams(use_aerial=False, odometry_noise=ODOMETRY_NOISE))
     assert np.median(no_als.sigma_position_m) > 3 * np.median(sp)
     # the error stays within a few sigma of what the marginals claim
     d, _ = _errors(full.trajectory, scene.truth)
@@ -224,7 +228,7 @@ def test_marginals_and_states_are_sensible(scene: Scene, full) -> None:  # noqa:
 
 
 def test_gnss_imu_only_is_metres_off_and_ablation_orders_rows(scene: Scene) -> None:
-    rows = ablation(scene.inputs, GraphParams(), reference=scene.truth)
+    rows = ablation(scene.inputs, GraphParams(odometry_noise=ODOMETRY_NOISE), reference=scene.truth)
     assert [r["name"] for r in rows] == ["GNSS+IMU", "+odometry", "+aerial", "+loops"]
     means = [r["metrics"]["position_error_m"]["mean"] for r in rows]
     assert means[0] > 0.3, means
@@ -236,7 +240,8 @@ def test_gnss_imu_only_is_metres_off_and_ablation_orders_rows(scene: Scene) -> N
 
 def test_robust_kernel_ignores_a_30m_multipath_fix() -> None:
     s = make_scene(seed=3, length_m=150.0, outlier_rate=0.0, with_outage=False, bogus_loop=False)
-    base = GraphParams(use_aerial=False, use_loops=False, use_odometry=False, compute_marginals=False)
+    base = GraphParams(use_aerial=False, use_loops=False, use_odometry=False, compute_marginals=False,
+                       odometry_noise=ODOMETRY_NOISE)
     g = s.inputs.gnss
     assert g is not None
     clean_idx = np.flatnonzero(np.abs(g.stamps - s.outlier_stamp) > 1e-6)
@@ -254,7 +259,8 @@ def test_robust_kernel_ignores_a_30m_multipath_fix() -> None:
 def test_poses_follow_shifted_als(scene: Scene) -> None:
     T_off = make_T(Rotation.from_euler("z", 0.05, degrees=True).as_matrix(), np.array([1.2, -0.7, 0.4]))
     shifted = [AerialPrior(a.keyframe, T_off @ a.T_map_lidar, a.information) for a in scene.inputs.aerial]
-    res = optimize(replace(scene.inputs, aerial=shifted), GraphParams(compute_marginals=False))
+    res = optimize(replace(scene.inputs, aerial=shifted),
+                   GraphParams(compute_marginals=False, odometry_noise=ODOMETRY_NOISE))
     moved = Trajectory(scene.truth.stamps, T_off @ scene.truth.poses)
     d, ang = _errors(res.trajectory, moved)
     assert d.mean() <= 0.05, d.mean()
@@ -307,7 +313,7 @@ def test_gnss_to_enu_skips_no_fix_and_round_trips() -> None:
 
 
 def test_bad_inputs_raise_graph_errors(scene: Scene) -> None:
-    p = GraphParams(compute_marginals=False)
+    p = GraphParams(compute_marginals=False, odometry_noise=ODOMETRY_NOISE)
     with pytest.raises(GraphError, match="T_map_lidar_init"):
         optimize(replace(scene.inputs, T_map_lidar_init=scene.inputs.T_map_lidar_init[:-1]), p)
     with pytest.raises(GraphError, match="no factor"):
@@ -324,7 +330,7 @@ def test_accepts_odometry_module_edges(scene: Scene) -> None:
     from agloc.odometry import RelativePose as OdometryEdge
 
     edges = [OdometryEdge(e.i, e.j, e.T_i_j, e.information) for e in scene.inputs.odometry]
-    p = GraphParams(compute_marginals=False)
+    p = GraphParams(compute_marginals=False, odometry_noise=ODOMETRY_NOISE)
     a = optimize(replace(scene.inputs, odometry=edges), p)
     b = optimize(scene.inputs, p)
     np.testing.assert_allclose(a.trajectory.poses, b.trajectory.poses, atol=1e-9)
