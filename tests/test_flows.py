@@ -124,7 +124,7 @@ def test_build_release_through_prefect(harness: str, tiny_city: Path, s3_server:
     assert any(n.startswith("odometry") for n in names)
 
     keys = ["synthetic-seq01-registration", "synthetic-seq01-report", "synthetic-seq01-tiles",
-            "synthetic-seq01-odometry-progress"]
+            "synthetic-seq01-odometry-0-progress"]  # one progress artifact per odometry chunk
     with _client() as c:
         arts = c.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
         logs = c.read_logs(log_filter=LogFilter())
