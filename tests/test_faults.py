@@ -44,7 +44,7 @@ from agloc.storage import verify as verify_s3
 from agloc.tiles import load_tile_index
 
 CRS = "EPSG:2326"
-JOIN_S = 20.0  # the longest any case here may run before it counts as hung
+JOIN_S = 120.0  # the longest any case here may run before it counts as hung (a loaded 2-core machine took > 20 s)
 
 
 # ----------------------------------------------------------------------------------------------
