@@ -10,7 +10,8 @@ the truth.
 Per row: position mean / p95 / max (m), rotation mean / p95 / max (deg) of every released image pose
 (against ``truth/<seq>/T_map_camera.tum`` at its capture time, moved by the ALS offset: the release's
 frame is the ALS frame), the share of images whose position error is within 2 sigma of the released
-``poses_sigma.txt`` (and the same for rotation), the error of the first 10 s and the last 2 s of the
+``poses_sigma.txt`` (and the same for rotation; a released sigma is half the radius holding 95.45 % of
+the 3-D error, ``agloc.graph.radial_sigma``, so an honest covariance puts about 95 % inside), the error of the first 10 s and the last 2 s of the
 drive, and the build time (all stages, packaging included). Target of every row (issue 16): position
 mean <= 0.03 m and max <= 0.10 m, rotation mean <= 0.03 deg and max <= 0.15 deg, 2-sigma coverage
 between 90 and 99 %.
@@ -21,6 +22,7 @@ of ``processing.graph.image_poses`` on them: the measurement that chose ``scans`
 
 from __future__ import annotations
 
+# ruff: noqa: E402
 from agloc.runtime import configure_process
 
 configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
@@ -133,8 +135,9 @@ def main() -> None:
     ap.add_argument("--camera-rate-hz", type=float, default=5.0,
                     help="camera rate of the simulated cities (rendering is most of a simulation; the release "
                     "samples an image every 0.5 m, every 1 m of a 5 m/s drive at 5 Hz)")
-    ap.add_argument("--helmet-length-m", type=float, help="a shorter walk for the helmet rows (1.4 m/s: 600 m is "
-                    "7 minutes of sweeps and frames)")
+    ap.add_argument("--helmet-length-m", type=float, help="a shorter walk for the helmet rows (default: --length-m; "
+                    "1.4 m/s: 600 m is 7 minutes of sweeps and frames, simulated in about 25 minutes on a loaded "
+                    "2-core machine)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/agloc-bench-accuracy"))
     ap.add_argument("--keep-city", action="store_true", help="reuse cities simulated before in --out")
     ap.add_argument("--methods", action="store_true", help="also compare the image-pose methods on each row")

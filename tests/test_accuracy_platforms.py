@@ -51,9 +51,18 @@ def test_platform_accuracy(tmp_path: Path, profile: str, grade: str | None, cam_
     ref = reference_at(city / "truth", "seq01", est.stamps)
     pe, re = position_errors(est, ref), rotation_errors_deg(est, ref)
     p_mean, p_max, r_mean, r_max = bounds
-    msg = f"{profile}: position mean {pe.mean():.4f} max {pe.max():.4f}, rotation mean {re.mean():.4f} max {re.max():.4f}"
+    sig = np.loadtxt(seq / "poses_sigma.txt", ndmin=2)
+    cov_p, cov_r = np.mean(pe <= 2 * sig[:, 0]), np.mean(re <= 2 * sig[:, 1])
+    z_p, z_r = np.sqrt(np.mean((pe / sig[:, 0]) ** 2)), np.sqrt(np.mean((re / sig[:, 1]) ** 2))
+    msg = (f"{profile}: position mean {pe.mean():.4f} max {pe.max():.4f}, rotation mean {re.mean():.4f} max "
+           f"{re.max():.4f}; within 2 sigma {cov_p:.3f} / {cov_r:.3f}, rms error/sigma {z_p:.2f} / {z_r:.2f}")
+    print(msg)
     assert pe.mean() <= p_mean and pe.max() <= p_max, msg
     assert re.mean() <= r_mean and re.max() <= r_max, msg
+    # the released sigmas are neither far too narrow nor far too wide for the errors (the full-size rows'
+    # 2-sigma shares are in benchmarks/bench_accuracy.py; a few dozen correlated images only bound them)
+    assert cov_p >= 0.8 and cov_r >= 0.8, msg
+    assert 0.3 <= z_p <= 2.0 and 0.3 <= z_r <= 2.0, msg
     # the poses are in the ALS frame: against the true map frame they are shifted by the ALS offset
     # (the GNSS, metres off in the canyons, does not pull them back)
     true_map = ref.positions - np.asarray(OFFSET)
