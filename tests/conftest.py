@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 from agloc.runtime import configure_process
@@ -29,3 +30,15 @@ def realdata() -> Path:
     if not REALDATA.is_dir():
         pytest.skip(f"real sensor data folder not found at {REALDATA}")
     return REALDATA
+
+
+@pytest.fixture(scope="session")
+def prefect_harness() -> Iterator[str]:
+    """One Prefect test server (SQLite in a temporary folder) for every test that needs one; returns
+    its API URL. Starting one takes ~12 s on a quiet 2-core machine and a minute or more under
+    load, so the suite starts it once, when a test first asks for it."""
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=180):
+        yield str(PREFECT_API_URL.value())

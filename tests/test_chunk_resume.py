@@ -4,7 +4,6 @@ and only the unfinished one runs again (the SIGKILL build of tests/test_flows.py
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -15,13 +14,10 @@ import yaml
 pytestmark = [pytest.mark.prefect, pytest.mark.slow]
 
 
-@pytest.fixture(scope="module")
-def harness() -> Iterator[str]:
-    from prefect.settings import PREFECT_API_URL
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield str(PREFECT_API_URL.value())
+@pytest.fixture
+def harness(prefect_harness: str) -> str:
+    """The suite's one Prefect test server (tests/conftest.py)."""
+    return prefect_harness
 
 
 @pytest.fixture(scope="module")

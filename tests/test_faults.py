@@ -279,11 +279,11 @@ def _db_rows(db: Path) -> list[str]:
 
 
 @pytest.mark.prefect
-def test_presigned_url_never_reaches_the_prefect_server(server: _Server, tmp_path: Path) -> None:
+def test_presigned_url_never_reaches_the_prefect_server(server: _Server, tmp_path: Path, prefect_harness: str) -> None:
     import prefect.settings
     from prefect import flow
     from prefect.client.orchestration import get_client
-    from prefect.testing.utilities import prefect_test_harness
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 
     from tasks.tiles import fetch_tile
 
@@ -298,20 +298,22 @@ def test_presigned_url_never_reaches_the_prefect_server(server: _Server, tmp_pat
         fetch_tile.with_options(retries=0)(url=gone, sha256=None, return_state=True, **opts)
         return fetch_tile(url=good, sha256=hashlib.sha256(blob).hexdigest(), **opts)
 
-    with prefect_test_harness(server_startup_timeout=120):
-        db = Path(prefect.settings.PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1])
-        assert Path(fetch_both()).read_bytes() == blob
+    # the suite's Prefect server (tests/conftest.py): its SQLite file is read back directly
+    db = Path(prefect.settings.PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1])
+    state = fetch_both(return_state=True)
+    assert Path(state.result()).read_bytes() == blob
 
-        with get_client(sync_client=True) as client:
-            task_names = [r.name for r in client.read_task_runs()]
-        # events reach the database through the server's event persister, in batches
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline:
-            rows = _db_rows(db)
-            if any(r.startswith("events:") and "fetch tile" in r for r in rows) and \
-                    any(r.startswith("log:") and "missing.laz" in r for r in rows):
-                break
-            time.sleep(0.5)
+    with get_client(sync_client=True) as client:  # this flow's task runs (the server is the suite's)
+        task_names = [r.name for r in client.read_task_runs(flow_run_filter=FlowRunFilter(
+            id=FlowRunFilterId(any_=[state.state_details.flow_run_id])))]
+    # events reach the database through the server's event persister, in batches
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        rows = _db_rows(db)
+        if any(r.startswith("events:") and "fetch tile" in r for r in rows) and \
+                any(r.startswith("log:") and "missing.laz" in r for r in rows):
+            break
+        time.sleep(0.5)
     assert sorted(n.split("?")[0] for n in task_names) == [f"fetch tile {server.base}/missing.laz",
                                                           f"fetch tile {server.base}/t.laz"]
     assert all("X-Amz-Signature=***" in n for n in task_names)

@@ -24,13 +24,10 @@ SECRET_KEY = "wJalrXUtnFEMIplantedK7MDENGbPxRfiCYEXAMPLE"
 SECRET_TOKEN = "planted-token-4b8c1e2f9a7d"
 
 
-@pytest.fixture(scope="module")
-def harness() -> Iterator[str]:
-    from prefect.settings import PREFECT_API_URL
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield str(PREFECT_API_URL.value())
+@pytest.fixture
+def harness(prefect_harness: str) -> str:
+    """The suite's one Prefect test server (tests/conftest.py)."""
+    return prefect_harness
 
 
 @pytest.fixture(scope="module")
