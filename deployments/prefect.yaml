@@ -3,7 +3,7 @@
 #   PREFECT_API_URL=http://127.0.0.1:4200/api agloc deploy [--notify-url https://hooks.example/...]
 # `agloc deploy` runs `prefect deploy --all --prefect-file deployments/prefect.yaml` from the repository
 # root (entry points are relative to it) and creates the work pool, the tile download concurrency limit
-# and, with --notify-url, the automation that posts failed or crashed runs.
+# and, with --notify-url, the alerts: failed runs posted by the flows' failure hook, crashed runs by an automation.
 #
 # Where flow runs start: the pull step changes into $AGLOC_HOME, filled in when the deployments are
 # registered: `agloc deploy` sets it to the repository it runs from. For workers that run the image
