@@ -278,7 +278,8 @@ def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSumm
               "  `evo_traj tum poses_cam.tum`).",
               "- `poses_cam_kitti.txt`: 12 values a line, the first three rows of `T_map_cam` (KITTI format,",
               "  stamps in `times.txt`: `evo_traj kitti poses_cam_kitti.txt`).",
-              "- `poses_sigma.txt`: 1-sigma position (m) and rotation (deg) of each pose (graph marginals).",
+              "- `poses_sigma.txt`: sigma of each pose's position (m) and rotation (deg) from the graph marginals: "
+              "2 sigma is the radius holding 95.45 % of its 3-D error (docs/release-format.md).",
               "- `times.txt`: image stamps, seconds, sensor clock, 9 decimals.",
               "- `patch_index.txt`: `image patch cx cy cz` (patch centre, ENU metres).",
               "- `calib/`: `intrinsics.txt` and `T_cam_lidar.txt`, conventions in their headers.",

@@ -13,7 +13,8 @@ Files (one line per released image, in the order of ``images/``):
   format, read by evo, COLMAP scripts and most SLAM tools).
 - ``poses_cam_kitti.txt``: 12 numbers, the first three rows of ``T_map_cam`` (KITTI odometry format;
   its stamps are ``times.txt``).
-- ``poses_sigma.txt``: ``sigma_position_m sigma_rotation_deg`` (1-sigma from the graph marginals).
+- ``poses_sigma.txt``: ``sigma_position_m sigma_rotation_deg`` from the graph marginals: half the radius
+  holding 95.45 % of the 3-D error (``agloc.graph.radial_sigma``), so 2 sigma holds what it holds in 1-D.
 - ``times.txt``: the image stamp, seconds on the sensor clock, 9 decimals.
 - ``patch_index.txt``: ``image patch cx cy cz`` (file names, then the patch centre in ENU metres).
 - ``gnss_prior.txt``: ``x y z`` the noisy GNSS position of the image, ENU metres.
@@ -267,7 +268,7 @@ def rotation_problem(T: np.ndarray, atol: float = 1e-6) -> str | None:
 
 
 def write_poses_sigma(path: str | Path, sigmas: np.ndarray) -> None:
-    """sigmas: (K, 2) float64, 1-sigma position (m) and rotation (deg) per pose."""
+    """sigmas: (K, 2) float64, sigma of position (m) and rotation (deg) per pose (radial, see the module doc)."""
     S = np.asarray(sigmas, dtype=np.float64)
     if S.ndim != 2 or S.shape[1] != 2 or not np.all(np.isfinite(S)) or np.any(S < 0):
         raise ReleaseError(f"pose sigmas must be a (K, 2) array of finite non-negative values, got {S.shape}")
