@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import resource
+import subprocess
 import threading
+import time
 from pathlib import Path
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
@@ -81,3 +84,22 @@ class PeakTreeMemory:
     @property
     def peak_process_gib(self) -> float:
         return self.peak_process_bytes / 1024**3
+
+
+def _children_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def run_measured(cmd: list[str], cwd: str | Path | None = None) -> dict[str, float]:
+    """Run ``cmd``; its wall s, CPU s (it and every descendant it waited for), peak GiB of its whole
+    process tree and of the tree's largest process. Raises CalledProcessError when it fails."""
+    cpu0, t0 = _children_cpu_s(), time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=cwd)
+    with PeakTreeMemory(proc.pid) as mem:
+        rc = proc.wait()
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        raise subprocess.CalledProcessError(rc, cmd)
+    return {"wall_s": wall, "cpu_s": _children_cpu_s() - cpu0, "peak_tree_gib": mem.peak_gib,
+            "peak_process_gib": mem.peak_process_gib}

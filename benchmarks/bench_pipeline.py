@@ -17,7 +17,6 @@ configure_process()  # one OpenBLAS thread, as agloc's command line sets (before
 import argparse
 import json
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,16 +29,10 @@ def _run(cmd: list[str]) -> tuple[float, float]:
     """Wall seconds and peak resident memory (GiB) of the command's whole process tree (render
     workers and process task runners included)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from _memory import PeakTreeMemory
+    from _memory import run_measured
 
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=ROOT)
-    with PeakTreeMemory(proc.pid) as mem:
-        rc = proc.wait()
-    wall = time.perf_counter() - t0
-    if rc != 0:
-        raise subprocess.CalledProcessError(rc, cmd)
-    return wall, mem.peak_gib
+    r = run_measured(cmd, cwd=ROOT)
+    return r["wall_s"], r["peak_tree_gib"]
 
 
 def main() -> None:

@@ -27,7 +27,6 @@ configure_process()  # one OpenBLAS thread, as agloc's command line sets (before
 import argparse
 import json
 import re
-import resource
 import shutil
 import subprocess
 import sys
@@ -38,27 +37,6 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 AGLOC = [sys.executable, "-m", "agloc.cli"]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-
-def _children_cpu_s() -> float:
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return ru.ru_utime + ru.ru_stime
-
-
-def run_measured(cmd: list[str]) -> dict[str, float]:
-    """Wall s, CPU s of the command and every descendant it waited for, peak GiB of the tree and of
-    its largest process."""
-    from _memory import PeakTreeMemory
-
-    cpu0, t0 = _children_cpu_s(), time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=ROOT)
-    with PeakTreeMemory(proc.pid) as mem:
-        rc = proc.wait()
-    wall = time.perf_counter() - t0
-    if rc != 0:
-        raise subprocess.CalledProcessError(rc, cmd)
-    return {"wall_s": wall, "cpu_s": _children_cpu_s() - cpu0, "peak_tree_gib": mem.peak_gib,
-            "peak_process_gib": mem.peak_process_gib}
 
 
 def simulate_city(out: Path, name: str, km: float, seed: int, keep: bool, camera_rate_hz: float | None) -> Path:
@@ -89,7 +67,9 @@ def build(cities: list[tuple[str, Path]], out: Path, workers: int) -> dict[str, 
            "--version", "0.1.0", "--workers", str(workers)]
     for name, c in cities:
         cmd += ["--truth", f"{name}={c / 'truth'}"]
-    res: dict[str, Any] = run_measured(cmd)
+    from _memory import run_measured
+
+    res: dict[str, Any] = run_measured(cmd, cwd=ROOT)
     acc = {}
     for name, _ in cities:
         for f in sorted((work / name).glob("*/evaluation/accuracy.json")):

@@ -14,12 +14,6 @@ import yaml
 pytestmark = [pytest.mark.prefect, pytest.mark.slow]
 
 
-@pytest.fixture
-def harness(prefect_harness: str) -> str:
-    """The suite's one Prefect test server (tests/conftest.py)."""
-    return prefect_harness
-
-
 @pytest.fixture(scope="module")
 def chunked_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 70 m synthetic drive whose odometry runs as two chunks of ~35 m with a 10 m overlap."""
@@ -56,7 +50,7 @@ def _odometry_flow(city_file: str, work_root: str) -> dict[str, Any]:
     return odometry_only()
 
 
-def test_resume_reruns_only_the_unfinished_chunk(harness: str, chunked_city: Path, tmp_path: Path) -> None:
+def test_resume_reruns_only_the_unfinished_chunk(prefect_harness: str, chunked_city: Path, tmp_path: Path) -> None:
     from agloc.pipeline import SequenceContext, load_odometry
 
     city_file, work = str(chunked_city / "city.yaml"), tmp_path / "work"

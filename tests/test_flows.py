@@ -24,12 +24,6 @@ SECRET_KEY = "wJalrXUtnFEMIplantedK7MDENGbPxRfiCYEXAMPLE"
 SECRET_TOKEN = "planted-token-4b8c1e2f9a7d"
 
 
-@pytest.fixture
-def harness(prefect_harness: str) -> str:
-    """The suite's one Prefect test server (tests/conftest.py)."""
-    return prefect_harness
-
-
 @pytest.fixture(scope="module")
 def tiny_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from agloc.synthetic import simulate
@@ -77,7 +71,7 @@ def _task_runs(flow_run_id: Any) -> list[Any]:
         return c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
 
 
-def test_build_release_through_prefect(harness: str, tiny_city: Path, s3_server: str, tmp_path: Path,
+def test_build_release_through_prefect(prefect_harness: str, tiny_city: Path, s3_server: str, tmp_path: Path,
                                        monkeypatch: pytest.MonkeyPatch) -> None:
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey, LogFilter
 
@@ -156,10 +150,10 @@ def _cli_build(city: Path, out: Path, work: Path, api_url: str, *extra: str) -> 
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def test_resume_after_sigkill_recomputes_only_submaps_in_flight(harness: str, tiny_city: Path, tmp_path: Path) -> None:
+def test_resume_after_sigkill_recomputes_only_submaps_in_flight(prefect_harness: str, tiny_city: Path, tmp_path: Path) -> None:
     work, out = tmp_path / "work", tmp_path / "releases"
     reg_dir = work / "synthetic" / "seq01" / "registration"
-    proc = _cli_build(tiny_city, out, work, harness)
+    proc = _cli_build(tiny_city, out, work, prefect_harness)
     index = work / "synthetic" / "seq01" / "submaps" / "index.json"
     finished: set[str] = set()
     deadline = time.monotonic() + 600
@@ -178,7 +172,7 @@ def test_resume_after_sigkill_recomputes_only_submaps_in_flight(harness: str, ti
     n_submaps = len(yaml.safe_load(index.read_text()))
     assert 1 <= len(finished) < n_submaps, "the kill must land mid-registration"
 
-    again = _cli_build(tiny_city, out, work, harness)
+    again = _cli_build(tiny_city, out, work, prefect_harness)
     output = again.communicate(timeout=900)[0].decode()
     assert again.returncode == 0, output
     seq_run = _flow_runs("build-sequence")[0]
@@ -200,7 +194,7 @@ def test_resume_after_sigkill_recomputes_only_submaps_in_flight(harness: str, ti
     assert rows.get("registration") == f"{n_submaps - len(recomputed)}/{n_submaps}", output[-3000:]
 
 
-def test_flow_on_a_dask_local_cluster(harness: str, tiny_city: Path, tmp_path: Path) -> None:
+def test_flow_on_a_dask_local_cluster(prefect_harness: str, tiny_city: Path, tmp_path: Path) -> None:
     pytest.importorskip("prefect_dask")
     from distributed import LocalCluster
 
@@ -224,13 +218,13 @@ def test_flow_on_a_dask_local_cluster(harness: str, tiny_city: Path, tmp_path: P
     assert verify_release(release).ok
 
 
-def test_cli_build_stops_within_seconds_of_sigterm(harness: str, tiny_city: Path, tmp_path: Path) -> None:
+def test_cli_build_stops_within_seconds_of_sigterm(prefect_harness: str, tiny_city: Path, tmp_path: Path) -> None:
     """A worker cancelling a run, ``timeout`` or systemd send one SIGTERM: the build, its child
     processes included, is gone within seconds, keeps its finished stages and leaves no release folder."""
     import psutil
 
     work, out = tmp_path / "work", tmp_path / "releases"
-    proc = _cli_build(tiny_city, out, work, harness)
+    proc = _cli_build(tiny_city, out, work, prefect_harness)
     odometry = work / "synthetic" / "seq01" / "odometry"
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline and proc.poll() is None:
