@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _scene_frontend import Drive, SpinningLidar, make_street, offset_trajectory, scans, simulate_imu
 from scipy.spatial.transform import Rotation
 
 from agloc.chunks import join_chunks, plan_chunks
@@ -15,7 +16,6 @@ from agloc.odometry import OdometryResult, run_odometry
 from agloc.records import OdometryChunk, RelativePose
 from agloc.sensors import LidarScan
 from agloc.trajectory import Trajectory, invert_T
-from tests._scene_frontend import Drive, SpinningLidar, make_street, offset_trajectory, scans, simulate_imu
 
 
 def _straight(length_m: float, speed: float = 5.0, t0: float = 100.0) -> Trajectory:
