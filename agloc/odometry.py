@@ -45,6 +45,7 @@ from agloc.errors import AglocError, RegistrationError
 from agloc.io.atomic import save_npz_atomic
 from agloc.records import RelativePose
 from agloc.sensors import ImuData, LidarScan
+from agloc.stopping import check_stop
 from agloc.trajectory import Trajectory, invert_T
 
 log = logging.getLogger(__name__)
@@ -511,6 +512,7 @@ def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar:
     R_lidar_imu = invert_T(T_imu_lidar)[:3, :3]
 
     for scan in scans:
+        check_stop("odometry")  # a stop signal ends a chunk running in a task-runner thread promptly
         stamp = float(scan.stamp)
         pts_raw = np.asarray(scan.points_lidar, dtype=np.float64)
         if pts_raw.ndim != 2 or pts_raw.shape[1] != 3 or len(scan.time_offset) != len(pts_raw):

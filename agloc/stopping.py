@@ -81,14 +81,24 @@ def hard_exit(code: int) -> None:
 
 
 def install_stop_handler(deadline_s: float = 8.0) -> bool:
-    """Install the handlers for SIGTERM and SIGINT (main thread only); False when not possible."""
+    """Install the handler for SIGTERM and SIGINT (main thread only); False when not possible.
+
+    Call it again where another handler may have replaced it: Prefect's flow engine installs its own
+    SIGTERM handler for the outermost flow run, which raises ``TerminationSignal`` in the main
+    thread but does not reach work running in task-runner threads (the runner then joins them, so a
+    chunk of odometry ran on for its whole length). Installed over such a handler, ours does its part
+    (the stop flag that long loops check, the children, the deadline) and then calls that handler, so
+    the engine still records the run as crashed or cancelled.
+    """
     global _installed
-    if _installed:
-        return True
     if threading.current_thread() is not threading.main_thread():
         return False
+    previous = signal.getsignal(signal.SIGTERM)
+    if getattr(previous, "_agloc_stop_handler", False):
+        return True
+    chained = previous if callable(previous) else None
 
-    def handler(signum: int, _frame: FrameType | None) -> None:
+    def handler(signum: int, frame: FrameType | None) -> None:
         if _stopping.is_set():
             hard_exit(128 + signum)
         _stopping.set()
@@ -106,9 +116,23 @@ def install_stop_handler(deadline_s: float = 8.0) -> bool:
             terminate_children(keep_servers=True, grace_s=1.0)
         except Exception:  # noqa: BLE001 - stopping goes on whatever a child did
             log.debug("terminating children failed", exc_info=True)
+        if chained is not None and signum == signal.SIGTERM:
+            chained(signum, frame)  # Prefect's: raises its TerminationSignal
         raise KeyboardInterrupt(name)
 
+    handler._agloc_stop_handler = True  # type: ignore[attr-defined]
     signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
+    if not _installed:
+        signal.signal(signal.SIGINT, handler)
     _installed = True
     return True
+
+
+class StopRequestedError(RuntimeError):
+    """Raised by long loops (the odometry's sweeps) once a stop signal arrived."""
+
+
+def check_stop(what: str) -> None:
+    """Raise :class:`StopRequestedError` when a stop signal arrived; long loops call it between items."""
+    if _stopping.is_set():
+        raise StopRequestedError(f"{what}: stopped by a signal")

@@ -162,6 +162,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     """Build one sequence into ``release_dir`` (the stage graph of ``agloc.stages``); returns its
     summary, per-stage timings and accuracy."""
     install_log_redaction()
+    install_stop_handler()  # over Prefect's own SIGTERM handler: the stage threads see the stop too
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
     runner = PrefectRunner(ctx)
