@@ -169,7 +169,7 @@ def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], tmp
             flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[seq_runs[0].id])))}
         keys = ["synthetic-seq01-registration", "synthetic-seq01-report", "synthetic-seq01-tiles",
                 "release-0-1-0-summary", "release-0-1-0-sequences"]
-        stages = ["odometry", "als-features", "submaps", "registration", "package"]
+        stages = ["odometry-0", "als-features", "submaps", "registration", "package"]
         keys += [f"synthetic-seq01-{s}-progress" for s in stages]
         arts = c.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
     assert any(n.startswith("register seq01 submap") for n in names), names
