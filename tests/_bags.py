@@ -18,7 +18,7 @@ class BagBuilder:
     def __init__(self, ros2: bool = False) -> None:
         self.ros2 = ros2
         self.ts = typestore(ros2=ros2)
-        self.items: list[tuple[str, str, float, Any]] = []
+        self.items: list[tuple[str, str, float, Any, float | None]] = []
         self.T = self.ts.types
 
     # message builders -------------------------------------------------------------------------
@@ -117,11 +117,13 @@ class BagBuilder:
                                                           data=np.frombuffer(data, dtype=np.uint8))
 
     # collection --------------------------------------------------------------------------------
-    def add(self, topic: str, msgtype: str, stamp: float, msg: Any) -> None:
-        self.items.append((topic, msgtype, stamp, msg))
+    def add(self, topic: str, msgtype: str, stamp: float, msg: Any, recv: float | None = None) -> None:
+        """``recv``: the bag's receive (record) time, s; the stamp when None. Messages of one topic
+        must be added in receive order."""
+        self.items.append((topic, msgtype, stamp, msg, recv))
 
-    def add_raw(self, topic: str, msgtype: str, stamp: float, raw: bytes) -> None:
-        self.items.append((topic, msgtype, stamp, raw))
+    def add_raw(self, topic: str, msgtype: str, stamp: float, raw: bytes, recv: float | None = None) -> None:
+        self.items.append((topic, msgtype, stamp, raw, recv))
 
     def serialize(self, msg: Any, msgtype: str) -> bytes:
         if self.ros2:
@@ -140,12 +142,12 @@ class BagBuilder:
             writer = Writer1(path)
         conns: dict[tuple[str, str], Any] = {}
         with writer:
-            for topic, msgtype, stamp, msg in self.items:
+            for topic, msgtype, stamp, msg, recv in self.items:
                 key = (topic, msgtype)
                 if key not in conns:
                     conns[key] = writer.add_connection(topic, msgtype, typestore=self.ts)
                 raw = bytes(msg) if isinstance(msg, bytes | bytearray) else bytes(self.serialize(msg, msgtype))
                 if mutate is not None:
                     raw = mutate(topic, raw)
-                writer.write(conns[key], int(round(stamp * 1e9)), raw)
+                writer.write(conns[key], int(round((stamp if recv is None else recv) * 1e9)), raw)
         return path

@@ -524,3 +524,105 @@ def test_truncated_image_message_names_the_bag_and_topic(tmp_path: Path) -> None
         w.write(conn, int(T0 * 1e9), b"\x00\x01\x02\x03\x04")
     with pytest.raises(BagError, match=r"short\.bag.*image_raw.*too short for its header"):
         image_stamps(path, cam)
+
+
+# --------------------------------------------------------------------------------------------
+# windowed LiDAR reads (odometry chunks): the seek gives exactly the whole topic filtered by stamp
+
+_N_SWEEPS = 300  # 30 s at 10 Hz
+_LAGS = {  # receive (record) time of a sweep stamped s, relative to T0
+    "latency": lambda s, j: s + 0.1 + 0.05 * j,  # stamped at sweep start, received after its end
+    "clock offset": lambda s, j: s + 3600.12,  # recorded on a clock an hour ahead
+    "stamps ahead": lambda s, j: s - 7.0,  # stamped on a clock ahead of the recorder's
+    "lag shrinks": lambda s, j: s + 3.0 - 0.2 * s,  # 3 s to -3 s: the first seek lands too late
+}
+
+
+def _lagged_lidar_bag(path: Path, rng: np.random.Generator, livox: bool, ros2: bool,
+                      recv: Any) -> tuple[Path, Any]:
+    prof = get_profile("helmet" if livox else "urbannav")
+    b = BagBuilder(ros2=ros2)
+    jitter = rng.uniform(0.0, 1.0, _N_SWEEPS)
+    for k in range(_N_SWEEPS):
+        s = 0.1 * k
+        r = T0 + recv(s, jitter[k])
+        if livox:
+            xyz = rng.uniform(-20, 20, (12, 3)).astype(np.float32)
+            off = np.sort(rng.integers(0, 100_000_000, 12)).astype(np.uint32)
+            msg = b.livox(T0 + s, xyz, off, rng.integers(0, 4, 12))
+        else:
+            msg = b.pointcloud2(T0 + s, _velodyne_columns(rng, 40))
+        b.add(prof.lidar.topic, prof.lidar.msgtype, T0 + s, msg, recv=r)
+        b.add(prof.imu.topic, IMU, T0 + s, b.imu(T0 + s, (0.0, 0.0, 9.8), (0.0, 0.0, 0.0)), recv=r)
+    return b.write(path), prof.lidar
+
+
+def _assert_same_scans(got: list[Any], want: list[Any]) -> None:
+    assert [s.stamp for s in got] == [s.stamp for s in want]
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g.points_lidar, w.points_lidar)
+        np.testing.assert_array_equal(g.time_offset, w.time_offset)
+        np.testing.assert_array_equal(g.ring, w.ring)
+        np.testing.assert_array_equal(g.intensity, w.intensity)
+
+
+@pytest.mark.parametrize("ros2", [False, True])
+@pytest.mark.parametrize("livox", [False, True])
+def test_windowed_scans_equal_the_filtered_whole_topic(tmp_path: Path, rng: np.random.Generator, livox: bool,
+                                                       ros2: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """For receive times behind, ahead of and drifting against the header stamps, a read of a window
+    gives exactly the scans (stamps, points, times) of the whole topic filtered by header stamp, and
+    decodes only those; a window at the end reads far fewer than all messages."""
+    from agloc.io import rosbag
+
+    calls = {"header": 0, "decode": 0}
+
+    def counting(name: str, fn: Any) -> Any:
+        def wrapped(*a: Any, **k: Any) -> Any:
+            calls[name] += 1
+            return fn(*a, **k)
+        return wrapped
+
+    lags = _LAGS if not ros2 else {k: _LAGS[k] for k in ("latency", "lag shrinks")}  # (ROS2 opens slower)
+    for name, recv in lags.items():
+        path, lidar = _lagged_lidar_bag(tmp_path / f"{name.replace(' ', '_')}{'' if ros2 else '.bag'}", rng,
+                                        livox, ros2, recv)
+        full = list(iter_scans(path, lidar))
+        assert len(full) == _N_SWEEPS
+        t = [s.stamp for s in full]
+        windows = [(t[100], t[120]), (None, t[5]), (t[270], None), (T0 + 25.0, T0 + 31.0), (T0 - 5.0, T0 + 3.0),
+                   (T0 + 15.03, T0 + 15.07), (T0 + 40.0, T0 + 50.0), (t[-1], t[-1])]
+        for start, end in windows:
+            want = [s for s in full if (start is None or s.stamp >= start) and (end is None or s.stamp <= end)]
+            got = list(iter_scans(path, lidar, start=start, end=end))
+            _assert_same_scans(got, want)
+        _assert_same_scans(list(iter_scans(path, lidar, start=t[100], end=t[120], seek=False)), full[100:121])
+
+        with monkeypatch.context() as m:
+            m.setattr(rosbag, "_header_stamp", counting("header", rosbag._header_stamp))
+            m.setattr(rosbag, "decode_livox_custom", counting("decode", rosbag.decode_livox_custom))
+            m.setattr(rosbag, "decode_pointcloud2", counting("decode", rosbag.decode_pointcloud2))
+            for start, end, n in [(t[270], None, 30), (None, t[30], 31), (t[150], t[160], 11)]:
+                calls["header"] = calls["decode"] = 0
+                assert len(list(iter_scans(path, lidar, start=start, end=end))) == n
+                assert calls["decode"] == n, name
+                # guards of 2 s each side (20 sweeps) and a few seek probes: about n + 60, not 300
+                assert calls["header"] <= n + 80, (name, start, end, calls["header"])
+
+
+def test_windowed_read_stamp_step_back_and_outlier(tmp_path: Path, rng: np.random.Generator,
+                                                  caplog: pytest.LogCaptureFixture) -> None:
+    """Stamps that step back by more than the guard break the windowed read's assumption: it says so.
+    One sweep's wrong stamp (far past the window, inside it in receive order) does not end the read."""
+    lidar = get_profile("urbannav").lidar
+    b = BagBuilder()
+    for k in range(100):
+        s = T0 + 0.1 * k - (5.0 if k >= 60 else 0.0) + (100.0 if k == 53 else 0.0)  # a 5 s reset, one outlier
+        b.add(lidar.topic, PC2, s, b.pointcloud2(s, _velodyne_columns(rng, 20)), recv=T0 + 0.1 * k + 0.1)
+    path = b.write(tmp_path / "reset.bag")
+    with caplog.at_level("WARNING", logger="agloc.io.rosbag"):
+        got = list(iter_scans(path, lidar, start=T0 + 5.0, end=T0 + 6.0))
+    assert "header stamps step back" in caplog.text and "reset.bag" in caplog.text
+    want = [s for s in iter_scans(path, lidar) if T0 + 5.0 <= s.stamp <= T0 + 6.0]
+    _assert_same_scans(got, want)
+    assert [round(s.stamp - T0, 3) for s in got] == [5.0, 5.1, 5.2, 5.4, 5.5, 5.6, 5.7, 5.8, 5.9]

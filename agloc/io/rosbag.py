@@ -134,9 +134,12 @@ class _Bag:
             raise BagError(f"{self.where}: {role} topic {topic!r} has no messages")
         return conns
 
-    def messages(self, conns: list[Any], topic: str) -> Iterator[tuple[Any, int, bytes]]:
+    def messages(self, conns: list[Any], topic: str, start_ns: int | None = None,
+                 ) -> Iterator[tuple[Any, int, bytes]]:
+        """The messages of ``conns`` in receive-time order, from receive time ``start_ns`` (ns) on:
+        the readers skip what is before it by their index, without reading its data."""
         try:
-            yield from self.reader.messages(connections=conns)
+            yield from self.reader.messages(connections=conns, start=start_ns)
         except AglocError:
             raise
         except Exception as exc:
@@ -288,8 +291,98 @@ def _lidar_scan_from_fields(f: dict[str, np.ndarray], stamp: float, lidar: Lidar
                      intensity=inten_out, ring=ring_out)
 
 
+SEEK_GUARD_S = 2.0
+"""A windowed LiDAR read (``iter_scans`` with start/end) starts reading where the header stamps are
+at least this far before ``start`` and stops at the first stamps this far after ``end``. So it
+gives exactly the scans a read of the whole topic gives as long as the topic's header stamps, in
+receive order, never step back by more than this (a driver stamps its sweeps in order; 2 s is 20
+sweeps at 10 Hz, far more than a recorder's queue reorders)."""
+_SEEK_TRIES = 6
+_RUN = 3  # a seek point and the stop are each judged on this many consecutive stamps, not one outlier
+_PREFILTER_S = 1e-6  # the header bytes' stamp only skips a message this clearly outside the window
+
+
+def _first_messages(messages: Iterator[tuple[Any, int, bytes]], n: int) -> list[tuple[Any, int, bytes]]:
+    out: list[tuple[Any, int, bytes]] = []
+    try:
+        for m in messages:
+            out.append(m)
+            if len(out) >= n:
+                break
+    finally:
+        close = getattr(messages, "close", None)
+        if close is not None:
+            close()
+    return out
+
+
+def _seek_ns(bag: _Bag, conns: list[Any], topic: str, start: float, where: str) -> int | None:
+    """A receive time (int ns) from which reading ``topic`` misses no message with header stamp >=
+    ``start`` (under ``SEEK_GUARD_S``'s assumption); None: read from the topic's first message.
+
+    The receive (record) time and the header stamp differ by the transport's and driver's latency
+    (a sweep is stamped at its start and received after its end), by a clock offset (a bag recorded
+    on another machine's clock, a replayed bag) or not at all (a simulator). So the lag is measured
+    on the topic's first message, the reader seeks to ``start - 2 guards`` plus that lag, and the
+    messages found there must be stamped at least one guard before ``start``; if not (the lag
+    shrank: stamps run ahead of receive times), the seek steps back by what it missed and tries
+    again, and after a few tries reads from the top.
+    """
+    head = _first_messages(bag.messages(conns, topic), 1)
+    if not head:
+        return None
+    t0_ns = int(head[0][1])
+    s0 = _header_stamp(head[0][2], bag.ros2, where)
+    if s0 >= start - SEEK_GUARD_S:
+        return None  # the window begins within a guard of the topic's first message
+    guard_ns = int(round(SEEK_GUARD_S * 1e9))
+    seek = int(round((start - s0) * 1e9)) - 2 * guard_ns + t0_ns
+    for k in range(_SEEK_TRIES):
+        if seek <= t0_ns:
+            return None
+        found = _first_messages(bag.messages(conns, topic, start_ns=seek), _RUN)
+        if found:
+            s = max(_header_stamp(raw, bag.ros2, where) for _c, _t, raw in found)
+            if s < start - SEEK_GUARD_S:
+                return seek
+            seek -= int(round((s - start) * 1e9)) + 2 * guard_ns + k * guard_ns
+        else:  # nothing received after the seek: the window lies past the topic's end, or the lag shrank
+            seek -= (2 + k) * guard_ns
+    log.debug("%s: no seek point found for a read from %.3f s; reading from the first message", where, start)
+    return None
+
+
+def _window_messages(bag: _Bag, conns: list[Any], topic: str, start: float | None, end: float | None,
+                     where: str) -> Iterator[tuple[Any, bytes]]:
+    """(connection, raw) of the messages of ``topic`` that may have start <= header stamp <= end,
+    read from the seek point of ``start`` and up to the first run of header stamps a guard past
+    ``end`` (see ``SEEK_GUARD_S``; a run, so that one message's wrong stamp does not end the read).
+    The stamp is read from the message's first bytes (its std_msgs/Header), so a message outside
+    the window costs its read, not its deserialization or decode."""
+    seek = None if start is None else _seek_ns(bag, conns, topic, start, where)
+    lo = -np.inf if start is None else start - _PREFILTER_S
+    hi = np.inf if end is None else end + _PREFILTER_S
+    stop = np.inf if end is None else end + SEEK_GUARD_S
+    latest = -np.inf
+    warned = False
+    past = 0
+    for conn, _t, raw in bag.messages(conns, topic, start_ns=seek):
+        s = _header_stamp(raw, bag.ros2, where)
+        past = past + 1 if s > stop else 0
+        if past >= _RUN:
+            return  # receive order follows the stamps: nothing later is in the window
+        if s < latest - SEEK_GUARD_S and not warned:
+            warned = True
+            log.warning("%s: header stamps step back from %.3f to %.3f s in receive order; a read of a time "
+                        "window assumes steps back under %.0f s and may miss scans of this bag near the "
+                        "window's ends", where, latest, s, SEEK_GUARD_S)
+        latest = max(latest, s)
+        if lo <= s <= hi:
+            yield conn, raw
+
+
 def iter_scans(path: str | Path, lidar: LidarSensor, *, start: float | None = None, end: float | None = None,
-               report: StreamReport | None = None) -> Iterator[LidarScan]:
+               report: StreamReport | None = None, seek: bool = True) -> Iterator[LidarScan]:
     """Stream the LiDAR scans of ``lidar.topic`` with start <= header stamp <= end.
 
     PointCloud2 or Livox CustomMsg by ``lidar.msgtype``. Per-point time becomes seconds relative
@@ -297,6 +390,13 @@ def iter_scans(path: str | Path, lidar: LidarSensor, *, start: float | None = No
     ``time_relative``; Livox: ``timebase`` + ``offset_time`` when the timebase is within 1 s of the
     header stamp, else ``offset_time`` relative to the header). Dropped points are counted in
     ``report``.
+
+    With ``start``/``end`` (an odometry chunk's window) the read seeks: the bag's reader skips, by its
+    index, the messages received before the window's seek point, a message outside the window is
+    skipped by the stamp in its header bytes before it is deserialized or decoded, and the read ends a
+    guard after ``end`` (``SEEK_GUARD_S``: the scans are exactly those of the whole topic filtered by
+    header stamp while its stamps never step back by more). ``seek=False`` reads and decodes every
+    message from the topic's first, the reference the windowed read is tested and benchmarked against.
     """
     rep = report if report is not None else StreamReport()
     with _Bag(path) as bag:
@@ -305,7 +405,11 @@ def iter_scans(path: str | Path, lidar: LidarSensor, *, start: float | None = No
         conns = bag.connections(lidar.topic, [lidar.msgtype], "lidar")
         livox = lidar.msgtype != POINTCLOUD2
         wanted = {"x", "y", "z", lidar.time_field, "intensity", "reflectivity", "ring"}
-        for conn, _t, raw in bag.messages(conns, lidar.topic):
+        if seek and (start is not None or end is not None):
+            stream: Iterator[tuple[Any, bytes]] = _window_messages(bag, conns, lidar.topic, start, end, where)
+        else:
+            stream = ((conn, raw) for conn, _t, raw in bag.messages(conns, lidar.topic))
+        for conn, raw in stream:
             if livox:
                 cloud = decode_livox_custom(raw, cdr=bag.ros2, where=where)
                 stamp = cloud.stamp
