@@ -6,9 +6,16 @@ Mid360 CustomMsg scans, 400 Hz IMU) and times:
 * ``iter_scans`` on PointCloud2 (full path: deserialize, decode by offsets, time, NaN and range
   filter) next to the raw floor (rosbags reading the messages and deserializing them, no decode),
 * ``iter_scans`` on Livox CustomMsg (numpy decode of the serialized bytes),
-* ``read_imu`` (messages/s).
+* ``read_imu`` (messages/s),
+* odometry chunks' windows (``--windows``): a sequence cut at equal time into ``--chunks`` windows
+  overlapping by ``--overlap-s`` (chunk 0 from the top, the last to the end, as ``plan_chunks`` cuts
+  them), each read with ``iter_scans(start=, end=)`` as before (``seek=False``: every message from the
+  topic's first, decoded, filtered by stamp) and as now (seek), side by side: seconds from opening
+  to the first scan, seconds for the whole window, and a check that both give the same scans
+  (stamps and points). ``--bag`` reads a bag of your own (read only) with ``--profile``'s LiDAR.
 
 Usage: .venv/bin/python benchmarks/bench_bag.py [--scans 60] [--points 60000] [--imu-seconds 30]
+       .venv/bin/python benchmarks/bench_bag.py --windows --bag city/bags/seq01.bag [--chunks 4] [--overlap-s 6]
 """
 
 from __future__ import annotations
@@ -18,15 +25,17 @@ from agloc.runtime import configure_process
 configure_process()  # one OpenBLAS thread, as agloc's command line sets (before numpy loads)
 
 import argparse
+import hashlib
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from agloc.config import LidarSensor
 from agloc.io.msgdefs import typestore
 from agloc.io.pointcloud2 import pack_pointcloud2
-from agloc.io.rosbag import iter_scans, read_imu
+from agloc.io.rosbag import _Bag, _header_stamp, iter_scans, read_imu
 from agloc.profiles import get_profile
 
 T0 = 1621218775.0
@@ -101,13 +110,101 @@ def raw_floor(path: Path, topic: str) -> tuple[float, int]:
     return time.perf_counter() - t, n
 
 
+def _topic_span(path: Path, lidar: LidarSensor) -> tuple[float, float, int]:
+    """(first, last header stamp, message count) of the LiDAR topic, from its first and last message."""
+    with _Bag(path) as bag:
+        conns = bag.connections(lidar.topic, [lidar.msgtype], "lidar")
+        c0, t0, raw0 = next(iter(bag.messages(conns, lidar.topic)))
+        last_ns = max(int(c.owner.indexes[c.id][-1].time) for c in conns) if hasattr(conns[0].owner, "indexes") \
+            else None
+        last = raw0
+        for _c, _t, raw in bag.messages(conns, lidar.topic, start_ns=last_ns):
+            last = raw
+        n = sum(int(c.msgcount) for c in conns)
+        return _header_stamp(raw0, bag.ros2, ""), _header_stamp(last, bag.ros2, ""), n
+
+
+def chunk_windows(first: float, last: float, chunks: int, overlap_s: float) -> list[tuple[float | None, float | None]]:
+    """(start, end) header-stamp windows of ``chunks`` equal-time chunks, each after the first
+    starting ``overlap_s`` before its cut (None: from the top / to the end, as plan_chunks)."""
+    cuts = [first + (last - first) * k / chunks for k in range(1, chunks)]
+    out: list[tuple[float | None, float | None]] = [(None, cuts[0] if cuts else None)]
+    for k in range(1, chunks):
+        out.append((cuts[k - 1] - overlap_s, cuts[k] if k < chunks - 1 else None))
+    return out
+
+
+def _bytes_read() -> float:
+    """Bytes this process has read through read() so far (/proc/self/io rchar: page-cache hits
+    included, so the figure does not depend on what the cache holds); nan where there is no /proc."""
+    try:
+        for line in Path("/proc/self/io").read_text().splitlines():
+            if line.startswith("rchar:"):
+                return float(line.split()[1])
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _read_window(path: Path, lidar: LidarSensor, start: float | None, end: float | None,
+                 seek: bool) -> tuple[float, float, float, int, str]:
+    """(s to the first scan, s for the window, GB read, scans, digest of stamps and points) of one read."""
+    h = hashlib.sha256()
+    b0 = _bytes_read()
+    t = time.perf_counter()
+    first = float("nan")
+    n = 0
+    for scan in iter_scans(path, lidar, start=start, end=end, seek=seek):
+        if n == 0:
+            first = time.perf_counter() - t
+        n += 1
+        h.update(np.float64(scan.stamp).tobytes())
+        h.update(scan.points_lidar.tobytes())
+    return first, time.perf_counter() - t, (_bytes_read() - b0) / 1e9, n, h.hexdigest()[:12]
+
+
+def windows_benchmark(path: Path, lidar: LidarSensor, chunks: int, overlap_s: float) -> None:
+    first, last, n = _topic_span(path, lidar)
+    print(f"windows: {path} ({path.stat().st_size / 1e9:.2f} GB), {lidar.topic}: {n} scans over "
+          f"{last - first:.1f} s, {chunks} chunks at equal time, {overlap_s:.1f} s overlap")
+    t = time.perf_counter()  # one raw pass first, so both readers meet the same page cache
+    with _Bag(path) as bag:
+        raw_n = sum(1 for _ in bag.messages(bag.connections(lidar.topic, [lidar.msgtype], "lidar"), lidar.topic))
+    print(f"  raw read of the whole topic (rosbags, no deserialize): {time.perf_counter() - t:.2f} s, {raw_n} msgs")
+    print(f"  {'chunk':>5} {'window (s after first)':>24} {'scans':>6} | {'first scan: before':>18} {'after':>7} | "
+          f"{'window: before':>14} {'after':>7} | {'GB read: before':>15} {'after':>5} | same")
+    tot_b = tot_a = gb_b = gb_a = 0.0
+    firsts: list[tuple[float, float]] = []
+    for k, (lo, hi) in enumerate(chunk_windows(first, last, chunks, overlap_s)):
+        fb, wb, bb, nb, db = _read_window(path, lidar, lo, hi, seek=False)
+        fa, wa, ba, na, da = _read_window(path, lidar, lo, hi, seek=True)
+        if (nb, db) != (na, da):
+            raise SystemExit(f"chunk {k}: the seeking read gave {na} scans ({da}), the full read {nb} ({db})")
+        tot_b, tot_a, gb_b, gb_a = tot_b + wb, tot_a + wa, gb_b + bb, gb_a + ba
+        firsts.append((fb, fa))
+        span = f"{'top' if lo is None else f'{lo - first:.1f}'} - {'end' if hi is None else f'{hi - first:.1f}'}"
+        print(f"  {k:>5} {span:>24} {na:>6} | {fb:>16.2f} s {fa:>5.2f} s | {wb:>12.2f} s {wa:>5.2f} s | "
+              f"{bb:>15.2f} {ba:>5.2f} | yes")
+    fb, fa = firsts[-1]
+    print(f"  last chunk, opening to first scan: {fb:.2f} s -> {fa:.2f} s ({fb / fa:.1f}x); all windows: "
+          f"{tot_b:.1f} s -> {tot_a:.1f} s ({tot_b / tot_a:.2f}x), {gb_b:.2f} GB -> {gb_a:.2f} GB read")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scans", type=int, default=60)
     ap.add_argument("--points", type=int, default=60000)
     ap.add_argument("--livox-scans", type=int, default=60)
     ap.add_argument("--imu-seconds", type=float, default=30.0)
+    ap.add_argument("--windows", action="store_true", help="time odometry chunks' windows, before and after the seek")
+    ap.add_argument("--bag", type=Path, help="with --windows: a bag of your own (read only) instead of a test bag")
+    ap.add_argument("--profile", default="urbannav", help="with --bag: the sensor profile whose LiDAR topic is read")
+    ap.add_argument("--chunks", type=int, default=4)
+    ap.add_argument("--overlap-s", type=float, default=6.0)
     a = ap.parse_args()
+    if a.windows and a.bag is not None:
+        windows_benchmark(a.bag, get_profile(a.profile).lidar, a.chunks, a.overlap_s)
+        return
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench.bag"
         t = time.perf_counter()
@@ -140,6 +237,8 @@ def main() -> None:
         dt = time.perf_counter() - t
         print(f"read_imu: {len(d_imu) / dt:10.0f} msg/s  ({len(d_imu)} samples, {len(d_imu) / 400:.0f} s at 400 Hz) "
               f"[{dt:.2f} s]")
+        if a.windows:
+            windows_benchmark(path, lidar, a.chunks, a.overlap_s)
 
 
 if __name__ == "__main__":
