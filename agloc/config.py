@@ -24,7 +24,7 @@ from pydantic import (
 )
 
 from agloc.errors import ConfigError
-from agloc.profiles import PROFILES
+from agloc.profiles import PLATFORM_PROCESSING, PROFILES
 from agloc.sensor_models import (  # noqa: F401 - the sensor models belong to the city file's vocabulary
     GAP_PERIODS,
     IDENTITY,
@@ -201,6 +201,14 @@ class RegistrationParams(_Model):
                                              description="LAS classes never kept as 'other' (vegetation, noise)")
     region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")
     region_margin_m: float = Field(30.0, ge=0, description="margin read around a streaming region, m")
+    store_cell_m: float = Field(10.0, gt=0, description="plan cell of the ALS points and features on disk "
+                                "(agloc.als_cells); a multiple of every registration voxel, so windows cut none, m")
+    target_margin_m: float = Field(20.0, ge=0, description="a submap's ALS target holds the features within this "
+                                   "of its points' cells (above the coarsest correspondence distance plus the "
+                                   "coarse starts), m")
+    target_max_points: int = Field(2_000_000, ge=1000, description="features a registration target window holds "
+                                   "at most: neighbouring submaps share a window up to this size, which bounds a "
+                                   "worker's memory whatever the city's size")
     # -- registration (agloc.registration)
     voxel_schedule_m: list[float] = Field(default_factory=lambda: [2.0, 1.0, 0.5],
                                           description="coarse-to-fine voxel sizes, m")
@@ -232,6 +240,15 @@ class RegistrationParams(_Model):
                                        "eigenvalues on one scale, m")
     degenerate_shrink: float = Field(0.01, gt=0, le=1, description="weak-direction information is multiplied by this")
     num_threads: int = Field(2, ge=1, description="GICP threads")
+
+    @model_validator(mode="after")
+    def _cell_holds_whole_voxels(self) -> RegistrationParams:
+        for v in [*self.voxel_schedule_m, min(self.voxel_schedule_m, default=1.0) / 2, 1.0]:
+            q = self.store_cell_m / v
+            if v > 0 and abs(q - round(q)) > 1e-9 * max(q, 1.0):
+                raise ValueError(f"store_cell_m {self.store_cell_m} must be a multiple of every registration voxel "
+                                 f"(voxel_schedule_m, half the finest, 1 m): {v} does not divide it")
+        return self
 
     @model_validator(mode="after")
     def _same_length(self) -> RegistrationParams:
@@ -288,7 +305,14 @@ class GraphParams(_Model):
                                             "information is multiplied by this: overlapping submaps share keyframes "
                                             "and the ALS's own errors are correlated over tens of metres, so the "
                                             "priors are not independent (at 1 the released sigmas covered 57 % of "
-                                            "the errors at 2 sigma on a tactical-IMU city; benchmarks/bench_accuracy.py)")
+                                            "the errors at 2 sigma on a tactical-IMU city; benchmarks/bench_accuracy.py); "
+                                            "0.12 on a vehicle, 0.25 on a helmet (sensors.platform, "
+                                            "agloc.profiles.PLATFORM_PROCESSING) unless set here")
+    odometry_information_scale: float = Field(1.0, gt=0, le=1e4, description="the odometry edges' information "
+                                              "(the GICP Hessian's shape at the OdometryParams min_sigma scale) is "
+                                              "multiplied by this: 1 on a vehicle, 64 on a helmet (sensors.platform, "
+                                              "agloc.profiles.PLATFORM_PROCESSING: a walker's odometry errs 0.06-0.23 of "
+                                              "the min_sigma model at every lag from 1 to 50 keyframes) unless set here")
     odometry_noise: Literal["scan_to_map", "increments"] = Field(
         "scan_to_map", description="how the odometry edges' errors are modelled: scan_to_map (each keyframe's "
         "own registration error plus a slow drift of the local map: a chain of odometry poses beside the states, "
@@ -405,6 +429,21 @@ class CityConfig(_Model):
         if not crs.is_projected and not (crs.sub_crs_list and crs.sub_crs_list[0].is_projected):
             raise ValueError(f"CRS {v!r} is not projected; ALS tiles need a projected CRS in metres or feet")
         return v
+
+    @model_validator(mode="after")
+    def _platform_defaults(self) -> CityConfig:
+        """Fill the processing fields the city file leaves unset from its platform's defaults
+        (``agloc.profiles.PLATFORM_PROCESSING``: a helmet's odometry and ALS weights differ from a
+        vehicle's); a value given in the file always wins, and ``agloc config show`` prints the result."""
+        update = {}
+        for section, values in PLATFORM_PROCESSING.get(self.sensors.platform, {}).items():
+            params = getattr(self.processing, section)
+            unset = {k: v for k, v in values.items() if k not in params.model_fields_set}
+            if unset:
+                update[section] = params.model_copy(update=unset)
+        if update:  # copies: a ProcessingParams handed in by the caller is left as it was
+            object.__setattr__(self, "processing", self.processing.model_copy(update=update))
+        return self
 
     @model_validator(mode="after")
     def _unique_sequences(self) -> CityConfig:

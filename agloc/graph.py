@@ -648,12 +648,16 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
             counts["imu"] += 1
             touched[k] = touched[k + 1] = True
 
+    # the odometry's information comes from the GICP Hessian at a fixed scale; the platform sets how
+    # sure that scale is (GraphParams.odometry_information_scale, agloc.profiles.PLATFORM_PROCESSING)
+    odometry = [RelativePose(e.i, e.j, e.T_i_j, np.asarray(e.information, dtype=np.float64)
+                             * params.odometry_information_scale) for e in inputs.odometry]
     if params.use_odometry and params.odometry_noise == "scan_to_map":
-        _add_scan_to_map_odometry(graph, values, inputs.odometry, T_init_body, T_imu_lidar, to_body_info,
+        _add_scan_to_map_odometry(graph, values, odometry, T_init_body, T_imu_lidar, to_body_info,
                                   (params.odometry_drift_rotation, params.odometry_drift_translation), counts,
                                   touched)
     elif params.use_odometry:
-        for e in inputs.odometry:
+        for e in odometry:
             i, j = int(e.i), int(e.j)
             T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
             model = _information_model(to_body_info(e.information), f"odometry edge ({i}, {j})")

@@ -99,6 +99,32 @@ HELMET = SensorProfile(
 PROFILES: dict[str, SensorProfile] = {p.name: p for p in (URBANNAV, URBANLOCO, HELMET)}
 """Registry of built-in profiles by name."""
 
+PLATFORM_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
+    "vehicle": {},
+    "helmet": {"graph": {"odometry_information_scale": 64.0, "aerial_information_scale": 0.25}},
+}
+"""Processing defaults that depend on what carries the sensors (``sensors.platform``), by section of
+``processing``; a city file's own value for a field always wins (``agloc.config.CityConfig``).
+
+Why the helmet differs, measured against the truth of the synthetic cities of
+``benchmarks/bench_accuracy.py`` (README, "Accuracy across platforms"): a walker at 1.3 m/s gives
+the odometry ~8 sweeps per 1 m keyframe, each moving 0.13 m, against ~2.5 sweeps of 0.44 m on a
+vehicle at 4.4 m/s, so the scan-to-map registration works against a denser local map with less
+motion inside each sweep. Over 1 to 50 keyframes the helmet odometry's relative-pose error is
+0.06-0.23 (median ~0.1) of the graph's model of it (``OdometryParams.min_sigma_translation_m`` /
+``min_sigma_rotation_deg`` on the GICP Hessian's shape, plus the scan-to-map drift share), at every
+lag, on the 200 m and 600 m walks; a vehicle's is 0.1-0.75 at one keyframe and 0.4-1.5 at 50 (the
+model is right where the graph needs it). ``odometry_information_scale`` 64 puts the helmet's
+odometry sigmas at 1/8 of the model. The ALS priors err like a vehicle's (600 m walk: 10.5 / 8.1 mm
+per horizontal axis, neighbouring priors correlated 0.45-0.59; vehicles 9-12.9 mm, 0.25-0.61), but
+with an odometry that holds the walk rigid the position sigma is the ALS priors' alone: one by one
+their registration information fits their errors at a scale of 0.67, which shrunk for the
+correlation between priors (/ (1 + 2 x the summed lag correlations, 0.5-0.85)) is 0.25-0.35; 0.25
+was picked on the 600 m walk (0.2: 99.8 % of its image positions within 2 sigma, 0.25: 97.8 %,
+0.3: 93.1 %). On a vehicle the aerial scale 0.12 also absorbs the odometry drift its model
+under-states at 50 keyframes.
+"""
+
 
 def get_profile(name: str) -> SensorProfile:
     """A copy of a built-in profile, so callers may modify it freely."""

@@ -75,3 +75,44 @@ def test_scan_to_map_odometry_rejects_a_bad_edge_information() -> None:
     inputs.odometry[2] = RelativePose(2, 3, np.eye(4), np.zeros((6, 6)))
     with pytest.raises(GraphError, match=r"odometry edge \(2, 3\)"):
         optimize(inputs, GraphParams(use_imu=False, use_gnss=False))
+
+
+@pytest.mark.parametrize("noise", ["scan_to_map", "increments"])
+def test_odometry_information_scale_divides_the_odometry_covariance(noise: str) -> None:
+    K, n, s = 21, 20, 16.0
+    inputs, _ = _still_chain(K, (1e-4, 0.004))
+    p = GraphParams(use_imu=False, use_gnss=False, odometry_noise=noise, aerial_information_scale=1.0)  # type: ignore[arg-type]
+    one = optimize(inputs, p)
+    sure = optimize(inputs, p.model_copy(update={"odometry_information_scale": s}))
+    assert one.covariance is not None and sure.covariance is not None
+    # the first keyframe is held by the (sure) prior: every marginal is the odometry's, 1/s of it
+    np.testing.assert_allclose(np.diag(sure.covariance[n]), np.diag(one.covariance[n]) / s, rtol=0.02)
+    assert sure.sigma_position_m[n] == pytest.approx(one.sigma_position_m[n] / np.sqrt(s), rel=0.01)
+    np.testing.assert_allclose(inputs.odometry[0].information[3, 3], 0.004**-2)  # the inputs are left as they were
+
+
+def test_platform_sets_the_odometry_and_aerial_weights_unless_the_city_does() -> None:
+    from pathlib import Path
+
+    import yaml
+
+    from agloc.config import city_from_dict, dump_city
+    from agloc.profiles import PLATFORM_PROCESSING
+
+    cities = Path(__file__).resolve().parents[1] / "cities"
+    helmet = yaml.safe_load((cities / "wuhan.yaml").read_text())
+    vehicle = yaml.safe_load((cities / "sanfrancisco.yaml").read_text())
+    want = PLATFORM_PROCESSING["helmet"]["graph"]
+    g = city_from_dict(helmet).processing.graph
+    assert (g.odometry_information_scale, g.aerial_information_scale) == (want["odometry_information_scale"],
+                                                                          want["aerial_information_scale"])
+    assert want["odometry_information_scale"] > 1.0 and want["aerial_information_scale"] != GraphParams().aerial_information_scale
+    v = city_from_dict(vehicle).processing.graph
+    assert (v.odometry_information_scale, v.aerial_information_scale) == (1.0, GraphParams().aerial_information_scale)
+    # a value in the city file wins over the platform's; the others still come from the platform
+    helmet.setdefault("processing", {}).setdefault("graph", {})["aerial_information_scale"] = 0.12
+    cfg = city_from_dict(helmet)
+    assert cfg.processing.graph.aerial_information_scale == 0.12
+    assert cfg.processing.graph.odometry_information_scale == want["odometry_information_scale"]
+    # `agloc config show` prints the values in use, and reading them back changes nothing
+    assert city_from_dict(yaml.safe_load(dump_city(cfg))).model_dump() == cfg.model_dump()
