@@ -35,6 +35,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from agloc.als_cells import CellStore, CellStoreWriter
 from agloc.config import RegistrationParams
 from agloc.errors import AglocError, TileError
 from agloc.features import eigen_features
@@ -79,6 +80,11 @@ class AlsFeatures:
     def counts(self) -> dict[str, int]:
         """Number of points of each kind, by name."""
         return {name: int(np.count_nonzero(self.kind == k)) for k, name in KIND_NAMES.items()}
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The arrays by column name of a feature cell store (:data:`FEATURE_COLUMNS`)."""
+        return {"points": self.points, "normals": self.normals.astype(np.float32), "kind": self.kind.astype(np.uint8),
+                "weight": self.weight.astype(np.float32)}
 
     @staticmethod
     def concatenate(parts: Iterable[AlsFeatures]) -> AlsFeatures:
@@ -505,6 +511,22 @@ def extract_als_features_streaming(
                 yield part
     finally:
         ex.shutdown(wait=True, cancel_futures=True)
+
+
+FEATURE_COLUMNS: dict[str, tuple[str, int]] = {"points": ("f8", 3), "normals": ("f4", 3), "kind": ("u1", 0),
+                                               "weight": ("f4", 0)}
+"""Columns of a feature cell store (``agloc.als_cells``), as (dtype, width)."""
+
+
+def feature_store_writer(folder: str | Path, cell_m: float, spacing_m: float) -> CellStoreWriter:
+    """A cell store for features, written part by part (a streaming region each)."""
+    return CellStoreWriter(folder, cell_m, FEATURE_COLUMNS, xy_column="points", attrs={"spacing_m": float(spacing_m)})
+
+
+def features_of_cells(store: CellStore, keys: np.ndarray | list[int]) -> AlsFeatures:
+    """The features stored in the cells ``keys`` of a feature cell store."""
+    c = store.read_cells(keys)
+    return AlsFeatures(c["points"], c["normals"], c["kind"], c["weight"], float(store.attrs.get("spacing_m", 0.0)))
 
 
 def save_features(features: AlsFeatures, path: str | Path) -> Path:

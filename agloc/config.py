@@ -201,6 +201,14 @@ class RegistrationParams(_Model):
                                              description="LAS classes never kept as 'other' (vegetation, noise)")
     region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")
     region_margin_m: float = Field(30.0, ge=0, description="margin read around a streaming region, m")
+    store_cell_m: float = Field(10.0, gt=0, description="plan cell of the ALS points and features on disk "
+                                "(agloc.als_cells); a multiple of every registration voxel, so windows cut none, m")
+    target_margin_m: float = Field(20.0, ge=0, description="a submap's ALS target holds the features within this "
+                                   "of its points' cells (above the coarsest correspondence distance plus the "
+                                   "coarse starts), m")
+    target_max_points: int = Field(2_000_000, ge=1000, description="features a registration target window holds "
+                                   "at most: neighbouring submaps share a window up to this size, which bounds a "
+                                   "worker's memory whatever the city's size")
     # -- registration (agloc.registration)
     voxel_schedule_m: list[float] = Field(default_factory=lambda: [2.0, 1.0, 0.5],
                                           description="coarse-to-fine voxel sizes, m")
@@ -232,6 +240,15 @@ class RegistrationParams(_Model):
                                        "eigenvalues on one scale, m")
     degenerate_shrink: float = Field(0.01, gt=0, le=1, description="weak-direction information is multiplied by this")
     num_threads: int = Field(2, ge=1, description="GICP threads")
+
+    @model_validator(mode="after")
+    def _cell_holds_whole_voxels(self) -> RegistrationParams:
+        for v in [*self.voxel_schedule_m, min(self.voxel_schedule_m, default=1.0) / 2, 1.0]:
+            q = self.store_cell_m / v
+            if v > 0 and abs(q - round(q)) > 1e-9 * max(q, 1.0):
+                raise ValueError(f"store_cell_m {self.store_cell_m} must be a multiple of every registration voxel "
+                                 f"(voxel_schedule_m, half the finest, 1 m): {v} does not divide it")
+        return self
 
     @model_validator(mode="after")
     def _same_length(self) -> RegistrationParams:

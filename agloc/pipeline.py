@@ -16,6 +16,7 @@ import logging
 import os
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
@@ -220,6 +221,7 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     its index entry (point count, footprint: a wrong CRS is caught here), keep the corridor around
     the trajectory, and extract the registration features. Progress: reading the tiles is the
     first 40 %, the features (one call in a worker process) the rest."""
+    from agloc.als_cells import CellStoreWriter
     from agloc.tiles import read_tile
 
     cfg, w = ctx.city, ctx.layout
@@ -228,32 +230,27 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     entries = {t.id: t for t in index.tiles}
     traj = load_initial(ctx)
     corridor = _corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
-    pts: list[np.ndarray] = []
-    cls: list[np.ndarray] = []
-    extra: dict[str, list[np.ndarray]] = {"intensity": [], "return_number": [], "number_of_returns": []}
-    for k, (tile_id, path) in enumerate(sorted(tiles_fetched)):
-        progress(0.4 * k / max(1, len(tiles_fetched)), f"reading tile {k + 1}/{len(tiles_fetched)}")
-        if tile_id not in entries:
-            raise AglocError(f"{path}: tile {tile_id!r} is no longer in the index {index.source}")
-        cloud = read_tile(entries[tile_id], path, ctx.frame, index.crs, crs_fallback=cfg.als.tile_crs or cfg.crs)
-        keep = corridor(cloud.points_enu[:, :2])
-        pts.append(cloud.points_enu[keep])
-        cls.append(cloud.classification[keep])
-        n_keep = int(np.count_nonzero(keep))
-        for name, parts in extra.items():
-            col = getattr(cloud, name)
-            parts.append(col[keep] if col is not None else np.zeros(n_keep, np.uint16 if name == "intensity"
-                                                                       else np.uint8))
-    if not pts or sum(len(p) for p in pts) == 0:
-        raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies within {cfg.als.buffer_m} m "
-                         f"of the trajectory of {ctx.sequence}")
-    points = np.concatenate(pts)
-    classification = np.concatenate(cls)
-    n_points = len(points)
-    # intensity and returns travel to the released patches (the features use points and classes only)
-    save_npz_atomic(w.als_points, points_enu=points, classification=classification,
-                    **{name: np.concatenate(parts) for name, parts in extra.items()})
-    del pts, cls, points, classification, extra
+    # a tile at a time into the cell store: the corridor is never held whole (agloc.als_cells)
+    with CellStoreWriter(w.als_points.parent, cfg.processing.registration.store_cell_m, ALS_POINT_COLUMNS,
+                         xy_column="points_enu") as store:
+        for k, (tile_id, path) in enumerate(sorted(tiles_fetched)):
+            progress(0.4 * k / max(1, len(tiles_fetched)), f"reading tile {k + 1}/{len(tiles_fetched)}")
+            if tile_id not in entries:
+                raise AglocError(f"{path}: tile {tile_id!r} is no longer in the index {index.source}")
+            cloud = read_tile(entries[tile_id], path, ctx.frame, index.crs, crs_fallback=cfg.als.tile_crs or cfg.crs)
+            keep = corridor(cloud.points_enu[:, :2])
+            n_keep = int(np.count_nonzero(keep))
+            part = {"points_enu": cloud.points_enu[keep], "classification": cloud.classification[keep]}
+            for name in ("intensity", "return_number", "number_of_returns"):
+                col = getattr(cloud, name)
+                # intensity and returns travel to the released patches (the features use points and classes)
+                part[name] = col[keep] if col is not None else np.zeros(n_keep, ALS_POINT_COLUMNS[name][0])
+            store.add(part)
+            del cloud, part
+        n_points = store.n_rows
+        if n_points == 0:
+            raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies within {cfg.als.buffer_m} m "
+                             f"of the trajectory of {ctx.sequence}")
     job = (str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
            tuple(int(c) for c in cfg.als.ground_classes), cfg.processing.registration.model_dump_json())
     progress(0.4, f"roof, façade and ground features of {n_points} points")
@@ -264,19 +261,41 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     return summary
 
 
-def _features_job(als_npz: str, features_npz: str, spacing_m: float, ground_classes: tuple[int, ...],
+ALS_POINT_COLUMNS: dict[str, tuple[str, int]] = {
+    "points_enu": ("f8", 3), "classification": ("u1", 0), "intensity": ("u2", 0), "return_number": ("u1", 0),
+    "number_of_returns": ("u1", 0)}
+"""The corridor's ALS columns in its cell store (dtype, width)."""
+
+
+def _features_job(als_index: str, features_index: str, spacing_m: float, ground_classes: tuple[int, ...],
                   params_json: str) -> dict[str, int]:
-    """ALS features from ``als_npz`` into ``features_npz``; the feature counts."""
-    from agloc.als_features import extract_als_features, save_features
+    """ALS features of the corridor's cell store, region by region (``extract_als_features_streaming``:
+    memory bounded by one region and its margin), into the features' cell store; the feature counts."""
+    from agloc.als_cells import CellStore
+    from agloc.als_features import extract_als_features_streaming, feature_store_writer
     from agloc.config import RegistrationParams
 
-    with np.load(als_npz) as d:
-        points, classification = d["points_enu"], d["classification"]
-    feats = extract_als_features(points, classification, spacing_m=spacing_m, ground_classes=ground_classes,
-                                 params=RegistrationParams.model_validate_json(params_json))
-    save_features(feats, features_npz)
-    return {"feature_points": int(len(feats.points)), "facade_points": int(np.sum(feats.kind == 2)),
-            "roof_points": int(np.sum(feats.kind == 1))}
+    params = RegistrationParams.model_validate_json(params_json)
+    als = CellStore(als_index)
+    c = als.cell_m
+    x0, y0, x1, y1 = als.bounds
+    # region cores on multiples of the cell size, so each stored feature cell lies in one region
+    bounds = (np.floor(x0 / c) * c, np.floor(y0 / c) * c, (np.floor(x1 / c) + 1) * c, (np.floor(y1 / c) + 1) * c)
+
+    def read_region(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+        cols = als.read_box(b, names=("points_enu", "classification"))
+        return cols["points_enu"], cols["classification"]
+
+    counts = {"feature_points": 0, "facade_points": 0, "roof_points": 0}
+    with feature_store_writer(Path(features_index).parent, c, spacing_m) as out:
+        for part in extract_als_features_streaming(read_region, bounds, spacing_m=spacing_m,
+                                                   ground_classes=ground_classes, params=params, workers=1):
+            out.add(part.columns())
+            n = part.counts()
+            counts["feature_points"] += len(part)
+            counts["facade_points"] += n["facade"]
+            counts["roof_points"] += n["roof"]
+    return counts
 
 
 def _features_in_process(job: tuple[str, str, float, tuple[int, ...], str]) -> dict[str, int]:
@@ -472,45 +491,105 @@ def load_submaps(ctx: SequenceContext) -> list[SubmapRecord]:
 # Stage 4: per-submap registration, loops
 
 
-_TARGET_CACHE: dict[str, Any] = {}
+_TARGET_CACHE: OrderedDict[tuple[str, bytes], Any] = OrderedDict()
+_WINDOWS: dict[str, dict[int, np.ndarray]] = {}
 _TARGET_LOCK = threading.Lock()
+_TARGETS_KEPT = 3
+"""Prepared windows a process keeps: registration threads on neighbouring windows share them, and two
+sequences built at once in one process each keep theirs."""
 
 
-def _target(ctx: SequenceContext) -> Any:
-    """The ALS target, prepared once per process and shared by its threads.
+def _store_stamp(path: Path) -> str:
+    return f"{path}:{os.path.getmtime(path)}"
 
-    The lock matters: a thread pool starts all its registrations at once, and each preparing its own
-    copy of a 1 km target (~1.4 GB) exhausted the machine's memory.
+
+def target_windows(ctx: SequenceContext) -> dict[int, np.ndarray]:
+    """Submap id -> the feature cells (sorted keys) of the ALS target it registers against.
+
+    A submap needs the cells its points cover (at its prior pose) and ``target_margin_m`` around
+    them; consecutive submaps share a window while the union holds at most ``target_max_points``
+    features (``agloc.als_cells.plan_windows``). Deterministic, so every worker of a build computes
+    the same windows and reuses a prepared one for the neighbouring submaps it gets. Cached per
+    process for the submaps and features files of the moment.
     """
-    from agloc.als_features import load_features
+    from agloc.als_cells import CellStore, plan_windows, points_cells
+
+    p = ctx.city.processing.registration
+    stamp = f"{_store_stamp(ctx.layout.als_features)}|{_store_stamp(ctx.layout.submap_index)}"
+    with _TARGET_LOCK:
+        if stamp in _WINDOWS:
+            return _WINDOWS[stamp]
+    store = CellStore(ctx.layout.als_features)
+    needs = []
+    subs = load_submaps(ctx)
+    for sub in subs:
+        with np.load(sub.path) as d:
+            pts = d["points_anchor"].astype(np.float64)
+        pts_map = pts @ sub.T_map_anchor[:3, :3].T + sub.T_map_anchor[:3, 3]
+        needs.append(points_cells(pts_map[:, :2], store.cell_m, p.target_margin_m))
+    windows = plan_windows(needs, store.cell_counts(), p.target_max_points)
+    out = {sub.id: w for sub, w in zip(subs, windows, strict=True)}
+    with _TARGET_LOCK:
+        _WINDOWS.clear()
+        _WINDOWS[stamp] = out
+    return out
+
+
+def _target(ctx: SequenceContext, window: np.ndarray) -> Any:
+    """The ALS target of one window of feature cells, prepared once per process and shared by its
+    threads (the last ``_TARGETS_KEPT`` windows are kept).
+
+    The lock matters: a thread pool starts its registrations at once, and each preparing its own
+    copy of a target exhausted the machine's memory when the target was the whole corridor.
+    """
+    from agloc.als_cells import CellStore
+    from agloc.als_features import features_of_cells
     from agloc.registration import prepare_target
 
-    key = str(ctx.layout.als_features)
-    stamp = f"{key}:{os.path.getmtime(key)}"
+    key = (_store_stamp(ctx.layout.als_features), np.asarray(window, dtype=np.int64).tobytes())
     with _TARGET_LOCK:
-        if stamp not in _TARGET_CACHE:
-            _TARGET_CACHE.clear()
-            _TARGET_CACHE[stamp] = prepare_target(load_features(key), ctx.city.processing.registration)
-        return _TARGET_CACHE[stamp]
+        if key in _TARGET_CACHE:
+            _TARGET_CACHE.move_to_end(key)
+            return _TARGET_CACHE[key]
+        target = prepare_target(features_of_cells(CellStore(ctx.layout.als_features), window),
+                                ctx.city.processing.registration)
+        _TARGET_CACHE[key] = target
+        while len(_TARGET_CACHE) > _TARGETS_KEPT:
+            _TARGET_CACHE.popitem(last=False)
+        return target
+
+
+def clear_targets() -> None:
+    """Drop this process's prepared targets and windows (a sequence's registrations are done)."""
+    with _TARGET_LOCK:
+        _TARGET_CACHE.clear()
+        _WINDOWS.clear()
 
 
 def warm_target(ctx: SequenceContext) -> dict[str, Any]:
-    """Prepare this process's ALS target now (downsampling, covariances, KD-trees of every level:
-    ~8 s on 1 km), so that a build can do it beside the submap stage instead of in its first
-    registration."""
+    """Read the feature store's index and cell counts now, beside the submap stage: the windows'
+    targets are prepared by the registrations that need them (``target_windows``)."""
+    from agloc.als_cells import CellStore
+
     t0 = time.perf_counter()
-    target = _target(ctx)
-    return {"target_points": int(len(target.features)), "time_s": time.perf_counter() - t0}
+    store = CellStore(ctx.layout.als_features)
+    counts = store.cell_counts()
+    return {"target_points": int(store.n_rows), "cells": len(counts), "time_s": time.perf_counter() - t0}
 
 
 def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationRecord:
-    """Register one submap to the ALS; the result (accepted or not, with reason) is written as JSON."""
+    """Register one submap to the ALS window around it; the result (accepted or not, with reason) is
+    written as JSON."""
     from agloc.registration import register_submap
 
+    windows = target_windows(ctx)
+    if submap.id not in windows:
+        raise AglocError(f"{ctx.layout.submap_index}: submap {submap.id} is not among the sequence's submaps; "
+                         "run the submap stage again")
     d = np.load(submap.path)
     ground = d["ground"] if "ground" in d.files else None
     res = register_submap(d["points_anchor"].astype(np.float64), submap.T_map_anchor,
-                          _target(ctx), ctx.city.processing.registration, ground_mask=ground)
+                          _target(ctx, windows[submap.id]), ctx.city.processing.registration, ground_mask=ground)
     rec = RegistrationRecord.from_json({"submap": submap.id, "anchor": submap.anchor, **res.to_dict()})
     write_json_atomic(ctx.layout.registration_record(submap.id), rec.to_json())
     return rec
@@ -718,16 +797,17 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
         quality = (np.asarray(iq["flagged"], dtype=bool)[j], [iq["spans"][k] for k in j])
         spans = {"spans": qdoc["spans"], "accuracy_bar": qdoc["bar"]}
     gnss_prior = _gnss_prior(ctx, stamps)
-    als = np.load(ctx.layout.als_points)
+    from agloc.als_cells import CellStore
+
+    als = CellStore(ctx.layout.als_points).read_all()
     images = _counted(rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps)), len(stamps), progress,
                       "image")
     summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
                                images=images, als_points_enu=als["points_enu"],
                                als_classification=als["classification"], gnss_prior_enu=gnss_prior,
                                quality=quality, spans=spans,
-                               # an als.npz of an older build has no such columns: zeros in the patches
-                               **{f"als_{name}": als[name] for name in ("intensity", "return_number",
-                                                                        "number_of_returns") if name in als.files})
+                               als_intensity=als["intensity"], als_return_number=als["return_number"],
+                               als_number_of_returns=als["number_of_returns"])
     progress(1.0, f"{len(stamps)} images packaged")
     return summary if isinstance(summary, dict) else summary.to_dict()
 

@@ -242,6 +242,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     """Every stage of one sequence, in the declared order, on ``runner``."""
     from agloc.download import city_fetch_options
     from agloc.loops import clear_cache as clear_loop_cache
+    from agloc.pipeline import clear_targets
 
     ctx.ensure_generation()
     city = ctx.city
@@ -281,6 +282,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         if warm is not None:
             warm.result()
         regs = runner.map("register_submap", {"submap": subs}, {"ctx": ctx}, "submaps registered")
+        clear_targets()  # this process's prepared ALS windows (bounded LRU)
 
     loops: list[Any] = []
     with _timed(timings, scope, "loops"):

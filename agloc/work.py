@@ -15,7 +15,7 @@ Work folder of one sequence::
 
     .generation             id of this folder's life (a deleted folder starts a new one)
     ingest/     imu.npz gnss.npz camera_stamps.npz initial_lidar.tum summary.json
-    als/        als.npz features.npz summary.json
+    als/        points/ features/ (cell stores, agloc.als_cells: index.npz + one .bin a column) summary.json
     odometry/   keyframes.tum scans.tum edges.npz clouds.json summary.json   (the chunks joined)
                 chunks/<k>/ keyframes.tum scans.tum edges.npz clouds/*.npz clouds.json summary.json
     submaps/    <sha256>.npz index.json
@@ -102,12 +102,14 @@ class WorkLayout:
 
     @property
     def als_points(self) -> Path:
-        """The corridor's ALS points in the city ENU frame, with classes, intensity and returns."""
-        return self.als / "als.npz"
+        """Index of the corridor's ALS points by cell (``agloc.als_cells``), city ENU, with classes,
+        intensity and returns."""
+        return self.als / "points" / "index.npz"
 
     @property
     def als_features(self) -> Path:
-        return self.als / "features.npz"
+        """Index of the registration features by cell (``agloc.als_cells``)."""
+        return self.als / "features" / "index.npz"
 
     @property
     def als_summary(self) -> Path:

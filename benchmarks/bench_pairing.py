@@ -141,7 +141,9 @@ def main() -> None:
     if args.images:
         idx = idx[:args.images]
     poses = at_cam.poses[idx]
-    als = np.load(ctx.layout.als_points)
+    from agloc.als_cells import CellStore
+
+    als = CellStore(ctx.layout.als_points).read_all()
     cloud, t_vox, _ = _timed(voxel_downsample_cloud, als["points_enu"], als["classification"], pk.als_resolution_m)
     calib = release_calibration(city)
     pair_args = (poses, calib, cloud.points, pk.als_patch_size_m, pk.pairing_range_m)

@@ -100,7 +100,7 @@ def test_stage_cache_keys_follow_the_files_a_stage_reads(tmp_path: Path) -> None
 
     npz = tmp_path / "s.npz"
     np.savez(npz, points_anchor=np.zeros((3, 3)))
-    (tmp_path / "work" / "synthetic" / "seq01" / "als").mkdir(parents=True, exist_ok=True)
+    w.als_features.parent.mkdir(parents=True, exist_ok=True)
     w.als_features.write_text("features")
     sub = SubmapRecord(0, 3, [1, 2, 3], np.eye(4), str(npz), 20.0, "POLYGON EMPTY")
     assert missing_outputs("register_submap", ctx, submap=sub) == [w.registration_record(0)]

@@ -1,0 +1,128 @@
+"""ALS cell stores: written part by part, read by cell and region; registration target windows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from als_scene import make_city, perturb, pose, sample_als, sample_mls
+
+from agloc.als_cells import CellStore, CellStoreWriter, dilate, key_ij, plan_windows, points_cells
+from agloc.als_features import extract_als_features, feature_store_writer, features_of_cells
+from agloc.config import RegistrationParams
+from agloc.errors import AglocError
+from agloc.registration import pose_error, prepare_target, register_submap
+
+COLS = {"points": ("f8", 3), "cls": ("u1", 0)}
+
+
+def _part(rng: np.random.Generator, n: int, lo: float, hi: float) -> dict[str, np.ndarray]:
+    return {"points": rng.uniform(lo, hi, (n, 3)), "cls": rng.integers(0, 10, n).astype(np.uint8)}
+
+
+def test_store_round_trip_by_cell_and_box(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    parts = [_part(rng, 500, -35.0, 20.0), _part(rng, 0, 0.0, 1.0), _part(rng, 300, 5.0, 60.0)]
+    with CellStoreWriter(tmp_path / "s", 10.0, COLS) as w:
+        for p in parts:
+            w.add(p)
+    store = CellStore(tmp_path / "s" / "index.npz")
+    allp = np.concatenate([p["points"] for p in parts])
+    allc = np.concatenate([p["cls"] for p in parts])
+    assert store.n_rows == len(allp) and sum(store.cell_counts().values()) == len(allp)
+    got = store.read_all()
+    # every row once, each with its own class (rows sorted by cell, not lost or mixed)
+    order_in = np.lexsort(allp.T)
+    order_out = np.lexsort(got["points"].T)
+    assert np.array_equal(got["points"][order_out], allp[order_in])
+    assert np.array_equal(got["cls"][order_out], allc[order_in])
+    box = (-12.0, 3.0, 17.5, 41.0)
+    m = (allp[:, 0] >= box[0]) & (allp[:, 0] < box[2]) & (allp[:, 1] >= box[1]) & (allp[:, 1] < box[3])
+    b = store.read_box(box)
+    assert len(b["points"]) == int(m.sum()) > 0
+    assert np.array_equal(np.sort(b["points"][:, 2]), np.sort(allp[m, 2]))
+    # one cell: exactly its rows
+    key = int(store.keys()[3])
+    i, j = key_ij(np.array([key]))[0]
+    c = store.read_cells([key, 12345])  # an unknown key adds nothing
+    inside = (np.floor(allp[:, 0] / 10) == i) & (np.floor(allp[:, 1] / 10) == j)
+    assert len(c["points"]) == int(inside.sum()) > 0
+
+
+def test_store_is_whole_or_absent_and_damage_is_named(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    with pytest.raises(RuntimeError), CellStoreWriter(tmp_path / "s", 10.0, COLS) as w:
+        w.add(_part(rng, 50, 0.0, 30.0))
+        raise RuntimeError("killed part-way")
+    assert not (tmp_path / "s").exists() and not list(tmp_path.iterdir())
+    with CellStoreWriter(tmp_path / "s", 10.0, COLS) as w:
+        w.add(_part(rng, 50, 0.0, 30.0))
+        with pytest.raises(AglocError, match="column 'cls' has shape"):
+            w.add({"points": np.zeros((3, 3)), "cls": np.zeros(2, np.uint8)})
+        with pytest.raises(AglocError, match="columns"):
+            w.add({"points": np.zeros((3, 3))})
+    f = tmp_path / "s" / "points.bin"
+    f.write_bytes(f.read_bytes()[:-8])
+    with pytest.raises(AglocError, match=r"points\.bin.*damaged"):
+        CellStore(tmp_path / "s")
+    with pytest.raises(AglocError, match="not found"):
+        CellStore(tmp_path / "none")
+
+
+def test_a_rewritten_store_replaces_the_old_one(tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    for n in (40, 70):
+        with CellStoreWriter(tmp_path / "s", 5.0, COLS) as w:
+            w.add(_part(rng, n, 0.0, 20.0))
+    assert CellStore(tmp_path / "s").n_rows == 70
+    assert [p.name for p in tmp_path.iterdir()] == ["s"]
+
+
+def test_cells_and_windows() -> None:
+    xy = np.array([[0.5, 0.5], [25.0, 3.0]])
+    k = points_cells(xy, 10.0, 10.0)  # cells (0,0) and (2,0), each with its ring of 8
+    assert len(k) == 15 and np.array_equal(dilate(k, 0), k)
+    assert len(dilate(np.array([int(k[0])]), 1)) == 9
+    counts = {int(c): 10 for c in k}
+    a = points_cells(np.array([[0.5, 0.5]]), 10.0, 0.0)
+    b = points_cells(np.array([[15.0, 0.5]]), 10.0, 0.0)
+    far = points_cells(np.array([[500.0, 0.5]]), 10.0, 0.0)
+    counts.update({int(far[0]): 10})
+    w = plan_windows([a, b, far], counts, max_points=25)
+    assert np.array_equal(w[0], w[1]) and set(a.tolist()) | set(b.tolist()) <= set(w[0].tolist())
+    assert np.array_equal(w[2], far)  # the budget starts a new window
+    w1 = plan_windows([a, b], counts, max_points=10)
+    assert np.array_equal(w1[0], a) and np.array_equal(w1[1], b)  # a need over the budget alone
+
+
+@pytest.mark.slow
+def test_a_window_target_registers_as_the_whole_corridor(tmp_path: Path) -> None:
+    """The window holds every feature within target_margin_m of the submap's cells, and its cells cut no
+    voxel: the registration against it is the one against the whole corridor's target."""
+    scene = make_city(seed=7, half_length_m=60.0)
+    pts, cls = sample_als(scene, spacing_m=0.3, x_range=(-200.0, 200.0), seed=3)
+    params = RegistrationParams()
+    features = extract_als_features(pts, cls, spacing_m=0.3, params=params)
+    with feature_store_writer(tmp_path / "f", params.store_cell_m, 0.3) as w:
+        w.add(features.columns())
+    store = CellStore(tmp_path / "f")
+    whole = prepare_target(features, params)
+    T = pose(scene, 0.0)
+    src, ground = sample_mls(scene, T, seed=21)
+    T_init = perturb(T, np.random.default_rng(5), horiz_m=2.0, vert_m=0.5, yaw_deg=1.0)
+    src_map = src @ T_init[:3, :3].T + T_init[:3, 3]
+    window = points_cells(src_map[:, :2], store.cell_m, params.target_margin_m)
+    part = features_of_cells(store, window)
+    assert 0 < len(part) < len(features)
+    a = register_submap(src, T_init, whole, params, ground_mask=ground)
+    b = register_submap(src, T_init, prepare_target(part, params), params, ground_mask=ground)
+    assert a.accepted and b.accepted
+    et, er = pose_error(b.T_map_anchor, a.T_map_anchor)
+    # the same up to summation order (voxel means over the same points in another order)
+    assert et < 1e-5 and er < 1e-5, (et, er)
+    assert np.allclose(a.information, b.information, rtol=1e-4, atol=1e-3)
+    # and a window that misses the submap's surroundings does not: the check can fail
+    far = features_of_cells(store, points_cells(src_map[:, :2] + 60.0, store.cell_m, 0.0))
+    c = register_submap(src, T_init, prepare_target(far, params), params, ground_mask=ground)
+    assert not c.accepted or pose_error(c.T_map_anchor, a.T_map_anchor)[0] > 1e-3
