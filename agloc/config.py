@@ -353,6 +353,9 @@ class PackagingParams(_Model):
     patch_format: Literal["las", "laz"] = Field("las", description="ALS patch file format")
     pairing_range_m: float = Field(60.0, gt=0, description="an image is paired with the patch holding most of the "
                                    "ALS points in its view up to this depth, m")
+    region_m: float = Field(200.0, gt=0, description="images are paired with their patches in runs whose cameras "
+                            "fit a square of this side, each run reading only the ALS around it (memory bounded "
+                            "whatever the sequence's length), m")
     jpeg_quality: int = Field(92, ge=50, le=100, description="JPEG quality of released images")
 
 

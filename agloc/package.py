@@ -23,7 +23,7 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -649,6 +649,57 @@ def _write_new_file(path: Path, data: bytes) -> None:
 # Packaging
 
 
+AlsReader = Callable[[tuple[float, float, float, float]], dict[str, np.ndarray]]
+"""ALS of a plan box (xmin, ymin, xmax, ymax), ENU metres, xmin <= x < xmax: ``points_enu`` (N, 3),
+``classification``, ``intensity``, ``return_number``, ``number_of_returns`` (N,)."""
+
+
+def array_reader(points_enu: np.ndarray, classification: np.ndarray, *, intensity: np.ndarray | None = None,
+                 return_number: np.ndarray | None = None, number_of_returns: np.ndarray | None = None) -> AlsReader:
+    """An :data:`AlsReader` over arrays held in memory (small scenes, tests)."""
+    n = len(points_enu)
+    cols = {"points_enu": np.asarray(points_enu, dtype=np.float64), "classification": np.asarray(classification),
+            "intensity": _attribute(intensity, n, "intensity", np.uint16),
+            "return_number": _attribute(return_number, n, "return_number", np.uint8),
+            "number_of_returns": _attribute(number_of_returns, n, "number_of_returns", np.uint8)}
+    xy = cols["points_enu"][:, :2]
+
+    def read(box: tuple[float, float, float, float]) -> dict[str, np.ndarray]:
+        m = (xy[:, 0] >= box[0]) & (xy[:, 0] < box[2]) & (xy[:, 1] >= box[1]) & (xy[:, 1] < box[3])
+        return {k: v[m] for k, v in cols.items()}
+
+    return read
+
+
+def image_regions(cam_xy: np.ndarray, region_m: float) -> list[np.ndarray]:
+    """Consecutive images in runs whose camera positions (K, 2) fit a square of ``region_m``."""
+    out: list[np.ndarray] = []
+    start = 0
+    lo = hi = None
+    for k, p in enumerate(np.asarray(cam_xy, dtype=np.float64)):
+        nlo = p if lo is None else np.minimum(lo, p)
+        nhi = p if hi is None else np.maximum(hi, p)
+        if k > start and np.any(nhi - nlo > region_m):
+            out.append(np.arange(start, k))
+            start, nlo, nhi = k, p, p
+        lo, hi = nlo, nhi
+    if len(cam_xy):
+        out.append(np.arange(start, len(cam_xy)))
+    return out
+
+
+def _cells_box(cam_xy: np.ndarray, range_m: float, size_m: float) -> tuple[float, float, float, float]:
+    """The whole patch cells around cameras (K, 2) out to ``range_m``: what pairing them can touch."""
+    lo = np.floor((cam_xy.min(axis=0) - range_m) / size_m) * size_m
+    hi = (np.floor((cam_xy.max(axis=0) + range_m) / size_m) + 1) * size_m
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def _downsampled(cols: dict[str, np.ndarray], res: float) -> VoxelCloud:
+    return voxel_downsample_cloud(cols["points_enu"], cols["classification"], res, intensity=cols["intensity"],
+                                  return_number=cols["return_number"], number_of_returns=cols["number_of_returns"])
+
+
 def package_sequence(
     out_dir: Path,
     *,
@@ -657,8 +708,8 @@ def package_sequence(
     lidar_poses: Trajectory,
     sigmas: np.ndarray | None,
     images: Iterable[ImageFrame],
-    als_points_enu: np.ndarray,
-    als_classification: np.ndarray,
+    als_points_enu: np.ndarray | None,
+    als_classification: np.ndarray | None,
     gnss_prior_enu: np.ndarray | None,
     sample_projections: int = 12,
     als_intensity: np.ndarray | None = None,
@@ -666,6 +717,7 @@ def package_sequence(
     als_number_of_returns: np.ndarray | None = None,
     quality: tuple[np.ndarray, list[list[str]]] | None = None,
     spans: dict[str, Any] | None = None,
+    als_reader: AlsReader | None = None,
 ) -> SequenceSummary:
     """Write ``<out_dir>/<city>/<sequence>/`` and return its summary.
 
@@ -680,6 +732,10 @@ def package_sequence(
     spans: the sequence's degraded spans by kind (``[[start, end], ...]`` unix s) as ``spans.json``.
     Each image is paired with the patch holding most ALS points in its view (``pair_by_view``);
     images that see no ALS point and whose own cell holds none are left out (``n_skipped_no_als``).
+    als_reader: where the ALS comes from instead of the arrays (``read(box)``, e.g. a cell store's
+    ``read_box``): the images are paired a region of ``packaging.region_m`` at a time and each patch
+    is cut from its own cell, so the corridor is never held whole. Both give the same release: voxels
+    nest in patch cells, a region's box holds every point within ``pairing_range_m`` of its images.
     """
     seq_cfg = city.sequence(sequence)
     pk = city.processing.packaging
@@ -695,23 +751,41 @@ def package_sequence(
         why = rf.rotation_problem(T)
         if why:
             raise ReleaseError(f"{city.name}/{sequence}: pose {k} {why}")
-    als = np.asarray(als_points_enu, dtype=np.float64)
-    als_cls = np.asarray(als_classification)
-    if als.ndim != 2 or als.shape[1] != 3 or als_cls.shape != (als.shape[0],):
-        raise ReleaseError(f"{city.name}/{sequence}: ALS needs (N, 3) points and (N,) classes, "
-                           f"got {als.shape} and {als_cls.shape}")
+    if als_reader is None:
+        if als_points_enu is None or als_classification is None:
+            raise ReleaseError(f"{city.name}/{sequence}: no ALS given (arrays or a reader)")
+        als = np.asarray(als_points_enu, dtype=np.float64)
+        als_cls = np.asarray(als_classification)
+        if als.ndim != 2 or als.shape[1] != 3 or als_cls.shape != (als.shape[0],):
+            raise ReleaseError(f"{city.name}/{sequence}: ALS needs (N, 3) points and (N,) classes, "
+                               f"got {als.shape} and {als_cls.shape}")
+        als_reader = array_reader(als, als_cls, intensity=als_intensity, return_number=als_return_number,
+                                  number_of_returns=als_number_of_returns)
 
     calib = release_calibration(city)
     T_cam_lidar = calib.T_cam_lidar
     cam_pos = (lidar_poses.poses @ invert_T(T_cam_lidar))[:, :3, 3]
     cam_cells = _cell(cam_pos[:, :2], pk.als_patch_size_m)
 
-    cloud = voxel_downsample_cloud(als, als_cls, pk.als_resolution_m, intensity=als_intensity,
-                                   return_number=als_return_number, number_of_returns=als_number_of_returns)
-    cells, _, _ = pair_by_view(lidar_poses.poses, calib, cloud.points, pk.als_patch_size_m, pk.pairing_range_m)
-    pt_cells = _cell(cloud.points[:, :2], pk.als_patch_size_m)
-    patches = _group_by_cell(pt_cells, cells)
-    keep = np.array([tuple(c) in patches for c in cells.tolist()], dtype=bool)
+    size_m, res = pk.als_patch_size_m, pk.als_resolution_m
+    cells = cam_cells.copy()
+    occupied: set[tuple[int, int]] = set()
+    for idx in image_regions(cam_pos[:, :2], pk.region_m):
+        box = _cells_box(cam_pos[idx, :2], pk.pairing_range_m, size_m)
+        cloud = _downsampled(als_reader(box), res)
+        cells[idx], _, _ = pair_by_view(lidar_poses.poses[idx], calib, cloud.points, size_m, pk.pairing_range_m)
+        if len(cloud):
+            occupied.update(map(tuple, np.unique(_cell(cloud.points[:, :2], size_m), axis=0).tolist()))
+        del cloud
+    keep = np.array([tuple(c) in occupied for c in cells.tolist()], dtype=bool)
+
+    def patch_cloud(c: tuple[int, int]) -> VoxelCloud:
+        """The released patch of cell c: the downsampled ALS of that cell alone (its voxels nest in it)."""
+        b = (c[0] * size_m, c[1] * size_m, (c[0] + 1) * size_m, (c[1] + 1) * size_m)
+        v = _downsampled(als_reader(b), res)
+        inside = np.all(_cell(v.points[:, :2], size_m) == np.asarray(c), axis=1)
+        return v.subset(np.nonzero(inside)[0])
+
     n_skipped = int((~keep).sum())
     if not keep.any():
         raise ReleaseError(f"{city.name}/{sequence}: no image sees or lies over ALS points; check the ALS tiles "
@@ -726,8 +800,8 @@ def package_sequence(
     tmp = Path(tempfile.mkdtemp(prefix=f".{sequence}.", suffix=".part", dir=seq_root))
     try:
         summary = _write_tree(tmp, city=city, sequence=sequence, split=seq_cfg.split, lidar_poses=lidar_poses,
-                              sigmas=sigmas, images=images, keep=keep, cells=cells, cloud=cloud,
-                              patches=patches, gnss_prior_enu=gnss_prior_enu, calib=calib,
+                              sigmas=sigmas, images=images, keep=keep, cells=cells, patch_cloud=patch_cloud,
+                              gnss_prior_enu=gnss_prior_enu, calib=calib,
                               sample_projections=sample_projections, jpeg_quality=pk.jpeg_quality,
                               patch_format=pk.patch_format, size=(calib.width, calib.height),
                               sensor_size=(cam.width, cam.height), crs_wkt=map_crs_wkt2(city))
@@ -760,7 +834,7 @@ def package_sequence(
 
 def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lidar_poses: Trajectory,
                 sigmas: np.ndarray | None, images: Iterable[ImageFrame], keep: np.ndarray, cells: np.ndarray,
-                cloud: VoxelCloud, patches: dict[tuple[int, int], np.ndarray],
+                patch_cloud: Callable[[tuple[int, int]], VoxelCloud],
                 gnss_prior_enu: np.ndarray | None, calib: rf.Calibration, sample_projections: int,
                 jpeg_quality: int, patch_format: str, size: tuple[int, int],
                 sensor_size: tuple[int, int], crs_wkt: str) -> SequenceSummary:
@@ -780,13 +854,18 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
     size_m = city.processing.packaging.als_patch_size_m
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    pts = cloud.points
+    sample_cells = {tuple(cells[kept[i]].tolist()) for i in sample}
+    sample_points: dict[tuple[int, int], np.ndarray] = {}
+    n_als_points = 0
     for c in used:
-        idx = patches[c]
-        p = pts[idx]
-        rf.write_patch(root / "als_patches" / patch_name(c, patch_format), p, cloud.classification[idx],
-                       intensity=cloud.intensity[idx], return_number=cloud.return_number[idx],
-                       number_of_returns=cloud.number_of_returns[idx], crs_wkt=crs_wkt)
+        v = patch_cloud(c)
+        p = v.points
+        rf.write_patch(root / "als_patches" / patch_name(c, patch_format), p, v.classification,
+                       intensity=v.intensity, return_number=v.return_number,
+                       number_of_returns=v.number_of_returns, crs_wkt=crs_wkt)
+        n_als_points += len(p)
+        if c in sample_cells:
+            sample_points[c] = p
         zc = 0.5 * (float(p[:, 2].min()) + float(p[:, 2].max()))
         centers[c] = ((c[0] + 0.5) * size_m, (c[1] + 0.5) * size_m, zc)
         lo = np.minimum(lo, [c[0] * size_m, c[1] * size_m, p[:, 2].min()])
@@ -843,8 +922,7 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
 
         sheet = []
         for k, name, small in samples:
-            c = tuple(cells[k].tolist())
-            p = pts[patches[c]]  # type: ignore[index]
+            p = sample_points[tuple(cells[k].tolist())]  # type: ignore[index]
             uv, depth, _ = project_points(p, lidar_poses.poses[k], calib.T_cam_lidar, calib.K,
                                           calib.distortion, calib.width, calib.height)
             ov = overlay(small, uv, depth)
@@ -859,7 +937,7 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
     length = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if n > 1 else 0.0
     return SequenceSummary(
         city=city.name, sequence=sequence, split=split, path=f"{city.name}/{sequence}", n_images=n,
-        n_patches=len(used), n_pairs=n, n_als_points=int(sum(len(patches[c]) for c in used)),  # type: ignore[index]
+        n_patches=len(used), n_pairs=n, n_als_points=n_als_points,
         n_skipped_no_als=0, length_m=round(length, 3), bbox_enu=[round(float(v), 3) for v in (*lo, *hi)],
         t_start=float(lidar_poses.stamps[kept[0]]), t_end=float(lidar_poses.stamps[kept[-1]]),
         patch_format=patch_format, has_sigmas=sigmas is not None, has_gnss_prior=gnss_prior_enu is not None,

@@ -799,15 +799,13 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
     gnss_prior = _gnss_prior(ctx, stamps)
     from agloc.als_cells import CellStore
 
-    als = CellStore(ctx.layout.als_points).read_all()
+    store = CellStore(ctx.layout.als_points)
     images = _counted(rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps)), len(stamps), progress,
                       "image")
     summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
-                               images=images, als_points_enu=als["points_enu"],
-                               als_classification=als["classification"], gnss_prior_enu=gnss_prior,
-                               quality=quality, spans=spans,
-                               als_intensity=als["intensity"], als_return_number=als["return_number"],
-                               als_number_of_returns=als["number_of_returns"])
+                               images=images, als_points_enu=None, als_classification=None,
+                               gnss_prior_enu=gnss_prior, quality=quality, spans=spans,
+                               als_reader=store.read_box)  # a region of the corridor at a time
     progress(1.0, f"{len(stamps)} images packaged")
     return summary if isinstance(summary, dict) else summary.to_dict()
 

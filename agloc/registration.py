@@ -106,11 +106,13 @@ class AlsTarget:
         self.fine_normals = f.normals[fine].astype(np.float64)
         self.fine_weight = f.weight[fine].astype(np.float64)
         self.fine_kind = f.kind[fine]
-        self.fine_tree = cKDTree(self.fine_points)
+        # a target is prepared per window of submaps: unbalanced trees build 2.4x faster and query as
+        # fast (exact nearest neighbours either way; 5.8 M points: 2.6 -> 1.1 s)
+        self.fine_tree = cKDTree(self.fine_points, balanced_tree=False, compact_nodes=False)
         g = f.points[f.kind == KIND_GROUND]
         g = g[voxel_keep_one(g, 1.0)] if len(g) else g
         self.ground_z = g[:, 2]
-        self.ground_tree = cKDTree(g[:, :2]) if len(g) else None
+        self.ground_tree = cKDTree(g[:, :2], balanced_tree=False, compact_nodes=False) if len(g) else None
 
     def __getstate__(self) -> dict[str, Any]:
         return {"features": self.features, "params": self.params.model_dump()}

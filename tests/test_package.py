@@ -403,3 +403,32 @@ def test_voxel_downsample_matches_a_per_voxel_reading_with_ties(rng):
         rep = cand[int(np.argmin(d2))]  # argmin: the first in input among the nearest
         assert (v.return_number[m], v.number_of_returns[m]) == (ret[rep], nret[rep])
     assert ties > 10
+
+
+def _with_region(city, region_m):
+    pk = city.processing.packaging.model_copy(update={"region_m": region_m})
+    return city.model_copy(update={"processing": city.processing.model_copy(update={"packaging": pk})})
+
+
+def test_packaging_in_regions_writes_the_tree_of_one_region(tmp_path, rng):
+    """Paired a short run of images at a time, each run reading only the ALS around it, the release is
+    byte for byte the one packaged from the whole corridor at once."""
+    city = tiny_city()
+    full = drive()
+    idx = select_image_stamps(full, 1.0)
+    traj = Trajectory(full.stamps[idx], full.poses[idx])
+    als, cls = boxes_als(rng)
+    imgs = [images_for(full, np.random.default_rng(3))[i] for i in idx]
+    trees = {}
+    for region_m in (1e6, 6.0):
+        out = tmp_path / f"r{region_m:g}"
+        s = _package(out, _with_region(city, region_m), traj, imgs, als, cls, sample_projections=4)
+        root = out / "testcity" / "loop1"
+        trees[region_m] = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+        assert s.n_images > 0
+    from agloc.package import image_regions
+
+    cam = (traj.poses @ invert_T(release_calibration(city).T_cam_lidar))[:, :3, 3]
+    assert len(image_regions(cam[:, :2], 6.0)) > 3  # the small regions are really several
+    assert trees[1e6].keys() == trees[6.0].keys()
+    assert [k for k in trees[1e6] if trees[1e6][k] != trees[6.0][k]] == []
