@@ -566,17 +566,6 @@ def clear_targets() -> None:
         _WINDOWS.clear()
 
 
-def warm_target(ctx: SequenceContext) -> dict[str, Any]:
-    """Read the feature store's index and cell counts now, beside the submap stage: the windows'
-    targets are prepared by the registrations that need them (``target_windows``)."""
-    from agloc.als_cells import CellStore
-
-    t0 = time.perf_counter()
-    store = CellStore(ctx.layout.als_features)
-    counts = store.cell_counts()
-    return {"target_points": int(store.n_rows), "cells": len(counts), "time_s": time.perf_counter() - t0}
-
-
 def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationRecord:
     """Register one submap to the ALS window around it; the result (accepted or not, with reason) is
     written as JSON."""

@@ -63,11 +63,9 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
           after=("odometry_chunk",), beside=("als_features",)),
     Stage("submaps", "keyframes cut into overlapping submaps, aggregated and voxelised",
           reads=("keyframes", "edges", "clouds_index"), writes=("submap_index",), after=("odometry",),
-          beside=("als_features", "warm_target")),
-    Stage("warm_target", "the registration target prepared in memory (thread runners only)",
-          reads=("als_features",), after=("als_features",), beside=("submaps",)),
-    Stage("register_submap", "one submap registered to the ALS (GICP, degeneracy check)", per="submap",
-          reads=("als_features",), writes=("registration",), after=("submaps", "als_features", "warm_target")),
+          beside=("als_features",)),
+    Stage("register_submap", "one submap registered to the ALS window around it (GICP, degeneracy check)",
+          per="submap", reads=("als_features",), writes=("registration",), after=("submaps", "als_features")),
     Stage("loop_candidates", "revisited submap pairs by footprint overlap", reads=("keyframes",),
           after=("submaps",)),
     Stage("register_loop", "one loop closure between two submaps", per="loop pair", writes=("loops",),
@@ -92,7 +90,7 @@ TIMED_STAGES: dict[str, tuple[str, ...]] = {
     "loops": ("loop_candidates", "register_loop"), "graph": ("graph",)}
 """The cached stages inside each entry of a build's timings (``run_sequence_stages``): what the stage
 table names as reused. The stages without a cache across runs (fetch_tile, which finds its tile in
-the tile cache, warm_target, loop_consistency, package, evaluate) run every time."""
+the tile cache, loop_consistency, package, evaluate) run every time."""
 
 
 def reused_text(timing: str, reused: dict[str, bool | str]) -> str:
@@ -200,9 +198,6 @@ class Handle(Protocol):
 class Runner(Protocol):
     """How stages run: each method takes a stage name of ``SEQUENCE_STAGES``."""
 
-    shares_memory: bool
-    """True when mapped stages run in this process's threads (the ALS target is then warmed once)."""
-
     def call(self, stage: str, *args: Any, **kwargs: Any) -> Any: ...
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Handle: ...
@@ -274,13 +269,10 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     timings["als_features"] = round(min(float(als.get("time_s", elapsed)), elapsed), 3)
     timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
 
-    # registrations in this process share one ALS target: prepare it while the submaps are cut
-    warm = runner.submit("warm_target", ctx) if runner.shares_memory else None
     with _timed(timings, scope, "submaps"):
         subs = runner.call("submaps", ctx)
     with _timed(timings, scope, "registration"):
-        if warm is not None:
-            warm.result()
+        # each registration prepares (or reuses, in this process) the ALS window around its submap
         regs = runner.map("register_submap", {"submap": subs}, {"ctx": ctx}, "submaps registered")
         clear_targets()  # this process's prepared ALS windows (bounded LRU)
 
@@ -315,10 +307,9 @@ class LocalRunner:
     display, a notebook's bar); the ``agloc.progress`` hub gets the same events.
     """
 
-    shares_memory = True
     parallel = frozenset({"odometry_chunk"})
     """Mapped stages whose items run on ``workers`` threads at once (the others in order: each
-    registration holds its submap and work arrays, and they share the prepared ALS target)."""
+    registration holds its submap and work arrays, and neighbours share a prepared ALS window)."""
 
     def __init__(self, workers: int = 2) -> None:
         self.workers = max(1, workers)
@@ -379,7 +370,6 @@ def local_stage_functions() -> dict[str, Callable[..., Any]]:
             ctx, chunk, progress=_reporter(ctx, f"odometry-{chunk.index}")),
         "odometry": lambda ctx, chunks: pipeline.stage_odometry(ctx, chunks, progress=_reporter(ctx, "odometry")),
         "submaps": lambda ctx: pipeline.stage_submaps(ctx, progress=_reporter(ctx, "submaps")),
-        "warm_target": pipeline.warm_target,
         "register_submap": pipeline.register_one_submap,
         "loop_candidates": pipeline.stage_loop_candidates,
         "register_loop": pipeline.register_one_loop,

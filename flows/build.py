@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, unmapped
-from prefect.context import FlowRunContext
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
@@ -69,8 +68,6 @@ class PrefectRunner:
 
     def __init__(self, ctx: SequenceContext) -> None:
         self.ctx = ctx
-        runner = getattr(FlowRunContext.get(), "task_runner", None)
-        self.shares_memory = isinstance(runner, ThreadPoolTaskRunner)
         self.done: dict[str, list[Any]] = {}
         self.reused: dict[str, bool | str] = {}
         """Per stage: its result came from the cache of an earlier run (Prefect state "Cached", outputs
@@ -80,7 +77,7 @@ class PrefectRunner:
             "ingest": ingest.ingest, "select_tiles": ingest.select_tiles, "fetch_tile": fetch_tile,
             "als_features": ingest.als_features, "plan_chunks": frontend.plan_chunks,
             "odometry_chunk": frontend.odometry_chunk, "odometry": frontend.odometry, "submaps": frontend.submaps,
-            "warm_target": frontend.warm_target, "register_submap": frontend.register_submap,
+            "register_submap": frontend.register_submap,
             "loop_candidates": frontend.loop_candidates, "register_loop": frontend.register_loop,
             "loop_consistency": frontend.check_loops, "graph": graph.pose_graph,
             "package": package.package_sequence, "evaluate": package.evaluate_against_truth}
@@ -188,7 +185,7 @@ def task_runner(kind: str = "thread", *, workers: int | None = None, dask_addres
     or an existing Dask cluster (``prefect-dask``, the ``dask`` extra)."""
     import os
 
-    from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
+    from prefect.task_runners import ProcessPoolTaskRunner
 
     # Bounded by default: every registration holds its submap and work arrays in memory.
     workers = workers or os.cpu_count() or 2

@@ -65,12 +65,6 @@ def register_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationR
     return rec
 
 
-@task(name="warm-als-target", task_run_name="ALS target {ctx.sequence}", cache_policy=NO_CACHE)
-def warm_target(ctx: SequenceContext) -> dict[str, Any]:
-    """The registration target prepared in this process ahead of the registrations (thread runner)."""
-    return pipeline.warm_target(ctx)
-
-
 @task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}",
       cache_policy=stage_cache("loop_candidates"), persist_result=True)
 def loop_candidates(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[tuple[int, int]]:
