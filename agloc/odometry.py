@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from agloc.config import OdometryParams
 from agloc.errors import AglocError, RegistrationError
@@ -60,7 +60,9 @@ _TIME_QUANTUM_S = 1e-5
 _REDESKEW_RAD_S = 0.02
 _REDESKEW_M_S = 0.2
 """A sweep is deskewed and registered again when its estimated twist differs from the one used by
-more than this (rotation rate rad/s, or velocity m/s): 0.02 rad/s bends a 50 m return by 1 cm."""
+more than this (rotation rate rad/s, or velocity m/s): 0.02 rad/s bends a 50 m return by 1 cm. The
+rotation rate counts only where the gyro did not cover the sweep (with it, the gyro gives the
+deskewing rotation and the twist only the velocity)."""
 
 _INITIAL_MAX_GAP_S = 5.0
 """The first scan may lie this far outside ``initial`` (its end pose is then used)."""
@@ -104,12 +106,41 @@ def constant_velocity(twist: np.ndarray) -> MotionModel:
     return model
 
 
+class _GyroRotation:
+    """``R_start_t`` of the LiDAR frame over [t0, t1] from gyro rates held constant between samples.
+
+    grid: (K+1,) s since t0 (0, the IMU samples inside, t1 - t0); R: (K+1, 3, 3) ``R_start_grid``
+    in the LiDAR frame; w: (K, 3) rad/s in the LiDAR frame, the rate over each interval. Between two
+    grid times the rotation is ``R[k] Exp(w[k] (t - grid[k]))``: the value a Slerp between R[k] and
+    R[k+1] gives (their relative rotation is that exponential at the interval's end), found without
+    building one (a scipy Slerp and its evaluation cost 0.7 ms a sweep, as much as the deskew itself).
+    """
+
+    def __init__(self, grid: np.ndarray, R: np.ndarray, w: np.ndarray) -> None:
+        self.grid, self.R, self.w = grid, R, w
+
+    @property
+    def span(self) -> float:
+        return float(self.grid[-1])
+
+    def end(self) -> np.ndarray:
+        """(3, 3) ``R_start_end``."""
+        return self.R[-1]
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """(N,) s since t0, clipped to [0, span] -> (N, 3, 3) ``R_start_t``."""
+        t = np.clip(np.asarray(t, dtype=np.float64), 0.0, self.span)
+        k = np.clip(np.searchsorted(self.grid, t, side="right") - 1, 0, len(self.w) - 1)
+        dR = Rotation.from_rotvec(self.w[k] * (t - self.grid[k])[:, None]).as_matrix()
+        return self.R[k] @ dR
+
+
 def _gyro_rotation(imu: ImuData, R_lidar_imu: np.ndarray, t0: float, t1: float,
-                   fit_window_s: float = 0.0) -> Slerp | None:
+                   fit_window_s: float = 0.0) -> _GyroRotation | None:
     """Rotation of the LiDAR frame from t0 to t in [t0, t1] from integrated gyro rates.
 
-    Returns a Slerp over time offsets (s since t0) giving ``R_start_t`` in the LiDAR frame, or None
-    when the IMU does not cover [t0, t1]. The gyro is taken at interval midpoints (linear
+    Returns ``R_start_t`` in the LiDAR frame over time offsets (s since t0), or None when the IMU
+    does not cover [t0, t1]. The gyro is taken at interval midpoints (linear
     interpolation), or, with ``fit_window_s`` > 0, from a quadratic in time fitted per axis to the
     samples of a window that long centred on [t0, t1] (at least [t0, t1] itself): a MEMS gyro's white
     noise (2e-3 rad/s/sqrt(Hz): 0.03 deg over half a sweep) bends each deskewed sweep by as much as
@@ -133,14 +164,15 @@ def _gyro_rotation(imu: ImuData, R_lidar_imu: np.ndarray, t0: float, t1: float,
         w = np.vander(mid - tc, 3) @ coef
     else:
         w = np.column_stack([np.interp(mid, stamps, gyro[:, k]) for k in range(3)])
-    steps = Rotation.from_rotvec(w * np.diff(grid)[:, None]).as_matrix()
+    # IMU-frame rates and rotations -> LiDAR frame: w_l = R_li w_i, R_l = R_li R_i R_li^T; a relative
+    # rotation conjugated by R_li is the exponential of the rotated rate
+    w_l = np.asarray(w, dtype=np.float64) @ R_lidar_imu.T
+    steps = Rotation.from_rotvec(w_l * np.diff(grid)[:, None]).as_matrix()
     cum = np.empty((len(grid), 3, 3))
     cum[0] = np.eye(3)
     for k in range(len(steps)):
         cum[k + 1] = cum[k] @ steps[k]
-    # IMU-frame relative rotation -> LiDAR frame: R_l = R_li R_i R_li^T
-    cum_l = R_lidar_imu @ cum @ R_lidar_imu.T
-    return Slerp(grid - t0, Rotation.from_matrix(cum_l))
+    return _GyroRotation(grid - t0, cum, w_l)
 
 
 def imu_motion(imu: ImuData, T_imu_lidar: np.ndarray, t0: float, duration_s: float,
@@ -149,16 +181,15 @@ def imu_motion(imu: ImuData, T_imu_lidar: np.ndarray, t0: float, duration_s: flo
     see ``_gyro_rotation``), translation ``t * velocity_lidar`` (m/s in the LiDAR frame at t0). None
     when the IMU does not cover the interval."""
     R_lidar_imu = invert_T(np.asarray(T_imu_lidar, dtype=np.float64))[:3, :3]
-    slerp = _gyro_rotation(imu, R_lidar_imu, t0, t0 + max(duration_s, 1e-6), fit_window_s)
-    if slerp is None:
+    rot = _gyro_rotation(imu, R_lidar_imu, t0, t0 + max(duration_s, 1e-6), fit_window_s)
+    if rot is None:
         return None
     v = np.asarray(velocity_lidar, dtype=np.float64).reshape(3)
-    span = float(slerp.times[-1])
 
     def model(t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=np.float64)
         T = np.tile(np.eye(4), (t.shape[0], 1, 1))
-        T[:, :3, :3] = slerp(np.clip(t, 0.0, span)).as_matrix()
+        T[:, :3, :3] = rot(t)
         T[:, :3, 3] = t[:, None] * v[None, :]
         return T
 
@@ -387,7 +418,9 @@ def _initial_twist(initial: Trajectory | None, t0: float, t1: float) -> np.ndarr
 
 def _twist_of(T_a_b: np.ndarray, dt: float) -> np.ndarray:
     """Constant twist (rad/s, m/s in frame a) that moves a to b in dt seconds (decoupled SO(3) x R^3)."""
-    w = Rotation.from_matrix(T_a_b[:3, :3]).as_rotvec() / dt
+    # a product of rigid transforms from small_gicp and the initial trajectory: already a rotation, so
+    # scipy's orthonormalisation (an SVD, 0.1 ms a call, twice a sweep) is skipped
+    w = Rotation.from_matrix(T_a_b[:3, :3], assume_valid=True).as_rotvec() / dt
     return np.concatenate([w, T_a_b[:3, 3] / dt])
 
 
@@ -400,20 +433,23 @@ def _predict(T_map_prev: np.ndarray, twist: np.ndarray, dt: float, R_prev_cur: n
 
 def _prepare_sweep(first: LidarScan, t_mid: float, twist: np.ndarray, imu: ImuData | None,
                    T_imu_lidar: np.ndarray, can_deskew: bool, params: OdometryParams,
-                   num_threads: int) -> tuple[np.ndarray, Any]:
+                   num_threads: int) -> tuple[np.ndarray, Any, bool]:
     """Deskew a sweep into the LiDAR frame at ``t_mid`` (s after its first point) with the gyro (if it
     covers the sweep) and ``twist``, then downsample with covariances for GICP.
 
     first: the sweep with time offsets from its first point. Returns (points (N, 3) float64, LiDAR
-    frame at mid-sweep; small_gicp.PointCloud downsampled).
+    frame at mid-sweep; small_gicp.PointCloud downsampled; whether the deskewing rotation came from
+    the gyro, so that only the twist's velocity entered it).
     """
     import small_gicp
 
+    gyro = False
     if can_deskew:
         model: MotionModel | None = None
         duration = float(np.max(first.time_offset))
         if imu is not None:
             model = imu_motion(imu, T_imu_lidar, first.stamp, duration, twist[3:], params.gyro_fit_window_s)
+            gyro = model is not None
         if model is None:
             model = constant_velocity(twist)
         T_mid_first = invert_T(model(np.array([t_mid]))[0])
@@ -433,7 +469,7 @@ def _prepare_sweep(first: LidarScan, t_mid: float, twist: np.ndarray, imu: ImuDa
         raise RegistrationError(f"odometry: scan at {first.stamp:.3f} s has {pc.size()} points after "
                                 f"{params.voxel_size_m} m downsampling, fewer than min_points="
                                 f"{params.min_points}; check the LiDAR topic and range limits")
-    return p, pc
+    return p, pc, gyro
 
 
 def run_odometry(
@@ -541,7 +577,7 @@ def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar:
         first = LidarScan(stamp + t_lo, scan.points_lidar, t_off - t_lo)
 
         t0 = time.perf_counter()
-        pts, src = _prepare_sweep(first, mid - t_lo, twist, imu, T_imu_lidar, can_deskew, params, nt)
+        pts, src, gyro_deskew = _prepare_sweep(first, mid - t_lo, twist, imu, T_imu_lidar, can_deskew, params, nt)
         H = np.zeros((6, 6))
         err, n_in = 0.0, 0
         if T_map_prev is None:
@@ -550,19 +586,23 @@ def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar:
             dt = t_ref - t_prev
             R_pc = None
             if imu is not None:
-                slerp = _gyro_rotation(imu, R_lidar_imu, t_prev, t_ref)
-                R_pc = None if slerp is None else slerp([dt]).as_matrix()[0]
+                rot = _gyro_rotation(imu, R_lidar_imu, t_prev, t_ref)
+                R_pc = None if rot is None else rot.end()
             T_guess = _predict(T_map_prev, twist, dt, R_pc)
             res = small_gicp.align(voxelmap, src, T_guess,
                                    max_correspondence_distance=params.max_correspondence_m,
                                    num_threads=nt, max_iterations=params.max_iterations)
             new_twist = _twist_of(invert_T(T_map_prev) @ np.asarray(res.T_target_source), dt)
             # the motion changed within a sweep (a turn begins, a stop): deskew again with the new
-            # estimate and refine, so the sweep's cloud is not bent by the previous sweep's motion
-            if can_deskew and (np.linalg.norm(new_twist[:3] - twist[:3]) > _REDESKEW_RAD_S
+            # estimate and refine, so the sweep's cloud is not bent by the previous sweep's motion.
+            # Where the gyro gave the deskewing rotation, only the velocity entered it: a changed
+            # rotation rate alone would deskew the same cloud again (18 of the 66 re-deskewed sweeps
+            # of a 300 m synthetic city: a second preprocessing and alignment each, for a velocity change
+            # within the threshold).
+            if can_deskew and ((not gyro_deskew and np.linalg.norm(new_twist[:3] - twist[:3]) > _REDESKEW_RAD_S)
                                or np.linalg.norm(new_twist[3:] - twist[3:]) > _REDESKEW_M_S):
-                pts, src = _prepare_sweep(first, mid - t_lo, new_twist, imu, T_imu_lidar, can_deskew,
-                                          params, nt)
+                pts, src, _ = _prepare_sweep(first, mid - t_lo, new_twist, imu, T_imu_lidar, can_deskew,
+                                             params, nt)
                 res = small_gicp.align(voxelmap, src, np.asarray(res.T_target_source),
                                        max_correspondence_distance=params.max_correspondence_m,
                                        num_threads=nt, max_iterations=params.max_iterations)
@@ -576,7 +616,7 @@ def _odometry_loop(scans: Iterable[LidarScan], imu: ImuData | None, T_imu_lidar:
             # a correction far beyond the prediction's typical error hints at a wrong local minimum
             corr = invert_T(T_guess) @ T_map_cur
             if (np.linalg.norm(corr[:3, 3]) > params.max_correspondence_m
-                    or Rotation.from_matrix(corr[:3, :3]).magnitude() > np.radians(5.0)):
+                    or Rotation.from_matrix(corr[:3, :3], assume_valid=True).magnitude() > np.radians(5.0)):
                 n_large += 1
                 log.warning("odometry: scan at %.3f s moved %.2f m from its prediction", stamp,
                             float(np.linalg.norm(corr[:3, 3])))

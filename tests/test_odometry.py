@@ -134,6 +134,23 @@ def test_imu_motion_rotation_matches_truth_with_extrinsic(drive: Drive) -> None:
     assert imu_motion(imu, T_il, 1.95, 0.1, np.zeros(3)) is None  # leaves the IMU's span
 
 
+def test_gyro_rotation_between_samples_is_the_slerp_of_its_grid(drive: Drive) -> None:
+    """Between two IMU samples the rate is constant: the rotation there is the Slerp between the
+    integrated rotations at the two samples (what the odometry evaluated before, at 0.7 ms a sweep)."""
+    from scipy.spatial.transform import Slerp
+
+    from agloc.odometry import _gyro_rotation
+
+    T_il = _T_imu_lidar()
+    imu = simulate_imu(drive, 0.0, 2.0, T_il, rate_hz=400.0, gyro_noise=1e-2, seed=3)
+    rot = _gyro_rotation(imu, invert_T(T_il)[:3, :3], 0.7013, 0.8013, fit_window_s=0.3)
+    assert rot is not None and len(rot.grid) > 30
+    ref = Slerp(rot.grid, Rotation.from_matrix(rot.R))
+    ts = np.random.default_rng(0).uniform(-0.01, rot.span + 0.01, 500)  # outside: clipped to the ends
+    np.testing.assert_allclose(rot(ts), ref(np.clip(ts, 0.0, rot.span)).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(rot(np.array([rot.span]))[0], rot.end(), atol=1e-15)
+
+
 # --------------------------------------------------------------------------------------------
 # run_odometry
 
@@ -202,6 +219,20 @@ def test_odometry_without_imu_constant_velocity(street: Street, drive: Drive) ->
     t_err, r_err, dist = _rel_error(res, drive)
     assert t_err / dist < 0.01 and r_err < 0.5
     assert res.keyframe_clouds == []
+
+
+def test_redeskew_only_for_motion_the_deskewing_used(odom_imu: OdometryResult, street: Street,
+                                                     drive: Drive) -> None:
+    """The drive weaves at constant speed: its turn rate changes from sweep to sweep, its speed hardly.
+    Without the IMU the twist's rotation deskews each sweep, so a changed turn rate deskews it again;
+    with the gyro covering the sweeps only the twist's velocity enters, and nothing is done twice
+    (before, 21 of 30 sweeps of this drive were deskewed and registered a second time)."""
+    assert odom_imu.stats["redeskewed"] == 0
+    n = 15
+    initial = offset_trajectory(drive.trajectory(np.arange(-1.0, n / RATE + 1.0, 0.1)), -5.0, 0.0, -3.0)
+    res = run_odometry(scans(street, drive, n, LIDAR, seed=5), imu=None, T_imu_lidar=np.eye(4), initial=initial,
+                       params=OdometryParams(keyframe_distance_m=1.0))
+    assert res.stats["redeskewed"] >= 5
 
 
 def test_information_weak_direction_in_a_corridor() -> None:
