@@ -109,6 +109,9 @@ def test_deskew_twist_matches_motion_model_and_keeps_zero_time_points() -> None:
     b = deskew(scan, constant_velocity(twist))
     np.testing.assert_allclose(a, b)
     np.testing.assert_allclose(a[:50], pts[:50].astype(np.float64), atol=1e-6)
+    # points in firing order (the usual case, grouped by time without a sort) deskew the same
+    order = np.argsort(t, kind="stable")
+    np.testing.assert_array_equal(deskew(LidarScan(0.0, pts[order], t[order]), twist), a[order])
     # a point fired at t moves by about v t forward
     moved = a[50:] - pts[50:]
     assert np.allclose(np.median(moved[:, 0] / t[50:]), 8.0, atol=1.0)
