@@ -18,8 +18,10 @@ memory, then KISS-ICP and agloc's odometry run on the same sweeps one after the 
 process, each timed alone (wall and CPU seconds, decoding not counted; the same number of threads
 for both), and the drift of each per 50 m against the truth is printed beside its sweeps/s. Only the
 city is run then (no street). ``--redeskew`` adds agloc's odometry with the re-deskew pass (a sweep
-deskewed and registered a second time when its first estimate's twist differs from the prediction)
-at wider thresholds and off, on the same sweeps: how often it runs, what it costs, what it changes.
+deskewed and registered a second time when its first estimate's twist differs from the prediction;
+with the gyro covering the sweep, its velocity only) at wider thresholds and off, and off without the
+IMU, on the same sweeps: how often it runs, what it costs, what it changes. The header prints the
+OpenMP wait policy (``agloc.runtime``) and the load: on a shared machine both move the figures.
 
     .venv/bin/python benchmarks/bench_odometry.py --synth-length-m 300 --peer kiss-icp [--redeskew]
 """
@@ -282,9 +284,12 @@ def bench_peer(city_dir: Path, peer: str, redeskew: bool) -> None:
     decode_s = time.perf_counter() - t
     params = OdometryParams()
     pts = float(np.mean([len(s) for s in sweeps]))
+    import os
+
     print(f"\n== {peer} vs agloc on {city_dir} / {seq.name}: {len(sweeps)} sweeps of {pts:.0f} points, "
           f"{truth.distances()[-1]:.0f} m (decoded once in {decode_s:.1f} s, not timed); "
-          f"{params.num_threads} threads each")
+          f"{params.num_threads} threads each; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')} "
+          f"(agloc.runtime; small_gicp's OpenMP, KISS-ICP's TBB does not read it); load {os.getloadavg()[0]:.1f}")
 
     rows: list[tuple[str, float, float, dict[str, float], str]] = []
     (kp, ks), wall, cpu = _timed(_kiss_icp, sweeps, cfg.sensors.lidar.min_range_m,
@@ -312,6 +317,7 @@ def bench_peer(city_dir: Path, peer: str, redeskew: bool) -> None:
         for f in (2.0, 4.0):
             agloc_run(f"agloc (IMU), re-deskew at {f:.0f}x", True, f * rad0, f * ms0)
         agloc_run("agloc (IMU), re-deskew off", True, np.inf, np.inf)
+        agloc_run("agloc (no IMU), re-deskew off", False, np.inf, np.inf)
 
     n = len(sweeps)
     print(f"{'odometry':<32} {'sweeps/s':>8} {'CPU s':>7} {'x peer':>6} {'end % med':>9} {'end % p95':>9} "
