@@ -14,9 +14,20 @@ products, and right after open3d's or small_gicp's parallel regions, whose threa
 two-thread OpenBLAS call measured 15x slower (75 vs 4.9 ms for five 60k-point rotations on the
 2-core build machine). Large linear algebra (GTSAM, COLMAP) has its own threads and is not affected."""
 
+OMP_WAIT_POLICY = "PASSIVE"
+"""OpenMP threads (small_gicp's and Open3D's libgomp) sleep at the end of a parallel region instead of
+spinning. The odometry calls small_gicp with two threads thousands of times a sequence, each call a few
+short parallel regions; on the 2-core build machine with any other process running (a stage beside it,
+another build), a spinning thread holds a core the descheduled one needs to reach the region's barrier:
+preprocessing a sweep took 12-33 ms instead of 4.3-9.8 ms passive, two threads ran slower than one
+(7-8 ms), and the odometry ran 0.87-1.07x KISS-ICP's sweeps/s instead of 4.4-4.7x passive
+(benchmarks/bench_odometry.py, README, #19). Long parallel regions do not notice: Open3D's voxel grid
+and normals of 300 k points took 3.9-4.3 s either way."""
+
 
 def configure_process() -> None:
-    """Apply agloc's process settings; a value the user set wins. Effective for numpy only when called
-    before numpy is first imported (OpenBLAS reads it when it loads), and for every child process
-    started afterwards (they inherit the environment)."""
+    """Apply agloc's process settings; a value the user set wins. Effective only when called before
+    numpy, small_gicp and Open3D are first imported (OpenBLAS and libgomp read them when they load),
+    and for every child process started afterwards (they inherit the environment)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", BLAS_THREADS)
+    os.environ.setdefault("OMP_WAIT_POLICY", OMP_WAIT_POLICY)

@@ -3,6 +3,7 @@ FROM python:3.11-slim-bookworm
 
 ENV AGLOC_HOME=/opt/agloc \
     OPENBLAS_NUM_THREADS=1 \
+    OMP_WAIT_POLICY=PASSIVE \
     PYTHONUNBUFFERED=1 \
     PREFECT_LOCAL_STORAGE_PATH=/var/lib/agloc/prefect-results
 WORKDIR /opt/agloc
