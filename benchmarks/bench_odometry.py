@@ -24,6 +24,10 @@ IMU, on the same sweeps: how often it runs, what it costs, what it changes. The 
 OpenMP wait policy (``agloc.runtime``) and the load: on a shared machine both move the figures.
 
     .venv/bin/python benchmarks/bench_odometry.py --synth-length-m 300 --peer kiss-icp [--redeskew]
+
+Measured (issue 19, README "Odometry against KISS-ICP"): agloc with the IMU 5.45x KISS-ICP's sweeps/s on
+a 300 m urbannav city and 6.94x on a 200 m urbanloco one (RS-32, MEMS IMU), drift per 50 m 0.041 / 0.024
+end % p95 against KISS-ICP's 6.13 / 2.20, on a shared 2-core machine at load 4-5.
 """
 
 from __future__ import annotations
