@@ -24,6 +24,20 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _stop_temporary_prefect_servers() -> Iterator[None]:
+    """Stop any temporary Prefect server a test started (a client call without an API URL) at the end
+    of the session, while pytest's output is still open: Prefect's own atexit stop logs its
+    "Stopping temporary server" to a closed stream and prints a logging traceback instead."""
+    import sys
+
+    yield
+    server_module = sys.modules.get("prefect.server.api.server")
+    if server_module is not None:
+        for server in list(server_module.SubprocessASGIServer._instances.values()):
+            server.stop()
+
+
 @pytest.fixture(scope="session")
 def realdata() -> Path:
     """``../shared/realdata`` beside the checkout; tests using it skip when it is absent."""
