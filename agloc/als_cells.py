@@ -228,6 +228,10 @@ class CellStore:
         n = int(cnts.sum())
         out: dict[str, np.ndarray] = {}
         for name in (list(names) if names is not None else list(self.columns)):
+            dtype, width = self.columns[name]
+            if n == 0:  # nothing to read (an empty file cannot be mapped)
+                out[name] = np.zeros((0, width) if width else (0,), dtype=np.dtype(dtype).newbyteorder("="))
+                continue
             mm = self._memmap(name)
             dst = np.empty((n, *mm.shape[1:]), dtype=mm.dtype.newbyteorder("="))
             pos = 0

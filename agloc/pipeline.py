@@ -569,7 +569,8 @@ def clear_targets() -> None:
 def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationRecord:
     """Register one submap to the ALS window around it; the result (accepted or not, with reason) is
     written as JSON."""
-    from agloc.registration import register_submap
+    from agloc.errors import RegistrationError
+    from agloc.registration import register_submap, rejected
 
     windows = target_windows(ctx)
     if submap.id not in windows:
@@ -577,8 +578,13 @@ def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> Registrat
                          "run the submap stage again")
     d = np.load(submap.path)
     ground = d["ground"] if "ground" in d.files else None
-    res = register_submap(d["points_anchor"].astype(np.float64), submap.T_map_anchor,
-                          _target(ctx, windows[submap.id]), ctx.city.processing.registration, ground_mask=ground)
+    try:
+        target = _target(ctx, windows[submap.id])
+    except RegistrationError as exc:  # a submap beyond the ALS coverage is rejected, not the build
+        res = rejected(submap.T_map_anchor, f"no ALS target around the submap: {exc}")
+    else:
+        res = register_submap(d["points_anchor"].astype(np.float64), submap.T_map_anchor, target,
+                              ctx.city.processing.registration, ground_mask=ground)
     rec = RegistrationRecord.from_json({"submap": submap.id, "anchor": submap.anchor, **res.to_dict()})
     write_json_atomic(ctx.layout.registration_record(submap.id), rec.to_json())
     return rec

@@ -405,6 +405,11 @@ def register_submap(
         correction_m=correction, extras={"gicp_converged": gicp_converged})
 
 
+def rejected(T_map_anchor_init: np.ndarray, reason: str) -> RegistrationResult:
+    """A registration that did not happen (no ALS around the submap, say): the prior pose, no information."""
+    return _rejected(np.asarray(T_map_anchor_init, dtype=np.float64), time.perf_counter(), reason)
+
+
 def _rejected(T0: np.ndarray, t0: float, reason: str) -> RegistrationResult:
     return RegistrationResult(T_map_anchor=T0.copy(), inlier_ratio=0.0, rmse_m=float("inf"),
                               information=np.zeros((6, 6)), eigenvalues=np.zeros(6), degenerate=True,

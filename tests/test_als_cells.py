@@ -126,3 +126,33 @@ def test_a_window_target_registers_as_the_whole_corridor(tmp_path: Path) -> None
     far = features_of_cells(store, points_cells(src_map[:, :2] + 60.0, store.cell_m, 0.0))
     c = register_submap(src, T_init, prepare_target(far, params), params, ground_mask=ground)
     assert not c.accepted or pose_error(c.T_map_anchor, a.T_map_anchor)[0] > 1e-3
+
+
+def test_a_submap_beyond_the_als_is_rejected_not_the_build(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A window with no features (the drive left the tiles' coverage) gives a rejected registration
+    record naming the cause; the other submaps of the sequence still register."""
+    import json
+    from types import SimpleNamespace
+
+    from agloc import pipeline
+    from agloc.records import SubmapRecord
+
+    with feature_store_writer(tmp_path / "features", 10.0, 0.3) as w:
+        w.add(features_of_cells_empty())
+    npz = tmp_path / "s.npz"
+    np.savez(npz, points_anchor=np.random.default_rng(0).uniform(-20, 20, (500, 3)).astype(np.float32))
+    layout = SimpleNamespace(als_features=tmp_path / "features" / "index.npz",
+                             registration_record=lambda i: tmp_path / "registration" / f"{i}.json")
+    ctx = SimpleNamespace(layout=layout, city=SimpleNamespace(processing=SimpleNamespace(
+        registration=RegistrationParams())))
+    monkeypatch.setattr(pipeline, "target_windows", lambda _ctx: {0: np.array([12345], dtype=np.int64)})
+    sub = SubmapRecord(0, 3, [1, 2, 3], np.eye(4), str(npz), 20.0, "POLYGON EMPTY")
+    rec = pipeline.register_one_submap(ctx, sub)  # type: ignore[arg-type]
+    assert not rec.accepted and "no ALS target around the submap" in rec.reason
+    assert json.loads((tmp_path / "registration" / "0.json").read_text())["accepted"] is False
+    pipeline.clear_targets()
+
+
+def features_of_cells_empty() -> dict[str, np.ndarray]:
+    return {"points": np.zeros((0, 3)), "normals": np.zeros((0, 3), np.float32), "kind": np.zeros(0, np.uint8),
+            "weight": np.zeros(0, np.float32)}
