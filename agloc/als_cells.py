@@ -253,11 +253,13 @@ class CellStore:
     def read_box(self, box: tuple[float, float, float, float], names: Iterable[str] | None = None
                  ) -> dict[str, np.ndarray]:
         """The rows whose position lies inside box (xmin <= x < xmax, ymin <= y < ymax)."""
-        cols = self.read_cells(self.box_keys(box), names=None)
+        wanted = list(self.columns) if names is None else list(dict.fromkeys([*names, self.xy_column]))
+        cols = self.read_cells(self.box_keys(box), names=wanted)
         xy = cols[self.xy_column][:, :2]
         x0, y0, x1, y1 = box
         m = (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)
-        return {k: v[m] for k, v in cols.items() if names is None or k in set(names)}
+        keep = set(self.columns if names is None else names)
+        return {k: v[m] for k, v in cols.items() if k in keep}
 
     def read_all(self, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
         """Every row (a small store, a whole-corridor consumer)."""

@@ -156,3 +156,14 @@ def test_a_submap_beyond_the_als_is_rejected_not_the_build(tmp_path: Path, monke
 def features_of_cells_empty() -> dict[str, np.ndarray]:
     return {"points": np.zeros((0, 3)), "normals": np.zeros((0, 3), np.float32), "kind": np.zeros(0, np.uint8),
             "weight": np.zeros(0, np.float32)}
+
+
+def test_read_box_returns_the_columns_asked_for(tmp_path: Path) -> None:
+    rng = np.random.default_rng(4)
+    with CellStoreWriter(tmp_path / "s", 10.0, COLS) as w:
+        w.add(_part(rng, 200, 0.0, 40.0))
+    store = CellStore(tmp_path / "s")
+    box = (5.0, 5.0, 25.0, 30.0)
+    both = store.read_box(box)
+    only = store.read_box(box, names=("cls",))
+    assert set(only) == {"cls"} and np.array_equal(only["cls"], both["cls"]) and len(both["cls"]) > 0
