@@ -853,6 +853,79 @@ def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
     )
 
 
+def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int, *,
+                          seed: int = 0) -> tuple[GraphResult, np.ndarray]:
+    """The solved graph and (n_draws, K, 6) whole-sequence errors of its keyframe poses drawn from its own
+    posterior: GTSAM order [rot (rad), trans (m)], LiDAR frame, right tangent, as ``GraphResult.covariance``.
+
+    Why: the released sigmas are marginals, but one sequence's errors are one draw of a process
+    correlated over tens of metres (the ALS priors hold stretches of the drive, the odometry holds it
+    rigid between them), so the share of a sequence's images within 2 sigma scatters widely around
+    95.45 % even when the covariance is exactly right. Each draw here is such a sequence under the
+    graph's own model (``x = R^-1 z`` with ``R`` the square-root information of the graph linearised at
+    the solution, ``z`` standard normal), so the spread of a statistic over the draws is how far a
+    single sequence may stray from its expectation with honest sigmas
+    (``benchmarks/bench_accuracy.py``'s "honest draws"). The marginals of the draws are
+    ``GraphResult.covariance`` (tests/test_graph_sigma.py).
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    if n_draws < 1:
+        raise GraphError(f"posterior_error_draws needs at least one draw, got {n_draws}")
+    graph, values, counts, meta = _build(inputs, params)
+    try:
+        solution = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(params)).optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"pose graph could not be solved ({len(inputs.stamps)} keyframes, factors "
+                         f"{counts}): {exc}") from None
+    res = optimize(inputs, params)
+    lin = graph.linearize(solution)
+    try:
+        net = lin.eliminateSequential(gtsam.Ordering.ColamdGaussianFactorGraph(lin))
+    except RuntimeError:
+        net = lin.eliminateSequential(gtsam.Ordering.ColamdGaussianFactorGraph(lin), gtsam.EliminateQR)
+    zero = net.optimize()
+    keys = solution.keys()  # every variable: states, velocities, biases, odometry poses
+    dims = [(int(key), zero.at(key).shape[0]) for key in keys]
+    A = _adjoint(invert_T(meta["T_imu_lidar"]))  # body tangent -> LiDAR tangent, as the marginals
+    rng = np.random.default_rng(seed)
+    K = meta["K"]
+    out = np.empty((n_draws, K, 6))
+    for n in range(n_draws):
+        z = gtsam.VectorValues()
+        for key, dim in dims:
+            z.insert(key, rng.standard_normal(dim))
+        x = net.backSubstitute(z)
+        out[n] = np.stack([A @ x.at(X(k)) for k in range(K)])
+    return res, out
+
+
+def coverage_of_draws(result: GraphResult, draws: np.ndarray, capture: np.ndarray, sigma_position_m: np.ndarray,
+                      sigma_rotation_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) position and (n,) rotation shares of the images within 2 sigma in each whole-drive draw of
+    :func:`posterior_error_draws`.
+
+    ``draws`` (n, K, 6) are keyframe errors (LiDAR right tangent); they are carried to the images'
+    capture times ``capture`` (M,) s as the released sigmas are (agloc.quality: linear in time between
+    keyframes), on the map's axes; ``sigma_position_m``, ``sigma_rotation_deg`` (M,) are the images'
+    released sigmas. With honest sigmas these shares scatter around 95 % by as much as one sequence's
+    correlated errors allow: their spread is the yardstick for one sequence's coverage.
+    """
+    t_kf = result.trajectory.stamps
+    R = result.trajectory.poses[:, :3, :3]
+    q = np.asarray(capture, dtype=np.float64)
+
+    def norms(e: np.ndarray) -> np.ndarray:  # (n, K, 3) map axes -> (n, M) error norms at the capture times
+        return np.linalg.norm(np.stack([np.stack([np.interp(q, t_kf, d[:, i]) for i in range(3)], axis=1)
+                                        for d in e]), axis=2)
+
+    pos = norms(np.einsum("kij,nkj->nki", R, draws[:, :, 3:]))
+    rot = np.degrees(norms(np.einsum("kij,nkj->nki", R, draws[:, :, :3])))
+    return (np.mean(pos <= 2 * np.asarray(sigma_position_m)[None], axis=1),
+            np.mean(rot <= 2 * np.asarray(sigma_rotation_deg)[None], axis=1))
+
+
 # --------------------------------------------------------------------------------------------
 # Ablation
 

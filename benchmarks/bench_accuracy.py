@@ -18,6 +18,12 @@ between 90 and 99 %.
 
 ``--method`` re-solves the graph of the built rows (no rebuild) and compares the image-pose methods
 of ``processing.graph.image_poses`` on them: the measurement that chose ``scans``.
+
+``--honest-draws N`` (200 by default) says how far one drive's 2-sigma share may stray with exactly honest
+sigmas: N whole-drive errors drawn from the row's own graph posterior (``agloc.graph.posterior_error_draws``),
+each carried to the released images, give the 5 / 50 / 95 % of the share and how many draws land in 90-99 %.
+A 600 m drive's errors are correlated over tens of metres (a handful of independent stretches), so a row
+outside 90-99 % is only evidence against its sigmas where few honest draws land where it did.
 """
 
 from __future__ import annotations
@@ -86,7 +92,7 @@ def error_metrics(stamps: np.ndarray, pe: np.ndarray, re: np.ndarray, sig_p: np.
     }
 
 
-def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path]:
+def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path, Path]:
     from agloc.pipeline import SequenceContext, run_sequence
 
     work, rel = out / "work" / city.name, out / "releases" / city.name
@@ -97,7 +103,7 @@ def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path]:
     run_sequence(ctx, rel)
     build_s = time.perf_counter() - t0
     seq = rel / "synthetic" / "seq01"
-    return row_metrics(seq, city / "truth"), build_s, work
+    return row_metrics(seq, city / "truth"), build_s, work, seq
 
 
 def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
@@ -117,6 +123,30 @@ def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
         sp = np.interp(est.stamps, res.trajectory.stamps, res.sigma_position_m)
         sr = np.interp(est.stamps, res.trajectory.stamps, res.sigma_rotation_deg)
         out[method] = error_metrics(est.stamps, position_errors(est, ref), rotation_errors_deg(est, ref), sp, sr)
+    return out
+
+
+def honest_coverage(city: Path, work: Path, seq_dir: Path, n_draws: int, observed: dict[str, float],
+                    seed: int = 0) -> dict[str, Any]:
+    """What 2-sigma coverage a built row could show with exactly honest sigmas: the 5 / 50 / 95 % and mean
+    of the share of its released images within 2 sigma over ``n_draws`` whole-drive errors drawn from its
+    graph's posterior (``agloc.graph.coverage_of_draws``), the share of draws inside 90-99 % and the share at
+    or above the row's own (``observed``: its ``cov_pos`` and ``cov_rot``)."""
+    from agloc import pipeline as pl
+    from agloc.evaluation import load_release_trajectory
+    from agloc.graph import coverage_of_draws, posterior_error_draws
+
+    ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
+    inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
+    res, draws = posterior_error_draws(inputs, ctx.city.processing.graph, n_draws, seed=seed)
+    capture = load_release_trajectory(seq_dir).stamps + ctx.city.sensors.camera.time_offset_s
+    sig = np.loadtxt(seq_dir / "poses_sigma.txt", ndmin=2)
+    out: dict[str, Any] = {"draws": n_draws}
+    for key, cov in zip(("pos", "rot"), coverage_of_draws(res, draws, capture, sig[:, 0], sig[:, 1]), strict=True):
+        out[key] = {"p05": float(np.percentile(cov, 5)), "p50": float(np.median(cov)),
+                    "p95": float(np.percentile(cov, 95)), "mean": float(cov.mean()),
+                    "in_band": float(np.mean((cov >= TARGET["cov_lo"]) & (cov <= TARGET["cov_hi"]))),
+                    "at_least_row": float(np.mean(cov >= observed[f"cov_{key}"] - 1e-12))}
     return out
 
 
@@ -142,6 +172,9 @@ def main() -> None:
     ap.add_argument("--keep-city", action="store_true", help="reuse cities simulated before in --out")
     ap.add_argument("--methods", action="store_true", help="also compare the image-pose methods on each row")
     ap.add_argument("--json", type=Path, help="write the rows as JSON here")
+    ap.add_argument("--honest-draws", type=int, default=200,
+                    help="whole-drive errors drawn from each row's graph posterior: the 2-sigma coverage the row "
+                    "could show with honest sigmas (5 / 50 / 95 %% of the draws; 0: skip)")
     args = ap.parse_args()
 
     rows = []
@@ -150,10 +183,12 @@ def main() -> None:
             print(f"{profile} / {grade}:", flush=True)
             length = args.helmet_length_m if profile == "helmet" and args.helmet_length_m else args.length_m
             city = simulate_city(args.out, profile, grade, length, args.seed, args.keep_city, args.camera_rate_hz)
-            m, build_s, work = build_row(city, args.out)
+            m, build_s, work, seq = build_row(city, args.out)
             row: dict[str, Any] = {"profile": profile, "imu": grade, "length_m": length, "build_s": build_s, **m}
             if args.methods:
                 row["methods"] = compare_methods(city, work)
+            if args.honest_draws:
+                row["honest"] = honest_coverage(city, work, seq, args.honest_draws, m)
             rows.append(row)
             print(f"  built in {build_s:.0f} s: position mean {m['pos_mean']:.4f} max {m['pos_max']:.4f} m, "
                   f"rotation mean {m['rot_mean']:.4f} max {m['rot_max']:.4f} deg", flush=True)
@@ -168,6 +203,18 @@ def main() -> None:
               f"{r['pos_max']:.3f} | {r['rot_mean']:.3f} / {r['rot_p95']:.3f} / {r['rot_max']:.3f} | "
               f"{100 * r['cov_pos']:.1f} / {100 * r['cov_rot']:.1f} % | {r['first10s_pos_max']:.3f} / "
               f"{r['last2s_pos_max']:.3f} | {r['build_s']:.0f} | {'met' if _ok(r) else 'missed'} |")
+    if args.honest_draws:
+        print()
+        print("| profile | IMU | within 2σ position | honest draws: position 5 / 50 / 95 % | in 90-99 % | at or above "
+              "the row | within 2σ rotation | honest draws: rotation 5 / 50 / 95 % | in 90-99 % | at or above the row |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            h = r["honest"]
+            print(f"| {r['profile']} | {r['imu']} | {100 * r['cov_pos']:.1f} % | {100 * h['pos']['p05']:.1f} / "
+                  f"{100 * h['pos']['p50']:.1f} / {100 * h['pos']['p95']:.1f} | {100 * h['pos']['in_band']:.0f} % | "
+                  f"{100 * h['pos']['at_least_row']:.0f} % | {100 * r['cov_rot']:.1f} % | {100 * h['rot']['p05']:.1f} / "
+                  f"{100 * h['rot']['p50']:.1f} / {100 * h['rot']['p95']:.1f} | {100 * h['rot']['in_band']:.0f} % | "
+                  f"{100 * h['rot']['at_least_row']:.0f} % |")
     if args.methods:
         print()
         print("| profile | IMU | method | position mean / max (m) | rotation mean / p95 / max (deg) |")

@@ -116,3 +116,33 @@ def test_platform_sets_the_odometry_and_aerial_weights_unless_the_city_does() ->
     assert cfg.processing.graph.odometry_information_scale == want["odometry_information_scale"]
     # `agloc config show` prints the values in use, and reading them back changes nothing
     assert city_from_dict(yaml.safe_load(dump_city(cfg))).model_dump() == cfg.model_dump()
+
+
+def test_posterior_error_draws_have_the_marginal_covariance() -> None:
+    """Whole-sequence draws from the graph's posterior: their covariance at each keyframe is the released
+    marginal, neighbouring keyframes' errors are correlated (the odometry holds them together), and a
+    draw's share of keyframes within 2 sigma scatters around 95.45 %."""
+    from agloc.graph import coverage_of_draws, posterior_error_draws
+
+    K = 21
+    inputs, _ = _still_chain(K, (1e-4, 0.004))
+    inputs.aerial.append(AerialPrior(K - 1, np.eye(4), np.diag(np.r_[np.full(3, 1e6), np.full(3, 1e4)])))
+    p = GraphParams(use_imu=False, use_gnss=False, aerial_information_scale=1.0)
+    res, draws = posterior_error_draws(inputs, p, 800, seed=4)
+    assert draws.shape == (800, K, 6)
+    assert res.covariance is not None
+    for k in (3, 10, 17):
+        C = res.covariance[k][3:, 3:]
+        np.testing.assert_allclose(np.cov(draws[:, k, 3:].T), C, rtol=0.15, atol=0.1 * C.diagonal().max())
+    c = np.corrcoef(draws[:, 9, 3], draws[:, 10, 3])[0, 1]
+    assert c > 0.5, c
+    # at the keyframes themselves, each draw's share within 2 sigma scatters around 95.45 %
+    share_p, share_r = coverage_of_draws(res, draws, res.trajectory.stamps, res.sigma_position_m, res.sigma_rotation_deg)
+    assert share_p.mean() == pytest.approx(RADIAL_SHARE, abs=0.02)
+    assert share_r.mean() == pytest.approx(RADIAL_SHARE, abs=0.02)
+    assert share_p.std() > 0.05  # 21 correlated keyframes: one draw says little about the covariance
+    # sigmas half as wide: the same draws fall outside far more often
+    half, _ = coverage_of_draws(res, draws, res.trajectory.stamps, res.sigma_position_m / 2, res.sigma_rotation_deg)
+    assert half.mean() < 0.75
+    with pytest.raises(GraphError, match="at least one draw"):
+        posterior_error_draws(inputs, p, 0)
