@@ -56,14 +56,15 @@ def main() -> None:
     build_s, build_gib = _run([*AGLOC, "build", str(city / "city.yaml"), "--out", str(rel), "--work", str(work),
                                "--version", "0.1.0", "--truth", str(city / "truth"), "--workers",
                                str(args.workers)])
-    timings = json.loads((work / "synthetic" / "seq01" / "timings.json").read_text())
-    acc = json.loads((work / "synthetic" / "seq01" / "evaluation" / "accuracy.json").read_text())
+    seq_work = next(work.glob("*/seq01"))  # the city's name is the folder (``synthetic`` for agloc synth)
+    timings = json.loads((seq_work / "timings.json").read_text())
+    acc = json.loads((seq_work / "evaluation" / "accuracy.json").read_text())
     stages = {k: v for k, v in timings.items() if k != "evaluate"}
     print(f"build (incl. Prefect start-up, verify): {build_s:.1f} s wall, peak {build_gib:.2f} GiB")
     print(f"stages: {sum(stages.values()):.1f} s in all")
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
         print(f"  {k:14s} {v:8.2f} s  {100 * v / max(sum(stages.values()), 1e-9):5.1f} %")
-    seq_rel = next(rel.glob("*/synthetic/seq01"))
+    seq_rel = next(rel.glob("*/*/seq01"))
     print("floors (the same files decoded and encoded, nothing else):")
     floor = floors(city / "city.yaml", work, seq_rel)
     for k, v in floor.items():
