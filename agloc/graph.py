@@ -796,6 +796,12 @@ def _bayes_tree(graph: Any, result: Any, params: GraphParams) -> Any:
 
 def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
     """Build the graph, solve it with Levenberg-Marquardt, and keep per-keyframe marginal sigmas."""
+    return _solve(inputs, params)[0]
+
+
+def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, Any, dict[str, Any]]:
+    """:func:`optimize`'s result with the factor graph, its solution (gtsam Values) and the build's
+    meta, for callers that linearise the solved graph again (:func:`posterior_error_draws`)."""
     import gtsam
     from gtsam.symbol_shorthand import B, V, X
 
@@ -850,7 +856,7 @@ def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
         time_s=t3 - t0,
         factor_counts=counts,
         timings={"build_s": t1 - t0, "solve_s": t2 - t1, "marginals_s": t3 - t2},
-    )
+    ), graph, result, meta
 
 
 def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int, *,
@@ -873,13 +879,7 @@ def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int
 
     if n_draws < 1:
         raise GraphError(f"posterior_error_draws needs at least one draw, got {n_draws}")
-    graph, values, counts, meta = _build(inputs, params)
-    try:
-        solution = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(params)).optimize()
-    except RuntimeError as exc:
-        raise GraphError(f"pose graph could not be solved ({len(inputs.stamps)} keyframes, factors "
-                         f"{counts}): {exc}") from None
-    res = optimize(inputs, params)
+    res, graph, solution, meta = _solve(inputs, params)  # one solve: the draws linearise its solution
     lin = graph.linearize(solution)
     try:
         net = lin.eliminateSequential(gtsam.Ordering.ColamdGaussianFactorGraph(lin))
