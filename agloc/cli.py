@@ -251,7 +251,8 @@ def ablation_cmd(
     from rich.table import Table
 
     from agloc.config import load_city
-    from agloc.pipeline import SequenceContext, stage_ablation
+    from agloc.context import SequenceContext
+    from agloc.steps import stage_ablation
 
     try:
         city = load_city(city_file)

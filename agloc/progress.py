@@ -14,6 +14,9 @@ from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
+ProgressFn = Callable[[float, str], None]
+"""What a long library call reports progress to: a fraction in [0, 1] and a message."""
+
 Listener = Callable[[str, str, float, str], None]
 """Called with (scope, stage, fraction in [0, 1], message); scope is e.g. ``"synthetic/seq01"``."""
 

@@ -10,9 +10,7 @@ tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z] (rad, m).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -141,21 +139,6 @@ class LoopRecord:
     def with_verdict(self, accepted: bool, reason: str) -> LoopRecord:
         return LoopRecord(self.i, self.j, self.anchor_i, self.anchor_j, self.T_i_j, self.information, self.fitness,
                           self.rmse, accepted, reason, dict(self.details))
-
-
-def load_records(folder: Path, kind: type[RegistrationRecord] | type[LoopRecord]) -> list[Any]:
-    """Every ``*.json`` record of a stage folder (registration/, loops/), in name order."""
-    from agloc.errors import AglocError
-
-    if not folder.is_dir():
-        return []
-    out = []
-    for p in sorted(folder.glob("*.json")):
-        try:
-            out.append(kind.from_json(json.loads(p.read_text())))
-        except (ValueError, KeyError, TypeError) as exc:
-            raise AglocError(f"{p}: not a {kind.__name__} ({exc}); delete it to recompute that stage") from None
-    return out
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,7 @@
 """The build of one sequence, declared once: its stages, what each reads and writes, what runs beside what.
 
-Two runners execute the same :func:`run_sequence_stages`: :class:`LocalRunner` (this process, a
-thread pool; no Prefect) and the Prefect runner in ``flows/build.py`` (each stage a task with
-retries, caching and artifacts; per-submap work mapped on the flow's task runner). The runner only
-decides *how* a stage runs; the order, what runs beside what, the loop condition and the data handed
-from stage to stage live here, so a change to the graph is made once.
+What each stage does is its function in :mod:`agloc.steps`; the order they run in and the data they
+hand each other is :func:`agloc.pipeline.run_sequence_stages`, on a local or a Prefect runner.
 
 ``SEQUENCE_STAGES`` is the declaration. ``reads`` and ``writes`` name :class:`agloc.work.WorkLayout`
 files (or an input of the sequence: ``bag``, ``span_file``, ``tile_index``, ``tiles``) — the Prefect cache key of a
@@ -17,18 +14,12 @@ declaration (``mermaid()``; a test keeps it current).
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
-
-from agloc import progress as events
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from agloc.pipeline import SequenceContext
+    from agloc.context import SequenceContext
 
 
 @dataclass(frozen=True)
@@ -208,200 +199,6 @@ def write_paths(stage: str, ctx: SequenceContext, *args: Any, **kwargs: Any) -> 
 def missing_outputs(stage: str, ctx: SequenceContext, *args: Any, **kwargs: Any) -> list[Path]:
     """The files ``stage`` should have written for these arguments but that are not there."""
     return [p for p in write_paths(stage, ctx, *args, **kwargs) if not p.exists()]
-
-
-# ------------------------------------------------------------------------------------------
-# Running the declaration
-
-
-class Handle(Protocol):
-    def result(self) -> Any: ...
-
-
-class Runner(Protocol):
-    """How stages run: each method takes a stage name of ``SEQUENCE_STAGES``."""
-
-    def call(self, stage: str, *args: Any, **kwargs: Any) -> Any: ...
-
-    def submit(self, stage: str, *args: Any, **kwargs: Any) -> Handle: ...
-
-    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]: ...
-
-
-@dataclass
-class SequenceBuild:
-    """What one sequence's build produced: every stage's summary, the records, the timings."""
-
-    ingest: dict[str, Any]
-    tiles: list[dict[str, Any]]
-    tile_paths: list[str]
-    als: dict[str, Any]
-    odometry: dict[str, Any]
-    submaps: list[Any]
-    registrations: list[Any]
-    loops: list[Any]
-    graph: dict[str, Any]
-    package: dict[str, Any]
-    accuracy: dict[str, Any] | None
-    timings: dict[str, float]
-
-
-@contextmanager
-def _timed(timings: dict[str, float], scope: str, stage: str) -> Iterator[None]:
-    events.emit(scope, stage, 0.0, "started")
-    t0 = time.perf_counter()
-    yield
-    timings[stage] = round(time.perf_counter() - t0, 3)
-    events.emit(scope, stage, 1.0, f"{timings[stage]:.1f} s")
-
-
-def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
-                        truth_dir: str | None = None) -> SequenceBuild:
-    """Every stage of one sequence, in the declared order, on ``runner``."""
-    from agloc.download import city_fetch_options
-    from agloc.loops import clear_cache as clear_loop_cache
-    from agloc.pipeline import clear_targets
-
-    ctx.ensure_generation()
-    city = ctx.city
-    scope = f"{city.name}/{ctx.sequence}"
-    timings: dict[str, float] = {}
-
-    with _timed(timings, scope, "ingest"):
-        ing = runner.call("ingest", ctx)
-    with _timed(timings, scope, "tiles"):
-        chosen = runner.call("select_tiles", ctx)
-        tile_paths = runner.map("fetch_tile", {"url": [t["url"] for t in chosen],
-                                               "sha256": [t.get("sha256") for t in chosen]},
-                                {"cache_dir": str(ctx.tile_cache), **city_fetch_options(city)}, "tiles fetched")
-    fetched = [(t["id"], p) for t, p in zip(chosen, tile_paths, strict=True)]
-
-    # the ALS features are independent of the LiDAR odometry: both run at once
-    t_als = time.perf_counter()
-    events.emit(scope, "als-features", 0.0, "started")
-    als_handle = runner.submit("als_features", ctx, fetched)
-    with _timed(timings, scope, "odometry"):
-        # chunks of the odometry on the runner's workers, joined here (agloc.chunks)
-        plan = runner.call("plan_chunks", ctx)
-        chunks = runner.map("odometry_chunk", {"chunk": plan}, {"ctx": ctx}, "odometry chunks")
-        odo = runner.call("odometry", ctx, chunks)
-    als = als_handle.result()
-    elapsed = time.perf_counter() - t_als
-    events.emit(scope, "als-features", 1.0, "done")
-    # the stage's own duration (concurrent with the odometry); a cached result reports its first run's
-    timings["als_features"] = round(min(float(als.get("time_s", elapsed)), elapsed), 3)
-    timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
-
-    with _timed(timings, scope, "submaps"):
-        subs = runner.call("submaps", ctx)
-    with _timed(timings, scope, "registration"):
-        # each registration prepares (or reuses, in this process) the ALS window around its submap
-        regs = runner.map("register_submap", {"submap": subs}, {"ctx": ctx}, "submaps registered")
-        clear_targets()  # this process's prepared ALS windows (bounded LRU)
-
-    loops: list[Any] = []
-    with _timed(timings, scope, "loops"):
-        if city.processing.loops.enabled and city.processing.graph.use_loops:
-            pairs = runner.call("loop_candidates", ctx, subs)
-            by_id = {s.id: s for s in subs}
-            loops = runner.map("register_loop", {"sub_i": [by_id[i] for i, _ in pairs],
-                                                 "sub_j": [by_id[j] for _, j in pairs]}, {"ctx": ctx}, "loop pairs")
-            clear_loop_cache()  # the prepared submaps of this process's loop registrations (bounded LRU)
-            loops = runner.call("loop_consistency", ctx, subs, loops)
-
-    with _timed(timings, scope, "graph"):
-        graph = runner.call("graph", ctx, regs, loops)
-    with _timed(timings, scope, "package"):
-        pkg = runner.call("package", ctx, str(release_dir))
-    accuracy = None
-    if truth_dir:
-        with _timed(timings, scope, "evaluate"):
-            accuracy = runner.call("evaluate", ctx, str(Path(release_dir) / city.name / ctx.sequence), truth_dir)
-    from agloc.io.atomic import write_json_atomic
-
-    write_json_atomic(ctx.layout.timings, timings)
-    return SequenceBuild(ing, chosen, list(tile_paths), als, odo, subs, regs, loops, graph, pkg, accuracy, timings)
-
-
-class LocalRunner:
-    """Stages as plain calls in this process; ``submit`` on a small thread pool, mapped stages in order.
-
-    ``progress`` receives (scope, stage, fraction, message) as the library reports it (the CLI's
-    display, a notebook's bar); the ``agloc.progress`` hub gets the same events.
-    """
-
-    parallel = frozenset({"odometry_chunk"})
-    """Mapped stages whose items run on ``workers`` threads at once (the others in order: each
-    registration holds its submap and work arrays, and neighbours share a prepared ALS window)."""
-
-    def __init__(self, workers: int = 2) -> None:
-        self.workers = max(1, workers)
-        self.pool = ThreadPoolExecutor(max_workers=max(2, workers), thread_name_prefix="agloc-stage")
-
-    def __enter__(self) -> LocalRunner:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
-
-    def _fn(self, stage: str) -> Callable[..., Any]:
-        return local_stage_functions()[stage]
-
-    def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
-        return self._fn(stage)(*args, **kwargs)
-
-    def submit(self, stage: str, *args: Any, **kwargs: Any) -> Future[Any]:
-        return self.pool.submit(self._fn(stage), *args, **kwargs)
-
-    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
-        fn = self._fn(stage)
-        n = len(next(iter(mapped.values()))) if mapped else 0
-        items = [{k: v[i] for k, v in mapped.items()} for i in range(n)]
-        if stage in self.parallel and n > 1:
-            # a pool of its own: the shared one holds the ALS features beside the odometry
-            with ThreadPoolExecutor(max_workers=min(n, self.workers), thread_name_prefix=f"agloc-{stage}") as pool:
-                return list(pool.map(lambda item: fn(**item, **fixed), items))
-        return [fn(**item, **fixed) for item in items]
-
-
-def _reporter(ctx: SequenceContext, stage: str) -> Callable[[float, str], None]:
-    scope = f"{ctx.city.name}/{ctx.sequence}"
-
-    def report(fraction: float, message: str) -> None:
-        events.emit(scope, stage, fraction, message)
-
-    return report
-
-
-def local_stage_functions() -> dict[str, Callable[..., Any]]:
-    """The library function behind each stage, with the signature its Prefect task has."""
-    from agloc import download, pipeline
-
-    def fetch_tile(url: str, sha256: str | None, cache_dir: str, **limits: Any) -> str:
-        return str(download.fetch(url, cache_dir, sha256=sha256, **limits))
-
-    def evaluate(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
-        return pipeline.stage_evaluate(ctx, Path(sequence_dir), Path(truth_dir))
-
-    return {
-        "ingest": pipeline.stage_ingest,
-        "select_tiles": pipeline.stage_select_tiles,
-        "fetch_tile": fetch_tile,
-        "als_features": lambda ctx, fetched: pipeline.stage_als(ctx, fetched, progress=_reporter(ctx, "als-features")),
-        "plan_chunks": pipeline.stage_odometry_plan,
-        "odometry_chunk": lambda ctx, chunk: pipeline.stage_odometry_chunk(
-            ctx, chunk, progress=_reporter(ctx, f"odometry-{chunk.index}")),
-        "odometry": lambda ctx, chunks: pipeline.stage_odometry(ctx, chunks, progress=_reporter(ctx, "odometry")),
-        "submaps": lambda ctx: pipeline.stage_submaps(ctx, progress=_reporter(ctx, "submaps")),
-        "register_submap": pipeline.register_one_submap,
-        "loop_candidates": pipeline.stage_loop_candidates,
-        "register_loop": pipeline.register_one_loop,
-        "loop_consistency": pipeline.check_loops,
-        "graph": pipeline.stage_graph,
-        "package": lambda ctx, release_dir: pipeline.stage_package(ctx, Path(release_dir),
-                                                                   progress=_reporter(ctx, "package")),
-        "evaluate": evaluate,
-    }
 
 
 if __name__ == "__main__":  # python -m agloc.stages: the graph for docs/architecture.md

@@ -108,7 +108,7 @@ def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path, Path]
 
 def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
     """Every image-pose method on a built row's graph (re-solved), errors at every camera frame."""
-    from agloc import pipeline as pl
+    from agloc import steps as pl
     from agloc.evaluation import position_errors, reference_at, rotation_errors_deg
     from agloc.graph import optimize
 
@@ -132,7 +132,7 @@ def honest_coverage(city: Path, work: Path, seq_dir: Path, n_draws: int, observe
     of the share of its released images within 2 sigma over ``n_draws`` whole-drive errors drawn from its
     graph's posterior (``agloc.graph.coverage_of_draws``), the share of draws inside 90-99 % and the share at
     or above the row's own (``observed``: its ``cov_pos`` and ``cov_rot``)."""
-    from agloc import pipeline as pl
+    from agloc import steps as pl
     from agloc.evaluation import load_release_trajectory
     from agloc.graph import coverage_of_draws, posterior_error_draws
 

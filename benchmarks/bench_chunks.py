@@ -42,8 +42,9 @@ def city_variant(city: Path, chunk_m: float) -> Path:
 
 
 def build(city: Path, chunk_m: float, out: Path, workers: int) -> dict[str, Any]:
+    from agloc.context import SequenceContext
     from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
-    from agloc.pipeline import SequenceContext, run_sequence
+    from agloc.pipeline import run_sequence
 
     tag = f"chunk{int(chunk_m)}"
     work, rel = out / "work" / tag, out / "releases" / tag

@@ -126,8 +126,8 @@ def main() -> None:
                          "with the reference pairing)")
     args = ap.parse_args()
 
+    from agloc.context import SequenceContext
     from agloc.package import pair_by_view, release_calibration, select_image_stamps, voxel_downsample_cloud
-    from agloc.pipeline import SequenceContext
     from agloc.trajectory import Trajectory
 
     seq = args.sequence
@@ -255,7 +255,7 @@ def _package(ctx: Any, baseline_rev: str | None) -> None:
     import agloc.package as pkg
     from agloc.io import rosbag
     from agloc.package import _encode_jpeg, release_calibration, select_image_stamps
-    from agloc.pipeline import stage_package
+    from agloc.steps import stage_package
     from agloc.trajectory import Trajectory
 
     with tempfile.TemporaryDirectory(prefix="bench-pairing-") as tmp:

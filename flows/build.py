@@ -23,14 +23,15 @@ from prefect import flow, get_run_logger, unmapped
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from agloc.context import SequenceContext
 from agloc.errors import AglocError
 from agloc.io.digest import sha256_file as file_sha256
-from agloc.pipeline import SequenceContext
+from agloc.pipeline import run_sequence_stages
 from agloc.preflight import BuildPlan, check_build, remove_partial_release
 from agloc.redact import install_log_redaction, redact
 from agloc.release import release_inputs, tile_inputs
 from agloc.report import loop_rows, registration_rows, release_summary, release_summary_rows, sequence_report
-from agloc.stages import STAGES, missing_outputs, run_sequence_stages
+from agloc.stages import STAGES, missing_outputs
 from agloc.stopping import install_stop_handler
 from flows.operations import notify_failed_run
 from tasks import frontend, graph, ingest, package

@@ -7,8 +7,8 @@ from typing import Any
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from agloc import pipeline
-from agloc.pipeline import SequenceContext
+from agloc import steps
+from agloc.context import SequenceContext
 from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
@@ -17,7 +17,7 @@ from tasks.caching import stage_cache
 @task(name="plan-chunks", task_run_name="odometry chunks {ctx.sequence}", cache_policy=stage_cache("plan_chunks"),
       persist_result=True)
 def plan_chunks(ctx: SequenceContext) -> list[OdometryChunk]:
-    return pipeline.stage_odometry_plan(ctx)
+    return steps.stage_odometry_plan(ctx)
 
 
 @task(name="odometry-chunk", task_run_name="odometry {ctx.sequence} chunk {chunk.index}", retries=1,
@@ -25,7 +25,7 @@ def plan_chunks(ctx: SequenceContext) -> list[OdometryChunk]:
 def odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk) -> dict[str, Any]:
     """One chunk's odometry (the bag, IMU, initial trajectory and the chunk's stamps key the cache):
     a resumed build reruns only the chunks that had not finished."""
-    summary = pipeline.stage_odometry_chunk(
+    summary = steps.stage_odometry_chunk(
         ctx, chunk, progress=stage_progress(ctx.city.name, ctx.sequence, f"odometry-{chunk.index}",
                                             f"LiDAR odometry of {ctx.sequence}, chunk {chunk.index}"))
     get_run_logger().info("odometry chunk %d: %d keyframes in %.1f s", chunk.index, summary["keyframes"],
@@ -37,7 +37,7 @@ def odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk) -> dict[str, Any]
       persist_result=True)
 def odometry(ctx: SequenceContext, chunks: list[dict[str, Any]]) -> dict[str, Any]:
     """The chunks joined (their files key the cache) into the sequence's keyframes and edges."""
-    summary = pipeline.stage_odometry(ctx, chunks)
+    summary = steps.stage_odometry(ctx, chunks)
     get_run_logger().info("odometry: %d keyframes from %d chunk(s)", summary["keyframes"], summary["chunks"])
     return summary
 
@@ -45,7 +45,7 @@ def odometry(ctx: SequenceContext, chunks: list[dict[str, Any]]) -> dict[str, An
 @task(name="submaps", task_run_name="submaps {ctx.sequence}", cache_policy=stage_cache("submaps"),
       persist_result=True)
 def submaps(ctx: SequenceContext) -> list[SubmapRecord]:
-    recs = pipeline.stage_submaps(ctx, progress=stage_progress(ctx.city.name, ctx.sequence, "submaps",
+    recs = steps.stage_submaps(ctx, progress=stage_progress(ctx.city.name, ctx.sequence, "submaps",
                                                                f"submaps of {ctx.sequence}"))
     get_run_logger().info("%d submaps", len(recs))
     return recs
@@ -55,7 +55,7 @@ def submaps(ctx: SequenceContext) -> list[SubmapRecord]:
       retry_delay_seconds=2, cache_policy=stage_cache("register_submap"), persist_result=True)
 def register_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationRecord:
     """One submap against the ALS (the submap's points file and the ALS features key the cache)."""
-    rec = pipeline.register_one_submap(ctx, submap)
+    rec = steps.register_one_submap(ctx, submap)
     log = get_run_logger()
     if rec.accepted:
         log.info("submap %d accepted: rmse %.3f m, inliers %.2f%s", rec.submap, rec.rmse_m, rec.inlier_ratio,
@@ -68,13 +68,13 @@ def register_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationR
 @task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}",
       cache_policy=stage_cache("loop_candidates"), persist_result=True)
 def loop_candidates(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[tuple[int, int]]:
-    return pipeline.stage_loop_candidates(ctx, submaps)
+    return steps.stage_loop_candidates(ctx, submaps)
 
 
 @task(name="register-loop", task_run_name="loop {ctx.sequence} {sub_i.id}-{sub_j.id}", retries=1,
       cache_policy=stage_cache("register_loop"), persist_result=True)
 def register_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRecord) -> LoopRecord:
-    rec = pipeline.register_one_loop(ctx, sub_i, sub_j)
+    rec = steps.register_one_loop(ctx, sub_i, sub_j)
     get_run_logger().info("loop %d-%d %s (%s)", rec.i, rec.j, "accepted" if rec.accepted else "rejected", rec.reason)
     return rec
 
@@ -82,4 +82,4 @@ def register_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRecord
 @task(name="loop-consistency", task_run_name="loop consistency {ctx.sequence}", cache_policy=NO_CACHE)
 def check_loops(ctx: SequenceContext, submaps: list[SubmapRecord], loops: list[LoopRecord]) -> list[LoopRecord]:
     """Loops that disagree with the other loops of their revisit are rejected (files updated)."""
-    return pipeline.check_loops(ctx, submaps, loops)
+    return steps.check_loops(ctx, submaps, loops)

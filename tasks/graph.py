@@ -6,8 +6,8 @@ from typing import Any
 
 from prefect import get_run_logger, task
 
-from agloc import pipeline
-from agloc.pipeline import SequenceContext
+from agloc import steps
+from agloc.context import SequenceContext
 from agloc.records import LoopRecord, RegistrationRecord
 from tasks.caching import stage_cache
 
@@ -15,7 +15,7 @@ from tasks.caching import stage_cache
 @task(name="pose-graph", task_run_name="graph {ctx.sequence}", cache_policy=stage_cache("graph"),
       persist_result=True)
 def pose_graph(ctx: SequenceContext, registrations: list[RegistrationRecord], loops: list[LoopRecord]) -> dict[str, Any]:
-    summary = pipeline.stage_graph(ctx, registrations, loops)
+    summary = steps.stage_graph(ctx, registrations, loops)
     get_run_logger().info("graph: %d keyframes, %d aerial and %d loop factors, error %.3g -> %.3g in %d iterations",
                           summary["keyframes"], summary["aerial_factors"], summary["loop_factors"],
                           summary["initial_error"], summary["final_error"], summary["iterations"])

@@ -6,8 +6,8 @@ from typing import Any
 
 from prefect import get_run_logger, task
 
-from agloc import pipeline
-from agloc.pipeline import SequenceContext
+from agloc import steps
+from agloc.context import SequenceContext
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
 
@@ -16,7 +16,7 @@ from tasks.caching import stage_cache
       cache_policy=stage_cache("ingest"), persist_result=True)
 def ingest(ctx: SequenceContext) -> dict[str, Any]:
     """IMU, GNSS, camera stamps and the initial trajectory from the bag (its content keys the cache)."""
-    summary = pipeline.stage_ingest(ctx)
+    summary = steps.stage_ingest(ctx)
     get_run_logger().info("ingested %s: %d IMU samples, %d GNSS fixes (%d NO_FIX dropped), %d images, "
                           "initial trajectory from %s, %.0f m", ctx.bag.name, summary["imu_samples"],
                           summary["gnss_fixes"], summary["gnss_no_fix"], summary["camera_frames"],
@@ -28,7 +28,7 @@ def ingest(ctx: SequenceContext) -> dict[str, Any]:
       cache_policy=stage_cache("select_tiles"), persist_result=True)
 def select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
     """Tiles intersecting the buffered initial trajectory."""
-    chosen = pipeline.stage_select_tiles(ctx)
+    chosen = steps.stage_select_tiles(ctx)
     get_run_logger().info("%d tile(s) cover the trajectory of %s", len(chosen), ctx.sequence)
     return chosen
 
@@ -37,7 +37,7 @@ def select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
       persist_result=True)
 def als_features(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
     """ALS of the fetched tiles ((id, path) pairs; their content keys the cache) -> features."""
-    summary = pipeline.stage_als(ctx, tiles_fetched, progress=stage_progress(
+    summary = steps.stage_als(ctx, tiles_fetched, progress=stage_progress(
         ctx.city.name, ctx.sequence, "als-features", f"ALS features of {ctx.sequence}"))
     get_run_logger().info("ALS: %d points, %d roof and %d completed façade feature points",
                           summary["points"], summary["roof_points"], summary["facade_points"])

@@ -7,8 +7,8 @@ from typing import Any
 
 from prefect import get_run_logger, task
 
-from agloc import pipeline
-from agloc.pipeline import SequenceContext
+from agloc import steps
+from agloc.context import SequenceContext
 from tasks.artifacts import stage_progress
 
 
@@ -16,7 +16,7 @@ from tasks.artifacts import stage_progress
 def package_sequence(ctx: SequenceContext, release_dir: str) -> dict[str, Any]:
     """Write the released tree of one sequence from the graph's outputs (never cached: the release
     folder is new for every build)."""
-    summary = pipeline.stage_package(ctx, Path(release_dir), progress=stage_progress(
+    summary = steps.stage_package(ctx, Path(release_dir), progress=stage_progress(
         ctx.city.name, ctx.sequence, "package", f"packaging {ctx.sequence}"))
     get_run_logger().info("packaged %s/%s: %s images, %s patches", ctx.city.name, ctx.sequence,
                           summary.get("n_images"), summary.get("n_patches"))
@@ -26,7 +26,7 @@ def package_sequence(ctx: SequenceContext, release_dir: str) -> dict[str, Any]:
 @task(name="evaluate-sequence", task_run_name="evaluate {ctx.sequence}")
 def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
     """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with plots."""
-    metrics = pipeline.stage_evaluate(ctx, Path(sequence_dir), Path(truth_dir))
+    metrics = steps.stage_evaluate(ctx, Path(sequence_dir), Path(truth_dir))
     p, r = metrics["position_error_m"], metrics["rotation_error_deg"]
     get_run_logger().info("accuracy of %s: position mean %.3f m (max %.3f), rotation mean %.3f deg (max %.3f)",
                           ctx.sequence, p["mean"], p["max"], r["mean"], r["max"])

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 import yaml
 
+from agloc.context import SequenceContext
 from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
-from agloc.pipeline import SequenceContext, run_sequence
+from agloc.pipeline import run_sequence
 
 pytestmark = pytest.mark.slow
 

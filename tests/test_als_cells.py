@@ -137,7 +137,7 @@ def test_a_submap_beyond_the_als_is_rejected_not_the_build(tmp_path: Path, monke
     import json
     from types import SimpleNamespace
 
-    from agloc import pipeline
+    from agloc import steps, targets
     from agloc.records import SubmapRecord
 
     with feature_store_writer(tmp_path / "features", 10.0, 0.3) as w:
@@ -148,12 +148,12 @@ def test_a_submap_beyond_the_als_is_rejected_not_the_build(tmp_path: Path, monke
                              registration_record=lambda i: tmp_path / "registration" / f"{i}.json")
     ctx = SimpleNamespace(layout=layout, city=SimpleNamespace(processing=SimpleNamespace(
         registration=RegistrationParams())))
-    monkeypatch.setattr(pipeline, "target_windows", lambda _ctx: {0: np.array([12345], dtype=np.int64)})
+    monkeypatch.setattr(targets, "target_windows", lambda _ctx: {0: np.array([12345], dtype=np.int64)})
     sub = SubmapRecord(0, 3, [1, 2, 3], np.eye(4), str(npz), 20.0, "POLYGON EMPTY")
-    rec = pipeline.register_one_submap(ctx, sub)  # type: ignore[arg-type]
+    rec = steps.register_one_submap(ctx, sub)  # type: ignore[arg-type]
     assert not rec.accepted and "no ALS target around the submap" in rec.reason
     assert json.loads((tmp_path / "registration" / "0.json").read_text())["accepted"] is False
-    pipeline.clear_targets()
+    targets.clear()
 
 
 def features_of_cells_empty() -> dict[str, np.ndarray]:

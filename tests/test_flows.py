@@ -125,7 +125,8 @@ def test_build_release_through_prefect(prefect_harness: str, tiny_city: Path, s3
     assert "rmse_m" in str(found["synthetic-seq01-registration"].data)
 
     # The factor ablation on the same build: the ALS factors are what makes the poses accurate.
-    from agloc.pipeline import SequenceContext, stage_ablation
+    from agloc.context import SequenceContext
+    from agloc.steps import stage_ablation
 
     rows = stage_ablation(SequenceContext(tiny_city / "city.yaml", "seq01", tmp_path / "work"), tiny_city / "truth")
     assert [r["name"] for r in rows] == ["GNSS+IMU", "+odometry", "+aerial", "+loops"]

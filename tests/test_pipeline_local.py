@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
+from agloc.context import SequenceContext
 from agloc.evaluation import load_release_trajectory
-from agloc.pipeline import SequenceContext, run_sequence
+from agloc.pipeline import run_sequence
 from agloc.trajectory import Trajectory
 
 pytestmark = pytest.mark.slow

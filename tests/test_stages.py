@@ -48,10 +48,10 @@ def test_reused_column_names_declared_stages() -> None:
 
 
 def test_every_stage_has_a_local_function_and_a_prefect_task() -> None:
-    from agloc.stages import local_stage_functions
+    from agloc.pipeline import local_stage_functions
 
     assert set(local_stage_functions()) == set(STAGES)
-    from agloc.pipeline import SequenceContext
+    from agloc.context import SequenceContext
     from flows.build import PrefectRunner
 
     runner = PrefectRunner(SequenceContext(ROOT / "cities" / "synthetic.yaml", "seq01", ROOT / "data" / "work"))
@@ -66,7 +66,7 @@ def test_architecture_doc_draws_the_declared_graph() -> None:
 def _ctx(tmp_path: Path):  # noqa: ANN202
     import shutil
 
-    from agloc.pipeline import SequenceContext
+    from agloc.context import SequenceContext
 
     city = tmp_path / "city.yaml"
     shutil.copy(ROOT / "cities" / "synthetic.yaml", city)
@@ -144,7 +144,7 @@ def test_importing_agloc_changes_no_environment() -> None:
     import sys
 
     code = ("import os; before = dict(os.environ); "
-            "import agloc, agloc.pipeline, agloc.stages, agloc.release, agloc.storage, agloc.tiles, agloc.download; "
+            "import agloc, agloc.pipeline, agloc.stages, agloc.steps, agloc.release, agloc.storage, agloc.tiles, agloc.download; "
             "changed = sorted(k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)); "
             "print(changed); assert not changed")
     env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_NUM_THREADS"}

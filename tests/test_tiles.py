@@ -257,18 +257,18 @@ def test_read_tile_checks_count_footprint_and_clips(tmp_path: Path, rng: np.rand
 
 
 def test_a_cached_copy_that_is_no_tile_is_dropped_from_the_cache(tmp_path):
-    from agloc.pipeline import _drop_cached_tile
+    from agloc.als_corridor import drop_cached_tile
 
     cache = tmp_path / "cache"
     (cache / "ab").mkdir(parents=True)
     bad = cache / "ab" / "0123abcd.laz"
     bad.write_bytes(bytes(1024))
-    _drop_cached_tile(bad, cache)
+    drop_cached_tile(bad, cache)
     assert not bad.exists()
     in_place = tmp_path / "tiles" / "t.laz"  # a file:// tile outside the cache is the user's own file
     in_place.parent.mkdir()
     in_place.write_bytes(bytes(1024))
-    _drop_cached_tile(in_place, cache)
+    drop_cached_tile(in_place, cache)
     assert in_place.exists()
 
 
