@@ -3,11 +3,15 @@
 A worker cancelling a flow run, ``timeout``, systemd and Ctrl-C all send one signal and expect the
 process to be gone within seconds. Python alone does not manage that for a build: the ALS features
 and keyframe clouds run in child processes, the registrations in pool threads that cannot be
-interrupted, and the interpreter joins those threads before it exits. Here the first signal
-terminates the children, raises ``KeyboardInterrupt`` in the main thread (so the orchestrator can
-record the run as crashed or cancelled), and arms a deadline after which the process exits
-regardless; a second signal exits at once. Finished stage outputs are complete files (every
-writer renames a finished temporary), so a resumed build starts from them.
+interrupted, and the interpreter joins those threads before it exits. :func:`request_stop` sets
+the flag long loops check (:func:`check_stop`) and terminates the children; the command line's
+handler (:func:`install_stop_handler`) calls it, raises ``KeyboardInterrupt`` in the main thread and
+arms a deadline after which the process exits regardless; a second signal exits at once. Inside a
+Prefect flow run Prefect's own SIGTERM handler stays in place (a cancel is acknowledged only while it
+is installed: replaced, the run ended Crashed instead of Cancelled), and the flows' task runner
+calls :func:`request_stop` when the run ends by the signal (``flows.task_runners``). Finished stage
+outputs are complete files (every writer renames a finished temporary), so a resumed build starts
+from them.
 """
 
 from __future__ import annotations
@@ -23,8 +27,8 @@ from types import FrameType
 
 log = logging.getLogger(__name__)
 
-_installed = False
 _stopping = threading.Event()
+_lock = threading.Lock()
 _keep_pids: set[int] = set()
 
 
@@ -80,31 +84,44 @@ def hard_exit(code: int) -> None:
         os._exit(code)
 
 
+def request_stop(reason: str) -> bool:
+    """Ask this process's work to stop: the flag :func:`check_stop` reads is set, the children are
+    terminated (an ephemeral Prefect server this process started is spared, so the run's final state
+    can still be reported), and the reason is printed once. True the first time."""
+    with _lock:
+        first = not _stopping.is_set()
+        _stopping.set()
+    if not first:
+        return False
+    print(f"agloc: {reason}: stopping (finished stages are kept; a rerun resumes)", file=sys.stderr, flush=True)
+    try:
+        terminate_children(keep_servers=True, grace_s=1.0)
+    except Exception:  # noqa: BLE001 - stopping goes on whatever a child did
+        log.debug("terminating children failed", exc_info=True)
+    return True
+
+
 def install_stop_handler(deadline_s: float = 8.0) -> bool:
     """Install the handler for SIGTERM and SIGINT (main thread only); False when not possible.
 
-    Call it again where another handler may have replaced it: Prefect's flow engine installs its own
-    SIGTERM handler for the outermost flow run, which raises ``TerminationSignal`` in the main
-    thread but does not reach work running in task-runner threads (the runner then joins them, so a
-    chunk of odometry ran on for its whole length). Installed over such a handler, ours does its part
-    (the stop flag that long loops check, the children, the deadline) and then calls that handler, so
-    the engine still records the run as crashed or cancelled.
+    For a process that runs agloc itself, the command line: the first signal calls
+    :func:`request_stop`, arms the deadline and raises ``KeyboardInterrupt`` in the main thread; a
+    second one exits at once. Not for a Prefect flow run: its engine owns SIGTERM there (it raises
+    ``TerminationSignal`` and, for a cancel, acknowledges it to the worker only while its own handler
+    is installed). A build started under this handler still gets it back: when the flow engine has
+    recorded the run as crashed it restores the handler it replaced and sends the signal again.
     """
-    global _installed
     if threading.current_thread() is not threading.main_thread():
         return False
-    previous = signal.getsignal(signal.SIGTERM)
-    if getattr(previous, "_agloc_stop_handler", False):
+    if getattr(signal.getsignal(signal.SIGTERM), "_agloc_stop_handler", False):
         return True
-    chained = previous if callable(previous) else None
+    received: list[int] = []
 
     def handler(signum: int, frame: FrameType | None) -> None:
-        if _stopping.is_set():
+        if received:
             hard_exit(128 + signum)
-        _stopping.set()
+        received.append(signum)
         name = signal.Signals(signum).name
-        print(f"agloc: {name} received: stopping (finished stages are kept; a rerun resumes)",
-              file=sys.stderr, flush=True)
 
         def watchdog() -> None:
             time.sleep(deadline_s)
@@ -112,19 +129,12 @@ def install_stop_handler(deadline_s: float = 8.0) -> bool:
             hard_exit(128 + signum)
 
         threading.Thread(target=watchdog, name="agloc-stop-watchdog", daemon=True).start()
-        try:
-            terminate_children(keep_servers=True, grace_s=1.0)
-        except Exception:  # noqa: BLE001 - stopping goes on whatever a child did
-            log.debug("terminating children failed", exc_info=True)
-        if chained is not None and signum == signal.SIGTERM:
-            chained(signum, frame)  # Prefect's: raises its TerminationSignal
+        request_stop(f"{name} received")
         raise KeyboardInterrupt(name)
 
     handler._agloc_stop_handler = True  # type: ignore[attr-defined]
     signal.signal(signal.SIGTERM, handler)
-    if not _installed:
-        signal.signal(signal.SIGINT, handler)
-    _installed = True
+    signal.signal(signal.SIGINT, handler)
     return True
 
 

@@ -21,7 +21,6 @@ from typing import Any
 
 from prefect import flow, get_run_logger, unmapped
 from prefect.futures import as_completed
-from prefect.task_runners import ThreadPoolTaskRunner
 
 from agloc.context import SequenceContext
 from agloc.errors import AglocError
@@ -32,8 +31,8 @@ from agloc.redact import install_log_redaction, redact
 from agloc.release import release_inputs, tile_inputs
 from agloc.report import loop_rows, registration_rows, release_summary, release_summary_rows, sequence_report
 from agloc.stages import STAGES, missing_outputs
-from agloc.stopping import install_stop_handler
 from flows.operations import notify_failed_run
+from flows.task_runners import StopAwareThreadPoolTaskRunner
 from tasks import frontend, graph, ingest, package
 from tasks.artifacts import artifact_key, markdown, progress_reporter, stage_progress, table
 from tasks.synthetic import simulate_city
@@ -98,7 +97,7 @@ class PrefectRunner:
             return result
         get_run_logger().warning("%s: cached, but %s is gone: running it again", stage, gone[0])
         self._ran_again[stage] = self._ran_again.get(stage, 0) + 1
-        return self.tasks[stage].with_options(refresh_cache=True)(*args, **kwargs)
+        return self.tasks[stage].with_options(refresh_cache=True).submit(*args, **kwargs).result()
 
     def _checked(self, stage: str, args: tuple[Any, ...], kwargs: dict[str, Any], result: Any,
                  state: Any) -> tuple[Any, bool]:
@@ -108,9 +107,12 @@ class PrefectRunner:
         return result, state.name == "Cached" and self._ran_again.get(stage, 0) == before
 
     def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
-        state = self.tasks[stage](*args, return_state=True, wait_for=self._after(stage), **kwargs)
-        self.done[stage] = [state]
-        result, self.reused[stage] = self._checked(stage, args, kwargs, state.result(), state)
+        # on the task runner too, not in this thread: a cancel or a SIGTERM lands in the main thread,
+        # which then only waits (a task run in it would be recorded as crashed, with an ERROR)
+        fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
+        self.done[stage] = [fut]
+        value = fut.result()
+        result, self.reused[stage] = self._checked(stage, args, kwargs, value, fut.state)
         return result
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Any:
@@ -161,7 +163,6 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     """Build one sequence into ``release_dir`` (the stage graph of ``agloc.stages``); returns its
     summary, per-stage timings and accuracy."""
     install_log_redaction()
-    install_stop_handler()  # over Prefect's own SIGTERM handler: the stage threads see the stop too
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
     runner = PrefectRunner(ctx)
@@ -184,7 +185,9 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
 
 def task_runner(kind: str = "thread", *, workers: int | None = None, dask_address: str | None = None) -> Any:
     """The task runner for the per-submap work: threads (default; small_gicp releases the GIL), processes,
-    or an existing Dask cluster (``prefect-dask``, the ``dask`` extra)."""
+    or an existing Dask cluster (``prefect-dask``, the ``dask`` extra). The threads are
+    :class:`~flows.task_runners.StopAwareThreadPoolTaskRunner`'s: a cancelled or stopped run does not
+    wait for the stages it stops."""
     import os
 
     from prefect.task_runners import ProcessPoolTaskRunner
@@ -192,7 +195,7 @@ def task_runner(kind: str = "thread", *, workers: int | None = None, dask_addres
     # Bounded by default: every registration holds its submap and work arrays in memory.
     workers = workers or os.cpu_count() or 2
     if kind == "thread":
-        return ThreadPoolTaskRunner(max_workers=workers)
+        return StopAwareThreadPoolTaskRunner(max_workers=workers)
     if kind == "process":
         return ProcessPoolTaskRunner(max_workers=workers)
     if kind == "dask":
@@ -261,7 +264,6 @@ def _preflight(city_files: list[str], out_root: str, version: str | None, work_r
                truth_dirs: dict[str, str] | None, publish_to: str | None = None,
                endpoint_url: str | None = None) -> tuple[BuildPlan, list[str]]:
     install_log_redaction()
-    install_stop_handler()  # main thread only: a worker's flow-run process stops on its SIGTERM
     files = [str(Path(f).resolve()) for f in city_files]
     bar = progress_reporter(artifact_key("preflight", *[Path(f).stem for f in files]), "checking the inputs")
     try:

@@ -12,6 +12,7 @@ from agloc.context import SequenceContext
 from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
+from tasks.stopping import quiet_when_stopped
 
 
 @task(name="plan-chunks", task_run_name="odometry chunks {ctx.sequence}", cache_policy=stage_cache("plan_chunks"),
@@ -22,6 +23,7 @@ def plan_chunks(ctx: SequenceContext) -> list[OdometryChunk]:
 
 @task(name="odometry-chunk", task_run_name="odometry {ctx.sequence} chunk {chunk.index}", retries=1,
       retry_delay_seconds=2, cache_policy=stage_cache("odometry_chunk"), persist_result=True)
+@quiet_when_stopped  # a stop ends its loop and its keyframe worker: not a failure to retry
 def odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk) -> dict[str, Any]:
     """One chunk's odometry (the bag, IMU, initial trajectory and the chunk's stamps key the cache):
     a resumed build reruns only the chunks that had not finished."""

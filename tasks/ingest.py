@@ -10,6 +10,7 @@ from agloc import steps
 from agloc.context import SequenceContext
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
+from tasks.stopping import quiet_when_stopped
 
 
 @task(name="ingest-bag", task_run_name="ingest {ctx.sequence}", retries=1, retry_delay_seconds=5,
@@ -35,6 +36,7 @@ def select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
 
 @task(name="als-features", task_run_name="ALS features {ctx.sequence}", cache_policy=stage_cache("als_features"),
       persist_result=True)
+@quiet_when_stopped  # its worker process is terminated by a stop
 def als_features(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> dict[str, Any]:
     """ALS of the fetched tiles ((id, path) pairs; their content keys the cache) -> features."""
     summary = steps.stage_als(ctx, tiles_fetched, progress=stage_progress(
