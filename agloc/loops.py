@@ -27,7 +27,6 @@ import copy
 import hashlib
 import logging
 import threading
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -35,6 +34,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from agloc.cache import BoundedCache
 from agloc.config import LoopParams
 from agloc.errors import RegistrationError
 from agloc.records import LoopRecord
@@ -180,9 +180,7 @@ def _prepare(points: np.ndarray, params: LoopParams) -> PreparedSubmap:
     return PreparedSubmap(pcd, pts, np.asarray(pcd.normals), cKDTree(pts), gicp, params)
 
 
-_CACHE: OrderedDict[str, PreparedSubmap] = OrderedDict()
-_CACHE_LOCK = threading.Lock()
-_KEY_LOCKS: dict[str, threading.Lock] = {}
+_PREPARED: BoundedCache[str, PreparedSubmap] = BoundedCache(CACHE_SUBMAPS)
 
 
 def prepare_submap(points: np.ndarray, params: LoopParams) -> PreparedSubmap:
@@ -196,34 +194,12 @@ def prepare_submap(points: np.ndarray, params: LoopParams) -> PreparedSubmap:
     h = hashlib.blake2b(params.model_dump_json().encode(), digest_size=16)
     h.update(str(p.shape).encode())
     h.update(p.tobytes())
-    key = h.hexdigest()
-    with _CACHE_LOCK:
-        hit = _CACHE.get(key)
-        if hit is not None:
-            _CACHE.move_to_end(key)
-            return hit
-        lock = _KEY_LOCKS.setdefault(key, threading.Lock())
-    with lock:
-        with _CACHE_LOCK:
-            hit = _CACHE.get(key)
-        if hit is not None:
-            return hit
-        try:
-            hit = _prepare(p, params)
-        finally:
-            with _CACHE_LOCK:
-                _KEY_LOCKS.pop(key, None)
-        with _CACHE_LOCK:
-            _CACHE[key] = hit
-            while len(_CACHE) > CACHE_SUBMAPS:
-                _CACHE.popitem(last=False)
-        return hit
+    return _PREPARED.get(h.hexdigest(), lambda: _prepare(p, params))
 
 
 def clear_cache() -> None:
     """Forget every prepared submap (frees their memory)."""
-    with _CACHE_LOCK:
-        _CACHE.clear()
+    _PREPARED.clear()
 
 
 def _keypoints_and_features(pcd: Any, params: LoopParams) -> tuple[Any, Any]:
