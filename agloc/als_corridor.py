@@ -77,6 +77,10 @@ def features_in_process(job: tuple[str, str, float, tuple[int, ...], str]) -> di
     try:
         return fut.result()
     except BrokenProcessPool as exc:
+        from agloc.stopping import StopRequestedError, stop_requested
+
+        if stop_requested():  # terminated by the stop (agloc.stopping.request_stop), not out of memory
+            raise StopRequestedError("ALS features: stopped by a signal") from None
         raise AglocError(f"{job[0]}: the ALS feature worker process died ({exc}); "
                          f"rerun, or check memory (it holds the corridor's points)") from None
     finally:
