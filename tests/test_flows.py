@@ -239,9 +239,16 @@ def test_cli_build_stops_within_seconds_of_sigterm(prefect_harness: str, tiny_ci
     proc.wait(timeout=60)
     took = time.monotonic() - t0
     output = proc.stdout.read().decode() if proc.stdout else ""
-    assert took < 10.0, output
-    assert proc.returncode != 0
+    print(f"SIGTERM to exit: {took:.2f} s")
+    # the build's own stop (130), not the watchdog's exit 8 s after the signal (143, "still running")
+    assert proc.returncode == 130, output
     assert "finished stages are kept" in output and "Traceback" not in output, output
+    assert "still running" not in output, output
+    # the stopped stages are neither retried nor reported failed (#29: Prefect retried the stopped odometry
+    # chunk; the terminated ALS worker read as "check memory")
+    log = "".join(f.read_text(errors="replace") for f in (work / "logs").glob("build-*.log"))
+    for needle in (" - Retry ", "StopRequestedError", "check memory", "Finished in state Failed"):
+        assert needle not in log, (needle, log[-3000:])
     _gone, alive = psutil.wait_procs(family, timeout=5)
     assert not [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
     assert not (out / "agloc-0.2.0").exists()
