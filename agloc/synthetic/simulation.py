@@ -24,6 +24,7 @@ import numpy as np
 
 from agloc.errors import ConfigError
 from agloc.geo import EnuFrame
+from agloc.sensors import STATUS_NO_FIX
 from agloc.synthetic.als import AlsParams, scan_als
 from agloc.synthetic.camera import CameraModel, Lighting
 from agloc.synthetic.drives import (
@@ -243,12 +244,14 @@ def drive_rngs(seed: int, k: int) -> dict[str, np.random.Generator]:
 def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: float | None = None,
                lidar_azimuth_step_deg: float = 1.0, pitch_m: float | None = None, margin_m: float = 120.0,
                epoch_change: float = 0.0, imu_grade: str | None = None, camera_time_offset_s: float = 0.0,
-               drives: int = 1) -> World:
+               drives: int = 1, body_oscillation_deg: float = 0.0, vibration_deg: float = 0.0) -> World:
     """The deterministic world of ``simulate`` (the same arguments give the same city and drives).
 
     ``drives`` > 1: drive 1 plans the single-drive route; drives 2..N plan theirs on the same
     grid (``agloc.synthetic.drives``), one scene is built around them all, and each drive gets
-    its day, light and parked cars; the held-out regions are chosen from the union."""
+    its day, light and parked cars; the held-out regions are chosen from the union.
+    ``body_oscillation_deg``, ``vibration_deg``: the body's sway and vibration
+    (:class:`agloc.synthetic.trajectory.DriveParams`; 0, the default, leaves the drive as it was)."""
     if profile not in SITES:
         raise ConfigError(f"unknown synthetic profile {profile!r}; known: {', '.join(sorted(SITES))}")
     if not (isinstance(drives, int) and 1 <= drives <= MAX_DRIVES):
@@ -261,6 +264,10 @@ def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: floa
                                                         strict=True)}
     route = plan_route(length_m, rngs["route"], pitch_m=pitch_m, left_hand_traffic=site.left_hand_traffic)
     params = DriveParams.for_platform(rig.platform)
+    for name, value in (("body_oscillation_deg", body_oscillation_deg), ("vibration_deg", vibration_deg)):
+        if not (np.isfinite(value) and 0.0 <= value <= 2.0):
+            raise ConfigError(f"{name} must be within 0..2 deg, got {value}")
+    params.body_oscillation_deg, params.vibration_deg = float(body_oscillation_deg), float(vibration_deg)
     if drives == 1:
         scene = build_scene(route, rngs["scene"], margin_m=margin_m, epoch_change=epoch_change)
         motion = drive(route, scene.layout.warp, scene.layout.terrain, scene.layout.terrain_gradient, length_m,
@@ -363,6 +370,10 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
       imu_gaps, lidar_gaps (()): (start s after the drive's start, duration s) spans in which the
       bag has no IMU samples / no LiDAR sweeps (a driver that stalled; the truth keeps every stamp;
       single-drive cities only),
+      gnss_outages (()): the same spans in which every GNSS fix is NO_FIX (a tunnel, a covered
+      market, a receiver that lost lock; single-drive cities only),
+      body_oscillation_deg (0.0): RMS roll and pitch of the body's sway at 0.1-1 Hz, deg,
+      vibration_deg (0.0): RMS vibration at 8-20 Hz on each axis, deg (``DriveParams``),
       pitch_m (from the length): block pitch, tile_m (250), sequence ("seq01"; single-drive cities),
       render_workers (auto: up to 2 processes when there are 200 frames or more, else 0 = render
       in this process; the images are the same bytes either way),
@@ -371,14 +382,15 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     """
     known = {"als_spacing_m", "als_offset_enu", "epoch_change", "camera_rate_hz", "lidar_azimuth_step_deg",
              "margin_m", "pitch_m", "tile_m", "sequence", "progress", "render_workers", "imu_grade",
-             "camera_time_offset_s", "imu_gaps", "lidar_gaps"}
+             "camera_time_offset_s", "imu_gaps", "lidar_gaps", "gnss_outages", "body_oscillation_deg",
+             "vibration_deg"}
     unknown = sorted(set(options) - known)
     if unknown:
         raise ConfigError(f"simulate: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
     if not (isinstance(drives, int) and 1 <= drives <= MAX_DRIVES):
         raise ConfigError(f"drives must be a whole number within 1..{MAX_DRIVES}, got {drives!r}")
     if drives > 1:
-        given = sorted(k for k in ("sequence", "imu_gaps", "lidar_gaps") if options.get(k))
+        given = sorted(k for k in ("sequence", "imu_gaps", "lidar_gaps", "gnss_outages") if options.get(k))
         if given:
             raise ConfigError(f"simulate: {', '.join(given)} apply to a single-drive city only; with drives={drives} "
                               "the sequences are seq01..seqNN and no drive has gaps")
@@ -397,6 +409,8 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     seq = str(options.get("sequence", "seq01"))
     progress: Progress = options.get("progress") or (lambda stage, done, total: None)
     gaps = {k: _spans(options.get(k, ()), k) for k in ("imu_gaps", "lidar_gaps")}
+    if options.get("gnss_outages"):  # only when given: truth/<seq>/gaps.yaml keeps its bytes without
+        gaps["gnss_outages"] = _spans(options["gnss_outages"], "gnss_outages")
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -414,7 +428,9 @@ def simulate(out_dir: Path, length_m: float = 1000.0, seed: int = 0, profile: st
     w = make_world(length_m, seed, profile, camera_rate_hz=camera_rate, lidar_azimuth_step_deg=az_step,
                    pitch_m=options.get("pitch_m"), margin_m=margin, epoch_change=epoch_change,
                    imu_grade=None if grade is None else str(grade),
-                   camera_time_offset_s=float(options.get("camera_time_offset_s", 0.0)), drives=drives)
+                   camera_time_offset_s=float(options.get("camera_time_offset_s", 0.0)), drives=drives,
+                   body_oscillation_deg=float(options.get("body_oscillation_deg", 0.0)),
+                   vibration_deg=float(options.get("vibration_deg", 0.0)))
     if drives == 1:
         w.drives[0].sequence = seq
     site, rig, frame, scene = w.site, w.rig, w.frame, w.scene
@@ -536,6 +552,10 @@ def _write_drive(out: Path, w: World, d: Drive, mesh_mls: SceneMesh,
     T_gnss = imu_sampler.poses(gnss_stamps)
     antenna = T_gnss[:, :3, :3] @ np.asarray(rig.lever_arm_m) + T_gnss[:, :3, 3]
     fixes = simulate_gnss(mesh_mls, gnss_stamps, antenna, frame, r_gnss)
+    outage = _in_spans(gnss_stamps - t_first, gaps.get("gnss_outages", []))
+    if outage.any():
+        fixes.status[outage] = STATUS_NO_FIX
+        fixes.lat[outage] = fixes.lon[outage] = fixes.h[outage] = np.nan
     ins_stamps = gnss_stamps
     vel_ins = np.column_stack([np.interp(ins_stamps, motion.stamps, motion.vel_map[:, k]) for k in range(3)])
     ins = simulate_ins(mesh_mls, ins_stamps, imu_sampler.poses(ins_stamps), vel_ins, frame, r_ins)

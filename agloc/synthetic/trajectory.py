@@ -163,7 +163,16 @@ def _filleted_path(corners: np.ndarray, radius_m: float, step_m: float) -> tuple
 
 @dataclass
 class DriveParams:
-    """Driving style. Speeds m/s, accelerations m/s^2, times s."""
+    """Driving style. Speeds m/s, accelerations m/s^2, times s.
+
+    body_oscillation_deg: RMS roll and (each) pitch of the body's sway on its suspension or a
+    walker's gait, deg (0: none, the default, whose drives are the same bytes as before it
+    existed), a sum of sinusoids at seeded frequencies within ``body_oscillation_hz``;
+    vibration_deg: RMS of an engine / road vibration about all three axes, deg, band-limited
+    noise within ``vibration_hz``. Why: a body that rolls a few tenths of a degree at 0.1-1 Hz is
+    what real cars and helmets do (issue 27's acceptance city) and what a graph whose rotation
+    sigmas were calibrated on a rigid-body drive had never seen.
+    """
 
     max_speed: float = 5.5
     lateral_acc: float = 1.5
@@ -177,6 +186,10 @@ class DriveParams:
     mount_height_m: float = 0.9
     smoothing_s: float = 0.3
     head_motion: bool = False
+    body_oscillation_deg: float = 0.0
+    body_oscillation_hz: tuple[float, float] = (0.1, 1.0)
+    vibration_deg: float = 0.0
+    vibration_hz: tuple[float, float] = (8.0, 20.0)
 
     @classmethod
     def for_platform(cls, platform: str) -> DriveParams:
@@ -318,6 +331,10 @@ def drive(route: Route, warp: Callable[[np.ndarray], np.ndarray],
         z = gaussian_filter1d(z, 0.05 * rate_hz, mode="nearest")
     else:
         roll = roll - 0.01 * gaussian_filter1d(np.gradient(yaw, tt) * np.gradient(s_t, tt), 0.2 * rate_hz)
+    if p.body_oscillation_deg > 0 or p.vibration_deg > 0:
+        # drawn after every other draw of the drive, so a drive without them keeps its bytes
+        d_roll, d_pitch, d_yaw = _body_motion(tt, rate_hz, p, rng)
+        roll, pitch, yaw = roll + d_roll, pitch + d_pitch, yaw + d_yaw
     pos = np.column_stack([xy, z])
     # body orientation: yaw about z, then pitch (nose up positive = negative rotation about y), then roll
     R = Rotation.from_euler("ZYX", np.column_stack([yaw, -pitch, roll])).as_matrix()
@@ -333,6 +350,36 @@ def drive(route: Route, warp: Callable[[np.ndarray], np.ndarray],
     omega[0] = rel[0]
     omega[-1] = rel[-1]
     return TrueMotion(t0 + tt, T, vel, acc, omega, s_t, stops)
+
+
+def _body_motion(tt: np.ndarray, rate_hz: float, p: DriveParams,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N,) roll, pitch, yaw additions, rad, at the times ``tt`` (s from the start): the body's
+    sway (``p.body_oscillation_deg`` RMS in roll and in pitch, 4 sinusoids each at log-uniform
+    frequencies within ``p.body_oscillation_hz``, random phases and amplitudes) and vibration
+    (``p.vibration_deg`` RMS on each axis, white noise band-passed to ``p.vibration_hz``)."""
+    n = len(tt)
+    out = [np.zeros(n), np.zeros(n), np.zeros(n)]
+    if p.body_oscillation_deg > 0:
+        lo, hi = p.body_oscillation_hz
+        for axis in (0, 1):
+            f = np.exp(rng.uniform(np.log(lo), np.log(hi), 4))
+            a = rng.uniform(0.5, 1.0, 4)
+            ph = rng.uniform(0.0, 2 * np.pi, 4)
+            w = np.sum(a[:, None] * np.sin(2 * np.pi * f[:, None] * tt[None, :] + ph[:, None]), axis=0)
+            out[axis] = w * np.radians(p.body_oscillation_deg) / np.sqrt(0.5 * np.sum(a**2))
+    if p.vibration_deg > 0:
+        lo, hi = p.vibration_hz
+        freq = np.fft.rfftfreq(n, 1.0 / rate_hz)
+        band = (freq >= lo) & (freq <= min(hi, 0.45 * rate_hz))
+        for axis in range(3):
+            spec = np.fft.rfft(rng.standard_normal(n))
+            spec[~band] = 0.0
+            v = np.fft.irfft(spec, n)
+            rms = float(np.sqrt(np.mean(v**2)))
+            if rms > 0:
+                out[axis] = out[axis] + v * np.radians(p.vibration_deg) / rms
+    return out[0], out[1], out[2]
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
