@@ -887,7 +887,7 @@ def tiles_fetch(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from agloc.config import load_city
-    from agloc.download import FetchStats, city_fetch_options, fetch_all
+    from agloc.download import FetchStats, city_fetch_limits, fetch_all
     from agloc.tiles import TileEntry, city_tile_index, select_city_tiles
 
     try:
@@ -913,7 +913,7 @@ def tiles_fetch(
                 stats.append(s)
                 bars.update(bar, advance=1, description=f"{entry.id} ({'cached' if s.cached else 'downloaded'})")
 
-            fetch_all(entries, cache, concurrency=als.concurrency, on_done=done, **city_fetch_options(cfg))
+            fetch_all(entries, cache, concurrency=als.concurrency, on_done=done, limits=city_fetch_limits(cfg))
     except AglocError as exc:
         _fail(exc)
     fresh = [s for s in stats if not s.cached]

@@ -35,70 +35,29 @@ import hashlib
 import http.client
 import logging
 import os
-import re
 import threading
 import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
-from typing import TYPE_CHECKING, Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO, Protocol, TypeVar
 from urllib.parse import unquote, urlsplit
 
 from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
 from agloc.errors import AglocError, DownloadError, SecurityError, TileError
 from agloc.io.digest import sha256_file
-from agloc.io.regular import file_kind
 from agloc.redact import redact
+from agloc.urls import check_local_path, check_url, open_regular_file, url_scheme
 
 if TYPE_CHECKING:
     from agloc.config import CityConfig
-    from agloc.tiles import TileEntry
-
-_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
-_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
-
-
-# ----------------------------------------------------------------------------------------------
-# URLs: which ones agloc may fetch (the tile index checks its entries with these too)
-
-
-def url_scheme(url: str) -> str | None:
-    """The lower-case scheme of ``url``, or None for a relative reference or a plain path."""
-    m = _SCHEME.match(url)
-    if m is None or len(m.group(1)) == 1:  # "C:" is a drive letter, not a scheme
-        return None
-    return m.group(1).lower()
-
-
-def check_url(url: str, allowed_schemes: Sequence[str], *, where: str) -> str:
-    """Refuse a URL whose scheme is not allowed or that carries NUL/control characters; return it.
-
-    ``where`` names the file (and row) the URL came from, for the message.
-    """
-    if not isinstance(url, str) or not url:
-        raise TileError(f"{where}: url must be a non-empty string")
-    if _CONTROL.search(url) or "\x00" in unquote(url):
-        raise SecurityError(f"{where}: url contains NUL or control characters; refused")
-    scheme = url_scheme(url)
-    allowed = [s.lower() for s in allowed_schemes]
-    if scheme is None:
-        raise SecurityError(f"{where}: url {redact(url)!r} has no scheme; expected one of {', '.join(allowed)}")
-    if scheme not in allowed:
-        raise SecurityError(f"{where}: url scheme {scheme!r} is not allowed for this city "
-                            f"(allowed: {', '.join(allowed) or 'none'}); add it to als.allowed_schemes "
-                            "only if you trust the source")
-    parts = urlsplit(url)
-    if scheme in ("http", "https", "s3") and not parts.netloc:
-        raise TileError(f"{where}: url {redact(url)!r} names no host or bucket")
-    if scheme == "file" and parts.netloc not in ("", "localhost"):
-        raise SecurityError(f"{where}: file url {redact(url)!r} names a remote host; refused")
-    return url
-
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T", bound="TileSource")
 
 _BLOCK = 1 << 20
 _MAX_BACKOFF_S = 30.0
@@ -136,6 +95,45 @@ class _Pace:
                 f"{redact(self.url)}: {received} bytes in {elapsed:.1f} s, slower than the "
                 f"{self.min_rate:g} bytes/s allowed after {self.grace_s:g} s{due}; refused (the server is "
                 "stalling, or lower als.min_download_bytes_per_s for this link)")
+
+
+@dataclass(frozen=True)
+class FetchLimits:
+    """What a download may do: the limits and permissions every fetch of a city applies.
+
+    allowed_schemes: URL schemes that may be fetched (the city's ``als.allowed_schemes``).
+    max_bytes: largest file accepted, bytes (``als.max_tile_bytes``).
+    retries: further attempts after a transient failure (5xx, 429, cut connection, timeout).
+    backoff_s: the first pause between attempts, seconds (doubled each time, at most 30 s).
+    s3_endpoint_url: an S3-compatible store's endpoint (None: AWS).
+    timeout_s: per read, and the time a transfer has before ``min_bytes_per_s`` applies, seconds.
+    min_bytes_per_s: the average rate a transfer must keep after ``timeout_s``, bytes/s.
+    local_roots: folders a ``file://`` tile must resolve into (None: anywhere).
+    ``city_fetch_limits(cfg)`` gives a city's.
+    """
+
+    allowed_schemes: tuple[str, ...]
+    max_bytes: int
+    retries: int = 4
+    backoff_s: float = 0.5
+    s3_endpoint_url: str | None = None
+    timeout_s: float = 60.0
+    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S
+    local_roots: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        # lists given by callers and YAML become tuples: the limits are hashable and cannot change
+        object.__setattr__(self, "allowed_schemes", tuple(self.allowed_schemes))
+        if self.local_roots is not None:
+            object.__setattr__(self, "local_roots", tuple(str(r) for r in self.local_roots))
+
+
+class TileSource(Protocol):
+    """What :func:`fetch_all` needs of a tile (``agloc.tiles.TileEntry`` has it)."""
+
+    id: str
+    url: str
+    sha256: str | None
 
 
 @dataclass(frozen=True)
@@ -343,54 +341,6 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
         return n, resumed
 
 
-def _inside(real: str, roots: Sequence[str | Path]) -> bool:
-    for root in roots:
-        r = os.path.realpath(root)
-        if real == r or real.startswith(r.rstrip(os.sep) + os.sep):
-            return True
-    return False
-
-
-def check_local_path(path: str | Path, roots: Sequence[str | Path] | None, *, where: str) -> str:
-    """The real path of ``path`` (symlinks resolved), refused unless it lies inside one of ``roots``
-    (None: any folder). ``where`` names the index row or URL for the message."""
-    real = os.path.realpath(path)
-    if roots is not None and not _inside(real, roots):
-        shown = ", ".join(str(r) for r in roots) or "none"
-        raise SecurityError(f"{where}: the local tile {str(path)!r} resolves to {real!r}, outside the folders "
-                            f"local tiles may be read from ({shown}); move the tile there or add its folder to "
-                            "als.local_tile_roots if you trust it")
-    return real
-
-
-def open_regular_file(path: str | Path, *, what: str = "tile file") -> BinaryIO:
-    """``path`` opened for reading, refused unless it is a regular file.
-
-    The open is non-blocking (a FIFO with no writer would block ``open`` forever) and does not
-    follow a final symlink swapped in after the caller resolved it; the type is checked on the
-    open descriptor, so nothing can be substituted between the check and the read.
-    """
-    p = Path(path)
-    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
-    try:
-        fd = os.open(p, flags)
-    except FileNotFoundError:
-        raise DownloadError(f"{p}: {what} not found") from None
-    except OSError as exc:
-        if p.is_symlink():
-            raise SecurityError(f"{p}: {what} became a symlink after it was checked; refused") from None
-        raise DownloadError(f"{p}: cannot open {what}: {exc.strerror or exc}") from None
-    try:
-        kind = file_kind(os.fstat(fd).st_mode)
-        if kind is not None:
-            raise SecurityError(f"{p}: the {what} is {kind}, not a regular file; refused")
-        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~os.O_NONBLOCK)
-        return os.fdopen(fd, "rb")
-    except BaseException:
-        os.close(fd)
-        raise
-
-
 def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, pace: _Pace,
                 local_roots: Sequence[str | Path] | None) -> tuple[int, bool]:
     src = Path(urllib.request.url2pathname(urlsplit(url).path))
@@ -473,33 +423,32 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
         body.close()
 
 
-def _transfer(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: float,
-              allowed: Sequence[str], s3_endpoint_url: str | None, min_bytes_per_s: float,
-              local_roots: Sequence[str | Path] | None) -> int:
+def _transfer(url: str, out: BinaryIO, offset: int, limits: FetchLimits) -> int:
     scheme = url_scheme(url)
-    pace = _Pace(url, min_bytes_per_s, timeout_s)
+    limit, timeout_s = limits.max_bytes, limits.timeout_s
+    pace = _Pace(url, limits.min_bytes_per_s, timeout_s)
     if scheme in ("http", "https"):
-        n, _ = _http_fetch(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=allowed, pace=pace)
+        n, _ = _http_fetch(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=limits.allowed_schemes,
+                           pace=pace)
     elif scheme == "file":
-        n, _ = _file_fetch(url, out, offset, limit=limit, pace=pace, local_roots=local_roots)
+        n, _ = _file_fetch(url, out, offset, limit=limit, pace=pace, local_roots=limits.local_roots)
     elif scheme == "s3":
-        n, _ = _s3_fetch(url, out, offset, limit=limit, endpoint_url=s3_endpoint_url, timeout_s=timeout_s,
+        n, _ = _s3_fetch(url, out, offset, limit=limit, endpoint_url=limits.s3_endpoint_url, timeout_s=timeout_s,
                          pace=pace)
     else:  # check_url ran first; this is a scheme in the allow-list agloc cannot fetch
         raise SecurityError(f"{url}: agloc cannot fetch scheme {scheme!r}")
     return n
 
 
-def _download(url: str, part: Path, *, limit: int, retries: int, backoff_s: float, timeout_s: float,
-              allowed: Sequence[str], s3_endpoint_url: str | None, min_bytes_per_s: float,
-              local_roots: Sequence[str | Path] | None) -> tuple[int, int]:
+def _download(url: str, part: Path, limits: FetchLimits) -> tuple[int, int]:
     """Download into ``part`` (resuming what is there); (bytes downloaded, attempts).
 
     A refusal (``AglocError``: too large, too slow, not found, not allowed) deletes ``part``: it
-    cannot be resumed and would otherwise keep up to ``limit`` bytes per tile in the cache.
+    cannot be resumed and would otherwise keep up to ``max_bytes`` bytes per tile in the cache.
     """
-    if min_bytes_per_s <= 0:
-        raise TileError(f"min_bytes_per_s must be positive, got {min_bytes_per_s}")
+    if limits.min_bytes_per_s <= 0:
+        raise TileError(f"min_bytes_per_s must be positive, got {limits.min_bytes_per_s}")
+    retries, backoff_s = limits.retries, limits.backoff_s
     downloaded = 0
     last = ""
     for attempt in range(retries + 1):
@@ -507,9 +456,7 @@ def _download(url: str, part: Path, *, limit: int, retries: int, backoff_s: floa
         with part.open("ab") as out:
             offset = out.tell()
             try:
-                downloaded += _transfer(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=allowed,
-                                        s3_endpoint_url=s3_endpoint_url, min_bytes_per_s=min_bytes_per_s,
-                                        local_roots=local_roots)
+                downloaded += _transfer(url, out, offset, limits)
                 return downloaded, attempt + 1
             except _RetryableError as exc:
                 last = str(exc)
@@ -530,29 +477,9 @@ def _download(url: str, part: Path, *, limit: int, retries: int, backoff_s: floa
 # Public API
 
 
-def fetch(
-    url: str,
-    cache_dir: str | Path,
-    *,
-    sha256: str | None,
-    allowed_schemes: Sequence[str],
-    max_bytes: int,
-    retries: int = 4,
-    backoff_s: float = 0.5,
-    s3_endpoint_url: str | None = None,
-    timeout_s: float = 60,
-    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
-    local_roots: Sequence[str | Path] | None = None,
-) -> Path:
-    """Fetch ``url`` into the cache and return the verified file; a cached file is not downloaded again.
-
-    timeout_s: per read, and the time a transfer has before ``min_bytes_per_s`` (bytes/s) applies.
-    local_roots: folders a ``file://`` tile must resolve into (None: anywhere; the city's are
-        ``city_local_roots(cfg)``).
-    """
-    return fetch_with_stats(url, cache_dir, sha256=sha256, allowed_schemes=allowed_schemes, max_bytes=max_bytes,
-                            retries=retries, backoff_s=backoff_s, s3_endpoint_url=s3_endpoint_url,
-                            timeout_s=timeout_s, min_bytes_per_s=min_bytes_per_s, local_roots=local_roots).path
+def fetch(url: str, cache_dir: str | Path, *, sha256: str | None, limits: FetchLimits) -> Path:
+    """Fetch ``url`` into the cache and return the verified file; a cached file is not downloaded again."""
+    return fetch_with_stats(url, cache_dir, sha256=sha256, limits=limits).path
 
 
 def _require_las_signature(part: Path, url: str) -> None:
@@ -567,22 +494,10 @@ def _require_las_signature(part: Path, url: str) -> None:
                             "signature); nothing was cached. Check the tile index url")
 
 
-def fetch_with_stats(
-    url: str,
-    cache_dir: str | Path,
-    *,
-    sha256: str | None,
-    allowed_schemes: Sequence[str],
-    max_bytes: int,
-    retries: int = 4,
-    backoff_s: float = 0.5,
-    s3_endpoint_url: str | None = None,
-    timeout_s: float = 60,
-    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
-    local_roots: Sequence[str | Path] | None = None,
-) -> FetchStats:
+def fetch_with_stats(url: str, cache_dir: str | Path, *, sha256: str | None, limits: FetchLimits) -> FetchStats:
     """``fetch``, also saying whether the cache had the file and how many bytes were transferred."""
-    check_url(url, allowed_schemes, where="tile")
+    check_url(url, limits.allowed_schemes, where="tile")
+    max_bytes = limits.max_bytes
     if sha256 is not None and (len(sha256) != 64 or any(c not in "0123456789abcdefABCDEF" for c in sha256)):
         raise TileError(f"{redact(url)}: expected sha256 must be 64 hexadecimal digits")
     if max_bytes <= 0:
@@ -601,9 +516,7 @@ def fetch_with_stats(
             final.unlink()
         total, attempts = 0, 0
         for round_ in range(2):
-            n, a = _download(url, part, limit=max_bytes, retries=retries, backoff_s=backoff_s,
-                             timeout_s=timeout_s, allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url,
-                             min_bytes_per_s=min_bytes_per_s, local_roots=local_roots)
+            n, a = _download(url, part, limits)
             total, attempts = total + n, attempts + a
             got = sha256_file(part) if expected is not None else None
             if got == expected:
@@ -618,21 +531,8 @@ def fetch_with_stats(
                             f"{expected}); the server's file or the index's checksum is wrong")
 
 
-def fetch_all(
-    entries: list[TileEntry],
-    cache_dir: str | Path,
-    *,
-    concurrency: int,
-    allowed_schemes: Sequence[str],
-    max_bytes: int,
-    retries: int = 4,
-    backoff_s: float = 0.5,
-    s3_endpoint_url: str | None = None,
-    timeout_s: float = 60,
-    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
-    local_roots: Sequence[str | Path] | None = None,
-    on_done: Callable[[TileEntry, FetchStats], None] | None = None,
-) -> list[Path]:
+def fetch_all(entries: Sequence[T], cache_dir: str | Path, *, concurrency: int, limits: FetchLimits,
+              on_done: Callable[[T, FetchStats], None] | None = None) -> list[Path]:
     """Fetch tiles with at most ``concurrency`` downloads at once; paths in the order of ``entries``.
 
     Every tile is attempted; the ones that fail are reported together in one ``DownloadError`` after
@@ -642,11 +542,8 @@ def fetch_all(
     if concurrency < 1:
         raise TileError(f"concurrency must be >= 1, got {concurrency}")
 
-    def one(entry: TileEntry) -> FetchStats:
-        stats = fetch_with_stats(entry.url, cache_dir, sha256=entry.sha256, allowed_schemes=allowed_schemes,
-                                 max_bytes=max_bytes, retries=retries, backoff_s=backoff_s,
-                                 s3_endpoint_url=s3_endpoint_url, timeout_s=timeout_s,
-                                 min_bytes_per_s=min_bytes_per_s, local_roots=local_roots)
+    def one(entry: T) -> FetchStats:
+        stats = fetch_with_stats(entry.url, cache_dir, sha256=entry.sha256, limits=limits)
         if on_done is not None:
             on_done(entry, stats)
         return stats
@@ -668,26 +565,15 @@ def fetch_all(
     return paths
 
 
-def read_url_bytes(
-    url: str,
-    *,
-    allowed_schemes: Sequence[str],
-    max_bytes: int,
-    retries: int = 4,
-    backoff_s: float = 0.5,
-    s3_endpoint_url: str | None = None,
-    timeout_s: float = 60,
-    min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S,
-) -> bytes:
-    """The whole content of a small remote file (a tile index), size-limited, with retries, no cache."""
+def read_url_bytes(url: str, *, limits: FetchLimits) -> bytes:
+    """The whole content of a small remote file (a tile index), at most ``limits.max_bytes``, with
+    retries, no cache; a remote file never reads local ones (``local_roots`` does not apply)."""
     import tempfile
 
-    check_url(url, allowed_schemes, where="download")
+    check_url(url, limits.allowed_schemes, where="download")
     with tempfile.TemporaryDirectory(prefix="agloc-get-") as tmp:
         part = Path(tmp) / "data.part"
-        _download(url, part, limit=max_bytes, retries=retries, backoff_s=backoff_s, timeout_s=timeout_s,
-                  allowed=allowed_schemes, s3_endpoint_url=s3_endpoint_url, min_bytes_per_s=min_bytes_per_s,
-                  local_roots=None)
+        _download(url, part, replace(limits, local_roots=None))
         return part.read_bytes()
 
 
@@ -704,10 +590,10 @@ def city_local_roots(cfg: CityConfig) -> list[str]:
     return roots
 
 
-def city_fetch_options(cfg: CityConfig) -> dict[str, Any]:
-    """The keyword arguments of ``fetch``/``fetch_all``/``tasks.tiles.fetch_tile`` from the city's ``als``
-    section (all but the URL, checksum, cache and concurrency), so every caller applies the same limits."""
+def city_fetch_limits(cfg: CityConfig) -> FetchLimits:
+    """The limits of every fetch of the city's tiles (``fetch``, ``fetch_all``, ``tasks.tiles.fetch_tile``),
+    from its ``als`` section, so every caller applies the same."""
     als = cfg.als
-    return {"allowed_schemes": list(als.allowed_schemes),
-            "max_bytes": als.max_tile_bytes, "retries": als.retries, "s3_endpoint_url": als.s3_endpoint_url,
-            "min_bytes_per_s": als.min_download_bytes_per_s, "local_roots": city_local_roots(cfg)}
+    return FetchLimits(allowed_schemes=tuple(als.allowed_schemes), max_bytes=als.max_tile_bytes, retries=als.retries,
+                       s3_endpoint_url=als.s3_endpoint_url, min_bytes_per_s=als.min_download_bytes_per_s,
+                       local_roots=tuple(city_local_roots(cfg)))

@@ -68,7 +68,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
                         truth_dir: str | None = None) -> SequenceBuild:
     """Every stage of one sequence, in the declared order, on ``runner``."""
     from agloc import targets
-    from agloc.download import city_fetch_options
+    from agloc.download import city_fetch_limits
     from agloc.loops import clear_cache as clear_loop_cache
 
     ctx.ensure_generation()
@@ -82,7 +82,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         chosen = runner.call("select_tiles", ctx)
         tile_paths = runner.map("fetch_tile", {"url": [t["url"] for t in chosen],
                                                "sha256": [t.get("sha256") for t in chosen]},
-                                {"cache_dir": str(ctx.tile_cache), **city_fetch_options(city)}, "tiles fetched")
+                                {"cache_dir": str(ctx.tile_cache), "limits": city_fetch_limits(city)}, "tiles fetched")
     fetched = [(t["id"], p) for t, p in zip(chosen, tile_paths, strict=True)]
 
     # the ALS features are independent of the LiDAR odometry: both run at once
@@ -186,8 +186,8 @@ def local_stage_functions() -> dict[str, Callable[..., Any]]:
     """The library function behind each stage, with the signature its Prefect task has."""
     from agloc import download, steps
 
-    def fetch_tile(url: str, sha256: str | None, cache_dir: str, **limits: Any) -> str:
-        return str(download.fetch(url, cache_dir, sha256=sha256, **limits))
+    def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: download.FetchLimits) -> str:
+        return str(download.fetch(url, cache_dir, sha256=sha256, limits=limits))
 
     def evaluate(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
         return steps.stage_evaluate(ctx, Path(sequence_dir), Path(truth_dir))

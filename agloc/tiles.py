@@ -28,17 +28,11 @@ from urllib.parse import unquote, urlsplit
 
 import numpy as np
 
-from agloc.download import (
-    MIN_DOWNLOAD_BYTES_PER_S,
-    check_local_path,
-    check_url,
-    city_local_roots,
-    open_regular_file,
-    read_url_bytes,
-    url_scheme,
-)
+from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
+from agloc.download import FetchLimits, city_local_roots, read_url_bytes
 from agloc.errors import AglocError, GeoError, SecurityError, TileError
 from agloc.redact import redact, redact_url
+from agloc.urls import CONTROL, check_local_path, check_url, open_regular_file, url_scheme
 
 if TYPE_CHECKING:
     from shapely.geometry.base import BaseGeometry
@@ -54,7 +48,6 @@ MAX_INDEX_BYTES = 64 * 1024 * 1024
 MAX_TILES = 1_000_000
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,127}$")
 _SHA256 = re.compile(r"^[0-9a-fA-F]{64}$")
-_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 KNOWN_SCHEMES = ("https", "http", "s3", "file")
 
 
@@ -94,7 +87,7 @@ class TileIndex:
 
 def _check_relative(ref: str, where: str) -> None:
     """A relative tile reference stays below the index's folder: no '..', no absolute path."""
-    if _CONTROL.search(ref) or "\x00" in unquote(ref):
+    if CONTROL.search(ref) or "\x00" in unquote(ref):
         raise SecurityError(f"{where}: url contains NUL or control characters; refused")
     if "\\" in ref:
         raise SecurityError(f"{where}: url {ref!r} contains a backslash; use '/' in relative urls")
@@ -458,9 +451,9 @@ def load_tile_index(
         return parse_tile_index(data, source=str(path.absolute()), default_crs=default_crs,
                                 allowed_schemes=allowed_schemes, base_is_local=True, local_roots=local_roots)
     check_url(source, allowed_schemes, where="tile index")
-    data = read_url_bytes(source, allowed_schemes=allowed_schemes, max_bytes=MAX_INDEX_BYTES,
-                          s3_endpoint_url=s3_endpoint_url, timeout_s=timeout_s,
-                          min_bytes_per_s=MIN_DOWNLOAD_BYTES_PER_S if min_bytes_per_s is None else min_bytes_per_s)
+    data = read_url_bytes(source, limits=FetchLimits(
+        allowed_schemes=tuple(allowed_schemes), max_bytes=MAX_INDEX_BYTES, s3_endpoint_url=s3_endpoint_url,
+        timeout_s=timeout_s, min_bytes_per_s=MIN_DOWNLOAD_BYTES_PER_S if min_bytes_per_s is None else min_bytes_per_s))
     return parse_tile_index(data, source=source, default_crs=default_crs, allowed_schemes=allowed_schemes,
                             base_is_local=False)
 

@@ -22,8 +22,7 @@ from typing import Any
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
-from agloc.download import cache_path, fetch_with_stats
+from agloc.download import FetchLimits, cache_path, fetch_with_stats
 from agloc.redact import redact, run_name
 
 TILE_DOWNLOAD_TAG = "agloc-tile-download"
@@ -37,17 +36,12 @@ def tile_cache_path(p: dict[str, Any]) -> Path:
 @task(name="fetch-tile", task_run_name=run_name("fetch tile {url}"), tags=[TILE_DOWNLOAD_TAG], retries=2,
       retry_delay_seconds=[30, 120], retry_jitter_factor=0.5,
       cache_policy=NO_CACHE)
-def fetch_tile(url: str, sha256: str | None, cache_dir: str, allowed_schemes: list[str], max_bytes: int,
-               s3_endpoint_url: str | None = None, retries: int = 4,
-               min_bytes_per_s: float = MIN_DOWNLOAD_BYTES_PER_S, local_roots: list[str] | None = None) -> str:
+def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: FetchLimits) -> str:
     """Fetch one tile into ``cache_dir`` (verified, resumable); returns the local path.
 
-    The keyword arguments after ``cache_dir`` are ``agloc.download.city_fetch_options(city)``;
-    ``local_roots`` are the folders a ``file://`` tile must resolve into (None: anywhere).
+    ``limits`` are ``agloc.download.city_fetch_limits(city)``.
     """
-    stats = fetch_with_stats(url, cache_dir, sha256=sha256, allowed_schemes=allowed_schemes, max_bytes=max_bytes,
-                             retries=retries, s3_endpoint_url=s3_endpoint_url, min_bytes_per_s=min_bytes_per_s,
-                             local_roots=local_roots)
+    stats = fetch_with_stats(url, cache_dir, sha256=sha256, limits=limits)
     log = get_run_logger()
     if stats.cached:
         log.info("tile %s: in the cache (%s)", redact(url), stats.path.name)

@@ -5,17 +5,19 @@ from __future__ import annotations
 import hashlib
 import threading
 from collections.abc import Iterator
+from dataclasses import replace
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-from agloc.download import cache_key, cache_path, fetch, fetch_all, fetch_with_stats
+from agloc.download import FetchLimits, cache_key, cache_path, fetch, fetch_all, fetch_with_stats
 from agloc.errors import DownloadError, SecurityError
 from agloc.tiles import TileEntry, load_tile_index
 
-ALLOWED = ["https", "http", "s3", "file"]
+ALLOWED = ("https", "http", "s3", "file")
 
 
 class FaultServer:
@@ -110,10 +112,9 @@ def _sha(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
 
 
-def _fetch(url: str, cache: Path, sha: str | None, **kw: object) -> Path:
-    opts = {"allowed_schemes": ALLOWED, "max_bytes": 10**7, "retries": 3, "backoff_s": 0.01, "timeout_s": 5}
-    opts.update(kw)
-    return fetch(url, cache, sha256=sha, **opts)  # type: ignore[arg-type]
+def _fetch(url: str, cache: Path, sha: str | None, **kw: Any) -> Path:
+    limits = FetchLimits(allowed_schemes=ALLOWED, max_bytes=10**7, retries=3, backoff_s=0.01, timeout_s=5)
+    return fetch(url, cache, sha256=sha, limits=replace(limits, **kw))
 
 
 def test_download_verified_then_cached(server: FaultServer, blob: bytes, tmp_path: Path) -> None:
@@ -125,7 +126,7 @@ def test_download_verified_then_cached(server: FaultServer, blob: bytes, tmp_pat
     # name failed whenever the hex digest, which depends on the server's random port, ended in "a")
     key = cache_key(url, _sha(blob))
     assert p.relative_to(tmp_path).parts == (key[:2], f"{key}.laz") and len(key) == 64
-    stats = fetch_with_stats(url, tmp_path, sha256=_sha(blob), allowed_schemes=ALLOWED, max_bytes=10**7)
+    stats = fetch_with_stats(url, tmp_path, sha256=_sha(blob), limits=FetchLimits(ALLOWED, max_bytes=10**7))
     assert stats.cached and stats.bytes_downloaded == 0 and stats.path == p
     assert len(server.requests("/a.laz")) == 1  # the second call downloaded nothing
     assert not list(tmp_path.rglob("*.part"))
@@ -192,7 +193,7 @@ def test_scheme_and_symlink_refusals(server: FaultServer, blob: bytes, tmp_path:
     server.files["/a.laz"] = blob
     url = server.base + "/a.laz"
     with pytest.raises(SecurityError, match="scheme 'http' is not allowed"):
-        fetch(url, tmp_path, sha256=None, allowed_schemes=["https", "s3"], max_bytes=10**7)
+        fetch(url, tmp_path, sha256=None, limits=FetchLimits(("https", "s3"), max_bytes=10**7))
     with pytest.raises(SecurityError, match="NUL or control"):
         _fetch(url + "%00", tmp_path, None)
     target = cache_path(url, None, tmp_path)
@@ -228,16 +229,16 @@ def test_fetch_all_concurrent_and_partial_failure(server: FaultServer, tmp_path:
     server.faults["/t2.laz"] = ["500"]
     server.faults["/t4.laz"] = ["cut"]
     done: list[str] = []
-    paths = fetch_all(entries, tmp_path, concurrency=3, allowed_schemes=ALLOWED, max_bytes=10**6, backoff_s=0.01,
-                      on_done=lambda e, s: done.append(e.id))
+    limits = FetchLimits(ALLOWED, max_bytes=10**6, backoff_s=0.01)
+    paths = fetch_all(entries, tmp_path, concurrency=3, limits=limits, on_done=lambda e, s: done.append(e.id))
     assert [p.read_bytes() for p in paths] == [server.files[f"/t{i}.laz"] for i in range(6)]
     assert sorted(done) == [e.id for e in entries]
     n = len(server.log)
-    assert fetch_all(entries, tmp_path, concurrency=3, allowed_schemes=ALLOWED, max_bytes=10**6) == paths
+    assert fetch_all(entries, tmp_path, concurrency=3, limits=limits) == paths
     assert len(server.log) == n  # second run: nothing downloaded
     bad = [*entries, TileEntry("gone", f"{server.base}/gone.laz", box(0, 0, 1, 1))]
     with pytest.raises(DownloadError, match=r"1 of 7 tile\(s\) failed:\n  tile gone: .*HTTP 404"):
-        fetch_all(bad, tmp_path, concurrency=2, allowed_schemes=ALLOWED, max_bytes=10**6)
+        fetch_all(bad, tmp_path, concurrency=2, limits=limits)
 
 
 def test_index_over_http_resolves_relative_urls(server: FaultServer, blob: bytes, tmp_path: Path) -> None:
@@ -277,8 +278,8 @@ def test_s3_fetch_verified_and_cached(s3: tuple[str, object], blob: bytes, tmp_p
     client.put_object(Bucket="als", Key="city/t1.laz", Body=blob)  # type: ignore[attr-defined]
     p = _fetch("s3://als/city/t1.laz", tmp_path, _sha(blob), s3_endpoint_url=endpoint)
     assert p.read_bytes() == blob
-    stats = fetch_with_stats("s3://als/city/t1.laz", tmp_path, sha256=_sha(blob), allowed_schemes=ALLOWED,
-                             max_bytes=10**7, s3_endpoint_url=endpoint)
+    limits = FetchLimits(ALLOWED, max_bytes=10**7, s3_endpoint_url=endpoint)
+    stats = fetch_with_stats("s3://als/city/t1.laz", tmp_path, sha256=_sha(blob), limits=limits)
     assert stats.cached and stats.bytes_downloaded == 0
 
 
@@ -288,8 +289,8 @@ def test_s3_resume_from_partial_file(s3: tuple[str, object], blob: bytes, tmp_pa
     final = cache_path("s3://als/t2.laz", _sha(blob), tmp_path)
     final.parent.mkdir(parents=True)
     final.with_name(final.name + ".part").write_bytes(blob[:1000])  # left by an interrupted run
-    stats = fetch_with_stats("s3://als/t2.laz", tmp_path, sha256=_sha(blob), allowed_schemes=ALLOWED,
-                             max_bytes=10**7, s3_endpoint_url=endpoint)
+    limits = FetchLimits(ALLOWED, max_bytes=10**7, s3_endpoint_url=endpoint)
+    stats = fetch_with_stats("s3://als/t2.laz", tmp_path, sha256=_sha(blob), limits=limits)
     assert stats.path.read_bytes() == blob and stats.bytes_downloaded == len(blob) - 1000
 
 
@@ -319,7 +320,7 @@ def test_redirects_only_to_allowed_schemes(server: FaultServer, blob: bytes, tmp
     assert _fetch(server.base + "/moved.laz", tmp_path, _sha(blob)).read_bytes() == blob
     server.redirects["/up.laz"] = server.base.replace("http://", "https://") + "/real.laz"
     with pytest.raises(SecurityError, match=r"/up\.laz: redirected to 'https://.*whose scheme is not allowed"):
-        fetch(server.base + "/up.laz", tmp_path, sha256=None, allowed_schemes=["http"], max_bytes=10**7)
+        fetch(server.base + "/up.laz", tmp_path, sha256=None, limits=FetchLimits(("http",), max_bytes=10**7))
     server.redirects["/evil.laz"] = "file:///etc/passwd"
     with pytest.raises(DownloadError, match=r"/evil\.laz: HTTP 302 .*file:///etc/passwd' is not allowed"):
         _fetch(server.base + "/evil.laz", tmp_path, None)
@@ -360,8 +361,8 @@ def test_a_server_trickling_its_headers_is_dropped(tmp_path: Path) -> None:
     t0 = time.monotonic()
     try:
         with pytest.raises(DownloadError, match="headers did not arrive within 1 s"):
-            fetch(url, tmp_path / "cache", sha256=None, allowed_schemes=["http"], max_bytes=1 << 20,
-                  retries=0, timeout_s=1.0)
+            fetch(url, tmp_path / "cache", sha256=None,
+                  limits=FetchLimits(("http",), max_bytes=1 << 20, retries=0, timeout_s=1.0))
     finally:
         stop.set()
         srv.close()
@@ -373,5 +374,5 @@ def test_only_las_enters_the_tile_cache(server: FaultServer, tmp_path: Path) -> 
     refused before it is cached, naming the URL (#29: a 2 GB all-zero file was cached as a tile)."""
     server.files["/zeros.laz"] = bytes(50_000)
     with pytest.raises(DownloadError, match=r"zeros\.laz: the server sent b'\\x00\\x00\\x00\\x00'.*not a LAS/LAZ"):
-        fetch(f"{server.base}/zeros.laz", tmp_path, sha256=None, allowed_schemes=ALLOWED, max_bytes=10**6)
+        fetch(f"{server.base}/zeros.laz", tmp_path, sha256=None, limits=FetchLimits(ALLOWED, max_bytes=10**6))
     assert not [p for p in tmp_path.rglob("*") if p.is_file() and not p.name.endswith(".lock")]

@@ -19,6 +19,7 @@ import struct
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ from typer.testing import CliRunner
 
 from agloc.cli import app
 from agloc.config import city_from_dict
-from agloc.download import city_local_roots, fetch, fetch_with_stats
+from agloc.download import FetchLimits, city_local_roots, fetch, fetch_with_stats
 from agloc.errors import DownloadError, SecurityError, StorageError, TileError
 from agloc.geo import EnuFrame
 from agloc.io.las import check_las_header, read_las_enu, write_las
@@ -128,15 +129,15 @@ def _parts(cache: Path) -> list[Path]:
 def test_trickling_server_is_dropped_by_the_rate_floor(server: _Server, tmp_path: Path) -> None:
     with pytest.raises(DownloadError, match=r"slower than the 2000 bytes/s allowed after 0.5 s; 100000 bytes were "
                                             r"due within 50.5 s"):
-        fetch(server.base + "/trickle", tmp_path, sha256=None, allowed_schemes=["http"], max_bytes=10**6,
-              retries=0, timeout_s=0.5, min_bytes_per_s=2000)
+        fetch(server.base + "/trickle", tmp_path, sha256=None,
+              limits=FetchLimits(("http",), max_bytes=10**6, retries=0, timeout_s=0.5, min_bytes_per_s=2000))
     assert _parts(tmp_path) == []  # a refused download leaves no partial file
 
 
 def test_endless_body_is_refused_and_its_part_deleted(server: _Server, tmp_path: Path) -> None:
     with pytest.raises(SecurityError, match="more than the 300000 bytes allowed per tile"):
-        fetch(server.base + "/endless", tmp_path, sha256=None, allowed_schemes=["http"], max_bytes=300_000,
-              retries=0, timeout_s=5)
+        fetch(server.base + "/endless", tmp_path, sha256=None,
+              limits=FetchLimits(("http",), max_bytes=300_000, retries=0, timeout_s=5))
     assert _parts(tmp_path) == []
 
 
@@ -176,8 +177,8 @@ def test_fifo_tile_is_refused_not_waited_on(tmp_path: Path) -> None:
     fifo = tmp_path / "t.laz"
     os.mkfifo(fifo)
     try:
-        exc = _in_thread(lambda: fetch(fifo.as_uri(), tmp_path / "cache", sha256=None, allowed_schemes=["file"],
-                                       max_bytes=10**6, retries=0))
+        exc = _in_thread(lambda: fetch(fifo.as_uri(), tmp_path / "cache", sha256=None,
+                                       limits=FetchLimits(("file",), max_bytes=10**6, retries=0)))
     finally:
         _unblock(fifo)
     assert isinstance(exc, SecurityError) and "a FIFO (named pipe), not a regular file" in str(exc), exc
@@ -193,7 +194,7 @@ def test_device_and_fifo_tile_index_refused(tmp_path: Path) -> None:
         _unblock(fifo)
     assert isinstance(exc, SecurityError) and "the tile index is a FIFO" in str(exc), exc
     with pytest.raises(SecurityError, match="a character device"):
-        fetch("file:///dev/zero", tmp_path / "cache", sha256=None, allowed_schemes=["file"], max_bytes=10**6)
+        fetch("file:///dev/zero", tmp_path / "cache", sha256=None, limits=FetchLimits(("file",), max_bytes=10**6))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -239,7 +240,7 @@ def test_fetch_rechecks_a_symlink_swapped_in_after_the_index_loaded(tmp_path: Pa
     tile.unlink()
     tile.symlink_to("/etc/hostname" if Path("/etc/hostname").exists() else "/etc/passwd")
     with pytest.raises(SecurityError, match="outside the folders local tiles may be read from"):
-        fetch(url, tmp_path / "cache", sha256=None, allowed_schemes=["file"], max_bytes=10**6, local_roots=[als])
+        fetch(url, tmp_path / "cache", sha256=None, limits=FetchLimits(("file",), max_bytes=10**6, local_roots=[als]))
 
 
 def test_city_local_roots_are_the_index_folder_and_the_config_field(tmp_path: Path) -> None:
@@ -290,8 +291,8 @@ def test_presigned_url_never_reaches_the_prefect_server(server: _Server, tmp_pat
     blob = b"LASF" + bytes(2000)
     server.files["/t.laz"] = blob
     good, gone = _presigned(server.base, "/t.laz"), _presigned(server.base, "/missing.laz")
-    opts: dict[str, Any] = {"cache_dir": str(tmp_path / "cache"), "allowed_schemes": ["http"], "max_bytes": 10**6,
-                            "retries": 0}
+    opts: dict[str, Any] = {"cache_dir": str(tmp_path / "cache"),
+                            "limits": FetchLimits(("http",), max_bytes=10**6, retries=0)}
 
     @flow(name="fault-presigned")
     def fetch_both() -> str:
@@ -553,15 +554,15 @@ def test_imu_gap_reported_and_flagged(tmp_path: Path) -> None:
 
 
 def test_city_fetch_applies_the_rate_floor_and_roots(server: _Server, tmp_path: Path) -> None:
-    from agloc.download import city_fetch_options
+    from agloc.download import city_fetch_limits
 
     data = tiny_city().model_dump()
     data["als"]["tile_index"] = str(tmp_path / "als" / "index.geojson")
     data["als"]["allowed_schemes"] = ["http", "file"]
     data["als"]["min_download_bytes_per_s"] = 5000
-    opts = city_fetch_options(city_from_dict(data))
-    assert opts["min_bytes_per_s"] == 5000 and opts["local_roots"] == [str(tmp_path / "als")]
+    limits = city_fetch_limits(city_from_dict(data))
+    assert limits.min_bytes_per_s == 5000 and limits.local_roots == (str(tmp_path / "als"),)
     with pytest.raises(DownloadError, match="slower than the 5000 bytes/s"):
         fetch_with_stats(server.base + "/trickle", tmp_path / "cache", sha256=None,
-                         **{**opts, "retries": 0}, timeout_s=0.3)
+                         limits=replace(limits, retries=0, timeout_s=0.3))
     shutil.rmtree(tmp_path / "cache")

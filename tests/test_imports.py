@@ -7,9 +7,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-KNOWN_CYCLES = [{"agloc.download", "agloc.tiles"}]
-"""Cycles that are being taken apart elsewhere (issue 29: the URL and path checks of downloads vs the
-tile index). An entry whose cycle is gone fails the test too, so this list only shrinks."""
+KNOWN_CYCLES: list[set[str]] = []
+"""Cycles that are being taken apart elsewhere (the last, download <-> tiles, went with agloc.urls). An
+entry whose cycle is gone fails the test too, so this list only shrinks."""
 
 
 def _modules() -> dict[str, Path]:
