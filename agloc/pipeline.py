@@ -6,6 +6,12 @@ runner in ``flows/build.py`` (each stage a task with retries, caching and artifa
 mapped on the flow's task runner). A runner only decides *how* a stage runs; the order, what runs
 beside what, the loop condition and the data handed from stage to stage live here, and what each
 stage is lives in its declaration (:mod:`agloc.stages`), so a change to the graph is made once.
+
+The stages in :data:`ORCHESTRATED` are run by :func:`run_sequence_stages` itself, each handed what
+it needs. Any other declared stage is a plain one: called with the context alone as soon as every
+stage it is declared ``after`` has run, timed under its timings entry, its result kept in
+:attr:`SequenceBuild.extra`. So a stage that reads its inputs from the work folder is added by its
+function and its declaration alone.
 """
 
 from __future__ import annotations
@@ -14,11 +20,12 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 from agloc import progress as events
+from agloc import stages
 from agloc.context import SequenceContext
 from agloc.progress import ProgressFn
 
@@ -53,6 +60,14 @@ class SequenceBuild:
     package: dict[str, Any]
     accuracy: dict[str, Any] | None
     timings: dict[str, float]
+    extra: dict[str, Any] = field(default_factory=dict)
+    """The results of the plain stages (declared, not in ``ORCHESTRATED``), by stage name."""
+
+
+ORCHESTRATED = frozenset({"ingest", "select_tiles", "fetch_tile", "als_features", "plan_chunks", "odometry_chunk",
+                          "odometry", "submaps", "register_submap", "loop_candidates", "register_loop",
+                          "loop_consistency", "graph", "package", "evaluate"})
+"""The stages :func:`run_sequence_stages` runs itself, handing each what it needs."""
 
 
 @contextmanager
@@ -64,6 +79,29 @@ def _timed(timings: dict[str, float], scope: str, stage: str) -> Iterator[None]:
     events.emit(scope, stage, 1.0, f"{timings[stage]:.1f} s")
 
 
+class _PlainStages:
+    """The declared stages outside ``ORCHESTRATED``, each run with the context once its ``after`` have run."""
+
+    def __init__(self, ctx: SequenceContext, runner: Runner, timings: dict[str, float]) -> None:
+        self.ctx, self.runner, self.timings = ctx, runner, timings
+        self.pending = [s for s in stages.SEQUENCE_STAGES if s.name not in ORCHESTRATED]
+        self.done: set[str] = set()
+        self.results: dict[str, Any] = {}
+
+    def ran(self, *names: str) -> None:
+        """``names`` have run: every plain stage that waited only for them (and those after it) runs now."""
+        self.done.update(names)
+        ready = next((s for s in self.pending if set(s.after) <= self.done), None)
+        while ready is not None:
+            self.pending.remove(ready)
+            before = self.timings.get(ready.timed_as, 0.0)
+            with _timed(self.timings, self.ctx.scope, ready.timed_as):
+                self.results[ready.name] = self.runner.call(ready.name, self.ctx)
+            self.timings[ready.timed_as] = round(before + self.timings[ready.timed_as], 3)
+            self.done.add(ready.name)
+            ready = next((s for s in self.pending if set(s.after) <= self.done), None)
+
+
 def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
                         truth_dir: str | None = None) -> SequenceBuild:
     """Every stage of one sequence, in the declared order, on ``runner``."""
@@ -73,16 +111,19 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
 
     ctx.ensure_generation()
     city = ctx.city
-    scope = f"{city.name}/{ctx.sequence}"
+    scope = ctx.scope
     timings: dict[str, float] = {}
+    plain = _PlainStages(ctx, runner, timings)
 
     with _timed(timings, scope, "ingest"):
         ing = runner.call("ingest", ctx)
+    plain.ran("ingest")
     with _timed(timings, scope, "tiles"):
         chosen = runner.call("select_tiles", ctx)
         tile_paths = runner.map("fetch_tile", {"url": [t["url"] for t in chosen],
                                                "sha256": [t.get("sha256") for t in chosen]},
                                 {"cache_dir": str(ctx.tile_cache), "limits": city_fetch_limits(city)}, "tiles fetched")
+    plain.ran("select_tiles", "fetch_tile")
     fetched = [(t["id"], p) for t, p in zip(chosen, tile_paths, strict=True)]
 
     # the ALS features are independent of the LiDAR odometry: both run at once
@@ -100,13 +141,16 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     # the stage's own duration (concurrent with the odometry); a cached result reports its first run's
     timings["als_features"] = round(min(float(als.get("time_s", elapsed)), elapsed), 3)
     timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
+    plain.ran("plan_chunks", "odometry_chunk", "odometry", "als_features")
 
     with _timed(timings, scope, "submaps"):
         subs = runner.call("submaps", ctx)
+    plain.ran("submaps")
     with _timed(timings, scope, "registration"):
         # each registration prepares (or reuses, in this process) the ALS window around its submap
         regs = runner.map("register_submap", {"submap": subs}, {"ctx": ctx}, "submaps registered")
         targets.clear()  # this process's prepared ALS windows (bounded LRU)
+    plain.ran("register_submap")
 
     loops: list[Any] = []
     with _timed(timings, scope, "loops"):
@@ -117,26 +161,51 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
                                                  "sub_j": [by_id[j] for _, j in pairs]}, {"ctx": ctx}, "loop pairs")
             clear_loop_cache()  # the prepared submaps of this process's loop registrations (bounded LRU)
             loops = runner.call("loop_consistency", ctx, subs, loops)
+            plain.ran("loop_candidates", "register_loop", "loop_consistency")
 
     with _timed(timings, scope, "graph"):
         graph = runner.call("graph", ctx, regs, loops)
+    plain.ran("graph")
     with _timed(timings, scope, "package"):
         pkg = runner.call("package", ctx, str(release_dir))
+    plain.ran("package")
     accuracy = None
     if truth_dir:
         with _timed(timings, scope, "evaluate"):
             accuracy = runner.call("evaluate", ctx, str(Path(release_dir) / city.name / ctx.sequence), truth_dir)
+        plain.ran("evaluate")
     from agloc.io.atomic import write_json_atomic
 
     write_json_atomic(ctx.layout.timings, timings)
-    return SequenceBuild(ing, chosen, list(tile_paths), als, odo, subs, regs, loops, graph, pkg, accuracy, timings)
+    return SequenceBuild(ing, chosen, list(tile_paths), als, odo, subs, regs, loops, graph, pkg, accuracy, timings,
+                         plain.results)
+
+
+def _reporter(scope: str, stage: str) -> ProgressFn:
+    def report(fraction: float, message: str) -> None:
+        events.emit(scope, stage, fraction, message)
+
+    return report
+
+
+def local_call(stage: str) -> Callable[..., Any]:
+    """The declared function of ``stage``, reporting its progress (if it declares any) to ``agloc.progress``
+    under its progress name: what a runner calls, with the signature of the stage's Prefect task."""
+    s = stages.STAGES[stage]
+    if not s.progress:
+        return s.run
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        ctx = kwargs["ctx"] if "ctx" in kwargs else args[0]
+        return s.run(*args, **kwargs, progress=_reporter(ctx.scope, s.progress.format(**kwargs)))
+
+    return call
 
 
 class LocalRunner:
     """Stages as plain calls in this process; ``submit`` on a small thread pool, mapped stages in order.
 
-    ``progress`` receives (scope, stage, fraction, message) as the library reports it (the CLI's
-    display, a notebook's bar); the ``agloc.progress`` hub gets the same events.
+    Progress goes to the ``agloc.progress`` hub (the CLI's display, a notebook's bar subscribe to it).
     """
 
     parallel = frozenset({"odometry_chunk"})
@@ -153,17 +222,14 @@ class LocalRunner:
     def __exit__(self, *exc: object) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def _fn(self, stage: str) -> Callable[..., Any]:
-        return local_stage_functions()[stage]
-
     def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
-        return self._fn(stage)(*args, **kwargs)
+        return local_call(stage)(*args, **kwargs)
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Future[Any]:
-        return self.pool.submit(self._fn(stage), *args, **kwargs)
+        return self.pool.submit(local_call(stage), *args, **kwargs)
 
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
-        fn = self._fn(stage)
+        fn = local_call(stage)
         n = len(next(iter(mapped.values()))) if mapped else 0
         items = [{k: v[i] for k, v in mapped.items()} for i in range(n)]
         if stage in self.parallel and n > 1:
@@ -171,50 +237,6 @@ class LocalRunner:
             with ThreadPoolExecutor(max_workers=min(n, self.workers), thread_name_prefix=f"agloc-{stage}") as pool:
                 return list(pool.map(lambda item: fn(**item, **fixed), items))
         return [fn(**item, **fixed) for item in items]
-
-
-def _reporter(ctx: SequenceContext, stage: str) -> Callable[[float, str], None]:
-    scope = f"{ctx.city.name}/{ctx.sequence}"
-
-    def report(fraction: float, message: str) -> None:
-        events.emit(scope, stage, fraction, message)
-
-    return report
-
-
-def local_stage_functions() -> dict[str, Callable[..., Any]]:
-    """The library function behind each stage, with the signature its Prefect task has."""
-    from agloc import download, steps
-
-    def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: download.FetchLimits) -> str:
-        return str(download.fetch(url, cache_dir, sha256=sha256, limits=limits))
-
-    def evaluate(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
-        return steps.stage_evaluate(ctx, Path(sequence_dir), Path(truth_dir))
-
-    return {
-        "ingest": steps.stage_ingest,
-        "select_tiles": steps.stage_select_tiles,
-        "fetch_tile": fetch_tile,
-        "als_features": lambda ctx, fetched: steps.stage_als(ctx, fetched, progress=_reporter(ctx, "als-features")),
-        "plan_chunks": steps.stage_odometry_plan,
-        "odometry_chunk": lambda ctx, chunk: steps.stage_odometry_chunk(
-            ctx, chunk, progress=_reporter(ctx, f"odometry-{chunk.index}")),
-        "odometry": lambda ctx, chunks: steps.stage_odometry(ctx, chunks, progress=_reporter(ctx, "odometry")),
-        "submaps": lambda ctx: steps.stage_submaps(ctx, progress=_reporter(ctx, "submaps")),
-        "register_submap": steps.register_one_submap,
-        "loop_candidates": steps.stage_loop_candidates,
-        "register_loop": steps.register_one_loop,
-        "loop_consistency": steps.check_loops,
-        "graph": steps.stage_graph,
-        "package": lambda ctx, release_dir: steps.stage_package(ctx, Path(release_dir),
-                                                                   progress=_reporter(ctx, "package")),
-        "evaluate": evaluate,
-    }
-
-
-# ------------------------------------------------------------------------------------------
-# Without an orchestrator
 
 
 # ------------------------------------------------------------------------------------------
@@ -227,17 +249,23 @@ def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn |
     :class:`LocalRunner` (the flows run the same graph with caching, retries and artifacts). For
     scripts, notebooks and tests.
 
-    progress: called with (fraction of the stages done, stage name) as stages start.
+    progress: called with (fraction of the timings entries started, entry) as each entry of the
+    build's timings (``agloc.stages.TIMINGS``) starts.
     Returns per-stage summaries and records (``registration``, ``loops``) and ``timings``.
     """
-    names = ("ingest", "tiles", "odometry", "submaps", "registration", "loops", "graph", "package", "evaluate")
+    names = stages.TIMINGS
+    entry = {**{t: t for t in names},
+             **{s.progress: s.timed_as for s in stages.SEQUENCE_STAGES if s.progress and "{" not in s.progress}}
     unsubscribe = None
     if progress is not None:
         report = progress
+        started: set[str] = set()
 
         def on_event(_scope: str, stage: str, fraction: float, _message: str) -> None:
-            if fraction == 0.0 and stage in names:
-                report(names.index(stage) / len(names), stage)
+            timing = entry.get(stage)
+            if fraction == 0.0 and timing is not None and timing not in started:
+                started.add(timing)
+                report(names.index(timing) / len(names), timing)
 
         unsubscribe = events.subscribe(on_event)
     try:
@@ -251,4 +279,4 @@ def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn |
     return {"timings": b.timings, "ingest": b.ingest, "tiles": list(zip([t["id"] for t in b.tiles], b.tile_paths,
                                                                           strict=True)),
             "als_features": b.als, "odometry": b.odometry, "submaps": b.submaps, "registration": b.registrations,
-            "loops": b.loops, "graph": b.graph, "package": b.package, "accuracy": b.accuracy}
+            "loops": b.loops, "graph": b.graph, "package": b.package, "accuracy": b.accuracy, **b.extra}

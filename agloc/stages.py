@@ -3,20 +3,27 @@
 What each stage does is its function in :mod:`agloc.steps`; the order they run in and the data they
 hand each other is :func:`agloc.pipeline.run_sequence_stages`, on a local or a Prefect runner.
 
-``SEQUENCE_STAGES`` is the declaration. ``reads`` and ``writes`` name :class:`agloc.work.WorkLayout`
-files (or an input of the sequence: ``bag``, ``span_file``, ``tile_index``, ``tiles``) — the Prefect cache key of a
-stage is the content of the files it reads plus its record parameters, and a cached result counts only
-while the files it writes exist, so resume is correct by construction. ``after`` are the stages whose
-outputs it needs; ``beside`` those it may run concurrently with. ``per`` marks a mapped stage (one
-task per submap, per loop pair, per tile). ``docs/architecture.md`` draws the graph from this
-declaration (``mermaid()``; a test keeps it current).
+``SEQUENCE_STAGES`` is the declaration, and everything per stage is derived from it: the function
+each runner calls (``run``), the Prefect task (``task``, or one made around ``run``), the entry of
+the build's timings a stage counts in and whether an earlier run's cache can supply it
+(:data:`TIMED_STAGES`, the "reused" column of ``agloc build``), the progress it reports. ``reads``
+and ``writes`` name :class:`agloc.work.WorkLayout` files (or an input of the sequence: ``bag``,
+``span_file``, ``tile_index``, ``tiles``) — the Prefect cache key of a stage is the content of the
+files it reads plus its record parameters, and a cached result counts only while the files it writes
+exist, so resume is correct by construction. ``after`` are the stages whose outputs it needs;
+``beside`` those it may run concurrently with. ``per`` marks a mapped stage (one task per submap,
+per loop pair, per tile). ``docs/architecture.md`` draws the graph from this declaration
+(``mermaid()``; a test keeps it current).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from agloc import steps
 
 if TYPE_CHECKING:
     from agloc.context import SequenceContext
@@ -24,64 +31,108 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Stage:
-    """One stage of a sequence build (see the module docstring)."""
+    """One stage of a sequence build (see the module docstring).
+
+    run: the library function, ``run(ctx, ...)``, with the signature its Prefect task has.
+    timing: the entry of the build's timings its time is part of (default: its name).
+    cached: its result can come from an earlier run's cache (keyed on ``reads``); False for stages that
+        run every time (a tile the download cache finds, the loop check, packaging, evaluation).
+    progress: the stage name its own progress reports under (``agloc.progress``; a runner passes
+        ``progress=`` to ``run``); may name the call's keyword arguments: ``"odometry-{chunk.index}"``.
+    tally: a mapped stage's progress name for its finished items, which its runner reports.
+    task: its Prefect task as ``"module:attribute"`` under ``tasks/``; empty: ``tasks.stages`` makes
+        one around ``run`` (cached on ``reads`` when ``cached``).
+    """
 
     name: str
     what: str
+    run: Callable[..., Any]
     reads: tuple[str, ...] = ()
     writes: tuple[str, ...] = ()
     after: tuple[str, ...] = ()
     beside: tuple[str, ...] = ()
     per: str | None = None
+    timing: str = ""
+    cached: bool = True
+    progress: str = ""
+    tally: str = ""
+    task: str = ""
+
+    @property
+    def timed_as(self) -> str:
+        return self.timing or self.name
 
 
 SEQUENCE_STAGES: tuple[Stage, ...] = (
-    Stage("ingest", "IMU, GNSS, camera stamps and the initial trajectory from the bag",
-          reads=("bag", "span_file"), writes=("imu", "gnss", "camera_stamps", "initial", "ingest_summary")),
+    Stage("ingest", "IMU, GNSS, camera stamps and the initial trajectory from the bag", run=steps.stage_ingest,
+          reads=("bag", "span_file"), writes=("imu", "gnss", "camera_stamps", "initial", "ingest_summary"),
+          task="tasks.ingest:ingest"),
     Stage("select_tiles", "ALS tiles of the index that meet the buffered initial trajectory",
-          reads=("tile_index", "initial"), after=("ingest",)),
-    Stage("fetch_tile", "download, verify and cache one tile", per="tile", after=("select_tiles",)),
+          run=steps.stage_select_tiles, reads=("tile_index", "initial"), after=("ingest",), timing="tiles",
+          task="tasks.ingest:select_tiles"),
+    Stage("fetch_tile", "download, verify and cache one tile", run=steps.fetch_tile, per="tile",
+          after=("select_tiles",), timing="tiles", cached=False, task="tasks.tiles:fetch_tile"),
     Stage("als_features", "ALS corridor into the ENU frame; ground, roof and completed façade features",
-          reads=("tiles", "initial"), writes=("als_points", "als_features", "als_summary"), after=("fetch_tile",),
-          beside=("odometry_chunk", "odometry", "submaps")),
+          run=steps.stage_als, reads=("tiles", "initial"), writes=("als_points", "als_features", "als_summary"),
+          after=("fetch_tile",), beside=("odometry_chunk", "odometry", "submaps"), progress="als-features",
+          task="tasks.ingest:als_features"),
     Stage("plan_chunks", "the odometry cut into chunks of equal travel along the initial trajectory, with overlap",
-          reads=("initial",), after=("ingest",)),
+          run=steps.stage_odometry_plan, reads=("initial",), after=("ingest",), timing="odometry",
+          task="tasks.frontend:plan_chunks"),
     Stage("odometry_chunk", "LiDAR odometry with IMU deskew of one chunk: keyframes, scan poses, keyframe clouds",
-          per="chunk", reads=("bag", "imu", "initial"), writes=("chunks",), after=("plan_chunks",),
-          beside=("als_features",)),
+          run=steps.stage_odometry_chunk, per="chunk", reads=("bag", "imu", "initial"), writes=("chunks",),
+          after=("plan_chunks",), beside=("als_features",), timing="odometry", progress="odometry-{chunk.index}",
+          task="tasks.frontend:odometry_chunk"),
     Stage("odometry", "the chunks joined at a keyframe of each overlap into one chain of keyframes and edges",
-          writes=("keyframes", "edges", "odometry_scans", "clouds_index", "odometry_summary"),
-          after=("odometry_chunk",), beside=("als_features",)),
-    Stage("submaps", "keyframes cut into overlapping submaps, aggregated and voxelised",
+          run=steps.stage_odometry, writes=("keyframes", "edges", "odometry_scans", "clouds_index",
+                                              "odometry_summary"),
+          after=("odometry_chunk",), beside=("als_features",), progress="odometry", task="tasks.frontend:odometry"),
+    Stage("submaps", "keyframes cut into overlapping submaps, aggregated and voxelised", run=steps.stage_submaps,
           reads=("keyframes", "edges", "clouds_index"), writes=("submap_index",), after=("odometry",),
-          beside=("als_features",)),
+          beside=("als_features",), progress="submaps", task="tasks.frontend:submaps"),
     Stage("register_submap", "one submap registered to the ALS window around it (GICP, degeneracy check)",
-          per="submap", reads=("als_features",), writes=("registration",), after=("submaps", "als_features")),
-    Stage("loop_candidates", "revisited submap pairs by footprint overlap", reads=("keyframes",),
-          after=("submaps",)),
-    Stage("register_loop", "one loop closure between two submaps", per="loop pair", writes=("loops",),
-          after=("loop_candidates",)),
-    Stage("loop_consistency", "loops that disagree with their revisit rejected", writes=("loops",),
-          after=("register_loop",)),
+          run=steps.register_one_submap, per="submap", reads=("als_features",), writes=("registration",),
+          after=("submaps", "als_features"), timing="registration", tally="registration",
+          task="tasks.frontend:register_submap"),
+    Stage("loop_candidates", "revisited submap pairs by footprint overlap", run=steps.stage_loop_candidates,
+          reads=("keyframes",), after=("submaps",), timing="loops", task="tasks.frontend:loop_candidates"),
+    Stage("register_loop", "one loop closure between two submaps", run=steps.register_one_loop, per="loop pair",
+          writes=("loops",), after=("loop_candidates",), timing="loops", tally="loops",
+          task="tasks.frontend:register_loop"),
+    Stage("loop_consistency", "loops that disagree with their revisit rejected", run=steps.check_loops,
+          writes=("loops",), after=("register_loop",), timing="loops", cached=False, task="tasks.frontend:check_loops"),
     Stage("graph", "GTSAM factor graph (IMU, GNSS, odometry, loops, aerial) by Levenberg-Marquardt",
-          reads=("imu", "gnss", "keyframes", "edges", "odometry_scans", "camera_stamps"),
+          run=steps.stage_graph, reads=("imu", "gnss", "keyframes", "edges", "odometry_scans", "camera_stamps"),
           writes=("lidar", "lidar_at_camera", "sigmas", "graph_summary", "quality"),
-          after=("register_submap", "loop_consistency")),
-    Stage("package", "released images, poses, ALS patches and projections of the sequence",
-          reads=("bag", "lidar", "lidar_at_camera", "sigmas", "quality", "als_points", "gnss"), after=("graph",)),
-    Stage("evaluate", "released poses against a reference (when one is given)", reads=("initial",),
-          writes=("accuracy",), after=("package",)),
+          after=("register_submap", "loop_consistency"), task="tasks.graph:pose_graph"),
+    Stage("package", "released images, poses, ALS patches and projections of the sequence", run=steps.stage_package,
+          reads=("bag", "lidar", "lidar_at_camera", "sigmas", "quality", "als_points", "gnss"), after=("graph",),
+          cached=False, progress="package", task="tasks.package:package_sequence"),
+    Stage("evaluate", "released poses against a reference (when one is given)", run=steps.stage_evaluate,
+          reads=("initial",), writes=("accuracy",), after=("package",), cached=False,
+          task="tasks.package:evaluate_against_truth"),
 )
+
+
+def timed_stages(declared: tuple[Stage, ...]) -> dict[str, tuple[str, ...]]:
+    """Timings entry -> the cached stages inside it, in declared order (entries without any left out)."""
+    out: dict[str, tuple[str, ...]] = {}
+    for s in declared:
+        if s.cached:
+            out[s.timed_as] = (*out.get(s.timed_as, ()), s.name)
+    return out
+
 
 STAGES: dict[str, Stage] = {s.name: s for s in SEQUENCE_STAGES}
 
-TIMED_STAGES: dict[str, tuple[str, ...]] = {
-    "ingest": ("ingest",), "tiles": ("select_tiles",), "odometry": ("plan_chunks", "odometry_chunk", "odometry"),
-    "als_features": ("als_features",), "submaps": ("submaps",), "registration": ("register_submap",),
-    "loops": ("loop_candidates", "register_loop"), "graph": ("graph",)}
+TIMED_STAGES: dict[str, tuple[str, ...]] = timed_stages(SEQUENCE_STAGES)
 """The cached stages inside each entry of a build's timings (``run_sequence_stages``): what the stage
 table names as reused. The stages without a cache across runs (fetch_tile, which finds its tile in
 the tile cache, loop_consistency, package, evaluate) run every time."""
+
+TIMINGS: tuple[str, ...] = tuple(dict.fromkeys(s.timed_as for s in SEQUENCE_STAGES))
+"""The entries of a build's timings, in declared order (``als_wait``, the time the build waited for
+the ALS features after the odometry, comes on top)."""
 
 
 def reused_text(timing: str, reused: dict[str, bool | str]) -> str:
@@ -107,34 +158,45 @@ def _all_of(v: str) -> bool:
     return done == total
 
 
-def check_declaration() -> None:
+def check_declaration(declared: tuple[Stage, ...] | None = None) -> None:
     """Every name the declaration uses exists, and ``after`` only points backwards (a DAG in order)."""
     from agloc.work import FILES
 
+    declared = SEQUENCE_STAGES if declared is None else declared
+    names = {s.name for s in declared}
     inputs = {"bag", "span_file", "tile_index", "tiles", "chunks", "registration", "loops"}
     seen: set[str] = set()
-    for s in SEQUENCE_STAGES:
+    if len(names) != len(declared):
+        raise ValueError("stage names must be unique")
+    for s in declared:
         unknown = [f for f in (*s.reads, *s.writes) if f not in FILES and f not in inputs]
         if unknown:
             raise ValueError(f"stage {s.name}: unknown files {unknown}")
         if not set(s.after) <= seen:
             raise ValueError(f"stage {s.name}: runs after {sorted(set(s.after) - seen)}, declared later")
-        if not set(s.beside) <= set(STAGES):
-            raise ValueError(f"stage {s.name}: beside unknown stages {sorted(set(s.beside) - set(STAGES))}")
+        if not set(s.beside) <= names:
+            raise ValueError(f"stage {s.name}: beside unknown stages {sorted(set(s.beside) - names)}")
+        if s.tally and s.per is None:
+            raise ValueError(f"stage {s.name}: a tally of finished items needs a mapped stage (per)")
+        if s.task and (s.task.count(":") != 1 or not s.task.startswith("tasks.")):
+            raise ValueError(f"stage {s.name}: task {s.task!r} is not 'tasks.<module>:<task>'")
+        if not callable(s.run):
+            raise ValueError(f"stage {s.name}: run is not a function")
         seen.add(s.name)
 
 
-def mermaid() -> str:
+def mermaid(declared: tuple[Stage, ...] | None = None) -> str:
     """The stage graph as a Mermaid flowchart (solid: needs; dotted: may run beside)."""
+    declared = SEQUENCE_STAGES if declared is None else declared
     lines = ["flowchart TD"]
-    for s in SEQUENCE_STAGES:
+    for s in declared:
         label = f"{s.name}<br/><small>{s.what}</small>" + (f"<br/><i>one per {s.per}</i>" if s.per else "")
         shape = f'{s.name}[["{label}"]]' if s.per else f'{s.name}["{label}"]'
         lines.append(f"    {shape}")
-    for s in SEQUENCE_STAGES:
+    for s in declared:
         lines += [f"    {a} --> {s.name}" for a in s.after]
     done = set()
-    for s in SEQUENCE_STAGES:
+    for s in declared:
         for b in s.beside:
             pair = tuple(sorted((s.name, b)))
             if pair not in done:

@@ -16,7 +16,7 @@ import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,7 +30,11 @@ from agloc.progress import ProgressFn
 from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
 from agloc.trajectory import Trajectory
 
+if TYPE_CHECKING:
+    from agloc.download import FetchLimits
+
 log = logging.getLogger(__name__)
+
 
 def _noop_progress(_fraction: float, _message: str) -> None:
     return None
@@ -109,6 +113,14 @@ def stage_select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
     chosen = tiles.select_tiles(index, pts, ctx.city.als.buffer_m)
     return [{"id": t.id, "url": t.url, "sha256": t.sha256, "point_count": t.point_count,
              **({"survey_date": t.survey_date} if t.survey_date else {})} for t in chosen]
+
+
+def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: FetchLimits) -> str:
+    """One tile of the index downloaded into ``cache_dir`` (or found there) and verified; its local path.
+    ``limits``: ``agloc.download.city_fetch_limits(city)``."""
+    from agloc.download import fetch
+
+    return str(fetch(url, cache_dir, sha256=sha256, limits=limits))
 
 
 def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
@@ -488,7 +500,8 @@ def _counted(items: Iterator[Any], total: int, progress: ProgressFn, what: str) 
         yield item
 
 
-def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+def stage_package(ctx: SequenceContext, release_dir: str | Path,
+                  progress: ProgressFn = _noop_progress) -> dict[str, Any]:
     """Images every 0.5 m with their LiDAR poses, ALS patches, projections: the released sequence tree.
     Progress follows the images as the packager consumes them."""
     from agloc.io import rosbag
@@ -520,7 +533,7 @@ def stage_package(ctx: SequenceContext, release_dir: Path, progress: ProgressFn 
     store = CellStore(ctx.layout.als_points)
     images = _counted(rosbag.iter_images(ctx.bag, cfg.sensors.camera, stamps=list(stamps)), len(stamps), progress,
                       "image")
-    summary = package_sequence(release_dir, city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
+    summary = package_sequence(Path(release_dir), city=cfg, sequence=ctx.sequence, lidar_poses=poses, sigmas=sigmas,
                                images=images, als_points_enu=None, als_classification=None,
                                gnss_prior_enu=gnss_prior, quality=quality, spans=spans,
                                als_reader=store.read_box)  # a region of the corridor at a time
@@ -569,7 +582,7 @@ def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[
 # Evaluation
 
 
-def stage_evaluate(ctx: SequenceContext, sequence_dir: Path, truth_dir: Path) -> dict[str, Any]:
+def stage_evaluate(ctx: SequenceContext, sequence_dir: str | Path, truth_dir: str | Path) -> dict[str, Any]:
     """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with
     plots beside ``evaluation/accuracy.json`` in the work folder."""
     from agloc.evaluation import evaluate_release_sequence

@@ -33,10 +33,10 @@ from agloc.report import loop_rows, registration_rows, release_summary, release_
 from agloc.stages import STAGES, missing_outputs
 from flows.operations import notify_failed_run
 from flows.task_runners import StopAwareThreadPoolTaskRunner
-from tasks import frontend, graph, ingest, package
+from tasks import package
 from tasks.artifacts import artifact_key, markdown, progress_reporter, stage_progress, table
+from tasks.stages import stage_tasks
 from tasks.synthetic import simulate_city
-from tasks.tiles import fetch_tile
 
 
 def _city_name(city_file: str) -> str:
@@ -74,14 +74,7 @@ class PrefectRunner:
         """Per stage: its result came from the cache of an earlier run (Prefect state "Cached", outputs
         still there); mapped stages as "cached/items". What ``agloc build``'s stage table shows."""
         self._ran_again: dict[str, int] = {}
-        self.tasks: dict[str, Any] = {
-            "ingest": ingest.ingest, "select_tiles": ingest.select_tiles, "fetch_tile": fetch_tile,
-            "als_features": ingest.als_features, "plan_chunks": frontend.plan_chunks,
-            "odometry_chunk": frontend.odometry_chunk, "odometry": frontend.odometry, "submaps": frontend.submaps,
-            "register_submap": frontend.register_submap,
-            "loop_candidates": frontend.loop_candidates, "register_loop": frontend.register_loop,
-            "loop_consistency": frontend.check_loops, "graph": graph.pose_graph,
-            "package": package.package_sequence, "evaluate": package.evaluate_against_truth}
+        self.tasks = stage_tasks()  # every declared stage's task (agloc.stages, tasks/stages.py)
 
     def _after(self, stage: str) -> list[Any]:
         return [h for name in STAGES[stage].after for h in self.done.get(name, [])]
@@ -143,7 +136,7 @@ class PrefectRunner:
         futures = list(self.tasks[stage].map(**mapped, **{k: unmapped(v) for k, v in fixed.items()},
                                              wait_for=self._after(stage)))
         self.done[stage] = futures
-        name = {"register_submap": "registration", "register_loop": "loops"}.get(stage)
+        name = STAGES[stage].tally  # the progress of a mapped stage's finished items, where declared
         report = (stage_progress(self.ctx.city.name, self.ctx.sequence, name, f"{what}: {self.ctx.sequence}")
                   if name else None)
         index = {id(f): k for k, f in enumerate(futures)}

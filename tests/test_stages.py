@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -47,15 +48,98 @@ def test_reused_column_names_declared_stages() -> None:
     assert reused_text("graph", reused) == reused_text("als_wait", reused) == ""
 
 
-def test_every_stage_has_a_local_function_and_a_prefect_task() -> None:
-    from agloc.pipeline import local_stage_functions
-
-    assert set(local_stage_functions()) == set(STAGES)
+def test_every_stage_has_a_prefect_task_cached_as_declared() -> None:
     from agloc.context import SequenceContext
     from flows.build import PrefectRunner
 
     runner = PrefectRunner(SequenceContext(ROOT / "cities" / "synthetic.yaml", "seq01", ROOT / "data" / "work"))
     assert set(runner.tasks) == set(STAGES)
+    for s in SEQUENCE_STAGES:
+        # a cached stage's result persists for the next run; the others run every time
+        assert bool(runner.tasks[s.name].persist_result) == s.cached, s.name
+    assert runner.tasks["graph"].name == "pose-graph"  # the declared task, not one made around the function
+
+
+TOY_FILE = "toy.json"
+
+
+def count_keyframes(ctx) -> int:  # noqa: ANN001 - the toy stage of the next test
+    """The whole of a new stage: read a work file, write one, return a summary."""
+    from agloc.io.work_files import read_lidar_tum
+
+    n = len(read_lidar_tum(ctx.layout.keyframes))
+    (ctx.work / TOY_FILE).write_text(str(n))
+    return n
+
+
+@pytest.fixture
+def toy_stage(monkeypatch: pytest.MonkeyPatch):  # noqa: ANN201
+    """``SEQUENCE_STAGES`` with one more stage: its function and its declaration, nothing else."""
+    from agloc import stages
+
+    toy = stages.Stage("count_keyframes", "the odometry's keyframes counted", run=count_keyframes,
+                       reads=("keyframes",), after=("odometry",))
+    declared = (*stages.SEQUENCE_STAGES, toy)
+    stages.check_declaration(declared)
+    for name, value in (("SEQUENCE_STAGES", declared), ("STAGES", {s.name: s for s in declared}),
+                        ("TIMED_STAGES", stages.timed_stages(declared)),
+                        ("TIMINGS", tuple(dict.fromkeys(s.timed_as for s in declared)))):
+        monkeypatch.setattr(stages, name, value)
+    return toy
+
+
+class _Canned:
+    """A runner whose orchestrated stages answer from a table (their order recorded) and whose other
+    stages run for real on the local runner."""
+
+    def __init__(self, answers: dict[str, Any]) -> None:
+        from agloc.pipeline import LocalRunner
+
+        self.answers, self.order, self.local = answers, [], LocalRunner(1)
+
+    def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
+        self.order.append(stage)
+        return self.answers[stage] if stage in self.answers else self.local.call(stage, *args, **kwargs)
+
+    def submit(self, stage: str, *args: Any, **kwargs: Any) -> Any:
+        from concurrent.futures import Future
+
+        fut: Future[Any] = Future()
+        fut.set_result(self.call(stage, *args, **kwargs))
+        return fut
+
+    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
+        self.order.append(stage)
+        return self.answers[stage]
+
+
+def test_a_new_stage_is_its_function_and_its_declaration(toy_stage, tmp_path: Path) -> None:  # noqa: ANN001
+    """The toy stage above runs after the odometry, on the local runner, timed and cached as declared,
+    drawn in the graph, with a Prefect task made for it, without an edit anywhere else."""
+    from types import SimpleNamespace
+
+    from agloc import stages
+    from agloc.io.work_files import write_tum
+    from agloc.pipeline import run_sequence_stages
+    from agloc.trajectory import Trajectory
+    from tasks.stages import stage_tasks
+
+    ctx = _ctx(tmp_path)
+    ctx.layout.odometry.mkdir(parents=True)
+    write_tum(ctx.layout.keyframes, Trajectory(np.arange(5.0), np.repeat(np.eye(4)[None], 5, axis=0), "lidar"))
+    tile = {"id": "t", "url": "file:///t.laz", "sha256": None}
+    runner = _Canned({"ingest": {}, "select_tiles": [tile], "fetch_tile": ["/t.laz"], "als_features": {"time_s": 1.0},
+                      "plan_chunks": [], "odometry_chunk": [], "odometry": {}, "submaps": [SimpleNamespace(id=0)],
+                      "register_submap": [], "loop_candidates": [], "register_loop": [], "loop_consistency": [],
+                      "graph": {}, "package": {}})
+    build = run_sequence_stages(ctx, tmp_path / "release", runner)
+    assert build.extra == {"count_keyframes": 5} and (ctx.work / TOY_FILE).read_text() == "5"
+    assert runner.order.index("count_keyframes") == runner.order.index("odometry") + 1
+    assert "count_keyframes" in build.timings and stages.TIMED_STAGES["count_keyframes"] == ("count_keyframes",)
+    assert read_paths("count_keyframes", ctx) == [ctx.layout.keyframes]  # its cache key
+    assert "odometry --> count_keyframes" in stages.mermaid(stages.SEQUENCE_STAGES)
+    made = stage_tasks()["count_keyframes"]
+    assert made.name == "count-keyframes" and made.persist_result
 
 
 def test_architecture_doc_draws_the_declared_graph() -> None:
