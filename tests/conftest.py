@@ -47,6 +47,29 @@ def realdata() -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_release(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The tiny release of ``_release_scene`` (three sequences, 63 images), built once for the session.
+
+    Shared, so read only: a test that changes a release copies it first (``shutil.copytree``). At the
+    end it must still verify: a test that wrote into it fails there, naming the file."""
+    from _release_scene import build_release
+
+    from agloc.release import verify_release
+
+    path = build_release(tmp_path_factory.mktemp("tiny-release"))
+    yield path
+    report = verify_release(path)
+    assert report.ok, f"a test changed the shared tiny release {path}: {report.problems[:3]}"
+
+
+@pytest.fixture(scope="session")
+def release(tiny_release: Path) -> Path:
+    """The shared tiny release (``tiny_release``) under the name the reader, split, benchmark and
+    export tests use; a module that changes its release defines its own ``release``, a copy."""
+    return tiny_release
+
+
+@pytest.fixture(scope="session")
 def prefect_harness() -> Iterator[str]:
     """One Prefect test server (SQLite in a temporary folder) for every test that needs one; returns
     its API URL. Starting one takes ~12 s on a quiet 2-core machine and a minute or more under

@@ -11,17 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _release_scene import build_release
 
 from agloc.dataset import Release
 from agloc.errors import ReleaseError
 from agloc.io import release_files as rf
 from agloc.trajectory import invert_T
-
-
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("ds"))
 
 
 def test_items_hold_image_calibration_poses_and_patch(release):

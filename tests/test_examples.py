@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _release_scene import build_release
 
 torch = pytest.importorskip("torch")
 
@@ -25,11 +24,6 @@ def ex():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("examples"))
 
 
 def test_split_pairs_give_an_image_and_a_positive_items_cloud(ex, release):

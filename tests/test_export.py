@@ -13,7 +13,6 @@ import os
 
 import numpy as np
 import pytest
-from _release_scene import build_release
 from typer.testing import CliRunner
 
 from agloc.cli import app
@@ -26,11 +25,6 @@ SMALL_CROP = (16, 48)  # img_H, img_W: exported images of 96 x 64 px instead of 
 
 
 RADIUS = 15.0  # the tiny city's map covers 15 m around every camera (camera_radius_m)
-
-
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("exp"))
 
 
 @pytest.fixture(scope="module")

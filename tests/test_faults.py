@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pytest
 from _bags import BagBuilder
-from _release_scene import build_release, tiny_city
+from _release_scene import tiny_city
 from typer.testing import CliRunner
 
 from agloc.cli import app
@@ -327,11 +327,6 @@ def test_presigned_url_never_reaches_the_prefect_server(server: _Server, tmp_pat
 # 4. publishing: one winner, clear errors, buckets
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_release(tmp_path_factory.mktemp("faults-release"))
-
-
 class _PausedLocal(LocalBackend):
     """Stops in its first upload until ``go`` is set, so a second publish runs meanwhile."""
 
@@ -370,15 +365,15 @@ def _capture(fn: Any) -> Any:
         return exc
 
 
-def test_concurrent_local_publishes_one_wins(built: Path, tmp_path: Path) -> None:
+def test_concurrent_local_publishes_one_wins(tiny_release: Path, tmp_path: Path) -> None:
     target = tmp_path / "target"
     inside, go = threading.Event(), threading.Event()
-    rep, err = _race(lambda: publish_to(_PausedLocal(target, inside, go), built),
-                     lambda: publish(built, str(target)), inside, go)
+    rep, err = _race(lambda: publish_to(_PausedLocal(target, inside, go), tiny_release),
+                     lambda: publish(tiny_release, str(target)), inside, go)
     assert not isinstance(rep, BaseException), rep
     assert isinstance(err, StorageError) and "another publish of agloc-1.0.0 holds this lock" in str(err)
     assert verify_release(target / "agloc-1.0.0").ok and not (target / "_staging").exists()
-    assert publish(built, str(target)).already_published  # afterwards: found published, nothing uploaded
+    assert publish(tiny_release, str(target)).already_published  # afterwards: found published, nothing uploaded
 
 
 def _free_port() -> int:
@@ -421,13 +416,13 @@ class _PausedS3(S3Backend):
         super().put_file(local, key, sha256)
 
 
-def test_concurrent_s3_publishes_one_wins(built: Path, s3_endpoint: str, aws: None) -> None:
+def test_concurrent_s3_publishes_one_wins(tiny_release: Path, s3_endpoint: str, aws: None) -> None:
     client = s3_client(s3_endpoint)
     bucket = f"race-{_free_port()}"
     client.create_bucket(Bucket=bucket)
     inside, go = threading.Event(), threading.Event()
-    rep, err = _race(lambda: publish_to(_PausedS3(bucket, "d", client, inside, go), built),
-                     lambda: publish(built, f"s3://{bucket}/d", endpoint_url=s3_endpoint), inside, go)
+    rep, err = _race(lambda: publish_to(_PausedS3(bucket, "d", client, inside, go), tiny_release),
+                     lambda: publish(tiny_release, f"s3://{bucket}/d", endpoint_url=s3_endpoint), inside, go)
     assert not isinstance(rep, BaseException), rep
     assert isinstance(err, StorageError) and "another publish of agloc-1.0.0 holds this claim" in str(err)
     assert f"s3://{bucket}/d/_staging/agloc-1.0.0.claim" in str(err)
@@ -436,21 +431,21 @@ def test_concurrent_s3_publishes_one_wins(built: Path, s3_endpoint: str, aws: No
     assert verify_s3(f"s3://{bucket}/d", endpoint_url=s3_endpoint).ok
 
 
-def test_missing_bucket_is_one_line_and_create_bucket_creates_it(built: Path, s3_endpoint: str, aws: None,
+def test_missing_bucket_is_one_line_and_create_bucket_creates_it(tiny_release: Path, s3_endpoint: str, aws: None,
                                                                  tmp_path: Path) -> None:
     bucket = f"absent-{_free_port()}"
     with pytest.raises(StorageError, match=rf"^s3://{bucket}: the bucket does not exist; create it, or publish "
                                            r"with --create-bucket"):
-        publish(built, f"s3://{bucket}/x", endpoint_url=s3_endpoint)
+        publish(tiny_release, f"s3://{bucket}/x", endpoint_url=s3_endpoint)
     # an upload that meets the missing bucket (boto3's S3UploadFailedError): one line, bucket and key
     client = s3_client(s3_endpoint)
     with pytest.raises(StorageError) as info:
-        S3Backend(bucket, "x", client).put_file(built / "release.json", "agloc-1.0.0/release.json", "0" * 64)
+        S3Backend(bucket, "x", client).put_file(tiny_release / "release.json", "agloc-1.0.0/release.json", "0" * 64)
     assert str(info.value).startswith(f"s3://{bucket}: the bucket does not exist (upload x/agloc-1.0.0/release.json)")
     assert "\n" not in str(info.value) and "Traceback" not in str(info.value)
 
     runner = CliRunner()
-    args = ["publish", str(built), "--to", f"s3://{bucket}/x", "--endpoint-url", s3_endpoint]
+    args = ["publish", str(tiny_release), "--to", f"s3://{bucket}/x", "--endpoint-url", s3_endpoint]
     r = runner.invoke(app, args)
     assert r.exit_code == 1 and "--create-bucket" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, [*args, "--create-bucket"])
@@ -460,9 +455,9 @@ def test_missing_bucket_is_one_line_and_create_bucket_creates_it(built: Path, s3
     assert r.exit_code == 0 and "already published" in r.output, r.output
 
 
-def test_endpoint_url_with_credentials_refused(built: Path) -> None:
+def test_endpoint_url_with_credentials_refused(tiny_release: Path) -> None:
     with pytest.raises(SecurityError, match=r"carries user-info, a query or a fragment") as info:
-        publish(built, "s3://b/x", endpoint_url="https://AKIAX:hunter2hunter2@minio.example.org")
+        publish(tiny_release, "s3://b/x", endpoint_url="https://AKIAX:hunter2hunter2@minio.example.org")
     assert "hunter2hunter2" not in str(info.value)
 
 

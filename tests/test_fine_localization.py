@@ -9,7 +9,6 @@ import json
 
 import numpy as np
 import pytest
-from _release_scene import build_release
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
@@ -18,11 +17,6 @@ from agloc.cli import app
 from agloc.errors import ReleaseError
 from agloc.io import release_files as rf
 from agloc.trajectory import make_T
-
-
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("fine"))
 
 
 def _random_poses(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -19,9 +19,6 @@ import textwrap
 import tomllib
 from pathlib import Path
 
-import pytest
-from _release_scene import build_release
-
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
 
@@ -99,11 +96,6 @@ def test_the_base_install_leaves_out_the_pipeline_stack():
     # every installer of the project installs the extra: make setup, the worker image
     assert re.search(r'^EXTRAS=\$\{AGLOC_EXTRAS:-[^}]*\bpipeline\b', (ROOT / "scripts" / "setup").read_text(), re.M)
     assert re.search(r'pip install [^\n]*"\.\[[^\]]*\bpipeline\b', (ROOT / "docker" / "Dockerfile").read_text())
-
-
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("install"))
 
 
 RUNNER = textwrap.dedent("""

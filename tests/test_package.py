@@ -23,11 +23,6 @@ from agloc.projection import project_points
 from agloc.trajectory import Trajectory, invert_T
 
 
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("pkg"))
-
-
 def test_select_image_stamps_spacing_and_stops():
     traj = drive()
     idx = select_image_stamps(traj, 2.0)

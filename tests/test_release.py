@@ -21,15 +21,10 @@ from agloc.release import MANIFEST, REDACTED, redact_text, scrub, verify_release
 SEQ = "testcity/loop1"
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("rel"))
-
-
 @pytest.fixture
-def release(built, tmp_path):
-    dst = tmp_path / built.name
-    shutil.copytree(built, dst)
+def release(tiny_release, tmp_path):
+    dst = tmp_path / tiny_release.name
+    shutil.copytree(tiny_release, dst)
     return dst
 
 
@@ -306,12 +301,12 @@ def test_inputs_carry_source_and_license_from_the_city_file(release):
     assert entry["license"] == "ODbL-1.0" and entry["source"] == "Test survey office"
 
 
-def test_no_machine_paths_in_the_release(release, built):
+def test_no_machine_paths_in_the_release(release, tiny_release):
     """The build's work folder (where the accuracy plots were) and the build's output folder
     appear in no released file; the plots are copied in and referenced relative to the release."""
-    work = (built.parent / "work").resolve()
+    work = (tiny_release.parent / "work").resolve()
     assert work.is_dir()
-    needles = [str(work).encode(), str(built.parent.resolve()).encode(), b"file://"]
+    needles = [str(work).encode(), str(tiny_release.parent.resolve()).encode(), b"file://"]
     for p in release.rglob("*"):
         if p.is_file():
             data = p.read_bytes()

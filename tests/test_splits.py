@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from _release_scene import TEST_REGION, als_attributes, boxes_als, build_release, tiny_city
+from _release_scene import TEST_REGION, als_attributes, boxes_als, tiny_city
 from scipy.spatial import cKDTree
 
 from agloc.config import city_from_dict
@@ -15,11 +15,6 @@ from agloc.dataset import Release
 from agloc.errors import ConfigError
 from agloc.io import release_files as rf
 from agloc.package import voxel_downsample_cloud
-
-
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("splits"))
 
 
 def _released_cloud():

@@ -15,15 +15,10 @@ from agloc.storage import LocalBackend, S3Backend, open_target, publish, publish
 from agloc.storage import verify as verify_s3
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    return build_release(tmp_path_factory.mktemp("pub"))
-
-
 @pytest.fixture
-def release(built, tmp_path):
-    dst = tmp_path / "src" / built.name
-    shutil.copytree(built, dst)
+def release(tiny_release, tmp_path):
+    dst = tmp_path / "src" / tiny_release.name
+    shutil.copytree(tiny_release, dst)
     return dst
 
 
