@@ -244,7 +244,8 @@ class _HeaderDeadline:
     """Cuts the connections of one request when its response headers have not all arrived within
     ``seconds``. The socket timeout bounds each read, not the whole: a server trickling a header byte
     every few seconds (or a slow-loris proxy) would hold the download forever, and the pace check
-    (``_Pace``) only starts with the body."""
+    (``_Pace``) only starts with the body. urllib's requests (``handlers``) and a boto3 S3 client's
+    (``watch_s3``) are watched alike."""
 
     def __init__(self, seconds: float) -> None:
         self.seconds = seconds
@@ -255,11 +256,22 @@ class _HeaderDeadline:
 
     def _fire(self) -> None:
         self.fired = True
+        for sock in list(self.socks):
+            self._cut(sock)
+
+    @staticmethod
+    def _cut(sock: Any) -> None:
         import socket
 
-        for sock in list(self.socks):
-            with contextlib.suppress(OSError):
-                sock.shutdown(socket.SHUT_RDWR)
+        with contextlib.suppress(OSError):
+            sock.shutdown(socket.SHUT_RDWR)
+
+    def add(self, sock: Any) -> None:
+        """Watch a connection's socket; one opened after the deadline (a client's own reconnect:
+        botocore opens a second connection once the first is cut) is cut at once."""
+        self.socks.append(sock)
+        if self.fired:
+            self._cut(sock)
 
     def __enter__(self) -> _HeaderDeadline:
         self._timer.start()
@@ -275,7 +287,7 @@ class _HeaderDeadline:
             class Watched(base):  # type: ignore[valid-type, misc]
                 def connect(self) -> None:
                     super().connect()
-                    deadline.socks.append(self.sock)
+                    deadline.add(self.sock)
 
             return Watched
 
@@ -289,6 +301,36 @@ class _HeaderDeadline:
                                     context=self._context)  # type: ignore[attr-defined]
 
         return [Http(), Https()]
+
+    def watch_s3(self, client: Any) -> None:
+        """Route a fresh boto3 client's connections through this deadline: botocore offers no hook on
+        its sockets, so its connection pools (``AWSHTTP(S)ConnectionPool``, botocore's own classes)
+        are replaced by ones whose connections report their socket here. Through a proxy (botocore's
+        proxy managers) the sockets go unwatched, and the read timeout alone applies."""
+        from botocore.awsrequest import (
+            AWSHTTPConnection,
+            AWSHTTPConnectionPool,
+            AWSHTTPSConnection,
+            AWSHTTPSConnectionPool,
+        )
+
+        deadline = self
+
+        def watched(base: type[Any]) -> type[Any]:
+            class Watched(base):  # type: ignore[valid-type, misc]
+                def connect(self) -> None:
+                    super().connect()
+                    deadline.add(self.sock)
+
+            return Watched
+
+        class Pool(AWSHTTPConnectionPool):  # type: ignore[misc]
+            ConnectionCls = watched(AWSHTTPConnection)
+
+        class Pools(AWSHTTPSConnectionPool):  # type: ignore[misc]
+            ConnectionCls = watched(AWSHTTPSConnection)
+
+        client._endpoint.http_session._manager.pool_classes_by_scheme = {"http": Pool, "https": Pools}
 
 
 def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: float,
@@ -381,11 +423,18 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
 
     bucket, key = _s3_split(url)
     client = s3_client(endpoint_url, timeout_s=timeout_s)
+    deadline = _HeaderDeadline(timeout_s)  # as for http: each read has timeout_s, the headers too in all
+    deadline.watch_s3(client)
     try:
         kwargs: dict[str, Any] = {"Bucket": bucket, "Key": key}
         if offset:
             kwargs["Range"] = f"bytes={offset}-"
-        resp = client.get_object(**kwargs)
+        with deadline:
+            resp = client.get_object(**kwargs)
+        if deadline.fired:  # the headers were complete just as the deadline cut the socket
+            resp["Body"].close()
+            raise _RetryableError(f"the response headers did not arrive within {timeout_s:g} s "
+                                  "(a server trickling its headers)")
     except NoCredentialsError:
         raise DownloadError(f"{url}: no AWS credentials found; provide them through the standard AWS "
                             "chain (environment, profile or role), never in the city file") from None
@@ -398,6 +447,9 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
             raise _RetryableError(f"S3 {status} {err.get('Code')}") from None
         raise DownloadError(f"{url}: S3 {err.get('Code', status)}: {redact(str(err.get('Message', '')))}") from None
     except BotoCoreError as exc:
+        if deadline.fired:
+            raise _RetryableError(f"the response headers did not arrive within {timeout_s:g} s "
+                                  "(a server trickling its headers)") from None
         raise _RetryableError(f"{type(exc).__name__}: {redact(str(exc))}") from None
     body = resp["Body"]
     resumed = offset > 0 and "ContentRange" in resp

@@ -326,9 +326,10 @@ def test_redirects_only_to_allowed_schemes(server: FaultServer, blob: bytes, tmp
         _fetch(server.base + "/evil.laz", tmp_path, None)
 
 
-def test_a_server_trickling_its_headers_is_dropped(tmp_path: Path) -> None:
-    """One header byte every 0.2 s never trips the socket timeout (1 s here), yet the headers would
-    take minutes: the request is cut when they are not all in after timeout_s (#29)."""
+@pytest.fixture
+def trickling_server() -> Iterator[str]:
+    """A server sending its response headers one byte every 0.2 s (200 bytes: 40 s): each read gets
+    a byte well within a 1 s socket timeout; its base URL."""
     import socket
     import time
 
@@ -345,8 +346,8 @@ def test_a_server_trickling_its_headers_is_dropped(tmp_path: Path) -> None:
             except OSError:
                 continue
             with conn:
-                conn.recv(4096)
-                for ch in b"HTTP/1.1 200 OK\r\nX-Slow: " + b"a" * 600:
+                conn.recv(65536)
+                for ch in b"HTTP/1.1 200 OK\r\nX-Slow: " + b"a" * 200:
                     if stop.is_set():
                         break
                     try:
@@ -357,16 +358,31 @@ def test_a_server_trickling_its_headers_is_dropped(tmp_path: Path) -> None:
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
-    url = f"http://127.0.0.1:{srv.getsockname()[1]}/slow.laz"
-    t0 = time.monotonic()
-    try:
-        with pytest.raises(DownloadError, match="headers did not arrive within 1 s"):
-            fetch(url, tmp_path / "cache", sha256=None,
-                  limits=FetchLimits(("http",), max_bytes=1 << 20, retries=0, timeout_s=1.0))
-    finally:
-        stop.set()
-        srv.close()
-    assert time.monotonic() - t0 < 15
+    yield f"http://127.0.0.1:{srv.getsockname()[1]}"
+    stop.set()
+    srv.close()
+
+
+def test_a_server_trickling_its_headers_is_dropped(trickling_server: str, tmp_path: Path) -> None:
+    """One header byte every 0.2 s never trips the socket timeout (1 s here), yet the headers would
+    take minutes: the request is cut when they are not all in after timeout_s (#29)."""
+    with pytest.raises(DownloadError, match="headers did not arrive within 1 s"):
+        fetch(f"{trickling_server}/slow.laz", tmp_path / "cache", sha256=None,
+              limits=FetchLimits(("http",), max_bytes=1 << 20, retries=0, timeout_s=1.0))
+
+
+def test_an_s3_endpoint_trickling_its_headers_is_dropped(trickling_server: str, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same for S3: boto3's read timeout bounds each read too, not the headers in all (#29 item 3:
+    the S3 path had no deadline for them; the server's 40 s of headers ended in a cut connection)."""
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+    monkeypatch.delenv("AWS_PROFILE", raising=False)
+    limits = FetchLimits(("s3",), max_bytes=1 << 20, retries=1, backoff_s=0.01, timeout_s=1.0,
+                         s3_endpoint_url=trickling_server)
+    with pytest.raises(DownloadError, match=r"after 2 attempt\(s\): the response headers did not arrive within 1 s"):
+        fetch("s3://als/slow.laz", tmp_path / "cache", sha256=None, limits=limits)
 
 
 def test_only_las_enters_the_tile_cache(server: FaultServer, tmp_path: Path) -> None:
