@@ -3,7 +3,8 @@
 #   PREFECT_API_URL=http://127.0.0.1:4200/api agloc deploy [--notify-url https://hooks.example/...]
 # `agloc deploy` runs `prefect deploy --all --prefect-file deployments/prefect.yaml` from the repository
 # root (entry points are relative to it) and creates the work pool, the tile download concurrency limit
-# and, with --notify-url, the alerts: failed runs posted by the flows' failure hook, crashed runs by an automation.
+# and, with --notify-url, the alerts: failed runs posted by the flows' failure hook, crashed runs by an automation;
+# and the heartbeat watch that sets Crashed a run whose process and worker are gone (no heartbeat for 90 s).
 #
 # Where flow runs start: the pull step changes into $AGLOC_HOME, filled in when the deployments are
 # registered: `agloc deploy` sets it to the repository it runs from. For workers that run the image
@@ -35,6 +36,11 @@ definitions:
     process: &process_pool
       name: agloc-process
       work_queue_name: default
+      job_variables:
+        env:
+          # a heartbeat every 30 s (Prefect's default: 180 s): the automation 'agloc: flow run without
+          # heartbeat' sets Crashed a run silent for 90 s, where no worker is left to (flows/operations.py)
+          PREFECT_FLOWS_HEARTBEAT_FREQUENCY: "30"
 
 deployments:
   - name: synthetic-nightly

@@ -16,6 +16,15 @@ by two routes, one per way a run can end badly:
 - **Crashed** (the process was killed, ran out of memory, or its worker vanished: no code of the
   run is left to report it): a Prefect automation, *agloc: deployment run crashed*, posts it from
   the server. The UI shows each firing under Automations and in the event feed.
+
+Who records a run as Crashed when nothing of it is left to: the worker, when the flow-run process
+it started exits without a final state (``kill -9``, an out-of-memory kill: seconds after the kill,
+now that no orphan holds the process's output open), and, where the worker is gone too (its machine
+or container lost) or the process hangs, a second automation, *agloc: flow run without heartbeat*
+(:func:`ensure_heartbeat_watch`, Prefect's zombie-flow recipe): the deployments' runs send a heartbeat
+every ``HEARTBEAT_S`` seconds (``PREFECT_FLOWS_HEARTBEAT_FREQUENCY`` in ``deployments/prefect.yaml``)
+and a run that sends none for ``HEARTBEAT_GRACE_S`` seconds, without ending, is set Crashed, which
+the crash alert then posts. ``agloc deploy`` creates it whether or not alerts are asked for.
 """
 
 from __future__ import annotations
@@ -35,6 +44,13 @@ from agloc.serve import DEFAULT_POOL, _prefect_cli, agloc_home, prepare_server
 ALERT_AUTOMATION = "agloc: deployment run crashed"
 OLD_ALERT_AUTOMATIONS = ("agloc: deployment run failed",)  # what earlier versions created
 ALERT_BLOCK = "agloc-alerts"
+HEARTBEAT_AUTOMATION = "agloc: flow run without heartbeat"
+HEARTBEAT_S = 30
+"""Seconds between a deployment run's heartbeats (Prefect's minimum; its default is 180); the value
+``deployments/prefect.yaml`` gives ``PREFECT_FLOWS_HEARTBEAT_FREQUENCY`` (a test keeps them equal)."""
+HEARTBEAT_GRACE_S = 90
+"""Seconds without a heartbeat after which a run that has not ended is set Crashed: three missed
+heartbeats (a stage holding the GIL for seconds delays one, never three)."""
 
 
 def _is_private(url: str) -> bool:
@@ -86,10 +102,43 @@ def ensure_failure_alert(notify_url: str) -> str:
     return str(automation.id)
 
 
+def ensure_heartbeat_watch() -> str:
+    """The automation that sets Crashed a flow run that stopped sending heartbeats without ending
+    (its process and its worker gone, or hung); returns its id. Replaces an earlier one of that name."""
+    from datetime import timedelta
+
+    from prefect.automations import Automation
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.objects import StateType
+    from prefect.events.actions import ChangeFlowRunState
+    from prefect.events.schemas.automations import EventTrigger, Posture
+
+    with get_client(sync_client=True) as client:
+        for old in client.read_automations_by_name(name=HEARTBEAT_AUTOMATION):
+            client.delete_automation(old.id)
+    ended = {f"prefect.flow-run.{s}" for s in ("Completed", "Failed", "Cancelled", "Crashed")}
+    automation: Any = Automation(
+        name=HEARTBEAT_AUTOMATION,
+        description=f"Sets Crashed a flow run that sent no heartbeat for {HEARTBEAT_GRACE_S} s without ending "
+                    "(its process and worker gone, or hung); the crash alert then posts it.",
+        trigger=EventTrigger(
+            after={"prefect.flow-run.heartbeat"},
+            expect={"prefect.flow-run.heartbeat", *ended},
+            match={"prefect.resource.id": "prefect.flow-run.*"},
+            for_each={"prefect.resource.id"},
+            posture=Posture.Proactive, threshold=1, within=timedelta(seconds=HEARTBEAT_GRACE_S)),
+        actions=[ChangeFlowRunState(
+            state=StateType.CRASHED,
+            message=f"no heartbeat for {HEARTBEAT_GRACE_S} s: the flow-run process and its worker are gone, or "
+                    "it hangs (agloc: flow run without heartbeat)")],
+    ).create()
+    return str(automation.id)
+
+
 def deploy(*, prefect_file: str | Path | None = None, pool: str = DEFAULT_POOL, tile_limit: int | None = None,
            notify_url: str | None = None) -> dict[str, Any]:
-    """Pool, tile concurrency limit, failure alert (with ``notify_url``), then every deployment of
-    ``prefect.yaml`` with its schedule, registered from the repository root."""
+    """Pool, tile concurrency limit, every deployment of ``prefect.yaml`` with its schedule (registered
+    from the repository root), the failure alert (with ``notify_url``) and the heartbeat watch."""
     from prefect.settings import PREFECT_API_URL
 
     api = PREFECT_API_URL.value()
@@ -105,7 +154,9 @@ def deploy(*, prefect_file: str | Path | None = None, pool: str = DEFAULT_POOL, 
         raise AglocError(f"prefect deploy --prefect-file {pf} failed: {(res.stderr or res.stdout).strip()[-600:]}")
     names = _deployment_names(pf)
     alert = ensure_failure_alert(notify_url) if notify_url else None
-    return {"api": str(api), "home": str(home), "deployments": names, "alert_automation": alert}
+    watch = ensure_heartbeat_watch()
+    return {"api": str(api), "home": str(home), "deployments": names, "alert_automation": alert,
+            "heartbeat_automation": watch}
 
 
 def _deployment_names(prefect_file: Path) -> list[str]:

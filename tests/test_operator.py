@@ -137,24 +137,44 @@ def test_deploy_registers_every_deployment_with_its_schedule(stack: dict[str, An
     assert nightly.pull_steps == [{"prefect.deployments.steps.set_working_directory": {"directory": str(ROOT)}}]
     assert limit.concurrency_limit == 2, "deploy keeps the limit agloc serve --tile-limit set"
     assert len(autos) == 1
+    # zombie runs (process and worker gone, or hung): heartbeats every HEARTBEAT_S, an automation on their absence
+    from flows.operations import HEARTBEAT_AUTOMATION, HEARTBEAT_S
+
+    with _client() as c:
+        assert len(c.read_automations_by_name(HEARTBEAT_AUTOMATION)) == 1
+    for d in deps.values():
+        env = (d.job_variables or {}).get("env") or {}
+        assert env.get("PREFECT_FLOWS_HEARTBEAT_FREQUENCY") == str(HEARTBEAT_S), (d.name, d.job_variables)
     # deploying again updates in place: still one alert automation
     again = subprocess.run([*AGLOC, "deploy", "--notify-url", webhook], env=stack["env"], text=True,
                            capture_output=True, timeout=300)
     assert again.returncode == 0, again.stderr
     with _client() as c:
         assert len(c.read_automations_by_name("agloc: deployment run crashed")) == 1
+        assert len(c.read_automations_by_name(HEARTBEAT_AUTOMATION)) == 1
 
 
-def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> None:
+@pytest.fixture(scope="module")
+def operator_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Where the synthetic deployment simulates its city (once) and builds it."""
+    return tmp_path_factory.mktemp("operator-data")
+
+
+def _synthetic_params(data: Path, name: str) -> dict[str, Any]:
+    """Parameters of the synthetic deployment: the module's city, its own release and work folders."""
+    return {"synthetic_dir": str(data / "synthetic"), "out_root": str(data / f"releases-{name}"),
+            "work_root": str(data / f"work-{name}"), "length_m": 80.0, "seed": 1, "dated": False,
+            "simulation": {"margin_m": 50.0, "als_spacing_m": 0.35, "camera_rate_hz": 2.0}}
+
+
+def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], operator_data: Path) -> None:
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey, FlowFilter, FlowFilterName
     from prefect.deployments import run_deployment
 
     from agloc.release import verify_release
 
-    data = tmp_path_factory.mktemp("operator-data")
-    params = {"synthetic_dir": str(data / "synthetic"), "out_root": str(data / "releases"),
-              "work_root": str(data / "work"), "length_m": 80.0, "seed": 1, "dated": False,
-              "simulation": {"margin_m": 50.0, "als_spacing_m": 0.35, "camera_rate_hz": 2.0}}
+    data = operator_data
+    params = _synthetic_params(data, "first")
     run: Any = run_deployment("build-synthetic/synthetic-nightly", parameters=params, timeout=0)
     run = _wait_final(run.id, 900)
     assert run.state.is_completed(), f"{run.state}: {stack['log'].read_text()[-3000:]}"
@@ -186,7 +206,7 @@ def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], tmp
     assert "file://" not in report
     summary = str(found["release-0-1-0-summary"].data)
     assert "MANIFEST.sha256 sha256" in summary and "synthetic" in summary
-    release = data / "releases" / "agloc-0.1.0"
+    release = data / "releases-first" / "agloc-0.1.0"
     assert verify_release(release).ok
     import hashlib
 
@@ -219,6 +239,228 @@ def test_failed_deployment_run_is_posted_to_the_operator(stack: dict[str, Any], 
     newest = max(arts, key=lambda a: a.created)
     assert newest.data == 100.0 and "checking the inputs: failed: " in (newest.description or "")
     assert "bag" in (newest.description or "") or "not found" in (newest.description or "")
+
+
+# ------------------------------------------------------------------------------------------
+# A run stopped from outside: cancelled, killed, terminated, hung (#29 item 2)
+
+
+def _subflows(run_id: Any) -> list[Any]:
+    """Every flow run nested in ``run_id`` (build-synthetic -> build-city -> build-sequence)."""
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
+
+    found: list[Any] = []
+    parents = [run_id]
+    with _client() as c:
+        while parents:
+            children = c.read_flow_runs(flow_run_filter=FlowRunFilter(
+                parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=parents)))
+            found += children
+            parents = [r.id for r in children]
+    return found
+
+
+def _task_runs(run_ids: list[Any]) -> list[Any]:
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    with _client() as c:
+        return c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=run_ids)))
+
+
+def _logs(run_ids: list[Any]) -> list[Any]:
+    from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
+
+    with _client() as c:
+        return c.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=run_ids)))
+
+
+def _run_processes(stack: dict[str, Any], run_id: Any) -> list[Any]:
+    """The processes of a flow run: those under ``agloc serve`` whose environment names the run, and
+    their children (the ALS feature and keyframe workers)."""
+    import psutil
+
+    found: dict[int, Any] = {}
+    for p in psutil.Process(stack["proc"].pid).children(recursive=True):
+        with contextlib.suppress(psutil.Error):
+            if p.environ().get("PREFECT__FLOW_RUN_ID") == str(run_id):
+                found[p.pid] = p
+                for c in p.children(recursive=True):
+                    found[c.pid] = c
+    return list(found.values())
+
+
+def _engine_process(procs: list[Any]) -> Any:
+    """The process running the flow engine (the outermost one that names the run)."""
+    import psutil
+
+    pids = {p.pid for p in procs}
+    tops = [p for p in procs if p.ppid() not in pids]
+    with contextlib.suppress(psutil.Error):
+        engines = [p for p in procs if "prefect.engine" in " ".join(p.cmdline())]
+        if engines:
+            return engines[0]
+    return tops[0]
+
+
+def _start_mid_odometry(stack: dict[str, Any], data: Path, name: str) -> tuple[Any, Any, list[Any]]:
+    """A synthetic deployment run of its own work folder, once its sequence's odometry runs (the ALS
+    features beside it): the run, its sequence subflow and its processes then."""
+    from prefect.deployments import run_deployment
+
+    run: Any = run_deployment("build-synthetic/synthetic-nightly", parameters=_synthetic_params(data, name),
+                              timeout=0)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        seq = [r for r in _subflows(run.id) if r.name == "synthetic/seq01"]
+        if seq:
+            running = {t.name for t in _task_runs([seq[0].id]) if t.state is not None and t.state.is_running()}
+            if any(n.startswith("odometry seq01 chunk") for n in running):
+                procs = _run_processes(stack, run.id)
+                if procs:
+                    return run, seq[0], procs
+        with _client() as c:
+            state = c.read_flow_run(run.id).state
+        assert state is None or not state.is_final(), f"run ended before its odometry: {state}"
+        time.sleep(0.5)
+    raise AssertionError("the odometry did not start within 600 s")
+
+
+def _all_gone(procs: list[Any], seconds: float) -> list[str]:
+    """The processes of ``procs`` still running after ``seconds`` (zombies count as gone)."""
+    import psutil
+
+    _gone, alive = psutil.wait_procs(procs, timeout=seconds)
+    left = []
+    for p in alive:
+        with contextlib.suppress(psutil.Error):
+            if p.status() != psutil.STATUS_ZOMBIE:
+                left.append(" ".join(p.cmdline())[:200])
+    return left
+
+
+def _tasks_settled(run_ids: list[Any], timeout_s: float) -> list[Any]:
+    """The task runs of ``run_ids`` once none is Running or Pending (the server cancels those of a
+    cancelled run), or as they are after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        tasks = _task_runs(run_ids)
+        if all(t.state is not None and t.state.is_final() for t in tasks) or time.monotonic() > deadline:
+            return tasks
+        time.sleep(2.0)
+
+
+def test_a_cancelled_run_ends_cancelled_without_an_error(stack: dict[str, Any], operator_data: Path) -> None:
+    """The UI's Cancel (the run set Cancelling) mid-odometry: the run and its sequence subflow end
+    Cancelled, no ERROR in their logs (the subflow ended Crashed with 'the ALS feature worker process
+    died ... check memory'), no process of the run left."""
+    from prefect.states import Cancelling
+
+    run, sub, procs = _start_mid_odometry(stack, operator_data, "cancel")
+    t0 = time.monotonic()
+    with _client() as c:
+        c.set_flow_run_state(run.id, Cancelling(message="cancelled by the operator test"))
+    run = _wait_final(run.id, 180)
+    took = time.monotonic() - t0
+    left = _all_gone(procs, 15)
+    nested = _subflows(run.id)
+    print(f"cancel to Cancelled: {took:.1f} s; {len(procs)} processes")
+    assert run.state.is_cancelled(), run.state
+    assert sub.id in {r.id for r in nested}
+    assert all(r.state is not None and r.state.is_cancelled() for r in nested), [(r.name, r.state) for r in nested]
+    assert not left, left
+    ids = [run.id, *(r.id for r in nested)]
+    tasks = _tasks_settled(ids, 90)
+    bad = [(t.name, t.state.name) for t in tasks if t.state is None or t.state.is_failed() or t.state.is_crashed()
+           or not t.state.is_final()]
+    assert not bad, bad
+    errors = [(log.level, log.message[:300]) for log in _logs(ids) if log.level >= 40]
+    assert not errors, errors
+
+
+def test_a_killed_run_is_crashed_and_alerted(stack: dict[str, Any], operator_data: Path) -> None:
+    """``kill -9`` of the flow-run process (an out-of-memory kill) mid-odometry: the run is Crashed and
+    posted to the webhook within a minute, and no process of it is left 15 s later (the ALS feature
+    worker kept it Running for minutes with no alert)."""
+
+    run, _sub, procs = _start_mid_odometry(stack, operator_data, "kill")
+    engine = _engine_process(procs)
+    engine.send_signal(signal.SIGKILL)
+    t0 = time.monotonic()
+    left = _all_gone(procs, 15)
+    assert not left, left
+    crashed = alerted = None
+    deadline = t0 + 60
+    while time.monotonic() < deadline and alerted is None:
+        if crashed is None:
+            with _client() as c:
+                state = c.read_flow_run(run.id).state
+            if state is not None and state.is_final():
+                assert state.is_crashed(), state
+                crashed = time.monotonic() - t0
+        if any(str(run.id) in json.dumps(m) and "Crashed" in json.dumps(m) for m in _Hook.received):
+            alerted = time.monotonic() - t0
+        time.sleep(0.5)
+    print(f"kill -9 to Crashed: {crashed} s, to the alert: {alerted} s ({len(procs)} processes of the run)")
+    assert crashed is not None, "the killed run was not Crashed within a minute"
+    assert alerted is not None, f"no alert for the killed run within a minute: {_Hook.received}"
+
+
+def test_a_terminated_run_stops_at_once_without_a_retry(stack: dict[str, Any], operator_data: Path) -> None:
+    """SIGTERM to the flow-run process (not from the orchestrator: a ``kill``, a node draining): it
+    ends Crashed within seconds, without the 8 s watchdog, no stopped stage retried or failed."""
+    run, sub, procs = _start_mid_odometry(stack, operator_data, "term")
+    engine = _engine_process(procs)
+    t0 = time.monotonic()
+    engine.send_signal(signal.SIGTERM)
+    left = _all_gone(procs, 60)
+    took = time.monotonic() - t0
+    run = _wait_final(run.id, 120)
+    print(f"SIGTERM to exit: {took:.1f} s")
+    assert not left, left
+    assert run.state.is_crashed(), run.state
+    ids = [run.id, *(r.id for r in _subflows(run.id))]
+    assert sub.id in ids
+    tasks = _task_runs(ids)
+    assert not [t.name for t in tasks if t.state is not None and t.state.name in ("Retrying", "AwaitingRetry")]
+    chunks = [t for t in tasks if t.name.startswith("odometry seq01 chunk")]
+    assert len(chunks) == len({t.name for t in chunks}), "an odometry chunk ran twice"
+    assert not [(t.name, t.state) for t in tasks if t.state is not None and t.state.is_failed()]
+    messages = [log.message for log in _logs(ids)]
+    assert not [m for m in messages if "still running" in m or "check memory" in m or " - Retry " in m]
+    assert "still running" not in stack["log"].read_text(errors="replace")
+
+
+def test_a_hung_run_is_crashed_by_the_heartbeat_watch(stack: dict[str, Any], operator_data: Path) -> None:
+    """A flow-run process that stops (SIGSTOP: a hung machine; its worker waits on) sends no heartbeat:
+    the heartbeat automation sets it Crashed and the crash alert posts it."""
+    from flows.operations import HEARTBEAT_GRACE_S, HEARTBEAT_S
+
+    run, _sub, procs = _start_mid_odometry(stack, operator_data, "hung")
+    engine = _engine_process(procs)
+    engine.send_signal(signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        crashed = None
+        deadline = t0 + HEARTBEAT_GRACE_S + 2 * HEARTBEAT_S + 60
+        while time.monotonic() < deadline and crashed is None:
+            with _client() as c:
+                state = c.read_flow_run(run.id).state
+            if state is not None and state.is_final():
+                crashed = state
+            time.sleep(2.0)
+        took = time.monotonic() - t0
+        assert crashed is not None and crashed.is_crashed(), crashed
+        assert "heartbeat" in (crashed.message or ""), crashed.message
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any(
+                str(run.id) in json.dumps(m) and "Crashed" in json.dumps(m) for m in _Hook.received):
+            time.sleep(0.5)
+        alerted = time.monotonic() - t0
+        print(f"SIGSTOP to Crashed by the heartbeat watch: {took:.0f} s, to the alert: {alerted:.0f} s")
+        assert any(str(run.id) in json.dumps(m) and "Crashed" in json.dumps(m) for m in _Hook.received)
+    finally:
+        engine.send_signal(signal.SIGKILL)
+    assert not _all_gone(procs, 15)
 
 
 def test_serve_stops_server_and_worker_on_sigterm(stack: dict[str, Any]) -> None:
