@@ -350,11 +350,42 @@ class GraphParams(_Model):
                                             "the errors at 2 sigma on a tactical-IMU city; benchmarks/bench_accuracy.py); "
                                             "0.12 on a vehicle, 0.25 on a helmet (sensors.platform, "
                                             "agloc.profiles.PLATFORM_PROCESSING) unless set here")
+    aerial_noise: Literal["correlated", "independent"] = Field(
+        "correlated", description="how the ALS registration priors' errors are modelled: correlated (each prior's "
+        "own error, its information times aerial_own_information_scale, plus an error shared with its neighbouring "
+        "submaps, an AR(1) chain of the aerial_shared_* sigmas and correlation: agloc.graph._add_correlated_aerial) "
+        "or independent (one prior factor each: the graph averages their common error away; the sigmas shrink as the "
+        "registration's information grows, where its errors do not)")
+    aerial_own_information_scale: float = Field(1.0, gt=0, le=100, description="correlated: each prior's own "
+                                                "(white) error has the registration's information times this "
+                                                "(aerial_information_scale is the independent model's). The "
+                                                "correlated model's values were fitted by maximum likelihood to the "
+                                                "ALS priors' errors on the calibration drives of "
+                                                "benchmarks/bench_accuracy.py (docs/accuracy.md)")
+    aerial_shared_sigma_horizontal_m: float = Field(0.0056, gt=0, description="correlated: 1-sigma of the shared ALS "
+                                                    "registration error per horizontal axis, m")
+    aerial_shared_sigma_height_m: float = Field(0.001, gt=0, description="correlated: the same in height, m")
+    aerial_shared_sigma_tilt_deg: float = Field(0.005, gt=0, description="correlated: the same in roll and in "
+                                                "pitch (about the map's east and north axes), deg")
+    aerial_shared_sigma_yaw_deg: float = Field(0.015, gt=0, description="correlated: the same in yaw, deg")
+    aerial_shared_correlation: float = Field(0.41, ge=0, lt=1, description="correlated: correlation of the shared "
+                                             "error between neighbouring priors (decaying with the gap over the "
+                                             "median gap between priors)")
     odometry_information_scale: float = Field(1.0, gt=0, le=1e4, description="the odometry edges' information "
                                               "(the GICP Hessian's shape at the OdometryParams min_sigma scale) is "
                                               "multiplied by this: 1 on a vehicle, 64 on a helmet (sensors.platform, "
                                               "agloc.profiles.PLATFORM_PROCESSING: a walker's odometry errs 0.06-0.23 of "
                                               "the min_sigma model at every lag from 1 to 50 keyframes) unless set here")
+    odometry_rotation_information_scale: float = Field(0.34, gt=0, le=1e4, description="the odometry edges' "
+                                                       "rotation block (with its cross terms, as S H S) is multiplied "
+                                                       "by this on top of odometry_information_scale: on the "
+                                                       "calibration drives the vehicle odometry's rotation errs 2.3-3.7 "
+                                                       "times the min_sigma model's variance at every lag (1-30 "
+                                                       "keyframes); the helmet's 0.022 (x 64) by its platform")
+    odometry_translation_information_scale: float = Field(2.4, gt=0, le=1e4, description="the same for the "
+                                                          "translation block (vehicles: 0.22-0.43 of the model's "
+                                                          "variance at one keyframe, with odometry_drift_translation "
+                                                          "0.27; the helmet's 0.18 x 64 by its platform)")
     odometry_noise: Literal["scan_to_map", "increments"] = Field(
         "scan_to_map", description="how the odometry edges' errors are modelled: scan_to_map (each keyframe's "
         "own registration error plus a slow drift of the local map: a chain of odometry poses beside the states, "
@@ -364,7 +395,9 @@ class GraphParams(_Model):
                                            "edge's rotation covariance that accumulates from edge to edge (the "
                                            "rest is the keyframes' own registration error; measured on the 600 m "
                                            "synthetic cities: the rotation error of 50 chained edges is that of one)")
-    odometry_drift_translation: float = Field(0.05, gt=0, lt=1, description="the same for translation (measured: "
+    odometry_drift_translation: float = Field(0.27, gt=0, lt=1, description="the same for translation (calibration "
+                                              "drives: 30 chained edges err 1.1-1.8 times the model with 0.05; "
+                                              "before: "
                                               "50 chained edges err 2 times one, 7 -> 14.5 mm)")
     bias_prior_acc_sigma: float = Field(0.1, gt=0, description="prior 1-sigma of the first accelerometer bias, m/s^2")
     bias_prior_gyro_sigma: float = Field(0.01, gt=0, description="prior 1-sigma of the first gyroscope bias, rad/s")

@@ -581,6 +581,95 @@ def _add_scan_to_map_odometry(graph: Any, values: Any, edges: Sequence[RelativeP
         graph.add(gtsam.BetweenFactorPose3(X(k), _odometry_key(k), gtsam.Pose3(), model))
 
 
+def aerial_shared_sigmas(params: GraphParams) -> np.ndarray:
+    """(6,) the 1-sigma of the shared ALS registration error, GTSAM order [rot (rad), trans (m)] on the map's
+    axes at the anchor: roll, pitch, yaw, east, north, up."""
+    rp, yaw = np.radians(params.aerial_shared_sigma_tilt_deg), np.radians(params.aerial_shared_sigma_yaw_deg)
+    h, v = params.aerial_shared_sigma_horizontal_m, params.aerial_shared_sigma_height_m
+    return np.array([rp, rp, yaw, h, h, v], dtype=np.float64)
+
+
+def shared_chain_precisions(rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-variance AR(1) chain as node priors and neighbour differences: ((S,) node precisions, (S-1,)
+    difference precisions) for neighbour correlations ``rho`` (S-1,) in [0, 1).
+
+    Why: ``z_{i+1} = rho_i z_i + e_i`` has the quadratic form ``z_1^2 + sum (z_{i+1} - rho_i z_i)^2 /
+    (1 - rho_i^2)``, and ``(b - rho a)^2 = rho (b - a)^2 + (1 - rho) b^2 - rho (1 - rho) a^2``: the same form
+    from a prior on each node and a between factor on each neighbour pair (gtsam's own factors), every
+    precision positive. Scaled by 1 / sigma^2 per axis.
+    """
+    r = np.clip(np.asarray(rho, dtype=np.float64), 0.0, 0.999)
+    S = len(r) + 1
+    node = np.zeros(S)
+    node[0] += 1.0
+    node[1:] += 1.0 / (1.0 + r)  # each pair's (1 - rho) b^2 / (1 - rho^2)
+    node[:-1] -= r / (1.0 + r)  # and its - rho (1 - rho) a^2 / (1 - rho^2)
+    return node, r / (1.0 - r**2)
+
+
+def _add_correlated_aerial(graph: Any, values: Any, aerial: Sequence[AerialPrior], T_lidar_imu: np.ndarray,
+                           to_body_info: Any, params: GraphParams, counts: dict[str, int],
+                           touched: np.ndarray) -> None:
+    """Aerial priors whose errors are the registration's own (white, its information) plus an error shared
+    with the neighbouring submaps (``aerial_noise: correlated``).
+
+    Why: a submap's registration error is not white. The ALS is the same surface for overlapping submaps
+    (same flight lines, same sampling of the same walls and roofs), the submaps share half their scans, and
+    a building changed since the survey biases every submap that sees it; measured against the truth the
+    errors of neighbouring priors correlate 0.25-0.78, and they do not shrink as the registration sees more
+    points (the façades completed along outer walls raised the registration's information several times and
+    left its errors as they were). Independent priors let the graph average that error away over the priors
+    it sees, so the released sigmas shrank where the error did not. Here each prior s on keyframe k is a
+    between factor from a shared-error node ``A_s = C_s Z_s`` (``C_s`` the measured body position, identity
+    rotation) to ``X_k`` with the registration's information (times ``aerial_own_information_scale``), and the
+    ``Z_s`` (the shared error on the map's axes at the anchor) form an AR(1) chain in the priors' order, of
+    standard deviations :func:`aerial_shared_sigmas` and neighbour correlation
+    ``aerial_shared_correlation ** (gap / median gap)`` (gap in keyframes), built from gtsam's own prior and
+    between factors (:func:`shared_chain_precisions`).
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    order = sorted(range(len(aerial)), key=lambda i: int(aerial[i].keyframe))
+    kfs = np.array([int(aerial[i].keyframe) for i in order])
+    sig = aerial_shared_sigmas(params)
+    if np.any(sig <= 0) or not np.all(np.isfinite(sig)):
+        raise GraphError(f"aerial_noise correlated needs positive shared sigmas, got {sig.tolist()}")
+    gaps = np.diff(kfs).astype(np.float64)
+    ref = float(np.median(gaps[gaps > 0])) if np.any(gaps > 0) else 1.0
+    rho = params.aerial_shared_correlation ** (np.maximum(gaps, 0.0) / ref)
+    node, pair = shared_chain_precisions(rho)
+    C: list[np.ndarray] = []
+    for n, i in enumerate(order):
+        a = aerial[i]
+        k = int(a.keyframe)
+        T_b = _check_rigid(a.T_map_lidar, f"aerial prior on keyframe {k}") @ T_lidar_imu
+        Cs = np.eye(4)
+        Cs[:3, 3] = T_b[:3, 3]
+        C.append(Cs)
+        key = _aerial_key(n)
+        values.insert(key, gtsam.Pose3(Cs))
+        info = np.asarray(a.information, dtype=np.float64) * params.aerial_own_information_scale
+        model = _information_model(to_body_info(info), f"aerial prior on keyframe {k}")
+        graph.add(gtsam.BetweenFactorPose3(key, X(k), gtsam.Pose3(invert_T(Cs) @ T_b), model))
+        graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(Cs), gtsam.noiseModel.Diagonal.Sigmas(sig / np.sqrt(node[n]))))
+        counts["aerial"] += 1
+        touched[k] = True
+    for n in range(len(order) - 1):
+        if pair[n] <= 1e-9:
+            continue
+        D = invert_T(C[n]) @ C[n + 1]
+        graph.add(gtsam.BetweenFactorPose3(_aerial_key(n), _aerial_key(n + 1), gtsam.Pose3(D),
+                                           gtsam.noiseModel.Diagonal.Sigmas(sig / np.sqrt(pair[n]))))
+
+
+def _aerial_key(n: int) -> int:
+    """The gtsam key of the n-th aerial prior's shared-error node (:func:`_add_correlated_aerial`)."""
+    import gtsam
+
+    return int(gtsam.symbol("a", n))
+
+
 def _odometry_key(k: int) -> int:
     """The gtsam key of keyframe k's odometry pose ``Y_k`` (:func:`_add_scan_to_map_odometry`)."""
     import gtsam
@@ -650,7 +739,11 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
 
     # the odometry's information comes from the GICP Hessian at a fixed scale; the platform sets how
     # sure that scale is (GraphParams.odometry_information_scale, agloc.profiles.PLATFORM_PROCESSING)
-    odometry = [RelativePose(e.i, e.j, e.T_i_j, np.asarray(e.information, dtype=np.float64)
+    # and, per block, how far the GICP Hessian's rotation and translation shapes are from the registration's
+    # errors (measured on the calibration drives, docs/accuracy.md)
+    S_odo = np.diag(np.sqrt(np.r_[np.full(3, params.odometry_rotation_information_scale),
+                                  np.full(3, params.odometry_translation_information_scale)]))
+    odometry = [RelativePose(e.i, e.j, e.T_i_j, S_odo @ np.asarray(e.information, dtype=np.float64) @ S_odo
                              * params.odometry_information_scale) for e in inputs.odometry]
     if params.use_odometry and params.odometry_noise == "scan_to_map":
         _add_scan_to_map_odometry(graph, values, odometry, T_init_body, T_imu_lidar, to_body_info,
@@ -674,7 +767,9 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
             graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_b), model))
             counts["loop"] += 1
 
-    if params.use_aerial:
+    if params.use_aerial and params.aerial_noise == "correlated" and inputs.aerial:
+        _add_correlated_aerial(graph, values, inputs.aerial, T_lidar_imu, to_body_info, params, counts, touched)
+    elif params.use_aerial:
         for a in inputs.aerial:
             k = int(a.keyframe)
             T_b = _check_rigid(a.T_map_lidar, f"aerial prior on keyframe {k}") @ T_lidar_imu

@@ -14,7 +14,20 @@ from scipy.stats import chi2
 
 from agloc.config import GraphParams, ImuSensor
 from agloc.errors import GraphError
-from agloc.graph import RADIAL_SHARE, AerialPrior, GraphInputs, RelativePose, optimize, radial_sigma
+from agloc.graph import (
+    RADIAL_SHARE,
+    AerialPrior,
+    GraphInputs,
+    RelativePose,
+    optimize,
+    radial_sigma,
+    shared_chain_precisions,
+)
+
+PLAIN = {"aerial_noise": "independent", "odometry_rotation_information_scale": 1.0,
+         "odometry_translation_information_scale": 1.0}
+"""The graph with the registrations' information as it is: independent priors, unscaled odometry blocks (the
+tests below check the models one at a time)."""
 
 
 def test_radial_sigma_isotropic_and_one_dimensional() -> None:
@@ -53,7 +66,7 @@ def test_scan_to_map_odometry_errs_like_one_edge_plus_drift() -> None:
     inputs, C = _still_chain(K, (1e-4, 0.004))
     f_r, f_t = 0.01, 0.05
     p = GraphParams(use_imu=False, use_gnss=False, odometry_drift_rotation=f_r, odometry_drift_translation=f_t,
-                    aerial_information_scale=1.0)
+                    aerial_information_scale=1.0, **PLAIN)
     res = optimize(inputs, p)
     assert res.covariance is not None
     np.testing.assert_allclose(res.trajectory.poses, inputs.T_map_lidar_init, atol=1e-9)  # exact edges: exact poses
@@ -81,7 +94,8 @@ def test_scan_to_map_odometry_rejects_a_bad_edge_information() -> None:
 def test_odometry_information_scale_divides_the_odometry_covariance(noise: str) -> None:
     K, n, s = 21, 20, 16.0
     inputs, _ = _still_chain(K, (1e-4, 0.004))
-    p = GraphParams(use_imu=False, use_gnss=False, odometry_noise=noise, aerial_information_scale=1.0)  # type: ignore[arg-type]
+    p = GraphParams(use_imu=False, use_gnss=False, odometry_noise=noise, aerial_information_scale=1.0,  # type: ignore[arg-type]
+                    **PLAIN)
     one = optimize(inputs, p)
     sure = optimize(inputs, p.model_copy(update={"odometry_information_scale": s}))
     assert one.covariance is not None and sure.covariance is not None
@@ -127,7 +141,7 @@ def test_posterior_error_draws_have_the_marginal_covariance() -> None:
     K = 21
     inputs, _ = _still_chain(K, (1e-4, 0.004))
     inputs.aerial.append(AerialPrior(K - 1, np.eye(4), np.diag(np.r_[np.full(3, 1e6), np.full(3, 1e4)])))
-    p = GraphParams(use_imu=False, use_gnss=False, aerial_information_scale=1.0)
+    p = GraphParams(use_imu=False, use_gnss=False, aerial_information_scale=1.0, **PLAIN)
     res, draws = posterior_error_draws(inputs, p, 800, seed=4)
     assert draws.shape == (800, K, 6)
     assert res.covariance is not None
@@ -146,3 +160,55 @@ def test_posterior_error_draws_have_the_marginal_covariance() -> None:
     assert half.mean() < 0.75
     with pytest.raises(GraphError, match="at least one draw"):
         posterior_error_draws(inputs, p, 0)
+
+
+def test_shared_chain_is_an_ar1_process() -> None:
+    rho = np.array([0.5, 0.3, 0.8, 0.0, 0.6])
+    node, pair = shared_chain_precisions(rho)
+    assert (node > 0).all() and (pair >= 0).all()
+    Q = np.diag(node)
+    for i, w in enumerate(pair):
+        Q[i:i + 2, i:i + 2] += w * np.array([[1.0, -1.0], [-1.0, 1.0]])
+    want = np.eye(len(node))
+    for i in range(len(node)):
+        for j in range(i + 1, len(node)):
+            want[i, j] = want[j, i] = np.prod(rho[i:j])
+    np.testing.assert_allclose(np.linalg.inv(Q), want, atol=1e-12)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.4, 0.8])
+def test_correlated_aerial_priors_keep_their_shared_error(rho: float) -> None:
+    """A rigid walk (sure odometry) seen by 5 priors whose own errors are tiny: independent priors put its
+    sigma at theirs (the graph averages every error away); correlated ones keep the shared error, whose mean
+    over 5 AR(1) draws has variance sigma^2 / (1' R^-1 1)."""
+    K = 21
+    inputs, _ = _still_chain(K, (1e-7, 1e-6))
+    sure = np.eye(6) * 1e12
+    inputs.aerial = [AerialPrior(k, np.eye(4), sure) for k in (0, 5, 10, 15, 20)]
+    sh, sv = 0.006, 0.002
+    p = GraphParams(use_imu=False, use_gnss=False, aerial_noise="correlated", aerial_own_information_scale=1.0,
+                    aerial_shared_sigma_horizontal_m=sh, aerial_shared_sigma_height_m=sv,
+                    aerial_shared_sigma_tilt_deg=0.004, aerial_shared_sigma_yaw_deg=0.01, aerial_shared_correlation=rho)
+    res = optimize(inputs, p)
+    ind = optimize(inputs, p.model_copy(update={"aerial_noise": "independent", "aerial_information_scale": 1.0}))
+    assert res.covariance is not None and ind.covariance is not None
+    R = rho ** np.abs(np.subtract.outer(np.arange(5), np.arange(5)))
+    share = 1.0 / np.sum(np.linalg.inv(R))  # variance of the best estimate of a mean, in sigma^2
+    for k in (0, 10, 20):
+        np.testing.assert_allclose(np.diag(res.covariance[k])[3:], np.array([sh, sh, sv]) ** 2 * share, rtol=0.02)
+        np.testing.assert_allclose(np.diag(res.covariance[k])[:3],
+                                   np.radians([0.004, 0.004, 0.01]) ** 2 * share, rtol=0.02)
+        assert ind.sigma_position_m[k] < 1e-5 < 0.5 * sh * np.sqrt(share) < res.sigma_position_m[k]
+    np.testing.assert_allclose(res.trajectory.poses, inputs.T_map_lidar_init, atol=1e-9)
+
+
+def test_odometry_block_scales_divide_their_blocks() -> None:
+    K, n = 21, 20
+    inputs, _ = _still_chain(K, (1e-4, 0.004))
+    p = GraphParams(use_imu=False, use_gnss=False, aerial_information_scale=1.0, **PLAIN)
+    one = optimize(inputs, p)
+    both = optimize(inputs, p.model_copy(update={"odometry_rotation_information_scale": 0.25,
+                                                 "odometry_translation_information_scale": 4.0}))
+    assert one.covariance is not None and both.covariance is not None
+    np.testing.assert_allclose(np.diag(both.covariance[n])[:3], np.diag(one.covariance[n])[:3] * 4.0, rtol=0.02)
+    np.testing.assert_allclose(np.diag(both.covariance[n])[3:], np.diag(one.covariance[n])[3:] / 4.0, rtol=0.02)
