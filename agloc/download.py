@@ -4,7 +4,10 @@ The cache path of a tile is derived by agloc from a hash of its URL and expected
 the URL or a file name: ``<cache>/<h[:2]>/<h>.<las|laz|bin>``. A download goes to ``<h>.part`` first
 (resumed with an HTTP Range or S3 Range request after a cut connection), is checked against the size
 limit and the sha256, and only then renamed to its final name, so a cached file is always complete.
-A second build finds it and downloads nothing.
+A second build finds it and downloads nothing. A tile the index gives no sha256 for has no identity
+but its source: its cached copy is checked against it on every use (an HTTP/S3 conditional request
+with the ETag and Last-Modified it had, the size, mtime and inode of a local file; ``<h>.source.json``
+keeps them), so a tile replaced under the same URL is fetched again.
 
 Failure policy: HTTP 5xx, 429, cut connections and timeouts are retried with exponential backoff
 (``backoff_s * 2**attempt``); 4xx other than 429 are not (a 404 stays a 404). A checksum mismatch
@@ -41,7 +44,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any, BinaryIO, Protocol, TypeVar
 from urllib.parse import unquote, urlsplit
@@ -73,6 +76,21 @@ class _RetryableError(Exception):
     def __init__(self, message: str, *, restart: bool = False) -> None:
         super().__init__(message)
         self.restart = restart
+
+
+class _NotModifiedError(Exception):
+    """The source still holds what the cache has (HTTP/S3 304, a local tile unchanged since its copy)."""
+
+
+@dataclass
+class _Validators:
+    """How a tile without a sha256 is recognised at its source: what a transfer learned of it
+    (``seen``: the ETag and Last-Modified of http(s) and S3, the size, mtime and inode of a local
+    file) and, for a cached copy, what it had then (``ask``: sent as If-None-Match/If-Modified-Since,
+    or compared with the local file's)."""
+
+    ask: dict[str, Any] | None = None
+    seen: dict[str, Any] = field(default_factory=dict)
 
 
 class _Pace:
@@ -334,11 +352,16 @@ class _HeaderDeadline:
 
 
 def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: float,
-                allowed: Sequence[str], pace: _Pace) -> tuple[int, bool]:
+                allowed: Sequence[str], pace: _Pace, validators: _Validators) -> tuple[int, bool]:
     """(bytes written, whether the server resumed at ``offset``)."""
     req = urllib.request.Request(url, headers={"User-Agent": _USER_AGENT})
     if offset:
         req.add_header("Range", f"bytes={offset}-")
+    elif validators.ask:
+        if validators.ask.get("etag"):
+            req.add_header("If-None-Match", validators.ask["etag"])
+        if validators.ask.get("last_modified"):
+            req.add_header("If-Modified-Since", validators.ask["last_modified"])
     deadline = _HeaderDeadline(timeout_s)
     opener = urllib.request.build_opener(_SchemeRedirects(allowed), *deadline.handlers())
     try:
@@ -349,6 +372,8 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
             raise OSError("deadline")
     except urllib.error.HTTPError as exc:
         exc.close()
+        if exc.code == 304 and not offset and validators.ask:
+            raise _NotModifiedError() from None
         if exc.code == 416 and offset:
             raise _RetryableError("416 range not satisfiable for the partial file", restart=True) from None
         if exc.code >= 500 or exc.code == 429:
@@ -360,6 +385,7 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
                                   "(a server trickling its headers)") from None
         raise _RetryableError(f"{type(exc).__name__}: {exc}") from None
     with resp:
+        validators.seen.update(etag=resp.headers.get("ETag"), last_modified=resp.headers.get("Last-Modified"))
         resumed = offset > 0 and resp.status == 206
         if offset and not resumed:
             out.seek(0)
@@ -384,12 +410,17 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
 
 
 def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, pace: _Pace,
-                local_roots: Sequence[str | Path] | None) -> tuple[int, bool]:
+                local_roots: Sequence[str | Path] | None, validators: _Validators) -> tuple[int, bool]:
     src = Path(urllib.request.url2pathname(urlsplit(url).path))
     real = check_local_path(src, local_roots, where=redact(url))
     try:
         with open_regular_file(real) as fh:
-            size = os.fstat(fh.fileno()).st_size
+            st = os.fstat(fh.fileno())
+            size = st.st_size
+            identity = [st.st_size, st.st_mtime_ns, st.st_ino]
+            if validators.ask and validators.ask.get("file") == identity:
+                raise _NotModifiedError()
+            validators.seen["file"] = identity
             if size > limit:
                 raise SecurityError(f"{src}: {size} bytes, more than the {limit} allowed per tile; refused")
             pace.size = size
@@ -418,7 +449,7 @@ def _s3_split(url: str) -> tuple[str, str]:
 
 
 def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url: str | None,
-              timeout_s: float, pace: _Pace) -> tuple[int, bool]:
+              timeout_s: float, pace: _Pace, validators: _Validators) -> tuple[int, bool]:
     from botocore.exceptions import BotoCoreError, ClientError, NoCredentialsError
 
     bucket, key = _s3_split(url)
@@ -429,6 +460,8 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
         kwargs: dict[str, Any] = {"Bucket": bucket, "Key": key}
         if offset:
             kwargs["Range"] = f"bytes={offset}-"
+        elif validators.ask and validators.ask.get("etag"):
+            kwargs["IfNoneMatch"] = validators.ask["etag"]
         with deadline:
             resp = client.get_object(**kwargs)
         if deadline.fired:  # the headers were complete just as the deadline cut the socket
@@ -441,6 +474,8 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
     except ClientError as exc:
         err = exc.response.get("Error", {})
         status = int(exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode", 0) or 0)
+        if status == 304 and "IfNoneMatch" in kwargs:
+            raise _NotModifiedError() from None
         if err.get("Code") == "InvalidRange" and offset:
             raise _RetryableError("range not satisfiable for the partial file", restart=True) from None
         if status >= 500 or status == 429 or err.get("Code") in ("SlowDown", "RequestTimeout"):
@@ -452,6 +487,7 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
                                   "(a server trickling its headers)") from None
         raise _RetryableError(f"{type(exc).__name__}: {redact(str(exc))}") from None
     body = resp["Body"]
+    validators.seen["etag"] = resp.get("ETag")
     resumed = offset > 0 and "ContentRange" in resp
     if offset and not resumed:
         out.seek(0)
@@ -475,25 +511,28 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
         body.close()
 
 
-def _transfer(url: str, out: BinaryIO, offset: int, limits: FetchLimits) -> int:
+def _transfer(url: str, out: BinaryIO, offset: int, limits: FetchLimits, validators: _Validators) -> int:
     scheme = url_scheme(url)
     limit, timeout_s = limits.max_bytes, limits.timeout_s
     pace = _Pace(url, limits.min_bytes_per_s, timeout_s)
     if scheme in ("http", "https"):
         n, _ = _http_fetch(url, out, offset, limit=limit, timeout_s=timeout_s, allowed=limits.allowed_schemes,
-                           pace=pace)
+                           pace=pace, validators=validators)
     elif scheme == "file":
-        n, _ = _file_fetch(url, out, offset, limit=limit, pace=pace, local_roots=limits.local_roots)
+        n, _ = _file_fetch(url, out, offset, limit=limit, pace=pace, local_roots=limits.local_roots,
+                           validators=validators)
     elif scheme == "s3":
         n, _ = _s3_fetch(url, out, offset, limit=limit, endpoint_url=limits.s3_endpoint_url, timeout_s=timeout_s,
-                         pace=pace)
+                         pace=pace, validators=validators)
     else:  # check_url ran first; this is a scheme in the allow-list agloc cannot fetch
         raise SecurityError(f"{url}: agloc cannot fetch scheme {scheme!r}")
     return n
 
 
-def _download(url: str, part: Path, limits: FetchLimits) -> tuple[int, int]:
-    """Download into ``part`` (resuming what is there); (bytes downloaded, attempts).
+def _download(url: str, part: Path, limits: FetchLimits,
+              validators: _Validators | None = None) -> tuple[int, int]:
+    """Download into ``part`` (resuming what is there); (bytes downloaded, attempts). With
+    ``validators.ask``, ``_NotModifiedError`` when the source still holds the cached copy.
 
     A refusal (``AglocError``: too large, too slow, not found, not allowed) deletes ``part``: it
     cannot be resumed and would otherwise keep up to ``max_bytes`` bytes per tile in the cache.
@@ -501,6 +540,7 @@ def _download(url: str, part: Path, limits: FetchLimits) -> tuple[int, int]:
     if limits.min_bytes_per_s <= 0:
         raise TileError(f"min_bytes_per_s must be positive, got {limits.min_bytes_per_s}")
     retries, backoff_s = limits.retries, limits.backoff_s
+    validators = validators or _Validators()
     downloaded = 0
     last = ""
     for attempt in range(retries + 1):
@@ -508,13 +548,13 @@ def _download(url: str, part: Path, limits: FetchLimits) -> tuple[int, int]:
         with part.open("ab") as out:
             offset = out.tell()
             try:
-                downloaded += _transfer(url, out, offset, limits)
+                downloaded += _transfer(url, out, offset, limits, validators)
                 return downloaded, attempt + 1
             except _RetryableError as exc:
                 last = str(exc)
                 if exc.restart:
                     out.truncate(0)
-            except AglocError:
+            except (AglocError, _NotModifiedError):
                 out.close()
                 part.unlink(missing_ok=True)
                 raise
@@ -562,18 +602,23 @@ def fetch_with_stats(url: str, cache_dir: str | Path, *, sha256: str | None, lim
     with _exclusive(final):
         _refuse_symlink(final)
         if final.exists():
-            if expected is None or sha256_file(final) == expected:
+            if expected is None:
+                return _revalidated(url, final, part, limits)
+            if sha256_file(final) == expected:
                 return FetchStats(url, final, True, 0, 0)
             log.warning("%s: cached copy %s fails its sha256; downloading again", redact(url), final)
             final.unlink()
         total, attempts = 0, 0
         for round_ in range(2):
-            n, a = _download(url, part, limits)
+            validators = _Validators()
+            n, a = _download(url, part, limits, validators)
             total, attempts = total + n, attempts + a
             got = sha256_file(part) if expected is not None else None
             if got == expected:
                 _require_las_signature(part, url)
                 os.replace(part, final)
+                if expected is None:
+                    _write_source(final, validators.seen, sha256_file(final))
                 return FetchStats(url, final, False, total, attempts)
             part.unlink()
             if round_ == 0:
@@ -581,6 +626,64 @@ def fetch_with_stats(url: str, cache_dir: str | Path, *, sha256: str | None, lim
                             redact(url), got, expected)
         raise DownloadError(f"{redact(url)}: sha256 mismatch after one re-download (got {got}, the index says "
                             f"{expected}); the server's file or the index's checksum is wrong")
+
+
+def _source_file(final: Path) -> Path:
+    return final.with_name(final.name + ".source.json")
+
+
+def _read_source(final: Path) -> dict[str, Any] | None:
+    """What the cache knows of a sha-less tile's source (its validators and the copy's sha256), or None."""
+    import json
+
+    f = _source_file(final)
+    _refuse_symlink(f)
+    try:
+        doc = json.loads(f.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _write_source(final: Path, seen: dict[str, Any], sha256: str) -> None:
+    import json
+
+    f = _source_file(final)
+    _refuse_symlink(f)
+    tmp = f.with_name(f.name + ".tmp")
+    tmp.write_text(json.dumps({**{k: v for k, v in seen.items() if v is not None}, "sha256": sha256}))
+    os.replace(tmp, f)
+
+
+def _revalidated(url: str, final: Path, part: Path, limits: FetchLimits) -> FetchStats:
+    """A cached tile the index gives no sha256 for, checked against its source: a tile edited or
+    replaced there under the same URL must not be served from the cache (the ALS of every later build
+    would be the old one). Its source is asked whether it changed since the copy: an HTTP or S3
+    conditional request (If-None-Match / If-Modified-Since: 304 costs no transfer) or, for a local
+    file, its size, mtime and inode; a source that cannot tell (no ETag or Last-Modified) is fetched
+    again. New bytes equal to the copy's leave the copy (and its mtime, which large-file cache keys
+    use) as it is; other bytes replace it. An unreachable source leaves the copy in use, with a warning."""
+    known = _read_source(final)
+    validators = _Validators(ask=known)
+    try:
+        n, attempts = _download(url, part, limits, validators)
+    except _NotModifiedError:
+        return FetchStats(url, final, True, 0, 0)
+    except DownloadError as exc:
+        log.warning("%s: could not ask the source whether the cached tile changed (%s); using the cached copy",
+                    redact(url), exc)
+        return FetchStats(url, final, True, 0, 0)
+    got = sha256_file(part)
+    before = known.get("sha256") if known else sha256_file(final)
+    if got == before:
+        part.unlink()
+        _write_source(final, validators.seen, got)
+        return FetchStats(url, final, True, n, attempts)
+    _require_las_signature(part, url)
+    os.replace(part, final)
+    _write_source(final, validators.seen, got)
+    log.info("%s: changed at its source since it was cached; the cached copy is replaced", redact(url))
+    return FetchStats(url, final, False, n, attempts)
 
 
 def fetch_all(entries: Sequence[T], cache_dir: str | Path, *, concurrency: int, limits: FetchLimits,

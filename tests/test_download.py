@@ -22,7 +22,8 @@ ALLOWED = ("https", "http", "s3", "file")
 
 class FaultServer:
     """Serves ``files`` by path; ``faults[path]`` is a queue of faults applied to successive requests:
-    "500", "404", "cut" (send half of the announced body, then close), "wrong" (flipped bytes)."""
+    "500", "404", "cut" (send half of the announced body, then close), "wrong" (flipped bytes). With
+    ``validators`` each answer carries an ETag (of the content) and honours If-None-Match (304)."""
 
     def __init__(self) -> None:
         self.files: dict[str, bytes] = {}
@@ -30,6 +31,7 @@ class FaultServer:
         self.log: list[tuple[str, str | None, int]] = []  # (path, Range header, status)
         self.ranges = True
         self.redirects: dict[str, str] = {}
+        self.validators = False
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -57,6 +59,12 @@ class FaultServer:
                     self.end_headers()
                     return
                 data = server.files[self.path]
+                etag = f'"{hashlib.sha256(data).hexdigest()[:16]}"'
+                if server.validators and self.headers.get("If-None-Match") == etag:
+                    self._status(304)
+                    self.send_header("ETag", etag)
+                    self.end_headers()
+                    return
                 start = 0
                 rng = self.headers.get("Range")
                 if rng and server.ranges and rng.startswith("bytes=") and rng.endswith("-"):
@@ -74,6 +82,8 @@ class FaultServer:
                 if fault == "wrong":
                     body = bytes(b ^ 0xFF for b in body[:64]) + body[64:]
                 self.send_header("Content-Length", str(len(body)))
+                if server.validators:
+                    self.send_header("ETag", etag)
                 self.end_headers()
                 if fault == "cut":
                     self.wfile.write(body[: len(body) // 2])
@@ -294,6 +304,20 @@ def test_s3_resume_from_partial_file(s3: tuple[str, object], blob: bytes, tmp_pa
     assert stats.path.read_bytes() == blob and stats.bytes_downloaded == len(blob) - 1000
 
 
+def test_s3_tile_without_sha256_changed_at_its_source(s3: tuple[str, object], blob: bytes, tmp_path: Path) -> None:
+    """S3's ETag through a conditional GET (IfNoneMatch): unchanged costs no transfer, a new object comes."""
+    endpoint, client = s3
+    client.put_object(Bucket="als", Key="t3.laz", Body=blob)  # type: ignore[attr-defined]
+    limits = FetchLimits(ALLOWED, max_bytes=10**7, s3_endpoint_url=endpoint)
+    first = fetch_with_stats("s3://als/t3.laz", tmp_path, sha256=None, limits=limits)
+    again = fetch_with_stats("s3://als/t3.laz", tmp_path, sha256=None, limits=limits)
+    assert not first.cached and again.cached and again.bytes_downloaded == 0
+    new = b"LASF" + blob[4:][::-1]
+    client.put_object(Bucket="als", Key="t3.laz", Body=new)  # type: ignore[attr-defined]
+    changed = fetch_with_stats("s3://als/t3.laz", tmp_path, sha256=None, limits=limits)
+    assert not changed.cached and changed.path.read_bytes() == new
+
+
 def test_s3_missing_key_and_size_limit(s3: tuple[str, object], blob: bytes, tmp_path: Path) -> None:
     endpoint, client = s3
     with pytest.raises(DownloadError, match=r"s3://als/nope\.laz: S3 NoSuchKey"):
@@ -383,6 +407,74 @@ def test_an_s3_endpoint_trickling_its_headers_is_dropped(trickling_server: str, 
                          s3_endpoint_url=trickling_server)
     with pytest.raises(DownloadError, match=r"after 2 attempt\(s\): the response headers did not arrive within 1 s"):
         fetch("s3://als/slow.laz", tmp_path / "cache", sha256=None, limits=limits)
+
+
+def test_a_tile_without_sha256_changed_at_its_http_source_is_fetched_again(server: FaultServer, blob: bytes,
+                                                                         tmp_path: Path) -> None:
+    """No sha256 in the index: the cached copy is checked with the server on every use (#29 item 1: a
+    tile replaced under the same URL was served from the cache, and the ALS built from it)."""
+    server.validators = True
+    url = server.base + "/a.laz"
+    server.files["/a.laz"] = blob
+    first = fetch_with_stats(url, tmp_path, sha256=None, limits=FetchLimits(ALLOWED, max_bytes=10**7))
+    assert not first.cached and first.path.read_bytes() == blob
+    again = fetch_with_stats(url, tmp_path, sha256=None, limits=FetchLimits(ALLOWED, max_bytes=10**7))
+    assert again.cached and again.bytes_downloaded == 0 and again.path == first.path
+    assert server.requests("/a.laz")[-1] == (None, 304), "asked with If-None-Match, answered 304"
+    server.files["/a.laz"] = new = b"LASF" + blob[4:][::-1]  # the agency's new survey, same URL
+    changed = fetch_with_stats(url, tmp_path, sha256=None, limits=FetchLimits(ALLOWED, max_bytes=10**7))
+    assert not changed.cached and changed.path == first.path and changed.path.read_bytes() == new
+
+
+def test_a_source_without_validators_is_fetched_again_and_an_equal_copy_kept(server: FaultServer, blob: bytes,
+                                                                             tmp_path: Path) -> None:
+    """A server giving no ETag or Last-Modified cannot say "unchanged": the tile comes again, and the same
+    bytes leave the cached copy (its mtime, which the cache keys of large tiles use) untouched."""
+    import os
+
+    url = server.base + "/a.laz"
+    server.files["/a.laz"] = blob
+    first = fetch_with_stats(url, tmp_path, sha256=None, limits=FetchLimits(ALLOWED, max_bytes=10**7))
+    stamp = first.path.stat().st_mtime_ns
+    os.utime(first.path, ns=(stamp - 10**9, stamp - 10**9))
+    again = fetch_with_stats(url, tmp_path, sha256=None, limits=FetchLimits(ALLOWED, max_bytes=10**7))
+    assert again.cached and again.bytes_downloaded == len(blob)
+    assert again.path.stat().st_mtime_ns == stamp - 10**9
+    assert [status for _, status in server.requests("/a.laz")] == [200, 200]
+
+
+def test_an_unreachable_source_leaves_the_cached_copy_in_use(server: FaultServer, blob: bytes, tmp_path: Path,
+                                                             caplog: pytest.LogCaptureFixture) -> None:
+    url = server.base + "/a.laz"
+    server.files["/a.laz"] = blob
+    limits = FetchLimits(ALLOWED, max_bytes=10**7, retries=1, backoff_s=0.01)
+    first = fetch_with_stats(url, tmp_path, sha256=None, limits=limits)
+    server.faults["/a.laz"] = ["500", "500"]
+    with caplog.at_level("WARNING", logger="agloc.download"):
+        again = fetch_with_stats(url, tmp_path, sha256=None, limits=limits)
+    assert again.cached and again.path.read_bytes() == blob and again.path == first.path
+    assert "could not ask the source whether the cached tile changed" in caplog.text
+
+
+def test_a_local_tile_edited_in_place_is_copied_again(tmp_path: Path) -> None:
+    """A file:// tile without sha256: the copy is renewed when the file's size, mtime or inode changed."""
+    import os
+
+    src = tmp_path / "tiles" / "t.laz"
+    src.parent.mkdir()
+    src.write_bytes(b"LASF" + bytes(1000))
+    limits = FetchLimits(("file",), max_bytes=10**6)
+    first = fetch_with_stats(src.as_uri(), tmp_path / "cache", sha256=None, limits=limits)
+    assert not first.cached
+    again = fetch_with_stats(src.as_uri(), tmp_path / "cache", sha256=None, limits=limits)
+    assert again.cached and again.bytes_downloaded == 0
+    with open(src, "r+b") as fh:  # edited in place: same inode, same size, new bytes and mtime
+        fh.seek(10)
+        fh.write(b"edited")
+    st = os.stat(src)
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    edited = fetch_with_stats(src.as_uri(), tmp_path / "cache", sha256=None, limits=limits)
+    assert not edited.cached and edited.path.read_bytes() == src.read_bytes()
 
 
 def test_only_las_enters_the_tile_cache(server: FaultServer, tmp_path: Path) -> None:
