@@ -24,6 +24,18 @@ sigmas: N whole-drive errors drawn from the row's own graph posterior (``agloc.g
 each carried to the released images, give the 5 / 50 / 95 % of the share and how many draws land in 90-99 %.
 A 600 m drive's errors are correlated over tens of metres (a handful of independent stretches), so a row
 outside 90-99 % is only evidence against its sigmas where few honest draws land where it did.
+
+``--holdout`` (issue 27) builds and scores the hold-out set instead (``HOLDOUT``: 8 short drives over the three
+platforms and both IMU grades, seeds 101-108, each with its own ALS offset and epoch change, body sway and
+vibration, a camera clock offset, and most with a GNSS outage of 10-60 s) and prints the pooled table: position
+and rotation separately, mean, max, share within 2 sigma, RMS error / sigma, per platform and pooled, with the
+time it took, and how the true error of the images ``quality.txt`` flags compares with the others'.
+``--calibration`` does the same on the calibration set (``CALIBRATION``: seeds 1-3, the rows' usual motion),
+the only rows any weight or noise model may be chosen on. ``--regraph`` re-solves the graph and packages again
+from the work folders a previous run left in ``--out`` (no simulation, no odometry or registration): a change to
+the graph's noise model scored in seconds a row.
+
+    .venv/bin/python benchmarks/bench_accuracy.py --holdout [--out /tmp/agloc-bench-holdout] [--regraph]
 """
 
 from __future__ import annotations
@@ -70,12 +82,21 @@ def simulate_city(out: Path, profile: str, grade: str, length_m: float, seed: in
 
 def row_metrics(seq_dir: Path, truth: Path, duration_s: float | None = None) -> dict[str, Any]:
     """Image-pose errors of a released sequence against the truth, with the 2-sigma coverage."""
+    return error_metrics(*release_errors(seq_dir, truth)[:5])
+
+
+def release_errors(seq_dir: Path, truth: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                          np.ndarray]:
+    """A released sequence's image stamps (M,) s, position errors (M,) m, rotation errors (M,) deg, released
+    position and rotation sigmas (M,) and ``quality.txt`` flags (M,) bool, against the truth."""
     from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
 
     est = load_release_trajectory(seq_dir)
     ref = reference_at(truth, seq_dir.name, est.stamps)
     sig = np.loadtxt(seq_dir / "poses_sigma.txt", ndmin=2)
-    return error_metrics(est.stamps, position_errors(est, ref), rotation_errors_deg(est, ref), sig[:, 0], sig[:, 1])
+    flags = np.array([line.split()[0] == "1" for line in (seq_dir / "quality.txt").read_text().splitlines()],
+                     dtype=bool)
+    return (est.stamps, position_errors(est, ref), rotation_errors_deg(est, ref), sig[:, 0], sig[:, 1], flags)
 
 
 def error_metrics(stamps: np.ndarray, pe: np.ndarray, re: np.ndarray, sig_p: np.ndarray,
@@ -150,6 +171,155 @@ def honest_coverage(city: Path, work: Path, seq_dir: Path, n_draws: int, observe
     return out
 
 
+SMALL = {"margin_m": 50.0, "als_spacing_m": 0.35, "camera_rate_hz": 2.0, "lidar_azimuth_step_deg": 2.0}
+"""Scene and sensor sizes of the calibration and hold-out drives: short drives a loaded 2-core machine
+simulates and builds in a minute or two each (the rows above use the full sizes)."""
+
+_SET_FIELDS = ("name", "profile", "grade", "seed", "length_m", "options")
+CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for r in [
+    ("cal-urbannav-tactical", "urbannav", "tactical", 1, 300.0, {}),
+    ("cal-urbannav-mems", "urbannav", "mems", 2, 300.0, {}),
+    ("cal-urbanloco-tactical", "urbanloco", "tactical", 3, 300.0, {}),
+    ("cal-urbanloco-mems", "urbanloco", "mems", 1, 300.0, {}),
+    ("cal-helmet-tactical", "helmet", "tactical", 2, 120.0, {}),
+    ("cal-helmet-mems", "helmet", "mems", 3, 120.0, {}),
+]]
+"""The calibration set: the only drives a weight or noise model of the graph may be chosen on. Seeds 1-3, the
+bench's ALS offset and epoch change, no camera clock offset, the simulator's usual motion."""
+
+HOLDOUT: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for r in [
+    ("urbannav-tactical-101", "urbannav", "tactical", 101, 350.0,
+     {"als_offset_enu": (-0.6, 1.4, -0.2), "epoch_change": 0.15, "body_oscillation_deg": 0.3,
+      "vibration_deg": 0.02, "camera_time_offset_s": 0.008, "gnss_outages": [(20.0, 30.0)]}),
+    ("urbannav-mems-102", "urbannav", "mems", 102, 300.0,
+     {"als_offset_enu": (0.4, 0.3, 0.5), "epoch_change": 0.05, "body_oscillation_deg": 0.4,
+      "vibration_deg": 0.03, "camera_time_offset_s": -0.01, "gnss_outages": [(15.0, 60.0)]}),
+    ("urbanloco-tactical-103", "urbanloco", "tactical", 103, 250.0,
+     {"als_offset_enu": (2.0, -1.1, 0.1), "epoch_change": 0.2, "body_oscillation_deg": 0.2,
+      "vibration_deg": 0.01, "camera_time_offset_s": 0.02}),
+    ("urbanloco-mems-104", "urbanloco", "mems", 104, 400.0,
+     {"als_offset_enu": (-1.5, -0.4, 0.35), "epoch_change": 0.1, "body_oscillation_deg": 0.35,
+      "vibration_deg": 0.02, "camera_time_offset_s": 0.015, "gnss_outages": [(30.0, 20.0)]}),
+    ("urbannav-mems-105", "urbannav", "mems", 105, 250.0,
+     {"als_offset_enu": (0.9, 0.9, -0.4), "epoch_change": 0.12, "body_oscillation_deg": 0.25,
+      "vibration_deg": 0.015, "gnss_outages": [(10.0, 10.0), (40.0, 25.0)]}),
+    ("helmet-tactical-106", "helmet", "tactical", 106, 120.0,
+     {"als_offset_enu": (1.0, 0.5, 0.25), "epoch_change": 0.1, "body_oscillation_deg": 0.3,
+      "vibration_deg": 0.01, "camera_time_offset_s": 0.01, "gnss_outages": [(15.0, 30.0)]}),
+    ("helmet-mems-107", "helmet", "mems", 107, 140.0,
+     {"als_offset_enu": (-0.7, -1.3, 0.15), "epoch_change": 0.15, "body_oscillation_deg": 0.4,
+      "vibration_deg": 0.02, "camera_time_offset_s": -0.012, "gnss_outages": [(25.0, 40.0)]}),
+    ("helmet-mems-108", "helmet", "mems", 108, 100.0,
+     {"als_offset_enu": (0.3, -0.2, -0.3), "epoch_change": 0.05, "body_oscillation_deg": 0.5,
+      "vibration_deg": 0.03}),
+]]
+"""The hold-out set (issue 27): no weight or noise model is chosen on these; they are scored once per change
+and their figures are what the README reports. Seeds, routes, ALS offsets and epoch changes that no calibration
+drive has, body sway of 0.2-0.5 deg RMS at 0.1-1 Hz, vibration, camera clock offsets and GNSS outages of
+10-60 s (s after the drive's start, duration s)."""
+
+
+def simulate_set_row(out: Path, row: dict[str, Any], keep: bool) -> Path:
+    """The city folder of one calibration or hold-out drive (simulated again unless ``keep`` and it exists)."""
+    from agloc.synthetic import simulate
+
+    city = out / row["name"]
+    if keep and (city / "city.yaml").is_file():
+        return city
+    shutil.rmtree(city, ignore_errors=True)
+    opts = {"als_offset_enu": ALS_OFFSET, "epoch_change": EPOCH_CHANGE, **SMALL, **row["options"]}
+    t0 = time.perf_counter()
+    simulate(city, length_m=row["length_m"], seed=row["seed"], profile=row["profile"], imu_grade=row["grade"],
+             **opts)
+    print(f"  simulated {city.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return city
+
+
+def regraph_row(city: Path, out: Path) -> tuple[float, Path]:
+    """Solve the graph of a built row again from its work folder and package it again (the stages after the
+    registrations and loops): the row as the current graph code and city file release it; (seconds, sequence)."""
+    from agloc import steps as pl
+
+    work, rel = out / "work" / city.name, out / "releases" / city.name
+    ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
+    t0 = time.perf_counter()
+    shutil.rmtree(rel, ignore_errors=True)
+    pl.stage_graph(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
+    pl.stage_package(ctx, rel)
+    return time.perf_counter() - t0, rel / "synthetic" / "seq01"
+
+
+def pooled_stats(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> dict[str, float]:
+    """Mean, max, share within 2 sigma and RMS error / sigma of position and rotation over the images of
+    several rows, each (position errors, rotation errors, position sigmas, rotation sigmas), (M,) each."""
+    pe, re, sp, sr = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    return {"n": int(len(pe)), "pos_mean": float(pe.mean()), "pos_max": float(pe.max()),
+            "cov_pos": float(np.mean(pe <= 2 * sp)), "z_pos": float(np.sqrt(np.mean((pe / sp) ** 2))),
+            "rot_mean": float(re.mean()), "rot_max": float(re.max()),
+            "cov_rot": float(np.mean(re <= 2 * sr)), "z_rot": float(np.sqrt(np.mean((re / sr) ** 2)))}
+
+
+def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, label: str) -> dict[str, Any]:
+    """Simulate (or reuse), build (or re-solve the graph of) and score every drive of a set; print its per-row
+    and pooled tables and the time it took."""
+    t_start = time.perf_counter()
+    results: list[dict[str, Any]] = []
+    for row in rows:
+        print(f"{row['name']}:", flush=True)
+        if regraph:
+            city = out / row["name"]
+            build_s, seq = regraph_row(city, out)
+        else:
+            city = simulate_set_row(out, row, keep)
+            _, build_s, _, seq = build_row(city, out)
+        stamps, pe, re, sp, sr, flags = release_errors(seq, city / "truth")
+        m = {**error_metrics(stamps, pe, re, sp, sr), **pooled_stats([(pe, re, sp, sr)])}
+        results.append({**row, "build_s": build_s, "metrics": m,
+                        "errors": {"pe": pe, "re": re, "sp": sp, "sr": sr, "flags": flags}})
+        print(f"  {'re-solved' if regraph else 'built'} in {build_s:.0f} s: position mean {m['pos_mean']:.4f} max "
+              f"{m['pos_max']:.4f} m, {100 * m['cov_pos']:.1f} % within 2σ; rotation mean {m['rot_mean']:.4f} max "
+              f"{m['rot_max']:.4f} deg, {100 * m['cov_rot']:.1f} %", flush=True)
+    took = time.perf_counter() - t_start
+
+    def fmt(name: str, s: dict[str, float]) -> str:
+        return (f"| {name} | {s['n']} | {s['pos_mean']:.4f} / {s['pos_max']:.4f} | {100 * s['cov_pos']:.1f} % | "
+                f"{s['z_pos']:.2f} | {s['rot_mean']:.4f} / {s['rot_max']:.4f} | {100 * s['cov_rot']:.1f} % | "
+                f"{s['z_rot']:.2f} |")
+
+    def parts(sel: list[dict[str, Any]]) -> list[tuple[np.ndarray, ...]]:
+        return [tuple(r["errors"][k] for k in ("pe", "re", "sp", "sr")) for r in sel]
+
+    print()
+    print(f"{label}: {len(results)} drives, {'re-solved' if regraph else 'simulated and built'} in {took:.0f} s")
+    head = ("| {} | images | position mean / max (m) | within 2σ | RMS err/σ | rotation mean / max (deg) | "
+            "within 2σ | RMS err/σ |")
+    print(head.format("drive"))
+    print("|---|---|---|---|---|---|---|---|")
+    for r in results:
+        print(fmt(r["name"], r["metrics"]))
+    print()
+    print(head.format("platform"))
+    print("|---|---|---|---|---|---|---|---|")
+    pooled: dict[str, dict[str, float]] = {}
+    for platform in dict.fromkeys(r["profile"] for r in results):
+        pooled[platform] = pooled_stats(parts([r for r in results if r["profile"] == platform]))
+        print(fmt(platform, pooled[platform]))
+    pooled["pooled"] = pooled_stats(parts(results))
+    print(fmt("**pooled**", pooled["pooled"]))
+    flags = np.concatenate([r["errors"]["flags"] for r in results])
+    pe = np.concatenate([r["errors"]["pe"] for r in results])
+    re = np.concatenate([r["errors"]["re"] for r in results])
+    print()
+    for name, sel in (("flagged", flags), ("not flagged", ~flags)):
+        if sel.any():
+            print(f"quality.txt {name}: {int(sel.sum())} images, position mean / max {pe[sel].mean():.4f} / "
+                  f"{pe[sel].max():.4f} m, rotation mean / max {re[sel].mean():.4f} / {re[sel].max():.4f} deg")
+        else:
+            print(f"quality.txt {name}: no image")
+    return {"label": label, "time_s": took, "pooled": pooled,
+            "rows": [{k: v for k, v in r.items() if k != "errors"} for r in results]}
+
+
 def _ok(m: dict[str, Any]) -> bool:
     return (m["pos_mean"] <= TARGET["pos_mean"] and m["pos_max"] <= TARGET["pos_max"]
             and m["rot_mean"] <= TARGET["rot_mean"] and m["rot_max"] <= TARGET["rot_max"]
@@ -175,7 +345,20 @@ def main() -> None:
     ap.add_argument("--honest-draws", type=int, default=200,
                     help="whole-drive errors drawn from each row's graph posterior: the 2-sigma coverage the row "
                     "could show with honest sigmas (5 / 50 / 95 %% of the draws; 0: skip)")
+    ap.add_argument("--holdout", action="store_true", help="build and score the hold-out set (HOLDOUT) and print "
+                    "its pooled table; --out defaults to /tmp/agloc-bench-holdout")
+    ap.add_argument("--calibration", action="store_true", help="the same for the calibration set (CALIBRATION)")
+    ap.add_argument("--regraph", action="store_true", help="with --holdout / --calibration: re-solve the graph of "
+                    "the drives built before in --out and package them again (no simulation or rebuild)")
     args = ap.parse_args()
+
+    if args.holdout or args.calibration:
+        which = "holdout" if args.holdout else "calibration"
+        out = args.out if args.out != ap.get_default("out") else Path(f"/tmp/agloc-bench-{which}")
+        res = run_set(HOLDOUT if args.holdout else CALIBRATION, out, args.keep_city, args.regraph, which)
+        if args.json:
+            args.json.write_text(json.dumps(res, indent=2, default=str))
+        return
 
     rows = []
     for profile in args.profiles.split(","):
