@@ -49,3 +49,39 @@ def test_sigterm_stops_threads_and_children_quickly() -> None:
     assert took < 10.0
     assert not child.is_running() or child.status() == psutil.STATUS_ZOMBIE
     assert "SIGTERM received" in (proc.stderr.read() if proc.stderr else "")
+
+
+RESENT = textwrap.dedent("""
+    import multiprocessing as mp, os, signal, sys, time
+    from agloc.stopping import install_stop_handler, hard_exit, request_stop, stop_requested
+
+    def busy():
+        time.sleep(600)
+
+    if __name__ == "__main__":
+        install_stop_handler(deadline_s=30.0)
+        child = mp.get_context("spawn").Process(target=busy)
+        child.start()
+        print("child", child.pid, flush=True)
+        # what the flows' task runner does when Prefect's handler raised for a SIGTERM
+        assert request_stop("SIGTERM received") and not request_stop("again") and stop_requested()
+        # terminated and reaped by request_stop (so not through multiprocessing's own bookkeeping)
+        print("child gone", not os.path.exists(f"/proc/{child.pid}"), flush=True)
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)  # the flow engine re-sends it to the handler it replaced
+            time.sleep(30)
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+            hard_exit(130)
+""")
+
+
+def test_a_stop_requested_by_the_flows_still_ends_through_the_command_line_handler() -> None:
+    """The command line's handler, reached by the signal once Prefect recorded the run, raises
+    KeyboardInterrupt (the build's own exit, 130) although the stop was already requested: not the
+    hard exit of a second signal, and the reason printed once."""
+    proc = subprocess.run([sys.executable, "-c", RESENT], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 130, proc.stderr
+    assert "child gone True" in proc.stdout and "interrupted" in proc.stdout, proc.stdout + proc.stderr
+    assert proc.stderr.count("stopping (finished stages are kept") == 1, proc.stderr
+    assert "still running" not in proc.stderr
