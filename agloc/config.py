@@ -361,10 +361,12 @@ class GraphParams(_Model):
                                                 "(aerial_information_scale is the independent model's). The "
                                                 "correlated model's values were fitted by maximum likelihood to the "
                                                 "ALS priors' errors on the calibration drives of "
-                                                "benchmarks/bench_accuracy.py (docs/accuracy.md)")
-    aerial_shared_sigma_horizontal_m: float = Field(0.0056, gt=0, description="correlated: 1-sigma of the shared ALS "
+                                                "benchmarks/bench_accuracy.py (docs/accuracy.md), the horizontal and height sigmas then "
+                                                "widened from that fit's 5.6 / 1 mm to 10 / 3 mm on the same drives' image "
+                                                "errors (the fit's left their positions at 94 %, urbannav 88 %, within 2 sigma)")
+    aerial_shared_sigma_horizontal_m: float = Field(0.010, gt=0, description="correlated: 1-sigma of the shared ALS "
                                                     "registration error per horizontal axis, m")
-    aerial_shared_sigma_height_m: float = Field(0.001, gt=0, description="correlated: the same in height, m")
+    aerial_shared_sigma_height_m: float = Field(0.003, gt=0, description="correlated: the same in height, m")
     aerial_shared_sigma_tilt_deg: float = Field(0.005, gt=0, description="correlated: the same in roll and in "
                                                 "pitch (about the map's east and north axes), deg")
     aerial_shared_sigma_yaw_deg: float = Field(0.015, gt=0, description="correlated: the same in yaw, deg")
