@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from agloc.errors import AglocError
+
+if TYPE_CHECKING:
+    from agloc.summaries import ReleaseResult
 
 app = typer.Typer(
     name="agloc",
@@ -199,30 +202,30 @@ def build(
         typer.echo(f"log: {log_file}")
 
 
-def _print_build_result(result: dict) -> None:
+def _print_build_result(result: ReleaseResult) -> None:
     from rich.console import Console
     from rich.table import Table
 
     from agloc.stages import reused_text
 
     con = Console()
-    for seq in result["sequences"]:
-        t = Table(title=f"{seq['city']}/{seq['sequence']}: stage timings")
+    for seq in result.sequences:
+        t = Table(title=f"{seq.city}/{seq.sequence}: stage timings")
         t.add_column("stage")
         t.add_column("seconds", justify="right")
         # a stage served from an earlier run's cache did not run in this one (als_features then shows
         # its first run's time)
-        reused_rows = [reused_text(k, seq.get("reused") or {}) for k in seq["timings"]]
+        reused_rows = [reused_text(k, seq.reused) for k in seq.timings]
         reused = any(reused_rows)  # the column only where something was reused
         if reused:
             t.add_column("reused from an earlier run")
-        for (k, v), r in zip(seq["timings"].items(), reused_rows, strict=True):
+        for (k, v), r in zip(seq.timings.items(), reused_rows, strict=True):
             t.add_row(k, f"{v:.2f}", *([r] if reused else []))
-        t.add_row("total", f"{sum(seq['timings'].values()):.2f}")
+        t.add_row("total", f"{sum(seq.timings.values()):.2f}")
         con.print(t)
-        acc = seq.get("accuracy")
+        acc = seq.accuracy
         if acc:
-            a = Table(title=f"{seq['city']}/{seq['sequence']}: accuracy against the reference")
+            a = Table(title=f"{seq.city}/{seq.sequence}: accuracy against the reference")
             for col in ("metric", "mean", "median", "max", "rmse"):
                 a.add_column(col, justify="right" if col != "metric" else "left")
             for name in ("position_error_m", "rotation_error_deg"):
@@ -233,9 +236,9 @@ def _print_build_result(result: dict) -> None:
                 a.add_row("checkpoint_error_m (avg/min/max)", f"{cp['avg']:.4f}", f"{cp['min']:.4f}",
                           f"{cp['max']:.4f}", "")
             con.print(a)
-    con.print(f"release: [bold]{result['release']}[/bold]")
-    if result.get("published"):
-        con.print(f"published: {result['published']}")
+    con.print(f"release: [bold]{result.release}[/bold]")
+    if result.published:
+        con.print(f"published: {result.published.to_dict()}")
 
 
 # ---- ablation (agloc.graph.ablation over a built sequence) ----------------------------------

@@ -27,7 +27,7 @@ import copy
 import hashlib
 import logging
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -51,32 +51,6 @@ log = logging.getLogger(__name__)
 CACHE_SUBMAPS = 12
 """Prepared submaps kept per process (~14 MB each for a 100k-point submap): pairs come sorted by i,
 so the j's recur within a few rows. :func:`clear_cache` frees them after the loop stage."""
-
-
-@dataclass
-class LoopResult:
-    """One loop-closure measurement between submaps i and j.
-
-    T_i_j: (4, 4) float64, submap j anchor frame into submap i anchor frame.
-    information: (6, 6) float64, GTSAM Pose3 tangent order, right perturbation.
-    fitness: fraction of j's points with an i point within the correspondence distance.
-    """
-
-    i: int
-    j: int
-    T_i_j: np.ndarray
-    information: np.ndarray
-    fitness: float
-    rmse: float
-    accepted: bool
-    reason: str
-    method: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["T_i_j"] = np.asarray(self.T_i_j).tolist()
-        d["information"] = np.asarray(self.information).tolist()
-        return d
 
 
 _FROM_PARAMS: Any = object()
@@ -302,8 +276,9 @@ def register_loop(
     j: int = -1,
     seed: int = 0,
     prior_first: bool = True,
-) -> LoopResult:
-    """Relative pose of submap j in submap i from their points, with a quality verdict.
+) -> LoopRecord:
+    """Relative pose of submap j in submap i from their points, with a quality verdict (its record's
+    anchors are left -1).
 
     points_i, points_j: (N, 3) float64, metres, in each submap's anchor frame. T_i_j_init: (4, 4)
     prior from the initial trajectory. Never raises for a poor fit: ``accepted`` says it.
@@ -323,7 +298,7 @@ def register_loop(
         raise RegistrationError("register_loop: T_i_j_init must be a finite (4, 4) matrix")
 
     if len(pi) < 100 or len(pj) < 100:
-        return LoopResult(i, j, T0.copy(), np.zeros((6, 6)), 0.0, float("inf"), False,
+        return LoopRecord(i, j, -1, -1, T0.copy(), np.zeros((6, 6)), 0.0, float("inf"), False,
                           f"too few points ({len(pi)}, {len(pj)})")
     prep_i, prep_j = prepare_submap(pi, params), prepare_submap(pj, params)
 
@@ -354,11 +329,11 @@ def register_loop(
     sigma = max(rmse, 0.03)
     info = 0.5 * (H + H.T) * (0.1 / sigma**2)
     problems = _problems(fitness, rmse, *_deviation(T0, T), params)
-    return LoopResult(i, j, T, info, fitness, rmse, not problems, "; ".join(problems) or "ok", method)
+    return LoopRecord(i, j, -1, -1, T, info, fitness, rmse, not problems, "; ".join(problems) or "ok", method)
 
 
-def reject_inconsistent(loops: list[LoopResult], T_map_submaps_init: list[np.ndarray] | np.ndarray,
-                        params: LoopParams | None = None) -> list[LoopResult]:
+def reject_inconsistent(loops: list[LoopRecord], T_map_submaps_init: list[np.ndarray] | np.ndarray,
+                        params: LoopParams | None = None) -> list[LoopRecord]:
     """The accepted loops that agree with each other; the others come back marked rejected.
 
     Each loop corrects the prior relative pose ``inv(T_map_i) T_map_j`` by ``D = inv(prior) T_i_j``;
@@ -442,11 +417,10 @@ def reject_inconsistent_records(records: list[LoopRecord], T_map_anchor: dict[in
     if missing:
         raise RegistrationError(f"loop records name submaps {missing[:5]} that are not in the submap index")
     Ts = np.asarray([T_map_anchor[sid] for sid in ids], dtype=np.float64).reshape(-1, 4, 4)
-    loops = [LoopResult(pos[r.i], pos[r.j], r.T_i_j, r.information, r.fitness, r.rmse, r.accepted, r.reason)
-             for r in records]
+    loops = [replace(r, i=pos[r.i], j=pos[r.j]) for r in records]  # i, j: positions among the submaps
     groups = ([list(range(len(loops)))] if revisit_gap is None
               else revisit_groups([(lp.i, lp.j) for lp in loops], revisit_gap))
-    checked: list[LoopResult | None] = [None] * len(loops)
+    checked: list[LoopRecord | None] = [None] * len(loops)
     for g in groups:
         for k, lp in zip(g, reject_inconsistent([loops[k] for k in g], Ts, params), strict=True):
             checked[k] = lp

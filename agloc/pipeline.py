@@ -22,12 +22,19 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from agloc import progress as events
 from agloc import stages
 from agloc.context import SequenceContext
 from agloc.progress import ProgressFn
+from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord
+from agloc.summaries import AlsSummary, GraphSummary, IngestSummary, OdometrySummary
+from agloc.types import JsonObject
+
+if TYPE_CHECKING:
+    from agloc.package import SequenceSummary
+    from agloc.tiles import TileEntry
 
 
 class Handle(Protocol):
@@ -44,21 +51,26 @@ class Runner(Protocol):
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]: ...
 
 
-@dataclass
+@dataclass(frozen=True)
 class SequenceBuild:
-    """What one sequence's build produced: every stage's summary, the records, the timings."""
+    """What one sequence's build produced: every stage's summary, the records, the timings.
 
-    ingest: dict[str, Any]
-    tiles: list[dict[str, Any]]
+    tiles: the index entries of the tiles read, tile_paths: where each was read from (in order).
+    accuracy: the evaluation's metrics (``agloc.evaluation.evaluate_release_sequence``, a JSON document),
+    None without a reference. timings: seconds per entry of ``agloc.stages.TIMINGS`` (and ``als_wait``).
+    """
+
+    ingest: IngestSummary
+    tiles: list[TileEntry]
     tile_paths: list[str]
-    als: dict[str, Any]
-    odometry: dict[str, Any]
-    submaps: list[Any]
-    registrations: list[Any]
-    loops: list[Any]
-    graph: dict[str, Any]
-    package: dict[str, Any]
-    accuracy: dict[str, Any] | None
+    als: AlsSummary
+    odometry: OdometrySummary
+    submaps: list[SubmapRecord]
+    registrations: list[RegistrationRecord]
+    loops: list[LoopRecord]
+    graph: GraphSummary
+    package: SequenceSummary
+    accuracy: JsonObject | None
     timings: dict[str, float]
     extra: dict[str, Any] = field(default_factory=dict)
     """The results of the plain stages (declared, not in ``ORCHESTRATED``), by stage name."""
@@ -120,11 +132,10 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     plain.ran("ingest")
     with _timed(timings, scope, "tiles"):
         chosen = runner.call("select_tiles", ctx)
-        tile_paths = runner.map("fetch_tile", {"url": [t["url"] for t in chosen],
-                                               "sha256": [t.get("sha256") for t in chosen]},
+        tile_paths = runner.map("fetch_tile", {"url": [t.url for t in chosen], "sha256": [t.sha256 for t in chosen]},
                                 {"cache_dir": str(ctx.tile_cache), "limits": city_fetch_limits(city)}, "tiles fetched")
     plain.ran("select_tiles", "fetch_tile")
-    fetched = [(t["id"], p) for t, p in zip(chosen, tile_paths, strict=True)]
+    fetched = [(t.id, p) for t, p in zip(chosen, tile_paths, strict=True)]
 
     # the ALS features are independent of the LiDAR odometry: both run at once
     t_als = time.perf_counter()
@@ -139,7 +150,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     elapsed = time.perf_counter() - t_als
     events.emit(scope, "als-features", 1.0, "done")
     # the stage's own duration (concurrent with the odometry); a cached result reports its first run's
-    timings["als_features"] = round(min(float(als.get("time_s", elapsed)), elapsed), 3)
+    timings["als_features"] = round(min(float(als.time_s), elapsed), 3)
     timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
     plain.ran("plan_chunks", "odometry_chunk", "odometry", "als_features")
 
@@ -152,7 +163,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         targets.clear()  # this process's prepared ALS windows (bounded LRU)
     plain.ran("register_submap")
 
-    loops: list[Any] = []
+    loops: list[LoopRecord] = []
     with _timed(timings, scope, "loops"):
         if city.processing.loops.enabled and city.processing.graph.use_loops:
             pairs = runner.call("loop_candidates", ctx, subs)
@@ -244,14 +255,14 @@ class LocalRunner:
 
 
 def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn | None = None,
-                 truth_dir: Path | None = None, workers: int = 2) -> dict[str, Any]:
+                 truth_dir: Path | None = None, workers: int = 2) -> SequenceBuild:
     """Every stage of one sequence in this process, without Prefect: :func:`run_sequence_stages` on a
     :class:`LocalRunner` (the flows run the same graph with caching, retries and artifacts). For
     scripts, notebooks and tests.
 
     progress: called with (fraction of the timings entries started, entry) as each entry of the
     build's timings (``agloc.stages.TIMINGS``) starts.
-    Returns per-stage summaries and records (``registration``, ``loops``) and ``timings``.
+    Returns every stage's summary and records, and the timings.
     """
     names = stages.TIMINGS
     entry = {**{t: t for t in names},
@@ -276,7 +287,4 @@ def run_sequence(ctx: SequenceContext, release_dir: Path, progress: ProgressFn |
             unsubscribe()
     if progress is not None:
         progress(1.0, "done")
-    return {"timings": b.timings, "ingest": b.ingest, "tiles": list(zip([t["id"] for t in b.tiles], b.tile_paths,
-                                                                          strict=True)),
-            "als_features": b.als, "odometry": b.odometry, "submaps": b.submaps, "registration": b.registrations,
-            "loops": b.loops, "graph": b.graph, "package": b.package, "accuracy": b.accuracy, **b.extra}
+    return b

@@ -10,10 +10,12 @@ tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z] (rad, m).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+
+from agloc.types import JsonObject
 
 
 def _mat(value: Any, shape: tuple[int, int], what: str) -> np.ndarray:
@@ -50,27 +52,31 @@ class SubmapRecord:
     length_m: float
     footprint_wkt: str
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         return {"id": int(self.id), "anchor": int(self.anchor), "keyframes": [int(k) for k in self.keyframes],
                 "T_map_anchor": np.asarray(self.T_map_anchor).tolist(), "path": str(self.path),
                 "length_m": float(self.length_m), "footprint_wkt": self.footprint_wkt}
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> SubmapRecord:
+    def from_json(cls, d: JsonObject) -> SubmapRecord:
         return cls(int(d["id"]), int(d["anchor"]), [int(k) for k in d["keyframes"]],
                    _mat(d["T_map_anchor"], (4, 4), f"submap {d.get('id')} T_map_anchor"), str(d["path"]),
                    float(d["length_m"]), str(d["footprint_wkt"]))
 
 
-_REG_CORE = ("submap", "anchor", "accepted", "reason", "T_map_anchor", "information", "rmse_m", "inlier_ratio",
-             "degenerate", "weak_directions")
-
-
 @dataclass(eq=False)
 class RegistrationRecord:
-    """One submap's MLS->ALS registration: accepted or not (with the reason), the registered pose and
-    its information; ``details`` keeps the registration's other diagnostics (eigenvalues, iterations,
-    timings, ...) as they were reported."""
+    """One submap's MLS->ALS registration (``agloc.registration.register_submap``): accepted or not,
+    with the reason, the registered pose and its information, and the registration's diagnostics.
+
+    submap, anchor: the submap's id and anchor keyframe (-1 until the build names them).
+    T_map_anchor: (4, 4) float64, the submap's anchor frame into the city ENU map frame.
+    information: (6, 6) float64, GTSAM Pose3 tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z] (rad,
+    m), right perturbation; weak directions already shrunk. eigenvalues: (6,) ascending, of the
+    information with rotations scaled by ``degeneracy_length_m``. rmse_m, inlier_ratio,
+    structure_inlier_ratio: the fit at the finest level (all points, the non-ground ones).
+    correction_m: how far the registration moved the prior. extras: further diagnostics, JSON values.
+    """
 
     submap: int
     anchor: int
@@ -82,10 +88,18 @@ class RegistrationRecord:
     inlier_ratio: float
     degenerate: bool = False
     weak_directions: list[str] = field(default_factory=list)
-    details: dict[str, Any] = field(default_factory=dict)
+    eigenvalues: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
+    iterations: int = 0
+    time_s: float = float("nan")
+    structure_inlier_ratio: float = float("nan")
+    correction_m: float = float("nan")
+    extras: dict[str, bool | int | float | str] = field(default_factory=dict)
 
-    def to_json(self) -> dict[str, Any]:
-        return {**self.details, "submap": int(self.submap), "anchor": int(self.anchor),
+    def to_json(self) -> JsonObject:
+        return {"eigenvalues": np.asarray(self.eigenvalues).tolist(), "iterations": int(self.iterations),
+                "time_s": float(self.time_s), "structure_inlier_ratio": float(self.structure_inlier_ratio),
+                "correction_m": float(self.correction_m), "extras": dict(self.extras),
+                "submap": int(self.submap), "anchor": int(self.anchor),
                 "accepted": bool(self.accepted), "reason": str(self.reason),
                 "T_map_anchor": np.asarray(self.T_map_anchor).tolist(),
                 "information": np.asarray(self.information).tolist(), "rmse_m": float(self.rmse_m),
@@ -93,22 +107,30 @@ class RegistrationRecord:
                 "weak_directions": list(self.weak_directions)}
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> RegistrationRecord:
+    def from_json(cls, d: JsonObject) -> RegistrationRecord:
         where = f"registration of submap {d.get('submap')}"
+        nan = float("nan")
         return cls(int(d["submap"]), int(d["anchor"]), bool(d["accepted"]), str(d.get("reason", "")),
                    _mat(d["T_map_anchor"], (4, 4), f"{where} T_map_anchor"),
                    _mat(d["information"], (6, 6), f"{where} information"),
-                   float(d.get("rmse_m", float("nan"))), float(d.get("inlier_ratio", float("nan"))),
+                   float(d.get("rmse_m", nan)), float(d.get("inlier_ratio", nan)),
                    bool(d.get("degenerate", False)), [str(w) for w in d.get("weak_directions", [])],
-                   {k: v for k, v in d.items() if k not in _REG_CORE})
-
-
-_LOOP_CORE = ("i", "j", "anchor_i", "anchor_j", "T_i_j", "information", "fitness", "rmse", "accepted", "reason")
+                   np.asarray(d.get("eigenvalues", [nan] * 6), dtype=np.float64), int(d.get("iterations", 0)),
+                   float(d.get("time_s", nan)), float(d.get("structure_inlier_ratio", nan)),
+                   float(d.get("correction_m", nan)), dict(d.get("extras", {})))
 
 
 @dataclass(eq=False)
 class LoopRecord:
-    """One loop closure between submaps i and j: ``T_i_j`` with its information, fit and verdict."""
+    """One loop closure between submaps i and j (``agloc.loops.register_loop``): ``T_i_j`` with its
+    information, fit and verdict.
+
+    anchor_i, anchor_j: the submaps' anchor keyframes (-1 until the build names them).
+    T_i_j: (4, 4) float64, submap j's anchor frame into submap i's. information: (6, 6) float64, GTSAM
+    Pose3 tangent order, right perturbation. fitness: the share of j's points with a point of i within
+    the correspondence distance; rmse: point-to-plane, m. method: the hypothesis that won ("prior",
+    "prior-only" or "fpfh-ransac"; "" in records written before it was kept).
+    """
 
     i: int
     j: int
@@ -120,25 +142,25 @@ class LoopRecord:
     rmse: float
     accepted: bool
     reason: str
-    details: dict[str, Any] = field(default_factory=dict)
+    method: str = ""
 
-    def to_json(self) -> dict[str, Any]:
-        return {**self.details, "i": int(self.i), "j": int(self.j), "anchor_i": int(self.anchor_i),
+    def to_json(self) -> JsonObject:
+        return {"i": int(self.i), "j": int(self.j), "anchor_i": int(self.anchor_i),
                 "anchor_j": int(self.anchor_j), "T_i_j": np.asarray(self.T_i_j).tolist(),
                 "information": np.asarray(self.information).tolist(), "fitness": float(self.fitness),
-                "rmse": float(self.rmse), "accepted": bool(self.accepted), "reason": str(self.reason)}
+                "rmse": float(self.rmse), "accepted": bool(self.accepted), "reason": str(self.reason),
+                "method": str(self.method)}
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> LoopRecord:
+    def from_json(cls, d: JsonObject) -> LoopRecord:
         where = f"loop {d.get('i')}-{d.get('j')}"
         return cls(int(d["i"]), int(d["j"]), int(d["anchor_i"]), int(d["anchor_j"]),
                    _mat(d["T_i_j"], (4, 4), f"{where} T_i_j"), _mat(d["information"], (6, 6), f"{where} information"),
                    float(d["fitness"]), float(d["rmse"]), bool(d["accepted"]), str(d.get("reason", "")),
-                   {k: v for k, v in d.items() if k not in _LOOP_CORE})
+                   str(d.get("method", "")))
 
     def with_verdict(self, accepted: bool, reason: str) -> LoopRecord:
-        return LoopRecord(self.i, self.j, self.anchor_i, self.anchor_j, self.T_i_j, self.information, self.fitness,
-                          self.rmse, accepted, reason, dict(self.details))
+        return replace(self, accepted=accepted, reason=reason)
 
 
 @dataclass(frozen=True)
@@ -153,11 +175,11 @@ class OdometryChunk:
     cut: float | None
     end: float | None
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         return {"index": int(self.index), "start": self.start, "cut": self.cut, "end": self.end}
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> OdometryChunk:
+    def from_json(cls, d: JsonObject) -> OdometryChunk:
         def stamp(v: Any) -> float | None:
             return None if v is None else float(v)
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import io
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,43 +37,11 @@ from agloc.als_features import KIND_FACADE, KIND_GROUND, AlsFeatures, voxel_keep
 from agloc.config import RegistrationParams
 from agloc.errors import RegistrationError
 from agloc.io.atomic import write_bytes_atomic
+from agloc.records import RegistrationRecord
 
 log = logging.getLogger(__name__)
 
 TANGENT_NAMES = ("rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z")
-
-
-@dataclass
-class RegistrationResult:
-    """Outcome of one submap-to-ALS registration.
-
-    T_map_anchor: (4, 4) float64, submap anchor frame to city ENU map frame.
-    information: (6, 6) float64 in GTSAM Pose3 tangent order [rot_x, rot_y, rot_z, t_x, t_y, t_z]
-    (rad, m), for a right perturbation; weak directions already shrunk.
-    eigenvalues: (6,) ascending, of the information with rotations scaled by ``degeneracy_length_m``.
-    """
-
-    T_map_anchor: np.ndarray
-    inlier_ratio: float
-    rmse_m: float
-    information: np.ndarray
-    eigenvalues: np.ndarray
-    degenerate: bool
-    weak_directions: list[str]
-    accepted: bool
-    reason: str
-    iterations: int
-    time_s: float
-    structure_inlier_ratio: float = float("nan")
-    correction_m: float = 0.0
-    extras: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict (lists for arrays)."""
-        d = asdict(self)
-        for k in ("T_map_anchor", "information", "eigenvalues"):
-            d[k] = np.asarray(d[k]).tolist()
-        return d
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,8 +256,8 @@ def register_submap(
     params: RegistrationParams,
     *,
     ground_mask: np.ndarray | None = None,
-) -> RegistrationResult:
-    """Register one submap to the ALS target.
+) -> RegistrationRecord:
+    """Register one submap to the ALS target (its record's ``submap`` and ``anchor`` are left -1).
 
     points_anchor: (M, 3) float64, metres, submap anchor frame. T_map_anchor_init: (4, 4) initial
     pose (from odometry / INS). ground_mask: (M,) bool, the submap's ground points (used to level
@@ -398,23 +366,23 @@ def register_submap(
     reason = "ok" if accepted else "; ".join(problems)
     if accepted and weak_names:
         reason = "ok (degenerate: " + ", ".join(weak_names) + ")"
-    return RegistrationResult(
-        T_map_anchor=T, inlier_ratio=inlier_ratio, rmse_m=rmse, information=info, eigenvalues=lam,
-        degenerate=bool(weak.any()), weak_directions=weak_names, accepted=accepted, reason=reason,
+    return RegistrationRecord(
+        submap=-1, anchor=-1, T_map_anchor=T, inlier_ratio=inlier_ratio, rmse_m=rmse, information=info,
+        eigenvalues=lam, degenerate=bool(weak.any()), weak_directions=weak_names, accepted=accepted, reason=reason,
         iterations=iterations, time_s=time.perf_counter() - t0, structure_inlier_ratio=structure_ratio,
         correction_m=correction, extras={"gicp_converged": gicp_converged})
 
 
-def rejected(T_map_anchor_init: np.ndarray, reason: str) -> RegistrationResult:
+def rejected(T_map_anchor_init: np.ndarray, reason: str) -> RegistrationRecord:
     """A registration that did not happen (no ALS around the submap, say): the prior pose, no information."""
     return _rejected(np.asarray(T_map_anchor_init, dtype=np.float64), time.perf_counter(), reason)
 
 
-def _rejected(T0: np.ndarray, t0: float, reason: str) -> RegistrationResult:
-    return RegistrationResult(T_map_anchor=T0.copy(), inlier_ratio=0.0, rmse_m=float("inf"),
+def _rejected(T0: np.ndarray, t0: float, reason: str) -> RegistrationRecord:
+    return RegistrationRecord(submap=-1, anchor=-1, T_map_anchor=T0.copy(), inlier_ratio=0.0, rmse_m=float("inf"),
                               information=np.zeros((6, 6)), eigenvalues=np.zeros(6), degenerate=True,
                               weak_directions=list(TANGENT_NAMES), accepted=False, reason=reason, iterations=0,
-                              time_s=time.perf_counter() - t0)
+                              time_s=time.perf_counter() - t0, correction_m=0.0)
 
 
 def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:

@@ -23,13 +23,17 @@ import stat
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from agloc.config import CityConfig
 from agloc.errors import ReleaseError, SecurityError
 from agloc.io import release_files as rf
 from agloc.io.digest import sha256_regular_file as sha256_file
 from agloc.package import SequenceSummary
+from agloc.types import JsonObject
+
+if TYPE_CHECKING:
+    from agloc.tiles import TileEntry
 
 log = logging.getLogger(__name__)
 
@@ -718,9 +722,9 @@ def write_release(
     *,
     version: str,
     cities: list[CityConfig],
-    summaries: Sequence[SequenceSummary | dict[str, Any]],
-    inputs: list[dict[str, Any]],
-    accuracy: dict[str, Any] | None,
+    summaries: Sequence[SequenceSummary],
+    inputs: list[JsonObject],
+    accuracy: JsonObject | None,
     notes: str | None = None,
 ) -> Path:
     """Write README.md, CHANGELOG.md, stac/, MANIFEST.sha256 and (last) release.json; returns its path.
@@ -731,11 +735,7 @@ def write_release(
     values are redacted. accuracy: ground-truth accuracy figures per ``city/sequence``; plot files
     they name are copied under ``evaluation/`` and referenced relative to the release.
     """
-
-
-    root = Path(release_dir)
-    sums = [s if isinstance(s, SequenceSummary) else SequenceSummary.from_dict(s) for s in summaries]
-    return _write_release(root, version, cities, sums, inputs, accuracy, notes)
+    return _write_release(Path(release_dir), version, cities, list(summaries), inputs, accuracy, notes)
 
 
 def _write_release(root: Path, version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
@@ -1173,7 +1173,7 @@ def _verify_sequence(root: Path, sd: str, declared: dict[str, Any] | None, probl
 # Provenance
 
 
-def tile_inputs(city: str, tiles: list[dict[str, Any]], paths: list[str]) -> list[dict[str, Any]]:
+def tile_inputs(city: str, tiles: Sequence[TileEntry], paths: list[str]) -> list[JsonObject]:
     """``release.json`` input entries of a sequence's ALS tiles: id, URL (credentials redacted), the
     sha256 of the file used (the index's, else computed) and the survey date: the index's
     ``survey_date`` where it gives one, else the LAS header's file creation date (``survey_date_source``
@@ -1183,9 +1183,9 @@ def tile_inputs(city: str, tiles: list[dict[str, Any]], paths: list[str]) -> lis
 
     out = []
     for t, p in zip(tiles, paths, strict=True):
-        e = {"kind": "tile", "city": city, "id": t["id"], "url": redact_text(t["url"]),
-             "sha256": t.get("sha256") or sha256_file(p)}
-        date, source = t.get("survey_date"), "tile_index"
+        e = {"kind": "tile", "city": city, "id": t.id, "url": redact_text(t.url),
+             "sha256": t.sha256 or sha256_file(p)}
+        date, source = t.survey_date, "tile_index"
         if not date:
             date, source = las_creation_date(p), "las_header"
         if date:
@@ -1194,7 +1194,7 @@ def tile_inputs(city: str, tiles: list[dict[str, Any]], paths: list[str]) -> lis
     return out
 
 
-def release_inputs(cities: list[CityConfig], tiles: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def release_inputs(cities: list[CityConfig], tiles: list[JsonObject]) -> list[JsonObject]:
     """Every input of a release once: the tiles (first mention of each city/id) and each sequence's bag
     with its sha256 (source and licence are filled in from the city files when the release is written)."""
     from agloc.io.digest import sha256_file

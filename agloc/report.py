@@ -11,10 +11,18 @@ import base64
 import io
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from agloc.records import LoopRecord, RegistrationRecord
 from agloc.redact import redact
+from agloc.types import JsonObject
+
+if TYPE_CHECKING:
+    from agloc.package import SequenceSummary
+    from agloc.release import VerifyReport
+    from agloc.storage import PublishReport
+    from agloc.summaries import AlsSummary, GraphSummary, IngestSummary, OdometrySummary, SequenceResult
+    from agloc.tiles import TileEntry
 
 MAX_EMBED_PX = 720
 """Longest side of an embedded plot: readable in the UI, ~50-150 kB a plot."""
@@ -45,7 +53,7 @@ def _f(value: Any, fmt: str = ".4f") -> str:
     return "-" if math.isnan(v) else format(v, fmt)
 
 
-def accuracy_rows(accuracy: dict[str, Any]) -> list[str]:
+def accuracy_rows(accuracy: JsonObject) -> list[str]:
     """Markdown table rows of position and rotation error (mean, median, p95 if present, max, rmse)."""
     rows = ["| metric | mean | median | max | rmse |", "|---|---|---|---|---|"]
     for name in ("position_error_m", "rotation_error_deg"):
@@ -55,22 +63,21 @@ def accuracy_rows(accuracy: dict[str, Any]) -> list[str]:
     return rows
 
 
-def sequence_report(city: str, sequence: str, ing: dict[str, Any], als: dict[str, Any], odo: dict[str, Any],
-                    regs: list[RegistrationRecord], loops: list[LoopRecord], graph: dict[str, Any],
-                    pkg: dict[str, Any], accuracy: dict[str, Any] | None, timings: dict[str, float],
+def sequence_report(city: str, sequence: str, ing: IngestSummary, als: AlsSummary, odo: OdometrySummary,
+                    regs: list[RegistrationRecord], loops: list[LoopRecord], graph: GraphSummary,
+                    pkg: SequenceSummary, accuracy: JsonObject | None, timings: dict[str, float],
                     *, embed_plots: bool = True) -> str:
     """The build report of one sequence: inputs, what each stage found, accuracy with plots, timings."""
     lines = [f"# {city} / {sequence}", "",
-             f"- bag: {ing['length_m']:.0f} m, {ing['camera_frames']} camera frames, "
-             f"{ing['gnss_fixes']} GNSS fixes ({ing['gnss_no_fix']} NO_FIX dropped)",
-             f"- ALS: {als['tiles']} tiles, {als['points']} points, {als['facade_points']} completed façade points",
-             f"- odometry: {odo['keyframes']} keyframes",
+             f"- bag: {ing.length_m:.0f} m, {ing.camera_frames} camera frames, "
+             f"{ing.gnss_fixes} GNSS fixes ({ing.gnss_no_fix} NO_FIX dropped)",
+             f"- ALS: {als.tiles} tiles, {als.points} points, {als.facade_points} completed façade points",
+             f"- odometry: {odo.keyframes} keyframes",
              f"- registration: {sum(r.accepted for r in regs)}/{len(regs)} submaps accepted",
              f"- loops: {sum(lp.accepted for lp in loops)}/{len(loops)} accepted",
-             f"- graph: {graph['iterations']} LM iterations, error {graph['initial_error']:.4g} -> "
-             f"{graph['final_error']:.4g}",
-             f"- released: {pkg.get('n_images')} images, {pkg.get('n_patches')} ALS patches, "
-             f"{pkg.get('n_pairs')} image-ALS pairs", ""]
+             f"- graph: {graph.iterations} LM iterations, error {graph.initial_error:.4g} -> "
+             f"{graph.final_error:.4g}",
+             f"- released: {pkg.n_images} images, {pkg.n_patches} ALS patches, {pkg.n_pairs} image-ALS pairs", ""]
     if accuracy:
         lines += ["## Accuracy against the reference", "", *accuracy_rows(accuracy)]
         cp = accuracy.get("checkpoint_error_m")
@@ -87,36 +94,43 @@ def sequence_report(city: str, sequence: str, ing: dict[str, Any], als: dict[str
     return "\n".join(lines)
 
 
-def registration_rows(regs: list[RegistrationRecord]) -> list[dict[str, Any]]:
+def tile_rows(tiles: list[TileEntry]) -> list[JsonObject]:
+    """The table of the tiles a sequence read: id, URL, sha256, point count and survey date (where the
+    index gives them)."""
+    return [{"id": t.id, "url": t.url, "sha256": t.sha256, "point_count": t.point_count,
+             **({"survey_date": t.survey_date} if t.survey_date else {})} for t in tiles]
+
+
+def registration_rows(regs: list[RegistrationRecord]) -> list[JsonObject]:
     """The per-submap registration table an operator reads."""
     return [{"submap": r.submap, "accepted": r.accepted, "reason": r.reason, "rmse_m": round(r.rmse_m, 4),
              "inlier_ratio": round(r.inlier_ratio, 3), "degenerate": r.degenerate,
              "weak": ",".join(r.weak_directions)} for r in regs]
 
 
-def loop_rows(loops: list[LoopRecord]) -> list[dict[str, Any]]:
+def loop_rows(loops: list[LoopRecord]) -> list[JsonObject]:
     """The loop-closure table: pair, anchors, fit, verdict."""
     return [{"i": lp.i, "j": lp.j, "anchor_i": lp.anchor_i, "anchor_j": lp.anchor_j, "fitness": round(lp.fitness, 3),
              "rmse": round(lp.rmse, 4), "accepted": lp.accepted, "reason": lp.reason} for lp in loops]
 
 
-def release_summary_rows(sequences: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def release_summary_rows(sequences: list[SequenceResult]) -> list[JsonObject]:
     """One row a sequence: counts, accuracy (when a reference was given) and build time."""
     rows = []
     for r in sequences:
-        pkg, acc = r.get("package") or {}, r.get("accuracy") or {}
+        pkg, acc = r.package, r.accuracy or {}
         p, q = acc.get("position_error_m") or {}, acc.get("rotation_error_deg") or {}
-        rows.append({"city": r["city"], "sequence": r["sequence"], "images": pkg.get("n_images"),
-                     "patches": pkg.get("n_patches"), "pairs": pkg.get("n_pairs"),
+        rows.append({"city": r.city, "sequence": r.sequence, "images": pkg.n_images,
+                     "patches": pkg.n_patches, "pairs": pkg.n_pairs,
                      "pos_mean_m": _f(p.get("mean")), "pos_max_m": _f(p.get("max")),
                      "rot_mean_deg": _f(q.get("mean")), "rot_max_deg": _f(q.get("max")),
-                     "build_s": _f(sum((r.get("timings") or {}).values()), ".1f")})
+                     "build_s": _f(sum(r.timings.values()), ".1f")})
     return rows
 
 
-def release_summary(version: str, release_dir: str | Path, sequences: list[dict[str, Any]],
-                    manifest_sha256: str, verify: dict[str, Any] | None = None,
-                    published: dict[str, Any] | str | None = None) -> str:
+def release_summary(version: str, release_dir: str | Path, sequences: list[SequenceResult],
+                    manifest_sha256: str, verify: VerifyReport | None = None,
+                    published: PublishReport | str | None = None) -> str:
     """Release-level summary: cities, sequences, images, accuracy, where it is, the manifest's checksum."""
     rows = release_summary_rows(sequences)
     cities = sorted({r["city"] for r in rows})
@@ -127,11 +141,10 @@ def release_summary(version: str, release_dir: str | Path, sequences: list[dict[
              f"- release folder: `{release_dir}`",
              f"- MANIFEST.sha256 sha256: `{manifest_sha256}`"]
     if verify is not None:
-        ok = verify.get("ok")
-        lines.append(f"- verification: {'ok' if ok else 'FAILED'} ({verify.get('files')} files, "
-                     f"{verify.get('bytes')} bytes)")
+        lines.append(f"- verification: {'ok' if verify.ok else 'FAILED'} ({verify.files} files, "
+                     f"{verify.bytes} bytes)")
     if published:
-        where = published.get("url", published.get("target")) if isinstance(published, dict) else published
+        where = published if isinstance(published, str) else published.url
         lines.append(f"- published: {redact(str(where))}")
     cols = ["city", "sequence", "images", "patches", "pairs", "pos_mean_m", "pos_max_m", "rot_mean_deg",
             "rot_max_deg", "build_s"]

@@ -15,8 +15,9 @@ import logging
 import os
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
@@ -28,12 +29,27 @@ from agloc.io.atomic import write_json_atomic
 from agloc.odometry import OdometryResult
 from agloc.progress import ProgressFn
 from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
+from agloc.summaries import (
+    AlsSummary,
+    ChunkFiles,
+    GraphSummary,
+    IngestSummary,
+    OdometryChunkSummary,
+    OdometrySummary,
+)
 from agloc.trajectory import Trajectory
+from agloc.types import JsonObject
 
 if TYPE_CHECKING:
     from agloc.download import FetchLimits
+    from agloc.graph import GraphInputs, GraphResult
+    from agloc.package import SequenceSummary
+    from agloc.sensors import LidarScan
+    from agloc.tiles import TileEntry, TileIndex
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 
 def _noop_progress(_fraction: float, _message: str) -> None:
@@ -44,7 +60,7 @@ def _noop_progress(_fraction: float, _message: str) -> None:
 # Stage 1: ingestion of the bag's small streams and the initial trajectory
 
 
-def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
+def stage_ingest(ctx: SequenceContext) -> IngestSummary:
     """IMU, GNSS, camera stamps and the initial LiDAR trajectory, from the bag (and SPAN file)."""
     from agloc.ins import gnss_trajectory, ins_trajectory
     from agloc.io import rosbag
@@ -79,14 +95,13 @@ def stage_ingest(ctx: SequenceContext) -> dict[str, Any]:
     wf.write_gnss(w.gnss, gnss)
     wf.write_camera_stamps(w.camera_stamps, cam_stamps)
     wf.write_tum(w.initial, initial)
-    summary = {
-        "bag": str(bag), "imu_samples": len(imu), "gnss_fixes": len(gnss), "gnss_no_fix": gnss.n_no_fix,
-        "camera_frames": len(cam_stamps), "initial_source": source,
-        "duration_s": float(imu.stamps[-1] - imu.stamps[0]) if len(imu) else 0.0,
-        "length_m": float(initial.distances()[-1]) if len(initial) else 0.0,
-        "time_s": time.perf_counter() - t0,
-    }
-    write_json_atomic(w.ingest_summary, summary)
+    summary = IngestSummary(
+        bag=str(bag), imu_samples=len(imu), gnss_fixes=len(gnss), gnss_no_fix=gnss.n_no_fix,
+        camera_frames=len(cam_stamps), initial_source=source,
+        duration_s=float(imu.stamps[-1] - imu.stamps[0]) if len(imu) else 0.0,
+        length_m=float(initial.distances()[-1]) if len(initial) else 0.0,
+        time_s=time.perf_counter() - t0)
+    write_json_atomic(w.ingest_summary, summary.to_json())
     return summary
 
 
@@ -98,21 +113,19 @@ def _initial(ctx: SequenceContext) -> Trajectory:
 # Stage 2: ALS tiles
 
 
-def _tile_index(ctx: SequenceContext) -> Any:
+def _tile_index(ctx: SequenceContext) -> TileIndex:
     from agloc.tiles import city_tile_index
 
     return city_tile_index(ctx.city)
 
 
-def stage_select_tiles(ctx: SequenceContext) -> list[dict[str, Any]]:
+def stage_select_tiles(ctx: SequenceContext) -> list[TileEntry]:
     """The tiles of the city's index that cover the initial trajectory plus the buffer."""
     from agloc import tiles
 
     index = _tile_index(ctx)
     pts = tiles.trajectory_to_index_crs(ctx.frame, _initial(ctx).positions, index.crs)
-    chosen = tiles.select_tiles(index, pts, ctx.city.als.buffer_m)
-    return [{"id": t.id, "url": t.url, "sha256": t.sha256, "point_count": t.point_count,
-             **({"survey_date": t.survey_date} if t.survey_date else {})} for t in chosen]
+    return tiles.select_tiles(index, pts, ctx.city.als.buffer_m)
 
 
 def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: FetchLimits) -> str:
@@ -124,7 +137,7 @@ def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: FetchLimits
 
 
 def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
-              progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+              progress: ProgressFn = _noop_progress) -> AlsSummary:
     """Read the fetched tiles ((tile id, local path) pairs) into the ENU frame, each checked against
     its index entry (point count, footprint: a wrong CRS is caught here), keep the corridor around
     the trajectory, and extract the registration features. Progress: reading the tiles is the
@@ -169,8 +182,10 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
            tuple(int(c) for c in cfg.als.ground_classes), cfg.processing.registration.model_dump_json())
     progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = corridor.features_in_process(job) if (os.cpu_count() or 1) >= 2 else corridor.features_job(*job)
-    summary = {"tiles": len(tiles_fetched), "points": int(n_points), **counts, "time_s": time.perf_counter() - t0}
-    write_json_atomic(w.als_summary, summary)
+    summary = AlsSummary(tiles=len(tiles_fetched), points=int(n_points), feature_points=counts["feature_points"],
+                         facade_points=counts["facade_points"], roof_points=counts["roof_points"],
+                         time_s=time.perf_counter() - t0)
+    write_json_atomic(w.als_summary, summary.to_json())
     progress(1.0, f"{counts['feature_points']} feature points")
     return summary
 
@@ -188,7 +203,7 @@ def stage_odometry_plan(ctx: SequenceContext) -> list[OdometryChunk]:
 
 
 def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
-                         progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+                         progress: ProgressFn = _noop_progress) -> OdometryChunkSummary:
     """The LiDAR odometry of one chunk's scans, written to its folder (``WorkLayout.odometry_chunk``);
     returns its summary with the chunk and its files (whose content keys the join's cache)."""
     from agloc.io import rosbag
@@ -208,7 +223,7 @@ def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
     hi = float(initial.stamps[-1]) if chunk.end is None else chunk.end
     span = max(hi - lo, 1e-6)
 
-    def tracked() -> Iterator[Any]:
+    def tracked() -> Iterator[LidarScan]:
         k = -1
         for k, scan in enumerate(scans):
             if k % 50 == 0:
@@ -222,18 +237,18 @@ def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
     res = run_odometry(tracked(), imu=imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), initial=initial,
                        params=cfg.processing.odometry, keyframe_dir=c.clouds)
     wf.write_odometry(res, c.keyframes, c.scans, c.edges, c.clouds_index)
-    summary = {"chunk": chunk.to_json(), "keyframes": len(res.keyframes), "edges": len(res.edges),
-               "time_s": time.perf_counter() - t0,
-               **{k: v for k, v in res.stats.items() if isinstance(v, int | float | str)},
-               "files": {"keyframes": str(c.keyframes), "scans": str(c.scans), "edges": str(c.edges),
-                         "clouds_index": str(c.clouds_index)}}
-    write_json_atomic(c.summary, summary)
+    summary = OdometryChunkSummary(
+        chunk=chunk, keyframes=len(res.keyframes), edges=len(res.edges), time_s=time.perf_counter() - t0,
+        files=ChunkFiles(keyframes=str(c.keyframes), scans=str(c.scans), edges=str(c.edges),
+                         clouds_index=str(c.clouds_index)),
+        stats={k: v for k, v in res.stats.items() if isinstance(v, int | float | str)})
+    write_json_atomic(c.summary, summary.to_json())
     progress(1.0, f"odometry chunk {chunk.index} done")
     return summary
 
 
-def stage_odometry(ctx: SequenceContext, chunks: list[dict[str, Any]] | None = None,
-                   progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+def stage_odometry(ctx: SequenceContext, chunks: list[OdometryChunkSummary] | None = None,
+                   progress: ProgressFn = _noop_progress) -> OdometrySummary:
     """The odometry of the sequence: its chunks' results (``stage_odometry_chunk`` summaries, in order)
     joined into one chain of keyframes (``agloc.chunks.join_chunks``), written as a single run's files.
     ``chunks`` None plans and runs every chunk here, one after the other."""
@@ -250,7 +265,7 @@ def stage_odometry(ctx: SequenceContext, chunks: list[dict[str, Any]] | None = N
 
             chunks.append(stage_odometry_chunk(ctx, spec, progress=part))
     t_join = time.perf_counter()
-    specs = [OdometryChunk.from_json(s["chunk"]) for s in chunks]
+    specs = [s.chunk for s in chunks]
     if [s.index for s in specs] != list(range(len(specs))):
         raise AglocError(f"odometry: chunks {[s.index for s in specs]} are not 0..{len(specs) - 1} in order")
     parts = []
@@ -259,20 +274,22 @@ def stage_odometry(ctx: SequenceContext, chunks: list[dict[str, Any]] | None = N
         parts.append(wf.read_odometry(c.keyframes, c.scans, c.edges, c.clouds_index))
     joined, junctions = join_chunks(parts)
     wf.write_odometry(joined, w.keyframes, w.odometry_scans, w.edges, w.clouds_index)
-    summed = ("scans", "not_converged", "large_corrections", "redeskewed")
-    summary: dict[str, Any] = {
-        "keyframes": len(joined.keyframes), "edges": len(joined.edges),
-        "scans": len(joined.scans) if joined.scans is not None else sum(int(s.get("scans", 0)) for s in chunks),
-        "chunks": len(chunks), "time_s": time.perf_counter() - t0,
+    time_s = time.perf_counter() - t0
+    summary = OdometrySummary(
+        keyframes=len(joined.keyframes), edges=len(joined.edges),
+        scans=len(joined.scans) if joined.scans is not None else sum(s.count("scans") for s in chunks),
+        chunks=len(chunks), time_s=time_s,
         # the odometry's critical path with a worker per chunk: the longest chunk, then the join
-        "critical_path_s": max(float(s.get("time_s", 0.0)) for s in chunks) + time.perf_counter() - t_join,
-        "chunk_time_s": [round(float(s.get("time_s", 0.0)), 3) for s in chunks],
-        **{f"chunk_{k}": sum(int(s.get(k, 0)) for s in chunks) for k in summed},
-        "junctions": [j.to_json() for j in junctions]}
-    if junctions:
-        summary["overlap_position_m"] = max(j.overlap_position_m for j in junctions)
-        summary["overlap_rotation_deg"] = max(j.overlap_rotation_deg for j in junctions)
-    write_json_atomic(w.odometry_summary, summary)
+        critical_path_s=max(s.time_s for s in chunks) + time.perf_counter() - t_join,
+        chunk_time_s=[round(s.time_s, 3) for s in chunks],
+        chunk_scans=sum(s.count("scans") for s in chunks),
+        chunk_not_converged=sum(s.count("not_converged") for s in chunks),
+        chunk_large_corrections=sum(s.count("large_corrections") for s in chunks),
+        chunk_redeskewed=sum(s.count("redeskewed") for s in chunks),
+        junctions=junctions,
+        overlap_position_m=max(j.overlap_position_m for j in junctions) if junctions else None,
+        overlap_rotation_deg=max(j.overlap_rotation_deg for j in junctions) if junctions else None)
+    write_json_atomic(w.odometry_summary, summary.to_json())
     progress(1.0, "odometry done")
     return summary
 
@@ -320,7 +337,7 @@ def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> Registrat
     else:
         res = register_submap(d["points_anchor"].astype(np.float64), submap.T_map_anchor, target,
                               ctx.city.processing.registration, ground_mask=ground)
-    rec = RegistrationRecord.from_json({"submap": submap.id, "anchor": submap.anchor, **res.to_dict()})
+    rec = replace(res, submap=submap.id, anchor=submap.anchor)
     write_json_atomic(ctx.layout.registration_record(submap.id), rec.to_json())
     return rec
 
@@ -345,10 +362,8 @@ def register_one_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRe
     pi = np.load(sub_i.path)["points_anchor"].astype(np.float64)
     pj = np.load(sub_j.path)["points_anchor"].astype(np.float64)
     T_i_j0 = invert_T(sub_i.T_map_anchor) @ sub_j.T_map_anchor
-    res = register_loop(pi, pj, T_i_j0, ctx.city.processing.loops)
-    rec = LoopRecord(sub_i.id, sub_j.id, sub_i.anchor, sub_j.anchor, np.asarray(res.T_i_j, np.float64),
-                     np.asarray(res.information, np.float64), float(res.fitness), float(res.rmse),
-                     bool(res.accepted), str(res.reason))
+    res = register_loop(pi, pj, T_i_j0, ctx.city.processing.loops, i=sub_i.id, j=sub_j.id)
+    rec = replace(res, anchor_i=sub_i.anchor, anchor_j=sub_j.anchor)
     write_json_atomic(ctx.layout.loop_record(sub_i.id, sub_j.id), rec.to_json())
     return rec
 
@@ -371,7 +386,8 @@ def check_loops(ctx: SequenceContext, submaps: list[SubmapRecord], loops: list[L
 # Stage 5: graph
 
 
-def graph_inputs(ctx: SequenceContext, registrations: list[RegistrationRecord], loops: list[LoopRecord]) -> Any:
+def graph_inputs(ctx: SequenceContext, registrations: list[RegistrationRecord],
+                 loops: list[LoopRecord]) -> GraphInputs:
     """The factor graph's inputs from the work files: odometry, accepted aerial and loop results, IMU, GNSS."""
     from agloc.graph import AerialPrior, GraphInputs, gnss_to_enu
     from agloc.odometry import RelativePose
@@ -400,7 +416,9 @@ def load_loops(ctx: SequenceContext) -> list[LoopRecord]:
 
 
 def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
-                loops: list[LoopRecord]) -> dict[str, Any]:
+                loops: list[LoopRecord]) -> GraphSummary:
+    """The factor graph over the odometry, IMU, GNSS, accepted loops and aerial registrations; the
+    optimised keyframes, every image's pose and each pose's sigmas and quality flag, written."""
     from agloc.graph import optimize
 
     cfg, w = ctx.city, ctx.layout
@@ -412,20 +430,22 @@ def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
     if at_cam is not None:
         wf.write_tum(w.lidar_at_camera, at_cam)
     wf.write_sigmas(w.sigmas, res.sigma_position_m, res.sigma_rotation_deg)
-    quality = write_quality(ctx, res, registrations)
-    summary = {"keyframes": len(res.trajectory), "aerial_factors": len(aerial), "loop_factors": len(loop_edges),
-               "flagged_images": quality["flagged_images"], "spans": quality["span_counts"],
-               "rejected_submaps": sum(1 for r in registrations if not r.accepted),
-               "iterations": int(res.iterations), "initial_error": float(res.initial_error),
-               "final_error": float(res.final_error), "time_s": float(res.time_s),
-               "factor_counts": dict(res.factor_counts)}
-    write_json_atomic(w.graph_summary, summary)
+    flagged, span_counts = write_quality(ctx, res, registrations)
+    summary = GraphSummary(keyframes=len(res.trajectory), aerial_factors=len(aerial), loop_factors=len(loop_edges),
+                           flagged_images=flagged, spans=span_counts,
+                           rejected_submaps=sum(1 for r in registrations if not r.accepted),
+                           iterations=int(res.iterations), initial_error=float(res.initial_error),
+                           final_error=float(res.final_error), time_s=float(res.time_s),
+                           factor_counts=dict(res.factor_counts))
+    write_json_atomic(w.graph_summary, summary.to_json())
     return summary
 
 
-def write_quality(ctx: SequenceContext, res: Any, registrations: list[RegistrationRecord]) -> dict[str, Any]:
+def write_quality(ctx: SequenceContext, res: GraphResult,
+                  registrations: list[RegistrationRecord]) -> tuple[int, dict[str, int]]:
     """The sequence's gap and degraded spans and every camera frame's sigmas and flag
-    (``agloc.quality``), written to ``graph/quality.json``; returns the counts for the summary."""
+    (``agloc.quality``), written to ``graph/quality.json``; returns the images flagged and the spans
+    found by kind."""
     from agloc.quality import image_quality, sequence_spans
     from agloc.sensors import STATUS_NO_FIX
 
@@ -455,10 +475,11 @@ def write_quality(ctx: SequenceContext, res: Any, registrations: list[Registrati
                       "sigma_rotation_deg": q.sigma_rotation_deg.tolist(), "flagged": q.flagged.tolist(),
                       "spans": q.spans}}
     write_json_atomic(w.quality, doc)
-    return {"flagged_images": int(q.flagged.sum()), "span_counts": {k: len(v) for k, v in spans.spans.items()}}
+    return int(q.flagged.sum()), {k: len(v) for k, v in spans.spans.items()}
 
 
-def image_poses(ctx: SequenceContext, res: Any, inputs: Any, method: str | None = None) -> Trajectory | None:
+def image_poses(ctx: SequenceContext, res: GraphResult, inputs: GraphInputs,
+                method: str | None = None) -> Trajectory | None:
     """``T_map_lidar`` at every camera frame's capture time (header stamp + ``camera.time_offset_s``),
     keyed by the frame's header stamp, or None when no frame lies within the optimised scans.
 
@@ -493,7 +514,7 @@ def image_poses(ctx: SequenceContext, res: Any, inputs: Any, method: str | None 
 # Stage 6: packaging
 
 
-def _counted(items: Iterator[Any], total: int, progress: ProgressFn, what: str) -> Iterator[Any]:
+def _counted(items: Iterator[T], total: int, progress: ProgressFn, what: str) -> Iterator[T]:
     """``items`` passed through, reporting each one's arrival as a fraction of ``total``."""
     for k, item in enumerate(items):
         progress(k / max(1, total), f"{what} {k + 1}/{total}")
@@ -501,7 +522,7 @@ def _counted(items: Iterator[Any], total: int, progress: ProgressFn, what: str) 
 
 
 def stage_package(ctx: SequenceContext, release_dir: str | Path,
-                  progress: ProgressFn = _noop_progress) -> dict[str, Any]:
+                  progress: ProgressFn = _noop_progress) -> SequenceSummary:
     """Images every 0.5 m with their LiDAR poses, ALS patches, projections: the released sequence tree.
     Progress follows the images as the packager consumes them."""
     from agloc.io import rosbag
@@ -538,7 +559,7 @@ def stage_package(ctx: SequenceContext, release_dir: str | Path,
                                gnss_prior_enu=gnss_prior, quality=quality, spans=spans,
                                als_reader=store.read_box)  # a region of the corridor at a time
     progress(1.0, f"{len(stamps)} images packaged")
-    return summary if isinstance(summary, dict) else summary.to_dict()
+    return summary
 
 
 def _gnss_prior(ctx: SequenceContext, stamps: np.ndarray) -> np.ndarray | None:
@@ -550,7 +571,7 @@ def _gnss_prior(ctx: SequenceContext, stamps: np.ndarray) -> np.ndarray | None:
     return p[j]
 
 
-def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[dict[str, Any]]:
+def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[JsonObject]:
     """The paper's factor ablation on a built sequence: GNSS+IMU only, +odometry, +aerial, +loops.
 
     Uses the work files of a finished build (registration/ and loops/ records); with a truth folder
@@ -582,7 +603,7 @@ def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[
 # Evaluation
 
 
-def stage_evaluate(ctx: SequenceContext, sequence_dir: str | Path, truth_dir: str | Path) -> dict[str, Any]:
+def stage_evaluate(ctx: SequenceContext, sequence_dir: str | Path, truth_dir: str | Path) -> JsonObject:
     """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with
     plots beside ``evaluation/accuracy.json`` in the work folder."""
     from agloc.evaluation import evaluate_release_sequence

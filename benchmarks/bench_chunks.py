@@ -58,11 +58,11 @@ def build(city: Path, chunk_m: float, out: Path, workers: int) -> dict[str, Any]
     est = load_release_trajectory(seq)
     ref = reference_at(city / "truth", "seq01", est.stamps)
     pe, re = position_errors(est, ref), rotation_errors_deg(est, ref)
-    odo = b["odometry"]
-    return {"setting": "one chain" if chunk_m <= 0 else f"{chunk_m:g} m chunks", "chunks": odo["chunks"],
-            "odometry_s": b["timings"]["odometry"], "critical_s": odo["critical_path_s"],
-            "chunk_s": odo["chunk_time_s"], "overlap_m": odo.get("overlap_position_m", 0.0),
-            "overlap_deg": odo.get("overlap_rotation_deg", 0.0), "keyframes": odo["keyframes"],
+    odo = b.odometry
+    return {"setting": "one chain" if chunk_m <= 0 else f"{chunk_m:g} m chunks", "chunks": odo.chunks,
+            "odometry_s": b.timings["odometry"], "critical_s": odo.critical_path_s,
+            "chunk_s": odo.chunk_time_s, "overlap_m": odo.overlap_position_m or 0.0,
+            "overlap_deg": odo.overlap_rotation_deg or 0.0, "keyframes": odo.keyframes,
             "build_s": build_s, "images": int(len(pe)), "pos_mean": float(pe.mean()), "pos_max": float(pe.max()),
             "rot_mean": float(re.mean()), "rot_max": float(re.max())}
 

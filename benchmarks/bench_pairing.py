@@ -278,7 +278,7 @@ def _package(ctx: Any, baseline_rev: str | None) -> None:
             summary, w_new, c_new = _timed(stage_package, ctx, Path(tmp) / "new")
         same = _tree(Path(tmp) / "old" / ctx.city.name / ctx.sequence) == \
             _tree(Path(tmp) / "new" / ctx.city.name / ctx.sequence)
-    print(f"packaging stage ({summary['n_images']} images, {summary['n_patches']} patches): {label} "
+    print(f"packaging stage ({summary.n_images} images, {summary.n_patches} patches): {label} "
           f"{w_old:.2f} s wall {c_old:.2f} s CPU | today {w_new:.2f} s wall {c_new:.2f} s CPU | "
           f"{w_old / w_new:.1f}x wall, {c_old / c_new:.1f}x CPU | same bytes and modes: {same}")
     print("  today's stage by phase, CPU s:")

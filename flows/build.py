@@ -29,8 +29,16 @@ from agloc.pipeline import run_sequence_stages
 from agloc.preflight import BuildPlan, check_build, remove_partial_release
 from agloc.redact import install_log_redaction, redact
 from agloc.release import release_inputs, tile_inputs
-from agloc.report import loop_rows, registration_rows, release_summary, release_summary_rows, sequence_report
+from agloc.report import (
+    loop_rows,
+    registration_rows,
+    release_summary,
+    release_summary_rows,
+    sequence_report,
+    tile_rows,
+)
 from agloc.stages import STAGES, missing_outputs
+from agloc.summaries import ReleaseResult, SequenceResult
 from flows.operations import notify_failed_run
 from flows.task_runners import StopAwareThreadPoolTaskRunner
 from tasks import package
@@ -152,7 +160,7 @@ class PrefectRunner:
 
 @flow(name="build-sequence", flow_run_name=_sequence_run_name, log_prints=False)
 def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: str,
-                   truth_dir: str | None = None) -> dict[str, Any]:
+                   truth_dir: str | None = None) -> SequenceResult:
     """Build one sequence into ``release_dir`` (the stage graph of ``agloc.stages``); returns its
     summary, per-stage timings and accuracy."""
     install_log_redaction()
@@ -162,7 +170,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     b = run_sequence_stages(ctx, Path(release_dir), runner, truth_dir)
     city = ctx.city.name
     key = artifact_key(city, sequence)
-    table(f"{key}-tiles", b.tiles, f"ALS tiles selected for {city}/{sequence}")
+    table(f"{key}-tiles", tile_rows(b.tiles), f"ALS tiles selected for {city}/{sequence}")
     table(f"{key}-registration", registration_rows(b.registrations),
           f"Per-submap MLS->ALS registration of {city}/{sequence}")
     table(f"{key}-loops", loop_rows(b.loops) or [{"loops": "none found"}], f"Loop closures of {city}/{sequence}")
@@ -170,10 +178,10 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
                              b.package, b.accuracy, b.timings)
     markdown(f"{key}-report", report, f"Build report of {city}/{sequence}")
     log.info("built %s/%s in %.1f s", city, sequence, sum(b.timings.values()))
-    return {"city": city, "sequence": sequence, "package": b.package, "accuracy": b.accuracy, "timings": b.timings,
-            "tiles": tile_inputs(city, b.tiles, b.tile_paths), "graph": b.graph,
-            "registration": {"submaps": len(b.registrations), "accepted": sum(r.accepted for r in b.registrations)},
-            "reused": runner.reused}
+    return SequenceResult(city=city, sequence=sequence, package=b.package, accuracy=b.accuracy, timings=b.timings,
+                          tiles=tile_inputs(city, b.tiles, b.tile_paths), graph=b.graph,
+                          submaps=len(b.registrations), accepted_submaps=sum(r.accepted for r in b.registrations),
+                          reused=runner.reused)
 
 
 def task_runner(kind: str = "thread", *, workers: int | None = None, dask_address: str | None = None) -> Any:
@@ -207,7 +215,7 @@ def task_runner(kind: str = "thread", *, workers: int | None = None, dask_addres
 
 def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | None, endpoint_url: str | None,
                    create_bucket: bool, runner: str, workers: int | None,
-                   dask_address: str | None) -> dict[str, Any]:
+                   dask_address: str | None) -> ReleaseResult:
     """Every sequence of every city as a subflow, then the release files, verification, the summary
     artifact and publishing. A failure removes the release folder this build created (the work
     folder keeps every finished stage for the next run)."""
@@ -223,7 +231,7 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
                                                                        dask_address=dask_address))
         results = [seq_flow(cf, s.name, str(plan.work_root), str(release_dir), plan.truth_dirs.get(city.name))
                    for cf, city in zip(city_files, plan.cities, strict=True) for s in city.sequences]
-        inputs = release_inputs(plan.cities, [t for r in results for t in r["tiles"]])
+        inputs = release_inputs(plan.cities, [t for r in results for t in r.tiles])
         for city in plan.cities:  # the database: each city's map around all of its drives
             bar = progress_reporter(artifact_key("map", city.name), f"city map of {city.name}")
 
@@ -233,8 +241,8 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
             write_city_map(release_dir, city, [s.name for s in city.sequences], work_reader(plan.work_root, city),
                            progress=cells)
         write_splits(release_dir, plan.cities)
-        accuracy = {f"{r['city']}/{r['sequence']}": r["accuracy"] for r in results if r.get("accuracy")}
-        package.write_release(str(release_dir), plan.version, city_files, [r["package"] for r in results], inputs,
+        accuracy = {f"{r.city}/{r.sequence}": r.accuracy for r in results if r.accuracy}
+        package.write_release(str(release_dir), plan.version, city_files, [r.package for r in results], inputs,
                               accuracy or None)
         report = package.verify_release(str(release_dir))
     except BaseException:
@@ -249,8 +257,8 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
              f"Summary of release {plan.version}")
     log.info("release %s written to %s in %.1f s (manifest sha256 %s)", plan.version, release_dir,
              time.perf_counter() - t0, manifest_sha)
-    return {"release": str(release_dir), "version": plan.version, "manifest_sha256": manifest_sha, "verify": report,
-            "published": published, "sequences": results}
+    return ReleaseResult(release=str(release_dir), version=plan.version, manifest_sha256=manifest_sha, verify=report,
+                         published=published, sequences=results)
 
 
 def _preflight(city_files: list[str], out_root: str, version: str | None, work_root: str,
@@ -274,7 +282,7 @@ def _preflight(city_files: list[str], out_root: str, version: str | None, work_r
 def build_release(city_files: list[str], version: str, out_root: str, work_root: str,
                   truth_dirs: dict[str, str] | None = None, publish_to: str | None = None,
                   endpoint_url: str | None = None, runner: str = "thread", workers: int | None = None,
-                  dask_address: str | None = None, create_bucket: bool = False) -> dict[str, Any]:
+                  dask_address: str | None = None, create_bucket: bool = False) -> ReleaseResult:
     """All cities -> the versioned release tree (manifest, STAC, splits) -> verified -> published."""
     plan, files = _preflight(city_files, out_root, version, work_root, truth_dirs, publish_to, endpoint_url)
     return _build_release(plan, files, publish_to=publish_to, endpoint_url=endpoint_url, create_bucket=create_bucket,
@@ -292,7 +300,7 @@ def dated_folder(out_root: str, now: datetime | None = None) -> str:
 def build_city(city_file: str, out_root: str, work_root: str, version: str | None = None,
                truth_dir: str | None = None, runner: str = "thread", workers: int | None = None,
                dask_address: str | None = None, dated: bool = False, publish_to: str | None = None,
-               endpoint_url: str | None = None, create_bucket: bool = False) -> dict[str, Any]:
+               endpoint_url: str | None = None, create_bucket: bool = False) -> ReleaseResult:
     """One city's sequences as a complete, verified release ``out_root/agloc-VERSION`` (version: the
     city file's by default; ``dated`` puts it under a timestamped folder, as the schedules do)."""
     from agloc.config import load_city
@@ -309,7 +317,7 @@ def build_city(city_file: str, out_root: str, work_root: str, version: str | Non
 def build_synthetic(synthetic_dir: str = "data/synthetic", out_root: str = "data/releases/nightly",
                     work_root: str = "data/work", length_m: float = 600.0, seed: int = 0, profile: str = "urbannav",
                     version: str | None = None, dated: bool = True, runner: str = "thread",
-                    workers: int | None = None, simulation: dict[str, Any] | None = None) -> dict[str, Any]:
+                    workers: int | None = None, simulation: dict[str, Any] | None = None) -> ReleaseResult:
     """The synthetic city end to end: simulated into ``synthetic_dir`` when it is not there yet, then
     built and scored against its truth. Its accuracy is the pipeline's nightly health check.
     ``simulation``: further options of ``agloc.synthetic.simulate`` (e.g. ``camera_rate_hz``)."""

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from agloc import steps
 from agloc.context import SequenceContext
 from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
+from agloc.summaries import OdometryChunkSummary, OdometrySummary
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
 from tasks.stopping import quiet_when_stopped
@@ -24,23 +23,23 @@ def plan_chunks(ctx: SequenceContext) -> list[OdometryChunk]:
 @task(name="odometry-chunk", task_run_name="odometry {ctx.sequence} chunk {chunk.index}", retries=1,
       retry_delay_seconds=2, cache_policy=stage_cache("odometry_chunk"), persist_result=True)
 @quiet_when_stopped  # a stop ends its loop and its keyframe worker: not a failure to retry
-def odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk) -> dict[str, Any]:
+def odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk) -> OdometryChunkSummary:
     """One chunk's odometry (the bag, IMU, initial trajectory and the chunk's stamps key the cache):
     a resumed build reruns only the chunks that had not finished."""
     summary = steps.stage_odometry_chunk(
         ctx, chunk, progress=stage_progress(ctx.city.name, ctx.sequence, f"odometry-{chunk.index}",
                                             f"LiDAR odometry of {ctx.sequence}, chunk {chunk.index}"))
-    get_run_logger().info("odometry chunk %d: %d keyframes in %.1f s", chunk.index, summary["keyframes"],
-                          summary["time_s"])
+    get_run_logger().info("odometry chunk %d: %d keyframes in %.1f s", chunk.index, summary.keyframes,
+                          summary.time_s)
     return summary
 
 
 @task(name="odometry", task_run_name="odometry {ctx.sequence}", cache_policy=stage_cache("odometry"),
       persist_result=True)
-def odometry(ctx: SequenceContext, chunks: list[dict[str, Any]]) -> dict[str, Any]:
+def odometry(ctx: SequenceContext, chunks: list[OdometryChunkSummary]) -> OdometrySummary:
     """The chunks joined (their files key the cache) into the sequence's keyframes and edges."""
     summary = steps.stage_odometry(ctx, chunks)
-    get_run_logger().info("odometry: %d keyframes from %d chunk(s)", summary["keyframes"], summary["chunks"])
+    get_run_logger().info("odometry: %d keyframes from %d chunk(s)", summary.keyframes, summary.chunks)
     return summary
 
 

@@ -2,21 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from prefect import get_run_logger, task
 
 from agloc import steps
 from agloc.context import SequenceContext
 from agloc.records import LoopRecord, RegistrationRecord
+from agloc.summaries import GraphSummary
 from tasks.caching import stage_cache
 
 
 @task(name="pose-graph", task_run_name="graph {ctx.sequence}", cache_policy=stage_cache("graph"),
       persist_result=True)
-def pose_graph(ctx: SequenceContext, registrations: list[RegistrationRecord], loops: list[LoopRecord]) -> dict[str, Any]:
+def pose_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
+               loops: list[LoopRecord]) -> GraphSummary:
     summary = steps.stage_graph(ctx, registrations, loops)
     get_run_logger().info("graph: %d keyframes, %d aerial and %d loop factors, error %.3g -> %.3g in %d iterations",
-                          summary["keyframes"], summary["aerial_factors"], summary["loop_factors"],
-                          summary["initial_error"], summary["final_error"], summary["iterations"])
+                          summary.keyframes, summary.aerial_factors, summary.loop_factors,
+                          summary.initial_error, summary.final_error, summary.iterations)
     return summary

@@ -3,28 +3,31 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from prefect import get_run_logger, task
 
 from agloc import steps
 from agloc.context import SequenceContext
+from agloc.package import SequenceSummary
+from agloc.release import VerifyReport
+from agloc.storage import PublishReport
+from agloc.types import JsonObject
 from tasks.artifacts import stage_progress
 
 
 @task(name="package-sequence", task_run_name="package {ctx.sequence}")
-def package_sequence(ctx: SequenceContext, release_dir: str) -> dict[str, Any]:
+def package_sequence(ctx: SequenceContext, release_dir: str) -> SequenceSummary:
     """Write the released tree of one sequence from the graph's outputs (never cached: the release
     folder is new for every build)."""
     summary = steps.stage_package(ctx, Path(release_dir), progress=stage_progress(
         ctx.city.name, ctx.sequence, "package", f"packaging {ctx.sequence}"))
     get_run_logger().info("packaged %s/%s: %s images, %s patches", ctx.city.name, ctx.sequence,
-                          summary.get("n_images"), summary.get("n_patches"))
+                          summary.n_images, summary.n_patches)
     return summary
 
 
 @task(name="evaluate-sequence", task_run_name="evaluate {ctx.sequence}")
-def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> dict[str, Any]:
+def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: str) -> JsonObject:
     """Accuracy of a released sequence against a reference (the synthetic truth, or a survey's), with plots."""
     metrics = steps.stage_evaluate(ctx, Path(sequence_dir), Path(truth_dir))
     p, r = metrics["position_error_m"], metrics["rotation_error_deg"]
@@ -34,8 +37,8 @@ def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: s
 
 
 @task(name="write-release")
-def write_release(release_dir: str, version: str, city_files: list[str], summaries: list[dict[str, Any]],
-                  inputs: list[dict[str, Any]], accuracy: dict[str, Any] | None) -> str:
+def write_release(release_dir: str, version: str, city_files: list[str], summaries: list[SequenceSummary],
+                  inputs: list[JsonObject], accuracy: JsonObject | None) -> str:
     from agloc.config import load_city
     from agloc.release import write_release as _write
 
@@ -45,16 +48,15 @@ def write_release(release_dir: str, version: str, city_files: list[str], summari
 
 
 @task(name="verify-release")
-def verify_release(release_dir: str) -> dict[str, Any]:
+def verify_release(release_dir: str) -> VerifyReport:
     from agloc.release import verify_release as _verify
 
-    report = _verify(release_dir)
-    return report.to_dict() if hasattr(report, "to_dict") else dict(report.__dict__)
+    return _verify(release_dir)
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=[5, 30, 120])
 def publish_release(release_dir: str, target: str, endpoint_url: str | None = None,
-                    create_bucket: bool = False) -> dict[str, Any]:
+                    create_bucket: bool = False) -> PublishReport:
     """Publish a verified release (``agloc.storage.publish``); ``create_bucket`` creates a missing S3 bucket.
 
     Prefect's retries cover transient store failures; a second concurrent publish of the version
@@ -63,5 +65,4 @@ def publish_release(release_dir: str, target: str, endpoint_url: str | None = No
     """
     from agloc.storage import publish
 
-    report = publish(Path(release_dir), target, endpoint_url=endpoint_url, create_bucket=create_bucket)
-    return report.to_dict() if hasattr(report, "to_dict") else dict(report.__dict__)
+    return publish(Path(release_dir), target, endpoint_url=endpoint_url, create_bucket=create_bucket)

@@ -56,7 +56,7 @@ def test_resume_reruns_only_the_unfinished_chunk(prefect_harness: str, chunked_c
 
     city_file, work = str(chunked_city / "city.yaml"), tmp_path / "work"
     first = _odometry_flow(city_file, str(work))
-    assert first["odometry"]["chunks"] == 2 and first["reused"]["odometry_chunk"] == "0/2"
+    assert first["odometry"].chunks == 2 and first["reused"]["odometry_chunk"] == "0/2"
     ctx = SequenceContext(Path(city_file), "seq01", work)
     w = ctx.layout
     before = load_odometry(ctx)

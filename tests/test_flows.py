@@ -91,7 +91,7 @@ def test_build_release_through_prefect(prefect_harness: str, tiny_city: Path, s3
     result = build_release(city_files=[str(tiny_city / "city.yaml")], version="0.1.0", out_root=str(out),
                            work_root=str(tmp_path / "work"), truth_dirs={"synthetic": str(tiny_city / "truth")},
                            publish_to="s3://agloc-test/releases", endpoint_url=s3_server, workers=2)
-    release = Path(result["release"])
+    release = Path(result.release)
     assert verify_release(release).ok
     # the patches carry the source tiles' intensity and returns, and a CRS pyproj understands
     import laspy
@@ -100,10 +100,10 @@ def test_build_release_through_prefect(prefect_harness: str, tiny_city: Path, s3
     assert patch.header.parse_crs() is not None
     assert int(patch.intensity.max()) > 0 and int(patch.return_number.min()) >= 1
     assert int(patch.number_of_returns.max()) >= 1
-    seq = result["sequences"][0]
-    assert seq["registration"]["accepted"] >= 1
-    assert seq["accuracy"]["position_error_m"]["mean"] < 0.5
-    assert set(seq["timings"]) >= {"ingest", "tiles", "odometry", "registration", "graph", "package"}
+    seq = result.sequences[0]
+    assert seq.accepted_submaps >= 1
+    assert seq.accuracy is not None and seq.accuracy["position_error_m"]["mean"] < 0.5
+    assert set(seq.timings) >= {"ingest", "tiles", "odometry", "registration", "graph", "package"}
     assert verify_s3("s3://agloc-test/releases", endpoint_url=s3_server).ok
 
     runs = _flow_runs("build-release")
@@ -209,11 +209,11 @@ def test_flow_on_a_dask_local_cluster(prefect_harness: str, tiny_city: Path, tmp
         prefixes = set(cluster.scheduler.task_prefixes)
     assert n_workers == 2
     assert any("register" in p for p in prefixes), f"no registration ran on the cluster: {sorted(prefixes)}"
-    assert result["sequences"][0]["registration"]["submaps"] >= 2
+    assert result.sequences[0].submaps >= 2
     # a city build is a complete release: verifiable on its own
     from agloc.release import verify_release
 
-    release = Path(result["release"])
+    release = Path(result.release)
     assert release == tmp_path / "release" / "agloc-0.1.0"
     assert (release / "synthetic" / "seq01" / "poses.txt").is_file()
     assert verify_release(release).ok

@@ -14,7 +14,6 @@ from agloc import loops
 from agloc.config import LoopParams
 from agloc.errors import RegistrationError
 from agloc.loops import (
-    LoopResult,
     find_candidates,
     prepare_submap,
     register_loop,
@@ -83,7 +82,7 @@ def test_true_revisit_found_from_a_poor_prior(street) -> None:  # type: ignore[n
     info = r.information
     np.testing.assert_allclose(info, info.T)
     assert np.all(np.linalg.eigvalsh(info) > 0)
-    json.dumps(r.to_dict())
+    assert json.loads(json.dumps(r.to_json()))["method"] == "fpfh-ransac"
 
 
 @pytest.mark.parametrize(("horiz_m", "yaw_deg", "method"), [(0.3, 0.5, "prior-only"), (2.0, 3.0, "fpfh-ransac")])
@@ -142,8 +141,8 @@ def test_false_loop_rejected(street) -> None:  # type: ignore[no-untyped-def]
     assert r.reason != "ok"
 
 
-def _loop(i: int, j: int, T: np.ndarray) -> LoopResult:
-    return LoopResult(i, j, T, np.eye(6), 0.9, 0.05, True, "ok")
+def _loop(i: int, j: int, T: np.ndarray) -> LoopRecord:
+    return LoopRecord(i, j, -1, -1, T, np.eye(6), 0.9, 0.05, True, "ok")
 
 
 def test_reject_inconsistent_keeps_the_agreeing_loops(rng: np.random.Generator) -> None:

@@ -31,8 +31,8 @@ def test_poses_follow_a_shifted_als(tmp_path: Path) -> None:
 
     ctx = SequenceContext(city / "city.yaml", "seq01", tmp_path / "work")
     result = run_sequence(ctx, tmp_path / "release")
-    assert result["package"]["n_images"] > 10
-    assert sum(r.accepted for r in result["registration"]) >= 2
+    assert result.package.n_images > 10
+    assert sum(r.accepted for r in result.registrations) >= 2
 
     est = load_release_trajectory(tmp_path / "release" / "synthetic" / "seq01")
     ref = Trajectory.load_tum(city / "truth" / "seq01" / "T_map_lidar.tum").interpolate(est.stamps)

@@ -81,7 +81,7 @@ def test_wrong_place_is_rejected(world, submaps) -> None:  # type: ignore[no-unt
     opts, ocls = sample_als(other, spacing_m=SPACING, seed=8)
     ot = prepare_target(extract_als_features(opts, ocls, spacing_m=SPACING, params=params), params)
     r2 = register_submap(pts, T, ot, params, ground_mask=ground)
-    assert not r2.accepted, r2.to_dict()
+    assert not r2.accepted, r2.to_json()
 
 
 def test_bridge_span_is_degenerate_along_the_bridge(world) -> None:  # type: ignore[no-untyped-def]
@@ -118,7 +118,7 @@ def test_information_and_serialisation(world, submaps) -> None:  # type: ignore[
     np.testing.assert_allclose(info, info.T)
     assert np.all(np.linalg.eigvalsh(info) > 0)
     assert r.eigenvalues.shape == (6,) and np.all(np.diff(r.eigenvalues) >= 0)
-    d = json.loads(json.dumps(r.to_dict()))
+    d = json.loads(json.dumps(r.to_json()))
     assert np.allclose(d["T_map_anchor"], r.T_map_anchor)
     assert len(TANGENT_NAMES) == 6
 

@@ -11,11 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _release_scene import build_release, tiny_city
+from shapely.geometry import box
 
 from agloc.config import load_city
 from agloc.errors import TileError
 from agloc.io.las import las_creation_date
+from agloc.package import SequenceSummary
 from agloc.release import tile_inputs, verify_release, write_release
+from agloc.tiles import TileEntry
 
 ALS_LICENSE = {"id": "CC-BY-4.0", "name": "Creative Commons Attribution 4.0", "url": "https://example.org/als-terms",
                "attribution": "Test survey office, 2020 survey"}
@@ -58,12 +61,13 @@ def built(tmp_path_factory):
     _write_las(t1, datetime.date(2021, 3, 4))
     _write_las(t2, datetime.date(2019, 12, 31))
     _write_las(t3, None)
-    tiles = [{"id": "t1", "url": t1.as_uri(), "survey_date": "2020-11-16"}, {"id": "t2", "url": t2.as_uri()},
-             {"id": "t3", "url": t3.as_uri()}]
+    tiles = [TileEntry("t1", t1.as_uri(), box(0, 0, 1, 1), survey_date="2020-11-16"),
+             TileEntry("t2", t2.as_uri(), box(0, 0, 1, 1)), TileEntry("t3", t3.as_uri(), box(0, 0, 1, 1))]
     bag = root / "bags" / "a.bag"
     inputs = tile_inputs("testcity", tiles, [str(t1), str(t2), str(t3)]) + [
         {"kind": "bag", "city": "testcity", "sequence": "loop1", "path": str(bag), "sha256": "1" * 64}]
-    write_release(release, version=doc["version"], cities=[city], summaries=doc["sequences"], inputs=inputs,
+    write_release(release, version=doc["version"], cities=[city],
+                  summaries=[SequenceSummary.from_dict(s) for s in doc["sequences"]], inputs=inputs,
                   accuracy=doc["accuracy"])
     return root, release
 

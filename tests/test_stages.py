@@ -127,8 +127,9 @@ def test_a_new_stage_is_its_function_and_its_declaration(toy_stage, tmp_path: Pa
     ctx = _ctx(tmp_path)
     ctx.layout.odometry.mkdir(parents=True)
     write_tum(ctx.layout.keyframes, Trajectory(np.arange(5.0), np.repeat(np.eye(4)[None], 5, axis=0), "lidar"))
-    tile = {"id": "t", "url": "file:///t.laz", "sha256": None}
-    runner = _Canned({"ingest": {}, "select_tiles": [tile], "fetch_tile": ["/t.laz"], "als_features": {"time_s": 1.0},
+    tile = SimpleNamespace(id="t", url="file:///t.laz", sha256=None)
+    runner = _Canned({"ingest": {}, "select_tiles": [tile], "fetch_tile": ["/t.laz"],
+                      "als_features": SimpleNamespace(time_s=1.0),
                       "plan_chunks": [], "odometry_chunk": [], "odometry": {}, "submaps": [SimpleNamespace(id=0)],
                       "register_submap": [], "loop_candidates": [], "register_loop": [], "loop_consistency": [],
                       "graph": {}, "package": {}})
@@ -207,9 +208,10 @@ def test_records_round_trip_through_json(kind: str) -> None:
     rec: SubmapRecord | RegistrationRecord | LoopRecord
     if kind == "registration":
         rec = RegistrationRecord(4, 17, True, "ok", T, np.eye(6) * 3, 0.05, 0.8, True, ["t_x"],
-                                 {"iterations": 12, "eigenvalues": [1, 2, 3, 4, 5, 6]})
+                                 eigenvalues=np.arange(1.0, 7.0), iterations=12, time_s=0.5, structure_inlier_ratio=0.7,
+                                 correction_m=0.3, extras={"gicp_converged": True})
     elif kind == "loop":
-        rec = LoopRecord(1, 9, 10, 90, T, np.eye(6), 0.7, 0.04, False, "inconsistent", {"time_s": 0.5})
+        rec = LoopRecord(1, 9, 10, 90, T, np.eye(6), 0.7, 0.04, False, "inconsistent", "fpfh-ransac")
     else:
         rec = SubmapRecord(3, 40, [38, 39, 40, 41], T, "/tmp/s.npz", 25.0, "POLYGON ((0 0, 1 0, 1 1, 0 0))")
     text = json.dumps(rec.to_json())
