@@ -1,8 +1,9 @@
 """The ``agloc`` command line.
 
 Heavy libraries (open3d, gtsam, laspy, prefect) are imported inside the commands, never at
-module import, so ``agloc --help`` stays fast. A known ``AglocError`` becomes one line on stderr
-and exit code 1; anything else is a bug and keeps its traceback.
+module import, so ``agloc --help`` stays fast. A known ``AglocError`` a command raises becomes one
+line on stderr and exit code 1 (``_Commands``, for all of them); anything else is a bug and keeps its
+traceback.
 
 Each stage adds its sub-command here when the stage exists; a stage that does not exist yet has
 no command (no stubs).
@@ -12,14 +13,29 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+from typer.core import TyperGroup
 
 from agloc.errors import AglocError
 
 if TYPE_CHECKING:
+    from typer._click import Context  # the click typer carries, which TyperGroup is typed with
+
     from agloc.summaries import ReleaseResult
+
+
+class _Commands(TyperGroup):
+    """The command group whose commands let a known error rise: it becomes one line on stderr and exit
+    code 1 here, for every command at once (and in tests that invoke the app, which bypass ``main``)."""
+
+    def invoke(self, ctx: Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except AglocError as exc:
+            _fail(exc)
+
 
 app = typer.Typer(
     name="agloc",
@@ -27,6 +43,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=_Commands,
 )
 
 def _version_callback(value: bool) -> None:
@@ -80,10 +97,7 @@ def config_show(file: Annotated[Path, typer.Argument(help="city YAML file")]) ->
     from agloc.config import dump_city, load_city
     from agloc.redact import redact
 
-    try:
-        typer.echo(redact(dump_city(load_city(file))), nl=False)
-    except AglocError as exc:
-        _fail(exc)
+    typer.echo(redact(dump_city(load_city(file))), nl=False)
 
 
 # -- stage commands are registered below this line, one block each --------------------------
@@ -157,16 +171,12 @@ def build(
     from agloc.preflight import check_build
 
     work_root = (work or out.parent / "work").resolve()
-    try:
-        from agloc.config import load_city
+    from agloc.config import load_city
 
-        names = [load_city(f).name for f in city_files]
-        truth_dirs = _truth_dirs(truth, names)
-        plan = check_build(city_files, out_root=out, version=version, work_root=work_root, truth_dirs=truth_dirs,
-                           publish_to=publish, endpoint_url=endpoint_url)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    names = [load_city(f).name for f in city_files]
+    truth_dirs = _truth_dirs(truth, names)
+    plan = check_build(city_files, out_root=out, version=version, work_root=work_root, truth_dirs=truth_dirs,
+                       publish_to=publish, endpoint_url=endpoint_url)
     from agloc.stopping import hard_exit, install_stop_handler
     from flows.local import configure_environment
 
@@ -257,14 +267,10 @@ def ablation_cmd(
     from agloc.context import SequenceContext
     from agloc.steps import stage_ablation
 
-    try:
-        city = load_city(city_file)
-        seq = sequence or city.sequences[0].name
-        city.sequence(seq)
-        rows = stage_ablation(SequenceContext(city_file.resolve(), seq, work.resolve()), truth)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    city = load_city(city_file)
+    seq = sequence or city.sequences[0].name
+    city.sequence(seq)
+    rows = stage_ablation(SequenceContext(city_file.resolve(), seq, work.resolve()), truth)
     table = Table(title=f"{city.name}/{seq}: factor ablation (keyframe poses)")
     for col in ("factors", "aerial", "loops", "iterations", "pos mean m", "pos max m", "rot mean deg",
                 "rot max deg", "checkpoint avg m"):
@@ -301,11 +307,8 @@ def serve(
     """
     from agloc.serve import run_local_stack
 
-    try:
-        run_local_stack(host=host, port=port, pool=pool, startup_timeout_s=startup_timeout, tile_limit=tile_limit,
-                        dask_workers=dask, dask_host=dask_host, dask_port=dask_port)
-    except AglocError as exc:
-        _fail(exc)
+    run_local_stack(host=host, port=port, pool=pool, startup_timeout_s=startup_timeout, tile_limit=tile_limit,
+                    dask_workers=dask, dask_host=dask_host, dask_port=dask_port)
 
 
 @app.command("deploy")
@@ -317,13 +320,9 @@ def deploy_cmd(
 ) -> None:
     """Register every deployment (with its schedule) on the server at PREFECT_API_URL, from the
     repository root; also the work pool, the tile limit and, with --notify-url, the failure alert."""
-    try:
-        from flows.operations import deploy
+    from flows.operations import deploy
 
-        res = deploy(prefect_file=prefect_file, pool=pool, tile_limit=tile_limit, notify_url=notify_url)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    res = deploy(prefect_file=prefect_file, pool=pool, tile_limit=tile_limit, notify_url=notify_url)
     typer.echo(f"{len(res['deployments'])} deployment(s) on {res['api']}: {', '.join(res['deployments'])}")
     typer.echo(f"flow runs start in {res['home']}")
     if res["alert_automation"]:
@@ -351,12 +350,8 @@ def city_new(
     """Write ``cities/NAME.yaml`` from a CRS, an origin and a tile index, validated before it is written."""
     from agloc.citynew import new_city_file
 
-    try:
-        made = new_city_file(name, crs=crs, origin=origin, tile_index=tile_index, profile=profile,
-                             bags=bag or [], out=out or Path("cities") / f"{name}.yaml", force=force)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    made = new_city_file(name, crs=crs, origin=origin, tile_index=tile_index, profile=profile,
+                         bags=bag or [], out=out or Path("cities") / f"{name}.yaml", force=force)
     index = (f"its tile index loaded ({made.n_tiles} tiles)" if made.n_tiles is not None else
              "its remote tile index not fetched here (agloc build loads it before any work)")
     typer.echo(f"wrote {made.path} (fields validated; {index}); add sequences and calibration, then: "
@@ -372,11 +367,7 @@ def verify(
     """Check a release: manifest hashes, counts, pairing, pose validity, every patch opens."""
     from agloc.storage import verify as verify_target
 
-    try:
-        report = verify_target(target, endpoint_url=endpoint_url)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    report = verify_target(target, endpoint_url=endpoint_url)
     for seq, counts in report.sequences.items():
         typer.echo(f"{seq}: {counts.get('images', 0)} images, {counts.get('patches', 0)} patches")
     if not report.ok:
@@ -401,11 +392,7 @@ def publish_cmd(
     """
     from agloc.storage import publish
 
-    try:
-        rep = publish(release_dir, to, endpoint_url=endpoint_url, create_bucket=create_bucket)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    rep = publish(release_dir, to, endpoint_url=endpoint_url, create_bucket=create_bucket)
     if rep.already_published:
         typer.echo(f"{rep.url}: version {rep.version} already published, byte-identical; nothing uploaded")
     else:
@@ -440,12 +427,8 @@ def bench_global(
     """Recall@1/5/20 beside its chance level, per region, sequence and overall, with coverage."""
     from agloc.benchmark import global_markdown, score_global
 
-    try:
-        _check_out_paths(json_out, markdown_out)
-        res = score_global(release, ranking, split=split, allow_partial=allow_partial)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    _check_out_paths(json_out, markdown_out)
+    res = score_global(release, ranking, split=split, allow_partial=allow_partial)
     cov = res["coverage"]
     typer.echo(f"split {res['split']}: {cov['scored']}/{cov['expected']} queries submitted"
                + (" (PARTIAL: missing queries count as misses)" if res["partial"] else "")
@@ -537,15 +520,11 @@ def bench_fine(
     """RRE (both definitions) and RTE mean ± std and registration recall per region and sequence, with coverage."""
     from agloc.fine_localization import WindowProtocol, score_fine, write_outputs
 
-    try:
-        _check_out_paths(json_out)
-        protocol = WindowProtocol(spacing_m=window_spacing_m, radius_m=window_radius_m)
-        res = score_fine(release, poses, split=split, allow_partial=allow_partial, frame=frame, queries=queries,
-                         protocol=protocol, rte_threshold_m=rte_threshold_m, rre_threshold_deg=rre_threshold_deg,
-                         rre_definition=rre_definition)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    _check_out_paths(json_out)
+    protocol = WindowProtocol(spacing_m=window_spacing_m, radius_m=window_radius_m)
+    res = score_fine(release, poses, split=split, allow_partial=allow_partial, frame=frame, queries=queries,
+                     protocol=protocol, rte_threshold_m=rte_threshold_m, rre_threshold_deg=rre_threshold_deg,
+                     rre_definition=rre_definition)
     cov, th = res["coverage"], res["thresholds"]
     what = "protocol-window queries" if res["queries"] == "windows" else "images"
     typer.echo(f"split {res['split']}, {res['frame']} poses: {cov['scored']}/{cov['expected']} {what} scored"
@@ -579,16 +558,12 @@ def bench_baseline(
     """Write a reference ranking: random, or the database items nearest the noisy GNSS fix."""
     from agloc.benchmark import baseline_gnss, baseline_random
 
-    try:
-        if kind == "random":
-            path = baseline_random(release, out, split=split, k=k, seed=seed)
-        elif kind == "gnss":
-            path = baseline_gnss(release, out, split=split, k=k)
-        else:
-            raise AglocError(f"unknown baseline {kind!r}; use random or gnss")
-    except AglocError as exc:
-        _fail(exc)
-        return
+    if kind == "random":
+        path = baseline_random(release, out, split=split, k=k, seed=seed)
+    elif kind == "gnss":
+        path = baseline_gnss(release, out, split=split, k=k)
+    else:
+        raise AglocError(f"unknown baseline {kind!r}; use random or gnss")
     typer.echo(f"wrote {path}; score it with: agloc bench global --release {release} --ranking {path}")
 
 
@@ -609,13 +584,9 @@ def bench_fine_baseline(
     """SfM on each window, GICP to the ALS with walls at the scale its depth gives; writes poses and the table."""
     from agloc.baselines.sfm_icp import BaselineParams, format_table, run_release
 
-    try:
-        params = BaselineParams(window_spacing_m=window_spacing_m, window_radius_m=window_radius_m, seed=seed,
-                                num_threads=threads)
-        report = run_release(release, out, params, split=split, max_windows=max_windows)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    params = BaselineParams(window_spacing_m=window_spacing_m, window_radius_m=window_radius_m, seed=seed,
+                            num_threads=threads)
+    report = run_release(release, out, params, split=split, max_windows=max_windows)
     typer.echo(format_table(report), nl=False)
     extra = "" if (window_spacing_m, window_radius_m) == (100.0, 15.0) else (
         f" --window-spacing-m {window_spacing_m:g} --window-radius-m {window_radius_m:g}")
@@ -646,12 +617,8 @@ def bag_info(
     from agloc.io.rosbag import bag_summary, check_profile
     from agloc.profiles import get_profile
 
-    try:
-        prof = get_profile(profile)
-        summary = bag_summary(bag)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    prof = get_profile(profile)
+    summary = bag_summary(bag)
     checks = check_profile(summary, prof)
     roles: dict[str, list[str]] = {}
     limits: dict[str, float] = {}
@@ -720,13 +687,9 @@ def eval_sequence(
     from agloc.evaluation import evaluate_release_sequence
     from agloc.trajectory import Trajectory
 
-    try:
-        pre = Trajectory.load_tum(before) if before is not None else None
-        metrics = evaluate_release_sequence(sequence_dir, truth, json_out=json_out, plots_dir=plots, before=pre,
-                                            observe_radius_m=observe_radius_m)
-    except AglocError as exc:
-        _fail(exc)
-        return
+    pre = Trajectory.load_tum(before) if before is not None else None
+    metrics = evaluate_release_sequence(sequence_dir, truth, json_out=json_out, plots_dir=plots, before=pre,
+                                        observe_radius_m=observe_radius_m)
     seq, tum = metrics["sequence"], metrics["reference"]
     table = Table(title=f"{seq}: {metrics['n_poses']} poses against {tum}")
     for col in ("metric", "mean", "median", "max", "rmse"):
@@ -771,20 +734,16 @@ def export_cmd(
         if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
             _fail(AglocError(f"--crop {crop!r}: needs img_H x img_W in pixels, e.g. 160x512"))
         crop_hw = (int(parts[0]), int(parts[1]))
-    try:
-        rel = dataset.Release(release, patches=False, endpoint_url=endpoint_url)
-        with Progress(TextColumn("[bold]export[/bold]"), BarColumn(), MofNCompleteColumn(),
-                      TextColumn("{task.description}"), TimeElapsedColumn()) as bars:
-            bar = bars.add_task("", total=None)
+    rel = dataset.Release(release, patches=False, endpoint_url=endpoint_url)
+    with Progress(TextColumn("[bold]export[/bold]"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.description}"), TimeElapsedColumn()) as bars:
+        bar = bars.add_task("", total=None)
 
-            def progress(done: int, total: int, key: str) -> None:
-                bars.update(bar, completed=done, total=total, description=key)
+        def progress(done: int, total: int, key: str) -> None:
+            bars.update(bar, completed=done, total=total, description=key)
 
-            summary = export_release(rel, out, split, fmt=fmt, radius_m=radius_m, crop_hw=crop_hw,
-                                     min_points=min_points, progress=progress)
-    except AglocError as exc:
-        _fail(exc)
-        return
+        summary = export_release(rel, out, split, fmt=fmt, radius_m=radius_m, crop_hw=crop_hw,
+                                 min_points=min_points, progress=progress)
     for sp, n in summary.frames.items():
         typer.echo(f"{sp}: {n} frames")
     if summary.skipped:
@@ -837,23 +796,20 @@ def synth(
     if out.exists() and not out.is_dir():
         _fail(AglocError(f"--out {out}: exists and is not a folder; name a folder to write the city into"))
     stages = {"scene": "city mesh and drive", "als": "ALS tiles", "lidar": "LiDAR sweeps", "camera": "camera images"}
-    try:
-        with Progress(TextColumn("{task.description:<22}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TimeElapsedColumn()) as bars:
-            tasks: dict[str, object] = {}
+    with Progress(TextColumn("{task.description:<22}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn()) as bars:
+        tasks: dict[str, object] = {}
 
-            def progress(stage: str, done: int, total: int) -> None:
-                if stage not in tasks:  # a multi-drive city's stages are "lidar seq02", ...
-                    head, _, seq = stage.partition(" ")
-                    tasks[stage] = bars.add_task(f"{stages.get(head, head)} {seq}".strip(), total=total)
-                bars.update(tasks[stage], completed=done, total=total)  # type: ignore[arg-type]
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:  # a multi-drive city's stages are "lidar seq02", ...
+                head, _, seq = stage.partition(" ")
+                tasks[stage] = bars.add_task(f"{stages.get(head, head)} {seq}".strip(), total=total)
+            bars.update(tasks[stage], completed=done, total=total)  # type: ignore[arg-type]
 
-            summary = simulate(out, length_m=length_m, seed=seed, profile=profile, als_offset_enu=tuple(parts),
-                               als_spacing_m=als_spacing_m, camera_rate_hz=camera_rate_hz,
-                               epoch_change=epoch_change, margin_m=margin_m, imu_grade=imu_grade,
-                               camera_time_offset_s=camera_time_offset_s, progress=progress, drives=drives)
-    except AglocError as exc:
-        _fail(exc)
+        summary = simulate(out, length_m=length_m, seed=seed, profile=profile, als_offset_enu=tuple(parts),
+                           als_spacing_m=als_spacing_m, camera_rate_hz=camera_rate_hz,
+                           epoch_change=epoch_change, margin_m=margin_m, imu_grade=imu_grade,
+                           camera_time_offset_s=camera_time_offset_s, progress=progress, drives=drives)
     c = summary.counts
     if drives == 1:
         typer.echo(f"{summary.city_file}: {summary.length_m:.0f} m drive, {summary.duration_s:.0f} s; "
@@ -893,32 +849,29 @@ def tiles_fetch(
     from agloc.download import FetchStats, city_fetch_limits, fetch_all
     from agloc.tiles import TileEntry, city_tile_index, select_city_tiles
 
-    try:
-        cfg = load_city(city_file)
-        als = cfg.als
-        if all_tiles == bool(trajectory):
-            raise AglocError("give either --trajectory FILE (one or more) or --all")
-        if all_tiles:
-            entries = city_tile_index(cfg).tiles
-        else:
-            import numpy as np
+    cfg = load_city(city_file)
+    als = cfg.als
+    if all_tiles == bool(trajectory):
+        raise AglocError("give either --trajectory FILE (one or more) or --all")
+    if all_tiles:
+        entries = city_tile_index(cfg).tiles
+    else:
+        import numpy as np
 
-            from agloc.trajectory import Trajectory
+        from agloc.trajectory import Trajectory
 
-            positions = np.concatenate([Trajectory.load_tum(t).positions for t in trajectory or []])
-            entries = select_city_tiles(cfg, positions)
-        stats: list[FetchStats] = []
-        with Progress(TextColumn("[bold]tiles[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
-                      TimeElapsedColumn()) as bars:
-            bar = bars.add_task("", total=len(entries))
+        positions = np.concatenate([Trajectory.load_tum(t).positions for t in trajectory or []])
+        entries = select_city_tiles(cfg, positions)
+    stats: list[FetchStats] = []
+    with Progress(TextColumn("[bold]tiles[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
+                  TimeElapsedColumn()) as bars:
+        bar = bars.add_task("", total=len(entries))
 
-            def done(entry: TileEntry, s: FetchStats) -> None:
-                stats.append(s)
-                bars.update(bar, advance=1, description=f"{entry.id} ({'cached' if s.cached else 'downloaded'})")
+        def done(entry: TileEntry, s: FetchStats) -> None:
+            stats.append(s)
+            bars.update(bar, advance=1, description=f"{entry.id} ({'cached' if s.cached else 'downloaded'})")
 
-            fetch_all(entries, cache, concurrency=als.concurrency, on_done=done, limits=city_fetch_limits(cfg))
-    except AglocError as exc:
-        _fail(exc)
+        fetch_all(entries, cache, concurrency=als.concurrency, on_done=done, limits=city_fetch_limits(cfg))
     fresh = [s for s in stats if not s.cached]
     typer.echo(f"{len(stats)} tile(s) in {cache}: {len(fresh)} downloaded "
                f"({sum(s.bytes_downloaded for s in fresh) / 1e6:.1f} MB), {len(stats) - len(fresh)} already cached")
