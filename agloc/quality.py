@@ -12,9 +12,12 @@ A sequence's spans (unix s, ``[start, end]``) are listed per kind:
 
 Each image gets a position and rotation sigma (the graph's marginal as ``agloc.graph.radial_sigma``:
 half the radius holding 95.45 % of the error, interpolated at its stamp, grown inside a LiDAR gap by
-the kinematic bound of interpolating across it) and a flag when either
-exceeds the accuracy bar (``GraphParams.quality_position_m`` / ``quality_rotation_deg``), with the
-kinds of the spans it lies in. The release carries both (see docs/release-format.md).
+the kinematic bound of interpolating across it) and a flag when its error may exceed the accuracy bar
+(``GraphParams.quality_position_m`` / ``quality_rotation_deg``): when ``BAR_SIGMAS`` times either sigma
+exceeds it. An unflagged image is then within the bar with the sigma's 95 % confidence, which is what a
+reader of the flag takes it to say; a flag on the sigma alone (1 sigma above the bar) let images whose
+2-sigma bound was 0.3 deg pass (docs/accuracy.md). It also gives the kinds of the spans the image lies
+in. The release carries both (see docs/release-format.md).
 """
 
 from __future__ import annotations
@@ -25,6 +28,11 @@ from typing import Any
 import numpy as np
 
 SPAN_KINDS = ("imu_gap", "lidar_gap", "gnss_outage", "rejected_submap")
+
+BAR_SIGMAS = 2.0
+"""An image is flagged when this many of its released sigmas exceed the bar: the released sigma is half the
+radius holding 95.45 % of the error (``agloc.graph.radial_sigma``), so an image is left unflagged only where
+its error is within the bar with that confidence."""
 
 GAP_ACCEL_M_S2 = 2.0
 """Acceleration bound, m/s^2, for the position error of an image interpolated across a LiDAR gap:
@@ -108,12 +116,14 @@ class ImageQuality:
 
 def image_quality(capture: np.ndarray, stamps: np.ndarray, keyframe_stamps: np.ndarray, sigma_position_m: np.ndarray,
                   sigma_rotation_deg: np.ndarray, scan_stamps: np.ndarray, spans: SequenceSpans, *,
-                  lidar_limit_s: float, bar_position_m: float, bar_rotation_deg: float) -> ImageQuality:
+                  lidar_limit_s: float, bar_position_m: float, bar_rotation_deg: float,
+                  bar_sigmas: float = BAR_SIGMAS) -> ImageQuality:
     """Sigmas and flags of the images captured at ``capture`` (keyed by their header ``stamps``).
 
     The graph's keyframe sigmas are interpolated at the capture times; an image further than
     ``lidar_limit_s / 2`` from its nearest scan lies in a LiDAR gap, and its sigmas grow by the
     kinematic bound of interpolating that far (``GAP_ACCEL_M_S2``, ``GAP_ANGULAR_ACCEL_RAD_S2``).
+    An image is flagged where ``bar_sigmas`` times its position or rotation sigma exceeds the bar.
     """
     q = np.asarray(capture, dtype=np.float64)
     sp = np.interp(q, keyframe_stamps, sigma_position_m)
@@ -125,5 +135,5 @@ def image_quality(capture: np.ndarray, stamps: np.ndarray, keyframe_stamps: np.n
         far = tau > 0.5 * lidar_limit_s
         sp = np.where(far, np.hypot(sp, 0.5 * GAP_ACCEL_M_S2 * tau**2), sp)
         sr = np.where(far, np.hypot(sr, np.degrees(0.5 * GAP_ANGULAR_ACCEL_RAD_S2 * tau**2)), sr)
-    flagged = ~((sp <= bar_position_m) & (sr <= bar_rotation_deg))  # NaN sigmas (no marginals) flag too
+    flagged = ~((bar_sigmas * sp <= bar_position_m) & (bar_sigmas * sr <= bar_rotation_deg))  # NaN sigmas (no marginals) flag too
     return ImageQuality(np.asarray(stamps, dtype=np.float64), sp, sr, flagged, spans.containing(q))

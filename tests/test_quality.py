@@ -47,6 +47,27 @@ def test_images_in_a_lidar_gap_get_the_sigma_of_the_hole_and_a_flag() -> None:
     assert q.flagged[4] and not q.flagged[0]  # the graph's own rotation sigma is above the bar
 
 
+def test_an_image_is_flagged_when_its_two_sigma_bound_passes_the_bar() -> None:
+    """The flag says the error may exceed the bar: 2 sigma above it flags, though the sigma itself is below."""
+    kf = np.arange(0.0, 10.0, 0.2)
+    sig_p = np.where(kf < 5.0, 0.045, 0.06)  # 2 sigma 0.09 m (within 0.10) and 0.12 m
+    sig_r = np.where((kf > 7.0) & (kf < 8.0), 0.08, 0.02)  # 2 sigma 0.16 deg from 7 to 8 s
+    scans = np.arange(0.05, 10.0, 0.1)
+    spans = sequence_spans(imu_stamps=np.arange(0, 10, 0.005), imu_limit_s=0.05, scan_stamps=scans,
+                           lidar_limit_s=0.3, gnss_stamps=np.arange(0, 10, 0.2), gnss_usable=np.ones(50, bool),
+                           gnss_limit_s=0.6, rejected_submap_spans=[], t_start=0.0, t_end=10.0)
+    cap = np.array([2.0, 6.0, 7.4])
+    q = image_quality(cap, cap, kf, sig_p, np.full(len(kf), 0.02), scans, spans, lidar_limit_s=0.3,
+                      bar_position_m=0.1, bar_rotation_deg=0.15)
+    assert q.flagged.tolist() == [False, True, True]
+    q = image_quality(cap, cap, kf, np.full(len(kf), 0.045), sig_r, scans, spans, lidar_limit_s=0.3,
+                      bar_position_m=0.1, bar_rotation_deg=0.15)
+    assert q.flagged.tolist() == [False, False, True]
+    q1 = image_quality(cap, cap, kf, sig_p, sig_r, scans, spans, lidar_limit_s=0.3, bar_position_m=0.1,
+                       bar_rotation_deg=0.15, bar_sigmas=1.0)
+    assert not q1.flagged.any()  # at one sigma none of them is above the bar
+
+
 def test_quality_file_round_trip_and_refuses_garbage(tmp_path) -> None:  # noqa: ANN001
     from agloc.errors import ReleaseError
     from agloc.io import release_files as rf
