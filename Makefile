@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 DEMO_DIR ?= data/synthetic
 DEMO_OUT ?= data/releases
 
-.PHONY: setup demo benchmark-city test lint bench clean serve
+.PHONY: setup demo benchmark-city test lint typecheck bench clean serve
 
 setup:
 	@scripts/setup
@@ -20,9 +20,13 @@ benchmark-city: setup
 test: setup
 	@scripts/test
 
-lint: setup
+lint: setup typecheck
 	$(VENV)/bin/ruff check agloc flows tasks tests
 	$(VENV)/bin/mypy agloc flows tasks tests
+
+# mypy over the library with check_untyped_defs (pyproject.toml): fails on a type error
+typecheck: setup
+	$(VENV)/bin/mypy agloc
 
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

@@ -141,8 +141,8 @@ class PrefectRunner:
         return results
 
     def _map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
-        futures = list(self.tasks[stage].map(**mapped, **{k: unmapped(v) for k, v in fixed.items()},
-                                             wait_for=self._after(stage)))
+        params: dict[str, Any] = {**mapped, **{k: unmapped(v) for k, v in fixed.items()}}
+        futures = list(self.tasks[stage].map(**params, wait_for=self._after(stage)))
         self.done[stage] = futures
         name = STAGES[stage].tally  # the progress of a mapped stage's finished items, where declared
         report = (stage_progress(self.ctx.city.name, self.ctx.sequence, name, f"{what}: {self.ctx.sequence}")

@@ -43,8 +43,9 @@ def _made_task(stage: Stage) -> Task[..., Any]:
 
     run.__name__ = run.__qualname__ = stage.name
     run.__doc__ = stage.what
-    return task(run, name=stage.name.replace("_", "-"), task_run_name=f"{stage.name} {{ctx.sequence}}",
+    made = task(name=stage.name.replace("_", "-"), task_run_name=f"{stage.name} {{ctx.sequence}}",
                 cache_policy=stage_cache(stage.name) if stage.cached else NO_CACHE, persist_result=stage.cached)
+    return made(run)
 
 
 @cache
