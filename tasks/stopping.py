@@ -25,6 +25,13 @@ R = TypeVar("R")
 _never = threading.Event()
 
 
+def _wait_for_exit() -> None:
+    """Block this thread until the process ends. A module-level function, so that a wrapped task
+    pickled by value for a Dask worker refers to it by name instead of carrying the Event (a lock
+    cannot be pickled)."""
+    _never.wait()
+
+
 def quiet_when_stopped(fn: Callable[P, R]) -> Callable[P, R]:
     """Wrap a task function: an exception raised after a stop was requested is not reported (the
     thread waits for the process to end). Before any stop, exceptions pass as they are."""
@@ -36,7 +43,7 @@ def quiet_when_stopped(fn: Callable[P, R]) -> Callable[P, R]:
         except Exception:
             if not stop_requested() or threading.current_thread() is threading.main_thread():
                 raise
-            _never.wait()  # the process ends with this thread: nothing of the stopped stage is reported
+            _wait_for_exit()  # the process ends with this thread: nothing of the stopped stage is reported
             raise
 
     return run
