@@ -45,7 +45,6 @@ from agloc.io import release_files as rf
 
 __all__ = ["CameraCloud", "ItemCloud", "Release", "Sample", "SequenceInfo", "SplitView"]
 
-_SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
 _MANIFEST_LINE = re.compile(r"^([0-9a-f]{64}) [ *](.+)$")
 _MAX_JSON_BYTES = 16 * 1024 * 1024
 _PATCH_CACHE = 8
@@ -291,7 +290,7 @@ class _S3:
             latest = self._get("latest.json")
             if latest is None:
                 raise ReleaseError(f"{url}: neither release.json nor latest.json there")
-            version = _pointer_version(latest, f"{url}/latest.json")
+            version = rf.pointer_version(latest, f"{url}/latest.json")
             self.prefix = f"{self.prefix}/agloc-{version}".strip("/")
         self.url = f"s3://{self.bucket}/{self.prefix}"
         manifest = self._get("MANIFEST.sha256")
@@ -325,16 +324,6 @@ class _S3:
             raise ReleaseError(f"{self.url}/{rel}: sha256 does not match the manifest (object altered)")
         rf.write_bytes_atomic(local, data)
         return local
-
-
-def _pointer_version(data: bytes, where: str) -> str:
-    try:
-        v = json.loads(data.decode("utf-8"))["version"]
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
-        raise ReleaseError(f"{where}: not a valid pointer") from None
-    if not isinstance(v, str) or not _SEMVER.match(v):
-        raise ReleaseError(f"{where}: version {str(v)[:40]!r} is not MAJOR.MINOR.PATCH")
-    return v
 
 
 def _parse_manifest(data: bytes, where: str) -> dict[str, str]:
@@ -379,22 +368,14 @@ class Release:
         else:
             root = Path(t)
             if not (root / "release.json").is_file() and (root / "latest.json").is_file():
-                root = root / f"agloc-{_pointer_version((root / 'latest.json').read_bytes(), str(root / 'latest.json'))}"
+                root = root / f"agloc-{rf.pointer_version((root / 'latest.json').read_bytes(), str(root / 'latest.json'))}"
             if not (root / "release.json").is_file():
                 raise ReleaseError(f"{root}: no release.json; not a release folder (or an unfinished publish)")
             self._src = _Local(root)
         self.url = self._src.url
         self.load_images, self.load_patches, self.transform = images, patches, transform
         where = f"{self.url}/release.json"
-        raw = self._src.path("release.json").read_bytes()
-        if len(raw) > _MAX_JSON_BYTES:
-            raise ReleaseError(f"{where}: larger than {_MAX_JSON_BYTES} bytes")
-        try:
-            doc = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ReleaseError(f"{where}: not valid JSON: {exc}") from None
-        if not isinstance(doc, dict) or doc.get("format") != "agloc-release":
-            raise ReleaseError(f"{where}: not an agloc release.json")
+        doc = rf.load_release_json(self._src.path("release.json").read_bytes(), where)
         self.meta: dict[str, Any] = doc
         self.version: str = str(doc.get("version"))
         self.cities: dict[str, dict[str, Any]] = {}

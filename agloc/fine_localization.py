@@ -272,11 +272,12 @@ class SplitSequence:
 
 
 def _release_sequences(root: Path) -> list[tuple[str, str]]:
+    where = f"{root}/release.json"
     try:
-        doc = json.loads((root / "release.json").read_text(encoding="utf-8"))
+        doc = rf.load_release_json((root / "release.json").read_bytes(), where)
         return [(str(s["path"]), str(s["split"])) for s in doc["sequences"]]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ReleaseError(f"{root}/release.json: missing or without sequences ({exc})") from None
+    except (OSError, KeyError, TypeError) as exc:
+        raise ReleaseError(f"{where}: missing or without sequences ({exc})") from None
 
 
 def _image_lists(root: Path) -> dict[str, Path]:

@@ -9,7 +9,6 @@ deployment run fails as early as the command line does.
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,10 +16,8 @@ from pathlib import Path
 from agloc.config import CityConfig
 from agloc.errors import AglocError, ConfigError, ReleaseError
 from agloc.io.regular import require_regular_file
+from agloc.io.release_files import SEMVER
 from agloc.redact import refuse_url_credentials
-
-SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
-"""A release version: MAJOR.MINOR.PATCH (the release tree and its manifest carry it)."""
 
 
 @dataclass

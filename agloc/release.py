@@ -41,8 +41,6 @@ MANIFEST = "MANIFEST.sha256"
 RELEASE_JSON = "release.json"
 FORMAT_VERSION = 1
 MAX_MANIFEST_BYTES = 64 * 1024 * 1024
-MAX_RELEASE_JSON_BYTES = 16 * 1024 * 1024
-_SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
 _MANIFEST_LINE = re.compile(r"^([0-9a-f]{64}) [ *](.+)$")
 _COMPONENT = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
 _HASH_CHUNK = 1 << 20
@@ -745,7 +743,7 @@ def _write_release(root: Path, version: str, cities: list[CityConfig], summaries
     import agloc
     from agloc.package import map_crs_wkt2
 
-    if not _SEMVER.match(version):
+    if not rf.SEMVER.match(version):
         raise ReleaseError(f"release version {version!r} is not MAJOR.MINOR.PATCH")
     if not root.is_dir():
         raise ReleaseError(f"{root}: release folder does not exist; package the sequences first")
@@ -829,20 +827,6 @@ class VerifyReport:
                                f"\n  {shown}{more}")
 
 
-def load_release_json(data: bytes, where: str) -> dict[str, Any]:
-    if len(data) > MAX_RELEASE_JSON_BYTES:
-        raise ReleaseError(f"{where}: larger than {MAX_RELEASE_JSON_BYTES} bytes")
-    try:
-        doc = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReleaseError(f"{where}: not valid JSON: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != "agloc-release":
-        raise ReleaseError(f"{where}: not an agloc release.json (format must be 'agloc-release')")
-    if not isinstance(doc.get("version"), str) or not _SEMVER.match(doc["version"]):
-        raise ReleaseError(f"{where}: version must be MAJOR.MINOR.PATCH")
-    return doc
-
-
 def _read_small(path: Path, limit: int) -> bytes:
     st = os.lstat(path)
     if stat.S_ISLNK(st.st_mode) or not stat.S_ISREG(st.st_mode):
@@ -869,12 +853,7 @@ def verify_release(path: str | Path) -> VerifyReport:
     root = Path(target)
     if not (root / MANIFEST).exists() and (root / "latest.json").is_file():
         # a publish target folder: follow its pointer to the latest version
-        try:
-            v = json.loads(_read_small(root / "latest.json", 1 << 20).decode("utf-8"))["version"]
-        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
-            raise ReleaseError(f"{root}/latest.json: not a valid pointer") from None
-        if not isinstance(v, str) or not _SEMVER.match(v):
-            raise ReleaseError(f"{root}/latest.json: version {str(v)[:40]!r} is not MAJOR.MINOR.PATCH")
+        v = rf.pointer_version(_read_small(root / "latest.json", 1 << 20), f"{root}/latest.json")
         root = root / f"agloc-{v}"
         target = str(root)
     return _verify_local(root, shown=target)
@@ -902,7 +881,7 @@ def _verify_local(root: Path, shown: str) -> VerifyReport:
     doc: dict[str, Any] | None = None
     if (root / RELEASE_JSON).exists():
         try:
-            doc = load_release_json(_read_small(root / RELEASE_JSON, MAX_RELEASE_JSON_BYTES), RELEASE_JSON)
+            doc = rf.load_release_json(_read_small(root / RELEASE_JSON, rf.MAX_RELEASE_JSON_BYTES), RELEASE_JSON)
             rep.version = doc["version"]
             want = (doc.get("manifest") or {}).get("sha256")
             if want != hashlib.sha256(manifest_bytes).hexdigest():

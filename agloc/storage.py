@@ -47,14 +47,13 @@ from typing import Any, Protocol
 
 from agloc.errors import ReleaseError, SecurityError, StorageError
 from agloc.io.atomic import atomic_path
+from agloc.io.release_files import MAX_RELEASE_JSON_BYTES, load_release_json
 from agloc.release import (
     MANIFEST,
     MAX_MANIFEST_BYTES,
-    MAX_RELEASE_JSON_BYTES,
     RELEASE_JSON,
     VerifyReport,
     check_relpath,
-    load_release_json,
     parse_manifest,
     redact_text,
     sha256_file,

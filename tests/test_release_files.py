@@ -270,3 +270,37 @@ def test_patch_attributes_and_crs_round_trip(tmp_path, rng):
     rf.write_patch(tmp_path / "plain.las", pts, cls)
     plain = rf.read_patch_points(tmp_path / "plain.las")
     assert plain.crs_wkt is None and not plain.intensity.any()
+
+
+@pytest.mark.parametrize(("data", "match"), [
+    (b"{not json", "not valid JSON"),
+    (b"\xff\xfe", "not valid JSON"),
+    (b"[1, 2]", "not an agloc release.json"),
+    (b'{"format": "other", "version": "1.0.0"}', "format must be 'agloc-release'"),
+    (b'{"format": "agloc-release", "version": "1.0"}', "MAJOR.MINOR.PATCH"),
+    (b'{"format": "agloc-release"}', "MAJOR.MINOR.PATCH"),
+    (b" " * (rf.MAX_RELEASE_JSON_BYTES + 1), "larger than"),
+])
+def test_one_release_json_check_for_every_reader(tmp_path, data: bytes, match: str) -> None:
+    """The verifier and the dataset reader refuse a broken release.json with the same message."""
+    from agloc.dataset import Release
+    from agloc.release import verify_release
+
+    with pytest.raises(ReleaseError, match=match):
+        rf.load_release_json(data, "x/release.json")
+    (tmp_path / "release.json").write_bytes(data)
+    with pytest.raises(ReleaseError, match=match):
+        Release(tmp_path)
+    (tmp_path / "MANIFEST.sha256").write_text("")
+    if len(data) <= rf.MAX_RELEASE_JSON_BYTES:  # the verifier refuses an oversized file before reading it
+        assert any(match.split("'")[0] in p for p in verify_release(tmp_path).problems), match
+    good = rf.load_release_json(b'{"format": "agloc-release", "version": "1.2.3"}', "x")
+    assert good["version"] == "1.2.3"
+
+
+def test_latest_json_pointer() -> None:
+    assert rf.pointer_version(b'{"version": "0.2.0"}', "latest.json") == "0.2.0"
+    with pytest.raises(ReleaseError, match="not a valid pointer"):
+        rf.pointer_version(b"{}", "latest.json")
+    with pytest.raises(ReleaseError, match=r"'v1' is not MAJOR.MINOR.PATCH"):
+        rf.pointer_version(b'{"version": "v1"}', "latest.json")

@@ -20,20 +20,28 @@ Files (one line per released image, in the order of ``images/``):
 - ``gnss_prior.txt``: ``x y z`` the noisy GNSS position of the image, ENU metres.
 - ``calib/intrinsics.txt`` and ``calib/T_cam_lidar.txt``: ``key value...`` lines and a 4x4 matrix,
   with the convention in ``#`` header lines.
+
+And the release's ``release.json`` and a publish target's ``latest.json`` (:func:`load_release_json`,
+:func:`pointer_version`), which every reader checks the same way.
 """
 
 from __future__ import annotations
 
 import datetime
+import json
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from agloc.errors import ReleaseError
 from agloc.io.atomic import write_bytes_atomic, write_text_atomic  # noqa: F401 - re-exported for the release writers
+
+if TYPE_CHECKING:
+    from agloc.types import JsonObject
 
 MAX_TEXT_BYTES = 256 * 1024 * 1024
 """Largest text file a reader accepts; a release's text files are a few MB."""
@@ -753,3 +761,40 @@ def read_sequence_images(seq_dir: str | Path) -> tuple[list[str], np.ndarray]:
     if len(rows) != len(poses):
         raise ReleaseError(f"{base}: patch_index.txt and poses.txt disagree on the image count")
     return [r.image.removesuffix(".jpg") for r in rows], poses
+
+
+# ----------------------------------------------------------------------------------------------
+# release.json and latest.json
+
+RELEASE_FORMAT = "agloc-release"
+MAX_RELEASE_JSON_BYTES = 16 * 1024 * 1024
+SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
+"""A release version: MAJOR.MINOR.PATCH."""
+
+
+def load_release_json(data: bytes, where: str) -> JsonObject:
+    """The document of a ``release.json``, checked as every reader needs it: at most
+    ``MAX_RELEASE_JSON_BYTES``, UTF-8 JSON, an object of format ``agloc-release`` with a MAJOR.MINOR.PATCH
+    ``version``. The one check of the verifier, the publisher and the dataset reader."""
+    if len(data) > MAX_RELEASE_JSON_BYTES:
+        raise ReleaseError(f"{where}: larger than {MAX_RELEASE_JSON_BYTES} bytes")
+    try:
+        doc = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReleaseError(f"{where}: not valid JSON: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != RELEASE_FORMAT:
+        raise ReleaseError(f"{where}: not an agloc release.json (format must be {RELEASE_FORMAT!r})")
+    if not isinstance(doc.get("version"), str) or not SEMVER.match(doc["version"]):
+        raise ReleaseError(f"{where}: version must be MAJOR.MINOR.PATCH")
+    return doc
+
+
+def pointer_version(data: bytes, where: str) -> str:
+    """The version a publish target's ``latest.json`` points to, checked MAJOR.MINOR.PATCH."""
+    try:
+        v = json.loads(data.decode("utf-8"))["version"]
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise ReleaseError(f"{where}: not a valid pointer") from None
+    if not isinstance(v, str) or not SEMVER.match(v):
+        raise ReleaseError(f"{where}: version {str(v)[:40]!r} is not MAJOR.MINOR.PATCH")
+    return v
