@@ -594,6 +594,57 @@ def bench_fine_baseline(
                f"agloc bench fine --release {release} --poses {report.submission} --split {report.split}{extra}")
 
 
+# ---- bench train-global (learned LIP-Loc-style reference baseline) --------------------------
+@bench_app.command("train-global")
+def bench_train_global(
+    release: Annotated[Path, typer.Argument(help="release folder with train, val and test splits and a city map")],
+    out: Annotated[Path, typer.Option("--out", help="folder for the checkpoint, curve (CSV, PNG), rankings, "
+                                      "scores, table and the cache of rendered inputs (cache/)")],
+    epochs: Annotated[int, typer.Option("--epochs", help="passes over the train pairs")] = 10,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="pairs per batch")] = 64,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the weights, pairs and augmentation")] = 0,
+    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads (fixed, so a run repeats)")] = 2,
+    k: Annotated[int, typer.Option("--k", help="items ranked per query")] = 20,
+) -> None:
+    """Train the learned (LIP-Loc-style) baseline on train on the CPU, choose its checkpoint by val recall,
+    rank test and score it beside chance, random and the GNSS prior (docs/learned-baseline.md)."""
+    from agloc.baselines.learned import require_torch
+
+    try:
+        require_torch()
+        _check_out_paths(out)  # its parent must exist; the folder itself is made
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TaskID,
+            TextColumn,
+            TimeElapsedColumn,
+        )
+
+        from agloc.baselines.learned.training import TrainSettings, format_report, train_global
+
+        settings = TrainSettings(epochs=epochs, batch_size=batch_size, seed=seed, threads=threads, k=k)
+        with Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn()) as bar:
+            rows: dict[str, TaskID] = {}
+
+            def progress(stage: str, done: int, total: int) -> None:
+                if stage not in rows:
+                    rows[stage] = bar.add_task(stage, total=total)
+                bar.update(rows[stage], completed=done, total=total)
+
+            report = train_global(release, out, settings, progress=progress)
+    except AglocError as exc:
+        _fail(exc)
+        return
+    typer.echo(format_report(report), nl=False)
+    typer.echo(f"wrote {report.checkpoint}, {report.curve_csv}"
+               + (f", {report.curve_png}" if report.curve_png else "")
+               + f", {report.ranking}, {report.scores}, {report.table}; score the ranking again with: "
+               f"agloc bench global --release {release} --ranking {report.ranking}")
+
+
 # ---- bag info -------------------------------------------------------------------------------
 bag_app = typer.Typer(help="Inspect ROS bags against a sensor profile.", no_args_is_help=True)
 app.add_typer(bag_app, name="bag")
