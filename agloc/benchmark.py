@@ -36,6 +36,7 @@ import numpy as np
 from agloc.errors import ReleaseError
 from agloc.fine_localization import coverage
 from agloc.io import release_files as rf
+from agloc.types import JsonObject
 
 DEFAULT_KS = (1, 5, 20)
 SPLITS = ("train", "val", "test", "eval")
@@ -123,7 +124,7 @@ def recall_at_k(
     ks: Sequence[int] = DEFAULT_KS,
     radius_m: float = 20.0,
     excluded: Sequence[set[int]] | None = None,
-) -> dict[str, Any]:
+) -> JsonObject:
     """Recall@k of a ranking, and its chance level.
 
     query_positions: (Q, 3) metres; database_positions: (D, 3) metres, same frame (a non-finite row
@@ -162,7 +163,7 @@ def recall_at_k(
                 first_hit[q] = j
                 break
     n = int(answerable.sum())
-    out: dict[str, Any] = {"queries": n, "without_positive": int(len(Q) - n), "chance": {}}
+    out: JsonObject = {"queries": n, "without_positive": int(len(Q) - n), "chance": {}}
     for k in ks:
         out[f"recall@{k}"] = float(np.mean(first_hit[answerable] < k)) if n else float("nan")
         out["chance"][f"recall@{k}"] = (float(chance_recall(n_pos[answerable], n_cand[answerable], k).mean())
@@ -174,7 +175,7 @@ def recall_at_k(
 # Release access
 
 
-def _split_params(root: Path) -> dict[str, Any]:
+def _split_params(root: Path) -> JsonObject:
     try:
         params = json.loads((root / "splits" / "splits.json").read_text(encoding="utf-8"))
         float(params["positive_radius_m"])
@@ -247,10 +248,10 @@ def _refuse_partial(what: str, submission: Path, scored: int, expected: int, mis
 # Global localization
 
 
-def _pooled(groups: Sequence[dict[str, Any]], ks: Sequence[int]) -> dict[str, Any]:
+def _pooled(groups: Sequence[JsonObject], ks: Sequence[int]) -> JsonObject:
     """Recall and chance of several disjoint query groups together (weighted by scored queries)."""
     scored = sum(g["queries"] for g in groups)
-    out: dict[str, Any] = {"queries": scored, "without_positive": sum(g["without_positive"] for g in groups),
+    out: JsonObject = {"queries": scored, "without_positive": sum(g["without_positive"] for g in groups),
                            "chance": {}}
     for k in ks:
         key = f"recall@{k}"
@@ -261,7 +262,7 @@ def _pooled(groups: Sequence[dict[str, Any]], ks: Sequence[int]) -> dict[str, An
 
 
 def score_global(release_dir: Path, ranking_file: Path, *, split: str = "test",
-                 ks: Sequence[int] = DEFAULT_KS, allow_partial: bool = False) -> dict[str, Any]:
+                 ks: Sequence[int] = DEFAULT_KS, allow_partial: bool = False) -> JsonObject:
     """Recall@k beside its chance level per sequence, region, city and overall for a ranking file
     (``query db1 db2 ...`` per line).
 
@@ -312,14 +313,14 @@ def score_global(release_dir: Path, ranking_file: Path, *, split: str = "test",
     if missing and not allow_partial:
         _refuse_partial("queries", Path(ranking_file), len(submitted), len(qk), missing)
     regions = _query_regions(root, split, qk)
-    out: dict[str, Any] = {"split": split, "positive_radius_m": radius, "exclusion_window_s": window,
+    out: JsonObject = {"split": split, "positive_radius_m": radius, "exclusion_window_s": window,
                            "ks": list(ks), "queries_submitted": len(submitted), "queries_total": len(qk),
                            "database_items": len(dk), "database": "map" if dk and _is_map_key(dk[0]) else "images",
                            "coverage": coverage(len(submitted), len(qk)), "partial": bool(missing),
                            "per_sequence": {}, "per_region": {}, "per_city": {}}
     far = np.full((1, 3), np.inf)  # index len(dk) stands for "an item of another city"
 
-    def group(sel: np.ndarray, city: str) -> dict[str, Any]:
+    def group(sel: np.ndarray, city: str) -> JsonObject:
         # positives and candidates only among database items of the query's city (one ENU frame per city)
         cmask = np.array([_city(k) == city for k in dk], dtype=bool).reshape(-1, 1)
         r = rank[sel].copy()
@@ -346,7 +347,7 @@ def score_global(release_dir: Path, ranking_file: Path, *, split: str = "test",
     return out
 
 
-def global_markdown(result: dict[str, Any], method: str = "submission") -> str:
+def global_markdown(result: JsonObject, method: str = "submission") -> str:
     """A scored ranking as Markdown: recall@k beside its chance level per group, overall last."""
     ks = result["ks"]
     head = " | ".join(f"R@{k}" for k in ks)
@@ -367,7 +368,7 @@ def global_markdown(result: dict[str, Any], method: str = "submission") -> str:
     return "\n".join(lines) + "\n"
 
 
-def recall_table(results: dict[str, dict[str, Any]]) -> str:
+def recall_table(results: dict[str, JsonObject]) -> str:
     """Several methods' scores on one split in the paper's table shape: a row per method (and the
     chance level first), recall@k per region (city) and overall, percent."""
     if not results:
@@ -382,7 +383,7 @@ def recall_table(results: dict[str, dict[str, Any]]) -> str:
                                f"({first['queries_total']} queries)")
     groups = [*first["per_city"], "overall"]
 
-    def cell(r: dict[str, Any], g: str, chance: bool) -> list[str]:
+    def cell(r: JsonObject, g: str, chance: bool) -> list[str]:
         src = r["overall"] if g == "overall" else r["per_city"][g]
         src = src["chance"] if chance else src
         return [f"{100 * src[f'recall@{k}']:.1f}" for k in ks]

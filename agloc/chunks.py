@@ -35,6 +35,7 @@ from agloc.errors import AglocError
 from agloc.odometry import OdometryResult
 from agloc.records import OdometryChunk, RelativePose
 from agloc.trajectory import Trajectory, invert_T
+from agloc.types import JsonObject
 
 _STAMP_MATCH_S = 1e-6
 """Two chunks' poses are of the same scan when their (mid-sweep) stamps agree this closely."""
@@ -78,7 +79,7 @@ class Junction:
     overlap_position_m: float
     overlap_rotation_deg: float
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         return {"chunk": self.chunk, "keyframe": self.keyframe, "stamp": self.stamp,
                 "overlap_scans": self.overlap_scans, "overlap_position_m": self.overlap_position_m,
                 "overlap_rotation_deg": self.overlap_rotation_deg}

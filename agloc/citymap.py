@@ -33,13 +33,13 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from agloc.config import CityConfig
 from agloc.errors import ReleaseError
 from agloc.io import release_files as rf
+from agloc.types import JsonObject
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ class CityMapSummary:
     n_not_standable: int
     ground_rule: str
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return asdict(self)
 
 

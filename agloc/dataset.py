@@ -36,12 +36,15 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agloc.errors import ReleaseError
 from agloc.io import release_files as rf
+
+if TYPE_CHECKING:
+    from agloc.types import JsonObject
 
 __all__ = ["CameraCloud", "ItemCloud", "Release", "Sample", "SequenceInfo", "SplitView"]
 
@@ -98,7 +101,7 @@ class Sample:
     split: str
     role: str | None
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         """The fields as a dict (the patch's arrays flattened to ``patch_points`` etc.)."""
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "patch"}
         if self.patch is not None:
@@ -376,9 +379,9 @@ class Release:
         self.load_images, self.load_patches, self.transform = images, patches, transform
         where = f"{self.url}/release.json"
         doc = rf.load_release_json(self._src.path("release.json").read_bytes(), where)
-        self.meta: dict[str, Any] = doc
+        self.meta: JsonObject = doc
         self.version: str = str(doc.get("version"))
-        self.cities: dict[str, dict[str, Any]] = {}
+        self.cities: dict[str, JsonObject] = {}
         for c in doc.get("cities") or []:
             name = _name(c.get("name"), "city", where)
             cfg = c.get("config") or {}
@@ -411,7 +414,7 @@ class Release:
                     self._src.path(f"splits/{name}/images.txt"))})
         self._patches: OrderedDict[str, rf.PatchPoints] = OrderedDict()
         self._cells: OrderedDict[str, rf.PatchPoints] = OrderedDict()
-        self._maps: dict[str, tuple[dict[str, Any], dict[str, int], np.ndarray]] = {}
+        self._maps: dict[str, tuple[JsonObject, dict[str, int], np.ndarray]] = {}
 
     # -- loading ---------------------------------------------------------------------------
     def _load_sequence(self, city: str, seq: str, split: str) -> SequenceInfo:
@@ -513,7 +516,7 @@ class Release:
         return ReleaseSubset(self, [self.index_of(k) for k in keys])
 
     # -- the city map ----------------------------------------------------------------------
-    def _map(self, city: str) -> tuple[dict[str, Any], dict[str, int], np.ndarray]:
+    def _map(self, city: str) -> tuple[JsonObject, dict[str, int], np.ndarray]:
         """(map.json, item key -> row, (M, 3) item positions) of a city's map (agloc.citymap)."""
         if city in self._maps:
             return self._maps[city]

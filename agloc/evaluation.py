@@ -22,6 +22,7 @@ import numpy as np
 
 from agloc.errors import AglocError, ReleaseError
 from agloc.trajectory import Trajectory, invert_T
+from agloc.types import JsonObject
 
 __all__ = [
     "als_offset",
@@ -116,7 +117,7 @@ def _checkpoint_errors(estimate: Trajectory, reference: Trajectory, checkpoints:
 
 
 def evaluate(estimate: Trajectory, reference: Trajectory, *, checkpoints: np.ndarray | None = None,
-             observe_radius_m: float = 40.0) -> dict[str, Any]:
+             observe_radius_m: float = 40.0) -> JsonObject:
     """Metrics of ``estimate`` against ``reference`` at the same stamps (same moving frame).
 
     Returns a JSON-ready dict: ``n_poses``, ``position_error_m`` and ``rotation_error_deg`` (each
@@ -126,7 +127,7 @@ def evaluate(estimate: Trajectory, reference: Trajectory, *, checkpoints: np.nda
     """
     pe = position_errors(estimate, reference)
     re = rotation_errors_deg(estimate, reference)
-    out: dict[str, Any] = {
+    out: JsonObject = {
         "n_poses": len(estimate),
         "position_error_m": _stats(pe),
         "rotation_error_deg": _stats(re),
@@ -334,7 +335,7 @@ def als_offset(truth_dir: str | Path) -> np.ndarray:
 
 def evaluate_release_sequence(sequence_dir: str | Path, truth_dir: str | Path, *, json_out: str | Path | None = None,
                               plots_dir: str | Path | None = None, before: Trajectory | None = None,
-                              observe_radius_m: float = 40.0) -> dict[str, Any]:
+                              observe_radius_m: float = 40.0) -> JsonObject:
     """Accuracy of a released sequence (``poses.txt``, ``times.txt``) against a truth folder.
 
     The truth folder holds ``<sequence>/T_map_lidar.tum`` and optionally ``checkpoints.csv``

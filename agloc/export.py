@@ -55,6 +55,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from agloc.errors import ConfigError, ReleaseError, StorageError
+from agloc.types import JsonObject
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +138,7 @@ class ExportSummary:
     zero_intensity_frames: int = 0
     image_size: dict[str, list[int]] = field(default_factory=dict)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return asdict(self)
 
 

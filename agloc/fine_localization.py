@@ -37,12 +37,12 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from agloc.errors import ConfigError, ReleaseError
 from agloc.io import release_files as rf
+from agloc.types import JsonObject
 
 # Registration-recall thresholds of the I2P papers' code (DeepI2P, CorrI2P): RTE < 2 m, RRE < 5°.
 DEFAULT_RTE_THRESHOLD_M = 2.0
@@ -131,7 +131,7 @@ def threshold_sweep(rre_deg: np.ndarray, rre_geodesic_deg: np.ndarray, rte_m: np
 
 
 def frame_check(T_gt: np.ndarray, T_e: np.ndarray, T_cam_lidar: np.ndarray, frame: str = "lidar",
-                improvement: float = 0.5, min_share: float = 0.8) -> dict[str, Any]:
+                improvement: float = 0.5, min_share: float = 0.8) -> JsonObject:
     """Whether the estimates sit a constant ``T_cam_lidar`` away from the truth (the wrong frame).
 
     T_gt, T_e: (N, 4, 4) truth and estimates in the scored frame (``frame``); T_cam_lidar: (4, 4) or
@@ -147,7 +147,7 @@ def frame_check(T_gt: np.ndarray, T_e: np.ndarray, T_cam_lidar: np.ndarray, fram
     G = np.asarray(T_gt, dtype=np.float64).reshape(-1, 4, 4)
     E = np.asarray(T_e, dtype=np.float64).reshape(-1, 4, 4)
     X = np.broadcast_to(np.asarray(T_cam_lidar, dtype=np.float64), G.shape)
-    out: dict[str, Any] = {"suspect": False, "direction": None, "message": "", "corrected": {}}
+    out: JsonObject = {"suspect": False, "direction": None, "message": "", "corrected": {}}
     if len(G) == 0:
         return out
 
@@ -389,7 +389,7 @@ def protocol_windows(seq: SplitSequence, protocol: WindowProtocol) -> list[tuple
     return out
 
 
-def coverage(scored: int, expected: int) -> dict[str, Any]:
+def coverage(scored: int, expected: int) -> JsonObject:
     """How much of what a split expects a submission scored (the coverage every score carries)."""
     return {"scored": scored, "expected": expected, "missing": expected - scored,
             "fraction": (scored / expected) if expected else float("nan")}
@@ -409,7 +409,7 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
 def score_fine(release_dir: Path, poses_file: Path, *, split: str | None = None, allow_partial: bool = False,
                frame: str = "lidar", queries: str = "auto", protocol: WindowProtocol | None = None,
                rte_threshold_m: float = DEFAULT_RTE_THRESHOLD_M,
-               rre_threshold_deg: float = DEFAULT_RRE_THRESHOLD_DEG, rre_definition: str = "euler") -> dict[str, Any]:
+               rre_threshold_deg: float = DEFAULT_RRE_THRESHOLD_DEG, rre_definition: str = "euler") -> JsonObject:
     """RRE/RTE and registration recall per region (city), per sequence and overall for a pose file.
 
     poses_file: ``key`` + 16 row-major values a line. split: a split of release.json (``test``,
@@ -456,7 +456,7 @@ def score_fine(release_dir: Path, poses_file: Path, *, split: str | None = None,
     expected_keys = ([f"{seq}/{st}" for seq in names for st in windows[seq]] if query_set == "windows"
                      else [f"{sq.path}/{st}" for sq in seqs for st, m in zip(sq.stems, sq.members, strict=True) if m])
     expected_set = set(expected_keys)
-    rows: list[dict[str, Any]] = []
+    rows: list[JsonObject] = []
     G, E, X = [], [], []
     for key, T_e in sorted(est.items()):
         seq, stem = key.rsplit("/", 1)
@@ -492,7 +492,7 @@ def score_fine(release_dir: Path, poses_file: Path, *, split: str | None = None,
     check = frame_check(np.asarray(G).reshape(-1, 4, 4), np.asarray(E).reshape(-1, 4, 4),
                         np.asarray(X).reshape(-1, 4, 4), frame=frame)
     thresholds = {"rte_m": rte_threshold_m, "rre_deg": rre_threshold_deg, "rre_definition": rre_definition}
-    out: dict[str, Any] = {
+    out: JsonObject = {
         "split": split, "frame": frame, "queries": query_set,
         "protocol": ({"spacing_m": protocol.spacing_m, "radius_m": protocol.radius_m,
                       "max_images": protocol.max_images, "description": protocol.describe()}
@@ -515,7 +515,7 @@ def score_fine(release_dir: Path, poses_file: Path, *, split: str | None = None,
     return out
 
 
-def _group(rows: list[dict[str, Any]], expected: int, thresholds: dict[str, Any]) -> dict[str, Any]:
+def _group(rows: list[JsonObject], expected: int, thresholds: JsonObject) -> JsonObject:
     rre = np.asarray([r["rre_deg"] for r in rows])
     geo = np.asarray([r["rre_geodesic_deg"] for r in rows])
     rte = np.asarray([r["rte_m"] for r in rows])
@@ -529,7 +529,7 @@ def _group(rows: list[dict[str, Any]], expected: int, thresholds: dict[str, Any]
 # Outputs: JSON, Markdown, per-image CSV, sweep CSV and curve
 
 
-def per_image_csv(result: dict[str, Any]) -> str:
+def per_image_csv(result: JsonObject) -> str:
     """The per-image rows as CSV: key, rre_euler_deg, rre_geodesic_deg, rte_m, success (0/1)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -540,7 +540,7 @@ def per_image_csv(result: dict[str, Any]) -> str:
     return buf.getvalue()
 
 
-def sweep_csv(result: dict[str, Any]) -> str:
+def sweep_csv(result: JsonObject) -> str:
     """The threshold sweep as CSV, one row a threshold pair (columns of ``threshold_sweep``)."""
     cols = ["rte_threshold_m", "rre_threshold_deg", "recall", "recall_geodesic", "rte_only", "rre_only",
             "rre_geodesic_only"]
@@ -552,7 +552,7 @@ def sweep_csv(result: dict[str, Any]) -> str:
     return buf.getvalue()
 
 
-def markdown_table(result: dict[str, Any], title: str = "Fine localization") -> str:
+def markdown_table(result: JsonObject, title: str = "Fine localization") -> str:
     """The paper's table shape (RRE / RTE mean ± std per region) with the recall and coverage."""
     th = result["thresholds"]
     rre_name = "RRE" if th["rre_definition"] == "euler" else "geodesic RRE"
@@ -573,7 +573,7 @@ def markdown_table(result: dict[str, Any], title: str = "Fine localization") -> 
     return "\n".join(lines) + "\n"
 
 
-def plot_sweep(result: dict[str, Any], path: Path) -> Path:
+def plot_sweep(result: JsonObject, path: Path) -> Path:
     """The sweep as a PNG: recall against the RTE threshold (RRE threshold in proportion), both RREs,
     and the RTE-only and RRE-only shares. Needs matplotlib."""
     import matplotlib
@@ -603,7 +603,7 @@ def plot_sweep(result: dict[str, Any], path: Path) -> Path:
     return Path(path)
 
 
-def write_outputs(result: dict[str, Any], out_dir: Path, stem: str = "fine") -> dict[str, Path]:
+def write_outputs(result: JsonObject, out_dir: Path, stem: str = "fine") -> dict[str, Path]:
     """Write ``stem.json``, ``stem.md``, ``stem_images.csv``, ``stem_sweep.csv`` and
     ``stem_sweep.png`` (when matplotlib imports) into ``out_dir``; returns what was written."""
     out = Path(out_dir)

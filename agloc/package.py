@@ -26,7 +26,6 @@ import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -35,6 +34,7 @@ from agloc.errors import ReleaseError
 from agloc.io import release_files as rf
 from agloc.sensors import ImageFrame
 from agloc.trajectory import Trajectory, invert_T
+from agloc.types import JsonObject
 
 log = logging.getLogger(__name__)
 
@@ -71,11 +71,11 @@ class SequenceSummary:
     pairing_range_m: float = 0.0
     n_paired_off_camera_cell: int = 0
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SequenceSummary:
+    def from_dict(cls, d: JsonObject) -> SequenceSummary:
         try:
             return cls(**d)
         except TypeError as exc:
@@ -716,7 +716,7 @@ def package_sequence(
     als_return_number: np.ndarray | None = None,
     als_number_of_returns: np.ndarray | None = None,
     quality: tuple[np.ndarray, list[list[str]]] | None = None,
-    spans: dict[str, Any] | None = None,
+    spans: JsonObject | None = None,
     als_reader: AlsReader | None = None,
 ) -> SequenceSummary:
     """Write ``<out_dir>/<city>/<sequence>/`` and return its summary.

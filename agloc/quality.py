@@ -23,9 +23,10 @@ in. The release carries both (see docs/release-format.md).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
+
+from agloc.types import JsonObject
 
 SPAN_KINDS = ("imu_gap", "lidar_gap", "gnss_outage", "rejected_submap")
 
@@ -57,11 +58,11 @@ class SequenceSpans:
 
     spans: dict[str, list[tuple[float, float]]] = field(default_factory=lambda: {k: [] for k in SPAN_KINDS})
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         return {k: [[float(a), float(b)] for a, b in v] for k, v in self.spans.items()}
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> SequenceSpans:
+    def from_json(cls, d: JsonObject) -> SequenceSpans:
         return cls({k: [(float(a), float(b)) for a, b in d.get(k, [])] for k in SPAN_KINDS})
 
     def containing(self, t: np.ndarray) -> list[list[str]]:

@@ -168,7 +168,7 @@ def _canonical_sha256(obj: Any) -> str:
 UNKNOWN_LICENSE = "unknown"
 
 
-def with_provenance(inputs: Sequence[dict[str, Any]], cities: Sequence[CityConfig]) -> list[dict[str, Any]]:
+def with_provenance(inputs: Sequence[JsonObject], cities: Sequence[CityConfig]) -> list[JsonObject]:
     """``inputs`` with ``source`` and ``license`` on every entry, from the city files where missing.
 
     A tile (``kind: tile``) takes its city's ``als.source`` / ``als.license``, a bag (``kind: bag``)
@@ -195,12 +195,12 @@ def with_provenance(inputs: Sequence[dict[str, Any]], cities: Sequence[CityConfi
 
 
 def release_provenance(cities: Sequence[CityConfig], summaries: Sequence[SequenceSummary],
-                       inputs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+                       inputs: Sequence[JsonObject]) -> list[JsonObject]:
     """One entry per data source of the release (``release.json``'s ``provenance``): each city's ALS
     survey (``data: als``, with the survey dates of the tiles used and where each date was read) and
     each released sequence's ground data (``data: ground``), with the full licence of the city file
     (``id``, ``name``, ``url``, ``attribution``; ``unknown`` where it states none)."""
-    out: list[dict[str, Any]] = []
+    out: list[JsonObject] = []
     released = {(s.city, s.sequence) for s in summaries}
     for c in sorted(cities, key=lambda c: c.name):
         tiles = [i for i in inputs if i.get("kind") == "tile" and i.get("city") in (c.name, None)]
@@ -242,7 +242,7 @@ def portable_paths(obj: Any) -> Any:
     return obj
 
 
-def portable_inputs(inputs: Sequence[dict[str, Any]], cities: Sequence[CityConfig]) -> list[dict[str, Any]]:
+def portable_inputs(inputs: Sequence[JsonObject], cities: Sequence[CityConfig]) -> list[JsonObject]:
     """``inputs`` without machine paths. A local tile (``file://`` URL) keeps no URL: its ``path`` is
     relative to its city file's folder (as a city folder written by ``agloc synth`` holds it: the
     same city folder elsewhere finds the file there), or the file name where the tile lies outside
@@ -295,13 +295,13 @@ def _portable(obj: Any, root: Path, dest: str, copied: dict[str, str]) -> Any:
     return path.name
 
 
-def portable_accuracy(root: Path, accuracy: dict[str, Any] | None) -> dict[str, Any] | None:
+def portable_accuracy(root: Path, accuracy: JsonObject | None) -> JsonObject | None:
     """Accuracy figures with their plots copied to ``evaluation/<key>/`` and referenced relative to
     the release (``key`` is ``city/sequence`` as the build gives it); other machine paths become
     file names. Plots that are gone are dropped from their list."""
     if accuracy is None:
         return None
-    out: dict[str, Any] = {}
+    out: JsonObject = {}
     for key, value in accuracy.items():
         parts = [p for p in str(key).split("/") if p]
         if not parts or not all(rf.SAFE_NAME.match(p) for p in parts):
@@ -313,7 +313,7 @@ def portable_accuracy(root: Path, accuracy: dict[str, Any] | None) -> dict[str, 
     return out
 
 
-def _plot_lines(accuracy: dict[str, Any] | None) -> list[str]:
+def _plot_lines(accuracy: JsonObject | None) -> list[str]:
     lines = []
     for key, v in sorted((accuracy or {}).items()):
         plots = v.get("plots") if isinstance(v, dict) else None
@@ -324,8 +324,8 @@ def _plot_lines(accuracy: dict[str, Any] | None) -> list[str]:
 
 
 def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
-            accuracy: dict[str, Any] | None, splits: dict[str, Any] | None,
-            inputs: Sequence[dict[str, Any]] = (), provenance: Sequence[dict[str, Any]] = ()) -> str:
+            accuracy: JsonObject | None, splits: JsonObject | None,
+            inputs: Sequence[JsonObject] = (), provenance: Sequence[JsonObject] = ()) -> str:
     lines = [
         f"# agloc aerial-ground cross-modal localization dataset, version {version}",
         "",
@@ -418,7 +418,7 @@ def _readme(version: str, cities: list[CityConfig], summaries: list[SequenceSumm
     return "\n".join(lines)
 
 
-def _splits_lines(splits: dict[str, Any]) -> list[str]:
+def _splits_lines(splits: JsonObject) -> list[str]:
     """The datasheet's benchmark section: the rule, the parameters, the counts and the chance level."""
     if splits.get("database") != "map":  # a release of the image-database rule (format 1)
         window = float(splits.get("exclusion_window_s", 0.0))
@@ -487,7 +487,7 @@ def stac_license(licenses: Sequence[str]) -> str:
     return ids[0]
 
 
-def license_url(lic: dict[str, Any]) -> str | None:
+def license_url(lic: JsonObject) -> str | None:
     """Where a licence's terms are published: the city file's ``url``, else SPDX's page of an SPDX id."""
     if lic.get("url"):
         return str(lic["url"])
@@ -497,7 +497,7 @@ def license_url(lic: dict[str, Any]) -> str | None:
     return None
 
 
-def _with_input_licenses(licenses: list[dict[str, Any]], inputs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def _with_input_licenses(licenses: list[JsonObject], inputs: Sequence[JsonObject]) -> list[JsonObject]:
     """``licenses`` (the provenance's, full) and the ids of ``inputs`` that none of them has (a licence a
     caller set on one input), so that every licence of an item or collection gets its link."""
     have = {str(lic.get("id") or UNKNOWN_LICENSE) for lic in licenses}
@@ -505,7 +505,7 @@ def _with_input_licenses(licenses: list[dict[str, Any]], inputs: Sequence[dict[s
     return [*licenses, *({"id": x} for x in extra)]
 
 
-def _license_links(pystac: Any, licenses: Sequence[dict[str, Any]], readme_href: str) -> list[Any]:
+def _license_links(pystac: Any, licenses: Sequence[JsonObject], readme_href: str) -> list[Any]:
     """STAC ``license`` links of ``licenses``: the published terms (``license_url``), else the release's
     README (``readme_href``, relative to the STAC file), whose licence section says what is known
     (STAC asks for a link whenever ``license`` is ``other``)."""
@@ -570,7 +570,7 @@ def _release_level_files(release_dir: Path, skip: set[str]) -> list[tuple[str, s
 
 
 def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
-                inputs: Sequence[dict[str, Any]] = (), provenance: Sequence[dict[str, Any]] = ()) -> None:
+                inputs: Sequence[JsonObject] = (), provenance: Sequence[JsonObject] = ()) -> None:
     import datetime
 
     import pystac
@@ -617,7 +617,7 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
                                                  "license": str(i.get("license") or UNKNOWN_LICENSE)}
                                                 for i in seq_inputs),
                                                key=lambda d: json.dumps(d, sort_keys=True))})
-            uniq: list[dict[str, Any]] = []
+            uniq: list[JsonObject] = []
             for d in item.properties["agloc:inputs"]:
                 if d not in uniq:
                     uniq.append(d)
@@ -737,7 +737,7 @@ def write_release(
 
 
 def _write_release(root: Path, version: str, cities: list[CityConfig], summaries: list[SequenceSummary],
-                   inputs: list[dict[str, Any]], accuracy: dict[str, Any] | None, notes: str | None) -> Path:
+                   inputs: list[JsonObject], accuracy: JsonObject | None, notes: str | None) -> Path:
     import datetime
 
     import agloc
@@ -771,7 +771,7 @@ def _write_release(root: Path, version: str, cities: list[CityConfig], summaries
     pairs: dict[str, dict[str, int]] = {}
     for s in summaries:
         pairs.setdefault(s.city, {})[s.sequence] = s.n_pairs
-    doc: dict[str, Any] = {
+    doc: JsonObject = {
         "format": "agloc-release",
         "format_version": FORMAT_VERSION,
         "version": version,
@@ -815,7 +815,7 @@ class VerifyReport:
     def ok(self) -> bool:
         return not self.problems
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {"path": self.path, "ok": self.ok, "version": self.version, "files": self.files,
                 "bytes": self.bytes, "sequences": self.sequences, "problems": list(self.problems)}
 
@@ -878,7 +878,7 @@ def _verify_local(root: Path, shown: str) -> VerifyReport:
     present = dict(_walk(root))  # refuses symlinks before any file is opened
     listed = {rel for _, rel in entries}
 
-    doc: dict[str, Any] | None = None
+    doc: JsonObject | None = None
     if (root / RELEASE_JSON).exists():
         try:
             doc = rf.load_release_json(_read_small(root / RELEASE_JSON, rf.MAX_RELEASE_JSON_BYTES), RELEASE_JSON)
@@ -907,7 +907,7 @@ def _verify_local(root: Path, shown: str) -> VerifyReport:
 
     seq_dirs = sorted({rel.rsplit("/", 1)[0] for rel in listed if rel.count("/") == 2 and
                        rel.endswith("/poses.txt")})
-    declared: dict[str, dict[str, Any]] = {}
+    declared: dict[str, JsonObject] = {}
     if doc is not None:
         for s in doc.get("sequences") or []:
             if isinstance(s, dict) and isinstance(s.get("path"), str):
@@ -950,7 +950,7 @@ def _outside_square(where: str, pts: Any, name: str, cell_m: float | None) -> st
     return None
 
 
-def _patch_sizes(doc: dict[str, Any] | None) -> dict[str, float]:
+def _patch_sizes(doc: JsonObject | None) -> dict[str, float]:
     """Per city of release.json, its ALS patch (and map cell) size, m."""
     out: dict[str, float] = {}
     for c in (doc or {}).get("cities") or []:
@@ -1052,7 +1052,7 @@ def _verify_split_keys(root: Path, listed: set[str], images: set[str], items: se
                             f"(first: {unknown[0]})")
 
 
-def _verify_sequence(root: Path, sd: str, declared: dict[str, Any] | None, problems: list[str],
+def _verify_sequence(root: Path, sd: str, declared: JsonObject | None, problems: list[str],
                      patch_m: float | None = None) -> dict[str, int]:
     import numpy as np
     from PIL import Image
@@ -1178,7 +1178,7 @@ def release_inputs(cities: list[CityConfig], tiles: list[JsonObject]) -> list[Js
     with its sha256 (source and licence are filled in from the city files when the release is written)."""
     from agloc.io.digest import sha256_file
 
-    out: list[dict[str, Any]] = []
+    out: list[JsonObject] = []
     seen: set[tuple[str, str]] = set()
     for t in tiles:
         if (t["city"], t["id"]) not in seen:

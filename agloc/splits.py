@@ -42,6 +42,7 @@ from agloc.citymap import MAP_DIR
 from agloc.config import CityConfig, SplitParams, SplitRegion
 from agloc.errors import ConfigError, ReleaseError
 from agloc.io import release_files as rf
+from agloc.types import JsonObject
 
 SPLITS = ("train", "val", "test")
 HELD_OUT = ("val", "test")
@@ -122,7 +123,7 @@ def _params(cities: Sequence[CityConfig]) -> SplitParams:
     return first
 
 
-def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> dict[str, Any]:
+def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> JsonObject:
     """Write ``splits/`` for the packaged sequences and city maps of ``cities``; returns splits.json.
 
     Needs each city's ``<city>/map/items.txt`` (``agloc.citymap.write_city_map``) and the packaged
@@ -139,7 +140,7 @@ def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> dict[str, A
     per_split: dict[str, dict[str, Any]] = {s: {"q_keys": [], "q_pos": [], "q_t": [], "q_reg": [], "d_keys": [],
                                                 "d_pos": [], "per_sequence": {}, "images": []}
                                             for s in SPLITS}
-    counts: dict[str, Any] = {}
+    counts: JsonObject = {}
     for city in cities:
         sp = city.processing.splits
         guard = sp.negative_radius_m
@@ -199,7 +200,7 @@ def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> dict[str, A
                 out["q_t"].append(stamps[q])
                 out["q_reg"] += [str(region[i]) for i in q]
                 out["per_sequence"][f"{city.name}/{name}"] = {"queries": len(q), "images": int(idx.size)}
-    doc: dict[str, Any] = {"format": "agloc-splits-2", "rule": RULE, "query_spacing_m": params.query_spacing_m,
+    doc: JsonObject = {"format": "agloc-splits-2", "rule": RULE, "query_spacing_m": params.query_spacing_m,
                            "train_query_spacing_m": params.train_query_spacing_m,
                            "positive_radius_m": params.positive_radius_m,
                            "negative_radius_m": params.negative_radius_m,

@@ -60,6 +60,7 @@ from agloc.release import (
     verify_local_as,
     verify_release,
 )
+from agloc.types import JsonObject
 
 log = logging.getLogger(__name__)
 
@@ -95,13 +96,13 @@ class Backend(Protocol):
     def exclusive(self, name: str) -> contextlib.AbstractContextManager[None]: ...
 
 
-def _owner() -> dict[str, Any]:
+def _owner() -> JsonObject:
     """Who holds a publish lock or claim, for the message the other publish shows."""
     return {"host": socket.gethostname(), "pid": os.getpid(),
             "since": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
 
 
-def _busy(where: str, name: str, holder: dict[str, Any] | None, how: str) -> StorageError:
+def _busy(where: str, name: str, holder: JsonObject | None, how: str) -> StorageError:
     who = "" if not holder else (f" (host {holder.get('host', '?')}, pid {holder.get('pid', '?')}, since "
                                  f"{holder.get('since', '?')})")
     return StorageError(f"{where}: another publish of {name} holds this {how}{who}; it wins and this one "
@@ -540,7 +541,7 @@ class PublishReport:
     already_published: bool = False
     latest_updated: bool = False
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return dict(self.__dict__)
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
-from typing import Any
 from uuid import UUID
 
 from prefect.artifacts import (
@@ -17,6 +16,7 @@ from prefect.artifacts import (
 
 from agloc import progress as events
 from agloc.redact import redact
+from agloc.types import JsonObject
 
 _DATA_URI = re.compile(r"(data:image/(?:png|jpeg);base64,[A-Za-z0-9+/=]+)")
 
@@ -51,7 +51,7 @@ def stage_progress(city: str, sequence: str, stage: str, description: str) -> Ca
                              scope=f"{city}/{sequence}", stage=stage)
 
 
-def table(key: str, rows: list[dict[str, Any]], description: str) -> None:
+def table(key: str, rows: list[JsonObject], description: str) -> None:
     clean = [{k: redact(v) if isinstance(v, str) else v for k, v in r.items()} for r in rows]
     create_table_artifact(table=clean, key=key, description=redact(description))
 

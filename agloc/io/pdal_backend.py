@@ -15,6 +15,7 @@ import numpy as np
 
 from agloc.errors import GeoError, TileError
 from agloc.io.las import AlsCloud, plausible_crs, points_inside, z_unit_m
+from agloc.types import JsonObject
 
 if TYPE_CHECKING:
     from shapely.geometry.base import BaseGeometry
@@ -80,7 +81,7 @@ def read_pdal_enu(
     pdal = _require()
     kind = reader or guess_reader(source)
     stage_type = f"readers.{kind}"
-    stage: dict[str, Any] = {"type": stage_type, "filename": source}
+    stage: JsonObject = {"type": stage_type, "filename": source}
     if crs_fallback is not None:
         stage["default_srs"] = crs_fallback
     if footprint is not None:
