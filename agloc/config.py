@@ -24,7 +24,7 @@ from pydantic import (
 )
 
 from agloc.errors import ConfigError
-from agloc.profiles import PLATFORM_PROCESSING, PROFILES
+from agloc.profiles import IMU_GRADE_PROCESSING, PLATFORM_PROCESSING, PROFILES, imu_grade
 from agloc.sensor_models import (  # noqa: F401 - the sensor models belong to the city file's vocabulary
     GAP_PERIODS,
     IDENTITY,
@@ -150,9 +150,11 @@ class OdometryParams(_Model):
     keyframe_max_interval_s: float = Field(1.0, gt=0, description="a keyframe at least this often, also when "
                                            "standing still, s")
     deskew: bool = Field(True, description="undistort scans with per-point time and the IMU")
-    gyro_fit_window_s: float = Field(0.3, ge=0, description="deskewing rotation from a quadratic fitted to the "
-                                     "gyro over this window around each sweep (0: the raw samples), s; it averages "
-                                     "a MEMS gyro's noise away (benchmarks/bench_accuracy.py)")
+    gyro_fit_window_s: float = Field(0.0, ge=0, description="deskewing rotation from a quadratic fitted to the "
+                                     "gyro over this window around each sweep (0: the raw samples), s: it averages "
+                                     "a MEMS gyro's noise away but also the body's vibration, leaving every sweep "
+                                     "bent; 0 for a tactical gyro, 0.3 for a MEMS one (sensors.imu."
+                                     "gyro_noise_density, agloc.profiles.IMU_GRADE_PROCESSING) unless set here")
     map_voxel_m: float = Field(1.0, gt=0, description="voxel of the local Gaussian voxel map (VGICP), m")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")
     max_iterations: int = Field(20, ge=1, description="GICP iterations per scan")
@@ -411,9 +413,9 @@ class GraphParams(_Model):
                                               description="LM linear solver (chosen by benchmarks/bench_graph.py)")
     ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
     compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
-    quality_position_m: float = Field(0.10, gt=0, description="accuracy bar: an image whose position sigma exceeds "
-                                      "this is flagged in the release (agloc.quality), m")
-    quality_rotation_deg: float = Field(0.15, gt=0, description="the same bar for the rotation sigma, degrees")
+    quality_position_m: float = Field(0.10, gt=0, description="accuracy bar: an image whose position error may "
+                                      "exceed this (twice its sigma does) is flagged in the release (agloc.quality), m")
+    quality_rotation_deg: float = Field(0.15, gt=0, description="the same bar for rotation, degrees")
     image_poses: Literal["auto", "scans", "scans_linear", "scans_imu", "keyframes_imu"] = Field(
         "auto", description="image poses from every scan's optimised pose: a cubic through the four scans around "
         "each image (scans), SE(3) interpolation between the two (scans_linear), the latter with the IMU for the "
@@ -574,13 +576,16 @@ class CityConfig(_Model):
     def _platform_defaults(self) -> CityConfig:
         """Fill the processing fields the city file leaves unset from its platform's defaults
         (``agloc.profiles.PLATFORM_PROCESSING``: a helmet's odometry and ALS weights differ from a
-        vehicle's); a value given in the file always wins, and ``agloc config show`` prints the result."""
+        vehicle's) and its IMU grade's (``IMU_GRADE_PROCESSING``: a MEMS gyro's deskewing fit); a value
+        given in the file always wins, and ``agloc config show`` prints the result."""
         update = {}
-        for section, values in PLATFORM_PROCESSING.get(self.sensors.platform, {}).items():
-            params = getattr(self.processing, section)
-            unset = {k: v for k, v in values.items() if k not in params.model_fields_set}
-            if unset:
-                update[section] = params.model_copy(update=unset)
+        grade = IMU_GRADE_PROCESSING[imu_grade(self.sensors.imu.gyro_noise_density)]
+        for table in (PLATFORM_PROCESSING.get(self.sensors.platform, {}), grade):
+            for section, values in table.items():
+                params = update.get(section, getattr(self.processing, section))
+                unset = {k: v for k, v in values.items() if k not in getattr(self.processing, section).model_fields_set}
+                if unset:
+                    update[section] = params.model_copy(update=unset)
         if update:  # copies: a ProcessingParams handed in by the caller is left as it was
             object.__setattr__(self, "processing", self.processing.model_copy(update=update))
         return self

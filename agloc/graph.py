@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agloc.errors import CalibrationError, GraphError
+from agloc.profiles import MEMS_GYRO_DENSITY
 from agloc.records import RelativePose
 from agloc.trajectory import Trajectory, invert_T
 
@@ -365,8 +366,8 @@ def cubic_poses_at(nodes: Trajectory, stamps: np.ndarray) -> Trajectory:
     return Trajectory(q, poses, nodes.frame)
 
 
-AUTO_IMU_GYRO_DENSITY = 5.0e-4
-"""rad/s/sqrt(Hz): image poses use the IMU between scans (``scans_imu``) for gyros at most this noisy,
+AUTO_IMU_GYRO_DENSITY = MEMS_GYRO_DENSITY
+"""rad/s/sqrt(Hz) (``agloc.profiles.MEMS_GYRO_DENSITY``): image poses use the IMU between scans (``scans_imu``) for gyros at most this noisy,
 a cubic through the scans (``scans``) otherwise (method ``auto``). Measured on a 600 m city, the
 same city with each IMU: tactical (1.7e-4) rotation mean / max 0.0187 / 0.056 deg with the IMU,
 0.0193 / 0.103 with the cubic; MEMS (2e-3) 0.036 / 0.107 with the IMU, 0.024 / 0.076 with the cubic

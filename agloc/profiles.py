@@ -127,6 +127,36 @@ under-states at 50 keyframes.
 """
 
 
+MEMS_GYRO_DENSITY = 5.0e-4
+"""rad/s/sqrt(Hz): a gyro noisier than this is a MEMS one (``imu_grade``): the simulator's MEMS grade has
+2e-3, its tactical grade 1.7e-4, the helmet's Mid-360 IMU 3e-4 (``agloc.synthetic.imu.IMU_GRADES``)."""
+
+IMU_GRADE_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
+    "tactical": {},
+    "mems": {"odometry": {"gyro_fit_window_s": 0.3}},
+}
+"""Processing defaults that depend on the IMU's grade (``imu_grade`` of ``sensors.imu.gyro_noise_density``), by
+section of ``processing``; a city file's own value always wins (``agloc.config.CityConfig``).
+
+``gyro_fit_window_s``: the deskewing rotation from the gyro as measured (0, the field's default) or from a
+quadratic fitted to it over 0.3 s. Chosen on the calibration drives of ``benchmarks/bench_accuracy.py``
+(docs/accuracy.md), the set extended for it by three drives with body sway and 8-20 Hz vibration (seeds 4-6).
+A quadratic over a sweep cannot follow the vibration: every deskewed sweep stays bent by it. With a tactical gyro
+the raw rates cost nothing (sweeps deskewed against the truth: 3 / 3 mdeg RMS without vibration, 0.3 s fit 8);
+on the vibrating tactical drive the released rotation went from 0.032 / 0.113 deg mean / max to 0.022 / 0.104
+(within 2 sigma 51 -> 73 %) and the drives without vibration kept theirs (0.0149 -> 0.0156, 0.0166 -> 0.0164,
+0.0083 -> 0.0080 deg). A MEMS gyro's white noise (2e-3 rad/s/sqrt(Hz), 0.03 deg over half a sweep) is as large
+as 0.02 deg of vibration: over the five MEMS calibration drives the 0.3 s fit with image poses from the scans
+gives 0.0276 deg mean rotation (max 0.107), the raw rates 0.0305 with the IMU between scans (max 0.090) and
+0.0348 with the scans; raw rates win on the two vibrating drives (0.044 -> 0.036, 0.038 -> 0.033 deg) and lose
+on the three steady ones (helmet 0.005 -> 0.020), so a MEMS IMU keeps the fit."""
+
+
+def imu_grade(gyro_noise_density: float) -> str:
+    """``"mems"`` for a gyro noisier than ``MEMS_GYRO_DENSITY`` rad/s/sqrt(Hz), else ``"tactical"``."""
+    return "mems" if gyro_noise_density > MEMS_GYRO_DENSITY else "tactical"
+
+
 def get_profile(name: str) -> SensorProfile:
     """A copy of a built-in profile, so callers may modify it freely."""
     from agloc.errors import ConfigError

@@ -183,9 +183,15 @@ CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for 
     ("cal-urbanloco-mems", "urbanloco", "mems", 1, 300.0, {}),
     ("cal-helmet-tactical", "helmet", "tactical", 2, 120.0, {}),
     ("cal-helmet-mems", "helmet", "mems", 3, 120.0, {}),
+    ("cal-urbannav-mems-vib", "urbannav", "mems", 4, 300.0, {"body_oscillation_deg": 0.3, "vibration_deg": 0.02}),
+    ("cal-urbannav-tactical-vib", "urbannav", "tactical", 5, 300.0,
+     {"body_oscillation_deg": 0.25, "vibration_deg": 0.015}),
+    ("cal-urbanloco-mems-vib", "urbanloco", "mems", 6, 300.0, {"body_oscillation_deg": 0.3, "vibration_deg": 0.015}),
 ]]
-"""The calibration set: the only drives a weight or noise model of the graph may be chosen on. Seeds 1-3, the
-bench's ALS offset and epoch change, no camera clock offset, the simulator's usual motion."""
+"""The calibration set: the only drives a weight or noise model of the graph may be chosen on. Seeds 1-6, the
+bench's ALS offset and epoch change, no camera clock offset; seeds 1-3 the simulator's usual motion, seeds 4-6
+with body sway and 8-20 Hz vibration (added to choose the deskewing's gyro fit per IMU grade,
+``agloc.profiles.IMU_GRADE_PROCESSING``; the graph's noise model was fitted on seeds 1-3)."""
 
 HOLDOUT: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for r in [
     ("urbannav-tactical-101", "urbannav", "tactical", 101, 350.0,

@@ -154,6 +154,50 @@ def test_gyro_rotation_between_samples_is_the_slerp_of_its_grid(drive: Drive) ->
     np.testing.assert_allclose(rot(np.array([rot.span]))[0], rot.end(), atol=1e-15)
 
 
+def test_raw_gyro_follows_vibration_that_the_fit_smooths_away() -> None:
+    """A sweep on a body vibrating at 15 Hz (0.02 deg): the raw rates (window 0) give its rotation to within
+    interpolation, a quadratic over 0.3 s misses most of the vibration: the sweep stays bent by it."""
+    from agloc.odometry import _gyro_rotation
+    from agloc.sensors import ImuData
+
+    f, amp = 15.0, np.radians(0.02)  # roll angle amp * sin(2 pi f t)
+    t = np.arange(0.0, 2.0, 1 / 400.0)
+    gyro = np.zeros((len(t), 3))
+    gyro[:, 0] = amp * 2 * np.pi * f * np.cos(2 * np.pi * f * t)
+    imu = ImuData(stamps=t, acc=np.zeros((len(t), 3)), gyro=gyro)
+    ts = np.linspace(0.0, 0.1, 21)
+    t0 = 0.7013
+    true_roll = amp * (np.sin(2 * np.pi * f * (t0 + ts)) - np.sin(2 * np.pi * f * t0))
+    errs = {}
+    for w in (0.0, 0.3):
+        rot = _gyro_rotation(imu, np.eye(3), t0, t0 + 0.1, fit_window_s=w)
+        assert rot is not None
+        roll = Rotation.from_matrix(rot(ts)).as_rotvec()[:, 0]
+        errs[w] = np.degrees(np.abs(roll - true_roll).max())
+    assert errs[0.0] < 0.002 < 0.02 < errs[0.3]
+
+
+def test_the_imu_grade_sets_the_gyro_fit_unless_the_city_does() -> None:
+    """A MEMS gyro (noisier than agloc.profiles.MEMS_GYRO_DENSITY) gets the 0.3 s fit, a tactical one the raw
+    rates (agloc.profiles.IMU_GRADE_PROCESSING); a value in the city file wins."""
+    import yaml
+
+    from agloc.config import city_from_dict
+    from agloc.profiles import IMU_GRADE_PROCESSING, MEMS_GYRO_DENSITY
+
+    doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "cities" / "sanfrancisco.yaml").read_text())
+    imu = doc.setdefault("sensors", {}).setdefault("imu", {})
+    imu["gyro_noise_density"] = 0.5 * MEMS_GYRO_DENSITY
+    assert city_from_dict(doc).processing.odometry.gyro_fit_window_s == 0.0 == OdometryParams().gyro_fit_window_s
+    imu["gyro_noise_density"] = 4 * MEMS_GYRO_DENSITY
+    want = IMU_GRADE_PROCESSING["mems"]["odometry"]["gyro_fit_window_s"]
+    cfg = city_from_dict(doc)
+    assert cfg.processing.odometry.gyro_fit_window_s == want > 0
+    assert cfg.processing.odometry.voxel_size_m == OdometryParams().voxel_size_m  # the rest of the section kept
+    doc.setdefault("processing", {}).setdefault("odometry", {})["gyro_fit_window_s"] = 0.1
+    assert city_from_dict(doc).processing.odometry.gyro_fit_window_s == 0.1
+
+
 # --------------------------------------------------------------------------------------------
 # run_odometry
 
