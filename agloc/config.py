@@ -578,7 +578,7 @@ class CityConfig(_Model):
         (``agloc.profiles.PLATFORM_PROCESSING``: a helmet's odometry and ALS weights differ from a
         vehicle's) and its IMU grade's (``IMU_GRADE_PROCESSING``: a MEMS gyro's deskewing fit); a value
         given in the file always wins, and ``agloc config show`` prints the result."""
-        update = {}
+        update: dict[str, _Model] = {}
         grade = IMU_GRADE_PROCESSING[imu_grade(self.sensors.imu.gyro_noise_density)]
         for table in (PLATFORM_PROCESSING.get(self.sensors.platform, {}), grade):
             for section, values in table.items():
