@@ -46,13 +46,14 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
-from typing import TYPE_CHECKING, Any, BinaryIO, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, BinaryIO, Protocol, Required, TypedDict, TypeVar
 from urllib.parse import unquote, urlsplit
 
 from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
 from agloc.errors import AglocError, DownloadError, SecurityError, TileError
 from agloc.io.digest import sha256_file
 from agloc.redact import redact
+from agloc.types import JsonObject
 from agloc.urls import check_local_path, check_url, open_regular_file, url_scheme
 
 if TYPE_CHECKING:
@@ -82,15 +83,53 @@ class _NotModifiedError(Exception):
     """The source still holds what the cache has (HTTP/S3 304, a local tile unchanged since its copy)."""
 
 
+@dataclass(frozen=True)
+class _SourceStamp:
+    """What a sha-less tile's source said of the bytes it served: the ETag and Last-Modified of
+    http(s) and S3, the (size, mtime_ns, inode) of a local file; and, once cached, the copy's sha256.
+    Kept beside the copy as ``<h>.source.json`` (:meth:`to_json`, None members left out)."""
+
+    etag: str | None = None
+    last_modified: str | None = None
+    file: tuple[int, int, int] | None = None
+    sha256: str | None = None
+
+    def to_json(self) -> JsonObject:
+        doc: JsonObject = {"etag": self.etag, "last_modified": self.last_modified,
+                           "file": list(self.file) if self.file is not None else None, "sha256": self.sha256}
+        return {k: v for k, v in doc.items() if v is not None}
+
+    @classmethod
+    def from_json(cls, doc: JsonObject) -> _SourceStamp:
+        """The stamp of a ``.source.json``; a member of the wrong type counts as absent (the source is
+        then asked without it, or the tile fetched again), since the file is only a cache."""
+        def text(key: str) -> str | None:
+            v = doc.get(key)
+            return v if isinstance(v, str) else None
+
+        f = doc.get("file")
+        ok = isinstance(f, list) and len(f) == 3 and all(isinstance(x, int) and not isinstance(x, bool) for x in f)
+        file = (int(f[0]), int(f[1]), int(f[2])) if ok and f is not None else None
+        return cls(text("etag"), text("last_modified"), file, text("sha256"))
+
+
 @dataclass
 class _Validators:
     """How a tile without a sha256 is recognised at its source: what a transfer learned of it
-    (``seen``: the ETag and Last-Modified of http(s) and S3, the size, mtime and inode of a local
-    file) and, for a cached copy, what it had then (``ask``: sent as If-None-Match/If-Modified-Since,
-    or compared with the local file's)."""
+    (``seen``) and, for a cached copy, what it had then (``ask``: sent as If-None-Match /
+    If-Modified-Since, or compared with the local file's)."""
 
-    ask: dict[str, Any] | None = None
-    seen: dict[str, Any] = field(default_factory=dict)
+    ask: _SourceStamp | None = None
+    seen: _SourceStamp = field(default_factory=_SourceStamp)
+
+
+class _GetObjectArgs(TypedDict, total=False):
+    """The keyword arguments of boto3's ``get_object`` a tile transfer sends."""
+
+    Bucket: Required[str]
+    Key: Required[str]
+    Range: str
+    IfNoneMatch: str
 
 
 class _Pace:
@@ -358,10 +397,10 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
     if offset:
         req.add_header("Range", f"bytes={offset}-")
     elif validators.ask:
-        if validators.ask.get("etag"):
-            req.add_header("If-None-Match", validators.ask["etag"])
-        if validators.ask.get("last_modified"):
-            req.add_header("If-Modified-Since", validators.ask["last_modified"])
+        if validators.ask.etag:
+            req.add_header("If-None-Match", validators.ask.etag)
+        if validators.ask.last_modified:
+            req.add_header("If-Modified-Since", validators.ask.last_modified)
     deadline = _HeaderDeadline(timeout_s)
     opener = urllib.request.build_opener(_SchemeRedirects(allowed), *deadline.handlers())
     try:
@@ -385,7 +424,8 @@ def _http_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, timeout_s: 
                                   "(a server trickling its headers)") from None
         raise _RetryableError(f"{type(exc).__name__}: {exc}") from None
     with resp:
-        validators.seen.update(etag=resp.headers.get("ETag"), last_modified=resp.headers.get("Last-Modified"))
+        validators.seen = replace(validators.seen, etag=resp.headers.get("ETag"),
+                                  last_modified=resp.headers.get("Last-Modified"))
         resumed = offset > 0 and resp.status == 206
         if offset and not resumed:
             out.seek(0)
@@ -417,10 +457,10 @@ def _file_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, pace: _Pace
         with open_regular_file(real) as fh:
             st = os.fstat(fh.fileno())
             size = st.st_size
-            identity = [st.st_size, st.st_mtime_ns, st.st_ino]
-            if validators.ask and validators.ask.get("file") == identity:
+            identity = (st.st_size, st.st_mtime_ns, st.st_ino)
+            if validators.ask and validators.ask.file == identity:
                 raise _NotModifiedError()
-            validators.seen["file"] = identity
+            validators.seen = replace(validators.seen, file=identity)
             if size > limit:
                 raise SecurityError(f"{src}: {size} bytes, more than the {limit} allowed per tile; refused")
             pace.size = size
@@ -457,11 +497,11 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
     deadline = _HeaderDeadline(timeout_s)  # as for http: each read has timeout_s, the headers too in all
     deadline.watch_s3(client)
     try:
-        kwargs: dict[str, Any] = {"Bucket": bucket, "Key": key}
+        kwargs: _GetObjectArgs = {"Bucket": bucket, "Key": key}
         if offset:
             kwargs["Range"] = f"bytes={offset}-"
-        elif validators.ask and validators.ask.get("etag"):
-            kwargs["IfNoneMatch"] = validators.ask["etag"]
+        elif validators.ask and validators.ask.etag:
+            kwargs["IfNoneMatch"] = validators.ask.etag
         with deadline:
             resp = client.get_object(**kwargs)
         if deadline.fired:  # the headers were complete just as the deadline cut the socket
@@ -487,7 +527,7 @@ def _s3_fetch(url: str, out: BinaryIO, offset: int, *, limit: int, endpoint_url:
                                   "(a server trickling its headers)") from None
         raise _RetryableError(f"{type(exc).__name__}: {redact(str(exc))}") from None
     body = resp["Body"]
-    validators.seen["etag"] = resp.get("ETag")
+    validators.seen = replace(validators.seen, etag=resp.get("ETag"))
     resumed = offset > 0 and "ContentRange" in resp
     if offset and not resumed:
         out.seek(0)
@@ -632,7 +672,7 @@ def _source_file(final: Path) -> Path:
     return final.with_name(final.name + ".source.json")
 
 
-def _read_source(final: Path) -> dict[str, Any] | None:
+def _read_source(final: Path) -> _SourceStamp | None:
     """What the cache knows of a sha-less tile's source (its validators and the copy's sha256), or None."""
     import json
 
@@ -642,16 +682,16 @@ def _read_source(final: Path) -> dict[str, Any] | None:
         doc = json.loads(f.read_text())
     except (OSError, ValueError):
         return None
-    return doc if isinstance(doc, dict) else None
+    return _SourceStamp.from_json(doc) if isinstance(doc, dict) else None
 
 
-def _write_source(final: Path, seen: dict[str, Any], sha256: str) -> None:
+def _write_source(final: Path, seen: _SourceStamp, sha256: str) -> None:
     import json
 
     f = _source_file(final)
     _refuse_symlink(f)
     tmp = f.with_name(f.name + ".tmp")
-    tmp.write_text(json.dumps({**{k: v for k, v in seen.items() if v is not None}, "sha256": sha256}))
+    tmp.write_text(json.dumps(replace(seen, sha256=sha256).to_json()))
     os.replace(tmp, f)
 
 
@@ -674,7 +714,7 @@ def _revalidated(url: str, final: Path, part: Path, limits: FetchLimits) -> Fetc
                     redact(url), exc)
         return FetchStats(url, final, True, 0, 0)
     got = sha256_file(part)
-    before = known.get("sha256") if known else sha256_file(final)
+    before = known.sha256 if known else sha256_file(final)
     if got == before:
         part.unlink()
         _write_source(final, validators.seen, got)
