@@ -26,8 +26,6 @@ summary): the warm-up of chunk k's local map.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -161,7 +159,7 @@ def join_chunks(parts: list[OdometryResult]) -> tuple[OdometryResult, list[Junct
         sc_t += list(q_t[after])
         sc_T += list(T_align[None] @ q_T[after])
 
-    stats: dict[str, Any] = {"chunks": len(parts), "keyframes": len(kf_t)}
+    stats: dict[str, int] = {"chunks": len(parts), "keyframes": len(kf_t)}
     scans = Trajectory(np.asarray(sc_t), np.asarray(sc_T).reshape(-1, 4, 4), "lidar") if sc_t else None
     joined = OdometryResult(Trajectory(np.asarray(kf_t), np.asarray(kf_T).reshape(-1, 4, 4), "lidar"), edges,
                             clouds, stats, scans)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 from urllib.parse import SplitResult, urlsplit, urlunsplit
 
@@ -122,7 +122,7 @@ def run_name(template: str) -> Callable[..., str]:
     signature has that keyword; a plain template string would put a presigned URL's signature into
     ``task_run.name``, the console and the server's event rows.
     """
-    def name(parameters: dict[str, Any]) -> str:
+    def name(parameters: Mapping[str, object]) -> str:
         return redact(template.format(**{k: redact_value(v) for k, v in parameters.items()}))
 
     name.__name__ = name.__qualname__ = f"run_name({template!r})"

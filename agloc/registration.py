@@ -27,7 +27,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -38,6 +38,7 @@ from agloc.config import RegistrationParams
 from agloc.errors import RegistrationError
 from agloc.io.atomic import write_bytes_atomic
 from agloc.records import RegistrationRecord
+from agloc.types import JsonObject
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,14 @@ TANGENT_NAMES = ("rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z")
 
 # --------------------------------------------------------------------------------------------
 # Target
+
+
+class _TargetState(TypedDict):
+    """What an :class:`AlsTarget` pickles (for a process pool or a Dask worker): its inputs, not its
+    KD-trees, which are rebuilt on load. ``params``: ``RegistrationParams.model_dump()``."""
+
+    features: AlsFeatures
+    params: JsonObject
 
 
 class AlsTarget:
@@ -82,10 +91,10 @@ class AlsTarget:
         self.ground_z = g[:, 2]
         self.ground_tree = cKDTree(g[:, :2], balanced_tree=False, compact_nodes=False) if len(g) else None
 
-    def __getstate__(self) -> dict[str, Any]:
+    def __getstate__(self) -> _TargetState:
         return {"features": self.features, "params": self.params.model_dump()}
 
-    def __setstate__(self, state: dict[str, Any]) -> None:
+    def __setstate__(self, state: _TargetState) -> None:
         self.__init__(state["features"], RegistrationParams(**state["params"]))  # type: ignore[misc]
 
 

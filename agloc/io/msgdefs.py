@@ -6,7 +6,10 @@ decode (and our simulator write) them without the vendor packages installed.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rosbags.interfaces.typing import Typesdict
 
 # NovAtel SPAN INSPVAX as the UrbanNav recordings' driver publishes it (angles in degrees,
 # velocities in m/s, heights in metres, standard deviations 1-sigma).
@@ -60,11 +63,11 @@ INSPVAX_TYPE = "novatel_msgs/msg/INSPVAX"
 LIVOX_TYPES = ("livox_ros_driver2", "livox_ros_driver")
 
 
-def custom_types() -> dict[str, Any]:
+def custom_types() -> Typesdict:
     """All extra types, parsed, ready for ``Typestore.register``."""
     from rosbags.typesys import get_types_from_msg
 
-    types: dict[str, Any] = {}
+    types: Typesdict = {}
     types.update(get_types_from_msg(INSPVAX_MSG, INSPVAX_TYPE))
     for pkg in LIVOX_TYPES:
         types.update(get_types_from_msg(LIVOX_CUSTOM_POINT_MSG, f"{pkg}/msg/CustomPoint"))
