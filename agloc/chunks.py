@@ -26,6 +26,7 @@ summary): the warm-up of chunk k's local map.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 

@@ -34,7 +34,6 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -123,6 +122,24 @@ def _params(cities: Sequence[CityConfig]) -> SplitParams:
     return first
 
 
+@dataclass
+class _SplitLists:
+    """One split's queries and database as :func:`write_splits` gathers them over the cities.
+
+    q_pos, d_pos: (N_i, 3) float64 arrays, metres, city ENU frame (camera centres, map items), one a
+    sequence or city; q_t: (N_i,) float64 image stamps, seconds; q_reg: each query's region name;
+    per_sequence: ``city/sequence`` -> its query and image counts (splits.json's ``per_sequence``)."""
+
+    q_keys: list[str] = field(default_factory=list)
+    q_pos: list[np.ndarray] = field(default_factory=list)
+    q_t: list[np.ndarray] = field(default_factory=list)
+    q_reg: list[str] = field(default_factory=list)
+    d_keys: list[str] = field(default_factory=list)
+    d_pos: list[np.ndarray] = field(default_factory=list)
+    per_sequence: dict[str, dict[str, int]] = field(default_factory=dict)
+    images: list[str] = field(default_factory=list)
+
+
 def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> JsonObject:
     """Write ``splits/`` for the packaged sequences and city maps of ``cities``; returns splits.json.
 
@@ -137,9 +154,7 @@ def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> JsonObject:
     if not cities:
         raise ReleaseError(f"{root}: write_splits needs at least one city")
     params = _params(cities)
-    per_split: dict[str, dict[str, Any]] = {s: {"q_keys": [], "q_pos": [], "q_t": [], "q_reg": [], "d_keys": [],
-                                                "d_pos": [], "per_sequence": {}, "images": []}
-                                            for s in SPLITS}
+    per_split = {s: _SplitLists() for s in SPLITS}
     counts: JsonObject = {}
     for city in cities:
         sp = city.processing.splits
@@ -185,21 +200,21 @@ def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> JsonObject:
         for sname in SPLITS:
             out = per_split[sname]
             db = np.ones(len(mk), bool) if sname in HELD_OUT else (m_split == "train")
-            out["d_keys"] += [k for k, m in zip(mk, db, strict=True) if m]
-            out["d_pos"].append(mp[db])
+            out.d_keys += [k for k, m in zip(mk, db, strict=True) if m]
+            out.d_pos.append(mp[db])
             spacing = sp.train_query_spacing_m if sname == "train" else sp.query_spacing_m
             for name, cam, stamps, names, split, region in images:
                 idx = np.nonzero(split == sname)[0]
                 if idx.size == 0:
                     continue
-                out["images"] += [rf.item_key(city.name, name, names[i]) for i in idx]
+                out.images += [rf.item_key(city.name, name, names[i]) for i in idx]
                 q = idx[_spaced(cam[idx], spacing)]
                 keys = [rf.item_key(city.name, name, names[i]) for i in q]
-                out["q_keys"] += keys
-                out["q_pos"].append(cam[q])
-                out["q_t"].append(stamps[q])
-                out["q_reg"] += [str(region[i]) for i in q]
-                out["per_sequence"][f"{city.name}/{name}"] = {"queries": len(q), "images": int(idx.size)}
+                out.q_keys += keys
+                out.q_pos.append(cam[q])
+                out.q_t.append(stamps[q])
+                out.q_reg += [str(region[i]) for i in q]
+                out.per_sequence[f"{city.name}/{name}"] = {"queries": len(q), "images": int(idx.size)}
     doc: JsonObject = {"format": "agloc-splits-2", "rule": RULE, "query_spacing_m": params.query_spacing_m,
                            "train_query_spacing_m": params.train_query_spacing_m,
                            "positive_radius_m": params.positive_radius_m,
@@ -220,30 +235,30 @@ def write_splits(release_dir: Path, cities: Sequence[CityConfig]) -> JsonObject:
             shutil.rmtree(sroot / stale)
     for sname in SPLITS:
         out = per_split[sname]
-        if not out["q_keys"]:
+        if not out.q_keys:
             continue
-        Q = np.vstack(out["q_pos"]).reshape(-1, 3)
-        D = np.vstack(out["d_pos"]).reshape(-1, 3)
-        hits = positives_within(out["q_keys"], Q, np.concatenate(out["q_t"]), out["d_keys"], D,
+        Q = np.vstack(out.q_pos).reshape(-1, 3)
+        D = np.vstack(out.d_pos).reshape(-1, 3)
+        hits = positives_within(out.q_keys, Q, np.concatenate(out.q_t), out.d_keys, D,
                                 np.full(len(D), np.nan), params.positive_radius_m, 0.0)
         sdir = sroot / sname
-        rf.write_keyed_positions(sdir / "queries.txt", out["q_keys"], Q)
-        rf.write_keyed_positions(sdir / "database.txt", out["d_keys"], D)
+        rf.write_keyed_positions(sdir / "queries.txt", out.q_keys, Q)
+        rf.write_keyed_positions(sdir / "database.txt", out.d_keys, D)
         rf.write_key_lists(sdir / "positives.txt",
-                           [(k, [out["d_keys"][h] for h in hs]) for k, hs in zip(out["q_keys"], hits, strict=True)])
-        rf.write_key_lists(sdir / "images.txt", [(k, []) for k in out["images"]])
-        rf.write_keyed_names(sdir / "regions.txt", out["q_keys"], out["q_reg"])
+                           [(k, [out.d_keys[h] for h in hs]) for k, hs in zip(out.q_keys, hits, strict=True)])
+        rf.write_key_lists(sdir / "images.txt", [(k, []) for k in out.images])
+        rf.write_keyed_names(sdir / "regions.txt", out.q_keys, out.q_reg)
         n_pos = np.array([len(h) for h in hits])
-        per_city_db = {c: sum(1 for k in out["d_keys"] if k.split("/", 1)[0] == c) for c in counts}
-        cand = np.array([per_city_db[k.split("/", 1)[0]] for k in out["q_keys"]])
+        per_city_db = {c: sum(1 for k in out.d_keys if k.split("/", 1)[0] == c) for c in counts}
+        cand = np.array([per_city_db[k.split("/", 1)[0]] for k in out.q_keys])
         ans = n_pos > 0
         chance = {f"recall@{k}": float(chance_recall(n_pos[ans], cand[ans], k).mean()) if ans.any() else float("nan")
                   for k in KS}
         regions: dict[str, int] = {}
-        for r in out["q_reg"]:
+        for r in out.q_reg:
             regions[r] = regions.get(r, 0) + 1
-        doc["splits"][sname] = {"sequences": sorted(out["per_sequence"]), "queries": len(out["q_keys"]),
-                                "database": len(out["d_keys"]), "per_sequence": out["per_sequence"],
+        doc["splits"][sname] = {"sequences": sorted(out.per_sequence), "queries": len(out.q_keys),
+                                "database": len(out.d_keys), "per_sequence": out.per_sequence,
                                 "queries_per_region": regions, "queries_without_positive": int((~ans).sum()),
                                 "positives_per_query": {"mean": float(n_pos[ans].mean()) if ans.any() else 0.0,
                                                         "median": float(np.median(n_pos[ans])) if ans.any() else 0.0},
