@@ -26,7 +26,7 @@ ALS_POINT_COLUMNS: dict[str, tuple[str, int]] = {
 
 
 def features_job(als_index: str, features_index: str, spacing_m: float, ground_classes: tuple[int, ...],
-                 params_json: str) -> dict[str, int]:
+                 building_classes: tuple[int, ...], params_json: str) -> dict[str, int]:
     """ALS features of the corridor's cell store, region by region (``extract_als_features_streaming``:
     memory bounded by one region and its margin), into the features' cell store; the feature counts."""
     from agloc.als_cells import CellStore
@@ -47,7 +47,8 @@ def features_job(als_index: str, features_index: str, spacing_m: float, ground_c
     counts = {"feature_points": 0, "facade_points": 0, "roof_points": 0}
     with feature_store_writer(Path(features_index).parent, c, spacing_m) as out:
         for part in extract_als_features_streaming(read_region, bounds, spacing_m=spacing_m,
-                                                   ground_classes=ground_classes, params=params, workers=1):
+                                                   ground_classes=ground_classes, building_classes=building_classes,
+                                                   params=params, workers=1):
             out.add(part.columns())
             n = part.counts()
             counts["feature_points"] += len(part)
@@ -56,7 +57,7 @@ def features_job(als_index: str, features_index: str, spacing_m: float, ground_c
     return counts
 
 
-def features_in_process(job: tuple[str, str, float, tuple[int, ...], str]) -> dict[str, int]:
+def features_in_process(job: tuple[str, str, float, tuple[int, ...], tuple[int, ...], str]) -> dict[str, int]:
     """:func:`features_job` in a spawned process. The build runs the ALS features while the LiDAR
     odometry runs; Open3D and small_gicp hold the GIL for their whole calls, so in threads of one
     process the two stages would mostly take turns (1 km: 60 s for both in one process). Where no

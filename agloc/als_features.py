@@ -1,18 +1,27 @@
 """ALS registration features: ground, building roofs and completed façades (paper section 4.2).
 
 Airborne LiDAR sees roofs and ground well but walls hardly at all, while a street-level scanner
-sees mostly walls. To give the aerial-ground registration something to hold on to, the roofs'
-outlines are projected down to the ground to complete the missing façades:
+sees mostly walls. To give the aerial-ground registration something to hold on to, the buildings'
+outer walls are completed from their outlines:
 
 1. ground = points whose LAS class is a ground class;
-2. non-ground points are grouped into supervoxels (voxel-seeded clusters), merged across adjacent
-   voxels when their normals agree and their centroids lie on each other's planes;
-3. a merged segment is a roof plane where planarity > 0.5 and verticality < 0.3 (eigenvalue
-   features, :mod:`agloc.features`); adjacent roof planes form one roof;
-4. each roof's outline (convex hull as in the paper, or a concave hull) is pushed outward by the
-   expected gap between the outermost roof points and the true wall (half the point spacing, on a
-   jittered grid), and sampled as vertical façade points from the roof edge down to the ALS ground
-   height near it. Façade points carry their own weight for the registration.
+2. roofs: where the region has a LAS building class, the building points that are planar
+   (planarity > ``roof_min_planarity``) and not wall returns (verticality below
+   ``building_wall_verticality``: steep pitched roofs are roofs). Without one, non-ground points
+   are grouped into supervoxels merged across adjacent voxels when their normals agree and their
+   centroids lie on each other's planes, and a segment with planarity > 0.5 and verticality < 0.3
+   (eigenvalue features, :mod:`agloc.features`) is a roof plane;
+3. the buildings (the class, or the roofs found) are rasterised in plan (cells of two spacings, the
+   highest roof point of each) and split into roof units where the height jumps by more than
+   ``facade_min_height_m``: a terrace of equal houses is one unit, a taller neighbour another;
+4. each unit's footprint is the alpha shape of its points (courtyards are holes), simplified and
+   regularised: its edges are fitted to the outermost points along them and meet where the fitted
+   lines cross, so corners stay square;
+5. each outline is sampled every ``facade_step_m``, and what it faces, probed just outside, decides
+   the wall: ALS data and no building (a street, a yard) a wall from the roof edge down to the ground;
+   a lower roof, a wall down to that roof; the same or a higher roof (a boundary inside a block) or no
+   data at all (the edge of the tile, of a streaming region's window, of the corridor) no wall.
+   Façade points carry their own weight for the registration.
 
 Everything is in the city ENU frame. ``extract_als_features_streaming`` processes a large area in
 square regions with a margin so memory stays bounded (two regions at a time, in threads), and in each
@@ -265,90 +274,348 @@ def _roofs(points: np.ndarray, planarity: np.ndarray, normals: np.ndarray, spaci
     return roof_id
 
 
-def _outline(xy: np.ndarray, params: RegistrationParams, offset: float):  # type: ignore[no-untyped-def]
-    """Roof outline polygon pushed outward by ``offset`` metres (shapely Polygon)."""
+_PLAN_CELL_SPACINGS = 2.0
+"""Plan cell of the façade raster, in ALS spacings: about four points a cell, so a roof has no empty
+cell and the outline's staircase is no coarser than it must be."""
+
+_ALPHA_SPACINGS = 3.0
+"""Longest triangle edge of a footprint's alpha shape, in ALS spacings: bridges the gaps between the
+scan lines of a roof, not a passage between two buildings."""
+
+_MAX_EAVE_M = 0.6
+"""Wall returns more than this inside a roof's edge are not its wall (a wall stands under the eaves)."""
+
+_PROBE_CELLS = 1.5
+"""How far outside an outline (in plan cells) the façade probes what its wall faces: past the
+outline's cell and its quantisation, not yet into the building across a narrow street."""
+
+
+@dataclass
+class _PlanRaster:
+    """A plan grid over one region's points, anchored on multiples of the cell in the ENU frame (so
+    overlapping streaming regions rasterise alike).
+
+    top: (nx, ny) float64, highest building point of each cell, metres ENU z; NaN where no building.
+    unit: (nx, ny) int64, roof unit of each building cell (cells joined where the height changes by
+        less than ``facade_min_height_m``), -1 elsewhere.
+    data: (nx, ny) bool, the cell holds any ALS point (any class): outside the survey, the tile, the
+        region's window or the corridor it is False.
+    """
+
+    x0: float
+    y0: float
+    cell: float
+    top: np.ndarray
+    unit: np.ndarray
+    data: np.ndarray
+
+    def index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cell indices (ix, iy) of plan points (M, 2) and whether each lies on the grid."""
+        ix = np.floor((xy[:, 0] - self.x0) / self.cell).astype(np.int64)
+        iy = np.floor((xy[:, 1] - self.y0) / self.cell).astype(np.int64)
+        on = (ix >= 0) & (iy >= 0) & (ix < self.top.shape[0]) & (iy < self.top.shape[1])
+        return np.where(on, ix, 0), np.where(on, iy, 0), on
+
+
+def _plan_raster(roof: np.ndarray, all_xy: np.ndarray, cell: float, jump: float) -> _PlanRaster:
+    """The façade raster of a region: roof points roof (R, 3) (building points that are not wall
+    returns, which would make a wall's foot a unit of its own) and every point's plan position all_xy
+    (N, 2), ENU metres; ``jump``: the height step that separates two roof units, m."""
+    from scipy import ndimage
+
+    lo = np.floor(all_xy.min(axis=0) / cell) * cell
+    shape = tuple(int(v) for v in np.floor((all_xy.max(axis=0) - lo) / cell).astype(np.int64) + 1)
+    r = _PlanRaster(float(lo[0]), float(lo[1]), cell, np.full(shape, -np.inf), np.full(shape, -1, np.int64),
+                    np.zeros(shape, bool))
+    ix, iy, _ = r.index(all_xy)
+    r.data[ix, iy] = True
+    # a cell the points happened to miss is closed; a cell on the data's edge, only partly covered, is
+    # not data (what lies past it is unknown)
+    square = np.ones((3, 3), bool)
+    r.data = ndimage.binary_erosion(ndimage.binary_closing(r.data, structure=square) | r.data, structure=square,
+                                    border_value=0)
+    bx, by, _ = r.index(roof[:, :2])
+    np.maximum.at(r.top, (bx, by), roof[:, 2])
+    has = np.isfinite(r.top)
+    # a cell the points happened to miss inside a roof (gaps under two cells wide) is still roof:
+    # closing fills it, with its neighbours' height
+    closed = ndimage.binary_closing(has, structure=square) | has
+    filled = closed & ~has
+    r.top[filled] = ndimage.maximum_filter(r.top, size=3)[filled]
+    r.top[~closed] = np.nan
+    # roof units: 4-neighbour building cells whose heights differ by less than a wall worth completing
+    code = np.full(shape, -1, np.int64)
+    code[closed] = np.arange(int(closed.sum()))
+    pairs = []
+    for sa, sb in (((slice(1, None), slice(None)), (slice(None, -1), slice(None))),
+                   ((slice(None), slice(1, None)), (slice(None), slice(None, -1)))):
+        a, b = code[sa], code[sb]
+        ok = (a >= 0) & (b >= 0) & (np.abs(r.top[sa] - r.top[sb]) < jump)
+        pairs.append(np.c_[a[ok], b[ok]])
+    r.unit[closed] = _components(np.concatenate(pairs), int(closed.sum()))
+    return r
+
+
+def _unit_polygons(xy: np.ndarray, max_edge: float, min_area: float) -> list:  # type: ignore[type-arg]
+    """A roof unit's footprint from its points xy (P, 2), ENU metres, as shapely Polygons oriented with
+    the building on the left of every ring; parts smaller than ``min_area`` m^2 are dropped.
+
+    The footprint is the union of the points' Delaunay triangles with no edge longer than
+    ``max_edge`` (an alpha shape): its boundary runs through the outermost points, in any direction,
+    and a courtyard is a hole. A union of a triangulation's triangles is a coverage, so GEOS's
+    coverage union applies.
+    """
     import shapely
-    from shapely.geometry import MultiPoint
+    from scipy.spatial import Delaunay, QhullError
+    from shapely.geometry.polygon import orient
 
-    mp = MultiPoint(xy)
-    hull = mp.convex_hull
-    if params.hull in ("concave", "auto") and hull.geom_type == "Polygon":
-        concave = shapely.concave_hull(mp, ratio=params.concave_ratio)
-        # a convex roof keeps its convex hull (straight walls through the outermost points); an L or
-        # a courtyard shape, whose convex hull would invent walls, takes the concave one
-        if params.hull == "concave" or concave.area < params.auto_convexity * hull.area:
-            hull = concave
-    if hull.geom_type != "Polygon" or hull.area <= 0:
+    if len(xy) < 3:
+        return []
+    try:
+        tri = Delaunay(xy).simplices
+    except QhullError:  # all points on a line
+        return []
+    P = xy[tri]
+    e = P - np.roll(P, 1, axis=1)
+    longest = np.sqrt((e**2).sum(axis=2)).max(axis=1)
+    area = 0.5 * np.abs(e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0])
+    P = P[(longest < max_edge) & (area > 1e-9)]
+    if len(P) == 0:
+        return []
+    geom = shapely.coverage_union_all(shapely.polygons(np.concatenate([P, P[:, :1]], axis=1)))
+    parts = list(geom.geoms) if geom.geom_type == "MultiPolygon" else [geom]
+    return [orient(p, sign=1.0) for p in parts
+            if p.geom_type == "Polygon" and shapely.area(shapely.polygons(p.exterior)) >= min_area]
+
+
+def _line(t: np.ndarray, o: np.ndarray) -> tuple[float, float]:
+    """Least-squares line o = off + slope * t through (M,) samples: (slope, off); flat if t is constant."""
+    tm, om = float(t.mean()), float(o.mean())
+    var = float(((t - tm) ** 2).sum())
+    slope = float(((t - tm) * (o - om)).sum()) / var if var > 0 else 0.0
+    return slope, om - slope * tm
+
+
+def _wall_line(t: np.ndarray, o: np.ndarray, bins: np.ndarray, min_bins: float,
+               spacing: float) -> tuple[float, float] | None:
+    """(slope, offset) of the line through an edge's wall returns ((M,) along-edge t, outward o, bin),
+    or None where they fill fewer than ``min_bins`` bins: the mean of each bin, fitted, the bins off
+    it by more than three robust sigmas (another wall's returns) dropped and the rest fitted again."""
+    if len(t) == 0:
         return None
-    poly = hull.buffer(offset, join_style="mitre", mitre_limit=3.0)
-    if poly.geom_type == "MultiPolygon":
-        poly = max(poly.geoms, key=lambda p: p.area)
-    return poly
+    ub, inv = np.unique(bins, return_inverse=True)
+    if len(ub) < min_bins:
+        return None
+    cnt = np.bincount(inv).astype(np.float64)
+    tb, ob = np.bincount(inv, t) / cnt, np.bincount(inv, o) / cnt
+    slope, off = _line(tb, ob)
+    res = ob - (off + slope * tb)
+    sigma = 1.4826 * float(np.median(np.abs(res)))
+    if sigma > 0.3 * spacing:
+        return None  # steep points scattered over the roof (two levels, a railing, a tree), not one wall
+    keep = np.abs(res) <= max(3.0 * sigma, 0.2 * spacing)
+    if np.count_nonzero(keep) >= 3:
+        slope, off = _line(tb[keep], ob[keep])
+    return slope, off
 
 
-def _facades(roof_pts: np.ndarray, roof_id: np.ndarray, ground_pts: np.ndarray, spacing: float,
+def _edge_line(t: np.ndarray, o: np.ndarray, bins: np.ndarray, cell: float) -> tuple[float, float] | None:
+    """(slope, offset) of an edge the ALS saw no wall of, from its outermost points ((M,) along-edge t,
+    outward o, bin): the outermost point of each bin, a line through them (the bins far inside it, gaps
+    in the roof, left out), moved out to the 90th percentile of their offsets (the outermost returns lie
+    just inside the edge); None with fewer than three bins."""
+    order = np.lexsort((-o, bins))
+    first = order[np.r_[True, bins[order][1:] != bins[order][:-1]]] if len(order) else order
+    if len(first) < 3:
+        return None
+    tb, ob = t[first], o[first]
+    slope, off = _line(tb, ob)
+    res = ob - (off + slope * tb)
+    keep = res > -0.5 * cell
+    if np.count_nonzero(keep) >= 3:
+        slope, off = _line(tb[keep], ob[keep])
+        res = ob[keep] - (off + slope * tb[keep])
+    return slope, off + float(np.percentile(res, 90))
+
+
+def _regularised_ring(ring: np.ndarray, pts_xy: np.ndarray, is_wall: np.ndarray, tree: cKDTree, cell: float,
+                      spacing: float) -> np.ndarray:
+    """A footprint ring (V+1, 2), closed, building on its left, moved onto the building's walls.
+
+    The ring runs through outermost points, ragged at the point spacing; it is simplified to its edges
+    (Douglas-Peucker at 3/4 of a plan cell). Each edge long enough to hold three bins of two spacings
+    is fitted to the building points along it (pts_xy (P, 2), ENU metres, in ``tree``; is_wall (P,)
+    marks the wall returns): to the roof's edge (:func:`_edge_line`), and then, where the ALS saw the
+    wall (returns along a line within ``_MAX_EAVE_M`` inside that edge, :func:`_wall_line`), to the
+    wall, which is what a street-level scanner sees. Consecutive edges meet where their lines
+    intersect, so corners stay square instead of being cut; nearly parallel ones (a jog) or an
+    intersection far from the vertex keep the vertex on the lines. Returns the closed ring (V'+1, 2).
+    """
+    from shapely.geometry import LinearRing
+
+    simple = np.asarray(LinearRing(ring).simplify(0.75 * cell, preserve_topology=False).coords)
+    if len(simple) < 4:
+        return simple
+    v = simple[:-1]
+    nv = len(v)
+    b = np.roll(v, -1, axis=0)
+    e = b - v
+    length = np.hypot(e[:, 0], e[:, 1])
+    u = e / np.maximum(length, 1e-12)[:, None]
+    n = np.c_[u[:, 1], -u[:, 0]]  # outward: the building is on the left
+    c = v.copy()  # an edge too short to fit stays where the footprint put it
+    d = u.copy()
+    w = 2.0 * spacing
+    near = tree.query_ball_point(0.5 * (v + b), 0.5 * length + 1.5 * cell)
+    for k in range(nv):
+        if length[k] < 3 * w or len(near[k]) < 3:
+            continue
+        rel = pts_xy[near[k]] - v[k]
+        t = rel @ u[k]
+        o = rel @ n[k]
+        s = (t > 0.5 * cell) & (t < length[k] - 0.5 * cell) & (o > -1.5 * cell) & (o < cell)
+        t, o, on_wall = t[s], o[s], is_wall[near[k]][s]
+        bins = np.floor(t / w).astype(np.int64)
+        fit = _edge_line(t, o, bins, cell)
+        if fit is None:
+            continue
+        slope, off = fit
+        # where the ALS saw the wall, its returns are the wall itself, under the eaves too
+        below = o - (off + slope * t)
+        under = on_wall & (below > -_MAX_EAVE_M) & (below < spacing)
+        wall = _wall_line(t[under], o[under], bins[under], max(3.0, 0.3 * length[k] / w), spacing)
+        if wall is not None:
+            slope, off = wall
+        c[k] = v[k] + off * n[k]
+        dk = u[k] + slope * n[k]
+        d[k] = dk / np.hypot(dk[0], dk[1])
+    out = np.empty_like(v)
+    for k in range(nv):
+        j = k - 1  # edge j ends where edge k starts, at v[k]
+        cross = d[j, 0] * d[k, 1] - d[j, 1] * d[k, 0]
+        pj = c[j] + ((v[k] - c[j]) @ d[j]) * d[j]
+        pk = c[k] + ((v[k] - c[k]) @ d[k]) * d[k]
+        p = 0.5 * (pj + pk)
+        if abs(cross) > np.sin(np.deg2rad(20.0)):
+            s_ = ((c[k] - c[j])[0] * d[k, 1] - (c[k] - c[j])[1] * d[k, 0]) / cross
+            q = c[j] + s_ * d[j]
+            if np.hypot(*(q - v[k])) < 3.0 * cell:
+                p = q
+        out[k] = p
+    return np.r_[out, out[:1]]
+
+
+def _facades(bld: np.ndarray, tops: np.ndarray, ground_pts: np.ndarray, all_xy: np.ndarray, spacing: float,
              params: RegistrationParams, core: Bounds | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Completed façade points (F, 3) and outward normals (F, 3) for every roof.
+    """Completed façade points (F, 3) and outward normals (F, 3) on the walls of a region's buildings.
 
-    core: (xmin, ymin, xmax, ymax) ENU; when given, roofs whose outline cannot reach it are skipped
+    bld: (B, 3) building points (the LAS building class, or the roof points of a tile without one),
+    ENU metres; tops: (B,) bool, those that give a wall's top (not wall returns). ground_pts: (G, 3)
+    ground points; all_xy: (N, 2) plan positions of every ALS point of the region (where there is data).
+    Each roof unit's outline (:func:`_plan_raster`, :func:`_regularised_ring`) is sampled every
+    ``facade_step_m``; what the wall faces, probed just outside it, decides the wall: ALS data and no
+    building there (a street, a yard) gives a wall down to the ground; a lower roof, a wall down to that
+    roof; the same or a higher roof (a boundary inside a block), or no data at all (the edge of the tile,
+    the region's window or the corridor), no wall.
+    core: (xmin, ymin, xmax, ymax) ENU; when given, units whose outline cannot reach it are skipped
     (a streaming region keeps only its core's points).
     """
-    if len(roof_pts) == 0 or len(ground_pts) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
+    from scipy import ndimage
+
+    empty = np.zeros((0, 3)), np.zeros((0, 3))
+    if len(bld) == 0 or len(ground_pts) == 0:
+        return empty
+    cell = _PLAN_CELL_SPACINGS * spacing
+    r = _plan_raster(bld[tops], all_xy, cell, params.facade_min_height_m)
+    if not (r.unit >= 0).any():
+        return empty
     gtree = cKDTree(ground_pts[:, :2])
     step_h = params.facade_step_m if params.facade_step_m > 0 else spacing
     step_v = step_h
     offset = params.facade_offset_factor * spacing
+    probe = _PROBE_CELLS * cell
+    min_area = params.roof_min_area_m2
+    # footprints and edge fits use the points of cells within two cells of another unit or of no building
+    edge_cell = (ndimage.maximum_filter(r.unit, size=5, mode="constant", cval=-1)
+                 != ndimage.minimum_filter(r.unit, size=5, mode="constant", cval=-1))
+    unit_cells = np.bincount(r.unit[r.unit >= 0])
+    bx, by, _ = r.index(bld[:, :2])
+    p_unit = r.unit[bx, by]
+    p_edge = edge_cell[bx, by]
+    sel = np.nonzero(p_unit >= 0)[0]
+    p_order = sel[np.argsort(p_unit[sel], kind="stable")]
+    p_units, p_start = np.unique(p_unit[p_order], return_index=True)
+    p_end = np.r_[p_start[1:], len(p_order)]
+    reach = offset + cell + spacing  # how far outside its points a unit's façade can lie
     out_p, out_n = [], []
-    # one sort by roof id instead of a mask over all roof points per roof
-    sel = np.nonzero(roof_id >= 0)[0]
-    order = sel[np.argsort(roof_id[sel], kind="stable")]
-    _, starts = np.unique(roof_id[order], return_index=True)
-    ends = np.r_[starts[1:], len(order)]
-    for a, b in zip(starts, ends, strict=True):
-        pts = roof_pts[order[a:b]]
+    for unit, a, b in zip(p_units, p_start, p_end, strict=True):
+        ids = p_order[a:b]
+        top_pts = bld[ids[tops[ids]]]
+        if len(top_pts) < 4 or unit_cells[unit] * cell * cell < min_area:
+            continue
         if core is not None:
-            lo, hi = pts[:, :2].min(axis=0) - offset - spacing, pts[:, :2].max(axis=0) + offset + spacing
+            lo, hi = bld[ids, :2].min(axis=0) - reach, bld[ids, :2].max(axis=0) + reach
             if hi[0] < core[0] or hi[1] < core[1] or lo[0] >= core[2] or lo[1] >= core[3]:
                 continue
-        poly = _outline(pts[:, :2], params, offset)
-        if poly is None:
+        edge_ids = ids[p_edge[ids]]
+        edge_xy = bld[edge_ids, :2]
+        polygons = _unit_polygons(edge_xy, _ALPHA_SPACINGS * spacing, min_area)
+        if not polygons:
             continue
-        ring = np.asarray(poly.exterior.coords)
-        # counter-clockwise ring: the outward normal of edge (dx, dy) is (dy, -dx)
-        if poly.exterior.is_ccw is False:
-            ring = ring[::-1]
-        e = ring[1:] - ring[:-1]
-        length = np.hypot(e[:, 0], e[:, 1])
-        keep = length > 1e-6
-        a0, e, length = ring[:-1][keep], e[keep], length[keep]
-        if len(e) == 0:
-            continue
-        m = np.maximum(1, np.ceil(length / step_h).astype(np.int64))
-        edge = np.repeat(np.arange(len(e)), m)
-        s = (np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m) + 0.5) / m[edge]
-        xy = a0[edge] + s[:, None] * e[edge]
-        nrm = np.c_[e[:, 1], -e[:, 0], np.zeros(len(e))] / length[:, None]
-        # the wall top: the roof height just inside the edge; the foot: the ALS ground near it
-        kr = min(4, len(pts))
-        _, ri = cKDTree(pts[:, :2]).query(xy, k=kr)
-        top = np.median(pts[np.asarray(ri).reshape(len(xy), kr), 2], axis=1)
-        kg = min(8, len(ground_pts))
-        _, gi = gtree.query(xy, k=kg)
-        foot = np.median(ground_pts[np.asarray(gi).reshape(len(xy), kg), 2], axis=1)
-        h = top - foot - 0.5 * spacing
-        ok = h >= params.facade_min_height_m
-        xy, top, foot, edge, h = xy[ok], top[ok], foot[ok], edge[ok], h[ok]
-        nz = (h // step_v).astype(np.int64) + 1
-        col = np.repeat(np.arange(len(xy)), nz)
-        level = np.arange(int(nz.sum())) - np.repeat(np.cumsum(nz) - nz, nz)
-        z = foot[col] + (level + 0.5) * step_v
-        inside = (z < top[col] - 0.5 * spacing) & (z < foot[col] + params.facade_max_height_m)
-        out_p.append(np.c_[xy[col[inside]], z[inside]])
-        out_n.append(nrm[edge[col[inside]]])
+        ttree, etree = cKDTree(top_pts[:, :2]), cKDTree(edge_xy)
+        for poly in polygons:
+            for ring_geom in (poly.exterior, *poly.interiors):
+                ring = _regularised_ring(np.asarray(ring_geom.coords), edge_xy, ~tops[edge_ids], etree, cell,
+                                         spacing)
+                fp, fn = _wall_samples(ring, int(unit), r, ttree, top_pts, gtree, ground_pts, spacing,
+                                       step_h, step_v, offset, probe, params)
+                out_p.append(fp)
+                out_n.append(fn)
     if not out_p:
-        return np.zeros((0, 3)), np.zeros((0, 3))
+        return empty
     return np.concatenate(out_p), np.concatenate(out_n)
+
+
+def _wall_samples(ring: np.ndarray, unit: int, r: _PlanRaster, ttree: cKDTree, top_pts: np.ndarray,
+                  gtree: cKDTree, ground_pts: np.ndarray, spacing: float, step_h: float, step_v: float,
+                  offset: float, probe: float, params: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
+    """Façade points (F, 3) and outward normals (F, 3) of one regularised ring (V+1, 2) of a unit."""
+    empty = np.zeros((0, 3)), np.zeros((0, 3))
+    e = ring[1:] - ring[:-1]
+    length = np.hypot(e[:, 0], e[:, 1])
+    keep = length > 1e-6
+    a0, e, length = ring[:-1][keep], e[keep], length[keep]
+    if len(e) == 0:
+        return empty
+    nrm = np.c_[e[:, 1], -e[:, 0], np.zeros(len(e))] / length[:, None]
+    m = np.maximum(1, np.ceil(length / step_h).astype(np.int64))
+    edge = np.repeat(np.arange(len(e)), m)
+    s = (np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m) + 0.5) / m[edge]
+    xy = a0[edge] + s[:, None] * e[edge] + offset * nrm[edge, :2]
+    # the wall top: the roof height just inside the edge
+    kr = min(4, len(top_pts))
+    _, ri = ttree.query(xy, k=kr)
+    top = np.median(top_pts[np.asarray(ri).reshape(len(xy), kr), 2], axis=1)
+    # what the wall faces, just outside it
+    qx, qy, on = r.index(xy + probe * nrm[edge, :2])
+    seen = on & r.data[qx, qy]
+    q_unit = np.where(seen, r.unit[qx, qy], unit)
+    q_top = r.top[qx, qy]
+    lower_roof = (q_unit >= 0) & (q_unit != unit)
+    open_ground = q_unit < 0
+    kg = min(8, len(ground_pts))
+    _, gi = gtree.query(xy, k=kg)
+    foot = np.median(ground_pts[np.asarray(gi).reshape(len(xy), kg), 2], axis=1)
+    foot = np.where(lower_roof, q_top, foot)
+    h = top - foot - 0.5 * spacing
+    ok = (lower_roof | open_ground) & (h >= params.facade_min_height_m)
+    xy, top, foot, edge, h = xy[ok], top[ok], foot[ok], edge[ok], h[ok]
+    nz = (h // step_v).astype(np.int64) + 1
+    col = np.repeat(np.arange(len(xy)), nz)
+    level = np.arange(int(nz.sum())) - np.repeat(np.cumsum(nz) - nz, nz)
+    z = foot[col] + (level + 0.5) * step_v
+    inside = (z < top[col] - 0.5 * spacing) & (z < foot[col] + params.facade_max_height_m)
+    return np.c_[xy[col[inside]], z[inside]], nrm[edge[col[inside]]]
 
 
 # --------------------------------------------------------------------------------------------
@@ -376,23 +643,27 @@ def extract_als_features(
     *,
     spacing_m: float,
     ground_classes: tuple[int, ...] | list[int] = (2,),
+    building_classes: tuple[int, ...] | list[int] = (6,),
     params: RegistrationParams | None = None,
 ) -> AlsFeatures:
     """Ground, roof, completed-façade and other planar points of one ALS region.
 
     points_enu: (N, 3) float64, metres, city ENU frame. classification: (N,) uint8 LAS classes.
-    spacing_m: nominal ALS point spacing (sets the roof-size threshold and the façade offset).
+    spacing_m: nominal ALS point spacing (sets the roof-size threshold, the façade raster and offset).
+    building_classes: LAS classes of buildings (the city's ``als.building_classes``); where the region
+    has points of them, they give the roofs and the façade outlines, else roofs are segmented.
     Returns :class:`AlsFeatures`; with ``params.use_facades`` False no façade points are added.
     """
     params = params if params is not None else RegistrationParams()
     pts, cls = _checked(points_enu, classification, spacing_m)
     if len(pts) == 0:
         return _empty(spacing_m)
-    return _extract(pts, cls, spacing_m, ground_classes, params)
+    return _extract(pts, cls, spacing_m, ground_classes, params, building_classes=building_classes)
 
 
 def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes: tuple[int, ...] | list[int],
-             params: RegistrationParams, core: Bounds | None = None) -> AlsFeatures:
+             params: RegistrationParams, core: Bounds | None = None,
+             building_classes: tuple[int, ...] | list[int] = (6,)) -> AlsFeatures:
     """:func:`extract_als_features` on checked input; ``core`` (streaming) limits the work to what a
     region's core needs: ground within ``_GROUND_MARGIN_M`` of it, non-ground points plan-connected
     to it (:func:`_reaching`), façades of roofs that reach it."""
@@ -406,13 +677,18 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
             pts, cls = pts[~drop], cls[~drop]
     keep = voxel_keep_one(pts, params.als_voxel_m)
     pts, cls = pts[keep], cls[keep]
+    # decided on the region's whole window, before the core's pruning, so the lean work decides alike
+    bld_ids = np.asarray(list(building_classes), dtype=np.int64)
+    has_building = bool(len(bld_ids)) and bool(_class_mask(cls, bld_ids).any())
     spacing = max(spacing_m, params.als_voxel_m)
     is_ground = _class_mask(cls, ground_ids)
     g_pts, ng_pts = pts[is_ground], pts[~is_ground]
     ng_cls = cls[~is_ground]
     if core is not None and len(ng_pts):
-        # reach: façade points lie up to the outline offset outside their roof's points
-        reaching = _reaching(ng_pts, core, params.facade_offset_factor * spacing + spacing, params)
+        # reach: façade points lie up to the outline offset outside their building's points, and what a
+        # wall faces is probed (and its cells closed) a few plan cells further out
+        reach = params.facade_offset_factor * spacing + spacing + (_PROBE_CELLS + 2) * _PLAN_CELL_SPACINGS * spacing
+        reaching = _reaching(ng_pts, core, reach, params)
         ng_pts, ng_cls = ng_pts[reaching], ng_cls[reaching]
     # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
     g_pts = g_pts[voxel_keep_one(g_pts, params.ground_voxel_m)]
@@ -426,8 +702,15 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
     if len(ng_pts) >= 3:
         fn = eigen_features(ng_pts, k=min(k, len(ng_pts)))
         finite = np.isfinite(fn.planarity)
-        roof_id = _roofs(ng_pts, fn.planarity, fn.normals, spacing, params)
-        is_roof = roof_id >= 0
+        wall = np.nan_to_num(fn.verticality, nan=1.0) >= params.building_wall_verticality
+        if has_building:
+            # the class says what is a building: its planar points are roofs (steep ones too), its
+            # steepest ones walls (kept as 'other' surfaces below); segments would split real roofs
+            is_bld = _class_mask(ng_cls, bld_ids)
+            is_roof = is_bld & ~wall & (np.nan_to_num(fn.planarity, nan=0.0) > params.roof_min_planarity)
+        else:
+            is_roof = _roofs(ng_pts, fn.planarity, fn.normals, spacing, params) >= 0
+            is_bld = is_roof
         parts.append(AlsFeatures(ng_pts[is_roof], fn.normals[is_roof], np.full(int(is_roof.sum()), KIND_ROOF, np.uint8),
                                  np.full(int(is_roof.sum()), params.roof_weight, np.float32), spacing_m))
         other = ~is_roof & finite & (np.nan_to_num(fn.scattering, nan=1.0) < params.other_max_scattering)
@@ -436,7 +719,9 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         parts.append(AlsFeatures(ng_pts[other], fn.normals[other], np.full(int(other.sum()), KIND_OTHER, np.uint8),
                                  np.full(int(other.sum()), params.other_weight, np.float32), spacing_m))
         if params.use_facades and len(g_pts):
-            fp, fnrm = _facades(ng_pts[is_roof], roof_id[is_roof], g_pts, spacing, params, core)
+            # outlines from whole buildings (the class: steep roofs and wall returns included), or from
+            # the roofs found; a wall's top from its building's points that are not wall returns
+            fp, fnrm = _facades(ng_pts[is_bld], ~wall[is_bld], g_pts, pts[:, :2], spacing, params, core)
             parts.append(AlsFeatures(fp, fnrm.astype(np.float32), np.full(len(fp), KIND_FACADE, np.uint8),
                                      np.full(len(fp), params.facade_weight, np.float32), spacing_m))
     out = AlsFeatures.concatenate(parts)
@@ -451,6 +736,7 @@ def extract_als_features_streaming(
     *,
     spacing_m: float,
     ground_classes: tuple[int, ...] | list[int] = (2,),
+    building_classes: tuple[int, ...] | list[int] = (6,),
     params: RegistrationParams | None = None,
     workers: int = 2,
 ) -> Iterator[AlsFeatures]:
@@ -460,9 +746,11 @@ def extract_als_features_streaming(
     of the ALS inside it (e.g. a COPC bounds query); it is called from one thread at a time, so it
     need not be thread-safe. bounds_enu: the area (xmin, ymin, xmax, ymax).
     Each region of ``params.region_size_m`` is read with ``params.region_margin_m`` around it so roofs
-    crossing its border are whole; a region yields only the points inside its core. Work outside the
-    core is limited to what the core needs: roofs (and so non-ground features) over the whole window,
-    ground only within a few metres of the core, façades only of roofs that reach the core.
+    crossing its border are whole (a building cut by the window's edge gets no wall there: no data lies
+    beyond it); a region yields only the points inside its core. Work outside the core is limited to
+    what the core needs: roofs (and so non-ground features) over the whole window, ground only within a
+    few metres of the core, façades only of roof units that reach the core. ground_classes,
+    building_classes: as for :func:`extract_als_features`.
     workers: regions processed at once, in threads (numpy, scipy, Open3D and shapely release the GIL
     for most of the work); results come in the same order as with one worker.
     """
@@ -486,7 +774,7 @@ def extract_als_features_streaming(
         if len(pts) == 0:
             return None
         pts, cls = _checked(pts, cls, spacing_m)
-        f = _extract(pts, cls, spacing_m, ground_classes, params, core=core)
+        f = _extract(pts, cls, spacing_m, ground_classes, params, core=core, building_classes=building_classes)
         p = f.points
         return f.select((p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb))
 

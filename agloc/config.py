@@ -112,7 +112,8 @@ class AlsSource(_Model):
 
     point_spacing_m: float = Field(0.25, gt=0, description="nominal ALS point spacing, m")
     ground_classes: list[int] = Field(default_factory=lambda: [2], description="LAS classes taken as ground")
-    building_classes: list[int] = Field(default_factory=lambda: [6], description="LAS classes taken as building")
+    building_classes: list[int] = Field(default_factory=lambda: [6], description="LAS classes taken as building: "
+                                        "where a tile has them they give the roofs and façade outlines")
     source: str | None = Field(None, description="who publishes the ALS survey (agency, programme, landing page); "
                                "recorded with each tile in release.json and STAC")
     license: DataLicense = Field(default_factory=DataLicense, description="licence of the ALS tiles (id, name, url, "
@@ -217,20 +218,22 @@ class RegistrationParams(_Model):
     merge_angle_deg: float = Field(12.0, gt=0, le=90, description="supervoxels merge below this normal angle, deg")
     merge_distance_m: float = Field(0.25, gt=0, description="...and when each centroid is this close to the "
                                     "other's plane, m")
-    roof_min_planarity: float = Field(0.5, ge=0, le=1, description="a roof segment's planarity is above this")
-    roof_max_verticality: float = Field(0.3, ge=0, le=1, description="a roof segment's verticality is below this")
-    roof_min_area_m2: float = Field(12.0, gt=0, description="smaller roof segments are dropped, m^2")
+    roof_min_planarity: float = Field(0.5, ge=0, le=1, description="a roof point's (or, without a building "
+                                      "class, a roof segment's) planarity is above this")
+    roof_max_verticality: float = Field(0.3, ge=0, le=1, description="without a building class: a roof segment's "
+                                        "verticality is below this")
+    building_wall_verticality: float = Field(0.7, gt=0, le=1, description="building-class points steeper than "
+                                             "this are wall returns, not roof, nor a façade's top (1 - |n_z|; 0.7: "
+                                             "slopes up to 72 deg are roof)")
+    roof_min_area_m2: float = Field(12.0, gt=0, description="smaller roof segments are dropped, smaller "
+                                    "roof units get no façade, m^2")
     roof_link_m: float = Field(0.8, gt=0, description="roof planes closer than this (in plan) form one roof, m")
-    hull: Literal["convex", "concave", "auto"] = Field(
-        "auto", description="roof outline: convex hull (paper), concave hull, or auto (convex unless the concave "
-        "hull is clearly smaller, as for L-shaped buildings)")
-    concave_ratio: float = Field(0.3, ge=0, le=1, description="shapely concave_hull ratio")
-    auto_convexity: float = Field(0.93, gt=0, le=1, description="auto: concave when its area is below this "
-                                  "fraction of the convex hull's")
     facade_offset_factor: float = Field(0.0, ge=0, le=2, description="outline pushed outward by this times the "
                                         "ALS spacing (expected gap of the outermost roof points to the wall)")
     facade_step_m: float = Field(0.0, ge=0, description="façade sampling step; 0 = the ALS spacing, m")
-    facade_min_height_m: float = Field(2.0, ge=0, description="no façade below this wall height, m")
+    facade_min_height_m: float = Field(2.0, ge=0, description="no façade below this wall height; roofs a step "
+                                       "this high apart are separate units, the wall between them completed down "
+                                       "to the lower roof, m")
     facade_max_height_m: float = Field(30.0, gt=0, description="façades completed up to this height above the "
                                        "ground only: a street-level LiDAR sees little of a wall above it, m")
     ground_weight: float = Field(1.0, gt=0, description="registration weight of ALS ground points")

@@ -179,7 +179,8 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
             raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies within {cfg.als.buffer_m} m "
                              f"of the trajectory of {ctx.sequence}")
     job = (str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
-           tuple(int(c) for c in cfg.als.ground_classes), cfg.processing.registration.model_dump_json())
+           tuple(int(c) for c in cfg.als.ground_classes), tuple(int(c) for c in cfg.als.building_classes),
+           cfg.processing.registration.model_dump_json())
     progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = corridor.features_in_process(job) if (os.cpu_count() or 1) >= 2 else corridor.features_job(*job)
     summary = AlsSummary(tiles=len(tiles_fetched), points=int(n_points), feature_points=counts["feature_points"],

@@ -218,3 +218,17 @@ def perturb(T: np.ndarray, rng: np.random.Generator, *, horiz_m: float = 5.0, ve
     Tp[:3, :3] = rot @ T[:3, :3]
     Tp[:3, 3] = T[:3, 3] + [r * np.cos(phi), r * np.sin(phi), dz]
     return Tp
+
+
+def make_terrace(*, yaw_deg: float = 20.0) -> Scene:
+    """A terraced block on open ground, along scene-x: houses A (x 0..10) and B (10..20) with flat roofs
+    at 12 m, C (20..30) at 6 m, all 12 m deep (y 0..12); B and C share a wall whose part above C's roof
+    is a real wall, A and B share one that nobody sees. Rotated by ``yaw_deg`` about z."""
+    ground = _mesh([[-40, -40, 0.0], [70, -40, 0.0], [70, 52, 0.0], [-40, 52, 0.0]], [[0, 1, 2], [0, 2, 3]])
+    block = _box(0.0, 0.0, -1.0, 10.0, 12.0, 13.0) + _box(10.0, 0.0, -1.0, 10.0, 12.0, 13.0) \
+        + _box(20.0, 0.0, -1.0, 10.0, 12.0, 7.0)
+    R = _rot_z(yaw_deg)
+    meshes = [ground, block]
+    for m in meshes:
+        m.rotate(R, center=(0.0, 0.0, 0.0))
+    return Scene(meshes, [GROUND, BUILDING], R, 15.0)

@@ -1,4 +1,4 @@
-"""ALS features on a seeded city: roofs found, façades completed on the true walls, formats."""
+"""ALS features on seeded scenes: roofs found, façades completed on the true outer walls, formats."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
-from als_scene import BUILDING, make_city, sample_als, tensor
+from als_scene import BUILDING, make_city, make_terrace, sample_als, tensor
 from scipy.spatial import cKDTree
 
 from agloc.als_features import (
@@ -81,14 +81,43 @@ def test_facade_normals_are_horizontal_and_outward(features) -> None:  # type: i
     assert np.mean(d_in < d_out) > 0.95
 
 
-def test_auto_hull_avoids_invented_walls(city) -> None:  # type: ignore[no-untyped-def]
-    _, pts, cls, buildings = city
-    far = {}
-    for hull in ("convex", "auto"):
-        f = extract_als_features(pts, cls, spacing_m=SPACING, params=RegistrationParams(hull=hull))
-        fp = f.points[f.kind == KIND_FACADE]
-        far[hull] = float(np.mean(_dist(buildings, fp[(fp[:, 2] > 2.5) & (fp[:, 2] < 5.5)]) > 1.0))
-    assert far["auto"] < far["convex"]
+def test_outlines_follow_l_shaped_buildings(city, features) -> None:  # type: ignore[no-untyped-def]
+    """Footprints are the buildings' own (alpha shapes, regularised), not hulls: no wall across an L."""
+    _, _, _, buildings = city
+    fp = features.points[features.kind == KIND_FACADE]
+    d = _dist(buildings, fp[(fp[:, 2] > 2.5) & (fp[:, 2] < 5.5)])
+    assert np.mean(d > 0.5) < 0.02
+    assert d.max() < 1.0  # the convex or concave hull of an L put 0.5 % of them more than 1 m off
+
+
+def test_step_between_roofs_stops_at_the_lower_roof() -> None:
+    """A terrace: no wall between two equal roofs; the wall from a taller house down to its lower
+    neighbour's roof only; outer walls down to the ground."""
+    scene = make_terrace()
+    pts, cls = sample_als(scene, spacing_m=SPACING, x_range=(-25.0, 55.0), half_width_m=30.0, seed=5)
+    f = extract_als_features(pts, cls, spacing_m=SPACING)
+    fp = f.points[f.kind == KIND_FACADE] @ scene.R_map_scene  # into the terrace's own axes
+    inner = np.abs(fp[:, 1] - 6.0) < 5.0  # away from the block's front and back
+    on = {x: fp[inner & (np.abs(fp[:, 0] - x) < 0.5)] for x in (0.0, 10.0, 20.0, 30.0)}
+    assert len(on[10.0]) == 0  # A | B, both 12 m
+    assert len(on[20.0]) > 100  # B (12 m) | C (6 m)
+    assert on[20.0][:, 2].min() > 6.0 and on[20.0][:, 2].max() < 12.0
+    for x in (0.0, 30.0):  # the ends of the block, facing open ground
+        assert len(on[x]) > 300 and on[x][:, 2].min() < 0.5
+
+
+def test_no_facade_along_a_crop_edge(city) -> None:  # type: ignore[no-untyped-def]
+    """The ALS cut across the street's buildings (the edge of a tile, a region or the corridor): the
+    cut ends the data, not the buildings, so no wall runs along it."""
+    scene, pts, cls, _ = city
+    ps = pts @ scene.R_map_scene
+    keep = np.abs(ps[:, 0]) < 30.0  # across every building it meets, parallel to their end walls
+    f = extract_als_features(pts[keep], cls[keep], spacing_m=SPACING)
+    sel = f.kind == KIND_FACADE
+    q, n = f.points[sel] @ scene.R_map_scene, f.normals[sel] @ scene.R_map_scene
+    along = (30.0 - np.abs(q[:, 0]) < 1.0) & (np.sign(q[:, 0]) * n[:, 0] > np.cos(np.deg2rad(20.0)))
+    assert np.count_nonzero(sel) > 10_000
+    assert np.count_nonzero(along) == 0  # hull outlines completed 7,361 points along the cut
 
 
 def test_without_facades(city) -> None:  # type: ignore[no-untyped-def]
