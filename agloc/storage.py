@@ -43,7 +43,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Required, TypedDict
 
 from agloc.errors import ReleaseError, SecurityError, StorageError
 from agloc.io.atomic import atomic_path
@@ -274,6 +274,28 @@ def parse_s3_url(url: str) -> tuple[str, str]:
     return bucket, prefix
 
 
+class _PutObjectArgs(TypedDict, total=False):
+    """The keyword arguments of boto3's ``put_object`` a publish sends (``IfNoneMatch="*"``: write only
+    if absent, where the store supports the condition)."""
+
+    Bucket: Required[str]
+    Key: Required[str]
+    Body: Required[bytes]
+    Metadata: Required[dict[str, str]]
+    IfNoneMatch: str
+
+
+class _BucketLocation(TypedDict):
+    LocationConstraint: str
+
+
+class _CreateBucketArgs(TypedDict, total=False):
+    """The keyword arguments of boto3's ``create_bucket`` (no location in us-east-1, which refuses one)."""
+
+    Bucket: Required[str]
+    CreateBucketConfiguration: _BucketLocation
+
+
 class S3Backend:
     """An S3 bucket and prefix; objects carry their sha256 in the ``sha256`` user metadata."""
 
@@ -326,7 +348,7 @@ class S3Backend:
     def put_bytes(self, key: str, data: bytes, *, if_absent: bool = False) -> None:
         from botocore.exceptions import ClientError
 
-        kw: dict[str, Any] = {"Bucket": self.bucket, "Key": self._key(key), "Body": data,
+        kw: _PutObjectArgs = {"Bucket": self.bucket, "Key": self._key(key), "Body": data,
                               "Metadata": {"sha256": hashlib.sha256(data).hexdigest()}}
         if if_absent:
             kw["IfNoneMatch"] = "*"  # conditional write where the store supports it
@@ -411,7 +433,7 @@ class S3Backend:
             raise StorageError(f"s3://{self.bucket}: the bucket does not exist; create it, or publish with "
                                "--create-bucket (create_bucket=True)")
         region = self.client.meta.region_name
-        kw: dict[str, Any] = {"Bucket": self.bucket}
+        kw: _CreateBucketArgs = {"Bucket": self.bucket}
         if region and region != "us-east-1":  # us-east-1 refuses an explicit LocationConstraint
             kw["CreateBucketConfiguration"] = {"LocationConstraint": region}
         try:

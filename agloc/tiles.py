@@ -32,6 +32,7 @@ from agloc.config import MIN_DOWNLOAD_BYTES_PER_S
 from agloc.download import FetchLimits, city_local_roots, read_url_bytes
 from agloc.errors import AglocError, GeoError, SecurityError, TileError
 from agloc.redact import redact, redact_url
+from agloc.types import JsonObject
 from agloc.urls import CONTROL, check_local_path, check_url, open_regular_file, url_scheme
 
 if TYPE_CHECKING:
@@ -229,7 +230,7 @@ def _geojson_geometry(geom: Any, where: str) -> BaseGeometry:
 # Parsers
 
 
-def _geojson_crs(doc: dict[str, Any], where: str) -> str | None:
+def _geojson_crs(doc: JsonObject, where: str) -> str | None:
     crs = doc.get("crs")
     if crs is None:
         return None
