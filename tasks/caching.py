@@ -15,7 +15,7 @@ import dataclasses
 import hashlib
 import json
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -89,10 +89,14 @@ def _normalise(value: Any) -> Any:
     return repr(value)
 
 
-OutputsFn = Callable[[dict[str, Any]], Iterable[Path]]
+TaskParameters = Mapping[str, object]
+"""A task run's bound arguments by name, as Prefect hands them to a cache-key function: read, never
+changed; each value is only normalised (files by content, records by their fields), never used as its type."""
+
+OutputsFn = Callable[[TaskParameters], Iterable[Path]]
 
 
-def input_digest(parameters: dict[str, Any], outputs: OutputsFn | None = None) -> str | None:
+def input_digest(parameters: TaskParameters, outputs: OutputsFn | None = None) -> str | None:
     """sha256 of the parameters with files replaced by their content digests; None while outputs are missing."""
     if outputs is not None and not all(Path(p).exists() for p in outputs(parameters)):
         return None
@@ -103,24 +107,25 @@ def input_digest(parameters: dict[str, Any], outputs: OutputsFn | None = None) -
 def content_key(outputs: OutputsFn | None = None) -> CachePolicy:
     """A cache policy: task source + content hash of the inputs, void while outputs are missing."""
 
-    def key(_context: TaskRunContext, parameters: dict[str, Any]) -> str | None:
+    def key(_context: TaskRunContext, parameters: TaskParameters) -> str | None:
         return input_digest(parameters, outputs)
 
     return TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key)
 
 
-def stage_digest(stage: str, parameters: dict[str, Any]) -> str | None:
+def stage_digest(stage: str, parameters: TaskParameters) -> str | None:
     """The cache key of a stage of ``agloc.stages``: the content of the work files the stage declares
     it reads, its other parameters (records, paths: files by content), the city file's content and
     agloc's source; None (run it) while a file it reads is missing. That the files a cached stage
     wrote are still there is checked by the runner after the stage returns (``flows.build.PrefectRunner``)."""
+    from agloc.context import SequenceContext
     from agloc.stages import read_paths, reads_remote
 
     ctx = parameters.get("ctx")
     params = {k: v for k, v in parameters.items() if k != "ctx"}
     reads: dict[str, str] = {}
-    scope: dict[str, Any] = {}
-    if ctx is not None:
+    scope: dict[str, str] = {}
+    if isinstance(ctx, SequenceContext):
         if reads_remote(stage, ctx):
             return None
         for path in read_paths(stage, ctx):
@@ -138,7 +143,7 @@ def stage_digest(stage: str, parameters: dict[str, Any]) -> str | None:
 def stage_cache(stage: str) -> CachePolicy:
     """A cache policy keyed on what ``stage`` declares it reads (``agloc.stages.SEQUENCE_STAGES``)."""
 
-    def key(_context: TaskRunContext, parameters: dict[str, Any]) -> str | None:
+    def key(_context: TaskRunContext, parameters: TaskParameters) -> str | None:
         return stage_digest(stage, parameters)
 
     return TASK_SOURCE + CacheKeyFnPolicy(cache_key_fn=key)

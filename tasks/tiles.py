@@ -17,7 +17,7 @@ Prefect cache could hand back the path of a cached file that has since been remo
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TypedDict
 
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
@@ -28,7 +28,16 @@ from agloc.redact import redact, run_name
 TILE_DOWNLOAD_TAG = "agloc-tile-download"
 
 
-def tile_cache_path(p: dict[str, Any]) -> Path:
+class FetchTileParameters(TypedDict):
+    """:func:`fetch_tile`'s parameters, as a task run's bound arguments."""
+
+    url: str
+    sha256: str | None
+    cache_dir: str
+    limits: FetchLimits
+
+
+def tile_cache_path(p: FetchTileParameters) -> Path:
     """Where the tile of task parameters ``p`` lands in the cache."""
     return cache_path(p["url"], p.get("sha256"), p["cache_dir"])
 
