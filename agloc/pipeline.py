@@ -48,7 +48,10 @@ class Runner(Protocol):
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Handle: ...
 
-    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]: ...
+    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, object], what: str) -> list[Any]:
+        """``stage`` once per item of ``mapped``'s equal-length lists, each with ``fixed`` too (keyword
+        arguments the runner hands on unread: their types are the stage's); the results in order."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -72,8 +75,9 @@ class SequenceBuild:
     package: SequenceSummary
     accuracy: JsonObject | None
     timings: dict[str, float]
-    extra: dict[str, Any] = field(default_factory=dict)
-    """The results of the plain stages (declared, not in ``ORCHESTRATED``), by stage name."""
+    extra: dict[str, object] = field(default_factory=dict)
+    """The results of the plain stages (declared, not in ``ORCHESTRATED``), by stage name: each its own
+    stage's type, for the caller that declared the stage to narrow."""
 
 
 ORCHESTRATED = frozenset({"ingest", "select_tiles", "fetch_tile", "als_features", "plan_chunks", "odometry_chunk",
@@ -98,7 +102,7 @@ class _PlainStages:
         self.ctx, self.runner, self.timings = ctx, runner, timings
         self.pending = [s for s in stages.SEQUENCE_STAGES if s.name not in ORCHESTRATED]
         self.done: set[str] = set()
-        self.results: dict[str, Any] = {}
+        self.results: dict[str, object] = {}
 
     def ran(self, *names: str) -> None:
         """``names`` have run: every plain stage that waited only for them (and those after it) runs now."""
@@ -239,7 +243,7 @@ class LocalRunner:
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Future[Any]:
         return self.pool.submit(local_call(stage), *args, **kwargs)
 
-    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
+    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, object], what: str) -> list[Any]:
         fn = local_call(stage)
         n = len(next(iter(mapped.values()))) if mapped else 0
         items = [{k: v[i] for k, v in mapped.items()} for i in range(n)]
