@@ -477,6 +477,31 @@ def test_a_local_tile_edited_in_place_is_copied_again(tmp_path: Path) -> None:
     assert not edited.cached and edited.path.read_bytes() == src.read_bytes()
 
 
+
+def test_a_source_stamp_of_the_wrong_shape_is_read_as_absent(tmp_path: Path) -> None:
+    """``<h>.source.json`` is only a cache: members of the wrong type (an edit, another version) count as
+    absent, so the tile is copied again and the stamp rewritten, where a wrong stamp must never make a
+    changed tile look unchanged."""
+    import json
+
+    src = tmp_path / "tiles" / "t.laz"
+    src.parent.mkdir()
+    src.write_bytes(b"LASF" + bytes(1000))
+    limits = FetchLimits(("file",), max_bytes=10**6)
+    first = fetch_with_stats(src.as_uri(), tmp_path / "cache", sha256=None, limits=limits)
+    stamp = first.path.with_name(first.path.name + ".source.json")
+    doc = json.loads(stamp.read_text())
+    st = src.stat()
+    assert doc == {"file": [st.st_size, st.st_mtime_ns, st.st_ino],
+                   "sha256": hashlib.sha256(src.read_bytes()).hexdigest()}
+    stamp.write_text(json.dumps({"file": [str(v) for v in doc["file"]], "sha256": 5, "etag": ["x"]}))
+    again = fetch_with_stats(src.as_uri(), tmp_path / "cache", sha256=None, limits=limits)
+    assert not again.cached and again.bytes_downloaded == len(src.read_bytes()), "copied again: no stamp to compare"
+    assert again.path.read_bytes() == src.read_bytes()
+    assert json.loads(stamp.read_text()) == doc, "the stamp written anew"
+    third = fetch_with_stats(src.as_uri(), tmp_path / "cache", sha256=None, limits=limits)
+    assert third.cached and third.bytes_downloaded == 0
+
 def test_only_las_enters_the_tile_cache(server: FaultServer, tmp_path: Path) -> None:
     """An index without checksums and a server answering with zeros (or an HTML error page) and 200:
     refused before it is cached, naming the URL (#29: a 2 GB all-zero file was cached as a tile)."""
