@@ -159,6 +159,7 @@ def build(
     runner: Annotated[str, typer.Option("--runner", help="task runner: thread, process or dask")] = "thread",
     workers: Annotated[int | None, typer.Option("--workers", help="parallel workers for the per-submap work")] = None,
     dask_address: Annotated[str | None, typer.Option("--dask-address", help="existing Dask scheduler (runner dask)")] = None,
+    parallel_sequences: Annotated[int | None, typer.Option("--parallel-sequences", min=1, help="sequences built at once (default: all of them with --dask-address, else 1; docs/scaling.md)")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Prefect's log on the console instead of WORK/logs/")] = False,
 ) -> None:
     """Build a release through the Prefect flow (a temporary server, or PREFECT_API_URL when set).
@@ -192,7 +193,8 @@ def build(
             result = build_release(city_files=[str(f.resolve()) for f in city_files], version=plan.version,
                                    out_root=str(out.resolve()), work_root=str(work_root), truth_dirs=truth_dirs or None,
                                    publish_to=publish, endpoint_url=endpoint_url, runner=runner, workers=workers,
-                                   dask_address=dask_address, create_bucket=create_bucket)
+                                   dask_address=dask_address, create_bucket=create_bucket,
+                                   max_parallel_sequences=parallel_sequences)
     except KeyboardInterrupt:
         typer.echo(f"agloc: stopped; finished stages are kept in {work_root}, rerun the same command to resume{where}",
                    err=True)
@@ -323,9 +325,9 @@ def deploy_cmd(
     from flows.operations import deploy
 
     res = deploy(prefect_file=prefect_file, pool=pool, tile_limit=tile_limit, notify_url=notify_url)
-    typer.echo(f"{len(res['deployments'])} deployment(s) on {res['api']}: {', '.join(res['deployments'])}")
-    typer.echo(f"flow runs start in {res['home']}")
-    if res["alert_automation"]:
+    typer.echo(f"{len(res.deployments)} deployment(s) on {res.api}: {', '.join(res.deployments)}")
+    typer.echo(f"flow runs start in {res.home}")
+    if res.alert_automation:
         typer.echo("failed or crashed deployment runs are posted to the --notify-url webhook")
     else:
         typer.echo("no --notify-url: failed runs show in the UI only (Flow Runs, filtered by state)")

@@ -115,4 +115,7 @@ deployments:
       work_root: data/work
       publish_to: s3://agloc-releases/releases
       create_bucket: true
+      # sequences built at once (null: all of them with runner dask and a dask_address, else 1 -- on one
+      # machine a sequence's stages already fill its cores; docs/scaling.md "Sequences in parallel")
+      max_parallel_sequences: null
     work_pool: *process_pool

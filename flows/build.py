@@ -3,7 +3,12 @@
 ``build_release`` (several cities) and ``build_city`` (one) each produce a complete, verified
 release tree: per sequence a ``build_sequence`` subflow (tiles -> bag ingestion -> odometry and
 submaps -> per-submap registration, mapped in parallel -> loops -> graph -> packaging), then the
-splits, ``release.json``, the manifest and verification, optionally publishing. ``build_synthetic``
+splits, ``release.json``, the manifest and verification, optionally publishing. The sequences'
+subflows run at once, up to ``max_parallel_sequences`` of them (:func:`sequence_limit`): each is
+called from a task of the release flow's task runner (Prefect 3 cannot submit a subflow itself),
+so its logs, artifacts and task runs stay its own. Every piece of work of the outer flows runs on
+that task runner too, never in the flow's own thread, where a cancel or a SIGTERM lands (a task
+run there would be recorded as crashed, with an ERROR). ``build_synthetic``
 simulates the synthetic city when it is missing and builds it against its truth (the nightly
 health check). The stages of a sequence and their order are declared once in ``agloc.stages``;
 ``PrefectRunner`` runs each as a task. Parameters are paths and plain values so the UI shows and validates them; tasks pass
@@ -15,12 +20,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from prefect import flow, get_run_logger, unmapped
-from prefect.futures import as_completed
+from prefect import flow, get_run_logger, task, unmapped
+from prefect.cache_policies import NO_CACHE
+from prefect.futures import PrefectFuture, as_completed
 
 from agloc.context import SequenceContext
 from agloc.errors import AglocError
@@ -39,12 +46,21 @@ from agloc.report import (
 )
 from agloc.stages import STAGES, missing_outputs
 from agloc.summaries import ReleaseResult, SequenceResult
+from agloc.types import JsonObject
 from flows.operations import notify_failed_run
 from flows.task_runners import StopAwareThreadPoolTaskRunner
 from tasks import package
 from tasks.artifacts import artifact_key, markdown, progress_reporter, stage_progress, table
 from tasks.stages import stage_tasks
+from tasks.stopping import quiet_when_stopped
 from tasks.synthetic import simulate_city
+
+StageKwargs = dict[str, Any]
+"""A stage's keyword arguments (each stage's own types: the context, records, paths)."""
+
+OUTER_THREADS = 64
+"""Threads of the outer flows' task runner: more than any sequence limit needs (they are started on
+demand); what runs at once is bounded by :func:`sequence_limit`, not by this."""
 
 
 def _city_name(city_file: str) -> str:
@@ -87,7 +103,7 @@ class PrefectRunner:
     def _after(self, stage: str) -> list[Any]:
         return [h for name in STAGES[stage].after for h in self.done.get(name, [])]
 
-    def _again_if_gone(self, stage: str, args: tuple[Any, ...], kwargs: dict[str, Any], result: Any) -> Any:
+    def _again_if_gone(self, stage: str, args: tuple[Any, ...], kwargs: StageKwargs, result: Any) -> Any:
         """A cached result whose output files were deleted since is computed again."""
         ctx = args[0] if args and isinstance(args[0], SequenceContext) else kwargs.get("ctx")
         if ctx is None:
@@ -100,7 +116,7 @@ class PrefectRunner:
         self._ran_again[stage] = self._ran_again.get(stage, 0) + 1
         return self.tasks[stage].with_options(refresh_cache=True).submit(*args, **kwargs).result()
 
-    def _checked(self, stage: str, args: tuple[Any, ...], kwargs: dict[str, Any], result: Any,
+    def _checked(self, stage: str, args: tuple[Any, ...], kwargs: StageKwargs, result: Any,
                  state: Any) -> tuple[Any, bool]:
         """``_again_if_gone``'s result, and whether it was reused: cached and not computed again."""
         before = self._ran_again.get(stage, 0)
@@ -129,7 +145,7 @@ class PrefectRunner:
 
         return _Checked()
 
-    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
+    def map(self, stage: str, mapped: dict[str, list[Any]], fixed: StageKwargs, what: str) -> list[Any]:
         results = self._map(stage, mapped, fixed, what)
         n_reused = 0
         for k, (res, fut) in enumerate(zip(results, self.done[stage], strict=True)):
@@ -140,8 +156,8 @@ class PrefectRunner:
         self.reused[stage] = f"{n_reused}/{len(results)}"
         return results
 
-    def _map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
-        params: dict[str, Any] = {**mapped, **{k: unmapped(v) for k, v in fixed.items()}}
+    def _map(self, stage: str, mapped: dict[str, list[Any]], fixed: StageKwargs, what: str) -> list[Any]:
+        params: StageKwargs = {**mapped, **{k: unmapped(v) for k, v in fixed.items()}}
         futures = list(self.tasks[stage].map(**params, wait_for=self._after(stage)))
         self.done[stage] = futures
         name = STAGES[stage].tally  # the progress of a mapped stage's finished items, where declared
@@ -213,12 +229,146 @@ def task_runner(kind: str = "thread", *, workers: int | None = None, dask_addres
     raise ConfigError(f"unknown task runner {kind!r}: use thread, process or dask")
 
 
+@dataclass(frozen=True)
+class SequenceJob:
+    """One sequence's subflow call: its city file, names and folders (plain values, Prefect parameters)."""
+
+    city_file: str
+    city: str
+    sequence: str
+    work_root: str
+    release_dir: str
+    truth_dir: str | None = None
+
+
+@dataclass(frozen=True)
+class SequenceRunner:
+    """The task runner each sequence's subflow gets (:func:`task_runner`'s arguments)."""
+
+    kind: str = "thread"
+    workers: int | None = None
+    dask_address: str | None = None
+
+
+def sequence_limit(requested: int | None, runner: str, dask_address: str | None, n_sequences: int) -> int:
+    """How many sequences' subflows run at once: ``requested`` (at least 1, at most the sequences), or
+    by default all of them on an existing Dask cluster (its workers bound the work, and on W workers a
+    release then takes about its longest sequence) and one elsewhere: on one machine a sequence's
+    stages already keep every core busy (odometry chunks, registrations and the ALS features on
+    ``workers`` threads), and each sequence at once adds its ALS feature worker process and its
+    prepared ALS windows to the memory."""
+    if requested is not None:
+        if requested < 1:
+            raise AglocError(f"max_parallel_sequences must be 1 or more, not {requested}: it bounds how many "
+                             "sequences build at once (--parallel-sequences)")
+        return max(1, min(requested, n_sequences))
+    return max(1, n_sequences) if runner == "dask" and dask_address else 1
+
+
+@task(name="sequence", task_run_name="sequence {job.city}/{job.sequence}", cache_policy=NO_CACHE,
+      persist_result=False)
+@quiet_when_stopped
+def build_sequence_task(job: SequenceJob, runner: SequenceRunner) -> SequenceResult:
+    """One sequence's ``build_sequence`` subflow, from a thread of the release flow's task runner, so
+    several run at once; never cached itself (the subflow's stages are)."""
+    from prefect.context import TaskRunContext
+
+    seq_flow = build_sequence.with_options(task_runner=task_runner(runner.kind, workers=runner.workers,
+                                                                   dask_address=runner.dask_address))
+    # Without this task's run context: Prefect's run logger and artifacts take a task run's context
+    # before a flow run's, so the subflow's own log lines and artifacts (the sequence report, the
+    # registration table) would belong to this task of the release run, not to the sequence's run.
+    outside = TaskRunContext.__var__.set(None)  # type: ignore[arg-type]  # get() then reads None: no context
+    try:
+        return seq_flow(job.city_file, job.sequence, job.work_root, job.release_dir, job.truth_dir)
+    finally:
+        TaskRunContext.__var__.reset(outside)
+
+
+def _run_sequences(jobs: list[SequenceJob], limit: int, runner: SequenceRunner) -> list[SequenceResult]:
+    """Every job's subflow, ``limit`` at a time, in the jobs' order. After a failure no further
+    sequence starts; the running ones finish (their stages are cached for the rerun) and the first
+    failure is raised.
+
+    One at a time the subflows are called in this thread, as before sequences ran in parallel: a
+    cancel or a SIGTERM then lands in the running subflow's own engine, which ends it Cancelled (or
+    Crashed) itself. Run from tasks, a stop lands here instead, and the subflows it leaves behind
+    are ended by :func:`_end_running_sequences`."""
+    if limit == 1:
+        seq_flow = build_sequence.with_options(task_runner=task_runner(runner.kind, workers=runner.workers,
+                                                                       dask_address=runner.dask_address))
+        return [seq_flow(j.city_file, j.sequence, j.work_root, j.release_dir, j.truth_dir) for j in jobs]
+    try:
+        return _run_sequence_tasks(jobs, limit, runner)
+    except BaseException as exc:
+        if not isinstance(exc, Exception):  # a cancel, a SIGTERM, an interrupt: the subflows stop with this run
+            _end_running_sequences(exc)
+        raise
+
+
+def _end_running_sequences(exc: BaseException) -> None:
+    """End the sequence subflow runs still Running under this flow run as the stop ends it: Cancelled
+    when the run is being cancelled, else Crashed. Their engines, in threads this stop leaves behind
+    (:mod:`flows.task_runners`), never report again, and the server would show them running."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (
+        FlowRunFilter,
+        FlowRunFilterParentFlowRunId,
+        FlowRunFilterState,
+        FlowRunFilterStateType,
+    )
+    from prefect.client.schemas.objects import StateType
+    from prefect.runtime import flow_run
+    from prefect.states import Cancelled, Crashed
+
+    from flows.task_runners import stop_reason
+
+    try:
+        with get_client(sync_client=True) as client:
+            run_id = flow_run.id
+            parent = client.read_flow_run(run_id)
+            cancelling = parent.state is not None and parent.state.type in (StateType.CANCELLING,
+                                                                           StateType.CANCELLED)
+            running = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+                parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[run_id]),
+                state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.RUNNING, StateType.PENDING]))))
+            message = f"the release run was stopped ({stop_reason(exc)})"
+            for run in running:
+                client.set_flow_run_state(run.id, Cancelled(message=message) if cancelling else
+                                          Crashed(message=message), force=True)
+    except Exception:  # noqa: BLE001 - the stop goes on; the server's cleanup ends them later
+        get_run_logger().debug("could not end the running sequence subflows", exc_info=True)
+
+
+def _run_sequence_tasks(jobs: list[SequenceJob], limit: int, runner: SequenceRunner) -> list[SequenceResult]:
+    """:func:`_run_sequences` from tasks of this flow's task runner, ``limit`` at a time."""
+    results: list[SequenceResult | None] = [None] * len(jobs)
+    waiting = list(enumerate(jobs))
+    running: dict[int, PrefectFuture[SequenceResult]] = {}
+    failure: BaseException | None = None
+    while running or (waiting and failure is None):
+        while waiting and failure is None and len(running) < limit:
+            k, job = waiting.pop(0)
+            running[k] = build_sequence_task.submit(job, runner)
+        done = next(as_completed(list(running.values())))
+        k = next(i for i, f in running.items() if f is done)
+        del running[k]
+        try:
+            results[k] = done.result()
+        except Exception as exc:  # noqa: BLE001 - raised once the running sequences have finished
+            failure = failure or exc
+    if failure is not None:
+        raise failure
+    return [r for r in results if r is not None]
+
+
 def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | None, endpoint_url: str | None,
-                   create_bucket: bool, runner: str, workers: int | None,
-                   dask_address: str | None) -> ReleaseResult:
-    """Every sequence of every city as a subflow, then the release files, verification, the summary
-    artifact and publishing. A failure removes the release folder this build created (the work
-    folder keeps every finished stage for the next run)."""
+                   create_bucket: bool, runner: str, workers: int | None, dask_address: str | None,
+                   max_parallel_sequences: int | None = None) -> ReleaseResult:
+    """Every sequence of every city as a subflow (up to ``max_parallel_sequences`` at once, see
+    :func:`sequence_limit`), then the release files, verification, the summary artifact and
+    publishing. A failure removes the release folder this build created (the work folder keeps every
+    finished stage for the next run)."""
     from agloc.citymap import work_reader, write_city_map
     from agloc.splits import write_splits
 
@@ -227,10 +377,12 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
     existed_before = release_dir.exists()
     t0 = time.perf_counter()
     try:
-        seq_flow = build_sequence.with_options(task_runner=task_runner(runner, workers=workers,
-                                                                       dask_address=dask_address))
-        results = [seq_flow(cf, s.name, str(plan.work_root), str(release_dir), plan.truth_dirs.get(city.name))
-                   for cf, city in zip(city_files, plan.cities, strict=True) for s in city.sequences]
+        jobs = [SequenceJob(cf, city.name, s.name, str(plan.work_root), str(release_dir),
+                            plan.truth_dirs.get(city.name))
+                for cf, city in zip(city_files, plan.cities, strict=True) for s in city.sequences]
+        limit = sequence_limit(max_parallel_sequences, runner, dask_address, len(jobs))
+        log.info("%d sequence(s), %d at a time", len(jobs), limit)
+        results = _run_sequences(jobs, limit, SequenceRunner(runner, workers, dask_address))
         inputs = release_inputs(plan.cities, [t for r in results for t in r.tiles])
         for city in plan.cities:  # the database: each city's map around all of its drives
             bar = progress_reporter(artifact_key("map", city.name), f"city map of {city.name}")
@@ -242,14 +394,15 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
                            progress=cells)
         write_splits(release_dir, plan.cities)
         accuracy = {f"{r.city}/{r.sequence}": r.accuracy for r in results if r.accuracy}
-        package.write_release(str(release_dir), plan.version, city_files, [r.package for r in results], inputs,
-                              accuracy or None)
-        report = package.verify_release(str(release_dir))
+        package.write_release.submit(str(release_dir), plan.version, city_files, [r.package for r in results],
+                                     inputs, accuracy or None).result()
+        report = package.verify_release.submit(str(release_dir)).result()
     except BaseException:
         remove_partial_release(release_dir, existed_before)
         raise
     manifest_sha = file_sha256(release_dir / "MANIFEST.sha256")
-    published = (package.publish_release(str(release_dir), publish_to, endpoint_url, create_bucket=create_bucket)
+    published = (package.publish_release.submit(str(release_dir), publish_to, endpoint_url,
+                                                create_bucket=create_bucket).result()
                  if publish_to else None)
     key = artifact_key("release", plan.version)
     table(f"{key}-sequences", release_summary_rows(results), f"Sequences of release {plan.version}")
@@ -278,15 +431,19 @@ def _preflight(city_files: list[str], out_root: str, version: str | None, work_r
     return plan, files
 
 
-@flow(name="build-release", flow_run_name="agloc-{version}", on_failure=[notify_failed_run])
+@flow(name="build-release", flow_run_name="agloc-{version}", on_failure=[notify_failed_run],
+      task_runner=StopAwareThreadPoolTaskRunner(max_workers=OUTER_THREADS))
 def build_release(city_files: list[str], version: str, out_root: str, work_root: str,
                   truth_dirs: dict[str, str] | None = None, publish_to: str | None = None,
                   endpoint_url: str | None = None, runner: str = "thread", workers: int | None = None,
-                  dask_address: str | None = None, create_bucket: bool = False) -> ReleaseResult:
-    """All cities -> the versioned release tree (manifest, STAC, splits) -> verified -> published."""
+                  dask_address: str | None = None, create_bucket: bool = False,
+                  max_parallel_sequences: int | None = None) -> ReleaseResult:
+    """All cities -> the versioned release tree (manifest, STAC, splits) -> verified -> published.
+    ``max_parallel_sequences``: sequences built at once (default: :func:`sequence_limit`)."""
     plan, files = _preflight(city_files, out_root, version, work_root, truth_dirs, publish_to, endpoint_url)
     return _build_release(plan, files, publish_to=publish_to, endpoint_url=endpoint_url, create_bucket=create_bucket,
-                          runner=runner, workers=workers, dask_address=dask_address)
+                          runner=runner, workers=workers, dask_address=dask_address,
+                          max_parallel_sequences=max_parallel_sequences)
 
 
 def dated_folder(out_root: str, now: datetime | None = None) -> str:
@@ -296,31 +453,36 @@ def dated_folder(out_root: str, now: datetime | None = None) -> str:
     return str(Path(out_root) / stamp)
 
 
-@flow(name="build-city", flow_run_name=_city_run_name, on_failure=[notify_failed_run])
+@flow(name="build-city", flow_run_name=_city_run_name, on_failure=[notify_failed_run],
+      task_runner=StopAwareThreadPoolTaskRunner(max_workers=OUTER_THREADS))
 def build_city(city_file: str, out_root: str, work_root: str, version: str | None = None,
                truth_dir: str | None = None, runner: str = "thread", workers: int | None = None,
                dask_address: str | None = None, dated: bool = False, publish_to: str | None = None,
-               endpoint_url: str | None = None, create_bucket: bool = False) -> ReleaseResult:
+               endpoint_url: str | None = None, create_bucket: bool = False,
+               max_parallel_sequences: int | None = None) -> ReleaseResult:
     """One city's sequences as a complete, verified release ``out_root/agloc-VERSION`` (version: the
-    city file's by default; ``dated`` puts it under a timestamped folder, as the schedules do)."""
+    city file's by default; ``dated`` puts it under a timestamped folder, as the schedules do).
+    ``max_parallel_sequences``: sequences built at once (default: :func:`sequence_limit`)."""
     from agloc.config import load_city
 
     root = dated_folder(out_root) if dated else out_root
     truth = {load_city(city_file).name: truth_dir} if truth_dir else None
     plan, files = _preflight([city_file], root, version, work_root, truth, publish_to, endpoint_url)
     return _build_release(plan, files, publish_to=publish_to, endpoint_url=endpoint_url, create_bucket=create_bucket,
-                          runner=runner, workers=workers, dask_address=dask_address)
+                          runner=runner, workers=workers, dask_address=dask_address,
+                          max_parallel_sequences=max_parallel_sequences)
 
 
 @flow(name="build-synthetic", flow_run_name="synthetic {length_m} m seed {seed}",
-      on_failure=[notify_failed_run])
+      on_failure=[notify_failed_run], task_runner=StopAwareThreadPoolTaskRunner(max_workers=OUTER_THREADS))
 def build_synthetic(synthetic_dir: str = "data/synthetic", out_root: str = "data/releases/nightly",
                     work_root: str = "data/work", length_m: float = 600.0, seed: int = 0, profile: str = "urbannav",
                     version: str | None = None, dated: bool = True, runner: str = "thread",
-                    workers: int | None = None, simulation: dict[str, Any] | None = None) -> ReleaseResult:
+                    workers: int | None = None, simulation: JsonObject | None = None) -> ReleaseResult:
     """The synthetic city end to end: simulated into ``synthetic_dir`` when it is not there yet, then
     built and scored against its truth. Its accuracy is the pipeline's nightly health check.
     ``simulation``: further options of ``agloc.synthetic.simulate`` (e.g. ``camera_rate_hz``)."""
-    city_file = simulate_city(synthetic_dir, length_m=length_m, seed=seed, profile=profile, options=simulation)
+    city_file = simulate_city.submit(synthetic_dir, length_m=length_m, seed=seed, profile=profile,
+                                     options=simulation).result()
     return build_city(city_file, out_root, work_root, version=version, truth_dir=str(Path(synthetic_dir) / "truth"),
                       runner=runner, workers=workers, dated=dated)

@@ -33,6 +33,7 @@ import ipaddress
 import os
 import socket
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -135,8 +136,20 @@ def ensure_heartbeat_watch() -> str:
     return str(automation.id)
 
 
+@dataclass(frozen=True)
+class Deployed:
+    """What :func:`deploy` registered: the server, the folder flow runs start in, the deployments'
+    names and the automations' ids (the alert's None without a notify URL)."""
+
+    api: str
+    home: str
+    deployments: list[str]
+    alert_automation: str | None
+    heartbeat_automation: str
+
+
 def deploy(*, prefect_file: str | Path | None = None, pool: str = DEFAULT_POOL, tile_limit: int | None = None,
-           notify_url: str | None = None) -> dict[str, Any]:
+           notify_url: str | None = None) -> Deployed:
     """Pool, tile concurrency limit, every deployment of ``prefect.yaml`` with its schedule (registered
     from the repository root), the failure alert (with ``notify_url``) and the heartbeat watch."""
     from prefect.settings import PREFECT_API_URL
@@ -155,8 +168,8 @@ def deploy(*, prefect_file: str | Path | None = None, pool: str = DEFAULT_POOL, 
     names = _deployment_names(pf)
     alert = ensure_failure_alert(notify_url) if notify_url else None
     watch = ensure_heartbeat_watch()
-    return {"api": str(api), "home": str(home), "deployments": names, "alert_automation": alert,
-            "heartbeat_automation": watch}
+    return Deployed(api=str(api), home=str(home), deployments=names, alert_automation=alert,
+                    heartbeat_automation=watch)
 
 
 def _deployment_names(prefect_file: Path) -> list[str]:

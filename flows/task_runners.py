@@ -135,7 +135,7 @@ class StopAwareThreadPoolTaskRunner(ThreadPoolTaskRunner):  # type: ignore[type-
             return
         from agloc.stopping import request_stop
 
-        request_stop(_reason(exc))
+        request_stop(stop_reason(exc))
         if self._executor is not None:
             # no cancel events: a stage told to cancel itself now would report a crash; queued ones
             # never start, running ones are left to end with the process
@@ -150,7 +150,8 @@ class StopAwareThreadPoolTaskRunner(ThreadPoolTaskRunner):  # type: ignore[type-
             self._ending_by = None
 
 
-def _reason(exc: BaseException | None) -> str:
+def stop_reason(exc: BaseException | None) -> str:
+    """What ended a run, for a message: the signal's name, or the exception's type."""
     import signal
 
     signum = getattr(exc, "signal", None)
