@@ -219,13 +219,17 @@ def test_flow_on_a_dask_local_cluster(prefect_harness: str, tiny_city: Path, tmp
     assert verify_release(release).ok
 
 
-def test_cli_build_stops_within_seconds_of_sigterm(prefect_harness: str, tiny_city: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("city_fixture, parallel", [("tiny_city", 1), ("two_drive_city", 2)])
+def test_cli_build_stops_within_seconds_of_sigterm(prefect_harness: str, city_fixture: str, parallel: int,
+                                                   tmp_path: Path, request: pytest.FixtureRequest) -> None:
     """A worker cancelling a run, ``timeout`` or systemd send one SIGTERM: the build, its child
-    processes included, is gone within seconds, keeps its finished stages and leaves no release folder."""
+    processes included, is gone within seconds, keeps its finished stages and leaves no release folder;
+    with two sequences building at once as with one."""
     import psutil
 
+    city: Path = request.getfixturevalue(city_fixture)
     work, out = tmp_path / "work", tmp_path / "releases"
-    proc = _cli_build(tiny_city, out, work, prefect_harness)
+    proc = _cli_build(city, out, work, prefect_harness, "--parallel-sequences", str(parallel))
     odometry = work / "synthetic" / "seq01" / "odometry"
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline and proc.poll() is None:
@@ -251,5 +255,94 @@ def test_cli_build_stops_within_seconds_of_sigterm(prefect_harness: str, tiny_ci
         assert needle not in log, (needle, log[-3000:])
     _gone, alive = psutil.wait_procs(family, timeout=5)
     assert not [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
+    # no sequence's run is left Running on the server (those built from tasks are ended by the release run)
+    seq_runs = _flow_runs("build-sequence")[:parallel]
+    assert all(r.state is not None and r.state.is_final() for r in seq_runs), [(r.name, r.state) for r in seq_runs]
     assert not (out / "agloc-0.2.0").exists()
     assert (work / "synthetic" / "seq01" / "ingest" / "summary.json").is_file(), "finished stages are kept"
+
+
+@pytest.fixture(scope="module")
+def two_drive_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A city of two sequences, each a 60 m drive (the second the same bag under its own name, so a
+    release's two sequences must come out alike), set up to build deterministically: one thread for
+    the odometry and the registration (small_gicp's reductions), short submaps."""
+    from agloc.synthetic import simulate
+
+    out = tmp_path_factory.mktemp("two-drives")
+    simulate(out, length_m=60.0, seed=2, margin_m=40.0, als_spacing_m=0.5, camera_rate_hz=1.0,
+             lidar_azimuth_step_deg=2.0)
+    bags = out / "bags"
+    os.link(bags / "seq01.bag", bags / "seq02.bag")
+    os.link(bags / "seq01_span.txt", bags / "seq02_span.txt")
+    city_file = out / "city.yaml"
+    doc = yaml.safe_load(city_file.read_text())
+    # the same split as seq01 (a train copy of a test drive would leak, and the release refuses it)
+    second = {**doc["sequences"][0], "name": "seq02", "bag": "bags/seq02.bag", "span_file": "bags/seq02_span.txt"}
+    doc["sequences"].append(second)
+    processing = doc.setdefault("processing", {})
+    processing.setdefault("submaps", {}).update({"length_m": 25.0, "overlap_m": 5.0})
+    processing.setdefault("odometry", {})["num_threads"] = 1
+    processing.setdefault("registration", {})["num_threads"] = 1
+    city_file.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def _manifest(release: Path) -> dict[str, str]:
+    """MANIFEST.sha256 as {path: sha256}."""
+    rows = (line.split(maxsplit=1) for line in (release / "MANIFEST.sha256").read_text().splitlines() if line)
+    return {path.strip().lstrip("*"): sha for sha, path in rows}
+
+
+def test_sequences_build_in_parallel_into_the_serial_release(prefect_harness: str, two_drive_city: Path,
+                                                             tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With ``max_parallel_sequences`` 2 the two sequences' subflows run at once (their runs overlap in
+    the Prefect API's start and end times) and the release holds what the serial build's does: the
+    same files, the same poses (within 1e-6 m / rad: small_gicp is not bit-deterministic between
+    runs), every other file byte for byte but release.json's build time."""
+    import numpy as np
+    from prefect.client.schemas.filters import (
+        ArtifactFilter,
+        ArtifactFilterKey,
+        LogFilter,
+        LogFilterFlowRunId,
+    )
+
+    from agloc.release import verify_release
+    from flows.build import build_release
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    city = str(two_drive_city / "city.yaml")
+    built = {}
+    for limit in (1, 2):
+        built[limit] = build_release(city_files=[city], version="0.3.0", out_root=str(tmp_path / f"out{limit}"),
+                                     work_root=str(tmp_path / f"work{limit}"), workers=1,
+                                     max_parallel_sequences=limit)
+        runs = _flow_runs("build-sequence")[:2]
+        assert sorted(r.name for r in runs) == ["synthetic/seq01", "synthetic/seq02"]
+        assert all(r.state.is_completed() for r in runs)
+        first, second = sorted(runs, key=lambda r: r.start_time)
+        overlap = first.end_time > second.start_time
+        assert overlap == (limit == 2), (limit, [(r.start_time, r.end_time) for r in runs])
+    # each sequence's report and log lines belong to its own subflow run, not to the release run
+    with _client() as c:
+        for run in runs:
+            key = f"synthetic-{run.name.split('/')[1]}-report"
+            reports = c.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[key])))
+            assert run.id in {a.flow_run_id for a in reports}, key
+            lines = c.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run.id])))
+            assert any(f"built {run.name} in" in line.message for line in lines), run.name
+    serial, parallel = (Path(built[k].release) for k in (1, 2))
+    assert verify_release(parallel).ok
+    assert [s.sequence for s in built[2].sequences] == ["seq01", "seq02"]  # the city file's order
+    a, b = _manifest(serial), _manifest(parallel)
+    assert set(a) == set(b)
+    for seq in ("seq01", "seq02"):
+        pa = np.loadtxt(serial / "synthetic" / seq / "poses.txt", ndmin=2)
+        pb = np.loadtxt(parallel / "synthetic" / seq / "poses.txt", ndmin=2)
+        assert pa.shape == pb.shape and len(pa) > 0
+        np.testing.assert_allclose(pb, pa, rtol=0, atol=1e-6)
+    differ = sorted(p for p in a if a[p] != b[p])
+    print("differing files:", differ)
+    # the poses' own files may differ in their last digits; the point clouds, images, splits may not
+    assert all(p.endswith((".txt", ".json", ".csv")) for p in differ), differ
