@@ -3,12 +3,14 @@
 ``train_global(release_dir, out_dir, settings)`` is what ``agloc bench train-global`` runs:
 
 1. inputs (``agloc.baselines.learned.inputs``, cached in ``out_dir/cache``): every database item
-   of the three splits rendered along ``spec.headings`` headings, every query image downscaled;
+   of the three splits rendered along ``spec.headings`` headings, every query image downscaled,
+   the view from each train image's own camera (the image tower's dense target);
 2. ``epochs`` passes over the ``train`` pairs (each query with a view of one of its near
-   positives, drawn anew each epoch, both flipped left-right at random), AdamW with a cosine
-   schedule, the symmetric InfoNCE loss of ``model.info_nce``;
-3. after each epoch the ``val`` queries are ranked and scored by ``agloc.benchmark.score_global``;
-   the epoch with the best val recall (R@1 + R@5 + R@20) is the checkpoint;
+   positives, drawn anew each epoch, flipped and turned at random), AdamW with a cosine schedule,
+   the image tower's dense loss plus the symmetric InfoNCE loss of ``model.info_nce``;
+3. after each epoch the ``val`` queries are ranked, by the moving average of the weights
+   (``ema_decay``), and scored by ``agloc.benchmark.score_global``; the epoch with the best val
+   recall (R@1 + R@5 + R@20) is the checkpoint;
 4. that checkpoint ranks ``test`` (an item's score: its best view's cosine similarity to the
    image), the ranking is scored beside the chance level, the random ranking and the GNSS prior
    (``agloc.benchmark``'s own baselines), and the curve, checkpoint and table are written.
@@ -20,6 +22,7 @@ order come from ``numpy.random.default_rng(seed)``.
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import logging
@@ -62,7 +65,9 @@ class TrainSettings:
     """The baseline's settings; the defaults are those docs/learned-baseline.md reports figures for.
 
     negatives: views of random train items at random headings added to each batch as negatives.
-    dense_weight: weight of the image tower's dense loss beside InfoNCE.
+    dense_weight: weight of the image tower's dense loss beside InfoNCE. ema_decay: the model that
+    is validated, kept and ranks test is the exponential moving average of the weights over the
+    steps (this decay a step; 0: the weights themselves).
     pair_radius_m: a train query is paired with its positives this near (horizontally; the nearest
     positive where none is). max_pairs: train on at most this many pairs (evenly spaced; tests).
     k: items ranked per query (the benchmark's largest k).
@@ -77,6 +82,7 @@ class TrainSettings:
     pair_radius_m: float = 7.5
     negatives: int = 64
     dense_weight: float = 1.0
+    ema_decay: float = 0.98
     seed: int = 0
     threads: int = 2
     k: int = 20
@@ -222,6 +228,17 @@ def _shift(a: np.ndarray, n: int, fill: Any, axis: int) -> np.ndarray:
     return out
 
 
+@torch.no_grad()
+def _ema_update(ema: DualEncoder, model: DualEncoder, decay: float) -> None:
+    """ema <- decay · ema + (1 − decay) · model for every float weight and statistic (integer
+    buffers, the batch-norm step counts, are copied)."""
+    for e, m in zip(ema.state_dict().values(), model.state_dict().values(), strict=True):
+        if e.dtype.is_floating_point:
+            e.mul_(decay).add_(m, alpha=1.0 - decay)
+        else:
+            e.copy_(m)
+
+
 def _score(release_dir: Path, ranking: Path, split: str) -> dict[str, Any]:
     return bench.score_global(release_dir, ranking, split=split)
 
@@ -243,7 +260,7 @@ def _plot(curve: list[dict[str, float]], path: Path, best_epoch: int) -> Path | 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
     a.plot(ep, [c["train_loss"] for c in curve], marker="o")
     a.set_xlabel("epoch")
-    a.set_ylabel("train InfoNCE loss")
+    a.set_ylabel("train loss (dense + InfoNCE)")
     for key in ("val_recall@1", "val_recall@5", "val_recall@20"):
         b.plot(ep, [100 * c[key] for c in curve], marker="o", label=key.replace("val_recall", "val R"))
     b.axvline(best_epoch, color="grey", linestyle=":", label=f"checkpoint (epoch {best_epoch})")
@@ -311,6 +328,9 @@ def train_global(release_dir: Path, out_dir: Path, settings: TrainSettings | Non
         torch.manual_seed(s.seed)
         rng = np.random.default_rng(s.seed)
         model = DualEncoder((s.spec.height, s.spec.width), width=s.width, dim=s.dim)
+        # val recall over 93 queries jumps by several points between epochs; the average of the
+        # weights moves less, so the epoch val picks depends less on chance
+        ema = copy.deepcopy(model)
         opt = torch.optim.AdamW(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
         n_batches = len(_batches(pairs, s.batch_size, np.random.default_rng(0)))
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.epochs * n_batches))
@@ -337,11 +357,12 @@ def train_global(release_dir: Path, out_dir: Path, settings: TrainSettings | Non
                 loss.backward()
                 opt.step()
                 sched.step()
+                _ema_update(ema, model, s.ema_decay)
                 total, n = total + loss.item() * len(idx), n + len(idx)
                 if progress is not None:
                     progress(f"epoch {epoch}/{s.epochs}", b, len(batches))
             t_train += time.monotonic() - t0
-            rows = rank_split(model, release, s.val_split, views, pooled, images, s.k)
+            rows = rank_split(ema, release, s.val_split, views, pooled, images, s.k)
             tmp = out / f".{s.val_split}-ranking.epoch.txt"
             rf.write_key_lists(tmp, rows)
             val = _recalls(_score(root, tmp, s.val_split))
@@ -351,7 +372,7 @@ def train_global(release_dir: Path, out_dir: Path, settings: TrainSettings | Non
             log.info("epoch %d: loss %.4f, val %s", epoch, row["train_loss"], val)
             value = sum(val.values())
             if best is None or value > best[0]:
-                best = (value, epoch, {k: v.detach().clone() for k, v in model.state_dict().items()}, val)
+                best = (value, epoch, {k: v.detach().clone() for k, v in ema.state_dict().items()}, val)
                 tmp.replace(val_ranking)
             else:
                 tmp.unlink()
