@@ -165,3 +165,19 @@ def test_sigterm_ends_a_flow_run_without_failing_retrying_or_waiting(prefect_har
     errors = [log.message for log in logs if log.level >= 40 and log.task_run_id is not None]
     assert not errors, errors
     assert not any("StopRequestedError" in log.message or "check memory" in log.message for log in logs)
+
+
+def test_sequence_limit_bounds_the_sequences_built_at_once() -> None:
+    """The operator's limit holds (at most the sequences there are); unset, every sequence at once only
+    on an existing Dask cluster, one at a time on this machine; a limit below 1 is refused by name."""
+    from agloc.errors import AglocError
+    from flows.build import sequence_limit
+
+    assert sequence_limit(3, "thread", None, 5) == 3
+    assert sequence_limit(8, "thread", None, 2) == 2
+    assert sequence_limit(None, "thread", None, 20) == 1
+    assert sequence_limit(None, "dask", None, 20) == 1  # a temporary local cluster per sequence
+    assert sequence_limit(None, "dask", "tcp://10.0.0.5:8786", 20) == 20
+    assert sequence_limit(2, "dask", "tcp://10.0.0.5:8786", 20) == 2
+    with pytest.raises(AglocError, match="max_parallel_sequences must be 1 or more.*--parallel-sequences"):
+        sequence_limit(0, "thread", None, 3)
