@@ -240,7 +240,7 @@ def test_fetch_rechecks_a_symlink_swapped_in_after_the_index_loaded(tmp_path: Pa
     tile.unlink()
     tile.symlink_to("/etc/hostname" if Path("/etc/hostname").exists() else "/etc/passwd")
     with pytest.raises(SecurityError, match="outside the folders local tiles may be read from"):
-        fetch(url, tmp_path / "cache", sha256=None, limits=FetchLimits(("file",), max_bytes=10**6, local_roots=[als]))
+        fetch(url, tmp_path / "cache", sha256=None, limits=FetchLimits(("file",), max_bytes=10**6, local_roots=(str(als),)))
 
 
 def test_city_local_roots_are_the_index_folder_and_the_config_field(tmp_path: Path) -> None:

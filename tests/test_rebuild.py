@@ -30,7 +30,7 @@ def _stage_states() -> dict[str, str]:
         run = c.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=["build-sequence"])),
                                sort=FlowRunSort.EXPECTED_START_TIME_DESC, limit=1)[0]
         tasks = c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[run.id])))
-    return {t.name: t.state.name for t in tasks if t.state is not None}
+    return {t.name: str(t.state.name) for t in tasks if t.state is not None}
 
 
 def _patch_intensities(release: Path) -> np.ndarray:

@@ -95,7 +95,8 @@ class _Canned:
     def __init__(self, answers: dict[str, Any]) -> None:
         from agloc.pipeline import LocalRunner
 
-        self.answers, self.order, self.local = answers, [], LocalRunner(1)
+        self.answers, self.local = answers, LocalRunner(1)
+        self.order: list[str] = []
 
     def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
         self.order.append(stage)

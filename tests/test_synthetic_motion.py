@@ -4,6 +4,7 @@ and a drive without them is the drive it was before they existed."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from agloc.errors import ConfigError
 from agloc.synthetic.trajectory import DriveParams, TrueMotion, drive, plan_route
 
 
-def _drive(seed: int, **params: float) -> TrueMotion:
+def _drive(seed: int, **params: Any) -> TrueMotion:
     from agloc.synthetic.scene import build_scene
 
     rng = np.random.default_rng(seed)

@@ -9,7 +9,7 @@ from typing import Any
 from prefect.logging import disable_run_logger
 
 from agloc.download import FetchLimits
-from tasks.tiles import TILE_DOWNLOAD_TAG, fetch_tile, tile_cache_path
+from tasks.tiles import TILE_DOWNLOAD_TAG, FetchTileParameters, fetch_tile, tile_cache_path
 
 
 def test_task_settings() -> None:
@@ -26,7 +26,7 @@ def test_fetch_tile_fn_and_outputs(tmp_path: Path) -> None:
     src = tmp_path / "t.laz"
     src.write_bytes(b"LASF" + bytes(500))
     sha = hashlib.sha256(src.read_bytes()).hexdigest()
-    params: dict[str, Any] = {"url": src.as_uri(), "sha256": sha, "cache_dir": str(tmp_path / "cache"),
+    params: FetchTileParameters = {"url": src.as_uri(), "sha256": sha, "cache_dir": str(tmp_path / "cache"),
                               "limits": FetchLimits(("file",), max_bytes=10_000)}
     expected = tile_cache_path(params)
     assert not expected.exists()
