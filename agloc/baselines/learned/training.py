@@ -144,10 +144,15 @@ def embed_images(model: DualEncoder, images: np.ndarray, batch: int = 512) -> to
 
 
 def rank_split(model: DualEncoder, release: Release, split: str, views: ItemViews, pooled: np.ndarray,
-               images: QueryImages, k: int) -> list[tuple[str, list[str]]]:
-    """Per query of ``split``, its ``k`` best database items of its city, best first (an item scores
-    its best view's cosine similarity to the image; nothing but the image and the items' views is
-    used)."""
+               images: QueryImages, k: int, *, mirror: bool = True) -> list[tuple[str, list[str]]]:
+    """Per query of ``split``, its ``k`` best database items of its city, best first.
+
+    An item scores its best view's cosine similarity to the image; with ``mirror`` the similarity
+    of a view is the mean of the image against the view and of the mirrored image against the
+    mirrored view (training flips pairs at random, so both are pairs to the model; on the benchmark
+    city the mean raised R@1 for each of three seeds' checkpoints). Nothing but the image and the
+    items' views is used.
+    """
     view = release.split(split)
     row_of, img_of = views.index(), {q: i for i, q in enumerate(images.keys)}
     missing = [d for d in view.database if d not in row_of]
@@ -155,12 +160,19 @@ def rank_split(model: DualEncoder, release: Release, split: str, views: ItemView
         raise ReleaseError(f"{release.url}: database item {missing[0]!r} of the {split!r} split has no view")
     db_rows = np.asarray([row_of[d] for d in view.database], dtype=np.int64)
     db_emb = embed_views(model, pooled, db_rows)                                   # (D, A, dim)
-    q_emb = embed_images(model, images.images[[img_of[q] for q in view.queries]])  # (Q, dim)
+    imgs = images.images[[img_of[q] for q in view.queries]]
+    q_emb = embed_images(model, imgs)                                              # (Q, dim)
+    if mirror:
+        db_flip = embed_views(model, np.ascontiguousarray(pooled[..., ::-1]), db_rows)
+        q_flip = embed_images(model, np.ascontiguousarray(imgs[:, :, ::-1]))
     cities = np.asarray([d.split("/", 1)[0] for d in view.database])
     rows: list[tuple[str, list[str]]] = []
     for start in range(0, len(view.queries), 256):
         qs = view.queries[start:start + 256]
-        sim = torch.einsum("qd,mad->qma", q_emb[start:start + 256], db_emb).amax(dim=2).numpy()
+        sim_views = torch.einsum("qd,mad->qma", q_emb[start:start + 256], db_emb)
+        if mirror:
+            sim_views = 0.5 * (sim_views + torch.einsum("qd,mad->qma", q_flip[start:start + 256], db_flip))
+        sim = sim_views.amax(dim=2).numpy()
         for q, s in zip(qs, sim, strict=True):
             same = np.nonzero(cities == q.split("/", 1)[0])[0]
             top = same[np.argsort(-s[same], kind="stable")[:k]]
