@@ -163,6 +163,11 @@ def test_temporary_server_gets_a_second_try(monkeypatch: pytest.MonkeyPatch, cap
         if len(calls) == 1:
             raise RuntimeError("Timed out while attempting to connect to ephemeral Prefect API server.")
 
+    # Prefect keeps one server per port, the default (None) key included, which the suite's own test
+    # server (conftest.prefect_harness) holds: without a registry of its own here, ensure_server would
+    # get that instance and kill its process after the first failed start, and every later test using
+    # the harness would find no server
+    monkeypatch.setattr(srv.SubprocessASGIServer, "_instances", {})
     monkeypatch.setattr(srv.SubprocessASGIServer, "start", start)
     monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "7")
     with temporary_settings(restore_defaults={PREFECT_API_URL}):
@@ -174,7 +179,6 @@ def test_temporary_server_gets_a_second_try(monkeypatch: pytest.MonkeyPatch, cap
             RuntimeError("Timed out while attempting to connect")))
         with pytest.raises(AglocError, match="did not answer within 7 s, twice"):
             ensure_server()
-    srv.SubprocessASGIServer._instances.clear()
 
 
 def test_logging_config_sends_prefect_console_to_the_file(tmp_path: Path) -> None:
