@@ -307,6 +307,8 @@ def test_sequences_build_in_parallel_into_the_serial_release(prefect_harness: st
         LogFilter,
         LogFilterFlowRunId,
     )
+    from prefect.client.schemas.sorting import LogSort
+    from prefect.logging.handlers import APILogWorker
 
     from agloc.release import verify_release
     from flows.build import build_release
@@ -330,7 +332,16 @@ def test_sequences_build_in_parallel_into_the_serial_release(prefect_harness: st
             key = f"synthetic-{run.name.split('/')[1]}-report"
             reports = c.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[key])))
             assert run.id in {a.flow_run_id for a in reports}, key
-            lines = c.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run.id])))
+            # the subflow's last lines: newest first, so that a long log does not push them past the
+            # API's page; log lines reach the server in batches, so wait for them a little
+            deadline = time.monotonic() + 30
+            while True:
+                APILogWorker.drain_all(timeout=5)
+                lines = c.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run.id])),
+                                    sort=LogSort.TIMESTAMP_DESC, limit=200)
+                if any(f"built {run.name} in" in line.message for line in lines) or time.monotonic() > deadline:
+                    break
+                time.sleep(1)
             assert any(f"built {run.name} in" in line.message for line in lines), run.name
     serial, parallel = (Path(built[k].release) for k in (1, 2))
     assert verify_release(parallel).ok
