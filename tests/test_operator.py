@@ -79,8 +79,17 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         time.sleep(0.5)
     else:
         raise AssertionError("agloc serve did not report ready: " + (home / "serve.log").read_text())
-    old = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
-    os.environ.update(PREFECT_API_URL=api, PREFECT_HOME=str(home))
+    # Prefect reads its settings once, at import (collecting the suite imports it): the test's own
+    # client calls must reach this server, not a temporary one of their own on the same database,
+    # whose events (a Cancelling, a Crashed) the worker and the automations never see.
+    names = ("PREFECT_API_URL", "PREFECT_HOME", "PREFECT_SERVER_ALLOW_EPHEMERAL_MODE")
+    old = {k: os.environ.get(k) for k in names}
+    os.environ.update(PREFECT_API_URL=api, PREFECT_HOME=str(home), PREFECT_SERVER_ALLOW_EPHEMERAL_MODE="false")
+    from prefect.context import refresh_global_settings_context
+    from prefect.settings import get_current_settings
+
+    refresh_global_settings_context()
+    assert get_current_settings().api.url == api
     info = {"proc": proc, "api": api, "env": env, "home": home, "log": home / "serve.log"}
     yield info
     for k, v in old.items():
@@ -88,6 +97,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+    refresh_global_settings_context()
     if proc.poll() is None:  # the SIGTERM test did not run or failed: stop everything serve started
         import psutil
 
