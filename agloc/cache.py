@@ -1,8 +1,8 @@
 """A bounded cache of values that are costly to make, shared by the threads of one process.
 
 A build prepares some things once per process and reuses them across its stage threads: the ALS
-registration targets of the submap windows (``agloc.targets``) and the loop registration's prepared
-submaps (``agloc.loops``). Each is large (tens of MB to GB), so only the last few used are kept;
+registration targets of the submap windows (``agloc.als.targets``) and the loop registration's prepared
+submaps (``agloc.frontend.loops``). Each is large (tens of MB to GB), so only the last few used are kept;
 each takes seconds, so threads asking for the same key at once wait for one computation instead of
 each making its own copy (a thread pool starts its registrations together).
 """

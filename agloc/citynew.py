@@ -67,7 +67,7 @@ class NewCity:
 def _load_local_index(cfg: Any, out: Path) -> int | None:
     """Load a local tile index (a path, relative to the city file, or file://) as the build will:
     a city file is not "validated" while its index may not parse. A remote one is left to the build."""
-    from agloc.preflight import check_tile_index
+    from agloc.build.preflight import check_tile_index
 
     ref = cfg.als.tile_index
     if "://" in ref and not ref.startswith("file://"):

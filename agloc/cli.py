@@ -23,7 +23,7 @@ from agloc.errors import AglocError
 if TYPE_CHECKING:
     from typer._click import Context  # the click typer carries, which TyperGroup is typed with
 
-    from agloc.summaries import ReleaseResult
+    from agloc.build.summaries import ReleaseResult
 
 
 class _Commands(TyperGroup):
@@ -117,7 +117,7 @@ def _truth_dirs(truth: list[str] | None, city_names: list[str]) -> dict[str, str
 
 
 class _StageDisplay:
-    """A rich progress bar per stage and sequence, fed by ``agloc.progress`` events from the flow."""
+    """A rich progress bar per stage and sequence, fed by ``agloc.build.progress`` events from the flow."""
 
     def __init__(self) -> None:
         from rich.console import Console
@@ -135,7 +135,7 @@ class _StageDisplay:
         self.progress.update(self.rows[key], completed=fraction, note=message[:40])
 
     def __enter__(self) -> _StageDisplay:
-        from agloc import progress as events
+        from agloc.build import progress as events
 
         self._unsubscribe = events.subscribe(self)
         self.progress.start()
@@ -169,7 +169,7 @@ def build(
     release folder. SIGTERM or Ctrl-C stops the build within seconds, its child processes included;
     finished stages stay in the work folder and the next run resumes from them.
     """
-    from agloc.preflight import check_build
+    from agloc.build.preflight import check_build
 
     work_root = (work or out.parent / "work").resolve()
     from agloc.config import load_city
@@ -178,7 +178,7 @@ def build(
     truth_dirs = _truth_dirs(truth, names)
     plan = check_build(city_files, out_root=out, version=version, work_root=work_root, truth_dirs=truth_dirs,
                        publish_to=publish, endpoint_url=endpoint_url)
-    from agloc.stopping import hard_exit, install_stop_handler
+    from agloc.build.stopping import hard_exit, install_stop_handler
     from flows.local import configure_environment
 
     log_file = configure_environment(work_root, verbose=verbose)
@@ -218,7 +218,7 @@ def _print_build_result(result: ReleaseResult) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from agloc.stages import reused_text
+    from agloc.build.stages import reused_text
 
     con = Console()
     for seq in result.sequences:
@@ -253,7 +253,7 @@ def _print_build_result(result: ReleaseResult) -> None:
         con.print(f"published: {result.published.to_dict()}")
 
 
-# ---- ablation (agloc.graph.ablation over a built sequence) ----------------------------------
+# ---- ablation (agloc.graph.factor_graph.ablation over a built sequence) ----------------------------------
 @app.command("ablation")
 def ablation_cmd(
     city_file: Annotated[Path, typer.Argument(help="city YAML file the sequence was built from")],
@@ -265,9 +265,9 @@ def ablation_cmd(
     from rich.console import Console
     from rich.table import Table
 
+    from agloc.build.context import SequenceContext
+    from agloc.build.steps import stage_ablation
     from agloc.config import load_city
-    from agloc.context import SequenceContext
-    from agloc.steps import stage_ablation
 
     city = load_city(city_file)
     seq = sequence or city.sequences[0].name
@@ -367,7 +367,7 @@ def verify(
     endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint")] = None,
 ) -> None:
     """Check a release: manifest hashes, counts, pairing, pose validity, every patch opens."""
-    from agloc.storage import verify as verify_target
+    from agloc.release.storage import verify as verify_target
 
     report = verify_target(target, endpoint_url=endpoint_url)
     for seq, counts in report.sequences.items():
@@ -392,7 +392,7 @@ def publish_cmd(
 
     One publish of a version at a time: a second one stops with an error naming the lock or claim.
     """
-    from agloc.storage import publish
+    from agloc.release.storage import publish
 
     rep = publish(release_dir, to, endpoint_url=endpoint_url, create_bucket=create_bucket)
     if rep.already_published:
@@ -427,7 +427,7 @@ def bench_global(
     method: Annotated[str, typer.Option("--method", help="the method's name in the Markdown table")] = "submission",
 ) -> None:
     """Recall@1/5/20 beside its chance level, per region, sequence and overall, with coverage."""
-    from agloc.benchmark import global_markdown, score_global
+    from agloc.bench.global_localization import global_markdown, score_global
 
     _check_out_paths(json_out, markdown_out)
     res = score_global(release, ranking, split=split, allow_partial=allow_partial)
@@ -460,7 +460,7 @@ def bench_table(
     """Several methods' global scores as the paper's recall table, with the chance level as its first row."""
     import json
 
-    from agloc.benchmark import recall_table
+    from agloc.bench.global_localization import recall_table
 
     loaded: dict[str, dict] = {}
     try:
@@ -520,7 +520,7 @@ def bench_fine(
                                                  "threshold sweep) here")] = None,
 ) -> None:
     """RRE (both definitions) and RTE mean ± std and registration recall per region and sequence, with coverage."""
-    from agloc.fine_localization import WindowProtocol, score_fine, write_outputs
+    from agloc.bench.fine_localization import WindowProtocol, score_fine, write_outputs
 
     _check_out_paths(json_out)
     protocol = WindowProtocol(spacing_m=window_spacing_m, radius_m=window_radius_m)
@@ -558,7 +558,7 @@ def bench_baseline(
     seed: Annotated[int, typer.Option("--seed", help="seed of the random baseline")] = 0,
 ) -> None:
     """Write a reference ranking: random, or the database items nearest the noisy GNSS fix."""
-    from agloc.benchmark import baseline_gnss, baseline_random
+    from agloc.bench.global_localization import baseline_gnss, baseline_random
 
     if kind == "random":
         path = baseline_random(release, out, split=split, k=k, seed=seed)
@@ -584,7 +584,7 @@ def bench_fine_baseline(
                                               "(default: test; all: every image)")] = None,
 ) -> None:
     """SfM on each window, GICP to the ALS with walls at the scale its depth gives; writes poses and the table."""
-    from agloc.baselines.sfm_icp import BaselineParams, format_table, run_release
+    from agloc.bench.baselines.sfm_icp import BaselineParams, format_table, run_release
 
     params = BaselineParams(window_spacing_m=window_spacing_m, window_radius_m=window_radius_m, seed=seed,
                             num_threads=threads)
@@ -610,7 +610,7 @@ def bench_train_global(
 ) -> None:
     """Train the learned (LIP-Loc-style) baseline on train on the CPU, choose its checkpoint by val recall,
     rank test and score it beside chance, random and the GNSS prior (docs/learned-baseline.md)."""
-    from agloc.baselines.learned import require_torch
+    from agloc.bench.baselines.learned import require_torch
 
     try:
         require_torch()
@@ -624,7 +624,7 @@ def bench_train_global(
             TimeElapsedColumn,
         )
 
-        from agloc.baselines.learned.training import TrainSettings, format_report, train_global
+        from agloc.bench.baselines.learned.training import TrainSettings, format_report, train_global
 
         settings = TrainSettings(epochs=epochs, batch_size=batch_size, seed=seed, threads=threads, k=k)
         with Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
@@ -668,7 +668,7 @@ def bag_info(
     from rich.table import Table
 
     from agloc.io.rosbag import bag_summary, check_profile
-    from agloc.profiles import get_profile
+    from agloc.sensors.profiles import get_profile
 
     prof = get_profile(profile)
     summary = bag_summary(bag)
@@ -723,7 +723,7 @@ def bag_info(
         raise typer.Exit(code=1)
 
 
-# ---- eval (agloc.evaluation) ---------------------------------------------------------------
+# ---- eval (agloc.bench.evaluation) ---------------------------------------------------------------
 @app.command("eval")
 def eval_sequence(
     sequence_dir: Annotated[Path, typer.Argument(help="release sequence folder (poses.txt, times.txt)")],
@@ -737,7 +737,7 @@ def eval_sequence(
     from rich.console import Console
     from rich.table import Table
 
-    from agloc.evaluation import evaluate_release_sequence
+    from agloc.bench.evaluation import evaluate_release_sequence
     from agloc.trajectory import Trajectory
 
     pre = Trajectory.load_tum(before) if before is not None else None
@@ -760,7 +760,7 @@ def eval_sequence(
     Console().print(table)
 
 
-# ---- export (agloc.export) -----------------------------------------------------------------
+# ---- export (agloc.release.export) -----------------------------------------------------------------
 @app.command("export")
 def export_cmd(
     release: Annotated[str, typer.Argument(help="release folder (or s3://bucket/prefix)")],
@@ -779,7 +779,7 @@ def export_cmd(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from agloc import dataset
-    from agloc.export import export_release
+    from agloc.release.export import export_release
 
     crop_hw: tuple[int, int] | None = None
     if crop is not None:
@@ -898,9 +898,9 @@ def tiles_fetch(
     """Download (or find in the cache) the city's ALS tiles, verified, with a progress bar."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from agloc.als.download import FetchStats, city_fetch_limits, fetch_all
+    from agloc.als.tiles import TileEntry, city_tile_index, select_city_tiles
     from agloc.config import load_city
-    from agloc.download import FetchStats, city_fetch_limits, fetch_all
-    from agloc.tiles import TileEntry, city_tile_index, select_city_tiles
 
     cfg = load_city(city_file)
     als = cfg.als

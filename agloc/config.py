@@ -24,8 +24,7 @@ from pydantic import (
 )
 
 from agloc.errors import ConfigError
-from agloc.profiles import IMU_GRADE_PROCESSING, PLATFORM_PROCESSING, PROFILES, imu_grade
-from agloc.sensor_models import (  # noqa: F401 - the sensor models belong to the city file's vocabulary
+from agloc.sensors.models import (  # noqa: F401 - the sensor models belong to the city file's vocabulary
     GAP_PERIODS,
     IDENTITY,
     CameraSensor,
@@ -38,6 +37,7 @@ from agloc.sensor_models import (  # noqa: F401 - the sensor models belong to th
     _Model,
     as_matrix,
 )
+from agloc.sensors.profiles import IMU_GRADE_PROCESSING, PLATFORM_PROCESSING, PROFILES, imu_grade
 
 # --------------------------------------------------------------------------------------------
 # City data sources
@@ -155,7 +155,7 @@ class OdometryParams(_Model):
                                      "gyro over this window around each sweep (0: the raw samples), s: it averages "
                                      "a MEMS gyro's noise away but also the body's vibration, leaving every sweep "
                                      "bent; 0 for a tactical gyro, 0.3 for a MEMS one (sensors.imu."
-                                     "gyro_noise_density, agloc.profiles.IMU_GRADE_PROCESSING) unless set here")
+                                     "gyro_noise_density, agloc.sensors.profiles.IMU_GRADE_PROCESSING) unless set here")
     map_voxel_m: float = Field(1.0, gt=0, description="voxel of the local Gaussian voxel map (VGICP), m")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")
     max_iterations: int = Field(20, ge=1, description="GICP iterations per scan")
@@ -210,7 +210,7 @@ class SubmapParams(_Model):
 
 class RegistrationParams(_Model):
     """ALS feature extraction and MLS->ALS GICP registration."""
-    # -- ALS features (agloc.als_features)
+    # -- ALS features (agloc.als.features)
     als_voxel_m: float = Field(0.25, ge=0, description="ALS thinning before features, one real point a voxel, m")
     ground_voxel_m: float = Field(0.4, ge=0, description="ALS ground thinning (one real point a voxel), m")
     feature_k: int = Field(16, ge=5, description="neighbours for ALS eigenvalue features")
@@ -249,14 +249,14 @@ class RegistrationParams(_Model):
     region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")
     region_margin_m: float = Field(30.0, ge=0, description="margin read around a streaming region, m")
     store_cell_m: float = Field(10.0, gt=0, description="plan cell of the ALS points and features on disk "
-                                "(agloc.als_cells); a multiple of every registration voxel, so windows cut none, m")
+                                "(agloc.als.cells); a multiple of every registration voxel, so windows cut none, m")
     target_margin_m: float = Field(20.0, ge=0, description="a submap's ALS target holds the features within this "
                                    "of its points' cells (above the coarsest correspondence distance plus the "
                                    "coarse starts), m")
     target_max_points: int = Field(2_000_000, ge=1000, description="features a registration target window holds "
                                    "at most: neighbouring submaps share a window up to this size, which bounds a "
                                    "worker's memory whatever the city's size")
-    # -- registration (agloc.registration)
+    # -- registration (agloc.frontend.registration)
     voxel_schedule_m: list[float] = Field(default_factory=lambda: [2.0, 1.0, 0.5],
                                           description="coarse-to-fine voxel sizes, m")
     max_correspondence_schedule_m: list[float] = Field(default_factory=lambda: [6.0, 2.0, 1.0],
@@ -354,11 +354,11 @@ class GraphParams(_Model):
                                             "priors are not independent (at 1 the released sigmas covered 57 % of "
                                             "the errors at 2 sigma on a tactical-IMU city; benchmarks/bench_accuracy.py); "
                                             "0.12 on a vehicle, 0.25 on a helmet (sensors.platform, "
-                                            "agloc.profiles.PLATFORM_PROCESSING) unless set here")
+                                            "agloc.sensors.profiles.PLATFORM_PROCESSING) unless set here")
     aerial_noise: Literal["correlated", "independent"] = Field(
         "correlated", description="how the ALS registration priors' errors are modelled: correlated (each prior's "
         "own error, its information times aerial_own_information_scale, plus an error shared with its neighbouring "
-        "submaps, an AR(1) chain of the aerial_shared_* sigmas and correlation: agloc.graph._add_correlated_aerial) "
+        "submaps, an AR(1) chain of the aerial_shared_* sigmas and correlation: agloc.graph.factor_graph._add_correlated_aerial) "
         "or independent (one prior factor each: the graph averages their common error away; the sigmas shrink as the "
         "registration's information grows, where its errors do not)")
     aerial_own_information_scale: float = Field(1.0, gt=0, le=100, description="correlated: each prior's own "
@@ -381,7 +381,7 @@ class GraphParams(_Model):
     odometry_information_scale: float = Field(1.0, gt=0, le=1e4, description="the odometry edges' information "
                                               "(the GICP Hessian's shape at the OdometryParams min_sigma scale) is "
                                               "multiplied by this: 1 on a vehicle, 64 on a helmet (sensors.platform, "
-                                              "agloc.profiles.PLATFORM_PROCESSING: a walker's odometry errs 0.06-0.23 of "
+                                              "agloc.sensors.profiles.PLATFORM_PROCESSING: a walker's odometry errs 0.06-0.23 of "
                                               "the min_sigma model at every lag from 1 to 50 keyframes) unless set here")
     odometry_rotation_information_scale: float = Field(0.34, gt=0, le=1e4, description="the odometry edges' "
                                                        "rotation block (with its cross terms, as S H S) is multiplied "
@@ -396,7 +396,7 @@ class GraphParams(_Model):
     odometry_noise: Literal["scan_to_map", "increments"] = Field(
         "scan_to_map", description="how the odometry edges' errors are modelled: scan_to_map (each keyframe's "
         "own registration error plus a slow drift of the local map: a chain of odometry poses beside the states, "
-        "agloc.graph._add_scan_to_map_odometry) or increments (independent between-factors: n chained edges err "
+        "agloc.graph.factor_graph._add_scan_to_map_odometry) or increments (independent between-factors: n chained edges err "
         "sqrt(n) times one, which the odometry does not)")
     odometry_drift_rotation: float = Field(0.01, gt=0, lt=1, description="scan_to_map: the share of an odometry "
                                            "edge's rotation covariance that accumulates from edge to edge (the "
@@ -417,14 +417,14 @@ class GraphParams(_Model):
     ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
     compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
     quality_position_m: float = Field(0.10, gt=0, description="accuracy bar: an image whose position error may "
-                                      "exceed this (twice its sigma does) is flagged in the release (agloc.quality), m")
+                                      "exceed this (twice its sigma does) is flagged in the release (agloc.graph.quality), m")
     quality_rotation_deg: float = Field(0.15, gt=0, description="the same bar for rotation, degrees")
     image_poses: Literal["auto", "scans", "scans_linear", "scans_imu", "keyframes_imu"] = Field(
         "auto", description="image poses from every scan's optimised pose: a cubic through the four scans around "
         "each image (scans), SE(3) interpolation between the two (scans_linear), the latter with the IMU for the "
         "sub-scan remainder (scans_imu), auto: scans_imu for a gyro of at most 5e-4 rad/s/sqrt(Hz) else scans; "
         "or IMU integration between graph keyframes (keyframes_imu, the former method); measured in "
-        "benchmarks/bench_accuracy.py and agloc.graph.AUTO_IMU_GYRO_DENSITY")
+        "benchmarks/bench_accuracy.py and agloc.graph.factor_graph.AUTO_IMU_GYRO_DENSITY")
 
 
 class PackagingParams(_Model):
@@ -464,7 +464,7 @@ class SplitRegion(_Model):
 
 class SplitParams(_Model):
     """Benchmark splits (the paper: queries every 3 m, 20 m positives, 40 m negatives) and the city map
-    the database is drawn from (``agloc.citymap``, ``agloc.splits``)."""
+    the database is drawn from (``agloc.release.citymap``, ``agloc.release.splits``)."""
     query_spacing_m: float = Field(3.0, gt=0, description="one query image per this much travel (val, test), m")
     train_query_spacing_m: float = Field(0.5, gt=0, description="one training query per this much travel: every "
                                          "released image at the default image spacing, m")
@@ -578,7 +578,7 @@ class CityConfig(_Model):
     @model_validator(mode="after")
     def _platform_defaults(self) -> CityConfig:
         """Fill the processing fields the city file leaves unset from its platform's defaults
-        (``agloc.profiles.PLATFORM_PROCESSING``: a helmet's odometry and ALS weights differ from a
+        (``agloc.sensors.profiles.PLATFORM_PROCESSING``: a helmet's odometry and ALS weights differ from a
         vehicle's) and its IMU grade's (``IMU_GRADE_PROCESSING``: a MEMS gyro's deskewing fit); a value
         given in the file always wins, and ``agloc config show`` prints the result."""
         update: dict[str, _Model] = {}

@@ -517,7 +517,7 @@ class Release:
 
     # -- the city map ----------------------------------------------------------------------
     def _map(self, city: str) -> tuple[JsonObject, dict[str, int], np.ndarray]:
-        """(map.json, item key -> row, (M, 3) item positions) of a city's map (agloc.citymap)."""
+        """(map.json, item key -> row, (M, 3) item positions) of a city's map (agloc.release.citymap)."""
         if city in self._maps:
             return self._maps[city]
         base = f"{city}/{MAP_DIR}"

@@ -1,6 +1,6 @@
 """Accuracy across platforms: for each profile (urbannav, urbanloco, helmet) and IMU grade (tactical,
 MEMS), simulate a city with an ALS georeferencing offset, changed buildings and a camera clock offset,
-build it without Prefect (``agloc.pipeline.run_sequence``) and compare the released image poses with
+build it without Prefect (``agloc.build.pipeline.run_sequence``) and compare the released image poses with
 the truth.
 
     .venv/bin/python benchmarks/bench_accuracy.py [--length-m 600] [--profiles urbannav,urbanloco,helmet]
@@ -11,7 +11,7 @@ Per row: position mean / p95 / max (m), rotation mean / p95 / max (deg) of every
 (against ``truth/<seq>/T_map_camera.tum`` at its capture time, moved by the ALS offset: the release's
 frame is the ALS frame), the share of images whose position error is within 2 sigma of the released
 ``poses_sigma.txt`` (and the same for rotation; a released sigma is half the radius holding 95.45 % of
-the 3-D error, ``agloc.graph.radial_sigma``, so an honest covariance puts about 95 % inside), the error of the first 10 s and the last 2 s of the
+the 3-D error, ``agloc.graph.factor_graph.radial_sigma``, so an honest covariance puts about 95 % inside), the error of the first 10 s and the last 2 s of the
 drive, and the build time (all stages, packaging included). Target of every row (issue 16): position
 mean <= 0.03 m and max <= 0.10 m, rotation mean <= 0.03 deg and max <= 0.15 deg, 2-sigma coverage
 between 90 and 99 %.
@@ -20,7 +20,7 @@ between 90 and 99 %.
 of ``processing.graph.image_poses`` on them: the measurement that chose ``scans``.
 
 ``--honest-draws N`` (200 by default) says how far one drive's 2-sigma share may stray with exactly honest
-sigmas: N whole-drive errors drawn from the row's own graph posterior (``agloc.graph.posterior_error_draws``),
+sigmas: N whole-drive errors drawn from the row's own graph posterior (``agloc.graph.factor_graph.posterior_error_draws``),
 each carried to the released images, give the 5 / 50 / 95 % of the share and how many draws land in 90-99 %.
 A 600 m drive's errors are correlated over tens of metres (a handful of independent stretches), so a row
 outside 90-99 % is only evidence against its sigmas where few honest draws land where it did.
@@ -89,7 +89,12 @@ def release_errors(seq_dir: Path, truth: Path) -> tuple[np.ndarray, np.ndarray, 
                                                           np.ndarray]:
     """A released sequence's image stamps (M,) s, position errors (M,) m, rotation errors (M,) deg, released
     position and rotation sigmas (M,) and ``quality.txt`` flags (M,) bool, against the truth."""
-    from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
+    from agloc.bench.evaluation import (
+        load_release_trajectory,
+        position_errors,
+        reference_at,
+        rotation_errors_deg,
+    )
 
     est = load_release_trajectory(seq_dir)
     ref = reference_at(truth, seq_dir.name, est.stamps)
@@ -114,7 +119,7 @@ def error_metrics(stamps: np.ndarray, pe: np.ndarray, re: np.ndarray, sig_p: np.
 
 
 def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path, Path]:
-    from agloc.pipeline import SequenceContext, run_sequence
+    from agloc.build.pipeline import SequenceContext, run_sequence
 
     work, rel = out / "work" / city.name, out / "releases" / city.name
     shutil.rmtree(work, ignore_errors=True)
@@ -129,9 +134,9 @@ def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path, Path]
 
 def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
     """Every image-pose method on a built row's graph (re-solved), errors at every camera frame."""
-    from agloc import steps as pl
-    from agloc.evaluation import position_errors, reference_at, rotation_errors_deg
-    from agloc.graph import optimize
+    from agloc.bench.evaluation import position_errors, reference_at, rotation_errors_deg
+    from agloc.build import steps as pl
+    from agloc.graph.factor_graph import optimize
 
     ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
     inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
@@ -151,11 +156,11 @@ def honest_coverage(city: Path, work: Path, seq_dir: Path, n_draws: int, observe
                     seed: int = 0) -> dict[str, Any]:
     """What 2-sigma coverage a built row could show with exactly honest sigmas: the 5 / 50 / 95 % and mean
     of the share of its released images within 2 sigma over ``n_draws`` whole-drive errors drawn from its
-    graph's posterior (``agloc.graph.coverage_of_draws``), the share of draws inside 90-99 % and the share at
+    graph's posterior (``agloc.graph.factor_graph.coverage_of_draws``), the share of draws inside 90-99 % and the share at
     or above the row's own (``observed``: its ``cov_pos`` and ``cov_rot``)."""
-    from agloc import steps as pl
-    from agloc.evaluation import load_release_trajectory
-    from agloc.graph import coverage_of_draws, posterior_error_draws
+    from agloc.bench.evaluation import load_release_trajectory
+    from agloc.build import steps as pl
+    from agloc.graph.factor_graph import coverage_of_draws, posterior_error_draws
 
     ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
     inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
@@ -191,7 +196,7 @@ CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for 
 """The calibration set: the only drives a weight or noise model of the graph may be chosen on. Seeds 1-6, the
 bench's ALS offset and epoch change, no camera clock offset; seeds 1-3 the simulator's usual motion, seeds 4-6
 with body sway and 8-20 Hz vibration (added to choose the deskewing's gyro fit per IMU grade,
-``agloc.profiles.IMU_GRADE_PROCESSING``; the graph's noise model was fitted on seeds 1-3)."""
+``agloc.sensors.profiles.IMU_GRADE_PROCESSING``; the graph's noise model was fitted on seeds 1-3)."""
 
 HOLDOUT: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for r in [
     ("urbannav-tactical-101", "urbannav", "tactical", 101, 350.0,
@@ -244,7 +249,7 @@ def simulate_set_row(out: Path, row: dict[str, Any], keep: bool) -> Path:
 def regraph_row(city: Path, out: Path) -> tuple[float, Path]:
     """Solve the graph of a built row again from its work folder and package it again (the stages after the
     registrations and loops): the row as the current graph code and city file release it; (seconds, sequence)."""
-    from agloc import steps as pl
+    from agloc.build import steps as pl
 
     work, rel = out / "work" / city.name, out / "releases" / city.name
     ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)

@@ -36,7 +36,7 @@ from agloc.config import LidarSensor
 from agloc.io.msgdefs import typestore
 from agloc.io.pointcloud2 import pack_pointcloud2
 from agloc.io.rosbag import _Bag, _header_stamp, iter_scans, read_imu
-from agloc.profiles import get_profile
+from agloc.sensors.profiles import get_profile
 
 T0 = 1621218775.0
 

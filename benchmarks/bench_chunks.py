@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_chunks.py [--length-m 300] [--seed 3] [--chunk-m 100]
         [--workers 2] [--out /tmp/agloc-bench-chunks] [--keep-city]
 
-Builds the city's sequence without Prefect (``agloc.pipeline.run_sequence``: the LocalRunner runs
+Builds the city's sequence without Prefect (``agloc.build.pipeline.run_sequence``: the LocalRunner runs
 the chunks on ``--workers`` threads) once per setting, ``chunk_length_m: 0`` (one chain) and each
 ``--chunk-m``, and prints per setting: the odometry stage's wall time, its critical path with a
 worker per chunk (the longest chunk plus the join), the chunks, the worst disagreement of two
@@ -42,9 +42,14 @@ def city_variant(city: Path, chunk_m: float) -> Path:
 
 
 def build(city: Path, chunk_m: float, out: Path, workers: int) -> dict[str, Any]:
-    from agloc.context import SequenceContext
-    from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
-    from agloc.pipeline import run_sequence
+    from agloc.bench.evaluation import (
+        load_release_trajectory,
+        position_errors,
+        reference_at,
+        rotation_errors_deg,
+    )
+    from agloc.build.context import SequenceContext
+    from agloc.build.pipeline import run_sequence
 
     tag = f"chunk{int(chunk_m)}"
     work, rel = out / "work" / tag, out / "releases" / tag

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_fine_baseline.py RELEASE_DIR [--max-windows N] [--threads T]
     .venv/bin/python benchmarks/bench_fine_baseline.py --street   # the tests' ray-cast street, no release needed
 
-Prints per-window status and time, then RRE/RTE mean ± std per region (agloc.benchmark scoring)
+Prints per-window status and time, then RRE/RTE mean ± std per region (agloc.bench.global_localization scoring)
 for the estimates and for the initial poses, and the paper's figures.
 """
 
@@ -36,7 +36,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
-    from agloc.baselines import sfm_icp
+    from agloc.bench.baselines import sfm_icp
 
     if not sfm_icp.is_available():
         print("pycolmap is not installed (pip install pycolmap)", file=sys.stderr)

@@ -23,9 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from test_graph import make_scene  # noqa: E402
 
+from agloc.bench.evaluation import evaluate  # noqa: E402
 from agloc.config import GraphParams  # noqa: E402
-from agloc.evaluation import evaluate  # noqa: E402
-from agloc.graph import _build, _lm_params, ablation, camera_trajectory, imu_poses_at, optimize  # noqa: E402
+from agloc.graph.factor_graph import _build, _lm_params, ablation, camera_trajectory, imu_poses_at, optimize  # noqa: E402
 
 
 def _solve_only(inputs, params: GraphParams) -> tuple[float, int, float]:  # noqa: ANN001

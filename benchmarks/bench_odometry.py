@@ -53,8 +53,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from agloc.config import OdometryParams, SubmapParams  # noqa: E402
-from agloc.odometry import OdometryResult, run_odometry  # noqa: E402
-from agloc.submaps import build_submaps  # noqa: E402
+from agloc.frontend.odometry import OdometryResult, run_odometry  # noqa: E402
+from agloc.frontend.submaps import build_submaps  # noqa: E402
 from agloc.trajectory import Trajectory, invert_T  # noqa: E402
 
 WINDOWS_M = (10.0, 25.0, 50.0, 75.0, 100.0)
@@ -162,8 +162,8 @@ def bench_submaps(res: OdometryResult, cache: Path) -> None:
 
 def bench_city(city_dir: Path) -> None:
     from agloc.config import as_matrix, load_city
+    from agloc.frontend.ins import ins_trajectory
     from agloc.geo import frame_from_config
-    from agloc.ins import ins_trajectory
     from agloc.io.rosbag import iter_scans, read_imu
     from agloc.io.span import parse_span_file
 
@@ -265,10 +265,10 @@ def _timed(fn: Callable[..., R], *args: Any, **kw: Any) -> tuple[R, float, float
 
 def bench_peer(city_dir: Path, peer: str, redeskew: bool) -> None:
     """agloc's odometry and a peer's on the same decoded sweeps, one after the other (see the module doc)."""
-    import agloc.odometry as odometry_module
+    import agloc.frontend.odometry as odometry_module
     from agloc.config import as_matrix, load_city
+    from agloc.frontend.ins import ins_trajectory
     from agloc.geo import frame_from_config
-    from agloc.ins import ins_trajectory
     from agloc.io.rosbag import iter_scans, read_imu
     from agloc.io.span import parse_span_file
 

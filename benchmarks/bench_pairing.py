@@ -11,7 +11,7 @@ sequence, the bag's images. Runs, in one process and one after the other on the 
   projected), prints both times and checks the two agree exactly (cells, points in view, points in
   the chosen cell); also how many images are close calls (top two cells within 1 % or 10 points);
 * with ``--package``, the whole packaging stage (``stage_package`` into a temporary folder) with
-  a baseline (agloc/package.py as it was at ``--baseline-rev``, e.g. a commit before a speed-up;
+  a baseline (agloc/release/package.py as it was at ``--baseline-rev``, e.g. a commit before a speed-up;
   without it, today's with the reference pairing) and with today's, whether the two trees agree
   byte for byte (and in file modes), the profile by phase, and the floor: decoding the released
   images from the bag and encoding their JPEGs, measured in the same run.
@@ -47,8 +47,8 @@ def pair_by_view_reference(lidar_poses: np.ndarray, calib: rf.Calibration, point
     """
     from scipy.spatial import cKDTree
 
-    from agloc.package import _cell
-    from agloc.projection import project_points
+    from agloc.release.package import _cell
+    from agloc.release.projection import project_points
     from agloc.trajectory import invert_T
 
     K = len(lidar_poses)
@@ -94,8 +94,8 @@ def _timed(fn: Any, *args: Any, **kw: Any) -> tuple[Any, float, float]:
 def _close_calls(poses: np.ndarray, calib: rf.Calibration, points: np.ndarray, size_m: float, range_m: float,
                  cells: np.ndarray, in_cell: np.ndarray, every: int) -> tuple[int, int]:
     """(images checked, of them close calls): the runner-up cell within 1 % or 10 points of the winner."""
-    from agloc.package import _cell
-    from agloc.projection import project_points
+    from agloc.release.package import _cell
+    from agloc.release.projection import project_points
     from agloc.trajectory import invert_T
 
     cam = (poses @ invert_T(calib.T_cam_lidar))[:, :3, 3]
@@ -122,12 +122,18 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=0, help="pair only the first N images (0: all)")
     ap.add_argument("--package", action="store_true", help="also time the whole packaging stage and its floor")
     ap.add_argument("--baseline-rev", default=None,
-                    help="git revision whose agloc/package.py is the packaging baseline (default: today's "
+                    help="git revision whose agloc/release/package.py is the packaging baseline (one after the "
+                         "library was grouped by stage, so its imports resolve; default: today's "
                          "with the reference pairing)")
     args = ap.parse_args()
 
-    from agloc.context import SequenceContext
-    from agloc.package import pair_by_view, release_calibration, select_image_stamps, voxel_downsample_cloud
+    from agloc.build.context import SequenceContext
+    from agloc.release.package import (
+        pair_by_view,
+        release_calibration,
+        select_image_stamps,
+        voxel_downsample_cloud,
+    )
     from agloc.trajectory import Trajectory
 
     seq = args.sequence
@@ -141,7 +147,7 @@ def main() -> None:
     if args.images:
         idx = idx[:args.images]
     poses = at_cam.poses[idx]
-    from agloc.als_cells import CellStore
+    from agloc.als.cells import CellStore
 
     als = CellStore(ctx.layout.als_points).read_all()
     cloud, t_vox, _ = _timed(voxel_downsample_cloud, als["points_enu"], als["classification"], pk.als_resolution_m)
@@ -167,13 +173,13 @@ def main() -> None:
 
 
 def _baseline_module(rev: str) -> Any:
-    """agloc/package.py as it was at git revision ``rev``, as a module of its own."""
+    """agloc/release/package.py as it was at git revision ``rev``, as a module of its own."""
     import importlib.util
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{rev}:agloc/package.py"], cwd=root, check=True, capture_output=True,
+    src = subprocess.run(["git", "show", f"{rev}:agloc/release/package.py"], cwd=root, check=True, capture_output=True,
                          text=True).stdout
     path = Path(tempfile.mkdtemp(prefix="bench-pairing-src-")) / "package_baseline.py"
     path.write_text(src)
@@ -200,8 +206,8 @@ class _PhaseTimers:
 
     def __init__(self) -> None:
         import agloc.io.rosbag as rosbag
-        import agloc.package as pkg
-        import agloc.projection as projection
+        import agloc.release.package as pkg
+        import agloc.release.projection as projection
 
         self.cpu: dict[str, float] = {}
         self._patches: list[tuple[Any, str, Any]] = []
@@ -252,20 +258,20 @@ def _package(ctx: Any, baseline_rev: str | None) -> None:
     """The packaging stage with the baseline, then today's; its profile; its floor."""
     import sys
 
-    import agloc.package as pkg
+    import agloc.release.package as pkg
+    from agloc.build.steps import stage_package
     from agloc.io import rosbag
-    from agloc.package import _encode_jpeg, release_calibration, select_image_stamps
-    from agloc.steps import stage_package
+    from agloc.release.package import _encode_jpeg, release_calibration, select_image_stamps
     from agloc.trajectory import Trajectory
 
     with tempfile.TemporaryDirectory(prefix="bench-pairing-") as tmp:
         if baseline_rev is not None:
-            label = f"agloc/package.py at {baseline_rev}"
-            sys.modules["agloc.package"] = _baseline_module(baseline_rev)  # stage_package imports it per call
+            label = f"agloc/release/package.py at {baseline_rev}"
+            sys.modules["agloc.release.package"] = _baseline_module(baseline_rev)  # stage_package imports it per call
             try:
                 _, w_old, c_old = _timed(stage_package, ctx, Path(tmp) / "old")
             finally:
-                sys.modules["agloc.package"] = pkg
+                sys.modules["agloc.release.package"] = pkg
         else:
             label = "reference pairing"
             fast = pkg.pair_by_view

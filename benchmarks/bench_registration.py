@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from als_scene import make_city, perturb, pose, sample_als, sample_mls  # noqa: E402
 
-from agloc.als_features import extract_als_features, extract_als_features_streaming  # noqa: E402
+from agloc.als.features import extract_als_features, extract_als_features_streaming  # noqa: E402
 from agloc.config import RegistrationParams  # noqa: E402
-from agloc.registration import _level_on_ground, pose_error, prepare_target, register_submap  # noqa: E402
+from agloc.frontend.registration import _level_on_ground, pose_error, prepare_target, register_submap  # noqa: E402
 
 
 def _rss_gib() -> float:

@@ -33,12 +33,12 @@ def main() -> None:
 
     from _release_scene import tiny_city
 
-    from agloc.citymap import write_city_map
-    from agloc.package import array_reader, package_sequence
-    from agloc.release import verify_release, write_release
-    from agloc.sensors import ImageFrame
-    from agloc.splits import write_splits
-    from agloc.storage import publish
+    from agloc.release.citymap import write_city_map
+    from agloc.release.package import array_reader, package_sequence
+    from agloc.release.splits import write_splits
+    from agloc.release.storage import publish
+    from agloc.release.tree import verify_release, write_release
+    from agloc.sensors.data import ImageFrame
     from agloc.trajectory import Trajectory, make_T
 
     rng = np.random.default_rng(0)

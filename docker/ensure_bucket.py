@@ -18,7 +18,7 @@ import os
 import sys
 
 from agloc.errors import StorageError
-from agloc.s3 import s3_client
+from agloc.io.s3 import s3_client
 
 DEFAULT_BUCKET = "agloc-releases"
 

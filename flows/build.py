@@ -10,7 +10,7 @@ so its logs, artifacts and task runs stay its own. Every piece of work of the ou
 that task runner too, never in the flow's own thread, where a cancel or a SIGTERM lands (a task
 run there would be recorded as crashed, with an ERROR). ``build_synthetic``
 simulates the synthetic city when it is missing and builds it against its truth (the nightly
-health check). The stages of a sequence and their order are declared once in ``agloc.stages``;
+health check). The stages of a sequence and their order are declared once in ``agloc.build.stages``;
 ``PrefectRunner`` runs each as a task. Parameters are paths and plain values so the UI shows and validates them; tasks pass
 file paths and small summaries, never large arrays. Relative paths resolve against the working
 directory, which a deployment's pull step sets to the repository (``AGLOC_HOME``).
@@ -29,14 +29,15 @@ from prefect import flow, get_run_logger, task, unmapped
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture, as_completed
 
-from agloc.context import SequenceContext
+from agloc.build.context import SequenceContext
+from agloc.build.pipeline import run_sequence_stages
+from agloc.build.preflight import BuildPlan, check_build, remove_partial_release
+from agloc.build.stages import STAGES, missing_outputs
+from agloc.build.summaries import ReleaseResult, SequenceResult
 from agloc.errors import AglocError
 from agloc.io.digest import sha256_file as file_sha256
-from agloc.pipeline import run_sequence_stages
-from agloc.preflight import BuildPlan, check_build, remove_partial_release
 from agloc.redact import install_log_redaction, redact
-from agloc.release import release_inputs, tile_inputs
-from agloc.report import (
+from agloc.release.report import (
     loop_rows,
     registration_rows,
     release_summary,
@@ -44,8 +45,7 @@ from agloc.report import (
     sequence_report,
     tile_rows,
 )
-from agloc.stages import STAGES, missing_outputs
-from agloc.summaries import ReleaseResult, SequenceResult
+from agloc.release.tree import release_inputs, tile_inputs
 from agloc.types import JsonObject
 from flows.operations import notify_failed_run
 from flows.task_runners import StopAwareThreadPoolTaskRunner
@@ -87,7 +87,7 @@ def _city_run_name() -> str:
 
 
 class PrefectRunner:
-    """The stages of ``agloc.stages`` as Prefect tasks: ``call`` runs a task in the flow (waiting for
+    """The stages of ``agloc.build.stages`` as Prefect tasks: ``call`` runs a task in the flow (waiting for
     the tasks its stage is declared to need, so the UI draws the real graph), ``submit`` and ``map``
     on the flow's task runner, mapped stages reporting progress as each item finishes."""
 
@@ -98,7 +98,7 @@ class PrefectRunner:
         """Per stage: its result came from the cache of an earlier run (Prefect state "Cached", outputs
         still there); mapped stages as "cached/items". What ``agloc build``'s stage table shows."""
         self._ran_again: dict[str, int] = {}
-        self.tasks = stage_tasks()  # every declared stage's task (agloc.stages, tasks/stages.py)
+        self.tasks = stage_tasks()  # every declared stage's task (agloc.build.stages, tasks/stages.py)
 
     def _after(self, stage: str) -> list[Any]:
         return [h for name in STAGES[stage].after for h in self.done.get(name, [])]
@@ -177,7 +177,7 @@ class PrefectRunner:
 @flow(name="build-sequence", flow_run_name=_sequence_run_name, log_prints=False)
 def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: str,
                    truth_dir: str | None = None) -> SequenceResult:
-    """Build one sequence into ``release_dir`` (the stage graph of ``agloc.stages``); returns its
+    """Build one sequence into ``release_dir`` (the stage graph of ``agloc.build.stages``); returns its
     summary, per-stage timings and accuracy."""
     install_log_redaction()
     log = get_run_logger()
@@ -369,8 +369,8 @@ def _build_release(plan: BuildPlan, city_files: list[str], *, publish_to: str | 
     :func:`sequence_limit`), then the release files, verification, the summary artifact and
     publishing. A failure removes the release folder this build created (the work folder keeps every
     finished stage for the next run)."""
-    from agloc.citymap import work_reader, write_city_map
-    from agloc.splits import write_splits
+    from agloc.release.citymap import work_reader, write_city_map
+    from agloc.release.splits import write_splits
 
     log = get_run_logger()
     release_dir = plan.release_dir

@@ -4,12 +4,12 @@ Prefect's ``ThreadPoolTaskRunner`` joins its threads when the flow run ends, how
 cancel from the UI or the API, or a SIGTERM, that join held the flow-run process for as long as the
 running stages took (a chunk of odometry, the ALS features), and the stages the stop interrupted
 reported themselves as failed (with an ERROR such as "the ALS feature worker process died ... check
-memory"), were retried, or were found by the 8 s watchdog of ``agloc.stopping``.
+memory"), were retried, or were found by the 8 s watchdog of ``agloc.build.stopping``.
 
 :class:`StopAwareThreadPoolTaskRunner` is that runner with one difference: when the flow run ends by
 a ``BaseException`` that is not an ``Exception`` (Prefect's ``TerminationSignal`` for a cancel or a
 SIGTERM, ``KeyboardInterrupt``) it does not join. It asks the stages to stop
-(:func:`agloc.stopping.request_stop`: the flag long loops check, child processes terminated), cancels
+(:func:`agloc.build.stopping.request_stop`: the flag long loops check, child processes terminated), cancels
 what has not started, and leaves the running stages' threads behind. Those are daemon threads, so
 the interpreter's exit does not wait for them either; a stage stopped that way never reports
 (``tasks.stopping.quiet_when_stopped``), and the server marks its task run Cancelled with its flow
@@ -133,7 +133,7 @@ class StopAwareThreadPoolTaskRunner(ThreadPoolTaskRunner):  # type: ignore[type-
         if not _stopping(exc):
             super().cancel_all()
             return
-        from agloc.stopping import request_stop
+        from agloc.build.stopping import request_stop
 
         request_stop(stop_reason(exc))
         if self._executor is not None:

@@ -14,7 +14,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from agloc import progress as events
+from agloc.build import progress as events
 from agloc.redact import redact
 from agloc.types import JsonObject
 
@@ -28,7 +28,7 @@ def artifact_key(*parts: str) -> str:
 
 def progress_reporter(key: str, description: str, *, scope: str = "", stage: str = "") -> Callable[[float, str], None]:
     """A progress callback for the library that updates one progress artifact, at most every 2 %,
-    and tells the in-process watchers (the CLI's display) through ``agloc.progress`` when ``stage`` is set."""
+    and tells the in-process watchers (the CLI's display) through ``agloc.build.progress`` when ``stage`` is set."""
     artifact_id = create_progress_artifact(progress=0.0, key=key, description=redact(description))
     assert isinstance(artifact_id, UUID)  # the sync call returns the id, not a coroutine
     last = [0.0]

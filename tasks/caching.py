@@ -114,12 +114,12 @@ def content_key(outputs: OutputsFn | None = None) -> CachePolicy:
 
 
 def stage_digest(stage: str, parameters: TaskParameters) -> str | None:
-    """The cache key of a stage of ``agloc.stages``: the content of the work files the stage declares
+    """The cache key of a stage of ``agloc.build.stages``: the content of the work files the stage declares
     it reads, its other parameters (records, paths: files by content), the city file's content and
     agloc's source; None (run it) while a file it reads is missing. That the files a cached stage
     wrote are still there is checked by the runner after the stage returns (``flows.build.PrefectRunner``)."""
-    from agloc.context import SequenceContext
-    from agloc.stages import read_paths, reads_remote
+    from agloc.build.context import SequenceContext
+    from agloc.build.stages import read_paths, reads_remote
 
     ctx = parameters.get("ctx")
     params = {k: v for k, v in parameters.items() if k != "ctx"}
@@ -141,7 +141,7 @@ def stage_digest(stage: str, parameters: TaskParameters) -> str | None:
 
 
 def stage_cache(stage: str) -> CachePolicy:
-    """A cache policy keyed on what ``stage`` declares it reads (``agloc.stages.SEQUENCE_STAGES``)."""
+    """A cache policy keyed on what ``stage`` declares it reads (``agloc.build.stages.SEQUENCE_STAGES``)."""
 
     def key(_context: TaskRunContext, parameters: TaskParameters) -> str | None:
         return stage_digest(stage, parameters)

@@ -1,14 +1,14 @@
-"""Odometry, submaps, per-submap registration and loop tasks (stages of ``agloc.stages``)."""
+"""Odometry, submaps, per-submap registration and loop tasks (stages of ``agloc.build.stages``)."""
 
 from __future__ import annotations
 
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from agloc import steps
-from agloc.context import SequenceContext
-from agloc.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
-from agloc.summaries import OdometryChunkSummary, OdometrySummary
+from agloc.build import steps
+from agloc.build.context import SequenceContext
+from agloc.build.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
+from agloc.build.summaries import OdometryChunkSummary, OdometrySummary
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
 from tasks.stopping import quiet_when_stopped

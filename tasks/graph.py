@@ -1,13 +1,13 @@
-"""The pose-graph task (a stage of ``agloc.stages``)."""
+"""The pose-graph task (a stage of ``agloc.build.stages``)."""
 
 from __future__ import annotations
 
 from prefect import get_run_logger, task
 
-from agloc import steps
-from agloc.context import SequenceContext
-from agloc.records import LoopRecord, RegistrationRecord
-from agloc.summaries import GraphSummary
+from agloc.build import steps
+from agloc.build.context import SequenceContext
+from agloc.build.records import LoopRecord, RegistrationRecord
+from agloc.build.summaries import GraphSummary
 from tasks.caching import stage_cache
 
 

@@ -1,13 +1,13 @@
-"""Bag ingestion, tile selection and ALS feature tasks (stages of ``agloc.stages``)."""
+"""Bag ingestion, tile selection and ALS feature tasks (stages of ``agloc.build.stages``)."""
 
 from __future__ import annotations
 
 from prefect import get_run_logger, task
 
-from agloc import steps
-from agloc.context import SequenceContext
-from agloc.summaries import AlsSummary, IngestSummary
-from agloc.tiles import TileEntry
+from agloc.als.tiles import TileEntry
+from agloc.build import steps
+from agloc.build.context import SequenceContext
+from agloc.build.summaries import AlsSummary, IngestSummary
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
 from tasks.stopping import quiet_when_stopped

@@ -6,11 +6,11 @@ from pathlib import Path
 
 from prefect import get_run_logger, task
 
-from agloc import steps
-from agloc.context import SequenceContext
-from agloc.package import SequenceSummary
-from agloc.release import VerifyReport
-from agloc.storage import PublishReport
+from agloc.build import steps
+from agloc.build.context import SequenceContext
+from agloc.release.package import SequenceSummary
+from agloc.release.storage import PublishReport
+from agloc.release.tree import VerifyReport
 from agloc.types import JsonObject
 from tasks.artifacts import stage_progress
 
@@ -40,7 +40,7 @@ def evaluate_against_truth(ctx: SequenceContext, sequence_dir: str, truth_dir: s
 def write_release(release_dir: str, version: str, city_files: list[str], summaries: list[SequenceSummary],
                   inputs: list[JsonObject], accuracy: JsonObject | None) -> str:
     from agloc.config import load_city
-    from agloc.release import write_release as _write
+    from agloc.release.tree import write_release as _write
 
     path = _write(Path(release_dir), version=version, cities=[load_city(f) for f in city_files],
                   summaries=summaries, inputs=inputs, accuracy=accuracy)
@@ -49,7 +49,7 @@ def write_release(release_dir: str, version: str, city_files: list[str], summari
 
 @task(name="verify-release")
 def verify_release(release_dir: str) -> VerifyReport:
-    from agloc.release import verify_release as _verify
+    from agloc.release.tree import verify_release as _verify
 
     return _verify(release_dir)
 
@@ -57,12 +57,12 @@ def verify_release(release_dir: str) -> VerifyReport:
 @task(name="publish-release", retries=3, retry_delay_seconds=[5, 30, 120])
 def publish_release(release_dir: str, target: str, endpoint_url: str | None = None,
                     create_bucket: bool = False) -> PublishReport:
-    """Publish a verified release (``agloc.storage.publish``); ``create_bucket`` creates a missing S3 bucket.
+    """Publish a verified release (``agloc.release.storage.publish``); ``create_bucket`` creates a missing S3 bucket.
 
     Prefect's retries cover transient store failures; a second concurrent publish of the version
     fails at once on the lock or claim and its retries then find the version published (identical
     bytes: nothing uploaded) or still locked (the same clear error).
     """
-    from agloc.storage import publish
+    from agloc.release.storage import publish
 
     return publish(Path(release_dir), target, endpoint_url=endpoint_url, create_bucket=create_bucket)

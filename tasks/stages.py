@@ -1,4 +1,4 @@
-"""The Prefect task of every stage declared in ``agloc.stages``: the stage's own (``Stage.task``), or one
+"""The Prefect task of every stage declared in ``agloc.build.stages``: the stage's own (``Stage.task``), or one
 made around its library function.
 
 A stage with work of its own to log writes its task in a module here (``tasks/frontend.py``, ...)
@@ -16,9 +16,9 @@ from typing import Any
 from prefect import Task, task
 from prefect.cache_policies import NO_CACHE
 
-from agloc import stages
-from agloc.context import SequenceContext
-from agloc.stages import Stage
+from agloc.build import stages
+from agloc.build.context import SequenceContext
+from agloc.build.stages import Stage
 from tasks.artifacts import stage_progress
 from tasks.caching import stage_cache
 

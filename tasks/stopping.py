@@ -1,7 +1,7 @@
 """Stages that a stop interrupts end without reporting a failure.
 
 When a flow run is cancelled or gets a SIGTERM, the flows' task runner asks the stages to stop
-(``agloc.stopping.request_stop``: the odometry's loop raises ``StopRequestedError``, the ALS feature
+(``agloc.build.stopping.request_stop``: the odometry's loop raises ``StopRequestedError``, the ALS feature
 and keyframe worker processes are terminated) and leaves their threads behind
 (``flows.task_runners``). A stage that then failed would report it as its own failure: Prefect
 would log an ERROR for it, retry the odometry chunk, or tell the operator that "the ALS feature
@@ -17,7 +17,7 @@ import threading
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar
 
-from agloc.stopping import stop_requested
+from agloc.build.stopping import stop_requested
 
 P = ParamSpec("P")
 R = TypeVar("R")

@@ -1,4 +1,4 @@
-"""ALS tile download: one Prefect task per tile, over ``agloc.download.fetch``.
+"""ALS tile download: one Prefect task per tile, over ``agloc.als.download.fetch``.
 
 The ``agloc-tile-download`` tag carries a Prefect concurrency limit so that however many city builds
 run, they do not flood a public server; create it once per Prefect server::
@@ -22,7 +22,7 @@ from typing import TypedDict
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from agloc.download import FetchLimits, cache_path, fetch_with_stats
+from agloc.als.download import FetchLimits, cache_path, fetch_with_stats
 from agloc.redact import redact, run_name
 
 TILE_DOWNLOAD_TAG = "agloc-tile-download"
@@ -48,7 +48,7 @@ def tile_cache_path(p: FetchTileParameters) -> Path:
 def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: FetchLimits) -> str:
     """Fetch one tile into ``cache_dir`` (verified, resumable); returns the local path.
 
-    ``limits`` are ``agloc.download.city_fetch_limits(city)``.
+    ``limits`` are ``agloc.als.download.city_fetch_limits(city)``.
     """
     stats = fetch_with_stats(url, cache_dir, sha256=sha256, limits=limits)
     log = get_run_logger()

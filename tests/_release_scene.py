@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from agloc.config import CityConfig, city_from_dict
-from agloc.sensors import ImageFrame
+from agloc.sensors.data import ImageFrame
 from agloc.trajectory import Trajectory, make_T
 
 W, H = 48, 32
@@ -106,10 +106,10 @@ def build_release(root: Path, seed: int = 7, version: str = "1.0.0", *, degraded
     which the release must copy or drop, never reference. ``degraded``: loop1 has a GNSS outage over
     its images 3-5 (``quality.txt`` and ``spans.json``, as a build of a degraded drive writes them).
     """
-    from agloc.citymap import write_city_map
-    from agloc.package import array_reader, package_sequence, select_image_stamps
-    from agloc.release import write_release
-    from agloc.splits import write_splits
+    from agloc.release.citymap import write_city_map
+    from agloc.release.package import array_reader, package_sequence, select_image_stamps
+    from agloc.release.splits import write_splits
+    from agloc.release.tree import write_release
 
     rng = np.random.default_rng(seed)
     city = tiny_city()

@@ -19,7 +19,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 from scipy.special import expit
 
-from agloc.sensors import ImuData, LidarScan
+from agloc.sensors.data import ImuData, LidarScan
 from agloc.trajectory import Trajectory, invert_T
 
 GRAVITY = 9.80665

@@ -54,7 +54,7 @@ def tiny_release(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     end it must still verify: a test that wrote into it fails there, naming the file."""
     from _release_scene import build_release
 
-    from agloc.release import verify_release
+    from agloc.release.tree import verify_release
 
     path = build_release(tmp_path_factory.mktemp("tiny-release"))
     yield path

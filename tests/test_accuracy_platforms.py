@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 import yaml
 
-from agloc.context import SequenceContext
-from agloc.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
-from agloc.pipeline import run_sequence
+from agloc.bench.evaluation import load_release_trajectory, position_errors, reference_at, rotation_errors_deg
+from agloc.build.context import SequenceContext
+from agloc.build.pipeline import run_sequence
 
 pytestmark = pytest.mark.slow
 
@@ -34,7 +34,7 @@ CASES = [
     ("helmet", None, 0.01, HELMET_M, (0.02, 0.04, 0.03, 0.08), False),
 ]
 # the lowest RMS error / sigma per profile: the helmet's odometry and ALS weights are its platform's
-# (agloc.profiles.PLATFORM_PROCESSING); measured on this walk 0.77 / 0.95 (position / rotation), with a
+# (agloc.sensors.profiles.PLATFORM_PROCESSING); measured on this walk 0.77 / 0.95 (position / rotation), with a
 # vehicle's weights (odometry 1, ALS 0.12) 0.56 / 0.62: sigmas too wide for the walker's errors
 RMS_FLOOR = {"helmet": 0.65}
 IMU_GAP, LIDAR_GAP = (12.0, 3.0), (20.0, 1.5)  # (start s after the drive's start, duration s)

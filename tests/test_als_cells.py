@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from als_scene import make_city, perturb, pose, sample_als, sample_mls
 
-from agloc.als_cells import CellStore, CellStoreWriter, dilate, key_ij, plan_windows, points_cells
-from agloc.als_features import extract_als_features, feature_store_writer, features_of_cells
+from agloc.als.cells import CellStore, CellStoreWriter, dilate, key_ij, plan_windows, points_cells
+from agloc.als.features import extract_als_features, feature_store_writer, features_of_cells
 from agloc.config import RegistrationParams
 from agloc.errors import AglocError
-from agloc.registration import pose_error, prepare_target, register_submap
+from agloc.frontend.registration import pose_error, prepare_target, register_submap
 
 COLS = {"points": ("f8", 3), "cls": ("u1", 0)}
 
@@ -137,8 +137,9 @@ def test_a_submap_beyond_the_als_is_rejected_not_the_build(tmp_path: Path, monke
     import json
     from types import SimpleNamespace
 
-    from agloc import steps, targets
-    from agloc.records import SubmapRecord
+    from agloc.als import targets
+    from agloc.build import steps
+    from agloc.build.records import SubmapRecord
 
     with feature_store_writer(tmp_path / "features", 10.0, 0.3) as w:
         w.add(features_of_cells_empty())

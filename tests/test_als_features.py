@@ -10,7 +10,7 @@ import pytest
 from als_scene import BUILDING, make_city, make_terrace, sample_als, tensor
 from scipy.spatial import cKDTree
 
-from agloc.als_features import (
+from agloc.als.features import (
     KIND_FACADE,
     KIND_GROUND,
     KIND_ROOF,
@@ -145,7 +145,7 @@ def test_streaming_matches_whole_area(city, features) -> None:  # type: ignore[n
 
 def test_streaming_core_work_changes_nothing_in_the_core(city) -> None:  # type: ignore[no-untyped-def]
     """Dropping far ground, unconnected margin objects and their façades keeps the core's features exact."""
-    from agloc.als_features import _extract
+    from agloc.als.features import _extract
 
     _, pts, cls, _ = city
     core = (-30.0, -25.0, 20.0, 25.0)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from agloc.als_features import KIND_FACADE, KIND_ROOF, AlsFeatures, extract_als_features
+from agloc.als.features import KIND_FACADE, KIND_ROOF, AlsFeatures, extract_als_features
 
 RD_ORIGIN = (84940.0, 447527.0)
 """The ENU frame's origin, RD New metres: the middle of the tile pair."""

@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from agloc.benchmark import (
+from agloc.bench.global_localization import (
     baseline_gnss,
     baseline_random,
     chance_recall,

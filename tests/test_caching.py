@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from agloc.context import SequenceContext
+from agloc.build.context import SequenceContext
 from tasks.caching import input_digest
 
 

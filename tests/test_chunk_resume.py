@@ -32,7 +32,7 @@ def chunked_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _odometry_flow(city_file: str, work_root: str) -> dict[str, Any]:
     from prefect import flow
 
-    from agloc.context import SequenceContext
+    from agloc.build.context import SequenceContext
     from flows.build import PrefectRunner
 
     @flow(name="odometry-chunks")
@@ -51,8 +51,8 @@ def _odometry_flow(city_file: str, work_root: str) -> dict[str, Any]:
 
 
 def test_resume_reruns_only_the_unfinished_chunk(prefect_harness: str, chunked_city: Path, tmp_path: Path) -> None:
-    from agloc.context import SequenceContext
-    from agloc.steps import load_odometry
+    from agloc.build.context import SequenceContext
+    from agloc.build.steps import load_odometry
 
     city_file, work = str(chunked_city / "city.yaml"), tmp_path / "work"
     first = _odometry_flow(city_file, str(work))

@@ -1,4 +1,4 @@
-"""The odometry as chunks (agloc.chunks): the plan, the join, chunked against one chain on a street."""
+"""The odometry as chunks (agloc.frontend.chunks): the plan, the join, chunked against one chain on a street."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ import pytest
 from _scene_frontend import Drive, SpinningLidar, make_street, offset_trajectory, scans, simulate_imu
 from scipy.spatial.transform import Rotation
 
-from agloc.chunks import join_chunks, plan_chunks
+from agloc.build.records import OdometryChunk, RelativePose
 from agloc.config import OdometryParams
 from agloc.errors import AglocError
-from agloc.odometry import OdometryResult, run_odometry
-from agloc.records import OdometryChunk, RelativePose
-from agloc.sensors import LidarScan
+from agloc.frontend.chunks import join_chunks, plan_chunks
+from agloc.frontend.odometry import OdometryResult, run_odometry
+from agloc.sensors.data import LidarScan
 from agloc.trajectory import Trajectory, invert_T
 
 

@@ -183,7 +183,7 @@ def test_ensure_bucket_creates_once_then_leaves_it(monkeypatch: pytest.MonkeyPat
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     from moto.server import ThreadedMotoServer
 
-    from agloc.s3 import s3_client
+    from agloc.io.s3 import s3_client
 
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing-secret")

@@ -10,7 +10,7 @@ import yaml
 
 from agloc.config import as_matrix, city_from_dict, dump_city, load_city
 from agloc.errors import ConfigError
-from agloc.profiles import PROFILES, get_profile
+from agloc.sensors.profiles import PROFILES, get_profile
 
 CITIES = sorted((Path(__file__).resolve().parents[1] / "cities").glob("*.yaml"))
 

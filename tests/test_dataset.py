@@ -148,7 +148,7 @@ def test_open_a_published_release_from_s3(release, tmp_path, monkeypatch):
     boto3 = pytest.importorskip("boto3")
     from moto.server import ThreadedMotoServer
 
-    from agloc.storage import publish
+    from agloc.release.storage import publish
 
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")

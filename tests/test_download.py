@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agloc.download import FetchLimits, cache_key, cache_path, fetch, fetch_all, fetch_with_stats
+from agloc.als.download import FetchLimits, cache_key, cache_path, fetch, fetch_all, fetch_with_stats
+from agloc.als.tiles import TileEntry, load_tile_index
 from agloc.errors import DownloadError, SecurityError
-from agloc.tiles import TileEntry, load_tile_index
 
 ALLOWED = ("https", "http", "s3", "file")
 
@@ -267,7 +267,7 @@ def test_index_over_http_resolves_relative_urls(server: FaultServer, blob: bytes
 def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[str, object]]:
     from moto.server import ThreadedMotoServer
 
-    from agloc.download import s3_client
+    from agloc.als.download import s3_client
 
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
@@ -450,7 +450,7 @@ def test_an_unreachable_source_leaves_the_cached_copy_in_use(server: FaultServer
     limits = FetchLimits(ALLOWED, max_bytes=10**7, retries=1, backoff_s=0.01)
     first = fetch_with_stats(url, tmp_path, sha256=None, limits=limits)
     server.faults["/a.laz"] = ["500", "500"]
-    with caplog.at_level("WARNING", logger="agloc.download"):
+    with caplog.at_level("WARNING", logger="agloc.als.download"):
         again = fetch_with_stats(url, tmp_path, sha256=None, limits=limits)
     assert again.cached and again.path.read_bytes() == blob and again.path == first.path
     assert "could not ask the source whether the cached tile changed" in caplog.text

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agloc.errors import AglocError, ReleaseError
-from agloc.evaluation import (
+from agloc.bench.evaluation import (
     evaluate,
     evaluate_release_sequence,
     load_checkpoints,
@@ -19,6 +18,7 @@ from agloc.evaluation import (
     plot_trajectory,
     rpe,
 )
+from agloc.errors import AglocError, ReleaseError
 from agloc.trajectory import Trajectory, make_T
 
 
@@ -171,7 +171,7 @@ def test_reference_at_images_uses_the_camera_truth_and_the_als_offset(tmp_path: 
     interpolated, also shifted."""
     import yaml
 
-    from agloc.evaluation import als_offset, reference_at
+    from agloc.bench.evaluation import als_offset, reference_at
     from agloc.trajectory import invert_T
 
     truth = tmp_path / "truth"

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from agloc.cli import app
 from agloc.dataset import Release
 from agloc.errors import ConfigError, ReleaseError, StorageError
-from agloc.export import CORRI2P, export_release, pinhole_image, pinhole_size
+from agloc.release.export import CORRI2P, export_release, pinhole_image, pinhole_size
 from agloc.synthetic.camera import CameraModel
 
 SMALL_CROP = (16, 48)  # img_H, img_W: exported images of 96 x 64 px instead of the loader's 1024 x 683

@@ -30,19 +30,19 @@ from _bags import BagBuilder
 from _release_scene import tiny_city
 from typer.testing import CliRunner
 
+from agloc.als.download import FetchLimits, city_local_roots, fetch, fetch_with_stats
+from agloc.als.tiles import load_tile_index
 from agloc.cli import app
 from agloc.config import city_from_dict
-from agloc.download import FetchLimits, city_local_roots, fetch, fetch_with_stats
 from agloc.errors import DownloadError, SecurityError, StorageError, TileError
 from agloc.geo import EnuFrame
 from agloc.io.las import check_las_header, read_las_enu, write_las
 from agloc.io.rosbag import bag_summary, check_profile
-from agloc.profiles import get_profile
 from agloc.redact import redact_url, run_name
-from agloc.release import verify_release
-from agloc.storage import LocalBackend, S3Backend, publish, publish_to, s3_client
-from agloc.storage import verify as verify_s3
-from agloc.tiles import load_tile_index
+from agloc.release.storage import LocalBackend, S3Backend, publish, publish_to, s3_client
+from agloc.release.storage import verify as verify_s3
+from agloc.release.tree import verify_release
+from agloc.sensors.profiles import get_profile
 
 CRS = "EPSG:2326"
 JOIN_S = 120.0  # the longest any case here may run before it counts as hung (a loaded 2-core machine took > 20 s)
@@ -549,7 +549,7 @@ def test_imu_gap_reported_and_flagged(tmp_path: Path) -> None:
 
 
 def test_city_fetch_applies_the_rate_floor_and_roots(server: _Server, tmp_path: Path) -> None:
-    from agloc.download import city_fetch_limits
+    from agloc.als.download import city_fetch_limits
 
     data = tiny_city().model_dump()
     data["als"]["tile_index"] = str(tmp_path / "als" / "index.geojson")

@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from agloc import fine_localization as fl
+from agloc.bench import fine_localization as fl
 from agloc.cli import app
 from agloc.errors import ReleaseError
 from agloc.io import release_files as rf

@@ -75,8 +75,8 @@ def test_build_release_through_prefect(prefect_harness: str, tiny_city: Path, s3
                                        monkeypatch: pytest.MonkeyPatch) -> None:
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey, LogFilter
 
-    from agloc.release import verify_release
-    from agloc.storage import verify as verify_s3
+    from agloc.release.storage import verify as verify_s3
+    from agloc.release.tree import verify_release
     from flows.build import build_release
 
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "AKIAPLANTEDEXAMPLE00")
@@ -125,8 +125,8 @@ def test_build_release_through_prefect(prefect_harness: str, tiny_city: Path, s3
     assert "rmse_m" in str(found["synthetic-seq01-registration"].data)
 
     # The factor ablation on the same build: the ALS factors are what makes the poses accurate.
-    from agloc.context import SequenceContext
-    from agloc.steps import stage_ablation
+    from agloc.build.context import SequenceContext
+    from agloc.build.steps import stage_ablation
 
     rows = stage_ablation(SequenceContext(tiny_city / "city.yaml", "seq01", tmp_path / "work"), tiny_city / "truth")
     assert [r["name"] for r in rows] == ["GNSS+IMU", "+odometry", "+aerial", "+loops"]
@@ -211,7 +211,7 @@ def test_flow_on_a_dask_local_cluster(prefect_harness: str, tiny_city: Path, tmp
     assert any("register" in p for p in prefixes), f"no registration ran on the cluster: {sorted(prefixes)}"
     assert result.sequences[0].submaps >= 2
     # a city build is a complete release: verifiable on its own
-    from agloc.release import verify_release
+    from agloc.release.tree import verify_release
 
     release = Path(result.release)
     assert release == tmp_path / "release" / "agloc-0.1.0"
@@ -310,7 +310,7 @@ def test_sequences_build_in_parallel_into_the_serial_release(prefect_harness: st
     from prefect.client.schemas.sorting import LogSort
     from prefect.logging.handlers import APILogWorker
 
-    from agloc.release import verify_release
+    from agloc.release.tree import verify_release
     from flows.build import build_release
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from agloc.config import GraphParams, ImuSensor
 from agloc.errors import CalibrationError, GraphError
-from agloc.graph import (
+from agloc.graph.factor_graph import (
     AerialPrior,
     GnssPositions,
     GraphInputs,
@@ -31,7 +31,7 @@ from agloc.graph import (
     optimize,
     scan_poses,
 )
-from agloc.sensors import STATUS_FIX, STATUS_NO_FIX, GnssData, ImuData
+from agloc.sensors.data import STATUS_FIX, STATUS_NO_FIX, GnssData, ImuData
 from agloc.trajectory import Trajectory, invert_T, make_T
 
 GRAVITY = 9.80665
@@ -327,7 +327,7 @@ def test_bad_inputs_raise_graph_errors(scene: Scene) -> None:
 
 
 def test_accepts_odometry_module_edges(scene: Scene) -> None:
-    from agloc.odometry import RelativePose as OdometryEdge
+    from agloc.frontend.odometry import RelativePose as OdometryEdge
 
     edges = [OdometryEdge(e.i, e.j, e.T_i_j, e.information) for e in scene.inputs.odometry]
     p = GraphParams(compute_marginals=False, odometry_noise=ODOMETRY_NOISE)

@@ -14,7 +14,7 @@ from scipy.stats import chi2
 
 from agloc.config import GraphParams, ImuSensor
 from agloc.errors import GraphError
-from agloc.graph import (
+from agloc.graph.factor_graph import (
     RADIAL_SHARE,
     AerialPrior,
     GraphInputs,
@@ -111,7 +111,7 @@ def test_platform_sets_the_odometry_and_aerial_weights_unless_the_city_does() ->
     import yaml
 
     from agloc.config import city_from_dict, dump_city
-    from agloc.profiles import PLATFORM_PROCESSING
+    from agloc.sensors.profiles import PLATFORM_PROCESSING
 
     cities = Path(__file__).resolve().parents[1] / "cities"
     helmet = yaml.safe_load((cities / "wuhan.yaml").read_text())
@@ -136,7 +136,7 @@ def test_posterior_error_draws_have_the_marginal_covariance() -> None:
     """Whole-sequence draws from the graph's posterior: their covariance at each keyframe is the released
     marginal, neighbouring keyframes' errors are correlated (the odometry holds them together), and a
     draw's share of keyframes within 2 sigma scatters around 95.45 %."""
-    from agloc.graph import coverage_of_draws, posterior_error_draws
+    from agloc.graph.factor_graph import coverage_of_draws, posterior_error_draws
 
     K = 21
     inputs, _ = _still_chain(K, (1e-4, 0.004))

@@ -7,7 +7,7 @@ import pytest
 from _scene_frontend import Drive, SpinningLidar, make_street, simulate_scan
 
 from agloc.errors import AglocError
-from agloc.ground import segment_ground
+from agloc.frontend.ground import segment_ground
 
 LIDAR = SpinningLidar(columns=768)
 

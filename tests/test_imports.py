@@ -8,7 +8,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 KNOWN_CYCLES: list[set[str]] = []
-"""Cycles that are being taken apart elsewhere (the last, download <-> tiles, went with agloc.urls). An
+"""Cycles that are being taken apart elsewhere (the last, download <-> tiles, went with agloc.als.urls). An
 entry whose cycle is gone fails the test too, so this list only shrinks."""
 
 
@@ -109,7 +109,7 @@ def test_the_cycle_finder_finds_a_cycle_and_only_one() -> None:
 
 def test_agloc_has_no_import_cycles() -> None:
     graph = import_graph()
-    assert graph["agloc.steps"] >= {"agloc.context", "agloc.io.work_files"}, "the graph must see imports"
+    assert graph["agloc.build.steps"] >= {"agloc.build.context", "agloc.io.work_files"}, "the graph must see imports"
     found = cycles(graph)
     unexpected = [sorted(c) for c in found if c not in KNOWN_CYCLES]
     assert not unexpected, f"import cycles in agloc: {unexpected}; move what both sides need into a module of its own"

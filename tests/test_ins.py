@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from agloc.errors import AglocError
+from agloc.frontend.ins import R_enu_imu, gnss_trajectory, ins_trajectory, rpy_from_R_enu_imu
 from agloc.geo import EnuFrame
-from agloc.ins import R_enu_imu, gnss_trajectory, ins_trajectory, rpy_from_R_enu_imu
-from agloc.sensors import GnssData, InsSolution
+from agloc.sensors.data import GnssData, InsSolution
 
 FRAME = EnuFrame(22.3, 114.17, 0.0)
 

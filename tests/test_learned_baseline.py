@@ -1,4 +1,4 @@
-"""The learned global-localization baseline (agloc.baselines.learned): the renderer against a wall at
+"""The learned global-localization baseline (agloc.bench.baselines.learned): the renderer against a wall at
 a known distance, the input encodings, and a tiny training run on the tiny release whose loss falls
 and whose ranking `agloc bench global` scores."""
 
@@ -11,8 +11,14 @@ import pytest
 from _release_scene import build_release
 from typer.testing import CliRunner
 
-from agloc.baselines.learned import rendering as rd
-from agloc.baselines.learned.inputs import decode_depth, encode_depth, heading_bin, heading_of, headings_rad
+from agloc.bench.baselines.learned import rendering as rd
+from agloc.bench.baselines.learned.inputs import (
+    decode_depth,
+    encode_depth,
+    heading_bin,
+    heading_of,
+    headings_rad,
+)
 from agloc.cli import app
 
 CAM = rd.Camera(64, 36, 25.0, 25.0, 31.5, 17.5)
@@ -96,8 +102,8 @@ def release(tmp_path_factory):
 
 
 def _settings(**kw):
-    from agloc.baselines.learned.inputs import InputSpec
-    from agloc.baselines.learned.training import TrainSettings
+    from agloc.bench.baselines.learned.inputs import InputSpec
+    from agloc.bench.baselines.learned.training import TrainSettings
 
     # the tiny release holds one held-out region (test) and no val: the checkpoint is chosen on test
     # here, which a real run never does (it needs a val split)
@@ -110,7 +116,7 @@ def _settings(**kw):
 @pytest.fixture(scope="module")
 def tiny_run(release, tmp_path_factory):
     pytest.importorskip("torch")  # the learned extra (scripts/setup installs it; the renderer needs none)
-    from agloc.baselines.learned.training import train_global
+    from agloc.bench.baselines.learned.training import train_global
 
     out = tmp_path_factory.mktemp("run")
     return train_global(release, out, _settings())
@@ -146,7 +152,7 @@ def test_the_ranking_scores_with_bench_global(tiny_run, release, tmp_path):
 
 
 def test_a_rerun_reads_the_cache_and_repeats_exactly(tiny_run, release):
-    from agloc.baselines.learned.training import train_global
+    from agloc.bench.baselines.learned.training import train_global
 
     again = train_global(release, tiny_run.out_dir / "again", _settings())
     assert not any(again.cached.values())  # another folder: made anew ...
@@ -165,7 +171,7 @@ def test_the_command_needs_a_val_split_and_says_so(release, tmp_path):
 
 
 def test_the_command_without_torch_names_the_extra(release, tmp_path, monkeypatch):
-    import agloc.baselines.learned as learned
+    import agloc.bench.baselines.learned as learned
 
     monkeypatch.setattr(learned, "is_available", lambda: False)
     res = CliRunner().invoke(app, ["bench", "train-global", str(release), "--out", str(tmp_path / "o")])
@@ -173,12 +179,12 @@ def test_the_command_without_torch_names_the_extra(release, tmp_path, monkeypatc
 
 
 def test_torch_stays_out_of_agloc_until_the_baseline_runs():
-    """Only agloc.baselines.learned.model / .training import torch; the CLI, the reader, the renderer
+    """Only agloc.bench.baselines.learned.model / .training import torch; the CLI, the reader, the renderer
     and the inputs do not (a method author's install has no torch)."""
     import subprocess
     import sys
 
-    code = ("import sys, agloc.cli, agloc.dataset, agloc.benchmark, agloc.baselines.learned, "
-            "agloc.baselines.learned.rendering, agloc.baselines.learned.inputs; print('torch' in sys.modules)")
+    code = ("import sys, agloc.cli, agloc.dataset, agloc.bench.global_localization, agloc.bench.baselines.learned, "
+            "agloc.bench.baselines.learned.rendering, agloc.bench.baselines.learned.inputs; print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

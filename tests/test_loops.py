@@ -10,10 +10,11 @@ import pytest
 from als_scene import make_city, perturb, pose, sample_mls
 from shapely.geometry import box
 
-from agloc import loops
+from agloc.build.records import LoopRecord
 from agloc.config import LoopParams
 from agloc.errors import RegistrationError
-from agloc.loops import (
+from agloc.frontend import loops
+from agloc.frontend.loops import (
     find_candidates,
     prepare_submap,
     register_loop,
@@ -21,8 +22,7 @@ from agloc.loops import (
     reject_inconsistent_records,
     revisit_groups,
 )
-from agloc.records import LoopRecord
-from agloc.registration import pose_error
+from agloc.frontend.registration import pose_error
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from agloc.config import OdometryParams
 from agloc.errors import AglocError, RegistrationError
-from agloc.odometry import (
+from agloc.frontend.odometry import (
     OdometryResult,
     RelativePose,
     constant_velocity,
@@ -30,7 +30,7 @@ from agloc.odometry import (
     load_keyframe_cloud,
     run_odometry,
 )
-from agloc.sensors import LidarScan
+from agloc.sensors.data import LidarScan
 from agloc.trajectory import Trajectory, invert_T, transform_points
 
 LIDAR = SpinningLidar(columns=512)
@@ -142,7 +142,7 @@ def test_gyro_rotation_between_samples_is_the_slerp_of_its_grid(drive: Drive) ->
     integrated rotations at the two samples (what the odometry evaluated before, at 0.7 ms a sweep)."""
     from scipy.spatial.transform import Slerp
 
-    from agloc.odometry import _gyro_rotation
+    from agloc.frontend.odometry import _gyro_rotation
 
     T_il = _T_imu_lidar()
     imu = simulate_imu(drive, 0.0, 2.0, T_il, rate_hz=400.0, gyro_noise=1e-2, seed=3)
@@ -157,8 +157,8 @@ def test_gyro_rotation_between_samples_is_the_slerp_of_its_grid(drive: Drive) ->
 def test_raw_gyro_follows_vibration_that_the_fit_smooths_away() -> None:
     """A sweep on a body vibrating at 15 Hz (0.02 deg): the raw rates (window 0) give its rotation to within
     interpolation, a quadratic over 0.3 s misses most of the vibration: the sweep stays bent by it."""
-    from agloc.odometry import _gyro_rotation
-    from agloc.sensors import ImuData
+    from agloc.frontend.odometry import _gyro_rotation
+    from agloc.sensors.data import ImuData
 
     f, amp = 15.0, np.radians(0.02)  # roll angle amp * sin(2 pi f t)
     t = np.arange(0.0, 2.0, 1 / 400.0)
@@ -178,12 +178,12 @@ def test_raw_gyro_follows_vibration_that_the_fit_smooths_away() -> None:
 
 
 def test_the_imu_grade_sets_the_gyro_fit_unless_the_city_does() -> None:
-    """A MEMS gyro (noisier than agloc.profiles.MEMS_GYRO_DENSITY) gets the 0.3 s fit, a tactical one the raw
-    rates (agloc.profiles.IMU_GRADE_PROCESSING); a value in the city file wins."""
+    """A MEMS gyro (noisier than agloc.sensors.profiles.MEMS_GYRO_DENSITY) gets the 0.3 s fit, a tactical one the raw
+    rates (agloc.sensors.profiles.IMU_GRADE_PROCESSING); a value in the city file wins."""
     import yaml
 
     from agloc.config import city_from_dict
-    from agloc.profiles import IMU_GRADE_PROCESSING, MEMS_GYRO_DENSITY
+    from agloc.sensors.profiles import IMU_GRADE_PROCESSING, MEMS_GYRO_DENSITY
 
     doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "cities" / "sanfrancisco.yaml").read_text())
     imu = doc.setdefault("sensors", {}).setdefault("imu", {})
@@ -391,7 +391,7 @@ def test_keyframe_worker_writes_the_same_clouds_as_inline(street: Street, drive:
 
 
 def test_keyframe_worker_error_is_raised(tmp_path: Path) -> None:
-    from agloc.odometry import _KeyframeWorker
+    from agloc.frontend.odometry import _KeyframeWorker
 
     w = _KeyframeWorker(OdometryParams(), tmp_path)
     w.add(tmp_path / "keyframe_000000.npz", np.zeros((0, 2)), 0, 0.0, np.eye(4))  # (N, 2): not a cloud

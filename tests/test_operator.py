@@ -181,7 +181,7 @@ def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], ope
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey, FlowFilter, FlowFilterName
     from prefect.deployments import run_deployment
 
-    from agloc.release import verify_release
+    from agloc.release.tree import verify_release
 
     data = operator_data
     params = _synthetic_params(data, "first")

@@ -10,7 +10,7 @@ from _release_scene import boxes_als, build_release, drive, images_for, tiny_cit
 
 from agloc.errors import ReleaseError
 from agloc.io import release_files as rf
-from agloc.package import (
+from agloc.release.package import (
     map_crs_wkt2,
     package_sequence,
     pair_by_view,
@@ -19,7 +19,7 @@ from agloc.package import (
     voxel_downsample,
     voxel_downsample_cloud,
 )
-from agloc.projection import project_points
+from agloc.release.projection import project_points
 from agloc.trajectory import Trajectory, invert_T
 
 
@@ -123,7 +123,7 @@ def test_bad_inputs_refused_and_previous_tree_kept(tmp_path, rng):
 
 
 def test_release_copy_still_verifies(tmp_path, release):
-    from agloc.release import verify_release
+    from agloc.release.tree import verify_release
 
     dst = tmp_path / "copy"
     shutil.copytree(release, dst)
@@ -295,7 +295,7 @@ def test_evo_reads_the_camera_pose_files_and_agrees_with_agloc(release, tmp_path
     pytest.importorskip("evo")
     from scipy.spatial.transform import Rotation
 
-    from agloc.evaluation import evaluate, evaluate_release_sequence
+    from agloc.bench.evaluation import evaluate, evaluate_release_sequence
 
     seq = release / "testcity" / "loop2"
     stamps = rf.read_times(seq / "times.txt")
@@ -390,7 +390,7 @@ def test_packaging_in_regions_writes_the_tree_of_one_region(tmp_path, rng):
         root = out / "testcity" / "loop1"
         trees[region_m] = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
         assert s.n_images > 0
-    from agloc.package import image_regions
+    from agloc.release.package import image_regions
 
     cam = (traj.poses @ invert_T(release_calibration(city).T_cam_lidar))[:, :3, 3]
     assert len(image_regions(cam[:, :2], 6.0)) > 3  # the small regions are really several

@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import agloc.package as pkg
+import agloc.release.package as pkg
 from agloc.io import release_files as rf
-from agloc.package import pair_by_view
-from agloc.projection import project_points
+from agloc.release.package import pair_by_view
+from agloc.release.projection import project_points
 from agloc.trajectory import invert_T, make_T
 
 SIZE_M = 5.0  # small cells: a view holds many, so runners-up are often close

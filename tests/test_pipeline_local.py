@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
-from agloc.context import SequenceContext
-from agloc.evaluation import load_release_trajectory
-from agloc.pipeline import run_sequence
+from agloc.bench.evaluation import load_release_trajectory
+from agloc.build.context import SequenceContext
+from agloc.build.pipeline import run_sequence
 from agloc.trajectory import Trajectory
 
 pytestmark = pytest.mark.slow

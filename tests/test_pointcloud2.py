@@ -28,7 +28,7 @@ from agloc.io.pointcloud2 import (
     pack_pointcloud2,
 )
 from agloc.io.rosbag import StreamReport, _lidar_scan_from_fields
-from agloc.profiles import get_profile
+from agloc.sensors.profiles import get_profile
 
 FUZZ = settings(max_examples=int(os.environ.get("AGLOC_FUZZ_EXAMPLES", "150")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from agloc.build.preflight import check_build, check_version, remove_partial_release
 from agloc.errors import AglocError, ConfigError, ReleaseError
-from agloc.preflight import check_build, check_version, remove_partial_release
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from agloc.projection import contact_sheet, depth_colors, overlay, project_points
+from agloc.release.projection import contact_sheet, depth_colors, overlay, project_points
 from agloc.trajectory import invert_T, make_T
 
 K = np.array([[100.0, 0.0, 63.5], [0.0, 100.0, 47.5], [0.0, 0.0, 1.0]])

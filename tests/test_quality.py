@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agloc.quality import SequenceSpans, gap_spans, image_quality, sequence_spans
+from agloc.graph.quality import SequenceSpans, gap_spans, image_quality, sequence_spans
 
 
 def test_spans_of_every_kind_with_missing_ends() -> None:

@@ -17,7 +17,7 @@ pytestmark = [pytest.mark.prefect, pytest.mark.slow]
 CACHED = ("ingest ", "select tiles ", "ALS features ", "odometry ", "submaps ", "register ", "loop candidates ",
           "loop seq", "graph ")
 """Task run names of the stages with a cache across builds (fetch tile, loop consistency, package and
-evaluate run every time: agloc.stages.TIMED_STAGES)."""
+evaluate run every time: agloc.build.stages.TIMED_STAGES)."""
 
 
 def _stage_states() -> dict[str, str]:

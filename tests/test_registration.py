@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from als_scene import make_city, perturb, pose, sample_als, sample_mls
 
-from agloc.als_features import extract_als_features
+from agloc.als.features import extract_als_features
 from agloc.config import RegistrationParams
 from agloc.errors import RegistrationError
-from agloc.registration import (
+from agloc.frontend.registration import (
     TANGENT_NAMES,
     load_target,
     pose_error,
@@ -185,7 +185,7 @@ def test_errors(tmp_path: Path, world) -> None:  # type: ignore[no-untyped-def]
 
 
 def test_ground_levelling_removes_a_vertical_offset(world, submaps) -> None:  # type: ignore[no-untyped-def]
-    from agloc.registration import _level_on_ground
+    from agloc.frontend.registration import _level_on_ground
 
     _, _, target, _ = world
     T, pts, ground = submaps[0.0]

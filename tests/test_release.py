@@ -13,10 +13,10 @@ import pytest
 from _release_scene import build_release, tiny_city
 from typer.testing import CliRunner
 
-from agloc import release as release_mod
 from agloc.cli import app
 from agloc.errors import ReleaseError, SecurityError
-from agloc.release import MANIFEST, REDACTED, redact_text, scrub, verify_release, write_release
+from agloc.release import tree as release_mod
+from agloc.release.tree import MANIFEST, REDACTED, redact_text, scrub, verify_release, write_release
 
 SEQ = "testcity/loop1"
 
@@ -267,7 +267,7 @@ def test_stac_wkt2_transforms_to_geodetic(release):
     from pyproj import CRS, Transformer
 
     from agloc.geo import frame_from_config
-    from agloc.package import map_crs_wkt2
+    from agloc.release.package import map_crs_wkt2
 
     item = next(i for i in pystac.Catalog.from_file(str(release / "stac" / "catalog.json")).get_items(recursive=True))
     wkt = item.properties["proj:wkt2"]

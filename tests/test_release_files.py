@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from agloc.errors import AglocError, ReleaseError, SecurityError
 from agloc.io import release_files as rf
-from agloc.release import parse_manifest
+from agloc.release.tree import parse_manifest
 from agloc.trajectory import make_T
 
 # CI runs a bounded number of examples (seconds); a long local run: AGLOC_FUZZ_PROFILE=...-long (as the
@@ -284,7 +284,7 @@ def test_patch_attributes_and_crs_round_trip(tmp_path, rng):
 def test_one_release_json_check_for_every_reader(tmp_path, data: bytes, match: str) -> None:
     """The verifier and the dataset reader refuse a broken release.json with the same message."""
     from agloc.dataset import Release
-    from agloc.release import verify_release
+    from agloc.release.tree import verify_release
 
     with pytest.raises(ReleaseError, match=match):
         rf.load_release_json(data, "x/release.json")

@@ -13,12 +13,12 @@ import pytest
 from _release_scene import build_release, tiny_city
 from shapely.geometry import box
 
+from agloc.als.tiles import TileEntry
 from agloc.config import load_city
 from agloc.errors import TileError
 from agloc.io.las import las_creation_date
-from agloc.package import SequenceSummary
-from agloc.release import tile_inputs, verify_release, write_release
-from agloc.tiles import TileEntry
+from agloc.release.package import SequenceSummary
+from agloc.release.tree import tile_inputs, verify_release, write_release
 
 ALS_LICENSE = {"id": "CC-BY-4.0", "name": "Creative Commons Attribution 4.0", "url": "https://example.org/als-terms",
                "attribution": "Test survey office, 2020 survey"}
@@ -221,7 +221,7 @@ def test_the_stac_catalog_passes_the_stac_json_schemas(built):
 
 
 def test_las_creation_date_and_the_index_survey_date(tmp_path):
-    from agloc.tiles import parse_geojson_index
+    from agloc.als.tiles import parse_geojson_index
 
     p = tmp_path / "a.las"
     _write_las(p, datetime.date(2024, 2, 29))
@@ -242,7 +242,7 @@ def test_las_creation_date_and_the_index_survey_date(tmp_path):
     with pytest.raises(TileError, match="survey_date"):
         parse_geojson_index(json.dumps(doc), **kw)
     # a CSV index: an optional column, empty cells allowed
-    from agloc.tiles import parse_csv_index
+    from agloc.als.tiles import parse_csv_index
 
     head = "id,url,sha256,point_count,minx,miny,maxx,maxy,survey_date\n"
     rows = "t,t.laz,,,0,0,1,1,2020-11-16\nu,t.laz,,,1,0,2,1,\n"
@@ -254,8 +254,8 @@ def test_las_creation_date_and_the_index_survey_date(tmp_path):
 
 def test_the_synthetic_tile_index_carries_the_survey_date(tmp_path):
     """``agloc synth``'s index gives the survey day it writes in the tiles' headers."""
+    from agloc.als.tiles import parse_geojson_index
     from agloc.synthetic.writer import TileInfo, write_tile_index
-    from agloc.tiles import parse_geojson_index
 
     (tmp_path / "tiles").mkdir()
     (tmp_path / "tiles" / "tile_0.laz").write_bytes(b"x")

@@ -23,8 +23,8 @@ from agloc.io.rosbag import (
     read_inspvax,
 )
 from agloc.io.span import write_span_file
-from agloc.profiles import get_profile
-from agloc.sensors import STATUS_FIX, InsSolution
+from agloc.sensors.data import STATUS_FIX, InsSolution
+from agloc.sensors.profiles import get_profile
 
 T0 = 1621218775.0
 PC2 = "sensor_msgs/msg/PointCloud2"

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from agloc.cli import app
 from agloc.io.msgdefs import INSPVAX_TYPE
 from agloc.io.rosbag import bag_summary, check_profile
-from agloc.profiles import get_profile
+from agloc.sensors.profiles import get_profile
 
 T0 = 1621218775.0
 

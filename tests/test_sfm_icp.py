@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agloc.baselines import sfm_icp
-from agloc.benchmark import pose_errors
+from agloc.bench.baselines import sfm_icp
+from agloc.bench.global_localization import pose_errors
 from agloc.errors import ConfigError, RegistrationError, ReleaseError
 from agloc.io import release_files as rf
 from agloc.trajectory import invert_T, make_T

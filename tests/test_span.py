@@ -19,7 +19,7 @@ from agloc.io.span import (
     unix_to_gps,
     write_span_file,
 )
-from agloc.sensors import InsSolution
+from agloc.sensors.data import InsSolution
 
 FUZZ = settings(max_examples=int(os.environ.get("AGLOC_FUZZ_EXAMPLES", "150")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])

@@ -14,7 +14,7 @@ from agloc.config import city_from_dict
 from agloc.dataset import Release
 from agloc.errors import ConfigError
 from agloc.io import release_files as rf
-from agloc.package import voxel_downsample_cloud
+from agloc.release.package import voxel_downsample_cloud
 
 
 def _released_cloud():
@@ -114,9 +114,9 @@ def test_sample_split_is_the_image_split(release):
 
 def test_a_train_sequence_over_a_test_sequence_is_refused(tmp_path):
     """Sequence-level splits whose drives share places would leak: the build names the fix."""
-    from agloc.citymap import write_city_map
-    from agloc.package import array_reader, package_sequence, select_image_stamps
-    from agloc.splits import write_splits
+    from agloc.release.citymap import write_city_map
+    from agloc.release.package import array_reader, package_sequence, select_image_stamps
+    from agloc.release.splits import write_splits
 
     doc = tiny_city().model_dump(mode="json")
     doc["processing"]["splits"]["regions"] = []

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agloc.stages import (
+from agloc.build.stages import (
     SEQUENCE_STAGES,
     STAGES,
     TIMED_STAGES,
@@ -49,7 +49,7 @@ def test_reused_column_names_declared_stages() -> None:
 
 
 def test_every_stage_has_a_prefect_task_cached_as_declared() -> None:
-    from agloc.context import SequenceContext
+    from agloc.build.context import SequenceContext
     from flows.build import PrefectRunner
 
     runner = PrefectRunner(SequenceContext(ROOT / "cities" / "synthetic.yaml", "seq01", ROOT / "data" / "work"))
@@ -75,7 +75,7 @@ def count_keyframes(ctx) -> int:  # noqa: ANN001 - the toy stage of the next tes
 @pytest.fixture
 def toy_stage(monkeypatch: pytest.MonkeyPatch):  # noqa: ANN201
     """``SEQUENCE_STAGES`` with one more stage: its function and its declaration, nothing else."""
-    from agloc import stages
+    from agloc.build import stages
 
     toy = stages.Stage("count_keyframes", "the odometry's keyframes counted", run=count_keyframes,
                        reads=("keyframes",), after=("odometry",))
@@ -93,7 +93,7 @@ class _Canned:
     stages run for real on the local runner."""
 
     def __init__(self, answers: dict[str, Any]) -> None:
-        from agloc.pipeline import LocalRunner
+        from agloc.build.pipeline import LocalRunner
 
         self.answers, self.local = answers, LocalRunner(1)
         self.order: list[str] = []
@@ -119,9 +119,9 @@ def test_a_new_stage_is_its_function_and_its_declaration(toy_stage, tmp_path: Pa
     drawn in the graph, with a Prefect task made for it, without an edit anywhere else."""
     from types import SimpleNamespace
 
-    from agloc import stages
+    from agloc.build import stages
+    from agloc.build.pipeline import run_sequence_stages
     from agloc.io.work_files import write_tum
-    from agloc.pipeline import run_sequence_stages
     from agloc.trajectory import Trajectory
     from tasks.stages import stage_tasks
 
@@ -146,13 +146,13 @@ def test_a_new_stage_is_its_function_and_its_declaration(toy_stage, tmp_path: Pa
 
 def test_architecture_doc_draws_the_declared_graph() -> None:
     doc = (ROOT / "docs" / "architecture.md").read_text()
-    assert mermaid() in doc, "regenerate docs/architecture.md: python -m agloc.stages > the mermaid block"
+    assert mermaid() in doc, "regenerate docs/architecture.md: python -m agloc.build.stages > the mermaid block"
 
 
 def _ctx(tmp_path: Path):  # noqa: ANN202
     import shutil
 
-    from agloc.context import SequenceContext
+    from agloc.build.context import SequenceContext
 
     city = tmp_path / "city.yaml"
     shutil.copy(ROOT / "cities" / "synthetic.yaml", city)
@@ -160,7 +160,7 @@ def _ctx(tmp_path: Path):  # noqa: ANN202
 
 
 def test_stage_cache_keys_follow_the_files_a_stage_reads(tmp_path: Path) -> None:
-    from agloc.records import SubmapRecord
+    from agloc.build.records import SubmapRecord
     from tasks.caching import stage_digest
 
     ctx = _ctx(tmp_path)
@@ -202,7 +202,7 @@ def test_stage_cache_keys_follow_the_files_a_stage_reads(tmp_path: Path) -> None
 def test_records_round_trip_through_json(kind: str) -> None:
     import json
 
-    from agloc.records import LoopRecord, RegistrationRecord, SubmapRecord
+    from agloc.build.records import LoopRecord, RegistrationRecord, SubmapRecord
 
     T = np.eye(4)
     T[:3, 3] = [1.0, 2.0, 3.0]
@@ -231,7 +231,7 @@ def test_importing_agloc_changes_no_environment() -> None:
     import sys
 
     code = ("import os; before = dict(os.environ); "
-            "import agloc, agloc.pipeline, agloc.stages, agloc.steps, agloc.release, agloc.storage, agloc.tiles, agloc.download; "
+            "import agloc, agloc.build.pipeline, agloc.build.stages, agloc.build.steps, agloc.release.tree, agloc.release.storage, agloc.als.tiles, agloc.als.download; "
             "changed = sorted(k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)); "
             "print(changed); assert not changed")
     env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_NUM_THREADS"}
@@ -240,30 +240,30 @@ def test_importing_agloc_changes_no_environment() -> None:
 
 
 def test_no_import_circles_between_owners() -> None:
-    """tiles uses download (never back); storage uses release (never back); config uses profiles, which
-    uses the sensor models, not config."""
+    """tiles uses download (never back); storage uses the release tree (never back); config uses the
+    profiles, which use the sensor models, not config."""
     import ast
 
     def imports(mod: str) -> set[str]:
-        tree = ast.parse((ROOT / "agloc" / f"{mod}.py").read_text())
+        tree = ast.parse((ROOT / "agloc" / f"{mod.replace('.', '/')}.py").read_text())
         out = set()
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("agloc."):
                 out.add(node.module.removeprefix("agloc."))
         return out
 
-    assert "tiles" not in imports("download") or _only_type_checking("download", "agloc.tiles")
-    assert "storage" not in imports("release")
-    assert "download" in imports("tiles") and "release" in imports("storage")
-    assert "config" not in imports("profiles") and "profiles" in imports("config")
-    assert "config" not in imports("sensor_models")
+    assert "als.tiles" not in imports("als.download") or _only_type_checking("als.download", "agloc.als.tiles")
+    assert "release.storage" not in imports("release.tree")
+    assert "als.download" in imports("als.tiles") and "release.tree" in imports("release.storage")
+    assert "config" not in imports("sensors.profiles") and "sensors.profiles" in imports("config")
+    assert "config" not in imports("sensors.models")
 
 
 def _only_type_checking(mod: str, target: str) -> bool:
     """``target`` is imported by ``mod`` only under ``if TYPE_CHECKING:``."""
     import ast
 
-    tree = ast.parse((ROOT / "agloc" / f"{mod}.py").read_text())
+    tree = ast.parse((ROOT / "agloc" / f"{mod.replace('.', '/')}.py").read_text())
     guarded = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
                and getattr(node.test, "id", None) == "TYPE_CHECKING" for n in ast.walk(node)}
     return all(id(n) in guarded for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module == target)

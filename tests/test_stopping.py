@@ -13,7 +13,7 @@ import psutil
 SCRIPT = textwrap.dedent("""
     import multiprocessing as mp, sys, time
     from concurrent.futures import ThreadPoolExecutor
-    from agloc.stopping import install_stop_handler, hard_exit
+    from agloc.build.stopping import install_stop_handler, hard_exit
 
     def busy():
         time.sleep(600)
@@ -53,7 +53,7 @@ def test_sigterm_stops_threads_and_children_quickly() -> None:
 
 RESENT = textwrap.dedent("""
     import multiprocessing as mp, os, signal, sys, time
-    from agloc.stopping import install_stop_handler, hard_exit, request_stop, stop_requested
+    from agloc.build.stopping import install_stop_handler, hard_exit, request_stop, stop_requested
 
     def busy():
         time.sleep(600)

@@ -10,9 +10,9 @@ import pytest
 from _release_scene import build_release
 
 from agloc.errors import ReleaseError, SecurityError, StorageError
-from agloc.release import MANIFEST, verify_release
-from agloc.storage import LocalBackend, S3Backend, open_target, publish, publish_to, s3_client
-from agloc.storage import verify as verify_s3
+from agloc.release.storage import LocalBackend, S3Backend, open_target, publish, publish_to, s3_client
+from agloc.release.storage import verify as verify_s3
+from agloc.release.tree import MANIFEST, verify_release
 
 
 @pytest.fixture

@@ -13,9 +13,9 @@ from shapely.geometry import Point
 
 from agloc.config import SubmapParams
 from agloc.errors import AglocError
+from agloc.frontend.odometry import OdometryResult
+from agloc.frontend.submaps import _cut, build_submaps, load_submap_points
 from agloc.io.atomic import save_npz_atomic
-from agloc.odometry import OdometryResult
-from agloc.submaps import _cut, build_submaps, load_submap_points
 from agloc.trajectory import Trajectory, invert_T, transform_points
 
 LIDAR = SpinningLidar(columns=256)

@@ -547,8 +547,8 @@ def test_camera_projection_inverts_pixel_rays() -> None:
 def test_span_attitude_round_trip(rng: np.random.Generator) -> None:
     from scipy.spatial.transform import Rotation
 
-    from agloc.ins import R_IMU_SPAN
-    from agloc.ins import rpy_from_R_enu_imu as span_rpy_deg
+    from agloc.frontend.ins import R_IMU_SPAN
+    from agloc.frontend.ins import rpy_from_R_enu_imu as span_rpy_deg
     from agloc.io.span import R_enu_body
 
     R = Rotation.random(50, random_state=rng).as_matrix()
@@ -637,7 +637,7 @@ def test_epoch_change_removes_adds_and_grows() -> None:
 
 
 def test_gnss_in_a_street_canyon_is_visibly_wrong() -> None:
-    from agloc.sensors import STATUS_NO_FIX
+    from agloc.sensors.data import STATUS_NO_FIX
     from agloc.synthetic.gnss import simulate_gnss
     from agloc.synthetic.scene import CityLayout, _MeshBuilder
 

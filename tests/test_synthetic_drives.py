@@ -165,13 +165,13 @@ def test_held_out_regions_hold_their_share_and_two_drives(world: Any) -> None:
 
 
 def test_the_regions_split_the_drives_without_a_leak(world: Any) -> None:
-    """The drives' images, every one of a ``train`` sequence, split by ``agloc.splits``' own rule
+    """The drives' images, every one of a ``train`` sequence, split by ``agloc.release.splits``' own rule
     over the chosen regions: val and test images exist, and no train image lies within
     ``negative_radius_m`` of one (what ``write_splits`` refuses as a leak)."""
     from scipy.spatial import cKDTree
 
     from agloc.config import SplitParams, SplitRegion
-    from agloc.splits import GUARD, HELD_OUT, assign
+    from agloc.release.splits import GUARD, HELD_OUT, assign
 
     params = SplitParams(regions=[SplitRegion(**r.document()) for r in world.regions])  # its validator: gaps
     xy = np.concatenate([_along(d.motion, 0.5)[0] for d in world.drives])

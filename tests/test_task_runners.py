@@ -66,7 +66,7 @@ FLOW = textwrap.dedent('''
     from concurrent.futures import ProcessPoolExecutor
     from prefect import flow, task
     from agloc.runtime import die_with_parent
-    from agloc.stopping import StopRequestedError, check_stop, stop_requested
+    from agloc.build.stopping import StopRequestedError, check_stop, stop_requested
     from flows.task_runners import StopAwareThreadPoolTaskRunner
     from tasks.stopping import quiet_when_stopped
 

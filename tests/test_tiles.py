@@ -9,10 +9,7 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
-from agloc.errors import SecurityError, TileError
-from agloc.geo import EnuFrame
-from agloc.io.las import read_las_enu, write_las
-from agloc.tiles import (
+from agloc.als.tiles import (
     TileEntry,
     TileIndex,
     load_tile_index,
@@ -21,6 +18,9 @@ from agloc.tiles import (
     trajectory_to_index_crs,
     verify_footprint,
 )
+from agloc.errors import SecurityError, TileError
+from agloc.geo import EnuFrame
+from agloc.io.las import read_las_enu, write_las
 
 CRS = "EPSG:32650"
 ALLOWED = ["https", "s3", "file"]
@@ -230,7 +230,7 @@ def test_points_outside_footprint_means_wrong_crs(tmp_path: Path, rng: np.random
 
 
 def test_read_tile_checks_count_footprint_and_clips(tmp_path: Path, rng: np.random.Generator) -> None:
-    from agloc.tiles import read_tile
+    from agloc.als.tiles import read_tile
 
     frame = EnuFrame(22.30, 114.17, 0.0)
     enu = np.column_stack([rng.uniform(-100, 100, 3000), rng.uniform(-100, 100, 3000), rng.uniform(0, 20, 3000)])
@@ -257,7 +257,7 @@ def test_read_tile_checks_count_footprint_and_clips(tmp_path: Path, rng: np.rand
 
 
 def test_a_cached_copy_that_is_no_tile_is_dropped_from_the_cache(tmp_path):
-    from agloc.als_corridor import drop_cached_tile
+    from agloc.als.corridor import drop_cached_tile
 
     cache = tmp_path / "cache"
     (cache / "ab").mkdir(parents=True)
@@ -273,7 +273,7 @@ def test_a_cached_copy_that_is_no_tile_is_dropped_from_the_cache(tmp_path):
 
 
 def test_a_presigned_index_url_is_redacted_and_not_a_base_for_its_tiles():
-    from agloc.tiles import parse_tile_index
+    from agloc.als.tiles import parse_tile_index
 
     url = ("https://data.example.org/city/index.geojson?X-Amz-Credential=AKIAEXAMPLE%2F20261223&"
            "X-Amz-Security-Token=tok3n/with/slashes&X-Amz-Signature=5ec7e7")

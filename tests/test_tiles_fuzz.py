@@ -12,8 +12,8 @@ import os
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from agloc.als.tiles import TileIndex, parse_tile_index
 from agloc.errors import AglocError
-from agloc.tiles import TileIndex, parse_tile_index
 
 # CI: a bounded run of fixed examples (derandomized: a failure is a change, not chance). Long local run: AGLOC_FUZZ_EXAMPLES=<n> (as the other fuzz tests), or
 # AGLOC_FUZZ_PROFILE=...-long (5000 examples).

@@ -8,7 +8,7 @@ from typing import Any
 
 from prefect.logging import disable_run_logger
 
-from agloc.download import FetchLimits
+from agloc.als.download import FetchLimits
 from tasks.tiles import TILE_DOWNLOAD_TAG, FetchTileParameters, fetch_tile, tile_cache_path
 
 

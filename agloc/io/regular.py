@@ -18,7 +18,7 @@ _KINDS = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character de
 
 def file_kind(mode: int) -> str | None:
     """What an ``st_mode`` is when it is not a regular file ("a FIFO (named pipe)", "a folder", ...),
-    or None for a regular file (also ``agloc.download.open_regular_file``'s words)."""
+    or None for a regular file (also ``agloc.als.download.open_regular_file``'s words)."""
     if stat.S_ISREG(mode):
         return None
     return next((name for test, name in _KINDS if test(mode)), "not a regular file")

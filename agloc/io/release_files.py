@@ -14,7 +14,7 @@ Files (one line per released image, in the order of ``images/``):
 - ``poses_cam_kitti.txt``: 12 numbers, the first three rows of ``T_map_cam`` (KITTI odometry format;
   its stamps are ``times.txt``).
 - ``poses_sigma.txt``: ``sigma_position_m sigma_rotation_deg`` from the graph marginals: half the radius
-  holding 95.45 % of the 3-D error (``agloc.graph.radial_sigma``), so 2 sigma holds what it holds in 1-D.
+  holding 95.45 % of the 3-D error (``agloc.graph.factor_graph.radial_sigma``), so 2 sigma holds what it holds in 1-D.
 - ``times.txt``: the image stamp, seconds on the sensor clock, 9 decimals.
 - ``patch_index.txt``: ``image patch cx cy cz`` (file names, then the patch centre in ENU metres).
 - ``gnss_prior.txt``: ``x y z`` the noisy GNSS position of the image, ENU metres.

@@ -37,7 +37,7 @@ import numpy as np
 from agloc.config import CameraSensor, ImuSensor, LidarSensor, SensorProfile
 from agloc.errors import AglocError, BagError
 from agloc.io.pointcloud2 import decode_livox_custom, decode_pointcloud2
-from agloc.sensors import (
+from agloc.sensors.data import (
     STATUS_FIX,
     STATUS_NO_FIX,
     BagSummary,

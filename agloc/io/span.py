@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from agloc.errors import BagError
-from agloc.sensors import InsSolution
+from agloc.sensors.data import InsSolution
 
 GPS_EPOCH_UNIX = 315964800.0
 """Unix time of the GPS epoch, 1980-01-06 00:00:00 UTC, s."""

@@ -1,8 +1,8 @@
-"""The work folder's file formats: what one stage writes and a later one reads (``agloc.work`` names them).
+"""The work folder's file formats: what one stage writes and a later one reads (``agloc.build.work`` names them).
 
 Writers are atomic (a temporary name, then a rename: a killed build leaves complete files or none).
 Formats: trajectories TUM (``Trajectory.save_tum``: stamp, position, quaternion x y z w; ``T_map_lidar``
-unless said otherwise); arrays npz; records JSON (``agloc.records``' round trips).
+unless said otherwise); arrays npz; records JSON (``agloc.build.records``' round trips).
 """
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ from typing import TypeVar
 
 import numpy as np
 
+from agloc.build.records import LoopRecord, RegistrationRecord, RelativePose, SubmapRecord
 from agloc.errors import AglocError
+from agloc.frontend.odometry import OdometryResult
 from agloc.io.atomic import atomic_path, save_npz_atomic, write_json_atomic
-from agloc.odometry import OdometryResult
-from agloc.records import LoopRecord, RegistrationRecord, RelativePose, SubmapRecord
-from agloc.sensors import GnssData, ImuData
+from agloc.sensors.data import GnssData, ImuData
 from agloc.trajectory import Trajectory
 
 

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from agloc.frontend.ins import rpy_from_R_enu_imu
 from agloc.geo import EnuFrame
-from agloc.ins import rpy_from_R_enu_imu
-from agloc.sensors import STATUS_FIX, STATUS_NO_FIX, InsSolution
+from agloc.sensors.data import STATUS_FIX, STATUS_NO_FIX, InsSolution
 from agloc.synthetic.scene import SceneMesh
 
 

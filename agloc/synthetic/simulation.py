@@ -24,7 +24,7 @@ import numpy as np
 
 from agloc.errors import ConfigError
 from agloc.geo import EnuFrame
-from agloc.sensors import STATUS_NO_FIX
+from agloc.sensors.data import STATUS_NO_FIX
 from agloc.synthetic.als import AlsParams, scan_als
 from agloc.synthetic.camera import CameraModel, Lighting
 from agloc.synthetic.drives import (
@@ -136,7 +136,7 @@ class _Rig:
 
 def _rig(profile: str, camera_rate_hz: float | None, azimuth_step_deg: float, imu_grade: str | None = None,
          camera_time_offset_s: float = 0.0) -> _Rig:
-    from agloc.profiles import get_profile
+    from agloc.sensors.profiles import get_profile
 
     prof = get_profile(profile)
     if imu_grade is not None and imu_grade not in IMU_GRADES:

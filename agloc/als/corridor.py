@@ -1,0 +1,119 @@
+"""The ALS corridor of a sequence: its points held in a cell store, its features made in a worker process.
+
+The ``als_features`` stage (``agloc.build.steps.stage_als``) reads the fetched tiles a tile at a time into
+the corridor's cell store (``agloc.als.cells``: never the whole corridor in memory), keeping the
+points within ``als.buffer_m`` of the initial trajectory, then extracts the registration features
+region by region into a second store, in a spawned process (:func:`features_in_process`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from agloc.errors import AglocError
+
+log = logging.getLogger(__name__)
+
+ALS_POINT_COLUMNS: dict[str, tuple[str, int]] = {
+    "points_enu": ("f8", 3), "classification": ("u1", 0), "intensity": ("u2", 0), "return_number": ("u1", 0),
+    "number_of_returns": ("u1", 0)}
+"""The corridor's ALS columns in its cell store (dtype, width)."""
+
+
+def features_job(als_index: str, features_index: str, spacing_m: float, ground_classes: tuple[int, ...],
+                 building_classes: tuple[int, ...], params_json: str) -> dict[str, int]:
+    """ALS features of the corridor's cell store, region by region (``extract_als_features_streaming``:
+    memory bounded by one region and its margin), into the features' cell store; the feature counts."""
+    from agloc.als.cells import CellStore
+    from agloc.als.features import extract_als_features_streaming, feature_store_writer
+    from agloc.config import RegistrationParams
+
+    params = RegistrationParams.model_validate_json(params_json)
+    als = CellStore(als_index)
+    c = als.cell_m
+    x0, y0, x1, y1 = als.bounds
+    # region cores on multiples of the cell size, so each stored feature cell lies in one region
+    bounds = (np.floor(x0 / c) * c, np.floor(y0 / c) * c, (np.floor(x1 / c) + 1) * c, (np.floor(y1 / c) + 1) * c)
+
+    def read_region(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+        cols = als.read_box(b, names=("points_enu", "classification"))
+        return cols["points_enu"], cols["classification"]
+
+    counts = {"feature_points": 0, "facade_points": 0, "roof_points": 0}
+    with feature_store_writer(Path(features_index).parent, c, spacing_m) as out:
+        for part in extract_als_features_streaming(read_region, bounds, spacing_m=spacing_m,
+                                                   ground_classes=ground_classes, building_classes=building_classes,
+                                                   params=params, workers=1):
+            out.add(part.columns())
+            n = part.counts()
+            counts["feature_points"] += len(part)
+            counts["facade_points"] += n["facade"]
+            counts["roof_points"] += n["roof"]
+    return counts
+
+
+def features_in_process(job: tuple[str, str, float, tuple[int, ...], tuple[int, ...], str]) -> dict[str, int]:
+    """:func:`features_job` in a spawned process. The build runs the ALS features while the LiDAR
+    odometry runs; Open3D and small_gicp hold the GIL for their whole calls, so in threads of one
+    process the two stages would mostly take turns (1 km: 60 s for both in one process). Where no
+    process can be started (a daemonic worker of some task runners), it runs here."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        from agloc.runtime import die_with_parent
+
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
+                                   initargs=(os.getpid(),))
+        fut = pool.submit(features_job, *job)
+    except (AssertionError, OSError, RuntimeError) as exc:
+        log.warning("ALS features in this process (no worker process: %s)", exc)
+        return features_job(*job)
+    try:
+        return fut.result()
+    except BrokenProcessPool as exc:
+        from agloc.build.stopping import StopRequestedError, stop_requested
+
+        if stop_requested():  # terminated by the stop (agloc.build.stopping.request_stop), not out of memory
+            raise StopRequestedError("ALS features: stopped by a signal") from None
+        raise AglocError(f"{job[0]}: the ALS feature worker process died ({exc}); "
+                         f"rerun, or check memory (it holds the corridor's points)") from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def corridor_filter(track_xy: np.ndarray, radius: float) -> Callable[[np.ndarray], np.ndarray]:
+    """A test of (N, 2) ENU points, metres: within ``radius`` of the track ((T, 2) positions) -> (N,) bool."""
+    from scipy.spatial import cKDTree
+
+    # Densify the track so the corridor has no gaps between sparse poses.
+    seg = np.linalg.norm(np.diff(track_xy, axis=0), axis=1)
+    dense = [track_xy[:1]]
+    for a, b, d in zip(track_xy[:-1], track_xy[1:], seg, strict=False):
+        n = max(1, int(np.ceil(d / 2.0)))
+        dense.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    tree = cKDTree(np.concatenate(dense))
+
+    def keep(xy: np.ndarray) -> np.ndarray:
+        d, _ = tree.query(xy, distance_upper_bound=radius)
+        return np.isfinite(d)
+
+    return keep
+
+
+def drop_cached_tile(path: Path, cache_dir: Path) -> None:
+    """Remove a download-cache copy that is no tile (garbage a server sent with 200 OK, an index
+    without sha256 to catch it): the next build downloads it again instead of failing on the same
+    cached bytes. A tile outside the cache (a file:// tile read in place) is never touched."""
+    try:
+        if path.resolve().is_relative_to(Path(cache_dir).resolve()) and path.is_file():
+            path.unlink()
+            log.warning("removed %s from the tile cache: it failed the tile checks", path)
+    except OSError:
+        log.debug("could not remove %s from the tile cache", path, exc_info=True)

@@ -1,0 +1,880 @@
+"""ALS registration features: ground, building roofs and completed façades (paper section 4.2).
+
+Airborne LiDAR sees roofs and ground well but walls hardly at all, while a street-level scanner
+sees mostly walls. To give the aerial-ground registration something to hold on to, the buildings'
+outer walls are completed from their outlines:
+
+1. ground = points whose LAS class is a ground class;
+2. roofs: where the region has a LAS building class, the building points that are planar
+   (planarity > ``roof_min_planarity``) and not wall returns (verticality below
+   ``building_wall_verticality``: steep pitched roofs are roofs). Without one, non-ground points
+   are grouped into supervoxels merged across adjacent voxels when their normals agree and their
+   centroids lie on each other's planes, and a segment with planarity > 0.5 and verticality < 0.3
+   (eigenvalue features, :mod:`agloc.features`) is a roof plane;
+3. the buildings (the class, or the roofs found) are rasterised in plan (cells of two spacings, the
+   highest roof point of each) and split into roof units where the height jumps by more than
+   ``facade_min_height_m``: a terrace of equal houses is one unit, a taller neighbour another;
+4. each unit's footprint is the alpha shape of its points (courtyards are holes), simplified and
+   regularised: its edges are fitted to the outermost points along them and meet where the fitted
+   lines cross, so corners stay square;
+5. each outline is sampled every ``facade_step_m``, and what it faces, probed just outside, decides
+   the wall: ALS data and no building (a street, a yard) a wall from the roof edge down to the ground;
+   a lower roof, a wall down to that roof; the same or a higher roof (a boundary inside a block) or no
+   data at all (the edge of the tile, of a streaming region's window, of the corridor) no wall.
+   Façade points carry their own weight for the registration.
+
+Everything is in the city ENU frame. ``extract_als_features_streaming`` processes a large area in
+square regions with a margin so memory stays bounded (two regions at a time, in threads), and in each
+region does only the work its core needs.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from agloc.als.cells import CellStore, CellStoreWriter
+from agloc.config import RegistrationParams
+from agloc.errors import AglocError, TileError
+from agloc.features import eigen_features
+from agloc.io.atomic import atomic_path, write_bytes_atomic
+
+log = logging.getLogger(__name__)
+
+KIND_GROUND, KIND_ROOF, KIND_FACADE, KIND_OTHER = 0, 1, 2, 3
+Bounds = tuple[float, float, float, float]
+"""(xmin, ymin, xmax, ymax), metres, city ENU frame."""
+
+_GROUND_MARGIN_M = 5.0
+"""Ground read around a streaming core: ground features need ~1 m of neighbours (16 at 0.4 m) and the
+feet of the core's façades the ground within ~1 m of them; roofs need the full margin, ground does not."""
+
+KIND_NAMES = {KIND_GROUND: "ground", KIND_ROOF: "roof", KIND_FACADE: "facade", KIND_OTHER: "other"}
+
+
+@dataclass
+class AlsFeatures:
+    """The ALS side of the registration.
+
+    points: (N, 3) float64, metres, city ENU frame.
+    normals: (N, 3) float32, unit (façade normals horizontal, pointing out of the building).
+    kind: (N,) uint8: 0 ground, 1 roof, 2 completed façade, 3 other non-ground kept.
+    weight: (N,) float32, relative weight of each point in the registration.
+    spacing_m: nominal ALS point spacing the features were built for.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    kind: np.ndarray
+    weight: np.ndarray
+    spacing_m: float = 0.0
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def select(self, mask: np.ndarray) -> AlsFeatures:
+        return AlsFeatures(self.points[mask], self.normals[mask], self.kind[mask], self.weight[mask], self.spacing_m)
+
+    def counts(self) -> dict[str, int]:
+        """Number of points of each kind, by name."""
+        return {name: int(np.count_nonzero(self.kind == k)) for k, name in KIND_NAMES.items()}
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The arrays by column name of a feature cell store (:data:`FEATURE_COLUMNS`)."""
+        return {"points": self.points, "normals": self.normals.astype(np.float32), "kind": self.kind.astype(np.uint8),
+                "weight": self.weight.astype(np.float32)}
+
+    @staticmethod
+    def concatenate(parts: Iterable[AlsFeatures]) -> AlsFeatures:
+        ps = list(parts)
+        if not ps:
+            return _empty(0.0)
+        return AlsFeatures(np.concatenate([p.points for p in ps]), np.concatenate([p.normals for p in ps]),
+                           np.concatenate([p.kind for p in ps]), np.concatenate([p.weight for p in ps]),
+                           max(p.spacing_m for p in ps))
+
+
+def _empty(spacing: float) -> AlsFeatures:
+    return AlsFeatures(np.zeros((0, 3)), np.zeros((0, 3), np.float32), np.zeros(0, np.uint8),
+                       np.zeros(0, np.float32), spacing)
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks
+
+
+def voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one input point per voxel (the first): keeps real positions, unlike averaging.
+
+    An unstable (SIMD) argsort of the voxel codes and the smallest index of each run: the same
+    indices as ``np.unique(code, return_index=True)`` at half its cost (that one sorts stably).
+    """
+    if voxel <= 0 or len(points) == 0:
+        return np.arange(len(points))
+    # a grid fixed in the ENU frame (not at the region's corner): overlapping streaming regions thin alike;
+    # one column at a time, so the temporaries are (N,) and not (N, 3)
+    code = np.zeros(len(points), np.int64)
+    for i in range(3):
+        k = np.floor(points[:, i] / voxel).astype(np.int64)
+        k -= k.min()
+        code *= int(k.max()) + 1
+        code += k
+        del k
+    order = np.argsort(code)
+    sc = code[order]
+    start = np.flatnonzero(np.r_[True, sc[1:] != sc[:-1]])
+    return np.sort(np.minimum.reduceat(order, start))
+
+
+def _components(pairs: np.ndarray, n: int) -> np.ndarray:
+    """Connected-component label (n,) of a graph on n nodes given by (M, 2) edges.
+
+    The CSR matrix is built directly (no COO sum of duplicates, no index sort, float64 data as
+    csgraph wants it); weak components of the directed graph are the undirected ones.
+    """
+    rows = pairs[:, 0]
+    order = np.argsort(rows)
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+    g = csr_matrix((np.ones(len(pairs)), pairs[order, 1], indptr), shape=(n, n))
+    _, lab = connected_components(g, directed=True, connection="weak")
+    return lab
+
+
+def _class_mask(cls: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    """``np.isin(cls, classes)``; a 256-entry table for uint8 LAS classes (several times faster)."""
+    if cls.dtype == np.uint8:
+        table = np.zeros(256, bool)
+        table[classes[(classes >= 0) & (classes < 256)]] = True
+        return table[cls]
+    return np.isin(cls, classes)
+
+
+def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: RegistrationParams) -> np.ndarray:
+    """Segment id per point: voxel-seeded clusters merged across neighbouring voxels on normals and centroids."""
+    size = params.supervoxel_m
+    key = np.floor(points / size).astype(np.int64)  # ENU-fixed grid, as in voxel_keep_one
+    key -= key.min(axis=0)
+    kspan = key.max(axis=0) + 1
+    # a 1-D code sorts like the rows (np.unique(axis=0) is several times slower on the same keys)
+    ucode, inv = np.unique((key[:, 0] * kspan[1] + key[:, 1]) * kspan[2] + key[:, 2], return_inverse=True)
+    vox = np.stack([ucode // (kspan[1] * kspan[2]), (ucode // kspan[2]) % kspan[1], ucode % kspan[2]], 1)
+    inv = inv.ravel()
+    nv = len(vox)
+    cnt = np.bincount(inv, minlength=nv).astype(np.float64)
+    cen = np.stack([np.bincount(inv, points[:, i], nv) for i in range(3)], 1) / cnt[:, None]
+    nsum = np.stack([np.bincount(inv, normals[:, i].astype(np.float64), nv) for i in range(3)], 1)
+    nrm = nsum / np.maximum(np.linalg.norm(nsum, axis=1, keepdims=True), 1e-12)
+    coherent = np.linalg.norm(nsum, axis=1) / cnt  # 1 when every normal in the voxel agrees
+
+    # neighbour pairs among the 13 forward offsets of the 26-neighbourhood, via a hash of voxel keys
+    span = vox.max(axis=0) + 3
+    code = ((vox[:, 0] + 1) * span[1] + (vox[:, 1] + 1)) * span[2] + (vox[:, 2] + 1)
+    order = np.argsort(code)
+    sorted_code = code[order]
+    rows, cols = [], []
+    offs = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) > (0, 0, 0)]
+    for a, b, o in offs:
+        q = ((vox[:, 0] + 1 + a) * span[1] + (vox[:, 1] + 1 + b)) * span[2] + (vox[:, 2] + 1 + o)
+        pos = np.clip(np.searchsorted(sorted_code, q), 0, nv - 1)
+        hit = sorted_code[pos] == q
+        rows.append(np.nonzero(hit)[0])
+        cols.append(order[pos[hit]])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    cos_ang = np.abs(np.sum(nrm[r] * nrm[c], axis=1))
+    d = cen[c] - cen[r]
+    off_r = np.abs(np.sum(nrm[r] * d, axis=1))
+    off_c = np.abs(np.sum(nrm[c] * d, axis=1))
+    good = ((cos_ang > np.cos(np.deg2rad(params.merge_angle_deg)))
+            & (np.maximum(off_r, off_c) < params.merge_distance_m)
+            & (coherent[r] > 0.8) & (coherent[c] > 0.8))
+    lab = _components(np.c_[r[good], c[good]], nv)
+    return lab[inv]
+
+
+def _reaching(points: np.ndarray, core: Bounds, reach: float, params: RegistrationParams) -> np.ndarray:
+    """Mask of the non-ground points (N, 3) that can shape a region core's features.
+
+    Points are grouped by plan connectivity: cells of ``supervoxel_m`` (the supervoxel grid seen from
+    above), joined when within ``ceil(roof_link_m / supervoxel_m)`` cells of each other. A supervoxel
+    segment, a linked roof and a point's nearest neighbours (within a cell size) never span two
+    groups, so a group none of whose points lies within ``reach`` of the core affects nothing that
+    the core keeps: such groups (buildings and trees wholly inside the margin) are dropped before
+    the eigen features. Only a point whose k nearest neighbours reach beyond a cell size (an isolated
+    return) can see a dropped neighbour.
+    """
+    cell = params.supervoxel_m
+    n_off = max(1, int(np.ceil(params.roof_link_m / cell)))
+    kx = np.floor(points[:, 0] / cell).astype(np.int64)
+    ky = np.floor(points[:, 1] / cell).astype(np.int64)
+    kx -= kx.min()
+    ky -= ky.min()
+    sy = int(ky.max()) + 1
+    ucode, inv = np.unique(kx * sy + ky, return_inverse=True)
+    inv = inv.ravel()
+    ux, uy = ucode // sy, ucode % sy
+    rows, cols = [], []
+    for a in range(n_off + 1):
+        for b in range(-n_off, n_off + 1):
+            if (a, b) <= (0, 0):
+                continue  # the forward half of the neighbourhood
+            qy = uy + b
+            q = (ux + a) * sy + qy
+            pos = np.minimum(np.searchsorted(ucode, q), len(ucode) - 1)
+            hit = (qy >= 0) & (qy < sy) & (ucode[pos] == q)
+            rows.append(np.nonzero(hit)[0])
+            cols.append(pos[hit])
+    lab = _components(np.c_[np.concatenate(rows), np.concatenate(cols)], len(ucode))
+    near = ((points[:, 0] >= core[0] - reach) & (points[:, 0] < core[2] + reach)
+            & (points[:, 1] >= core[1] - reach) & (points[:, 1] < core[3] + reach))
+    keep = np.zeros(int(lab.max()) + 1, bool)
+    keep[lab[inv[near]]] = True
+    return keep[lab[inv]]
+
+
+def _roofs(points: np.ndarray, planarity: np.ndarray, normals: np.ndarray, spacing: float,
+           params: RegistrationParams) -> np.ndarray:
+    """Roof id per non-ground point (-1: not a roof)."""
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    seg = _supervoxel_segments(points, normals, params)
+    nseg = int(seg.max()) + 1
+    cnt = np.bincount(seg, minlength=nseg)
+    pla = np.nan_to_num(planarity, nan=0.0).astype(np.float64)
+    med_pla = np.bincount(seg, pla, nseg) / np.maximum(cnt, 1)
+    nsum = np.stack([np.bincount(seg, normals[:, i].astype(np.float64), nseg) for i in range(3)], 1)
+    seg_vert = 1.0 - np.abs(nsum[:, 2]) / np.maximum(np.linalg.norm(nsum, axis=1), 1e-12)
+    min_pts = max(10, int(params.roof_min_area_m2 / max(spacing, 1e-3) ** 2))
+    is_roof_seg = (med_pla > params.roof_min_planarity) & (seg_vert < params.roof_max_verticality) & (cnt >= min_pts)
+    roof_pt = is_roof_seg[seg]
+    roof_id = np.full(n, -1, np.int64)
+    if not roof_pt.any():
+        return roof_id
+    # adjacent roof planes (a ridge, an L) make one roof: connectivity of roof points at ~2 spacings
+    rp = points[roof_pt]
+    tree = cKDTree(rp[:, :2])
+    pairs = tree.query_pairs(params.roof_link_m, output_type="ndarray")
+    lab = _components(pairs, len(rp))
+    sizes = np.bincount(lab)
+    lab = np.where(sizes[lab] >= min_pts, lab, -1)
+    roof_id[roof_pt] = lab
+    return roof_id
+
+
+_PLAN_CELL_SPACINGS = 2.0
+"""Plan cell of the façade raster, in ALS spacings: about four points a cell, so a roof has no empty
+cell and the outline's staircase is no coarser than it must be."""
+
+_ALPHA_SPACINGS = 3.0
+"""Longest triangle edge of a footprint's alpha shape, in ALS spacings: bridges the gaps between the
+scan lines of a roof, not a passage between two buildings."""
+
+_MAX_EAVE_M = 0.6
+"""Wall returns more than this inside a roof's edge are not its wall (a wall stands under the eaves)."""
+
+_PROBE_CELLS = 1.5
+"""How far outside an outline (in plan cells) the façade probes what its wall faces: past the
+outline's cell and its quantisation, not yet into the building across a narrow street."""
+
+
+@dataclass
+class _PlanRaster:
+    """A plan grid over one region's points, anchored on multiples of the cell in the ENU frame (so
+    overlapping streaming regions rasterise alike).
+
+    top: (nx, ny) float64, highest building point of each cell, metres ENU z; NaN where no building.
+    unit: (nx, ny) int64, roof unit of each building cell (cells joined where the height changes by
+        less than ``facade_min_height_m``), -1 elsewhere.
+    data: (nx, ny) bool, the cell holds any ALS point (any class): outside the survey, the tile, the
+        region's window or the corridor it is False.
+    """
+
+    x0: float
+    y0: float
+    cell: float
+    top: np.ndarray
+    unit: np.ndarray
+    data: np.ndarray
+
+    def index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cell indices (ix, iy) of plan points (M, 2) and whether each lies on the grid."""
+        ix = np.floor((xy[:, 0] - self.x0) / self.cell).astype(np.int64)
+        iy = np.floor((xy[:, 1] - self.y0) / self.cell).astype(np.int64)
+        on = (ix >= 0) & (iy >= 0) & (ix < self.top.shape[0]) & (iy < self.top.shape[1])
+        return np.where(on, ix, 0), np.where(on, iy, 0), on
+
+
+def _plan_raster(roof: np.ndarray, all_xy: np.ndarray, cell: float, jump: float) -> _PlanRaster:
+    """The façade raster of a region: roof points roof (R, 3) (building points that are not wall
+    returns, which would make a wall's foot a unit of its own) and every point's plan position all_xy
+    (N, 2), ENU metres; ``jump``: the height step that separates two roof units, m."""
+    from scipy import ndimage
+
+    lo = np.floor(all_xy.min(axis=0) / cell) * cell
+    shape = tuple(int(v) for v in np.floor((all_xy.max(axis=0) - lo) / cell).astype(np.int64) + 1)
+    r = _PlanRaster(float(lo[0]), float(lo[1]), cell, np.full(shape, -np.inf), np.full(shape, -1, np.int64),
+                    np.zeros(shape, bool))
+    ix, iy, _ = r.index(all_xy)
+    r.data[ix, iy] = True
+    # a cell the points happened to miss is closed; a cell on the data's edge, only partly covered, is
+    # not data (what lies past it is unknown)
+    square = np.ones((3, 3), bool)
+    r.data = ndimage.binary_erosion(ndimage.binary_closing(r.data, structure=square) | r.data, structure=square,
+                                    border_value=0)
+    bx, by, _ = r.index(roof[:, :2])
+    np.maximum.at(r.top, (bx, by), roof[:, 2])
+    has = np.isfinite(r.top)
+    # a cell the points happened to miss inside a roof (gaps under two cells wide) is still roof:
+    # closing fills it, with its neighbours' height
+    closed = ndimage.binary_closing(has, structure=square) | has
+    filled = closed & ~has
+    r.top[filled] = ndimage.maximum_filter(r.top, size=3)[filled]
+    r.top[~closed] = np.nan
+    # roof units: 4-neighbour building cells whose heights differ by less than a wall worth completing
+    code = np.full(shape, -1, np.int64)
+    code[closed] = np.arange(int(closed.sum()))
+    pairs = []
+    for sa, sb in (((slice(1, None), slice(None)), (slice(None, -1), slice(None))),
+                   ((slice(None), slice(1, None)), (slice(None), slice(None, -1)))):
+        a, b = code[sa], code[sb]
+        ok = (a >= 0) & (b >= 0) & (np.abs(r.top[sa] - r.top[sb]) < jump)
+        pairs.append(np.c_[a[ok], b[ok]])
+    r.unit[closed] = _components(np.concatenate(pairs), int(closed.sum()))
+    return r
+
+
+def _unit_polygons(xy: np.ndarray, max_edge: float, min_area: float) -> list:  # type: ignore[type-arg]
+    """A roof unit's footprint from its points xy (P, 2), ENU metres, as shapely Polygons oriented with
+    the building on the left of every ring; parts smaller than ``min_area`` m^2 are dropped.
+
+    The footprint is the union of the points' Delaunay triangles with no edge longer than
+    ``max_edge`` (an alpha shape): its boundary runs through the outermost points, in any direction,
+    and a courtyard is a hole. A union of a triangulation's triangles is a coverage, so GEOS's
+    coverage union applies.
+    """
+    import shapely
+    from scipy.spatial import Delaunay, QhullError
+    from shapely.geometry.polygon import orient
+
+    if len(xy) < 3:
+        return []
+    try:
+        tri = Delaunay(xy).simplices
+    except QhullError:  # all points on a line
+        return []
+    P = xy[tri]
+    e = P - np.roll(P, 1, axis=1)
+    longest = np.sqrt((e**2).sum(axis=2)).max(axis=1)
+    area = 0.5 * np.abs(e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0])
+    P = P[(longest < max_edge) & (area > 1e-9)]
+    if len(P) == 0:
+        return []
+    geom = shapely.coverage_union_all(shapely.polygons(np.concatenate([P, P[:, :1]], axis=1)))
+    parts = list(geom.geoms) if geom.geom_type == "MultiPolygon" else [geom]
+    return [orient(p, sign=1.0) for p in parts
+            if p.geom_type == "Polygon" and shapely.area(shapely.polygons(p.exterior)) >= min_area]
+
+
+def _line(t: np.ndarray, o: np.ndarray) -> tuple[float, float]:
+    """Least-squares line o = off + slope * t through (M,) samples: (slope, off); flat if t is constant."""
+    tm, om = float(t.mean()), float(o.mean())
+    var = float(((t - tm) ** 2).sum())
+    slope = float(((t - tm) * (o - om)).sum()) / var if var > 0 else 0.0
+    return slope, om - slope * tm
+
+
+def _wall_line(t: np.ndarray, o: np.ndarray, bins: np.ndarray, min_bins: float,
+               spacing: float) -> tuple[float, float] | None:
+    """(slope, offset) of the line through an edge's wall returns ((M,) along-edge t, outward o, bin),
+    or None where they fill fewer than ``min_bins`` bins: the mean of each bin, fitted, the bins off
+    it by more than three robust sigmas (another wall's returns) dropped and the rest fitted again."""
+    if len(t) == 0:
+        return None
+    ub, inv = np.unique(bins, return_inverse=True)
+    if len(ub) < min_bins:
+        return None
+    cnt = np.bincount(inv).astype(np.float64)
+    tb, ob = np.bincount(inv, t) / cnt, np.bincount(inv, o) / cnt
+    slope, off = _line(tb, ob)
+    res = ob - (off + slope * tb)
+    sigma = 1.4826 * float(np.median(np.abs(res)))
+    if sigma > 0.3 * spacing:
+        return None  # steep points scattered over the roof (two levels, a railing, a tree), not one wall
+    keep = np.abs(res) <= max(3.0 * sigma, 0.2 * spacing)
+    if np.count_nonzero(keep) >= 3:
+        slope, off = _line(tb[keep], ob[keep])
+    return slope, off
+
+
+def _edge_line(t: np.ndarray, o: np.ndarray, bins: np.ndarray, cell: float) -> tuple[float, float] | None:
+    """(slope, offset) of an edge the ALS saw no wall of, from its outermost points ((M,) along-edge t,
+    outward o, bin): the outermost point of each bin, a line through them (the bins far inside it, gaps
+    in the roof, left out), moved out to the 90th percentile of their offsets (the outermost returns lie
+    just inside the edge); None with fewer than three bins."""
+    order = np.lexsort((-o, bins))
+    first = order[np.r_[True, bins[order][1:] != bins[order][:-1]]] if len(order) else order
+    if len(first) < 3:
+        return None
+    tb, ob = t[first], o[first]
+    slope, off = _line(tb, ob)
+    res = ob - (off + slope * tb)
+    keep = res > -0.5 * cell
+    if np.count_nonzero(keep) >= 3:
+        slope, off = _line(tb[keep], ob[keep])
+        res = ob[keep] - (off + slope * tb[keep])
+    return slope, off + float(np.percentile(res, 90))
+
+
+def _regularised_ring(ring: np.ndarray, pts_xy: np.ndarray, is_wall: np.ndarray, tree: cKDTree, cell: float,
+                      spacing: float) -> np.ndarray:
+    """A footprint ring (V+1, 2), closed, building on its left, moved onto the building's walls.
+
+    The ring runs through outermost points, ragged at the point spacing; it is simplified to its edges
+    (Douglas-Peucker at 3/4 of a plan cell). Each edge long enough to hold three bins of two spacings
+    is fitted to the building points along it (pts_xy (P, 2), ENU metres, in ``tree``; is_wall (P,)
+    marks the wall returns): to the roof's edge (:func:`_edge_line`), and then, where the ALS saw the
+    wall (returns along a line within ``_MAX_EAVE_M`` inside that edge, :func:`_wall_line`), to the
+    wall, which is what a street-level scanner sees. Consecutive edges meet where their lines
+    intersect, so corners stay square instead of being cut; nearly parallel ones (a jog) or an
+    intersection far from the vertex keep the vertex on the lines. Returns the closed ring (V'+1, 2).
+    """
+    from shapely.geometry import LinearRing
+
+    simple = np.asarray(LinearRing(ring).simplify(0.75 * cell, preserve_topology=False).coords)
+    if len(simple) < 4:
+        return simple
+    v = simple[:-1]
+    nv = len(v)
+    b = np.roll(v, -1, axis=0)
+    e = b - v
+    length = np.hypot(e[:, 0], e[:, 1])
+    u = e / np.maximum(length, 1e-12)[:, None]
+    n = np.c_[u[:, 1], -u[:, 0]]  # outward: the building is on the left
+    c = v.copy()  # an edge too short to fit stays where the footprint put it
+    d = u.copy()
+    w = 2.0 * spacing
+    near = tree.query_ball_point(0.5 * (v + b), 0.5 * length + 1.5 * cell)
+    for k in range(nv):
+        if length[k] < 3 * w or len(near[k]) < 3:
+            continue
+        rel = pts_xy[near[k]] - v[k]
+        t = rel @ u[k]
+        o = rel @ n[k]
+        s = (t > 0.5 * cell) & (t < length[k] - 0.5 * cell) & (o > -1.5 * cell) & (o < cell)
+        t, o, on_wall = t[s], o[s], is_wall[near[k]][s]
+        bins = np.floor(t / w).astype(np.int64)
+        fit = _edge_line(t, o, bins, cell)
+        if fit is None:
+            continue
+        slope, off = fit
+        # where the ALS saw the wall, its returns are the wall itself, under the eaves too
+        below = o - (off + slope * t)
+        under = on_wall & (below > -_MAX_EAVE_M) & (below < spacing)
+        wall = _wall_line(t[under], o[under], bins[under], max(3.0, 0.3 * length[k] / w), spacing)
+        if wall is not None:
+            slope, off = wall
+        c[k] = v[k] + off * n[k]
+        dk = u[k] + slope * n[k]
+        d[k] = dk / np.hypot(dk[0], dk[1])
+    out = np.empty_like(v)
+    for k in range(nv):
+        j = k - 1  # edge j ends where edge k starts, at v[k]
+        cross = d[j, 0] * d[k, 1] - d[j, 1] * d[k, 0]
+        pj = c[j] + ((v[k] - c[j]) @ d[j]) * d[j]
+        pk = c[k] + ((v[k] - c[k]) @ d[k]) * d[k]
+        p = 0.5 * (pj + pk)
+        if abs(cross) > np.sin(np.deg2rad(20.0)):
+            s_ = ((c[k] - c[j])[0] * d[k, 1] - (c[k] - c[j])[1] * d[k, 0]) / cross
+            q = c[j] + s_ * d[j]
+            if np.hypot(*(q - v[k])) < 3.0 * cell:
+                p = q
+        out[k] = p
+    return np.r_[out, out[:1]]
+
+
+def _facades(bld: np.ndarray, tops: np.ndarray, ground_pts: np.ndarray, all_xy: np.ndarray, spacing: float,
+             params: RegistrationParams, core: Bounds | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Completed façade points (F, 3) and outward normals (F, 3) on the walls of a region's buildings.
+
+    bld: (B, 3) building points (the LAS building class, or the roof points of a tile without one),
+    ENU metres; tops: (B,) bool, those that give a wall's top (not wall returns). ground_pts: (G, 3)
+    ground points; all_xy: (N, 2) plan positions of every ALS point of the region (where there is data).
+    Each roof unit's outline (:func:`_plan_raster`, :func:`_regularised_ring`) is sampled every
+    ``facade_step_m``; what the wall faces, probed just outside it, decides the wall: ALS data and no
+    building there (a street, a yard) gives a wall down to the ground; a lower roof, a wall down to that
+    roof; the same or a higher roof (a boundary inside a block), or no data at all (the edge of the tile,
+    the region's window or the corridor), no wall.
+    core: (xmin, ymin, xmax, ymax) ENU; when given, units whose outline cannot reach it are skipped
+    (a streaming region keeps only its core's points).
+    """
+    from scipy import ndimage
+
+    empty = np.zeros((0, 3)), np.zeros((0, 3))
+    if len(bld) == 0 or len(ground_pts) == 0:
+        return empty
+    cell = _PLAN_CELL_SPACINGS * spacing
+    r = _plan_raster(bld[tops], all_xy, cell, params.facade_min_height_m)
+    if not (r.unit >= 0).any():
+        return empty
+    gtree = cKDTree(ground_pts[:, :2])
+    step_h = params.facade_step_m if params.facade_step_m > 0 else spacing
+    step_v = step_h
+    offset = params.facade_offset_factor * spacing
+    probe = _PROBE_CELLS * cell
+    min_area = params.roof_min_area_m2
+    # footprints and edge fits use the points of cells within two cells of another unit or of no building
+    edge_cell = (ndimage.maximum_filter(r.unit, size=5, mode="constant", cval=-1)
+                 != ndimage.minimum_filter(r.unit, size=5, mode="constant", cval=-1))
+    unit_cells = np.bincount(r.unit[r.unit >= 0])
+    bx, by, _ = r.index(bld[:, :2])
+    p_unit = r.unit[bx, by]
+    p_edge = edge_cell[bx, by]
+    sel = np.nonzero(p_unit >= 0)[0]
+    p_order = sel[np.argsort(p_unit[sel], kind="stable")]
+    p_units, p_start = np.unique(p_unit[p_order], return_index=True)
+    p_end = np.r_[p_start[1:], len(p_order)]
+    reach = offset + cell + spacing  # how far outside its points a unit's façade can lie
+    out_p, out_n = [], []
+    for unit, a, b in zip(p_units, p_start, p_end, strict=True):
+        ids = p_order[a:b]
+        top_pts = bld[ids[tops[ids]]]
+        if len(top_pts) < 4 or unit_cells[unit] * cell * cell < min_area:
+            continue
+        if core is not None:
+            lo, hi = bld[ids, :2].min(axis=0) - reach, bld[ids, :2].max(axis=0) + reach
+            if hi[0] < core[0] or hi[1] < core[1] or lo[0] >= core[2] or lo[1] >= core[3]:
+                continue
+        edge_ids = ids[p_edge[ids]]
+        edge_xy = bld[edge_ids, :2]
+        polygons = _unit_polygons(edge_xy, _ALPHA_SPACINGS * spacing, min_area)
+        if not polygons:
+            continue
+        ttree, etree = cKDTree(top_pts[:, :2]), cKDTree(edge_xy)
+        for poly in polygons:
+            for ring_geom in (poly.exterior, *poly.interiors):
+                ring = _regularised_ring(np.asarray(ring_geom.coords), edge_xy, ~tops[edge_ids], etree, cell,
+                                         spacing)
+                fp, fn = _wall_samples(ring, int(unit), r, ttree, top_pts, gtree, ground_pts, spacing,
+                                       step_h, step_v, offset, probe, params)
+                out_p.append(fp)
+                out_n.append(fn)
+    if not out_p:
+        return empty
+    return np.concatenate(out_p), np.concatenate(out_n)
+
+
+def _wall_samples(ring: np.ndarray, unit: int, r: _PlanRaster, ttree: cKDTree, top_pts: np.ndarray,
+                  gtree: cKDTree, ground_pts: np.ndarray, spacing: float, step_h: float, step_v: float,
+                  offset: float, probe: float, params: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
+    """Façade points (F, 3) and outward normals (F, 3) of one regularised ring (V+1, 2) of a unit."""
+    empty = np.zeros((0, 3)), np.zeros((0, 3))
+    e = ring[1:] - ring[:-1]
+    length = np.hypot(e[:, 0], e[:, 1])
+    keep = length > 1e-6
+    a0, e, length = ring[:-1][keep], e[keep], length[keep]
+    if len(e) == 0:
+        return empty
+    nrm = np.c_[e[:, 1], -e[:, 0], np.zeros(len(e))] / length[:, None]
+    m = np.maximum(1, np.ceil(length / step_h).astype(np.int64))
+    edge = np.repeat(np.arange(len(e)), m)
+    s = (np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m) + 0.5) / m[edge]
+    xy = a0[edge] + s[:, None] * e[edge] + offset * nrm[edge, :2]
+    # the wall top: the roof height just inside the edge
+    kr = min(4, len(top_pts))
+    _, ri = ttree.query(xy, k=kr)
+    top = np.median(top_pts[np.asarray(ri).reshape(len(xy), kr), 2], axis=1)
+    # what the wall faces, just outside it
+    qx, qy, on = r.index(xy + probe * nrm[edge, :2])
+    seen = on & r.data[qx, qy]
+    q_unit = np.where(seen, r.unit[qx, qy], unit)
+    q_top = r.top[qx, qy]
+    lower_roof = (q_unit >= 0) & (q_unit != unit)
+    open_ground = q_unit < 0
+    kg = min(8, len(ground_pts))
+    _, gi = gtree.query(xy, k=kg)
+    foot = np.median(ground_pts[np.asarray(gi).reshape(len(xy), kg), 2], axis=1)
+    foot = np.where(lower_roof, q_top, foot)
+    h = top - foot - 0.5 * spacing
+    ok = (lower_roof | open_ground) & (h >= params.facade_min_height_m)
+    xy, top, foot, edge, h = xy[ok], top[ok], foot[ok], edge[ok], h[ok]
+    nz = (h // step_v).astype(np.int64) + 1
+    col = np.repeat(np.arange(len(xy)), nz)
+    level = np.arange(int(nz.sum())) - np.repeat(np.cumsum(nz) - nz, nz)
+    z = foot[col] + (level + 0.5) * step_v
+    inside = (z < top[col] - 0.5 * spacing) & (z < foot[col] + params.facade_max_height_m)
+    return np.c_[xy[col[inside]], z[inside]], nrm[edge[col[inside]]]
+
+
+# --------------------------------------------------------------------------------------------
+# Public API
+
+
+def _checked(points_enu: np.ndarray, classification: np.ndarray, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """points (N, 3) float64 and classes (N,) of one region, or the error saying what is wrong with them."""
+    pts = np.asarray(points_enu, dtype=np.float64)
+    cls = np.asarray(classification)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise TileError(f"extract_als_features: points_enu must have shape (N, 3), got {pts.shape}")
+    if cls.shape != (len(pts),):
+        raise TileError(f"extract_als_features: classification must have shape ({len(pts)},), got {cls.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise TileError("extract_als_features: points_enu holds NaN or inf; drop invalid returns first")
+    if spacing_m <= 0:
+        raise AglocError(f"extract_als_features: spacing_m must be positive, got {spacing_m}")
+    return pts, cls
+
+
+def extract_als_features(
+    points_enu: np.ndarray,
+    classification: np.ndarray,
+    *,
+    spacing_m: float,
+    ground_classes: tuple[int, ...] | list[int] = (2,),
+    building_classes: tuple[int, ...] | list[int] = (6,),
+    params: RegistrationParams | None = None,
+) -> AlsFeatures:
+    """Ground, roof, completed-façade and other planar points of one ALS region.
+
+    points_enu: (N, 3) float64, metres, city ENU frame. classification: (N,) uint8 LAS classes.
+    spacing_m: nominal ALS point spacing (sets the roof-size threshold, the façade raster and offset).
+    building_classes: LAS classes of buildings (the city's ``als.building_classes``); where the region
+    has points of them, they give the roofs and the façade outlines, else roofs are segmented.
+    Returns :class:`AlsFeatures`; with ``params.use_facades`` False no façade points are added.
+    """
+    params = params if params is not None else RegistrationParams()
+    pts, cls = _checked(points_enu, classification, spacing_m)
+    if len(pts) == 0:
+        return _empty(spacing_m)
+    return _extract(pts, cls, spacing_m, ground_classes, params, building_classes=building_classes)
+
+
+def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes: tuple[int, ...] | list[int],
+             params: RegistrationParams, core: Bounds | None = None,
+             building_classes: tuple[int, ...] | list[int] = (6,)) -> AlsFeatures:
+    """:func:`extract_als_features` on checked input; ``core`` (streaming) limits the work to what a
+    region's core needs: ground within ``_GROUND_MARGIN_M`` of it, non-ground points plan-connected
+    to it (:func:`_reaching`), façades of roofs that reach it."""
+    ground_ids = np.asarray(list(ground_classes), dtype=np.int64)
+    if core is not None:
+        m = _GROUND_MARGIN_M
+        far = ((pts[:, 0] < core[0] - m) | (pts[:, 0] >= core[2] + m)
+               | (pts[:, 1] < core[1] - m) | (pts[:, 1] >= core[3] + m))
+        drop = far & _class_mask(cls, ground_ids)
+        if drop.any():
+            pts, cls = pts[~drop], cls[~drop]
+    keep = voxel_keep_one(pts, params.als_voxel_m)
+    pts, cls = pts[keep], cls[keep]
+    # decided on the region's whole window, before the core's pruning, so the lean work decides alike
+    bld_ids = np.asarray(list(building_classes), dtype=np.int64)
+    has_building = bool(len(bld_ids)) and bool(_class_mask(cls, bld_ids).any())
+    spacing = max(spacing_m, params.als_voxel_m)
+    is_ground = _class_mask(cls, ground_ids)
+    g_pts, ng_pts = pts[is_ground], pts[~is_ground]
+    ng_cls = cls[~is_ground]
+    if core is not None and len(ng_pts):
+        # reach: façade points lie up to the outline offset outside their building's points, and what a
+        # wall faces is probed (and its cells closed) a few plan cells further out
+        reach = params.facade_offset_factor * spacing + spacing + (_PROBE_CELLS + 2) * _PLAN_CELL_SPACINGS * spacing
+        reaching = _reaching(ng_pts, core, reach, params)
+        ng_pts, ng_cls = ng_pts[reaching], ng_cls[reaching]
+    # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
+    g_pts = g_pts[voxel_keep_one(g_pts, params.ground_voxel_m)]
+    k = params.feature_k
+    parts: list[AlsFeatures] = []
+    if len(g_pts) >= 3:
+        fg = eigen_features(g_pts, k=min(k, len(g_pts)))
+        ok = np.isfinite(fg.planarity)
+        parts.append(AlsFeatures(g_pts[ok], fg.normals[ok], np.full(int(ok.sum()), KIND_GROUND, np.uint8),
+                                 np.full(int(ok.sum()), params.ground_weight, np.float32), spacing_m))
+    if len(ng_pts) >= 3:
+        fn = eigen_features(ng_pts, k=min(k, len(ng_pts)))
+        finite = np.isfinite(fn.planarity)
+        wall = np.nan_to_num(fn.verticality, nan=1.0) >= params.building_wall_verticality
+        if has_building:
+            # the class says what is a building: its planar points are roofs (steep ones too), its
+            # steepest ones walls (kept as 'other' surfaces below); segments would split real roofs
+            is_bld = _class_mask(ng_cls, bld_ids)
+            is_roof = is_bld & ~wall & (np.nan_to_num(fn.planarity, nan=0.0) > params.roof_min_planarity)
+        else:
+            is_roof = _roofs(ng_pts, fn.planarity, fn.normals, spacing, params) >= 0
+            is_bld = is_roof
+        parts.append(AlsFeatures(ng_pts[is_roof], fn.normals[is_roof], np.full(int(is_roof.sum()), KIND_ROOF, np.uint8),
+                                 np.full(int(is_roof.sum()), params.roof_weight, np.float32), spacing_m))
+        other = ~is_roof & finite & (np.nan_to_num(fn.scattering, nan=1.0) < params.other_max_scattering)
+        # vegetation moves with wind and season, noise is noise: neither is a registration surface
+        other &= ~_class_mask(ng_cls, np.asarray(params.other_exclude_classes, dtype=np.int64))
+        parts.append(AlsFeatures(ng_pts[other], fn.normals[other], np.full(int(other.sum()), KIND_OTHER, np.uint8),
+                                 np.full(int(other.sum()), params.other_weight, np.float32), spacing_m))
+        if params.use_facades and len(g_pts):
+            # outlines from whole buildings (the class: steep roofs and wall returns included), or from
+            # the roofs found; a wall's top from its building's points that are not wall returns
+            fp, fnrm = _facades(ng_pts[is_bld], ~wall[is_bld], g_pts, pts[:, :2], spacing, params, core)
+            parts.append(AlsFeatures(fp, fnrm.astype(np.float32), np.full(len(fp), KIND_FACADE, np.uint8),
+                                     np.full(len(fp), params.facade_weight, np.float32), spacing_m))
+    out = AlsFeatures.concatenate(parts)
+    out.spacing_m = spacing_m
+    log.debug("ALS features: %s", out.counts())
+    return out
+
+
+def extract_als_features_streaming(
+    read_region: Callable[[Bounds], tuple[np.ndarray, np.ndarray]],
+    bounds_enu: Bounds,
+    *,
+    spacing_m: float,
+    ground_classes: tuple[int, ...] | list[int] = (2,),
+    building_classes: tuple[int, ...] | list[int] = (6,),
+    params: RegistrationParams | None = None,
+    workers: int = 2,
+) -> Iterator[AlsFeatures]:
+    """Features of a large area, one square region at a time (memory bounded by ``workers`` regions).
+
+    read_region: given (xmin, ymin, xmax, ymax) in ENU metres, returns (points_enu (N, 3), classes (N,))
+    of the ALS inside it (e.g. a COPC bounds query); it is called from one thread at a time, so it
+    need not be thread-safe. bounds_enu: the area (xmin, ymin, xmax, ymax).
+    Each region of ``params.region_size_m`` is read with ``params.region_margin_m`` around it so roofs
+    crossing its border are whole (a building cut by the window's edge gets no wall there: no data lies
+    beyond it); a region yields only the points inside its core. Work outside the core is limited to
+    what the core needs: roofs (and so non-ground features) over the whole window, ground only within a
+    few metres of the core, façades only of roof units that reach the core. ground_classes,
+    building_classes: as for :func:`extract_als_features`.
+    workers: regions processed at once, in threads (numpy, scipy, Open3D and shapely release the GIL
+    for most of the work); results come in the same order as with one worker.
+    """
+    params = params if params is not None else RegistrationParams()
+    x0, y0, x1, y1 = bounds_enu
+    if not (x1 > x0 and y1 > y0):
+        raise AglocError(f"extract_als_features_streaming: empty bounds {bounds_enu}")
+    if spacing_m <= 0:
+        raise AglocError(f"extract_als_features_streaming: spacing_m must be positive, got {spacing_m}")
+    if workers < 1:
+        raise AglocError(f"extract_als_features_streaming: workers must be at least 1, got {workers}")
+    size, margin = params.region_size_m, params.region_margin_m
+    cores = [(float(xa), float(ya), min(float(xa) + size, x1), min(float(ya) + size, y1))
+             for xa in np.arange(x0, x1, size) for ya in np.arange(y0, y1, size)]
+    read_lock = threading.Lock()
+
+    def one(core: Bounds) -> AlsFeatures | None:
+        xa, ya, xb, yb = core
+        with read_lock:
+            pts, cls = read_region((xa - margin, ya - margin, xb + margin, yb + margin))
+        if len(pts) == 0:
+            return None
+        pts, cls = _checked(pts, cls, spacing_m)
+        f = _extract(pts, cls, spacing_m, ground_classes, params, core=core, building_classes=building_classes)
+        p = f.points
+        return f.select((p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb))
+
+    if workers == 1:
+        for core in cores:
+            part = one(core)
+            if part is not None:
+                yield part
+        return
+    ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="als-region")
+    try:
+        pending: deque[Future[AlsFeatures | None]] = deque()
+        for core in cores:
+            pending.append(ex.submit(one, core))
+            if len(pending) >= workers:
+                part = pending.popleft().result()
+                if part is not None:
+                    yield part
+        while pending:
+            part = pending.popleft().result()
+            if part is not None:
+                yield part
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+FEATURE_COLUMNS: dict[str, tuple[str, int]] = {"points": ("f8", 3), "normals": ("f4", 3), "kind": ("u1", 0),
+                                               "weight": ("f4", 0)}
+"""Columns of a feature cell store (``agloc.als.cells``), as (dtype, width)."""
+
+
+def feature_store_writer(folder: str | Path, cell_m: float, spacing_m: float) -> CellStoreWriter:
+    """A cell store for features, written part by part (a streaming region each)."""
+    return CellStoreWriter(folder, cell_m, FEATURE_COLUMNS, xy_column="points", attrs={"spacing_m": float(spacing_m)})
+
+
+def features_of_cells(store: CellStore, keys: np.ndarray | list[int]) -> AlsFeatures:
+    """The features stored in the cells ``keys`` of a feature cell store."""
+    c = store.read_cells(keys)
+    return AlsFeatures(c["points"], c["normals"], c["kind"], c["weight"], float(store.attrs.get("spacing_m", 0.0)))
+
+
+def save_features(features: AlsFeatures, path: str | Path) -> Path:
+    """Write features as an npz (atomically: temp name, then rename)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, points=features.points, normals=features.normals.astype(np.float32),
+                        kind=features.kind.astype(np.uint8), weight=features.weight.astype(np.float32),
+                        spacing_m=np.float64(features.spacing_m), format=np.array("agloc-als-features-1"))
+    write_bytes_atomic(p, buf.getvalue())
+    return p
+
+
+def load_features(path: str | Path) -> AlsFeatures:
+    """Read features written by :func:`save_features`."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if str(z["format"]) != "agloc-als-features-1":
+                raise TileError(f"{p}: not an agloc ALS feature file (format {z['format']!s})")
+            f = AlsFeatures(z["points"].astype(np.float64), z["normals"], z["kind"], z["weight"], float(z["spacing_m"]))
+    except FileNotFoundError:
+        raise TileError(f"{p}: ALS feature file not found") from None
+    except (KeyError, ValueError, OSError) as exc:
+        raise TileError(f"{p}: unreadable ALS feature file ({exc}); rebuild it with extract_als_features") from None
+    n = len(f.points)
+    if f.points.shape != (n, 3) or f.normals.shape != (n, 3) or f.kind.shape != (n,) or f.weight.shape != (n,):
+        raise TileError(f"{p}: ALS feature arrays disagree in length; rebuild the file")
+    return f
+
+
+def plot_facades(features: AlsFeatures, path_png: str | Path, *, max_points: int = 400_000) -> Path:
+    """Top view of ground, roofs and completed façades, for the report (PNG, written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = Path(path_png)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
+    styles = {KIND_GROUND: ("0.82", 0.3, "ground"), KIND_OTHER: ("tab:green", 0.6, "other"),
+              KIND_ROOF: ("tab:blue", 0.6, "roof"), KIND_FACADE: ("tab:red", 1.2, "completed façade")}
+    for k, (color, size, label) in styles.items():
+        sel = np.nonzero(features.kind == k)[0]
+        total = len(sel)
+        if total > max_points:
+            sel = rng.choice(sel, max_points, replace=False)
+        ax.scatter(features.points[sel, 0], features.points[sel, 1], s=size, c=color, label=f"{label} ({total})",
+                   linewidths=0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title("ALS features: roofs and completed façades")
+    ax.legend(loc="upper right", markerscale=8)
+    try:
+        with atomic_path(p, suffix=".png") as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
+    return p

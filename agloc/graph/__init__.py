@@ -1,0 +1,1 @@
+"""The factor graph: see README.md beside this file (the data flow of agloc is docs/architecture.md)."""

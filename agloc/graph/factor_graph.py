@@ -1,0 +1,1059 @@
+"""The tightly coupled multi-sensor pose graph (paper section 4.3) and its solution.
+
+States, one set per LiDAR keyframe k:
+  ``X_k`` gtsam ``Pose3`` = ``T_map_imu`` at the keyframe stamp (the IMU/body pose, so the IMU and the
+  GNSS lever arm act on it directly), ``V_k`` velocity of the IMU in the map frame (m/s) and ``B_k``
+  ``imuBias.ConstantBias`` (accelerometer m/s^2, gyroscope rad/s).
+LiDAR measurements (odometry, loops, aerial priors) are about ``T_map_lidar`` and are moved onto the
+body frame here with ``T_imu_lidar`` (measurement and information), so callers never see the body frame:
+the result is ``T_map_lidar`` again.
+
+Factors (each switchable in ``GraphParams``):
+  IMU ``CombinedImuFactor`` between consecutive keyframes (noise and bias random walk from the profile),
+  GNSS ``GPSFactorArm`` with the antenna lever arm under a robust kernel, odometry ``BetweenFactorPose3``,
+  loops ``BetweenFactorPose3`` under a robust kernel, aerial-ground ``PriorFactorPose3`` carrying the ALS
+  registration's information (degenerate directions weak). The map frame is the city ENU frame, i.e.
+  the ALS frame, so the aerial priors tie the solution to the ALS.
+
+Information matrices are (6, 6) in GTSAM's Pose3 tangent order ``[rot (rad), trans (m)]`` and in the
+local (right) tangent space: a measured pose ``T`` with error ``xi`` means ``T_true = T @ Exp(xi)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from agloc.build.records import RelativePose
+from agloc.errors import CalibrationError, GraphError
+from agloc.sensors.profiles import MEMS_GYRO_DENSITY
+from agloc.trajectory import Trajectory, invert_T
+
+if TYPE_CHECKING:
+    from agloc.config import GraphParams, ImuSensor
+    from agloc.geo import EnuFrame
+    from agloc.sensors.data import GnssData, ImuData
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "AerialPrior",
+    "GnssPositions",
+    "GraphInputs",
+    "GraphResult",
+    "RelativePose",
+    "ablation",
+    "camera_trajectory",
+    "gnss_to_enu",
+    "image_poses_at",
+    "imu_poses_at",
+    "lidar_poses_at",
+    "optimize",
+    "scan_poses",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Input containers
+
+
+@dataclass
+class AerialPrior:
+    """Pose of one keyframe measured by registering its submap to the ALS.
+
+    T_map_lidar: (4, 4) measured ``T_map_lidar`` of that keyframe, city ENU (= ALS) frame.
+    information: (6, 6) GTSAM order [rot, trans], local tangent; degenerate directions already weak.
+    """
+
+    keyframe: int
+    T_map_lidar: np.ndarray
+    information: np.ndarray
+
+
+@dataclass
+class GnssPositions:
+    """GNSS antenna positions: stamps (N,) s; positions_enu (N, 3) m city ENU; cov (N, 3, 3) m^2 ENU."""
+
+    stamps: np.ndarray
+    positions_enu: np.ndarray
+    cov: np.ndarray
+
+    def __len__(self) -> int:
+        return int(np.asarray(self.stamps).shape[0])
+
+
+def _identity() -> np.ndarray:
+    return np.eye(4)
+
+
+def _zeros3() -> np.ndarray:
+    return np.zeros(3)
+
+
+@dataclass
+class GraphInputs:
+    """Everything the graph is built from.
+
+    stamps: (K,) s keyframe stamps, strictly increasing. T_map_lidar_init: (K, 4, 4) initial poses
+    (LiDAR odometry aligned to the map). odometry, loops: relative LiDAR poses (``agloc.build.records.RelativePose``).
+    aerial: ALS registration priors. gnss: antenna positions or None. imu: IMU samples (IMU frame) or
+    None. imu_params: the profile's IMU noise. T_imu_lidar: (4, 4) maps LiDAR points into the IMU
+    frame. lever_arm_imu: (3,) m, GNSS antenna phase centre in the IMU frame.
+    """
+
+    stamps: np.ndarray
+    T_map_lidar_init: np.ndarray
+    odometry: list[Any]
+    loops: list[Any]
+    aerial: list[AerialPrior]
+    gnss: GnssPositions | None
+    imu: ImuData | None
+    imu_params: ImuSensor
+    T_imu_lidar: np.ndarray = field(default_factory=_identity)
+    lever_arm_imu: np.ndarray = field(default_factory=_zeros3)
+
+
+@dataclass
+class GraphResult:
+    """The solved graph.
+
+    trajectory: ``T_map_lidar`` at the keyframe stamps. sigma_position_m: (K,) the LiDAR position's
+    :func:`radial_sigma` (half the radius holding 95.45 % of its error, the 1-D 2-sigma share) from
+    the marginal covariance, m (NaN if marginals were off). sigma_rotation_deg: (K,) the same of the
+    rotation, degrees. covariance: (K, 6, 6) the marginal covariances themselves, GTSAM order [rot
+    (rad), trans (m)], LiDAR frame, right tangent (NaN if marginals were off). velocities: (K, 3) IMU velocity, m/s, map
+    frame (NaN without IMU). biases: (K, 6) [acc m/s^2 (3), gyro rad/s (3)] in the IMU frame.
+    iterations, initial_error, final_error (GTSAM's 0.5 * sum of squared whitened errors), time_s
+    (build + solve + marginals), factor_counts: factors per kind.
+    """
+
+    trajectory: Trajectory
+    sigma_position_m: np.ndarray
+    sigma_rotation_deg: np.ndarray
+    velocities: np.ndarray
+    biases: np.ndarray
+    iterations: int
+    initial_error: float
+    final_error: float
+    time_s: float
+    factor_counts: dict[str, int]
+    timings: dict[str, float] = field(default_factory=dict)
+    covariance: np.ndarray | None = None
+
+
+def gnss_to_enu(gnss: GnssData, frame: EnuFrame, *, default_sigma_m: float = 3.0) -> GnssPositions:
+    """Antenna fixes in the city ENU frame; NO_FIX samples are skipped.
+
+    The NavSatFix covariance is already in local ENU axes; over a city the local and the city ENU
+    axes differ by well under a milliradian, so it is used as is. A fix whose covariance is not
+    positive definite (receivers that report none send zeros) gets ``default_sigma_m`` on each axis.
+    """
+    from agloc.sensors.data import STATUS_NO_FIX
+
+    status = np.asarray(gnss.status)
+    keep = status != STATUS_NO_FIX if status.size else np.ones(len(gnss), dtype=bool)
+    stamps = np.asarray(gnss.stamps, dtype=np.float64)[keep]
+    if len(stamps) == 0:
+        return GnssPositions(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    positions = frame.geodetic_to_enu(np.asarray(gnss.lat)[keep], np.asarray(gnss.lon)[keep],
+                                      np.asarray(gnss.h)[keep])
+    cov = np.array(np.asarray(gnss.cov_enu, dtype=np.float64)[keep])
+    bad = ~np.all(np.isfinite(cov), axis=(1, 2))
+    bad[~bad] = np.linalg.eigvalsh(0.5 * (cov[~bad] + np.swapaxes(cov[~bad], 1, 2))).min(axis=1) <= 0
+    cov[bad] = np.eye(3) * default_sigma_m**2
+    return GnssPositions(stamps, np.asarray(positions, dtype=np.float64).reshape(-1, 3), cov)
+
+
+# --------------------------------------------------------------------------------------------
+# Pose transfer
+
+
+def _check_rigid(T: np.ndarray, name: str) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise CalibrationError(f"{name} must be a finite (4, 4) matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or \
+            not np.allclose(T[3], [0, 0, 0, 1]):
+        raise CalibrationError(f"{name} is not a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+    return T
+
+
+def lidar_poses_at(lidar: Trajectory, stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` (inside the keyframe span) by SE(3) interpolation."""
+    return lidar.interpolate(np.asarray(stamps, dtype=np.float64))
+
+
+def camera_trajectory(lidar: Trajectory, stamps: np.ndarray, T_cam_lidar: np.ndarray) -> Trajectory:
+    """Camera poses ``T_map_cam = T_map_lidar(t) @ T_cam_lidar^-1`` at the image ``stamps``.
+
+    With these, an ALS point projects as ``p_img = K @ T_map_cam^-1 @ p_als``
+    ``= K @ T_cam_lidar @ T_map_lidar^-1 @ p_als`` (the paper's projection equation).
+    """
+    T = _check_rigid(T_cam_lidar, "T_cam_lidar")
+    return lidar_poses_at(lidar, stamps).transformed(invert_T(T), "camera")
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of a rotation vector (rad), Rodrigues."""
+    th = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-9:
+        return np.eye(3) + W
+    return np.eye(3) + np.sin(th) / th * W + (1.0 - np.cos(th)) / th**2 * (W @ W)
+
+
+def imu_poses_at(result: GraphResult, inputs: GraphInputs, stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` by IMU integration between the optimised keyframes.
+
+    From keyframe k's solved pose, velocity and bias, the bias-corrected IMU samples are integrated
+    (zero-order hold, the preintegration's model) up to each stamp; the mismatch of that dead
+    reckoning with keyframe k+1 is spread linearly in time (right-multiplied by
+    ``Exp(s * Log(pred(t_k+1)^-1 X_k+1))``), so the poses meet both keyframes exactly. Intervals
+    without IMU samples (an outage) fall back to SE(3) interpolation, as does everything when the
+    result has no velocities (no IMU in the graph). The image poses of a build come from
+    :func:`image_poses_at` (between every scan's optimised pose) instead; this is the keyframe
+    variant it was measured against.
+    """
+    traj = result.trajectory
+    q = np.asarray(stamps, dtype=np.float64)
+    if inputs.imu is None or len(inputs.imu) < 2 or not np.all(np.isfinite(result.velocities)):
+        return lidar_poses_at(traj, q)
+    return _imu_bridge(traj, result.velocities, result.biases, inputs, q)
+
+
+def _imu_bridge(nodes: Trajectory, velocities: np.ndarray, biases: np.ndarray, inputs: GraphInputs,
+                stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` by bias-corrected IMU integration from the node before each
+    stamp, its mismatch with the next node spread linearly in time (see :func:`imu_poses_at`).
+
+    nodes: ``T_map_lidar`` at the node stamps; velocities (K, 3) m/s map frame and biases (K, 6)
+    [acc, gyro] of the IMU at those stamps.
+    """
+    import gtsam
+
+    assert inputs.imu is not None
+    q = np.asarray(stamps, dtype=np.float64)
+    out = lidar_poses_at(nodes, q)  # also checks the span
+    kf = nodes.stamps
+    T_imu_lidar = _check_rigid(inputs.T_imu_lidar, "T_imu_lidar")
+    X = nodes.poses @ invert_T(T_imu_lidar)
+    acc_mid = _midpoints(np.asarray(inputs.imu.acc, dtype=np.float64))
+    gyro_mid = _midpoints(np.asarray(inputs.imu.gyro, dtype=np.float64))
+    g = np.array([0.0, 0.0, -inputs.imu_params.gravity_m_s2])
+    k_of = np.clip(np.searchsorted(kf, q, side="right") - 1, 0, len(kf) - 2)
+    needed = np.unique(k_of)
+    intervals = _imu_intervals(inputs.imu, kf, inputs.imu_params.max_gap_s, only=needed)
+    poses = out.poses.copy()
+    for k in needed:
+        pieces = intervals[int(k)]
+        if not pieces:
+            continue
+        sel = np.flatnonzero(k_of == k)
+        ta, tb = kf[k], kf[k + 1]
+        targets = np.r_[q[sel], tb]
+        order = np.argsort(targets, kind="stable")
+        preds = np.tile(X[k], (len(targets), 1, 1))
+        R, v, p = X[k, :3, :3].copy(), velocities[k].copy(), X[k, :3, 3].copy()
+        b_acc, b_gyro = biases[k, :3], biases[k, 3:]
+        n_done, t_cur = 0, ta
+        for i, dt in pieces:
+            a_w = R @ (acc_mid[i] - b_acc) + g
+            w = gyro_mid[i] - b_gyro
+            t_end = t_cur + dt
+            last = i == pieces[-1][0]
+            while n_done < len(order) and (targets[order[n_done]] <= t_end + 1e-12 or last):
+                m = order[n_done]
+                h = min(targets[m] - t_cur, dt) if not last else targets[m] - t_cur
+                preds[m, :3, :3] = R @ _so3_exp(w * h)
+                preds[m, :3, 3] = p + v * h + 0.5 * a_w * h * h
+                n_done += 1
+            p = p + v * dt + 0.5 * a_w * dt * dt
+            v = v + a_w * dt
+            R = R @ _so3_exp(w * dt)
+            t_cur = t_end
+        corr = gtsam.Pose3.Logmap(gtsam.Pose3(invert_T(preds[-1]) @ X[k + 1]))
+        for m, n in enumerate(sel):
+            frac = (q[n] - ta) / (tb - ta)
+            poses[n] = preds[m] @ gtsam.Pose3.Expmap(frac * corr).matrix() @ T_imu_lidar
+    return Trajectory(q, poses, "lidar")
+
+
+def scan_poses(optimised: Trajectory, keyframes: Trajectory, scans: Trajectory) -> Trajectory:
+    """Every scan's optimised ``T_map_lidar``: its keyframe's optimised pose plus the odometry's
+    scan-to-keyframe motion.
+
+    optimised: the graph's keyframe poses; keyframes: the same keyframes' odometry poses (same
+    stamps); scans: the odometry pose of every scan (the keyframes among them). A scan between
+    keyframes k and k+1 gets ``P_k @ (O_k^-1 @ O(t)) @ Exp(f * Log(D_k))`` with ``D_k`` the mismatch
+    of the odometry's k -> k+1 motion with the optimised one and ``f`` the time fraction, so the
+    scan poses meet both keyframes exactly and carry the registered motion in between; scans after
+    the last keyframe (its partial last interval) follow the last keyframe rigidly, and scans
+    before the first keyframe the first one.
+    """
+    import gtsam
+
+    kf = np.asarray(optimised.stamps, dtype=np.float64)
+    if len(keyframes) != len(kf) or not np.allclose(keyframes.stamps, kf, atol=1e-6):
+        raise GraphError(f"scan poses: {len(kf)} optimised keyframes but {len(keyframes)} odometry keyframes "
+                         "(or their stamps differ); the graph and the odometry files are from different runs")
+    P, O = optimised.poses, keyframes.poses
+    t = np.asarray(scans.stamps, dtype=np.float64)
+    K = len(kf)
+    k_of = np.clip(np.searchsorted(kf, t + 1e-9, side="right") - 1, 0, K - 1)
+    out = np.empty((len(t), 4, 4))
+    logD = np.zeros((max(K - 1, 0), 6))
+    for k in range(K - 1):
+        D = invert_T(P[k] @ invert_T(O[k]) @ O[k + 1]) @ P[k + 1]
+        logD[k] = gtsam.Pose3.Logmap(gtsam.Pose3(D))
+    for n in range(len(t)):
+        k = int(k_of[n])
+        pred = P[k] @ invert_T(O[k]) @ scans.poses[n]
+        if k < K - 1 and t[n] > kf[k]:
+            f = min((t[n] - kf[k]) / (kf[k + 1] - kf[k]), 1.0)
+            pred = pred @ gtsam.Pose3.Expmap(f * logD[k]).matrix()
+        out[n] = pred
+    return Trajectory(t, out, "lidar")
+
+
+def cubic_poses_at(nodes: Trajectory, stamps: np.ndarray) -> Trajectory:
+    """``T_map_lidar`` at ``stamps`` by cubic interpolation through the four nodes around each.
+
+    In the frame of the node just before a stamp, the rotation vectors and positions of the nodes
+    i-1 .. i+2 are interpolated by the cubic through them (Lagrange, any spacing); at the ends the
+    four nearest nodes are used, and where their spacing is uneven (a gap: the longest of the three
+    intervals over 2.5 times the shortest) slerp between the two around the stamp. Where scans are 0.1 s apart, slerp's constant-rate assumption is
+    off by ``alpha * dt^2 / 8`` when the turn rate changes (0.05 deg entering a corner at
+    0.7 rad/s^2); the cubic follows the change and is left with the third derivative.
+    """
+    import gtsam
+
+    q = np.asarray(stamps, dtype=np.float64)
+    out = lidar_poses_at(nodes, q)  # also checks the span
+    n = len(nodes)
+    if n < 4:
+        return out
+    ts, P = nodes.stamps, nodes.poses
+    i_of = np.clip(np.searchsorted(ts, q, side="right") - 1, 0, n - 2)
+    poses = out.poses.copy()
+    for i in np.unique(i_of):
+        sel = np.flatnonzero(i_of == i)
+        j0 = int(np.clip(i - 1, 0, n - 4))
+        idx = np.arange(j0, j0 + 4)
+        gaps = np.diff(ts[idx])
+        if gaps.max() > 2.5 * gaps.min():
+            continue
+        Ri = P[i, :3, :3]
+        rv = np.stack([gtsam.Rot3.Logmap(gtsam.Rot3(Ri.T @ P[j, :3, :3])) for j in idx])
+        pos = P[idx, :3, 3]
+        tj = ts[idx] - ts[i]
+        x = q[sel] - ts[i]
+        # Lagrange basis of the four nodes at x: (len(sel), 4)
+        L = np.ones((len(sel), 4))
+        for a in range(4):
+            for b in range(4):
+                if a != b:
+                    L[:, a] *= (x - tj[b]) / (tj[a] - tj[b])
+        r = L @ rv
+        for m, nn in enumerate(sel):
+            poses[nn, :3, :3] = Ri @ gtsam.Rot3.Expmap(r[m]).matrix()
+        poses[sel, :3, 3] = L @ pos
+    return Trajectory(q, poses, nodes.frame)
+
+
+AUTO_IMU_GYRO_DENSITY = MEMS_GYRO_DENSITY
+"""rad/s/sqrt(Hz) (``agloc.sensors.profiles.MEMS_GYRO_DENSITY``): image poses use the IMU between scans (``scans_imu``) for gyros at most this noisy,
+a cubic through the scans (``scans``) otherwise (method ``auto``). Measured on a 600 m city, the
+same city with each IMU: tactical (1.7e-4) rotation mean / max 0.0187 / 0.056 deg with the IMU,
+0.0193 / 0.103 with the cubic; MEMS (2e-3) 0.036 / 0.107 with the IMU, 0.024 / 0.076 with the cubic
+(IMU integration between keyframes, the former method: 0.047 / 0.172)."""
+
+
+def image_poses_at(scans: Trajectory, stamps: np.ndarray, *, result: GraphResult | None = None,
+                   inputs: GraphInputs | None = None, method: str = "auto") -> Trajectory:
+    """``T_map_lidar`` at image ``stamps`` between the optimised scan poses around each.
+
+    method ``auto``: ``scans_imu`` where the IMU's gyro noise density is at most
+    :data:`AUTO_IMU_GYRO_DENSITY`, else ``scans``; ``scans``: cubic through the four scans around the stamp (:func:`cubic_poses_at`);
+    ``scans_linear``: SE(3) interpolation (slerp + linear) between the two scans; ``scans_imu``:
+    the sub-scan remainder follows the bias-corrected IMU between the two scan poses
+    (:func:`imu_poses_at`'s bridge, node velocities and biases from the keyframes; needs a graph
+    result with velocities, else linear). Measured in benchmarks/bench_accuracy.py.
+    """
+    q = np.asarray(stamps, dtype=np.float64)
+    if method == "auto":
+        good_gyro = inputs is not None and inputs.imu_params.gyro_noise_density <= AUTO_IMU_GYRO_DENSITY
+        method = "scans_imu" if good_gyro else "scans"
+    if method == "scans":
+        return cubic_poses_at(scans, q)
+    if method not in ("scans_linear", "scans_imu"):
+        raise GraphError(f"image poses: unknown method {method!r} (auto, scans, scans_linear, scans_imu)")
+    if (method == "scans_linear" or result is None or inputs is None or inputs.imu is None or len(inputs.imu) < 2
+            or not np.all(np.isfinite(result.velocities))):
+        return lidar_poses_at(scans, q)
+    kf = result.trajectory.stamps
+    ts = np.clip(scans.stamps, kf[0], kf[-1])
+    vel = np.column_stack([np.interp(ts, kf, result.velocities[:, i]) for i in range(3)])
+    k_of = np.clip(np.searchsorted(kf, ts, side="right") - 1, 0, len(kf) - 1)
+    return _imu_bridge(scans, vel, result.biases[k_of], inputs, q)
+
+
+# --------------------------------------------------------------------------------------------
+# Graph construction
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a rigid transform in GTSAM order [rot, trans]."""
+    R = T[:3, :3]
+    t = T[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = tx @ R
+    return A
+
+
+def _robust(kernel: str, k: float, base: Any) -> Any:
+    import gtsam
+
+    if kernel == "none":
+        return base
+    m = gtsam.noiseModel.mEstimator
+    est = m.Cauchy.Create(k) if kernel == "cauchy" else m.Huber.Create(k)
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def _information_model(info: np.ndarray, what: str) -> Any:
+    import gtsam
+
+    info = np.asarray(info, dtype=np.float64)
+    if info.shape != (6, 6) or not np.all(np.isfinite(info)):
+        raise GraphError(f"{what}: information must be a finite (6, 6) matrix, got shape {info.shape}")
+    info = 0.5 * (info + info.T)
+    if np.linalg.eigvalsh(info).min() <= 0:
+        raise GraphError(f"{what}: information matrix must be positive definite (give degenerate "
+                         "directions a small positive weight, not zero)")
+    return gtsam.noiseModel.Gaussian.Information(info)
+
+
+def _check_inputs(inputs: GraphInputs) -> tuple[np.ndarray, np.ndarray]:
+    stamps = np.asarray(inputs.stamps, dtype=np.float64)
+    T_init = np.asarray(inputs.T_map_lidar_init, dtype=np.float64)
+    K = stamps.shape[0]
+    if stamps.ndim != 1 or K < 2:
+        raise GraphError(f"graph needs at least two keyframe stamps as a (K,) array, got shape {stamps.shape}")
+    if np.any(np.diff(stamps) <= 0):
+        raise GraphError("keyframe stamps must be strictly increasing")
+    if T_init.shape != (K, 4, 4):
+        raise GraphError(f"T_map_lidar_init must be (K, 4, 4) with K={K} keyframes, got {T_init.shape}")
+    for name, edges in (("odometry", inputs.odometry), ("loops", inputs.loops)):
+        for e in edges:
+            if not (0 <= int(e.i) < K and 0 <= int(e.j) < K) or int(e.i) == int(e.j):
+                raise GraphError(f"{name} edge ({e.i}, {e.j}) must join two different keyframes in [0, {K})")
+    for a in inputs.aerial:
+        if not 0 <= int(a.keyframe) < K:
+            raise GraphError(f"aerial prior on keyframe {a.keyframe} outside [0, {K})")
+    return stamps, T_init
+
+
+def _velocities_init(stamps: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(K, 3) finite-difference velocities of the initial body positions, m/s."""
+    return np.column_stack([np.gradient(positions[:, k], stamps) for k in range(3)])
+
+
+def _imu_preintegration_params(p: ImuSensor, params: GraphParams) -> Any:
+    import gtsam
+
+    pp = gtsam.PreintegrationCombinedParams.MakeSharedU(p.gravity_m_s2)
+    pp.setAccelerometerCovariance(np.eye(3) * p.accel_noise_density**2)
+    pp.setGyroscopeCovariance(np.eye(3) * p.gyro_noise_density**2)
+    pp.setIntegrationCovariance(np.eye(3) * params.imu_integration_sigma**2)
+    pp.setBiasAccCovariance(np.eye(3) * p.accel_bias_random_walk**2)
+    pp.setBiasOmegaCovariance(np.eye(3) * p.gyro_bias_random_walk**2)
+    return pp
+
+
+def _midpoints(x: np.ndarray) -> np.ndarray:
+    """(N, 3) the mean of each sample and the next (the last one as is): the measurement held over
+    [t_i, t_i+1] in the preintegration and the dead reckoning. Holding sample i alone lags the
+    motion by half a sample: in a turn that grows the yaw rate by 1 rad/s^2 it puts 0.057 deg
+    between keyframes 0.2 s apart at 100 Hz, which a tactical gyro's factor (0.004 deg) then
+    forces onto the poses (measured on a 600 m UrbanLoco-like city: rotation p95 0.09 deg)."""
+    out = x.copy()
+    if len(x) > 1:
+        out[:-1] = 0.5 * (x[:-1] + x[1:])
+    return out
+
+
+def _imu_intervals(imu: ImuData, stamps: np.ndarray, max_gap_s: float,
+                   only: np.ndarray | None = None) -> list[list[tuple[int, float]]]:
+    """Per keyframe interval [t_k, t_k+1]: (sample index, dt) pieces, or [] if the IMU has a gap there
+    (or, with ``only``, if k is not among those intervals).
+
+    Piece i covers the stamp of sample i to the next sample's stamp (the measurement held over it is
+    the mean of the two: :func:`_midpoints`).
+    """
+    ts = np.asarray(imu.stamps, dtype=np.float64)
+    n = len(ts)
+    out: list[list[tuple[int, float]]] = []
+    wanted = None if only is None else set(int(k) for k in only)
+    for k in range(len(stamps) - 1):
+        ta, tb = stamps[k], stamps[k + 1]
+        if wanted is not None and k not in wanted:
+            out.append([])
+            continue
+        if n == 0 or ts[0] > ta + max_gap_s or ts[-1] < tb - max_gap_s:
+            out.append([])
+            continue
+        i0 = max(int(np.searchsorted(ts, ta, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(ts, tb, side="left"))
+        pieces: list[tuple[int, float]] = []
+        ok = True
+        for i in range(i0, min(i1, n)):
+            s0 = max(ts[i], ta)
+            s1 = min(ts[i + 1], tb) if i + 1 < n else tb
+            if i + 1 < n and ts[i + 1] - ts[i] > max_gap_s and ts[i + 1] > ta and ts[i] < tb:
+                ok = False
+                break
+            if s1 > s0:
+                pieces.append((i, s1 - s0))
+        covered = sum(dt for _, dt in pieces)
+        out.append(pieces if ok and covered > (tb - ta) - max_gap_s else [])
+    return out
+
+
+def _add_scan_to_map_odometry(graph: Any, values: Any, edges: Sequence[RelativePose], T_init_body: np.ndarray,
+                              T_imu_lidar: np.ndarray, to_body_info: Any, drift: tuple[float, float],
+                              counts: dict[str, int], touched: np.ndarray) -> None:
+    """Odometry edges as scan-to-map registrations: a chain of odometry poses ``Y_k`` beside the states.
+
+    The odometry registers every scan to its local map, so a keyframe's error is mostly its own
+    registration error ``w_k`` (white), and an edge's error is ``w_j - w_i`` plus the map's slow
+    drift: consecutive edges are anti-correlated, and n edges chained err about as much as one, not
+    sqrt(n) times more (measured on the 600 m synthetic cities against the truth: rotation error of
+    the odometry over 1, 10 and 50 keyframes 0.030, 0.026, 0.028 deg; translation 7.0, 8.3, 14.5 mm).
+    Independent increments (``BetweenFactor(X_i, X_j)``, ``odometry_noise: increments``) overstate
+    the drift between aerial priors by that sqrt(n): with a MEMS gyro the marginals came out twice
+    the errors, and the solution under-weighted the odometry over tens of metres.
+
+    Here ``Y_k = X_k Exp(w_k)`` is the pose the odometry believes. ``Y_i -> Y_j`` carries the measured
+    motion with the drift share ``f`` of the edge's covariance ``C`` (``S_f C S_f``, ``S_f`` the
+    diagonal of ``sqrt(f)``, ``f = drift`` = (rotation, translation)); ``X_k -> Y_k`` (identity)
+    carries ``w_k`` with ``S_w C S_w``, ``S_w = sqrt((1 - f) / 2)``, ``C`` the covariance of the edge
+    ending at k (the first keyframe: the edge leaving it). One edge thus keeps its covariance, and n
+    chained edges have about ``(1 - f) + n f`` times it. Loops, aerial priors, GNSS and the IMU act
+    on ``X`` as before.
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    f6 = np.clip(np.r_[np.full(3, drift[0]), np.full(3, drift[1])], 1e-6, 1.0 - 1e-6)
+    S_d = np.diag(np.sqrt(f6))
+    S_w = np.diag(np.sqrt((1.0 - f6) / 2.0))
+    own: dict[int, np.ndarray] = {}
+    for e in edges:
+        own.setdefault(int(e.j), np.asarray(e.information, dtype=np.float64))
+    for e in edges:
+        own.setdefault(int(e.i), np.asarray(e.information, dtype=np.float64))
+    T_lidar_imu = invert_T(T_imu_lidar)
+
+    def covariance_of(info: np.ndarray, what: str) -> np.ndarray:
+        _information_model(info, what)  # checks shape, finiteness, positive definiteness
+        return np.linalg.inv(0.5 * (info + info.T))
+
+    for e in edges:
+        i, j = int(e.i), int(e.j)
+        T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
+        C = covariance_of(np.asarray(e.information, dtype=np.float64), f"odometry edge ({i}, {j})")
+        model = _information_model(to_body_info(np.linalg.inv(S_d @ C @ S_d)), f"odometry edge ({i}, {j})")
+        graph.add(gtsam.BetweenFactorPose3(_odometry_key(i), _odometry_key(j), gtsam.Pose3(T_b), model))
+        counts["odometry"] += 1
+        touched[i] = touched[j] = True
+    for k, info in sorted(own.items()):
+        values.insert(_odometry_key(k), gtsam.Pose3(T_init_body[k]))
+        C = covariance_of(info, f"odometry keyframe {k}")
+        model = _information_model(to_body_info(np.linalg.inv(S_w @ C @ S_w)), f"odometry keyframe {k}")
+        graph.add(gtsam.BetweenFactorPose3(X(k), _odometry_key(k), gtsam.Pose3(), model))
+
+
+def aerial_shared_sigmas(params: GraphParams) -> np.ndarray:
+    """(6,) the 1-sigma of the shared ALS registration error, GTSAM order [rot (rad), trans (m)] on the map's
+    axes at the anchor: roll, pitch, yaw, east, north, up."""
+    rp, yaw = np.radians(params.aerial_shared_sigma_tilt_deg), np.radians(params.aerial_shared_sigma_yaw_deg)
+    h, v = params.aerial_shared_sigma_horizontal_m, params.aerial_shared_sigma_height_m
+    return np.array([rp, rp, yaw, h, h, v], dtype=np.float64)
+
+
+def shared_chain_precisions(rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-variance AR(1) chain as node priors and neighbour differences: ((S,) node precisions, (S-1,)
+    difference precisions) for neighbour correlations ``rho`` (S-1,) in [0, 1).
+
+    Why: ``z_{i+1} = rho_i z_i + e_i`` has the quadratic form ``z_1^2 + sum (z_{i+1} - rho_i z_i)^2 /
+    (1 - rho_i^2)``, and ``(b - rho a)^2 = rho (b - a)^2 + (1 - rho) b^2 - rho (1 - rho) a^2``: the same form
+    from a prior on each node and a between factor on each neighbour pair (gtsam's own factors), every
+    precision positive. Scaled by 1 / sigma^2 per axis.
+    """
+    r = np.clip(np.asarray(rho, dtype=np.float64), 0.0, 0.999)
+    S = len(r) + 1
+    node = np.zeros(S)
+    node[0] += 1.0
+    node[1:] += 1.0 / (1.0 + r)  # each pair's (1 - rho) b^2 / (1 - rho^2)
+    node[:-1] -= r / (1.0 + r)  # and its - rho (1 - rho) a^2 / (1 - rho^2)
+    return node, r / (1.0 - r**2)
+
+
+def _add_correlated_aerial(graph: Any, values: Any, aerial: Sequence[AerialPrior], T_lidar_imu: np.ndarray,
+                           to_body_info: Any, params: GraphParams, counts: dict[str, int],
+                           touched: np.ndarray) -> None:
+    """Aerial priors whose errors are the registration's own (white, its information) plus an error shared
+    with the neighbouring submaps (``aerial_noise: correlated``).
+
+    Why: a submap's registration error is not white. The ALS is the same surface for overlapping submaps
+    (same flight lines, same sampling of the same walls and roofs), the submaps share half their scans, and
+    a building changed since the survey biases every submap that sees it; measured against the truth the
+    errors of neighbouring priors correlate 0.25-0.78, and they do not shrink as the registration sees more
+    points (the façades completed along outer walls raised the registration's information several times and
+    left its errors as they were). Independent priors let the graph average that error away over the priors
+    it sees, so the released sigmas shrank where the error did not. Here each prior s on keyframe k is a
+    between factor from a shared-error node ``A_s = C_s Z_s`` (``C_s`` the measured body position, identity
+    rotation) to ``X_k`` with the registration's information (times ``aerial_own_information_scale``), and the
+    ``Z_s`` (the shared error on the map's axes at the anchor) form an AR(1) chain in the priors' order, of
+    standard deviations :func:`aerial_shared_sigmas` and neighbour correlation
+    ``aerial_shared_correlation ** (gap / median gap)`` (gap in keyframes), built from gtsam's own prior and
+    between factors (:func:`shared_chain_precisions`).
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    order = sorted(range(len(aerial)), key=lambda i: int(aerial[i].keyframe))
+    kfs = np.array([int(aerial[i].keyframe) for i in order])
+    sig = aerial_shared_sigmas(params)
+    if np.any(sig <= 0) or not np.all(np.isfinite(sig)):
+        raise GraphError(f"aerial_noise correlated needs positive shared sigmas, got {sig.tolist()}")
+    gaps = np.diff(kfs).astype(np.float64)
+    ref = float(np.median(gaps[gaps > 0])) if np.any(gaps > 0) else 1.0
+    rho = params.aerial_shared_correlation ** (np.maximum(gaps, 0.0) / ref)
+    node, pair = shared_chain_precisions(rho)
+    C: list[np.ndarray] = []
+    for n, i in enumerate(order):
+        a = aerial[i]
+        k = int(a.keyframe)
+        T_b = _check_rigid(a.T_map_lidar, f"aerial prior on keyframe {k}") @ T_lidar_imu
+        Cs = np.eye(4)
+        Cs[:3, 3] = T_b[:3, 3]
+        C.append(Cs)
+        key = _aerial_key(n)
+        values.insert(key, gtsam.Pose3(Cs))
+        info = np.asarray(a.information, dtype=np.float64) * params.aerial_own_information_scale
+        model = _information_model(to_body_info(info), f"aerial prior on keyframe {k}")
+        graph.add(gtsam.BetweenFactorPose3(key, X(k), gtsam.Pose3(invert_T(Cs) @ T_b), model))
+        graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(Cs), gtsam.noiseModel.Diagonal.Sigmas(sig / np.sqrt(node[n]))))
+        counts["aerial"] += 1
+        touched[k] = True
+    for n in range(len(order) - 1):
+        if pair[n] <= 1e-9:
+            continue
+        D = invert_T(C[n]) @ C[n + 1]
+        graph.add(gtsam.BetweenFactorPose3(_aerial_key(n), _aerial_key(n + 1), gtsam.Pose3(D),
+                                           gtsam.noiseModel.Diagonal.Sigmas(sig / np.sqrt(pair[n]))))
+
+
+def _aerial_key(n: int) -> int:
+    """The gtsam key of the n-th aerial prior's shared-error node (:func:`_add_correlated_aerial`)."""
+    import gtsam
+
+    return int(gtsam.symbol("a", n))
+
+
+def _odometry_key(k: int) -> int:
+    """The gtsam key of keyframe k's odometry pose ``Y_k`` (:func:`_add_scan_to_map_odometry`)."""
+    import gtsam
+
+    return int(gtsam.symbol("y", k))
+
+
+def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str, int], dict[str, Any]]:
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    stamps, T_init = _check_inputs(inputs)
+    K = len(stamps)
+    T_imu_lidar = _check_rigid(inputs.T_imu_lidar, "T_imu_lidar")
+    T_lidar_imu = invert_T(T_imu_lidar)
+    # information in the LiDAR tangent -> body tangent: xi_b = Ad(T_imu_lidar) xi_l
+    A_inv = _adjoint(T_lidar_imu)
+    lever = np.asarray(inputs.lever_arm_imu, dtype=np.float64).reshape(3)
+
+    def to_body_info(info: np.ndarray) -> np.ndarray:
+        return A_inv.T @ np.asarray(info, dtype=np.float64) @ A_inv
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    counts = {"imu": 0, "gnss": 0, "odometry": 0, "loop": 0, "aerial": 0, "prior": 0}
+    touched = np.zeros(K, dtype=bool)
+
+    T_init_body = T_init @ T_lidar_imu
+    for k in range(K):
+        values.insert(X(k), gtsam.Pose3(T_init_body[k]))
+
+    use_imu = params.use_imu and inputs.imu is not None and len(inputs.imu) > 1
+    if use_imu:
+        assert inputs.imu is not None
+        imu = inputs.imu
+        vel0 = _velocities_init(stamps, T_init_body[:, :3, 3])
+        for k in range(K):
+            values.insert(V(k), vel0[k])
+            values.insert(B(k), gtsam.imuBias.ConstantBias())
+        bias_sigmas = np.r_[np.full(3, params.bias_prior_acc_sigma), np.full(3, params.bias_prior_gyro_sigma)]
+        graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(),
+                                                gtsam.noiseModel.Diagonal.Sigmas(bias_sigmas)))
+        counts["prior"] += 1
+        pp = _imu_preintegration_params(inputs.imu_params, params)
+        acc_mid = _midpoints(np.asarray(imu.acc, dtype=np.float64))
+        gyro_mid = _midpoints(np.asarray(imu.gyro, dtype=np.float64))
+        intervals = _imu_intervals(imu, stamps, inputs.imu_params.max_gap_s)
+        weak_v = gtsam.noiseModel.Isotropic.Sigma(3, 30.0)
+        for k, pieces in enumerate(intervals):
+            if not pieces:
+                # an IMU outage: keep the bias chain and the velocities determined
+                dt = stamps[k + 1] - stamps[k]
+                rw = np.r_[np.full(3, inputs.imu_params.accel_bias_random_walk),
+                           np.full(3, inputs.imu_params.gyro_bias_random_walk)] * np.sqrt(dt)
+                graph.add(gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(),
+                                                          gtsam.noiseModel.Diagonal.Sigmas(np.maximum(rw, 1e-9))))
+                for kk in (k, k + 1):
+                    graph.add(gtsam.PriorFactorVector(V(kk), vel0[kk], weak_v))
+                counts["prior"] += 2
+                continue
+            pim = gtsam.PreintegratedCombinedMeasurements(pp, gtsam.imuBias.ConstantBias())
+            for i, dt in pieces:
+                pim.integrateMeasurement(acc_mid[i], gyro_mid[i], dt)
+            graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
+            counts["imu"] += 1
+            touched[k] = touched[k + 1] = True
+
+    # the odometry's information comes from the GICP Hessian at a fixed scale; the platform sets how
+    # sure that scale is (GraphParams.odometry_information_scale, agloc.sensors.profiles.PLATFORM_PROCESSING)
+    # and, per block, how far the GICP Hessian's rotation and translation shapes are from the registration's
+    # errors (measured on the calibration drives, docs/accuracy.md)
+    S_odo = np.diag(np.sqrt(np.r_[np.full(3, params.odometry_rotation_information_scale),
+                                  np.full(3, params.odometry_translation_information_scale)]))
+    odometry = [RelativePose(e.i, e.j, e.T_i_j, S_odo @ np.asarray(e.information, dtype=np.float64) @ S_odo
+                             * params.odometry_information_scale) for e in inputs.odometry]
+    if params.use_odometry and params.odometry_noise == "scan_to_map":
+        _add_scan_to_map_odometry(graph, values, odometry, T_init_body, T_imu_lidar, to_body_info,
+                                  (params.odometry_drift_rotation, params.odometry_drift_translation), counts,
+                                  touched)
+    elif params.use_odometry:
+        for e in odometry:
+            i, j = int(e.i), int(e.j)
+            T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
+            model = _information_model(to_body_info(e.information), f"odometry edge ({i}, {j})")
+            graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_b), model))
+            counts["odometry"] += 1
+            touched[i] = touched[j] = True
+
+    if params.use_loops:
+        for e in inputs.loops:
+            i, j = int(e.i), int(e.j)
+            T_b = T_imu_lidar @ np.asarray(e.T_i_j, dtype=np.float64) @ T_lidar_imu
+            base = _information_model(to_body_info(e.information), f"loop edge ({i}, {j})")
+            model = _robust(params.loop_robust_kernel, params.loop_robust_k, base)
+            graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_b), model))
+            counts["loop"] += 1
+
+    if params.use_aerial and params.aerial_noise == "correlated" and inputs.aerial:
+        _add_correlated_aerial(graph, values, inputs.aerial, T_lidar_imu, to_body_info, params, counts, touched)
+    elif params.use_aerial:
+        for a in inputs.aerial:
+            k = int(a.keyframe)
+            T_b = _check_rigid(a.T_map_lidar, f"aerial prior on keyframe {k}") @ T_lidar_imu
+            info = np.asarray(a.information, dtype=np.float64) * params.aerial_information_scale
+            model = _information_model(to_body_info(info), f"aerial prior on keyframe {k}")
+            graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_b), model))
+            counts["aerial"] += 1
+            touched[k] = True
+
+    if params.use_gnss and inputs.gnss is not None and len(inputs.gnss):
+        g = inputs.gnss
+        gs = np.asarray(g.stamps, dtype=np.float64)
+        gp = np.asarray(g.positions_enu, dtype=np.float64).reshape(-1, 3)
+        gc = np.asarray(g.cov, dtype=np.float64).reshape(-1, 3, 3)
+        if not (len(gs) == len(gp) == len(gc)):
+            raise GraphError(f"GNSS stamps {gs.shape}, positions {gp.shape} and cov {gc.shape} differ in length")
+        vel_body = _velocities_init(stamps, T_init_body[:, :3, 3])
+        idx = np.clip(np.searchsorted(stamps, gs), 1, K - 1)
+        nearest = np.where(np.abs(gs - stamps[idx - 1]) <= np.abs(gs - stamps[idx]), idx - 1, idx)
+        for n in range(len(gs)):
+            k = int(nearest[n])
+            dt = stamps[k] - gs[n]
+            if abs(dt) > params.gnss_max_dt_s or not np.all(np.isfinite(gp[n])):
+                continue
+            # move the fix to the keyframe stamp along the initial velocity, and say so in its noise
+            meas = gp[n] + vel_body[k] * dt
+            cov = 0.5 * (gc[n] + gc[n].T) + np.eye(3) * (params.gnss_velocity_sigma_m_s * dt) ** 2
+            if np.linalg.eigvalsh(cov).min() <= 0:
+                raise GraphError(f"GNSS fix {n} at t={gs[n]:.3f}: covariance is not positive definite")
+            base = gtsam.noiseModel.Gaussian.Covariance(cov)
+            model = _robust(params.gnss_robust_kernel, params.gnss_robust_k, base)
+            graph.add(gtsam.GPSFactorArm(X(k), meas, lever, model))
+            counts["gnss"] += 1
+            touched[k] = True
+
+    if counts["gnss"] == 0 and counts["aerial"] == 0:
+        # no absolute information: hold the first pose where the initial trajectory puts it
+        graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_init_body[0]),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+        counts["prior"] += 1
+        touched[0] = True
+    if not touched.all():
+        missing = np.flatnonzero(~touched)
+        raise GraphError(f"{len(missing)} keyframe(s) have no factor (first: {missing[:5].tolist()}); "
+                         "enable odometry or IMU, or give those keyframes measurements")
+    meta = {"use_imu": use_imu, "T_imu_lidar": T_imu_lidar, "K": K, "stamps": stamps}
+    return graph, values, counts, meta
+
+
+RADIAL_SHARE = 0.9545
+"""The share of a 1-D Gaussian within 2 sigma: a released sigma is half the radius that holds this share
+of the 3-D error, so "within 2 sigma" means the same for a pose as for a scalar."""
+
+
+def radial_sigma(cov: np.ndarray) -> np.ndarray:
+    """(N,) half the radius that holds :data:`RADIAL_SHARE` of a zero-mean Gaussian 3-D error, from
+    its (N, 3, 3) covariances.
+
+    The squared norm of the error is a weighted sum of chi-square variables (weights the
+    covariance's eigenvalues); its quantile is taken from the Welch-Satterthwaite match
+    ``c * chi2(nu)`` with the same mean and variance (exact for isotropic and for one-dimensional
+    errors). Why not ``sqrt(trace)`` (the RMS of the error norm): for an isotropic error that
+    radius doubled holds 99.3 % of it, for a one-dimensional one 95.4 %, so the same honest
+    covariance read as "99 % within 2 sigma" on one pose and "95 %" on the next; sigmas from
+    this are 0.82 to 1 times ``sqrt(trace)``.
+    """
+    from scipy.stats import chi2
+
+    C = np.asarray(cov, dtype=np.float64)
+    out = np.full(C.shape[0], np.nan)
+    ok = np.all(np.isfinite(C), axis=(1, 2))
+    if not ok.any():
+        return out
+    lam = np.clip(np.linalg.eigvalsh(0.5 * (C[ok] + np.swapaxes(C[ok], 1, 2))), 0.0, None)
+    s1, s2 = lam.sum(axis=1), (lam**2).sum(axis=1)
+    pos = s1 > 0
+    r = np.zeros(len(lam))
+    c, nu = s2[pos] / s1[pos], s1[pos] ** 2 / s2[pos]
+    r[pos] = 0.5 * np.sqrt(c * chi2.ppf(RADIAL_SHARE, nu))
+    out[ok] = r
+    return out
+
+
+def _lm_params(params: GraphParams) -> Any:
+    import gtsam
+
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(params.max_iterations)
+    lm.setRelativeErrorTol(params.relative_error_tol)
+    lm.setAbsoluteErrorTol(1e-9)
+    lm.setLinearSolverType(params.linear_solver.upper())
+    lm.setOrderingType(params.ordering.upper())
+    return lm
+
+
+def _bayes_tree(graph: Any, result: Any, params: GraphParams) -> Any:
+    """Bayes tree of the graph linearised at the solution, for marginal covariances.
+
+    Cholesky first (fast). IMU bias chains are stiff (information ~1e10) while a GNSS outage
+    leaves drift directions weak (~1e-6), a condition number past 1e16 where Cholesky without LM's
+    damping breaks down; QR works on the square root and survives that, so it is the fallback.
+    """
+    import gtsam
+
+    lin = graph.linearize(result)
+    if params.ordering == "metis":
+        ordering = gtsam.Ordering.MetisGaussianFactorGraph(lin)
+    else:
+        ordering = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
+    try:
+        return lin.eliminateMultifrontal(ordering)  # the default elimination: Cholesky
+    except RuntimeError:
+        log.info("graph: Cholesky marginals ill-conditioned, using QR")
+    try:
+        return lin.eliminateMultifrontal(ordering, gtsam.EliminateQR)
+    except RuntimeError as exc:
+        raise GraphError(f"marginal covariances could not be computed: {exc}") from None
+
+
+def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
+    """Build the graph, solve it with Levenberg-Marquardt, and keep per-keyframe marginal sigmas."""
+    return _solve(inputs, params)[0]
+
+
+def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, Any, dict[str, Any]]:
+    """:func:`optimize`'s result with the factor graph, its solution (gtsam Values) and the build's
+    meta, for callers that linearise the solved graph again (:func:`posterior_error_draws`)."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    t0 = time.perf_counter()
+    graph, values, counts, meta = _build(inputs, params)
+    t1 = time.perf_counter()
+    initial_error = float(graph.error(values))
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(params))
+    try:
+        result = optimizer.optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"pose graph could not be solved ({len(inputs.stamps)} keyframes, factors "
+                         f"{counts}): {exc}") from None
+    t2 = time.perf_counter()
+    final_error = float(graph.error(result))
+    if not np.isfinite(final_error):
+        raise GraphError(f"pose graph solution is not finite (factors {counts})")
+
+    K = meta["K"]
+    T_imu_lidar = meta["T_imu_lidar"]
+    poses = np.stack([result.atPose3(X(k)).matrix() for k in range(K)]) @ T_imu_lidar
+    vel = np.full((K, 3), np.nan)
+    bias = np.zeros((K, 6))
+    if meta["use_imu"]:
+        vel = np.stack([result.atVector(V(k)) for k in range(K)])
+        bias = np.stack([result.atConstantBias(B(k)).vector() for k in range(K)])
+
+    sig_p = np.full(K, np.nan)
+    sig_r = np.full(K, np.nan)
+    cov = np.full((K, 6, 6), np.nan)
+    if params.compute_marginals:
+        tree = _bayes_tree(graph, result, params)
+        # body tangent -> LiDAR tangent: xi_l = Ad(T_lidar_imu) xi_b
+        A = _adjoint(invert_T(T_imu_lidar))
+        for k in range(K):
+            cov[k] = A @ tree.marginalCovariance(X(k)) @ A.T
+        sig_r = np.degrees(radial_sigma(cov[:, :3, :3]))
+        sig_p = radial_sigma(cov[:, 3:, 3:])
+    t3 = time.perf_counter()
+    log.info("graph: %d keyframes, factors %s, error %.3g -> %.3g in %d iterations (%.2f s)",
+             K, counts, initial_error, final_error, optimizer.iterations(), t3 - t0)
+    return GraphResult(
+        trajectory=Trajectory(meta["stamps"], poses, "lidar"),
+        sigma_position_m=sig_p,
+        sigma_rotation_deg=sig_r,
+        covariance=cov,
+        velocities=vel,
+        biases=bias,
+        iterations=int(optimizer.iterations()),
+        initial_error=initial_error,
+        final_error=final_error,
+        time_s=t3 - t0,
+        factor_counts=counts,
+        timings={"build_s": t1 - t0, "solve_s": t2 - t1, "marginals_s": t3 - t2},
+    ), graph, result, meta
+
+
+def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int, *,
+                          seed: int = 0) -> tuple[GraphResult, np.ndarray]:
+    """The solved graph and (n_draws, K, 6) whole-sequence errors of its keyframe poses drawn from its own
+    posterior: GTSAM order [rot (rad), trans (m)], LiDAR frame, right tangent, as ``GraphResult.covariance``.
+
+    Why: the released sigmas are marginals, but one sequence's errors are one draw of a process
+    correlated over tens of metres (the ALS priors hold stretches of the drive, the odometry holds it
+    rigid between them), so the share of a sequence's images within 2 sigma scatters widely around
+    95.45 % even when the covariance is exactly right. Each draw here is such a sequence under the
+    graph's own model (``x = R^-1 z`` with ``R`` the square-root information of the graph linearised at
+    the solution, ``z`` standard normal), so the spread of a statistic over the draws is how far a
+    single sequence may stray from its expectation with honest sigmas
+    (``benchmarks/bench_accuracy.py``'s "honest draws"). The marginals of the draws are
+    ``GraphResult.covariance`` (tests/test_graph_sigma.py).
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    if n_draws < 1:
+        raise GraphError(f"posterior_error_draws needs at least one draw, got {n_draws}")
+    res, graph, solution, meta = _solve(inputs, params)  # one solve: the draws linearise its solution
+    lin = graph.linearize(solution)
+    try:
+        net = lin.eliminateSequential(gtsam.Ordering.ColamdGaussianFactorGraph(lin))
+    except RuntimeError:
+        net = lin.eliminateSequential(gtsam.Ordering.ColamdGaussianFactorGraph(lin), gtsam.EliminateQR)
+    zero = net.optimize()
+    keys = solution.keys()  # every variable: states, velocities, biases, odometry poses
+    dims = [(int(key), zero.at(key).shape[0]) for key in keys]
+    A = _adjoint(invert_T(meta["T_imu_lidar"]))  # body tangent -> LiDAR tangent, as the marginals
+    rng = np.random.default_rng(seed)
+    K = meta["K"]
+    out = np.empty((n_draws, K, 6))
+    for n in range(n_draws):
+        z = gtsam.VectorValues()
+        for key, dim in dims:
+            z.insert(key, rng.standard_normal(dim))
+        x = net.backSubstitute(z)
+        out[n] = np.stack([A @ x.at(X(k)) for k in range(K)])
+    return res, out
+
+
+def coverage_of_draws(result: GraphResult, draws: np.ndarray, capture: np.ndarray, sigma_position_m: np.ndarray,
+                      sigma_rotation_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) position and (n,) rotation shares of the images within 2 sigma in each whole-drive draw of
+    :func:`posterior_error_draws`.
+
+    ``draws`` (n, K, 6) are keyframe errors (LiDAR right tangent); they are carried to the images'
+    capture times ``capture`` (M,) s as the released sigmas are (agloc.graph.quality: linear in time between
+    keyframes), on the map's axes; ``sigma_position_m``, ``sigma_rotation_deg`` (M,) are the images'
+    released sigmas. With honest sigmas these shares scatter around 95 % by as much as one sequence's
+    correlated errors allow: their spread is the yardstick for one sequence's coverage.
+    """
+    t_kf = result.trajectory.stamps
+    R = result.trajectory.poses[:, :3, :3]
+    q = np.asarray(capture, dtype=np.float64)
+
+    def norms(e: np.ndarray) -> np.ndarray:  # (n, K, 3) map axes -> (n, M) error norms at the capture times
+        return np.linalg.norm(np.stack([np.stack([np.interp(q, t_kf, d[:, i]) for i in range(3)], axis=1)
+                                        for d in e]), axis=2)
+
+    pos = norms(np.einsum("kij,nkj->nki", R, draws[:, :, 3:]))
+    rot = np.degrees(norms(np.einsum("kij,nkj->nki", R, draws[:, :, :3])))
+    return (np.mean(pos <= 2 * np.asarray(sigma_position_m)[None], axis=1),
+            np.mean(rot <= 2 * np.asarray(sigma_rotation_deg)[None], axis=1))
+
+
+# --------------------------------------------------------------------------------------------
+# Ablation
+
+_ABLATION_STEPS: Sequence[tuple[str, dict[str, bool]]] = (
+    ("GNSS+IMU", {"use_gnss": True, "use_imu": True, "use_odometry": False, "use_aerial": False,
+                  "use_loops": False}),
+    ("+odometry", {"use_gnss": True, "use_imu": True, "use_odometry": True, "use_aerial": False,
+                   "use_loops": False}),
+    ("+aerial", {"use_gnss": True, "use_imu": True, "use_odometry": True, "use_aerial": True,
+                 "use_loops": False}),
+    ("+loops", {"use_gnss": True, "use_imu": True, "use_odometry": True, "use_aerial": True,
+                "use_loops": True}),
+)
+
+
+def ablation(inputs: GraphInputs, params: GraphParams, *, reference: Trajectory | None = None,
+             checkpoints: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """Solve the same sequence with factors added one kind at a time.
+
+    Rows, in order: ``GNSS+IMU``, ``+odometry``, ``+aerial``, ``+loops``; each holds ``name``,
+    ``factor_counts``, ``iterations``, ``final_error``, ``time_s``, ``result`` (the GraphResult) and,
+    with a ``reference`` trajectory, the ``agloc.bench.evaluation.evaluate`` metrics under ``metrics``.
+    """
+    from agloc.bench.evaluation import evaluate
+
+    rows: list[dict[str, Any]] = []
+    for name, switches in _ABLATION_STEPS:
+        p = params.model_copy(update={**switches, "compute_marginals": False})
+        res = optimize(replace(inputs), p)
+        row: dict[str, Any] = {"name": name, "factor_counts": res.factor_counts, "iterations": res.iterations,
+                               "final_error": res.final_error, "time_s": res.time_s, "result": res}
+        if reference is not None:
+            row["metrics"] = evaluate(res.trajectory, reference, checkpoints=checkpoints)
+        rows.append(row)
+    return rows

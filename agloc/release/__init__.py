@@ -1,0 +1,1 @@
+"""The released tree: see README.md beside this file (the data flow of agloc is docs/architecture.md)."""

@@ -1,0 +1,166 @@
+"""Built-in sensor profiles: the topics, message types and calibrations of the real datasets.
+
+A city file can start from one of these with ``sensors: {profile: urbannav, ...overrides}``.
+Values come from the datasets' published descriptions; the extrinsics of a real sequence must
+come from that dataset's calibration files and are set in the city file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agloc.sensors.models import (
+    CameraSensor,
+    GnssSensor,
+    ImuSensor,
+    LidarSensor,
+    ReferenceTrajectory,
+    SensorProfile,
+)
+
+# Rotation of a forward-looking camera (z forward, x right, y down) from a LiDAR with x forward,
+# y left, z up, and the camera mounted 0.1 m above and 0.3 m ahead of the LiDAR origin.
+_T_CAM_LIDAR_FORWARD = [
+    [0.0, -1.0, 0.0, 0.0],
+    [0.0, 0.0, -1.0, 0.1],
+    [1.0, 0.0, 0.0, -0.3],
+    [0.0, 0.0, 0.0, 1.0],
+]
+
+URBANNAV = SensorProfile(
+    name="urbannav",
+    platform="vehicle",
+    lidar=LidarSensor(topic="/velodyne_points", model="HDL-32E", rate_hz=10.0, rings=32,
+                      time_field="time", time_relative=True),
+    imu=ImuSensor(topic="/imu/data", rate_hz=400.0),
+    gnss=GnssSensor(source="inspvax", rate_hz=1.0),
+    camera=CameraSensor(topic="/zed2/camera/left/image_raw", msgtype="sensor_msgs/msg/Image",
+                        rate_hz=15.0, width=672, height=376, fx=264.0, fy=264.0, cx=336.0, cy=188.0,
+                        downscale=1.0),
+    reference=ReferenceTrajectory(inspvax_topic="/novatel_data/inspvax"),
+    T_cam_lidar=_T_CAM_LIDAR_FORWARD,
+    gnss_lever_arm_m=[0.0, 0.0, 1.0],
+)
+
+# UrbanLoco California cam0 (front camera), from calibration_CA/calibration_CA.txt of the
+# UrbanLoco repository: the file's "Extrinsic [to LIDAR]" maps camera points into the LiDAR frame
+# (camera z lands on LiDAR x forward), so T_cam_lidar below is its inverse.
+_URBANLOCO_CA_T_LIDAR_CAM0 = np.array([
+    [-4.7324731432882849e-03, 1.2489446573634877e-02, 9.9991080473321836e-01, 1.8499563388803192e-01],
+    [-9.9990518155032682e-01, -1.2990043852130206e-02, -4.5701935984787667e-03, -2.4227446820327757e-02],
+    [1.2931806012923930e-02, -9.9983762305936663e-01, 1.2549737377333781e-02, -3.3589470159409335e-01],
+    [0.0, 0.0, 0.0, 1.0],
+])
+
+
+def _inverse_rigid(T: np.ndarray) -> list[list[float]]:
+    inv = np.eye(4)
+    inv[:3, :3] = T[:3, :3].T
+    inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return [[float(v) for v in row] for row in inv]
+
+
+URBANLOCO = SensorProfile(
+    name="urbanloco",
+    platform="vehicle",
+    lidar=LidarSensor(topic="/rslidar_points", model="RS-LiDAR-32", rate_hz=10.0, rings=32,
+                      time_field="timestamp", time_relative=False),
+    imu=ImuSensor(topic="/imu_raw", rate_hz=100.0),
+    gnss=GnssSensor(source="fix", topic="/ublox_node/fix", rate_hz=1.0),
+    camera=CameraSensor(topic="/camera_array/cam0/image_raw/compressed",
+                        msgtype="sensor_msgs/msg/CompressedImage", rate_hz=10.0, width=1024, height=768,
+                        fx=928.73763988079941, fy=934.60779548808728, cx=519.84632940552206,
+                        cy=369.66811314970727,
+                        distortion=[-0.30451652061637519, 0.038894492749157322, 0.0010517466490567872,
+                                    -0.00055095449411338973, 0.17054732639063463],
+                        downscale=0.25),
+    reference=ReferenceTrajectory(inspvax_topic="/novatel_data/inspvax"),
+    T_cam_lidar=_inverse_rigid(_URBANLOCO_CA_T_LIDAR_CAM0),
+    gnss_lever_arm_m=[0.0, 0.0, 1.2],
+)
+
+HELMET = SensorProfile(
+    name="helmet",
+    platform="helmet",
+    lidar=LidarSensor(topic="/livox/lidar", msgtype="livox_ros_driver2/msg/CustomMsg", model="Mid360",
+                      rate_hz=10.0, rings=4, max_range_m=70.0, min_range_m=0.5,
+                      time_field="offset_time", time_scale=1e-9, time_relative=True),
+    imu=ImuSensor(topic="/livox/imu", rate_hz=200.0, accel_noise_density=4.0e-3,
+                  gyro_noise_density=3.0e-4),
+    gnss=GnssSensor(source="fix", topic="/gnss/fix", rate_hz=1.0),
+    camera=CameraSensor(topic="/camera/image/compressed", msgtype="sensor_msgs/msg/CompressedImage",
+                        rate_hz=10.0, width=1440, height=1080, fx=1000.0, fy=1000.0, cx=720.0, cy=540.0,
+                        downscale=0.5),
+    reference=ReferenceTrajectory(),
+    T_cam_lidar=_T_CAM_LIDAR_FORWARD,
+    gnss_lever_arm_m=[0.0, 0.0, 0.25],
+)
+
+PROFILES: dict[str, SensorProfile] = {p.name: p for p in (URBANNAV, URBANLOCO, HELMET)}
+"""Registry of built-in profiles by name."""
+
+PLATFORM_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
+    "vehicle": {},
+    "helmet": {"graph": {"odometry_information_scale": 64.0, "aerial_information_scale": 0.25,
+                         "odometry_rotation_information_scale": 0.022, "odometry_translation_information_scale": 0.18}},
+}
+"""Processing defaults that depend on what carries the sensors (``sensors.platform``), by section of
+``processing``; a city file's own value for a field always wins (``agloc.config.CityConfig``).
+
+Why the helmet differs, measured against the truth of the synthetic cities of
+``benchmarks/bench_accuracy.py`` (README, "Accuracy across platforms"): a walker at 1.3 m/s gives
+the odometry ~8 sweeps per 1 m keyframe, each moving 0.13 m, against ~2.5 sweeps of 0.44 m on a
+vehicle at 4.4 m/s, so the scan-to-map registration works against a denser local map with less
+motion inside each sweep. Over 1 to 50 keyframes the helmet odometry's relative-pose error is
+0.06-0.23 (median ~0.1) of the graph's model of it (``OdometryParams.min_sigma_translation_m`` /
+``min_sigma_rotation_deg`` on the GICP Hessian's shape, plus the scan-to-map drift share), at every
+lag, on the 200 m and 600 m walks; a vehicle's is 0.1-0.75 at one keyframe and 0.4-1.5 at 50 (the
+model is right where the graph needs it). ``odometry_information_scale`` 64 puts the helmet's
+odometry sigmas at 1/8 of the model. The ALS priors err like a vehicle's (600 m walk: 10.5 / 8.1 mm
+per horizontal axis, neighbouring priors correlated 0.45-0.59; vehicles 9-12.9 mm, 0.25-0.61), but
+with an odometry that holds the walk rigid the position sigma is the ALS priors' alone: one by one
+their registration information fits their errors at a scale of 0.67, which shrunk for the
+correlation between priors (/ (1 + 2 x the summed lag correlations, 0.5-0.85)) is 0.25-0.35; 0.25
+was picked on the 600 m walk (0.2: 99.8 % of its image positions within 2 sigma, 0.25: 97.8 %,
+0.3: 93.1 %). On a vehicle the aerial scale 0.12 also absorbs the odometry drift its model
+under-states at 50 keyframes.
+"""
+
+
+MEMS_GYRO_DENSITY = 5.0e-4
+"""rad/s/sqrt(Hz): a gyro noisier than this is a MEMS one (``imu_grade``): the simulator's MEMS grade has
+2e-3, its tactical grade 1.7e-4, the helmet's Mid-360 IMU 3e-4 (``agloc.synthetic.imu.IMU_GRADES``)."""
+
+IMU_GRADE_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
+    "tactical": {},
+    "mems": {"odometry": {"gyro_fit_window_s": 0.3}},
+}
+"""Processing defaults that depend on the IMU's grade (``imu_grade`` of ``sensors.imu.gyro_noise_density``), by
+section of ``processing``; a city file's own value always wins (``agloc.config.CityConfig``).
+
+``gyro_fit_window_s``: the deskewing rotation from the gyro as measured (0, the field's default) or from a
+quadratic fitted to it over 0.3 s. Chosen on the calibration drives of ``benchmarks/bench_accuracy.py``
+(docs/accuracy.md), the set extended for it by three drives with body sway and 8-20 Hz vibration (seeds 4-6).
+A quadratic over a sweep cannot follow the vibration: every deskewed sweep stays bent by it. With a tactical gyro
+the raw rates cost nothing (sweeps deskewed against the truth: 3 / 3 mdeg RMS without vibration, 0.3 s fit 8);
+on the vibrating tactical drive the released rotation went from 0.032 / 0.113 deg mean / max to 0.022 / 0.104
+(within 2 sigma 51 -> 73 %) and the drives without vibration kept theirs (0.0149 -> 0.0156, 0.0166 -> 0.0164,
+0.0083 -> 0.0080 deg). A MEMS gyro's white noise (2e-3 rad/s/sqrt(Hz), 0.03 deg over half a sweep) is as large
+as 0.02 deg of vibration: over the five MEMS calibration drives the 0.3 s fit with image poses from the scans
+gives 0.0276 deg mean rotation (max 0.107), the raw rates 0.0305 with the IMU between scans (max 0.090) and
+0.0348 with the scans; raw rates win on the two vibrating drives (0.044 -> 0.036, 0.038 -> 0.033 deg) and lose
+on the three steady ones (helmet 0.005 -> 0.020), so a MEMS IMU keeps the fit."""
+
+
+def imu_grade(gyro_noise_density: float) -> str:
+    """``"mems"`` for a gyro noisier than ``MEMS_GYRO_DENSITY`` rad/s/sqrt(Hz), else ``"tactical"``."""
+    return "mems" if gyro_noise_density > MEMS_GYRO_DENSITY else "tactical"
+
+
+def get_profile(name: str) -> SensorProfile:
+    """A copy of a built-in profile, so callers may modify it freely."""
+    from agloc.errors import ConfigError
+
+    if name not in PROFILES:
+        raise ConfigError(f"unknown sensor profile {name!r}; known: {', '.join(sorted(PROFILES))}")
+    return PROFILES[name].model_copy(deep=True)
