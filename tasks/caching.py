@@ -3,7 +3,8 @@
 Prefect's default policy includes the flow run id, so nothing would be reused by a new run. Here a
 key is built from the task source, the parameters, and the content of every file a parameter names
 (large files by size, mtime and their first and last MiB, so a 5 GB bag is not read to hash it),
-and agloc's own source (a changed algorithm or default must not be served from an old cache).
+and the source of every agloc module a stage can run (a changed algorithm or default must not be
+served from an old cache; :func:`library_digest`).
 Tasks over a sequence's work folder also key on the folder's generation id
 (``SequenceContext.generation``), so deleting a work folder forces the work to be redone rather
 than returning paths to files that are gone, while a killed build resumes from its cached tasks.
@@ -11,10 +12,12 @@ than returning paths to files that are gone, while a killed build resumes from i
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import hashlib
 import json
 import os
+import re
 from collections.abc import Callable, Iterable, Mapping
 from functools import lru_cache
 from pathlib import Path
@@ -42,17 +45,98 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+STAGE_CODE_ROOTS = ("agloc.build.steps", "agloc.build.stages", "agloc.build.pipeline", "agloc.build.context")
+"""The modules a sequence's stages start from: their functions, their declaration, the orchestration
+that hands them their arguments, the context. :func:`stage_code_modules` follows their imports."""
+
+_MODULE_NAME = re.compile(r"\bagloc(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
+
+
+def _agloc_modules(root: Path) -> dict[str, Path]:
+    """Every module of the agloc package under ``root`` (its folder), by dotted name."""
+    out = {}
+    for f in sorted(root.rglob("*.py")):
+        parts = ["agloc", *f.relative_to(root).with_suffix("").parts]
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    return out
+
+
+def _uses(mod: str, path: Path, mods: dict[str, Path]) -> set[str]:
+    """The agloc modules ``mod`` can run: every import statement (module level, inside a function,
+    under ``TYPE_CHECKING``), and every string but a docstring naming an agloc module (a worker
+    started as ``python -m agloc.frontend.keyframe_worker``)."""
+
+    def owner(name: str) -> str | None:
+        while name and name not in mods:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+    tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+    docstrings = {id(n.body[0].value) for n in ast.walk(tree)
+                  if isinstance(n, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) and n.body
+                  and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    found: set[str | None] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(owner(a.name) for a in node.names if a.name.split(".")[0] == "agloc")
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*up, *([node.module] if node.module else [])])
+            if base.split(".")[0] == "agloc":
+                found.update(f"{base}.{a.name}" if f"{base}.{a.name}" in mods else owner(base) for a in node.names)
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and "agloc." in node.value \
+                and id(node) not in docstrings:
+            found.update(owner(m) for m in _MODULE_NAME.findall(node.value))
+    return {m for m in found if m is not None}
+
+
+def stage_code_modules(root: Path | None = None) -> list[str]:
+    """The agloc modules a stage can run, sorted: :data:`STAGE_CODE_ROOTS` and everything they import,
+    transitively, with the package ``__init__`` of each (run on import). What is left out is code no
+    stage reaches: the command line, the reader, the benchmarks' scoring, the scheduling model."""
+    import agloc
+
+    mods = _agloc_modules(root or Path(agloc.__file__).parent)
+    seen: set[str] = set()
+    todo = [m for m in STAGE_CODE_ROOTS if m in mods]
+    while todo:
+        mod = todo.pop()
+        if mod in seen:
+            continue
+        seen.add(mod)
+        parts = mod.split(".")
+        todo += [p for p in (".".join(parts[:k]) for k in range(1, len(parts))) if p in mods]
+        todo += sorted(_uses(mod, mods[mod], mods) - seen)
+    return sorted(seen)
+
+
 @lru_cache(maxsize=1)
 def library_digest() -> str:
-    """sha256 over agloc's own source files: a changed algorithm or default invalidates the cache.
+    """sha256 over agloc's version and the source of every module a stage can run
+    (:func:`stage_code_modules`): a changed algorithm, default or shared helper invalidates every
+    stage's cache; code no stage reaches (the command line, the reader, the benchmarks' scoring) does not.
 
-    TASK_SOURCE covers only the thin task function, not the library code it calls.
+    One code version for all stages, not one per stage: every stage function lives in
+    ``agloc.build.steps`` and reaches most of the library (the configuration and its defaults, the
+    geometry, the formats), so a stage's own version would be a hand-kept module list or a number
+    bumped by hand, either of which serves a stale result the day a shared helper changes; and a
+    release mixing sequences of two code versions could not say which (``release.json`` has one
+    ``agloc_version``). TASK_SOURCE covers only the thin task function, not the library code it calls.
     """
     import agloc
 
-    root = Path(agloc.__file__).parent
-    h = hashlib.sha256(agloc.__version__.encode())
-    for f in sorted(root.rglob("*.py")):
+    return code_digest(Path(agloc.__file__).parent, agloc.__version__)
+
+
+def code_digest(root: Path, version: str) -> str:
+    """:func:`library_digest` of the agloc source tree at ``root`` (agloc's folder) and ``version``."""
+    mods = _agloc_modules(root)
+    h = hashlib.sha256(version.encode())
+    for mod in stage_code_modules(root):
+        f = mods[mod]
         h.update(str(f.relative_to(root)).encode())
         h.update(f.read_bytes())
     return h.hexdigest()
@@ -115,8 +199,9 @@ def content_key(outputs: OutputsFn | None = None) -> CachePolicy:
 
 def stage_digest(stage: str, parameters: TaskParameters) -> str | None:
     """The cache key of a stage of ``agloc.build.stages``: the content of the work files the stage declares
-    it reads, its other parameters (records, paths: files by content), the city file's content and
-    agloc's source; None (run it) while a file it reads is missing. That the files a cached stage
+    it reads, its other parameters (records, paths: files by content), the sequence's configuration
+    (``SequenceContext.config_digest``: the city file without the other sequences and the release
+    settings), the work folder and its generation, and agloc's source; never a release version; None (run it) while a file it reads is missing. That the files a cached stage
     wrote are still there is checked by the runner after the stage returns (``flows.build.PrefectRunner``)."""
     from agloc.build.context import SequenceContext
     from agloc.build.stages import read_paths, reads_remote
@@ -133,7 +218,9 @@ def stage_digest(stage: str, parameters: TaskParameters) -> str | None:
                 return None
             reads[path.name if path.parent == ctx.work else str(path.relative_to(ctx.work))
                   if path.is_relative_to(ctx.work) else str(path)] = _file_digest(path)
-        scope = {"city_file": ctx.city_digest, "sequence": ctx.sequence,
+        # this sequence's configuration, not the whole city file: a sequence added to the city or a
+        # new release version leaves the other sequences' keys as they were (incremental releases)
+        scope = {"config": ctx.config_digest, "sequence": ctx.sequence,
                  "work": str(ctx.work), "generation": ctx.generation}
     blob = json.dumps({"stage": stage, "scope": scope, "reads": reads, "params": _normalise(params),
                        "agloc": library_digest()}, sort_keys=True).encode()

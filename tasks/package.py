@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
 
 from agloc.build import steps
 from agloc.build.context import SequenceContext
@@ -13,16 +14,27 @@ from agloc.release.storage import PublishReport
 from agloc.release.tree import VerifyReport
 from agloc.types import JsonObject
 from tasks.artifacts import stage_progress
+from tasks.caching import stage_cache
 
 
-@task(name="package-sequence", task_run_name="package {ctx.sequence}")
-def package_sequence(ctx: SequenceContext, release_dir: str) -> SequenceSummary:
-    """Write the released tree of one sequence from the graph's outputs (never cached: the release
-    folder is new for every build)."""
-    summary = steps.stage_package(ctx, Path(release_dir), progress=stage_progress(
+@task(name="package-sequence", task_run_name="package {ctx.sequence}", cache_policy=stage_cache("package"),
+      persist_result=True)
+def package_sequence(ctx: SequenceContext) -> SequenceSummary:
+    """Write the released tree of one sequence from the graph's outputs into its work folder, cached on
+    what it reads like every stage (never on the release it goes into: a new release version of the
+    same sequence reuses it; ``copy_package`` puts it into each release)."""
+    summary = steps.stage_package_work(ctx, progress=stage_progress(
         ctx.city.name, ctx.sequence, "package", f"packaging {ctx.sequence}"))
     get_run_logger().info("packaged %s/%s: %s images, %s patches", ctx.city.name, ctx.sequence,
                           summary.n_images, summary.n_patches)
+    return summary
+
+
+@task(name="copy-package", task_run_name="copy package {ctx.sequence}", cache_policy=NO_CACHE)
+def copy_package(ctx: SequenceContext, release_dir: str) -> SequenceSummary:
+    """The packaged sequence copied into the release folder (every build: the release folder is new)."""
+    summary = steps.copy_package(ctx, Path(release_dir))
+    get_run_logger().info("copied %s/%s into %s", ctx.city.name, ctx.sequence, release_dir)
     return summary
 
 

@@ -133,7 +133,7 @@ def test_a_new_stage_is_its_function_and_its_declaration(toy_stage, tmp_path: Pa
                       "als_features": SimpleNamespace(time_s=1.0),
                       "plan_chunks": [], "odometry_chunk": [], "odometry": {}, "submaps": [SimpleNamespace(id=0)],
                       "register_submap": [], "loop_candidates": [], "register_loop": [], "loop_consistency": [],
-                      "graph": {}, "package": {}})
+                      "graph": {}, "package": {}, "copy_package": {}})
     build = run_sequence_stages(ctx, tmp_path / "release", runner)
     assert build.extra == {"count_keyframes": 5} and (ctx.work / TOY_FILE).read_text() == "5"
     assert runner.order.index("count_keyframes") == runner.order.index("odometry") + 1

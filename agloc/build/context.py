@@ -24,7 +24,8 @@ class SequenceContext:
 
     The city file is read and validated once per context (the first time a stage asks), so every
     stage of a build sees the same configuration even if the file is edited while it runs; the
-    content digest of the file keys the caches (tasks/caching.py hashes the ``city_file`` field).
+    stage caches key on :attr:`config_digest`, this sequence's part of it (``tasks/caching.py``), so a
+    sequence added to the city, or a new release version, leaves the other sequences' work valid.
     """
 
     city_file: Path
@@ -44,6 +45,12 @@ class SequenceContext:
 
         _ = self.city  # read once: the digest and the configuration are of the same moment
         return sha256_file(self.city_file)
+
+    @cached_property
+    def config_digest(self) -> str:
+        """sha256 of the configuration this sequence's stages are built from (:func:`sequence_config_digest`):
+        what the stage caches key on instead of the whole city file."""
+        return sequence_config_digest(self.city, self.sequence)
 
     @property
     def seq(self) -> SequenceConfig:
@@ -91,3 +98,25 @@ class SequenceContext:
             self.work.mkdir(parents=True, exist_ok=True)
             write_bytes_atomic(self.layout.generation, uuid.uuid4().hex.encode())
         return self.generation
+
+
+def sequence_config_digest(city: CityConfig, sequence: str) -> str:
+    """sha256 of the validated city configuration as one sequence's stages read it: every section
+    (CRS, ENU origin, ALS source, sensors, processing, with the defaults filled in) and this
+    sequence's own entry, without the other sequences, the ``release`` section (version, output
+    root, S3 target: read by the release flow only) and ``processing.splits`` (the held-out regions
+    and the map lattice: read by the release's splits and city map only, never by a stage).
+
+    So adding a sequence or a city to a release, reordering the sequences, or building it under a
+    new version keeps every other sequence's cache keys; changing anything a stage reads (a
+    processing parameter, the sensors, this sequence's bag or split) does not. The inputs' content
+    (bag, INS file, tile index, tiles) is keyed separately, by the files' digests."""
+    import hashlib
+    import json
+
+    doc = city.model_dump(mode="json")
+    doc.pop("release", None)
+    doc.get("processing", {}).pop("splits", None)
+    doc["sequences"] = [city.sequence(sequence).model_dump(mode="json")]
+    blob = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()

@@ -82,7 +82,7 @@ class SequenceBuild:
 
 ORCHESTRATED = frozenset({"ingest", "select_tiles", "fetch_tile", "als_features", "plan_chunks", "odometry_chunk",
                           "odometry", "submaps", "register_submap", "loop_candidates", "register_loop",
-                          "loop_consistency", "graph", "package", "evaluate"})
+                          "loop_consistency", "graph", "package", "copy_package", "evaluate"})
 """The stages :func:`run_sequence_stages` runs itself, handing each what it needs."""
 
 
@@ -182,8 +182,10 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         graph = runner.call("graph", ctx, regs, loops)
     plain.ran("graph")
     with _timed(timings, scope, "package"):
-        pkg = runner.call("package", ctx, str(release_dir))
-    plain.ran("package")
+        # packaged once per content into the work folder (cached), copied into this release
+        runner.call("package", ctx)
+        pkg = runner.call("copy_package", ctx, str(release_dir))
+    plain.ran("package", "copy_package")
     accuracy = None
     if truth_dir:
         with _timed(timings, scope, "evaluate"):

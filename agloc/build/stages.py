@@ -36,7 +36,8 @@ class Stage:
     run: the library function, ``run(ctx, ...)``, with the signature its Prefect task has.
     timing: the entry of the build's timings its time is part of (default: its name).
     cached: its result can come from an earlier run's cache (keyed on ``reads``); False for stages that
-        run every time (a tile the download cache finds, the loop check, packaging, evaluation).
+        run every time (a tile the download cache finds, the loop check, the copy of the packaged
+        sequence into a release, evaluation).
     progress: the stage name its own progress reports under (``agloc.build.progress``; a runner passes
         ``progress=`` to ``run``); may name the call's keyword arguments: ``"odometry-{chunk.index}"``.
     tally: a mapped stage's progress name for its finished items, which its runner reports.
@@ -105,11 +106,16 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
           run=steps.stage_graph, reads=("imu", "gnss", "keyframes", "edges", "odometry_scans", "camera_stamps"),
           writes=("lidar", "lidar_at_camera", "sigmas", "graph_summary", "quality"),
           after=("register_submap", "loop_consistency"), task="tasks.graph:pose_graph"),
-    Stage("package", "released images, poses, ALS patches and projections of the sequence", run=steps.stage_package,
-          reads=("bag", "lidar", "lidar_at_camera", "sigmas", "quality", "als_points", "gnss"), after=("graph",),
-          cached=False, progress="package", task="tasks.package:package_sequence"),
+    Stage("package", "released images, poses, ALS patches and projections of the sequence, into the work folder",
+          run=steps.stage_package_work,
+          reads=("bag", "lidar", "lidar_at_camera", "sigmas", "quality", "als_points", "gnss"),
+          writes=("package_tree", "package_summary"), after=("graph",), progress="package",
+          task="tasks.package:package_sequence"),
+    Stage("copy_package", "the packaged sequence copied into the release", run=steps.copy_package,
+          reads=("package_tree", "package_summary"), after=("package",), timing="package", cached=False,
+          task="tasks.package:copy_package"),
     Stage("evaluate", "released poses against a reference (when one is given)", run=steps.stage_evaluate,
-          reads=("initial",), writes=("accuracy",), after=("package",), cached=False,
+          reads=("initial",), writes=("accuracy",), after=("copy_package",), cached=False,
           task="tasks.package:evaluate_against_truth"),
 )
 
@@ -128,7 +134,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in SEQUENCE_STAGES}
 TIMED_STAGES: dict[str, tuple[str, ...]] = timed_stages(SEQUENCE_STAGES)
 """The cached stages inside each entry of a build's timings (``run_sequence_stages``): what the stage
 table names as reused. The stages without a cache across runs (fetch_tile, which finds its tile in
-the tile cache, loop_consistency, package, evaluate) run every time."""
+the tile cache, loop_consistency, copy_package, evaluate) run every time."""
 
 TIMINGS: tuple[str, ...] = tuple(dict.fromkeys(s.timed_as for s in SEQUENCE_STAGES))
 """The entries of a build's timings, in declared order (``als_wait``, the time the build waited for

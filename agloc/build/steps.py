@@ -563,6 +563,48 @@ def stage_package(ctx: SequenceContext, release_dir: str | Path,
     return summary
 
 
+def stage_package_work(ctx: SequenceContext, progress: ProgressFn = _noop_progress) -> SequenceSummary:
+    """The sequence's released tree packaged into its work folder (``package/<city>/<sequence>/``, then
+    ``package/summary.json``), not into a release: packaging depends only on the sequence's graph,
+    ALS, bag and configuration, never on the release it goes into, so the package stage is cached on
+    those like every other stage and each release that holds the sequence copies the tree
+    (:func:`copy_package`). A release that adds a drive packages only the new drive."""
+    summary = stage_package(ctx, ctx.layout.package, progress=progress)
+    write_json_atomic(ctx.layout.package_summary, summary.to_dict())
+    return summary
+
+
+def copy_package(ctx: SequenceContext, release_dir: str | Path) -> SequenceSummary:
+    """The packaged tree of the sequence (:func:`stage_package_work`) copied into
+    ``release_dir/<city>/<sequence>/``, byte for byte (under a temporary name, then renamed: a killed
+    copy leaves no half sequence), and its summary as written beside the tree, so a release's row of the
+    sequence always describes the files it holds. Copies, not links: a published release shares no
+    file with a work folder that a later build or an operator may change."""
+    import shutil
+    import tempfile
+
+    from agloc.release.package import SequenceSummary
+
+    tree, summary_file = ctx.layout.package_tree, ctx.layout.package_summary
+    if not tree.is_dir() or not summary_file.is_file():
+        raise AglocError(f"{tree}: the packaged sequence is missing from the work folder; run the build again "
+                         "(its package stage writes it)")
+    summary = SequenceSummary.from_dict(json.loads(summary_file.read_text(encoding="utf-8")))
+    seq_root = Path(release_dir) / ctx.city.name
+    seq_root.mkdir(parents=True, exist_ok=True)
+    final = seq_root / ctx.sequence
+    tmp = Path(tempfile.mkdtemp(prefix=f".{ctx.sequence}.", suffix=".copy", dir=seq_root))
+    try:
+        part = tmp / "tree"
+        shutil.copytree(tree, part, copy_function=shutil.copyfile)
+        if final.exists():  # a rerun into the same unfinished release folder
+            shutil.rmtree(final)
+        os.replace(part, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return summary
+
+
 def _gnss_prior(ctx: SequenceContext, stamps: np.ndarray) -> np.ndarray | None:
     gnss = wf.read_gnss(ctx.layout.gnss)
     if len(gnss) < 2:

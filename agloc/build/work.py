@@ -22,6 +22,7 @@ Work folder of one sequence::
     registration/<submap id>.json
     loops/      <i>-<j>.json
     graph/      lidar.tum scans.tum lidar_at_camera.tum sigmas.npz summary.json ablation.json
+    package/    <city>/<sequence>/ (the released tree of the sequence, copied into each release) summary.json
     evaluation/ accuracy.json trajectory.png error_histogram.png
     timings.json
 """
@@ -206,6 +207,23 @@ class WorkLayout:
     def ablation(self) -> Path:
         return self.graph / "ablation.json"
 
+    # -- packaging
+    @property
+    def package(self) -> Path:
+        """Where the package stage writes the sequence's released tree (``package/<city>/<sequence>/``),
+        once per content: every release that holds the sequence gets a copy (incremental releases)."""
+        return self.root / "package"
+
+    @property
+    def package_tree(self) -> Path:
+        """The sequence's released tree as packaged (a folder; this layout's root is ``<city>/<sequence>``)."""
+        return self.package / self.root.parent.name / self.root.name
+
+    @property
+    def package_summary(self) -> Path:
+        """The tree's ``SequenceSummary`` (JSON), written after the tree: a release's row of the sequence."""
+        return self.package / "summary.json"
+
     # -- evaluation
     @property
     def evaluation(self) -> Path:
@@ -253,5 +271,6 @@ class ChunkLayout:
 
 FILES = ("imu", "gnss", "camera_stamps", "initial", "ingest_summary", "als_points", "als_features", "als_summary",
          "keyframes", "odometry_scans", "edges", "clouds_index", "odometry_summary", "submap_index", "lidar",
-         "graph_scans", "lidar_at_camera", "sigmas", "graph_summary", "quality", "ablation", "accuracy", "timings")
+         "graph_scans", "lidar_at_camera", "sigmas", "graph_summary", "quality", "ablation", "package_tree",
+         "package_summary", "accuracy", "timings")
 """The layout's single files by name (the stage graph refers to them)."""
