@@ -11,11 +11,11 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
+from agloc.build.work import WorkLayout, WorkRoot
 from agloc.config import CityConfig, SequenceConfig
 from agloc.errors import AglocError
 from agloc.geo import EnuFrame, frame_from_config
 from agloc.io.atomic import write_bytes_atomic
-from agloc.build.work import WorkLayout, WorkRoot
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,8 @@ from agloc.build.summaries import AlsSummary, GraphSummary, IngestSummary, Odome
 from agloc.types import JsonObject
 
 if TYPE_CHECKING:
-    from agloc.release.package import SequenceSummary
     from agloc.als.tiles import TileEntry
+    from agloc.release.package import SequenceSummary
 
 
 class Handle(Protocol):

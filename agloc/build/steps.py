@@ -21,12 +21,7 @@ from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
-from agloc.config import as_matrix
 from agloc.build.context import SequenceContext
-from agloc.errors import AglocError, TileError
-from agloc.io import work_files as wf
-from agloc.io.atomic import write_json_atomic
-from agloc.frontend.odometry import OdometryResult
 from agloc.build.progress import ProgressFn
 from agloc.build.records import LoopRecord, OdometryChunk, RegistrationRecord, SubmapRecord
 from agloc.build.summaries import (
@@ -37,15 +32,20 @@ from agloc.build.summaries import (
     OdometryChunkSummary,
     OdometrySummary,
 )
+from agloc.config import as_matrix
+from agloc.errors import AglocError, TileError
+from agloc.frontend.odometry import OdometryResult
+from agloc.io import work_files as wf
+from agloc.io.atomic import write_json_atomic
 from agloc.trajectory import Trajectory
 from agloc.types import JsonObject
 
 if TYPE_CHECKING:
     from agloc.als.download import FetchLimits
+    from agloc.als.tiles import TileEntry, TileIndex
     from agloc.graph.factor_graph import GraphInputs, GraphResult
     from agloc.release.package import SequenceSummary
     from agloc.sensors.data import LidarScan
-    from agloc.als.tiles import TileEntry, TileIndex
 
 log = logging.getLogger(__name__)
 
@@ -207,8 +207,8 @@ def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
                          progress: ProgressFn = _noop_progress) -> OdometryChunkSummary:
     """The LiDAR odometry of one chunk's scans, written to its folder (``WorkLayout.odometry_chunk``);
     returns its summary with the chunk and its files (whose content keys the join's cache)."""
-    from agloc.io import rosbag
     from agloc.frontend.odometry import run_odometry
+    from agloc.io import rosbag
 
     cfg = ctx.city
     c = ctx.layout.odometry_chunk(chunk.index)
@@ -390,8 +390,8 @@ def check_loops(ctx: SequenceContext, submaps: list[SubmapRecord], loops: list[L
 def graph_inputs(ctx: SequenceContext, registrations: list[RegistrationRecord],
                  loops: list[LoopRecord]) -> GraphInputs:
     """The factor graph's inputs from the work files: odometry, accepted aerial and loop results, IMU, GNSS."""
-    from agloc.graph.factor_graph import AerialPrior, GraphInputs, gnss_to_enu
     from agloc.frontend.odometry import RelativePose
+    from agloc.graph.factor_graph import AerialPrior, GraphInputs, gnss_to_enu
 
     cfg = ctx.city
     odom = load_odometry(ctx)

@@ -18,8 +18,8 @@ from agloc.types import JsonObject
 if TYPE_CHECKING:
     from agloc.frontend.chunks import Junction
     from agloc.release.package import SequenceSummary
-    from agloc.release.tree import VerifyReport
     from agloc.release.storage import PublishReport
+    from agloc.release.tree import VerifyReport
 
 
 @dataclass(frozen=True)
