@@ -18,6 +18,7 @@ directory, which a deployment's pull step sets to the repository (``AGLOC_HOME``
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from agloc.build.pipeline import run_sequence_stages
 from agloc.build.preflight import BuildPlan, check_build, remove_partial_release
 from agloc.build.stages import STAGES, missing_outputs
 from agloc.build.summaries import ReleaseResult, SequenceResult
+from agloc.build.work import WorkRoot
 from agloc.errors import AglocError
 from agloc.io.digest import sha256_file as file_sha256
 from agloc.redact import install_log_redaction, redact
@@ -265,6 +267,29 @@ def sequence_limit(requested: int | None, runner: str, dask_address: str | None,
     return max(1, n_sequences) if runner == "dask" and dask_address else 1
 
 
+def results_storage(work_root: str | Path) -> Path | None:
+    """Where a sequence's stage results persist: ``WORK/prefect-results`` (:class:`agloc.build.work.WorkRoot`),
+    beside the work files they point to, unless the operator chose a place (``PREFECT_LOCAL_STORAGE_PATH``,
+    as ``agloc build`` and the worker image set it, or a default storage block); None then.
+
+    Why: a deployment run's flow-run process would otherwise keep them in its own Prefect home, so a
+    fresh worker, another host or a Dask worker elsewhere would find the work files but none of the
+    cached results, and redo every stage of an unchanged sequence (an incremental release included)."""
+    from prefect.settings import get_current_settings
+
+    if os.environ.get("PREFECT_LOCAL_STORAGE_PATH") or get_current_settings().results.default_storage_block:
+        return None
+    return WorkRoot(Path(work_root).resolve()).prefect_results  # Prefect makes a local file system of a Path
+
+
+def _sequence_flow(runner: SequenceRunner, work_root: str) -> Any:
+    """``build_sequence`` on the runner's task runner, its results in :func:`results_storage`."""
+    seq_flow = build_sequence.with_options(task_runner=task_runner(runner.kind, workers=runner.workers,
+                                                                   dask_address=runner.dask_address))
+    storage = results_storage(work_root)
+    return seq_flow if storage is None else seq_flow.with_options(result_storage=storage)
+
+
 @task(name="sequence", task_run_name="sequence {job.city}/{job.sequence}", cache_policy=NO_CACHE,
       persist_result=False)
 @quiet_when_stopped
@@ -273,8 +298,7 @@ def build_sequence_task(job: SequenceJob, runner: SequenceRunner) -> SequenceRes
     several run at once; never cached itself (the subflow's stages are)."""
     from prefect.context import TaskRunContext
 
-    seq_flow = build_sequence.with_options(task_runner=task_runner(runner.kind, workers=runner.workers,
-                                                                   dask_address=runner.dask_address))
+    seq_flow = _sequence_flow(runner, job.work_root)
     # Without this task's run context: Prefect's run logger and artifacts take a task run's context
     # before a flow run's, so the subflow's own log lines and artifacts (the sequence report, the
     # registration table) would belong to this task of the release run, not to the sequence's run.
@@ -295,9 +319,8 @@ def _run_sequences(jobs: list[SequenceJob], limit: int, runner: SequenceRunner) 
     Crashed) itself. Run from tasks, a stop lands here instead, and the subflows it leaves behind
     are ended by :func:`_end_running_sequences`."""
     if limit == 1:
-        seq_flow = build_sequence.with_options(task_runner=task_runner(runner.kind, workers=runner.workers,
-                                                                       dask_address=runner.dask_address))
-        return [seq_flow(j.city_file, j.sequence, j.work_root, j.release_dir, j.truth_dir) for j in jobs]
+        return [_sequence_flow(runner, j.work_root)(j.city_file, j.sequence, j.work_root, j.release_dir, j.truth_dir)
+                for j in jobs]
     try:
         return _run_sequence_tasks(jobs, limit, runner)
     except BaseException as exc:

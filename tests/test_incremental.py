@@ -186,3 +186,17 @@ def test_the_code_key_is_the_source_a_stage_can_run(tmp_path: Path) -> None:
         assert code_digest(src, agloc.__version__) != before, used_file
         (src / used_file).write_text(text)
     assert code_digest(src, agloc.__version__) == before
+
+
+def test_stage_results_persist_under_the_work_root_unless_the_operator_chose(tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """A deployment run's flow-run process keeps the sequence's stage results beside its work files
+    (``WORK/prefect-results``); a place the operator set (``PREFECT_LOCAL_STORAGE_PATH``, as ``agloc build``
+    and the worker image do) is left alone."""
+    from flows.build import results_storage
+
+    monkeypatch.delenv("PREFECT_LOCAL_STORAGE_PATH", raising=False)
+    storage = results_storage(tmp_path / "work")
+    assert storage == (tmp_path / "work" / "prefect-results").resolve()
+    monkeypatch.setenv("PREFECT_LOCAL_STORAGE_PATH", str(tmp_path / "mine"))
+    assert results_storage(tmp_path / "work") is None

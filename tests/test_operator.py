@@ -218,6 +218,10 @@ def test_synthetic_deployment_runs_through_the_worker(stack: dict[str, Any], ope
     assert "MANIFEST.sha256 sha256" in summary and "synthetic" in summary
     release = data / "releases-first" / "agloc-0.1.0"
     assert verify_release(release).ok
+    # the stage results persist beside the work files (a fresh worker or another host finds them), not in
+    # the flow-run process's Prefect home
+    results = data / "work-first" / "prefect-results"
+    assert results.is_dir() and len(list(results.iterdir())) > 10, "no stage results under the work root"
     import hashlib
 
     assert hashlib.sha256((release / "MANIFEST.sha256").read_bytes()).hexdigest() in summary
