@@ -52,7 +52,7 @@ that hands them their arguments, the context. :func:`stage_code_modules` follows
 _MODULE_NAME = re.compile(r"\bagloc(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
 
 
-def _agloc_modules(root: Path) -> dict[str, Path]:
+def agloc_modules(root: Path) -> dict[str, Path]:
     """Every module of the agloc package under ``root`` (its folder), by dotted name."""
     out = {}
     for f in sorted(root.rglob("*.py")):
@@ -61,10 +61,12 @@ def _agloc_modules(root: Path) -> dict[str, Path]:
     return out
 
 
-def _uses(mod: str, path: Path, mods: dict[str, Path]) -> set[str]:
-    """The agloc modules ``mod`` can run: every import statement (module level, inside a function,
-    under ``TYPE_CHECKING``), and every string but a docstring naming an agloc module (a worker
-    started as ``python -m agloc.frontend.keyframe_worker``)."""
+def agloc_imports(mod: str, path: Path, mods: dict[str, Path], *, strings: bool = True) -> set[str]:
+    """The agloc modules ``mod`` (at ``path``; ``mods`` from :func:`agloc_modules`) can run: every import
+    statement (module level, inside a function, under ``TYPE_CHECKING``; ``from agloc.x import y``
+    counts as ``agloc.x.y`` where that is a module), and with ``strings`` every string but a docstring
+    naming an agloc module (a worker started as ``python -m agloc.frontend.keyframe_worker``).
+    The code key follows it; ``tests/test_imports.py`` walks the same graph, without strings, for cycles."""
 
     def owner(name: str) -> str | None:
         while name and name not in mods:
@@ -87,8 +89,8 @@ def _uses(mod: str, path: Path, mods: dict[str, Path]) -> set[str]:
                 base = ".".join([*up, *([node.module] if node.module else [])])
             if base.split(".")[0] == "agloc":
                 found.update(f"{base}.{a.name}" if f"{base}.{a.name}" in mods else owner(base) for a in node.names)
-        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and "agloc." in node.value \
-                and id(node) not in docstrings:
+        elif strings and isinstance(node, ast.Constant) and isinstance(node.value, str) \
+                and "agloc." in node.value and id(node) not in docstrings:
             found.update(owner(m) for m in _MODULE_NAME.findall(node.value))
     return {m for m in found if m is not None}
 
@@ -99,7 +101,7 @@ def stage_code_modules(root: Path | None = None) -> list[str]:
     stage reaches: the command line, the reader, the benchmarks' scoring, the scheduling model."""
     import agloc
 
-    mods = _agloc_modules(root or Path(agloc.__file__).parent)
+    mods = agloc_modules(root or Path(agloc.__file__).parent)
     seen: set[str] = set()
     todo = [m for m in STAGE_CODE_ROOTS if m in mods]
     while todo:
@@ -109,7 +111,7 @@ def stage_code_modules(root: Path | None = None) -> list[str]:
         seen.add(mod)
         parts = mod.split(".")
         todo += [p for p in (".".join(parts[:k]) for k in range(1, len(parts))) if p in mods]
-        todo += sorted(_uses(mod, mods[mod], mods) - seen)
+        todo += sorted(agloc_imports(mod, mods[mod], mods) - seen)
     return sorted(seen)
 
 
@@ -133,7 +135,7 @@ def library_digest() -> str:
 
 def code_digest(root: Path, version: str) -> str:
     """:func:`library_digest` of the agloc source tree at ``root`` (agloc's folder) and ``version``."""
-    mods = _agloc_modules(root)
+    mods = agloc_modules(root)
     h = hashlib.sha256(version.encode())
     for mod in stage_code_modules(root):
         f = mods[mod]

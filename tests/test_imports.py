@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -12,50 +11,19 @@ KNOWN_CYCLES: list[set[str]] = []
 entry whose cycle is gone fails the test too, so this list only shrinks."""
 
 
-def _modules() -> dict[str, Path]:
-    out = {}
-    for f in sorted((ROOT / "agloc").rglob("*.py")):
-        parts = list(f.relative_to(ROOT).with_suffix("").parts)
-        if parts[-1] == "__init__":
-            parts = parts[:-1]
-        out[".".join(parts)] = f
-    return out
-
-
 def import_graph() -> dict[str, set[str]]:
     """Module -> the agloc modules it imports, at module level, inside a function or for annotations
-    only (``if TYPE_CHECKING:``: the two modules are still read, and moved, together). ``from agloc
-    import x`` counts as importing ``agloc.x`` where that is a module. A module importing a
-    submodule also runs its package's ``__init__``; that edge is left out (it would close a cycle
-    through every package that imports anything)."""
-    mods = _modules()
+    only (``if TYPE_CHECKING:``: the two modules are still read, and moved, together), as the stages'
+    code key follows them (:func:`tasks.caching.agloc_imports`, without module names in strings). A
+    module importing a submodule also runs its package's ``__init__``; that edge is left out (it would
+    close a cycle through every package that imports anything)."""
+    from tasks.caching import agloc_imports, agloc_modules
 
-    def owner(name: str) -> str | None:
-        while name and name not in mods:
-            name = name.rpartition(".")[0]
-        return name or None
-
+    mods = agloc_modules(ROOT / "agloc")
     graph: dict[str, set[str]] = {}
     for mod, path in mods.items():
-        tree = ast.parse(path.read_text(), str(path))
         package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
-        out: set[str | None] = set()
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                out.update(owner(a.name) for a in node.names if a.name.split(".")[0] == "agloc")
-            elif isinstance(node, ast.ImportFrom):
-                base = node.module or ""
-                if node.level:
-                    up = package.split(".")[: len(package.split(".")) - node.level + 1]
-                    base = ".".join([*up, *([node.module] if node.module else [])])
-                if base.split(".")[0] != "agloc":
-                    continue
-                for a in node.names:
-                    full = f"{base}.{a.name}"
-                    out.add(full if full in mods else owner(base))
-        out.discard(None)
-        out.discard(mod)
-        graph[mod] = {m for m in out if m is not None and m != package}
+        graph[mod] = agloc_imports(mod, path, mods, strings=False) - {mod, package}
     return graph
 
 
