@@ -132,3 +132,23 @@ def test_errors(odom: OdometryResult, tmp_path: Path) -> None:
         build_submaps(missing, SubmapParams(), tmp_path)
     with pytest.raises(ValueError, match="overlap_m must be smaller"):
         SubmapParams(length_m=10.0, overlap_m=10.0)
+
+
+def test_a_footprint_is_one_polygon_where_geos_buffers_the_track_into_pieces() -> None:
+    """The last four track points of a submap of a 1 km synthetic drive (seed 10): two of them 2 mm apart,
+    and GEOS buffers the line into a MultiPolygon (the footprint failed with "'MultiPolygon' object is not
+    iterable"). The footprint is the buffer's real part."""
+    from shapely.geometry import LineString
+
+    from agloc.frontend.submaps import _footprint
+
+    track = np.array([[403.17164, -214.158941], [404.172191, -214.152201],
+                      [404.486799, -214.151071], [404.489094, -214.150774]])
+    assert LineString(track).buffer(40.0).geom_type == "MultiPolygon"  # the GEOS artefact, still there
+    rng = np.random.default_rng(3)
+    points = track[0] + rng.uniform(-30, 30, size=(500, 2))
+    zone_m2 = max(g.area for g in LineString(track).buffer(40.0).geoms)
+    for pts in (points, points[:2]):  # the hull clipped to the zone, and the zone itself (< 3 points)
+        fp = _footprint(pts, track, 40.0)
+        assert fp.geom_type == "Polygon" and fp.is_valid and 0 < fp.area <= zone_m2 + 1e-6
+    assert _footprint(points[:2], track, 40.0).area == pytest.approx(zone_m2)

@@ -23,6 +23,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from shapely.geometry import LineString, MultiPoint, Point, Polygon
@@ -120,10 +121,20 @@ def _file_digest(path: Path, cache: dict[Path, bytes]) -> bytes:
     return cache[path]
 
 
+def _largest_polygon(geom: Any) -> Polygon:
+    """The polygon of a buffer that GEOS returned in pieces: a track whose last points are millimetres
+    apart buffered to 8959 m² plus a 0.12 m² sliver (a 1 km synthetic drive, seed 10), a MultiPolygon
+    the footprint could not be made of. The sliver is an artefact of the buffer, not area of the track."""
+    if isinstance(geom, Polygon):
+        return geom
+    parts = [g for g in getattr(geom, "geoms", ()) if isinstance(g, Polygon) and not g.is_empty]
+    return max(parts, key=lambda g: g.area) if parts else Polygon()
+
+
 def _footprint(points_map_xy: np.ndarray, track_xy: np.ndarray, radius: float) -> Polygon:
     """Convex hull of the points clipped to the track buffered by ``radius``."""
     track = Point(track_xy[0]) if len(track_xy) == 1 else LineString(track_xy)
-    zone = track.buffer(radius)
+    zone = _largest_polygon(track.buffer(radius))
     if len(points_map_xy) < 3:
         return Polygon(zone)
     step = max(1, len(points_map_xy) // 20000)
