@@ -2,9 +2,17 @@
 peak memory, the per-stage breakdown and the accuracy against the truth.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--length-m 1000] [--out /tmp/agloc-bench] [--keep-city]
+    .venv/bin/python benchmarks/bench_pipeline.py --city /tmp/agloc-bench-scaling/cities/scale-ref-1km-seed10
+
+``--city`` builds a city written before (``agloc synth``'s folder, its ``truth/`` beside ``city.yaml``)
+without simulating. ``--keep-cache`` keeps the work root's city-level cache (``WORK/cache``: the
+fetched tiles, the ALS feature cells) from the previous run, so the build is a rebuild of the same
+tiles; without it every run starts from an empty work root.
 
 Targets (issues 3 and 8): simulation of 1 km <= 3 min, <= 4 GiB; build after simulation <= 2 min,
-<= 4 GiB; a 2 km build <= 2.2x the 1 km one (run twice with --length-m 1000 and 2000).
+<= 4 GiB; a 2 km build <= 2.2x the 1 km one (run twice with --length-m 1000 and 2000). Issue 30: the
+build >= 3x real time on 2 cores; the last line prints ``real-time factor = drive s / build s``, the
+drive being the span of the bag's LiDAR messages.
 """
 
 from __future__ import annotations
@@ -42,16 +50,28 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/agloc-bench"))
     ap.add_argument("--keep-city", action="store_true", help="reuse a city simulated before in --out")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--city", type=Path, default=None,
+                    help="build this city folder (city.yaml and truth/ inside) instead of simulating one")
+    ap.add_argument("--keep-cache", action="store_true",
+                    help="keep WORK/cache (tiles, ALS feature cells) of the previous run in --out")
     args = ap.parse_args()
 
-    city = args.out / f"city-{int(args.length_m)}m-seed{args.seed}"
-    if not (args.keep_city and (city / "city.yaml").is_file()):
+    city = args.city if args.city is not None else args.out / f"city-{int(args.length_m)}m-seed{args.seed}"
+    if args.city is not None:
+        if not (city / "city.yaml").is_file() or not (city / "truth").is_dir():
+            raise SystemExit(f"{city}: no city.yaml and truth/ there (agloc synth --out writes both)")
+    elif not (args.keep_city and (city / "city.yaml").is_file()):
         shutil.rmtree(city, ignore_errors=True)
         sim_s, sim_gib = _run([*AGLOC, "synth", "--out", str(city), "--length-m", str(args.length_m),
                                "--seed", str(args.seed)])
         print(f"simulation: {sim_s:.1f} s, peak {sim_gib:.2f} GiB (process tree)")
     work, rel = args.out / "work", args.out / "releases"
-    shutil.rmtree(work, ignore_errors=True)
+    if args.keep_cache:  # everything but the city-level cache
+        for d in work.iterdir() if work.is_dir() else []:
+            if d.name != "cache":
+                shutil.rmtree(d) if d.is_dir() else d.unlink()
+    else:
+        shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(rel, ignore_errors=True)
     build_s, build_gib = _run([*AGLOC, "build", str(city / "city.yaml"), "--out", str(rel), "--work", str(work),
                                "--version", "0.1.0", "--truth", str(city / "truth"), "--workers",
@@ -77,6 +97,19 @@ def main() -> None:
     print(f"image poses: position mean {p['mean']:.4f} m, max {p['max']:.4f} m; rotation mean "
           f"{r['mean']:.4f} deg, max {r['max']:.4f} deg; checkpoints avg {c.get('avg', float('nan')):.4f} m, "
           f"max {c.get('max', float('nan')):.4f} m over {acc['n_poses']} poses")
+    drive_s = lidar_span_s(city / "city.yaml")
+    print(f"real-time factor = drive s / build s = {drive_s:.1f} / {build_s:.1f} = {drive_s / build_s:.2f}")
+
+
+def lidar_span_s(city_file: Path) -> float:
+    """Seconds between the first and the last LiDAR message of the city's first sequence's bag (record
+    times, from the bag's index: nothing decoded): the drive the build's speed is compared with."""
+    from agloc.config import load_city
+    from agloc.io.rosbag import bag_summary
+
+    city = load_city(city_file)
+    topic = bag_summary(city.resolve(city.sequences[0].bag)).topics[city.sensors.lidar.topic]
+    return float(topic["last_stamp"]) - float(topic["first_stamp"])
 
 
 def floors(city_file: Path, work: Path, release_seq: Path) -> dict[str, float]:
