@@ -416,6 +416,23 @@ class GraphParams(_Model):
                                               description="LM linear solver (chosen by benchmarks/bench_graph.py)")
     ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
     compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
+    variance_components: Literal["off", "inflate", "scale"] = Field(
+        "inflate", description="a-posteriori variance components per factor group (IMU, odometry, aerial; loops "
+        "and GNSS where their kernel is none): each group's covariances times v'Pv / r from the sequence's own "
+        "solved graph (Förstner; r its share of the redundancy), iterated and re-solved "
+        "(agloc.graph.factor_graph.VarianceComponents). inflate: a factor below 1 is held at 1 (a group may be "
+        "less sure than its model, never surer); scale: both ways; off: the noise model as configured. Chosen on "
+        "the calibration drives of benchmarks/bench_accuracy.py (docs/accuracy.md): the residuals read the "
+        "vehicles' ALS priors at 0.02-0.2 and their odometry at 0.2-0.9 of a model that their true errors fit, so "
+        "scale released half of their positions outside 2 sigma; inflate widens only the vibrating MEMS drives' "
+        "odometry (x 1.3-1.7)")
+    variance_component_iterations: int = Field(10, ge=1, le=50, description="variance components: at most this "
+                                               "many estimate-and-re-solve passes (they stop earlier, when every "
+                                               "factor agrees with its estimate to 2 %)")
+    variance_component_poses: Literal["model", "reweighted"] = Field(
+        "model", description="variance components: the released poses are the solution under the noise model as "
+        "configured (model; only their covariances carry the factors) or the solution re-weighted by the factors "
+        "(reweighted)")
     quality_position_m: float = Field(0.10, gt=0, description="accuracy bar: an image whose position error may "
                                       "exceed this (twice its sigma does) is flagged in the release (agloc.graph.quality), m")
     quality_rotation_deg: float = Field(0.15, gt=0, description="the same bar for rotation, degrees")

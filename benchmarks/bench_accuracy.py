@@ -33,9 +33,12 @@ time it took, and how the true error of the images ``quality.txt`` flags compare
 ``--calibration`` does the same on the calibration set (``CALIBRATION``: seeds 1-3, the rows' usual motion),
 the only rows any weight or noise model may be chosen on. ``--regraph`` re-solves the graph and packages again
 from the work folders a previous run left in ``--out`` (no simulation, no odometry or registration): a change to
-the graph's noise model scored in seconds a row.
+the graph's noise model scored in seconds a row. ``--graph KEY=VALUE`` (repeatable) sets a ``processing.graph``
+field over the city files' for those runs (``--graph variance_components=inflate``): before and after on the same
+builds without editing a city file.
 
     .venv/bin/python benchmarks/bench_accuracy.py --holdout [--out /tmp/agloc-bench-holdout] [--regraph]
+        [--graph KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -118,13 +121,26 @@ def error_metrics(stamps: np.ndarray, pe: np.ndarray, re: np.ndarray, sig_p: np.
     }
 
 
-def build_row(city: Path, out: Path) -> tuple[dict[str, Any], float, Path, Path]:
+def with_graph(ctx: Any, graph: dict[str, str] | None) -> Any:
+    """``ctx`` (a SequenceContext) whose city configuration has these ``processing.graph`` fields set (values
+    as written on the command line, validated by the config model)."""
+    if not graph:
+        return ctx
+    from agloc.config import GraphParams
+
+    city = ctx.city
+    g = GraphParams.model_validate({**city.processing.graph.model_dump(), **graph})
+    ctx.__dict__["city"] = city.model_copy(update={"processing": city.processing.model_copy(update={"graph": g})})
+    return ctx
+
+
+def build_row(city: Path, out: Path, graph: dict[str, str] | None = None) -> tuple[dict[str, Any], float, Path, Path]:
     from agloc.build.pipeline import SequenceContext, run_sequence
 
     work, rel = out / "work" / city.name, out / "releases" / city.name
     shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(rel, ignore_errors=True)
-    ctx = SequenceContext(city / "city.yaml", "seq01", work)
+    ctx = with_graph(SequenceContext(city / "city.yaml", "seq01", work), graph)
     t0 = time.perf_counter()
     run_sequence(ctx, rel)
     build_s = time.perf_counter() - t0
@@ -246,13 +262,14 @@ def simulate_set_row(out: Path, row: dict[str, Any], keep: bool) -> Path:
     return city
 
 
-def regraph_row(city: Path, out: Path) -> tuple[float, Path]:
+def regraph_row(city: Path, out: Path, graph: dict[str, str] | None = None) -> tuple[float, Path]:
     """Solve the graph of a built row again from its work folder and package it again (the stages after the
-    registrations and loops): the row as the current graph code and city file release it; (seconds, sequence)."""
+    registrations and loops): the row as the current graph code and city file (and ``graph``'s fields, as
+    :func:`with_graph`) release it; (seconds, sequence)."""
     from agloc.build import steps as pl
 
     work, rel = out / "work" / city.name, out / "releases" / city.name
-    ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
+    ctx = with_graph(pl.SequenceContext(city / "city.yaml", "seq01", work), graph)
     t0 = time.perf_counter()
     shutil.rmtree(rel, ignore_errors=True)
     pl.stage_graph(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
@@ -270,7 +287,8 @@ def pooled_stats(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
             "cov_rot": float(np.mean(re <= 2 * sr)), "z_rot": float(np.sqrt(np.mean((re / sr) ** 2)))}
 
 
-def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, label: str) -> dict[str, Any]:
+def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, label: str,
+            graph: dict[str, str] | None = None) -> dict[str, Any]:
     """Simulate (or reuse), build (or re-solve the graph of) and score every drive of a set; print its per-row
     and pooled tables and the time it took."""
     t_start = time.perf_counter()
@@ -279,10 +297,10 @@ def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, la
         print(f"{row['name']}:", flush=True)
         if regraph:
             city = out / row["name"]
-            build_s, seq = regraph_row(city, out)
+            build_s, seq = regraph_row(city, out, graph)
         else:
             city = simulate_set_row(out, row, keep)
-            _, build_s, _, seq = build_row(city, out)
+            _, build_s, _, seq = build_row(city, out, graph)
         stamps, pe, re, sp, sr, flags = release_errors(seq, city / "truth")
         m = {**error_metrics(stamps, pe, re, sp, sr), **pooled_stats([(pe, re, sp, sr)])}
         results.append({**row, "build_s": build_s, "metrics": m,
@@ -301,7 +319,8 @@ def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, la
         return [tuple(r["errors"][k] for k in ("pe", "re", "sp", "sr")) for r in sel]
 
     print()
-    print(f"{label}: {len(results)} drives, {'re-solved' if regraph else 'simulated and built'} in {took:.0f} s")
+    print(f"{label}: {len(results)} drives, {'re-solved' if regraph else 'simulated and built'} in {took:.0f} s"
+          + (f", processing.graph {graph}" if graph else ""))
     head = ("| {} | images | position mean / max (m) | within 2σ | RMS err/σ | rotation mean / max (deg) | "
             "within 2σ | RMS err/σ |")
     print(head.format("drive"))
@@ -361,12 +380,23 @@ def main() -> None:
     ap.add_argument("--calibration", action="store_true", help="the same for the calibration set (CALIBRATION)")
     ap.add_argument("--regraph", action="store_true", help="with --holdout / --calibration: re-solve the graph of "
                     "the drives built before in --out and package them again (no simulation or rebuild)")
+    ap.add_argument("--graph", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --holdout / --calibration: set this processing.graph field over the city files' "
+                    "(repeatable), e.g. variance_components=inflate")
     args = ap.parse_args()
+    graph = dict(kv.split("=", 1) for kv in args.graph)
+    if graph.get("variance_components", "off") != "off":  # each drive's variance factors, as the graph logs them
+        import logging
+
+        handler = logging.StreamHandler(sys.stdout)
+        handler.addFilter(lambda r: r.getMessage().startswith("graph: variance factors"))
+        logging.getLogger("agloc.graph.factor_graph").addHandler(handler)
+        logging.getLogger("agloc.graph.factor_graph").setLevel(logging.INFO)
 
     if args.holdout or args.calibration:
         which = "holdout" if args.holdout else "calibration"
         out = args.out if args.out != ap.get_default("out") else Path(f"/tmp/agloc-bench-{which}")
-        res = run_set(HOLDOUT if args.holdout else CALIBRATION, out, args.keep_city, args.regraph, which)
+        res = run_set(HOLDOUT if args.holdout else CALIBRATION, out, args.keep_city, args.regraph, which, graph)
         if args.json:
             args.json.write_text(json.dumps(res, indent=2, default=str))
         return

@@ -47,9 +47,11 @@ __all__ = [
     "GraphInputs",
     "GraphResult",
     "RelativePose",
+    "VarianceComponents",
     "ablation",
     "camera_trajectory",
     "gnss_to_enu",
+    "group_redundancy",
     "image_poses_at",
     "imu_poses_at",
     "lidar_poses_at",
@@ -129,7 +131,8 @@ class GraphResult:
     (rad), trans (m)], LiDAR frame, right tangent (NaN if marginals were off). velocities: (K, 3) IMU velocity, m/s, map
     frame (NaN without IMU). biases: (K, 6) [acc m/s^2 (3), gyro rad/s (3)] in the IMU frame.
     iterations, initial_error, final_error (GTSAM's 0.5 * sum of squared whitened errors), time_s
-    (build + solve + marginals), factor_counts: factors per kind.
+    (build + solve + marginals), factor_counts: factors per kind. variance: the a-posteriori variance
+    components (:class:`VarianceComponents`) when ``GraphParams.variance_components`` is on, else None.
     """
 
     trajectory: Trajectory
@@ -144,6 +147,37 @@ class GraphResult:
     factor_counts: dict[str, int]
     timings: dict[str, float] = field(default_factory=dict)
     covariance: np.ndarray | None = None
+    variance: VarianceComponents | None = None
+
+
+VARIANCE_GROUPS = ("imu", "odometry", "loop", "aerial", "gnss")
+"""The factor groups whose variance factor :func:`estimate_variance_components` estimates (the bias prior,
+the IMU-outage velocity priors and the fallback first-pose prior form the group ``prior``, held at 1)."""
+
+MIN_GROUP_REDUNDANCY = 6.0
+"""A group whose redundancy is below this keeps its factor: its estimate would scatter by sqrt(2 / r) (58 % at
+6), and a group that the other groups barely check says little about its own noise."""
+
+
+@dataclass
+class VarianceComponents:
+    """A-posteriori variance components of a solved graph, per factor group (:data:`VARIANCE_GROUPS`).
+
+    factors: the variance factor applied to each group (its covariances times this; 1 where not
+    estimated). estimates: each group's last estimate ``factor * v'Pv / r`` before clipping (NaN where its
+    redundancy is under :data:`MIN_GROUP_REDUNDANCY`). weighted_residual: ``v'Pv`` of the group at the last
+    estimate (whitened squared residuals, under the factors then applied). redundancy: the group's ``r``
+    (its rows minus its share of the hat matrix' trace). rows: the group's residual rows. iterations: solves
+    after the first. converged: the last estimate changed every applied factor by less than the tolerance.
+    """
+
+    factors: dict[str, float]
+    estimates: dict[str, float]
+    weighted_residual: dict[str, float]
+    redundancy: dict[str, float]
+    rows: dict[str, int]
+    iterations: int
+    converged: bool
 
 
 def gnss_to_enu(gnss: GnssData, frame: EnuFrame, *, default_sigma_m: float = 3.0) -> GnssPositions:
@@ -697,6 +731,10 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
     values = gtsam.Values()
     counts = {"imu": 0, "gnss": 0, "odometry": 0, "loop": 0, "aerial": 0, "prior": 0}
     touched = np.zeros(K, dtype=bool)
+    groups: list[str] = []  # the variance-component group of every factor, in the graph's order
+
+    def tag(group: str) -> None:
+        groups.extend([group] * (graph.size() - len(groups)))
 
     T_init_body = T_init @ T_lidar_imu
     for k in range(K):
@@ -714,6 +752,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
         graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(),
                                                 gtsam.noiseModel.Diagonal.Sigmas(bias_sigmas)))
         counts["prior"] += 1
+        tag("prior")
         pp = _imu_preintegration_params(inputs.imu_params, params)
         acc_mid = _midpoints(np.asarray(imu.acc, dtype=np.float64))
         gyro_mid = _midpoints(np.asarray(imu.gyro, dtype=np.float64))
@@ -730,12 +769,14 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
                 for kk in (k, k + 1):
                     graph.add(gtsam.PriorFactorVector(V(kk), vel0[kk], weak_v))
                 counts["prior"] += 2
+                tag("prior")
                 continue
             pim = gtsam.PreintegratedCombinedMeasurements(pp, gtsam.imuBias.ConstantBias())
             for i, dt in pieces:
                 pim.integrateMeasurement(acc_mid[i], gyro_mid[i], dt)
             graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
             counts["imu"] += 1
+            tag("imu")
             touched[k] = touched[k + 1] = True
 
     # the odometry's information comes from the GICP Hessian at a fixed scale; the platform sets how
@@ -758,6 +799,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
             graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_b), model))
             counts["odometry"] += 1
             touched[i] = touched[j] = True
+    tag("odometry")
 
     if params.use_loops:
         for e in inputs.loops:
@@ -767,6 +809,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
             model = _robust(params.loop_robust_kernel, params.loop_robust_k, base)
             graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_b), model))
             counts["loop"] += 1
+    tag("loop")
 
     if params.use_aerial and params.aerial_noise == "correlated" and inputs.aerial:
         _add_correlated_aerial(graph, values, inputs.aerial, T_lidar_imu, to_body_info, params, counts, touched)
@@ -779,6 +822,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
             graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_b), model))
             counts["aerial"] += 1
             touched[k] = True
+    tag("aerial")
 
     if params.use_gnss and inputs.gnss is not None and len(inputs.gnss):
         g = inputs.gnss
@@ -805,6 +849,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
             graph.add(gtsam.GPSFactorArm(X(k), meas, lever, model))
             counts["gnss"] += 1
             touched[k] = True
+    tag("gnss")
 
     if counts["gnss"] == 0 and counts["aerial"] == 0:
         # no absolute information: hold the first pose where the initial trajectory puts it
@@ -812,11 +857,12 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
                                          gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
         counts["prior"] += 1
         touched[0] = True
+    tag("prior")
     if not touched.all():
         missing = np.flatnonzero(~touched)
         raise GraphError(f"{len(missing)} keyframe(s) have no factor (first: {missing[:5].tolist()}); "
                          "enable odometry or IMU, or give those keyframes measurements")
-    meta = {"use_imu": use_imu, "T_imu_lidar": T_imu_lidar, "K": K, "stamps": stamps}
+    meta = {"use_imu": use_imu, "T_imu_lidar": T_imu_lidar, "K": K, "stamps": stamps, "groups": groups}
     return graph, values, counts, meta
 
 
@@ -852,6 +898,166 @@ def radial_sigma(cov: np.ndarray) -> np.ndarray:
     r[pos] = 0.5 * np.sqrt(c * chi2.ppf(RADIAL_SHARE, nu))
     out[ok] = r
     return out
+
+
+def group_redundancy(graph: Any, solution: Any, groups: Sequence[str],
+                     only: Sequence[str] | None = None) -> tuple[dict[str, float], dict[str, float], dict[str, int]]:
+    """Per factor group: ``v'Pv`` (the sum of its whitened squared residuals at ``solution``), its redundancy
+    ``r`` and its residual rows, from the graph linearised at the solution.
+
+    graph: gtsam NonlinearFactorGraph; groups: (graph.size(),) the group of every factor; only: the groups to
+    compute (default all). With ``A_f`` a factor's whitened Jacobian (robust factors: the kernel's weight
+    at the solution baked in, as in the solver's last step) and ``Sigma_f`` the joint posterior covariance of
+    its variables, the factor's redundancy is ``m_f - trace(A_f Sigma_f A_f')``: its diagonal share of
+    ``I - A (A'A)^-1 A'``, the redundancy matrix. Summed over a group it is the exact ``r_g`` of Förstner's
+    estimator ``sigma_g^2 = v_g' P_g v_g / r_g`` (unbiased when the other groups' weights are right), not an
+    approximation: the joint marginals of each factor's keys cost about as much as the solve itself.
+    """
+    import gtsam
+
+    want = set(groups if only is None else only)
+    lin = graph.linearize(solution)
+    try:
+        marginals = gtsam.Marginals(graph, solution)
+    except RuntimeError as exc:
+        raise GraphError(f"variance components: the joint covariances could not be computed ({exc}); "
+                         "set processing.graph.variance_components: off for this sequence") from None
+    omega: dict[str, float] = {}
+    red: dict[str, float] = {}
+    rows: dict[str, int] = {}
+    for i, g in enumerate(groups):
+        if g not in want:
+            continue
+        f = lin.at(i)
+        if f is None:
+            continue
+        A, b = f.jacobian()
+        keys = list(f.keys())
+        jm = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+        S = np.block([[jm.at(ki, kj) for kj in keys] for ki in keys])
+        omega[g] = omega.get(g, 0.0) + float(b @ b)
+        red[g] = red.get(g, 0.0) + float(A.shape[0] - np.sum((A @ S) * A))
+        rows[g] = rows.get(g, 0) + int(A.shape[0])
+    return omega, red, rows
+
+
+def _scaled_graph(graph: Any, groups: Sequence[str], factors: dict[str, float]) -> Any:
+    """The graph with every factor of group g carrying its noise covariance times ``factors[g]`` (a robust
+    factor's base noise; its kernel width stays in sigmas)."""
+    import gtsam
+
+    out = gtsam.NonlinearFactorGraph()
+    for i, g in enumerate(groups):
+        f = graph.at(i)
+        s = float(factors.get(g, 1.0))
+        if s == 1.0:
+            out.add(f)
+            continue
+        old: Any = f.noiseModel()
+        if isinstance(old, gtsam.noiseModel.Robust):
+            base: Any = old.noise()
+            new: Any = gtsam.noiseModel.Robust.Create(old.robust(),
+                                                      gtsam.noiseModel.Gaussian.Covariance(base.covariance() * s))
+        else:
+            new = gtsam.noiseModel.Gaussian.Covariance(old.covariance() * s)
+        out.add(f.cloneWithNewNoiseModel(new))
+    return out
+
+
+def _estimated_groups(params: GraphParams) -> tuple[str, ...]:
+    """The groups whose factor is estimated: the IMU, odometry and aerial groups, and loops and GNSS when
+    they are not under a robust kernel (a kernel's down-weighted residuals are not chi-square: the
+    Cauchy at 1 sigma leaves an honest 3-D fix about 0.6 of its rows, so such a group would read as too
+    pessimistic; its kernel already answers its misfit)."""
+    out = ["imu", "odometry", "aerial"]
+    if params.loop_robust_kernel == "none":
+        out.append("loop")
+    if params.gnss_robust_kernel == "none":
+        out.append("gnss")
+    return tuple(out)
+
+
+VARIANCE_TOLERANCE = 0.02
+"""Variance components stop when every applied factor agrees with its own estimate to this share (the
+estimate's statistical scatter, sqrt(2 / r), is 5-10 % for a group of a few hundred rows)."""
+
+_ANDERSON_MEMORY = 3
+"""Past passes the variance-component iteration extrapolates from (Anderson acceleration)."""
+
+
+def _variance_component_solve(graph: Any, solution: Any, groups: Sequence[str],
+                              params: GraphParams) -> tuple[Any, Any, VarianceComponents, int]:
+    """Förstner's iterated variance component estimation on a solved graph: (the graph with each group's
+    covariances scaled by its factor, its solution, the components, LM iterations spent).
+
+    Why: the noise model of each factor group was chosen on the calibration drives; a drive whose odometry
+    or registration fits worse than that (body sway and vibration bend its sweeps) shows it in its own
+    residuals, and its released covariances should say so. The factors ``s_g`` are the fixed point of
+    ``s_g = s_g v_g'P_g v_g / r_g`` (each group's residuals as large as its redundancy says, under the
+    factors applied): each pass re-solves with the current factors and estimates again, until every factor
+    agrees with its estimate (:data:`VARIANCE_TOLERANCE`) or after ``variance_component_iterations``
+    passes. The plain iteration crawls where two groups explain the same residuals (a 3-times noisy
+    odometry between priors on every other keyframe: 7.9 / 2.0 after 50 passes where the answer is 9 / 1),
+    so the passes are Anderson-accelerated on the log factors (a least-squares extrapolation from the last
+    :data:`_ANDERSON_MEMORY` passes; 5-8 passes there). ``inflate`` holds every factor at 1 or above (a group
+    may only be less sure than its model), ``scale`` lets it fall below.
+    """
+    import gtsam
+
+    estimable = _estimated_groups(params)
+    present = [g for g in estimable if g in set(groups)]
+    inflate = params.variance_components == "inflate"
+    factors = {g: 1.0 for g in VARIANCE_GROUPS}
+    estimates = {g: float("nan") for g in VARIANCE_GROUPS}
+    current_graph, current = graph, solution
+    lm_iterations, passes, converged = 0, 0, False
+    omega: dict[str, float] = {}
+    red: dict[str, float] = {}
+    rows: dict[str, int] = {}
+    x = np.zeros(len(present))  # log of the applied factors
+    xs: list[np.ndarray] = []
+    fs: list[np.ndarray] = []
+    while True:
+        try:
+            omega, red, rows = group_redundancy(current_graph, current, groups, only=present)
+        except GraphError as exc:
+            # the joint covariances need Cholesky; where only QR survives (_bayes_tree) the factors stay as they are
+            log.warning("graph: variance components stopped after %d re-solves: %s", passes, exc)
+            converged = False
+            break
+        f = np.zeros(len(present))  # log(estimate / applied factor)
+        for n, g in enumerate(present):
+            if red.get(g, 0.0) >= MIN_GROUP_REDUNDANCY and omega.get(g, 0.0) > 0:
+                estimates[g] = factors[g] * omega[g] / red[g]
+                f[n] = np.log(omega[g] / red[g])
+        if inflate:
+            f = np.where((x <= 0.0) & (f < 0.0), 0.0, f)  # held at the model: no pull below it
+        converged = bool(np.all(np.abs(f) < np.log1p(VARIANCE_TOLERANCE)))
+        if converged or passes >= params.variance_component_iterations:
+            break
+        xs, fs = (xs + [x.copy()])[-(_ANDERSON_MEMORY + 1):], (fs + [f])[-(_ANDERSON_MEMORY + 1):]
+        x = x + f
+        if len(xs) > 1:
+            dF = np.diff(np.stack(fs), axis=0).T  # (groups, memory)
+            dG = np.diff(np.stack(xs) + np.stack(fs), axis=0).T
+            gamma = np.linalg.lstsq(dF, f, rcond=None)[0]
+            x = x - dG @ gamma
+        x = np.clip(x, 0.0 if inflate else -np.log(1e4), np.log(1e4))
+        factors = {**factors, **{g: float(np.exp(x[n])) for n, g in enumerate(present)}}
+        current_graph = _scaled_graph(graph, groups, factors)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(current_graph, current, _lm_params(params))
+        try:
+            current = optimizer.optimize()
+        except RuntimeError as exc:
+            raise GraphError(f"pose graph could not be solved with the variance factors {factors}: {exc}") from None
+        lm_iterations += int(optimizer.iterations())
+        passes += 1
+    log.info("graph: variance factors %s (estimates %s, %d re-solves%s)",
+             {g: round(factors[g], 3) for g in present}, {g: round(estimates[g], 3) for g in present}, passes,
+             "" if converged else ", not converged")
+    vc = VarianceComponents(factors=factors, estimates=estimates, weighted_residual=omega, redundancy=red,
+                            rows=rows, iterations=passes, converged=converged)
+    return current_graph, current, vc, lm_iterations
 
 
 def _lm_params(params: GraphParams) -> Any:
@@ -896,8 +1102,9 @@ def optimize(inputs: GraphInputs, params: GraphParams) -> GraphResult:
 
 
 def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, Any, dict[str, Any]]:
-    """:func:`optimize`'s result with the factor graph, its solution (gtsam Values) and the build's
-    meta, for callers that linearise the solved graph again (:func:`posterior_error_draws`)."""
+    """:func:`optimize`'s result with the factor graph (with variance components: each group's noise scaled by its
+    factor, the graph of the released covariances), its solution (gtsam Values) and the build's meta, for
+    callers that linearise the solved graph again (:func:`posterior_error_draws`)."""
     import gtsam
     from gtsam.symbol_shorthand import B, V, X
 
@@ -911,6 +1118,15 @@ def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, 
     except RuntimeError as exc:
         raise GraphError(f"pose graph could not be solved ({len(inputs.stamps)} keyframes, factors "
                          f"{counts}): {exc}") from None
+    iterations = int(optimizer.iterations())
+    variance = None
+    covariance_graph = graph  # the graph whose linearisation at the solution gives the released covariances
+    if params.variance_components != "off":
+        covariance_graph, reweighted, variance, more = _variance_component_solve(graph, result, meta["groups"],
+                                                                                 params)
+        iterations += more
+        if params.variance_component_poses == "reweighted":
+            graph, result = covariance_graph, reweighted
     t2 = time.perf_counter()
     final_error = float(graph.error(result))
     if not np.isfinite(final_error):
@@ -929,7 +1145,7 @@ def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, 
     sig_r = np.full(K, np.nan)
     cov = np.full((K, 6, 6), np.nan)
     if params.compute_marginals:
-        tree = _bayes_tree(graph, result, params)
+        tree = _bayes_tree(covariance_graph, result, params)
         # body tangent -> LiDAR tangent: xi_l = Ad(T_lidar_imu) xi_b
         A = _adjoint(invert_T(T_imu_lidar))
         for k in range(K):
@@ -938,7 +1154,7 @@ def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, 
         sig_p = radial_sigma(cov[:, 3:, 3:])
     t3 = time.perf_counter()
     log.info("graph: %d keyframes, factors %s, error %.3g -> %.3g in %d iterations (%.2f s)",
-             K, counts, initial_error, final_error, optimizer.iterations(), t3 - t0)
+             K, counts, initial_error, final_error, iterations, t3 - t0)
     return GraphResult(
         trajectory=Trajectory(meta["stamps"], poses, "lidar"),
         sigma_position_m=sig_p,
@@ -946,13 +1162,14 @@ def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, 
         covariance=cov,
         velocities=vel,
         biases=bias,
-        iterations=int(optimizer.iterations()),
+        iterations=iterations,
         initial_error=initial_error,
         final_error=final_error,
         time_s=t3 - t0,
         factor_counts=counts,
         timings={"build_s": t1 - t0, "solve_s": t2 - t1, "marginals_s": t3 - t2},
-    ), graph, result, meta
+        variance=variance,
+    ), covariance_graph, result, meta
 
 
 def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int, *,
