@@ -210,3 +210,63 @@ def test_errors(tmp_path: Path) -> None:
     with pytest.raises(AglocError, match="spacing_m"):
         extract_als_features(np.zeros((4, 3)), np.zeros(4, np.uint8), spacing_m=0.0)
     assert len(extract_als_features(np.zeros((0, 3)), np.zeros(0, np.uint8), spacing_m=0.3)) == 0
+
+
+def _corridor_store(folder: Path, pts: np.ndarray, cls: np.ndarray) -> Path:
+    """The city as an ALS corridor cell store (the columns agloc.build.steps.stage_als writes)."""
+    from agloc.als.cells import CellStoreWriter
+    from agloc.als.corridor import ALS_POINT_COLUMNS
+
+    n = len(pts)
+    with CellStoreWriter(folder, 10.0, ALS_POINT_COLUMNS, xy_column="points_enu") as w:
+        w.add({"points_enu": pts, "classification": cls.astype(np.uint8), "intensity": np.zeros(n, np.uint16),
+               "return_number": np.ones(n, np.uint8), "number_of_returns": np.ones(n, np.uint8)})
+    return folder / "index.npz"
+
+
+def _store_bytes(index: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(index.parent.glob("*.bin"))}
+
+
+def test_region_cache_gives_the_uncached_store_byte_for_byte(tmp_path: Path, city) -> None:  # type: ignore[no-untyped-def]
+    """The feature store from the region cache (every region a hit, or some) is the uncached one, and a
+    region is recomputed exactly when its window's points, the parameters or a damaged entry say so."""
+    from agloc.als.corridor import features_job
+
+    _, pts, cls, _ = city
+    params = RegistrationParams(region_size_m=60.0, region_margin_m=30.0).model_dump_json()
+    cache = str(tmp_path / "cache")
+
+    def run(name: str, p: np.ndarray, cache_dir: str | None, params_json: str = params) -> tuple[dict, dict]:
+        als = _corridor_store(tmp_path / name / "points", p, cls)
+        out = tmp_path / name / "features" / "index.npz"
+        counts = features_job(str(als), str(out), SPACING, (2,), (6,), params_json, cache_dir)
+        return _store_bytes(out), counts
+
+    plain, c0 = run("plain", pts, None)
+    assert c0["cached_regions"] == c0["computed_regions"] == 0
+    first, c1 = run("first", pts, cache)
+    regions = c1["computed_regions"]
+    assert c1["cached_regions"] == 0 and regions > 2
+    again, c2 = run("again", pts, cache)
+    assert (c2["cached_regions"], c2["computed_regions"]) == (regions, 0)
+    assert first == plain and again == plain and c2["feature_points"] == c0["feature_points"]
+
+    # one point moved: the regions whose window holds it are computed, the others come from the cache
+    moved = pts.copy()
+    k = int(np.argmin(np.abs(moved[:, 0] - moved[:, 0].min() - 5.0) + np.abs(moved[:, 1] - moved[:, 1].min() - 5.0)))
+    moved[k, 2] += 0.5
+    plain_moved, _ = run("plain-moved", moved, None)
+    cached_moved, c3 = run("cached-moved", moved, cache)
+    assert cached_moved == plain_moved and 1 <= c3["computed_regions"] < regions
+    assert c3["cached_regions"] + c3["computed_regions"] == regions
+
+    # damaged entries are computed again and rewritten (the store stays the same); other parameters miss
+    for e in (tmp_path / "cache").rglob("*.npz"):
+        e.write_bytes(e.read_bytes()[:100])
+    damaged, c4 = run("damaged", pts, cache)
+    assert damaged == plain and c4["computed_regions"] == regions
+    assert run("repaired", pts, cache)[1]["cached_regions"] == regions
+    other = RegistrationParams(region_size_m=60.0, region_margin_m=30.0, feature_k=12).model_dump_json()
+    _, c5 = run("other-params", pts, cache, other)
+    assert c5["cached_regions"] == 0

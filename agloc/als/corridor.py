@@ -25,15 +25,25 @@ ALS_POINT_COLUMNS: dict[str, tuple[str, int]] = {
 """The corridor's ALS columns in its cell store (dtype, width)."""
 
 
+FeaturesJob = tuple[str, str, float, tuple[int, ...], tuple[int, ...], str, str | None]
+""":func:`features_job`'s arguments, in order (a tuple, for a process pool)."""
+
+
 def features_job(als_index: str, features_index: str, spacing_m: float, ground_classes: tuple[int, ...],
-                 building_classes: tuple[int, ...], params_json: str) -> dict[str, int]:
+                 building_classes: tuple[int, ...], params_json: str, cache_dir: str | None = None) -> dict[str, int]:
     """ALS features of the corridor's cell store, region by region (``extract_als_features_streaming``:
-    memory bounded by one region and its margin), into the features' cell store; the feature counts."""
+    memory bounded by one region and its margin), into the features' cell store; the feature counts and
+    the regions found in and added to the region cache at ``cache_dir`` (:mod:`agloc.als.region_cache`;
+    None: no cache). The store is the same byte for byte with or without the cache."""
     from agloc.als.cells import CellStore
     from agloc.als.features import extract_als_features_streaming, feature_store_writer
+    from agloc.als.region_cache import RegionCache
     from agloc.config import RegistrationParams
 
     params = RegistrationParams.model_validate_json(params_json)
+    # the parameters as validated (defaults filled in, one spelling), so equal settings give one key
+    cache = None if cache_dir is None else RegionCache(
+        cache_dir, f"{spacing_m!r}|{sorted(ground_classes)}|{sorted(building_classes)}|{params.model_dump_json()}")
     als = CellStore(als_index)
     c = als.cell_m
     x0, y0, x1, y1 = als.bounds
@@ -48,16 +58,18 @@ def features_job(als_index: str, features_index: str, spacing_m: float, ground_c
     with feature_store_writer(Path(features_index).parent, c, spacing_m) as out:
         for part in extract_als_features_streaming(read_region, bounds, spacing_m=spacing_m,
                                                    ground_classes=ground_classes, building_classes=building_classes,
-                                                   params=params, workers=1):
+                                                   params=params, workers=1, cache=cache):
             out.add(part.columns())
             n = part.counts()
             counts["feature_points"] += len(part)
             counts["facade_points"] += n["facade"]
             counts["roof_points"] += n["roof"]
+    counts["cached_regions"] = cache.hits if cache is not None else 0
+    counts["computed_regions"] = cache.misses if cache is not None else 0
     return counts
 
 
-def features_in_process(job: tuple[str, str, float, tuple[int, ...], tuple[int, ...], str]) -> dict[str, int]:
+def features_in_process(job: FeaturesJob) -> dict[str, int]:
     """:func:`features_job` in a spawned process. The build runs the ALS features while the LiDAR
     odometry runs; Open3D and small_gicp hold the GIL for their whole calls, so in threads of one
     process the two stages would mostly take turns (1 km: 60 s for both in one process). Where no

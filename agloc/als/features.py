@@ -45,6 +45,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from agloc.als.cells import CellStore, CellStoreWriter
+from agloc.als.region_cache import RegionCache
 from agloc.config import RegistrationParams
 from agloc.errors import AglocError, TileError
 from agloc.features import eigen_features
@@ -739,6 +740,7 @@ def extract_als_features_streaming(
     building_classes: tuple[int, ...] | list[int] = (6,),
     params: RegistrationParams | None = None,
     workers: int = 2,
+    cache: RegionCache | None = None,
 ) -> Iterator[AlsFeatures]:
     """Features of a large area, one square region at a time (memory bounded by ``workers`` regions).
 
@@ -753,6 +755,9 @@ def extract_als_features_streaming(
     building_classes: as for :func:`extract_als_features`.
     workers: regions processed at once, in threads (numpy, scipy, Open3D and shapely release the GIL
     for most of the work); results come in the same order as with one worker.
+    cache: where a region's result is looked up by the content of its window, its core and
+    ``cache``'s settings (:mod:`agloc.als.region_cache`), and stored when computed; the results are the
+    same with or without it. The caller's settings string must hold spacing, classes and parameters.
     """
     params = params if params is not None else RegistrationParams()
     x0, y0, x1, y1 = bounds_enu
@@ -774,9 +779,15 @@ def extract_als_features_streaming(
         if len(pts) == 0:
             return None
         pts, cls = _checked(pts, cls, spacing_m)
+        key = cache.key(core, pts, cls) if cache is not None else ""
+        if cache is not None and (hit := cache.get(key)) is not None:
+            return AlsFeatures(hit["points"], hit["normals"], hit["kind"], hit["weight"], spacing_m)
         f = _extract(pts, cls, spacing_m, ground_classes, params, core=core, building_classes=building_classes)
         p = f.points
-        return f.select((p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb))
+        out = f.select((p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb))
+        if cache is not None:
+            cache.put(key, out.columns())
+        return out
 
     if workers == 1:
         for core in cores:

@@ -145,6 +145,7 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     from agloc.als import corridor
     from agloc.als.cells import CellStoreWriter
     from agloc.als.tiles import read_tile
+    from agloc.build.work import WorkRoot
 
     cfg, w = ctx.city, ctx.layout
     t0 = time.perf_counter()
@@ -178,11 +179,15 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
         if n_points == 0:
             raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies within {cfg.als.buffer_m} m "
                              f"of the trajectory of {ctx.sequence}")
-    job = (str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
-           tuple(int(c) for c in cfg.als.ground_classes), tuple(int(c) for c in cfg.als.building_classes),
-           cfg.processing.registration.model_dump_json())
+    # regions cached by content under the work root, shared by every sequence and release (agloc.als.region_cache)
+    job: corridor.FeaturesJob = (
+        str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
+        tuple(int(c) for c in cfg.als.ground_classes), tuple(int(c) for c in cfg.als.building_classes),
+        cfg.processing.registration.model_dump_json(), str(WorkRoot(ctx.work_root).als_region_cache))
     progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = corridor.features_in_process(job) if (os.cpu_count() or 1) >= 2 else corridor.features_job(*job)
+    log.info("ALS features of %s: %d regions from the cache, %d computed", ctx.sequence, counts["cached_regions"],
+             counts["computed_regions"])
     summary = AlsSummary(tiles=len(tiles_fetched), points=int(n_points), feature_points=counts["feature_points"],
                          facade_points=counts["facade_points"], roof_points=counts["roof_points"],
                          time_s=time.perf_counter() - t0)

@@ -7,6 +7,7 @@ A new stage adds its files here, never a path literal of its own.
 Work folder of one build (``work_root``)::
 
     cache/tiles/            downloaded ALS tiles, keyed by URL and checksum (shared by every sequence)
+    cache/als-regions/      ALS features of streaming regions, keyed by content (agloc.als.region_cache)
     logs/                   command-line build logs
     prefect-results/        Prefect's persisted task results (resume)
     <city>/<sequence>/      one sequence: the folders below
@@ -42,6 +43,11 @@ class WorkRoot:
     @property
     def tile_cache(self) -> Path:
         return self.root / "cache" / "tiles"
+
+    @property
+    def als_region_cache(self) -> Path:
+        """ALS feature regions by content key (:mod:`agloc.als.region_cache`), shared by every sequence."""
+        return self.root / "cache" / "als-regions"
 
     @property
     def logs(self) -> Path:
