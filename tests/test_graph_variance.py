@@ -23,10 +23,11 @@ from agloc.graph.factor_graph import (
     optimize,
 )
 
-EVERY = 1
-"""An ALS prior on every keyframe: with sparser priors a 3-times noisy odometry leaves the priors little
-redundancy of their own, and the two groups' factors trade off (priors on every other keyframe: 8.2-9.1 for the
-odometry but 1.0-2.4 for the priors over five draws)."""
+PRIORS = 2
+"""ALS priors on every keyframe (two registrations each): with fewer, a 3-times noisy odometry leaves the priors
+little redundancy of their own and the two groups' factors trade off along a ridge (one prior on every
+keyframe: 9.8 / 0.76 on one draw; on every other one: 8.2-9.1 for the odometry but 1.0-2.4 for the priors over
+five draws), which is the estimator's own scatter there, not a fault of the fixed point."""
 
 SIGMA_ROT, SIGMA_TRANS = 2e-3, 0.01
 """The noise models' 1-sigma of every odometry edge and ALS prior: rad per axis, m per axis."""
@@ -45,8 +46,8 @@ def _noisy(T: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
 
 
 def _chain(K: int, odometry_scale: float, aerial_scale: float, seed: int = 7) -> GraphInputs:
-    """K poses along a winding 1 m-step track; odometry between consecutive ones and an ALS prior on every
-    ``EVERY``-th, their errors ``odometry_scale`` / ``aerial_scale`` times the sigmas their information says."""
+    """K poses along a winding 1 m-step track; odometry between consecutive ones and ``PRIORS`` ALS priors on
+    each, their errors ``odometry_scale`` / ``aerial_scale`` times the sigmas their information says."""
     rng = np.random.default_rng(seed)
     yaw = np.cumsum(rng.normal(0.0, 0.05, K))
     T = np.tile(np.eye(4), (K, 1, 1))
@@ -58,7 +59,7 @@ def _chain(K: int, odometry_scale: float, aerial_scale: float, seed: int = 7) ->
     info = np.diag(np.r_[np.full(3, SIGMA_ROT**-2), np.full(3, SIGMA_TRANS**-2)])
     odometry = [RelativePose(k, k + 1, _noisy(np.linalg.inv(T[k]) @ T[k + 1], rng, odometry_scale), info)
                 for k in range(K - 1)]
-    aerial = [AerialPrior(k, _noisy(T[k], rng, aerial_scale), info) for k in range(0, K, EVERY)]
+    aerial = [AerialPrior(k, _noisy(T[k], rng, aerial_scale), info) for k in range(K) for _ in range(PRIORS)]
     init = np.stack([_noisy(t, rng, 3.0) for t in T])
     return GraphInputs(stamps=np.arange(K) * 0.5, T_map_lidar_init=init, odometry=odometry, loops=[], aerial=aerial,
                        gnss=None, imu=None, imu_params=ImuSensor(topic="/imu"))

@@ -984,6 +984,14 @@ estimate's statistical scatter, sqrt(2 / r), is 5-10 % for a group of a few hund
 _ANDERSON_MEMORY = 3
 """Past passes the variance-component iteration extrapolates from (Anderson acceleration)."""
 
+_MAX_STEP = 3.0
+"""A pass changes no variance factor by more than this ratio: where a group's residuals vanish (the vehicles'
+ALS priors under ``scale``: 0.003-0.02 of the model) the fixed point runs off to 0 and the extrapolation
+with it (10^4 / 10^-4 factors, then an indeterminate system), so the steps are damped."""
+
+VARIANCE_FACTOR_RANGE = (1e-2, 1e2)
+"""Bounds of any variance factor (10 times the model's sigma at most, a tenth at least)."""
+
 
 def _variance_component_solve(graph: Any, solution: Any, groups: Sequence[str],
                               params: GraphParams) -> tuple[Any, Any, VarianceComponents, int]:
@@ -1036,13 +1044,14 @@ def _variance_component_solve(graph: Any, solution: Any, groups: Sequence[str],
         if converged or passes >= params.variance_component_iterations:
             break
         xs, fs = (xs + [x.copy()])[-(_ANDERSON_MEMORY + 1):], (fs + [f])[-(_ANDERSON_MEMORY + 1):]
-        x = x + f
+        step = f.copy()
         if len(xs) > 1:
             dF = np.diff(np.stack(fs), axis=0).T  # (groups, memory)
             dG = np.diff(np.stack(xs) + np.stack(fs), axis=0).T
             gamma = np.linalg.lstsq(dF, f, rcond=None)[0]
-            x = x - dG @ gamma
-        x = np.clip(x, 0.0 if inflate else -np.log(1e4), np.log(1e4))
+            step = step - dG @ gamma
+        lo, hi = np.log(VARIANCE_FACTOR_RANGE)
+        x = np.clip(x + np.clip(step, -np.log(_MAX_STEP), np.log(_MAX_STEP)), 0.0 if inflate else lo, hi)
         factors = {**factors, **{g: float(np.exp(x[n])) for n, g in enumerate(present)}}
         current_graph = _scaled_graph(graph, groups, factors)
         optimizer = gtsam.LevenbergMarquardtOptimizer(current_graph, current, _lm_params(params))
