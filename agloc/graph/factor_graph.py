@@ -17,6 +17,11 @@ Factors (each switchable in ``GraphParams``):
 
 Information matrices are (6, 6) in GTSAM's Pose3 tangent order ``[rot (rad), trans (m)]`` and in the
 local (right) tangent space: a measured pose ``T`` with error ``xi`` means ``T_true = T @ Exp(xi)``.
+
+Variance components (``GraphParams.variance_components``): after the solve, each factor group's a-posteriori
+variance factor ``v'Pv / r`` is estimated from the drive's own residuals (:func:`group_redundancy`,
+:class:`VarianceComponents`), and the released covariances are those of the graph with each group's noise
+times its factor (``inflate``: only factors above 1).
 """
 
 from __future__ import annotations
