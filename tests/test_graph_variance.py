@@ -84,6 +84,10 @@ def test_a_group_three_times_noisier_than_its_model_reads_about_nine() -> None:
     assert np.abs(rew.trajectory.poses[:, :3, 3] - off.trajectory.poses[:, :3, 3]).max() > 1e-4
     # the same covariances either way (the two linearisation points differ by millimetres)
     np.testing.assert_allclose(rew.sigma_position_m, res.sigma_position_m, rtol=0.02)
+    # no marginals to release (the ablation's solves): the model's poses, no estimate spent on them
+    bare = optimize(inputs, GraphParams(variance_components="scale", compute_marginals=False, **PLAIN))
+    assert bare.variance is None
+    np.testing.assert_array_equal(bare.trajectory.poses, off.trajectory.poses)
 
 
 def test_the_noisy_group_can_be_the_aerial_one() -> None:

@@ -1135,7 +1135,9 @@ def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, 
     iterations = int(optimizer.iterations())
     variance = None
     covariance_graph = graph  # the graph whose linearisation at the solution gives the released covariances
-    if params.variance_components != "off":
+    # without marginals the model's poses are all there is to release: the factors would change nothing
+    if params.variance_components != "off" and (params.compute_marginals
+                                                 or params.variance_component_poses == "reweighted"):
         covariance_graph, reweighted, variance, more = _variance_component_solve(graph, result, meta["groups"],
                                                                                  params)
         iterations += more
