@@ -195,13 +195,16 @@ def test_ensure_bucket_creates_once_then_leaves_it(monkeypatch: pytest.MonkeyPat
         host, port = srv.get_host_and_port()
         monkeypatch.setenv("AWS_ENDPOINT_URL_S3", f"http://{host}:{port}")  # as compose sets it
         monkeypatch.setenv("AGLOC_RELEASE_BUCKET", "agloc-releases")
+        # moto's buckets live in the process, not in the server: other tests' buckets may be there already
+        before = {b["Name"] for b in s3_client(f"http://{host}:{port}").list_buckets()["Buckets"]}
+        assert "agloc-releases" not in before
         eb = _ensure_bucket_module()
         assert eb.main([]) == 0
         assert "s3://agloc-releases created" in capsys.readouterr().out
         assert eb.main([]) == 0  # every `docker compose up` runs it again
         assert "already exists" in capsys.readouterr().out
         names = [b["Name"] for b in s3_client(f"http://{host}:{port}").list_buckets()["Buckets"]]
-        assert names == ["agloc-releases"]
+        assert sorted(set(names) - before) == ["agloc-releases"] and len(names) == len(before) + 1
         assert eb.ensure_bucket("other-bucket") is True
         assert eb.ensure_bucket("other-bucket") is False
     finally:
