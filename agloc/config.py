@@ -369,6 +369,16 @@ class GraphParams(_Model):
                                                 "benchmarks/bench_accuracy.py (docs/accuracy.md), the horizontal and height sigmas then "
                                                 "widened from that fit's 5.6 / 1 mm to 10 / 3 mm on the same drives' image "
                                                 "errors (the fit's left their positions at 94 %, urbannav 88 %, within 2 sigma)")
+    aerial_rotation_information_scale: float = Field(0.22, gt=0, le=100, description="the ALS priors' rotation "
+                                                     "block (with its cross terms, as S H S) is multiplied by this on "
+                                                     "top of aerial_own_information_scale (correlated) or "
+                                                     "aerial_information_scale (independent): on the calibration "
+                                                     "drives of benchmarks/bench_accuracy.py a vehicle's 95 priors err "
+                                                     "in rotation 4.5 times the variance their registration's "
+                                                     "information says (maximum likelihood with the shared error; "
+                                                     "tactical 3.6, MEMS 5.4), where their translation fits it; 1 on "
+                                                     "a helmet (sensors.platform, agloc.sensors.profiles."
+                                                     "PLATFORM_PROCESSING) unless set here (docs/accuracy.md)")
     aerial_shared_sigma_horizontal_m: float = Field(0.010, gt=0, description="correlated: 1-sigma of the shared ALS "
                                                     "registration error per horizontal axis, m")
     aerial_shared_sigma_height_m: float = Field(0.003, gt=0, description="correlated: the same in height, m")

@@ -25,7 +25,7 @@ from agloc.graph.factor_graph import (
 )
 
 PLAIN = {"aerial_noise": "independent", "odometry_rotation_information_scale": 1.0,
-         "odometry_translation_information_scale": 1.0}
+         "odometry_translation_information_scale": 1.0, "aerial_rotation_information_scale": 1.0}
 """The graph with the registrations' information as it is: independent priors, unscaled odometry blocks (the
 tests below check the models one at a time)."""
 
@@ -212,3 +212,39 @@ def test_odometry_block_scales_divide_their_blocks() -> None:
     assert one.covariance is not None and both.covariance is not None
     np.testing.assert_allclose(np.diag(both.covariance[n])[:3], np.diag(one.covariance[n])[:3] * 4.0, rtol=0.02)
     np.testing.assert_allclose(np.diag(both.covariance[n])[3:], np.diag(one.covariance[n])[3:] / 4.0, rtol=0.02)
+
+
+@pytest.mark.parametrize("noise", ["independent", "correlated"])
+def test_aerial_rotation_scale_divides_the_priors_rotation_block(noise: str) -> None:
+    """An ALS prior's rotation block (with its cross terms) is scaled apart from its translation: a keyframe held
+    by one prior (and a loose odometry edge to a second) has the prior's rotation covariance over the scale and
+    its translation covariance as it was, whichever aerial model; a helmet keeps the registration's rotation."""
+    from pathlib import Path
+
+    import yaml
+
+    from agloc.config import city_from_dict
+
+    inputs, _ = _still_chain(2, (1.0, 10.0))
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(6, 6))
+    H = A @ A.T * 1e2 + np.diag(np.r_[np.full(3, 1e7), np.full(3, 1e5)])  # cross terms between rotation and translation
+    inputs.aerial = [AerialPrior(0, np.eye(4), H)]
+    p = GraphParams(use_imu=False, use_gnss=False, **{**PLAIN, "aerial_noise": noise}, aerial_information_scale=1.0,
+                    aerial_own_information_scale=1.0, aerial_shared_sigma_horizontal_m=1e-6,
+                    aerial_shared_sigma_height_m=1e-6, aerial_shared_sigma_tilt_deg=1e-7, aerial_shared_sigma_yaw_deg=1e-7)
+    one = optimize(inputs, p)
+    wide = optimize(inputs, p.model_copy(update={"aerial_rotation_information_scale": 0.25}))
+    assert one.covariance is not None and wide.covariance is not None
+    S = np.diag(np.r_[np.full(3, 0.5), np.ones(3)])
+    want = np.linalg.inv(S @ H @ S)
+    np.testing.assert_allclose(wide.covariance[0], want, rtol=1e-3, atol=1e-12)
+    np.testing.assert_allclose(one.covariance[0], np.linalg.inv(H), rtol=1e-3, atol=1e-12)
+    assert wide.sigma_rotation_deg[0] > 1.8 * one.sigma_rotation_deg[0]
+    np.testing.assert_allclose(inputs.aerial[0].information, H)  # the inputs are left as they were
+    # the vehicle default widens it, a helmet keeps the registration's (agloc.sensors.profiles.PLATFORM_PROCESSING)
+    cities = Path(__file__).resolve().parents[1] / "cities"
+    assert city_from_dict(yaml.safe_load((cities / "wuhan.yaml").read_text())).processing.graph \
+        .aerial_rotation_information_scale == 1.0
+    assert city_from_dict(yaml.safe_load((cities / "sanfrancisco.yaml").read_text())).processing.graph \
+        .aerial_rotation_information_scale == GraphParams().aerial_rotation_information_scale < 1.0

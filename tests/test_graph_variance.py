@@ -34,7 +34,8 @@ SIGMA_ROT, SIGMA_TRANS = 2e-3, 0.01
 
 PLAIN = {"use_imu": False, "use_gnss": False, "use_loops": False, "odometry_noise": "increments",
          "aerial_noise": "independent", "aerial_information_scale": 1.0, "odometry_information_scale": 1.0,
-         "odometry_rotation_information_scale": 1.0, "odometry_translation_information_scale": 1.0}
+         "odometry_rotation_information_scale": 1.0, "odometry_translation_information_scale": 1.0,
+         "aerial_rotation_information_scale": 1.0}
 """Independent odometry increments and ALS priors with the information given: two groups whose models the test
 sets exactly."""
 

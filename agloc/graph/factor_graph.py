@@ -689,7 +689,7 @@ def _add_correlated_aerial(graph: Any, values: Any, aerial: Sequence[AerialPrior
         C.append(Cs)
         key = _aerial_key(n)
         values.insert(key, gtsam.Pose3(Cs))
-        info = np.asarray(a.information, dtype=np.float64) * params.aerial_own_information_scale
+        info = _aerial_information(a.information, params.aerial_own_information_scale, params)
         model = _information_model(to_body_info(info), f"aerial prior on keyframe {k}")
         graph.add(gtsam.BetweenFactorPose3(key, X(k), gtsam.Pose3(invert_T(Cs) @ T_b), model))
         graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(Cs), gtsam.noiseModel.Diagonal.Sigmas(sig / np.sqrt(node[n]))))
@@ -701,6 +701,21 @@ def _add_correlated_aerial(graph: Any, values: Any, aerial: Sequence[AerialPrior
         D = invert_T(C[n]) @ C[n + 1]
         graph.add(gtsam.BetweenFactorPose3(_aerial_key(n), _aerial_key(n + 1), gtsam.Pose3(D),
                                            gtsam.noiseModel.Diagonal.Sigmas(sig / np.sqrt(pair[n]))))
+
+
+def _aerial_information(information: np.ndarray, scale: float, params: GraphParams) -> np.ndarray:
+    """(6, 6) an ALS prior's information as the graph uses it, GTSAM order [rot, trans], LiDAR tangent: the
+    registration's times ``scale``, its rotation block (and the cross terms, as ``S H S``) times
+    ``params.aerial_rotation_information_scale`` besides.
+
+    Why a block of its own: against the truth of the calibration drives a vehicle's priors err in translation as
+    their information says but in rotation 4.5 times its variance (0.010-0.028 deg per axis against 0.005-0.010;
+    docs/accuracy.md): the GICP Hessian of a submap against the ALS is sure of a tilt that the submap's own
+    shape (the odometry bends it by as much) does not keep. At one scale for both, the graph held each keyframe's
+    rotation to the priors' and released rotation sigmas 1.3-1.5 times too narrow on the tactical drives.
+    """
+    S = np.diag(np.sqrt(np.r_[np.full(3, params.aerial_rotation_information_scale), np.ones(3)]))
+    return S @ np.asarray(information, dtype=np.float64) @ S * scale
 
 
 def _aerial_key(n: int) -> int:
@@ -822,7 +837,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
         for a in inputs.aerial:
             k = int(a.keyframe)
             T_b = _check_rigid(a.T_map_lidar, f"aerial prior on keyframe {k}") @ T_lidar_imu
-            info = np.asarray(a.information, dtype=np.float64) * params.aerial_information_scale
+            info = _aerial_information(a.information, params.aerial_information_scale, params)
             model = _information_model(to_body_info(info), f"aerial prior on keyframe {k}")
             graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_b), model))
             counts["aerial"] += 1

@@ -102,7 +102,8 @@ PROFILES: dict[str, SensorProfile] = {p.name: p for p in (URBANNAV, URBANLOCO, H
 PLATFORM_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
     "vehicle": {},
     "helmet": {"graph": {"odometry_information_scale": 64.0, "aerial_information_scale": 0.25,
-                         "odometry_rotation_information_scale": 0.022, "odometry_translation_information_scale": 0.18}},
+                         "odometry_rotation_information_scale": 0.022, "odometry_translation_information_scale": 0.18,
+                         "aerial_rotation_information_scale": 1.0}},
 }
 """Processing defaults that depend on what carries the sensors (``sensors.platform``), by section of
 ``processing``; a city file's own value for a field always wins (``agloc.config.CityConfig``).
