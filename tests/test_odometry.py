@@ -390,6 +390,24 @@ def test_keyframe_worker_writes_the_same_clouds_as_inline(street: Street, drive:
                 np.testing.assert_array_equal(za[key], zb[key])
 
 
+def test_keyframe_worker_false_writes_inline_with_every_thread(street: Street, drive: Drive, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """keyframe_worker=False (an odometry chunk in a process of its own) starts no worker process and
+    registers with all num_threads; its clouds are the inline ones."""
+    import agloc.frontend.odometry as om
+
+    def no_worker(*_a: object, **_k: object) -> None:
+        raise AssertionError("a keyframe worker was started")
+
+    monkeypatch.setattr(om, "_KeyframeWorker", no_worker)
+    sweeps = list(scans(street, drive, 8, LIDAR, seed=6))
+    initial = offset_trajectory(drive.trajectory(np.arange(-1.0, 8 / RATE + 1.0, 0.1)), 1.0, 1.0, 1.0)
+    res = run_odometry(iter(sweeps), imu=None, T_imu_lidar=_T_imu_lidar(), initial=initial,
+                       params=OdometryParams(keyframe_distance_m=0.5, num_threads=2), keyframe_dir=tmp_path,
+                       keyframe_worker=False)
+    assert len(res.keyframe_clouds) > 2 and all(p.is_file() for p in res.keyframe_clouds)
+
+
 def test_keyframe_worker_error_is_raised(tmp_path: Path) -> None:
     from agloc.frontend.odometry import _KeyframeWorker
 

@@ -211,7 +211,28 @@ def stage_odometry_plan(ctx: SequenceContext) -> list[OdometryChunk]:
 def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
                          progress: ProgressFn = _noop_progress) -> OdometryChunkSummary:
     """The LiDAR odometry of one chunk's scans, written to its folder (``WorkLayout.odometry_chunk``);
-    returns its summary with the chunk and its files (whose content keys the join's cache)."""
+    returns its summary with the chunk and its files (whose content keys the join's cache).
+
+    Called from a thread other than the main one (a thread task runner's, ``LocalRunner``'s pool:
+    other chunks in threads beside it), the chunk runs in a child process of its own
+    (:func:`agloc.build.child.run_in_child`): small_gicp holds the GIL for its whole calls, so chunks in
+    threads of one process took turns in their registrations. The child writes its keyframe clouds
+    itself, one thread fewer registering (as many as beside a keyframe worker: the same files), so
+    no chunk starts a keyframe worker process of its own."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        from agloc.build.child import run_in_child
+
+        return run_in_child(odometry_chunk_here, ctx, chunk, inline_keyframes=True, progress=progress,
+                            what=f"odometry chunk {chunk.index}")
+    return odometry_chunk_here(ctx, chunk, progress=progress)
+
+
+def odometry_chunk_here(ctx: SequenceContext, chunk: OdometryChunk, inline_keyframes: bool = False,
+                        progress: ProgressFn = _noop_progress) -> OdometryChunkSummary:
+    """:func:`stage_odometry_chunk` in this process; ``inline_keyframes``: the keyframe clouds written
+    here between registrations, with ``num_threads - 1`` registration threads (no keyframe worker)."""
     from agloc.frontend.odometry import run_odometry
     from agloc.io import rosbag
 
@@ -240,8 +261,11 @@ def stage_odometry_chunk(ctx: SequenceContext, chunk: OdometryChunk,
                              f"{lo:.3f} and {hi:.3f} s (a LiDAR gap longer than the chunk?); set "
                              "processing.odometry.chunk_length_m longer, or 0 for one chain")
 
+    params = cfg.processing.odometry
+    if inline_keyframes and params.num_threads >= 2:
+        params = params.model_copy(update={"num_threads": params.num_threads - 1})
     res = run_odometry(tracked(), imu=imu, T_imu_lidar=as_matrix(cfg.sensors.T_imu_lidar), initial=initial,
-                       params=cfg.processing.odometry, keyframe_dir=c.clouds)
+                       params=params, keyframe_dir=c.clouds, keyframe_worker=not inline_keyframes)
     wf.write_odometry(res, c.keyframes, c.scans, c.edges, c.clouds_index)
     summary = OdometryChunkSummary(
         chunk=chunk, keyframes=len(res.keyframes), edges=len(res.edges), time_s=time.perf_counter() - t0,
@@ -436,7 +460,7 @@ def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
     if at_cam is not None:
         wf.write_tum(w.lidar_at_camera, at_cam)
     wf.write_sigmas(w.sigmas, res.sigma_position_m, res.sigma_rotation_deg)
-    flagged, span_counts = write_quality(ctx, res, registrations)
+    flagged, span_counts = write_quality(ctx, res, registrations, inputs)
     summary = GraphSummary(keyframes=len(res.trajectory), aerial_factors=len(aerial), loop_factors=len(loop_edges),
                            flagged_images=flagged, spans=span_counts,
                            rejected_submaps=sum(1 for r in registrations if not r.accepted),
@@ -447,11 +471,13 @@ def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
     return summary
 
 
-def write_quality(ctx: SequenceContext, res: GraphResult,
-                  registrations: list[RegistrationRecord]) -> tuple[int, dict[str, int]]:
+def write_quality(ctx: SequenceContext, res: GraphResult, registrations: list[RegistrationRecord],
+                  inputs: GraphInputs | None = None) -> tuple[int, dict[str, int]]:
     """The sequence's gap and degraded spans and every camera frame's sigmas and flag
     (``agloc.graph.quality``), written to ``graph/quality.json``; returns the images flagged and the spans
-    found by kind."""
+    found by kind. With the graph's ``inputs`` and the optimised scans (``graph/scans.tum``) each image's
+    rotation sigma is its pose's own (``agloc.graph.factor_graph.image_rotation_covariance``: the keyframes'
+    marginal plus the scans' odometry error and the interpolation between scans, which arise after the graph)."""
     from agloc.graph.quality import image_quality, sequence_spans
     from agloc.sensors.data import STATUS_NO_FIX
 
@@ -472,10 +498,18 @@ def write_quality(ctx: SequenceContext, res: GraphResult,
     at_cam = wf.read_lidar_tum(w.lidar_at_camera) if w.lidar_at_camera.is_file() else None
     stamps = at_cam.stamps if at_cam is not None else np.zeros(0)
     g = cfg.processing.graph
+    image_sigma_rotation_deg = None
+    if (inputs is not None and odom.scans is not None and len(stamps) and g.image_poses != "keyframes_imu"
+            and ctx.layout.graph_scans.is_file()):  # the scans image_poses just wrote
+        from agloc.graph.factor_graph import image_rotation_covariance, radial_sigma
+
+        cov = image_rotation_covariance(res, inputs, g, odom.keyframes, wf.read_lidar_tum(ctx.layout.graph_scans),
+                                        stamps + cfg.sensors.camera.time_offset_s)
+        image_sigma_rotation_deg = np.degrees(radial_sigma(cov))
     q = image_quality(stamps + cfg.sensors.camera.time_offset_s, stamps, res.trajectory.stamps,
                       res.sigma_position_m, res.sigma_rotation_deg, scans, spans,
                       lidar_limit_s=cfg.sensors.lidar.gap_limit_s(), bar_position_m=g.quality_position_m,
-                      bar_rotation_deg=g.quality_rotation_deg)
+                      bar_rotation_deg=g.quality_rotation_deg, image_sigma_rotation_deg=image_sigma_rotation_deg)
     doc = {"spans": spans.to_json(), "bar": {"position_m": g.quality_position_m, "rotation_deg": g.quality_rotation_deg},
            "images": {"stamps": q.stamps.tolist(), "sigma_position_m": q.sigma_position_m.tolist(),
                       "sigma_rotation_deg": q.sigma_rotation_deg.tolist(), "flagged": q.flagged.tolist(),

@@ -490,6 +490,7 @@ def run_odometry(
     initial: Trajectory | None,
     params: OdometryParams,
     keyframe_dir: Path | None = None,
+    keyframe_worker: bool = True,
 ) -> OdometryResult:
     """Scan-to-map LiDAR odometry over a stream of sweeps.
 
@@ -502,7 +503,9 @@ def run_odometry(
     With ``params.num_threads >= 2`` and a keyframe_dir, the keyframe clouds (voxelizing, ground,
     writing: as much CPU as the registration) run in a worker process on one of those threads while
     this one registers the sweeps with the others; the files are the same as the inline ones for the
-    same registration threads (tests/test_odometry.py).
+    same registration threads (tests/test_odometry.py). ``keyframe_worker`` False writes them inline
+    with all ``num_threads`` registering (a caller that runs several odometries in processes side by
+    side has the cores busy without a worker each).
     """
     T_imu_lidar = np.asarray(T_imu_lidar, dtype=np.float64)
     if T_imu_lidar.shape != (4, 4):
@@ -511,7 +514,7 @@ def run_odometry(
     keyframes: _KeyframeInline | _KeyframeWorker | None = None
     if keyframe_dir is not None:
         Path(keyframe_dir).mkdir(parents=True, exist_ok=True)
-        if nt >= 2:
+        if nt >= 2 and keyframe_worker:
             try:
                 keyframes, nt = _KeyframeWorker(params, Path(keyframe_dir)), nt - 1
             except OSError as exc:  # no interpreter to start (embedded Python): everything inline

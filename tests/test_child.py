@@ -1,0 +1,67 @@
+"""agloc.build.child: a call in a spawned process, its result, progress, logs and errors brought back."""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+import pytest
+
+from agloc.build.child import run_in_child
+from agloc.build.progress import ProgressFn
+from agloc.errors import AglocError
+
+log = logging.getLogger("agloc.test_child")
+
+
+def _work(n: int, *, scale: float, progress: ProgressFn) -> tuple[int, float]:
+    for k in range(n):
+        progress(k / n, f"step {k}")
+    log.warning("child says %d", n)
+    return os.getpid(), n * scale
+
+
+def _fails(*, progress: ProgressFn) -> None:
+    raise AglocError("chunk 3: no LiDAR scan between 1.0 and 2.0 s")
+
+
+def _dies(*, progress: ProgressFn) -> None:
+    progress(0.5, "half")
+    os._exit(3)
+
+
+def test_result_progress_and_logs_come_back(caplog: pytest.LogCaptureFixture) -> None:
+    seen: list[tuple[float, str]] = []
+    with caplog.at_level(logging.INFO, logger="agloc.test_child"):
+        pid, value = run_in_child(_work, 4, scale=0.5, progress=lambda f, m: seen.append((f, m)), what="test work")
+    assert pid != os.getpid() and value == 2.0
+    assert seen == [(0.0, "step 0"), (0.25, "step 1"), (0.5, "step 2"), (0.75, "step 3")]
+    assert any(r.name == "agloc.test_child" and r.getMessage() == "child says 4" for r in caplog.records)
+
+
+def test_errors_are_raised_here() -> None:
+    with pytest.raises(AglocError, match="no LiDAR scan between"):
+        run_in_child(_fails, progress=lambda f, m: None, what="test work")
+
+
+def test_a_child_that_dies_is_an_error_naming_the_work() -> None:
+    seen: list[str] = []
+    with pytest.raises(AglocError, match=r"test work: its child process died \(exit code 3\)"):
+        run_in_child(_dies, progress=lambda f, m: seen.append(m), what="test work")
+    assert seen == ["half"]
+
+
+def test_calls_from_threads_each_get_a_process() -> None:
+    """What stage_odometry_chunk does from a task runner's threads: each call its own child process."""
+    out: list[int] = []
+
+    def one() -> None:
+        out.append(run_in_child(_work, 2, scale=1.0, progress=lambda f, m: None, what="t")[0])
+
+    threads = [threading.Thread(target=one) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(set(out)) == 2 and os.getpid() not in out
