@@ -565,7 +565,7 @@ def test_route_revisits_and_the_city_has_every_kind() -> None:
     assert edges[0] == edges[4]  # once around the block, then the first street again
     scene = build_scene(route, rng)
     kinds = {b.kind for b in scene.buildings}
-    assert kinds == {"box", "L", "courtyard", "pitched"}
+    assert kinds == {"box", "L", "courtyard", "pitched"}  # no terraces without their generator
     heights = np.array([b.top_z - b.base_z for b in scene.buildings])
     assert heights.min() >= 8.0 and heights.max() <= 121.0 + 15.0 and heights.max() > 60.0
     x = np.linspace(scene.extent[0], scene.extent[2], 200)
@@ -573,6 +573,59 @@ def test_route_revisits_and_the_city_has_every_kind() -> None:
     slope = np.linalg.norm(scene.layout.terrain_gradient(X.ravel(), Y.ravel()), axis=1)
     assert slope.max() <= 0.10 and slope.max() > 0.04
     assert len(scene.trees) > 50
+
+
+def test_terraced_blocks_step_by_storeys_around_a_courtyard_and_leave_the_rest_as_it_was() -> None:
+    """A terraced block (#27 item 4): houses wall to wall around a courtyard, roofs stepping by whole
+    storeys from house to house; its corners are the block outline's, never a party wall's; every
+    other building, tree and id is the one the scene without terraces has."""
+    from agloc.synthetic.scene import STOREY_M, build_scene
+    from agloc.synthetic.trajectory import plan_route
+
+    def scene(terraces: bool) -> Any:
+        rng = np.random.default_rng(3)
+        return build_scene(plan_route(600.0, rng), rng, margin_m=80.0, epoch_change=0.1,
+                           terraces=np.random.default_rng(39) if terraces else None, terrace_share=0.5)
+
+    plain, terraced = scene(False), scene(True)
+    houses = [b for b in terraced.buildings if b.kind == "terrace"]
+    blocks = {b.terrace for b in houses}
+    assert len(blocks) >= 2 and not any(b.kind == "terrace" for b in plain.buildings)
+    detached = [b for b in terraced.buildings if b.kind != "terrace"]
+    assert all(b in plain.buildings for b in detached) and len(detached) < len(plain.buildings)
+    assert {t.id for t in terraced.trees} <= {t.id for t in plain.trees}
+    assert not {b.id for b in houses} & {b.id for b in plain.buildings}
+    steps = 0
+    for k in blocks:
+        row = [b for b in houses if b.terrace == k]
+        boxes = np.array([b.boxes[0] for b in row])
+        u0, v0, u1, v1 = boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max()
+        # the courtyard: the block's middle is open
+        mid = np.array([0.5 * (u0 + u1), 0.5 * (v0 + v1)])
+        assert not ((boxes[:, 0] < mid[0]) & (boxes[:, 2] > mid[0]) & (boxes[:, 1] < mid[1]) & (boxes[:, 3] > mid[1])).any()
+        area = float(np.sum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])))
+        assert area < 0.8 * (u1 - u0) * (v1 - v0)
+        # wall to wall: every house shares an edge (a party wall) with at least one neighbour, no gap
+        for i, a in enumerate(boxes):
+            touching = [j for j, b in enumerate(boxes) if j != i and (
+                (abs(a[2] - b[0]) < 1e-9 or abs(b[2] - a[0]) < 1e-9) and min(a[3], b[3]) - max(a[1], b[1]) > 1.0
+                or (abs(a[3] - b[1]) < 1e-9 or abs(b[3] - a[1]) < 1e-9) and min(a[2], b[2]) - max(a[0], b[0]) > 1.0)]
+            assert touching, (k, i)
+            for j in touching:
+                dz = row[j].top_z - row[i].top_z - (row[j].base_z - row[i].base_z)
+                steps += abs(dz) > 0.5 * STOREY_M
+        storeys = np.array([(b.top_z - 0.6 - (b.base_z + 1.0)) for b in row])
+        assert storeys.min() > 2 * STOREY_M - 3.0 and storeys.max() < 6 * STOREY_M + 1.0
+    assert steps >= 4  # roofs step between neighbours
+    # checkpoint candidates: no point on a party wall (inside a terrace's outline, away from its corners)
+    for _kind, p in terraced.checkpoint_candidates:
+        uv = terraced.layout.unwarp(p[None, :2])[0]
+        for k in blocks:
+            boxes = np.array([b.boxes[0] for b in houses if b.terrace == k])
+            probe = uv + 0.05 * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+            covered = ((probe[:, None, 0] > boxes[None, :, 0]) & (probe[:, None, 0] < boxes[None, :, 2])
+                       & (probe[:, None, 1] > boxes[None, :, 1]) & (probe[:, None, 1] < boxes[None, :, 3])).any(axis=1)
+            assert int(covered.sum()) in (0, 1, 3), (k, uv)
 
 
 def test_speed_profile_stops_at_junctions() -> None:

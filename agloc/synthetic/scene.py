@@ -3,7 +3,9 @@
 The street grid lives in "grid coordinates" (metres, street centre lines every ``pitch_m``); a
 smooth warp bends the north-south streets into gentle curves when the grid is placed in the city
 ENU frame. The terrain is a hill (slopes under 10 %) on a slight tilt. Buildings (8 to 120 m,
-flat or pitched roofs, boxes, L-shapes and courtyards) fill the blocks; trees line the
+flat or pitched roofs, boxes, L-shapes and courtyards) fill the blocks, and about a quarter of
+the blocks are terraced (``TERRACE_BLOCK_SHARE``): a ring of narrow houses wall to wall around a
+courtyard garden, their roofs stepping by storeys from house to house; trees line the
 sidewalks and fill small parks; a pedestrian overpass crosses the first street of the drive and
 an elevated road runs along the street the drive takes back west.
 
@@ -31,6 +33,14 @@ CLASS_OF_MATERIAL = np.array([2, 2, 6, 6, 5, 5, 1, 2, 1], dtype=np.uint8)
 """ASPRS LAS class of each material (ground 2, high vegetation 5, building 6, unclassified 1)."""
 REFLECTIVITY = np.array([0.12, 0.28, 0.45, 0.30, 0.55, 0.25, 0.40, 0.50, 0.35])
 """Near-infrared reflectivity of each material (LiDAR intensity), 0..1."""
+
+TERRACE_BLOCK_SHARE = 0.25
+"""Share of the city's blocks that are terraced (``build_scene``'s default)."""
+TERRACE_ID_BASE = 500_000
+"""Object ids of terraced houses: 500,000 + 1000 k + n for house n of terraced block k (detached
+buildings and trees count up from 1, parked cars from ``CAR_ID_BASE``)."""
+STOREY_M = 3.2
+"""Storey height of a terraced house, m: the roofs of a terrace step by whole storeys."""
 
 Epoch = Literal["als", "mls"]
 
@@ -88,12 +98,14 @@ class Building:
     """A building: one or more boxes (grid coordinates u0, v0, u1, v1) sharing base and top."""
 
     id: int
-    kind: Literal["box", "L", "courtyard", "pitched"]
+    kind: Literal["box", "L", "courtyard", "pitched", "terrace"]
     boxes: list[tuple[float, float, float, float]]
     base_z: float
     top_z: float
     ridge_m: float = 0.0
     epoch: Literal["both", "als", "mls"] = "both"
+    terrace: int = 0
+    """The terraced block a ``terrace`` house belongs to (its neighbours share its walls), 0 for none."""
 
 
 @dataclass
@@ -416,13 +428,17 @@ def _structures(scene: Scene, b: _MeshBuilder) -> None:
 
 
 def build_scene(route: Route | Sequence[Route], rng: np.random.Generator, *, margin_m: float = 120.0,
-                ground_cell_m: float = 2.0, epoch_change: float = 0.0, vegetation_growth: float = 0.15) -> Scene:
+                ground_cell_m: float = 2.0, epoch_change: float = 0.0, vegetation_growth: float = 0.15,
+                terraces: np.random.Generator | None = None, terrace_share: float = TERRACE_BLOCK_SHARE) -> Scene:
     """A seeded city around ``route`` (or around every route of a multi-drive city: one city, one
     ALS flight, sized by the union of the routes' grid nodes; the routes share one grid).
 
     margin_m: how far buildings and ALS coverage reach beyond the route's blocks, m.
     epoch_change: fraction of buildings that exist in only one epoch (half demolished before the
     MLS drive, half built after the ALS flight); with it, trees grow by ``vegetation_growth``.
+    terraces: the generator of the terraced blocks (``terrace_share`` of the blocks; none without
+    it). A generator of its own, so the detached blocks, trees and ids of a city stay what they were
+    without terraces: a terraced block still draws its lots from ``rng`` and drops them.
     """
     routes = [route] if isinstance(route, Route) else list(route)
     P, sw = routes[0].pitch_m, routes[0].street_width_m
@@ -459,10 +475,13 @@ def build_scene(route: Route | Sequence[Route], rng: np.random.Generator, *, mar
     gap = 4.0 if n_lots > 1 else 0.0
     lot = (inner - gap * (n_lots - 1)) / n_lots
     centre = 0.5 * (lo + hi)
+    n_terraces = 0
     for i in i_range:
         for j in j_range:
             bu0 = i * P + sw / 2 + sb
             bv0 = j * P + sw / 2 + sb
+            terraced = terraces is not None and terraces.random() < terrace_share
+            kept = (len(buildings), len(trees), len(parks))
             for a in range(n_lots):
                 for c in range(n_lots):
                     u0 = bu0 + a * (lot + gap)
@@ -489,7 +508,7 @@ def build_scene(route: Route | Sequence[Route], rng: np.random.Generator, *, mar
                     ins = rng.uniform(0.0, 3.0, 4)  # set the footprint in from the lot edges
                     fu0, fv0, fu1, fv1 = u0 + ins[0], v0 + ins[1], u1 - ins[2], v1 - ins[3]
                     kind_r = rng.random()
-                    kind: Literal["box", "L", "courtyard", "pitched"]
+                    kind: Literal["box", "L", "courtyard", "pitched", "terrace"]
                     side = min(fu1 - fu0, fv1 - fv0)
                     boxes: list[tuple[float, float, float, float]]
                     ridge = 0.0
@@ -526,6 +545,14 @@ def build_scene(route: Route | Sequence[Route], rng: np.random.Generator, *, mar
                     buildings.append(Building(next_id, kind, boxes, float(zc.min()) - 1.0, float(zc.max()) + h,
                                               ridge, epoch))
                     next_id += 1
+            if terraced and terraces is not None:
+                houses = _terraced_block(layout, (bu0, bv0, bu0 + inner, bv0 + inner), extent, terraces,
+                                         TERRACE_ID_BASE + 1000 * (n_terraces + 1),
+                                         n_terraces + 1, epoch_change)
+                if houses:
+                    del buildings[kept[0]:], trees[kept[1]:], parks[kept[2]:]
+                    buildings.extend(houses)
+                    n_terraces += 1
     # street trees along the sidewalks, not in junctions, under the viaduct or at the overpass
     for i in i_range:
         for j in j_range:
@@ -555,6 +582,60 @@ def build_scene(route: Route | Sequence[Route], rng: np.random.Generator, *, mar
                   vegetation_growth if epoch_change > 0 else 0.0)
     scene.checkpoint_candidates = _checkpoint_candidates(scene)
     return scene
+
+
+def _terraced_block(layout: CityLayout, block: tuple[float, float, float, float],
+                    extent: tuple[float, float, float, float], rng: np.random.Generator, first_id: int,
+                    terrace: int, epoch_change: float) -> list[Building]:
+    """A perimeter block of terraced houses (grid coordinates ``block`` = u0, v0, u1, v1 of the
+    block inside its setbacks): the north and south rows run the block's whole width, the west and
+    east rows between them, every house 9-13 m deep (one depth a block) and 5-11 m wide, wall to
+    wall with its neighbours, 2-6 storeys; a house keeps its neighbour's height with probability
+    0.4, so the roofs step by storeys in runs. The middle is the houses' courtyard garden (open
+    ground no street scanner sees). None when the block is not wholly inside the city's extent."""
+    bu0, bv0, bu1, bv1 = block
+    corners = layout.warp(np.array([[bu0, bv0], [bu1, bv0], [bu1, bv1], [bu0, bv1]]))
+    if not ((corners[:, 0] > extent[0]).all() and (corners[:, 0] < extent[2]).all()
+            and (corners[:, 1] > extent[1]).all() and (corners[:, 1] < extent[3]).all()):
+        return []
+    depth = float(rng.uniform(9.0, 13.0))
+    if min(bu1 - bu0, bv1 - bv0) < 2.0 * depth + 8.0:
+        return []  # no room for a courtyard
+
+    def widths(span: float) -> list[float]:
+        cuts = [0.0]
+        while span - cuts[-1] > 16.0:
+            cuts.append(cuts[-1] + float(rng.uniform(5.0, 11.0)))
+        rest = span - cuts[-1]  # 5..16 m: one house, or two when there is room for two
+        if rest > 11.0:
+            cuts.append(cuts[-1] + 0.5 * rest)
+        cuts.append(span)
+        return [b - a for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+
+    boxes: list[tuple[float, float, float, float]] = []
+    for row_v0 in (bv0, bv1 - depth):  # south and north rows: the whole width, corners included
+        u = bu0
+        for w in widths(bu1 - bu0):
+            boxes.append((u, row_v0, u + w, row_v0 + depth))
+            u += w
+    for col_u0 in (bu0, bu1 - depth):  # west and east rows, between them
+        v = bv0 + depth
+        for w in widths(bv1 - bv0 - 2.0 * depth):
+            boxes.append((col_u0, v, col_u0 + depth, v + w))
+            v += w
+    houses: list[Building] = []
+    storeys = int(rng.integers(2, 7))
+    for n, (u0, v0, u1, v1) in enumerate(boxes):
+        if n == 0 or rng.random() >= 0.4:
+            storeys = int(rng.integers(2, 7))
+        xy = layout.warp(np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]))
+        zc = layout.terrain(xy[:, 0], xy[:, 1])
+        epoch: Literal["both", "als", "mls"] = "both"
+        if epoch_change > 0 and rng.random() < epoch_change:
+            epoch = "als" if rng.random() < 0.5 else "mls"
+        houses.append(Building(first_id + n, "terrace", [(u0, v0, u1, v1)], float(zc.min()) - 1.0,
+                               float(zc.max()) + STOREY_M * storeys + 0.6, 0.0, epoch, terrace))
+    return houses
 
 
 @dataclass(frozen=True)
@@ -648,10 +729,20 @@ def _checkpoint_candidates(scene: Scene) -> list[tuple[str, np.ndarray]]:
     lay = scene.layout
     out: list[tuple[str, np.ndarray]] = []
     probe = 0.05 * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+    # a terraced house's corners are those of its block's outline, in both epochs (a neighbour
+    # demolished or new makes its shared wall an outer one in one epoch only: no checkpoint there)
+    rows: dict[int, list[tuple[float, float, float, float]]] = {}
+    rows_both: dict[int, list[tuple[float, float, float, float]]] = {}
+    for bd in scene.buildings:
+        if bd.terrace:
+            rows.setdefault(bd.terrace, []).extend(bd.boxes)
+            if bd.epoch == "both":
+                rows_both.setdefault(bd.terrace, []).extend(bd.boxes)
     for bd in scene.buildings:
         if bd.epoch != "both":
             continue
-        boxes = np.array(bd.boxes)
+        boxes = np.array(rows_both[bd.terrace] if bd.terrace else bd.boxes)
+        every = np.array(rows[bd.terrace]) if bd.terrace else boxes
         seen: set[tuple[float, float]] = set()
         for (u0, v0, u1, v1) in bd.boxes:
             for uv in ((u0, v0), (u1, v0), (u1, v1), (u0, v1)):
@@ -663,6 +754,10 @@ def _checkpoint_candidates(scene: Scene) -> list[tuple[str, np.ndarray]]:
                 covered = ((q[:, None, 0] > boxes[None, :, 0]) & (q[:, None, 0] < boxes[None, :, 2])
                            & (q[:, None, 1] > boxes[None, :, 1]) & (q[:, None, 1] < boxes[None, :, 3])).any(axis=1)
                 if int(covered.sum()) not in (1, 3):  # on a straight wall or inside: not a corner
+                    continue
+                near = ((q[:, None, 0] > every[None, :, 0]) & (q[:, None, 0] < every[None, :, 2])
+                        & (q[:, None, 1] > every[None, :, 1]) & (q[:, None, 1] < every[None, :, 3])).any(axis=1)
+                if int(near.sum()) != int(covered.sum()):  # a corner in one epoch only
                     continue
                 xy = lay.warp(np.array([uv]))[0]
                 zg = float(lay.terrain(xy[0], xy[1]))

@@ -259,7 +259,8 @@ def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: floa
     site = SITES[profile]
     rig = _rig(profile, camera_rate_hz, lidar_azimuth_step_deg, imu_grade, camera_time_offset_s)
     frame = EnuFrame(site.lat, site.lon, site.h)
-    names = ("route", "scene", "drive", "als", "mls", "imu", "gnss", "ins")
+    # (a new stream goes last: SeedSequence.spawn's first children do not depend on how many there are)
+    names = ("route", "scene", "drive", "als", "mls", "imu", "gnss", "ins", "terraces")
     rngs = {n: np.random.default_rng(s) for n, s in zip(names, np.random.SeedSequence(seed).spawn(len(names)),
                                                         strict=True)}
     route = plan_route(length_m, rngs["route"], pitch_m=pitch_m, left_hand_traffic=site.left_hand_traffic)
@@ -269,7 +270,8 @@ def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: floa
             raise ConfigError(f"{name} must be within 0..2 deg, got {value}")
     params.body_oscillation_deg, params.vibration_deg = float(body_oscillation_deg), float(vibration_deg)
     if drives == 1:
-        scene = build_scene(route, rngs["scene"], margin_m=margin_m, epoch_change=epoch_change)
+        scene = build_scene(route, rngs["scene"], margin_m=margin_m, epoch_change=epoch_change,
+                            terraces=rngs["terraces"])
         motion = drive(route, scene.layout.warp, scene.layout.terrain, scene.layout.terrain_gradient, length_m,
                        rig.imu_rate_hz, START_UNIX, rngs["drive"], params)
         one = Drive(1, "seq01", route, motion, rngs, START_UNIX, Lighting(), [], drive_stats(coverage(route, length_m, params.corner_radius_m), []))
@@ -293,7 +295,8 @@ def make_world(length_m: float, seed: int, profile: str, *, camera_rate_hz: floa
         assert last is not None
         raise last
     routes = [p[0] for p in planned]
-    scene = build_scene(routes, rngs["scene"], margin_m=margin_m, epoch_change=epoch_change)
+    scene = build_scene(routes, rngs["scene"], margin_m=margin_m, epoch_change=epoch_change,
+                        terraces=rngs["terraces"])
     regions = choose_regions([coverage(r, length_m, cr) for r in routes], scene.layout)
     out: list[Drive] = []
     for k, (r, stats, j, back) in enumerate(planned, start=1):
