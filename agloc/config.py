@@ -393,12 +393,15 @@ class GraphParams(_Model):
                                               "multiplied by this: 1 on a vehicle, 64 on a helmet (sensors.platform, "
                                               "agloc.sensors.profiles.PLATFORM_PROCESSING: a walker's odometry errs 0.06-0.23 of "
                                               "the min_sigma model at every lag from 1 to 50 keyframes) unless set here")
-    odometry_rotation_information_scale: float = Field(0.34, gt=0, le=1e4, description="the odometry edges' "
+    odometry_rotation_information_scale: float = Field(2.7, gt=0, le=1e4, description="the odometry edges' "
                                                        "rotation block (with its cross terms, as S H S) is multiplied "
-                                                       "by this on top of odometry_information_scale: on the "
-                                                       "calibration drives the vehicle odometry's rotation errs 2.3-3.7 "
-                                                       "times the min_sigma model's variance at every lag (1-30 "
-                                                       "keyframes); the helmet's 0.022 (x 64) by its platform")
+                                                       "by this on top of odometry_information_scale, fitted by "
+                                                       "maximum likelihood to the calibration drives' keyframe edges "
+                                                       "against the truth (docs/accuracy.md): 2.7 with a tactical "
+                                                       "gyro (raw rates in the deskewing), 0.65 with a MEMS one "
+                                                       "(sensors.imu.gyro_noise_density, agloc.sensors.profiles."
+                                                       "IMU_GRADE_PROCESSING), the helmet's 0.31 (x 64) by its "
+                                                       "platform, unless set here")
     odometry_translation_information_scale: float = Field(2.4, gt=0, le=1e4, description="the same for the "
                                                           "translation block (vehicles: 0.22-0.43 of the model's "
                                                           "variance at one keyframe, with odometry_drift_translation "
@@ -606,11 +609,13 @@ class CityConfig(_Model):
     def _platform_defaults(self) -> CityConfig:
         """Fill the processing fields the city file leaves unset from its platform's defaults
         (``agloc.sensors.profiles.PLATFORM_PROCESSING``: a helmet's odometry and ALS weights differ from a
-        vehicle's) and its IMU grade's (``IMU_GRADE_PROCESSING``: a MEMS gyro's deskewing fit); a value
-        given in the file always wins, and ``agloc config show`` prints the result."""
+        vehicle's) and its IMU grade's (``IMU_GRADE_PROCESSING``: a MEMS gyro's deskewing fit and odometry
+        rotation weight); where both set a field the platform's wins (the helmet's odometry weights were fitted
+        on walks of either grade), a value given in the file always wins, and ``agloc config show`` prints the
+        result."""
         update: dict[str, _Model] = {}
         grade = IMU_GRADE_PROCESSING[imu_grade(self.sensors.imu.gyro_noise_density)]
-        for table in (PLATFORM_PROCESSING.get(self.sensors.platform, {}), grade):
+        for table in (grade, PLATFORM_PROCESSING.get(self.sensors.platform, {})):  # the platform's wins
             for section, values in table.items():
                 params = update.get(section, getattr(self.processing, section))
                 unset = {k: v for k, v in values.items() if k not in getattr(self.processing, section).model_fields_set}

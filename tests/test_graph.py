@@ -38,6 +38,10 @@ GRAVITY = 9.80665
 ODOMETRY_NOISE: Final = "increments"
 """make_scene draws each odometry edge's noise independently (errors that random-walk), so the graph is told
 so; a scan-to-map odometry's edges (the build's default model) are in tests/test_graph_sigma.py."""
+SCENE_WEIGHTS: Final = {"odometry_rotation_information_scale": 1.0, "odometry_translation_information_scale": 1.0,
+                        "aerial_rotation_information_scale": 1.0}
+"""make_scene draws the odometry's and ALS priors' errors from the information it hands the graph, so the full
+graph takes it as it is (the default scales are fitted to the calibration drives' registrations)."""
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
@@ -194,7 +198,7 @@ def scene() -> Scene:
 
 @pytest.fixture(scope="module")
 def full(scene: Scene):  # noqa: ANN201 - GraphResult
-    return optimize(scene.inputs, GraphParams(odometry_noise=ODOMETRY_NOISE))
+    return optimize(scene.inputs, GraphParams(odometry_noise=ODOMETRY_NOISE, **SCENE_WEIGHTS))
 
 
 def test_full_graph_reaches_centimetre_accuracy(scene: Scene, full) -> None:  # noqa: ANN001

@@ -58,6 +58,7 @@ __all__ = [
     "gnss_to_enu",
     "group_redundancy",
     "image_poses_at",
+    "image_rotation_covariance",
     "imu_poses_at",
     "lidar_poses_at",
     "optimize",
@@ -440,6 +441,119 @@ def image_poses_at(scans: Trajectory, stamps: np.ndarray, *, result: GraphResult
     vel = np.column_stack([np.interp(ts, kf, result.velocities[:, i]) for i in range(3)])
     k_of = np.clip(np.searchsorted(kf, ts, side="right") - 1, 0, len(kf) - 1)
     return _imu_bridge(scans, vel, result.biases[k_of], inputs, q)
+
+
+def _bridge_variance(gyro_density: float, tau: np.ndarray, span: np.ndarray) -> np.ndarray:
+    """(N,) rad^2 per axis: the rotation error of a gyro bridge between two poses ``span`` s apart, ``tau`` s after
+    the first: white rate noise of ``gyro_density`` rad/s/sqrt(Hz) integrated from the first pose, its mismatch at
+    the second spread linearly in time (a Brownian bridge)."""
+    t = np.clip(tau, 0.0, span)
+    return gyro_density**2 * t * (span - t) / np.maximum(span, 1e-12)
+
+
+def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: GraphParams,
+                              keyframes: Trajectory, scans: Trajectory, capture: np.ndarray,
+                              method: str | None = None) -> np.ndarray:
+    """(N, 3, 3) rad^2, LiDAR frame, right tangent: the rotation covariance of the image poses at ``capture``
+    (:func:`image_poses_at` between the optimised ``scans``, :func:`scan_poses`), three parts.
+
+    1. The graph's marginal of the keyframes around the image, interpolated (what was released before).
+    2. The scans' own odometry error: a scan's pose is its keyframe's plus the odometry's scan-to-keyframe
+       motion, so it carries that scan's registration error ``w_s`` against the local map, less the keyframes'
+       own (``x_s = w_s - (1 - f) w_k - f w_k+1`` at time fraction f, 0 on a keyframe), which no factor of the
+       graph sees. ``w`` is white with the covariance the scan-to-map model gives a keyframe's own error,
+       ``(1 - odometry_drift_rotation) / 2`` of its edge's rotation covariance (with the odometry's scales and
+       variance factor); an image between scans a and b (fraction g) carries ``(1 - g) x_a + g x_b``.
+    3. The interpolation between the two scans. Through the IMU (``scans_imu``, ``keyframes_imu``) it is the
+       gyro's noise over the bridge (:func:`_bridge_variance`). Through the scans alone (``scans``,
+       ``scans_linear``) it is the motion between scans that the interpolation cannot follow (vibration): the
+       drive's own estimate, the mean squared angle between those poses and the gyro bridge's at the images
+       less the bridge's share, per axis, one value for the drive (0 without an IMU).
+
+    Why: on the calibration drives of ``benchmarks/bench_accuracy.py`` (docs/accuracy.md) the image rotation
+    error beyond the interpolated keyframe error is 4-13 mdeg per axis on the steady and tactical drives
+    (parts 2 and 3) and 22-33 mdeg on the vibrating MEMS ones (part 3: the cubic through 10 Hz scans), against
+    keyframe sigmas of 12-48 mdeg; a sigma of the keyframes alone put the tactical rows' rotations at RMS
+    error / sigma 1.3-1.6.
+    """
+    q = np.asarray(capture, dtype=np.float64)
+    kf = np.asarray(result.trajectory.stamps, dtype=np.float64)
+    K = len(kf)
+    out = np.zeros((len(q), 3, 3))
+    if result.covariance is None or not np.all(np.isfinite(result.covariance)) or len(q) == 0:
+        return np.full((len(q), 3, 3), np.nan)
+    C = result.covariance[:, :3, :3]
+    for a in range(3):
+        for b in range(3):
+            out[:, a, b] = np.interp(q, kf, C[:, a, b])
+    method = method or params.image_poses
+    good_gyro = inputs.imu_params.gyro_noise_density <= AUTO_IMU_GYRO_DENSITY
+    if method == "auto":
+        method = "scans_imu" if good_gyro else "scans"
+    has_imu = (inputs.imu is not None and len(inputs.imu) >= 2 and np.all(np.isfinite(result.velocities)))
+    N = float(inputs.imu_params.gyro_noise_density)
+    if method == "keyframes_imu":
+        if has_imu:
+            j = np.clip(np.searchsorted(kf, q, side="right") - 1, 0, K - 2)
+            out += _bridge_variance(N, q - kf[j], kf[j + 1] - kf[j])[:, None, None] * np.eye(3)
+        return out
+    # part 2: the scans' own registration error, as the scan-to-map model has it
+    vc = 1.0 if result.variance is None else float(result.variance.factors.get("odometry", 1.0))
+    S = np.diag(np.sqrt(np.r_[np.full(3, params.odometry_rotation_information_scale),
+                              np.full(3, params.odometry_translation_information_scale)]))
+    W = np.full((K, 3, 3), np.nan)
+    for e in inputs.odometry:
+        i = int(e.i)
+        if 0 <= i < K and np.isnan(W[i, 0, 0]):
+            H = S @ np.asarray(e.information, dtype=np.float64) @ S * params.odometry_information_scale
+            W[i] = np.linalg.inv(0.5 * (H + H.T))[:3, :3] * (1.0 - params.odometry_drift_rotation) / 2.0 * vc
+    have = np.flatnonzero(np.isfinite(W[:, 0, 0]))
+    if len(have) == 0 or not params.use_odometry:
+        W[:] = 0.0
+    else:  # a keyframe without its own edge (the last) takes the nearest one's
+        near = have[np.clip(np.searchsorted(have, np.arange(K)), 0, len(have) - 1)]
+        W = W[near]
+    ts = np.asarray(scans.stamps, dtype=np.float64)
+    if len(ts) >= 2:
+        k_scan = np.clip(np.searchsorted(kf, ts + 1e-9, side="right") - 1, 0, K - 1)
+        on_kf = np.abs(ts - kf[k_scan]) < 1e-6
+        f = np.where(k_scan < K - 1, (ts - kf[k_scan]) / np.maximum(kf[np.minimum(k_scan + 1, K - 1)] - kf[k_scan],
+                                                                      1e-12), 0.0)
+        f = np.clip(f, 0.0, 1.0)
+        j = np.clip(np.searchsorted(ts, q, side="right") - 1, 0, len(ts) - 2)
+        g = np.clip((q - ts[j]) / np.maximum(ts[j + 1] - ts[j], 1e-12), 0.0, 1.0)
+        for n in range(len(q)):
+            coef: dict[tuple[str, int], float] = {}
+            for s_idx, wgt in ((int(j[n]), 1.0 - g[n]), (int(j[n]) + 1, g[n])):
+                if on_kf[s_idx] or wgt == 0.0:
+                    continue
+                k = int(k_scan[s_idx])
+                terms = [(("s", s_idx), 1.0), (("k", k), -(1.0 - f[s_idx]))]
+                if k < K - 1:
+                    terms.append((("k", k + 1), -f[s_idx]))
+                for key, c in terms:
+                    coef[key] = coef.get(key, 0.0) + wgt * c
+            kk = int(k_scan[int(j[n])])
+            out[n] += sum(c * c for c in coef.values()) * W[kk]
+        # part 3: the interpolation between the two scans
+        tau, span = q - ts[j], ts[j + 1] - ts[j]
+        if method == "scans_imu" and has_imu:
+            out += _bridge_variance(N, tau, span)[:, None, None] * np.eye(3)
+        elif method in ("scans", "scans_linear") and has_imu:
+            est = image_poses_at(scans, q, method=method)
+            imu = image_poses_at(scans, q, result=result, inputs=inputs, method="scans_imu")
+            d = _rotation_logs(np.einsum("nji,njk->nik", est.poses[:, :3, :3], imu.poses[:, :3, :3]))
+            per_axis = np.mean(d**2, axis=0) - np.mean(_bridge_variance(N, tau, span))
+            out += np.diag(np.clip(per_axis, 0.0, None))[None]
+    return out
+
+
+def _rotation_logs(R: np.ndarray) -> np.ndarray:
+    """(N, 3) rad: the rotation vectors of (N, 3, 3) rotations."""
+    import gtsam
+
+    return np.stack([gtsam.Rot3.Logmap(gtsam.Rot3(r)) for r in np.asarray(R, dtype=np.float64)]) \
+        if len(R) else np.zeros((0, 3))
 
 
 # --------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agloc.errors import GraphError
 from agloc.types import JsonObject
 
 SPAN_KINDS = ("imu_gap", "lidar_gap", "gnss_outage", "rejected_submap")
@@ -118,10 +119,14 @@ class ImageQuality:
 def image_quality(capture: np.ndarray, stamps: np.ndarray, keyframe_stamps: np.ndarray, sigma_position_m: np.ndarray,
                   sigma_rotation_deg: np.ndarray, scan_stamps: np.ndarray, spans: SequenceSpans, *,
                   lidar_limit_s: float, bar_position_m: float, bar_rotation_deg: float,
-                  bar_sigmas: float = BAR_SIGMAS) -> ImageQuality:
+                  bar_sigmas: float = BAR_SIGMAS,
+                  image_sigma_rotation_deg: np.ndarray | None = None) -> ImageQuality:
     """Sigmas and flags of the images captured at ``capture`` (keyed by their header ``stamps``).
 
-    The graph's keyframe sigmas are interpolated at the capture times; an image further than
+    The graph's keyframe sigmas are interpolated at the capture times, the rotation's replaced by
+    ``image_sigma_rotation_deg`` (N,) where given: the image poses' own rotation sigma, with the error that
+    arises after the graph (the scans' own odometry error, the interpolation between scans:
+    ``agloc.graph.factor_graph.image_rotation_covariance``); an image further than
     ``lidar_limit_s / 2`` from its nearest scan lies in a LiDAR gap, and its sigmas grow by the
     kinematic bound of interpolating that far (``GAP_ACCEL_M_S2``, ``GAP_ANGULAR_ACCEL_RAD_S2``).
     An image is flagged where ``bar_sigmas`` times its position or rotation sigma exceeds the bar.
@@ -129,6 +134,10 @@ def image_quality(capture: np.ndarray, stamps: np.ndarray, keyframe_stamps: np.n
     q = np.asarray(capture, dtype=np.float64)
     sp = np.interp(q, keyframe_stamps, sigma_position_m)
     sr = np.interp(q, keyframe_stamps, sigma_rotation_deg)
+    if image_sigma_rotation_deg is not None:
+        sr = np.asarray(image_sigma_rotation_deg, dtype=np.float64)
+        if sr.shape != q.shape:
+            raise GraphError(f"image rotation sigmas: {sr.shape} for {q.shape} images; give one per capture time")
     scans = np.asarray(scan_stamps, dtype=np.float64)
     if len(scans):
         j = np.clip(np.searchsorted(scans, q), 1, max(len(scans) - 1, 1))

@@ -102,7 +102,7 @@ PROFILES: dict[str, SensorProfile] = {p.name: p for p in (URBANNAV, URBANLOCO, H
 PLATFORM_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
     "vehicle": {},
     "helmet": {"graph": {"odometry_information_scale": 64.0, "aerial_information_scale": 0.25,
-                         "odometry_rotation_information_scale": 0.022, "odometry_translation_information_scale": 0.18,
+                         "odometry_rotation_information_scale": 0.31, "odometry_translation_information_scale": 0.18,
                          "aerial_rotation_information_scale": 1.0}},
 }
 """Processing defaults that depend on what carries the sensors (``sensors.platform``), by section of
@@ -134,7 +134,7 @@ MEMS_GYRO_DENSITY = 5.0e-4
 
 IMU_GRADE_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
     "tactical": {},
-    "mems": {"odometry": {"gyro_fit_window_s": 0.3}},
+    "mems": {"odometry": {"gyro_fit_window_s": 0.3}, "graph": {"odometry_rotation_information_scale": 0.65}},
 }
 """Processing defaults that depend on the IMU's grade (``imu_grade`` of ``sensors.imu.gyro_noise_density``), by
 section of ``processing``; a city file's own value always wins (``agloc.config.CityConfig``).
@@ -150,7 +150,13 @@ on the vibrating tactical drive the released rotation went from 0.032 / 0.113 de
 as 0.02 deg of vibration: over the five MEMS calibration drives the 0.3 s fit with image poses from the scans
 gives 0.0276 deg mean rotation (max 0.107), the raw rates 0.0305 with the IMU between scans (max 0.090) and
 0.0348 with the scans; raw rates win on the two vibrating drives (0.044 -> 0.036, 0.038 -> 0.033 deg) and lose
-on the three steady ones (helmet 0.005 -> 0.020), so a MEMS IMU keeps the fit."""
+on the three steady ones (helmet 0.005 -> 0.020), so a MEMS IMU keeps the fit.
+
+``odometry_rotation_information_scale`` (the field's default, 2.7, is the tactical grade's): fitted by maximum
+likelihood to the calibration vehicles' keyframe edges against the truth, after the raw rates: with the former
+0.34 the tactical edges' rotations erred 0.13 of the model's variance (833 edges; 0.07-0.22 per drive), the MEMS
+ones 0.53 (1116 edges; 0.14-0.18 steady, 0.82-0.97 vibrating, which the variance components widen further). The
+helmet's (0.31, its platform's, which wins) the same way on its two walks (0.071 of the former 0.022)."""
 
 
 def imu_grade(gyro_noise_density: float) -> str:
