@@ -170,9 +170,10 @@ class OdometryParams(_Model):
                                            "edges' true errors on the synthetic cities are 1-6 mm")
     min_sigma_rotation_deg: float = Field(0.008, gt=0, description="the same for rotation, degrees (true errors "
                                           "0.006-0.01 deg); whichever of the two is reached first sets the scale")
-    num_threads: int = Field(2, ge=1, le=64, description="threads for small_gicp: it holds the GIL, so chunks in "
-                             "threads of one process take turns in its calls and these threads are what puts a "
-                             "call on several cores (2 measured 16 % faster than 1 on 2 cores)")
+    num_threads: int = Field(2, ge=1, le=64, description="threads for small_gicp's calls (2 measured 16 % faster "
+                             "than 1 on 2 cores); it holds the GIL for a whole call, so a chunk run from a task "
+                             "runner's thread runs in a process of its own (agloc.build.child) and chunks use "
+                             "several cores")
     chunk_length_m: float = Field(250.0, ge=0, description="the odometry runs as chunks of about this much travel "
                                   "along the initial trajectory, one task each (in parallel on a runner's workers, "
                                   "and each the unit of resume), joined through their overlaps "
