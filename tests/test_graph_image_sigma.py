@@ -7,6 +7,8 @@ poses (``scan_poses``, ``image_poses_at``): the covariance must be the one of th
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -93,6 +95,7 @@ def test_the_scans_own_odometry_error_is_carried_to_the_images() -> None:
     assert np.einsum("nii->n", cov)[on_kf] == pytest.approx(0.0, abs=1e-18)  # on a keyframe: its marginal only
     assert np.einsum("nii->n", cov).mean() > 0.5 * W.sum()  # between keyframes: about one scan's own error
     # the keyframes' own marginal is carried as before
+    assert res.covariance is not None
     res.covariance[:, :3, :3] = np.diag(np.radians([0.01, 0.01, 0.01]) ** 2)
     more = image_rotation_covariance(res, inputs, PARAMS, Trajectory(kf_t, truth_s[kf_idx], "lidar"), scans0, capture)
     np.testing.assert_allclose(more - cov, np.broadcast_to(res.covariance[0, :3, :3], cov.shape), atol=1e-15)
@@ -145,7 +148,7 @@ def test_image_quality_takes_the_images_own_rotation_sigma() -> None:
     cap = np.array([2.5, 5.0])
     scans = np.arange(0.0, 10.0, 0.1)
     args = (cap, cap, kf, np.full(len(kf), 0.01), np.full(len(kf), 0.02), scans, SequenceSpans())
-    kw = {"lidar_limit_s": 0.3, "bar_position_m": 0.1, "bar_rotation_deg": 0.15}
+    kw: dict[str, Any] = {"lidar_limit_s": 0.3, "bar_position_m": 0.1, "bar_rotation_deg": 0.15}
     q = image_quality(*args, **kw, image_sigma_rotation_deg=np.array([0.02, 0.09]))
     np.testing.assert_allclose(q.sigma_rotation_deg, [0.02, 0.09])
     assert q.flagged.tolist() == [False, True]  # 2 x 0.09 deg exceeds the 0.15 deg bar
