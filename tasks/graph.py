@@ -19,4 +19,8 @@ def pose_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
     get_run_logger().info("graph: %d keyframes, %d aerial and %d loop factors, error %.3g -> %.3g in %d iterations",
                           summary.keyframes, summary.aerial_factors, summary.loop_factors,
                           summary.initial_error, summary.final_error, summary.iterations)
+    wider = {g: f for g, f in summary.variance_factors.items() if f > 1.0}
+    if wider:
+        get_run_logger().info("graph: sigmas widened by the residuals' variance factors: %s",
+                              ", ".join(f"{g} x{f:.2f}" for g, f in sorted(wider.items())))
     return summary

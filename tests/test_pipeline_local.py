@@ -3,6 +3,7 @@ registered to (the dataset's frame is the ALS frame), here with the ALS shifted 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,9 @@ def test_poses_follow_a_shifted_als(tmp_path: Path) -> None:
     result = run_sequence(ctx, tmp_path / "release")
     assert result.package.n_images > 10
     assert sum(r.accepted for r in result.registrations) >= 2
+    # the variance factors the released sigmas carry are in the graph's summary, for an operator to read
+    factors = json.loads(ctx.layout.graph_summary.read_text())["variance_factors"]
+    assert {"odometry", "aerial"} <= set(factors) and all(v >= 1.0 for v in factors.values()), factors
 
     est = load_release_trajectory(tmp_path / "release" / "synthetic" / "seq01")
     ref = Trajectory.load_tum(city / "truth" / "seq01" / "T_map_lidar.tum").interpolate(est.stamps)

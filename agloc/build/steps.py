@@ -466,7 +466,9 @@ def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
                            rejected_submaps=sum(1 for r in registrations if not r.accepted),
                            iterations=int(res.iterations), initial_error=float(res.initial_error),
                            final_error=float(res.final_error), time_s=float(res.time_s),
-                           factor_counts=dict(res.factor_counts))
+                           factor_counts=dict(res.factor_counts),
+                           variance_factors={k: float(v) for k, v in res.variance.factors.items()}
+                           if res.variance is not None else {})
     write_json_atomic(w.graph_summary, summary.to_json())
     return summary
 

@@ -128,7 +128,11 @@ class OdometrySummary:
 class GraphSummary:
     """The factor graph: keyframes, aerial and loop factors used, images flagged and spans found by the
     quality check (count by kind), submaps whose registration was rejected, the Levenberg-Marquardt
-    run (iterations, error before and after, time) and every factor kind's count."""
+    run (iterations, error before and after, time), every factor kind's count, and the a-posteriori
+    variance factor applied to each factor group's covariances (``GraphParams.variance_components``;
+    1 where a group fits its noise model, above 1 where its residuals say the drive was worse, e.g. a
+    vibrating MEMS drive's odometry; empty when the components are off). An operator reads here why a
+    drive's released sigmas are wider than its neighbours'."""
 
     keyframes: int
     aerial_factors: int
@@ -141,6 +145,7 @@ class GraphSummary:
     final_error: float
     time_s: float
     factor_counts: dict[str, int]
+    variance_factors: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> JsonObject:
         return asdict(self)
