@@ -9,13 +9,10 @@ region by region into a second store, in a spawned process (:func:`features_in_p
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-
-from agloc.errors import AglocError
 
 log = logging.getLogger(__name__)
 
@@ -72,32 +69,13 @@ def features_job(als_index: str, features_index: str, spacing_m: float, ground_c
 def features_in_process(job: FeaturesJob) -> dict[str, int]:
     """:func:`features_job` in a spawned process. The build runs the ALS features while the LiDAR
     odometry runs; Open3D and small_gicp hold the GIL for their whole calls, so in threads of one
-    process the two stages would mostly take turns (1 km: 60 s for both in one process). Where no
-    process can be started (a daemonic worker of some task runners), it runs here."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
+    process the two stages would mostly take turns (1 km: 60 s for both in one process). The child is
+    :func:`agloc.build.child.run_in_child`'s, as the odometry chunks' are: it ends with this process, a
+    stop terminates it (StopRequestedError, no failure), a death is an AglocError naming the corridor's
+    store; where no process can be started (a daemonic worker of some task runners), it runs here."""
+    from agloc.build.child import run_in_child
 
-    try:
-        from agloc.runtime import die_with_parent
-
-        pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
-                                   initargs=(os.getpid(),))
-        fut = pool.submit(features_job, *job)
-    except (AssertionError, OSError, RuntimeError) as exc:
-        log.warning("ALS features in this process (no worker process: %s)", exc)
-        return features_job(*job)
-    try:
-        return fut.result()
-    except BrokenProcessPool as exc:
-        from agloc.build.stopping import StopRequestedError, stop_requested
-
-        if stop_requested():  # terminated by the stop (agloc.build.stopping.request_stop), not out of memory
-            raise StopRequestedError("ALS features: stopped by a signal") from None
-        raise AglocError(f"{job[0]}: the ALS feature worker process died ({exc}); "
-                         f"rerun, or check memory (it holds the corridor's points)") from None
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    return run_in_child(features_job, *job, progress=None, what=f"the ALS features of {job[0]}")
 
 
 def corridor_filter(track_xy: np.ndarray, radius: float) -> Callable[[np.ndarray], np.ndarray]:

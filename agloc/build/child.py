@@ -44,7 +44,7 @@ class _PipeHandler(logging.Handler):
 
 
 def _child_main(conn: Any, parent_pid: int, fn: Callable[..., Any], args: tuple[Any, ...],
-                kwargs: dict[str, Any]) -> None:
+                kwargs: dict[str, Any], with_progress: bool = True) -> None:
     from agloc.runtime import die_with_parent
 
     die_with_parent(parent_pid)
@@ -56,7 +56,7 @@ def _child_main(conn: Any, parent_pid: int, fn: Callable[..., Any], args: tuple[
         conn.send(("progress", fraction, message))
 
     try:
-        result = fn(*args, **kwargs, progress=progress)
+        result = fn(*args, **kwargs, progress=progress) if with_progress else fn(*args, **kwargs)
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
         tb = traceback.format_exc()
         try:
@@ -67,10 +67,11 @@ def _child_main(conn: Any, parent_pid: int, fn: Callable[..., Any], args: tuple[
     conn.send(("done", result))
 
 
-def run_in_child(fn: Callable[..., R], *args: Any, progress: ProgressFn, what: str, **kwargs: Any) -> R:
+def run_in_child(fn: Callable[..., R], *args: Any, progress: ProgressFn | None, what: str, **kwargs: Any) -> R:
     """``fn(*args, **kwargs, progress=...)`` in a spawned process; its result, or its exception raised
     here. ``fn`` must be importable by name (a module-level function) and its arguments and result
-    picklable. ``progress`` receives the child's progress calls, and the child's log records of
+    picklable. ``progress`` receives the child's progress calls (None: ``fn`` takes no ``progress``
+    and is called without it), and the child's log records of
     level INFO and above go to this process's loggers of the same names. ``what`` names the work in
     errors. Where no process can be started (a daemonic worker of some task runners), it runs here."""
     import multiprocessing as mp
@@ -80,14 +81,14 @@ def run_in_child(fn: Callable[..., R], *args: Any, progress: ProgressFn, what: s
     ctx = mp.get_context("spawn")
     reader, writer = ctx.Pipe(duplex=False)
     try:
-        proc = ctx.Process(target=_child_main, args=(writer, os.getpid(), fn, args, kwargs), daemon=False,
-                           name=f"agloc-{what}")
+        proc = ctx.Process(target=_child_main, args=(writer, os.getpid(), fn, args, kwargs, progress is not None),
+                           daemon=False, name=f"agloc-{what}")
         proc.start()
     except (AssertionError, OSError, RuntimeError) as exc:
         log.warning("%s in this process (no child process: %s)", what, exc)
         reader.close()
         writer.close()
-        return fn(*args, **kwargs, progress=progress)
+        return fn(*args, **kwargs, progress=progress) if progress is not None else fn(*args, **kwargs)
     writer.close()  # the child holds its end: EOF here once it exits
     try:
         while True:
@@ -101,7 +102,8 @@ def run_in_child(fn: Callable[..., R], *args: Any, progress: ProgressFn, what: s
             except EOFError:
                 break
             if msg[0] == "progress":
-                progress(msg[1], msg[2])
+                if progress is not None:
+                    progress(msg[1], msg[2])
             elif msg[0] == "log":
                 record = msg[1]
                 logging.getLogger(record.name).handle(record)
