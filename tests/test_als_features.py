@@ -270,3 +270,20 @@ def test_region_cache_gives_the_uncached_store_byte_for_byte(tmp_path: Path, cit
     other = RegistrationParams(region_size_m=60.0, region_margin_m=30.0, feature_k=12).model_dump_json()
     _, c5 = run("other-params", pts, cache, other)
     assert c5["cached_regions"] == 0
+    # the registration's own settings (the ICP's, not the features') leave the entries valid
+    icp = RegistrationParams(region_size_m=60.0, region_margin_m=30.0, max_iterations=7, num_threads=1,
+                             robust_k_m=0.5).model_dump_json()
+    assert run("icp-params", pts, cache, icp)[1]["cached_regions"] == regions
+
+
+def test_region_cache_keys_on_every_parameter_the_features_read() -> None:
+    """FEATURE_PARAMS is exactly the RegistrationParams fields agloc.als.features reads: one it reads
+    but does not key on would serve stale features after a change of it."""
+    import re
+
+    import agloc.als.features as features_module
+    from agloc.als.features import FEATURE_PARAMS
+
+    source = Path(features_module.__file__).read_text()
+    assert set(FEATURE_PARAMS) == set(re.findall(r"\bparams\.([a-z_0-9]+)", source)) - {"model_dump_json"}
+    assert set(FEATURE_PARAMS) <= set(RegistrationParams.model_fields)

@@ -33,14 +33,14 @@ def features_job(als_index: str, features_index: str, spacing_m: float, ground_c
     the regions found in and added to the region cache at ``cache_dir`` (:mod:`agloc.als.region_cache`;
     None: no cache). The store is the same byte for byte with or without the cache."""
     from agloc.als.cells import CellStore
-    from agloc.als.features import extract_als_features_streaming, feature_store_writer
+    from agloc.als.features import extract_als_features_streaming, feature_store_writer, region_cache_settings
     from agloc.als.region_cache import RegionCache
     from agloc.config import RegistrationParams
 
     params = RegistrationParams.model_validate_json(params_json)
     # the parameters as validated (defaults filled in, one spelling), so equal settings give one key
     cache = None if cache_dir is None else RegionCache(
-        cache_dir, f"{spacing_m!r}|{sorted(ground_classes)}|{sorted(building_classes)}|{params.model_dump_json()}")
+        cache_dir, region_cache_settings(spacing_m, ground_classes, building_classes, params))
     als = CellStore(als_index)
     c = als.cell_m
     x0, y0, x1, y1 = als.bounds

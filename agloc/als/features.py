@@ -106,6 +106,45 @@ class AlsFeatures:
                            max(p.spacing_m for p in ps))
 
 
+FEATURE_PARAMS = (
+    "als_voxel_m",
+    "building_wall_verticality",
+    "facade_max_height_m",
+    "facade_min_height_m",
+    "facade_offset_factor",
+    "facade_step_m",
+    "facade_weight",
+    "feature_k",
+    "ground_voxel_m",
+    "ground_weight",
+    "merge_angle_deg",
+    "merge_distance_m",
+    "other_exclude_classes",
+    "other_max_scattering",
+    "other_weight",
+    "region_margin_m",
+    "region_size_m",
+    "roof_link_m",
+    "roof_max_verticality",
+    "roof_min_area_m2",
+    "roof_min_planarity",
+    "roof_weight",
+    "supervoxel_m",
+    "use_facades",
+)
+"""The ``RegistrationParams`` fields this module reads (a test checks the list against its source): the
+ones a region's features depend on, so the region cache keys on these and not on the ICP's settings."""
+
+
+def region_cache_settings(spacing_m: float, ground_classes: Iterable[int], building_classes: Iterable[int],
+                          params: RegistrationParams) -> str:
+    """Everything besides a region's window and core that its features depend on, as one string (the
+    ``settings`` of :class:`agloc.als.region_cache.RegionCache`): a change to the registration's own
+    settings (iterations, kernels, threads) leaves the cached features valid."""
+    used = params.model_dump_json(include=set(FEATURE_PARAMS))
+    return f"{float(spacing_m)!r}|{sorted(int(c) for c in ground_classes)}|{sorted(int(c) for c in building_classes)}|{used}"
+
+
 def _empty(spacing: float) -> AlsFeatures:
     return AlsFeatures(np.zeros((0, 3)), np.zeros((0, 3), np.float32), np.zeros(0, np.uint8),
                        np.zeros(0, np.float32), spacing)
