@@ -78,8 +78,18 @@ def features_in_process(job: FeaturesJob) -> dict[str, int]:
     return run_in_child(features_job, *job, progress=None, what=f"the ALS features of {job[0]}")
 
 
+_GRID_MAX_CELLS = 4_000_000
+"""Cells of the raster :func:`corridor_filter` classifies a batch of points with, at most."""
+
+
 def corridor_filter(track_xy: np.ndarray, radius: float) -> Callable[[np.ndarray], np.ndarray]:
-    """A test of (N, 2) ENU points, metres: within ``radius`` of the track ((T, 2) positions) -> (N,) bool."""
+    """A test of (N, 2) ENU points, metres: within ``radius`` of the track ((T, 2) positions) -> (N,) bool.
+
+    A tile holds millions of points and a nearest-neighbour query of each took most of the corridor's
+    reading (1 km city: 4.2 of 9 CPU s). So a batch is first rastered: a cell whose centre lies
+    more than half its diagonal inside (outside) the radius holds only points inside (outside) it, by
+    the triangle inequality; only the points of the cells the corridor's edge crosses are queried
+    one by one. The answer is exactly the per-point query's."""
     from scipy.spatial import cKDTree
 
     # Densify the track so the corridor has no gaps between sparse poses.
@@ -90,9 +100,28 @@ def corridor_filter(track_xy: np.ndarray, radius: float) -> Callable[[np.ndarray
         dense.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
     tree = cKDTree(np.concatenate(dense))
 
-    def keep(xy: np.ndarray) -> np.ndarray:
+    def exact(xy: np.ndarray) -> np.ndarray:
         d, _ = tree.query(xy, distance_upper_bound=radius)
         return np.isfinite(d)
+
+    def keep(xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64)
+        if len(xy) < 4096 or not np.all(np.isfinite(xy)):
+            return exact(xy)
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        cell = max(2.0, float(np.sqrt(np.prod(hi - lo + 1.0) / _GRID_MAX_CELLS)))
+        shape = (np.floor((hi - lo) / cell).astype(np.int64) + 1)
+        ij = np.minimum(np.floor((xy - lo) / cell).astype(np.int64), shape - 1)
+        code = ij[:, 0] * shape[1] + ij[:, 1]
+        centres = lo + (np.stack(np.unravel_index(np.arange(int(shape[0] * shape[1])), tuple(shape)), axis=1)
+                        + 0.5) * cell
+        half = 0.5 * np.sqrt(2.0) * cell + 1e-6
+        dc, _ = tree.query(centres, distance_upper_bound=radius + 2.0 * half)
+        state = np.where(dc <= radius - half, 1, np.where(dc > radius + half, 0, 2)).astype(np.int8)[code]
+        out = state == 1
+        edge = np.flatnonzero(state == 2)
+        out[edge] = exact(xy[edge])
+        return out
 
     return keep
 

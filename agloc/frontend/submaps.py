@@ -138,7 +138,14 @@ def _footprint(points_map_xy: np.ndarray, track_xy: np.ndarray, radius: float) -
     if len(points_map_xy) < 3:
         return Polygon(zone)
     step = max(1, len(points_map_xy) // 20000)
-    hull = MultiPoint(points_map_xy[::step]).convex_hull.intersection(zone)
+    sample = np.asarray(points_map_xy[::step], dtype=np.float64)
+    try:  # Qhull picks the hull's corners (GEOS made a geometry of all 20000 points first: 1 km, 1 of 7 s)
+        from scipy.spatial import ConvexHull, QhullError
+
+        sample = sample[ConvexHull(sample).vertices]
+    except (QhullError, ValueError):  # points on a line: GEOS makes its hull of them as before
+        pass
+    hull = MultiPoint(sample).convex_hull.intersection(zone)
     if isinstance(hull, Polygon) and not hull.is_empty:
         return hull
     return Polygon(zone)
@@ -163,6 +170,7 @@ def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path,
     dist = kf.distances()
     windows = _cut(dist, params.length_m, params.overlap_m, ends=params.end_submaps)
     digests: dict[Path, bytes] = {}
+    clouds: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the previous window's keyframe clouds (they overlap)
     out: list[Submap] = []
     for sid, idx in enumerate(windows):
         mid = 0.5 * (dist[idx[0]] + dist[idx[-1]])
@@ -186,8 +194,10 @@ def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path,
             from_cache = True
         else:
             g_parts, n_parts = [], []
+            clouds = {int(j): clouds[int(j)] if int(j) in clouds else load_keyframe_cloud(odom.keyframe_clouds[j])
+                      for j in idx}
             for j, T in zip(idx, rel, strict=True):
-                p, g = load_keyframe_cloud(odom.keyframe_clouds[j])
+                p, g = clouds[int(j)]
                 pa = transform_points(T, p.astype(np.float64))
                 g_parts.append(pa[g])
                 n_parts.append(pa[~g])
