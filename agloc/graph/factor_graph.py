@@ -240,12 +240,20 @@ def camera_trajectory(lidar: Trajectory, stamps: np.ndarray, T_cam_lidar: np.nda
 
 
 def _so3_exp(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of a rotation vector (rad), Rodrigues."""
-    th = float(np.linalg.norm(w))
-    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-9:
-        return np.eye(3) + W
-    return np.eye(3) + np.sin(th) / th * W + (1.0 - np.cos(th)) / th**2 * (W @ W)
+    """(N, 3, 3) rotations of (N, 3) rotation vectors (rad), Rodrigues; under 1e-9 rad ``I + [w]x``.
+
+    Batched because the IMU bridge exponentiates every sample's ``w * dt`` (10^5 a drive): one call per
+    sample cost 2 s of the graph stage on a 1 km city."""
+    w = np.asarray(w, dtype=np.float64).reshape(-1, 3)
+    th = np.linalg.norm(w, axis=1)
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = th < 1e-9
+    t = np.where(small, 1.0, th)
+    a = np.where(small, 1.0, np.sin(t) / t)
+    b = np.where(small, 0.0, (1.0 - np.cos(t)) / t**2)
+    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
 
 
 def imu_poses_at(result: GraphResult, inputs: GraphInputs, stamps: np.ndarray) -> Trajectory:
@@ -289,38 +297,72 @@ def _imu_bridge(nodes: Trajectory, velocities: np.ndarray, biases: np.ndarray, i
     k_of = np.clip(np.searchsorted(kf, q, side="right") - 1, 0, len(kf) - 2)
     needed = np.unique(k_of)
     intervals = _imu_intervals(inputs.imu, kf, inputs.imu_params.max_gap_s, only=needed)
+    ks = np.array([k for k in needed if len(intervals[int(k)][0])], dtype=np.int64)
     poses = out.poses.copy()
-    for k in needed:
-        pieces = intervals[int(k)]
-        if not pieces:
-            continue
-        sel = np.flatnonzero(k_of == k)
-        ta, tb = kf[k], kf[k + 1]
-        targets = np.r_[q[sel], tb]
-        order = np.argsort(targets, kind="stable")
-        preds = np.tile(X[k], (len(targets), 1, 1))
-        R, v, p = X[k, :3, :3].copy(), velocities[k].copy(), X[k, :3, 3].copy()
-        b_acc, b_gyro = biases[k, :3], biases[k, 3:]
-        n_done, t_cur = 0, ta
-        for i, dt in pieces:
-            a_w = R @ (acc_mid[i] - b_acc) + g
-            w = gyro_mid[i] - b_gyro
-            t_end = t_cur + dt
-            last = i == pieces[-1][0]
-            while n_done < len(order) and (targets[order[n_done]] <= t_end + 1e-12 or last):
-                m = order[n_done]
-                h = min(targets[m] - t_cur, dt) if not last else targets[m] - t_cur
-                preds[m, :3, :3] = R @ _so3_exp(w * h)
-                preds[m, :3, 3] = p + v * h + 0.5 * a_w * h * h
-                n_done += 1
-            p = p + v * dt + 0.5 * a_w * dt * dt
-            v = v + a_w * dt
-            R = R @ _so3_exp(w * dt)
-            t_cur = t_end
-        corr = gtsam.Pose3.Logmap(gtsam.Pose3(invert_T(preds[-1]) @ X[k + 1]))
-        for m, n in enumerate(sel):
-            frac = (q[n] - ta) / (tb - ta)
-            poses[n] = preds[m] @ gtsam.Pose3.Expmap(frac * corr).matrix() @ T_imu_lidar
+    if len(ks) == 0:
+        return Trajectory(q, poses, "lidar")
+    # The intervals are independent: integrate them side by side, piece j of every interval in one batched
+    # step (the same operations in the same order as one interval at a time, so the same numbers), the longest
+    # intervals first so that those still running at step j are a prefix. 0.15 s instead of 3.5 s for the
+    # 2472 scan intervals (99k samples) of a 1 km city.
+    counts = np.array([len(intervals[int(k)][0]) for k in ks])
+    by_len = np.argsort(-counts, kind="stable")
+    ks, counts = ks[by_len], counts[by_len]
+    off = np.r_[0, np.cumsum(counts)[:-1]]
+    idx = np.concatenate([intervals[int(k)][0] for k in ks])  # (P,) sample of each piece, interval after interval
+    dt = np.concatenate([intervals[int(k)][1] for k in ks])  # (P,) s
+    seg = np.repeat(np.arange(len(ks)), counts)  # (P,) the piece's interval
+    f_b = acc_mid[idx] - biases[ks, :3][seg]  # (P, 3) bias-corrected specific force, IMU frame
+    w_b = gyro_mid[idx] - biases[ks, 3:][seg]  # (P, 3) bias-corrected rate, rad/s, IMU frame
+    E = _so3_exp(w_b * dt[:, None])  # (P, 3, 3) each piece's rotation
+    # state at each piece's start: R (map <- IMU), v, p (map frame), t (s); a_w the acceleration held over it
+    R_s, v_s, p_s = np.empty((len(idx), 3, 3)), np.empty((len(idx), 3)), np.empty((len(idx), 3))
+    a_s, t_s = np.empty((len(idx), 3)), np.empty(len(idx))
+    R, v, p = X[ks, :3, :3].copy(), velocities[ks].copy(), X[ks, :3, 3].copy()
+    t = kf[ks].copy()
+    for j in range(int(counts[0])):
+        n = int(np.count_nonzero(counts > j))
+        pos = off[:n] + j
+        Rj, vj, pj, dtj = R[:n], v[:n], p[:n], dt[pos][:, None]
+        a_w = (Rj @ f_b[pos][:, :, None])[:, :, 0] + g
+        R_s[pos], v_s[pos], p_s[pos], a_s[pos], t_s[pos] = Rj, vj, pj, a_w, t[:n]
+        p[:n] = pj + vj * dtj + 0.5 * a_w * dtj * dtj
+        v[:n] = vj + a_w * dtj
+        R[:n] = Rj @ E[pos]
+        t[:n] = t[:n] + dt[pos]
+    # each interval's stamps (ascending) and, after them, its end (for the mismatch with the next node)
+    by_k = np.argsort(k_of, kind="stable")
+    first = np.searchsorted(k_of[by_k], ks, side="left")
+    n_q = np.searchsorted(k_of[by_k], ks, side="right") - first
+    tm = np.repeat(np.arange(len(ks)), n_q + 1)  # (T,) the target's interval
+    local = np.arange(len(tm)) - (np.cumsum(n_q + 1) - (n_q + 1))[tm]
+    is_end = local == n_q[tm]
+    rows = by_k[np.minimum(first[tm] + local, len(by_k) - 1)][~is_end]  # the stamps' indices into q
+    tt = kf[ks[tm] + 1]
+    tt[~is_end] = q[rows]
+    # each from the start of the piece it falls in: the first piece ending at or after it (within 1e-12 s), else
+    # the last one, which extrapolates; i.e. the count of the interval's pieces ending before it, by one sort
+    thr = t_s + dt + 1e-12
+    srt = np.lexsort((np.r_[np.ones(len(thr)), np.zeros(len(tt))], np.r_[thr, tt], np.r_[seg, tm]))
+    is_piece = srt < len(thr)
+    ahead: np.ndarray = np.cumsum(is_piece) - is_piece  # pieces ahead of each entry in that order
+    tgt = srt[~is_piece] - len(thr)  # the targets in that order
+    n_before = np.empty(len(tt), dtype=np.int64)
+    n_before[tgt] = ahead[~is_piece] - off[tm[tgt]]  # less the earlier intervals' pieces
+    j = np.minimum(n_before, counts[tm] - 1)
+    tp = off[tm] + j
+    last = j == counts[tm] - 1
+    h = np.where(last, tt - t_s[tp], np.minimum(tt - t_s[tp], dt[tp]))
+    preds = np.tile(np.eye(4), (len(tt), 1, 1))
+    preds[:, :3, :3] = R_s[tp] @ _so3_exp(w_b[tp] * h[:, None])
+    preds[:, :3, 3] = p_s[tp] + v_s[tp] * h[:, None] + 0.5 * a_s[tp] * h[:, None] * h[:, None]
+    # the dead reckoning's mismatch with the next node, spread linearly in time
+    mismatch = invert_T(preds[is_end]) @ X[ks + 1]
+    corr = np.stack([gtsam.Pose3.Logmap(gtsam.Pose3(M)) for M in mismatch])
+    m_of = tm[~is_end]
+    frac = (q[rows] - kf[ks[m_of]]) / (kf[ks[m_of] + 1] - kf[ks[m_of]])
+    spread = np.stack([gtsam.Pose3.Expmap(f * corr[m]).matrix() for f, m in zip(frac, m_of, strict=True)])
+    poses[rows] = preds[~is_end] @ spread @ T_imu_lidar
     return Trajectory(q, poses, "lidar")
 
 
@@ -346,18 +388,15 @@ def scan_poses(optimised: Trajectory, keyframes: Trajectory, scans: Trajectory) 
     t = np.asarray(scans.stamps, dtype=np.float64)
     K = len(kf)
     k_of = np.clip(np.searchsorted(kf, t + 1e-9, side="right") - 1, 0, K - 1)
-    out = np.empty((len(t), 4, 4))
-    logD = np.zeros((max(K - 1, 0), 6))
-    for k in range(K - 1):
-        D = invert_T(P[k] @ invert_T(O[k]) @ O[k + 1]) @ P[k + 1]
-        logD[k] = gtsam.Pose3.Logmap(gtsam.Pose3(D))
-    for n in range(len(t)):
-        k = int(k_of[n])
-        pred = P[k] @ invert_T(O[k]) @ scans.poses[n]
-        if k < K - 1 and t[n] > kf[k]:
-            f = min((t[n] - kf[k]) / (kf[k + 1] - kf[k]), 1.0)
-            pred = pred @ gtsam.Pose3.Expmap(f * logD[k]).matrix()
-        out[n] = pred
+    P_O = P @ invert_T(O)  # (K, 4, 4) optimised <- odometry map frame, per keyframe
+    D = invert_T(P_O[:-1] @ O[1:]) @ P[1:]  # (K - 1, 4, 4)
+    logD = np.stack([gtsam.Pose3.Logmap(gtsam.Pose3(M)) for M in D]) if K > 1 else np.zeros((0, 6))
+    out = P_O[k_of] @ np.asarray(scans.poses, dtype=np.float64)
+    inside = np.flatnonzero((k_of < K - 1) & (t > kf[k_of]))
+    if len(inside):
+        k = k_of[inside]
+        f = np.minimum((t[inside] - kf[k]) / (kf[k + 1] - kf[k]), 1.0)
+        out[inside] = out[inside] @ np.stack([gtsam.Pose3.Expmap(fn * logD[kn]).matrix() for fn, kn in zip(f, k, strict=True)])
     return Trajectory(t, out, "lidar")
 
 
@@ -645,39 +684,46 @@ def _midpoints(x: np.ndarray) -> np.ndarray:
 
 
 def _imu_intervals(imu: ImuData, stamps: np.ndarray, max_gap_s: float,
-                   only: np.ndarray | None = None) -> list[list[tuple[int, float]]]:
-    """Per keyframe interval [t_k, t_k+1]: (sample index, dt) pieces, or [] if the IMU has a gap there
-    (or, with ``only``, if k is not among those intervals).
+                   only: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per keyframe interval [t_k, t_k+1]: its pieces as (sample indices (P,) int, dt (P,) s), both empty if
+    the IMU has a gap there (or, with ``only``, if k is not among those intervals).
 
-    Piece i covers the stamp of sample i to the next sample's stamp (the measurement held over it is
-    the mean of the two: :func:`_midpoints`).
+    Piece i covers the stamp of sample i to the next sample's stamp, clipped to the interval (the
+    measurement held over it is the mean of the two: :func:`_midpoints`). An interval is dropped where two
+    samples inside it lie more than ``max_gap_s`` apart or its pieces cover less than its length less
+    ``max_gap_s``.
     """
     ts = np.asarray(imu.stamps, dtype=np.float64)
     n = len(ts)
-    out: list[list[tuple[int, float]]] = []
-    wanted = None if only is None else set(int(k) for k in only)
-    for k in range(len(stamps) - 1):
-        ta, tb = stamps[k], stamps[k + 1]
-        if wanted is not None and k not in wanted:
-            out.append([])
-            continue
-        if n == 0 or ts[0] > ta + max_gap_s or ts[-1] < tb - max_gap_s:
-            out.append([])
-            continue
-        i0 = max(int(np.searchsorted(ts, ta, side="right")) - 1, 0)
-        i1 = int(np.searchsorted(ts, tb, side="left"))
-        pieces: list[tuple[int, float]] = []
-        ok = True
-        for i in range(i0, min(i1, n)):
-            s0 = max(ts[i], ta)
-            s1 = min(ts[i + 1], tb) if i + 1 < n else tb
-            if i + 1 < n and ts[i + 1] - ts[i] > max_gap_s and ts[i + 1] > ta and ts[i] < tb:
-                ok = False
-                break
-            if s1 > s0:
-                pieces.append((i, s1 - s0))
-        covered = sum(dt for _, dt in pieces)
-        out.append(pieces if ok and covered > (tb - ta) - max_gap_s else [])
+    K1 = max(len(stamps) - 1, 0)
+    none = (np.zeros(0, dtype=np.int64), np.zeros(0))
+    out: list[tuple[np.ndarray, np.ndarray]] = [none] * K1
+    ks = np.arange(K1) if only is None else np.unique(np.asarray(only, dtype=np.int64))
+    ks = ks[(ks >= 0) & (ks < K1)]
+    if n == 0 or len(ks) == 0:
+        return out
+    ta, tb = stamps[ks], stamps[ks + 1]
+    covers = ~((ts[0] > ta + max_gap_s) | (ts[-1] < tb - max_gap_s))
+    i0 = np.maximum(np.searchsorted(ts, ta, side="right") - 1, 0)
+    counts = np.where(covers, np.maximum(np.minimum(np.searchsorted(ts, tb, side="left"), n) - i0, 0), 0)
+    seg = np.repeat(np.arange(len(ks)), counts)  # (P,) every candidate piece's interval
+    start = np.cumsum(counts) - counts
+    i = i0[seg] + np.arange(len(seg)) - start[seg]
+    has_next = i + 1 < n
+    t_next = ts[np.minimum(i + 1, n - 1)]
+    s0 = np.maximum(ts[i], ta[seg])
+    s1 = np.where(has_next, np.minimum(t_next, tb[seg]), tb[seg])
+    gap = has_next & (t_next - ts[i] > max_gap_s) & (t_next > ta[seg]) & (ts[i] < tb[seg])
+    broken = np.bincount(seg[gap], minlength=len(ks)) > 0
+    keep = s1 > s0
+    dt = s1 - s0
+    for m in np.flatnonzero(covers & ~broken & (counts > 0)):
+        sl = slice(int(start[m]), int(start[m] + counts[m]))
+        use = keep[sl]
+        d = dt[sl][use]
+        # summed one by one, as the preintegration adds them up
+        if sum(d.tolist()) > (tb[m] - ta[m]) - max_gap_s:
+            out[int(ks[m])] = (i[sl][use], d)
     return out
 
 
@@ -893,7 +939,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
         intervals = _imu_intervals(imu, stamps, inputs.imu_params.max_gap_s)
         weak_v = gtsam.noiseModel.Isotropic.Sigma(3, 30.0)
         for k, pieces in enumerate(intervals):
-            if not pieces:
+            if not len(pieces[0]):
                 # an IMU outage: keep the bias chain and the velocities determined
                 dt = stamps[k + 1] - stamps[k]
                 rw = np.r_[np.full(3, inputs.imu_params.accel_bias_random_walk),
@@ -906,7 +952,7 @@ def _build(inputs: GraphInputs, params: GraphParams) -> tuple[Any, Any, dict[str
                 tag("prior")
                 continue
             pim = gtsam.PreintegratedCombinedMeasurements(pp, gtsam.imuBias.ConstantBias())
-            for i, dt in pieces:
+            for i, dt in zip(pieces[0].tolist(), pieces[1].tolist(), strict=True):
                 pim.integrateMeasurement(acc_mid[i], gyro_mid[i], dt)
             graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
             counts["imu"] += 1
@@ -1016,8 +1062,11 @@ def radial_sigma(cov: np.ndarray) -> np.ndarray:
     radius doubled holds 99.3 % of it, for a one-dimensional one 95.4 %, so the same honest
     covariance read as "99 % within 2 sigma" on one pose and "95 %" on the next; sigmas from
     this are 0.82 to 1 times ``sqrt(trace)``.
+
+    The quantile is ``2 * gammaincinv(nu / 2, p)``, what ``scipy.stats.chi2.ppf(p, nu)`` computes, without
+    importing ``scipy.stats`` (1.1 s of the graph stage, nothing else in a build imports it).
     """
-    from scipy.stats import chi2
+    from scipy.special import gammaincinv
 
     C = np.asarray(cov, dtype=np.float64)
     out = np.full(C.shape[0], np.nan)
@@ -1029,7 +1078,7 @@ def radial_sigma(cov: np.ndarray) -> np.ndarray:
     pos = s1 > 0
     r = np.zeros(len(lam))
     c, nu = s2[pos] / s1[pos], s1[pos] ** 2 / s2[pos]
-    r[pos] = 0.5 * np.sqrt(c * chi2.ppf(RADIAL_SHARE, nu))
+    r[pos] = 0.5 * np.sqrt(c * (2.0 * gammaincinv(nu / 2.0, RADIAL_SHARE)))
     out[ok] = r
     return out
 
@@ -1052,7 +1101,7 @@ def group_redundancy(graph: Any, solution: Any, groups: Sequence[str],
     want = set(groups if only is None else only)
     lin = graph.linearize(solution)
     try:
-        marginals = gtsam.Marginals(graph, solution)
+        marginals = gtsam.Marginals(lin, solution)  # the same linearisation, not a second one
     except RuntimeError as exc:
         raise GraphError(f"variance components: the joint covariances could not be computed ({exc}); "
                          "set processing.graph.variance_components: off for this sequence") from None
@@ -1067,12 +1116,33 @@ def group_redundancy(graph: Any, solution: Any, groups: Sequence[str],
             continue
         A, b = f.jacobian()
         keys = list(f.keys())
-        jm = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
-        S = np.block([[jm.at(ki, kj) for kj in keys] for ki in keys])
+        S = _joint_covariance(marginals, keys)
         omega[g] = omega.get(g, 0.0) + float(b @ b)
         red[g] = red.get(g, 0.0) + float(A.shape[0] - np.sum((A @ S) * A))
         rows[g] = rows.get(g, 0) + int(A.shape[0])
     return omega, red, rows
+
+
+def _joint_covariance(marginals: Any, keys: list[int]) -> np.ndarray:
+    """(D, D) joint marginal covariance of ``keys``, blocks in the order of ``keys`` (a factor's Jacobian columns).
+
+    The matrix is read whole (GTSAM 4.3 holds its blocks in the order asked for) rather than block by block with
+    ``at`` (36 calls for an IMU factor's six keys): the same numbers, 0.06 s instead of 0.13 s for the 2892
+    factors of a 1 km city. Where the diagonal blocks say the order is another (a GTSAM that sorts the keys),
+    it is read block by block after all.
+    """
+    import gtsam
+
+    jm = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+    F = np.asarray(jm.fullMatrix())
+    at = 0
+    for k in keys:
+        D = np.asarray(jm.at(k, k))
+        n = D.shape[0]
+        if not np.array_equal(F[at:at + n, at:at + n], D):
+            return np.block([[jm.at(ki, kj) for kj in keys] for ki in keys])
+        at += n
+    return F
 
 
 def _scaled_graph(graph: Any, groups: Sequence[str], factors: dict[str, float]) -> Any:
