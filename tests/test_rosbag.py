@@ -626,3 +626,52 @@ def test_windowed_read_stamp_step_back_and_outlier(tmp_path: Path, rng: np.rando
     want = [s for s in iter_scans(path, lidar) if T0 + 5.0 <= s.stamp <= T0 + 6.0]
     _assert_same_scans(got, want)
     assert [round(s.stamp - T0, 3) for s in got] == [5.0, 5.1, 5.2, 5.4, 5.5, 5.6, 5.7, 5.8, 5.9]
+
+
+def _imu_reference(path: Path, topic: str) -> tuple[np.ndarray, bool]:
+    """Every Imu message of ``topic`` through rosbags' message objects, in receive order."""
+    from agloc.io.rosbag import _Bag
+
+    rows, has_q = [], True
+    with _Bag(path) as bag:
+        for conn, _t, raw in bag.messages(bag.connections(topic, [IMU], "imu"), topic):
+            m = bag.deserialize(raw, conn.msgtype, topic)
+            q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
+            rows.append((m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, a.x, a.y, a.z, w.x, w.y, w.z,
+                         q.x, q.y, q.z, q.w))
+            has_q &= m.orientation_covariance[0] != -1.0
+    return np.asarray(rows, dtype=np.float64), has_q
+
+
+@pytest.mark.parametrize("which", ["real", "synthetic", "no orientation"])
+def test_ros1_imu_decoded_as_arrays_equals_rosbags(which: str, realdata: Path, urbannav_bag: tuple[Path, dict],
+                                                    tmp_path: Path) -> None:
+    """read_imu decodes ROS1 Imu messages as arrays (the fast path): value for value what rosbags'
+    messages hold, on a real recording's /imu/data, a simulated bag's, and messages without orientation."""
+    from agloc.config import ImuSensor
+    from agloc.io.rosbag import _Bag, _ros1_imu_rows
+
+    if which == "real":
+        path, topic = realdata / "bags" / "robot_localization_test1.bag", "/imu/data"
+    elif which == "synthetic":
+        path, topic = urbannav_bag[0], urbannav_bag[1]["profile"].imu.topic
+    else:
+        b = BagBuilder()
+        for k in range(50):
+            t = T0 + k / 400
+            b.add("/imu", IMU, t, b.imu(t, (0.1 * k, 0, 9.8), (0, 0.01 * k, 0), has_orientation=False))
+        path, topic = b.write(tmp_path / "noq.bag"), "/imu"
+    want, want_q = _imu_reference(path, topic)
+    with _Bag(path) as bag:
+        raws = [raw for _c, _t, raw in bag.messages(bag.connections(topic, [IMU], "imu"), topic)]
+        got, got_q = _ros1_imu_rows(raws, bag, topic)
+        assert np.array_equal(got, want) and got_q == want_q
+        # a message of the wrong size goes through rosbags, whose error names the bag and the topic
+        with pytest.raises(BagError, match=rf"{path.name}: topic '{topic}': a sensor_msgs/msg/Imu message does not"):
+            _ros1_imu_rows([*raws[:3], raws[3][:-8], *raws[4:]], bag, topic)
+    d = read_imu(path, ImuSensor(topic=topic, rate_hz=30.0, max_gap_s=1.0))
+    ordered = want[np.argsort(want[:, 0], kind="stable")]
+    ordered = ordered[np.concatenate([[True], np.diff(ordered[:, 0]) > 0])]  # read_imu drops repeated stamps
+    assert np.array_equal(d.stamps, ordered[:, 0]) and np.array_equal(d.acc, ordered[:, 1:4])
+    assert np.array_equal(d.gyro, ordered[:, 4:7])
+    assert (d.orientation is not None) == (which != "no orientation")

@@ -465,6 +465,50 @@ def imu_gaps(stamps: np.ndarray, max_gap_s: float) -> list[tuple[float, float]]:
     return [(float(s[i]), float(s[i + 1])) for i in idx]
 
 
+_ROS1_IMU_MD5 = "6a62c6daae103f4ff57a132d6f95cec2"
+"""The md5 of sensor_msgs/Imu's ROS1 definition, as a bag's connection records it."""
+
+_ROS1_IMU_BODY = np.dtype([("q", "<f8", 4), ("q_cov", "<f8", 9), ("w", "<f8", 3), ("w_cov", "<f8", 9),
+                           ("a", "<f8", 3), ("a_cov", "<f8", 9)])
+"""A ROS1 sensor_msgs/Imu after its header (seq, stamp, frame_id): fixed-size float64 fields, in order."""
+
+
+def _ros1_imu_rows(raws: list[bytes], bag: _Bag, topic: str) -> tuple[np.ndarray, bool]:
+    """(N, 11) rows [stamp, acc, gyro, orientation xyzw] of ROS1 Imu messages, and whether every one
+    carries an orientation, decoded as arrays: rosbags' message objects took 2-4 s for the 99k samples
+    of a 1 km drive, on the build's critical path. Messages of one frame_id length are decoded in one
+    ``np.frombuffer``; a message whose size does not match its layout goes through rosbags (whose error
+    names the bag). Equal to :meth:`_Bag.deserialize`'s fields, value for value (tests/test_rosbag.py)."""
+    n = len(raws)
+    out = np.empty((n, 11), np.float64)
+    has_orientation = True
+    by_len: dict[int, list[int]] = {}
+    for k, raw in enumerate(raws):
+        name_len = int.from_bytes(raw[12:16], "little") if len(raw) >= 16 else -1
+        by_len.setdefault(name_len if len(raw) == 16 + name_len + _ROS1_IMU_BODY.itemsize else -1, []).append(k)
+    for name_len, idx in by_len.items():
+        if name_len < 0:
+            for k in idx:
+                m = bag.deserialize(raws[k], IMU, topic)
+                with _msg_fields(f"{bag.where}: topic {topic!r}", IMU):
+                    q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
+                    out[k] = (_stamp(m), a.x, a.y, a.z, w.x, w.y, w.z, q.x, q.y, q.z, q.w)
+                    has_orientation &= float(m.orientation_covariance[0]) != -1.0
+            continue
+        rec = np.dtype([("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("len", "<u4"), ("frame", "V", name_len)]
+                       if name_len else [("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("len", "<u4")])
+        full = np.dtype([("h", rec), ("b", _ROS1_IMU_BODY)])
+        buf = np.frombuffer(b"".join(raws[k] for k in idx), dtype=full)
+        h, b = buf["h"], buf["b"]
+        ii = np.asarray(idx)
+        out[ii, 0] = h["sec"].astype(np.float64) + h["nsec"].astype(np.float64) * 1e-9
+        out[ii, 1:4] = b["a"]
+        out[ii, 4:7] = b["w"]
+        out[ii, 7:11] = b["q"]
+        has_orientation &= bool(np.all(b["q_cov"][:, 0] != -1.0))
+    return out, has_orientation
+
+
 def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = None) -> ImuData:
     """All samples of ``imu.topic``, sorted by header stamp, duplicates dropped (counted).
 
@@ -479,7 +523,13 @@ def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = 
         conns = bag.connections(imu.topic, [imu.msgtype], "imu")
         rows: list[tuple[float, ...]] = []
         has_orientation = True
+        # arrays for the standard ROS1 definition (its md5); any other goes message by message
+        fast = not bag.ros2 and all(c.msgtype == IMU and getattr(c, "digest", "") == _ROS1_IMU_MD5 for c in conns)
+        raws: list[bytes] = []
         for conn, _t, raw in bag.messages(conns, imu.topic):
+            if fast:
+                raws.append(raw)
+                continue
             m = bag.deserialize(raw, conn.msgtype, imu.topic)
             with _msg_fields(where, conn.msgtype):
                 q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
@@ -487,7 +537,10 @@ def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = 
                              float(q.x), float(q.y), float(q.z), float(q.w)))
                 if has_orientation and float(m.orientation_covariance[0]) == -1.0:
                     has_orientation = False
-    data = np.asarray(rows, dtype=np.float64)
+        if fast:
+            data, has_orientation = _ros1_imu_rows(raws, bag, imu.topic)
+        else:
+            data = np.asarray(rows, dtype=np.float64).reshape(-1, 11)
     rep.n_messages = data.shape[0]
     if not np.all(np.isfinite(data[:, :7])):
         k = int(np.flatnonzero(~np.all(np.isfinite(data[:, :7]), axis=1))[0])
