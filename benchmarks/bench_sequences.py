@@ -392,7 +392,7 @@ def _tum_xyz(path: Path) -> tuple[list[float], list[tuple[float, float, float]]]
 # what was measured
 
 
-THREADS = {"odometry_chunk": 2.0, "register_submap": 2.0, "register_loop": 2.0}
+THREADS = {"odometry_chunk": 2.0, "register_submaps": 2.0, "register_loops": 2.0}
 """Cores one task of a stage keeps busy when it has them, from the configuration (not measurable on a
 loaded 2-core machine, where every task gets less than a core): an odometry chunk's scan-to-map chain
 and its keyframe worker process; the registrations' two small_gicp threads (``num_threads``); one

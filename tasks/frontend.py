@@ -1,6 +1,8 @@
-"""Odometry, submaps, per-submap registration and loop tasks (stages of ``agloc.build.stages``)."""
+"""Odometry, submaps, registration (a task per ALS window) and loop (per revisit) tasks (stages of ``agloc.build.stages``)."""
 
 from __future__ import annotations
+
+from typing import Any
 
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
@@ -52,18 +54,41 @@ def submaps(ctx: SequenceContext) -> list[SubmapRecord]:
     return recs
 
 
-@task(name="register-submap", task_run_name="register {ctx.sequence} submap {submap.id}", retries=1,
-      retry_delay_seconds=2, cache_policy=stage_cache("register_submap"), persist_result=True)
-def register_submap(ctx: SequenceContext, submap: SubmapRecord) -> RegistrationRecord:
-    """One submap against the ALS (the submap's points file and the ALS features key the cache)."""
-    rec = steps.register_one_submap(ctx, submap)
+@task(name="plan-windows", task_run_name="ALS windows {ctx.sequence}", cache_policy=NO_CACHE)
+def plan_windows(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[list[SubmapRecord]]:
+    """The submaps grouped by the ALS window they register against: one registration task each (planned
+    every run, in well under a second; the registrations are what is cached)."""
+    batches = steps.window_batches(ctx, submaps)
+    get_run_logger().info("%d submaps in %d ALS windows", len(submaps), len(batches))
+    return batches
+
+
+def _window_run_name(parameters: dict[str, Any]) -> str:
+    subs = parameters["submaps"]
+    ids = f"{subs[0].id}-{subs[-1].id}" if subs else "none"
+    return f"register {parameters['ctx'].sequence} submaps {ids}"
+
+
+def _revisit_run_name(parameters: dict[str, Any]) -> str:
+    pairs = parameters["pairs"]
+    first = f"{pairs[0][0].id}-{pairs[0][1].id}" if pairs else "none"
+    return f"loop {parameters['ctx'].sequence} revisit {first} ({len(pairs)} pairs)"
+
+
+@task(name="register-submaps", task_run_name=_window_run_name,  # type: ignore[arg-type]  # Prefect calls it with parameters=
+      retries=1, retry_delay_seconds=2, cache_policy=stage_cache("register_submaps"), persist_result=True)
+def register_submaps(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[RegistrationRecord]:
+    """The submaps of one ALS window against it (their points files, prior poses and the ALS features key
+    the cache)."""
+    recs = steps.register_window_submaps(ctx, submaps)
     log = get_run_logger()
-    if rec.accepted:
-        log.info("submap %d accepted: rmse %.3f m, inliers %.2f%s", rec.submap, rec.rmse_m, rec.inlier_ratio,
-                 f", weak {rec.weak_directions}" if rec.degenerate else "")
-    else:
-        log.warning("submap %d rejected: %s", rec.submap, rec.reason)
-    return rec
+    for rec in recs:
+        if rec.accepted:
+            log.info("submap %d accepted: rmse %.3f m, inliers %.2f%s", rec.submap, rec.rmse_m, rec.inlier_ratio,
+                     f", weak {rec.weak_directions}" if rec.degenerate else "")
+        else:
+            log.warning("submap %d rejected: %s", rec.submap, rec.reason)
+    return recs
 
 
 @task(name="loop-candidates", task_run_name="loop candidates {ctx.sequence}",
@@ -72,12 +97,15 @@ def loop_candidates(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[t
     return steps.stage_loop_candidates(ctx, submaps)
 
 
-@task(name="register-loop", task_run_name="loop {ctx.sequence} {sub_i.id}-{sub_j.id}", retries=1,
-      cache_policy=stage_cache("register_loop"), persist_result=True)
-def register_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRecord) -> LoopRecord:
-    rec = steps.register_one_loop(ctx, sub_i, sub_j)
-    get_run_logger().info("loop %d-%d %s (%s)", rec.i, rec.j, "accepted" if rec.accepted else "rejected", rec.reason)
-    return rec
+@task(name="register-loops", task_run_name=_revisit_run_name,  # type: ignore[arg-type]  # Prefect calls it with parameters=
+      retries=1, cache_policy=stage_cache("register_loops"), persist_result=True)
+def register_loops(ctx: SequenceContext, pairs: list[tuple[SubmapRecord, SubmapRecord]]) -> list[LoopRecord]:
+    """The loop pairs of one revisit (their submaps' points files and prior poses key the cache)."""
+    recs = steps.register_revisit_loops(ctx, pairs)
+    log = get_run_logger()
+    for rec in recs:
+        log.info("loop %d-%d %s (%s)", rec.i, rec.j, "accepted" if rec.accepted else "rejected", rec.reason)
+    return recs
 
 
 @task(name="loop-consistency", task_run_name="loop consistency {ctx.sequence}", cache_policy=NO_CACHE)

@@ -30,10 +30,12 @@ def tiny_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("tiny-city")
     simulate(out, length_m=80.0, seed=1, margin_m=50.0, als_spacing_m=0.35, camera_rate_hz=2.0)
-    # Short submaps so the 80 m drive has several registrations to run in parallel and to resume.
+    # Short submaps so the 80 m drive has several registrations to run in parallel and to resume, each
+    # its own ALS window (a registration task is one window's submaps; the smallest window bound)
     city_file = out / "city.yaml"
     doc = yaml.safe_load(city_file.read_text())
     doc.setdefault("processing", {}).setdefault("submaps", {}).update({"length_m": 25.0, "overlap_m": 5.0})
+    doc["processing"].setdefault("registration", {})["target_max_points"] = 1000
     city_file.write_text(yaml.safe_dump(doc, sort_keys=False))
     return out
 
@@ -178,10 +180,10 @@ def test_resume_after_sigkill_recomputes_only_submaps_in_flight(prefect_harness:
     assert again.returncode == 0, output
     seq_run = _flow_runs("build-sequence")[0]
     runs = _task_runs(seq_run.id)
-    regs = [tr for tr in runs if tr.name.startswith("register seq01 submap")]
-    assert len(regs) == n_submaps
+    regs = [tr for tr in runs if tr.name.startswith("register seq01 submaps")]
+    assert len(regs) == n_submaps, "one registration task per ALS window, here one submap each"
     recomputed = {tr.name for tr in regs if tr.state.name != "Cached"}
-    # Only the submaps not finished before the kill (in flight or not started) are computed again.
+    # Only the windows not finished before the kill (in flight or not started) are computed again.
     assert not recomputed & finished
     assert len(recomputed) <= n_submaps - len(finished)
     for stage in ("ingest seq01", "odometry seq01", "submaps seq01"):

@@ -22,7 +22,7 @@ from agloc.errors import AglocError
 # submaps 4 s, 10 registrations of 1 s each, graph 5 s, package 6 s (one core a task)
 CHAIN = {"ingest": StageCost(2.0), "als_features": StageCost(30.0), "plan_chunks": StageCost(1.0),
          "odometry_chunk": StageCost(20.0, tasks_per_km=1.0), "odometry": StageCost(3.0), "submaps": StageCost(4.0),
-         "register_submap": StageCost(10.0, tasks_per_km=10.0), "graph": StageCost(5.0), "package": StageCost(6.0)}
+         "register_submaps": StageCost(10.0, tasks_per_km=10.0), "graph": StageCost(5.0), "package": StageCost(6.0)}
 # by hand: 2 + max(30, 1 + 20 + 3) + 4 + 10 x 1 s (on one worker) + 5 + 6
 ONE_WORKER = 2 + 30 + 4 + 10 + 5 + 6
 
@@ -46,7 +46,7 @@ def test_one_sequence_with_work_beside_and_mapped() -> None:
     # 3 machines: the ALS features (30 s) beside the odometry (24 s); 10 registrations on 3 = 4 rounds
     alone = predict_release(Profile(CHAIN), [1.0], Cluster(machines=3, cores=1, workers=1))
     assert alone.wall_s == pytest.approx(2 + 30 + 4 + 4 + 5 + 6)
-    assert alone.stage_spans[0]["register_submap"] == (pytest.approx(36.0), pytest.approx(40.0))
+    assert alone.stage_spans[0]["register_submaps"] == (pytest.approx(36.0), pytest.approx(40.0))
 
 
 def test_serial_sequences_add_up_and_the_cpu_is_the_same() -> None:
@@ -88,7 +88,7 @@ def test_cores_are_shared_when_workers_outnumber_them() -> None:
 
 def test_the_flow_process_and_the_server_bound_a_release_of_many_tasks() -> None:
     # 4 sequences of 1 + 10 tasks; 0.5 CPU s of the server a task, one core: at least 44 x 0.5 s
-    p = Profile({"ingest": StageCost(1.0), "register_submap": StageCost(10.0, tasks_per_km=10.0)},
+    p = Profile({"ingest": StageCost(1.0), "register_submaps": StageCost(10.0, tasks_per_km=10.0)},
                 flow_cpu_s_per_task=0.2, server_cpu_s_per_task=0.5, release_overhead_s=3.0)
     big = predict_release(p, [1.0] * 4, Cluster(machines=4, cores=16, workers=16))
     assert big.tasks == 44

@@ -27,21 +27,21 @@ def test_declaration_is_a_dag_over_known_files() -> None:
     check_declaration()
     assert [s.name for s in SEQUENCE_STAGES][:2] == ["ingest", "select_tiles"]
     assert "odometry" in STAGES["als_features"].beside
-    assert STAGES["register_submap"].per == "submap"
+    assert STAGES["register_submaps"].per == "ALS window"
 
 
 def test_reused_column_names_declared_stages() -> None:
     """The build table's "reused" column: a timings entry names the cached stages inside it."""
     assert {s for stages in TIMED_STAGES.values() for s in stages} <= set(STAGES)
-    reused: dict[str, bool | str] = {"ingest": True, "select_tiles": False, "register_submap": "5/6",
-                                     "loop_candidates": True, "register_loop": "0/2", "graph": False}
+    reused: dict[str, bool | str] = {"ingest": True, "select_tiles": False, "register_submaps": "5/6",
+                                     "loop_candidates": True, "register_loops": "0/2", "graph": False}
     assert reused_text("ingest", reused) == "yes"
     assert reused_text("tiles", reused) == ""
     assert reused_text("registration", reused) == "5/6"
     assert reused_text("loops", reused) == "loop_candidates"
-    assert reused_text("loops", {"loop_candidates": True, "register_loop": "1/2"}) == "loop_candidates, register_loop 1/2"
+    assert reused_text("loops", {"loop_candidates": True, "register_loops": "1/2"}) == "loop_candidates, register_loops 1/2"
     # every stage of an entry reused, every item of its mapped ones: "yes"
-    assert reused_text("loops", {"loop_candidates": True, "register_loop": "2/2"}) == "yes"
+    assert reused_text("loops", {"loop_candidates": True, "register_loops": "2/2"}) == "yes"
     assert reused_text("odometry", {"plan_chunks": True, "odometry_chunk": "4/4", "odometry": True}) == "yes"
     assert reused_text("odometry", {"plan_chunks": True, "odometry_chunk": "3/4", "odometry": False}) == \
         "plan_chunks, odometry_chunk 3/4"
@@ -132,7 +132,7 @@ def test_a_new_stage_is_its_function_and_its_declaration(toy_stage, tmp_path: Pa
     runner = _Canned({"ingest": {}, "select_tiles": [tile], "fetch_tile": ["/t.laz"],
                       "als_features": SimpleNamespace(time_s=1.0),
                       "plan_chunks": [], "odometry_chunk": [], "odometry": {}, "submaps": [SimpleNamespace(id=0)],
-                      "register_submap": [], "loop_candidates": [], "register_loop": [], "loop_consistency": [],
+                      "plan_windows": [], "register_submaps": [], "loop_candidates": [], "register_loops": [], "loop_consistency": [],
                       "graph": {}, "package": {}, "copy_package": {}})
     build = run_sequence_stages(ctx, tmp_path / "release", runner)
     assert build.extra == {"count_keyframes": 5} and (ctx.work / TOY_FILE).read_text() == "5"
@@ -189,13 +189,17 @@ def test_stage_cache_keys_follow_the_files_a_stage_reads(tmp_path: Path) -> None
     w.als_features.parent.mkdir(parents=True, exist_ok=True)
     w.als_features.write_text("features")
     sub = SubmapRecord(0, 3, [1, 2, 3], np.eye(4), str(npz), 20.0, "POLYGON EMPTY")
-    assert missing_outputs("register_submap", ctx, submap=sub) == [w.registration_record(0)]
-    r1 = stage_digest("register_submap", {"ctx": ctx, "submap": sub})
+    other = SubmapRecord(1, 5, [3, 4, 5], np.eye(4), str(npz), 20.0, "POLYGON EMPTY")
+    assert missing_outputs("register_submaps", ctx, submaps=[sub, other]) == [w.registration_record(0),
+                                                                              w.registration_record(1)]
+    assert missing_outputs("register_submaps", ctx, [sub]) == [w.registration_record(0)]
+    r1 = stage_digest("register_submaps", {"ctx": ctx, "submaps": [sub]})
     moved = SubmapRecord(0, 3, [1, 2, 3], np.diag([1.0, 1.0, 1.0, 1.0]) + np.eye(4, k=3) * 0.01, str(npz), 20.0,
                          "POLYGON EMPTY")
-    assert r1 != stage_digest("register_submap", {"ctx": ctx, "submap": moved}), "the prior pose keys the cache"
+    assert r1 != stage_digest("register_submaps", {"ctx": ctx, "submaps": [moved]}), "the prior pose keys the cache"
+    assert r1 != stage_digest("register_submaps", {"ctx": ctx, "submaps": [sub, other]}), "the batch keys the cache"
     np.savez(npz, points_anchor=np.ones((3, 3)))
-    assert r1 != stage_digest("register_submap", {"ctx": ctx, "submap": sub}), "the submap's points key the cache"
+    assert r1 != stage_digest("register_submaps", {"ctx": ctx, "submaps": [sub]}), "the submap's points key the cache"
 
 
 @pytest.mark.parametrize("kind", ["registration", "loop", "submap"])
@@ -267,3 +271,28 @@ def _only_type_checking(mod: str, target: str) -> bool:
     guarded = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
                and getattr(node.test, "id", None) == "TYPE_CHECKING" for n in ast.walk(node)}
     return all(id(n) in guarded for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module == target)
+
+
+def test_registration_is_mapped_over_runs_of_submaps_sharing_an_als_window(tmp_path: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """One registration task per ALS window: consecutive submaps with the same window share a task, a
+    window that comes back later (a revisit) is a task of its own, and the records keep submap order."""
+    from agloc.als import targets
+    from agloc.build import steps
+    from agloc.build.records import SubmapRecord
+
+    ctx = _ctx(tmp_path)
+    a, b = np.array([1, 2, 3]), np.array([3, 4])
+    windows = {0: a, 1: a.copy(), 2: b, 3: b, 4: b, 5: a}
+    monkeypatch.setattr(targets, "target_windows", lambda _ctx: windows)
+    subs = [SubmapRecord(i, i, [i], np.eye(4), str(tmp_path / f"{i}.npz"), 20.0, "POLYGON EMPTY") for i in range(6)]
+    assert [[s.id for s in batch] for batch in steps.window_batches(ctx, subs)] == [[0, 1], [2, 3, 4], [5]]
+    assert steps.window_batches(ctx, []) == []
+    seen: list[int] = []
+
+    def register(_ctx: object, sub: SubmapRecord) -> int:
+        seen.append(sub.id)
+        return sub.id
+
+    monkeypatch.setattr(steps, "register_one_submap", register)
+    assert steps.register_window_submaps(ctx, subs[2:5]) == [2, 3, 4] and seen == [2, 3, 4]

@@ -81,7 +81,7 @@ class SequenceBuild:
 
 
 ORCHESTRATED = frozenset({"ingest", "select_tiles", "fetch_tile", "als_features", "plan_chunks", "odometry_chunk",
-                          "odometry", "submaps", "register_submap", "loop_candidates", "register_loop",
+                          "odometry", "submaps", "plan_windows", "register_submaps", "loop_candidates", "register_loops",
                           "loop_consistency", "graph", "package", "copy_package", "evaluate"})
 """The stages :func:`run_sequence_stages` runs itself, handing each what it needs."""
 
@@ -123,6 +123,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     """Every stage of one sequence, in the declared order, on ``runner``."""
     from agloc.als import targets
     from agloc.als.download import city_fetch_limits
+    from agloc.frontend.loops import REVISIT_GAP, revisit_groups
     from agloc.frontend.loops import clear_cache as clear_loop_cache
 
     ctx.ensure_generation()
@@ -162,21 +163,27 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         subs = runner.call("submaps", ctx)
     plain.ran("submaps")
     with _timed(timings, scope, "registration"):
-        # each registration prepares (or reuses, in this process) the ALS window around its submap
-        regs = runner.map("register_submap", {"submap": subs}, {"ctx": ctx}, "submaps registered")
+        # a task per ALS window: it prepares the window once and registers the submaps that share it
+        batches = runner.call("plan_windows", ctx, subs)
+        regs = [rec for batch in runner.map("register_submaps", {"submaps": batches}, {"ctx": ctx},
+                                            "ALS windows registered") for rec in batch]
         targets.clear()  # this process's prepared ALS windows (bounded LRU)
-    plain.ran("register_submap")
+    plain.ran("plan_windows", "register_submaps")
 
     loops: list[LoopRecord] = []
     with _timed(timings, scope, "loops"):
         if city.processing.loops.enabled and city.processing.graph.use_loops:
             pairs = runner.call("loop_candidates", ctx, subs)
             by_id = {s.id: s for s in subs}
-            loops = runner.map("register_loop", {"sub_i": [by_id[i] for i, _ in pairs],
-                                                 "sub_j": [by_id[j] for _, j in pairs]}, {"ctx": ctx}, "loop pairs")
+            # a task per revisit (the loop check's unit too), its pairs registered one after the other
+            position = {s.id: k for k, s in enumerate(subs)}
+            revisits = revisit_groups([(position[i], position[j]) for i, j in pairs], REVISIT_GAP)
+            batches = [[(by_id[pairs[k][0]], by_id[pairs[k][1]]) for k in g] for g in revisits]
+            loops = [rec for batch in runner.map("register_loops", {"pairs": batches}, {"ctx": ctx}, "revisits")
+                     for rec in batch]
             clear_loop_cache()  # the prepared submaps of this process's loop registrations (bounded LRU)
             loops = runner.call("loop_consistency", ctx, subs, loops)
-            plain.ran("loop_candidates", "register_loop", "loop_consistency")
+            plain.ran("loop_candidates", "register_loops", "loop_consistency")
 
     with _timed(timings, scope, "graph"):
         graph = runner.call("graph", ctx, regs, loops)

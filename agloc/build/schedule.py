@@ -45,12 +45,12 @@ from agloc.errors import AglocError
 
 CHAIN: tuple[tuple[str, ...], ...] = (
     ("ingest",), ("select_tiles",), ("fetch_tile",), ("als_features", "plan_chunks"), ("odometry_chunk",),
-    ("odometry",), ("submaps",), ("register_submap",), ("loop_candidates",), ("register_loop",),
+    ("odometry",), ("submaps",), ("plan_windows",), ("register_submaps",), ("loop_candidates",), ("register_loops",),
     ("loop_consistency",), ("graph",), ("package",), ("copy_package",), ("evaluate",))
 """A sequence's steps in order (``run_sequence_stages``); the ALS features start with the odometry's
 plan and run beside the chunks and the join (the submaps wait for both)."""
 
-MAPPED = frozenset({"fetch_tile", "odometry_chunk", "register_submap", "register_loop"})
+MAPPED = frozenset({"fetch_tile", "odometry_chunk", "register_submaps", "register_loops"})
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,8 @@ and ``writes`` name :class:`agloc.build.work.WorkLayout` files (or an input of t
 ``span_file``, ``tile_index``, ``tiles``) — the Prefect cache key of a stage is the content of the
 files it reads plus its record parameters, and a cached result counts only while the files it writes
 exist, so resume is correct by construction. ``after`` are the stages whose outputs it needs;
-``beside`` those it may run concurrently with. ``per`` marks a mapped stage (one task per submap,
-per loop pair, per tile). ``docs/architecture.md`` draws the graph from this declaration
+``beside`` those it may run concurrently with. ``per`` marks a mapped stage (one task per ALS window
+of submaps, per revisit's loop pairs, per tile). ``docs/architecture.md`` draws the graph from this declaration
 (``mermaid()``; a test keeps it current).
 """
 
@@ -91,21 +91,24 @@ SEQUENCE_STAGES: tuple[Stage, ...] = (
     Stage("submaps", "keyframes cut into overlapping submaps, aggregated and voxelised", run=steps.stage_submaps,
           reads=("keyframes", "edges", "clouds_index"), writes=("submap_index",), after=("odometry",),
           beside=("als_features",), progress="submaps", task="tasks.frontend:submaps"),
-    Stage("register_submap", "one submap registered to the ALS window around it (GICP, degeneracy check)",
-          run=steps.register_one_submap, per="submap", reads=("als_features",), writes=("registration",),
-          after=("submaps", "als_features"), timing="registration", tally="registration",
-          task="tasks.frontend:register_submap"),
+    Stage("plan_windows", "the submaps in runs that share an ALS target window", run=steps.window_batches,
+          reads=("als_features", "submap_index"), after=("submaps", "als_features"), timing="registration",
+          cached=False, task="tasks.frontend:plan_windows"),
+    Stage("register_submaps", "the submaps sharing an ALS window registered to it (GICP, degeneracy check)",
+          run=steps.register_window_submaps, per="ALS window", reads=("als_features",), writes=("registration",),
+          after=("plan_windows",), timing="registration", tally="registration",
+          task="tasks.frontend:register_submaps"),
     Stage("loop_candidates", "revisited submap pairs by footprint overlap", run=steps.stage_loop_candidates,
           reads=("keyframes",), after=("submaps",), timing="loops", task="tasks.frontend:loop_candidates"),
-    Stage("register_loop", "one loop closure between two submaps", run=steps.register_one_loop, per="loop pair",
-          writes=("loops",), after=("loop_candidates",), timing="loops", tally="loops",
-          task="tasks.frontend:register_loop"),
+    Stage("register_loops", "the loop closures of one revisit, each between two submaps",
+          run=steps.register_revisit_loops, per="revisit", writes=("loops",), after=("loop_candidates",),
+          timing="loops", tally="loops", task="tasks.frontend:register_loops"),
     Stage("loop_consistency", "loops that disagree with their revisit rejected", run=steps.check_loops,
-          writes=("loops",), after=("register_loop",), timing="loops", cached=False, task="tasks.frontend:check_loops"),
+          writes=("loops",), after=("register_loops",), timing="loops", cached=False, task="tasks.frontend:check_loops"),
     Stage("graph", "GTSAM factor graph (IMU, GNSS, odometry, loops, aerial) by Levenberg-Marquardt",
           run=steps.stage_graph, reads=("imu", "gnss", "keyframes", "edges", "odometry_scans", "camera_stamps"),
           writes=("lidar", "lidar_at_camera", "sigmas", "graph_summary", "quality"),
-          after=("register_submap", "loop_consistency"), task="tasks.graph:pose_graph"),
+          after=("register_submaps", "loop_consistency"), task="tasks.graph:pose_graph"),
     Stage("package", "released images, poses, ALS patches and projections of the sequence, into the work folder",
           run=steps.stage_package_work,
           reads=("bag", "lidar", "lidar_at_camera", "sigmas", "quality", "als_points", "gnss"),
@@ -252,15 +255,14 @@ def write_paths(stage: str, ctx: SequenceContext, *args: Any, **kwargs: Any) -> 
     layout = ctx.layout
     out = [Path(getattr(layout, name)) for name in STAGES[stage].writes
            if name not in ("chunks", "registration", "loops")]
-    item = {**dict(zip(("submap", "sub_i", "sub_j"), args, strict=False)), **kwargs}
-    if stage == "odometry_chunk" and args and "chunk" not in item:
-        item["chunk"] = args[0]
+    positional = {"odometry_chunk": ("chunk",), "register_submaps": ("submaps",), "register_loops": ("pairs",)}
+    item = {**dict(zip(positional.get(stage, ()), args, strict=False)), **kwargs}
     if stage == "odometry_chunk" and "chunk" in item:
         out += layout.odometry_chunk(item["chunk"].index).files()
-    if stage == "register_submap" and "submap" in item:
-        out.append(layout.registration_record(item["submap"].id))
-    if stage == "register_loop" and "sub_i" in item and "sub_j" in item:
-        out.append(layout.loop_record(item["sub_i"].id, item["sub_j"].id))
+    if stage == "register_submaps" and "submaps" in item:
+        out += [layout.registration_record(sub.id) for sub in item["submaps"]]
+    if stage == "register_loops" and "pairs" in item:
+        out += [layout.loop_record(sub_i.id, sub_j.id) for sub_i, sub_j in item["pairs"]]
     return out
 
 

@@ -372,6 +372,32 @@ def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> Registrat
     return rec
 
 
+def window_batches(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[list[SubmapRecord]]:
+    """The submaps in runs that share an ALS target window (``agloc.als.targets.target_windows``), in order:
+    the unit the registration is mapped over. One task per window rather than per submap: a Prefect task
+    costs about 0.45 CPU s of orchestration (flow process and server, docs/scaling.md), the 1 km city's
+    42 submaps share 9 windows, and a worker that gets a window prepares it once."""
+    from agloc.als import targets
+
+    windows = targets.target_windows(ctx)
+    batches: list[list[SubmapRecord]] = []
+    prev: np.ndarray | None = None
+    for sub in submaps:
+        w = windows.get(sub.id)
+        if batches and w is not None and prev is not None and np.array_equal(w, prev):
+            batches[-1].append(sub)
+        else:
+            batches.append([sub])
+        prev = w
+    return batches
+
+
+def register_window_submaps(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[RegistrationRecord]:
+    """The submaps of one ALS window (:func:`window_batches`) registered one after the other; each
+    submap's record is written as JSON, as :func:`register_one_submap` does."""
+    return [register_one_submap(ctx, sub) for sub in submaps]
+
+
 def stage_loop_candidates(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[tuple[int, int]]:
     from shapely import wkt
 
@@ -396,6 +422,14 @@ def register_one_loop(ctx: SequenceContext, sub_i: SubmapRecord, sub_j: SubmapRe
     rec = replace(res, anchor_i=sub_i.anchor, anchor_j=sub_j.anchor)
     write_json_atomic(ctx.layout.loop_record(sub_i.id, sub_j.id), rec.to_json())
     return rec
+
+
+def register_revisit_loops(ctx: SequenceContext,
+                           pairs: list[tuple[SubmapRecord, SubmapRecord]]) -> list[LoopRecord]:
+    """The loop pairs of one revisit (``agloc.frontend.loops.revisit_groups``) registered one after the
+    other, each record written as :func:`register_one_loop` does: one task per revisit rather than per
+    pair (a Prefect task costs about 0.45 CPU s of orchestration; a pair about 0.3 s of work)."""
+    return [register_one_loop(ctx, sub_i, sub_j) for sub_i, sub_j in pairs]
 
 
 def check_loops(ctx: SequenceContext, submaps: list[SubmapRecord], loops: list[LoopRecord]) -> list[LoopRecord]:

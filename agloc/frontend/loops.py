@@ -398,8 +398,13 @@ def revisit_groups(pairs: list[tuple[int, int]], gap: int) -> list[list[int]]:
     return sorted(groups.values())
 
 
+REVISIT_GAP = 3
+"""Submaps two loops' ends may lie apart and still be of one revisit (:func:`revisit_groups`): the loop
+check's unit, and the build's unit of loop registration tasks."""
+
+
 def reject_inconsistent_records(records: list[LoopRecord], T_map_anchor: dict[int, np.ndarray],
-                                params: LoopParams | None = None, *, revisit_gap: int | None = 3,
+                                params: LoopParams | None = None, *, revisit_gap: int | None = REVISIT_GAP,
                                 ) -> list[LoopRecord]:
     """:func:`reject_inconsistent` over loop records, for the stage after all pairs.
 
