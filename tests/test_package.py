@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -342,12 +343,23 @@ def test_evo_reads_the_camera_pose_files_and_agrees_with_agloc(release, tmp_path
           f"{agloc_lidar['position_error_m']['rmse']:.6f} m")
 
 
-def test_voxel_downsample_matches_a_per_voxel_reading_with_ties(rng):
+@pytest.mark.parametrize("path", ["vote table", "sorted pairs", "stable argsort"])
+def test_voxel_downsample_matches_a_per_voxel_reading_with_ties(rng, monkeypatch, path):
     """Centroid, majority class (lowest on ties), mean intensity and the representative's return
-    numbers (majority class, nearest the centroid, first in input on ties), voxel by voxel."""
+    numbers (majority class, nearest the centroid, first in input on ties), voxel by voxel, whichever
+    way the implementation takes: a table of class votes or sorted (voxel, class) pairs; the voxel
+    codes packed with the input index and sorted, or (an extent too large to pack) a stable argsort."""
+    from agloc.release import package
+
     n = 3000
     pts = np.round(rng.uniform(0, 3, (n, 3)), 1)  # coarse coordinates: duplicate points, equal distances
     cls = rng.integers(0, 4, n).astype(np.uint8)
+    if path == "sorted pairs":
+        monkeypatch.setattr(package, "_VOTE_TABLE_MAX", 0)
+    if path == "stable argsort":  # two far points: 2^18 voxels an axis do not pack with 12 bits of index
+        pts[:2] = [[-6e4, -6e4, -6e4], [7e4, 7e4, 7e4]]
+        dims = np.ptp(np.floor(pts / 0.5), axis=0) + 1
+        assert int(np.prod(dims)).bit_length() + (n - 1).bit_length() > 63
     inten, ret, nret = rng.integers(0, 65535, n), rng.integers(1, 4, n), rng.integers(1, 4, n)
     v = voxel_downsample_cloud(pts, cls, 0.5, intensity=inten, return_number=ret, number_of_returns=nret)
     keys = [tuple(k) for k in np.floor(pts / 0.5).astype(int).tolist()]
@@ -396,3 +408,120 @@ def test_packaging_in_regions_writes_the_tree_of_one_region(tmp_path, rng):
     assert len(image_regions(cam[:, :2], 6.0)) > 3  # the small regions are really several
     assert trees[1e6].keys() == trees[6.0].keys()
     assert [k for k in trees[1e6] if trees[1e6][k] != trees[6.0][k]] == []
+
+
+def test_region_cloud_from_its_cells_is_the_region_downsampled(rng):
+    """The region's pairing cloud put together from its cells' clouds holds, to the bit, the voxels
+    of the region downsampled at once (points on the cell edges included); where a voxel size does not
+    divide the cell, voxels straddle the edges and the region is downsampled whole."""
+    from agloc.release.package import _CellClouds, _downsampled, array_reader
+
+    n = 20000
+    pts = np.column_stack([rng.uniform(-4, 8, n), rng.uniform(-4, 4, n), rng.uniform(0, 3, n)])
+    pts[: n // 4, 0] = np.round(pts[: n // 4, 0])  # a quarter exactly on multiples of 1 m: the cell edges
+    cls = rng.integers(1, 7, n).astype(np.uint8)
+    reader = array_reader(pts, cls, intensity=rng.integers(0, 999, n), return_number=rng.integers(1, 4, n),
+                          number_of_returns=rng.integers(1, 4, n))
+
+    def rows(v):
+        order = np.lexsort(v.points.T[::-1])
+        return [getattr(v, f)[order].tobytes() for f in
+                ("points", "classification", "intensity", "return_number", "number_of_returns")]
+
+    r = (-1, -1, 2, 1)  # cells (-1..1) x (-1..0) of 4 m: x in [-4, 8), y in [-4, 4)
+    clouds = _CellClouds(reader, 4.0, 0.5)
+    assert all(clouds.cell((i, j))[1] for i in range(-1, 2) for j in range(-1, 1))
+    whole = _downsampled(reader((-4.0, -4.0, 8.0, 4.0)), 0.5)
+    assert rows(clouds.region(r)) == rows(whole)
+    odd = _CellClouds(reader, 4.0, 0.3)  # 4 / 0.3 is no whole number of voxels
+    assert not all(odd.cell((i, j))[1] for i in range(-1, 2) for j in range(-1, 1))
+    assert rows(odd.region(r)) == rows(_downsampled(reader((-4.0, -4.0, 8.0, 4.0)), 0.3))
+
+
+def _tree_bytes(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_images_written_while_pairing_make_the_tree_written_after(tmp_path, rng, monkeypatch):
+    """Where every camera cell holds ALS points inside it, every image is kept and the images are
+    written by other threads while the ALS is paired; the tree is byte for byte the one written after
+    the pairing, and each cell is read once for its region and its patch (plus once for the check)."""
+    from agloc.release import package
+
+    city = _with_region(tiny_city(), 6.0)
+    full = drive()
+    idx = select_image_stamps(full, 1.0)
+    traj = Trajectory(full.stamps[idx], full.poses[idx])
+    als, cls = boxes_als(rng)
+    imgs = [images_for(full, np.random.default_rng(3))[i] for i in idx]
+    reads: list[tuple[float, ...]] = []
+    reader = package.array_reader(als, cls)
+
+    def counted(box):
+        reads.append(box)
+        return reader(box)
+
+    cam_xy = (traj.poses @ invert_T(release_calibration(city).T_cam_lidar))[:, :2, 3]
+    cam_cells = {tuple(c) for c in package._cell(cam_xy, 20.0).tolist()}
+    assert package._every_image_kept(reader, package._cell(cam_xy, 20.0), 20.0, 0.5)
+    trees = {}
+    for mode in ("while pairing", "after pairing"):
+        if mode == "after pairing":
+            monkeypatch.setattr(package, "_every_image_kept", lambda *a: False)
+        out = tmp_path / mode
+        reads.clear()
+        package_sequence(out, city=city, sequence="loop1", lidar_poses=traj, sigmas=None, images=imgs,
+                         als_points_enu=None, als_classification=None, gnss_prior_enu=None, sample_projections=4,
+                         als_reader=counted)
+        trees[mode] = _tree_bytes(out / "testcity" / "loop1")
+        if mode == "while pairing":  # whole cells, each once, the camera cells once more for the check
+            assert all(b[2] - b[0] == 20.0 and b[3] - b[1] == 20.0 for b in reads)
+            assert Counter(reads) == {b: 1 + ((round(b[0] / 20), round(b[1] / 20)) in cam_cells) for b in reads}
+    assert trees["while pairing"].keys() == trees["after pairing"].keys()
+    assert [k for k in trees["while pairing"] if trees["while pairing"][k] != trees["after pairing"][k]] == []
+    assert any(k.parts[0] == "projections" for k in trees["while pairing"])
+
+
+def test_every_image_kept_only_with_points_inside_each_camera_cell():
+    """A camera cell whose points all lie in its border layer of voxels could lose them to its
+    neighbours' voxels, so it does not count; nor does a voxel size that does not divide the cell."""
+    from agloc.release.package import _every_image_kept, array_reader
+
+    border = np.array([[0.1, 5.0, 0.0], [19.9, 5.0, 0.0], [5.0, 0.2, 0.0]])  # cell (0, 0) of 20 m, voxels 0.5
+    inner = np.vstack([border, [[10.0, 10.0, 0.0]]])
+    cells = np.array([[0, 0], [0, 0]])
+    assert not _every_image_kept(array_reader(border, np.full(3, 2)), cells, 20.0, 0.5)
+    assert _every_image_kept(array_reader(inner, np.full(4, 2)), cells, 20.0, 0.5)
+    assert not _every_image_kept(array_reader(inner, np.full(4, 2)), cells, 20.0, 0.3)
+    assert not _every_image_kept(array_reader(inner, np.full(4, 2)), np.array([[0, 0], [1, 0]]), 20.0, 0.5)
+
+
+def test_a_pairing_failure_stops_the_images_thread_and_leaves_no_tree(tmp_path, rng):
+    """An error of the pairing while the images are being written raises, and leaves neither a running
+    thread nor a half tree; an image's error found by the images' thread raises as ever."""
+    import threading
+
+    from agloc.release.package import array_reader
+
+    city = _with_region(tiny_city(), 6.0)
+    full = drive()
+    idx = select_image_stamps(full, 1.0)
+    traj = Trajectory(full.stamps[idx], full.poses[idx])
+    als, cls = boxes_als(rng)
+    reader = array_reader(als, cls)
+    calls = []
+
+    def failing(box):
+        calls.append(box)
+        if len(calls) > 8:  # past the check of the camera cells: in the pairing
+            raise ReleaseError("ALS store unreadable")
+        return reader(box)
+
+    def frames():
+        yield from (images_for(full, np.random.default_rng(3))[i] for i in idx)
+
+    with pytest.raises(ReleaseError, match="ALS store unreadable"):
+        package_sequence(tmp_path, city=city, sequence="loop1", lidar_poses=traj, sigmas=None, images=frames(),
+                         als_points_enu=None, als_classification=None, gnss_prior_enu=None, als_reader=failing)
+    assert not [t for t in threading.enumerate() if t.name.startswith(("agloc-images", "agloc-jpeg"))]
+    assert not list((tmp_path / "testcity").iterdir())

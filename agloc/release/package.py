@@ -18,14 +18,20 @@ name and renamed into place, so an interrupted run leaves the previous tree inta
 
 from __future__ import annotations
 
+import contextvars
 import io
 import logging
 import os
 import shutil
 import tempfile
+import threading
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +41,9 @@ from agloc.io import release_files as rf
 from agloc.sensors.data import ImageFrame
 from agloc.trajectory import Trajectory, invert_T
 from agloc.types import JsonObject
+
+if TYPE_CHECKING:
+    from PIL.Image import Image as PILImage
 
 log = logging.getLogger(__name__)
 
@@ -163,6 +172,27 @@ def voxel_downsample_cloud(points: np.ndarray, classification: np.ndarray, voxel
     numbers (N,) uint8, each None for zeros. Voxels are aligned to multiples of ``voxel_m`` so
     patches cut from different runs agree. Output is sorted by voxel (deterministic).
     """
+    return _voxel_downsample(points, classification, voxel_m, intensity=intensity, return_number=return_number,
+                             number_of_returns=number_of_returns)[0]
+
+
+_VOTE_TABLE_MAX = 1 << 24  # (voxel, class) vote counts held as one table up to this many entries (128 MiB)
+
+
+def _voxel_downsample(points: np.ndarray, classification: np.ndarray, voxel_m: float, *,
+                      intensity: np.ndarray | None = None, return_number: np.ndarray | None = None,
+                      number_of_returns: np.ndarray | None = None) -> tuple[VoxelCloud, np.ndarray, np.ndarray]:
+    """``voxel_downsample_cloud`` and the voxel indices it spans: (cloud, lo (3,) int64, hi (3,) int64),
+    the lowest and highest ``floor(point / voxel_m)`` per axis (zeros for no point), which tell
+    whether the voxels of a cell's points all nest in that cell (``_CellClouds``).
+
+    The packager's largest cost on a long drive, so written for speed, every step giving the bytes the
+    plain formulation gives (test_voxel_downsample_matches_a_per_voxel_reading_with_ties): voxel
+    indices per axis (a column reduction over (N, 3) is several times slower), one unstable sort of
+    the voxel code packed with the input index (which makes the order stable: points of a voxel stay in
+    input order) instead of a stable argsort, and the majority class from a table of per-voxel class
+    counts instead of sorting (voxel, class) pairs.
+    """
     pts = np.asarray(points, dtype=np.float64)
     cls = np.asarray(classification).astype(np.int64)
     n = len(pts)
@@ -171,41 +201,78 @@ def voxel_downsample_cloud(points: np.ndarray, classification: np.ndarray, voxel
     nret = _attribute(number_of_returns, n, "number_of_returns", np.uint8)
     if n == 0:
         z = np.zeros(0, np.uint8)
-        return VoxelCloud(pts.reshape(0, 3), z, np.zeros(0, np.uint16), z.copy(), z.copy())
-    ijk = np.floor(pts / voxel_m).astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    dims = ijk.max(axis=0) + 1
+        zero = np.zeros(3, np.int64)
+        return VoxelCloud(pts.reshape(0, 3), z, np.zeros(0, np.uint16), z.copy(), z.copy()), zero, zero.copy()
+    axes = [np.floor(pts[:, a] / voxel_m).astype(np.int64) for a in range(3)]
+    lo = np.array([int(q.min()) for q in axes], np.int64)
+    hi = np.array([int(q.max()) for q in axes], np.int64)
+    dims = hi - lo + 1
     if float(np.prod(dims.astype(np.float64))) > 2.0**62:
         raise ReleaseError(f"ALS extent too large for voxel {voxel_m} m")
-    lin = np.asarray(np.ravel_multi_index(ijk.T, dims), dtype=np.int64)
-    # one stable sort groups the points by voxel (voxels in increasing order, as np.unique numbers
-    # them) and keeps input order inside each voxel, which the tie rules below rely on
-    perm = np.argsort(lin, kind="stable")
-    sorted_lin = lin[perm]
+    # the voxel's row-major code over the occupied box (np.ravel_multi_index's numbering)
+    lin = ((axes[0] - lo[0]) * dims[1] + (axes[1] - lo[1])) * dims[2] + (axes[2] - lo[2])
+    del axes
+    # group the points by voxel (voxels in increasing order), keeping input order inside each voxel,
+    # which the tie rules below rely on: the input index packed under the code makes every key distinct
+    shift = max(1, (n - 1).bit_length())
+    if int(np.prod(dims)).bit_length() + shift <= 63:
+        key = (lin << shift) | np.arange(n, dtype=np.int64)
+        key.sort()
+        perm = key & ((1 << shift) - 1)
+        sorted_lin = key >> shift
+        del key
+    else:
+        perm = np.argsort(lin, kind="stable")
+        sorted_lin = lin[perm]
+    del lin
     new = np.ones(n, bool)
     new[1:] = sorted_lin[1:] != sorted_lin[:-1]
     starts = np.nonzero(new)[0]
+    n_vox = len(starts)
     counts = np.diff(np.append(starts, n))
     group = np.cumsum(new) - 1  # the voxel of each sorted point
     inv = np.empty(n, np.int64)
     inv[perm] = group
     centroid = np.column_stack([np.bincount(inv, weights=pts[:, k]) for k in range(3)]) / counts[:, None]
+    vox_cls = _majority_class(inv, cls, n_vox)
+    mean_int = np.rint(np.bincount(inv, weights=inten) / counts)
+    # the representative point: of the majority class, nearest the centroid (then the first in input);
+    # the squared distance summed over x, y, z in that order, as a row sum adds them
+    d2 = np.zeros(n)
+    for k in range(3):
+        dk = pts[:, k] - centroid[:, k][inv]
+        d2 += dk * dk
+    d2[cls != vox_cls[inv]] = np.inf
+    d2s = d2[perm]
+    at_min = np.nonzero(d2s == np.minimum.reduceat(d2s, starts)[group])[0]
+    rep = perm[at_min[np.r_[True, group[at_min][1:] != group[at_min][:-1]]]]  # one per voxel, in voxel order
+    cloud = VoxelCloud(centroid, vox_cls.astype(np.uint8), np.clip(mean_int, 0, 65535).astype(np.uint16),
+                       ret[rep].astype(np.uint8), nret[rep].astype(np.uint8))
+    return cloud, lo, hi
+
+
+def _majority_class(inv: np.ndarray, cls: np.ndarray, n_vox: int) -> np.ndarray:
+    """(n_vox,) int64: per voxel the class of most of its points, the lowest on ties.
+
+    inv: (N,) the voxel of each point; cls: (N,) int64 classes. A table of counts (voxel, class
+    present) where it is small (a survey uses a handful of classes), else the pairs sorted.
+    """
+    used = np.unique(cls) if cls.min() < 0 or cls.max() > 255 else np.flatnonzero(np.bincount(cls, minlength=256))
+    if len(used) == 1:
+        return np.full(n_vox, used[0], np.int64)
+    if used[0] >= 0 and used[-1] <= 255 and n_vox * len(used) <= _VOTE_TABLE_MAX:
+        code = np.zeros(256, np.int64)
+        code[used] = np.arange(len(used))
+        votes = np.bincount(inv * len(used) + code[cls], minlength=n_vox * len(used)).reshape(n_vox, len(used))
+        return used[np.argmax(votes, axis=1)]  # argmax: the first of the largest, the lowest class
     pair, pair_counts = np.unique(inv * 256 + cls, return_counts=True)
     vox, pcls = pair // 256, pair % 256
     order = np.lexsort((pcls, -pair_counts, vox))  # per voxel: most points, then lowest class
     first = np.ones(len(order), bool)
     first[1:] = vox[order][1:] != vox[order][:-1]
-    vox_cls = np.zeros(len(counts), np.uint8)
-    vox_cls[vox[order][first]] = pcls[order][first]
-    mean_int = np.rint(np.bincount(inv, weights=inten) / counts)
-    # the representative point: of the majority class, nearest the centroid (then the first in input)
-    d2 = np.sum((pts - centroid[inv]) ** 2, axis=1)
-    d2[cls != vox_cls[inv]] = np.inf
-    d2s = d2[perm]
-    at_min = np.nonzero(d2s == np.minimum.reduceat(d2s, starts)[group])[0]
-    rep = perm[at_min[np.r_[True, group[at_min][1:] != group[at_min][:-1]]]]  # one per voxel, in voxel order
-    return VoxelCloud(centroid, vox_cls, np.clip(mean_int, 0, 65535).astype(np.uint16),
-                      ret[rep].astype(np.uint8), nret[rep].astype(np.uint8))
+    out = np.zeros(n_vox, np.int64)
+    out[vox[order][first]] = pcls[order][first]
+    return out
 
 
 def voxel_downsample(points: np.ndarray, classification: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -219,6 +286,44 @@ def voxel_downsample(points: np.ndarray, classification: np.ndarray, voxel_m: fl
 
 def _cell(xy: np.ndarray, size_m: float) -> np.ndarray:
     return np.floor(np.asarray(xy) / size_m).astype(np.int64)
+
+
+def _every_image_kept(reader: AlsReader, cam_cells: np.ndarray, size_m: float, voxel_m: float) -> bool:
+    """Whether every image is kept whatever the pairing gives it: each camera cell holds a point of a
+    voxel inside the cell, not on its border layer of voxels.
+
+    cam_cells: (K, 2) int64, the images' camera cells. An image is left out only when it is paired with
+    (falls back to) its camera cell and that cell holds no downsampled point. A point x in cell i has
+    the voxel index ``floor(x / voxel_m)`` of the cell's own range give or take one (one rounding), so
+    a voxel of an inner index holds points of that cell alone and its centroid lies in the cell, in a
+    region's cloud however it is downsampled (``_CellClouds``): the cell holds a point, the image is
+    kept. False where ``voxel_m`` does not divide ``size_m`` (the argument needs whole voxels a cell).
+    """
+    ratio = size_m / voxel_m
+    r = round(ratio)
+    if r < 3 or abs(ratio - r) > 1e-9 * ratio:
+        return False
+    for c0, c1 in np.unique(np.asarray(cam_cells, dtype=np.int64), axis=0).tolist():
+        pts = np.asarray(reader(_range_box((c0, c1, c0 + 1, c1 + 1), size_m))["points_enu"], dtype=np.float64)
+        i = np.floor(pts[:, 0] / voxel_m).astype(np.int64)  # as _voxel_downsample numbers the voxels
+        j = np.floor(pts[:, 1] / voxel_m).astype(np.int64)
+        inner = (i > c0 * r) & (i < (c0 + 1) * r - 1) & (j > c1 * r) & (j < (c1 + 1) * r - 1)
+        if not inner.any():
+            return False
+    return True
+
+
+def _occupied_cells(points: np.ndarray, size_m: float) -> set[tuple[int, int]]:
+    """The patch cells holding points (N, 3), metres, map frame; through one int64 code a cell, as a
+    row-wise unique over (N, 2) cells is several times slower."""
+    if len(points) == 0:
+        return set()
+    pc = _cell(points[:, :2], size_m)
+    lo = pc.min(axis=0)
+    span = int(pc[:, 1].max() - lo[1]) + 1
+    codes = np.unique((pc[:, 0] - lo[0]) * span + (pc[:, 1] - lo[1]))
+    return {(int(a), int(b)) for a, b in zip((codes // span + lo[0]).tolist(), (codes % span + lo[1]).tolist(),
+                                             strict=True)}
 
 
 def _group_by_cell(pt_cells: np.ndarray, wanted_cells: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
@@ -615,34 +720,42 @@ def release_calibration(city: CityConfig) -> rf.Calibration:
     return rf.Calibration(w, h, K, cam.distortion_model, dist, as_matrix(city.sensors.T_cam_lidar))
 
 
-def _encode_jpeg(image: np.ndarray, size: tuple[int, int], quality: int) -> tuple[bytes, np.ndarray]:
-    """(JPEG bytes, the (h, w, 3) uint8 pixels encoded): ``image`` itself at its own size (no copy)."""
+_ENCODE_AHEAD = 8  # images handed to the encoding thread and not yet written, at most
+
+
+def _pil_image(image: np.ndarray) -> PILImage:
+    """``image`` (H, W, 3) uint8 RGB as a Pillow image of its own pixels (a copy)."""
     from PIL import Image
 
-    im = Image.fromarray(image)
-    resized = im.size != size
-    if resized:
-        im = im.resize(size, Image.Resampling.LANCZOS)
-    buf = io.BytesIO()
-    im.save(buf, format="JPEG", quality=quality, optimize=False, progressive=False)
-    return buf.getvalue(), np.asarray(im) if resized else image
+    return Image.fromarray(image)
 
 
-def _write_new_file(path: Path, data: bytes) -> None:
-    """Write a file of the sequence's temporary tree, with the mode the atomic writers give (0644).
+def _write_jpeg(path: Path, im: PILImage, size: tuple[int, int], quality: int, want_pixels: bool) -> np.ndarray | None:
+    """Write ``im`` scaled to ``size`` as the JPEG ``path`` of the sequence's temporary tree; return the
+    (h, w, 3) uint8 pixels encoded where ``want_pixels`` (a sampled image's projection draws on them).
 
-    The tree is renamed into place whole once complete, so its files need no atomic write (a
-    temporary sibling and a rename) of their own: on a thousand images that is most of the time
-    spent writing them.
+    Encoded straight into the file, where Pillow encodes without the interpreter lock (into memory it
+    holds it); the bytes are the same. The file gets the mode the atomic writers give (0644) but no
+    atomic write of its own: the tree is renamed into place whole once complete, and on a thousand
+    images a temporary sibling and a rename each is most of the time spent writing them.
     """
+    from PIL import Image
+
+    if im.size != size:
+        im = im.resize(size, Image.Resampling.LANCZOS)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-    try:
+    with os.fdopen(fd, "wb") as f:
         os.fchmod(fd, 0o644)
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view):]
-    finally:
-        os.close(fd)
+        im.save(f, format="JPEG", quality=quality, optimize=False, progressive=False)
+    return np.asarray(im) if want_pixels else None
+
+
+def _collect(job: tuple[Future[np.ndarray | None], int, str], samples: list[tuple[int, str, np.ndarray]]) -> None:
+    """Wait for one image's encoding (raising its error) and keep its pixels if it is sampled."""
+    fut, k, name = job
+    pixels = fut.result()
+    if pixels is not None:
+        samples.append((k, name, pixels))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -651,7 +764,9 @@ def _write_new_file(path: Path, data: bytes) -> None:
 
 AlsReader = Callable[[tuple[float, float, float, float]], dict[str, np.ndarray]]
 """ALS of a plan box (xmin, ymin, xmax, ymax), ENU metres, xmin <= x < xmax: ``points_enu`` (N, 3),
-``classification``, ``intensity``, ``return_number``, ``number_of_returns`` (N,)."""
+``classification``, ``intensity``, ``return_number``, ``number_of_returns`` (N,). Rows come in one
+fixed order of the source (a box's rows are the larger box's rows that lie in it, in the same order),
+so a voxel's points are summed in the same order whichever box they are read in."""
 
 
 def array_reader(points_enu: np.ndarray, classification: np.ndarray, *, intensity: np.ndarray | None = None,
@@ -688,11 +803,109 @@ def image_regions(cam_xy: np.ndarray, region_m: float) -> list[np.ndarray]:
     return out
 
 
-def _cells_box(cam_xy: np.ndarray, range_m: float, size_m: float) -> tuple[float, float, float, float]:
-    """The whole patch cells around cameras (K, 2) out to ``range_m``: what pairing them can touch."""
-    lo = np.floor((cam_xy.min(axis=0) - range_m) / size_m) * size_m
-    hi = (np.floor((cam_xy.max(axis=0) + range_m) / size_m) + 1) * size_m
-    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+def _cells_range(cam_xy: np.ndarray, range_m: float, size_m: float) -> tuple[int, int, int, int]:
+    """(i0, j0, i1, j1): the whole patch cells i0 <= i < i1, j0 <= j < j1 around cameras (K, 2) out to
+    ``range_m``: what pairing them can touch."""
+    lo = np.floor((cam_xy.min(axis=0) - range_m) / size_m)
+    hi = np.floor((cam_xy.max(axis=0) + range_m) / size_m) + 1
+    return int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])
+
+
+def _range_box(r: tuple[int, int, int, int], size_m: float) -> tuple[float, float, float, float]:
+    """The plan box (xmin, ymin, xmax, ymax) of the cells of ``r`` (``_cells_range``); a cell's edges are
+    these same products, so a box's rows are exactly its cells' rows."""
+    return r[0] * size_m, r[1] * size_m, r[2] * size_m, r[3] * size_m
+
+
+class _CellClouds:
+    """The downsampled ALS of patch cells, each read and downsampled once from its own cell's box.
+
+    A released patch is the downsample of its own cell, and a region's pairing cloud the downsample
+    of the region's box of whole cells. Where every cell of the box nests its voxels (the voxel
+    indices of its points lie in the cell's own range, ``size_m / voxel_m`` per cell and axis), no
+    voxel holds points of two cells, so the region's voxels are its cells' voxels, of the same points
+    in the same order (``AlsReader``), with the same centroids to the bit: the region cloud is its
+    cells' clouds together, and a cell shared by two regions and its patch cost one downsample, not
+    three. A box with a cell that does not nest (a voxel size that does not divide the patch size,
+    rounding at a cell edge) is downsampled whole, as each region was before. Cells are kept while
+    the current or the last region's box holds them (``retain``), so a worker holds two regions, not
+    the corridor.
+    """
+
+    def __init__(self, reader: AlsReader, size_m: float, voxel_m: float) -> None:
+        self._reader = reader
+        self._size_m = size_m
+        self._voxel_m = voxel_m
+        self._ratio = max(1, round(size_m / voxel_m))  # voxel indices per cell and axis (disjoint ranges)
+        self._cells: dict[tuple[int, int], tuple[VoxelCloud, bool]] = {}
+
+    def cell(self, c: tuple[int, int]) -> tuple[VoxelCloud, bool]:
+        """(the downsampled ALS of cell c, whether its voxels nest in it)."""
+        got = self._cells.get(c)
+        if got is None:
+            cols = self._reader(_range_box((c[0], c[1], c[0] + 1, c[1] + 1), self._size_m))
+            v, lo, hi = _voxel_downsample(cols["points_enu"], cols["classification"], self._voxel_m,
+                                          intensity=cols["intensity"], return_number=cols["return_number"],
+                                          number_of_returns=cols["number_of_returns"])
+            r = self._ratio
+            nested = len(v) == 0 or bool(lo[0] >= c[0] * r and hi[0] < (c[0] + 1) * r
+                                         and lo[1] >= c[1] * r and hi[1] < (c[1] + 1) * r)
+            got = self._cells[c] = (v, nested)
+        return got
+
+    def retain(self, cells: Iterable[tuple[int, int]]) -> None:
+        """Forget every cell but ``cells``."""
+        keep = set(cells)
+        for c in [c for c in self._cells if c not in keep]:
+            del self._cells[c]
+
+    def region(self, r: tuple[int, int, int, int]) -> VoxelCloud:
+        """The downsampled ALS of the box of cells ``r`` (``_cells_range``), in no particular order."""
+        parts = [self.cell((i, j)) for i in range(r[0], r[2]) for j in range(r[1], r[3])]
+        if not all(nested for _, nested in parts):
+            return _downsampled(self._reader(_range_box(r, self._size_m)), self._voxel_m)
+        clouds = [v for v, _ in parts]
+        return VoxelCloud(*(np.concatenate([getattr(v, f) for v in clouds]) for f in
+                            ("points", "classification", "intensity", "return_number", "number_of_returns")))
+
+    def patch(self, c: tuple[int, int]) -> VoxelCloud:
+        """The released patch of cell c: the cell's downsample less any voxel whose centroid lies outside."""
+        v = self.cell(c)[0]
+        inside = np.all(_cell(v.points[:, :2], self._size_m) == np.asarray(c), axis=1)
+        return v.subset(np.nonzero(inside)[0])
+
+
+class _PatchSpill:
+    """Patches cut while their region's cells are at hand, kept on disk until the tree is written.
+
+    The packager pairs a region at a time and writes the patches afterwards; holding the cut patches
+    would hold the released ALS of the whole drive, and cutting them again would downsample every
+    cell twice. ``folder``: a scratch folder (inside the sequence's temporary tree, removed with it).
+    """
+
+    _FIELDS = ("points", "classification", "intensity", "return_number", "number_of_returns")
+
+    def __init__(self, folder: Path) -> None:
+        self._folder = folder
+        self._folder.mkdir()
+        self._held: set[tuple[int, int]] = set()
+
+    def __contains__(self, c: object) -> bool:
+        return c in self._held
+
+    def _path(self, c: tuple[int, int]) -> Path:
+        return self._folder / f"{c[0]}_{c[1]}.npz"
+
+    def put(self, c: tuple[int, int], v: VoxelCloud) -> None:
+        np.savez(self._path(c), **{f: getattr(v, f) for f in self._FIELDS})
+        self._held.add(c)
+
+    def get(self, c: tuple[int, int]) -> VoxelCloud | None:
+        """The patch of cell c as put, to the bit; None if it was not."""
+        if c not in self._held:
+            return None
+        with np.load(self._path(c)) as z:
+            return VoxelCloud(*(z[f] for f in self._FIELDS))
 
 
 def _downsampled(cols: dict[str, np.ndarray], res: float) -> VoxelCloud:
@@ -768,43 +981,79 @@ def package_sequence(
     cam_cells = _cell(cam_pos[:, :2], pk.als_patch_size_m)
 
     size_m, res = pk.als_patch_size_m, pk.als_resolution_m
-    cells = cam_cells.copy()
-    occupied: set[tuple[int, int]] = set()
-    for idx in image_regions(cam_pos[:, :2], pk.region_m):
-        box = _cells_box(cam_pos[idx, :2], pk.pairing_range_m, size_m)
-        cloud = _downsampled(als_reader(box), res)
-        cells[idx], _, _ = pair_by_view(lidar_poses.poses[idx], calib, cloud.points, size_m, pk.pairing_range_m)
-        if len(cloud):
-            occupied.update(map(tuple, np.unique(_cell(cloud.points[:, :2], size_m), axis=0).tolist()))
-        del cloud
-    keep = np.array([tuple(c) in occupied for c in cells.tolist()], dtype=bool)
-
-    def patch_cloud(c: tuple[int, int]) -> VoxelCloud:
-        """The released patch of cell c: the downsampled ALS of that cell alone (its voxels nest in it)."""
-        b = (c[0] * size_m, c[1] * size_m, (c[0] + 1) * size_m, (c[1] + 1) * size_m)
-        v = _downsampled(als_reader(b), res)
-        inside = np.all(_cell(v.points[:, :2], size_m) == np.asarray(c), axis=1)
-        return v.subset(np.nonzero(inside)[0])
-
-    n_skipped = int((~keep).sum())
-    if not keep.any():
-        raise ReleaseError(f"{city.name}/{sequence}: no image sees or lies over ALS points; check the ALS tiles "
-                           "cover the trajectory and share its ENU frame")
-    if n_skipped:
-        log.warning("%s/%s: %d image(s) seeing no ALS point and over cells without any left out", city.name,
-                    sequence, n_skipped)
-    n_off = int(np.sum(keep & np.any(cells != cam_cells, axis=1)))
-
+    regions = image_regions(cam_pos[:, :2], pk.region_m)
     seq_root = Path(out_dir) / city.name
     seq_root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{sequence}.", suffix=".part", dir=seq_root))
+    cancel = threading.Event()
+    pool: ThreadPoolExecutor | None = None
     try:
+        (tmp / "images").mkdir()
+        write_images = partial(_write_images, tmp, where=f"{city.name}/{sequence}", stamps=lidar_poses.stamps,
+                               images=images, size=(calib.width, calib.height), sensor_size=(cam.width, cam.height),
+                               jpeg_quality=pk.jpeg_quality)
+        early: Future[list[tuple[int, str, np.ndarray]]] | None = None
+        # the camera cells as pair_by_view computes them a region at a time, too: its fallback cells
+        region_cells = [_cell((lidar_poses.poses[idx] @ invert_T(T_cam_lidar))[:, :3, 3][:, :2], size_m)
+                        for idx in regions]
+        if _every_image_kept(als_reader, np.vstack([cam_cells, *region_cells]), size_m, res):
+            # Then the images' names and the sampled ones are known before the pairing: they are decoded,
+            # encoded and written by other threads while this one pairs them. The two take about half of
+            # the stage each, and ran one after the other on one core.
+            pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="agloc-images")
+            early = pool.submit(contextvars.copy_context().run, write_images, keep=np.ones(K, bool),
+                                sample=_sample_positions(K, sample_projections), cancel=cancel)
+        cells = cam_cells.copy()
+        occupied: set[tuple[int, int]] = set()
+        clouds = _CellClouds(als_reader, size_m, res)
+        spill = _PatchSpill(tmp / ".patches")
+        last_box: set[tuple[int, int]] = set()
+        for idx in regions:
+            if early is not None and early.done():
+                early.result()  # an image's error now, not after the pairing
+            r = _cells_range(cam_pos[idx, :2], pk.pairing_range_m, size_m)
+            in_box = {(i, j) for i in range(r[0], r[2]) for j in range(r[1], r[3])}
+            clouds.retain(in_box | last_box)  # a box's edge wavers with the cameras' sway: keep the last one's
+            last_box = in_box
+            cloud = clouds.region(r)
+            cells[idx], _, _ = pair_by_view(lidar_poses.poses[idx], calib, cloud.points, size_m, pk.pairing_range_m)
+            occupied.update(_occupied_cells(cloud.points, size_m))
+            del cloud
+            # the patches its images are paired with, cut while the region's cells are at hand
+            for c in {(int(a), int(b)) for a, b in cells[idx].tolist()}:
+                if c in in_box and c not in spill:
+                    spill.put(c, clouds.patch(c))
+        clouds.retain(())
+        keep = np.array([tuple(c) in occupied for c in cells.tolist()], dtype=bool)
+
+        def patch_cloud(c: tuple[int, int]) -> VoxelCloud:
+            """The released patch of cell c: the downsampled ALS of that cell alone (its voxels nest in it)."""
+            got = spill.get(c)
+            return got if got is not None else _CellClouds(als_reader, size_m, res).patch(c)
+
+        n_skipped = int((~keep).sum())
+        if not keep.any():
+            raise ReleaseError(f"{city.name}/{sequence}: no image sees or lies over ALS points; check the ALS tiles "
+                               "cover the trajectory and share its ENU frame")
+        if n_skipped:
+            log.warning("%s/%s: %d image(s) seeing no ALS point and over cells without any left out", city.name,
+                        sequence, n_skipped)
+        n_off = int(np.sum(keep & np.any(cells != cam_cells, axis=1)))
+        sample = _sample_positions(int(keep.sum()), sample_projections)
+        samples: Callable[[], list[tuple[int, str, np.ndarray]]]
+        if early is None:
+            samples = partial(list, write_images(keep=keep, sample=sample))
+        elif n_skipped:
+            raise ReleaseError(f"{city.name}/{sequence}: {n_skipped} image(s) left out although every camera cell "
+                               "holds ALS points inside it; this is a bug of the packager, please report it")
+        else:
+            samples = early.result  # the patches are written while the last images are
         summary = _write_tree(tmp, city=city, sequence=sequence, split=seq_cfg.split, lidar_poses=lidar_poses,
-                              sigmas=sigmas, images=images, keep=keep, cells=cells, patch_cloud=patch_cloud,
-                              gnss_prior_enu=gnss_prior_enu, calib=calib,
-                              sample_projections=sample_projections, jpeg_quality=pk.jpeg_quality,
+                              sigmas=sigmas, sample=sample, samples=samples, keep=keep, cells=cells,
+                              patch_cloud=patch_cloud,
+                              gnss_prior_enu=gnss_prior_enu, calib=calib, jpeg_quality=pk.jpeg_quality,
                               patch_format=pk.patch_format, size=(calib.width, calib.height),
-                              sensor_size=(cam.width, cam.height), crs_wkt=map_crs_wkt2(city))
+                              crs_wkt=map_crs_wkt2(city))
         if quality is not None:
             kept = np.nonzero(keep)[0]
             rf.write_quality(tmp / "quality.txt", np.asarray(quality[0], dtype=bool)[kept],
@@ -815,6 +1064,7 @@ def package_sequence(
             write_json_atomic(tmp / "spans.json", spans)
         summary.n_skipped_no_als = n_skipped
         summary.n_paired_off_camera_cell = n_off
+        shutil.rmtree(tmp / ".patches")
         final = seq_root / sequence
         old = None
         if final.exists():
@@ -826,25 +1076,90 @@ def package_sequence(
         if old is not None:
             shutil.rmtree(old)
     except BaseException:
+        cancel.set()  # the images' thread stops at its next image; wait for it before removing its folder
+        if pool is not None:
+            pool.shutdown(wait=True)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True)
     log.info("%s/%s: packaged %d images, %d patches", city.name, sequence, summary.n_images, summary.n_patches)
     return summary
 
 
+def _sample_positions(n: int, sample_projections: int) -> set[int]:
+    """Positions among the n kept images whose projections are drawn: evenly spread, first and last."""
+    if sample_projections <= 0 or n == 0:
+        return set()
+    return set(np.unique(np.linspace(0, n - 1, min(sample_projections, n)).round().astype(int)).tolist())
+
+
+class _CancelledError(Exception):
+    """The images' thread was told to stop (the packaging failed elsewhere)."""
+
+
+def _write_images(root: Path, *, where: str, stamps: np.ndarray, images: Iterable[ImageFrame], keep: np.ndarray,
+                  sample: set[int], size: tuple[int, int], sensor_size: tuple[int, int], jpeg_quality: int,
+                  cancel: threading.Event | None = None) -> list[tuple[int, str, np.ndarray]]:
+    """Write ``root/images/<i>.jpg`` for the kept images (i counts them) and return (k, name, (h, w, 3)
+    uint8 pixels) of those at the ``sample`` positions, for their projections.
+
+    stamps: (K,) the poses' stamps, which the images must match in order; keep: (K,) bool. The images
+    are scaled, encoded and written by a second thread while this one decodes the next (Pillow leaves
+    the interpreter lock off while it resamples and encodes into a file): on a thousand images the two
+    halves of the work are of a size. ``cancel`` set stops the loop between images (``_CancelledError``).
+    """
+    samples: list[tuple[int, str, np.ndarray]] = []
+    n_seen = 0
+    out_i = 0
+    pending: deque[tuple[Future[np.ndarray | None], int, str]] = deque()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="agloc-jpeg") as encoder:
+        for k, frame in enumerate(images):
+            if cancel is not None and cancel.is_set():
+                raise _CancelledError
+            if k >= len(stamps):
+                raise ReleaseError(f"{where}: more images than poses ({len(stamps)})")
+            n_seen += 1
+            if abs(frame.stamp - stamps[k]) > _STAMP_TOL_S:
+                raise ReleaseError(f"{where}: image {k} has stamp {frame.stamp:.9f} but its pose "
+                                   f"{stamps[k]:.9f}; images and poses must be in the same order")
+            if not keep[k]:
+                continue
+            img = np.asarray(frame.image)
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ReleaseError(f"{where}: image {k} must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
+            if (img.shape[1], img.shape[0]) != sensor_size:
+                raise ReleaseError(f"{where}: image {k} is {img.shape[1]}x{img.shape[0]} px but the camera "
+                                   f"calibration is for {sensor_size[0]}x{sensor_size[1]}")
+            name = f"{out_i:06d}.jpg"
+            # Image.fromarray copies the pixels (Pillow holds RGB in 4 bytes a pixel), here, before the
+            # source may reuse its buffer for the next frame
+            pending.append((encoder.submit(_write_jpeg, root / "images" / name, _pil_image(img), size,
+                                           jpeg_quality, out_i in sample), k, name))
+            out_i += 1
+            while len(pending) > _ENCODE_AHEAD or (pending and pending[0][0].done()):
+                _collect(pending.popleft(), samples)
+        while pending:
+            _collect(pending.popleft(), samples)
+    if n_seen != len(stamps):
+        raise ReleaseError(f"{where}: {n_seen} images for {len(stamps)} poses")
+    return samples
+
+
 def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lidar_poses: Trajectory,
-                sigmas: np.ndarray | None, images: Iterable[ImageFrame], keep: np.ndarray, cells: np.ndarray,
-                patch_cloud: Callable[[tuple[int, int]], VoxelCloud],
-                gnss_prior_enu: np.ndarray | None, calib: rf.Calibration, sample_projections: int,
-                jpeg_quality: int, patch_format: str, size: tuple[int, int],
-                sensor_size: tuple[int, int], crs_wkt: str) -> SequenceSummary:
+                sigmas: np.ndarray | None, sample: set[int],
+                samples: Callable[[], list[tuple[int, str, np.ndarray]]], keep: np.ndarray,
+                cells: np.ndarray, patch_cloud: Callable[[tuple[int, int]], VoxelCloud],
+                gnss_prior_enu: np.ndarray | None, calib: rf.Calibration, jpeg_quality: int, patch_format: str,
+                size: tuple[int, int], crs_wkt: str) -> SequenceSummary:
+    """Everything of the tree but the images (``_write_images``): patches, the patch index, poses,
+    times, calibration, then the projections of the images at the ``sample`` positions, whose pixels
+    ``samples()`` gives once the images are written (they may still be being written until then)."""
     from agloc.release.projection import contact_sheet, overlay, project_points
 
     kept = np.nonzero(keep)[0]
     n = len(kept)
-    sample = set(np.unique(np.linspace(0, n - 1, min(sample_projections, n)).round().astype(int)).tolist()) \
-        if sample_projections > 0 else set()
-    (root / "images").mkdir()
     (root / "als_patches").mkdir()
     (root / "calib").mkdir()
 
@@ -872,36 +1187,8 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
         hi = np.maximum(hi, [(c[0] + 1) * size_m, (c[1] + 1) * size_m, p[:, 2].max()])
 
     rows: list[rf.PatchIndexRow] = []
-    samples: list[tuple[int, str, np.ndarray]] = []
-    n_seen = 0
-    out_i = 0
-    for k, frame in enumerate(images):
-        if k >= len(lidar_poses):
-            raise ReleaseError(f"{city.name}/{sequence}: more images than poses ({len(lidar_poses)})")
-        n_seen += 1
-        if abs(frame.stamp - lidar_poses.stamps[k]) > _STAMP_TOL_S:
-            raise ReleaseError(f"{city.name}/{sequence}: image {k} has stamp {frame.stamp:.9f} but its pose "
-                               f"{lidar_poses.stamps[k]:.9f}; images and poses must be in the same order")
-        if not keep[k]:
-            continue
-        img = np.asarray(frame.image)
-        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            raise ReleaseError(f"{city.name}/{sequence}: image {k} must be (H, W, 3) uint8 RGB, "
-                               f"got {img.shape} {img.dtype}")
-        if (img.shape[1], img.shape[0]) != sensor_size:
-            raise ReleaseError(f"{city.name}/{sequence}: image {k} is {img.shape[1]}x{img.shape[0]} px but the "
-                               f"camera calibration is for {sensor_size[0]}x{sensor_size[1]}")
-        name = f"{out_i:06d}.jpg"
-        data, small = _encode_jpeg(img, size, jpeg_quality)
-        _write_new_file(root / "images" / name, data)
-        c = tuple(cells[k].tolist())
-        rows.append(rf.PatchIndexRow(name, patch_name(c, patch_format), centers[c]))  # type: ignore[arg-type]
-        if out_i in sample:
-            samples.append((k, name, np.array(small)))  # a copy: the image source may reuse its buffer
-        out_i += 1
-    if n_seen != len(lidar_poses):
-        raise ReleaseError(f"{city.name}/{sequence}: {n_seen} images for {len(lidar_poses)} poses")
-
+    for i, c in enumerate(map(tuple, cells[kept].tolist())):
+        rows.append(rf.PatchIndexRow(f"{i:06d}.jpg", patch_name(c, patch_format), centers[c]))  # type: ignore[arg-type]
     poses = lidar_poses.poses[kept]
     rf.write_poses(root / "poses.txt", poses)
     rf.write_times(root / "times.txt", lidar_poses.stamps[kept])
@@ -916,12 +1203,13 @@ def _write_tree(root: Path, *, city: CityConfig, sequence: str, split: str, lida
         rf.write_positions(root / "gnss_prior.txt", np.asarray(gnss_prior_enu)[kept])
     rf.write_calibration(root / "calib", calib)
 
-    if samples:
+    drawn = samples()
+    if drawn:
         (root / "projections").mkdir()
         from PIL import Image
 
         sheet = []
-        for k, name, small in samples:
+        for k, name, small in drawn:
             p = sample_points[tuple(cells[k].tolist())]  # type: ignore[index]
             uv, depth, _ = project_points(p, lidar_poses.poses[k], calib.T_cam_lidar, calib.K,
                                           calib.distortion, calib.width, calib.height)
