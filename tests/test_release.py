@@ -60,6 +60,31 @@ def test_altered_image_fails(release):
     assert any("images/000003.jpg: sha256" in m and "altered" in m for m in rep.problems)
 
 
+def test_verify_after_writing_hashes_only_what_changed_since(tmp_path, monkeypatch):
+    """The manifest's digests are kept by file identity, so verifying the release just written hashes
+    no file a second time; a file altered since, of the same size and with its times put back, has
+    moved its change time: it is hashed and caught."""
+    root = build_release(tmp_path)
+    hashed: list[str] = []
+    real = release_mod.sha256_file
+
+    def counting(p):
+        hashed.append(Path(p).name)
+        return real(p)
+
+    monkeypatch.setattr(release_mod, "sha256_file", counting)
+    assert verify_release(root).ok and hashed == []
+    p = root / SEQ / "images" / "000003.jpg"
+    st = p.stat()
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
+    rep = verify_release(root)
+    assert hashed == ["000003.jpg"]
+    assert any("images/000003.jpg: sha256" in m and "altered" in m for m in rep.problems)
+
+
 def test_altered_patch_fails_and_says_it_does_not_open(release):
     p = next((release / SEQ / "als_patches").glob("*.las"))
     p.write_bytes(p.read_bytes()[:200])

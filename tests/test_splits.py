@@ -162,3 +162,23 @@ def test_region_rules_in_the_city_file():
     doc["sequences"][1]["name"] = "loop2"
     with pytest.raises(ConfigError, match="must divide"):
         city_from_dict(doc)
+
+
+def test_map_cells_come_in_order_and_an_error_at_its_cell():
+    """The city map's cells, prepared two at a time, come back in order; a cell's error is raised at
+    that cell, and no cell more than twice the threads ahead of it was started."""
+    from agloc.release.citymap import _in_order
+
+    started: list[int] = []
+
+    def square(x: int) -> int:
+        started.append(x)
+        if x == 5:
+            raise ValueError("cell 5 unreadable")
+        return x * x
+
+    it = _in_order(square, list(range(20)), 2)
+    assert [next(it) for _ in range(5)] == [0, 1, 4, 9, 16]
+    with pytest.raises(ValueError, match="cell 5 unreadable"):
+        next(it)
+    assert sorted(started) == list(range(9))

@@ -30,9 +30,11 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Callable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -42,6 +44,9 @@ from agloc.io import release_files as rf
 from agloc.types import JsonObject
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 MAP_DIR = "map"
 """The city map's folder inside ``<release>/<city>/`` (a sequence may not be named so)."""
@@ -139,6 +144,29 @@ def work_reader(work_root: Path, city: CityConfig) -> AlsReader:
     return union_reader(stores)
 
 
+_CELL_THREADS = 2  # map cells prepared at once
+
+
+def _in_order(fn: Callable[[T], R], items: Sequence[T], threads: int) -> Iterator[R]:
+    """``fn`` of each item, in order, computed by ``threads`` threads at most ``2 * threads`` items
+    ahead; an error is raised at its item, once the items in flight are done (no new one starts)."""
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="agloc-map") as pool:
+        pending: deque[Future[R]] = deque()
+        it = iter(items)
+        for item in it:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= 2 * threads:
+                break
+        while pending:
+            got = pending.popleft().result()
+            for item in it:
+                pending.append(pool.submit(fn, item))
+                break
+            yield got
+
+
 def _covering_cells(cams_xy: np.ndarray, cover_m: float, cell_m: float) -> list[tuple[int, int]]:
     """Cells whose square may come within ``cover_m`` of a camera (centre within cover + half diagonal)."""
     from scipy.spatial import cKDTree
@@ -189,31 +217,43 @@ def write_city_map(release_dir: Path, city: CityConfig, sequences: Sequence[str]
     z_low: list[np.ndarray] = []
     written: list[str] = []
     n_points = 0
-    for k, c in enumerate(sorted(cells)):
+
+    def one_cell(c: tuple[int, int]) -> tuple[str, int, tuple[np.ndarray, ...]] | None:
+        """Cell c's file written, with its point count and lattice squares' sums (None: no point)."""
         box = (c[0] * cell_m, c[1] * cell_m, (c[0] + 1) * cell_m, (c[1] + 1) * cell_m)
         v = _downsampled(als_reader(box), res)
         inside = np.all(np.floor(v.points[:, :2] / cell_m).astype(np.int64) == np.asarray(c), axis=1)
         v = v.subset(np.nonzero(inside)[0])
-        if progress is not None:
-            progress(k + 1, len(cells))
         if len(v) == 0:
-            continue
+            return None
         name = cell_name(c, pk.patch_format)
         rf.write_patch(root / "cells" / name, v.points, v.classification, intensity=v.intensity,
                        return_number=v.return_number, number_of_returns=v.number_of_returns, crs_wkt=wkt)
-        written.append(name)
-        n_points += len(v)
         sq = np.floor(v.points[:, :2] / s).astype(np.int64)
         code = sq[:, 0] * (1 << 32) + (sq[:, 1] & 0xFFFFFFFF)
         u, inv = np.unique(code, return_inverse=True)
         is_g = np.isin(v.classification, ground_cls)
         is_b = np.isin(v.classification, building_cls)
-        keys.append(u)
-        n_ground.append(np.bincount(inv, weights=is_g, minlength=len(u)))
-        z_ground.append(np.bincount(inv, weights=np.where(is_g, v.points[:, 2], 0.0), minlength=len(u)))
-        n_build.append(np.bincount(inv, weights=is_b, minlength=len(u)))
         low = np.full(len(u), np.inf)
         np.minimum.at(low, inv, v.points[:, 2])
+        return name, len(v), (u, np.bincount(inv, weights=is_g, minlength=len(u)),
+                              np.bincount(inv, weights=np.where(is_g, v.points[:, 2], 0.0), minlength=len(u)),
+                              np.bincount(inv, weights=is_b, minlength=len(u)), low)
+
+    # two cells at a time: reading, downsampling and writing a cell is mostly numpy, laspy and file
+    # work that leaves the interpreter lock off; the results are taken in cell order
+    for k, got in enumerate(_in_order(one_cell, sorted(cells), _CELL_THREADS)):
+        if progress is not None:
+            progress(k + 1, len(cells))
+        if got is None:
+            continue
+        name, n, (u, ng_c, zg_c, nb_c, low) = got
+        written.append(name)
+        n_points += n
+        keys.append(u)
+        n_ground.append(ng_c)
+        z_ground.append(zg_c)
+        n_build.append(nb_c)
         z_low.append(low)
     if not written:
         raise ReleaseError(f"{city.name}: the ALS holds no point around the city's images; the city map is empty")

@@ -145,16 +145,45 @@ def _walk(root: Path) -> Iterator[tuple[str, os.stat_result]]:
         dirnames.sort()
 
 
+_HASH_THREADS = 2  # files hashed at once: reading and hashlib leave the interpreter lock off
+
+_FileId = tuple[int, int, int, int, int]  # st_dev, st_ino, st_size, st_mtime_ns, st_ctime_ns
+_hashed: dict[_FileId, str] = {}
+"""sha256 of the files the last manifest was built from, by their identity and state when hashed."""
+
+
+def _file_id(st: os.stat_result) -> _FileId:
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+def _hash_files(paths: Sequence[Path]) -> list[tuple[str, int]]:
+    """(sha256, size) of each regular file (``sha256_regular_file``), in order, a few at a time."""
+    if len(paths) < 2 * _HASH_THREADS:
+        return [sha256_file(p) for p in paths]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=_HASH_THREADS, thread_name_prefix="agloc-sha256") as pool:
+        return list(pool.map(sha256_file, paths))
+
+
 def build_manifest(release_dir: Path) -> bytes:
-    """``MANIFEST.sha256`` bytes of every file but the manifest and ``release.json``, sorted by path."""
-    lines = []
-    for rel, _ in sorted(_walk(release_dir)):
+    """``MANIFEST.sha256`` bytes of every file but the manifest and ``release.json``, sorted by path.
+
+    The digests are kept by file identity (device, inode, size, modification and change times, taken
+    before the file is read), so ``verify_release`` of the release just written reads every file again
+    but hashes only those that changed since: a write of a file moves its change time, a replaced file
+    is a new inode. A verify in another process (``agloc verify``) hashes everything.
+    """
+    global _hashed
+    files = []
+    for rel, st in sorted(_walk(release_dir)):
         if rel in (MANIFEST, RELEASE_JSON):
             continue
         check_relpath(rel, str(release_dir))
-        digest, _ = sha256_file(release_dir / rel)
-        lines.append(f"{digest}  {rel}\n")
-    return "".join(lines).encode("utf-8")
+        files.append((rel, st))
+    digests = _hash_files([release_dir / rel for rel, _ in files])
+    _hashed = {_file_id(st): digest for (_, st), (digest, _) in zip(files, digests, strict=True)}
+    return "".join(f"{digest}  {rel}\n" for (rel, _), (digest, _) in zip(files, digests, strict=True)).encode("utf-8")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -536,9 +565,15 @@ def _media_type(name: str) -> str:
 
 def _add_remaining_assets(pystac: Any, owner: Any, folder: Path, done: set[str], *, prefix: str = "",
                           role: str = "data") -> None:
-    """Every file under ``folder`` not in ``done`` (paths relative to it) as an asset of ``owner``."""
+    """Every file under ``folder`` not in ``done`` (paths relative to it) as an asset of ``owner``.
+
+    ``folder`` is resolved (absolute, links followed), as the asset hrefs are made relative to the
+    catalog's resolved folder; what lies below it is taken as is (a release holds no links, which
+    its manifest checks).
+    """
     if not folder.is_dir():
         return
+    folder = folder.resolve()
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         rel = path.relative_to(folder).as_posix()
         if rel in done:
@@ -549,7 +584,7 @@ def _add_remaining_assets(pystac: Any, owner: Any, folder: Path, done: set[str],
             key += "_"
         kind = role if role != "data" else ("overview" if rel.startswith("projections/") else
                                             "metadata" if rel.endswith((".json", ".md")) else "data")
-        owner.add_asset(key, pystac.Asset(href=str(path.resolve()), media_type=_media_type(rel), roles=[kind]))
+        owner.add_asset(key, pystac.Asset(href=str(path), media_type=_media_type(rel), roles=[kind]))
 
 
 def _release_level_files(release_dir: Path, skip: set[str]) -> list[tuple[str, str, str]]:
@@ -562,9 +597,12 @@ def _release_level_files(release_dir: Path, skip: set[str]) -> list[tuple[str, s
              (RELEASE_JSON, "related", "release metadata: cities, inputs, provenance, counts, accuracy")]
     out = list(fixed)
     named = {rel for rel, _, _ in fixed}
-    for path in sorted(p for p in release_dir.rglob("*") if p.is_file()):
+    # the skipped folders (the cities' thousands of images) are not walked at all
+    found = [p for top in release_dir.iterdir() if top.name not in skip
+             for p in ([top] if top.is_file() else top.rglob("*")) if p.is_file()]
+    for path in sorted(found):
         rel = path.relative_to(release_dir).as_posix()
-        if rel not in named and rel.split("/", 1)[0] not in skip:
+        if rel not in named:
             out.append((rel, "related", f"release file {rel}"))
     return out
 
@@ -642,6 +680,7 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
                               Schema.create("Classification", 1, SchemaType.UNSIGNED)],
                      density=s.n_als_points / max((x1 - x0) * (y1 - y0), 1e-9))
             base = release_dir / s.path
+            base_abs = base.resolve()  # the asset hrefs: absolute here, made relative to the catalog on saving
             files = [("poses", "poses.txt", "text/plain", "data"),
                      ("poses_cam_tum", "poses_cam.tum", "text/plain", "data"),
                      ("poses_cam_kitti", "poses_cam_kitti.txt", "text/plain", "data"),
@@ -661,7 +700,7 @@ def _write_stac(release_dir: Path, version: str, cities: list[CityConfig], summa
                           for p in sorted((base / "images").iterdir()) if p.is_file()]
             for key, rel, mt, role in files:
                 if (base / rel).is_file():
-                    item.add_asset(key, pystac.Asset(href=str((base / rel).resolve()), media_type=mt, roles=[role]))
+                    item.add_asset(key, pystac.Asset(href=str(base_abs / rel), media_type=mt, roles=[role]))
             # every other file of the sequence (quality.txt, spans.json, projections, ...) and its
             # evaluation plots: a STAC client that mirrors the assets gets the whole tree
             _add_remaining_assets(pystac, item, base, {rel for _, rel, _, _ in files})
@@ -892,11 +931,14 @@ def _verify_local(root: Path, shown: str) -> VerifyReport:
     else:
         rep.problems.append(f"{RELEASE_JSON} is missing (an unfinished publish?)")
 
+    known = _hashed
+    todo = [rel for _, rel in entries if rel in present and _file_id(present[rel]) not in known]
+    fresh = dict(zip(todo, _hash_files([root / rel for rel in todo]), strict=True))
     for digest, rel in entries:
         if rel not in present:
             rep.problems.append(f"{rel}: listed in the manifest but missing")
             continue
-        got, size = sha256_file(root / rel)
+        got, size = fresh.get(rel) or (known[_file_id(present[rel])], present[rel].st_size)
         rep.files += 1
         rep.bytes += size
         if got != digest:
