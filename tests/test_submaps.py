@@ -152,3 +152,28 @@ def test_a_footprint_is_one_polygon_where_geos_buffers_the_track_into_pieces() -
         fp = _footprint(pts, track, 40.0)
         assert fp.geom_type == "Polygon" and fp.is_valid and 0 < fp.area <= zone_m2 + 1e-6
     assert _footprint(points[:2], track, 40.0).area == pytest.approx(zone_m2)
+
+
+def test_voxel_centroids_are_open3d_voxel_down_sample_s() -> None:
+    """The submaps' voxelization (small_gicp, for speed) keeps Open3D's cells and centroids, so a
+    submap holds the points it held with Open3D's voxel_down_sample, in another order."""
+    import open3d as o3d
+
+    from agloc.frontend.submaps import _voxelize
+
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.uniform([-30, -20, -2], [30, 20, 8], (60_000, 3)),
+                          np.repeat(rng.uniform(-5, 5, (300, 3)), 20, axis=0)])  # many points per cell too
+    for voxel in (0.2, 0.5):
+        got = _voxelize(pts, voxel)
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        want = np.asarray(pc.voxel_down_sample(voxel).points)
+        origin = pts.min(axis=0) - 0.5 * voxel
+
+        def by_cell(x: np.ndarray) -> np.ndarray:
+            ijk = np.floor((x - origin) / voxel).astype(np.int64)
+            return x[np.lexsort(ijk.T[::-1])]
+
+        assert got.shape == want.shape
+        np.testing.assert_allclose(by_cell(got), by_cell(want), rtol=0, atol=1e-9)
+    assert _voxelize(np.zeros((0, 3)), 0.2).shape == (0, 3)
