@@ -185,6 +185,62 @@ def test_streaming_workers_give_the_same_parts(city) -> None:  # type: ignore[no
         list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=0))
 
 
+def test_streaming_shared_outlines_change_no_byte(city, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A unit that reaches two cores takes its outline from the earlier region (_OutlineMemo): the parts
+    are the same, byte for byte, as when every region draws every outline itself."""
+    from agloc.als import features as als_features
+
+    _, pts, cls, _ = city
+
+    def read(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+        m = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
+        return pts[m], cls[m]
+
+    bounds = (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()) + 1, float(pts[:, 1].max()) + 1)
+    params = RegistrationParams(region_size_m=40.0, region_margin_m=30.0)
+    hits = []
+    get = als_features._OutlineMemo.get
+
+    def counted(self, key):  # type: ignore[no-untyped-def]
+        hit = get(self, key)
+        hits.append(hit is not None)
+        return hit
+
+    monkeypatch.setattr(als_features._OutlineMemo, "get", counted)
+    shared = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=1))
+    assert sum(hits) > 0
+    monkeypatch.setattr(als_features._OutlineMemo, "get", lambda self, key: None)
+    own = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=1))
+    assert len(shared) == len(own) > 2
+    for a, b in zip(shared, own, strict=True):
+        for name, col in a.columns().items():
+            assert col.tobytes() == b.columns()[name].tobytes(), name
+
+
+def test_outline_memo_keys_and_forgets() -> None:
+    from agloc.als.features import _outline_key, _OutlineMemo
+
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 10, (50, 2))
+    wall = rng.uniform(size=50) < 0.3
+    key = _outline_key(xy, wall, 1.0, 0.5, 20.0)
+    assert key == _outline_key(xy.copy(), wall.copy(), 1.0, 0.5, 20.0)
+    flipped = wall.copy()
+    flipped[7] = ~flipped[7]
+    moved = xy.copy()
+    moved[3, 1] = np.nextafter(moved[3, 1], np.inf)
+    others = {_outline_key(xy, flipped, 1.0, 0.5, 20.0), _outline_key(moved, wall, 1.0, 0.5, 20.0),
+              _outline_key(xy, wall, 1.0, 0.5, 21.0), _outline_key(xy[:-1], wall[:-1], 1.0, 0.5, 20.0)}
+    assert key not in others and len(others) == 4
+    memo = _OutlineMemo(keep=1)
+    ring = [np.zeros((4, 2))]
+    memo.put(b"a", 0, ring)
+    memo.put(b"b", 1, [])
+    assert memo.get(b"a") is ring and memo.get(b"b") == []
+    memo.put(b"c", 2, [])
+    assert memo.get(b"a") is None and memo.get(b"b") == [] and memo.get(b"c") == []
+
+
 def test_save_load_plot_round_trip(tmp_path: Path, features) -> None:  # type: ignore[no-untyped-def]
     p = save_features(features, tmp_path / "f" / "als.npz")
     g = load_features(p)

@@ -30,6 +30,7 @@ region does only the work its core needs.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import logging
 import threading
@@ -422,7 +423,13 @@ def _unit_polygons(xy: np.ndarray, max_edge: float, min_area: float) -> list:  #
     P = P[(longest < max_edge) & (area > 1e-9)]
     if len(P) == 0:
         return []
-    geom = shapely.coverage_union_all(shapely.polygons(np.concatenate([P, P[:, :1]], axis=1)))
+    # the triangles as one MultiPolygon from flat coordinates: an array of Polygons costs a GEOS object a
+    # triangle, made and then cloned into the collection the coverage union takes (3x the time)
+    n = len(P)
+    triangles = shapely.from_ragged_array(shapely.GeometryType.MULTIPOLYGON,
+                                          np.concatenate([P, P[:, :1]], axis=1).reshape(4 * n, 2),
+                                          (np.arange(0, 4 * n + 1, 4), np.arange(n + 1), np.array([0, n])))[0]
+    geom = shapely.coverage_union_all(triangles)
     parts = list(geom.geoms) if geom.geom_type == "MultiPolygon" else [geom]
     return [orient(p, sign=1.0) for p in parts
             if p.geom_type == "Polygon" and shapely.area(shapely.polygons(p.exterior)) >= min_area]
@@ -510,11 +517,12 @@ def _regularised_ring(ring: np.ndarray, pts_xy: np.ndarray, is_wall: np.ndarray,
     for k in range(nv):
         if length[k] < 3 * w or len(near[k]) < 3:
             continue
-        rel = pts_xy[near[k]] - v[k]
+        idx = np.asarray(near[k])  # a list converted once, not for each array it indexes
+        rel = pts_xy[idx] - v[k]
         t = rel @ u[k]
         o = rel @ n[k]
         s = (t > 0.5 * cell) & (t < length[k] - 0.5 * cell) & (o > -1.5 * cell) & (o < cell)
-        t, o, on_wall = t[s], o[s], is_wall[near[k]][s]
+        t, o, on_wall = t[s], o[s], is_wall[idx[s]]
         bins = np.floor(t / w).astype(np.int64)
         fit = _edge_line(t, o, bins, cell)
         if fit is None:
@@ -545,8 +553,70 @@ def _regularised_ring(ring: np.ndarray, pts_xy: np.ndarray, is_wall: np.ndarray,
     return np.r_[out, out[:1]]
 
 
+class _OutlineMemo:
+    """Regularised outlines of roof units, by the content of the points they are drawn from.
+
+    Streaming regions overlap by their margins, so a unit that reaches two cores has the same points
+    (the same coordinates in the same order) in both windows, and so the same outline: the later region
+    takes it from here instead of triangulating and fitting it again (1 km city: 13 of 94 units). An
+    outline is kept while regions that can share its unit may still come: ``keep`` regions after the one
+    that drew it (the next column's neighbours of a region come a column's length of regions later).
+    Only work is saved; an outline dropped or never stored is drawn again, the same.
+    """
+
+    def __init__(self, keep: int) -> None:
+        self._keep = keep
+        self._lock = threading.Lock()
+        self._rings: dict[bytes, tuple[int, list[np.ndarray]]] = {}
+
+    def get(self, key: bytes) -> list[np.ndarray] | None:
+        with self._lock:
+            hit = self._rings.get(key)
+        return None if hit is None else hit[1]
+
+    def put(self, key: bytes, region: int, rings: list[np.ndarray]) -> None:
+        with self._lock:
+            self._rings[key] = (region, rings)
+            stale = [k for k, (r, _) in self._rings.items() if r < region - self._keep]
+            for k in stale:
+                del self._rings[k]
+
+
+def _outline_key(edge_xy: np.ndarray, is_wall: np.ndarray, cell: float, spacing: float, min_area: float) -> bytes:
+    """A digest of everything a unit's regularised outline depends on (:func:`_unit_rings`)."""
+    h = hashlib.blake2b(digest_size=32)
+    h.update(np.array([len(edge_xy), cell, spacing, min_area]).tobytes())
+    h.update(np.ascontiguousarray(edge_xy, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(is_wall, dtype=bool).tobytes())
+    return h.digest()
+
+
+def _unit_rings(edge_xy: np.ndarray, is_wall: np.ndarray, cell: float, spacing: float, min_area: float,
+                memo: tuple[_OutlineMemo, int] | None = None) -> list[np.ndarray]:
+    """The regularised rings (V+1, 2), closed, building on their left, of a roof unit's footprint
+    (:func:`_unit_polygons`, :func:`_regularised_ring`: exteriors and courtyards) from the points
+    edge_xy (P, 2), ENU metres, of its edge cells; is_wall (P,) marks the wall returns among them.
+    memo: an :class:`_OutlineMemo` and the region being processed, to reuse a neighbour's outline."""
+    key = b""
+    if memo is not None:
+        key = _outline_key(edge_xy, is_wall, cell, spacing, min_area)
+        hit = memo[0].get(key)
+        if hit is not None:
+            return hit
+    polygons = _unit_polygons(edge_xy, _ALPHA_SPACINGS * spacing, min_area)
+    rings: list[np.ndarray] = []
+    if polygons:
+        etree = cKDTree(edge_xy)
+        rings = [_regularised_ring(np.asarray(g.coords), edge_xy, is_wall, etree, cell, spacing)
+                 for poly in polygons for g in (poly.exterior, *poly.interiors)]
+    if memo is not None:
+        memo[0].put(key, memo[1], rings)
+    return rings
+
+
 def _facades(bld: np.ndarray, tops: np.ndarray, ground_pts: np.ndarray, all_xy: np.ndarray, spacing: float,
-             params: RegistrationParams, core: Bounds | None = None) -> tuple[np.ndarray, np.ndarray]:
+             params: RegistrationParams, core: Bounds | None = None,
+             memo: tuple[_OutlineMemo, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Completed façade points (F, 3) and outward normals (F, 3) on the walls of a region's buildings.
 
     bld: (B, 3) building points (the LAS building class, or the roof points of a tile without one),
@@ -558,7 +628,8 @@ def _facades(bld: np.ndarray, tops: np.ndarray, ground_pts: np.ndarray, all_xy: 
     roof; the same or a higher roof (a boundary inside a block), or no data at all (the edge of the tile,
     the region's window or the corridor), no wall.
     core: (xmin, ymin, xmax, ymax) ENU; when given, units whose outline cannot reach it are skipped
-    (a streaming region keeps only its core's points).
+    (a streaming region keeps only its core's points). memo: outlines shared between streaming regions
+    (:class:`_OutlineMemo`) and this region's number.
     """
     from scipy import ndimage
 
@@ -598,19 +669,15 @@ def _facades(bld: np.ndarray, tops: np.ndarray, ground_pts: np.ndarray, all_xy: 
             if hi[0] < core[0] or hi[1] < core[1] or lo[0] >= core[2] or lo[1] >= core[3]:
                 continue
         edge_ids = ids[p_edge[ids]]
-        edge_xy = bld[edge_ids, :2]
-        polygons = _unit_polygons(edge_xy, _ALPHA_SPACINGS * spacing, min_area)
-        if not polygons:
+        rings = _unit_rings(bld[edge_ids, :2], ~tops[edge_ids], cell, spacing, min_area, memo)
+        if not rings:
             continue
-        ttree, etree = cKDTree(top_pts[:, :2]), cKDTree(edge_xy)
-        for poly in polygons:
-            for ring_geom in (poly.exterior, *poly.interiors):
-                ring = _regularised_ring(np.asarray(ring_geom.coords), edge_xy, ~tops[edge_ids], etree, cell,
-                                         spacing)
-                fp, fn = _wall_samples(ring, int(unit), r, ttree, top_pts, gtree, ground_pts, spacing,
-                                       step_h, step_v, offset, probe, params)
-                out_p.append(fp)
-                out_n.append(fn)
+        ttree = cKDTree(top_pts[:, :2])
+        for ring in rings:
+            fp, fn = _wall_samples(ring, int(unit), r, ttree, top_pts, gtree, ground_pts, spacing,
+                                   step_h, step_v, offset, probe, params)
+            out_p.append(fp)
+            out_n.append(fn)
     if not out_p:
         return empty
     return np.concatenate(out_p), np.concatenate(out_n)
@@ -703,10 +770,12 @@ def extract_als_features(
 
 def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes: tuple[int, ...] | list[int],
              params: RegistrationParams, core: Bounds | None = None,
-             building_classes: tuple[int, ...] | list[int] = (6,)) -> AlsFeatures:
+             building_classes: tuple[int, ...] | list[int] = (6,),
+             memo: tuple[_OutlineMemo, int] | None = None) -> AlsFeatures:
     """:func:`extract_als_features` on checked input; ``core`` (streaming) limits the work to what a
     region's core needs: ground within ``_GROUND_MARGIN_M`` of it, non-ground points plan-connected
-    to it (:func:`_reaching`), façades of roofs that reach it."""
+    to it (:func:`_reaching`), façades of roofs that reach it. memo: outlines shared with the
+    neighbouring regions (:class:`_OutlineMemo`) and this region's number."""
     ground_ids = np.asarray(list(ground_classes), dtype=np.int64)
     if core is not None:
         m = _GROUND_MARGIN_M
@@ -761,7 +830,7 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         if params.use_facades and len(g_pts):
             # outlines from whole buildings (the class: steep roofs and wall returns included), or from
             # the roofs found; a wall's top from its building's points that are not wall returns
-            fp, fnrm = _facades(ng_pts[is_bld], ~wall[is_bld], g_pts, pts[:, :2], spacing, params, core)
+            fp, fnrm = _facades(ng_pts[is_bld], ~wall[is_bld], g_pts, pts[:, :2], spacing, params, core, memo)
             parts.append(AlsFeatures(fp, fnrm.astype(np.float32), np.full(len(fp), KIND_FACADE, np.uint8),
                                      np.full(len(fp), params.facade_weight, np.float32), spacing_m))
     out = AlsFeatures.concatenate(parts)
@@ -807,11 +876,14 @@ def extract_als_features_streaming(
     if workers < 1:
         raise AglocError(f"extract_als_features_streaming: workers must be at least 1, got {workers}")
     size, margin = params.region_size_m, params.region_margin_m
+    column = np.arange(y0, y1, size)
     cores = [(float(xa), float(ya), min(float(xa) + size, x1), min(float(ya) + size, y1))
-             for xa in np.arange(x0, x1, size) for ya in np.arange(y0, y1, size)]
+             for xa in np.arange(x0, x1, size) for ya in column]
     read_lock = threading.Lock()
+    # a region's neighbours come at most a column and one region after it (the cores run column by column)
+    outlines = _OutlineMemo(keep=len(column) + 1)
 
-    def one(core: Bounds) -> AlsFeatures | None:
+    def one(region: int, core: Bounds) -> AlsFeatures | None:
         xa, ya, xb, yb = core
         with read_lock:
             pts, cls = read_region((xa - margin, ya - margin, xb + margin, yb + margin))
@@ -821,7 +893,8 @@ def extract_als_features_streaming(
         key = cache.key(core, pts, cls) if cache is not None else ""
         if cache is not None and (hit := cache.get(key)) is not None:
             return AlsFeatures(hit["points"], hit["normals"], hit["kind"], hit["weight"], spacing_m)
-        f = _extract(pts, cls, spacing_m, ground_classes, params, core=core, building_classes=building_classes)
+        f = _extract(pts, cls, spacing_m, ground_classes, params, core=core, building_classes=building_classes,
+                     memo=(outlines, region))
         p = f.points
         out = f.select((p[:, 0] >= xa) & (p[:, 0] < xb) & (p[:, 1] >= ya) & (p[:, 1] < yb))
         if cache is not None:
@@ -829,16 +902,16 @@ def extract_als_features_streaming(
         return out
 
     if workers == 1:
-        for core in cores:
-            part = one(core)
+        for i, core in enumerate(cores):
+            part = one(i, core)
             if part is not None:
                 yield part
         return
     ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="als-region")
     try:
         pending: deque[Future[AlsFeatures | None]] = deque()
-        for core in cores:
-            pending.append(ex.submit(one, core))
+        for i, core in enumerate(cores):
+            pending.append(ex.submit(one, i, core))
             if len(pending) >= workers:
                 part = pending.popleft().result()
                 if part is not None:
