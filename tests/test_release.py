@@ -60,20 +60,20 @@ def test_altered_image_fails(release):
     assert any("images/000003.jpg: sha256" in m and "altered" in m for m in rep.problems)
 
 
-def test_verify_after_writing_hashes_only_what_changed_since(tmp_path, monkeypatch):
-    """The manifest's digests are kept by file identity, so verifying the release just written hashes
-    no file a second time; a file altered since, of the same size and with its times put back, has
-    moved its change time: it is hashed and caught."""
+def test_verify_after_writing_hashes_every_file_again(tmp_path, monkeypatch):
+    """Verifying the release just written reads and hashes every file it lists, so a file altered since,
+    even of the same size and with its times put back, is caught."""
     root = build_release(tmp_path)
+    listed = [line.split("  ", 1)[1] for line in (root / "MANIFEST.sha256").read_text().splitlines()]
     hashed: list[str] = []
     real = release_mod.sha256_file
 
     def counting(p):
-        hashed.append(Path(p).name)
+        hashed.append(Path(p).relative_to(root).as_posix())
         return real(p)
 
     monkeypatch.setattr(release_mod, "sha256_file", counting)
-    assert verify_release(root).ok and hashed == []
+    assert verify_release(root).ok and sorted(hashed) == sorted(listed)
     p = root / SEQ / "images" / "000003.jpg"
     st = p.stat()
     data = bytearray(p.read_bytes())
@@ -81,7 +81,6 @@ def test_verify_after_writing_hashes_only_what_changed_since(tmp_path, monkeypat
     p.write_bytes(bytes(data))
     os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
     rep = verify_release(root)
-    assert hashed == ["000003.jpg"]
     assert any("images/000003.jpg: sha256" in m and "altered" in m for m in rep.problems)
 
 

@@ -147,15 +147,6 @@ def _walk(root: Path) -> Iterator[tuple[str, os.stat_result]]:
 
 _HASH_THREADS = 2  # files hashed at once: reading and hashlib leave the interpreter lock off
 
-_FileId = tuple[int, int, int, int, int]  # st_dev, st_ino, st_size, st_mtime_ns, st_ctime_ns
-_hashed: dict[_FileId, str] = {}
-"""sha256 of the files the last manifest was built from, by their identity and state when hashed."""
-
-
-def _file_id(st: os.stat_result) -> _FileId:
-    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
-
-
 def _hash_files(paths: Sequence[Path]) -> list[tuple[str, int]]:
     """(sha256, size) of each regular file (``sha256_regular_file``), in order, a few at a time."""
     if len(paths) < 2 * _HASH_THREADS:
@@ -167,23 +158,15 @@ def _hash_files(paths: Sequence[Path]) -> list[tuple[str, int]]:
 
 
 def build_manifest(release_dir: Path) -> bytes:
-    """``MANIFEST.sha256`` bytes of every file but the manifest and ``release.json``, sorted by path.
-
-    The digests are kept by file identity (device, inode, size, modification and change times, taken
-    before the file is read), so ``verify_release`` of the release just written reads every file again
-    but hashes only those that changed since: a write of a file moves its change time, a replaced file
-    is a new inode. A verify in another process (``agloc verify``) hashes everything.
-    """
-    global _hashed
+    """``MANIFEST.sha256`` bytes of every file but the manifest and ``release.json``, sorted by path."""
     files = []
-    for rel, st in sorted(_walk(release_dir)):
+    for rel, _ in sorted(_walk(release_dir)):
         if rel in (MANIFEST, RELEASE_JSON):
             continue
         check_relpath(rel, str(release_dir))
-        files.append((rel, st))
-    digests = _hash_files([release_dir / rel for rel, _ in files])
-    _hashed = {_file_id(st): digest for (_, st), (digest, _) in zip(files, digests, strict=True)}
-    return "".join(f"{digest}  {rel}\n" for (rel, _), (digest, _) in zip(files, digests, strict=True)).encode("utf-8")
+        files.append(rel)
+    digests = _hash_files([release_dir / rel for rel in files])
+    return "".join(f"{digest}  {rel}\n" for rel, (digest, _) in zip(files, digests, strict=True)).encode("utf-8")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -931,14 +914,15 @@ def _verify_local(root: Path, shown: str) -> VerifyReport:
     else:
         rep.problems.append(f"{RELEASE_JSON} is missing (an unfinished publish?)")
 
-    known = _hashed
-    todo = [rel for _, rel in entries if rel in present and _file_id(present[rel]) not in known]
+    # every listed file read and hashed again (a verify that trusted the writer's digests would not
+    # check what is on the disk), two at a time
+    todo = [rel for _, rel in entries if rel in present]
     fresh = dict(zip(todo, _hash_files([root / rel for rel in todo]), strict=True))
     for digest, rel in entries:
         if rel not in present:
             rep.problems.append(f"{rel}: listed in the manifest but missing")
             continue
-        got, size = fresh.get(rel) or (known[_file_id(present[rel])], present[rel].st_size)
+        got, size = fresh[rel]
         rep.files += 1
         rep.bytes += size
         if got != digest:
