@@ -157,7 +157,7 @@ def build(
     endpoint_url: Annotated[str | None, typer.Option("--endpoint-url", help="S3-compatible endpoint for --publish")] = None,
     create_bucket: Annotated[bool, typer.Option("--create-bucket", help="with --publish s3://...: create the bucket when it is missing")] = False,
     runner: Annotated[str, typer.Option("--runner", help="task runner: thread, process or dask")] = "thread",
-    workers: Annotated[int | None, typer.Option("--workers", help="stage tasks at once (odometry chunks, registrations; default: the cores), plus one for the ALS features beside the odometry")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="parallel workers for the per-submap work")] = None,
     dask_address: Annotated[str | None, typer.Option("--dask-address", help="existing Dask scheduler (runner dask)")] = None,
     parallel_sequences: Annotated[int | None, typer.Option("--parallel-sequences", min=1, help="sequences built at once (default: all of them with --dask-address, else 1; docs/scaling.md)")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Prefect's log on the console instead of WORK/logs/")] = False,

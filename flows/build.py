@@ -214,11 +214,7 @@ def task_runner(kind: str = "thread", *, workers: int | None = None, dask_addres
     # Bounded by default: every registration holds its submap and work arrays in memory.
     workers = workers or os.cpu_count() or 2
     if kind == "thread":
-        # one thread more than the workers: the ALS features' task waits on its child process beside
-        # the odometry chunks' (which wait on theirs), so with as many threads as workers the features
-        # kept a chunk from starting and the last chunk ran alone (1 km city, 2 workers: a core idle
-        # for 11 of the odometry's 51 s)
-        return StopAwareThreadPoolTaskRunner(max_workers=workers + 1)
+        return StopAwareThreadPoolTaskRunner(max_workers=workers)
     if kind == "process":
         return ProcessPoolTaskRunner(max_workers=workers)
     if kind == "dask":
