@@ -254,10 +254,11 @@ class RegistrationParams(_Model):
     target_margin_m: float = Field(20.0, ge=0, description="a submap's ALS target holds the features within this "
                                    "of its points' cells (above the coarsest correspondence distance plus the "
                                    "coarse starts), m")
-    target_max_points: int = Field(3_000_000, ge=1000, description="features a registration target window holds "
+    target_max_points: int = Field(2_000_000, ge=1000, description="features a registration target window holds "
                                    "at most: neighbouring submaps share a window up to this size, which bounds a "
-                                   "worker's memory whatever the city's size (3 M: about 0.6 GiB prepared; the "
-                                   "1 km city's 42 submaps in 2 windows, 28 CPU s, against 6 and 35 at 2 M)")
+                                   "worker's memory whatever the city's size (2 M: about 0.42 GiB prepared; 3 M "
+                                   "registered the 1 km city in 28 instead of 35 CPU s but, with a thread more, "
+                                   "took the 4 km release's largest process to 3.68 GiB)")
     # -- registration (agloc.frontend.registration)
     voxel_schedule_m: list[float] = Field(default_factory=lambda: [2.0, 1.0, 0.5],
                                           description="coarse-to-fine voxel sizes, m")
