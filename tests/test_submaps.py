@@ -170,7 +170,7 @@ def test_voxel_centroids_are_open3d_voxel_down_sample_s() -> None:
         want = np.asarray(pc.voxel_down_sample(voxel).points)
         origin = pts.min(axis=0) - 0.5 * voxel
 
-        def by_cell(x: np.ndarray) -> np.ndarray:
+        def by_cell(x: np.ndarray, origin: np.ndarray = origin, voxel: float = voxel) -> np.ndarray:
             ijk = np.floor((x - origin) / voxel).astype(np.int64)
             return x[np.lexsort(ijk.T[::-1])]
 
