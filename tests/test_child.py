@@ -65,3 +65,33 @@ def test_calls_from_threads_each_get_a_process() -> None:
     for t in threads:
         t.join()
     assert len(set(out)) == 2 and os.getpid() not in out
+
+
+def _sigterm_self(*, progress: ProgressFn) -> None:
+    import signal
+
+    progress(0.5, "half")
+    os.kill(os.getpid(), signal.SIGTERM)  # what a cancel's signal to the whole process group does here
+
+
+def test_a_child_ended_by_a_group_stop_is_a_stop_once_this_process_stops_too(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A worker's cancel signals the flow run's process group: the child ends by SIGTERM while this process
+    requests its own stop only a moment later (inside a Prefect run, once its engine handled the signal).
+    That is a stop (StopRequestedError, which the stage's task does not report), not a death to check
+    memory for; a SIGTERM this process never gets is an error that says which signal it was."""
+    import agloc.build.child as child_mod
+    from agloc.build import stopping
+
+    state = {"stopped": False}
+    monkeypatch.setattr(stopping, "stop_requested", lambda: state["stopped"])
+    timer = threading.Timer(1.0, lambda: state.update(stopped=True))
+    timer.start()
+    try:
+        with pytest.raises(stopping.StopRequestedError, match="test work: stopped by a signal"):
+            run_in_child(_sigterm_self, progress=lambda f, m: None, what="test work")
+    finally:
+        timer.cancel()
+    state["stopped"] = False
+    monkeypatch.setattr(child_mod, "_GROUP_STOP_GRACE_S", 0.3)
+    with pytest.raises(AglocError, match=r"test work: its child process was ended by SIGTERM before finishing"):
+        run_in_child(_sigterm_self, progress=lambda f, m: None, what="test work")

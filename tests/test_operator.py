@@ -384,7 +384,8 @@ def test_a_cancelled_run_ends_cancelled_without_an_error(stack: dict[str, Any], 
     assert not left, left
     ids = [run.id, *(r.id for r in nested)]
     tasks = _tasks_settled(ids, 90)
-    bad = [(t.name, t.state.name) for t in tasks if t.state is None or t.state.is_failed() or t.state.is_crashed()
+    bad = [(t.name, t.state and t.state.name, t.state and (t.state.message or "")[:300]) for t in tasks
+           if t.state is None or t.state.is_failed() or t.state.is_crashed()
            or not t.state.is_final()]
     assert not bad, bad
     errors = [(log.level, log.message[:300]) for log in _logs(ids) if log.level >= 40]

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import time
 import traceback
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -20,6 +22,9 @@ from agloc.build.progress import ProgressFn
 from agloc.errors import AglocError
 
 log = logging.getLogger(__name__)
+
+_GROUP_STOP_GRACE_S = 5.0
+"""How long a child ended by SIGTERM or SIGINT waits for this process's own stop to be requested."""
 
 R = TypeVar("R")
 
@@ -118,7 +123,18 @@ def run_in_child(fn: Callable[..., R], *args: Any, progress: ProgressFn | None, 
         if proc.is_alive():
             proc.kill()
             proc.join()
+    code = proc.exitcode
+    if code in (-signal.SIGTERM, -signal.SIGINT):
+        # a stop of the whole process group (a worker cancelling the flow run, Ctrl-C) reaches the child
+        # at the same time as this process, whose own stop may be requested a moment later (inside a
+        # Prefect flow run, once its engine has handled the signal): wait for it before calling it a death
+        deadline = time.monotonic() + _GROUP_STOP_GRACE_S
+        while not stop_requested() and time.monotonic() < deadline:
+            time.sleep(0.05)
     if stop_requested():
         raise StopRequestedError(f"{what}: stopped by a signal")
-    raise AglocError(f"{what}: its child process died (exit code {proc.exitcode}) before finishing; rerun, "
+    if code in (-signal.SIGTERM, -signal.SIGINT):
+        raise AglocError(f"{what}: its child process was ended by {signal.Signals(-code).name} before finishing "
+                         "(not sent to this process); rerun")
+    raise AglocError(f"{what}: its child process died (exit code {code}) before finishing; rerun, "
                      "or check memory")
