@@ -376,7 +376,7 @@ def window_batches(ctx: SequenceContext, submaps: list[SubmapRecord]) -> list[li
     """The submaps in runs that share an ALS target window (``agloc.als.targets.target_windows``), in order:
     the unit the registration is mapped over. One task per window rather than per submap: a Prefect task
     costs about 0.45 CPU s of orchestration (flow process and server, docs/scaling.md), the 1 km city's
-    42 submaps share 9 windows, and a worker that gets a window prepares it once."""
+    42 submaps share 6 windows (at the default 2 M-feature bound), and a worker that gets a window prepares it once."""
     from agloc.als import targets
 
     windows = targets.target_windows(ctx)
