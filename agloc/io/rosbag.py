@@ -473,6 +473,17 @@ _ROS1_IMU_BODY = np.dtype([("q", "<f8", 4), ("q_cov", "<f8", 9), ("w", "<f8", 3)
 """A ROS1 sensor_msgs/Imu after its header (seq, stamp, frame_id): fixed-size float64 fields, in order."""
 
 
+def _imu_message_row(bag: _Bag, raw: bytes, msgtype: str, topic: str) -> tuple[tuple[float, ...], bool]:
+    """One Imu message through rosbags: its row [stamp, acc, gyro, orientation xyzw] and whether it
+    carries an orientation (orientation_covariance[0] != -1); a field it lacks is a BagError naming the
+    bag, the topic and the type."""
+    m = bag.deserialize(raw, msgtype, topic)
+    with _msg_fields(f"{bag.where}: topic {topic!r}", msgtype):
+        q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
+        return ((_stamp(m), float(a.x), float(a.y), float(a.z), float(w.x), float(w.y), float(w.z),
+                 float(q.x), float(q.y), float(q.z), float(q.w)), float(m.orientation_covariance[0]) != -1.0)
+
+
 def _ros1_imu_rows(raws: list[bytes], bag: _Bag, topic: str) -> tuple[np.ndarray, bool]:
     """(N, 11) rows [stamp, acc, gyro, orientation xyzw] of ROS1 Imu messages, and whether every one
     carries an orientation, decoded as arrays: rosbags' message objects took 2-4 s for the 99k samples
@@ -489,11 +500,9 @@ def _ros1_imu_rows(raws: list[bytes], bag: _Bag, topic: str) -> tuple[np.ndarray
     for name_len, idx in by_len.items():
         if name_len < 0:
             for k in idx:
-                m = bag.deserialize(raws[k], IMU, topic)
-                with _msg_fields(f"{bag.where}: topic {topic!r}", IMU):
-                    q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
-                    out[k] = (_stamp(m), a.x, a.y, a.z, w.x, w.y, w.z, q.x, q.y, q.z, q.w)
-                    has_orientation &= float(m.orientation_covariance[0]) != -1.0
+                row, oriented = _imu_message_row(bag, raws[k], IMU, topic)
+                out[k] = row
+                has_orientation &= oriented
             continue
         rec = np.dtype([("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("len", "<u4"), ("frame", "V", name_len)]
                        if name_len else [("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("len", "<u4")])
@@ -530,13 +539,9 @@ def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = 
             if fast:
                 raws.append(raw)
                 continue
-            m = bag.deserialize(raw, conn.msgtype, imu.topic)
-            with _msg_fields(where, conn.msgtype):
-                q, a, w = m.orientation, m.linear_acceleration, m.angular_velocity
-                rows.append((_stamp(m), float(a.x), float(a.y), float(a.z), float(w.x), float(w.y), float(w.z),
-                             float(q.x), float(q.y), float(q.z), float(q.w)))
-                if has_orientation and float(m.orientation_covariance[0]) == -1.0:
-                    has_orientation = False
+            row, oriented = _imu_message_row(bag, raw, conn.msgtype, imu.topic)
+            rows.append(row)
+            has_orientation &= oriented
         if fast:
             data, has_orientation = _ros1_imu_rows(raws, bag, imu.topic)
         else:
