@@ -151,6 +151,17 @@ def _dask_cli() -> list[str]:
     return [exe]
 
 
+def _scheduler_address(info_file: Path) -> str | None:
+    """The address in a Dask scheduler file, or None while the file is missing or not yet whole."""
+    import json
+
+    try:
+        address = json.loads(info_file.read_text()).get("address")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return str(address) if address else None
+
+
 def start_dask(n_workers: int, *, host: str, port: int, env: dict[str, str], cwd: Path, run_dir: Path,
                startup_timeout_s: float = 120.0) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], str]:
     """A Dask scheduler on ``host:port`` and ``n_workers`` worker processes of one thread each (every
@@ -173,16 +184,14 @@ def start_dask(n_workers: int, *, host: str, port: int, env: dict[str, str], cwd
     workers: subprocess.Popen[bytes] | None = None
     try:
         deadline = time.monotonic() + startup_timeout_s
-        while not info_file.is_file():
+        # the scheduler writes its file in place: it can exist, empty or half written, for a moment
+        while (address := _scheduler_address(info_file)) is None:
             if scheduler.poll() is not None:
                 raise AglocError(f"the Dask scheduler exited (code {scheduler.returncode}) while starting on "
                                  f"{host}:{port}; is the port taken? (--dask-port)")
             if time.monotonic() > deadline:
                 raise AglocError(f"the Dask scheduler did not start within {startup_timeout_s:.0f} s")
             time.sleep(0.2)
-        import json
-
-        address = str(json.loads(info_file.read_text())["address"])
         workers = subprocess.Popen([*cli, "worker", address, "--nworkers", str(n_workers), "--nthreads", "1",
                                     "--name", "agloc", "--no-dashboard"], env=denv, cwd=cwd,
                                    start_new_session=True)

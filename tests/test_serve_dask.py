@@ -64,3 +64,20 @@ def test_dask_start_refuses_no_workers_and_a_taken_port(tmp_path: Path) -> None:
         with pytest.raises(AglocError, match="port"):
             start_dask(1, host="127.0.0.1", port=port, env=dict(os.environ), cwd=agloc_home(), run_dir=tmp_path,
                        startup_timeout_s=60.0)
+
+
+def test_the_scheduler_file_is_read_only_once_whole(tmp_path: Path) -> None:
+    """The scheduler writes its file in place; start_dask read it once it existed and failed on an empty
+    one (JSONDecodeError, seen in a full run). Missing, empty or half written: not yet an address."""
+    from agloc.serve import _scheduler_address
+
+    f = tmp_path / "dask-scheduler.json"
+    assert _scheduler_address(f) is None
+    f.write_text("")
+    assert _scheduler_address(f) is None
+    f.write_text('{"type": "Scheduler", "addr')
+    assert _scheduler_address(f) is None
+    f.write_text('{"type": "Scheduler", "id": "x"}')
+    assert _scheduler_address(f) is None
+    f.write_text('{"type": "Scheduler", "address": "tcp://127.0.0.1:8786"}')
+    assert _scheduler_address(f) == "tcp://127.0.0.1:8786"
