@@ -274,6 +274,13 @@ class RegistrationParams(_Model):
     robust_kernel: Literal["huber", "cauchy"] = Field("cauchy", description="robust kernel of the final refinement")
     robust_k_m: float = Field(0.1, gt=0, description="robust kernel width, m")
     refine_iterations: int = Field(15, ge=0, description="weighted robust point-to-plane refinement steps")
+    refuse_back_facing: bool = Field(True, description="the refinement refuses a match whose ALS surface faces "
+                                     "away from the scanner that saw the MLS point (the submap keyframe nearest "
+                                     "to it): a footbridge deck's top seen by the ALS is not its underside seen "
+                                     "from the street 0.7 m below, though it lies within the match distance")
+    back_facing_min_normal_z: float = Field(0.3, ge=0, le=1, description="refuse_back_facing: an ALS normal's side "
+                                            "is known for façades (outward) and, the others being oriented up, "
+                                            "where its vertical part is at least this; steeper surfaces are kept")
     refine_max_points: int = Field(12000, ge=100, description="submap points (evenly thinned) used by the "
                                    "refinement and the quality figures")
     inlier_distance_m: float = Field(0.3, gt=0, description="a residual below this is an inlier, m")

@@ -366,7 +366,8 @@ def register_one_submap(ctx: SequenceContext, submap: SubmapRecord) -> Registrat
         res = rejected(submap.T_map_anchor, f"no ALS target around the submap: {exc}")
     else:
         res = register_submap(d["points_anchor"].astype(np.float64), submap.T_map_anchor, target,
-                              ctx.city.processing.registration, ground_mask=ground)
+                              ctx.city.processing.registration, ground_mask=ground,
+                              viewpoints_anchor=d["viewpoints_anchor"] if "viewpoints_anchor" in d.files else None)
     rec = replace(res, submap=submap.id, anchor=submap.anchor)
     write_json_atomic(ctx.layout.registration_record(submap.id), rec.to_json())
     return rec

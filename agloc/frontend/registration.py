@@ -10,8 +10,9 @@ Scheme, measured on seeded scenes (tests/test_registration.py, benchmarks/bench_
    and the start with the most fine inliers wins;
 3. *weighted robust refinement*: a few Gauss-Newton steps of point-to-plane against the ALS points at
    the finest level, each residual weighted by the ALS point's own weight (completed façades are
-   approximate) and a Cauchy/Huber kernel. The Hessian of this last step, divided by the residual
-   variance, is the 6x6 information matrix.
+   approximate) and a Cauchy/Huber kernel; a match to an ALS surface that faces away from the scanner
+   that saw the point (a deck's top for its underside) is refused. The Hessian of this last step,
+   divided by the residual variance, is the 6x6 information matrix.
 
 Degeneracy: the information, with rotations put on a translation scale by a lever arm, is
 eigen-decomposed; eigen-directions far weaker than the strongest are weak. Their information is
@@ -197,12 +198,46 @@ class _Linear:
     weight: np.ndarray  # (M,) total weight used
 
 
+def _view_directions(src: np.ndarray, viewpoints_anchor: np.ndarray | None) -> np.ndarray | None:
+    """(M, 3) from each point to the nearest keyframe origin, anchor frame: where the scanner that saw it
+    stood (a submap's points are voxel centroids of several scans, so the nearest one stands for them)."""
+    if viewpoints_anchor is None:
+        return None
+    v = np.asarray(viewpoints_anchor, dtype=np.float64).reshape(-1, 3)
+    if len(v) == 0:
+        return None
+    _, i = cKDTree(v).query(src, k=1)
+    return v[i] - src
+
+
+def _back_facing(T: np.ndarray, idx: np.ndarray, matched: np.ndarray, view: np.ndarray, target: AlsTarget,
+                 params: RegistrationParams) -> np.ndarray:
+    """(M,) bool: matched points whose ALS surface turns its back on the point's scanner.
+
+    The ALS sees surfaces from above; a street scanner below a deck sees its underside, a different
+    surface less than the match distance away, whose residual along the deck's tilted edge normals
+    pulled a whole drive's registrations 26 mm one way (docs/accuracy.md). A normal's side means
+    something only for façades (outward) and for surfaces not near vertical (ALS normals are oriented
+    up); the others are kept.
+    """
+    j = np.where(matched, idx, 0)
+    n_map = target.fine_normals[j]
+    side_known = (target.fine_kind[j] == KIND_FACADE) | (np.abs(n_map[:, 2]) >= params.back_facing_min_normal_z)
+    return matched & side_known & (np.einsum("ij,ij->i", n_map @ T[:3, :3], view) < 0.0)
+
+
 def _linearize(T: np.ndarray, src: np.ndarray, target: AlsTarget, params: RegistrationParams,
-               max_dist: float) -> _Linear:
-    """Point-to-plane residuals and the weighted Gauss-Newton system at T (right perturbation)."""
+               max_dist: float, view: np.ndarray | None = None) -> _Linear:
+    """Point-to-plane residuals and the weighted Gauss-Newton system at T (right perturbation).
+
+    view: (M, 3) from each point towards its scanner, anchor frame (:func:`_view_directions`), or None:
+    with it and ``refuse_back_facing``, matches to surfaces facing away from the scanner are refused.
+    """
     q = _transform(T, src)
     d, idx = target.fine_tree.query(q, k=1, distance_upper_bound=max_dist, workers=params.num_threads)
     matched = np.isfinite(d)
+    if view is not None and params.refuse_back_facing and matched.any():
+        matched &= ~_back_facing(T, idx, matched, view, target, params)
     m = len(src)
     residual = np.full(m, np.inf)
     kind = np.full(m, 255, np.uint8)
@@ -265,12 +300,15 @@ def register_submap(
     params: RegistrationParams,
     *,
     ground_mask: np.ndarray | None = None,
+    viewpoints_anchor: np.ndarray | None = None,
 ) -> RegistrationRecord:
     """Register one submap to the ALS target (its record's ``submap`` and ``anchor`` are left -1).
 
     points_anchor: (M, 3) float64, metres, submap anchor frame. T_map_anchor_init: (4, 4) initial
     pose (from odometry / INS). ground_mask: (M,) bool, the submap's ground points (used to level
-    it on the ALS ground first). Never raises for a poor fit: the result says accepted=False and why.
+    it on the ALS ground first). viewpoints_anchor: (K, 3) the LiDAR origins of the submap's keyframes,
+    anchor frame: where given, the refinement refuses matches to ALS surfaces facing away from the
+    scanner (``refuse_back_facing``). Never raises for a poor fit: the result says accepted=False and why.
     """
     import small_gicp
 
@@ -283,6 +321,11 @@ def register_submap(
         raise RegistrationError("register_submap: T_map_anchor_init must be a finite (4, 4) matrix")
     if ground_mask is not None and np.asarray(ground_mask).shape != (len(src_all),):
         raise RegistrationError(f"register_submap: ground_mask must have shape ({len(src_all)},)")
+    if viewpoints_anchor is not None:
+        vp = np.asarray(viewpoints_anchor)
+        if vp.ndim != 2 or vp.shape[1] != 3 or not np.all(np.isfinite(vp)):
+            raise RegistrationError(f"register_submap: viewpoints_anchor must be finite with shape (K, 3), "
+                                    f"got {vp.shape}")
     if len(src_all) < 100:
         return _rejected(T0, t0, f"submap has only {len(src_all)} points (< 100)")
 
@@ -302,6 +345,7 @@ def register_submap(
     fine_src = src_all[fine_idx]
     check_dist = params.max_correspondence_schedule_m[-1]
     probe = fine_src[:: max(1, len(fine_src) // 3000)]
+    view = _view_directions(fine_src, viewpoints_anchor) if params.refuse_back_facing else None
     for li, (voxel, corr, (tgt_pc, tgt_tree)) in enumerate(levels):
         src_pc = small_gicp.voxelgrid_sampling(small_gicp.PointCloud(src_all), voxel)
         small_gicp.estimate_covariances(src_pc, num_neighbors=10, num_threads=params.num_threads)
@@ -320,7 +364,7 @@ def register_submap(
         gicp_converged = bool(best[1].converged)
 
     # weighted robust refinement; no steps along weak directions
-    lin = _linearize(T, fine_src, target, params, check_dist)
+    lin = _linearize(T, fine_src, target, params, check_dist, view)
     for _ in range(params.refine_iterations):
         lam, V, weak, _ = _degeneracy(lin.H, params)
         if not lin.matched.any() or lam[-1] <= 0:
@@ -332,7 +376,7 @@ def register_submap(
         xi = -(D @ (strong @ ys))
         T = _exp_right(T, xi)
         iterations += 1
-        lin = _linearize(T, fine_src, target, params, check_dist)
+        lin = _linearize(T, fine_src, target, params, check_dist, view)
         if np.linalg.norm(xi[3:]) < 1e-3 and np.linalg.norm(xi[:3]) < 1e-4:
             converged = True
             break

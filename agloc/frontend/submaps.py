@@ -36,8 +36,9 @@ from agloc.trajectory import invert_T, transform_points
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = b"agloc-submap-v2"
-"""v2: voxel centroids by small_gicp (the cells of v1's Open3D, in another order)."""
+_CACHE_VERSION = b"agloc-submap-v3"
+"""v2: voxel centroids by small_gicp (the cells of v1's Open3D, in another order). v3: the keyframes'
+LiDAR origins (``viewpoints_anchor``) stored beside the points."""
 
 
 @dataclass
@@ -46,7 +47,9 @@ class Submap:
 
     anchor: keyframe index whose LiDAR frame the points are in. keyframes: keyframe indices it holds.
     T_map_anchor: (4, 4) the anchor's odometry pose (the initial value registration refines).
-    path: npz in the cache with points_anchor (M, 3) float32 m, ground (M,) bool, keyframes (K,) int64.
+    path: npz in the cache with points_anchor (M, 3) float32 m, ground (M,) bool, keyframes (K,) int64,
+    viewpoints_anchor (K, 3) float64 m (the keyframes' LiDAR origins in the anchor frame: where each
+    point's scanner stood, for the registration's visibility test).
     length_m: travel between its first and last keyframe. footprint: map-XY polygon of its points
     near the track. from_cache: the npz already existed (same inputs) and was not rebuilt.
     """
@@ -213,7 +216,7 @@ def build_submaps(odom: OdometryResult, params: SubmapParams, cache_dir: Path,
             pts = np.concatenate([g_vox, n_vox]).astype(np.float32)
             ground = np.concatenate([np.ones(len(g_vox), bool), np.zeros(len(n_vox), bool)])
             save_npz_atomic(path, points_anchor=pts, ground=ground, keyframes=np.asarray(idx, np.int64),
-                              anchor=np.int64(anchor))
+                            anchor=np.int64(anchor), viewpoints_anchor=np.array([T[:3, 3] for T in rel]))
             from_cache = False
         pts_map = transform_points(T_map_anchor, pts.astype(np.float64))
         footprint = _footprint(pts_map[:, :2], track_xy, params.footprint_radius_m)
