@@ -118,7 +118,8 @@ def _synthetic_city(root: Path, variants: dict[str, RegistrationParams], stride:
         key = np.floor(pts / 0.2).astype(np.int64)
         _, first = np.unique(key, axis=0, return_index=True)
         pts = pts[first]
-        subs.append((TA, pts, pts[:, 2] < -1.5, perturb(TA, rng)))
+        views = np.array([(iA @ Tt[k])[:3, 3] for k in sel])  # the scans' LiDAR origins, anchor frame
+        subs.append((TA, pts, pts[:, 2] < -1.5, perturb(TA, rng), views))
     print(f"== synthetic city {root}: {len(P):,} ALS points, {len(subs)} submaps of 50 m")
     for name, prm in variants.items():
         t0 = time.perf_counter()
@@ -126,8 +127,8 @@ def _synthetic_city(root: Path, variants: dict[str, RegistrationParams], stride:
         tf = time.perf_counter() - t0
         tg = prepare_target(f, prm)
         rows = []
-        for TA, pts, g, Ti in subs:
-            r = register_submap(pts, Ti, tg, prm, ground_mask=g)
+        for TA, pts, g, Ti, views in subs:
+            r = register_submap(pts, Ti, tg, prm, ground_mask=g, viewpoints_anchor=views)
             et, er = pose_error(r.T_map_anchor, TA)
             rows.append((et, er, r.accepted, r.time_s, et < 0.1 and er < 0.1))
         a = np.array(rows, float)
