@@ -103,7 +103,8 @@ PLATFORM_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
     "vehicle": {},
     "helmet": {"graph": {"odometry_information_scale": 64.0, "aerial_information_scale": 0.25,
                          "odometry_rotation_information_scale": 0.31, "odometry_translation_information_scale": 0.18,
-                         "aerial_rotation_information_scale": 1.0}},
+                         "aerial_rotation_information_scale": 1.0, "aerial_shared_sigma_horizontal_m": 0.003,
+                         "aerial_shared_sigma_height_m": 0.001}},
 }
 """Processing defaults that depend on what carries the sensors (``sensors.platform``), by section of
 ``processing``; a city file's own value for a field always wins (``agloc.config.CityConfig``).
@@ -125,6 +126,15 @@ correlation between priors (/ (1 + 2 x the summed lag correlations, 0.5-0.85)) i
 was picked on the 600 m walk (0.2: 99.8 % of its image positions within 2 sigma, 0.25: 97.8 %,
 0.3: 93.1 %). On a vehicle the aerial scale 0.12 also absorbs the odometry drift its model
 under-states at 50 keyframes.
+
+The correlated model's shared ALS error (``aerial_shared_sigma_*``) is 3 mm per horizontal axis and
+1 mm in height on a helmet, against a vehicle's 10 / 3 mm: since the registration refuses matches to
+surfaces facing away from the scanner (d31eb9c) the calibration walks' image positions erred 0.39 of
+their released sigmas (RMS; 100 % within 2 sigma), the hold-out walks' 0.51; chosen on the two
+calibration walks' image errors (``benchmarks/bench_accuracy.py --calibration --regraph``; 5 / 1.5 mm:
+0.58, 3 / 1 mm: 0.69, 2 / 1 mm: 0.75, their mean error 3.3 -> 3.4 -> 3.5 -> 3.5 mm; what is left of
+the width is the priors' own information, whose scale costs accuracy: own x4 0.86, 3.7 mm). The shared
+rotation sigmas stay the vehicle's (3 / 8 mdeg moved the walks' rotation RMS 0.53 -> 0.66 only).
 """
 
 
