@@ -33,10 +33,11 @@ CASES = [
     ("urbanloco", "mems", 0.015, 120.0, (0.04, 0.12, 0.06, 0.25), False),
     ("helmet", None, 0.01, HELMET_M, (0.02, 0.04, 0.03, 0.08), False),
 ]
-# the lowest RMS error / sigma per profile: the helmet's odometry and ALS weights are its platform's
-# (agloc.sensors.profiles.PLATFORM_PROCESSING); measured on this walk 0.77 / 0.95 (position / rotation), with a
-# vehicle's weights (odometry 1, ALS 0.12) 0.56 / 0.62: sigmas too wide for the walker's errors
-RMS_FLOOR = {"helmet": 0.65}
+# the lowest RMS error / sigma per profile (position, rotation): the helmet's odometry and ALS weights are its
+# platform's (agloc.sensors.profiles.PLATFORM_PROCESSING). On this walk, with the ALS simulator's draws per pulse
+# (its 3 registrations' errors decide it: the old single stream gave 0.77 / 0.95 here): 0.94 / 0.51, with a
+# vehicle's weights (odometry 1, ALS 0.12, shared ALS error 10 mm) 0.53 / 0.37: sigmas too wide for the walker
+RMS_FLOOR = {"helmet": (0.65, 0.45)}
 IMU_GAP, LIDAR_GAP = (12.0, 3.0), (20.0, 1.5)  # (start s after the drive's start, duration s)
 
 
@@ -83,8 +84,8 @@ def test_platform_accuracy(tmp_path: Path, profile: str, grade: str | None, cam_
     # the released sigmas are neither far too narrow nor far too wide for the errors (the full-size rows'
     # 2-sigma shares are in benchmarks/bench_accuracy.py; a few dozen correlated images only bound them)
     assert cov_p >= 0.8 and cov_r >= 0.8, msg
-    floor = RMS_FLOOR.get(profile, 0.3)
-    assert floor <= z_p <= 2.0 and floor <= z_r <= 2.0, msg
+    floor_p, floor_r = RMS_FLOOR.get(profile, (0.3, 0.3))
+    assert floor_p <= z_p <= 2.0 and floor_r <= z_r <= 2.0, msg
     # the poses are in the ALS frame: against the true map frame they are shifted by the ALS offset
     # (the GNSS, metres off in the canyons, does not pull them back)
     true_map = ref.positions[keep] - np.asarray(OFFSET)

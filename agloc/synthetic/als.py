@@ -8,6 +8,13 @@ return below (vegetation penetration). Classes come from the surface each pulse 
 5 vegetation, 6 building, 1 for the rest (the overpass and the viaduct).
 
 Points are in the city ENU frame here; ``writer`` puts them into the projected CRS.
+
+Random draws are made per pulse, from a stream of each block of pulses (flight line, block), so a
+pulse's jitter, penetration and noise do not depend on what other pulses hit, and the flying
+height is set by the ground alone: a change to one part of the scene (a block of terraces instead
+of towers) changes the ALS only where its pulses land, not the noise of every point drawn after
+them (one stream for the whole survey did) nor the height of every pulse (the median of all the
+mesh's vertices did).
 """
 
 from __future__ import annotations
@@ -75,9 +82,13 @@ def scan_als(mesh: SceneMesh, extent: tuple[float, float, float, float], rng: np
     xmin, ymin, xmax, ymax = extent
     d_theta = p.spacing_m / p.altitude_m
     theta = np.arange(-np.radians(p.scan_angle_deg), np.radians(p.scan_angle_deg) + 1e-12, d_theta)
-    z_ground = float(np.median(mesh.vertices[:, 2]))
-    z_air = z_ground + p.altitude_m  # flying height above the typical ground
+    # flying height above the typical ground: the ground's own vertices, so that a building more or
+    # less does not lift the aircraft (and move every pulse of the survey)
+    ground_tris = mesh.triangles[mesh.classification == 2]
+    z_ground = float(np.median(mesh.vertices[np.unique(ground_tris), 2] if len(ground_tris) else mesh.vertices[:, 2]))
+    z_air = z_ground + p.altitude_m
     xs = np.arange(xmin, xmax, p.spacing_m)
+    survey_seed = int(rng.integers(0, 2**63 - 1))  # the caller's stream gives one number: the survey's
     out: list[dict[str, np.ndarray]] = []
     for k, y_line in enumerate(flight_lines(extent, p)):
         forward = 1.0 if k % 2 == 0 else -1.0
@@ -93,8 +104,9 @@ def scan_als(mesh: SceneMesh, extent: tuple[float, float, float, float], rng: np
         for c0 in range(0, n_line, p.chunk_rays):
             idx = np.arange(c0, min(n_line, c0 + p.chunk_rays))
             ia, it = np.divmod(idx, len(th))
-            ang = th[it] + rng.normal(0.0, 0.05 * d_theta, len(idx))
-            ax = along[ia] + rng.normal(0.0, 0.02, len(idx))
+            draws = _PulseDraws(np.random.default_rng([survey_seed, k, c0]), len(idx))
+            ang = th[it] + 0.05 * d_theta * draws.jitter[:, 0]
+            ax = along[ia] + 0.02 * draws.jitter[:, 1]
             origins = np.column_stack([ax, np.full(len(idx), y_line), np.full(len(idx), z_air)])
             dirs = np.column_stack([np.zeros(len(idx)), np.sin(ang), -np.cos(ang)])
             t, tri, nrm = mesh.cast(origins, dirs)
@@ -108,18 +120,18 @@ def scan_als(mesh: SceneMesh, extent: tuple[float, float, float, float], rng: np
             cosi = np.abs(np.sum(nrm[sel] * dirs[sel], axis=1))
             gps = t_line0 + (ax[sel] - along[0]) * forward / p.speed_m_s
             nret = np.ones(len(sel), np.uint8)
-            pen = (mat == MAT_CROWN) & (rng.random(len(sel)) < p.penetration)
+            pen = (mat == MAT_CROWN) & (draws.penetrate[sel] < p.penetration)
             extra: dict[str, np.ndarray] | None = None
             if pen.any():
                 extra = _last_returns(mesh, pts[pen], dirs[sel][pen])
                 nret[pen] = np.where(extra["hit"], 2, 1).astype(np.uint8)
             out.append(_returns(pts, mat, cosi, gps, np.degrees(ang[sel]), np.ones(len(sel), np.uint8), nret,
-                                k + 1, rng, p))
+                                k + 1, draws.noise[sel, 0], p))
             if extra is not None and extra["hit"].any():
                 h = extra["hit"]
                 out.append(_returns(extra["points"][h], extra["material"][h], extra["cos"][h], gps[pen][h],
                                     np.degrees(ang[sel][pen][h]), np.full(int(h.sum()), 2, np.uint8),
-                                    np.full(int(h.sum()), 2, np.uint8), k + 1, rng, p))
+                                    np.full(int(h.sum()), 2, np.uint8), k + 1, draws.noise[sel[pen][h], 1], p))
     cols = {key: np.concatenate([o[key] for o in out]) for key in out[0]} if out else None
     if cols is None:
         e = np.zeros(0)
@@ -127,6 +139,17 @@ def scan_als(mesh: SceneMesh, extent: tuple[float, float, float, float], rng: np
                          e.astype(np.uint8), e.astype(np.uint8), e.astype(np.uint16))
     return AlsPoints(cols["points"], cols["classification"], cols["intensity"], cols["gps_time"],
                      cols["scan_angle"], cols["return_number"], cols["number_of_returns"], cols["source"])
+
+
+class _PulseDraws:
+    """Every random number a block of n pulses may need, drawn whether used or not, indexed by pulse:
+    jitter (n, 2) of scan angle and along-track position, penetrate (n,) uniform, noise (n, 2, 4) of the
+    first and the last return (x, y, z, intensity), standard normal, float32 (a 2 M-pulse block: 88 MB)."""
+
+    def __init__(self, rng: np.random.Generator, n: int) -> None:
+        self.jitter = rng.standard_normal((n, 2), dtype=np.float32)
+        self.penetrate = rng.random(n, dtype=np.float32)
+        self.noise = rng.standard_normal((n, 2, 4), dtype=np.float32)
 
 
 def _last_returns(mesh: SceneMesh, first: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
@@ -158,12 +181,14 @@ def _last_returns(mesh: SceneMesh, first: np.ndarray, dirs: np.ndarray) -> dict[
 
 
 def _returns(pts: np.ndarray, mat: np.ndarray, cosi: np.ndarray, gps: np.ndarray, angle_deg: np.ndarray,
-             ret: np.ndarray, nret: np.ndarray, line: int, rng: np.random.Generator, p: AlsParams,
+             ret: np.ndarray, nret: np.ndarray, line: int, noise: np.ndarray, p: AlsParams,
              ) -> dict[str, np.ndarray]:
+    """The returns' columns; noise: (n, 4) standard normal draws of these pulses (x, y, z, intensity)."""
     n = len(pts)
-    noisy = pts + np.column_stack([rng.normal(0.0, p.sigma_xy_m, (n, 2)), rng.normal(0.0, p.sigma_z_m, n)])
+    sigma = np.array([p.sigma_xy_m, p.sigma_xy_m, p.sigma_z_m])
+    noisy = pts + noise[:, :3].astype(np.float64) * sigma
     inten = REFLECTIVITY[mat] * (0.35 + 0.65 * cosi) * 42000.0 * np.where(ret > 1, 0.5, 1.0)
-    inten = np.clip(inten * (1.0 + 0.08 * rng.standard_normal(n)), 0, 65535).astype(np.uint16)
+    inten = np.clip(inten * (1.0 + 0.08 * noise[:, 3].astype(np.float64)), 0, 65535).astype(np.uint16)
     return {"points": noisy, "classification": CLASS_OF_MATERIAL[mat], "intensity": inten,
             "gps_time": gps.astype(np.float64), "scan_angle": angle_deg.astype(np.float32),
             "return_number": ret, "number_of_returns": nret, "source": np.full(n, line, np.uint16)}
