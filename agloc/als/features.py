@@ -326,6 +326,13 @@ scan lines of a roof, not a passage between two buildings."""
 _MAX_EAVE_M = 0.6
 """Wall returns more than this inside a roof's edge are not its wall (a wall stands under the eaves)."""
 
+_WALL_MIN_BIN_SHARE = 0.2
+"""An edge is moved onto the line through its wall returns where they fill at least this share of its bins
+(and 3): fewer leave it on the roof's edge line, whose outermost points are then the wall returns' noise tail
+(a tower's west wall seen at grazing angles only: 8 of 26 bins, the edge line 58 mm out, the wall line 1 mm).
+0.3 before; 0.2 chosen on the calibration drives' registrations (docs/accuracy.md). Fewer bins tilt the line
+with the returns' noise (tests/test_als_outline_walls.py)."""
+
 _PROBE_CELLS = 1.5
 """How far outside an outline (in plan cells) the façade probes what its wall faces: past the
 outline's cell and its quantisation, not yet into the building across a narrow street."""
@@ -531,7 +538,7 @@ def _regularised_ring(ring: np.ndarray, pts_xy: np.ndarray, is_wall: np.ndarray,
         # where the ALS saw the wall, its returns are the wall itself, under the eaves too
         below = o - (off + slope * t)
         under = on_wall & (below > -_MAX_EAVE_M) & (below < spacing)
-        wall = _wall_line(t[under], o[under], bins[under], max(3.0, 0.3 * length[k] / w), spacing)
+        wall = _wall_line(t[under], o[under], bins[under], max(3.0, _WALL_MIN_BIN_SHARE * length[k] / w), spacing)
         if wall is not None:
             slope, off = wall
         c[k] = v[k] + off * n[k]
