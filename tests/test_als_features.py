@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -126,14 +127,21 @@ def test_without_facades(city) -> None:  # type: ignore[no-untyped-def]
     assert f.counts()["facade"] == 0 and f.counts()["roof"] > 0
 
 
-def test_streaming_matches_whole_area(city, features) -> None:  # type: ignore[no-untyped-def]
-    _, pts, cls, _ = city
+def _streamed(pts: np.ndarray, cls: np.ndarray) -> tuple[Any, tuple[float, float, float, float]]:
+    """The streaming extraction's inputs over a scene's ALS points: a reader of a box, and the bounds."""
 
     def read(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
         m = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
         return pts[m], cls[m]
 
-    bounds = (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()) + 1, float(pts[:, 1].max()) + 1)
+    return read, (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()) + 1,
+                  float(pts[:, 1].max()) + 1)
+
+
+def test_streaming_matches_whole_area(city, features) -> None:  # type: ignore[no-untyped-def]
+    _, pts, cls, _ = city
+
+    read, bounds = _streamed(pts, cls)
     params = RegistrationParams(region_size_m=60.0, region_margin_m=30.0)
     parts = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params))
     assert len(parts) > 2
@@ -169,11 +177,7 @@ def test_streaming_core_work_changes_nothing_in_the_core(city) -> None:  # type:
 def test_streaming_workers_give_the_same_parts(city) -> None:  # type: ignore[no-untyped-def]
     _, pts, cls, _ = city
 
-    def read(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
-        m = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
-        return pts[m], cls[m]
-
-    bounds = (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()) + 1, float(pts[:, 1].max()) + 1)
+    read, bounds = _streamed(pts, cls)
     params = RegistrationParams(region_size_m=60.0, region_margin_m=30.0)
     one = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=1))
     two = list(extract_als_features_streaming(read, bounds, spacing_m=SPACING, params=params, workers=2))
@@ -192,11 +196,7 @@ def test_streaming_shared_outlines_change_no_byte(city, monkeypatch) -> None:  #
 
     _, pts, cls, _ = city
 
-    def read(b: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
-        m = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
-        return pts[m], cls[m]
-
-    bounds = (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()) + 1, float(pts[:, 1].max()) + 1)
+    read, bounds = _streamed(pts, cls)
     params = RegistrationParams(region_size_m=40.0, region_margin_m=30.0)
     hits = []
     get = als_features._OutlineMemo.get

@@ -39,7 +39,7 @@ def _deck(y: np.ndarray, x: np.ndarray, offset: float) -> np.ndarray:
     return np.stack([x, y, z], 1) + offset * N_DECK
 
 
-def _scene(step: float, rng: np.random.Generator) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _scene(step: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Surfaces (points, normals): ground z=0 over 60 x 60 m, walls at x = +-10 and y = +-25."""
     pts, nrm = [], []
     x, y = _grid(np.arange(-30, 30, step), np.arange(-30, 30, step))
@@ -59,7 +59,7 @@ def _scene(step: float, rng: np.random.Generator) -> tuple[list[np.ndarray], lis
 def _als(params: RegistrationParams, step: float = 0.35) -> AlsFeatures:
     """The ALS side: walls as the pipeline completes them (façade kind and weight), the deck's top."""
     rng = np.random.default_rng(1)
-    pts, nrm = _scene(step, rng)
+    pts, nrm = _scene(step)
     kinds = [KIND_GROUND] + [KIND_FACADE] * 4
     yd, xd = _grid(np.arange(*DECK_Y, step), np.arange(*DECK_X, step))
     pts.append(_deck(yd, xd, 0.0))
@@ -74,7 +74,7 @@ def _als(params: RegistrationParams, step: float = 0.35) -> AlsFeatures:
 def _mls(step: float = 0.2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(points (M, 3), ground (M,), viewpoints (K, 3)) in the map frame: a drive along y at z = 1.8 m."""
     rng = np.random.default_rng(2)
-    pts, _ = _scene(step, rng)
+    pts, _ = _scene(step)
     keep = [np.abs(pts[0][:, 0]) < 10]  # the street's ground
     keep += [np.abs(p[:, 1]) < 20 for p in pts[1:3]] + [np.ones(len(p), bool) for p in pts[3:]]
     pts = [p[k] for p, k in zip(pts, keep, strict=True)]

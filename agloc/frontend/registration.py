@@ -220,10 +220,12 @@ def _back_facing(T: np.ndarray, idx: np.ndarray, matched: np.ndarray, view: np.n
     something only for façades (outward) and for surfaces not near vertical (ALS normals are oriented
     up); the others are kept.
     """
-    j = np.where(matched, idx, 0)
+    j = idx[matched]
     n_map = target.fine_normals[j]
     side_known = (target.fine_kind[j] == KIND_FACADE) | (np.abs(n_map[:, 2]) >= params.back_facing_min_normal_z)
-    return matched & side_known & (np.einsum("ij,ij->i", n_map @ T[:3, :3], view) < 0.0)
+    back = np.zeros(len(matched), bool)
+    back[matched] = side_known & (np.einsum("ij,ij->i", n_map @ T[:3, :3], view[matched]) < 0.0)
+    return back
 
 
 def _linearize(T: np.ndarray, src: np.ndarray, target: AlsTarget, params: RegistrationParams,
