@@ -154,8 +154,11 @@ class OdometryParams(_Model):
     gyro_fit_window_s: float = Field(0.0, ge=0, description="deskewing rotation from a quadratic fitted to the "
                                      "gyro over this window around each sweep (0: the raw samples), s: it averages "
                                      "a MEMS gyro's noise away but also the body's vibration, leaving every sweep "
-                                     "bent; 0 for a tactical gyro, 0.3 for a MEMS one (sensors.imu."
-                                     "gyro_noise_density, agloc.sensors.profiles.IMU_GRADE_PROCESSING) unless set here")
+                                     "bent; 0 (a MEMS gyro's rates are denoised instead: gyro_denoise)")
+    gyro_denoise: bool = Field(False, description="deskew with the gyro's white noise taken out where the motion "
+                               "is weaker than it (a Wiener gain from the record's own spectrum and sensors.imu."
+                               "gyro_noise_density, agloc.sensors.gyro_denoise); the raw or fitted rates otherwise. "
+                               "On for a MEMS gyro (agloc.sensors.profiles.IMU_GRADE_PROCESSING) unless set here")
     map_voxel_m: float = Field(1.0, gt=0, description="voxel of the local Gaussian voxel map (VGICP), m")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")
     max_iterations: int = Field(20, ge=1, description="GICP iterations per scan")
@@ -411,8 +414,8 @@ class GraphParams(_Model):
                                                        "by this on top of odometry_information_scale, fitted by "
                                                        "maximum likelihood to the calibration drives' keyframe edges "
                                                        "against the truth (docs/accuracy.md): 2.7 with a tactical "
-                                                       "gyro (raw rates in the deskewing), 0.65 with a MEMS one "
-                                                       "(sensors.imu.gyro_noise_density, agloc.sensors.profiles."
+                                                       "gyro's raw rates, also for a MEMS one's denoised rates "
+                                                       "(odometry.gyro_denoise; agloc.sensors.profiles."
                                                        "IMU_GRADE_PROCESSING), the helmet's 0.31 (x 64) by its "
                                                        "platform, unless set here")
     odometry_translation_information_scale: float = Field(2.4, gt=0, le=1e4, description="the same for the "
@@ -462,10 +465,16 @@ class GraphParams(_Model):
     quality_position_m: float = Field(0.10, gt=0, description="accuracy bar: an image whose position error may "
                                       "exceed this (twice its sigma does) is flagged in the release (agloc.graph.quality), m")
     quality_rotation_deg: float = Field(0.15, gt=0, description="the same bar for rotation, degrees")
+    image_gyro_denoise: bool = Field(False, description="image poses through the IMU between scans (scans_imu, "
+                                     "keyframes_imu) with the gyro's white noise taken out where the motion is "
+                                     "weaker than it (agloc.sensors.gyro_denoise); the graph's IMU factors keep "
+                                     "the raw rates. On for a MEMS gyro (agloc.sensors.profiles."
+                                     "IMU_GRADE_PROCESSING) unless set here")
     image_poses: Literal["auto", "scans", "scans_linear", "scans_imu", "keyframes_imu"] = Field(
         "auto", description="image poses from every scan's optimised pose: a cubic through the four scans around "
         "each image (scans), SE(3) interpolation between the two (scans_linear), the latter with the IMU for the "
-        "sub-scan remainder (scans_imu), auto: scans_imu for a gyro of at most 5e-4 rad/s/sqrt(Hz) else scans; "
+        "sub-scan remainder (scans_imu), auto: scans_imu for a gyro of at most 5e-4 rad/s/sqrt(Hz) or one whose "
+        "rates are denoised (image_gyro_denoise), else scans; "
         "or IMU integration between graph keyframes (keyframes_imu, the former method); measured in "
         "benchmarks/bench_accuracy.py and agloc.graph.factor_graph.AUTO_IMU_GYRO_DENSITY")
 
@@ -622,8 +631,8 @@ class CityConfig(_Model):
     def _platform_defaults(self) -> CityConfig:
         """Fill the processing fields the city file leaves unset from its platform's defaults
         (``agloc.sensors.profiles.PLATFORM_PROCESSING``: a helmet's odometry and ALS weights differ from a
-        vehicle's) and its IMU grade's (``IMU_GRADE_PROCESSING``: a MEMS gyro's deskewing fit and odometry
-        rotation weight); where both set a field the platform's wins (the helmet's odometry weights were fitted
+        vehicle's) and its IMU grade's (``IMU_GRADE_PROCESSING``: a MEMS gyro's rates denoised for the
+        deskewing and the image poses); where both set a field the platform's wins (the helmet's odometry weights were fitted
         on walks of either grade), a value given in the file always wins, and ``agloc config show`` prints the
         result."""
         update: dict[str, _Model] = {}

@@ -123,14 +123,20 @@ def error_metrics(stamps: np.ndarray, pe: np.ndarray, re: np.ndarray, sig_p: np.
 
 def with_graph(ctx: Any, graph: dict[str, str] | None) -> Any:
     """``ctx`` (a SequenceContext) whose city configuration has these ``processing.graph`` fields set (values
-    as written on the command line, validated by the config model)."""
+    as written on the command line, validated by the config model); a key ``SECTION.FIELD`` (``odometry.
+    gyro_denoise``) sets that ``processing`` section's field instead."""
     if not graph:
         return ctx
-    from agloc.config import GraphParams
-
     city = ctx.city
-    g = GraphParams.model_validate({**city.processing.graph.model_dump(), **graph})
-    ctx.__dict__["city"] = city.model_copy(update={"processing": city.processing.model_copy(update={"graph": g})})
+    sections: dict[str, dict[str, str]] = {}
+    for key, value in graph.items():
+        section, _, name = key.rpartition(".")
+        sections.setdefault(section or "graph", {})[name] = value
+    proc = city.processing
+    for section, values in sections.items():
+        current = getattr(proc, section)
+        proc = proc.model_copy(update={section: type(current).model_validate({**current.model_dump(), **values})})
+    ctx.__dict__["city"] = city.model_copy(update={"processing": proc})
     return ctx
 
 
@@ -382,7 +388,8 @@ def main() -> None:
                     "the drives built before in --out and package them again (no simulation or rebuild)")
     ap.add_argument("--graph", action="append", default=[], metavar="KEY=VALUE",
                     help="with --holdout / --calibration: set this processing.graph field over the city files' "
-                    "(repeatable), e.g. variance_components=inflate")
+                    "(repeatable), e.g. variance_components=inflate; SECTION.FIELD=VALUE sets another processing "
+                    "section's (odometry.gyro_denoise=true: a rebuild, not --regraph)")
     args = ap.parse_args()
     graph = dict(kv.split("=", 1) for kv in args.graph)
     if graph.get("variance_components", "off") != "off":  # each drive's variance factors, as the graph logs them

@@ -177,25 +177,30 @@ def test_raw_gyro_follows_vibration_that_the_fit_smooths_away() -> None:
     assert errs[0.0] < 0.002 < 0.02 < errs[0.3]
 
 
-def test_the_imu_grade_sets_the_gyro_fit_unless_the_city_does() -> None:
-    """A MEMS gyro (noisier than agloc.sensors.profiles.MEMS_GYRO_DENSITY) gets the 0.3 s fit, a tactical one the raw
-    rates (agloc.sensors.profiles.IMU_GRADE_PROCESSING); a value in the city file wins."""
+def test_the_imu_grade_sets_the_gyro_denoising_unless_the_city_does() -> None:
+    """A MEMS gyro (noisier than agloc.sensors.profiles.MEMS_GYRO_DENSITY) gets its rates denoised for the deskewing
+    and the image poses, a tactical one the raw rates (agloc.sensors.profiles.IMU_GRADE_PROCESSING); a value in
+    the city file wins."""
     import yaml
 
-    from agloc.config import city_from_dict
+    from agloc.config import GraphParams, city_from_dict
     from agloc.sensors.profiles import IMU_GRADE_PROCESSING, MEMS_GYRO_DENSITY
 
     doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "cities" / "sanfrancisco.yaml").read_text())
     imu = doc.setdefault("sensors", {}).setdefault("imu", {})
     imu["gyro_noise_density"] = 0.5 * MEMS_GYRO_DENSITY
-    assert city_from_dict(doc).processing.odometry.gyro_fit_window_s == 0.0 == OdometryParams().gyro_fit_window_s
-    imu["gyro_noise_density"] = 4 * MEMS_GYRO_DENSITY
-    want = IMU_GRADE_PROCESSING["mems"]["odometry"]["gyro_fit_window_s"]
     cfg = city_from_dict(doc)
-    assert cfg.processing.odometry.gyro_fit_window_s == want > 0
+    assert cfg.processing.odometry.gyro_denoise is False is OdometryParams().gyro_denoise
+    assert cfg.processing.graph.image_gyro_denoise is False is GraphParams().image_gyro_denoise
+    assert cfg.processing.odometry.gyro_fit_window_s == 0.0
+    imu["gyro_noise_density"] = 4 * MEMS_GYRO_DENSITY
+    assert IMU_GRADE_PROCESSING["mems"]["odometry"]["gyro_denoise"] is True
+    cfg = city_from_dict(doc)
+    assert cfg.processing.odometry.gyro_denoise and cfg.processing.graph.image_gyro_denoise
+    assert cfg.processing.odometry.gyro_fit_window_s == 0.0  # the denoised rates, not a fit, deskew the sweeps
     assert cfg.processing.odometry.voxel_size_m == OdometryParams().voxel_size_m  # the rest of the section kept
-    doc.setdefault("processing", {}).setdefault("odometry", {})["gyro_fit_window_s"] = 0.1
-    assert city_from_dict(doc).processing.odometry.gyro_fit_window_s == 0.1
+    doc.setdefault("processing", {}).setdefault("odometry", {})["gyro_denoise"] = False
+    assert city_from_dict(doc).processing.odometry.gyro_denoise is False
 
 
 # --------------------------------------------------------------------------------------------

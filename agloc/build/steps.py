@@ -43,9 +43,11 @@ from agloc.types import JsonObject
 if TYPE_CHECKING:
     from agloc.als.download import FetchLimits
     from agloc.als.tiles import TileEntry, TileIndex
+    from agloc.config import CityConfig
     from agloc.graph.factor_graph import GraphInputs, GraphResult
     from agloc.release.package import SequenceSummary
-    from agloc.sensors.data import LidarScan
+    from agloc.sensors.data import ImuData, LidarScan
+    from agloc.sensors.gyro_denoise import DenoisedGyro
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +105,22 @@ def stage_ingest(ctx: SequenceContext) -> IngestSummary:
         time_s=time.perf_counter() - t0)
     write_json_atomic(w.ingest_summary, summary.to_json())
     return summary
+
+
+def _denoised(imu: ImuData, cfg: CityConfig) -> tuple[ImuData, DenoisedGyro]:
+    """The IMU with its gyro's white noise taken out where the motion is weaker (agloc.sensors.gyro_denoise)."""
+    from agloc.sensors.gyro_denoise import denoised_imu
+
+    return denoised_imu(imu, cfg.sensors.imu.gyro_noise_density, max_gap_s=cfg.sensors.imu.gap_limit_s())
+
+
+def image_inputs(ctx: SequenceContext, inputs: GraphInputs) -> GraphInputs:
+    """The graph's inputs as the image poses between scans use them: with the denoised gyro and its error
+    spectrum where ``processing.graph.image_gyro_denoise`` says so (the graph itself keeps the raw rates)."""
+    if not ctx.city.processing.graph.image_gyro_denoise or inputs.imu is None or len(inputs.imu) < 2:
+        return inputs
+    imu, d = _denoised(inputs.imu, ctx.city)
+    return replace(inputs, imu=imu, gyro_error_psd=(d.freqs_hz, d.error_psd))
 
 
 def _initial(ctx: SequenceContext) -> Trajectory:
@@ -240,6 +258,8 @@ def odometry_chunk_here(ctx: SequenceContext, chunk: OdometryChunk, inline_keyfr
     c = ctx.layout.odometry_chunk(chunk.index)
     t0 = time.perf_counter()
     imu = wf.read_imu(ctx.layout.imu)
+    if cfg.processing.odometry.gyro_denoise:
+        imu = _denoised(imu, cfg)[0]
     initial = _initial(ctx)
     c.summary.unlink(missing_ok=True)  # written last: a chunk without it is unfinished
     if c.clouds.is_dir():  # an earlier run of this chunk (another plan) may have left more keyframes
@@ -491,11 +511,12 @@ def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
     aerial, loop_edges = inputs.aerial, inputs.loops
     res = optimize(inputs, cfg.processing.graph)
     wf.write_tum(w.lidar, res.trajectory)
-    at_cam = image_poses(ctx, res, inputs)
+    img_inputs = image_inputs(ctx, inputs)
+    at_cam = image_poses(ctx, res, img_inputs)
     if at_cam is not None:
         wf.write_tum(w.lidar_at_camera, at_cam)
     wf.write_sigmas(w.sigmas, res.sigma_position_m, res.sigma_rotation_deg)
-    flagged, span_counts = write_quality(ctx, res, registrations, inputs)
+    flagged, span_counts = write_quality(ctx, res, registrations, img_inputs)
     summary = GraphSummary(keyframes=len(res.trajectory), aerial_factors=len(aerial), loop_factors=len(loop_edges),
                            flagged_images=flagged, spans=span_counts,
                            rejected_submaps=sum(1 for r in registrations if not r.accepted),

@@ -111,7 +111,10 @@ class GraphInputs:
     (LiDAR odometry aligned to the map). odometry, loops: relative LiDAR poses (``agloc.build.records.RelativePose``).
     aerial: ALS registration priors. gnss: antenna positions or None. imu: IMU samples (IMU frame) or
     None. imu_params: the profile's IMU noise. T_imu_lidar: (4, 4) maps LiDAR points into the IMU
-    frame. lever_arm_imu: (3,) m, GNSS antenna phase centre in the IMU frame.
+    frame. lever_arm_imu: (3,) m, GNSS antenna phase centre in the IMU frame. gyro_error_psd: for the image
+    poses only, where ``imu``'s gyro rates are denoised (``agloc.sensors.gyro_denoise``): (freqs (F,) Hz, (F, 3)
+    one-sided (rad/s)^2/Hz) the spectrum of the error they still carry; None: the raw rates, white noise of
+    ``imu_params.gyro_noise_density``.
     """
 
     stamps: np.ndarray
@@ -124,6 +127,7 @@ class GraphInputs:
     imu_params: ImuSensor
     T_imu_lidar: np.ndarray = field(default_factory=_identity)
     lever_arm_imu: np.ndarray = field(default_factory=_zeros3)
+    gyro_error_psd: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -450,7 +454,13 @@ AUTO_IMU_GYRO_DENSITY = MEMS_GYRO_DENSITY
 a cubic through the scans (``scans``) otherwise (method ``auto``). Measured on a 600 m city, the
 same city with each IMU: tactical (1.7e-4) rotation mean / max 0.0187 / 0.056 deg with the IMU,
 0.0193 / 0.103 with the cubic; MEMS (2e-3) 0.036 / 0.107 with the IMU, 0.024 / 0.076 with the cubic
-(IMU integration between keyframes, the former method: 0.047 / 0.172)."""
+(IMU integration between keyframes, the former method: 0.047 / 0.172). A MEMS gyro's rates denoised
+(``processing.graph.image_gyro_denoise``, ``agloc.sensors.gyro_denoise``) take the IMU again: on the five MEMS
+calibration drives of ``benchmarks/bench_accuracy.py`` the rotation means with the cubic through the scans
+(as built before) and with the IMU through the denoised rates: 0.0408 -> 0.0220, 0.0349 -> 0.0219 (vibrating),
+0.0256 -> 0.0235, 0.0195 -> 0.0170, helmet 0.0049 -> 0.0055 deg (the deskewing's rates denoised too; on the
+former build's scans, deskewed with the 0.3 s fit, the vibrating drives err 0.0346 and 0.0273 through the
+denoised IMU and 0.0399 and 0.0339 through the cubic: both halves count)."""
 
 
 def image_poses_at(scans: Trajectory, stamps: np.ndarray, *, result: GraphResult | None = None,
@@ -458,7 +468,7 @@ def image_poses_at(scans: Trajectory, stamps: np.ndarray, *, result: GraphResult
     """``T_map_lidar`` at image ``stamps`` between the optimised scan poses around each.
 
     method ``auto``: ``scans_imu`` where the IMU's gyro noise density is at most
-    :data:`AUTO_IMU_GYRO_DENSITY`, else ``scans``; ``scans``: cubic through the four scans around the stamp (:func:`cubic_poses_at`);
+    :data:`AUTO_IMU_GYRO_DENSITY` or its rates are denoised (``inputs.gyro_error_psd``), else ``scans``; ``scans``: cubic through the four scans around the stamp (:func:`cubic_poses_at`);
     ``scans_linear``: SE(3) interpolation (slerp + linear) between the two scans; ``scans_imu``:
     the sub-scan remainder follows the bias-corrected IMU between the two scan poses
     (:func:`imu_poses_at`'s bridge, node velocities and biases from the keyframes; needs a graph
@@ -466,8 +476,7 @@ def image_poses_at(scans: Trajectory, stamps: np.ndarray, *, result: GraphResult
     """
     q = np.asarray(stamps, dtype=np.float64)
     if method == "auto":
-        good_gyro = inputs is not None and inputs.imu_params.gyro_noise_density <= AUTO_IMU_GYRO_DENSITY
-        method = "scans_imu" if good_gyro else "scans"
+        method = "scans_imu" if inputs is not None and _gyro_for_images(inputs) else "scans"
     if method == "scans":
         return cubic_poses_at(scans, q)
     if method not in ("scans_linear", "scans_imu"):
@@ -488,6 +497,39 @@ def _bridge_variance(gyro_density: float, tau: np.ndarray, span: np.ndarray) -> 
     the second spread linearly in time (a Brownian bridge)."""
     t = np.clip(tau, 0.0, span)
     return gyro_density**2 * t * (span - t) / np.maximum(span, 1e-12)
+
+
+def _gyro_for_images(inputs: GraphInputs) -> bool:
+    """Whether ``auto`` takes the image poses through the IMU between scans: a gyro of at most
+    :data:`AUTO_IMU_GYRO_DENSITY`, or a noisier one whose rates were denoised (``gyro_error_psd`` set)."""
+    return (inputs.imu_params.gyro_noise_density <= AUTO_IMU_GYRO_DENSITY) or inputs.gyro_error_psd is not None
+
+
+def _filtered_bridge_variance(freqs_hz: np.ndarray, psd: np.ndarray, tau: np.ndarray, span: np.ndarray) -> np.ndarray:
+    """(N, 3) rad^2 per axis: :func:`_bridge_variance` for rate errors of the one-sided spectrum ``psd`` (F, 3)
+    (rad/s)^2/Hz at ``freqs_hz`` (F,) instead of white noise. The bridge's error is the rate error weighed by
+    ``1[0, tau] - tau / span 1[0, span]``; its variance is the spectrum times that weight's squared Fourier
+    transform, integrated (for a white spectrum ``2 N^2`` the Brownian bridge's ``N^2 tau (span - tau) / span``
+    up to the part above the sampling's Nyquist frequency)."""
+    f = np.asarray(freqs_hz, dtype=np.float64)
+    t = np.clip(np.asarray(tau, dtype=np.float64), 0.0, span)[:, None]
+    T = np.maximum(np.asarray(span, dtype=np.float64), 1e-12)[:, None]
+    w = 2.0 * np.pi * f[None, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g = ((1.0 - np.exp(-1j * w * t)) - (t / T) * (1.0 - np.exp(-1j * w * T))) / (1j * w)
+    g2 = np.where(w > 0, np.abs(g) ** 2, 0.0)  # (N, F); the weight integrates to 0, so nothing at 0 Hz
+    return np.asarray(np.trapezoid(g2[:, :, None] * np.asarray(psd, dtype=np.float64)[None], f, axis=1))
+
+
+def _gyro_bridge_covariance(inputs: GraphInputs, tau: np.ndarray, span: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rad^2: the rotation error of the gyro bridge between two poses ``span`` s apart, ``tau`` s after
+    the first, for the rates ``inputs`` carries (denoised: their error spectrum; raw: white noise)."""
+    if inputs.gyro_error_psd is not None:
+        freqs, psd = inputs.gyro_error_psd
+        v = _filtered_bridge_variance(freqs, psd, tau, span)  # per IMU axis
+        R_lidar_imu = np.asarray(inputs.T_imu_lidar, dtype=np.float64)[:3, :3].T
+        return np.einsum("ij,nj,kj->nik", R_lidar_imu, v, R_lidar_imu)
+    return _bridge_variance(inputs.imu_params.gyro_noise_density, tau, span)[:, None, None] * np.eye(3)
 
 
 def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: GraphParams,
@@ -526,15 +568,13 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
         for b in range(3):
             out[:, a, b] = np.interp(q, kf, C[:, a, b])
     method = method or params.image_poses
-    good_gyro = inputs.imu_params.gyro_noise_density <= AUTO_IMU_GYRO_DENSITY
     if method == "auto":
-        method = "scans_imu" if good_gyro else "scans"
+        method = "scans_imu" if _gyro_for_images(inputs) else "scans"
     has_imu = (inputs.imu is not None and len(inputs.imu) >= 2 and np.all(np.isfinite(result.velocities)))
-    N = float(inputs.imu_params.gyro_noise_density)
     if method == "keyframes_imu":
         if has_imu:
             j = np.clip(np.searchsorted(kf, q, side="right") - 1, 0, K - 2)
-            out += _bridge_variance(N, q - kf[j], kf[j + 1] - kf[j])[:, None, None] * np.eye(3)
+            out += _gyro_bridge_covariance(inputs, q - kf[j], kf[j + 1] - kf[j])
         return out
     # part 2: the scans' own registration error, as the scan-to-map model has it
     vc = 1.0 if result.variance is None else float(result.variance.factors.get("odometry", 1.0))
@@ -577,12 +617,13 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
         # part 3: the interpolation between the two scans
         tau, span = q - ts[j], ts[j + 1] - ts[j]
         if method == "scans_imu" and has_imu:
-            out += _bridge_variance(N, tau, span)[:, None, None] * np.eye(3)
+            out += _gyro_bridge_covariance(inputs, tau, span)
         elif method in ("scans", "scans_linear") and has_imu:
             est = image_poses_at(scans, q, method=method)
             imu = image_poses_at(scans, q, result=result, inputs=inputs, method="scans_imu")
             d = _rotation_logs(np.einsum("nji,njk->nik", est.poses[:, :3, :3], imu.poses[:, :3, :3]))
-            per_axis = np.mean(d**2, axis=0) - np.mean(_bridge_variance(N, tau, span))
+            per_axis = np.mean(d**2, axis=0) - np.mean(np.diagonal(_gyro_bridge_covariance(inputs, tau, span),
+                                                                   axis1=1, axis2=2), axis=0)
             out += np.diag(np.clip(per_axis, 0.0, None))[None]
     return out
 

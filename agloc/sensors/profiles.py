@@ -142,31 +142,35 @@ MEMS_GYRO_DENSITY = 5.0e-4
 """rad/s/sqrt(Hz): a gyro noisier than this is a MEMS one (``imu_grade``): the simulator's MEMS grade has
 2e-3, its tactical grade 1.7e-4, the helmet's Mid-360 IMU 3e-4 (``agloc.synthetic.imu.IMU_GRADES``)."""
 
-IMU_GRADE_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
+IMU_GRADE_PROCESSING: dict[str, dict[str, dict[str, float | bool]]] = {
     "tactical": {},
-    "mems": {"odometry": {"gyro_fit_window_s": 0.3}, "graph": {"odometry_rotation_information_scale": 0.65}},
+    "mems": {"odometry": {"gyro_denoise": True},
+             "graph": {"image_gyro_denoise": True}},
 }
 """Processing defaults that depend on the IMU's grade (``imu_grade`` of ``sensors.imu.gyro_noise_density``), by
 section of ``processing``; a city file's own value always wins (``agloc.config.CityConfig``).
 
-``gyro_fit_window_s``: the deskewing rotation from the gyro as measured (0, the field's default) or from a
-quadratic fitted to it over 0.3 s. Chosen on the calibration drives of ``benchmarks/bench_accuracy.py``
-(docs/accuracy.md), the set extended for it by three drives with body sway and 8-20 Hz vibration (seeds 4-6).
-A quadratic over a sweep cannot follow the vibration: every deskewed sweep stays bent by it. With a tactical gyro
-the raw rates cost nothing (sweeps deskewed against the truth: 3 / 3 mdeg RMS without vibration, 0.3 s fit 8);
-on the vibrating tactical drive the released rotation went from 0.032 / 0.113 deg mean / max to 0.022 / 0.104
-(within 2 sigma 51 -> 73 %) and the drives without vibration kept theirs (0.0149 -> 0.0156, 0.0166 -> 0.0164,
-0.0083 -> 0.0080 deg). A MEMS gyro's white noise (2e-3 rad/s/sqrt(Hz), 0.03 deg over half a sweep) is as large
-as 0.02 deg of vibration: over the five MEMS calibration drives the 0.3 s fit with image poses from the scans
-gives 0.0276 deg mean rotation (max 0.107), the raw rates 0.0305 with the IMU between scans (max 0.090) and
-0.0348 with the scans; raw rates win on the two vibrating drives (0.044 -> 0.036, 0.038 -> 0.033 deg) and lose
-on the three steady ones (helmet 0.005 -> 0.020), so a MEMS IMU keeps the fit.
+``gyro_denoise`` (odometry) and ``image_gyro_denoise`` (graph): a MEMS gyro's rates with its white noise taken
+out where the motion is weaker than it (``agloc.sensors.gyro_denoise``: a Wiener gain per frequency and time from
+the record's own spectrum and the datasheet's density), for the deskewing and for the image poses between scans
+(which then go through the IMU, ``image_poses`` ``auto``); the graph's IMU factors keep the raw rates. Before,
+a MEMS gyro's deskewing took a quadratic fitted over 0.3 s (which averages the noise away but also the 8-20 Hz
+vibration, leaving every sweep bent by it) and its image poses a cubic through the 10 Hz scans (which cannot
+follow the vibration either). Chosen on the calibration drives of ``benchmarks/bench_accuracy.py``
+(docs/accuracy.md): with the true scan poses as anchors the rotation at the images of the vibrating urbannav
+MEMS drive errs 0.0434 deg mean through a cubic, 0.0229 through the raw rates, 0.0140 through the denoised ones;
+built end to end, the five MEMS drives' rotation means 0.0408 / 0.0349 / 0.0256 / 0.0195 / 0.0049 (helmet) ->
+0.0220 / 0.0219 / 0.0235 / 0.0170 / 0.0055 deg, position means unchanged or lower. On the tactical drives the
+denoising changed nothing that stands out of the builds' scatter (rotation 0.0172 -> 0.0180, 0.0165 -> 0.0163,
+0.0143 -> 0.0143, 0.0039 -> 0.0036 deg; the vibrating drive's position 0.0062 -> 0.0077 m), so a tactical gyro
+keeps its raw rates.
 
-``odometry_rotation_information_scale`` (the field's default, 2.7, is the tactical grade's): fitted by maximum
-likelihood to the calibration vehicles' keyframe edges against the truth, after the raw rates: with the former
-0.34 the tactical edges' rotations erred 0.13 of the model's variance (833 edges; 0.07-0.22 per drive), the MEMS
-ones 0.53 (1116 edges; 0.14-0.18 steady, 0.82-0.97 vibrating, which the variance components widen further). The
-helmet's (0.31, its platform's, which wins) the same way on its two walks (0.071 of the former 0.022)."""
+``odometry_rotation_information_scale`` (the field's default, 2.7, was fitted by maximum likelihood to the
+calibration vehicles' keyframe edges against the truth with a tactical gyro's raw rates): with the denoised rates
+a MEMS drive's sweeps are deskewed about as well, and the grade's former 0.65 (fitted for the 0.3 s fit) left its
+image rotation sigmas 1.6 times too wide (the four vehicle MEMS calibration drives' RMS error / sigma 0.64 at
+0.65, 0.79 at 1.3, 1.00 at 2.6; 0.96 and 97.5 % within 2 sigma at 2.7), so MEMS takes the default. The helmet's
+(0.31, its platform's) wins on a helmet."""
 
 
 def imu_grade(gyro_noise_density: float) -> str:

@@ -1,0 +1,100 @@
+"""The gyro's white noise taken out where the motion is weaker (agloc.sensors.gyro_denoise), and the image bridge's
+variance for the rates' remaining error (agloc.graph.factor_graph._filtered_bridge_variance).
+
+Why these tests: a MEMS gyro's noise integrates to as much rotation between two scans as a car body's vibration, so
+the filter must keep the motion (a sway, a vibration tone, the bias) while removing the noise between its bands, and
+the released sigma must follow the error that is left, not the raw noise's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agloc.errors import AglocError
+from agloc.graph.factor_graph import _bridge_variance, _filtered_bridge_variance
+from agloc.sensors.gyro_denoise import denoise_gyro
+
+FS = 400.0
+N = 2.0e-3  # rad/s/sqrt(Hz), the simulator's MEMS grade
+
+
+def _record(seconds: float = 60.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """stamps (n,), true rates (n, 3): a 0.3 Hz sway on x, a 12 Hz vibration on y, a bias on z; measured (n, 3)."""
+    rng = np.random.default_rng(seed)
+    t = 1.7e9 + np.arange(int(seconds * FS)) / FS
+    s = t - t[0]
+    true = np.zeros((len(t), 3))
+    true[:, 0] = 0.05 * np.sin(2 * np.pi * 0.3 * s)
+    true[:, 1] = 0.02 * np.sin(2 * np.pi * 12.0 * s + 0.4)
+    true[:, 2] = 0.004
+    return t, true, true + N * np.sqrt(FS) * rng.standard_normal(true.shape)
+
+
+def _bridge_errors(err: np.ndarray, span: int = 40) -> np.ndarray:
+    """(M, 3) rad: the rate error ``err`` integrated over each 0.1 s interval's midpoint, bridged to zero at both ends
+    (what an image pose between two exact scan poses carries)."""
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(err, axis=0) / FS])
+    starts = np.arange(0, len(err) - span, span)
+    mid = span // 2
+    return c[starts + mid] - c[starts] - 0.5 * (c[starts + span] - c[starts])
+
+
+def test_the_motion_passes_and_the_noise_between_its_bands_goes() -> None:
+    t, true, raw = _record()
+    d = denoise_gyro(t, raw, N, max_gap_s=0.05)
+    inner = slice(int(5 * FS), -int(5 * FS))  # away from the record's ends
+    e_raw, e_den = raw[inner] - true[inner], d.gyro[inner] - true[inner]
+    assert np.all(e_den.std(axis=0) < 0.35 * e_raw.std(axis=0))
+    # the vibration tone keeps its amplitude (its projection on the true tone) and the bias its value
+    tone = true[inner, 1] / 0.02
+    assert abs(2 * np.mean(d.gyro[inner, 1] * tone) / 0.02 - 1.0) < 0.05
+    assert abs(d.gyro[inner, 2].mean() - 0.004) < 3e-4
+    # what an image between two scans carries: the bridged angle error at mid-interval
+    b_raw, b_den = _bridge_errors(e_raw), _bridge_errors(e_den)
+    assert np.all(np.sqrt((b_den**2).mean(axis=0)) < 0.6 * np.sqrt((b_raw**2).mean(axis=0)))
+
+
+def test_error_spectrum_is_below_the_white_noise_and_matches_the_error_left() -> None:
+    t, true, raw = _record(seed=3)
+    d = denoise_gyro(t, raw, N, max_gap_s=0.05)
+    assert d.error_psd.shape == (len(d.freqs_hz), 3)
+    assert np.all(d.error_psd <= 2 * N**2 * (1 + 1e-9)) and np.all(d.error_psd >= 0)
+    # the bridged error the spectrum predicts against the one measured (same 0.1 s intervals, mid-interval)
+    inner = slice(int(5 * FS), -int(5 * FS))
+    measured = np.sqrt((_bridge_errors(d.gyro[inner] - true[inner]) ** 2).mean(axis=0))
+    predicted = np.sqrt(_filtered_bridge_variance(d.freqs_hz, d.error_psd, np.array([0.05]), np.array([0.1]))[0])
+    np.testing.assert_allclose(predicted, measured, rtol=0.35)
+
+
+def test_each_run_between_gaps_on_its_own_and_a_short_run_keeps_its_raw_rates() -> None:
+    t, _, raw = _record(seconds=30.0)
+    t = t.copy()
+    t[int(20 * FS):] += 2.0  # an IMU outage of 2 s after 20 s: runs of 20 s and 10 s
+    d = denoise_gyro(t, raw, N, max_gap_s=0.05)
+    whole = denoise_gyro(t[: int(20 * FS)], raw[: int(20 * FS)], N, max_gap_s=0.05)
+    np.testing.assert_allclose(d.gyro[: int(20 * FS)], whole.gyro, atol=1e-12)
+    short = np.r_[t[: int(20 * FS)], t[int(20 * FS)] + 10.0 + np.arange(100) / FS]  # a last run of 0.25 s
+    rates = np.r_[raw[: int(20 * FS)], raw[:100]]
+    d2 = denoise_gyro(short, rates, N, max_gap_s=0.05)
+    np.testing.assert_array_equal(d2.gyro[-100:], raw[:100])
+
+
+@pytest.mark.parametrize(("gyro", "density", "match"), [
+    (np.full((10, 3), np.nan), N, "NaN"),
+    (np.zeros((10, 2)), N, "shape"),
+    (np.zeros((10, 3)), 0.0, "noise_density"),
+])
+def test_bad_input_is_named(gyro: np.ndarray, density: float, match: str) -> None:
+    with pytest.raises(AglocError, match=match):
+        denoise_gyro(np.arange(10) / FS, gyro, density, max_gap_s=0.05)
+
+
+def test_filtered_bridge_variance_of_white_noise_is_the_brownian_bridge() -> None:
+    f = np.fft.rfftfreq(1024, 1 / FS)
+    tau = np.linspace(0.0, 0.1, 11)
+    span = np.full(11, 0.1)
+    got = _filtered_bridge_variance(f, np.full((len(f), 3), 2 * N**2), tau, span)
+    want = _bridge_variance(N, tau, span)
+    np.testing.assert_allclose(got[:, 0], want, rtol=0.07, atol=1e-12)  # less the part above Nyquist
+    assert got[0, 0] == pytest.approx(0.0, abs=1e-15) and got[-1, 2] == pytest.approx(0.0, abs=1e-15)
