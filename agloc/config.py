@@ -416,7 +416,7 @@ class GraphParams(_Model):
                                                        "against the truth (docs/accuracy.md): 2.7 with a tactical "
                                                        "gyro's raw rates, also for a MEMS one's denoised rates "
                                                        "(odometry.gyro_denoise; agloc.sensors.profiles."
-                                                       "IMU_GRADE_PROCESSING), the helmet's 0.31 (x 64) by its "
+                                                       "IMU_GRADE_PROCESSING), the helmet's 2.5 (x 64) by its "
                                                        "platform, unless set here")
     odometry_translation_information_scale: float = Field(2.4, gt=0, le=1e4, description="the same for the "
                                                           "translation block (vehicles: 0.22-0.43 of the model's "

@@ -102,7 +102,7 @@ PROFILES: dict[str, SensorProfile] = {p.name: p for p in (URBANNAV, URBANLOCO, H
 PLATFORM_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
     "vehicle": {},
     "helmet": {"graph": {"odometry_information_scale": 64.0, "aerial_information_scale": 0.25,
-                         "odometry_rotation_information_scale": 0.31, "odometry_translation_information_scale": 0.18,
+                         "odometry_rotation_information_scale": 2.5, "odometry_translation_information_scale": 0.18,
                          "aerial_rotation_information_scale": 1.0, "aerial_shared_sigma_horizontal_m": 0.003,
                          "aerial_shared_sigma_height_m": 0.001}},
 }
@@ -135,6 +135,13 @@ calibration walks' image errors (``benchmarks/bench_accuracy.py --calibration --
 0.58, 3 / 1 mm: 0.69, 2 / 1 mm: 0.75, their mean error 3.3 -> 3.4 -> 3.5 -> 3.5 mm; what is left of
 the width is the priors' own information, whose scale costs accuracy: own x4 0.86, 3.7 mm). The shared
 rotation sigmas stay the vehicle's (3 / 8 mdeg moved the walks' rotation RMS 0.53 -> 0.66 only).
+
+The helmet's ``odometry_rotation_information_scale`` is 2.5: the 0.31 fitted by maximum likelihood to the walks'
+keyframe edges left the calibration walks' image rotations at 0.55 / 0.71 of their released sigmas (RMS,
+tactical / MEMS, after the MEMS rates were denoised) because the images' rotation sigma also carries the scans'
+odometry error (``image_rotation_covariance``'s part 2, from the same scale). Grid on those two walks
+(``--calibration --regraph``): 0.31: 0.55 / 0.71 (pooled 0.63, 99.1 % within 2 sigma), 0.62: 0.72, 1.24: 0.77, 2.5:
+0.69 / 0.92 (0.81, 98.0 %), 5: 0.83; rotation mean 0.0047 -> 0.0046 deg, positions unchanged.
 """
 
 
@@ -170,7 +177,7 @@ calibration vehicles' keyframe edges against the truth with a tactical gyro's ra
 a MEMS drive's sweeps are deskewed about as well, and the grade's former 0.65 (fitted for the 0.3 s fit) left its
 image rotation sigmas 1.6 times too wide (the four vehicle MEMS calibration drives' RMS error / sigma 0.64 at
 0.65, 0.79 at 1.3, 1.00 at 2.6; 0.96 and 97.5 % within 2 sigma at 2.7), so MEMS takes the default. The helmet's
-(0.31, its platform's) wins on a helmet."""
+(2.5, its platform's) wins on a helmet."""
 
 
 def imu_grade(gyro_noise_density: float) -> str:
