@@ -512,13 +512,18 @@ def _filtered_bridge_variance(freqs_hz: np.ndarray, psd: np.ndarray, tau: np.nda
     transform, integrated (for a white spectrum ``2 N^2`` the Brownian bridge's ``N^2 tau (span - tau) / span``
     up to the part above the sampling's Nyquist frequency)."""
     f = np.asarray(freqs_hz, dtype=np.float64)
-    t = np.clip(np.asarray(tau, dtype=np.float64), 0.0, span)[:, None]
-    T = np.maximum(np.asarray(span, dtype=np.float64), 1e-12)[:, None]
+    S = np.asarray(psd, dtype=np.float64)
+    T_all = np.maximum(np.asarray(span, dtype=np.float64).reshape(-1), 1e-12)
+    t_all = np.clip(np.asarray(tau, dtype=np.float64).reshape(-1), 0.0, T_all)
     w = 2.0 * np.pi * f[None, :]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        g = ((1.0 - np.exp(-1j * w * t)) - (t / T) * (1.0 - np.exp(-1j * w * T))) / (1j * w)
-    g2 = np.where(w > 0, np.abs(g) ** 2, 0.0)  # (N, F); the weight integrates to 0, so nothing at 0 Hz
-    return np.asarray(np.trapezoid(g2[:, :, None] * np.asarray(psd, dtype=np.float64)[None], f, axis=1))
+    out = np.empty((len(t_all), 3))
+    for a in range(0, len(t_all), 1024):  # (N, F) complex at a time: a city's images would need gigabytes
+        t, T = t_all[a:a + 1024, None], T_all[a:a + 1024, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            g = ((1.0 - np.exp(-1j * w * t)) - (t / T) * (1.0 - np.exp(-1j * w * T))) / (1j * w)
+        g2 = np.where(w > 0, np.abs(g) ** 2, 0.0)  # the weight integrates to 0, so nothing at 0 Hz
+        out[a:a + 1024] = np.trapezoid(g2[:, :, None] * S[None], f, axis=1)
+    return out
 
 
 def _gyro_bridge_covariance(inputs: GraphInputs, tau: np.ndarray, span: np.ndarray) -> np.ndarray:

@@ -85,22 +85,23 @@ def denoise_gyro(stamps: np.ndarray, gyro: np.ndarray, noise_density: float, *, 
             raw_samples += b - a
             continue
         hop = nper // 4
-        x = w[a:b].T  # (3, n)
-        f, _, Z = stft(x, fs=fs, window="hann", nperseg=nper, noverlap=nper - hop)  # (3, F, T)
         win = np.hanning(nper + 1)[:-1]  # scipy's periodic Hann
         # E|Z|^2 of white noise with per-sample variance density^2 * fs under stft's scaling (FFT(x w) / sum w)
         noise = noise_density**2 * fs * float(np.sum(win**2)) / float(np.sum(win)) ** 2
-        P = np.abs(Z) ** 2
         m = max(1, int(round(smooth_s * fs / hop)))
-        P = _box(_box(P, 1, axis=1), m, axis=2)
-        G = np.clip(1.0 - noise / np.maximum(P, 1e-300), 0.0, 1.0)
-        G[:, :KEEP_BINS] = 1.0
-        _, y = istft(Z * G, fs=fs, window="hann", nperseg=nper, noverlap=nper - hop)
-        out[a:b] = np.asarray(y, dtype=np.float64)[:, : b - a].T
-        # the error left, relative to the white noise: the noise passed (G^2) and the motion removed ((1 - G)^2 of
-        # its power, P - noise: unclipped, so that the noise's own scatter above and below its mean cancels in the
-        # average instead of counting as motion lost), averaged over the frames
-        err = np.clip((G**2 + (1.0 - G) ** 2 * (P / noise - 1.0)).mean(axis=2), 0.0, 1.0)
+        err_axes = []
+        for k in range(3):  # one axis at a time: an hour at 400 Hz is 5,600 frames of 513 bins each
+            f, _, Z = stft(w[a:b, k], fs=fs, window="hann", nperseg=nper, noverlap=nper - hop)  # (F, T)
+            P = _box(_box(np.abs(Z) ** 2, 1, axis=0), m, axis=1)
+            G = np.clip(1.0 - noise / np.maximum(P, 1e-300), 0.0, 1.0)
+            G[:KEEP_BINS] = 1.0
+            _, y = istft(Z * G, fs=fs, window="hann", nperseg=nper, noverlap=nper - hop)
+            out[a:b, k] = np.asarray(y, dtype=np.float64)[: b - a]
+            # the error left, relative to the white noise: the noise passed (G^2) and the motion removed
+            # ((1 - G)^2 of its power, P - noise: unclipped, so that the noise's own scatter above and below its
+            # mean cancels in the average instead of counting as motion lost), averaged over the frames
+            err_axes.append(np.clip((G**2 + (1.0 - G) ** 2 * (P / noise - 1.0)).mean(axis=1), 0.0, 1.0))
+        err = np.stack(err_axes)  # (3, F)
         parts.append((f, err.T, b - a))
     if not parts:
         f0 = np.array([0.0, 0.5 / max(float(np.median(np.diff(t))), 1e-6) if len(t) >= 2 else 1.0])
