@@ -163,9 +163,10 @@ def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
     ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
     inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
     res = optimize(inputs, ctx.city.processing.graph)
+    img = pl.image_inputs(ctx, inputs)  # the denoised gyro where the city's IMU grade has it, as the build
     out = {}
     for method in ("keyframes_imu", "scans_linear", "scans_imu", "scans"):
-        est = pl.image_poses(ctx, res, inputs, method=method)
+        est = pl.image_poses(ctx, res, img, method=method)
         assert est is not None
         ref = reference_at(city / "truth", "seq01", est.stamps)
         sp = np.interp(est.stamps, res.trajectory.stamps, res.sigma_position_m)
