@@ -8,6 +8,8 @@ the released sigma must follow the error that is left, not the raw noise's.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -98,3 +100,20 @@ def test_filtered_bridge_variance_of_white_noise_is_the_brownian_bridge() -> Non
     want = _bridge_variance(N, tau, span)
     np.testing.assert_allclose(got[:, 0], want, rtol=0.07, atol=1e-12)  # less the part above Nyquist
     assert got[0, 0] == pytest.approx(0.0, abs=1e-15) and got[-1, 2] == pytest.approx(0.0, abs=1e-15)
+
+
+def test_a_real_imu_record_keeps_its_turns(realdata: Path) -> None:
+    """The real ROS1 bag's 30 Hz IMU (robot_localization's test drive, 395 s, 315 deg of turns): the filter runs on a
+    real record's timing, and the heading integrated from the denoised rates stays on the raw one's (the turns
+    are the strongest part of the spectrum and pass), while the noise between them goes."""
+    from agloc.config import ImuSensor
+    from agloc.io.rosbag import read_imu
+
+    imu = read_imu(realdata / "bags" / "robot_localization_test1.bag",
+                   ImuSensor(topic="/imu/data", rate_hz=30.0, max_gap_s=0.05))
+    d = denoise_gyro(imu.stamps, imu.gyro, N, max_gap_s=0.05)
+    dt = np.diff(imu.stamps)
+    raw, den = np.cumsum(imu.gyro[:-1, 2] * dt), np.cumsum(d.gyro[:-1, 2] * dt)
+    assert np.degrees(np.sum(np.abs(imu.gyro[:-1, 2]) * dt)) > 200.0
+    assert np.degrees(np.abs(raw - den).max()) < 0.3
+    assert np.all(np.isfinite(d.gyro)) and np.all((imu.gyro - d.gyro).std(axis=0) > 0.5 * N * np.sqrt(30.0))
