@@ -80,6 +80,11 @@ def test_each_run_between_gaps_on_its_own_and_a_short_run_keeps_its_raw_rates() 
     rates = np.r_[raw[: int(20 * FS)], raw[:100]]
     d2 = denoise_gyro(short, rates, N, max_gap_s=0.05)
     np.testing.assert_array_equal(d2.gyro[-100:], raw[:100])
+    # a record with nothing long enough to filter: its raw rates, and the white noise's bridge variance
+    d3 = denoise_gyro(t[:100], raw[:100], N, max_gap_s=0.05)
+    np.testing.assert_array_equal(d3.gyro, raw[:100])
+    v = _filtered_bridge_variance(d3.freqs_hz, d3.error_psd, np.array([0.05]), np.array([0.1]))[0]
+    np.testing.assert_allclose(v, _bridge_variance(N, np.array([0.05]), np.array([0.1]))[0], rtol=0.07)
 
 
 @pytest.mark.parametrize(("gyro", "density", "match"), [

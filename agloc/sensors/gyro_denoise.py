@@ -103,9 +103,10 @@ def denoise_gyro(stamps: np.ndarray, gyro: np.ndarray, noise_density: float, *, 
             err_axes.append(np.clip((G**2 + (1.0 - G) ** 2 * (P / noise - 1.0)).mean(axis=1), 0.0, 1.0))
         err = np.stack(err_axes)  # (3, F)
         parts.append((f, err.T, b - a))
-    if not parts:
-        f0 = np.array([0.0, 0.5 / max(float(np.median(np.diff(t))), 1e-6) if len(t) >= 2 else 1.0])
-        return DenoisedGyro(out, f0, np.full((2, 3), white))
+    if not parts:  # nothing long enough to filter: the raw rates, white up to the sampling's Nyquist frequency
+        nyquist = 0.5 / max(float(np.median(np.diff(t))), 1e-6) if len(t) >= 2 else 1.0
+        f0 = np.linspace(0.0, nyquist, 513)
+        return DenoisedGyro(out, f0, np.full((len(f0), 3), white))
     f0 = max(parts, key=lambda p: len(p[0]))[0]
     total = sum(n for *_, n in parts) + raw_samples
     rel = raw_samples / total * np.ones((len(f0), 3))  # the error relative to the white noise
