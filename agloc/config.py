@@ -393,7 +393,7 @@ class GraphParams(_Model):
                                                      "a helmet (sensors.platform, agloc.sensors.profiles."
                                                      "PLATFORM_PROCESSING) unless set here (docs/accuracy.md)")
     aerial_shared_sigma_horizontal_m: float = Field(0.010, gt=0, description="correlated: 1-sigma of the shared ALS "
-                                                    "registration error per horizontal axis, m (0.003 on a helmet: "
+                                                    "registration error per horizontal axis, m (0.0015 on a helmet: "
                                                     "sensors.platform, agloc.sensors.profiles.PLATFORM_PROCESSING, "
                                                     "unless set here)")
     aerial_shared_sigma_height_m: float = Field(0.003, gt=0, description="correlated: the same in height, m (0.001 "

@@ -103,7 +103,7 @@ PLATFORM_PROCESSING: dict[str, dict[str, dict[str, float]]] = {
     "vehicle": {},
     "helmet": {"graph": {"odometry_information_scale": 64.0, "aerial_information_scale": 0.25,
                          "odometry_rotation_information_scale": 2.5, "odometry_translation_information_scale": 0.18,
-                         "aerial_rotation_information_scale": 1.0, "aerial_shared_sigma_horizontal_m": 0.003,
+                         "aerial_rotation_information_scale": 1.0, "aerial_shared_sigma_horizontal_m": 0.0015,
                          "aerial_shared_sigma_height_m": 0.001}},
 }
 """Processing defaults that depend on what carries the sensors (``sensors.platform``), by section of
@@ -127,8 +127,8 @@ was picked on the 600 m walk (0.2: 99.8 % of its image positions within 2 sigma,
 0.3: 93.1 %). On a vehicle the aerial scale 0.12 also absorbs the odometry drift its model
 under-states at 50 keyframes.
 
-The correlated model's shared ALS error (``aerial_shared_sigma_*``) is 3 mm per horizontal axis and
-1 mm in height on a helmet, against a vehicle's 10 / 3 mm: since the registration refuses matches to
+The correlated model's shared ALS error (``aerial_shared_sigma_*``) was 3 mm per horizontal axis and
+1 mm in height on a helmet (1.5 mm horizontal since, below), against a vehicle's 10 / 3 mm: since the registration refuses matches to
 surfaces facing away from the scanner (d31eb9c) the calibration walks' image positions erred 0.39 of
 their released sigmas (RMS; 100 % within 2 sigma), the hold-out walks' 0.51; chosen on the two
 calibration walks' image errors (``benchmarks/bench_accuracy.py --calibration --regraph``; 5 / 1.5 mm:
@@ -142,6 +142,13 @@ tactical / MEMS, after the MEMS rates were denoised) because the images' rotatio
 odometry error (``image_rotation_covariance``'s part 2, from the same scale). Grid on those two walks
 (``--calibration --regraph``): 0.31: 0.55 / 0.71 (pooled 0.63, 99.1 % within 2 sigma), 0.62: 0.72, 1.24: 0.77, 2.5:
 0.69 / 0.92 (0.81, 98.0 %), 5: 0.83; rotation mean 0.0047 -> 0.0046 deg, positions unchanged.
+
+With that scale the shared ALS error went from 3 to 1.5 mm per horizontal axis (height 1 mm kept): on the two
+calibration walks (``--regraph``) 3 mm: position RMS error / sigma 0.61, rotation 0.81 (98.0 % within 2 sigma);
+2 mm: 0.66 / 0.88; 1.5 mm: 0.69 / 0.92 (98.0 %); 1 mm: 0.72 / 0.97; 1.5 mm with 0.5 mm in height 0.70 / 0.93;
+with the priors' own information x 1.5 0.76 / 0.96 but the position mean 3.0 -> 3.1 mm. Accuracy is the same at
+every value (position 2.9 / 3.1 mm, rotation 0.0046 deg). What keeps the walks' position sigmas wide is the
+priors' own information, whose scale costs accuracy.
 """
 
 
