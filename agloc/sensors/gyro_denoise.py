@@ -63,8 +63,6 @@ def denoise_gyro(stamps: np.ndarray, gyro: np.ndarray, noise_density: float, *, 
 
     Each run of samples without a gap over ``max_gap_s`` is filtered on its own, as if evenly sampled at its mean
     rate; a run shorter than the window keeps its raw rates. The bias passes unchanged (:data:`KEEP_BINS`)."""
-    from scipy.signal import istft, stft
-
     t = np.asarray(stamps, dtype=np.float64).reshape(-1)
     w = np.asarray(gyro, dtype=np.float64)
     if w.shape != (len(t), 3):
@@ -85,24 +83,23 @@ def denoise_gyro(stamps: np.ndarray, gyro: np.ndarray, noise_density: float, *, 
             raw_samples += b - a
             continue
         hop = nper // 4
-        win = np.hanning(nper + 1)[:-1]  # scipy's periodic Hann
+        win = np.hanning(nper + 1)[:-1]  # periodic Hann
         # E|Z|^2 of white noise with per-sample variance density^2 * fs under stft's scaling (FFT(x w) / sum w)
         noise = noise_density**2 * fs * float(np.sum(win**2)) / float(np.sum(win)) ** 2
         m = max(1, int(round(smooth_s * fs / hop)))
         err_axes = []
         for k in range(3):  # one axis at a time: an hour at 400 Hz is 5,600 frames of 513 bins each
-            f, _, Z = stft(w[a:b, k], fs=fs, window="hann", nperseg=nper, noverlap=nper - hop)  # (F, T)
+            Z = _stft(w[a:b, k], win, hop)  # (F, T)
             P = _box(_box(np.abs(Z) ** 2, 1, axis=0), m, axis=1)
             G = np.clip(1.0 - noise / np.maximum(P, 1e-300), 0.0, 1.0)
             G[:KEEP_BINS] = 1.0
-            _, y = istft(Z * G, fs=fs, window="hann", nperseg=nper, noverlap=nper - hop)
-            out[a:b, k] = np.asarray(y, dtype=np.float64)[: b - a]
+            out[a:b, k] = _istft(Z * G, win, hop, b - a)
             # the error left, relative to the white noise: the noise passed (G^2) and the motion removed
             # ((1 - G)^2 of its power, P - noise: unclipped, so that the noise's own scatter above and below its
             # mean cancels in the average instead of counting as motion lost), averaged over the frames
             err_axes.append(np.clip((G**2 + (1.0 - G) ** 2 * (P / noise - 1.0)).mean(axis=1), 0.0, 1.0))
         err = np.stack(err_axes)  # (3, F)
-        parts.append((f, err.T, b - a))
+        parts.append((np.fft.rfftfreq(nper, 1.0 / fs), err.T, b - a))
     if not parts:  # nothing long enough to filter: the raw rates, white up to the sampling's Nyquist frequency
         nyquist = 0.5 / max(float(np.median(np.diff(t))), 1e-6) if len(t) >= 2 else 1.0
         f0 = np.linspace(0.0, nyquist, 513)
@@ -120,6 +117,33 @@ def denoised_imu(imu: ImuData, noise_density: float, *, max_gap_s: float) -> tup
     result (its error spectrum)."""
     d = denoise_gyro(imu.stamps, imu.gyro, noise_density, max_gap_s=max_gap_s)
     return ImuData(imu.stamps, imu.acc, d.gyro, imu.orientation), d
+
+
+def _stft(x: np.ndarray, win: np.ndarray, hop: int) -> np.ndarray:
+    """(F, T) complex: the short-time spectrum of ``x`` (n,) with window ``win`` (nper,) every ``hop`` samples,
+    scaled FFT(x win) / sum(win), half a window of zeros before and after (and up to a whole hop at the end), as
+    ``scipy.signal.stft`` computes it by default (agreeing to 1e-15; numpy's FFT here spares each odometry chunk's
+    process scipy.signal's import, 1.3 s)."""
+    nper = len(win)
+    xp = np.concatenate([np.zeros(nper // 2), x, np.zeros(nper // 2)])
+    frames = -(-(len(xp) - nper) // hop) + 1
+    xp = np.concatenate([xp, np.zeros((frames - 1) * hop + nper - len(xp))])
+    idx = np.arange(nper)[None, :] + hop * np.arange(frames)[:, None]
+    return np.fft.rfft(xp[idx] * win, axis=1).T / np.sum(win)
+
+
+def _istft(Z: np.ndarray, win: np.ndarray, hop: int, n: int) -> np.ndarray:
+    """(n,) the signal of the short-time spectrum ``Z`` (F, T) of :func:`_stft`: each frame's inverse FFT windowed
+    again, overlapped and added, divided by the windows' summed squares (``scipy.signal.istft``)."""
+    nper = len(win)
+    frames = np.fft.irfft(Z.T * np.sum(win), n=nper, axis=1) * win  # (T, nper)
+    total = (len(frames) - 1) * hop + nper
+    y, norm = np.zeros(total), np.zeros(total)
+    for i, frame in enumerate(frames):
+        y[i * hop:i * hop + nper] += frame
+        norm[i * hop:i * hop + nper] += win**2
+    y = np.divide(y, norm, out=y, where=norm > 1e-10)
+    return y[nper // 2: nper // 2 + n]
 
 
 def _box(x: np.ndarray, half: int, axis: int) -> np.ndarray:
