@@ -18,6 +18,7 @@ from agloc.io.rosbag import (
     imu_gaps,
     iter_images,
     iter_scans,
+    open_bag,
     read_gnss,
     read_imu,
     read_inspvax,
@@ -123,6 +124,37 @@ def test_urbannav_gnss_from_inspvax(urbannav_bag: tuple[Path, dict]) -> None:
     assert ins.vel_enu is not None
     np.testing.assert_allclose(ins.vel_enu[0], [2, 1, 0])
     np.testing.assert_allclose(ins.rpy_deg[0], [0.5, -1.0, 45.0])
+
+
+def test_reads_of_one_opened_bag_equal_reads_by_path(urbannav_bag: tuple[Path, dict],
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ingest's four reads share one open (each open reads the bag's whole index): the same arrays."""
+    from rosbags.highlevel import AnyReader
+
+    path, d = urbannav_bag
+    prof = d["profile"]
+    by_path = (read_imu(path, prof.imu), read_gnss(path, prof), image_stamps(path, prof.camera),
+               read_inspvax(path, prof.reference.inspvax_topic))
+    opens = []
+    real_open = AnyReader.open
+    monkeypatch.setattr(AnyReader, "open", lambda self: (opens.append(1), real_open(self))[1])
+    with open_bag(path) as bag:
+        shared = (read_imu(bag, prof.imu), read_gnss(bag, prof), image_stamps(bag, prof.camera),
+                  read_inspvax(bag, prof.reference.inspvax_topic))
+        assert str(bag) == str(path)
+    assert len(opens) == 1
+    for a, b in zip(by_path, shared, strict=True):
+        arrays_a = vars(a) if not isinstance(a, np.ndarray) else {"stamps": a}
+        arrays_b = vars(b) if not isinstance(b, np.ndarray) else {"stamps": b}
+        assert arrays_a.keys() == arrays_b.keys()
+        for k, v in arrays_a.items():
+            if isinstance(v, np.ndarray):
+                np.testing.assert_array_equal(v, arrays_b[k])
+            else:
+                assert v == arrays_b[k]
+    # errors still name the bag
+    with pytest.raises(BagError, match=f"{path.name}.*no_such_topic"), open_bag(path) as bag:
+        read_imu(bag, prof.imu.model_copy(update={"topic": "/no_such_topic"}))
 
 
 def test_urbannav_raw_images_only_requested(urbannav_bag: tuple[Path, dict]) -> None:

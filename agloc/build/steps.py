@@ -72,20 +72,21 @@ def stage_ingest(ctx: SequenceContext) -> IngestSummary:
     if not bag.exists():
         raise AglocError(f"{bag}: bag of sequence {seq.name!r} not found (city file {ctx.city_file})")
     t0 = time.perf_counter()
-    imu = rosbag.read_imu(bag, cfg.sensors.imu)
     span = cfg.resolve(seq.span_file) if seq.span_file else None
-    gnss = rosbag.read_gnss(bag, cfg.sensors, span_file=span)
-    cam_stamps = rosbag.image_stamps(bag, cfg.sensors.camera)
-    frame = ctx.frame
-    T_imu_lidar = as_matrix(cfg.sensors.T_imu_lidar)
     source = "gnss"
     ins = None
-    if cfg.sensors.reference.inspvax_topic:
-        try:
-            ins = rosbag.read_inspvax(bag, cfg.sensors.reference.inspvax_topic)
-            source = "inspvax"
-        except AglocError as exc:
-            log.warning("reference INS not usable, falling back to GNSS: %s", exc)
+    with rosbag.open_bag(bag) as opened:  # one index read for the four topics
+        imu = rosbag.read_imu(opened, cfg.sensors.imu)
+        gnss = rosbag.read_gnss(opened, cfg.sensors, span_file=span)
+        cam_stamps = rosbag.image_stamps(opened, cfg.sensors.camera)
+        if cfg.sensors.reference.inspvax_topic:
+            try:
+                ins = rosbag.read_inspvax(opened, cfg.sensors.reference.inspvax_topic)
+                source = "inspvax"
+            except AglocError as exc:
+                log.warning("reference INS not usable, falling back to GNSS: %s", exc)
+    frame = ctx.frame
+    T_imu_lidar = as_matrix(cfg.sensors.T_imu_lidar)
     if ins is None and span:
         from agloc.io.span import parse_span_file
 

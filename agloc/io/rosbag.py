@@ -126,6 +126,12 @@ class _Bag:
     def __enter__(self) -> _Bag:
         return self
 
+    def __str__(self) -> str:  # error messages name the bag file
+        return self.where
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
     def __exit__(self, *exc: object) -> None:
         try:
             self.reader.close()
@@ -165,6 +171,27 @@ class _Bag:
         except Exception as exc:
             raise BagError(f"{self.where}: topic {topic!r}: a {msgtype} message does not deserialize "
                            f"(truncated or malformed): {exc}") from None
+
+
+BagSource = str | Path | _Bag
+"""A bag's path, or a bag opened once with :func:`open_bag` for several reads."""
+
+
+def open_bag(path: str | Path) -> _Bag:
+    """The bag at ``path`` opened for several reads (a context manager): each read given a path opens
+    the bag and reads its whole index (0.7 s for a 250 s drive's bag), so the ingest's four reads
+    share one."""
+    return _Bag(path)
+
+
+@contextmanager
+def _opened(source: BagSource) -> Iterator[_Bag]:
+    """``source`` itself when it is an open bag (left open), else the bag at that path, closed after."""
+    if isinstance(source, _Bag):
+        yield source
+        return
+    with _Bag(source) as bag:
+        yield bag
 
 
 @contextmanager
@@ -518,7 +545,7 @@ def _ros1_imu_rows(raws: list[bytes], bag: _Bag, topic: str) -> tuple[np.ndarray
     return out, has_orientation
 
 
-def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = None) -> ImuData:
+def read_imu(path: BagSource, imu: ImuSensor, *, report: StreamReport | None = None) -> ImuData:
     """All samples of ``imu.topic``, sorted by header stamp, duplicates dropped (counted).
 
     Returns ImuData with acc (m/s^2), gyro (rad/s) and orientation (x y z w) when every message
@@ -526,7 +553,7 @@ def read_imu(path: str | Path, imu: ImuSensor, *, report: StreamReport | None = 
     ``imu.max_gap_s`` are logged and listed in ``report.gaps``.
     """
     rep = report if report is not None else StreamReport()
-    with _Bag(path) as bag:
+    with _opened(path) as bag:
         rep.bag, rep.topic = bag.where, imu.topic
         where = f"{bag.where}: topic {imu.topic!r}"
         conns = bag.connections(imu.topic, [imu.msgtype], "imu")
@@ -648,7 +675,7 @@ def _has_solution(m: Any) -> bool:
     return int(pt) != 0
 
 
-def read_inspvax(path: str | Path, topic: str, *, leap_seconds: int = 18) -> InsSolution:
+def read_inspvax(path: BagSource, topic: str, *, leap_seconds: int = 18) -> InsSolution:
     """NovAtel INSPVAX messages of ``topic`` as an InsSolution (sorted by stamp).
 
     The stamp is the ROS header stamp; messages of novatel_span_driver's definition (a NovAtel
@@ -658,7 +685,7 @@ def read_inspvax(path: str | Path, topic: str, *, leap_seconds: int = 18) -> Ins
     velocity; std_enu = longitude, latitude, altitude std. Messages with position_type NONE carry
     no solution and are skipped.
     """
-    with _Bag(path) as bag:
+    with _opened(path) as bag:
         where = f"{bag.where}: topic {topic!r}"
         conns = bag.connections(topic, INSPVAX_TYPES, "reference INSPVAX")
         rows = []
@@ -704,7 +731,7 @@ def _gnss_from_ins(ins: InsSolution, default_sigma_m: float) -> GnssData:
                     cov_enu=cov, status=np.full(n, STATUS_FIX, dtype=np.int8), n_no_fix=0)
 
 
-def read_gnss(path: str | Path, profile: SensorProfile, *, span_file: str | None = None,
+def read_gnss(path: BagSource, profile: SensorProfile, *, span_file: str | None = None,
               report: StreamReport | None = None) -> GnssData:
     """GNSS positions as the profile sources them (``profile.gnss.source``).
 
@@ -717,7 +744,7 @@ def read_gnss(path: str | Path, profile: SensorProfile, *, span_file: str | None
     if g.source == "fix":
         if not g.topic:
             raise BagError(f"{path}: profile {profile.name!r} sources GNSS from a fix topic but names none")
-        with _Bag(path) as bag:
+        with _opened(path) as bag:
             rep.bag, rep.topic = bag.where, g.topic
             return _navsatfix(bag, g.topic, g.default_sigma_m, rep)
     if g.source == "inspvax":
@@ -760,9 +787,9 @@ def _header_stamp(raw: bytes, ros2: bool, where: str) -> float:
     return float(sec) + float(nsec) * 1e-9
 
 
-def image_stamps(path: str | Path, camera: CameraSensor) -> np.ndarray:
+def image_stamps(path: BagSource, camera: CameraSensor) -> np.ndarray:
     """(N,) header stamps (s) of ``camera.topic`` in bag order; no image is decoded."""
-    with _Bag(path) as bag:
+    with _opened(path) as bag:
         conns = bag.connections(camera.topic, [camera.msgtype], "camera")
         where = f"{bag.where}: topic {camera.topic!r}"
         out = [_header_stamp(raw, bag.ros2, where) for _conn, _t, raw in bag.messages(conns, camera.topic)]
