@@ -29,6 +29,7 @@ from typing import Any
 from prefect import flow, get_run_logger, task, unmapped
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture, as_completed
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from agloc.build.context import SequenceContext
 from agloc.build.pipeline import run_sequence_stages
@@ -101,6 +102,7 @@ class PrefectRunner:
         still there); mapped stages as "cached/items". What ``agloc build``'s stage table shows."""
         self._ran_again: dict[str, int] = {}
         self.tasks = stage_tasks()  # every declared stage's task (agloc.build.stages, tasks/stages.py)
+        self._side: StopAwareThreadPoolTaskRunner | None = None
 
     def _after(self, stage: str) -> list[Any]:
         return [h for name in STAGES[stage].after for h in self.done.get(name, [])]
@@ -135,7 +137,14 @@ class PrefectRunner:
         return result
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Any:
-        fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
+        side = self._side_runner()
+        if side is None:
+            fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
+        else:
+            from prefect.utilities.callables import get_call_parameters
+
+            task_ = self.tasks[stage]
+            fut = side.submit(task_, get_call_parameters(task_.fn, args, kwargs), self._after(stage))
         self.done[stage] = [fut]
         runner = self
 
@@ -146,6 +155,28 @@ class PrefectRunner:
                 return value
 
         return _Checked()
+
+    def _side_runner(self) -> StopAwareThreadPoolTaskRunner | None:
+        """A thread of its own for a stage submitted to run beside others (the ALS features beside the
+        odometry chunks) when the flow runs on threads: on the flow's ``workers`` threads it held one,
+        and an odometry chunk waited for it (1 km city: chunk 1 started 10 s late, and the last chunk
+        ran alone for 10 s). Its work runs in a child process of its own anyway. None on another task
+        runner (on Dask the stage is a task of the cluster's, as any other)."""
+        from prefect.context import FlowRunContext
+
+        ctx = FlowRunContext.get()
+        if ctx is None or not isinstance(ctx.task_runner, ThreadPoolTaskRunner):
+            return None
+        if self._side is None:
+            self._side = StopAwareThreadPoolTaskRunner(max_workers=1).__enter__()
+        return self._side
+
+    def close(self, exc: BaseException | None = None) -> None:
+        """Let the side thread go (:meth:`_side_runner`); ``exc``: what ends the sequence, if it fails or
+        is stopped (a stopped build then does not wait for the side stage, as for the flow's own)."""
+        if self._side is not None:
+            side, self._side = self._side, None
+            side.__exit__(type(exc) if exc is not None else None, exc, exc.__traceback__ if exc else None)
 
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: StageKwargs, what: str) -> list[Any]:
         results = self._map(stage, mapped, fixed, what)
@@ -185,7 +216,12 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
     runner = PrefectRunner(ctx)
-    b = run_sequence_stages(ctx, Path(release_dir), runner, truth_dir)
+    try:
+        b = run_sequence_stages(ctx, Path(release_dir), runner, truth_dir)
+    except BaseException as exc:
+        runner.close(exc)
+        raise
+    runner.close()
     city = ctx.city.name
     key = artifact_key(city, sequence)
     table(f"{key}-tiles", tile_rows(b.tiles), f"ALS tiles selected for {city}/{sequence}")

@@ -359,3 +359,38 @@ def test_sequences_build_in_parallel_into_the_serial_release(prefect_harness: st
     print("differing files:", differ)
     # the poses' own files may differ in their last digits; the point clouds, images, splits may not
     assert all(p.endswith((".txt", ".json", ".csv")) for p in differ), differ
+
+
+def test_a_stage_submitted_beside_others_does_not_hold_a_worker_thread(prefect_harness: str) -> None:
+    """The ALS features run beside the odometry chunks on a thread of their own: on one worker thread
+    the chunk still runs while they do (it held the only thread before, and the chunk waited)."""
+    import threading
+
+    from prefect import flow, task
+
+    from flows.build import PrefectRunner
+    from flows.task_runners import StopAwareThreadPoolTaskRunner
+
+    chunk_ran = threading.Event()
+
+    @task
+    def features() -> bool:
+        return chunk_ran.wait(30)  # False: the chunk never started beside it
+
+    @task
+    def chunk(k: int) -> int:
+        chunk_ran.set()
+        return k
+
+    @flow(task_runner=StopAwareThreadPoolTaskRunner(max_workers=1))
+    def sequence() -> tuple[bool, int]:
+        runner = PrefectRunner.__new__(PrefectRunner)  # its stage tasks replaced by the two above
+        runner.ctx, runner.done, runner.reused, runner._ran_again = None, {}, {}, {}  # type: ignore[assignment]
+        runner.tasks, runner._side = {"als_features": features}, None
+        side = runner.submit("als_features")
+        k = chunk.submit(7).result()
+        ran_beside = side.result()
+        runner.close()
+        return ran_beside, k
+
+    assert sequence() == (True, 7)
