@@ -179,9 +179,10 @@ def build(
     plan = check_build(city_files, out_root=out, version=version, work_root=work_root, truth_dirs=truth_dirs,
                        publish_to=publish, endpoint_url=endpoint_url)
     from agloc.build.stopping import hard_exit, install_stop_handler
-    from flows.local import configure_environment
+    from flows.local import configure_environment, launch_early_server
 
     log_file = configure_environment(work_root, verbose=verbose)
+    launch_early_server()  # its start-up overlaps the imports below (flows.local)
     where = f" (log: {log_file})" if log_file else ""
     install_stop_handler()
     try:

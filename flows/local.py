@@ -9,7 +9,9 @@ operator, and they live here rather than in the CLI so a script can do the same:
 - Without ``PREFECT_API_URL`` Prefect starts a temporary server and waits
   ``PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS`` (default 20 s) for it; on a loaded 2-core
   machine that was too short. The build sets it to 180 s unless the user did, starts the server
-  before the flow, and tries once more with a clear message if it still did not answer.
+  before the flow, and tries once more with a clear message if it still did not answer. The
+  server's process is launched before Prefect is imported here (``launch_early_server``), so its
+  start-up overlaps the build's own imports.
 - With ``PREFECT_API_URL`` set, the server is asked for its health first, so an unreachable one
   is one line instead of minutes of client retries.
 
@@ -152,18 +154,93 @@ def _die_with_this_process() -> Callable[[], None] | None:
     return preexec
 
 
+_EARLY: dict[str, Any] = {}
+"""The temporary server launched by :func:`launch_early_server` (its ``process`` and ``port``), until
+:func:`ensure_server` adopts it."""
+
+
+def launch_early_server() -> None:
+    """Start the temporary Prefect server's process now, before Prefect is imported here, so that its
+    start-up (uvicorn importing Prefect's server, its database migrations: about 8 s of a 1 km build
+    on 2 cores) overlaps this process's own imports instead of following them; :func:`ensure_server`
+    adopts it. The command and environment are the ones Prefect's ``SubprocessASGIServer`` uses; no
+    launch with ``PREFECT_API_URL`` set. Call it after :func:`configure_environment`."""
+    import importlib.util
+    import random
+    import socket
+    import subprocess
+
+    if os.environ.get("PREFECT_API_URL") or _EARLY:
+        return
+    spec = importlib.util.find_spec("prefect")
+    if spec is None or spec.origin is None:
+        return  # ensure_server reports it
+    port = None
+    for candidate in random.sample(range(8000, 9000), 20):  # Prefect's own range for its temporary server
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            try:
+                sock.bind(("127.0.0.1", candidate))
+            except OSError:
+                continue
+        port = candidate
+        break
+    if port is None:
+        return
+    env = {**os.environ, "PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"}
+    args = [sys.executable, "-m", "uvicorn", "--app-dir", str(Path(spec.origin).parent.parent), "--factory",
+            "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(port),
+            "--log-level", "error", "--lifespan", "on"]
+    _EARLY.update(process=subprocess.Popen(args, env=env, preexec_fn=_die_with_this_process()), port=port)
+
+
+def _adopt_early_server(server: Any, timeout_s: float) -> bool:
+    """Make the process :func:`launch_early_server` started ``server``'s own (Prefect's clients then
+    find it running, as if ``server.start`` had started it) once it answers ``/health``; False, with
+    the process gone, if there is none, or it exited or did not answer (``ensure_server`` then starts
+    one the usual way)."""
+    proc, port = _EARLY.pop("process", None), _EARLY.pop("port", None)
+    if proc is None:
+        return False
+    if not server.running:
+        import atexit
+
+        server.port, server.server_process, server.running = port, proc, True
+        atexit.register(server.stop)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                with urllib.request.urlopen(f"{server.api_url}/health", timeout=5) as resp:  # noqa: S310
+                    if resp.status == 200:
+                        return True
+            except (urllib.error.URLError, OSError):
+                pass
+            time.sleep(0.1)
+        server.server_process, server.running, server.port = None, False, None
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
+    return False
+
+
 def ensure_server() -> str:
     """The API URL the flow will use: the configured server (checked) or a started temporary one."""
     from prefect.settings import PREFECT_API_URL
 
     url = PREFECT_API_URL.value()
     if url:
+        proc = _EARLY.pop("process", None)  # the URL came from a profile: no temporary server after all
+        _EARLY.clear()
+        if proc is not None:
+            proc.kill()
+            proc.wait()
         check_remote_server(str(url))
         return str(url)
     from prefect.settings import PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS
 
     timeout = int(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
     server = _temporary_server()
+    if _adopt_early_server(server, timeout):
+        return str(server.api_url)
     for attempt in (1, 2):
         try:
             server.start(timeout=timeout)

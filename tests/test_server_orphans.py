@@ -17,24 +17,37 @@ ROOT = Path(__file__).resolve().parents[1]
 
 PARENT = textwrap.dedent('''
     import os, sys, time
-    from flows.local import ensure_server
+    from flows.local import ensure_server, launch_early_server, _EARLY
+    if "--early" in sys.argv:  # as agloc build does: the process launched before Prefect is imported
+        launch_early_server()
+        assert "prefect" not in sys.modules
+        early = _EARLY["process"]
+        if "--early-dies" in sys.argv:  # it cannot serve (its port taken, say): ensure_server starts one
+            early.kill()
+            early.wait()
     from prefect.server.api.server import SubprocessASGIServer
     url = ensure_server()
     server = SubprocessASGIServer()  # what Prefect's clients look up: the same, started server
     assert server.server_process is not None and server.api_url == url
+    if "--early" in sys.argv:
+        assert (server.server_process is early) is ("--early-dies" not in sys.argv), "early process adopted?"
     print(server.server_process.pid, flush=True)
     time.sleep(600)
 ''')
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_the_temporary_server_dies_with_a_killed_build(tmp_path: Path) -> None:
+@pytest.mark.parametrize("how", [[], ["--early"], ["--early", "--early-dies"]],
+                         ids=["started-by-ensure_server", "launched-early-and-adopted", "launched-early-died"])
+def test_the_temporary_server_dies_with_a_killed_build(tmp_path: Path, how: list[str]) -> None:
+    """The server answers and dies with its build however it was started: by ``ensure_server``, or
+    launched before Prefect's import (agloc build) and adopted, or, that one gone, started anew."""
     script = tmp_path / "build.py"
     script.write_text(PARENT)
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env.update(PYTHONPATH=str(ROOT), PREFECT_HOME=str(tmp_path / "prefect"),
                PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="180", PREFECT_SERVER_ANALYTICS_ENABLED="false")
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    parent = subprocess.Popen([sys.executable, str(script), *how], stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     try:
         assert parent.stdout is not None
         line = parent.stdout.readline()
