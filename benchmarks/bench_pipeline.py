@@ -33,14 +33,15 @@ ROOT = Path(__file__).resolve().parents[1]
 AGLOC = [sys.executable, "-m", "agloc.cli"]
 
 
-def _run(cmd: list[str]) -> tuple[float, float]:
-    """Wall seconds and peak resident memory (GiB) of the command's whole process tree (render
-    workers and process task runners included)."""
+def _run(cmd: list[str]) -> tuple[float, float, float]:
+    """Wall seconds, CPU seconds (user + system of the command and every descendant it waited for)
+    and peak resident memory (GiB) of the command's whole process tree (render workers and process
+    task runners included)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _memory import run_measured
 
     r = run_measured(cmd, cwd=ROOT)
-    return r["wall_s"], r["peak_tree_gib"]
+    return r["wall_s"], r["cpu_s"], r["peak_tree_gib"]
 
 
 def main() -> None:
@@ -62,7 +63,7 @@ def main() -> None:
             raise SystemExit(f"{city}: no city.yaml and truth/ there (agloc synth --out writes both)")
     elif not (args.keep_city and (city / "city.yaml").is_file()):
         shutil.rmtree(city, ignore_errors=True)
-        sim_s, sim_gib = _run([*AGLOC, "synth", "--out", str(city), "--length-m", str(args.length_m),
+        sim_s, _, sim_gib = _run([*AGLOC, "synth", "--out", str(city), "--length-m", str(args.length_m),
                                "--seed", str(args.seed)])
         print(f"simulation: {sim_s:.1f} s, peak {sim_gib:.2f} GiB (process tree)")
     work, rel = args.out / "work", args.out / "releases"
@@ -73,14 +74,15 @@ def main() -> None:
     else:
         shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(rel, ignore_errors=True)
-    build_s, build_gib = _run([*AGLOC, "build", str(city / "city.yaml"), "--out", str(rel), "--work", str(work),
+    build_s, build_cpu_s, build_gib = _run([*AGLOC, "build", str(city / "city.yaml"), "--out", str(rel), "--work", str(work),
                                "--version", "0.1.0", "--truth", str(city / "truth"), "--workers",
                                str(args.workers)])
     seq_work = next(work.glob("*/seq01"))  # the city's name is the folder (``synthetic`` for agloc synth)
     timings = json.loads((seq_work / "timings.json").read_text())
     acc = json.loads((seq_work / "evaluation" / "accuracy.json").read_text())
     stages = {k: v for k, v in timings.items() if k != "evaluate"}
-    print(f"build (incl. Prefect start-up, verify): {build_s:.1f} s wall, peak {build_gib:.2f} GiB")
+    print(f"build (incl. Prefect start-up, verify): {build_s:.1f} s wall, {build_cpu_s:.1f} CPU s "
+          f"({build_cpu_s / max(build_s, 1e-9):.2f} cores busy on average), peak {build_gib:.2f} GiB")
     print(f"stages: {sum(stages.values()):.1f} s in all")
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
         print(f"  {k:14s} {v:8.2f} s  {100 * v / max(sum(stages.values()), 1e-9):5.1f} %")
