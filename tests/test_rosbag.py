@@ -135,9 +135,14 @@ def test_reads_of_one_opened_bag_equal_reads_by_path(urbannav_bag: tuple[Path, d
     prof = d["profile"]
     by_path = (read_imu(path, prof.imu), read_gnss(path, prof), image_stamps(path, prof.camera),
                read_inspvax(path, prof.reference.inspvax_topic))
-    opens = []
+    opens: list[int] = []
     real_open = AnyReader.open
-    monkeypatch.setattr(AnyReader, "open", lambda self: (opens.append(1), real_open(self))[1])
+
+    def counted_open(self: AnyReader) -> None:
+        opens.append(1)
+        real_open(self)
+
+    monkeypatch.setattr(AnyReader, "open", counted_open)
     with open_bag(path) as bag:
         shared = (read_imu(bag, prof.imu), read_gnss(bag, prof), image_stamps(bag, prof.camera),
                   read_inspvax(bag, prof.reference.inspvax_topic))
