@@ -191,6 +191,19 @@ def launch_early_server() -> None:
             "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(port),
             "--log-level", "error", "--lifespan", "on"]
     _EARLY.update(process=subprocess.Popen(args, env=env, preexec_fn=_die_with_this_process()), port=port)
+    import atexit
+
+    atexit.register(_stop_unadopted)
+
+
+def _stop_unadopted() -> None:
+    """At exit: the early server's process if nothing adopted it (the build failed before it needed the
+    server). Where the kernel cannot kill it with this process (not Linux) it would outlive the build."""
+    proc = _EARLY.pop("process", None)
+    _EARLY.clear()
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
 
 
 def _adopt_early_server(server: Any, timeout_s: float) -> bool:

@@ -59,3 +59,26 @@ def test_the_temporary_server_dies_with_a_killed_build(tmp_path: Path, how: list
         assert gone_within(server, 15), f"the temporary server {server} outlived its killed build"
     finally:
         parent.kill()
+
+
+UNUSED = textwrap.dedent('''
+    import sys
+    import flows.local as local
+    local._die_with_this_process = lambda: None  # as where the kernel cannot tie it to this process
+    local.launch_early_server()
+    print(local._EARLY["process"].pid, flush=True)
+    sys.exit(1)  # the build fails before it needs the server (an import error, say)
+''')
+
+
+def test_an_early_server_nothing_adopted_is_stopped_at_exit(tmp_path: Path) -> None:
+    """The server launched before Prefect's import goes with a build that ends before adopting it, even
+    without the kernel's parent-death signal (not Linux)."""
+    script = tmp_path / "fails.py"
+    script.write_text(UNUSED)
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PYTHONPATH=str(ROOT), PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
+    assert run.returncode == 1, run.stderr
+    pid = int(run.stdout.strip())
+    assert gone_within(pid, 15), f"the early server {pid} outlived the build that did not use it"
