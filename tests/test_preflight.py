@@ -150,6 +150,29 @@ def test_unreachable_server_is_one_clear_error() -> None:
         check_remote_server("http://127.0.0.1:9/api", wait_s=0.5)
 
 
+def test_an_early_server_goes_when_the_api_url_comes_from_a_profile(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``agloc build`` launches the temporary server before Prefect is imported, when no
+    ``PREFECT_API_URL`` is in the environment; a URL that Prefect then finds in the user's profile
+    wins, and the launched process is ended, not left running beside the configured server."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    import flows.local as local
+
+    early = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    checked: list[str] = []
+    monkeypatch.setattr(local, "check_remote_server", lambda url, wait_s=15.0: checked.append(url))
+    monkeypatch.setattr(local, "_EARLY", {"process": early, "port": 8999})
+    try:
+        with temporary_settings({PREFECT_API_URL: "http://127.0.0.1:4200/api"}):
+            assert local.ensure_server() == "http://127.0.0.1:4200/api"
+        assert checked == ["http://127.0.0.1:4200/api"]
+        assert early.poll() is not None, "the early server's process still runs"
+        assert local._EARLY == {}
+    finally:
+        early.kill()
+        early.wait()
+
+
 def test_temporary_server_gets_a_second_try(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     from prefect.server.api import server as srv
     from prefect.settings import PREFECT_API_URL, temporary_settings
