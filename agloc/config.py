@@ -345,6 +345,9 @@ class LoopParams(_Model):
     prior_trust_deg: float = Field(2.0, gt=0, description="a loop refined from its odometry prior skips the "
                                    "global (FPFH + RANSAC) stage if GICP moved the prior by less than "
                                    "ransac_distance_m and this rotation, deg")
+    num_threads: int = Field(2, ge=1, le=64, description="threads for small_gicp's preprocessing and GICP calls "
+                             "(a revisit's pairs are registered one after the other in one task: 2 took its 13 pairs "
+                             "on the 1 km city from 2.7-3.0 to 2.0-2.2 s on 2 cores, the same CPU)")
 
 
 class GraphParams(_Model):

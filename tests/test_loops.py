@@ -102,6 +102,34 @@ def test_prior_first(street, horiz_m: float, yaw_deg: float, method: str) -> Non
     assert abs(r.fitness - both.fitness) < 0.01
 
 
+def test_loop_threads_are_the_configured_ones_and_agree_with_one(street, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """small_gicp's calls of a loop take ``num_threads`` (a revisit's pairs run one after the other on one
+    core otherwise); the registration agrees with the one-thread one."""
+    import small_gicp
+
+    (TA, A), (TB, B) = street["A"], street["B"]
+    prior = perturb(np.linalg.inv(TA) @ TB, np.random.default_rng(2), horiz_m=0.3, vert_m=0.2, yaw_deg=0.5)
+    seen: list[int] = []
+    for name in ("preprocess_points", "align"):
+        real = getattr(small_gicp, name)
+
+        def recording(*args, _real=real, **kwargs):  # type: ignore[no-untyped-def]
+            seen.append(kwargs.get("num_threads", 1))
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(small_gicp, name, recording)
+    results = {}
+    for n in (1, 2):
+        loops.clear_cache()
+        seen.clear()
+        results[n] = register_loop(A, B, prior, LoopParams(num_threads=n))
+        assert seen and set(seen) == {n}
+    loops.clear_cache()
+    assert results[1].accepted and results[2].accepted
+    et, er = pose_error(results[2].T_i_j, results[1].T_i_j)
+    assert et < 1e-4 and er < 1e-4, (et, er)
+
+
 def test_prepared_submaps_are_cached(street, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
     A = street["A"][1]
     params = LoopParams()

@@ -149,7 +149,8 @@ def _prepare(points: np.ndarray, params: LoopParams) -> PreparedSubmap:
     pcd = pcd.voxel_down_sample(params.voxel_m)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * params.voxel_m, max_nn=30))
     pts = np.asarray(pcd.points)
-    gicp = [small_gicp.preprocess_points(points, downsampling_resolution=voxel, num_neighbors=10)
+    gicp = [small_gicp.preprocess_points(points, downsampling_resolution=voxel, num_neighbors=10,
+                                         num_threads=params.num_threads)
             for voxel, _ in _gicp_levels(params)]
     return PreparedSubmap(pcd, pts, np.asarray(pcd.normals), cKDTree(pts), gicp, params)
 
@@ -200,7 +201,7 @@ def _gicp(tgt: PreparedSubmap, src: PreparedSubmap, T_init: np.ndarray, params: 
     T = T_init
     for (_, corr), (t_pc, t_tree), (s_pc, _) in zip(_gicp_levels(params), tgt.gicp, src.gicp, strict=True):
         res = small_gicp.align(t_pc, s_pc, t_tree, init_T_target_source=T, max_correspondence_distance=corr,
-                               max_iterations=30)
+                               max_iterations=30, num_threads=params.num_threads)
         T = np.asarray(res.T_target_source)
     return T
 
