@@ -239,7 +239,9 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
 
 
 def task_runner(kind: str = "thread", *, workers: int | None = None, dask_address: str | None = None) -> Any:
-    """The task runner for the per-submap work: threads (default; small_gicp releases the GIL), processes,
+    """The task runner for the per-submap work: threads (default; small_gicp and Open3D hold the GIL for a
+    whole call, so a thread's registration runs its parallel part on ``num_threads`` of small_gicp's own
+    threads, and the odometry chunks and ALS features run in child processes), processes,
     or an existing Dask cluster (``prefect-dask``, the ``dask`` extra). The threads are
     :class:`~flows.task_runners.StopAwareThreadPoolTaskRunner`'s: a cancelled or stopped run does not
     wait for the stages it stops."""

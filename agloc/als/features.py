@@ -868,8 +868,9 @@ def extract_als_features_streaming(
     what the core needs: roofs (and so non-ground features) over the whole window, ground only within a
     few metres of the core, façades only of roof units that reach the core. ground_classes,
     building_classes: as for :func:`extract_als_features`.
-    workers: regions processed at once, in threads (numpy, scipy, Open3D and shapely release the GIL
-    for most of the work); results come in the same order as with one worker.
+    workers: regions processed at once, in threads (numpy, scipy and shapely release the GIL for most
+    of their work; Open3D's calls hold it: two threads' covariances of 300k points took 1.57 s against
+    1.49 s one after the other); results come in the same order as with one worker.
     cache: where a region's result is looked up by the content of its window, its core and
     ``cache``'s settings (:mod:`agloc.als.region_cache`), and stored when computed; the results are the
     same with or without it. The caller's settings string must hold spacing, classes and parameters.
