@@ -86,17 +86,63 @@ class PeakTreeMemory:
         return self.peak_process_bytes / 1024**3
 
 
+class MachineCores:
+    """Context manager sampling how many of the machine's cores are busy (``/proc/stat``, every
+    ``interval_s``): ``samples`` is a list of (unix time at the interval's end, busy cores over it).
+    Machine-wide, so the build's own only on an otherwise quiet machine; empty where /proc/stat is not."""
+
+    def __init__(self, interval_s: float = 0.5) -> None:
+        self.interval_s = interval_s
+        self.samples: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def _read() -> tuple[int, int, int] | None:
+        try:
+            with open("/proc/stat") as f:
+                fields = [int(v) for v in f.readline().split()[1:]]
+        except (OSError, ValueError):
+            return None
+        return sum(fields), fields[3] + fields[4], os.cpu_count() or 1  # total, idle + iowait, cores
+
+    def _run(self) -> None:
+        last = self._read()
+        while last is not None and not self._stop.wait(self.interval_s):
+            now = self._read()
+            if now is None:
+                return
+            dt = max(now[0] - last[0], 1)
+            self.samples.append((time.time(), now[2] * (1.0 - (now[1] - last[1]) / dt)))
+            last = now
+
+    def __enter__(self) -> MachineCores:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def mean(self, t0: float, t1: float) -> float:
+        """Mean busy cores over the samples ending in (t0, t1 + half an interval]; NaN if none."""
+        v = [c for t, c in self.samples if t0 < t <= t1 + 0.5 * self.interval_s]
+        return sum(v) / len(v) if v else float("nan")
+
+
 def _children_cpu_s() -> float:
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     return ru.ru_utime + ru.ru_stime
 
 
-def run_measured(cmd: list[str], cwd: str | Path | None = None) -> dict[str, float]:
+def run_measured(cmd: list[str], cwd: str | Path | None = None,
+                 cores: MachineCores | None = None) -> dict[str, float]:
     """Run ``cmd``; its wall s, CPU s (it and every descendant it waited for), peak GiB of its whole
-    process tree and of the tree's largest process. Raises CalledProcessError when it fails."""
+    process tree and of the tree's largest process. ``cores``: a :class:`MachineCores` sampling the
+    machine while it runs. Raises CalledProcessError when it fails."""
     cpu0, t0 = _children_cpu_s(), time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=cwd)
-    with PeakTreeMemory(proc.pid) as mem:
+    with PeakTreeMemory(proc.pid) as mem, cores if cores is not None else contextlib.nullcontext():
         rc = proc.wait()
     wall = time.perf_counter() - t0
     if rc != 0:

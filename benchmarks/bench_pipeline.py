@@ -13,6 +13,10 @@ Targets (issues 3 and 8): simulation of 1 km <= 3 min, <= 4 GiB; build after sim
 <= 4 GiB; a 2 km build <= 2.2x the 1 km one (run twice with --length-m 1000 and 2000). Issue 30: the
 build >= 3x real time on 2 cores; the last line prints ``real-time factor = drive s / build s``, the
 drive being the span of the bag's LiDAR messages.
+
+While the build runs the machine's busy cores are sampled (``/proc/stat``, every 0.5 s: machine-wide, so the
+build's own only on an otherwise quiet machine); after it, their mean between consecutive task ends of the
+build log is printed, with the idle core-seconds, and drawn in ``--out/timeline.png``: where a core waits.
 """
 
 from __future__ import annotations
@@ -23,25 +27,90 @@ configure_process()  # one OpenBLAS thread, as agloc's command line sets (before
 
 # ruff: noqa: E402
 import argparse
+import datetime
 import json
+import os
+import re
 import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 AGLOC = [sys.executable, "-m", "agloc.cli"]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def _run(cmd: list[str]) -> tuple[float, float, float]:
+def _run(cmd: list[str], cores: Any = None) -> tuple[float, float, float]:
     """Wall seconds, CPU seconds (user + system of the command and every descendant it waited for)
     and peak resident memory (GiB) of the command's whole process tree (render workers and process
-    task runners included)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    task runners included). ``cores``: a ``_memory.MachineCores`` sampling the machine meanwhile."""
     from _memory import run_measured
 
-    r = run_measured(cmd, cwd=ROOT)
+    r = run_measured(cmd, cwd=ROOT, cores=cores)
     return r["wall_s"], r["cpu_s"], r["peak_tree_gib"]
+
+
+_ENDED = re.compile(r"^(\d\d):(\d\d):(\d\d(?:\.\d+)?) \| \w+ +\| (?:Task|Flow) run '([^']+)' - "
+                    r"(Finished in state|Beginning flow run)")
+
+
+def task_ends(log_file: Path, day: datetime.date) -> list[tuple[float, str]]:
+    """(unix time, what ended) of every task and flow run of a build log (Prefect's console format,
+    local times of ``day``; a time earlier than the one before it by hours is the next day's), the
+    first flow's beginning included. The tiles' fetches are left out (dozens within a second)."""
+    out: list[tuple[float, str]] = []
+    shift = 0.0
+    for line in log_file.read_text(errors="replace").splitlines():
+        m = _ENDED.match(line)
+        if not m or m.group(4).startswith("fetch tile"):
+            continue
+        h, mi, sec, name, what = m.groups()
+        t = datetime.datetime.combine(day, datetime.time(int(h), int(mi))).timestamp() + float(sec) + shift
+        if out and t < out[-1][0] - 12 * 3600:
+            shift += 86400.0
+            t += 86400.0
+        out.append((t, name if what.startswith("Finished") else f"{name} (flow begins)"))
+    return out
+
+
+def utilisation(ends: list[tuple[float, str]], cores: Any, t_start: float, t_end: float,
+                min_span_s: float = 0.4) -> list[tuple[float, float, float, str]]:
+    """Spans between consecutive ends (at least ``min_span_s``), each with the machine's mean busy
+    cores: (start, end, cores, what ended it), from the command's start to its end."""
+    marks = [(t_start, "start")] + ends + [(t_end, "the command's exit (server stop)")]
+    spans, prev = [], t_start
+    for t, what in marks[1:]:
+        if t - prev >= min_span_s:
+            spans.append((prev, t, cores.mean(prev, t), what))
+            prev = t
+    return spans
+
+
+def plot_timeline(spans: list[tuple[float, float, float, str]], cores: Any, t0: float, out: Path) -> Path:
+    """The machine's busy cores over the build, each span's end marked with what ended it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(12, 4.5))
+    ts = [t - t0 for t, _ in cores.samples]
+    ax.step(ts, [c for _, c in cores.samples], where="post", color="tab:blue", lw=1.2, label="busy cores (machine)")
+    for a, b, c, what in spans:
+        ax.hlines(c, a - t0, b - t0, colors="tab:orange", lw=2.5)
+        if b - a >= 2.0:
+            ax.text(b - t0, 0.05, what[:28], rotation=90, fontsize=7, va="bottom", ha="right")
+    ax.set_xlabel("seconds since the build started")
+    ax.set_ylabel("cores busy")
+    ax.set_ylim(0, (os.cpu_count() or 2) + 0.2)
+    ax.set_title("agloc build: the machine's busy cores, and their mean between task ends (orange)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
 
 
 def main() -> None:
@@ -74,9 +143,13 @@ def main() -> None:
     else:
         shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(rel, ignore_errors=True)
-    build_s, build_cpu_s, build_gib = _run([*AGLOC, "build", str(city / "city.yaml"), "--out", str(rel), "--work", str(work),
-                               "--version", "0.1.0", "--truth", str(city / "truth"), "--workers",
-                               str(args.workers)])
+    from _memory import MachineCores
+
+    cores = MachineCores()
+    day, t_build = datetime.date.today(), time.time()
+    build_s, build_cpu_s, build_gib = _run([*AGLOC, "build", str(city / "city.yaml"), "--out", str(rel), "--work",
+                                            str(work), "--version", "0.1.0", "--truth", str(city / "truth"),
+                                            "--workers", str(args.workers)], cores)
     seq_work = next(work.glob("*/seq01"))  # the city's name is the folder (``synthetic`` for agloc synth)
     timings = json.loads((seq_work / "timings.json").read_text())
     acc = json.loads((seq_work / "evaluation" / "accuracy.json").read_text())
@@ -86,6 +159,15 @@ def main() -> None:
     print(f"stages: {sum(stages.values()):.1f} s in all")
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
         print(f"  {k:14s} {v:8.2f} s  {100 * v / max(sum(stages.values()), 1e-9):5.1f} %")
+    logs = sorted((work / "logs").glob("build-*.log"))
+    if cores.samples and logs:
+        spans = utilisation(task_ends(logs[-1], day), cores, t_build, t_build + build_s)
+        print("the machine's busy cores between task ends (machine-wide: the build's own on a quiet machine):")
+        for a, b, c, what in spans:
+            print(f"  {a - t_build:6.1f}-{b - t_build:6.1f} s {b - a:5.1f} s {c:5.2f} cores  until {what[:60]}")
+        idle = sum((b - a) * max((os.cpu_count() or 1) - c, 0.0) for a, b, c, _ in spans if c == c)
+        print(f"  idle core-seconds: {idle:.1f}; timeline plot: "
+              f"{plot_timeline(spans, cores, t_build, args.out / 'timeline.png')}")
     seq_rel = next(rel.glob("*/*/seq01"))
     print("floors (the same files decoded and encoded, nothing else):")
     floor = floors(city / "city.yaml", work, seq_rel)
