@@ -163,9 +163,9 @@ def main() -> None:
     if cores.samples and logs:
         spans = utilisation(task_ends(logs[-1], day), cores, t_build, t_build + build_s)
         print("the machine's busy cores between task ends (machine-wide: the build's own on a quiet machine):")
-        for a, b, c, what in spans:
-            print(f"  {a - t_build:6.1f}-{b - t_build:6.1f} s {b - a:5.1f} s {c:5.2f} cores  until {what[:60]}")
-        idle = sum((b - a) * max((os.cpu_count() or 1) - c, 0.0) for a, b, c, _ in spans if c == c)
+        for t_a, t_b, busy, what in spans:
+            print(f"  {t_a - t_build:6.1f}-{t_b - t_build:6.1f} s {t_b - t_a:5.1f} s {busy:5.2f} cores  until {what[:60]}")
+        idle = sum((t_b - t_a) * max((os.cpu_count() or 1) - busy, 0.0) for t_a, t_b, busy, _ in spans if busy == busy)
         print(f"  idle core-seconds: {idle:.1f}; timeline plot: "
               f"{plot_timeline(spans, cores, t_build, args.out / 'timeline.png')}")
     seq_rel = next(rel.glob("*/*/seq01"))
