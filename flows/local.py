@@ -206,14 +206,15 @@ def _stop_unadopted() -> None:
         proc.wait()
 
 
-def _adopt_early_server(server: Any, timeout_s: float) -> bool:
+def _adopt_early_server(server: Any, timeout_s: float) -> str:
     """Make the process :func:`launch_early_server` started ``server``'s own (Prefect's clients then
-    find it running, as if ``server.start`` had started it) once it answers ``/health``; False, with
-    the process gone, if there is none, or it exited or did not answer (``ensure_server`` then starts
-    one the usual way)."""
+    find it running, as if ``server.start`` had started it) once it answers ``/health``: "adopted".
+    Otherwise the process is gone and ``ensure_server`` starts one the usual way: "none" (there was
+    none, or it exited: its port taken, say) or "silent" (it ran but did not answer within
+    ``timeout_s``: that was the first of the two tries)."""
     proc, port = _EARLY.pop("process", None), _EARLY.pop("port", None)
     if proc is None:
-        return False
+        return "none"
     if not server.running:
         import atexit
 
@@ -224,15 +225,16 @@ def _adopt_early_server(server: Any, timeout_s: float) -> bool:
             try:
                 with urllib.request.urlopen(f"{server.api_url}/health", timeout=5) as resp:  # noqa: S310
                     if resp.status == 200:
-                        return True
+                        return "adopted"
             except (urllib.error.URLError, OSError):
                 pass
             time.sleep(0.1)
         server.server_process, server.running, server.port = None, False, None
-    if proc.poll() is None:
+    silent = proc.poll() is None
+    if silent:
         proc.kill()
     proc.wait()
-    return False
+    return "silent" if silent else "none"
 
 
 def ensure_server() -> str:
@@ -252,9 +254,13 @@ def ensure_server() -> str:
 
     timeout = int(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
     server = _temporary_server()
-    if _adopt_early_server(server, timeout):
+    early = _adopt_early_server(server, timeout)
+    if early == "adopted":
         return str(server.api_url)
-    for attempt in (1, 2):
+    if early == "silent":
+        print(f"agloc: the temporary Prefect server did not answer within {timeout} s (busy machine?); "
+              "trying once more", file=sys.stderr, flush=True)
+    for attempt in (2,) if early == "silent" else (1, 2):
         try:
             server.start(timeout=timeout)
             return server.api_url

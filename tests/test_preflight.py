@@ -204,6 +204,38 @@ def test_temporary_server_gets_a_second_try(monkeypatch: pytest.MonkeyPatch, cap
             ensure_server()
 
 
+def test_an_early_server_that_does_not_answer_is_the_first_of_the_two_tries(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """A launched-early server that runs but never answers costs one timeout, then one more start is
+    tried (two in all, as the error says), not two more."""
+    from prefect.server.api import server as srv
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    import flows.local as local
+
+    early = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    calls: list[int | None] = []
+
+    def start(self: object, timeout: int | None = None) -> None:
+        calls.append(timeout)
+        raise RuntimeError("Timed out while attempting to connect to ephemeral Prefect API server.")
+
+    monkeypatch.setattr(srv.SubprocessASGIServer, "_instances", {})  # not the suite's own server (see above)
+    monkeypatch.setattr(srv.SubprocessASGIServer, "start", start)
+    monkeypatch.setattr(local, "_EARLY", {"process": early, "port": 9})
+    monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "2")
+    try:
+        with temporary_settings(restore_defaults={PREFECT_API_URL}), \
+                pytest.raises(AglocError, match="did not answer within 2 s, twice"):
+            local.ensure_server()
+        assert calls == [2]
+        assert early.poll() is not None, "the silent early server was left running"
+        assert "trying once more" in capsys.readouterr().err
+    finally:
+        early.kill()
+        early.wait()
+
+
 def test_logging_config_sends_prefect_console_to_the_file(tmp_path: Path) -> None:
     import logging.config
 
