@@ -215,7 +215,8 @@ def _adopt_early_server(server: Any, timeout_s: float) -> str:
     proc, port = _EARLY.pop("process", None), _EARLY.pop("port", None)
     if proc is None:
         return "none"
-    if not server.running:
+    waited = not server.running  # a server already running (started by someone else) needs none of it
+    if waited:
         import atexit
 
         server.port, server.server_process, server.running = port, proc, True
@@ -230,8 +231,8 @@ def _adopt_early_server(server: Any, timeout_s: float) -> str:
                 pass
             time.sleep(0.1)
         server.server_process, server.running, server.port = None, False, None
-    silent = proc.poll() is None
-    if silent:
+    silent = waited and proc.poll() is None
+    if proc.poll() is None:
         proc.kill()
     proc.wait()
     return "silent" if silent else "none"
