@@ -11,6 +11,7 @@ import subprocess
 import threading
 import time
 from pathlib import Path
+from typing import Self
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -47,16 +48,39 @@ def tree_rss_bytes(root: int) -> int:
     return sum(tree_rss(root).values())
 
 
-class PeakTreeMemory:
+class _Sampler:
+    """A context manager whose ``_run`` samples on a thread of its own from entry to exit (every
+    ``interval_s``, waiting on ``_stop``); ``_finish`` runs after the thread has ended."""
+
+    def __init__(self, interval_s: float) -> None:
+        self.interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _finish(self) -> None:
+        pass
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._finish()
+
+
+class PeakTreeMemory(_Sampler):
     """Context manager sampling the tree's resident memory every ``interval_s``; ``peak_gib`` after."""
 
     def __init__(self, root: int | None = None, interval_s: float = 0.25) -> None:
+        super().__init__(interval_s)
         self.root = root or os.getpid()
-        self.interval_s = interval_s
         self.peak_bytes = 0
         self.peak_process_bytes = 0  # the largest single process of the tree (a worker's own memory)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -68,13 +92,7 @@ class PeakTreeMemory:
         self.peak_bytes = max(self.peak_bytes, sum(rss.values()))
         self.peak_process_bytes = max(self.peak_process_bytes, max(rss.values(), default=0))
 
-    def __enter__(self) -> PeakTreeMemory:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
+    def _finish(self) -> None:
         self._sample()
 
     @property
@@ -86,16 +104,14 @@ class PeakTreeMemory:
         return self.peak_process_bytes / 1024**3
 
 
-class MachineCores:
+class MachineCores(_Sampler):
     """Context manager sampling how many of the machine's cores are busy (``/proc/stat``, every
     ``interval_s``): ``samples`` is a list of (unix time at the interval's end, busy cores over it).
     Machine-wide, so the build's own only on an otherwise quiet machine; empty where /proc/stat is not."""
 
     def __init__(self, interval_s: float = 0.5) -> None:
-        self.interval_s = interval_s
+        super().__init__(interval_s)
         self.samples: list[tuple[float, float]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
     @staticmethod
     def _read() -> tuple[int, int, int] | None:
@@ -115,14 +131,6 @@ class MachineCores:
             dt = max(now[0] - last[0], 1)
             self.samples.append((time.time(), now[2] * (1.0 - (now[1] - last[1]) / dt)))
             last = now
-
-    def __enter__(self) -> MachineCores:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
 
     def mean(self, t0: float, t1: float) -> float:
         """Mean busy cores over the samples ending in (t0, t1 + half an interval]; NaN if none."""
