@@ -21,6 +21,7 @@ logging configuration at import).
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
 import time
@@ -191,8 +192,6 @@ def launch_early_server() -> None:
             "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(port),
             "--log-level", "error", "--lifespan", "on"]
     _EARLY.update(process=subprocess.Popen(args, env=env, preexec_fn=_die_with_this_process()), port=port)
-    import atexit
-
     atexit.register(_stop_unadopted)
 
 
@@ -217,8 +216,6 @@ def _adopt_early_server(server: Any, timeout_s: float) -> str:
         return "none"
     waited = not server.running  # a server already running (started by someone else) needs none of it
     if waited:
-        import atexit
-
         server.port, server.server_process, server.running = port, proc, True
         atexit.register(server.stop)
         deadline = time.monotonic() + timeout_s
