@@ -304,15 +304,19 @@ def test_presigned_url_never_reaches_the_prefect_server(server: _Server, tmp_pat
     state = fetch_both(return_state=True)
     assert Path(state.result()).read_bytes() == blob
 
-    with get_client(sync_client=True) as client:  # this flow's task runs (the server is the suite's)
-        task_names = [r.name for r in client.read_task_runs(flow_run_filter=FlowRunFilter(
-            id=FlowRunFilterId(any_=[state.state_details.flow_run_id])))]
-    # events reach the database through the server's event persister, in batches
+    def names() -> list[str]:
+        with get_client(sync_client=True) as client:  # this flow's task runs (the server is the suite's)
+            return [r.name for r in client.read_task_runs(flow_run_filter=FlowRunFilter(
+                id=FlowRunFilterId(any_=[state.state_details.flow_run_id])))]
+
+    # events reach the database through the server's event persister, in batches, and a task run's
+    # name with them: until then a run read back may still carry its placeholder ("fetch-tile-26d")
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        rows = _db_rows(db)
+        rows, task_names = _db_rows(db), names()
         if any(r.startswith("events:") and "fetch tile" in r for r in rows) and \
-                any(r.startswith("log:") and "missing.laz" in r for r in rows):
+                any(r.startswith("log:") and "missing.laz" in r for r in rows) and \
+                all(n.startswith("fetch tile ") for n in task_names) and len(task_names) == 2:
             break
         time.sleep(0.5)
     assert sorted(n.split("?")[0] for n in task_names) == [f"fetch tile {server.base}/missing.laz",
