@@ -24,8 +24,9 @@ SCRIPT = textwrap.dedent("""
         child.start()
         pool = ThreadPoolExecutor(max_workers=1)
         pool.submit(time.sleep, 600)          # a pool thread the interpreter would join on exit
-        print("ready", child.pid, flush=True)
         try:
+            # inside the try: the parent may signal as soon as the line is out, before print returns
+            print("ready", child.pid, flush=True)
             while True:
                 time.sleep(0.05)
         except KeyboardInterrupt:
@@ -45,10 +46,11 @@ def test_sigterm_stops_threads_and_children_quickly() -> None:
     rc = proc.wait(timeout=15)
     took = time.monotonic() - t0
     out = proc.stdout.read()
-    assert rc == 130 and "interrupted" in out
+    err = proc.stderr.read() if proc.stderr else ""
+    assert rc == 130 and "interrupted" in out, f"rc {rc}, stdout {out!r}, stderr {err!r}"
     assert took < 10.0
     assert not child.is_running() or child.status() == psutil.STATUS_ZOMBIE
-    assert "SIGTERM received" in (proc.stderr.read() if proc.stderr else "")
+    assert "SIGTERM received" in err
 
 
 RESENT = textwrap.dedent("""
