@@ -384,7 +384,9 @@ class GraphParams(_Model):
                                                 "ALS priors' errors on the calibration drives of "
                                                 "benchmarks/bench_accuracy.py (docs/accuracy.md), the horizontal and height sigmas then "
                                                 "widened from that fit's 5.6 / 1 mm to 10 / 3 mm on the same drives' image "
-                                                "errors (the fit's left their positions at 94 %, urbannav 88 %, within 2 sigma)")
+                                                "errors (the fit's left their positions at 94 %, urbannav 88 %, within 2 sigma); "
+                                                "the horizontal one narrowed to 5 mm since the calibration drives' LiDAR "
+                                                "has the simulator's 1 deg azimuth step")
     aerial_rotation_information_scale: float = Field(0.22, gt=0, le=100, description="the ALS priors' rotation "
                                                      "block (with its cross terms, as S H S) is multiplied by this on "
                                                      "top of aerial_own_information_scale (correlated) or "
@@ -395,8 +397,12 @@ class GraphParams(_Model):
                                                      "tactical 3.6, MEMS 5.4), where their translation fits it; 1 on "
                                                      "a helmet (sensors.platform, agloc.sensors.profiles."
                                                      "PLATFORM_PROCESSING) unless set here (docs/accuracy.md)")
-    aerial_shared_sigma_horizontal_m: float = Field(0.010, gt=0, description="correlated: 1-sigma of the shared ALS "
-                                                    "registration error per horizontal axis, m (0.0015 on a helmet: "
+    aerial_shared_sigma_horizontal_m: float = Field(0.005, gt=0, description="correlated: 1-sigma of the shared ALS "
+                                                    "registration error per horizontal axis, m: 0.005 on a vehicle, "
+                                                    "chosen on the calibration vehicles' image positions (RMS error / "
+                                                    "sigma 0.92, 97.9 % within 2 sigma; 0.010 before their LiDAR had "
+                                                    "the simulator's 1 deg azimuth step: 0.67 and 100 % now; "
+                                                    "docs/accuracy.md); 0.0015 on a helmet: "
                                                     "sensors.platform, agloc.sensors.profiles.PLATFORM_PROCESSING, "
                                                     "unless set here)")
     aerial_shared_sigma_height_m: float = Field(0.003, gt=0, description="correlated: the same in height, m (0.001 "
@@ -412,15 +418,16 @@ class GraphParams(_Model):
                                               "multiplied by this: 1 on a vehicle, 64 on a helmet (sensors.platform, "
                                               "agloc.sensors.profiles.PLATFORM_PROCESSING: a walker's odometry errs 0.06-0.23 of "
                                               "the min_sigma model at every lag from 1 to 50 keyframes) unless set here")
-    odometry_rotation_information_scale: float = Field(2.7, gt=0, le=1e4, description="the odometry edges' "
+    odometry_rotation_information_scale: float = Field(6.5, gt=0, le=1e4, description="the odometry edges' "
                                                        "rotation block (with its cross terms, as S H S) is multiplied "
-                                                       "by this on top of odometry_information_scale, fitted by "
-                                                       "maximum likelihood to the calibration drives' keyframe edges "
-                                                       "against the truth (docs/accuracy.md): 2.7 with a tactical "
-                                                       "gyro's raw rates, also for a MEMS one's denoised rates "
-                                                       "(odometry.gyro_denoise; agloc.sensors.profiles."
-                                                       "IMU_GRADE_PROCESSING), the helmet's 2.5 (x 64) by its "
-                                                       "platform, unless set here")
+                                                       "by this on top of odometry_information_scale: 6.5 on a "
+                                                       "vehicle of either IMU grade, chosen on the calibration "
+                                                       "vehicles' image rotations (RMS error / sigma 1.09, 97.6 % "
+                                                       "within 2 sigma; 2.7, fitted by maximum likelihood to their "
+                                                       "keyframe edges when their LiDAR had a 2 deg azimuth step, "
+                                                       "0.80 and 99.7 % with the simulator's 1 deg; docs/accuracy.md), "
+                                                       "the helmet's 2.5 (x 64) by its platform (agloc.sensors."
+                                                       "profiles.PLATFORM_PROCESSING), unless set here")
     odometry_translation_information_scale: float = Field(2.4, gt=0, le=1e4, description="the same for the "
                                                           "translation block (vehicles: 0.22-0.43 of the model's "
                                                           "variance at one keyframe, with odometry_drift_translation "

@@ -199,9 +199,14 @@ def honest_coverage(city: Path, work: Path, seq_dir: Path, n_draws: int, observe
     return out
 
 
-SMALL = {"margin_m": 50.0, "als_spacing_m": 0.35, "camera_rate_hz": 2.0, "lidar_azimuth_step_deg": 2.0}
+SMALL = {"margin_m": 50.0, "als_spacing_m": 0.35, "camera_rate_hz": 2.0, "lidar_azimuth_step_deg": 1.0}
 """Scene and sensor sizes of the calibration and hold-out drives: short drives a loaded 2-core machine
-simulates and builds in a minute or two each (the rows above use the full sizes)."""
+simulates and builds in a minute or two each (the rows above use the full sizes). The LiDAR keeps the
+simulator's own azimuth step, 1 deg (an HDL-32E fires every 0.16 deg): at the 2 deg these sets had until
+2026-12-24 the odometry's roll and pitch were biased by the sparse sampling itself (two sweeps of a car
+standing in the town, each placed at its true pose, were "corrected" by 30-40 % of their true roll; the
+MEMS vehicles' image rotation 0.022-0.025 deg mean against 0.017 at 1 deg on the same drive;
+docs/accuracy.md), a bias a real sensor's sweeps do not have."""
 
 _SET_FIELDS = ("name", "profile", "grade", "seed", "length_m", "options")
 CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for r in [

@@ -128,7 +128,7 @@ was picked on the 600 m walk (0.2: 99.8 % of its image positions within 2 sigma,
 under-states at 50 keyframes.
 
 The correlated model's shared ALS error (``aerial_shared_sigma_*``) was 3 mm per horizontal axis and
-1 mm in height on a helmet (1.5 mm horizontal since, below), against a vehicle's 10 / 3 mm: since the registration refuses matches to
+1 mm in height on a helmet (1.5 mm horizontal since, below), against a vehicle's 10 / 3 mm (5 / 3 mm since 2026-12-24): since the registration refuses matches to
 surfaces facing away from the scanner (d31eb9c) the calibration walks' image positions erred 0.39 of
 their released sigmas (RMS; 100 % within 2 sigma), the hold-out walks' 0.51; chosen on the two
 calibration walks' image errors (``benchmarks/bench_accuracy.py --calibration --regraph``; 5 / 1.5 mm:
@@ -183,8 +183,9 @@ keeps its raw rates.
 calibration vehicles' keyframe edges against the truth with a tactical gyro's raw rates): with the denoised rates
 a MEMS drive's sweeps are deskewed about as well, and the grade's former 0.65 (fitted for the 0.3 s fit) left its
 image rotation sigmas 1.6 times too wide (the four vehicle MEMS calibration drives' RMS error / sigma 0.64 at
-0.65, 0.79 at 1.3, 1.00 at 2.6; 0.96 and 97.5 % within 2 sigma at 2.7), so MEMS takes the default. The helmet's
-(2.5, its platform's) wins on a helmet."""
+0.65, 0.79 at 1.3, 1.00 at 2.6; 0.96 and 97.5 % within 2 sigma at 2.7), so MEMS takes the default (6.5 since the
+calibration drives' LiDAR has the simulator's 1 deg azimuth step, for both grades). The helmet's (2.5, its
+platform's) wins on a helmet."""
 
 
 def imu_grade(gyro_noise_density: float) -> str:
