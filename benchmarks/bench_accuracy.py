@@ -258,20 +258,34 @@ drive has, body sway of 0.2-0.5 deg RMS at 0.1-1 Hz, vibration, camera clock off
 10-60 s (s after the drive's start, duration s)."""
 
 
+SIMULATED_WITH = "bench_simulated_with.json"
+"""The simulation settings of a calibration or hold-out city, written beside its ``city.yaml``."""
+
+
 def simulate_set_row(out: Path, row: dict[str, Any], keep: bool) -> Path:
-    """The city folder of one calibration or hold-out drive (simulated again unless ``keep`` and it exists)."""
+    """The city folder of one calibration or hold-out drive: simulated again unless ``keep`` and it exists with
+    the row's simulation settings (``SIMULATED_WITH`` beside ``city.yaml``, so a city kept from before a change
+    of the set, such as ``SMALL``'s azimuth step, is not scored as if it were the new one)."""
     from agloc.synthetic import simulate
 
     city = out / row["name"]
-    if keep and (city / "city.yaml").is_file():
-        return city
-    shutil.rmtree(city, ignore_errors=True)
     opts = {"als_offset_enu": ALS_OFFSET, "epoch_change": EPOCH_CHANGE, **SMALL, **row["options"]}
+    settings = json.dumps({"length_m": row["length_m"], "seed": row["seed"], "profile": row["profile"],
+                           "grade": row["grade"], **opts}, sort_keys=True, default=list)
+    if keep and (city / "city.yaml").is_file():
+        marker = city / SIMULATED_WITH
+        if marker.is_file() and marker.read_text() == settings:
+            return city
+        print(f"  {city.name}: kept city simulated with other settings ({marker.name} "
+              f"{'differs' if marker.is_file() else 'missing'}): simulating again", flush=True)
+    shutil.rmtree(city, ignore_errors=True)
     t0 = time.perf_counter()
     simulate(city, length_m=row["length_m"], seed=row["seed"], profile=row["profile"], imu_grade=row["grade"],
              **opts)
+    (city / SIMULATED_WITH).write_text(settings)
     print(f"  simulated {city.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return city
+
 
 
 def regraph_row(city: Path, out: Path, graph: dict[str, str] | None = None) -> tuple[float, Path]:
