@@ -422,7 +422,7 @@ class GraphParams(_Model):
                                                        "rotation block (with its cross terms, as S H S) is multiplied "
                                                        "by this on top of odometry_information_scale: 5.4 on a "
                                                        "vehicle of either IMU grade, chosen on the calibration "
-                                                       "vehicles' image rotations (RMS error / sigma 1.03, 98.5 % "
+                                                       "vehicles' image rotations (RMS error / sigma 1.02, 98.5 % "
                                                        "within 2 sigma; 2.7, fitted by maximum likelihood to their "
                                                        "keyframe edges when their LiDAR had a 2 deg azimuth step, "
                                                        "0.80 and 99.7 % with the simulator's 1 deg; docs/accuracy.md), "
