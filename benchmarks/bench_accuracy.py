@@ -208,6 +208,12 @@ standing in the town, each placed at its true pose, were "corrected" by 30-40 % 
 MEMS vehicles' image rotation 0.022-0.025 deg mean against 0.017 at 1 deg on the same drive;
 docs/accuracy.md), a bias a real sensor's sweeps do not have."""
 
+FULL: dict[str, Any] = {"margin_m": 120.0, "als_spacing_m": 0.25, "camera_rate_hz": 2.0}
+"""A calibration drive at the simulator's full scene and ALS sizes (the default city's, ``agloc synth``), only its
+camera at the sets' 2 Hz: weights chosen on the ``SMALL`` drives alone (0.35 m ALS spacing, 50 m margin) left a
+full-size city's image rotation sigmas narrow (the 600 m default city's RMS error / sigma 1.50 at the rotation scale
+those drives gave; docs/accuracy.md)."""
+
 _SET_FIELDS = ("name", "profile", "grade", "seed", "length_m", "options")
 CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for r in [
     ("cal-urbannav-tactical", "urbannav", "tactical", 1, 300.0, {}),
@@ -220,11 +226,14 @@ CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for 
     ("cal-urbannav-tactical-vib", "urbannav", "tactical", 5, 300.0,
      {"body_oscillation_deg": 0.25, "vibration_deg": 0.015}),
     ("cal-urbanloco-mems-vib", "urbanloco", "mems", 6, 300.0, {"body_oscillation_deg": 0.3, "vibration_deg": 0.015}),
+    ("cal-urbannav-tactical-full", "urbannav", "tactical", 7, 600.0, FULL),
+    ("cal-urbanloco-mems-full", "urbanloco", "mems", 8, 600.0, FULL),
 ]]
-"""The calibration set: the only drives a weight or noise model of the graph may be chosen on. Seeds 1-6, the
+"""The calibration set: the only drives a weight or noise model of the graph may be chosen on. Seeds 1-8, the
 bench's ALS offset and epoch change, no camera clock offset; seeds 1-3 the simulator's usual motion, seeds 4-6
 with body sway and 8-20 Hz vibration (added to choose the deskewing's gyro fit per IMU grade,
-``agloc.sensors.profiles.IMU_GRADE_PROCESSING``; the graph's noise model was fitted on seeds 1-3)."""
+``agloc.sensors.profiles.IMU_GRADE_PROCESSING``; the graph's noise model was fitted on seeds 1-3), seeds 7-8 600 m
+at the full sizes (``FULL``)."""
 
 HOLDOUT: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for r in [
     ("urbannav-tactical-101", "urbannav", "tactical", 101, 350.0,
@@ -269,7 +278,8 @@ def simulate_set_row(out: Path, row: dict[str, Any], keep: bool) -> Path:
     from agloc.synthetic import simulate
 
     city = out / row["name"]
-    opts = {"als_offset_enu": ALS_OFFSET, "epoch_change": EPOCH_CHANGE, **SMALL, **row["options"]}
+    sizes = {} if row["options"] is FULL else SMALL
+    opts = {"als_offset_enu": ALS_OFFSET, "epoch_change": EPOCH_CHANGE, **sizes, **row["options"]}
     settings = json.dumps({"length_m": row["length_m"], "seed": row["seed"], "profile": row["profile"],
                            "grade": row["grade"], **opts}, sort_keys=True, default=list)
     if keep and (city / "city.yaml").is_file():

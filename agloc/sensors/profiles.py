@@ -183,7 +183,7 @@ keeps its raw rates.
 calibration vehicles' keyframe edges against the truth with a tactical gyro's raw rates): with the denoised rates
 a MEMS drive's sweeps are deskewed about as well, and the grade's former 0.65 (fitted for the 0.3 s fit) left its
 image rotation sigmas 1.6 times too wide (the four vehicle MEMS calibration drives' RMS error / sigma 0.64 at
-0.65, 0.79 at 1.3, 1.00 at 2.6; 0.96 and 97.5 % within 2 sigma at 2.7), so MEMS takes the default (5.4 since the
+0.65, 0.79 at 1.3, 1.00 at 2.6; 0.96 and 97.5 % within 2 sigma at 2.7), so MEMS takes the default (4.0 since the
 calibration drives' LiDAR has the simulator's 1 deg azimuth step, for both grades). The helmet's (2.5, its
 platform's) wins on a helmet."""
 
