@@ -196,8 +196,9 @@ def launch_early_server() -> None:
 
 
 def _stop_unadopted() -> None:
-    """At exit: the early server's process if nothing adopted it (the build failed before it needed the
-    server). Where the kernel cannot kill it with this process (not Linux) it would outlive the build."""
+    """The early server's process if nothing adopted it: at exit (the build failed before it needed the
+    server; where the kernel cannot kill it with this process, not Linux, it would outlive the build), or
+    when a profile's URL means the build needs no temporary server."""
     proc = _EARLY.pop("process", None)
     _EARLY.clear()
     if proc is not None and proc.poll() is None:
@@ -241,11 +242,7 @@ def ensure_server() -> str:
 
     url = PREFECT_API_URL.value()
     if url:
-        proc = _EARLY.pop("process", None)  # the URL came from a profile: no temporary server after all
-        _EARLY.clear()
-        if proc is not None:
-            proc.kill()
-            proc.wait()
+        _stop_unadopted()  # the URL came from a profile: no temporary server after all
         check_remote_server(str(url))
         return str(url)
     from prefect.settings import PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS
