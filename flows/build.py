@@ -94,8 +94,11 @@ class PrefectRunner:
     the tasks its stage is declared to need, so the UI draws the real graph), ``submit`` and ``map``
     on the flow's task runner, mapped stages reporting progress as each item finishes."""
 
-    def __init__(self, ctx: SequenceContext) -> None:
+    def __init__(self, ctx: SequenceContext, spare_children: int = 0) -> None:
         self.ctx = ctx
+        self.spare_children = spare_children
+        """Child processes ``run_sequence_stages`` starts before the ingest (``agloc.build.child.prestart``):
+        on a thread task runner a chunk per thread and the ALS features; 0 where tasks run elsewhere."""
         self.done: dict[str, list[Any]] = {}
         self.reused: dict[str, bool | str] = {}
         """Per stage: its result came from the cache of an earlier run (Prefect state "Cached", outputs
@@ -215,7 +218,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     install_log_redaction()
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
-    runner = PrefectRunner(ctx)
+    runner = PrefectRunner(ctx, spare_children=_spare_children())
     try:
         b = run_sequence_stages(ctx, Path(release_dir), runner, truth_dir)
     except BaseException as exc:
@@ -236,6 +239,17 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
                           tiles=tile_inputs(city, b.tiles, b.tile_paths), graph=b.graph,
                           submaps=len(b.registrations), accepted_submaps=sum(r.accepted for r in b.registrations),
                           reused=runner.reused)
+
+
+def _spare_children() -> int:
+    """This flow run's task runner's threads plus one when it is a thread pool (the odometry chunks and the
+    ALS features then run in child processes of this process), else 0 (processes or Dask: elsewhere)."""
+    from prefect.context import FlowRunContext
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    fr = FlowRunContext.get()
+    tr = fr.task_runner if fr is not None else None
+    return int(getattr(tr, "_max_workers", 1) or 1) + 1 if isinstance(tr, ThreadPoolTaskRunner) else 0
 
 
 def task_runner(kind: str = "thread", *, workers: int | None = None, dask_address: str | None = None) -> Any:

@@ -95,3 +95,49 @@ def test_a_child_ended_by_a_group_stop_is_a_stop_once_this_process_stops_too(mon
     monkeypatch.setattr(child_mod, "_GROUP_STOP_GRACE_S", 0.3)
     with pytest.raises(AglocError, match=r"test work: its child process was ended by SIGTERM before finishing"):
         run_in_child(_sigterm_self, progress=lambda f, m: None, what="test work")
+
+
+def _imported(name: str, *, progress: ProgressFn) -> tuple[int, bool]:
+    import sys
+
+    return os.getpid(), name in sys.modules
+
+
+def test_a_spare_takes_the_call_with_its_imports_done() -> None:
+    """prestart's children import before they are needed (while the ingest keeps one core busy); the next
+    call runs in one of them, with its progress and result as a spawned child's, and each spare runs once."""
+    from agloc.build import child
+
+    try:
+        assert child.prestart(2, modules=("colorsys",)) == 2
+        assert child.prestart(2, modules=("json",)) == 0  # two wait already
+        spare_pids = {s.proc.pid for s in child._spares}
+        seen: list[str] = []
+        pid, had = run_in_child(_imported, "colorsys", progress=lambda f, m: seen.append(m), what="t")
+        assert pid in spare_pids and had  # a spare's, its imports done before the call came
+        pid2, _ = run_in_child(_work, 1, scale=1.0, progress=lambda f, m: seen.append(m), what="t")
+        assert pid2 in spare_pids and pid2 != pid and seen == ["step 0"]
+        pid3, had3 = run_in_child(_imported, "colorsys", progress=lambda f, m: None, what="t")
+        assert pid3 not in spare_pids and not had3  # none left: a fresh spawn (which imports only its call's)
+    finally:
+        child.release_spares()
+
+
+def test_unused_spares_end_and_a_dead_one_is_passed_over() -> None:
+    import psutil
+
+    from agloc.build import child
+
+    try:
+        child.prestart(2, modules=("json",))
+        first, second = list(child._spares)
+        first.proc.kill()
+        first.proc.join()
+        pid, value = run_in_child(_work, 1, scale=3.0, progress=lambda f, m: None, what="t")
+        assert pid == second.proc.pid and value == 3.0  # the dead one skipped
+        child.prestart(1, modules=("json",))
+        waiting = child._spares[0].proc
+    finally:
+        assert child.release_spares() == 1
+    assert not waiting.is_alive() and waiting.exitcode == 0  # ended by its closed pipe, not killed
+    assert not any(p.name() == "agloc-spare" for p in psutil.Process().children(recursive=True))

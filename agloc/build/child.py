@@ -6,16 +6,27 @@ never keeps more than about one core busy, whatever the chunks' threads. :func:`
 call in a process of its own, so chunks on several threads use several cores. The child ends with
 this process (``agloc.runtime.die_with_parent``) and is terminated by a stop like every child
 (:func:`agloc.build.stopping.request_stop`).
+
+A spawned child pays its imports (numpy, SciPy, Open3D, small_gicp, rosbags, agloc's stages: about 1.7 CPU s)
+before it computes anything, and the odometry chunks and the ALS features all start at once, when both
+cores are already busy. :func:`prestart` starts children that do those imports while this process waits
+on a one-core stage (the Prefect server's start-up, the ingest); :func:`run_in_child` hands its call to one
+of them when one is waiting, else spawns as before. Each spare runs one call and exits, as a spawned child
+does.
 """
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import logging
 import os
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from agloc.build.progress import ProgressFn
@@ -72,6 +83,113 @@ def _child_main(conn: Any, parent_pid: int, fn: Callable[..., Any], args: tuple[
     conn.send(("done", result))
 
 
+SPARE_MODULES = ("numpy", "scipy.spatial", "open3d", "small_gicp", "agloc.build.steps", "agloc.frontend.odometry",
+                 "agloc.frontend.ground", "agloc.io.rosbag", "agloc.als.corridor", "agloc.als.features")
+"""What a spare child imports before it is given its call: the odometry chunks' and the ALS features'."""
+
+
+@dataclass
+class _Spare:
+    proc: Any
+    jobs: Any
+    """This process's end of the pipe the call is sent on (closing it lets an unused spare exit)."""
+    reader: Any
+    """This process's end of the pipe the spare's progress, logs and result come back on."""
+
+
+_spares: list[_Spare] = []
+_spares_lock = threading.Lock()
+_exit_hook = False
+
+
+def _spare_main(jobs: Any, conn: Any, parent_pid: int, modules: tuple[str, ...]) -> None:
+    from agloc.runtime import die_with_parent
+
+    die_with_parent(parent_pid)
+    for name in modules:  # an optional library missing: the call imports what it needs, or fails itself
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
+    try:
+        fn, args, kwargs, with_progress = jobs.recv()
+    except (EOFError, OSError):  # not needed: released, or this process is ending
+        return
+    _child_main(conn, parent_pid, fn, args, kwargs, with_progress)
+
+
+def prestart(count: int, modules: tuple[str, ...] = SPARE_MODULES) -> int:
+    """Start spare children until ``count`` wait (each importing ``modules``); how many were started.
+
+    Call it from a thread that outlives the calls the spares will take (a spare ends with the thread
+    that started it, as every child of :func:`run_in_child` does: ``agloc.runtime.die_with_parent``).
+    Where no process can be started it starts none; :func:`run_in_child` then spawns or runs in place."""
+    import atexit
+    import multiprocessing as mp
+
+    global _exit_hook
+    if not _exit_hook:  # after multiprocessing's own exit hook, so it runs first: that one joins every child
+        atexit.register(release_spares)
+        _exit_hook = True
+    ctx = mp.get_context("spawn")
+    started = 0
+    with _spares_lock:
+        _spares[:] = [s for s in _spares if s.proc.is_alive()]
+        while len(_spares) < count:
+            job_reader, job_writer = ctx.Pipe(duplex=False)
+            reader, writer = ctx.Pipe(duplex=False)
+            try:
+                proc = ctx.Process(target=_spare_main, args=(job_reader, writer, os.getpid(), tuple(modules)),
+                                   daemon=False, name="agloc-spare")
+                proc.start()
+            except (AssertionError, OSError, RuntimeError) as exc:
+                log.debug("no spare child process: %s", exc)
+                for c in (job_reader, job_writer, reader, writer):
+                    c.close()
+                break
+            job_reader.close()
+            writer.close()
+            _spares.append(_Spare(proc, job_writer, reader))
+            started += 1
+    return started
+
+
+def release_spares() -> int:
+    """End the spares nobody took (their pipes closed: each exits at once); how many there were."""
+    with _spares_lock:
+        left = list(_spares)
+        _spares.clear()
+    for s in left:
+        for c in (s.jobs, s.reader):
+            c.close()
+    for s in left:
+        s.proc.join(timeout=5.0)
+        if s.proc.is_alive():
+            s.proc.kill()
+            s.proc.join()
+    return len(left)
+
+
+def _take_spare(job: tuple[Any, ...]) -> _Spare | None:
+    """A waiting spare given ``job`` (fn, args, kwargs, with_progress), or None when none is alive."""
+    while True:
+        with _spares_lock:
+            spare = _spares.pop(0) if _spares else None
+        if spare is None:
+            return None
+        try:
+            if not spare.proc.is_alive():
+                raise BrokenPipeError("spare exited")
+            spare.jobs.send(job)
+        except BaseException as exc:
+            for c in (spare.jobs, spare.reader):
+                c.close()
+            spare.proc.join(timeout=1.0)
+            if isinstance(exc, OSError | EOFError):  # it died meanwhile: the next one, or a spawn
+                continue
+            raise  # the call does not pickle: as a spawn's start would
+        spare.jobs.close()
+        return spare
+
+
 def run_in_child(fn: Callable[..., R], *args: Any, progress: ProgressFn | None, what: str, **kwargs: Any) -> R:
     """``fn(*args, **kwargs, progress=...)`` in a spawned process; its result, or its exception raised
     here. ``fn`` must be importable by name (a module-level function) and its arguments and result
@@ -83,18 +201,22 @@ def run_in_child(fn: Callable[..., R], *args: Any, progress: ProgressFn | None, 
 
     from agloc.build.stopping import StopRequestedError, stop_requested
 
-    ctx = mp.get_context("spawn")
-    reader, writer = ctx.Pipe(duplex=False)
-    try:
-        proc = ctx.Process(target=_child_main, args=(writer, os.getpid(), fn, args, kwargs, progress is not None),
-                           daemon=False, name=f"agloc-{what}")
-        proc.start()
-    except (AssertionError, OSError, RuntimeError) as exc:
-        log.warning("%s in this process (no child process: %s)", what, exc)
-        reader.close()
-        writer.close()
-        return fn(*args, **kwargs, progress=progress) if progress is not None else fn(*args, **kwargs)
-    writer.close()  # the child holds its end: EOF here once it exits
+    spare = _take_spare((fn, args, kwargs, progress is not None))
+    if spare is not None:
+        proc, reader = spare.proc, spare.reader
+    else:
+        ctx = mp.get_context("spawn")
+        reader, writer = ctx.Pipe(duplex=False)
+        try:
+            proc = ctx.Process(target=_child_main, args=(writer, os.getpid(), fn, args, kwargs, progress is not None),
+                               daemon=False, name=f"agloc-{what}")
+            proc.start()
+        except (AssertionError, OSError, RuntimeError) as exc:
+            log.warning("%s in this process (no child process: %s)", what, exc)
+            reader.close()
+            writer.close()
+            return fn(*args, **kwargs, progress=progress) if progress is not None else fn(*args, **kwargs)
+        writer.close()  # the child holds its end: EOF here once it exits
     try:
         while True:
             if stop_requested():

@@ -132,6 +132,11 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     timings: dict[str, float] = {}
     plain = _PlainStages(ctx, runner, timings)
 
+    spares = _spare_children(ctx, runner)
+    if spares:  # their imports overlap the ingest, which keeps one core busy (agloc.build.child)
+        from agloc.build import child
+
+        child.prestart(spares)
     with _timed(timings, scope, "ingest"):
         ing = runner.call("ingest", ctx)
     plain.ran("ingest")
@@ -152,6 +157,10 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         chunks = runner.map("odometry_chunk", {"chunk": plan}, {"ctx": ctx}, "odometry chunks")
         odo = runner.call("odometry", ctx, chunks)
     als = als_handle.result()
+    if spares:
+        from agloc.build import child
+
+        child.release_spares()  # those no chunk took (a shorter plan, cached chunks)
     elapsed = time.perf_counter() - t_als
     events.emit(scope, "als-features", 1.0, "done")
     # the stage's own duration (concurrent with the odometry); a cached result reports its first run's
@@ -205,6 +214,22 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
                          plain.results)
 
 
+def _spare_children(ctx: SequenceContext, runner: Runner) -> int:
+    """Spare child processes worth starting before the ingest (:func:`agloc.build.child.prestart`): the
+    runner's ``spare_children`` (those whose threads run the odometry chunks and the ALS features in child
+    processes of this one; 0 elsewhere), none on one core, and none where the odometry and the features
+    were made by an earlier run (a rebuild whose stages are cached would start them for nothing)."""
+    import os
+
+    n = int(getattr(runner, "spare_children", 0))
+    if n <= 0 or (os.cpu_count() or 1) < 2:
+        return 0
+    w = ctx.layout
+    if w.keyframes.is_file() and w.als_features.is_file():
+        return 0
+    return min(n, 2) if ctx.city.processing.odometry.chunk_length_m <= 0 else n  # one chain: it and the features
+
+
 def _reporter(scope: str, stage: str) -> ProgressFn:
     def report(fraction: float, message: str) -> None:
         events.emit(scope, stage, fraction, message)
@@ -239,6 +264,8 @@ class LocalRunner:
     def __init__(self, workers: int = 2) -> None:
         self.workers = max(1, workers)
         self.pool = ThreadPoolExecutor(max_workers=max(2, workers), thread_name_prefix="agloc-stage")
+        self.spare_children = self.workers + 1
+        """Child processes started before the ingest: a chunk per worker thread and the ALS features."""
 
     def __enter__(self) -> LocalRunner:
         return self
