@@ -11,6 +11,7 @@ no command (no stubs).
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -213,6 +214,7 @@ def build(
     _print_build_result(result)
     if log_file:
         typer.echo(f"log: {log_file}")
+    _DONE.append(0)
 
 
 def _print_build_result(result: ReleaseResult) -> None:
@@ -931,10 +933,33 @@ def tiles_fetch(
                f"({sum(s.bytes_downloaded for s in fresh) / 1e6:.1f} MB), {len(stats) - len(fresh)} already cached")
 
 
+_DONE: list[int] = []
+"""The exit code of a command that finished its work (``agloc build``): :func:`_exit_without_teardown`
+ends the process with it once every exit hook has run."""
+
+
+def _exit_without_teardown() -> None:
+    """The last exit hook of the command line (registered by :func:`main` before any command's): after a
+    finished build, leave without the interpreter's teardown. Every other exit hook has run by then (the
+    Prefect server stopped, spare children ended, log handlers flushed again below); what is left is
+    freeing a heap of Open3D, GTSAM and Prefect modules one object at a time, 1.0-1.4 s measured at the
+    end of a 1 km build (#30). Files are written atomically and closed long before, so nothing is lost."""
+    if _DONE:
+        import logging
+
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_DONE[0])
+
+
 def main() -> None:
     """Entry point: known errors become one line and exit code 1."""
+    import atexit
+
     from agloc.runtime import configure_process
 
+    atexit.register(_exit_without_teardown)  # first registered: runs after every hook a command adds
     configure_process()  # before any command imports numpy
     try:
         app()

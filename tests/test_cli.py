@@ -96,3 +96,23 @@ def test_config_show_masks_a_presigned_index_url(tmp_path):
     assert res.exit_code == 0, res.output
     assert "data.example.org/index.geojson" in res.output
     assert "5ec7e75ec7e7" not in res.output and "AKIAEXAMPLE" not in res.output
+
+
+def test_a_finished_build_leaves_after_every_exit_hook_without_the_teardown(tmp_path: Path) -> None:
+    """``_exit_without_teardown`` (main's first exit hook, so the last to run): hooks registered later still
+    run (Prefect's server stop, spare children), logs are flushed, and the exit code is the command's."""
+    script = (
+        "import atexit, logging, sys\n"
+        "import agloc.cli as c\n"
+        "atexit.register(c._exit_without_teardown)\n"
+        f"h = logging.FileHandler({str(tmp_path / 'log.txt')!r}); logging.getLogger().addHandler(h)\n"
+        f"atexit.register(lambda: open({str(tmp_path / 'hook.txt')!r}, 'w').write('ran'))\n"
+        "logging.getLogger().warning('kept')\n"
+        "if sys.argv[1] == 'done': c._DONE.append(0)\n"
+        "sys.exit(int(sys.argv[2]))\n")
+    done = subprocess.run([sys.executable, "-c", script, "done", "0"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "hook.txt").read_text() == "ran" and "kept" in (tmp_path / "log.txt").read_text()
+    (tmp_path / "hook.txt").unlink()
+    failed = subprocess.run([sys.executable, "-c", script, "failed", "3"], capture_output=True, text=True, timeout=60)
+    assert failed.returncode == 3 and (tmp_path / "hook.txt").read_text() == "ran"  # a failure exits as before
