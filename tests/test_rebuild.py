@@ -20,17 +20,26 @@ CACHED = ("ingest ", "select tiles ", "ALS features ", "odometry ", "submaps ", 
 evaluate run every time: agloc.build.stages.TIMED_STAGES)."""
 
 
-def _stage_states() -> dict[str, str]:
-    """Task run name -> state name of the newest build-sequence run."""
+def _stage_states(timeout_s: float = 30.0) -> dict[str, str]:
+    """Task run name -> state name of the newest build-sequence run, read back until every run is in a final
+    state: the server records states from events in batches, so under load a run that finished (as Cached)
+    can still read back as Running for a moment (a fresh clone's full suite did)."""
+    import time
+
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import FlowFilter, FlowFilterName, FlowRunFilter, FlowRunFilterId
     from prefect.client.schemas.sorting import FlowRunSort
 
-    with get_client(sync_client=True) as c:
-        run = c.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=["build-sequence"])),
-                               sort=FlowRunSort.EXPECTED_START_TIME_DESC, limit=1)[0]
-        tasks = c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[run.id])))
-    return {t.name: str(t.state.name) for t in tasks if t.state is not None}
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with get_client(sync_client=True) as c:
+            run = c.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=["build-sequence"])),
+                                   sort=FlowRunSort.EXPECTED_START_TIME_DESC, limit=1)[0]
+            tasks = c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[run.id])))
+        states = {t.name: str(t.state.name) for t in tasks if t.state is not None}
+        if all(t.state is not None and t.state.is_final() for t in tasks) or time.monotonic() > deadline:
+            return states
+        time.sleep(0.5)
 
 
 def _patch_intensities(release: Path) -> np.ndarray:
