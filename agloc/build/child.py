@@ -9,8 +9,8 @@ this process (``agloc.runtime.die_with_parent``) and is terminated by a stop lik
 
 A spawned child pays its imports (numpy, SciPy, Open3D, small_gicp, rosbags, agloc's stages: about 1.7 CPU s)
 before it computes anything, and the odometry chunks and the ALS features all start at once, when both
-cores are already busy. :func:`prestart` starts children that do those imports while this process waits
-on a one-core stage (the Prefect server's start-up, the ingest); :func:`run_in_child` hands its call to one
+cores are already busy. :func:`prestart` starts children that do those imports while this process runs a
+one-core stage (``run_sequence_stages`` calls it before the ingest); :func:`run_in_child` hands its call to one
 of them when one is waiting, else spawns as before. Each spare runs one call and exits, as a spawned child
 does.
 """
