@@ -218,7 +218,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
     install_log_redaction()
     log = get_run_logger()
     ctx = SequenceContext(Path(city_file).resolve(), sequence, Path(work_root).resolve())
-    runner = PrefectRunner(ctx, spare_children=_spare_children())
+    runner = PrefectRunner(ctx, spare_children=_task_runner_spares())
     try:
         b = run_sequence_stages(ctx, Path(release_dir), runner, truth_dir)
     except BaseException as exc:
@@ -241,7 +241,7 @@ def build_sequence(city_file: str, sequence: str, work_root: str, release_dir: s
                           reused=runner.reused)
 
 
-def _spare_children() -> int:
+def _task_runner_spares() -> int:
     """This flow run's task runner's threads plus one when it is a thread pool (the odometry chunks and the
     ALS features then run in child processes of this process), else 0 (processes or Dask: elsewhere)."""
     from prefect.context import FlowRunContext

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
+from agloc.build import child, stages
 from agloc.build import progress as events
-from agloc.build import stages
 from agloc.build.context import SequenceContext
 from agloc.build.progress import ProgressFn
 from agloc.build.records import LoopRecord, RegistrationRecord, SubmapRecord
@@ -134,8 +134,6 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
 
     spares = _spare_children(ctx, runner)
     if spares:  # their imports overlap the ingest, which keeps one core busy (agloc.build.child)
-        from agloc.build import child
-
         child.prestart(spares)
     with _timed(timings, scope, "ingest"):
         ing = runner.call("ingest", ctx)
@@ -158,8 +156,6 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         odo = runner.call("odometry", ctx, chunks)
     als = als_handle.result()
     if spares:
-        from agloc.build import child
-
         child.release_spares()  # those no chunk took (a shorter plan, cached chunks)
     elapsed = time.perf_counter() - t_als
     events.emit(scope, "als-features", 1.0, "done")
