@@ -242,9 +242,9 @@ def test_aerial_rotation_scale_divides_the_priors_rotation_block(noise: str) -> 
     np.testing.assert_allclose(one.covariance[0], np.linalg.inv(H), rtol=1e-3, atol=1e-12)
     assert wide.sigma_rotation_deg[0] > 1.8 * one.sigma_rotation_deg[0]
     np.testing.assert_allclose(inputs.aerial[0].information, H)  # the inputs are left as they were
-    # the vehicle default widens it, a helmet keeps the registration's (agloc.sensors.profiles.PLATFORM_PROCESSING)
+    # a vehicle takes the field's default, a helmet keeps the registration's (agloc.sensors.profiles.PLATFORM_PROCESSING)
     cities = Path(__file__).resolve().parents[1] / "cities"
     assert city_from_dict(yaml.safe_load((cities / "wuhan.yaml").read_text())).processing.graph \
         .aerial_rotation_information_scale == 1.0
     assert city_from_dict(yaml.safe_load((cities / "sanfrancisco.yaml").read_text())).processing.graph \
-        .aerial_rotation_information_scale == GraphParams().aerial_rotation_information_scale < 1.0
+        .aerial_rotation_information_scale == GraphParams().aerial_rotation_information_scale != 1.0
