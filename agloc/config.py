@@ -445,6 +445,16 @@ class GraphParams(_Model):
                                            "edge's rotation covariance that accumulates from edge to edge (the "
                                            "rest is the keyframes' own registration error; measured on the 600 m "
                                            "synthetic cities: the rotation error of 50 chained edges is that of one)")
+    odometry_scan_correlation: float = Field(0.8, ge=0, lt=1, description="the correlation of a scan's own "
+                                             "rotation registration error with those of the scans and keyframes "
+                                             "around it (they register against the same local map): the image "
+                                             "rotation covariance's scan part (agloc.graph.factor_graph."
+                                             "image_rotation_covariance, part 2) is (1 - this) of the white model's. "
+                                             "0.8: the value at which the calibration drives of benchmarks/"
+                                             "bench_accuracy.py (short and full-size apart) and the default and 1 km "
+                                             "cities all hold 90-98 % of their image rotation errors within 2 sigma "
+                                             "(the likelihood of the calibration drives' errors peaks at 0.95, which "
+                                             "leaves both full-size cities at 87 %; docs/accuracy.md)")
     odometry_drift_translation: float = Field(0.27, gt=0, lt=1, description="the same for translation (calibration "
                                               "drives: 30 chained edges err 1.1-1.8 times the model with 0.05; "
                                               "before: "

@@ -55,14 +55,19 @@ def _result(kf_t: np.ndarray, poses: np.ndarray, *, velocities: np.ndarray | Non
 
 
 PARAMS = GraphParams(odometry_rotation_information_scale=1.0, odometry_translation_information_scale=1.0,
-                     odometry_information_scale=1.0, odometry_drift_rotation=0.2, image_poses="scans_linear")
+                     odometry_information_scale=1.0, odometry_drift_rotation=0.2, image_poses="scans_linear",
+                     odometry_scan_correlation=0.0)
 
 
-def test_the_scans_own_odometry_error_is_carried_to_the_images() -> None:
-    """Scans every 0.1 s, a keyframe every third; each scan's odometry pose errs by its own white registration error
-    (the covariance the scan-to-map model gives a keyframe's own error, (1 - f) / 2 of its edge's). With exact
-    keyframe poses from the graph, the images' rotation errors through scan_poses and image_poses_at have exactly
-    the covariance the function gives; on a keyframe scan it is zero."""
+@pytest.mark.parametrize("rho", [0.0, 0.6])
+def test_the_scans_own_odometry_error_is_carried_to_the_images(rho: float) -> None:
+    """Scans every 0.1 s, a keyframe every third; each scan's odometry pose errs by its registration error (the
+    covariance the scan-to-map model gives a keyframe's own error, (1 - f) / 2 of its edge's), of which the share
+    ``rho`` is common to all the scans (the local map's, which they all register against) and the rest each
+    scan's own. With exact keyframe poses from the graph, the images' rotation errors through scan_poses and
+    image_poses_at have exactly the covariance the function gives with ``odometry_scan_correlation = rho``
+    (the common part cancels); on a keyframe scan it is zero."""
+    params = PARAMS.model_copy(update={"odometry_scan_correlation": rho})
     scan_t = np.arange(0.0, 3.05, 0.1)
     kf_idx = np.arange(0, len(scan_t), 3)
     kf_t = scan_t[kf_idx]
@@ -79,7 +84,7 @@ def test_the_scans_own_odometry_error_is_carried_to_the_images() -> None:
     rng = np.random.default_rng(11)
     errs = []
     for _ in range(400):
-        w = rng.normal(size=(len(scan_t), 3)) * np.sqrt(W)
+        w = rng.normal(size=(len(scan_t), 3)) * np.sqrt((1.0 - rho) * W) + rng.normal(size=3) * np.sqrt(rho * W)
         odo = truth_s.copy()
         for n in range(len(scan_t)):
             odo[n, :3, :3] = truth_s[n, :3, :3] @ _so3(w[n])
@@ -88,16 +93,22 @@ def test_the_scans_own_odometry_error_is_carried_to_the_images() -> None:
         errs.append(_rotation_logs(np.einsum("nji,njk->nik", _truth(capture)[:, :3, :3], img.poses[:, :3, :3])))
     e = np.stack(errs)  # (draws, images, 3)
     scans0 = scan_poses(res.trajectory, Trajectory(kf_t, truth_s[kf_idx], "lidar"), Trajectory(scan_t, truth_s, "lidar"))
-    cov = image_rotation_covariance(res, inputs, PARAMS, Trajectory(kf_t, truth_s[kf_idx], "lidar"), scans0, capture)
+    cov = image_rotation_covariance(res, inputs, params, Trajectory(kf_t, truth_s[kf_idx], "lidar"), scans0, capture)
     assert cov.shape == (len(capture), 3, 3)
     emp = np.einsum("dni,dnj->nij", e, e) / len(e)
     np.testing.assert_allclose(np.einsum("nii->ni", emp), np.einsum("nii->ni", cov), rtol=0.25, atol=1e-12)
     assert np.einsum("nii->n", cov)[on_kf] == pytest.approx(0.0, abs=1e-18)  # on a keyframe: its marginal only
-    assert np.einsum("nii->n", cov).mean() > 0.5 * W.sum()  # between keyframes: about one scan's own error
+    # between keyframes: about one scan's own error
+    assert np.einsum("nii->n", cov).mean() > 0.5 * (1.0 - rho) * W.sum()
+    if rho > 0:  # the white model would overstate it by 1 / (1 - rho)
+        white = image_rotation_covariance(res, inputs, PARAMS, Trajectory(kf_t, truth_s[kf_idx], "lidar"), scans0,
+                                          capture)
+        np.testing.assert_allclose(cov, (1.0 - rho) * white, rtol=1e-12, atol=1e-20)
+        assert np.einsum("nii->n", white).mean() > 2.0 * np.einsum("nii->n", emp).mean()
     # the keyframes' own marginal is carried as before
     assert res.covariance is not None
     res.covariance[:, :3, :3] = np.diag(np.radians([0.01, 0.01, 0.01]) ** 2)
-    more = image_rotation_covariance(res, inputs, PARAMS, Trajectory(kf_t, truth_s[kf_idx], "lidar"), scans0, capture)
+    more = image_rotation_covariance(res, inputs, params, Trajectory(kf_t, truth_s[kf_idx], "lidar"), scans0, capture)
     np.testing.assert_allclose(more - cov, np.broadcast_to(res.covariance[0, :3, :3], cov.shape), atol=1e-15)
 
 

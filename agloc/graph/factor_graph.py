@@ -549,7 +549,10 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
        own (``x_s = w_s - (1 - f) w_k - f w_k+1`` at time fraction f, 0 on a keyframe), which no factor of the
        graph sees. ``w`` is white with the covariance the scan-to-map model gives a keyframe's own error,
        ``(1 - odometry_drift_rotation) / 2`` of its edge's rotation covariance (with the odometry's scales and
-       variance factor); an image between scans a and b (fraction g) carries ``(1 - g) x_a + g x_b``.
+       variance factor); an image between scans a and b (fraction g) carries ``(1 - g) x_a + g x_b``. Neighbouring
+       scans register against the same local map, so their errors share most of it: with correlation
+       ``odometry_scan_correlation`` between them, the shared part cancels in those combinations (their
+       coefficients sum to zero) and the part is ``1 - odometry_scan_correlation`` of the white model's.
     3. The interpolation between the two scans. Through the IMU (``scans_imu``, ``keyframes_imu``) it is the
        gyro's noise over the bridge (:func:`_bridge_variance`). Through the scans alone (``scans``,
        ``scans_linear``) it is the motion between scans that the interpolation cannot follow (vibration): the
@@ -560,7 +563,9 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
     error beyond the interpolated keyframe error is 4-13 mdeg per axis on the steady and tactical drives
     (parts 2 and 3) and 22-33 mdeg on the vibrating MEMS ones (part 3: the cubic through 10 Hz scans), against
     keyframe sigmas of 12-48 mdeg; a sigma of the keyframes alone put the tactical rows' rotations at RMS
-    error / sigma 1.3-1.6.
+    error / sigma 1.3-1.6. Part 2 as white scan errors put the calibration drives' image rotation sigmas wide
+    (at the LiDAR's 1 deg azimuth step: 99 % within 2 sigma, the factor that would hold 95.45 % 0.77);
+    ``odometry_scan_correlation`` 0.8 puts it at a fifth.
     """
     q = np.asarray(capture, dtype=np.float64)
     kf = np.asarray(result.trajectory.stamps, dtype=np.float64)
@@ -590,7 +595,8 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
         i = int(e.i)
         if 0 <= i < K and np.isnan(W[i, 0, 0]):
             H = S @ np.asarray(e.information, dtype=np.float64) @ S * params.odometry_information_scale
-            W[i] = np.linalg.inv(0.5 * (H + H.T))[:3, :3] * (1.0 - params.odometry_drift_rotation) / 2.0 * vc
+            W[i] = (np.linalg.inv(0.5 * (H + H.T))[:3, :3] * (1.0 - params.odometry_drift_rotation) / 2.0 * vc
+                    * (1.0 - params.odometry_scan_correlation))
     have = np.flatnonzero(np.isfinite(W[:, 0, 0]))
     if len(have) == 0 or not params.use_odometry:
         W[:] = 0.0
