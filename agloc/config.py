@@ -451,10 +451,11 @@ class GraphParams(_Model):
                                              "rotation covariance's scan part (agloc.graph.factor_graph."
                                              "image_rotation_covariance, part 2) is (1 - this) of the white model's. "
                                              "0.8: the value at which the calibration drives of benchmarks/"
-                                             "bench_accuracy.py (short and full-size apart) and the default and 1 km "
-                                             "cities all hold 90-98 % of their image rotation errors within 2 sigma "
-                                             "(the likelihood of the calibration drives' errors peaks at 0.95, which "
-                                             "leaves both full-size cities at 87 %; docs/accuracy.md)")
+                                             "bench_accuracy.py (pooled, and their short and full-size vehicle drives "
+                                             "apart) and the default and 1 km cities all hold 90-98 % of their image "
+                                             "rotation errors within 2 sigma (the helmets' 98.8 % does not move with "
+                                             "it; the likelihood of the calibration drives' errors peaks at 0.95, "
+                                             "which leaves both full-size cities at 87 %; docs/accuracy.md)")
     odometry_drift_translation: float = Field(0.27, gt=0, lt=1, description="the same for translation (calibration "
                                               "drives: 30 chained edges err 1.1-1.8 times the model with 0.05; "
                                               "before: "

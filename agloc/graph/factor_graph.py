@@ -564,8 +564,8 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
     (parts 2 and 3) and 22-33 mdeg on the vibrating MEMS ones (part 3: the cubic through 10 Hz scans), against
     keyframe sigmas of 12-48 mdeg; a sigma of the keyframes alone put the tactical rows' rotations at RMS
     error / sigma 1.3-1.6. Part 2 as white scan errors put the calibration drives' image rotation sigmas wide
-    (at the LiDAR's 1 deg azimuth step: 99 % within 2 sigma, the factor that would hold 95.45 % 0.77);
-    ``odometry_scan_correlation`` 0.8 puts it at a fifth.
+    (at the LiDAR's 1 deg azimuth step 99 % within 2 sigma; 0.77 of their width would have held 95.45 %);
+    ``odometry_scan_correlation`` 0.8 puts that part at a fifth.
     """
     q = np.asarray(capture, dtype=np.float64)
     kf = np.asarray(result.trajectory.stamps, dtype=np.float64)
