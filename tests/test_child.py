@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -141,3 +142,35 @@ def test_unused_spares_end_and_a_dead_one_is_passed_over() -> None:
         assert child.release_spares() == 1
     assert not waiting.is_alive() and waiting.exitcode == 0  # ended by its closed pipe, not killed
     assert not any(p.name() == "agloc-spare" for p in psutil.Process().children(recursive=True))
+
+
+def test_spares_are_asked_for_by_the_runner_and_bounded_by_the_cores(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pipeline's gate (``agloc.build.pipeline._spare_children``): the runner's count, at most a core each
+    and one more (a Prefect thread pool of default size reports sys.maxsize threads), none on one core, two for
+    one odometry chain, none once the odometry and the ALS features exist."""
+    import sys
+    from types import SimpleNamespace
+    from typing import Any
+
+    from agloc.build.pipeline import _spare_children
+
+    layout = SimpleNamespace(keyframes=tmp_path / "keyframes.tum", als_features=tmp_path / "als_features.npz")
+
+    def ctx(chunk_m: float) -> Any:
+        odo = SimpleNamespace(chunk_length_m=chunk_m)
+        return SimpleNamespace(layout=layout, city=SimpleNamespace(processing=SimpleNamespace(odometry=odo)))
+
+    def runner(**attrs: int) -> Any:
+        return SimpleNamespace(**attrs)
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    assert _spare_children(ctx(250.0), runner(spare_children=3)) == 3
+    assert _spare_children(ctx(250.0), runner(spare_children=sys.maxsize + 1)) == 5
+    assert _spare_children(ctx(250.0), runner()) == 0
+    assert _spare_children(ctx(0.0), runner(spare_children=5)) == 2
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert _spare_children(ctx(250.0), runner(spare_children=3)) == 0
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    layout.keyframes.write_text("")
+    layout.als_features.write_bytes(b"")
+    assert _spare_children(ctx(250.0), runner(spare_children=3)) == 0

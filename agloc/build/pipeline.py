@@ -213,12 +213,15 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
 def _spare_children(ctx: SequenceContext, runner: Runner) -> int:
     """Spare child processes worth starting before the ingest (:func:`agloc.build.child.prestart`): the
     runner's ``spare_children`` (those whose threads run the odometry chunks and the ALS features in child
-    processes of this one; 0 elsewhere), none on one core, and none where the odometry and the features
-    were made by an earlier run (a rebuild whose stages are cached would start them for nothing)."""
+    processes of this one; 0 elsewhere), at most one a core and one more (a thread pool sized by Prefect's
+    default has sys.maxsize threads; a spare beyond the cores has no idle core to import on), none on one
+    core, and none where the odometry and the features were made by an earlier run (a rebuild whose stages
+    are cached would start them for nothing)."""
     import os
 
-    n = int(getattr(runner, "spare_children", 0))
-    if n <= 0 or (os.cpu_count() or 1) < 2:
+    cores = os.cpu_count() or 1
+    n = min(int(getattr(runner, "spare_children", 0)), cores + 1)
+    if n <= 0 or cores < 2:
         return 0
     w = ctx.layout
     if w.keyframes.is_file() and w.als_features.is_file():
