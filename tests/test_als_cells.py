@@ -9,7 +9,15 @@ import pytest
 from als_scene import make_city, perturb, pose, sample_als, sample_mls
 
 from agloc.als.cells import CellStore, CellStoreWriter, dilate, key_ij, plan_windows, points_cells
-from agloc.als.features import extract_als_features, feature_store_writer, features_of_cells
+from agloc.als.features import (
+    KIND_FACADE,
+    KIND_GROUND,
+    KIND_ROOF,
+    AlsFeatures,
+    extract_als_features,
+    feature_store_writer,
+    features_of_cells,
+)
 from agloc.config import RegistrationParams
 from agloc.errors import AglocError
 from agloc.frontend.registration import pose_error, prepare_target, register_submap
@@ -171,3 +179,73 @@ def test_read_box_returns_the_columns_asked_for(tmp_path: Path) -> None:
     both = store.read_box(box)
     only = store.read_box(box, names=("cls",))
     assert set(only) == {"cls"} and np.array_equal(only["cls"], both["cls"]) and len(both["cls"]) > 0
+
+
+def _features_box(rng: np.random.Generator, n: int, lo: float, hi: float) -> AlsFeatures:
+    pts = np.column_stack([rng.uniform(lo, hi, (n, 2)), rng.normal(0.0, 3.0, n)])
+    normals = np.tile([0.0, 0.0, 1.0], (n, 1)).astype(np.float32)
+    kind = rng.choice([KIND_GROUND, KIND_ROOF, KIND_FACADE], n).astype(np.uint8)
+    return AlsFeatures(pts, normals, kind, rng.uniform(0.5, 1.0, n).astype(np.float32), 0.3)
+
+
+def _level_sets(target: object) -> list[np.ndarray]:
+    return [np.unique(np.asarray(pc.points())[:, :3], axis=0) for pc, _ in target.levels]  # type: ignore[attr-defined]
+
+
+def test_a_target_is_its_cells_pieces_made_once_per_cell(tmp_path: Path) -> None:
+    """Two overlapping windows read from a store: the shared cells are prepared once (the second window
+    makes only its own cells), each target equals the one made without the kept pieces, every level is
+    the exact voxel means of the window (a cell cuts no voxel), and preparing twice gives the same arrays
+    in the same order (small_gicp's parallel downsampling split voxels at its blocks and ordered its output
+    by thread timing)."""
+    import small_gicp
+
+    from agloc.frontend.registration import CellPrep
+
+    rng = np.random.default_rng(4)
+    params = RegistrationParams()
+    feats = _features_box(rng, 40_000, -25.0, 35.0)
+    with feature_store_writer(tmp_path / "f", params.store_cell_m, 0.3) as w:
+        w.add(feats.columns())
+    store = CellStore(tmp_path / "f")
+    keys = store.keys()
+    ij = key_ij(keys)
+    win_a, win_b = keys[ij[:, 0] <= 1], keys[ij[:, 0] >= 0]  # share the cells of column 0 and 1
+    shared = np.intersect1d(win_a, win_b)
+    assert 0 < len(shared) < min(len(win_a), len(win_b))
+    kept: dict[int, CellPrep] = {}
+    made: list[int] = []
+
+    def memo(key: int, make: object) -> CellPrep:
+        if key not in kept:
+            made.append(key)
+            kept[key] = make()  # type: ignore[operator]
+        return kept[key]
+
+    a = prepare_target(features_of_cells(store, win_a), params, memo=memo)
+    assert sorted(made) == sorted(win_a.tolist())
+    made.clear()
+    b = prepare_target(features_of_cells(store, win_b), params, memo=memo)
+    assert sorted(made) == sorted(np.setdiff1d(win_b, win_a).tolist())  # the shared cells came from a
+    plain = prepare_target(features_of_cells(store, win_b), params)
+    for x, y in zip(b.levels, plain.levels, strict=True):
+        assert np.array_equal(np.asarray(x[0].points()), np.asarray(y[0].points()))
+    assert np.array_equal(b.fine_points, plain.fine_points) and np.array_equal(b.ground_z, plain.ground_z)
+    again = prepare_target(features_of_cells(store, win_a), params)
+    for x, y in zip(a.levels, again.levels, strict=True):
+        assert np.array_equal(np.asarray(x[0].points()), np.asarray(y[0].points()))
+    # exact voxel means of the whole window, no voxel split or repeated
+    fa = features_of_cells(store, win_a)
+    for got, v in zip(_level_sets(a), params.voxel_schedule_m, strict=True):
+        want = np.asarray(small_gicp.voxelgrid_sampling(fa.points, v, num_threads=1).points())[:, :3]
+        assert len(got) == len(want) and np.allclose(got, np.unique(want, axis=0), atol=1e-9)
+    # features made in memory (rows in no cell order) give the same target, their rows grouped by cell
+    shuffled = fa.select(rng.permutation(len(fa)))
+    c = prepare_target(shuffled, params)
+    for got, want in zip(_level_sets(c), _level_sets(a), strict=True):
+        assert len(got) == len(want) and np.allclose(got, want, atol=1e-9)
+    # the fine level keeps one real point a voxel (the first in row order): another point, the same voxels
+    fine_v = min(params.voxel_schedule_m) / 2
+    assert np.array_equal(np.unique(np.floor(c.fine_points / fine_v), axis=0),
+                          np.unique(np.floor(a.fine_points / fine_v), axis=0))
+    assert len(c.fine_points) == len(a.fine_points)

@@ -5,12 +5,16 @@ them; consecutive submaps share a window while the union holds at most ``target_
 features (``agloc.als.cells.plan_windows``). The windows are deterministic, so every worker of a
 build computes the same ones and reuses a target it prepared for the neighbouring submaps it gets.
 Both the windows and the prepared targets are kept per process (``agloc.cache``), keyed by the
-features and submaps files of the moment.
+features and submaps files of the moment. Neighbouring windows share about half their cells (the
+submaps' margins overlap): a cell's downsampled levels and thinned rows (``CellPrep``) are made once
+and kept, so the windows' preparation costs the corridor once (1 km city: 0.53x the per-window
+preparation, side by side in one run); covariances and KD-trees span a window and are made per target.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -20,12 +24,17 @@ from agloc.cache import BoundedCache
 
 if TYPE_CHECKING:
     from agloc.build.context import SequenceContext
-    from agloc.frontend.registration import AlsTarget
+    from agloc.frontend.registration import AlsTarget, CellPrep
 
 TARGETS_KEPT = 3
 """Prepared windows a process keeps: registration threads on neighbouring windows share them, and two
 sequences built at once in one process each keep theirs."""
 
+CELLS_KEPT = 4096
+"""Cells' prepared pieces a process keeps: two or three windows' worth at the default 2 M points a window
+(about 800 cells of 10 m each), some 30 kB a cell."""
+
+_CELLS: BoundedCache[tuple[str, str, int], CellPrep] = BoundedCache(CELLS_KEPT)
 _WINDOWS: BoundedCache[str, dict[int, np.ndarray]] = BoundedCache(1)
 _TARGETS: BoundedCache[tuple[str, bytes], AlsTarget] = BoundedCache(TARGETS_KEPT, one_at_a_time=True)
 """One target is prepared at a time: a thread pool starts its registrations at once, and each
@@ -73,11 +82,19 @@ def _prepare(ctx: SequenceContext, window: np.ndarray) -> AlsTarget:
     from agloc.als.features import features_of_cells
     from agloc.frontend.registration import prepare_target
 
-    return prepare_target(features_of_cells(CellStore(ctx.layout.als_features), window),
-                          ctx.city.processing.registration)
+    params = ctx.city.processing.registration
+    # a piece depends on the cell's rows (the store of the moment) and on what is made of them
+    stamp = _store_stamp(ctx.layout.als_features)
+    made_by = f"{params.voxel_schedule_m}|{params.use_facades}"
+
+    def memo(key: int, make: Callable[[], CellPrep]) -> CellPrep:
+        return _CELLS.get((stamp, made_by, key), make)
+
+    return prepare_target(features_of_cells(CellStore(ctx.layout.als_features), window), params, memo=memo)
 
 
 def clear() -> None:
-    """Drop this process's prepared targets and windows (a sequence's registrations are done)."""
+    """Drop this process's prepared targets, cells and windows (a sequence's registrations are done)."""
     _TARGETS.clear()
+    _CELLS.clear()
     _WINDOWS.clear()

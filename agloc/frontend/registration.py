@@ -26,6 +26,7 @@ from __future__ import annotations
 import io
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypedDict
@@ -58,28 +59,104 @@ class _TargetState(TypedDict):
     params: JsonObject
 
 
+@dataclass(frozen=True)
+class CellPrep:
+    """What a target keeps of one ALS feature cell: the voxel means of each GICP level (``levels``:
+    (M_l, 3) float64, map frame, exact averages of the cell's points), and which of the cell's rows the
+    finest point-to-plane level keeps (``fine``) and the ground levelling keeps (``ground``), (F,) and
+    (G,) int32 indices into the cell's ``rows`` rows.
+
+    A cell cuts no voxel of any level (``store_cell_m`` is a multiple of each, checked by the
+    configuration), so a window's target is the concatenation of its cells' pieces: neighbouring
+    windows, which share half their cells, compute each shared cell once (``agloc.als.targets``)."""
+
+    levels: tuple[np.ndarray, ...]
+    fine: np.ndarray
+    ground: np.ndarray
+    rows: int
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.levels) + self.fine.nbytes + self.ground.nbytes
+
+
+def prepare_cell(points: np.ndarray, kind: np.ndarray, params: RegistrationParams) -> CellPrep:
+    """The :class:`CellPrep` of one cell's feature rows: points (N, 3) float64 map frame, kind (N,).
+
+    Single-threaded small_gicp voxel means (its parallel downsampling splits a voxel across blocks and
+    orders its output by thread timing, so a target prepared twice differed in its points' order)."""
+    import small_gicp
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    levels = tuple(np.ascontiguousarray(small_gicp.voxelgrid_sampling(pts, v, num_threads=1).points()[:, :3])
+                   for v in params.voxel_schedule_m)
+    fine = voxel_keep_one(pts, min(params.voxel_schedule_m) / 2).astype(np.int32)
+    g = np.flatnonzero(kind == KIND_GROUND)
+    ground = (g[voxel_keep_one(pts[g], 1.0)] if len(g) else g).astype(np.int32)
+    return CellPrep(levels, fine, ground, len(pts))
+
+
+CellMemo = Callable[[int, Callable[[], CellPrep]], CellPrep]
+"""(cell key, make) -> the cell's :class:`CellPrep`: a store of pieces kept between targets."""
+
+
+def _cell_runs(points: np.ndarray, cell_m: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """(order or None, run starts, run keys): the rows grouped by plan cell, each cell one run.
+
+    Rows read from a cell store come grouped (a cell's rows are contiguous, cells in the order of the
+    store's parts): then no order is needed. Otherwise (features made in memory) a stable sort by cell."""
+    from agloc.als.cells import cell_keys
+
+    keys = cell_keys(points[:, :2], cell_m)
+    order = None
+    change = np.flatnonzero(keys[1:] != keys[:-1]) + 1
+    if len(np.unique(keys[np.r_[0, change]])) != len(change) + 1:  # a cell in two runs: group it
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        change = np.flatnonzero(keys[1:] != keys[:-1]) + 1
+    starts = np.r_[0, change].astype(np.int64)
+    return order, starts, keys[starts]
+
+
 class AlsTarget:
     """The ALS side prepared once per region: per level small_gicp clouds, KD-trees, covariances.
 
-    Picklable: it pickles as its features and parameters and rebuilds its trees on unpickling, so a
-    process pool can receive it (or each worker can :func:`load_target` the npz).
+    Built from per-cell pieces (:class:`CellPrep`; ``memo`` keeps them between the targets of
+    neighbouring windows); covariances and trees span the whole region, so they are made per target
+    (small_gicp takes covariances only from its own estimation). Picklable: it pickles as its features
+    and parameters and rebuilds on unpickling, so a process pool can receive it (or each worker can
+    :func:`load_target` the npz).
     """
 
-    def __init__(self, features: AlsFeatures, params: RegistrationParams) -> None:
+    def __init__(self, features: AlsFeatures, params: RegistrationParams, memo: CellMemo | None = None) -> None:
         import small_gicp
 
         f = features if params.use_facades else features.select(features.kind != KIND_FACADE)
         if len(f) < 100:
             raise RegistrationError(f"ALS target has only {len(f)} points; at least 100 are needed "
                                     "(is the submap outside the ALS coverage?)")
+        order, starts, keys = _cell_runs(f.points, params.store_cell_m)
+        if order is not None:
+            f = f.select(order)
         self.features = f
         self.params = params
+        ends = np.r_[starts[1:], len(f)]
+        pieces: list[CellPrep] = []
+        for key, s, e in zip(keys.tolist(), starts.tolist(), ends.tolist(), strict=True):
+            def make(s: int = s, e: int = e) -> CellPrep:
+                return prepare_cell(f.points[s:e], f.kind[s:e], params)
+            piece = make() if memo is None else memo(key, make)
+            if piece.rows != e - s:
+                raise RegistrationError(f"ALS target: the kept piece of cell {key} has {piece.rows} rows, the "
+                                        f"features {e - s} (the feature store changed under a running build?)")
+            pieces.append(piece)
         self.levels: list[tuple[Any, Any]] = []
-        for v in params.voxel_schedule_m:
-            pc, tree = small_gicp.preprocess_points(f.points, downsampling_resolution=v, num_neighbors=10,
-                                                    num_threads=params.num_threads)
+        for lvl in range(len(params.voxel_schedule_m)):
+            pc = small_gicp.PointCloud(np.concatenate([p.levels[lvl] for p in pieces]))
+            tree = small_gicp.KdTree(pc, num_threads=params.num_threads)
+            small_gicp.estimate_covariances(pc, tree, num_neighbors=10, num_threads=params.num_threads)
             self.levels.append((pc, tree))
-        fine = voxel_keep_one(f.points, min(params.voxel_schedule_m) / 2)
+        fine = np.concatenate([p.fine.astype(np.int64) + s for p, s in zip(pieces, starts.tolist(), strict=True)])
         self.fine_points = f.points[fine]
         self.fine_normals = f.normals[fine].astype(np.float64)
         self.fine_weight = f.weight[fine].astype(np.float64)
@@ -87,8 +164,8 @@ class AlsTarget:
         # a target is prepared per window of submaps: unbalanced trees build 2.4x faster and query as
         # fast (exact nearest neighbours either way; 5.8 M points: 2.6 -> 1.1 s)
         self.fine_tree = cKDTree(self.fine_points, balanced_tree=False, compact_nodes=False)
-        g = f.points[f.kind == KIND_GROUND]
-        g = g[voxel_keep_one(g, 1.0)] if len(g) else g
+        gi = np.concatenate([p.ground.astype(np.int64) + s for p, s in zip(pieces, starts.tolist(), strict=True)])
+        g = f.points[gi]
         self.ground_z = g[:, 2]
         self.ground_tree = cKDTree(g[:, :2], balanced_tree=False, compact_nodes=False) if len(g) else None
 
@@ -99,9 +176,10 @@ class AlsTarget:
         self.__init__(state["features"], RegistrationParams(**state["params"]))  # type: ignore[misc]
 
 
-def prepare_target(features: AlsFeatures, params: RegistrationParams) -> AlsTarget:
-    """Build the per-level target of one ALS region (downsampling, covariances, KD-trees)."""
-    return AlsTarget(features, params)
+def prepare_target(features: AlsFeatures, params: RegistrationParams, memo: CellMemo | None = None) -> AlsTarget:
+    """Build the per-level target of one ALS region (downsampling, covariances, KD-trees); ``memo``
+    keeps the cells' pieces for the next target (``agloc.als.targets``)."""
+    return AlsTarget(features, params, memo)
 
 
 def save_target(target: AlsTarget, path: str | Path) -> Path:
