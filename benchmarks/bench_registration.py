@@ -13,6 +13,13 @@ Scenes are the seeded cities of ``tests/als_scene.py`` (and, with ``--synth DIR`
 4. streaming feature extraction over a large area (square ``--area-m``, ``--spacing``; ``--area-only``
    runs this alone): the area is simulated first as 50 m tiles on disk, then streamed in a fresh
    process (reads included): wall and CPU seconds, per km^2, peak RSS of that process.
+
+``--windows CITY_YAML WORK_ROOT`` times only the preparation of a built sequence's registration windows
+(``agloc.als.targets``; ``--sequence``, seq01 by default), each pass in this process, three ways: every
+window alone (no piece kept between windows), the windows in order with the cells' pieces kept (what a
+build does), and again with every piece already kept (what a disk cache of pieces could give a rebuild):
+
+    .venv/bin/python benchmarks/bench_registration.py --windows CITY/city.yaml WORK
 """
 
 from __future__ import annotations
@@ -138,6 +145,43 @@ def _synthetic_city(root: Path, variants: dict[str, RegistrationParams], stride:
               f"time median {np.median(a[:, 3]):.2f} s")
 
 
+def _windows(city_yaml: Path, sequence: str, work_root: Path) -> None:
+    """The registration windows of a built sequence prepared alone, with kept pieces, and all kept."""
+    from agloc.als import targets
+    from agloc.build.context import SequenceContext
+    from agloc.frontend.registration import prepare_target
+
+    ctx = SequenceContext(city_yaml, sequence, work_root)
+    per_submap = targets.target_windows(ctx)
+    wins: dict[bytes, np.ndarray] = {}
+    for sid in sorted(per_submap):
+        wins.setdefault(per_submap[sid].tobytes(), per_submap[sid])
+    cells = sum(len(w) for w in wins.values())
+    distinct = len(np.unique(np.concatenate(list(wins.values()))))
+    print(f"== {len(wins)} registration windows of {ctx.sequence}: {cells} window cells, {distinct} distinct")
+    from agloc.als.cells import CellStore
+    from agloc.als.features import features_of_cells
+
+    store = CellStore(ctx.layout.als_features)
+    params = ctx.city.processing.registration
+
+    def alone() -> None:
+        for w in wins.values():
+            prepare_target(features_of_cells(store, w), params)
+
+    def kept() -> None:
+        for w in wins.values():
+            targets._prepare(ctx, w)
+
+    for name, fn, fresh in (("each window alone", alone, True), ("pieces kept between windows", kept, True),
+                            ("every piece kept before", kept, False)):
+        if fresh:
+            targets.clear()
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        print(f"  {name:28s} {time.perf_counter() - t:6.2f} s wall, {time.process_time() - c:6.2f} CPU s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--submaps", type=int, default=8)
@@ -150,7 +194,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1, help="streaming runs (each in a fresh process)")
     ap.add_argument("--synth", type=Path, default=None, help="also run on a city written by `agloc synth`")
     ap.add_argument("--synth-only", action="store_true")
+    ap.add_argument("--windows", nargs=2, type=Path, metavar=("CITY_YAML", "WORK_ROOT"), default=None,
+                    help="only time the preparation of a built sequence's registration windows")
+    ap.add_argument("--sequence", default="seq01")
     args = ap.parse_args()
+    if args.windows is not None:
+        _windows(args.windows[0], args.sequence, args.windows[1])
+        return
     synth_variants = {"no facades": RegistrationParams(use_facades=False),
                       "facades (default)": RegistrationParams(),
                       "facades, refined at weight 0.5": RegistrationParams(facade_weight=0.5, other_weight=0.5)}

@@ -30,9 +30,10 @@ TARGETS_KEPT = 3
 """Prepared windows a process keeps: registration threads on neighbouring windows share them, and two
 sequences built at once in one process each keep theirs."""
 
-CELLS_KEPT = 4096
-"""Cells' prepared pieces a process keeps: two or three windows' worth at the default 2 M points a window
-(about 800 cells of 10 m each), some 30 kB a cell."""
+CELLS_KEPT = 2048
+"""Cells' prepared pieces a process keeps: two and a half windows' worth at the default 2 M points a window
+(about 800 cells of 10 m each; a window shares most of its cells with the next), some 40 kB a cell
+(1 km city: 39 kB on average, 155 kB at most), so about 80 MB."""
 
 _CELLS: BoundedCache[tuple[str, str, int], CellPrep] = BoundedCache(CELLS_KEPT)
 _WINDOWS: BoundedCache[str, dict[int, np.ndarray]] = BoundedCache(1)
