@@ -7,8 +7,8 @@ build computes the same ones and reuses a target it prepared for the neighbourin
 Both the windows and the prepared targets are kept per process (``agloc.cache``), keyed by the
 features and submaps files of the moment. Neighbouring windows share about half their cells (the
 submaps' margins overlap): a cell's downsampled levels and thinned rows (``CellPrep``) are made once
-and kept, so the windows' preparation costs the corridor once (1 km city: 0.53x the per-window
-preparation, side by side in one run); covariances and KD-trees span a window and are made per target.
+and kept, so each cell is prepared once however many windows hold it (1 km city: 0.68-0.70x the CPU of
+the per-window preparation, docs/scaling.md); covariances and KD-trees span a window and are made per target.
 """
 
 from __future__ import annotations
