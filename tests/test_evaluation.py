@@ -201,6 +201,41 @@ def test_reference_at_images_uses_the_camera_truth_and_the_als_offset(tmp_path: 
         als_offset(truth)
 
 
+def test_reference_between_sweeps_comes_from_the_dense_body_truth(tmp_path: Path) -> None:
+    """Keyframe and scan stamps (the ablation's) take the reference from T_map_imu.tum (the simulator's
+    dense motion) through T_imu_lidar, shifted by the ALS offset: the 10 Hz T_map_lidar.tum, interpolated
+    between sweeps, cuts the turn's chords (3 mm here; up to 0.2 deg where the yaw rate changes). Without the dense truth (a survey's
+    reference folder) T_map_lidar.tum is interpolated, and stamps outside the reference are named."""
+    import yaml
+
+    from agloc.bench.evaluation import reference_lidar
+
+    truth = tmp_path / "truth"
+    (truth / "s").mkdir(parents=True)
+    t = 1000.0 + np.arange(0, 4001) * 0.0025  # 400 Hz, a 10 s turn of 10 m radius at 5 m/s
+    yaw = 0.5 * (t - 1000.0)
+    R = Rotation.from_euler("z", yaw[:, None]).as_matrix()
+    body = np.stack([make_T(R[k], np.array([10 * np.sin(yaw[k]), 10 * (1 - np.cos(yaw[k])), 0.0]))
+                     for k in range(len(t))])
+    T_imu_lidar = make_T(Rotation.from_euler("xyz", [0.3, -0.4, 1.2], degrees=True).as_matrix(), np.array([0.1, 0, 1.0]))
+    Trajectory(t, body, "imu").save_tum(truth / "s" / "T_map_imu.tum")
+    Trajectory(t[::40], body[::40] @ T_imu_lidar, "lidar").save_tum(truth / "s" / "T_map_lidar.tum")
+    off = [1.5, -1.0, 0.25]
+    (truth / "als.yaml").write_text(yaml.safe_dump({"als_offset_enu_m": off}))
+    q = 1000.0 + np.arange(3, 90) * 0.1 + 0.05  # between the sweeps' stamps
+    want = Trajectory(t, body, "imu").interpolate(q).poses @ T_imu_lidar
+    sparse = reference_lidar(truth, "s", q)  # no extrinsics yet: the 10 Hz file
+    (truth / "extrinsics.yaml").write_text(yaml.safe_dump({"T_imu_lidar": T_imu_lidar.tolist()}))
+    ref = reference_lidar(truth, "s", q)
+    np.testing.assert_allclose(ref.positions, want[:, :3, 3] + off, atol=1e-4)
+    np.testing.assert_allclose(ref.poses[:, :3, :3], want[:, :3, :3], atol=1e-6)
+    # the sweep-rate file alone is off between sweeps by more than the errors measured
+    d_sparse = np.linalg.norm(sparse.positions - (want[:, :3, 3] + off), axis=1)
+    assert d_sparse.max() > 2e-3, d_sparse.max()
+    with pytest.raises(AglocError, match="T_map_imu.tum: the reference spans"):
+        reference_lidar(truth, "s", np.array([999.0]))
+
+
 def test_an_initial_trajectory_shorter_than_the_images_still_plots(tmp_path: Path) -> None:
     """A span file or INS log that starts after the first image (a later drive of the benchmark city
     did: its 1 Hz span file began 0.37 s after the first frame) is plotted where it has poses; the

@@ -33,6 +33,7 @@ __all__ = [
     "plot_trajectory",
     "position_errors",
     "reference_at",
+    "reference_lidar",
     "rotation_errors_deg",
     "rpe",
 ]
@@ -287,9 +288,9 @@ def reference_at(truth_dir: str | Path, sequence: str, stamps: np.ndarray) -> Tr
     Where the truth has the camera's own poses (``T_map_camera.tum``, keyed by header stamp, each the
     pose at the frame's capture time) and the extrinsics, and every stamp is one of its frames, the
     reference is ``T_map_camera @ T_cam_lidar`` at exactly those frames: exact at the capture time,
-    also when the camera's clock is offset from the LiDAR's. Otherwise ``T_map_lidar.tum`` is
-    interpolated at the stamps. Either is moved by the truth's ALS georeferencing offset
-    (:func:`als_offset`): the release's frame is the ALS frame, so that is where its poses belong.
+    also when the camera's clock is offset from the LiDAR's. Otherwise :func:`reference_lidar`'s. Either
+    is moved by the truth's ALS georeferencing offset (:func:`als_offset`): the release's frame is the ALS
+    frame, so that is where its poses belong.
     """
     import yaml
 
@@ -309,12 +310,44 @@ def reference_at(truth_dir: str | Path, sequence: str, stamps: np.ndarray) -> Tr
                 poses = cam.poses[j] @ T_cam_lidar
                 poses[:, :3, 3] += shift
                 return Trajectory(q, poses, "lidar")
+    return reference_lidar(truth, sequence, q)
+
+
+def reference_lidar(truth_dir: str | Path, sequence: str, stamps: np.ndarray) -> Trajectory:
+    """True ``T_map_lidar`` at any ``stamps`` (keyframes, scans, images), moved by the ALS offset
+    (:func:`als_offset`) into the release's frame.
+
+    Where the truth holds the body's dense motion (``T_map_imu.tum``: the simulator writes it at the IMU's
+    rate) and ``extrinsics.yaml``'s ``T_imu_lidar``, the reference is ``T_map_imu @ T_imu_lidar``
+    interpolated there: ``T_map_lidar.tum`` has one pose per sweep (10 Hz), and interpolated at the default
+    city's keyframes it is off by 0.0028 deg on average and up to 0.20 deg (where the yaw rate changes
+    within a sweep), and up to 2.8 mm: a quarter of the rotation errors it would measure.
+    Otherwise (a survey's reference) ``T_map_lidar.tum`` is interpolated. Raises AglocError where the
+    reference is missing or does not span the stamps."""
+    import yaml
+
+    truth = Path(truth_dir)
+    q = np.asarray(stamps, dtype=np.float64)
     tum = truth / sequence / "T_map_lidar.tum"
-    if not tum.is_file():
+    imu_f, ext_f = truth / sequence / "T_map_imu.tum", truth / "extrinsics.yaml"
+    T_imu_lidar = None
+    if imu_f.is_file() and ext_f.is_file():
+        ext = yaml.safe_load(ext_f.read_text()) or {}
+        if "T_imu_lidar" in ext:
+            T_imu_lidar = np.asarray(ext["T_imu_lidar"], dtype=np.float64)
+            if T_imu_lidar.shape != (4, 4) or not np.all(np.isfinite(T_imu_lidar)):
+                raise AglocError(f"{ext_f}: T_imu_lidar must be a finite 4x4 matrix, got shape {T_imu_lidar.shape}")
+    src = imu_f if T_imu_lidar is not None else tum
+    if not src.is_file():
         raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
-    ref = Trajectory.load_tum(tum).interpolate(q)
-    ref.poses[:, :3, 3] += shift
-    return ref
+    ref = Trajectory.load_tum(src)
+    if len(q) and (q.min() < ref.stamps[0] - 1e-6 or q.max() > ref.stamps[-1] + 1e-6):
+        raise AglocError(f"{src}: the reference spans {ref.stamps[0]:.3f}-{ref.stamps[-1]:.3f} s, not the stamps "
+                         f"{q.min():.3f}-{q.max():.3f} s asked for")
+    out = ref.interpolate(np.clip(q, ref.stamps[0], ref.stamps[-1]))
+    poses = out.poses @ T_imu_lidar if T_imu_lidar is not None else out.poses
+    poses[:, :3, 3] += als_offset(truth)
+    return Trajectory(q, poses, "lidar")
 
 
 def als_offset(truth_dir: str | Path) -> np.ndarray:

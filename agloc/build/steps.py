@@ -718,20 +718,14 @@ def stage_ablation(ctx: SequenceContext, truth_dir: Path | None = None) -> list[
     Uses the work files of a finished build (registration/ and loops/ records); with a truth folder
     each row carries the keyframe pose errors against it.
     """
-    from agloc.bench.evaluation import load_checkpoints
+    from agloc.bench.evaluation import load_checkpoints, reference_lidar
     from agloc.graph.factor_graph import ablation
 
     inputs = graph_inputs(ctx, load_registrations(ctx), load_loops(ctx))
     reference = checkpoints = None
     if truth_dir is not None:
-        tum = Path(truth_dir) / ctx.sequence / "T_map_lidar.tum"
-        if not tum.is_file():
-            raise AglocError(f"{tum}: reference trajectory missing (expected TRUTH/<sequence>/T_map_lidar.tum)")
-        ref = Trajectory.load_tum(tum)
-        inside = (inputs.stamps >= ref.stamps[0]) & (inputs.stamps <= ref.stamps[-1])
-        if not np.all(inside):
-            raise AglocError(f"{tum}: the reference does not span the sequence's keyframes")
-        reference = ref.interpolate(inputs.stamps)
+        # the dense truth where there is one, in the release's (ALS) frame, as the image evaluation's
+        reference = reference_lidar(truth_dir, ctx.sequence, inputs.stamps)
         cp = Path(truth_dir) / "checkpoints.csv"
         checkpoints = load_checkpoints(cp)[2] if cp.is_file() else None
     rows = ablation(inputs, ctx.city.processing.graph, reference=reference, checkpoints=checkpoints)
