@@ -284,6 +284,11 @@ class RegistrationParams(_Model):
     back_facing_min_normal_z: float = Field(0.3, ge=0, le=1, description="refuse_back_facing: an ALS normal's side "
                                             "is known for façades (outward) and, the others being oriented up, "
                                             "where its vertical part is at least this; steeper surfaces are kept")
+    facing_radius_m: float = Field(2.0, gt=0, description="an 'other' ALS point near vertical is given the side "
+                                   "the ALS saw from its structure's points within this radius in plan, "
+                                   "which lie behind a seen face (agloc.als.features.face_outward), m")
+    facing_min_offset_m: float = Field(0.1, ge=0, description="face_outward: the structure's mean plan offset "
+                                       "along the normal must exceed this for the side to count as known, m")
     refine_max_points: int = Field(12000, ge=100, description="submap points (evenly thinned) used by the "
                                    "refinement and the quality figures")
     inlier_distance_m: float = Field(0.3, gt=0, description="a residual below this is an inlier, m")

@@ -343,3 +343,51 @@ def test_region_cache_keys_on_every_parameter_the_features_read() -> None:
     source = Path(features_module.__file__).read_text()
     assert set(FEATURE_PARAMS) == set(re.findall(r"\bparams\.([a-z_0-9]+)", source)) - {"model_dump_json"}
     assert set(FEATURE_PARAMS) <= set(RegistrationParams.model_fields)
+
+
+def _box_surface(lo: np.ndarray, hi: np.ndarray, step: float) -> np.ndarray:
+    """Points on the top and the four sides of an axis-aligned box (a pier), as the ALS samples them."""
+    out = []
+    xs, ys, zs = (np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi, strict=True))
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    out.append(np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, hi[2])], 1))
+    for x in (lo[0], hi[0]):
+        gy, gz = np.meshgrid(ys, zs, indexing="ij")
+        out.append(np.stack([np.full(gy.size, x), gy.ravel(), gz.ravel()], 1))
+    for y in (lo[1], hi[1]):
+        gx, gz = np.meshgrid(xs, zs, indexing="ij")
+        out.append(np.stack([gx.ravel(), np.full(gx.size, y), gz.ravel()], 1))
+    return np.concatenate(out)
+
+
+def test_near_vertical_other_normals_turn_to_the_side_the_als_saw() -> None:
+    """A pier's faces get outward normals and the side-known kind whatever sign the eigen-normal had; a
+    lone wall, seen the same from both sides, keeps its side unknown; non-vertical normals are untouched."""
+    from agloc.als.features import KIND_OTHER, KIND_OTHER_FACING, face_outward
+
+    params = RegistrationParams()
+    rng = np.random.default_rng(3)
+    pier = _box_surface(np.array([0.0, 0.0, 0.0]), np.array([1.2, 4.0, 5.0]), 0.3)
+    wall = np.stack([np.full(200, 20.0), rng.uniform(0, 6, 200), rng.uniform(0, 4, 200)], 1)
+    pts = np.concatenate([pier, wall])
+    centre = np.array([0.6, 2.0])
+    # an eigen-normal of a vertical face has no meaningful sign: give every face +x / +y
+    nrm = np.zeros((len(pts), 3), np.float32)
+    on_x = np.isclose(pts[:, 0], 0.0) | np.isclose(pts[:, 0], 1.2) | (np.arange(len(pts)) >= len(pier))
+    nrm[on_x, 0] = 1.0
+    on_y = ~on_x & (np.isclose(pts[:, 1], 0.0) | np.isclose(pts[:, 1], 4.0))
+    nrm[on_y, 1] = 1.0
+    top = ~on_x & ~on_y
+    nrm[top, 2] = 1.0
+    faces = (on_x | on_y) & (np.arange(len(pts)) < len(pier))
+    # the faces' middles: a corner or an edge point has its neighbours on two faces
+    mid = faces & (pts[:, 2] > 1.0) & (pts[:, 2] < 4.0) & (pts[:, 1] > 0.5) & (pts[:, 1] < 3.5)
+    mid |= faces & on_y & (pts[:, 2] > 1.0) & (pts[:, 2] < 4.0)
+    out_n, kind = face_outward(pts, nrm, pts, params)
+    outward = np.einsum("ij,ij->i", out_n[:, :2].astype(np.float64), pts[:, :2] - centre)
+    assert np.all(kind[mid] == KIND_OTHER_FACING) and np.all(outward[mid] > 0), (
+        np.count_nonzero(kind[mid] != KIND_OTHER_FACING), np.count_nonzero(outward[mid] <= 0))
+    lone = np.arange(len(pts)) >= len(pier)
+    assert np.all(kind[lone] == KIND_OTHER) and np.array_equal(out_n[lone], nrm[lone])
+    assert np.all(kind[top] == KIND_OTHER) and np.array_equal(out_n[top], nrm[top])
+    assert np.allclose(np.linalg.norm(out_n, axis=1), 1.0)

@@ -148,3 +148,24 @@ def test_viewpoints_are_checked(scene) -> None:  # type: ignore[no-untyped-def]
         register_submap(pts, np.eye(4), target, params, viewpoints_anchor=np.zeros((3, 2)))
     with pytest.raises(RegistrationError, match="viewpoints_anchor"):
         register_submap(pts, np.eye(4), target, params, viewpoints_anchor=np.full((3, 3), np.nan))
+
+
+def test_back_facing_rule_judges_vertical_surfaces_whose_side_is_known() -> None:
+    """A near-vertical 'other' surface turned to its seen side (KIND_OTHER_FACING) is judged as a façade:
+    the inner face of a pier seen from the street behind it is refused, the same face in front kept; with
+    its side unknown (KIND_OTHER) both are kept."""
+    from agloc.als.features import KIND_OTHER_FACING
+
+    params = RegistrationParams()
+    pts = np.array([[0, 5, 1.0], [0, -5, 1.0], [0, 5, 1.5], [0, -5, 1.5]])
+    normals = np.array([[0, 1, 0.0], [0, 1, 0.0], [0, 1, 0.0], [0, 1, 0.0]])
+    kind = np.array([KIND_OTHER_FACING, KIND_OTHER_FACING, KIND_OTHER, KIND_OTHER], np.uint8)
+    pad = np.column_stack([np.linspace(500, 600, 120), np.zeros(120), np.zeros(120)])
+    f = AlsFeatures(np.concatenate([pts, pad]), np.concatenate([normals, np.tile([0, 0, 1.0], (120, 1))]),
+                    np.concatenate([kind, np.full(120, KIND_GROUND, np.uint8)]), np.ones(124, np.float32), 0.5)
+    target = prepare_target(f, params)
+    idx = target.fine_tree.query(pts)[1]
+    view = _view_directions(pts, np.array([[0.0, 0.0, 1.8]]))
+    assert view is not None
+    back = _back_facing(np.eye(4), idx, np.ones(len(pts), bool), view, target, params)
+    assert back.tolist() == [True, False, False, False]

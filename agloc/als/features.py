@@ -54,7 +54,7 @@ from agloc.io.atomic import atomic_path, write_bytes_atomic
 
 log = logging.getLogger(__name__)
 
-KIND_GROUND, KIND_ROOF, KIND_FACADE, KIND_OTHER = 0, 1, 2, 3
+KIND_GROUND, KIND_ROOF, KIND_FACADE, KIND_OTHER, KIND_OTHER_FACING = 0, 1, 2, 3, 4
 Bounds = tuple[float, float, float, float]
 """(xmin, ymin, xmax, ymax), metres, city ENU frame."""
 
@@ -62,7 +62,10 @@ _GROUND_MARGIN_M = 5.0
 """Ground read around a streaming core: ground features need ~1 m of neighbours (16 at 0.4 m) and the
 feet of the core's façades the ground within ~1 m of them; roofs need the full margin, ground does not."""
 
-KIND_NAMES = {KIND_GROUND: "ground", KIND_ROOF: "roof", KIND_FACADE: "facade", KIND_OTHER: "other"}
+KIND_NAMES = {KIND_GROUND: "ground", KIND_ROOF: "roof", KIND_FACADE: "facade", KIND_OTHER: "other",
+              KIND_OTHER_FACING: "other-facing"}
+"""``other-facing``: an 'other' surface near vertical whose normal was turned to the side the ALS saw
+(:func:`face_outward`), so the registration's back-facing rule can judge it as it judges façades."""
 
 
 @dataclass
@@ -71,7 +74,8 @@ class AlsFeatures:
 
     points: (N, 3) float64, metres, city ENU frame.
     normals: (N, 3) float32, unit (façade normals horizontal, pointing out of the building).
-    kind: (N,) uint8: 0 ground, 1 roof, 2 completed façade, 3 other non-ground kept.
+    kind: (N,) uint8: 0 ground, 1 roof, 2 completed façade, 3 other non-ground kept, 4 the same near
+        vertical with its normal pointing to its seen side (:func:`face_outward`).
     weight: (N,) float32, relative weight of each point in the registration.
     spacing_m: nominal ALS point spacing the features were built for.
     """
@@ -109,12 +113,15 @@ class AlsFeatures:
 
 FEATURE_PARAMS = (
     "als_voxel_m",
+    "back_facing_min_normal_z",
     "building_wall_verticality",
     "facade_max_height_m",
     "facade_min_height_m",
     "facade_offset_factor",
     "facade_step_m",
     "facade_weight",
+    "facing_min_offset_m",
+    "facing_radius_m",
     "feature_k",
     "ground_voxel_m",
     "ground_weight",
@@ -153,6 +160,71 @@ def _empty(spacing: float) -> AlsFeatures:
 
 # --------------------------------------------------------------------------------------------
 # Building blocks
+
+
+def face_outward(points: np.ndarray, normals: np.ndarray, structure: np.ndarray,
+                 params: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
+    """Normals (N, 3) float32 and kinds (N,) uint8 of 'other' ALS points (N, 3), their near-vertical
+    normals (``|n_z| < back_facing_min_normal_z``) turned away from their structure where it says which
+    side is which: ``structure`` (S, 3), the region's non-ground points, city ENU, metres.
+
+    An ALS normal is oriented up, so a near-vertical one (a wall's return, a pier's face, a deck's
+    edge) has an arbitrary side, and the registration's back-facing rule had to keep every match to
+    it: from the street below a viaduct a scanner sees the inner faces of piers and beams, the ALS
+    their outer ones, a few decimetres apart, and those matches pulled a drive's registrations 7-9 mm
+    north (docs/accuracy.md). The ALS sees a solid's faces from outside, so the rest of the structure
+    within ``facing_radius_m`` in plan, at any height (a wall's roof, a pier's top, a deck), lies behind
+    the seen face: where the mean plan offset of those points along the normal is beyond
+    ``facing_min_offset_m`` the normal is turned to the open side and the point is
+    ``KIND_OTHER_FACING``; where it is not (a free-standing wall, an isolated plane) the point stays
+    ``KIND_OTHER``, side unknown."""
+    nrm = np.asarray(normals, dtype=np.float32).copy()
+    kind = np.full(len(points), KIND_OTHER, np.uint8)
+    vertical = np.flatnonzero(np.abs(nrm[:, 2]) < params.back_facing_min_normal_z)
+    if len(vertical) == 0 or len(structure) < 2:
+        return nrm, kind
+    # the structure summed on a plan grid of a quarter of the radius (count and coordinate sums per cell),
+    # each point's disk taken as the cells whose centres lie within the radius of it: a mean needs no
+    # neighbour lists (scipy's per-point lists cost a region's features 60-110 % more CPU, this 5-10 %)
+    radius = params.facing_radius_m
+    cell = 0.25 * radius
+    origin = structure[:, :2].min(axis=0)
+    sij = np.floor((structure[:, :2] - origin) / cell).astype(np.int64)
+    span = sij.max(axis=0) + 1
+    ucode, inv = np.unique(sij[:, 0] * span[1] + sij[:, 1], return_inverse=True)
+    inv = inv.ravel()
+    count = np.bincount(inv, minlength=len(ucode)).astype(np.float64)
+    local = structure[:, :2] - origin
+    sum_x = np.bincount(inv, local[:, 0], len(ucode))
+    sum_y = np.bincount(inv, local[:, 1], len(ucode))
+    p = points[vertical, :2] - origin
+    n = nrm[vertical, :2].astype(np.float64)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    qij = np.floor(p / cell).astype(np.int64)
+    total = np.zeros(len(vertical))
+    along = np.zeros(len(vertical))
+    steps = int(np.ceil(radius / cell)) + 1
+    frac = p / cell - qij  # where in its cell each point lies, [0, 1)
+    for di in range(-steps, steps + 1):
+        for dj in range(-steps, steps + 1):
+            if (max(abs(di) - 0.5, 0.0) ** 2 + max(abs(dj) - 0.5, 0.0) ** 2) * cell * cell > radius * radius:
+                continue  # no point of a cell sees this cell's centre within the radius
+            # a cell counts when its centre lies within the radius of the point itself (not of its cell)
+            near = np.hypot(di + 0.5 - frac[:, 0], dj + 0.5 - frac[:, 1]) * cell <= radius
+            ci, cj = qij[:, 0] + di, qij[:, 1] + dj
+            cand = np.flatnonzero(near & (ci >= 0) & (ci < span[0]) & (cj >= 0) & (cj < span[1]))
+            code = ci[cand] * span[1] + cj[cand]
+            pos = np.minimum(np.searchsorted(ucode, code), len(ucode) - 1)
+            found = ucode[pos] == code
+            hit, k = cand[found], pos[found]
+            total[hit] += count[k]
+            along[hit] += (sum_x[k] - count[k] * p[hit, 0]) * n[hit, 0] + (sum_y[k] - count[k] * p[hit, 1]) * n[hit, 1]
+    offset = along / np.maximum(total, 1.0)
+    behind = offset > params.facing_min_offset_m  # the structure lies on the normal's side: turn it
+    ahead = offset < -params.facing_min_offset_m
+    nrm[vertical[behind]] *= -1.0
+    kind[vertical[behind | ahead]] = KIND_OTHER_FACING
+    return nrm, kind
 
 
 def voxel_keep_one(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -804,6 +876,7 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         # reach: façade points lie up to the outline offset outside their building's points, and what a
         # wall faces is probed (and its cells closed) a few plan cells further out
         reach = params.facade_offset_factor * spacing + spacing + (_PROBE_CELLS + 2) * _PLAN_CELL_SPACINGS * spacing
+        reach = max(reach, params.facing_radius_m)  # and the structure that gives a vertical face its side
         reaching = _reaching(ng_pts, core, reach, params)
         ng_pts, ng_cls = ng_pts[reaching], ng_cls[reaching]
     # the ground only needs the density of the finest registration level; roofs keep theirs for outlines
@@ -832,8 +905,9 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         other = ~is_roof & finite & (np.nan_to_num(fn.scattering, nan=1.0) < params.other_max_scattering)
         # vegetation moves with wind and season, noise is noise: neither is a registration surface
         other &= ~_class_mask(ng_cls, np.asarray(params.other_exclude_classes, dtype=np.int64))
-        parts.append(AlsFeatures(ng_pts[other], fn.normals[other], np.full(int(other.sum()), KIND_OTHER, np.uint8),
-                                 np.full(int(other.sum()), params.other_weight, np.float32), spacing_m))
+        o_pts = ng_pts[other]
+        o_nrm, o_kind = face_outward(o_pts, fn.normals[other], ng_pts, params)
+        parts.append(AlsFeatures(o_pts, o_nrm, o_kind, np.full(len(o_pts), params.other_weight, np.float32), spacing_m))
         if params.use_facades and len(g_pts):
             # outlines from whole buildings (the class: steep roofs and wall returns included), or from
             # the roofs found; a wall's top from its building's points that are not wall returns
@@ -990,6 +1064,7 @@ def plot_facades(features: AlsFeatures, path_png: str | Path, *, max_points: int
     rng = np.random.default_rng(0)
     fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
     styles = {KIND_GROUND: ("0.82", 0.3, "ground"), KIND_OTHER: ("tab:green", 0.6, "other"),
+              KIND_OTHER_FACING: ("tab:olive", 0.6, "other, side known"),
               KIND_ROOF: ("tab:blue", 0.6, "roof"), KIND_FACADE: ("tab:red", 1.2, "completed façade")}
     for k, (color, size, label) in styles.items():
         sel = np.nonzero(features.kind == k)[0]

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from agloc.als.features import KIND_FACADE, KIND_GROUND, AlsFeatures, voxel_keep_one
+from agloc.als.features import KIND_FACADE, KIND_GROUND, KIND_OTHER_FACING, AlsFeatures, voxel_keep_one
 from agloc.build.records import RegistrationRecord
 from agloc.config import RegistrationParams
 from agloc.errors import RegistrationError
@@ -295,12 +295,15 @@ def _back_facing(T: np.ndarray, idx: np.ndarray, matched: np.ndarray, view: np.n
     The ALS sees surfaces from above; a street scanner below a deck sees its underside, a different
     surface less than the match distance away, whose residual along the deck's tilted edge normals
     pulled a whole drive's registrations 26 mm one way (docs/accuracy.md). A normal's side means
-    something only for façades (outward) and for surfaces not near vertical (ALS normals are oriented
-    up); the others are kept.
+    something for façades (outward), near-vertical 'other' surfaces turned to their seen side
+    (``KIND_OTHER_FACING``, agloc.als.features.face_outward) and surfaces not near vertical (ALS normals
+    are oriented up); the others are kept.
     """
     j = idx[matched]
     n_map = target.fine_normals[j]
-    side_known = (target.fine_kind[j] == KIND_FACADE) | (np.abs(n_map[:, 2]) >= params.back_facing_min_normal_z)
+    kind = target.fine_kind[j]
+    side_known = ((kind == KIND_FACADE) | (kind == KIND_OTHER_FACING)
+                  | (np.abs(n_map[:, 2]) >= params.back_facing_min_normal_z))
     back = np.zeros(len(matched), bool)
     back[matched] = side_known & (np.einsum("ij,ij->i", n_map @ T[:3, :3], view[matched]) < 0.0)
     return back
