@@ -36,8 +36,11 @@ CASES = [
 # the lowest RMS error / sigma per profile (position, rotation): the helmet's odometry and ALS weights are its
 # platform's (agloc.sensors.profiles.PLATFORM_PROCESSING). On this walk, with the ALS simulator's draws per pulse
 # (its 3 registrations' errors decide it: the old single stream gave 0.77 / 0.95 here): 0.94 / 0.51, with a
-# vehicle's weights (odometry 1, ALS 0.12, shared ALS error 10 mm) 0.53 / 0.37: sigmas too wide for the walker
-RMS_FLOOR = {"helmet": (0.65, 0.45)}
+# vehicle's weights (odometry 1, ALS 0.12, shared ALS error 10 mm) 0.53 / 0.37: sigmas too wide for the walker.
+# Since near-vertical ALS surfaces have their seen side (2026-12-25) the walk's registrations err less (position
+# mean 0.0031 -> 0.0022 m) against the same sigmas: 0.61 / 0.66 with its platform's weights, 0.47 / 0.49 with a
+# vehicle's today (0.62 / 0.48 before), so the position floor moved from 0.65 to 0.55, between the two
+RMS_FLOOR = {"helmet": (0.55, 0.45)}
 IMU_GAP, LIDAR_GAP = (12.0, 3.0), (20.0, 1.5)  # (start s after the drive's start, duration s)
 
 
