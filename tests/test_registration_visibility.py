@@ -94,25 +94,32 @@ def scene():  # type: ignore[no-untyped-def]
     return _als(params), _mls(), params
 
 
-def test_back_facing_rule_on_known_normals() -> None:
-    """Only surfaces whose side is known are judged: façades (outward) and non-vertical normals (up)."""
+def _judged(pts: np.ndarray, normals: np.ndarray, kind: np.ndarray) -> list[bool]:
+    """The back-facing rule on ALS points (N, 3) with their normals and kinds, each matched by itself,
+    seen from a scanner at (0, 0, 1.8)."""
     params = RegistrationParams()
-    pts = np.array([[0, 0, 5.0], [0, 0, 0.0], [5, 0, 1.0], [-5, 0, 1.0], [0, 5, 1.0], [0, 0, 3.0]])
-    normals = np.array([[0, 0, 1.0], [0, 0, 1.0], [-1, 0, 0.0], [-1, 0, 0.0], [1, 0, 0.0], [0, 0, 1.0]])
-    kind = np.array([KIND_OTHER, KIND_GROUND, KIND_FACADE, KIND_FACADE, KIND_OTHER, KIND_ROOF], np.uint8)
     # a target needs 100 points: pad far away
     pad = np.column_stack([np.linspace(500, 600, 120), np.zeros(120), np.zeros(120)])
     f = AlsFeatures(np.concatenate([pts, pad]), np.concatenate([normals, np.tile([0, 0, 1.0], (120, 1))]),
-                    np.concatenate([kind, np.full(120, KIND_GROUND, np.uint8)]), np.ones(126, np.float32), 0.5)
+                    np.concatenate([kind, np.full(120, KIND_GROUND, np.uint8)]), np.ones(len(pts) + 120, np.float32),
+                    0.5)
     target = prepare_target(f, params)
     idx = target.fine_tree.query(pts)[1]
     view = _view_directions(pts, np.array([[0.0, 0.0, 1.8]]))
     assert view is not None
-    back = _back_facing(np.eye(4), idx, np.ones(len(pts), bool), view, target, params)
+    return _back_facing(np.eye(4), idx, np.ones(len(pts), bool), view, target, params).tolist()
+
+
+def test_back_facing_rule_on_known_normals() -> None:
+    """Only surfaces whose side is known are judged: façades (outward) and non-vertical normals (up)."""
+    pts = np.array([[0, 0, 5.0], [0, 0, 0.0], [5, 0, 1.0], [-5, 0, 1.0], [0, 5, 1.0], [0, 0, 3.0]])
+    normals = np.array([[0, 0, 1.0], [0, 0, 1.0], [-1, 0, 0.0], [-1, 0, 0.0], [1, 0, 0.0], [0, 0, 1.0]])
+    kind = np.array([KIND_OTHER, KIND_GROUND, KIND_FACADE, KIND_FACADE, KIND_OTHER, KIND_ROOF], np.uint8)
+    back = _judged(pts, normals, kind)
     # the deck above the scanner: back; the ground below it: facing; a façade facing the scanner
     # (x=5, normal -x): facing; the same façade behind the scanner (x=-5, normal -x): back; a vertical
     # "other" surface: side unknown, kept; a roof above the scanner: back
-    assert back.tolist() == [True, False, False, True, False, True]
+    assert back == [True, False, False, True, False, True]
     assert _view_directions(pts, None) is None
 
 
@@ -156,16 +163,7 @@ def test_back_facing_rule_judges_vertical_surfaces_whose_side_is_known() -> None
     its side unknown (KIND_OTHER) both are kept."""
     from agloc.als.features import KIND_OTHER_FACING
 
-    params = RegistrationParams()
     pts = np.array([[0, 5, 1.0], [0, -5, 1.0], [0, 5, 1.5], [0, -5, 1.5]])
     normals = np.array([[0, 1, 0.0], [0, 1, 0.0], [0, 1, 0.0], [0, 1, 0.0]])
     kind = np.array([KIND_OTHER_FACING, KIND_OTHER_FACING, KIND_OTHER, KIND_OTHER], np.uint8)
-    pad = np.column_stack([np.linspace(500, 600, 120), np.zeros(120), np.zeros(120)])
-    f = AlsFeatures(np.concatenate([pts, pad]), np.concatenate([normals, np.tile([0, 0, 1.0], (120, 1))]),
-                    np.concatenate([kind, np.full(120, KIND_GROUND, np.uint8)]), np.ones(124, np.float32), 0.5)
-    target = prepare_target(f, params)
-    idx = target.fine_tree.query(pts)[1]
-    view = _view_directions(pts, np.array([[0.0, 0.0, 1.8]]))
-    assert view is not None
-    back = _back_facing(np.eye(4), idx, np.ones(len(pts), bool), view, target, params)
-    assert back.tolist() == [True, False, False, False]
+    assert _judged(pts, normals, kind) == [True, False, False, False]
