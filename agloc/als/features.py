@@ -189,12 +189,12 @@ def face_outward(points: np.ndarray, normals: np.ndarray, structure: np.ndarray,
     radius = params.facing_radius_m
     cell = 0.25 * radius
     origin = structure[:, :2].min(axis=0)
-    sij = np.floor((structure[:, :2] - origin) / cell).astype(np.int64)
+    local = structure[:, :2] - origin
+    sij = np.floor(local / cell).astype(np.int64)
     span = sij.max(axis=0) + 1
     ucode, inv = np.unique(sij[:, 0] * span[1] + sij[:, 1], return_inverse=True)
     inv = inv.ravel()
     count = np.bincount(inv, minlength=len(ucode)).astype(np.float64)
-    local = structure[:, :2] - origin
     sum_x = np.bincount(inv, local[:, 0], len(ucode))
     sum_y = np.bincount(inv, local[:, 1], len(ucode))
     p = points[vertical, :2] - origin
