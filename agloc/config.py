@@ -248,6 +248,17 @@ class RegistrationParams(_Model):
                                              "information matrix and the degeneracy test")
     other_weight: float = Field(1.0, gt=0, description="registration weight of other non-ground planar points")
     other_max_scattering: float = Field(0.15, gt=0, le=1, description="non-roof points kept below this scattering")
+    other_max_thickness_ratio: float = Field(1.25, ge=0, description="an 'other' point is kept where its "
+                                             "neighbourhood's RMS distance from its plane (the square root of the "
+                                             "smallest covariance eigenvalue, feature_k neighbours) is at most this "
+                                             "times the median of the region's other points: thicker is no one "
+                                             "surface (a deck's face with its top and parapet, a thin wall's two "
+                                             "faces, an edge), whose points lie behind the face a street scanner "
+                                             "sees (agloc.als.features.thin_other). A ratio, since the survey sets "
+                                             "the scale (~0.025 m on the simulator's walls, 0.14 m in AHN3 Delft). "
+                                             "1.25 chosen on the calibration drives of benchmarks/bench_accuracy.py "
+                                             "(their registrations' horizontal RMS 7.58 mm without, 6.90 at 1.25, "
+                                             "6.97 at 1.5; docs/accuracy.md); 0: off")
     other_exclude_classes: list[int] = Field(default_factory=lambda: [3, 4, 5, 7, 18],
                                              description="LAS classes never kept as 'other' (vegetation, noise)")
     region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")

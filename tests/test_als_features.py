@@ -163,7 +163,8 @@ def test_streaming_core_work_changes_nothing_in_the_core(city) -> None:  # type:
         p = f.points
         return f.select((p[:, 0] >= core[0]) & (p[:, 0] < core[2]) & (p[:, 1] >= core[1]) & (p[:, 1] < core[3]))
 
-    full = in_core(_extract(pts, cls, SPACING, (2,), params))
+    # the thin-surface rule's wall scale is the core's in both (it is in streaming: each region its core's)
+    full = in_core(_extract(pts, cls, SPACING, (2,), params, scale_core=core))
     lean = in_core(_extract(pts, cls, SPACING, (2,), params, core=core))
     assert full.counts() == lean.counts() and len(full) > 1000
     for f in (full, lean):
@@ -391,3 +392,72 @@ def test_near_vertical_other_normals_turn_to_the_side_the_als_saw() -> None:
     assert np.all(kind[lone] == KIND_OTHER) and np.array_equal(out_n[lone], nrm[lone])
     assert np.all(kind[top] == KIND_OTHER) and np.array_equal(out_n[top], nrm[top])
     assert np.allclose(np.linalg.norm(out_n, axis=1), 1.0)
+
+
+def _walls_and_a_parapet(rng: np.random.Generator, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ALS-like points (class 1) of six free-standing walls with 2 cm noise about their planes, and of a
+    deck edge: its 1.2 m face at y = 0 and a parapet on top whose faces stand 8 and 18 cm back (the
+    mix a neighbourhood sees at a viaduct's edge); a ground plane (class 2). Everything times ``scale``.
+    Returns points, classes, and which points are the deck edge's."""
+    walls = []
+    for i in range(6):
+        x0 = 30.0 + 6.0 * i
+        u, z = rng.uniform(0.0, 5.0, 300), rng.uniform(0.3, 4.0, 300)
+        walls.append(np.stack([np.full(300, x0) + rng.normal(0, 0.02, 300), 10.0 + u, z], 1))
+    xs = np.arange(0.0, 12.0, 0.3)
+    face = np.stack(np.meshgrid(xs, [0.0], np.arange(6.0, 7.2, 0.3), indexing="ij"), -1).reshape(-1, 3)
+    back = [np.stack(np.meshgrid(xs, [y], np.arange(7.2, 8.2, 0.3), indexing="ij"), -1).reshape(-1, 3)
+            for y in (0.08, 0.18)]
+    edge = np.concatenate([face, *back])
+    edge = edge + rng.normal(0, 0.02, edge.shape)
+    gx, gy = np.meshgrid(np.arange(-5.0, 70.0, 0.5), np.arange(-5.0, 20.0, 0.5), indexing="ij")
+    ground = np.stack([gx.ravel(), gy.ravel(), rng.normal(0, 0.02, gx.size)], 1)
+    pts = np.concatenate([*walls, edge, ground]) * scale
+    cls = np.concatenate([np.ones(len(pts) - len(ground), np.uint8), np.full(len(ground), 2, np.uint8)])
+    is_edge = np.zeros(len(pts), bool)
+    n_walls = sum(len(w) for w in walls)
+    is_edge[n_walls:n_walls + len(edge)] = True
+    return pts, cls, is_edge
+
+
+def test_thick_other_surfaces_are_not_registration_planes_at_any_survey_noise() -> None:
+    """A deck edge's face and parapet mixed in one neighbourhood is no plane a street scanner's face lies
+    on: its points leave the 'other' kind, the walls stay; the same at three times the scale (a noisier
+    survey: the limit is relative to the region's own surfaces, not a distance)."""
+    from agloc.als.features import KIND_OTHER, KIND_OTHER_FACING
+
+    for scale in (1.0, 3.0):
+        pts, cls, is_edge = _walls_and_a_parapet(np.random.default_rng(5), scale)
+        on = RegistrationParams(use_facades=False, als_voxel_m=0.05 * scale, ground_voxel_m=0.5 * scale)
+        off = on.model_copy(update={"other_max_thickness_ratio": 0.0})
+        tree = cKDTree(pts)
+        kept = {}
+        for name, params in (("on", on), ("off", off)):
+            f = extract_als_features(pts, cls, spacing_m=0.3 * scale, params=params)
+            other = f.points[(f.kind == KIND_OTHER) | (f.kind == KIND_OTHER_FACING)]
+            _, i = tree.query(other, k=1)
+            kept[name] = (np.count_nonzero(is_edge[i]), np.count_nonzero(~is_edge[i] & (cls[i] == 1)))
+        n_edge = int(is_edge.sum())
+        assert kept["off"][0] > 0.5 * n_edge, (scale, kept)  # without the rule the edge is an 'other' surface
+        assert kept["on"][0] < 0.2 * kept["off"][0], (scale, kept)
+        assert kept["on"][1] > 0.8 * kept["off"][1], (scale, kept)  # the walls stay
+
+
+def test_thin_other_judges_against_the_candidates_median() -> None:
+    """The limit is the ratio times the candidates' median thickness (of ``scale_from``'s where given); 0 is off."""
+    from agloc.als.features import thin_other
+
+    rng = np.random.default_rng(2)
+    t = np.concatenate([rng.uniform(0.015, 0.035, 300), np.full(20, 0.1)])  # planes, then mixed edges
+    ev = np.stack([np.ones_like(t), np.ones_like(t), t * t], 1)
+    cand = np.ones(len(t), bool)
+    cand[5] = False
+    keep = thin_other(ev, cand, 1.25)
+    assert np.array_equal(keep, cand & (t <= 1.25 * np.median(t[cand])))
+    assert not keep[5] and not keep[300:].any() and keep[:300].mean() > 0.7
+    assert np.array_equal(thin_other(ev, cand, 0.0), cand)
+    # the scale from part of the candidates: the thinnest half alone makes the limit tighter
+    thin_half = t <= np.median(t)
+    tight = thin_other(ev, cand, 1.25, scale_from=thin_half)
+    assert np.array_equal(tight, cand & (t <= 1.25 * np.median(t[cand & thin_half])))
+    assert tight.sum() < keep.sum()

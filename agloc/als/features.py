@@ -129,6 +129,7 @@ FEATURE_PARAMS = (
     "merge_distance_m",
     "other_exclude_classes",
     "other_max_scattering",
+    "other_max_thickness_ratio",
     "other_weight",
     "region_margin_m",
     "region_size_m",
@@ -160,6 +161,30 @@ def _empty(spacing: float) -> AlsFeatures:
 
 # --------------------------------------------------------------------------------------------
 # Building blocks
+
+
+def thin_other(eigenvalues: np.ndarray, candidate: np.ndarray, ratio: float,
+               scale_from: np.ndarray | None = None) -> np.ndarray:
+    """(N,) bool: the ``candidate`` 'other' points kept as registration surfaces: those whose neighbourhood
+    lies as close to its plane as the region's 'other' surfaces typically do: RMS distance from the plane
+    (sqrt of the smallest covariance eigenvalue of ``eigenvalues`` (N, 3), m^2) at most ``ratio`` times
+    the candidates' median (over those in ``scale_from`` where given: a streaming region's core, so the
+    pruned and the whole work agree). All where ``ratio`` is 0.
+
+    A point-to-plane match needs the ALS points to sample one surface. At a deck's edge the face, the
+    top and a parapet a few centimetres back mix in one neighbourhood (a thin wall's two faces, a beam's
+    end alike); the street scanner sees the face, the ALS points lie behind it by part of the
+    neighbourhood's thickness, and from the street south of a viaduct such matches pulled hold-out
+    drive 103's registrations 12-18 mm north and turned them 14 mdeg (docs/accuracy.md). The typical
+    thickness is the survey's own noise (about 0.025 m on the simulator's walls, 0.14 m on AHN3 Delft's
+    'other' points at 16 neighbours), so the limit is relative to the region's median."""
+    keep = np.asarray(candidate, bool).copy()
+    pool = keep if scale_from is None else keep & np.asarray(scale_from, bool)
+    if ratio <= 0 or not pool.any():
+        return keep
+    thickness = np.sqrt(np.clip(np.asarray(eigenvalues, np.float64)[:, 2], 0.0, None))
+    keep &= thickness <= ratio * float(np.median(thickness[pool]))
+    return keep
 
 
 def face_outward(points: np.ndarray, normals: np.ndarray, structure: np.ndarray,
@@ -315,6 +340,12 @@ def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: Regist
             & (coherent[r] > 0.8) & (coherent[c] > 0.8))
     lab = _components(np.c_[r[good], c[good]], nv)
     return lab[inv]
+
+
+def _within(points: np.ndarray, bounds: Bounds) -> np.ndarray:
+    """(N,) bool: points (N, >=2) whose plan position lies in ``bounds`` (xmin, ymin, xmax, ymax), max exclusive."""
+    return ((points[:, 0] >= bounds[0]) & (points[:, 0] < bounds[2])
+            & (points[:, 1] >= bounds[1]) & (points[:, 1] < bounds[3]))
 
 
 def _reaching(points: np.ndarray, core: Bounds, reach: float, params: RegistrationParams) -> np.ndarray:
@@ -850,11 +881,12 @@ def extract_als_features(
 def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes: tuple[int, ...] | list[int],
              params: RegistrationParams, core: Bounds | None = None,
              building_classes: tuple[int, ...] | list[int] = (6,),
-             memo: tuple[_OutlineMemo, int] | None = None) -> AlsFeatures:
+             memo: tuple[_OutlineMemo, int] | None = None, scale_core: Bounds | None = None) -> AlsFeatures:
     """:func:`extract_als_features` on checked input; ``core`` (streaming) limits the work to what a
     region's core needs: ground within ``_GROUND_MARGIN_M`` of it, non-ground points plan-connected
     to it (:func:`_reaching`), façades of roofs that reach it. memo: outlines shared with the
-    neighbouring regions (:class:`_OutlineMemo`) and this region's number."""
+    neighbouring regions (:class:`_OutlineMemo`) and this region's number. scale_core: the area whose 'other'
+    points set :func:`thin_other`'s scale (default ``core``; all points without one)."""
     ground_ids = np.asarray(list(ground_classes), dtype=np.int64)
     if core is not None:
         m = _GROUND_MARGIN_M
@@ -905,6 +937,11 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         other = ~is_roof & finite & (np.nan_to_num(fn.scattering, nan=1.0) < params.other_max_scattering)
         # vegetation moves with wind and season, noise is noise: neither is a registration surface
         other &= ~_class_mask(ng_cls, np.asarray(params.other_exclude_classes, dtype=np.int64))
+        # the scale from the core alone: its points and their neighbourhoods are the same however much
+        # of the margin the lean work dropped
+        scale_area = core if scale_core is None else scale_core
+        other &= thin_other(fn.eigenvalues, other, params.other_max_thickness_ratio,
+                            None if scale_area is None else _within(ng_pts, scale_area))
         o_pts = ng_pts[other]
         o_nrm, o_kind = face_outward(o_pts, fn.normals[other], ng_pts, params)
         parts.append(AlsFeatures(o_pts, o_nrm, o_kind, np.full(len(o_pts), params.other_weight, np.float32), spacing_m))
