@@ -248,7 +248,9 @@ class RegistrationParams(_Model):
                                              "information matrix and the degeneracy test")
     other_weight: float = Field(1.0, gt=0, description="registration weight of other non-ground planar points")
     other_max_scattering: float = Field(0.15, gt=0, le=1, description="non-roof points kept below this scattering")
-    other_max_thickness_ratio: float = Field(1.25, ge=0, description="an 'other' point is kept where its "
+    other_max_thickness_ratio: float = Field(1.25, ge=0, description="an 'other' point is one surface (else "
+                                             "'other-mixed': the coarse levels use it, the final refinement does "
+                                             "not) where its "
                                              "neighbourhood's RMS distance from its plane (the square root of the "
                                              "smallest covariance eigenvalue, feature_k neighbours) is at most this "
                                              "times the median of the region's other points: thicker is no one "

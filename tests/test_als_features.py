@@ -424,20 +424,25 @@ def test_thick_other_surfaces_are_not_registration_planes_at_any_survey_noise() 
     """A deck edge's face and parapet mixed in one neighbourhood is no plane a street scanner's face lies
     on: its points leave the 'other' kind, the walls stay; the same at three times the scale (a noisier
     survey: the limit is relative to the region's own surfaces, not a distance)."""
-    from agloc.als.features import KIND_OTHER, KIND_OTHER_FACING
+    from agloc.als.features import KIND_OTHER, KIND_OTHER_FACING, KIND_OTHER_MIXED
 
     for scale in (1.0, 3.0):
         pts, cls, is_edge = _walls_and_a_parapet(np.random.default_rng(5), scale)
         on = RegistrationParams(use_facades=False, als_voxel_m=0.05 * scale, ground_voxel_m=0.5 * scale)
         off = on.model_copy(update={"other_max_thickness_ratio": 0.0})
         tree = cKDTree(pts)
+        n_edge = int(is_edge.sum())
         kept = {}
         for name, params in (("on", on), ("off", off)):
             f = extract_als_features(pts, cls, spacing_m=0.3 * scale, params=params)
             other = f.points[(f.kind == KIND_OTHER) | (f.kind == KIND_OTHER_FACING)]
             _, i = tree.query(other, k=1)
             kept[name] = (np.count_nonzero(is_edge[i]), np.count_nonzero(~is_edge[i] & (cls[i] == 1)))
-        n_edge = int(is_edge.sum())
+            if name == "on":  # what the rule takes out of the refinement is kept, as mixed, for the coarse levels
+                _, i = tree.query(f.points[f.kind == KIND_OTHER_MIXED], k=1)
+                assert np.count_nonzero(is_edge[i]) > 0.5 * n_edge, (scale, np.count_nonzero(is_edge[i]))
+            else:
+                assert not np.any(f.kind == KIND_OTHER_MIXED)
         assert kept["off"][0] > 0.5 * n_edge, (scale, kept)  # without the rule the edge is an 'other' surface
         assert kept["on"][0] < 0.2 * kept["off"][0], (scale, kept)
         assert kept["on"][1] > 0.8 * kept["off"][1], (scale, kept)  # the walls stay

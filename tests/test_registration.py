@@ -89,13 +89,16 @@ def test_bridge_span_is_degenerate_along_the_bridge(world) -> None:  # type: ign
     T = pose(scene, 250.0)
     pts, ground = sample_mls(scene, T, seed=5)
     r = register_submap(pts, perturb(T, np.random.default_rng(5), horiz_m=3.0), target, params, ground_mask=ground)
-    assert r.degenerate and r.weak_directions == ["t_x"], r.weak_directions
+    # along the bridge nothing holds it; across it only the parapets, whose ALS neighbourhoods mix top and
+    # both faces (agloc.als.features.thin_other): they steer the coarse levels, which take out the 3 m, but
+    # not the final refinement, so the record says it knows the lateral position to decimetres, not mm
+    assert r.degenerate and r.weak_directions == ["t_x", "t_y"], r.weak_directions
     assert r.accepted, r.reason
     E = np.linalg.inv(T) @ r.T_map_anchor  # error in the anchor frame
     assert abs(E[1, 3]) < 0.1 and abs(E[2, 3]) < 0.1
     info = r.information
-    assert info[3, 3] < 1e-3 * info[4, 4]  # along the bridge: kept but down-weighted
-    assert info[3, 3] > 0
+    assert 0 < info[3, 3] < 1e-3 * info[5, 5]  # along the bridge: kept but down-weighted
+    assert 0 < info[4, 4] < 0.1 * info[5, 5]  # across it: down-weighted too
 
 
 def test_open_road_is_degenerate_in_plane(world) -> None:  # type: ignore[no-untyped-def]

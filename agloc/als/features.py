@@ -54,7 +54,7 @@ from agloc.io.atomic import atomic_path, write_bytes_atomic
 
 log = logging.getLogger(__name__)
 
-KIND_GROUND, KIND_ROOF, KIND_FACADE, KIND_OTHER, KIND_OTHER_FACING = 0, 1, 2, 3, 4
+KIND_GROUND, KIND_ROOF, KIND_FACADE, KIND_OTHER, KIND_OTHER_FACING, KIND_OTHER_MIXED = 0, 1, 2, 3, 4, 5
 Bounds = tuple[float, float, float, float]
 """(xmin, ymin, xmax, ymax), metres, city ENU frame."""
 
@@ -63,9 +63,12 @@ _GROUND_MARGIN_M = 5.0
 feet of the core's façades the ground within ~1 m of them; roofs need the full margin, ground does not."""
 
 KIND_NAMES = {KIND_GROUND: "ground", KIND_ROOF: "roof", KIND_FACADE: "facade", KIND_OTHER: "other",
-              KIND_OTHER_FACING: "other-facing"}
+              KIND_OTHER_FACING: "other-facing", KIND_OTHER_MIXED: "other-mixed"}
 """``other-facing``: an 'other' surface near vertical whose normal was turned to the side the ALS saw
-(:func:`face_outward`), so the registration's back-facing rule can judge it as it judges façades."""
+(:func:`face_outward`), so the registration's back-facing rule can judge it as it judges façades.
+``other-mixed``: an 'other' neighbourhood thicker than one surface (:func:`thin_other`): its points guide
+the coarse registration levels (a bridge's parapets fix metres of lateral offset) but not the final
+point-to-plane refinement, whose millimetres their mixed faces bias."""
 
 
 @dataclass
@@ -165,8 +168,8 @@ def _empty(spacing: float) -> AlsFeatures:
 
 def thin_other(eigenvalues: np.ndarray, candidate: np.ndarray, ratio: float,
                scale_from: np.ndarray | None = None) -> np.ndarray:
-    """(N,) bool: the ``candidate`` 'other' points kept as registration surfaces: those whose neighbourhood
-    lies as close to its plane as the region's 'other' surfaces typically do: RMS distance from the plane
+    """(N,) bool: the ``candidate`` 'other' points that are one surface (the rest are ``KIND_OTHER_MIXED``,
+    out of the final refinement): those whose neighbourhood lies as close to its plane as the region's 'other' surfaces typically do: RMS distance from the plane
     (sqrt of the smallest covariance eigenvalue of ``eigenvalues`` (N, 3), m^2) at most ``ratio`` times
     the candidates' median (over those in ``scale_from`` where given: a streaming region's core, so the
     pruned and the whole work agree). All where ``ratio`` is 0.
@@ -940,10 +943,11 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
         # the scale from the core alone: its points and their neighbourhoods are the same however much
         # of the margin the lean work dropped
         scale_area = core if scale_core is None else scale_core
-        other &= thin_other(fn.eigenvalues, other, params.other_max_thickness_ratio,
-                            None if scale_area is None else _within(ng_pts, scale_area))
+        thin = thin_other(fn.eigenvalues, other, params.other_max_thickness_ratio,
+                          None if scale_area is None else _within(ng_pts, scale_area))
         o_pts = ng_pts[other]
         o_nrm, o_kind = face_outward(o_pts, fn.normals[other], ng_pts, params)
+        o_kind[~thin[other]] = KIND_OTHER_MIXED
         parts.append(AlsFeatures(o_pts, o_nrm, o_kind, np.full(len(o_pts), params.other_weight, np.float32), spacing_m))
         if params.use_facades and len(g_pts):
             # outlines from whole buildings (the class: steep roofs and wall returns included), or from
@@ -1102,6 +1106,7 @@ def plot_facades(features: AlsFeatures, path_png: str | Path, *, max_points: int
     fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
     styles = {KIND_GROUND: ("0.82", 0.3, "ground"), KIND_OTHER: ("tab:green", 0.6, "other"),
               KIND_OTHER_FACING: ("tab:olive", 0.6, "other, side known"),
+              KIND_OTHER_MIXED: ("tab:brown", 0.6, "other, mixed surfaces"),
               KIND_ROOF: ("tab:blue", 0.6, "roof"), KIND_FACADE: ("tab:red", 1.2, "completed façade")}
     for k, (color, size, label) in styles.items():
         sel = np.nonzero(features.kind == k)[0]

@@ -35,7 +35,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from agloc.als.features import KIND_FACADE, KIND_GROUND, KIND_OTHER_FACING, AlsFeatures, voxel_keep_one
+from agloc.als.features import (
+    KIND_FACADE,
+    KIND_GROUND,
+    KIND_OTHER_FACING,
+    KIND_OTHER_MIXED,
+    AlsFeatures,
+    voxel_keep_one,
+)
 from agloc.build.records import RegistrationRecord
 from agloc.config import RegistrationParams
 from agloc.errors import RegistrationError
@@ -90,7 +97,10 @@ def prepare_cell(points: np.ndarray, kind: np.ndarray, params: RegistrationParam
     pts = np.ascontiguousarray(points, dtype=np.float64)
     levels = tuple(np.ascontiguousarray(small_gicp.voxelgrid_sampling(pts, v, num_threads=1).points()[:, :3])
                    for v in params.voxel_schedule_m)
-    fine = voxel_keep_one(pts, min(params.voxel_schedule_m) / 2).astype(np.int32)
+    # mixed 'other' neighbourhoods (a deck's face with its parapet) steer the coarse levels only: the
+    # point-to-plane refinement would sit a few centimetres behind the face the scanner saw
+    one = np.flatnonzero(kind != KIND_OTHER_MIXED)
+    fine = one[voxel_keep_one(pts[one], min(params.voxel_schedule_m) / 2)].astype(np.int32)
     g = np.flatnonzero(kind == KIND_GROUND)
     ground = (g[voxel_keep_one(pts[g], 1.0)] if len(g) else g).astype(np.int32)
     return CellPrep(levels, fine, ground, len(pts))
