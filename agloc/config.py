@@ -259,8 +259,9 @@ class RegistrationParams(_Model):
                                              "sees (agloc.als.features.thin_other). A ratio, since the survey sets "
                                              "the scale (~0.025 m on the simulator's walls, 0.14 m in AHN3 Delft). "
                                              "1.25 chosen on the calibration drives of benchmarks/bench_accuracy.py "
-                                             "(their registrations' horizontal RMS 7.58 mm without, 6.90 at 1.25, "
-                                             "6.97 at 1.5; docs/accuracy.md); 0: off")
+                                             "(their registrations' horizontal RMS re-registered against the windows' "
+                                             "features: 7.58 mm without, 6.90 at 1.25, 6.97 at 1.5; built: 7.13 at "
+                                             "1.25; docs/accuracy.md); 0: off")
     other_exclude_classes: list[int] = Field(default_factory=lambda: [3, 4, 5, 7, 18],
                                              description="LAS classes never kept as 'other' (vegetation, noise)")
     region_size_m: float = Field(250.0, gt=0, description="streaming region side, m")

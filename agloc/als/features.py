@@ -169,9 +169,9 @@ def _empty(spacing: float) -> AlsFeatures:
 def thin_other(eigenvalues: np.ndarray, candidate: np.ndarray, ratio: float,
                scale_from: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: the ``candidate`` 'other' points that are one surface (the rest are ``KIND_OTHER_MIXED``,
-    out of the final refinement): those whose neighbourhood lies as close to its plane as the region's 'other' surfaces typically do: RMS distance from the plane
-    (sqrt of the smallest covariance eigenvalue of ``eigenvalues`` (N, 3), m^2) at most ``ratio`` times
-    the candidates' median (over those in ``scale_from`` where given: a streaming region's core, so the
+    out of the final refinement): those whose neighbourhood lies as close to its plane as the region's
+    'other' surfaces typically do: RMS distance from the plane (sqrt of the smallest covariance eigenvalue
+    of ``eigenvalues`` (N, 3), m^2) at most ``ratio`` times the candidates' median (over those in ``scale_from`` where given: a streaming region's core, so the
     pruned and the whole work agree). All where ``ratio`` is 0.
 
     A point-to-plane match needs the ALS points to sample one surface. At a deck's edge the face, the
