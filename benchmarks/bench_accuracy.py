@@ -32,7 +32,8 @@ and rotation separately, mean, max, share within 2 sigma, RMS error / sigma, per
 time it took, and how the true error of the images ``quality.txt`` flags compares with the others'.
 ``--calibration`` does the same on the calibration set (``CALIBRATION``: 15 drives, seeds 1-12: usual
 motion, body sway and vibration, two 600 m at the full sizes, two swaying walks, two vehicles with their own ALS
-offsets, outages and camera clock offsets), the only rows any weight or noise model may be chosen on. ``--regraph`` re-solves the graph and packages again
+offsets, outages and camera clock offsets), the only rows any weight or noise model may be chosen on.
+``--regraph`` re-solves the graph and packages again
 from the work folders a previous run left in ``--out`` (no simulation, no odometry or registration): a change to
 the graph's noise model scored in seconds a row. ``--graph KEY=VALUE`` (repeatable) sets a ``processing.graph``
 field over the city files' for those runs (``--graph variance_components=inflate``): before and after on the same
@@ -229,7 +230,8 @@ CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for 
     ("cal-urbanloco-mems-vib", "urbanloco", "mems", 6, 300.0, {"body_oscillation_deg": 0.3, "vibration_deg": 0.015}),
     ("cal-urbannav-tactical-full", "urbannav", "tactical", 7, 600.0, FULL),
     ("cal-urbanloco-mems-full", "urbanloco", "mems", 8, 600.0, FULL),
-    ("cal-helmet-tactical-sway", "helmet", "tactical", 9, 120.0, {"body_oscillation_deg": 0.35, "vibration_deg": 0.015}),
+    ("cal-helmet-tactical-sway", "helmet", "tactical", 9, 120.0,
+     {"body_oscillation_deg": 0.35, "vibration_deg": 0.015}),
     ("cal-helmet-mems-sway", "helmet", "mems", 10, 140.0, {"body_oscillation_deg": 0.45, "vibration_deg": 0.02}),
     ("cal-urbannav-mems-outage", "urbannav", "mems", 11, 300.0,
      {"als_offset_enu": (1.2, -0.8, 0.3), "epoch_change": 0.1, "body_oscillation_deg": 0.3, "vibration_deg": 0.02,
@@ -242,8 +244,8 @@ CALIBRATION: list[dict[str, Any]] = [dict(zip(_SET_FIELDS, r, strict=True)) for 
 bench's ALS offset and epoch change, no camera clock offset; seeds 1-3 the simulator's usual motion, seeds 4-6
 with body sway and 8-20 Hz vibration (added to choose the deskewing's gyro fit per IMU grade,
 ``agloc.sensors.profiles.IMU_GRADE_PROCESSING``; the graph's noise model was fitted on seeds 1-3), seeds 7-8 600 m
-at the full sizes (``FULL``), seeds 9-10 walks with a walker's sway and vibration, seeds 11-12 vehicles with ALS offsets and
-epoch changes of their own, sway, vibration, a camera clock offset and a GNSS outage (both added 2026-12-25: the
+at the full sizes (``FULL``), seeds 9-10 walks with a walker's sway and vibration, seeds 11-12 vehicles with ALS
+offsets and epoch changes of their own, sway, vibration, a camera clock offset and a GNSS outage (both added 2026-12-25: the
 two steady walks were all the helmet's weights had been chosen on, and no calibration drive had the hold-out's
 kinds of outage and offset, so the set stopped predicting the hold-out's sigma width once the registrations
 improved; docs/accuracy.md)."""

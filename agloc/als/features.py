@@ -78,7 +78,8 @@ class AlsFeatures:
     points: (N, 3) float64, metres, city ENU frame.
     normals: (N, 3) float32, unit (façade normals horizontal, pointing out of the building).
     kind: (N,) uint8: 0 ground, 1 roof, 2 completed façade, 3 other non-ground kept, 4 the same near
-        vertical with its normal pointing to its seen side (:func:`face_outward`).
+        vertical with its normal pointing to its seen side (:func:`face_outward`), 5 an other
+        neighbourhood of mixed surfaces, for the coarse levels only (:func:`thin_other`).
     weight: (N,) float32, relative weight of each point in the registration.
     spacing_m: nominal ALS point spacing the features were built for.
     """
@@ -171,8 +172,9 @@ def thin_other(eigenvalues: np.ndarray, candidate: np.ndarray, ratio: float,
     """(N,) bool: the ``candidate`` 'other' points that are one surface (the rest are ``KIND_OTHER_MIXED``,
     out of the final refinement): those whose neighbourhood lies as close to its plane as the region's
     'other' surfaces typically do: RMS distance from the plane (sqrt of the smallest covariance eigenvalue
-    of ``eigenvalues`` (N, 3), m^2) at most ``ratio`` times the candidates' median (over those in ``scale_from`` where given: a streaming region's core, so the
-    pruned and the whole work agree). All where ``ratio`` is 0.
+    of ``eigenvalues`` (N, 3), m^2) at most ``ratio`` times the candidates' median (over those in
+    ``scale_from`` where given: a streaming region's core, so the pruned and the whole work agree). All
+    where ``ratio`` is 0.
 
     A point-to-plane match needs the ALS points to sample one surface. At a deck's edge the face, the
     top and a parapet a few centimetres back mix in one neighbourhood (a thin wall's two faces, a beam's
@@ -345,10 +347,11 @@ def _supervoxel_segments(points: np.ndarray, normals: np.ndarray, params: Regist
     return lab[inv]
 
 
-def _within(points: np.ndarray, bounds: Bounds) -> np.ndarray:
-    """(N,) bool: points (N, >=2) whose plan position lies in ``bounds`` (xmin, ymin, xmax, ymax), max exclusive."""
-    return ((points[:, 0] >= bounds[0]) & (points[:, 0] < bounds[2])
-            & (points[:, 1] >= bounds[1]) & (points[:, 1] < bounds[3]))
+def _within(points: np.ndarray, bounds: Bounds, grow: float = 0.0) -> np.ndarray:
+    """(N,) bool: points (N, >=2) whose plan position lies in ``bounds`` (xmin, ymin, xmax, ymax) grown by
+    ``grow`` metres on every side, max exclusive."""
+    return ((points[:, 0] >= bounds[0] - grow) & (points[:, 0] < bounds[2] + grow)
+            & (points[:, 1] >= bounds[1] - grow) & (points[:, 1] < bounds[3] + grow))
 
 
 def _reaching(points: np.ndarray, core: Bounds, reach: float, params: RegistrationParams) -> np.ndarray:
@@ -384,8 +387,7 @@ def _reaching(points: np.ndarray, core: Bounds, reach: float, params: Registrati
             rows.append(np.nonzero(hit)[0])
             cols.append(pos[hit])
     lab = _components(np.c_[np.concatenate(rows), np.concatenate(cols)], len(ucode))
-    near = ((points[:, 0] >= core[0] - reach) & (points[:, 0] < core[2] + reach)
-            & (points[:, 1] >= core[1] - reach) & (points[:, 1] < core[3] + reach))
+    near = _within(points, core, reach)
     keep = np.zeros(int(lab.max()) + 1, bool)
     keep[lab[inv[near]]] = True
     return keep[lab[inv]]
@@ -893,8 +895,7 @@ def _extract(pts: np.ndarray, cls: np.ndarray, spacing_m: float, ground_classes:
     ground_ids = np.asarray(list(ground_classes), dtype=np.int64)
     if core is not None:
         m = _GROUND_MARGIN_M
-        far = ((pts[:, 0] < core[0] - m) | (pts[:, 0] >= core[2] + m)
-               | (pts[:, 1] < core[1] - m) | (pts[:, 1] >= core[3] + m))
+        far = ~_within(pts, core, m)
         drop = far & _class_mask(cls, ground_ids)
         if drop.any():
             pts, cls = pts[~drop], cls[~drop]
