@@ -895,7 +895,8 @@ def tiles_fetch(
         "work/cache/tiles"),
     trajectory: Annotated[list[Path] | None, typer.Option(
         "--trajectory", help="TUM trajectory in the city ENU frame (e.g. WORK/<city>/<seq>/ingest/initial_lidar.tum); "
-        "repeatable; tiles within als.buffer_m of any are fetched")] = None,
+        "repeatable; the tiles a build over them reads are fetched (within als.buffer_m of any, or with "
+        "als.feature_area: regions those of the whole regions it meets)")] = None,
     all_tiles: Annotated[bool, typer.Option("--all", help="fetch every tile of the index")] = False,
 ) -> None:
     """Download (or find in the cache) the city's ALS tiles, verified, with a progress bar."""
@@ -912,12 +913,10 @@ def tiles_fetch(
     if all_tiles:
         entries = city_tile_index(cfg).tiles
     else:
-        import numpy as np
 
         from agloc.trajectory import Trajectory
 
-        positions = np.concatenate([Trajectory.load_tum(t).positions for t in trajectory or []])
-        entries = select_city_tiles(cfg, positions)
+        entries = select_city_tiles(cfg, [Trajectory.load_tum(t).positions for t in trajectory or []])
     stats: list[FetchStats] = []
     with Progress(TextColumn("[bold]tiles[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn()) as bars:

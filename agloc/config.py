@@ -84,6 +84,15 @@ class AlsSource(_Model):
     index_crs: str | None = Field(None, description="CRS of the index footprints; default: the city CRS")
     tile_crs: str | None = Field(None, description="CRS for tiles whose files carry none; default: the city CRS")
     buffer_m: float = Field(100.0, ge=0, description="trajectory buffer for tile selection, m")
+    feature_area: Literal["corridor", "regions"] = Field(
+        "corridor", description="the ALS a sequence takes: corridor (the points within buffer_m of its trajectory, "
+        "from the tiles that meet that buffer) or regions (every region of the city's fixed grid of processing."
+        "registration.region_size_m that the buffer meets, whole with its region_margin_m, and every tile those "
+        "windows touch). A region's features are cached by the content of its window (agloc.als.region_cache), so "
+        "with regions a second sequence, rebuild or release over the same regions computes none of them again; "
+        "with corridor only a rebuild of the same drive finds them, another drive's corridor edge crosses the "
+        "windows elsewhere. regions costs the first drive the whole regions (the 1 km synthetic city: 1.73x the "
+        "corridor's points; docs/scaling.md): worth it where drives overlap, as in a city of several sequences")
     allowed_schemes: list[Scheme] = Field(
         default_factory=lambda: list[Scheme](["https", "s3", "file"]),
         description="URL schemes tiles may be fetched with (http only where the city says so)")

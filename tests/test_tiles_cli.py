@@ -73,3 +73,28 @@ def test_tiles_fetch_errors(tmp_path: Path, rng: np.random.Generator) -> None:
     assert res.exit_code == 1 and "no tile is near the trajectory" in res.output
     res = runner.invoke(app, ["tiles", "fetch", str(city), "--cache", str(tmp_path / "c")])
     assert res.exit_code == 1 and "--trajectory FILE" in res.output
+
+
+def test_tiles_fetch_takes_what_the_build_reads(tmp_path: Path, rng: np.random.Generator) -> None:
+    """Each trajectory its own corridor (none along the jump from one's end to the next's start); with
+    als.feature_area: regions the tiles of the whole grid regions the corridor meets."""
+    city = _city(tmp_path, rng)
+    runner = CliRunner()
+
+    def fetched(*trajs: Path, cache: str) -> str:
+        args = ["tiles", "fetch", str(city), "--cache", str(tmp_path / cache)]
+        for t in trajs:
+            args += ["--trajectory", str(t)]
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output
+        return res.output
+
+    west = _tum(tmp_path / "west.tum", [(-250.0, 0.0), (-240.0, 0.0)])
+    east = _tum(tmp_path / "east.tum", [(240.0, 0.0), (250.0, 0.0)])
+    assert "2 tile(s)" in fetched(west, east, cache="a")  # t0 and t2, not t1 between them
+    short = _tum(tmp_path / "short.tum", [(-250.0, 0.0), (-150.0, 0.0)])  # corridor to x = -130: t0 alone
+    assert "1 tile(s)" in fetched(short, cache="b")
+    city.write_text(city.read_text().replace("buffer_m: 20.0,", "buffer_m: 20.0, feature_area: regions,")
+                    + "processing: {registration: {region_size_m: 100.0, region_margin_m: 30.0}}\n")
+    # regions x -300..-100, their windows to x = -70: t1 as well
+    assert "2 tile(s)" in fetched(short, cache="c")

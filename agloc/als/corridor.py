@@ -2,8 +2,10 @@
 
 The ``als_features`` stage (``agloc.build.steps.stage_als``) reads the fetched tiles a tile at a time into
 the corridor's cell store (``agloc.als.cells``: never the whole corridor in memory), keeping the
-points within ``als.buffer_m`` of the initial trajectory, then extracts the registration features
-region by region into a second store, in a spawned process (:func:`features_in_process`).
+points within ``als.buffer_m`` of the initial trajectory (``als.feature_area: corridor``) or those of
+the whole regions of the city's grid that the buffered trajectory meets (``regions``, with their
+margins: :mod:`agloc.als.regions`), then extracts the registration features region by region into a
+second store, in a spawned process (:func:`features_in_process`).
 """
 
 from __future__ import annotations
@@ -22,16 +24,21 @@ ALS_POINT_COLUMNS: dict[str, tuple[str, int]] = {
 """The corridor's ALS columns in its cell store (dtype, width)."""
 
 
-FeaturesJob = tuple[str, str, float, tuple[int, ...], tuple[int, ...], str, str | None]
+Bounds = tuple[float, float, float, float]
+
+FeaturesJob = tuple[str, str, float, tuple[int, ...], tuple[int, ...], str, str | None, tuple[Bounds, ...] | None]
 """:func:`features_job`'s arguments, in order (a tuple, for a process pool)."""
 
 
 def features_job(als_index: str, features_index: str, spacing_m: float, ground_classes: tuple[int, ...],
-                 building_classes: tuple[int, ...], params_json: str, cache_dir: str | None = None) -> dict[str, int]:
+                 building_classes: tuple[int, ...], params_json: str, cache_dir: str | None = None,
+                 cores: tuple[Bounds, ...] | None = None) -> dict[str, int]:
     """ALS features of the corridor's cell store, region by region (``extract_als_features_streaming``:
     memory bounded by one region and its margin), into the features' cell store; the feature counts and
     the regions found in and added to the region cache at ``cache_dir`` (:mod:`agloc.als.region_cache`;
-    None: no cache). The store is the same byte for byte with or without the cache."""
+    None: no cache). The store is the same byte for byte with or without the cache. cores: the regions
+    (ENU boxes) of the city's fixed grid the store holds whole (``als.feature_area: regions``,
+    :mod:`agloc.als.regions`); None: a grid from the store's corner."""
     from agloc.als.cells import CellStore
     from agloc.als.features import extract_als_features_streaming, feature_store_writer, region_cache_settings
     from agloc.als.region_cache import RegionCache
@@ -55,7 +62,8 @@ def features_job(als_index: str, features_index: str, spacing_m: float, ground_c
     with feature_store_writer(Path(features_index).parent, c, spacing_m) as out:
         for part in extract_als_features_streaming(read_region, bounds, spacing_m=spacing_m,
                                                    ground_classes=ground_classes, building_classes=building_classes,
-                                                   params=params, workers=1, cache=cache):
+                                                   params=params, workers=1, cache=cache,
+                                                   cores=None if cores is None else list(cores)):
             out.add(part.columns())
             n = part.counts()
             counts["feature_points"] += len(part)

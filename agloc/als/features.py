@@ -34,8 +34,8 @@ import hashlib
 import io
 import logging
 import threading
-from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -972,6 +972,7 @@ def extract_als_features_streaming(
     params: RegistrationParams | None = None,
     workers: int = 2,
     cache: RegionCache | None = None,
+    cores: Sequence[Bounds] | None = None,
 ) -> Iterator[AlsFeatures]:
     """Features of a large area, one square region at a time (memory bounded by ``workers`` regions).
 
@@ -990,6 +991,8 @@ def extract_als_features_streaming(
     cache: where a region's result is looked up by the content of its window, its core and
     ``cache``'s settings (:mod:`agloc.als.region_cache`), and stored when computed; the results are the
     same with or without it. The caller's settings string must hold spacing, classes and parameters.
+    cores: the regions to make, instead of a grid from the corner of ``bounds_enu`` (a city's fixed
+    region grid, ``agloc.als.regions``), column by column; each is read with the margin around it.
     """
     params = params if params is not None else RegistrationParams()
     x0, y0, x1, y1 = bounds_enu
@@ -1000,12 +1003,19 @@ def extract_als_features_streaming(
     if workers < 1:
         raise AglocError(f"extract_als_features_streaming: workers must be at least 1, got {workers}")
     size, margin = params.region_size_m, params.region_margin_m
-    column = np.arange(y0, y1, size)
-    cores = [(float(xa), float(ya), min(float(xa) + size, x1), min(float(ya) + size, y1))
-             for xa in np.arange(x0, x1, size) for ya in column]
+    if cores is None:
+        column = np.arange(y0, y1, size)
+        cores = [(float(xa), float(ya), min(float(xa) + size, x1), min(float(ya) + size, y1))
+                 for xa in np.arange(x0, x1, size) for ya in column]
+        per_column = len(column)
+    else:
+        cores = [tuple(float(v) for v in c) for c in cores]  # type: ignore[misc]
+        if any(not (c[2] > c[0] and c[3] > c[1]) for c in cores):
+            raise AglocError("extract_als_features_streaming: a region core is empty")
+        per_column = max(Counter(c[0] for c in cores).values(), default=0)
     read_lock = threading.Lock()
     # a region's neighbours come at most a column and one region after it (the cores run column by column)
-    outlines = _OutlineMemo(keep=len(column) + 1)
+    outlines = _OutlineMemo(keep=per_column + 1)
 
     def one(region: int, core: Bounds) -> AlsFeatures | None:
         xa, ya, xb, yb = core

@@ -7,11 +7,13 @@ so a rebuild after a change outside the feature code, a new release of the same 
 sequence whose window holds the same points gets the region back from disk instead of recomputing it,
 whatever sequence, release or version asks, and a changed input can never be served a stale result.
 
-The window is the corridor's points (those within ``als.buffer_m`` of the sequence's trajectory) inside
-the region's window, so an entry serves another sequence only where both corridors hold the same
-points there: the same drive built again, in another city file or release. A different drive over
-the same tiles has another corridor edge inside nearly every window (a 310 m window is wider than
-the 200 m corridor), and misses.
+With ``als.feature_area: corridor`` (the default) the window is the corridor's points (those within
+``als.buffer_m`` of the sequence's trajectory) inside the region's window, so an entry serves another
+sequence only where both corridors hold the same points there: the same drive built again, in another
+city file or release. A different drive over the same tiles has another corridor edge inside nearly
+every window (a 310 m window is wider than the 200 m corridor), and misses. With ``regions`` a window
+holds every point of the tiles it touches, on a grid fixed in the city frame (``agloc.als.regions``),
+so every drive over a region finds the first one's entry.
 
 On disk: ``<folder>/<key[:2]>/<key>.npz``, uncompressed, written under a temporary name and renamed
 (two builds writing the same entry at once both leave a whole file). Nothing evicts entries; the

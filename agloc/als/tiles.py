@@ -513,6 +513,55 @@ def select_tiles(index: TileIndex, points_index_crs: np.ndarray, buffer_m: float
     return [index.tiles[i] for i in hits]
 
 
+def select_region_tiles(index: TileIndex, frame: EnuFrame, regions: Sequence[tuple[int, int]], size_m: float,
+                        margin_m: float) -> list[TileEntry]:
+    """The tiles whose footprints meet the windows of the city's grid ``regions`` (grid indices of
+    ``size_m`` squares in the ENU frame, each grown by ``margin_m``: ``agloc.als.regions``), in index order.
+
+    The windows' outline is carried into the index CRS at 10 m steps (a projection bends a straight ENU
+    edge by far less than a millimetre over 10 m) and grown by a metre there, so no tile a window
+    touches is missed; a tile that meets only that metre adds no point (the points are cut to the windows)."""
+    import shapely
+
+    from agloc.als.regions import windows_outline
+
+    if not regions:
+        raise TileError(f"{index.source}: no ALS region to select tiles for")
+    outline = shapely.segmentize(windows_outline(regions, size_m, margin_m), 10.0)
+
+    def to_crs(xy: np.ndarray) -> np.ndarray:
+        enu = np.column_stack([xy, np.zeros(len(xy))])
+        return np.asarray(frame.enu_to_crs(enu, index.crs))[:, :2]
+
+    area = shapely.transform(outline, to_crs).buffer(_metres_to_crs_units(1.0, index.crs))
+    tree = shapely.STRtree([t.footprint for t in index.tiles])
+    hits = sorted(int(i) for i in tree.query(area, predicate="intersects"))
+    if not hits:
+        bx, ax = shapely.total_bounds([t.footprint for t in index.tiles]), area.bounds
+        raise TileError(
+            f"{index.source}: no tile meets the {len(regions)} ALS region(s) of the trajectory; the index covers "
+            f"x {bx[0]:.1f}..{bx[2]:.1f}, y {bx[1]:.1f}..{bx[3]:.1f} and the regions x {ax[0]:.1f}..{ax[2]:.1f}, "
+            f"y {ax[1]:.1f}..{ax[3]:.1f} in {index.crs}; check the index, its CRS and the city's enu_origin")
+    return [index.tiles[i] for i in hits]
+
+
+def select_track_tiles(index: TileIndex, frame: EnuFrame, cfg: CityConfig,
+                       tracks_enu: Sequence[np.ndarray]) -> list[TileEntry]:
+    """The tiles a build over the trajectories ``tracks_enu`` ((N, 3) metres each, city ENU) reads, in
+    index order: those within ``als.buffer_m`` of a track, or with ``als.feature_area: regions`` those
+    meeting the windows of every grid region within that buffer (:func:`select_region_tiles`)."""
+    from agloc.als.regions import corridor_regions
+
+    als, reg = cfg.als, cfg.processing.registration
+    if als.feature_area == "regions":
+        regions = corridor_regions([np.asarray(t)[:, :2] for t in tracks_enu], als.buffer_m, reg.region_size_m)
+        return select_region_tiles(index, frame, regions, reg.region_size_m, reg.region_margin_m)
+    chosen: set[str] = set()
+    for t in tracks_enu:  # each track its own line: no corridor between one's end and the next's start
+        chosen.update(e.id for e in select_tiles(index, trajectory_to_index_crs(frame, t, index.crs), als.buffer_m))
+    return [e for e in index.tiles if e.id in chosen]
+
+
 # ----------------------------------------------------------------------------------------------
 # Footprint check after reading
 
@@ -609,10 +658,9 @@ def city_tile_index(cfg: CityConfig) -> TileIndex:
                            min_bytes_per_s=als.min_download_bytes_per_s, local_roots=city_local_roots(cfg))
 
 
-def select_city_tiles(cfg: CityConfig, positions_enu: np.ndarray) -> list[TileEntry]:
-    """The city's index tiles near the trajectory ``positions_enu`` ((N, 3) metres, city ENU)."""
+def select_city_tiles(cfg: CityConfig, tracks_enu: Sequence[np.ndarray]) -> list[TileEntry]:
+    """The city's index tiles a build over the trajectories ``tracks_enu`` ((N, 3) metres each, city
+    ENU) reads (:func:`select_track_tiles`)."""
     from agloc.geo import frame_from_config
 
-    index = city_tile_index(cfg)
-    pts = trajectory_to_index_crs(frame_from_config(cfg.enu_origin), positions_enu, index.crs)
-    return select_tiles(index, pts, cfg.als.buffer_m)
+    return select_track_tiles(city_tile_index(cfg), frame_from_config(cfg.enu_origin), cfg, tracks_enu)

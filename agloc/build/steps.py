@@ -139,12 +139,11 @@ def _tile_index(ctx: SequenceContext) -> TileIndex:
 
 
 def stage_select_tiles(ctx: SequenceContext) -> list[TileEntry]:
-    """The tiles of the city's index that cover the initial trajectory plus the buffer."""
+    """The tiles of the city's index that cover the initial trajectory plus the buffer (with
+    ``als.feature_area: regions``, the whole regions it meets: ``agloc.als.regions``)."""
     from agloc.als import tiles
 
-    index = _tile_index(ctx)
-    pts = tiles.trajectory_to_index_crs(ctx.frame, _initial(ctx).positions, index.crs)
-    return tiles.select_tiles(index, pts, ctx.city.als.buffer_m)
+    return tiles.select_track_tiles(_tile_index(ctx), ctx.frame, ctx.city, [_initial(ctx).positions])
 
 
 def fetch_tile(url: str, sha256: str | None, cache_dir: str, limits: FetchLimits) -> str:
@@ -159,9 +158,10 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
               progress: ProgressFn = _noop_progress) -> AlsSummary:
     """Read the fetched tiles ((tile id, local path) pairs) into the ENU frame, each checked against
     its index entry (point count, footprint: a wrong CRS is caught here), keep the corridor around
-    the trajectory, and extract the registration features. Progress: reading the tiles is the
+    the trajectory (or the whole grid regions it meets, ``als.feature_area``), and extract the
+    registration features. Progress: reading the tiles is the
     first 40 %, the features (one call in a worker process) the rest."""
-    from agloc.als import corridor
+    from agloc.als import corridor, regions
     from agloc.als.cells import CellStoreWriter
     from agloc.als.tiles import read_tile
     from agloc.build.work import WorkRoot
@@ -171,7 +171,16 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     index = _tile_index(ctx)
     entries = {t.id: t for t in index.tiles}
     traj = _initial(ctx)
-    near = corridor.corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
+    reg = cfg.processing.registration
+    cores: tuple[regions.Bounds, ...] | None = None
+    if cfg.als.feature_area == "regions":  # whole regions of the city's grid: the same windows for every drive
+        met = regions.corridor_regions([traj.positions[:, :2]], cfg.als.buffer_m, reg.region_size_m)
+        near = regions.windows_filter(met, reg.region_size_m, reg.region_margin_m)
+        cores = tuple(regions.region_cores(met, reg.region_size_m))
+        where = f"in the {len(met)} ALS region(s) within {cfg.als.buffer_m} m"
+    else:
+        near = corridor.corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
+        where = f"within {cfg.als.buffer_m} m"
     # a tile at a time into the cell store: the corridor is never held whole (agloc.als.cells)
     with CellStoreWriter(w.als_points.parent, cfg.processing.registration.store_cell_m, corridor.ALS_POINT_COLUMNS,
                          xy_column="points_enu") as store:
@@ -196,20 +205,21 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
             del cloud, part
         n_points = store.n_rows
         if n_points == 0:
-            raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies within {cfg.als.buffer_m} m "
+            raise AglocError(f"no ALS point of the {len(tiles_fetched)} tile(s) lies {where} "
                              f"of the trajectory of {ctx.sequence}")
     # regions cached by content under the work root, shared by every sequence and release (agloc.als.region_cache)
     job: corridor.FeaturesJob = (
         str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
         tuple(int(c) for c in cfg.als.ground_classes), tuple(int(c) for c in cfg.als.building_classes),
-        cfg.processing.registration.model_dump_json(), str(WorkRoot(ctx.work_root).als_region_cache))
+        cfg.processing.registration.model_dump_json(), str(WorkRoot(ctx.work_root).als_region_cache), cores)
     progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = corridor.features_in_process(job) if (os.cpu_count() or 1) >= 2 else corridor.features_job(*job)
     log.info("ALS features of %s: %d regions from the cache, %d computed", ctx.sequence, counts["cached_regions"],
              counts["computed_regions"])
     summary = AlsSummary(tiles=len(tiles_fetched), points=int(n_points), feature_points=counts["feature_points"],
                          facade_points=counts["facade_points"], roof_points=counts["roof_points"],
-                         time_s=time.perf_counter() - t0)
+                         time_s=time.perf_counter() - t0, cached_regions=counts["cached_regions"],
+                         computed_regions=counts["computed_regions"])
     write_json_atomic(w.als_summary, summary.to_json())
     progress(1.0, f"{counts['feature_points']} feature points")
     return summary

@@ -43,7 +43,8 @@ class IngestSummary:
 
 @dataclass(frozen=True)
 class AlsSummary:
-    """The corridor's ALS: tiles read, points kept, feature points made (of which façade and roof)."""
+    """The corridor's ALS: tiles read, points kept, feature points made (of which façade and roof), and
+    the feature regions taken from the region cache and computed (``agloc.als.region_cache``)."""
 
     tiles: int
     points: int
@@ -51,6 +52,8 @@ class AlsSummary:
     facade_points: int
     roof_points: int
     time_s: float
+    cached_regions: int = 0
+    computed_regions: int = 0
 
     def to_json(self) -> JsonObject:
         return asdict(self)
