@@ -10,6 +10,7 @@ street level and returned in the submap's anchor frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -232,3 +233,16 @@ def make_terrace(*, yaw_deg: float = 20.0) -> Scene:
     for m in meshes:
         m.rotate(R, center=(0.0, 0.0, 0.0))
     return Scene(meshes, [GROUND, BUILDING], R, 15.0)
+
+
+def corridor_store(folder: Path, pts: np.ndarray, cls: np.ndarray) -> Path:
+    """ALS points (N, 3) and classes (N,) as a corridor cell store (the columns
+    agloc.build.steps.stage_als writes); returns its index file."""
+    from agloc.als.cells import CellStoreWriter
+    from agloc.als.corridor import ALS_POINT_COLUMNS
+
+    n = len(pts)
+    with CellStoreWriter(folder, 10.0, ALS_POINT_COLUMNS, xy_column="points_enu") as w:
+        w.add({"points_enu": pts, "classification": cls.astype(np.uint8), "intensity": np.zeros(n, np.uint16),
+               "return_number": np.ones(n, np.uint8), "number_of_returns": np.ones(n, np.uint8)})
+    return folder / "index.npz"

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import open3d as o3d
 import pytest
-from als_scene import BUILDING, make_city, make_terrace, sample_als, tensor
+from als_scene import BUILDING, corridor_store, make_city, make_terrace, sample_als, tensor
 from scipy.spatial import cKDTree
 
 from agloc.als.features import (
@@ -269,18 +269,6 @@ def test_errors(tmp_path: Path) -> None:
     assert len(extract_als_features(np.zeros((0, 3)), np.zeros(0, np.uint8), spacing_m=0.3)) == 0
 
 
-def _corridor_store(folder: Path, pts: np.ndarray, cls: np.ndarray) -> Path:
-    """The city as an ALS corridor cell store (the columns agloc.build.steps.stage_als writes)."""
-    from agloc.als.cells import CellStoreWriter
-    from agloc.als.corridor import ALS_POINT_COLUMNS
-
-    n = len(pts)
-    with CellStoreWriter(folder, 10.0, ALS_POINT_COLUMNS, xy_column="points_enu") as w:
-        w.add({"points_enu": pts, "classification": cls.astype(np.uint8), "intensity": np.zeros(n, np.uint16),
-               "return_number": np.ones(n, np.uint8), "number_of_returns": np.ones(n, np.uint8)})
-    return folder / "index.npz"
-
-
 def _store_bytes(index: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(index.parent.glob("*.bin"))}
 
@@ -295,7 +283,7 @@ def test_region_cache_gives_the_uncached_store_byte_for_byte(tmp_path: Path, cit
     cache = str(tmp_path / "cache")
 
     def run(name: str, p: np.ndarray, cache_dir: str | None, params_json: str = params) -> tuple[dict, dict]:
-        als = _corridor_store(tmp_path / name / "points", p, cls)
+        als = corridor_store(tmp_path / name / "points", p, cls)
         out = tmp_path / name / "features" / "index.npz"
         counts = features_job(str(als), str(out), SPACING, (2,), (6,), params_json, cache_dir)
         return _store_bytes(out), counts

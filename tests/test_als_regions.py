@@ -123,20 +123,12 @@ def test_a_second_drive_finds_the_shared_regions_in_the_cache(tmp_path: Path) ->
     of its track) the second finds none of the first's regions in the cache; with whole regions of the
     fixed grid it finds every region both drives meet, and those regions' features are the first
     drive's, byte for byte (and those of an uncached run)."""
-    from als_scene import make_city, sample_als
+    from als_scene import corridor_store, make_city, sample_als
 
-    from agloc.als.cells import CellStore, CellStoreWriter
-    from agloc.als.corridor import ALS_POINT_COLUMNS, corridor_filter, features_job
+    from agloc.als.cells import CellStore
+    from agloc.als.corridor import corridor_filter, features_job
 
     spacing = 0.35
-
-    def corridor_store(folder: Path, p: np.ndarray, c: np.ndarray) -> Path:
-        n = len(p)
-        with CellStoreWriter(folder, 10.0, ALS_POINT_COLUMNS, xy_column="points_enu") as w:
-            w.add({"points_enu": p, "classification": c.astype(np.uint8), "intensity": np.zeros(n, np.uint16),
-                   "return_number": np.ones(n, np.uint8), "number_of_returns": np.ones(n, np.uint8)})
-        return folder / "index.npz"
-
     scene = make_city(seed=11, half_length_m=60.0)
     pts, cls = sample_als(scene, spacing_m=spacing, seed=4)
     size, margin, buffer_m = 40.0, 12.0, 12.0
@@ -235,6 +227,6 @@ def test_two_drives_of_a_synthetic_city_share_their_regions(tmp_path: Path) -> N
     # a region's window is whole where the drives share it: the same points in both stores
     for x0, y0, x1, y1 in region_cores(shared, 50.0):
         w = (x0 - 15.0, y0 - 15.0, x1 + 15.0, y1 + 15.0)
-        a = CellStore(c1.layout.als_points).read_box(w, names=("points_enu",))["points_enu"]
-        b = CellStore(c2.layout.als_points).read_box(w, names=("points_enu",))["points_enu"]
-        np.testing.assert_array_equal(a, b)
+        pa = CellStore(c1.layout.als_points).read_box(w, names=("points_enu",))["points_enu"]
+        pb = CellStore(c2.layout.als_points).read_box(w, names=("points_enu",))["points_enu"]
+        np.testing.assert_array_equal(pa, pb)
