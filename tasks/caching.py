@@ -75,12 +75,14 @@ def agloc_imports(mod: str, path: Path, mods: dict[str, Path], *, strings: bool 
 
     package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
     tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
-    docstrings = {id(n.body[0].value) for n in ast.walk(tree)
-                  if isinstance(n, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) and n.body
-                  and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    # one walk: it is breadth first, so a body's docstring is known before the walk reaches it
+    docstrings: set[int] = set()
     found: set[str | None] = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+            if node.body and isinstance(node.body[0], ast.Expr) and isinstance(node.body[0].value, ast.Constant):
+                docstrings.add(id(node.body[0].value))
+        elif isinstance(node, ast.Import):
             found.update(owner(a.name) for a in node.names if a.name.split(".")[0] == "agloc")
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
