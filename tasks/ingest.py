@@ -41,6 +41,7 @@ def als_features(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]]) -> 
     """ALS of the fetched tiles ((id, path) pairs; their content keys the cache) -> features."""
     summary = steps.stage_als(ctx, tiles_fetched, progress=stage_progress(
         ctx.city.name, ctx.sequence, "als-features", f"ALS features of {ctx.sequence}"))
-    get_run_logger().info("ALS: %d points, %d roof and %d completed façade feature points",
-                          summary.points, summary.roof_points, summary.facade_points)
+    get_run_logger().info("ALS: %d points, %d roof and %d completed façade feature points; feature regions: "
+                          "%d from the region cache, %d computed", summary.points, summary.roof_points,
+                          summary.facade_points, summary.cached_regions, summary.computed_regions)
     return summary
