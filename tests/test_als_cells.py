@@ -200,7 +200,7 @@ def test_a_target_is_its_cells_pieces_made_once_per_cell(tmp_path: Path) -> None
     by thread timing)."""
     import small_gicp
 
-    from agloc.frontend.registration import CellPrep
+    from agloc.frontend.registration import CellPrep, cell_digest
 
     rng = np.random.default_rng(4)
     params = RegistrationParams()
@@ -213,20 +213,23 @@ def test_a_target_is_its_cells_pieces_made_once_per_cell(tmp_path: Path) -> None
     win_a, win_b = keys[ij[:, 0] <= 1], keys[ij[:, 0] >= 0]  # share the cells of column 0 and 1
     shared = np.intersect1d(win_a, win_b)
     assert 0 < len(shared) < min(len(win_a), len(win_b))
-    kept: dict[int, CellPrep] = {}
-    made: list[int] = []
+    kept: dict[bytes, CellPrep] = {}
+    made: list[bytes] = []
 
-    def memo(key: int, make: object) -> CellPrep:
-        if key not in kept:
-            made.append(key)
-            kept[key] = make()  # type: ignore[operator]
-        return kept[key]
+    def memo(digest: bytes, make: object) -> CellPrep:
+        if digest not in kept:
+            made.append(digest)
+            kept[digest] = make()  # type: ignore[operator]
+        return kept[digest]
+
+    def digests(keys: np.ndarray) -> set[bytes]:
+        return {cell_digest(c["points"], c["kind"]) for c in (store.read_cells([k]) for k in keys.tolist())}
 
     a = prepare_target(features_of_cells(store, win_a), params, memo=memo)
-    assert sorted(made) == sorted(win_a.tolist())
+    assert sorted(made) == sorted(digests(win_a)) and len(made) == len(win_a)
     made.clear()
     b = prepare_target(features_of_cells(store, win_b), params, memo=memo)
-    assert sorted(made) == sorted(np.setdiff1d(win_b, win_a).tolist())  # the shared cells came from a
+    assert sorted(made) == sorted(digests(np.setdiff1d(win_b, win_a)))  # the shared cells came from a
     plain = prepare_target(features_of_cells(store, win_b), params)
     for x, y in zip(b.levels, plain.levels, strict=True):
         assert np.array_equal(np.asarray(x[0].points()), np.asarray(y[0].points()))
@@ -249,3 +252,51 @@ def test_a_target_is_its_cells_pieces_made_once_per_cell(tmp_path: Path) -> None
     assert np.array_equal(np.unique(np.floor(c.fine_points / fine_v), axis=0),
                           np.unique(np.floor(a.fine_points / fine_v), axis=0))
     assert len(c.fine_points) == len(a.fine_points)
+
+
+def test_a_cell_two_stores_hold_alike_is_prepared_once_in_a_process(tmp_path: Path) -> None:
+    """agloc.als.targets keeps a cell's prepared piece by its content: a second sequence whose feature store
+    holds some cells alike (whole regions shared by two drives) prepares only the cells that differ, and its
+    target is the one made without the kept pieces."""
+    from types import SimpleNamespace
+
+    from agloc.als import targets
+    from agloc.frontend import registration
+
+    rng = np.random.default_rng(8)
+    params = RegistrationParams()
+    feats = _features_box(rng, 30_000, -25.0, 35.0)
+    other = feats.select(np.ones(len(feats), bool))
+    moved = other.points[:, 0] > 20.0  # the cells east of x = 20 m differ in the second store
+    other.points[moved, 2] += 0.01
+    ctxs = []
+    for name, f in (("one", feats), ("two", other)):
+        with feature_store_writer(tmp_path / name / "features", params.store_cell_m, 0.3) as w:
+            w.add(f.columns())
+        layout = SimpleNamespace(als_features=tmp_path / name / "features" / "index.npz")
+        ctxs.append(SimpleNamespace(layout=layout, city=SimpleNamespace(processing=SimpleNamespace(registration=params))))
+    keys = CellStore(tmp_path / "one" / "features").keys()
+    made = 0
+    real = registration.prepare_cell
+
+    def counted(*args: object, **kw: object) -> object:
+        nonlocal made
+        made += 1
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    targets.clear()
+    try:
+        registration.prepare_cell = counted  # type: ignore[assignment]
+        targets.target(ctxs[0], keys)  # type: ignore[arg-type]
+        first = made
+        made = 0
+        second = targets.target(ctxs[1], keys)  # type: ignore[arg-type]
+    finally:
+        registration.prepare_cell = real  # type: ignore[assignment]
+        targets.clear()
+    east = {int(k) for k in keys.tolist() if (key_ij(np.array([k]))[0, 0] + 1) * params.store_cell_m > 20.0}
+    assert first == len(keys) and 0 < made <= len(east) < len(keys)
+    plain = prepare_target(features_of_cells(CellStore(tmp_path / "two" / "features"), keys), params)
+    for x, y in zip(second.levels, plain.levels, strict=True):
+        assert np.array_equal(np.asarray(x[0].points()), np.asarray(y[0].points()))
+    assert np.array_equal(second.fine_points, plain.fine_points)

@@ -7,7 +7,8 @@ build computes the same ones and reuses a target it prepared for the neighbourin
 Both the windows and the prepared targets are kept per process (``agloc.cache``), keyed by the
 features and submaps files of the moment. Neighbouring windows share about half their cells (the
 submaps' margins overlap): a cell's downsampled levels and thinned rows (``CellPrep``) are made once
-and kept, so each cell is prepared once however many windows hold it (1 km city: 0.68-0.70x the CPU of
+and kept by the cell's content, so each cell is prepared once however many windows (or sequences whose
+feature stores hold it alike: ``als.feature_area: regions``) hold it (1 km city: 0.68-0.70x the CPU of
 the per-window preparation, docs/scaling.md); covariances and KD-trees span a window and are made per target.
 """
 
@@ -35,7 +36,7 @@ CELLS_KEPT = 2048
 (about 800 cells of 10 m each; a window shares most of its cells with the next), some 40 kB a cell
 (1 km city: 39 kB on average, 155 kB at most), so about 80 MB."""
 
-_CELLS: BoundedCache[tuple[str, str, int], CellPrep] = BoundedCache(CELLS_KEPT)
+_CELLS: BoundedCache[tuple[bytes, str], CellPrep] = BoundedCache(CELLS_KEPT)
 _WINDOWS: BoundedCache[str, dict[int, np.ndarray]] = BoundedCache(1)
 _TARGETS: BoundedCache[tuple[str, bytes], AlsTarget] = BoundedCache(TARGETS_KEPT, one_at_a_time=True)
 """One target is prepared at a time: a thread pool starts its registrations at once, and each
@@ -84,12 +85,12 @@ def _prepare(ctx: SequenceContext, window: np.ndarray) -> AlsTarget:
     from agloc.frontend.registration import prepare_target
 
     params = ctx.city.processing.registration
-    # a piece depends on the cell's rows (the store of the moment) and on what is made of them
-    stamp = _store_stamp(ctx.layout.als_features)
+    # a piece depends on the cell's rows (their content, whichever store and sequence they come from) and on
+    # what is made of them
     made_by = f"{params.voxel_schedule_m}|{params.use_facades}"
 
-    def memo(key: int, make: Callable[[], CellPrep]) -> CellPrep:
-        return _CELLS.get((stamp, made_by, key), make)
+    def memo(digest: bytes, make: Callable[[], CellPrep]) -> CellPrep:
+        return _CELLS.get((digest, made_by), make)
 
     return prepare_target(features_of_cells(CellStore(ctx.layout.als_features), window), params, memo=memo)
 

@@ -106,8 +106,21 @@ def prepare_cell(points: np.ndarray, kind: np.ndarray, params: RegistrationParam
     return CellPrep(levels, fine, ground, len(pts))
 
 
-CellMemo = Callable[[int, Callable[[], CellPrep]], CellPrep]
-"""(cell key, make) -> the cell's :class:`CellPrep`: a store of pieces kept between targets."""
+CellMemo = Callable[[bytes, Callable[[], CellPrep]], CellPrep]
+"""(cell digest, make) -> the cell's :class:`CellPrep`: a store of pieces kept between targets, keyed by
+the content the piece is made of (:func:`cell_digest`), so a cell two sequences' feature stores hold
+alike (``als.feature_area: regions``) is prepared once in a process, whichever store it was read from."""
+
+
+def cell_digest(points: np.ndarray, kind: np.ndarray) -> bytes:
+    """What a cell's :class:`CellPrep` is made of besides the parameters: its rows' points (M, 3) and
+    kinds (M,), in order (about 40 kB a cell: 0.1 ms)."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=20)
+    h.update(np.ascontiguousarray(points, dtype=np.float64).data.cast("B"))
+    h.update(np.ascontiguousarray(kind, dtype=np.uint8).data.cast("B"))
+    return h.digest()
 
 
 def _cell_runs(points: np.ndarray, cell_m: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
@@ -155,10 +168,10 @@ class AlsTarget:
         for key, s, e in zip(keys.tolist(), starts.tolist(), ends.tolist(), strict=True):
             def make(s: int = s, e: int = e) -> CellPrep:
                 return prepare_cell(f.points[s:e], f.kind[s:e], params)
-            piece = make() if memo is None else memo(key, make)
-            if piece.rows != e - s:
+            piece = make() if memo is None else memo(cell_digest(f.points[s:e], f.kind[s:e]), make)
+            if piece.rows != e - s:  # a digest collision, or a memo that keys on something else
                 raise RegistrationError(f"ALS target: the kept piece of cell {key} has {piece.rows} rows, the "
-                                        f"features {e - s} (the feature store changed under a running build?)")
+                                        f"features {e - s}")
             pieces.append(piece)
         self.levels: list[tuple[Any, Any]] = []
         for lvl in range(len(params.voxel_schedule_m)):
