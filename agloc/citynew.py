@@ -51,6 +51,9 @@ def new_city_file(name: str, *, crs: str, origin: str, tile_index: str, profile:
     n_tiles = _load_local_index(cfg, out)
     header = (f"# City {name}: written by `agloc city new`. Set the sequences' bags, the calibration\n"
               f"# (sensors.T_cam_lidar, T_imu_lidar, gnss_lever_arm_m, camera intrinsics) and check the CRS.\n")
+    if len(sequences) > 1:  # a choice for the operator: it changes what the first drive pays (docs/scaling.md)
+        header += ("# Several drives: where they cover the same streets, als.feature_area: regions lets a later\n"
+                   "# drive take the ALS features the first made (docs/adding-a-city.md).\n")
     write_text_atomic(out, header + yaml.safe_dump(doc, sort_keys=False))
     return NewCity(out, n_tiles)
 

@@ -22,6 +22,13 @@ def test_city_new_writes_valid_file(tmp_path: Path) -> None:
     assert "remote tile index not fetched here" in res.output
     cfg = load_city(out)
     assert cfg.name == "lisbon" and cfg.enu_origin.h == 50 and cfg.sequences[0].bag == "bags/a.bag"
+    assert "feature_area" not in out.read_text()  # one drive: nothing to share
+    two = tmp_path / "two.yaml"
+    res = runner.invoke(app, ["city", "new", "lisbon", "--crs", "EPSG:3763", "--origin", "38.71,-9.14,50",
+                              "--tile-index", "https://example.org/index.geojson", "--bag", "a=bags/a.bag",
+                              "--bag", "b=bags/b.bag", "--out", str(two)])
+    assert res.exit_code == 0, res.output
+    assert "# Several drives" in two.read_text() and load_city(two).als.feature_area == "corridor"
     again = runner.invoke(app, ["city", "new", "lisbon", "--crs", "EPSG:3763", "--origin", "38.71,-9.14",
                                 "--tile-index", "x.geojson", "--out", str(out)])
     assert again.exit_code == 1 and "--force" in again.output
