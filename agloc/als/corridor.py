@@ -63,7 +63,7 @@ def features_job(als_index: str, features_index: str, spacing_m: float, ground_c
         for part in extract_als_features_streaming(read_region, bounds, spacing_m=spacing_m,
                                                    ground_classes=ground_classes, building_classes=building_classes,
                                                    params=params, workers=1, cache=cache,
-                                                   cores=None if cores is None else list(cores)):
+                                                   cores=cores):
             out.add(part.columns())
             n = part.counts()
             counts["feature_points"] += len(part)

@@ -25,12 +25,22 @@ Bounds = tuple[float, float, float, float]
 """(xmin, ymin, xmax, ymax), ENU metres."""
 
 
+def track_line(xy: np.ndarray) -> BaseGeometry:
+    """A trajectory's plan positions (N, 2), N >= 1, finite, as the line through them (repeated
+    positions dropped: a standing vehicle), or a point where it never moved."""
+    from shapely.geometry import LineString, Point
+
+    keep = np.ones(len(xy), bool)
+    keep[1:] = np.any(np.diff(xy, axis=0) != 0, axis=1)
+    xy = xy[keep]
+    return Point(xy[0]) if len(xy) == 1 else LineString(xy)
+
+
 def corridor_regions(tracks_xy: Iterable[np.ndarray], buffer_m: float, size_m: float) -> list[tuple[int, int]]:
     """Grid indices (i, j) of the regions [i size, (i+1) size) x [j size, (j+1) size) that come within
     ``buffer_m`` of any of the tracks ((T, 2) ENU metres each; a track is a line through its positions),
     sorted column by column (i, then j), the order the features are made in."""
     import shapely
-    from shapely.geometry import LineString, Point
 
     if size_m <= 0:
         raise ValueError(f"corridor_regions: size_m must be positive, got {size_m}")
@@ -41,11 +51,7 @@ def corridor_regions(tracks_xy: Iterable[np.ndarray], buffer_m: float, size_m: f
             continue
         if not np.all(np.isfinite(xy)):
             raise ValueError("corridor_regions: a track holds NaN or Inf positions")
-        keep = np.ones(len(xy), bool)
-        keep[1:] = np.any(np.diff(xy, axis=0) != 0, axis=1)
-        xy = xy[keep]
-        line = Point(xy[0]) if len(xy) == 1 else LineString(xy)
-        area = line.buffer(max(buffer_m, 1e-9))
+        area = track_line(xy).buffer(max(buffer_m, 1e-9))
         x0, y0, x1, y1 = area.bounds
         ii, jj = np.meshgrid(np.arange(np.floor(x0 / size_m), np.floor(x1 / size_m) + 1),
                              np.arange(np.floor(y0 / size_m), np.floor(y1 / size_m) + 1), indexing="ij")

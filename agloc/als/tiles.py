@@ -485,7 +485,8 @@ def select_tiles(index: TileIndex, points_index_crs: np.ndarray, buffer_m: float
     Returns the selected entries in index order; none is a ``TileError``.
     """
     import shapely
-    from shapely.geometry import LineString, Point
+
+    from agloc.als.regions import track_line
 
     pts = np.asarray(points_index_crs, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] not in (2, 3) or len(pts) == 0:
@@ -496,11 +497,7 @@ def select_tiles(index: TileIndex, points_index_crs: np.ndarray, buffer_m: float
         raise TileError(f"{index.source}: trajectory positions contain NaN or Inf")
     if buffer_m < 0:
         raise TileError(f"buffer_m must be >= 0, got {buffer_m}")
-    keep = np.ones(len(xy), bool)
-    keep[1:] = np.any(np.diff(xy, axis=0) != 0, axis=1)
-    xy = xy[keep]
-    line = Point(xy[0]) if len(xy) == 1 else LineString(xy)
-    corridor = line.buffer(max(_metres_to_crs_units(buffer_m, index.crs), 1e-9))
+    corridor = track_line(xy).buffer(max(_metres_to_crs_units(buffer_m, index.crs), 1e-9))
     tree = shapely.STRtree([t.footprint for t in index.tiles])
     hits = sorted(int(i) for i in tree.query(corridor, predicate="intersects"))
     if not hits:

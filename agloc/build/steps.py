@@ -182,7 +182,7 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
         near = corridor.corridor_filter(traj.positions[:, :2], cfg.als.buffer_m)
         where = f"within {cfg.als.buffer_m} m"
     # a tile at a time into the cell store: the corridor is never held whole (agloc.als.cells)
-    with CellStoreWriter(w.als_points.parent, cfg.processing.registration.store_cell_m, corridor.ALS_POINT_COLUMNS,
+    with CellStoreWriter(w.als_points.parent, reg.store_cell_m, corridor.ALS_POINT_COLUMNS,
                          xy_column="points_enu") as store:
         for k, (tile_id, path) in enumerate(sorted(tiles_fetched)):
             progress(0.4 * k / max(1, len(tiles_fetched)), f"reading tile {k + 1}/{len(tiles_fetched)}")
@@ -211,7 +211,7 @@ def stage_als(ctx: SequenceContext, tiles_fetched: list[tuple[str, str]],
     job: corridor.FeaturesJob = (
         str(w.als_points), str(w.als_features), float(cfg.als.point_spacing_m),
         tuple(int(c) for c in cfg.als.ground_classes), tuple(int(c) for c in cfg.als.building_classes),
-        cfg.processing.registration.model_dump_json(), str(WorkRoot(ctx.work_root).als_region_cache), cores)
+        reg.model_dump_json(), str(WorkRoot(ctx.work_root).als_region_cache), cores)
     progress(0.4, f"roof, façade and ground features of {n_points} points")
     counts = corridor.features_in_process(job) if (os.cpu_count() or 1) >= 2 else corridor.features_job(*job)
     log.info("ALS features of %s: %d regions from the cache, %d computed", ctx.sequence, counts["cached_regions"],
