@@ -23,7 +23,14 @@ of ``processing.graph.image_poses`` on them: the measurement that chose ``scans`
 sigmas: N whole-drive errors drawn from the row's own graph posterior (``agloc.graph.factor_graph.posterior_error_draws``),
 each carried to the released images, give the 5 / 50 / 95 % of the share and how many draws land in 90-99 %.
 A 600 m drive's errors are correlated over tens of metres (a handful of independent stretches), so a row
-outside 90-99 % is only evidence against its sigmas where few honest draws land where it did.
+outside 90-99 % is only evidence against its sigmas where few honest draws land where it did. The rotation
+draws carry the image poses' own parts (the scans' odometry error, the interpolation between scans) beside the
+keyframes', as the released rotation sigma does. With ``--holdout`` / ``--calibration`` the draws of every
+drive are pooled per platform and over the set (draw k of each drive together), beside the set's observed share
+within 2 sigma and RMS error / sigma: an exactly honest covariance gives about 95.5 % and an RMS of about 1.17
+(the released sigma is half the radius holding 95.45 % of a 3-D error, so the RMS of error / sigma is
+sqrt(E|e|^2) / sigma, 1 for a one-dimensional error and 1.22 for an isotropic one), and the table says how
+often honest draws stray as far as the set did, and how often they meet issue 27's bands.
 
 ``--holdout`` (issue 27) builds and scores the hold-out set instead (``HOLDOUT``: 8 short drives over the three
 platforms and both IMU grades, seeds 101-108, each with its own ALS offset and epoch change, body sway and
@@ -177,27 +184,83 @@ def compare_methods(city: Path, work: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
+def honest_errors(city: Path, work: Path, seq_dir: Path, n_draws: int, seed: int = 0,
+                  graph: dict[str, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(n_draws, M) position and rotation errors / released sigma of a built row's M released images in
+    whole-drive errors drawn from its graph's posterior (``agloc.graph.factor_graph.normalised_errors_of_draws``):
+    what the row's images would show if its released covariance were exactly right. The rotation draws carry
+    the image poses' own parts (the scans' odometry error, the interpolation between scans) beside the
+    keyframes', as the released rotation sigma does."""
+    from agloc.bench.evaluation import load_release_trajectory
+    from agloc.build import steps as pl
+    from agloc.graph.factor_graph import (
+        image_rotation_covariance,
+        normalised_errors_of_draws,
+        posterior_error_draws,
+    )
+    from agloc.io import work_files as wf
+
+    ctx = with_graph(pl.SequenceContext(city / "city.yaml", "seq01", work), graph)
+    inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
+    g = ctx.city.processing.graph
+    res, draws = posterior_error_draws(inputs, g, n_draws, seed=seed)
+    capture = load_release_trajectory(seq_dir).stamps + ctx.city.sensors.camera.time_offset_s
+    sig = np.loadtxt(seq_dir / "poses_sigma.txt", ndmin=2)
+    extra = None
+    odom = pl.load_odometry(ctx)
+    if odom.scans is not None and g.image_poses != "keyframes_imu" and ctx.layout.graph_scans.is_file():
+        full = image_rotation_covariance(res, pl.image_inputs(ctx, inputs), g, odom.keyframes,
+                                         wf.read_lidar_tum(ctx.layout.graph_scans), capture)  # as write_quality
+        C = res.covariance[:, :3, :3]
+        part1 = np.stack([np.stack([np.interp(capture, res.trajectory.stamps, C[:, a, b]) for b in range(3)], axis=1)
+                          for a in range(3)], axis=1)
+        extra = full - part1
+    return normalised_errors_of_draws(res, draws, capture, sig[:, 0], sig[:, 1], extra_rotation_covariance=extra,
+                                      seed=seed + 1)
+
+
 def honest_coverage(city: Path, work: Path, seq_dir: Path, n_draws: int, observed: dict[str, float],
                     seed: int = 0) -> dict[str, Any]:
     """What 2-sigma coverage a built row could show with exactly honest sigmas: the 5 / 50 / 95 % and mean
     of the share of its released images within 2 sigma over ``n_draws`` whole-drive errors drawn from its
-    graph's posterior (``agloc.graph.factor_graph.coverage_of_draws``), the share of draws inside 90-99 % and the share at
+    graph's posterior (:func:`honest_errors`), the share of draws inside 90-99 % and the share at
     or above the row's own (``observed``: its ``cov_pos`` and ``cov_rot``)."""
-    from agloc.bench.evaluation import load_release_trajectory
-    from agloc.build import steps as pl
-    from agloc.graph.factor_graph import coverage_of_draws, posterior_error_draws
-
-    ctx = pl.SequenceContext(city / "city.yaml", "seq01", work)
-    inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
-    res, draws = posterior_error_draws(inputs, ctx.city.processing.graph, n_draws, seed=seed)
-    capture = load_release_trajectory(seq_dir).stamps + ctx.city.sensors.camera.time_offset_s
-    sig = np.loadtxt(seq_dir / "poses_sigma.txt", ndmin=2)
+    zp, zr = honest_errors(city, work, seq_dir, n_draws, seed)
     out: dict[str, Any] = {"draws": n_draws}
-    for key, cov in zip(("pos", "rot"), coverage_of_draws(res, draws, capture, sig[:, 0], sig[:, 1]), strict=True):
+    for key, z in (("pos", zp), ("rot", zr)):
+        cov = np.mean(z <= 2.0, axis=1)
         out[key] = {"p05": float(np.percentile(cov, 5)), "p50": float(np.median(cov)),
                     "p95": float(np.percentile(cov, 95)), "mean": float(cov.mean()),
                     "in_band": float(np.mean((cov >= TARGET["cov_lo"]) & (cov <= TARGET["cov_hi"]))),
                     "at_least_row": float(np.mean(cov >= observed[f"cov_{key}"] - 1e-12))}
+    return out
+
+
+SET_BANDS = {"cov": (0.90, 0.98), "z": (0.80, 1.25)}
+"""Issue 27's bands for a set, pooled and per platform: share within 2 sigma, RMS error / sigma."""
+
+
+def honest_set_stats(z: list[tuple[np.ndarray, np.ndarray]], observed: dict[str, float]) -> dict[str, Any]:
+    """A group of drives' honest draws pooled (``z``: each drive's (n, M_i) position and rotation errors /
+    sigma from :func:`honest_errors`, draw k of every drive taken together: the drives are independent), against
+    the group's observed statistics (``observed``: :func:`pooled_stats`): per quantity the 5 / 50 / 95 % of the
+    draws' share within 2 sigma and RMS error / sigma, the share of draws at or beyond the observed value on its
+    side of the median (how often honest sigmas look as wide, or as narrow, as the set did) and the share of draws
+    inside issue 27's bands (both bands at once: how often an exactly honest covariance would meet them)."""
+    out: dict[str, Any] = {}
+    for key, col in (("pos", 0), ("rot", 1)):
+        zz = np.concatenate([d[col] for d in z], axis=1)
+        cov = np.mean(zz <= 2.0, axis=1)
+        rms = np.sqrt(np.mean(zz**2, axis=1))
+        oc, oz = observed[f"cov_{key}"], observed[f"z_{key}"]
+        out[key] = {
+            "cov": [float(np.percentile(cov, p)) for p in (5, 50, 95)],
+            "z": [float(np.percentile(rms, p)) for p in (5, 50, 95)],
+            "cov_as_extreme": float(np.mean(cov >= oc - 1e-12) if oc >= np.median(cov) else np.mean(cov <= oc + 1e-12)),
+            "z_as_extreme": float(np.mean(rms <= oz + 1e-12) if oz <= np.median(rms) else np.mean(rms >= oz - 1e-12)),
+            "in_bands": float(np.mean((cov >= SET_BANDS["cov"][0]) & (cov <= SET_BANDS["cov"][1])
+                                      & (rms >= SET_BANDS["z"][0]) & (rms <= SET_BANDS["z"][1]))),
+        }
     return out
 
 
@@ -339,9 +402,10 @@ def pooled_stats(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 
 
 def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, label: str,
-            graph: dict[str, str] | None = None) -> dict[str, Any]:
+            graph: dict[str, str] | None = None, honest_draws: int = 0) -> dict[str, Any]:
     """Simulate (or reuse), build (or re-solve the graph of) and score every drive of a set; print its per-row
-    and pooled tables and the time it took."""
+    and pooled tables and the time it took, and with ``honest_draws`` what the same statistics scatter to when
+    every drive's errors are drawn from its own released covariance (:func:`honest_set_stats`)."""
     t_start = time.perf_counter()
     results: list[dict[str, Any]] = []
     for row in rows:
@@ -354,12 +418,18 @@ def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, la
             _, build_s, _, seq = build_row(city, out, graph)
         stamps, pe, re, sp, sr, flags = release_errors(seq, city / "truth")
         m = {**error_metrics(stamps, pe, re, sp, sr), **pooled_stats([(pe, re, sp, sr)])}
-        results.append({**row, "build_s": build_s, "metrics": m,
+        results.append({**row, "build_s": build_s, "metrics": m, "city": city, "seq": seq,
                         "errors": {"pe": pe, "re": re, "sp": sp, "sr": sr, "flags": flags}})
         print(f"  {'re-solved' if regraph else 'built'} in {build_s:.0f} s: position mean {m['pos_mean']:.4f} max "
               f"{m['pos_max']:.4f} m, {100 * m['cov_pos']:.1f} % within 2σ; rotation mean {m['rot_mean']:.4f} max "
               f"{m['rot_max']:.4f} deg, {100 * m['cov_rot']:.1f} %", flush=True)
     took = time.perf_counter() - t_start
+    honest: dict[str, dict[str, Any]] = {}
+    if honest_draws:
+        t_h = time.perf_counter()
+        for r in results:
+            r["honest_z"] = honest_errors(r["city"], out / "work" / r["name"], r["seq"], honest_draws, graph=graph)
+        honest_s = time.perf_counter() - t_h
 
     def fmt(name: str, s: dict[str, float]) -> str:
         return (f"| {name} | {s['n']} | {s['pos_mean']:.4f} / {s['pos_max']:.4f} | {100 * s['cov_pos']:.1f} % | "
@@ -387,6 +457,26 @@ def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, la
         print(fmt(platform, pooled[platform]))
     pooled["pooled"] = pooled_stats(parts(results))
     print(fmt("**pooled**", pooled["pooled"]))
+    if honest_draws:
+        print()
+        print(f"honest draws ({honest_draws} per drive, drawn in {honest_s:.0f} s): each drive's errors drawn from its own "
+              "released covariance, draw k of every drive pooled; 5 / 50 / 95 % of the draws' statistics, the share of "
+              "draws as far from their median as the set (on its side), and the share meeting both of issue 27's bands "
+              f"(within 2σ {100 * SET_BANDS['cov'][0]:.0f}-{100 * SET_BANDS['cov'][1]:.0f} %, RMS "
+              f"{SET_BANDS['z'][0]}-{SET_BANDS['z'][1]})")
+        print("| group | quantity | observed within 2σ | honest: 5 / 50 / 95 % | as far | observed RMS err/σ | "
+              "honest: 5 / 50 / 95 % | as far | honest draws in both bands |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for group in pooled:
+            sel = [r for r in results if group == "pooled" or r["profile"] == group]
+            h = honest_set_stats([r["honest_z"] for r in sel], pooled[group])
+            honest[group] = h
+            for key, label_q in (("pos", "position"), ("rot", "rotation")):
+                c, z = h[key]["cov"], h[key]["z"]
+                print(f"| {group} | {label_q} | {100 * pooled[group][f'cov_{key}']:.1f} % | {100 * c[0]:.1f} / "
+                      f"{100 * c[1]:.1f} / {100 * c[2]:.1f} | {100 * h[key]['cov_as_extreme']:.0f} % | "
+                      f"{pooled[group][f'z_{key}']:.2f} | {z[0]:.2f} / {z[1]:.2f} / {z[2]:.2f} | "
+                      f"{100 * h[key]['z_as_extreme']:.0f} % | {100 * h[key]['in_bands']:.0f} % |")
     flags = np.concatenate([r["errors"]["flags"] for r in results])
     pe = np.concatenate([r["errors"]["pe"] for r in results])
     re = np.concatenate([r["errors"]["re"] for r in results])
@@ -397,8 +487,8 @@ def run_set(rows: list[dict[str, Any]], out: Path, keep: bool, regraph: bool, la
                   f"{pe[sel].max():.4f} m, rotation mean / max {re[sel].mean():.4f} / {re[sel].max():.4f} deg")
         else:
             print(f"quality.txt {name}: no image")
-    return {"label": label, "time_s": took, "pooled": pooled,
-            "rows": [{k: v for k, v in r.items() if k != "errors"} for r in results]}
+    return {"label": label, "time_s": took, "pooled": pooled, "honest": honest,
+            "rows": [{k: v for k, v in r.items() if k not in ("errors", "honest_z")} for r in results]}
 
 
 def _ok(m: dict[str, Any]) -> bool:
@@ -448,7 +538,8 @@ def main() -> None:
     if args.holdout or args.calibration:
         which = "holdout" if args.holdout else "calibration"
         out = args.out if args.out != ap.get_default("out") else Path(f"/tmp/agloc-bench-{which}")
-        res = run_set(HOLDOUT if args.holdout else CALIBRATION, out, args.keep_city, args.regraph, which, graph)
+        res = run_set(HOLDOUT if args.holdout else CALIBRATION, out, args.keep_city, args.regraph, which, graph,
+                      args.honest_draws)
         if args.json:
             args.json.write_text(json.dumps(res, indent=2, default=str))
         return

@@ -162,6 +162,38 @@ def test_posterior_error_draws_have_the_marginal_covariance() -> None:
         posterior_error_draws(inputs, p, 0)
 
 
+def test_draws_carry_the_images_own_rotation_part() -> None:
+    """An image's rotation sigma holds more than its keyframes' (the scans' own error, the interpolation
+    between scans): drawn with that extra part the images' errors / sigma hold 95.45 % within 2 and an RMS
+    of what the covariance implies; the keyframes' draws alone would lie far inside the same sigmas."""
+    from agloc.graph.factor_graph import normalised_errors_of_draws, posterior_error_draws, radial_sigma
+
+    K = 21
+    inputs, _ = _still_chain(K, (1e-4, 0.004))
+    inputs.aerial.append(AerialPrior(K - 1, np.eye(4), np.diag(np.r_[np.full(3, 1e6), np.full(3, 1e4)])))
+    p = GraphParams(use_imu=False, use_gnss=False, aerial_information_scale=1.0, **PLAIN)
+    res, draws = posterior_error_draws(inputs, p, 1500, seed=2)
+    t = res.trajectory.stamps
+    capture = np.linspace(t[0], t[-1], 40)
+    assert res.covariance is not None
+    cov = res.covariance
+    part1 = np.stack([np.stack([np.interp(capture, t, cov[:, a, b]) for b in range(3)], axis=1)
+                      for a in range(3)], axis=1)
+    extra = np.tile(np.diag([4.0, 1.0, 0.25]) * part1[:, 0, 0].mean(), (len(capture), 1, 1))  # anisotropic, 3x wider
+    sig_r = np.degrees(radial_sigma(part1 + extra))
+    sig_p = np.interp(capture, t, res.sigma_position_m)
+    zp, zr = normalised_errors_of_draws(res, draws, capture, sig_p, sig_r, extra_rotation_covariance=extra)
+    assert zp.shape == zr.shape == (1500, 40)
+    assert np.mean(zr <= 2.0) == pytest.approx(RADIAL_SHARE, abs=0.02)
+    # its RMS is the covariance's: sqrt(trace / sigma^2) per image
+    want = np.sqrt(np.mean(np.trace(part1 + extra, axis1=1, axis2=2) / np.radians(sig_r) ** 2))
+    assert np.sqrt(np.mean(zr**2)) == pytest.approx(want, rel=0.05)
+    _, alone = normalised_errors_of_draws(res, draws, capture, sig_p, sig_r)
+    assert np.mean(alone <= 2.0) > 0.995
+    with pytest.raises(GraphError, match="extra rotation covariances"):
+        normalised_errors_of_draws(res, draws, capture, sig_p, sig_r, extra_rotation_covariance=extra[:3])
+
+
 def test_shared_chain_is_an_ar1_process() -> None:
     rho = np.array([0.5, 0.3, 0.8, 0.0, 0.6])
     node, pair = shared_chain_precisions(rho)

@@ -1481,29 +1481,59 @@ def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int
     return res, out
 
 
-def coverage_of_draws(result: GraphResult, draws: np.ndarray, capture: np.ndarray, sigma_position_m: np.ndarray,
-                      sigma_rotation_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(n,) position and (n,) rotation shares of the images within 2 sigma in each whole-drive draw of
-    :func:`posterior_error_draws`.
+def normalised_errors_of_draws(result: GraphResult, draws: np.ndarray, capture: np.ndarray,
+                               sigma_position_m: np.ndarray, sigma_rotation_deg: np.ndarray, *,
+                               extra_rotation_covariance: np.ndarray | None = None,
+                               seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(n, M) position and (n, M) rotation errors of the images in each whole-drive draw of
+    :func:`posterior_error_draws`, over their released sigmas (``|e| / sigma``; 2 is the 95.45 % bound).
 
     ``draws`` (n, K, 6) are keyframe errors (LiDAR right tangent); they are carried to the images'
     capture times ``capture`` (M,) s as the released sigmas are (agloc.graph.quality: linear in time between
-    keyframes), on the map's axes; ``sigma_position_m``, ``sigma_rotation_deg`` (M,) are the images'
-    released sigmas. With honest sigmas these shares scatter around 95 % by as much as one sequence's
-    correlated errors allow: their spread is the yardstick for one sequence's coverage.
+    keyframes); ``sigma_position_m``, ``sigma_rotation_deg`` (M,) are the images' released sigmas.
+    ``extra_rotation_covariance`` (M, 3, 3) rad^2, LiDAR frame: what an image's rotation covariance holds
+    beyond the interpolated keyframes' (:func:`image_rotation_covariance` less its part 1: the scans' own
+    odometry error and the interpolation between scans), drawn independently per image, so that the draws
+    carry every part the released rotation sigma does and not the keyframes' alone (without it a drive
+    whose image sigmas hold those parts shows honest draws far inside 2 sigma).
+
+    Why: one drive's, or one set's, share within 2 sigma and RMS error / sigma scatter around their
+    expectation by as much as the correlated errors allow; these draws are that scatter under the released
+    model, the yardstick against which an observed statistic is wide or narrow (``bench_accuracy.py``'s honest
+    draws).
     """
     t_kf = result.trajectory.stamps
-    R = result.trajectory.poses[:, :3, :3]
     q = np.asarray(capture, dtype=np.float64)
+    R = result.trajectory.poses[:, :3, :3]
 
-    def norms(e: np.ndarray) -> np.ndarray:  # (n, K, 3) map axes -> (n, M) error norms at the capture times
-        return np.linalg.norm(np.stack([np.stack([np.interp(q, t_kf, d[:, i]) for i in range(3)], axis=1)
-                                        for d in e]), axis=2)
+    def at_images(e: np.ndarray) -> np.ndarray:  # (n, K, 3) -> (n, M, 3), linear in time per axis
+        return np.stack([np.stack([np.interp(q, t_kf, d[:, i]) for i in range(3)], axis=1) for d in e])
 
-    pos = norms(np.einsum("kij,nkj->nki", R, draws[:, :, 3:]))
-    rot = np.degrees(norms(np.einsum("kij,nkj->nki", R, draws[:, :, :3])))
-    return (np.mean(pos <= 2 * np.asarray(sigma_position_m)[None], axis=1),
-            np.mean(rot <= 2 * np.asarray(sigma_rotation_deg)[None], axis=1))
+    pos = np.linalg.norm(at_images(np.einsum("kij,nkj->nki", R, draws[:, :, 3:])), axis=2)
+    rot_v = at_images(draws[:, :, :3])
+    if extra_rotation_covariance is not None:
+        C = np.asarray(extra_rotation_covariance, dtype=np.float64)
+        if C.shape != (len(q), 3, 3):
+            raise GraphError(f"extra rotation covariances: {C.shape} for {len(q)} images; give (M, 3, 3)")
+        w, V = np.linalg.eigh(0.5 * (C + np.swapaxes(C, 1, 2)))
+        L = V * np.sqrt(np.clip(w, 0.0, None))[:, None, :]  # L L^T = C, also where C is only semi-definite
+        z = np.random.default_rng(seed).standard_normal((len(draws), len(q), 3))
+        rot_v = rot_v + np.einsum("mij,nmj->nmi", L, z)
+    rot = np.degrees(np.linalg.norm(rot_v, axis=2))
+    return pos / np.asarray(sigma_position_m)[None], rot / np.asarray(sigma_rotation_deg)[None]
+
+
+def coverage_of_draws(result: GraphResult, draws: np.ndarray, capture: np.ndarray, sigma_position_m: np.ndarray,
+                      sigma_rotation_deg: np.ndarray, *,
+                      extra_rotation_covariance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) position and (n,) rotation shares of the images within 2 sigma in each whole-drive draw of
+    :func:`posterior_error_draws` (:func:`normalised_errors_of_draws`, whose arguments these are). With
+    honest sigmas these shares scatter around 95 % by as much as one sequence's correlated errors allow:
+    their spread is the yardstick for one sequence's coverage.
+    """
+    zp, zr = normalised_errors_of_draws(result, draws, capture, sigma_position_m, sigma_rotation_deg,
+                                        extra_rotation_covariance=extra_rotation_covariance)
+    return np.mean(zp <= 2.0, axis=1), np.mean(zr <= 2.0, axis=1)
 
 
 # --------------------------------------------------------------------------------------------
