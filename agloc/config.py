@@ -498,6 +498,27 @@ class GraphParams(_Model):
                                               description="LM linear solver (chosen by benchmarks/bench_graph.py)")
     ordering: Literal["colamd", "metis"] = Field("colamd", description="fill-reducing elimination ordering")
     compute_marginals: bool = Field(True, description="per-keyframe marginal sigmas for the release")
+    released_variance_factor_position: float = Field(0.70, gt=0, description="a-posteriori variance factor "
+                                                     "(sigma0^2) of the released position covariances (the graph's "
+                                                     "marginals); the poses do not change. 0.70: chosen on the "
+                                                     "calibration drives of benchmarks/bench_accuracy.py, the square "
+                                                     "of their pooled RMS error / sigma (0.99) over what the same "
+                                                     "statistic is when their errors are drawn from their own "
+                                                     "released covariance (1.19: a released sigma is half the radius "
+                                                     "holding 95.45 % of a 3-D error, so an honest RMS error / sigma "
+                                                     "is 1 to 1.22, not 1, which the weights had been chosen to; "
+                                                     "docs/accuracy.md)")
+    released_variance_factor_rotation: float = Field(1.0, gt=0, description="the same for rotation: the graph's "
+                                                     "marginals and the image rotations' scan part (agloc.graph."
+                                                     "factor_graph.image_rotation_covariance, part 2; the "
+                                                     "interpolation part, the gyro's or measured on the drive, "
+                                                     "does not scale). 1: on the calibration drives the pooled "
+                                                     "rotation RMS error / sigma is 1.00 against 1.14 honest (0.78 "
+                                                     "would match it), but that is their short drives' (1.04 against "
+                                                     "1.14); their full-size drives are honest at 1 (1.06 against "
+                                                     "1.09) and narrow at 0.78 (1.19 against 1.10, 5 % of honest draws "
+                                                     "as narrow), as the full-size default and 1 km cities are at 1 "
+                                                     "already, so rotation sigmas are not narrowed")
     variance_components: Literal["off", "inflate", "scale"] = Field(
         "inflate", description="a-posteriori variance components per factor group (IMU, odometry, aerial; loops "
         "and GNSS where their kernel is none): each group's covariances times v'Pv / r from the sequence's own "

@@ -56,7 +56,8 @@ def _result(kf_t: np.ndarray, poses: np.ndarray, *, velocities: np.ndarray | Non
 
 PARAMS = GraphParams(odometry_rotation_information_scale=1.0, odometry_translation_information_scale=1.0,
                      odometry_information_scale=1.0, odometry_drift_rotation=0.2, image_poses="scans_linear",
-                     odometry_scan_correlation=0.0)
+                     odometry_scan_correlation=0.0, released_variance_factor_rotation=1.0)
+# (the released covariance's variance factor at 1: these tests check the model it scales)
 
 
 @pytest.mark.parametrize("rho", [0.0, 0.6])

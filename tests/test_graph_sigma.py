@@ -25,9 +25,11 @@ from agloc.graph.factor_graph import (
 )
 
 PLAIN = {"aerial_noise": "independent", "odometry_rotation_information_scale": 1.0,
-         "odometry_translation_information_scale": 1.0, "aerial_rotation_information_scale": 1.0}
-"""The graph with the registrations' information as it is: independent priors, unscaled odometry blocks (the
-tests below check the models one at a time)."""
+         "odometry_translation_information_scale": 1.0, "aerial_rotation_information_scale": 1.0,
+         "released_variance_factor_position": 1.0, "released_variance_factor_rotation": 1.0}
+"""The graph with the registrations' information as it is: independent priors, unscaled odometry blocks, the
+released covariance the graph's own (the tests below check the models one at a time)."""
+RELEASED_AS_GRAPH = {"released_variance_factor_position": 1.0, "released_variance_factor_rotation": 1.0}
 
 
 def test_radial_sigma_isotropic_and_one_dimensional() -> None:
@@ -220,7 +222,8 @@ def test_correlated_aerial_priors_keep_their_shared_error(rho: float) -> None:
     sh, sv = 0.006, 0.002
     p = GraphParams(use_imu=False, use_gnss=False, aerial_noise="correlated", aerial_own_information_scale=1.0,
                     aerial_shared_sigma_horizontal_m=sh, aerial_shared_sigma_height_m=sv,
-                    aerial_shared_sigma_tilt_deg=0.004, aerial_shared_sigma_yaw_deg=0.01, aerial_shared_correlation=rho)
+                    aerial_shared_sigma_tilt_deg=0.004, aerial_shared_sigma_yaw_deg=0.01, aerial_shared_correlation=rho,
+                    **RELEASED_AS_GRAPH)
     res = optimize(inputs, p)
     ind = optimize(inputs, p.model_copy(update={"aerial_noise": "independent", "aerial_information_scale": 1.0}))
     assert res.covariance is not None and ind.covariance is not None
@@ -280,3 +283,27 @@ def test_aerial_rotation_scale_divides_the_priors_rotation_block(noise: str) -> 
         .aerial_rotation_information_scale == 1.0
     assert city_from_dict(yaml.safe_load((cities / "sanfrancisco.yaml").read_text())).processing.graph \
         .aerial_rotation_information_scale == GraphParams().aerial_rotation_information_scale != 1.0
+
+
+def test_released_variance_factor_scales_the_covariance_not_the_poses() -> None:
+    """sigma0^2 of the released covariances: every marginal times the factor, sigmas times its root, the
+    poses the same, and the posterior draws carry it (their covariance stays the released one)."""
+    from agloc.graph.factor_graph import optimize, posterior_error_draws
+
+    K = 15
+    inputs, _ = _still_chain(K, (1e-4, 0.004))
+    inputs.aerial.append(AerialPrior(K - 1, np.eye(4), np.diag(np.r_[np.full(3, 1e6), np.full(3, 1e4)])))
+    p = GraphParams(use_imu=False, use_gnss=False, aerial_information_scale=1.0, **PLAIN)
+    a = optimize(inputs, p)
+    f = {"released_variance_factor_position": 0.64, "released_variance_factor_rotation": 0.81}
+    b = optimize(inputs, p.model_copy(update=f))
+    np.testing.assert_allclose(b.trajectory.poses, a.trajectory.poses, atol=1e-12)
+    assert a.covariance is not None and b.covariance is not None
+    s = np.r_[np.full(3, 0.9), np.full(3, 0.8)]
+    np.testing.assert_allclose(b.covariance, a.covariance * np.outer(s, s), rtol=1e-9, atol=1e-18)
+    np.testing.assert_allclose(b.sigma_position_m, 0.8 * a.sigma_position_m, rtol=1e-9)
+    np.testing.assert_allclose(b.sigma_rotation_deg, 0.9 * a.sigma_rotation_deg, rtol=1e-9)
+    res, draws = posterior_error_draws(inputs, p.model_copy(update=f), 800, seed=1)
+    assert res.covariance is not None
+    C = res.covariance[7]
+    np.testing.assert_allclose(np.cov(draws[:, 7].T), C, rtol=0.15, atol=0.1 * np.abs(C).max())

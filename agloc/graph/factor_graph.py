@@ -596,7 +596,7 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
         if 0 <= i < K and np.isnan(W[i, 0, 0]):
             H = S @ np.asarray(e.information, dtype=np.float64) @ S * params.odometry_information_scale
             W[i] = (np.linalg.inv(0.5 * (H + H.T))[:3, :3] * (1.0 - params.odometry_drift_rotation) / 2.0 * vc
-                    * (1.0 - params.odometry_scan_correlation))
+                    * (1.0 - params.odometry_scan_correlation) * params.released_variance_factor_rotation)
     have = np.flatnonzero(np.isfinite(W[:, 0, 0]))
     if len(have) == 0 or not params.use_odometry:
         W[:] = 0.0
@@ -1417,6 +1417,7 @@ def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, 
         A = _adjoint(invert_T(T_imu_lidar))
         for k in range(K):
             cov[k] = A @ tree.marginalCovariance(X(k)) @ A.T
+        cov *= np.outer(*(2 * [_released_scales(params)]))
         sig_r = np.degrees(radial_sigma(cov[:, :3, :3]))
         sig_p = radial_sigma(cov[:, 3:, 3:])
     t3 = time.perf_counter()
@@ -1437,6 +1438,12 @@ def _solve(inputs: GraphInputs, params: GraphParams) -> tuple[GraphResult, Any, 
         timings={"build_s": t1 - t0, "solve_s": t2 - t1, "marginals_s": t3 - t2},
         variance=variance,
     ), covariance_graph, result, meta
+
+
+def _released_scales(params: GraphParams) -> np.ndarray:
+    """(6,) the released covariance's scale per tangent axis, [rot, trans]: the roots of its variance factors."""
+    return np.sqrt(np.r_[np.full(3, params.released_variance_factor_rotation),
+                         np.full(3, params.released_variance_factor_position)])
 
 
 def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int, *,
@@ -1478,7 +1485,7 @@ def posterior_error_draws(inputs: GraphInputs, params: GraphParams, n_draws: int
             z.insert(key, rng.standard_normal(dim))
         x = net.backSubstitute(z)
         out[n] = np.stack([A @ x.at(X(k)) for k in range(K)])
-    return res, out
+    return res, out * _released_scales(params)  # the released covariance's draws
 
 
 def normalised_errors_of_draws(result: GraphResult, draws: np.ndarray, capture: np.ndarray,
