@@ -913,7 +913,6 @@ def tiles_fetch(
     if all_tiles:
         entries = city_tile_index(cfg).tiles
     else:
-
         from agloc.trajectory import Trajectory
 
         entries = select_city_tiles(cfg, [Trajectory.load_tum(t).positions for t in trajectory or []])

@@ -195,6 +195,7 @@ def honest_errors(city: Path, work: Path, seq_dir: Path, n_draws: int, seed: int
     from agloc.build import steps as pl
     from agloc.graph.factor_graph import (
         image_rotation_covariance,
+        keyframe_rotation_covariance_at,
         normalised_errors_of_draws,
         posterior_error_draws,
     )
@@ -211,10 +212,7 @@ def honest_errors(city: Path, work: Path, seq_dir: Path, n_draws: int, seed: int
     if odom.scans is not None and g.image_poses != "keyframes_imu" and ctx.layout.graph_scans.is_file():
         full = image_rotation_covariance(res, pl.image_inputs(ctx, inputs), g, odom.keyframes,
                                          wf.read_lidar_tum(ctx.layout.graph_scans), capture)  # as write_quality
-        C = res.covariance[:, :3, :3]
-        part1 = np.stack([np.stack([np.interp(capture, res.trajectory.stamps, C[:, a, b]) for b in range(3)], axis=1)
-                          for a in range(3)], axis=1)
-        extra = full - part1
+        extra = full - keyframe_rotation_covariance_at(res, capture)
     return normalised_errors_of_draws(res, draws, capture, sig[:, 0], sig[:, 1], extra_rotation_covariance=extra,
                                       seed=seed + 1)
 

@@ -168,7 +168,12 @@ def test_draws_carry_the_images_own_rotation_part() -> None:
     """An image's rotation sigma holds more than its keyframes' (the scans' own error, the interpolation
     between scans): drawn with that extra part the images' errors / sigma hold 95.45 % within 2 and an RMS
     of what the covariance implies; the keyframes' draws alone would lie far inside the same sigmas."""
-    from agloc.graph.factor_graph import normalised_errors_of_draws, posterior_error_draws, radial_sigma
+    from agloc.graph.factor_graph import (
+        keyframe_rotation_covariance_at,
+        normalised_errors_of_draws,
+        posterior_error_draws,
+        radial_sigma,
+    )
 
     K = 21
     inputs, _ = _still_chain(K, (1e-4, 0.004))
@@ -177,10 +182,7 @@ def test_draws_carry_the_images_own_rotation_part() -> None:
     res, draws = posterior_error_draws(inputs, p, 1500, seed=2)
     t = res.trajectory.stamps
     capture = np.linspace(t[0], t[-1], 40)
-    assert res.covariance is not None
-    cov = res.covariance
-    part1 = np.stack([np.stack([np.interp(capture, t, cov[:, a, b]) for b in range(3)], axis=1)
-                      for a in range(3)], axis=1)
+    part1 = keyframe_rotation_covariance_at(res, capture)
     extra = np.tile(np.diag([4.0, 1.0, 0.25]) * part1[:, 0, 0].mean(), (len(capture), 1, 1))  # anisotropic, 3x wider
     sig_r = np.degrees(radial_sigma(part1 + extra))
     sig_p = np.interp(capture, t, res.sigma_position_m)

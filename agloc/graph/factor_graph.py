@@ -537,6 +537,18 @@ def _gyro_bridge_covariance(inputs: GraphInputs, tau: np.ndarray, span: np.ndarr
     return _bridge_variance(inputs.imu_params.gyro_noise_density, tau, span)[:, None, None] * np.eye(3)
 
 
+def keyframe_rotation_covariance_at(result: GraphResult, capture: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rad^2, LiDAR frame: the keyframes' rotation marginals interpolated linearly in time at
+    ``capture`` (N,) s, each element apart (part 1 of :func:`image_rotation_covariance`, and what
+    ``agloc.graph.quality`` interpolates the sigmas as); NaN without marginals."""
+    q = np.asarray(capture, dtype=np.float64)
+    if result.covariance is None:
+        return np.full((len(q), 3, 3), np.nan)
+    kf = np.asarray(result.trajectory.stamps, dtype=np.float64)
+    C = result.covariance[:, :3, :3]
+    return np.stack([np.stack([np.interp(q, kf, C[:, a, b]) for b in range(3)], axis=1) for a in range(3)], axis=1)
+
+
 def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: GraphParams,
                               keyframes: Trajectory, scans: Trajectory, capture: np.ndarray,
                               method: str | None = None) -> np.ndarray:
@@ -570,13 +582,9 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
     q = np.asarray(capture, dtype=np.float64)
     kf = np.asarray(result.trajectory.stamps, dtype=np.float64)
     K = len(kf)
-    out = np.zeros((len(q), 3, 3))
     if result.covariance is None or not np.all(np.isfinite(result.covariance)) or len(q) == 0:
         return np.full((len(q), 3, 3), np.nan)
-    C = result.covariance[:, :3, :3]
-    for a in range(3):
-        for b in range(3):
-            out[:, a, b] = np.interp(q, kf, C[:, a, b])
+    out = keyframe_rotation_covariance_at(result, q)
     method = method or params.image_poses
     if method == "auto":
         method = "scans_imu" if _gyro_for_images(inputs) else "scans"
