@@ -50,7 +50,7 @@ from agloc.release.report import (
 )
 from agloc.release.tree import release_inputs, tile_inputs
 from agloc.types import JsonObject
-from flows.operations import notify_failed_run
+from flows.operations import end_nested_runs, notify_failed_run
 from flows.task_runners import StopAwareThreadPoolTaskRunner
 from tasks import package
 from tasks.artifacts import artifact_key, markdown, progress_reporter, stage_progress, table
@@ -507,6 +507,7 @@ def _preflight(city_files: list[str], out_root: str, version: str | None, work_r
 
 
 @flow(name="build-release", flow_run_name="agloc-{version}", on_failure=[notify_failed_run],
+      on_cancellation=[end_nested_runs], on_crashed=[end_nested_runs],
       task_runner=StopAwareThreadPoolTaskRunner(max_workers=OUTER_THREADS))
 def build_release(city_files: list[str], version: str, out_root: str, work_root: str,
                   truth_dirs: dict[str, str] | None = None, publish_to: str | None = None,
@@ -529,6 +530,7 @@ def dated_folder(out_root: str, now: datetime | None = None) -> str:
 
 
 @flow(name="build-city", flow_run_name=_city_run_name, on_failure=[notify_failed_run],
+      on_cancellation=[end_nested_runs], on_crashed=[end_nested_runs],
       task_runner=StopAwareThreadPoolTaskRunner(max_workers=OUTER_THREADS))
 def build_city(city_file: str, out_root: str, work_root: str, version: str | None = None,
                truth_dir: str | None = None, runner: str = "thread", workers: int | None = None,
@@ -549,7 +551,8 @@ def build_city(city_file: str, out_root: str, work_root: str, version: str | Non
 
 
 @flow(name="build-synthetic", flow_run_name="synthetic {length_m} m seed {seed}",
-      on_failure=[notify_failed_run], task_runner=StopAwareThreadPoolTaskRunner(max_workers=OUTER_THREADS))
+      on_failure=[notify_failed_run], on_cancellation=[end_nested_runs],
+      on_crashed=[end_nested_runs], task_runner=StopAwareThreadPoolTaskRunner(max_workers=OUTER_THREADS))
 def build_synthetic(synthetic_dir: str = "data/synthetic", out_root: str = "data/releases/nightly",
                     work_root: str = "data/work", length_m: float = 600.0, seed: int = 0, profile: str = "urbannav",
                     version: str | None = None, dated: bool = True, runner: str = "thread",

@@ -206,3 +206,56 @@ def notify_failed_run(flow: Any, flow_run: Any, state: Any) -> None:
     body = redact(f"Deployment {deployment}, flow run {flow_run.name} ({flow_run.id}) ended {state_name}: "
                   f"{getattr(state, 'message', '') or ''}")
     block.notify(body=body, subject=subject)
+
+
+def end_nested_runs(flow: Any, flow_run: Any, state: Any) -> None:
+    """Prefect ``on_cancellation`` and ``on_crashed`` hook of the deployment flows: the flow runs
+    nested in a stopped deployment run (build-city, build-sequence) and the task runs of the whole
+    tree end as the run did, Cancelled or Crashed, instead of showing Running in the UI.
+
+    The subflows run in the deployment run's own process. When that process ends the stop itself,
+    their engines report Cancelled and this finds nothing left to do. When the worker has to kill
+    it (a cancel the process did not answer within the worker's 30 s grace, ``kill -9``, an
+    out-of-memory kill) nothing of them reports: the server's cleanup reaches a cancelled run's
+    subflows a loop or two later, one level of nesting a loop, and a crashed run's never. The worker
+    runs this hook once the process is gone, before it records the run's own final state; only a
+    deployment's run acts (a subflow's ending is its parent's, and ``agloc build`` ends its own)."""
+    if getattr(flow_run, "deployment_id", None) is None:
+        return
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (
+        FlowRunFilter,
+        FlowRunFilterId,
+        FlowRunFilterParentFlowRunId,
+        TaskRunFilter,
+        TaskRunFilterState,
+        TaskRunFilterStateType,
+    )
+    from prefect.client.schemas.objects import StateType
+    from prefect.states import Cancelled, Crashed
+
+    cancelled = state.type in (StateType.CANCELLING, StateType.CANCELLED)
+    reason = "" if cancelled else (state.message or "")
+    message = redact(f"the deployment run {flow_run.name} was {'cancelled' if cancelled else 'crashed'}"
+                     + (f": {reason}" if reason else ""))
+
+    def ended() -> Any:
+        return Cancelled(message=message) if cancelled else Crashed(message=message)
+
+    open_types = [StateType.PENDING, StateType.RUNNING, StateType.SCHEDULED, StateType.PAUSED,
+                  StateType.CANCELLING]
+    with get_client(sync_client=True) as client:
+        tree = [flow_run.id]
+        parents = [flow_run.id]
+        while parents:  # build-synthetic -> build-city -> build-sequence, one level a call
+            children = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+                parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=parents)))
+            parents = [r.id for r in children]
+            tree += parents
+            for run in children:
+                if run.state is None or run.state.type in open_types:
+                    client.set_flow_run_state(run.id, ended(), force=True)
+        for task_run in client.read_task_runs(
+                flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=tree)),
+                task_run_filter=TaskRunFilter(state=TaskRunFilterState(type=TaskRunFilterStateType(any_=open_types)))):
+            client.set_task_run_state(task_run.id, ended(), force=True)

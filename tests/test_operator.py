@@ -288,6 +288,22 @@ def _logs(run_ids: list[Any]) -> list[Any]:
         return c.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=run_ids)))
 
 
+def _log_tail(stack: dict[str, Any], chars: int = 4000) -> str:
+    """The end of ``agloc serve``'s log (the worker's lines and the flow-run processes' output), so that a
+    failure on a CI machine says what the worker and the run did."""
+    return "\n--- agloc serve log (tail) ---\n" + stack["log"].read_text(errors="replace")[-chars:]
+
+
+def _nested_final(run_id: Any, timeout_s: float) -> list[Any]:
+    """The flow runs nested in ``run_id`` once all have ended, or as they are after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        nested = _subflows(run_id)
+        if all(r.state is not None and r.state.is_final() for r in nested) or time.monotonic() > deadline:
+            return nested
+        time.sleep(1.0)
+
+
 def _run_processes(stack: dict[str, Any], run_id: Any) -> list[Any]:
     """The processes of a flow run: those under ``agloc serve`` whose environment names the run, and
     their children (the ALS feature and keyframe workers)."""
@@ -378,9 +394,10 @@ def test_a_cancelled_run_ends_cancelled_without_an_error(stack: dict[str, Any], 
     left = _all_gone(procs, 15)
     nested = _subflows(run.id)
     print(f"cancel to Cancelled: {took:.1f} s; {len(procs)} processes")
-    assert run.state.is_cancelled(), run.state
+    assert run.state.is_cancelled(), f"{run.state}{_log_tail(stack)}"
     assert sub.id in {r.id for r in nested}
-    assert all(r.state is not None and r.state.is_cancelled() for r in nested), [(r.name, r.state) for r in nested]
+    assert all(r.state is not None and r.state.is_cancelled() for r in nested), (
+        f"{[(r.name, r.state) for r in nested]}{_log_tail(stack)}")
     assert not left, left
     ids = [run.id, *(r.id for r in nested)]
     tasks = _tasks_settled(ids, 90)
@@ -418,6 +435,48 @@ def test_a_killed_run_is_crashed_and_alerted(stack: dict[str, Any], operator_dat
     print(f"kill -9 to Crashed: {crashed} s, to the alert: {alerted} s ({len(procs)} processes of the run)")
     assert crashed is not None, "the killed run was not Crashed within a minute"
     assert alerted is not None, f"no alert for the killed run within a minute: {_Hook.received}"
+    # nothing of the killed process reports its subflows: the worker's crash hook ends them
+    nested = _nested_final(run.id, 60)
+    assert nested and all(r.state is not None and r.state.is_crashed() for r in nested), (
+        f"{[(r.name, r.state) for r in nested]}{_log_tail(stack)}")
+    assert all("crashed" in (r.state.message or "") for r in nested), [r.state.message for r in nested]
+    running = [t.name for t in _task_runs([run.id, *(r.id for r in nested)]) if t.state is None
+               or not t.state.is_final()]
+    assert not running, running
+
+
+def test_a_cancel_the_run_cannot_answer_still_ends_it_all_cancelled(stack: dict[str, Any],
+                                                                    operator_data: Path) -> None:
+    """Cancel of a run whose process cannot answer (stopped here; on a loaded CI machine its report did
+    not reach the server within the worker's 30 s grace): the worker kills it, and the run, its
+    subflows and its task runs all end Cancelled, none left Running (they were, with the parent
+    Cancelled), and no process of it is left."""
+    from prefect.states import Cancelling
+
+    run, sub, procs = _start_mid_odometry(stack, operator_data, "deaf")
+    engine = _engine_process(procs)
+    engine.send_signal(signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        with _client() as c:
+            c.set_flow_run_state(run.id, Cancelling(message="cancelled by the operator test"))
+        run = _wait_final(run.id, 180)
+    finally:
+        with contextlib.suppress(Exception):
+            engine.send_signal(signal.SIGCONT)
+    took = time.monotonic() - t0
+    left = _all_gone(procs, 15)
+    nested = _subflows(run.id)
+    print(f"cancel of a stopped run to Cancelled: {took:.1f} s")
+    assert run.state.is_cancelled(), f"{run.state}{_log_tail(stack)}"
+    assert sub.id in {r.id for r in nested}
+    assert all(r.state is not None and r.state.is_cancelled() for r in nested), (
+        f"{[(r.name, r.state) for r in nested]}{_log_tail(stack)}")
+    assert not left, left
+    tasks = _tasks_settled([run.id, *(r.id for r in nested)], 90)
+    bad = [(t.name, t.state and t.state.name) for t in tasks if t.state is None or not t.state.is_cancelled()
+           and not t.state.is_completed()]
+    assert not bad, bad
 
 
 def test_a_terminated_run_stops_at_once_without_a_retry(stack: dict[str, Any], operator_data: Path) -> None:
