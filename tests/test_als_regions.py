@@ -4,6 +4,7 @@ finds every shared region's features in the cache, the same as the first drive's
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,11 @@ def test_corridor_regions_of_several_tracks_and_bad_tracks() -> None:
     # no corridor along the jump from a's end to b's start
     assert (2, 2) not in both and (0, 4) in both and len(both) == 10 + 4
     assert corridor_regions([np.array([[5.0, 5.0]])], 1.0, 100.0) == [(0, 0)]
+    # back along itself to a subnormal distance (hypothesis's example): no division by zero in the buffer
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back = np.array([[0.0, 1.0], [0.0, 0.0], [1.0, 0.0], [0.0, 3.0727964364535048e-208]])
+        assert corridor_regions([back], 1.0, 50.0) == [(-1, -1), (-1, 0), (0, -1), (0, 0)]
     with pytest.raises(ValueError, match="NaN"):
         corridor_regions([np.array([[0.0, 0.0], [np.nan, 1.0]])], 1.0, 100.0)
 

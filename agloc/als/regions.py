@@ -27,9 +27,14 @@ Bounds = tuple[float, float, float, float]
 
 def track_line(xy: np.ndarray) -> BaseGeometry:
     """A trajectory's plan positions (N, 2), N >= 1, finite, as the line through them (repeated
-    positions dropped: a standing vehicle), or a point where it never moved."""
+    positions dropped: a standing vehicle), or a point where it never moved.
+
+    The positions are taken on a micrometre grid first: a track that comes back along itself within
+    a subnormal distance (found by hypothesis: out to (1, 0) and back to (0, 3e-208)) made GEOS's
+    buffer divide by zero."""
     from shapely.geometry import LineString, Point
 
+    xy = np.round(np.asarray(xy, dtype=np.float64), 6)
     keep = np.ones(len(xy), bool)
     keep[1:] = np.any(np.diff(xy, axis=0) != 0, axis=1)
     xy = xy[keep]
