@@ -18,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
@@ -294,14 +294,20 @@ def _log_tail(stack: dict[str, Any], chars: int = 4000) -> str:
     return "\n--- agloc serve log (tail) ---\n" + stack["log"].read_text(errors="replace")[-chars:]
 
 
-def _nested_final(run_id: Any, timeout_s: float) -> list[Any]:
-    """The flow runs nested in ``run_id`` once all have ended, or as they are after ``timeout_s``."""
+def _settled(read: Callable[[], list[Any]], timeout_s: float, pause_s: float = 1.0) -> list[Any]:
+    """The runs ``read`` returns once every one has ended (none Running or Pending), or as they are
+    after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while True:
-        nested = _subflows(run_id)
-        if all(r.state is not None and r.state.is_final() for r in nested) or time.monotonic() > deadline:
-            return nested
-        time.sleep(1.0)
+        runs = read()
+        if all(r.state is not None and r.state.is_final() for r in runs) or time.monotonic() > deadline:
+            return runs
+        time.sleep(pause_s)
+
+
+def _nested_final(run_id: Any, timeout_s: float) -> list[Any]:
+    """The flow runs nested in ``run_id`` once all have ended, or as they are after ``timeout_s``."""
+    return _settled(lambda: _subflows(run_id), timeout_s)
 
 
 def _run_processes(stack: dict[str, Any], run_id: Any) -> list[Any]:
@@ -371,12 +377,20 @@ def _all_gone(procs: list[Any], seconds: float) -> list[str]:
 def _tasks_settled(run_ids: list[Any], timeout_s: float) -> list[Any]:
     """The task runs of ``run_ids`` once none is Running or Pending (the server cancels those of a
     cancelled run), or as they are after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        tasks = _task_runs(run_ids)
-        if all(t.state is not None and t.state.is_final() for t in tasks) or time.monotonic() > deadline:
-            return tasks
-        time.sleep(2.0)
+    return _settled(lambda: _task_runs(run_ids), timeout_s, 2.0)
+
+
+def _cancelled_tree(stack: dict[str, Any], run: Any, sub: Any, procs: list[Any]) -> list[Any]:
+    """Check a cancelled run ended with its tree: the run and every flow run nested in it Cancelled, its
+    sequence subflow ``sub`` among them, and no process of it left 15 s on; the nested runs."""
+    left = _all_gone(procs, 15)
+    nested = _subflows(run.id)
+    assert run.state.is_cancelled(), f"{run.state}{_log_tail(stack)}"
+    assert sub.id in {r.id for r in nested}
+    assert all(r.state is not None and r.state.is_cancelled() for r in nested), (
+        f"{[(r.name, r.state) for r in nested]}{_log_tail(stack)}")
+    assert not left, left
+    return nested
 
 
 def test_a_cancelled_run_ends_cancelled_without_an_error(stack: dict[str, Any], operator_data: Path) -> None:
@@ -390,15 +404,8 @@ def test_a_cancelled_run_ends_cancelled_without_an_error(stack: dict[str, Any], 
     with _client() as c:
         c.set_flow_run_state(run.id, Cancelling(message="cancelled by the operator test"))
     run = _wait_final(run.id, 180)
-    took = time.monotonic() - t0
-    left = _all_gone(procs, 15)
-    nested = _subflows(run.id)
-    print(f"cancel to Cancelled: {took:.1f} s; {len(procs)} processes")
-    assert run.state.is_cancelled(), f"{run.state}{_log_tail(stack)}"
-    assert sub.id in {r.id for r in nested}
-    assert all(r.state is not None and r.state.is_cancelled() for r in nested), (
-        f"{[(r.name, r.state) for r in nested]}{_log_tail(stack)}")
-    assert not left, left
+    print(f"cancel to Cancelled: {time.monotonic() - t0:.1f} s; {len(procs)} processes")
+    nested = _cancelled_tree(stack, run, sub, procs)
     ids = [run.id, *(r.id for r in nested)]
     tasks = _tasks_settled(ids, 90)
     bad = [(t.name, t.state and t.state.name, t.state and (t.state.message or "")[:300]) for t in tasks
@@ -464,15 +471,8 @@ def test_a_cancel_the_run_cannot_answer_still_ends_it_all_cancelled(stack: dict[
     finally:
         with contextlib.suppress(Exception):
             engine.send_signal(signal.SIGCONT)
-    took = time.monotonic() - t0
-    left = _all_gone(procs, 15)
-    nested = _subflows(run.id)
-    print(f"cancel of a stopped run to Cancelled: {took:.1f} s")
-    assert run.state.is_cancelled(), f"{run.state}{_log_tail(stack)}"
-    assert sub.id in {r.id for r in nested}
-    assert all(r.state is not None and r.state.is_cancelled() for r in nested), (
-        f"{[(r.name, r.state) for r in nested]}{_log_tail(stack)}")
-    assert not left, left
+    print(f"cancel of a stopped run to Cancelled: {time.monotonic() - t0:.1f} s")
+    nested = _cancelled_tree(stack, run, sub, procs)
     tasks = _tasks_settled([run.id, *(r.id for r in nested)], 90)
     bad = [(t.name, t.state and t.state.name) for t in tasks if t.state is None or not t.state.is_cancelled()
            and not t.state.is_completed()]
