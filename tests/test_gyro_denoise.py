@@ -1,5 +1,6 @@
 """The gyro's white noise taken out where the motion is weaker (agloc.sensors.gyro_denoise), and the image bridge's
-variance for the rates' remaining error (agloc.graph.factor_graph._filtered_bridge_variance).
+variance for the rates' remaining error (agloc.graph.factor_graph._filtered_bridge_variance), alone and with the
+deskewing errors of the two scans it bridges, which share those rates (_filtered_deskew_bridge_variance).
 
 Why these tests: a MEMS gyro's noise integrates to as much rotation between two scans as a car body's vibration, so
 the filter must keep the motion (a sway, a vibration tone, the bias) while removing the noise between its bands, and
@@ -14,7 +15,11 @@ import numpy as np
 import pytest
 
 from agloc.errors import AglocError
-from agloc.graph.factor_graph import _bridge_variance, _filtered_bridge_variance
+from agloc.graph.factor_graph import (
+    _bridge_variance,
+    _filtered_bridge_variance,
+    _filtered_deskew_bridge_variance,
+)
 from agloc.sensors.gyro_denoise import denoise_gyro
 
 FS = 400.0
@@ -122,3 +127,60 @@ def test_a_real_imu_record_keeps_its_turns(realdata: Path) -> None:
     assert np.degrees(np.sum(np.abs(imu.gyro[:-1, 2]) * dt)) > 200.0
     assert np.degrees(np.abs(raw - den).max()) < 0.3
     assert np.all(np.isfinite(d.gyro)) and np.all((imu.gyro - d.gyro).std(axis=0) > 0.5 * N * np.sqrt(30.0))
+
+
+def _deskew_bridge_errors(err: np.ndarray, fs: float, sweep: int, at: int) -> np.ndarray:
+    """(M, 3) rad: an image ``at`` samples after scan a, between scans a and b one sweep (``sweep`` samples) apart, each
+    deskewed with rates of error ``err``: the two scans' deskewing errors ``D = -sum K(u) err(u) / fs`` (K(u) =
+    sign(u) (1/2 - |u| / sweep) about mid-sweep) interpolated at the image, plus the bridge between them."""
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(err, axis=0) / fs])
+    u = (np.arange(sweep) + 0.5 - sweep / 2) / sweep  # sample midpoints about mid-sweep, in sweeps
+    K = np.sign(u) * (0.5 - np.abs(u))
+    g = at / sweep
+    out = []
+    for a in range(sweep, len(err) - 2 * sweep, sweep):
+        b = a + sweep
+        Da = -(K[:, None] * err[a - sweep // 2:a + sweep // 2]).sum(0) / fs
+        Db = -(K[:, None] * err[b - sweep // 2:b + sweep // 2]).sum(0) / fs
+        out.append((1 - g) * Da + g * Db + (c[a + at] - c[a]) - g * (c[b] - c[a]))
+    return np.array(out)
+
+
+def test_deskew_and_bridge_variance_of_white_noise_is_its_weights_energy() -> None:
+    """For white rate noise the variance is N^2 times the integral of the image's squared weight in time: the two
+    scans' deskewing kernels (interpolated) and the bridge's, on one grid, against the spectral formula."""
+    fs, sweep, span = 20000.0, 0.1, 0.1
+    for tau in (0.0, 0.033, 0.05, 0.09):
+        s = np.arange(-sweep / 2, span + sweep / 2, 1 / fs) + 0.5 / fs
+        g = tau / span
+
+        def K(x: np.ndarray) -> np.ndarray:
+            return np.where(np.abs(x) < sweep / 2, np.sign(x) * (0.5 - np.abs(x) / sweep), 0.0)
+
+        h = -(1 - g) * K(s) - g * K(s - span) + ((s > 0) & (s < tau)) - g * ((s > 0) & (s < span))
+        want = N**2 * np.sum(h**2) / fs
+        f = np.linspace(0.0, 5000.0, 200001)
+        got = _filtered_deskew_bridge_variance(f, np.full((len(f), 3), 2 * N**2), np.array([tau]), np.array([span]),
+                                               sweep)[0]
+        np.testing.assert_allclose(got, want, rtol=0.02)
+    # with the scans' deskewing errors the image errs less than bridge and scans apart would (they share the noise)
+    alone = _bridge_variance(N, np.array([0.033]), np.array([0.1]))[0]
+    f = np.linspace(0.0, 5000.0, 200001)
+    both = _filtered_deskew_bridge_variance(f, np.full((len(f), 3), 2 * N**2), np.array([0.033]), np.array([0.1]),
+                                            0.1)[0, 0]
+    deskew_each = N**2 * sweep / 12  # the kernel's energy: 2 int_0^{T/2} (1/2 - u/T)^2 du = T / 12
+    assert both < alone + ((1 - 0.33) ** 2 + 0.33**2) * deskew_each
+
+
+def test_deskew_and_bridge_variance_matches_the_error_left_by_the_denoising() -> None:
+    """On a denoised record (a sway, a vibration tone and a bias under MEMS noise) the image's error between two scans
+    deskewed with the same rates: measured against the one the rates' error spectrum predicts."""
+    t, true, raw = _record(seed=5)
+    d = denoise_gyro(t, raw, N, max_gap_s=0.05)
+    inner = slice(int(5 * FS), -int(5 * FS))
+    err = d.gyro[inner] - true[inner]
+    for at in (8, 13, 20):  # 0.02, 0.0325, 0.05 s after scan a
+        measured = np.sqrt((_deskew_bridge_errors(err, FS, 40, at) ** 2).mean(axis=0))
+        predicted = np.sqrt(_filtered_deskew_bridge_variance(d.freqs_hz, d.error_psd, np.array([at / FS]),
+                                                             np.array([0.1]), 0.1)[0])
+        np.testing.assert_allclose(predicted, measured, rtol=0.35)

@@ -121,7 +121,18 @@ def image_inputs(ctx: SequenceContext, inputs: GraphInputs) -> GraphInputs:
     if not ctx.city.processing.graph.image_gyro_denoise or inputs.imu is None or len(inputs.imu) < 2:
         return inputs
     imu, d = _denoised(inputs.imu, ctx.city)
-    return replace(inputs, imu=imu, gyro_error_psd=(d.freqs_hz, d.error_psd))
+    return replace(inputs, imu=imu, gyro_error_psd=(d.freqs_hz, d.error_psd), deskew_sweep_s=_deskew_sweep_s(ctx))
+
+
+def _deskew_sweep_s(ctx: SequenceContext) -> float | None:
+    """The sweeps' duration (the odometry's median scan spacing), s, where the odometry deskewed them with the
+    rates the image poses use (the denoised gyro, no fit): their deskewing errors are then shared with the gyro
+    bridge between scans (``agloc.graph.factor_graph.GraphInputs.deskew_sweep_s``); None otherwise."""
+    odo = ctx.city.processing.odometry
+    if not (odo.deskew and odo.gyro_denoise and odo.gyro_fit_window_s == 0) or not ctx.layout.odometry_scans.is_file():
+        return None
+    stamps = wf.read_lidar_tum(ctx.layout.odometry_scans).stamps
+    return float(np.median(np.diff(stamps))) if len(stamps) >= 2 else None
 
 
 def _initial(ctx: SequenceContext) -> Trajectory:

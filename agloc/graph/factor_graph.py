@@ -114,7 +114,10 @@ class GraphInputs:
     frame. lever_arm_imu: (3,) m, GNSS antenna phase centre in the IMU frame. gyro_error_psd: for the image
     poses only, where ``imu``'s gyro rates are denoised (``agloc.sensors.gyro_denoise``): (freqs (F,) Hz, (F, 3)
     one-sided (rad/s)^2/Hz) the spectrum of the error they still carry; None: the raw rates, white noise of
-    ``imu_params.gyro_noise_density``.
+    ``imu_params.gyro_noise_density``. deskew_sweep_s: where the scans were deskewed with these same denoised
+    rates (``processing.odometry.gyro_denoise``), the sweep's duration, s: each scan's pose then carries the
+    deskewing's share of their error, which the gyro bridge between scans shares (:func:`image_rotation_covariance`);
+    None: the scans were deskewed otherwise.
     """
 
     stamps: np.ndarray
@@ -128,6 +131,7 @@ class GraphInputs:
     T_imu_lidar: np.ndarray = field(default_factory=_identity)
     lever_arm_imu: np.ndarray = field(default_factory=_zeros3)
     gyro_error_psd: tuple[np.ndarray, np.ndarray] | None = None
+    deskew_sweep_s: float | None = None
 
 
 @dataclass
@@ -526,12 +530,53 @@ def _filtered_bridge_variance(freqs_hz: np.ndarray, psd: np.ndarray, tau: np.nda
     return out
 
 
+def _deskew_kernel_ft(w: np.ndarray, sweep_s: float) -> np.ndarray:
+    """Fourier transform at angular frequencies ``w`` (> 0) of the deskewing's weight on the rate error about
+    mid-sweep, ``K(u) = sign(u) (1/2 - |u| / sweep_s)`` for ``|u| < sweep_s / 2``: a sweep's points at ``u`` get
+    the rates' error integrated from mid-sweep, and the registered pose takes minus their mean."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return -1j * (1.0 / w - 2.0 * np.sin(0.5 * w * sweep_s) / (sweep_s * w * w))
+
+
+def _filtered_deskew_bridge_variance(freqs_hz: np.ndarray, psd: np.ndarray, tau: np.ndarray, span: np.ndarray,
+                                     sweep_s: float) -> np.ndarray:
+    """(N, 3) rad^2 per axis: :func:`_filtered_bridge_variance` where the two scans were deskewed with the same
+    rates: the image's error is then the bridge's plus the interpolation of the scans' deskewing errors
+    ``D_s = -int K(s - t_s) rate_error(s) ds`` (:func:`_deskew_kernel_ft`), one functional of the rate error whose
+    weight's Fourier transform, squared and times the spectrum, is integrated.
+
+    Why: on the swaying and vibrating MEMS calibration drives the scans' rotation errors follow ``D_s`` (correlation
+    0.65-0.99 per axis against the truth's rates) and ``D`` of the scan before an image correlates -0.7 to -0.87
+    with the bridge after it, whose halves overlap the sweep's; taken as independent, the two made the images'
+    rotation model 1.5 times their error (docs/accuracy.md)."""
+    f = np.asarray(freqs_hz, dtype=np.float64)
+    S = np.asarray(psd, dtype=np.float64)
+    T_all = np.maximum(np.asarray(span, dtype=np.float64).reshape(-1), 1e-12)
+    t_all = np.clip(np.asarray(tau, dtype=np.float64).reshape(-1), 0.0, T_all)
+    w = 2.0 * np.pi * f[None, :]
+    K = _deskew_kernel_ft(w, float(sweep_s))
+    out = np.empty((len(t_all), 3))
+    for a in range(0, len(t_all), 1024):
+        t, T = t_all[a:a + 1024, None], T_all[a:a + 1024, None]
+        g = t / T
+        with np.errstate(invalid="ignore", divide="ignore"):
+            h = (((1.0 - np.exp(-1j * w * t)) - g * (1.0 - np.exp(-1j * w * T))) / (1j * w)
+                 - (1.0 - g) * K - g * np.exp(-1j * w * T) * K)
+        h2 = np.where(w > 0, np.abs(h) ** 2, 0.0)
+        out[a:a + 1024] = np.trapezoid(h2[:, :, None] * S[None], f, axis=1)
+    return out
+
+
 def _gyro_bridge_covariance(inputs: GraphInputs, tau: np.ndarray, span: np.ndarray) -> np.ndarray:
     """(N, 3, 3) rad^2: the rotation error of the gyro bridge between two poses ``span`` s apart, ``tau`` s after
-    the first, for the rates ``inputs`` carries (denoised: their error spectrum; raw: white noise)."""
+    the first, for the rates ``inputs`` carries (denoised: their error spectrum; raw: white noise); with
+    ``inputs.deskew_sweep_s``, together with the two poses' deskewing errors, which it shares."""
     if inputs.gyro_error_psd is not None:
         freqs, psd = inputs.gyro_error_psd
-        v = _filtered_bridge_variance(freqs, psd, tau, span)  # per IMU axis
+        if inputs.deskew_sweep_s is not None and inputs.deskew_sweep_s > 0:
+            v = _filtered_deskew_bridge_variance(freqs, psd, tau, span, inputs.deskew_sweep_s)
+        else:
+            v = _filtered_bridge_variance(freqs, psd, tau, span)  # per IMU axis
         R_lidar_imu = np.asarray(inputs.T_imu_lidar, dtype=np.float64)[:3, :3].T
         return np.einsum("ij,nj,kj->nik", R_lidar_imu, v, R_lidar_imu)
     return _bridge_variance(inputs.imu_params.gyro_noise_density, tau, span)[:, None, None] * np.eye(3)
@@ -566,7 +611,9 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
        ``odometry_scan_correlation`` between them, the shared part cancels in those combinations (their
        coefficients sum to zero) and the part is ``1 - odometry_scan_correlation`` of the white model's.
     3. The interpolation between the two scans. Through the IMU (``scans_imu``, ``keyframes_imu``) it is the
-       gyro's noise over the bridge (:func:`_bridge_variance`). Through the scans alone (``scans``,
+       gyro's noise over the bridge (:func:`_bridge_variance`); where the scans were deskewed with the same
+       denoised rates (``inputs.deskew_sweep_s``), together with the two scans' deskewing errors, which share
+       that noise and cancel part of it (:func:`_filtered_deskew_bridge_variance`). Through the scans alone (``scans``,
        ``scans_linear``) it is the motion between scans that the interpolation cannot follow (vibration): the
        drive's own estimate, the mean squared angle between those poses and the gyro bridge's at the images
        less the bridge's share, per axis, one value for the drive (0 without an IMU).
