@@ -194,12 +194,10 @@ def honest_errors(city: Path, work: Path, seq_dir: Path, n_draws: int, seed: int
     from agloc.bench.evaluation import load_release_trajectory
     from agloc.build import steps as pl
     from agloc.graph.factor_graph import (
-        image_rotation_covariance,
         keyframe_rotation_covariance_at,
         normalised_errors_of_draws,
         posterior_error_draws,
     )
-    from agloc.io import work_files as wf
 
     ctx = with_graph(pl.SequenceContext(city / "city.yaml", "seq01", work), graph)
     inputs = pl.graph_inputs(ctx, pl.load_registrations(ctx), pl.load_loops(ctx))
@@ -207,12 +205,8 @@ def honest_errors(city: Path, work: Path, seq_dir: Path, n_draws: int, seed: int
     res, draws = posterior_error_draws(inputs, g, n_draws, seed=seed)
     capture = load_release_trajectory(seq_dir).stamps + ctx.city.sensors.camera.time_offset_s
     sig = np.loadtxt(seq_dir / "poses_sigma.txt", ndmin=2)
-    extra = None
-    odom = pl.load_odometry(ctx)
-    if odom.scans is not None and g.image_poses != "keyframes_imu" and ctx.layout.graph_scans.is_file():
-        full = image_rotation_covariance(res, pl.image_inputs(ctx, inputs), g, odom.keyframes,
-                                         wf.read_lidar_tum(ctx.layout.graph_scans), capture)  # as write_quality
-        extra = full - keyframe_rotation_covariance_at(res, capture)
+    full = pl.image_rotation_covariances(ctx, res, pl.image_inputs(ctx, inputs), pl.load_odometry(ctx), capture)
+    extra = None if full is None else full - keyframe_rotation_covariance_at(res, capture)
     return normalised_errors_of_draws(res, draws, capture, sig[:, 0], sig[:, 1], extra_rotation_covariance=extra,
                                       seed=seed + 1)
 

@@ -551,6 +551,21 @@ def stage_graph(ctx: SequenceContext, registrations: list[RegistrationRecord],
     return summary
 
 
+def image_rotation_covariances(ctx: SequenceContext, res: GraphResult, inputs: GraphInputs, odom: OdometryResult,
+                               capture: np.ndarray) -> np.ndarray | None:
+    """(M, 3, 3) rad^2, LiDAR frame: the rotation covariance of the image poses at ``capture`` (M,) s, each its
+    pose's own (``agloc.graph.factor_graph.image_rotation_covariance`` between the optimised scans that
+    ``image_poses`` wrote, with the image poses' ``inputs``: :func:`image_inputs`); None where the images are the
+    keyframes' bridge or the scans are not there (the keyframes' marginals are then the images'). What the release's
+    rotation sigmas are made of, so the benchmark's honest draws take it from here too."""
+    g = ctx.city.processing.graph
+    if odom.scans is None or not len(capture) or g.image_poses == "keyframes_imu" or not ctx.layout.graph_scans.is_file():
+        return None
+    from agloc.graph.factor_graph import image_rotation_covariance
+
+    return image_rotation_covariance(res, inputs, g, odom.keyframes, wf.read_lidar_tum(ctx.layout.graph_scans), capture)
+
+
 def write_quality(ctx: SequenceContext, res: GraphResult, registrations: list[RegistrationRecord],
                   inputs: GraphInputs | None = None) -> tuple[int, dict[str, int]]:
     """The sequence's gap and degraded spans and every camera frame's sigmas and flag
@@ -579,12 +594,11 @@ def write_quality(ctx: SequenceContext, res: GraphResult, registrations: list[Re
     stamps = at_cam.stamps if at_cam is not None else np.zeros(0)
     g = cfg.processing.graph
     image_sigma_rotation_deg = None
-    if (inputs is not None and odom.scans is not None and len(stamps) and g.image_poses != "keyframes_imu"
-            and ctx.layout.graph_scans.is_file()):  # the scans image_poses just wrote
-        from agloc.graph.factor_graph import image_rotation_covariance, radial_sigma
+    cov = (image_rotation_covariances(ctx, res, inputs, odom, stamps + cfg.sensors.camera.time_offset_s)
+           if inputs is not None else None)
+    if cov is not None:
+        from agloc.graph.factor_graph import radial_sigma
 
-        cov = image_rotation_covariance(res, inputs, g, odom.keyframes, wf.read_lidar_tum(ctx.layout.graph_scans),
-                                        stamps + cfg.sensors.camera.time_offset_s)
         image_sigma_rotation_deg = np.degrees(radial_sigma(cov))
     q = image_quality(stamps + cfg.sensors.camera.time_offset_s, stamps, res.trajectory.stamps,
                       res.sigma_position_m, res.sigma_rotation_deg, scans, spans,
