@@ -1,6 +1,6 @@
 """The gyro's white noise taken out where the motion is weaker (agloc.sensors.gyro_denoise), and the image bridge's
 variance for the rates' remaining error (agloc.graph.factor_graph._filtered_bridge_variance), alone and with the
-deskewing errors of the two scans it bridges, which share those rates (_filtered_deskew_bridge_variance).
+deskewing errors of the two scans it bridges, which share those rates (its ``sweep_s``).
 
 Why these tests: a MEMS gyro's noise integrates to as much rotation between two scans as a car body's vibration, so
 the filter must keep the motion (a sway, a vibration tone, the bias) while removing the noise between its bands, and
@@ -15,11 +15,7 @@ import numpy as np
 import pytest
 
 from agloc.errors import AglocError
-from agloc.graph.factor_graph import (
-    _bridge_variance,
-    _filtered_bridge_variance,
-    _filtered_deskew_bridge_variance,
-)
+from agloc.graph.factor_graph import _bridge_variance, _filtered_bridge_variance
 from agloc.sensors.gyro_denoise import denoise_gyro
 
 FS = 400.0
@@ -160,14 +156,14 @@ def test_deskew_and_bridge_variance_of_white_noise_is_its_weights_energy() -> No
         h = -(1 - g) * K(s) - g * K(s - span) + ((s > 0) & (s < tau)) - g * ((s > 0) & (s < span))
         want = N**2 * np.sum(h**2) / fs
         f = np.linspace(0.0, 5000.0, 200001)
-        got = _filtered_deskew_bridge_variance(f, np.full((len(f), 3), 2 * N**2), np.array([tau]), np.array([span]),
-                                               sweep)[0]
+        got = _filtered_bridge_variance(f, np.full((len(f), 3), 2 * N**2), np.array([tau]), np.array([span]),
+                                        sweep)[0]
         np.testing.assert_allclose(got, want, rtol=0.02)
     # with the scans' deskewing errors the image errs less than bridge and scans apart would (they share the noise)
     alone = _bridge_variance(N, np.array([0.033]), np.array([0.1]))[0]
     f = np.linspace(0.0, 5000.0, 200001)
-    both = _filtered_deskew_bridge_variance(f, np.full((len(f), 3), 2 * N**2), np.array([0.033]), np.array([0.1]),
-                                            0.1)[0, 0]
+    both = _filtered_bridge_variance(f, np.full((len(f), 3), 2 * N**2), np.array([0.033]), np.array([0.1]),
+                                     0.1)[0, 0]
     deskew_each = N**2 * sweep / 12  # the kernel's energy: 2 int_0^{T/2} (1/2 - u/T)^2 du = T / 12
     assert both < alone + ((1 - 0.33) ** 2 + 0.33**2) * deskew_each
 
@@ -181,6 +177,6 @@ def test_deskew_and_bridge_variance_matches_the_error_left_by_the_denoising() ->
     err = d.gyro[inner] - true[inner]
     for at in (8, 13, 20):  # 0.02, 0.0325, 0.05 s after scan a
         measured = np.sqrt((_deskew_bridge_errors(err, FS, 40, at) ** 2).mean(axis=0))
-        predicted = np.sqrt(_filtered_deskew_bridge_variance(d.freqs_hz, d.error_psd, np.array([at / FS]),
-                                                             np.array([0.1]), 0.1)[0])
+        predicted = np.sqrt(_filtered_bridge_variance(d.freqs_hz, d.error_psd, np.array([at / FS]),
+                                                      np.array([0.1]), 0.1)[0])
         np.testing.assert_allclose(predicted, measured, rtol=0.35)

@@ -509,27 +509,6 @@ def _gyro_for_images(inputs: GraphInputs) -> bool:
     return (inputs.imu_params.gyro_noise_density <= AUTO_IMU_GYRO_DENSITY) or inputs.gyro_error_psd is not None
 
 
-def _filtered_bridge_variance(freqs_hz: np.ndarray, psd: np.ndarray, tau: np.ndarray, span: np.ndarray) -> np.ndarray:
-    """(N, 3) rad^2 per axis: :func:`_bridge_variance` for rate errors of the one-sided spectrum ``psd`` (F, 3)
-    (rad/s)^2/Hz at ``freqs_hz`` (F,) instead of white noise. The bridge's error is the rate error weighed by
-    ``1[0, tau] - tau / span 1[0, span]``; its variance is the spectrum times that weight's squared Fourier
-    transform, integrated (for a white spectrum ``2 N^2`` the Brownian bridge's ``N^2 tau (span - tau) / span``
-    up to the part above the sampling's Nyquist frequency)."""
-    f = np.asarray(freqs_hz, dtype=np.float64)
-    S = np.asarray(psd, dtype=np.float64)
-    T_all = np.maximum(np.asarray(span, dtype=np.float64).reshape(-1), 1e-12)
-    t_all = np.clip(np.asarray(tau, dtype=np.float64).reshape(-1), 0.0, T_all)
-    w = 2.0 * np.pi * f[None, :]
-    out = np.empty((len(t_all), 3))
-    for a in range(0, len(t_all), 1024):  # (N, F) complex at a time: a city's images would need gigabytes
-        t, T = t_all[a:a + 1024, None], T_all[a:a + 1024, None]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            g = ((1.0 - np.exp(-1j * w * t)) - (t / T) * (1.0 - np.exp(-1j * w * T))) / (1j * w)
-        g2 = np.where(w > 0, np.abs(g) ** 2, 0.0)  # the weight integrates to 0, so nothing at 0 Hz
-        out[a:a + 1024] = np.trapezoid(g2[:, :, None] * S[None], f, axis=1)
-    return out
-
-
 def _deskew_kernel_ft(w: np.ndarray, sweep_s: float) -> np.ndarray:
     """Fourier transform at angular frequencies ``w`` (> 0) of the deskewing's weight on the rate error about
     mid-sweep, ``K(u) = sign(u) (1/2 - |u| / sweep_s)`` for ``|u| < sweep_s / 2``: a sweep's points at ``u`` get
@@ -538,31 +517,36 @@ def _deskew_kernel_ft(w: np.ndarray, sweep_s: float) -> np.ndarray:
         return -1j * (1.0 / w - 2.0 * np.sin(0.5 * w * sweep_s) / (sweep_s * w * w))
 
 
-def _filtered_deskew_bridge_variance(freqs_hz: np.ndarray, psd: np.ndarray, tau: np.ndarray, span: np.ndarray,
-                                     sweep_s: float) -> np.ndarray:
-    """(N, 3) rad^2 per axis: :func:`_filtered_bridge_variance` where the two scans were deskewed with the same
-    rates: the image's error is then the bridge's plus the interpolation of the scans' deskewing errors
-    ``D_s = -int K(s - t_s) rate_error(s) ds`` (:func:`_deskew_kernel_ft`), one functional of the rate error whose
-    weight's Fourier transform, squared and times the spectrum, is integrated.
+def _filtered_bridge_variance(freqs_hz: np.ndarray, psd: np.ndarray, tau: np.ndarray, span: np.ndarray,
+                              sweep_s: float | None = None) -> np.ndarray:
+    """(N, 3) rad^2 per axis: :func:`_bridge_variance` for rate errors of the one-sided spectrum ``psd`` (F, 3)
+    (rad/s)^2/Hz at ``freqs_hz`` (F,) instead of white noise. The bridge's error is the rate error weighed by
+    ``1[0, tau] - tau / span 1[0, span]``; its variance is the spectrum times that weight's squared Fourier
+    transform, integrated (for a white spectrum ``2 N^2`` the Brownian bridge's ``N^2 tau (span - tau) / span``
+    up to the part above the sampling's Nyquist frequency).
 
-    Why: on the swaying and vibrating MEMS calibration drives the scans' rotation errors follow ``D_s`` (correlation
-    0.65-0.99 per axis against the truth's rates) and ``D`` of the scan before an image correlates -0.7 to -0.87
-    with the bridge after it, whose halves overlap the sweep's; taken as independent, the two made the images'
-    rotation model 1.5 times their error (docs/accuracy.md)."""
+    ``sweep_s``: where the two poses are scans deskewed over sweeps that long with the same rates, the image's
+    error is the bridge's plus the interpolation of the scans' deskewing errors ``D_s = -int K(s - t_s)
+    rate_error(s) ds`` (:func:`_deskew_kernel_ft`): one functional of the rate error, whose weight is the sum.
+    Why: on the swaying and vibrating MEMS calibration drives the scans' rotation errors follow ``D_s``
+    (correlation 0.65-0.99 per axis against the truth's rates) and ``D`` of the scan before an image correlates
+    -0.7 to -0.87 with the bridge after it, whose halves overlap the sweep's; taken as independent, the two made
+    the images' rotation model 1.5 times their error (docs/accuracy.md)."""
     f = np.asarray(freqs_hz, dtype=np.float64)
     S = np.asarray(psd, dtype=np.float64)
     T_all = np.maximum(np.asarray(span, dtype=np.float64).reshape(-1), 1e-12)
     t_all = np.clip(np.asarray(tau, dtype=np.float64).reshape(-1), 0.0, T_all)
     w = 2.0 * np.pi * f[None, :]
-    K = _deskew_kernel_ft(w, float(sweep_s))
+    K = _deskew_kernel_ft(w, float(sweep_s)) if sweep_s else None
     out = np.empty((len(t_all), 3))
-    for a in range(0, len(t_all), 1024):
+    for a in range(0, len(t_all), 1024):  # (N, F) complex at a time: a city's images would need gigabytes
         t, T = t_all[a:a + 1024, None], T_all[a:a + 1024, None]
         g = t / T
         with np.errstate(invalid="ignore", divide="ignore"):
-            h = (((1.0 - np.exp(-1j * w * t)) - g * (1.0 - np.exp(-1j * w * T))) / (1j * w)
-                 - (1.0 - g) * K - g * np.exp(-1j * w * T) * K)
-        h2 = np.where(w > 0, np.abs(h) ** 2, 0.0)
+            h = ((1.0 - np.exp(-1j * w * t)) - g * (1.0 - np.exp(-1j * w * T))) / (1j * w)
+            if K is not None:
+                h = h - (1.0 - g) * K - g * np.exp(-1j * w * T) * K
+        h2 = np.where(w > 0, np.abs(h) ** 2, 0.0)  # the weight integrates to 0, so nothing at 0 Hz
         out[a:a + 1024] = np.trapezoid(h2[:, :, None] * S[None], f, axis=1)
     return out
 
@@ -573,10 +557,7 @@ def _gyro_bridge_covariance(inputs: GraphInputs, tau: np.ndarray, span: np.ndarr
     ``inputs.deskew_sweep_s``, together with the two poses' deskewing errors, which it shares."""
     if inputs.gyro_error_psd is not None:
         freqs, psd = inputs.gyro_error_psd
-        if inputs.deskew_sweep_s is not None and inputs.deskew_sweep_s > 0:
-            v = _filtered_deskew_bridge_variance(freqs, psd, tau, span, inputs.deskew_sweep_s)
-        else:
-            v = _filtered_bridge_variance(freqs, psd, tau, span)  # per IMU axis
+        v = _filtered_bridge_variance(freqs, psd, tau, span, inputs.deskew_sweep_s)  # per IMU axis
         R_lidar_imu = np.asarray(inputs.T_imu_lidar, dtype=np.float64)[:3, :3].T
         return np.einsum("ij,nj,kj->nik", R_lidar_imu, v, R_lidar_imu)
     return _bridge_variance(inputs.imu_params.gyro_noise_density, tau, span)[:, None, None] * np.eye(3)
@@ -613,7 +594,7 @@ def image_rotation_covariance(result: GraphResult, inputs: GraphInputs, params: 
     3. The interpolation between the two scans. Through the IMU (``scans_imu``, ``keyframes_imu``) it is the
        gyro's noise over the bridge (:func:`_bridge_variance`); where the scans were deskewed with the same
        denoised rates (``inputs.deskew_sweep_s``), together with the two scans' deskewing errors, which share
-       that noise and cancel part of it (:func:`_filtered_deskew_bridge_variance`). Through the scans alone (``scans``,
+       that noise and cancel part of it (:func:`_filtered_bridge_variance` with ``sweep_s``). Through the scans alone (``scans``,
        ``scans_linear``) it is the motion between scans that the interpolation cannot follow (vibration): the
        drive's own estimate, the mean squared angle between those poses and the gyro bridge's at the images
        less the bridge's share, per axis, one value for the drive (0 without an IMU).
