@@ -19,6 +19,7 @@ directory, which a deployment's pull step sets to the repository (``AGLOC_HOME``
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -89,6 +90,11 @@ def _city_run_name() -> str:
     return redact(f"city {_city_name(str(flow_run.parameters.get('city_file', '?')))}")
 
 
+SIDE_THREADS = 4
+"""Threads of :meth:`PrefectRunner._side_runner`: the tiles of a city download on up to this many at once (the
+``agloc-tile-download`` tag's limit bounds them across builds, ``tasks/tiles.py``)."""
+
+
 class PrefectRunner:
     """The stages of ``agloc.build.stages`` as Prefect tasks: ``call`` runs a task in the flow (waiting for
     the tasks its stage is declared to need, so the UI draws the real graph), ``submit`` and ``map``
@@ -106,6 +112,8 @@ class PrefectRunner:
         self._ran_again: dict[str, int] = {}
         self.tasks = stage_tasks()  # every declared stage's task (agloc.build.stages, tasks/stages.py)
         self._side: StopAwareThreadPoolTaskRunner | None = None
+        self._side_lock = threading.Lock()
+        self._branch = threading.local()  # .active: this thread runs a branch of :meth:`beside`
 
     def _after(self, stage: str) -> list[Any]:
         return [h for name in STAGES[stage].after for h in self.done.get(name, [])]
@@ -133,21 +141,62 @@ class PrefectRunner:
     def call(self, stage: str, *args: Any, **kwargs: Any) -> Any:
         # on the task runner too, not in this thread: a cancel or a SIGTERM lands in the main thread,
         # which then only waits (a task run in it would be recorded as crashed, with an ERROR)
-        fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
+        side = self._side_runner() if self._in_branch() else None
+        if side is None:
+            fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
+        else:
+            fut = self._side_submit(side, stage, args, kwargs)
         self.done[stage] = [fut]
         value = fut.result()
         result, self.reused[stage] = self._checked(stage, args, kwargs, value, fut.state)
         return result
+
+    def _side_submit(self, side: StopAwareThreadPoolTaskRunner, stage: str, args: tuple[Any, ...],
+                     kwargs: StageKwargs) -> PrefectFuture[Any]:
+        from prefect.utilities.callables import get_call_parameters
+
+        task_ = self.tasks[stage]
+        return side.submit(task_, get_call_parameters(task_.fn, args, kwargs), self._after(stage))
+
+    def _in_branch(self) -> bool:
+        return bool(getattr(self._branch, "active", False))
+
+    def beside(self, branch: Callable[[], Any]) -> Any:
+        """``branch()`` on a thread of its own (the flow run's context copied into it), its stages on the side
+        runner's threads (:meth:`_side_runner`): the flow's own threads are taken by the odometry chunks,
+        behind which the tile downloads would wait. On another task runner its stages are the cluster's
+        tasks, as any other."""
+        import contextvars
+        import threading
+
+        context = contextvars.copy_context()
+        box: dict[str, Any] = {}
+
+        def run() -> None:
+            self._branch.active = True
+            try:
+                box["value"] = context.run(branch)
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller, who raises it
+                box["error"] = exc
+
+        thread = threading.Thread(target=run, name="agloc-beside", daemon=True)
+        thread.start()
+
+        class _Joined:
+            def result(self) -> Any:
+                thread.join()
+                if "error" in box:
+                    raise box["error"]
+                return box["value"]
+
+        return _Joined()
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Any:
         side = self._side_runner()
         if side is None:
             fut = self.tasks[stage].submit(*args, wait_for=self._after(stage), **kwargs)
         else:
-            from prefect.utilities.callables import get_call_parameters
-
-            task_ = self.tasks[stage]
-            fut = side.submit(task_, get_call_parameters(task_.fn, args, kwargs), self._after(stage))
+            fut = self._side_submit(side, stage, args, kwargs)
         self.done[stage] = [fut]
         runner = self
 
@@ -160,19 +209,21 @@ class PrefectRunner:
         return _Checked()
 
     def _side_runner(self) -> StopAwareThreadPoolTaskRunner | None:
-        """A thread of its own for a stage submitted to run beside others (the ALS features beside the
-        odometry chunks) when the flow runs on threads: on the flow's ``workers`` threads it held one,
-        and an odometry chunk waited for it (1 km city: chunk 1 started 10 s late, and the last chunk
-        ran alone for 10 s). Its work runs in a child process of its own anyway. None on another task
-        runner (on Dask the stage is a task of the cluster's, as any other)."""
+        """Threads of their own (``SIDE_THREADS``) for the stages that run beside others (the tiles' downloads
+        and the ALS features beside the odometry chunks) when the flow runs on threads: on the flow's
+        ``workers`` threads the features held one, and an odometry chunk waited for it (1 km city: chunk 1
+        started 10 s late, and the last chunk ran alone for 10 s). Their work is I/O or runs in a child
+        process of its own anyway. None on another task runner (on Dask the stage is a task of the
+        cluster's, as any other)."""
         from prefect.context import FlowRunContext
 
         ctx = FlowRunContext.get()
         if ctx is None or not isinstance(ctx.task_runner, ThreadPoolTaskRunner):
             return None
-        if self._side is None:
-            self._side = StopAwareThreadPoolTaskRunner(max_workers=1).__enter__()
-        return self._side
+        with self._side_lock:
+            if self._side is None:
+                self._side = StopAwareThreadPoolTaskRunner(max_workers=SIDE_THREADS).__enter__()
+            return self._side
 
     def close(self, exc: BaseException | None = None) -> None:
         """Let the side thread go (:meth:`_side_runner`); ``exc``: what ends the sequence, if it fails or
@@ -193,8 +244,14 @@ class PrefectRunner:
         return results
 
     def _map(self, stage: str, mapped: dict[str, list[Any]], fixed: StageKwargs, what: str) -> list[Any]:
-        params: StageKwargs = {**mapped, **{k: unmapped(v) for k, v in fixed.items()}}
-        futures = list(self.tasks[stage].map(**params, wait_for=self._after(stage)))
+        side = self._side_runner() if self._in_branch() else None
+        if side is None:
+            params: StageKwargs = {**mapped, **{k: unmapped(v) for k, v in fixed.items()}}
+            futures = list(self.tasks[stage].map(**params, wait_for=self._after(stage)))
+        else:
+            n = len(next(iter(mapped.values()))) if mapped else 0
+            futures = [self._side_submit(side, stage, (), {**fixed, **{k: v[i] for k, v in mapped.items()}})
+                       for i in range(n)]
         self.done[stage] = futures
         name = STAGES[stage].tally  # the progress of a mapped stage's finished items, where declared
         report = (stage_progress(self.ctx.city.name, self.ctx.sequence, name, f"{what}: {self.ctx.sequence}")

@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -364,11 +365,8 @@ def test_sequences_build_in_parallel_into_the_serial_release(prefect_harness: st
 def test_a_stage_submitted_beside_others_does_not_hold_a_worker_thread(prefect_harness: str) -> None:
     """The ALS features run beside the odometry chunks on a thread of their own: on one worker thread
     the chunk still runs while they do (it held the only thread before, and the chunk waited)."""
-    import threading
-
     from prefect import flow, task
 
-    from flows.build import PrefectRunner
     from flows.task_runners import StopAwareThreadPoolTaskRunner
 
     chunk_ran = threading.Event()
@@ -384,9 +382,7 @@ def test_a_stage_submitted_beside_others_does_not_hold_a_worker_thread(prefect_h
 
     @flow(task_runner=StopAwareThreadPoolTaskRunner(max_workers=1))
     def sequence() -> tuple[bool, int]:
-        runner = PrefectRunner.__new__(PrefectRunner)  # its stage tasks replaced by the two above
-        runner.ctx, runner.done, runner.reused, runner._ran_again = None, {}, {}, {}  # type: ignore[assignment]
-        runner.tasks, runner._side = {"als_features": features}, None
+        runner = _runner_of({"als_features": features})
         side = runner.submit("als_features")
         k = chunk.submit(7).result()
         ran_beside = side.result()
@@ -394,3 +390,73 @@ def test_a_stage_submitted_beside_others_does_not_hold_a_worker_thread(prefect_h
         return ran_beside, k
 
     assert sequence() == (True, 7)
+
+
+def _runner_of(tasks: dict[str, Any]) -> Any:
+    """A :class:`flows.build.PrefectRunner` whose stage tasks are ``tasks``: ``__init__``'s attributes without
+    its sequence context."""
+    from flows.build import PrefectRunner
+
+    runner = PrefectRunner.__new__(PrefectRunner)
+    runner.ctx, runner.spare_children = None, 0  # type: ignore[assignment]
+    runner.done, runner.reused, runner._ran_again = {}, {}, {}
+    runner.tasks = tasks
+    runner._side, runner._side_lock, runner._branch = None, threading.Lock(), threading.local()
+    return runner
+
+
+def test_the_tiles_download_while_the_odometry_chunks_hold_every_thread(prefect_harness: str) -> None:
+    """The tiles' selection, downloads and ALS features (``PrefectRunner.beside``) run while the odometry
+    chunks hold the flow's every worker thread: they ran before the chunks, and the odometry waited for
+    the downloads (2.3 s of a 1 km build with local tiles; a public server's take minutes)."""
+    from prefect import flow, task
+
+    from flows.task_runners import StopAwareThreadPoolTaskRunner
+
+    chunk_running, features_done = threading.Event(), threading.Event()
+    during_chunk: list[bool] = []
+
+    @task
+    def select() -> list[str]:
+        return ["a", "b", "c"]
+
+    @task
+    def fetch(url: str) -> str:
+        during_chunk.append(chunk_running.wait(30))
+        return url.upper()
+
+    @task
+    def features(paths: list[str]) -> str:
+        features_done.set()
+        return "".join(paths)
+
+    @task
+    def chunk(k: int) -> bool:
+        chunk_running.set()
+        return features_done.wait(30)  # False: the branch's stages queued behind this chunk
+
+    @flow(task_runner=StopAwareThreadPoolTaskRunner(max_workers=1))
+    def sequence() -> tuple[str, bool]:
+        runner = _runner_of({"select_tiles": select, "fetch_tile": fetch, "als_features": features})
+
+        def branch() -> str:
+            urls = runner.call("select_tiles")
+            paths = runner.map("fetch_tile", {"url": urls}, {}, "tiles fetched")
+            return str(runner.call("als_features", paths))
+
+        handle = runner.beside(branch)
+        waited = chunk.submit(1).result()
+        value = handle.result()
+        runner.close()
+        return value, waited
+
+    assert sequence() == ("ABC", True)
+    assert during_chunk == [True, True, True]
+
+
+def test_a_branch_s_error_is_raised_by_its_handle() -> None:
+    """A tile that fails its checksum fails the sequence (once the odometry beside it is done)."""
+    runner = _runner_of({})
+    handle = runner.beside(lambda: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        handle.result()

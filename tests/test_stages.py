@@ -109,6 +109,13 @@ class _Canned:
         fut.set_result(self.call(stage, *args, **kwargs))
         return fut
 
+    def beside(self, branch: Any) -> Any:
+        from concurrent.futures import Future
+
+        fut: Future[Any] = Future()
+        fut.set_result(branch())
+        return fut
+
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, Any], what: str) -> list[Any]:
         self.order.append(stage)
         return self.answers[stage]

@@ -48,6 +48,11 @@ class Runner(Protocol):
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Handle: ...
 
+    def beside(self, branch: Callable[[], Any]) -> Handle:
+        """``branch()`` (stages run through this runner's ``call`` and ``map``) at the same time as what the
+        caller runs next; the handle's ``result`` is its value (or raises its error)."""
+        ...
+
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, object], what: str) -> list[Any]:
         """``stage`` once per item of ``mapped``'s equal-length lists, each with ``fixed`` too (keyword
         arguments the runner hands on unread: their types are the stage's); the results in order."""
@@ -138,23 +143,28 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     with _timed(timings, scope, "ingest"):
         ing = runner.call("ingest", ctx)
     plain.ran("ingest")
-    with _timed(timings, scope, "tiles"):
-        chosen = runner.call("select_tiles", ctx)
-        tile_paths = runner.map("fetch_tile", {"url": [t.url for t in chosen], "sha256": [t.sha256 for t in chosen]},
-                                {"cache_dir": str(ctx.tile_cache), "limits": city_fetch_limits(city)}, "tiles fetched")
-    plain.ran("select_tiles", "fetch_tile")
-    fetched = [(t.id, p) for t, p in zip(chosen, tile_paths, strict=True)]
 
-    # the ALS features are independent of the LiDAR odometry: both run at once
+    def tiles_and_features() -> tuple[list[TileEntry], list[str], AlsSummary]:
+        with _timed(timings, scope, "tiles"):
+            chosen = runner.call("select_tiles", ctx)
+            tile_paths = runner.map("fetch_tile", {"url": [t.url for t in chosen],
+                                                   "sha256": [t.sha256 for t in chosen]},
+                                    {"cache_dir": str(ctx.tile_cache), "limits": city_fetch_limits(city)},
+                                    "tiles fetched")
+        fetched = [(t.id, p) for t, p in zip(chosen, tile_paths, strict=True)]
+        events.emit(scope, "als-features", 0.0, "started")
+        return chosen, list(tile_paths), runner.call("als_features", ctx, fetched)
+
+    # the ALS tiles and their features are independent of the LiDAR odometry: both run at once, so the
+    # odometry does not wait for the downloads (a city's tiles from a public server can take minutes)
     t_als = time.perf_counter()
-    events.emit(scope, "als-features", 0.0, "started")
-    als_handle = runner.submit("als_features", ctx, fetched)
+    als_handle = runner.beside(tiles_and_features)
     with _timed(timings, scope, "odometry"):
         # chunks of the odometry on the runner's workers, joined here (agloc.frontend.chunks)
         plan = runner.call("plan_chunks", ctx)
         chunks = runner.map("odometry_chunk", {"chunk": plan}, {"ctx": ctx}, "odometry chunks")
         odo = runner.call("odometry", ctx, chunks)
-    als = als_handle.result()
+    chosen, tile_paths, als = als_handle.result()
     if spares:
         child.release_spares()  # those no chunk took (a shorter plan, cached chunks)
     elapsed = time.perf_counter() - t_als
@@ -162,7 +172,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     # the stage's own duration (concurrent with the odometry); a cached result reports its first run's
     timings["als_features"] = round(min(float(als.time_s), elapsed), 3)
     timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
-    plain.ran("plan_chunks", "odometry_chunk", "odometry", "als_features")
+    plain.ran("select_tiles", "fetch_tile", "plan_chunks", "odometry_chunk", "odometry", "als_features")
 
     with _timed(timings, scope, "submaps"):
         subs = runner.call("submaps", ctx)
@@ -206,7 +216,7 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     from agloc.io.atomic import write_json_atomic
 
     write_json_atomic(ctx.layout.timings, timings)
-    return SequenceBuild(ing, chosen, list(tile_paths), als, odo, subs, regs, loops, graph, pkg, accuracy, timings,
+    return SequenceBuild(ing, chosen, tile_paths, als, odo, subs, regs, loops, graph, pkg, accuracy, timings,
                          plain.results)
 
 
@@ -277,6 +287,9 @@ class LocalRunner:
 
     def submit(self, stage: str, *args: Any, **kwargs: Any) -> Future[Any]:
         return self.pool.submit(local_call(stage), *args, **kwargs)
+
+    def beside(self, branch: Callable[[], Any]) -> Future[Any]:
+        return self.pool.submit(branch)
 
     def map(self, stage: str, mapped: dict[str, list[Any]], fixed: dict[str, object], what: str) -> list[Any]:
         fn = local_call(stage)
