@@ -167,7 +167,6 @@ class PrefectRunner:
         behind which the tile downloads would wait. On another task runner its stages are the cluster's
         tasks, as any other."""
         import contextvars
-        import threading
 
         context = contextvars.copy_context()
         box: dict[str, Any] = {}
