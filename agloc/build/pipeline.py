@@ -164,6 +164,10 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
         plan = runner.call("plan_chunks", ctx)
         chunks = runner.map("odometry_chunk", {"chunk": plan}, {"ctx": ctx}, "odometry chunks")
         odo = runner.call("odometry", ctx, chunks)
+    plain.ran("plan_chunks", "odometry_chunk", "odometry")
+    with _timed(timings, scope, "submaps"):  # beside the features still, where they take longer
+        subs = runner.call("submaps", ctx)
+    plain.ran("submaps")
     chosen, tile_paths, als = als_handle.result()
     if spares:
         child.release_spares()  # those no chunk took (a shorter plan, cached chunks)
@@ -171,12 +175,8 @@ def run_sequence_stages(ctx: SequenceContext, release_dir: Path, runner: Runner,
     events.emit(scope, "als-features", 1.0, "done")
     # the stage's own duration (concurrent with the odometry); a cached result reports its first run's
     timings["als_features"] = round(min(float(als.time_s), elapsed), 3)
-    timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"]), 3)
-    plain.ran("select_tiles", "fetch_tile", "plan_chunks", "odometry_chunk", "odometry", "als_features")
-
-    with _timed(timings, scope, "submaps"):
-        subs = runner.call("submaps", ctx)
-    plain.ran("submaps")
+    timings["als_wait"] = round(max(0.0, elapsed - timings["odometry"] - timings["submaps"]), 3)
+    plain.ran("select_tiles", "fetch_tile", "als_features")
     with _timed(timings, scope, "registration"):
         # a task per ALS window: it prepares the window once and registers the submaps that share it
         batches = runner.call("plan_windows", ctx, subs)

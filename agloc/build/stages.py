@@ -142,7 +142,7 @@ the tile cache, loop_consistency, copy_package, evaluate) run every time."""
 
 TIMINGS: tuple[str, ...] = tuple(dict.fromkeys(s.timed_as for s in SEQUENCE_STAGES))
 """The entries of a build's timings, in declared order (``als_wait``, the time the build waited for
-the ALS features after the odometry, comes on top)."""
+the ALS features after the odometry and the submaps, comes on top)."""
 
 
 def reused_text(timing: str, reused: dict[str, bool | str]) -> str:
