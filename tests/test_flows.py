@@ -393,15 +393,11 @@ def test_a_stage_submitted_beside_others_does_not_hold_a_worker_thread(prefect_h
 
 
 def _runner_of(tasks: dict[str, Any]) -> Any:
-    """A :class:`flows.build.PrefectRunner` whose stage tasks are ``tasks``: ``__init__``'s attributes without
-    its sequence context."""
+    """A :class:`flows.build.PrefectRunner` without a sequence context whose stage tasks are ``tasks``."""
     from flows.build import PrefectRunner
 
-    runner = PrefectRunner.__new__(PrefectRunner)
-    runner.ctx, runner.spare_children = None, 0  # type: ignore[assignment]
-    runner.done, runner.reused, runner._ran_again = {}, {}, {}
+    runner = PrefectRunner(None)  # type: ignore[arg-type]
     runner.tasks = tasks
-    runner._side, runner._side_lock, runner._branch = None, threading.Lock(), threading.local()
     return runner
 
 
